@@ -1,0 +1,1 @@
+"""The Zenoh layer: session configuration, key space, message codec, publishers, liveliness."""

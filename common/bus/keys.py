@@ -1,0 +1,115 @@
+"""The key space of DESIGN.md as functions: every key a service puts or subscribes to comes from here.
+
+Everything of one run lives under ``hgcr/<run>/`` so that several runs share one router.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "hgcr"
+SOURCES = ("actor", "demo", "robot")
+"""Who produced a transition: a PyBullet actor, a demonstration worker (NMPC, oracle, human), a robot."""
+CAMERA_STREAMS = ("color", "depth", "info")
+ROBOT_CHANNELS = ("command", "result", "state")
+
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _chunk(what: str, value: str) -> str:
+    if not isinstance(value, str) or not _CHUNK.match(value):
+        raise ValueError(f"{what} {value!r} must be a non-empty name of letters, digits, '_', '.', '-'")
+    return value
+
+
+def _one_of(what: str, value: str, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise ValueError(f"{what} {value!r} is not one of {allowed}")
+    return value
+
+
+def run_prefix(run: str) -> str:
+    return f"{ROOT}/{_chunk('run', run)}"
+
+
+def run_all(run: str) -> str:
+    """Everything of a run (what the recorder subscribes to)."""
+    return f"{run_prefix(run)}/**"
+
+
+def transitions(run: str, source: str, worker: str) -> str:
+    return f"{run_prefix(run)}/transitions/{_one_of('source', source, SOURCES)}/{_chunk('worker', worker)}"
+
+
+def transitions_all(run: str, source: str | None = None) -> str:
+    if source is None:
+        return f"{run_prefix(run)}/transitions/**"
+    return f"{run_prefix(run)}/transitions/{_one_of('source', source, SOURCES)}/*"
+
+
+def episodes(run: str, source: str, worker: str) -> str:
+    return f"{run_prefix(run)}/episodes/{_one_of('source', source, SOURCES)}/{_chunk('worker', worker)}"
+
+
+def episodes_all(run: str) -> str:
+    return f"{run_prefix(run)}/episodes/**"
+
+
+def weights(run: str) -> str:
+    return f"{run_prefix(run)}/weights"
+
+
+def weights_latest(run: str) -> str:
+    return f"{run_prefix(run)}/weights/latest"
+
+
+def metrics(run: str, service: str, ident: str) -> str:
+    return f"{run_prefix(run)}/metrics/{_chunk('service', service)}/{_chunk('id', ident)}"
+
+
+def metrics_all(run: str) -> str:
+    return f"{run_prefix(run)}/metrics/**"
+
+
+def camera(run: str, cam: str, stream: str) -> str:
+    return f"{run_prefix(run)}/camera/{_chunk('camera', cam)}/{_one_of('stream', stream, CAMERA_STREAMS)}"
+
+
+def perception_state(run: str, cam: str) -> str:
+    return f"{run_prefix(run)}/perception/{_chunk('camera', cam)}/state"
+
+
+def robot(run: str, name: str, channel: str) -> str:
+    return f"{run_prefix(run)}/robot/{_chunk('robot', name)}/{_one_of('channel', channel, ROBOT_CHANNELS)}"
+
+
+def worker_token(run: str, kind: str, ident: str) -> str:
+    """Liveliness token of one process: ``workers/<kind>/<id>``."""
+    return f"{run_prefix(run)}/workers/{_chunk('kind', kind)}/{_chunk('id', ident)}"
+
+
+def workers_all(run: str) -> str:
+    return f"{run_prefix(run)}/workers/**"
+
+
+@dataclass(frozen=True)
+class Key:
+    """A parsed key: its run, its family (``transitions``, ``weights``, ...) and the rest."""
+
+    run: str
+    family: str
+    parts: tuple[str, ...]
+
+    @property
+    def sender(self) -> str:
+        """``<source>/<worker>`` for transitions and episodes, the rest of the key otherwise."""
+        return "/".join(self.parts)
+
+
+def parse(key: str) -> Key:
+    """Split a concrete key of this key space, or raise ValueError naming what is wrong."""
+    pieces = str(key).split("/")
+    if len(pieces) < 3 or pieces[0] != ROOT:
+        raise ValueError(f"key {key!r} is not under {ROOT}/<run>/")
+    return Key(run=pieces[1], family=pieces[2], parts=tuple(pieces[3:]))

@@ -1,0 +1,80 @@
+"""Presence through Zenoh liveliness: each process declares a token, watchers see joins and leaves.
+
+A process killed with SIGKILL shows as a leave at once (its TCP link closes); a hung or cut-off one only
+after the link lease (``transport/link/tx/lease``, 10 s by default), so receivers also watch for
+silence on the data they expect.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import zenoh
+
+from common.bus import keys
+
+log = logging.getLogger(__name__)
+
+
+def declare_presence(session: zenoh.Session, run: str, kind: str, ident: str) -> zenoh.LivelinessToken:
+    """Declare ``workers/<kind>/<id>``; keep the returned token alive as long as the process is up."""
+    return session.liveliness().declare_token(keys.worker_token(run, kind, ident))
+
+
+@dataclass(frozen=True)
+class PresenceEvent:
+    t: float
+    """Wall time (s) when this process saw the event."""
+    change: str
+    """``join`` or ``leave``."""
+    worker: str
+    """``<kind>/<id>``."""
+
+
+class PresenceWatcher:
+    """Tracks which workers of a run are alive, including those already up when it starts."""
+
+    def __init__(self, session: zenoh.Session, run: str,
+                 on_event: Callable[[PresenceEvent], None] | None = None) -> None:
+        self._prefix = keys.run_prefix(run) + "/workers/"
+        self._lock = threading.Lock()
+        self._on_event = on_event
+        self.alive: set[str] = set()
+        self.events: list[PresenceEvent] = []
+        self.joins: dict[str, int] = {}
+        self._subscriber = session.liveliness().declare_subscriber(
+            keys.workers_all(run), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        worker = str(sample.key_expr).removeprefix(self._prefix)
+        joined = sample.kind == zenoh.SampleKind.PUT
+        event = PresenceEvent(time.time(), "join" if joined else "leave", worker)
+        with self._lock:
+            if joined:
+                self.alive.add(worker)
+                self.joins[worker] = self.joins.get(worker, 0) + 1
+            else:
+                self.alive.discard(worker)
+            self.events.append(event)
+        log.info("worker %s %s%s", worker, "joined" if joined else "left",
+                 f" (join #{self.joins[worker]})" if joined and self.joins[worker] > 1 else "")
+        if self._on_event is not None:
+            self._on_event(event)
+
+    def wait_for(self, predicate: Callable[[set[str]], bool], timeout: float) -> bool:
+        """Poll until ``predicate(alive)`` holds; False after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if predicate(set(self.alive)):
+                    return True
+            time.sleep(0.01)
+        return False
+
+    def close(self) -> None:
+        self._subscriber.undeclare()

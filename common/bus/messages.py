@@ -1,0 +1,493 @@
+"""Every message kind on the bus, its fields, and its validation: the one place that defines them.
+
+Wire format (DESIGN.md "Messages"): a msgpack map with ``kind`` (the tag), ``v`` (schema version),
+``seq`` (how many messages this sender put on this key before this one), ``t`` (sender wall time, ns)
+and the kind's own fields. Arrays travel as ``{dtype, shape, data}`` maps holding raw little-endian
+bytes, never as lists of floats.
+
+Messages are msgspec Structs: msgspec parses and type-checks the map in C, and each kind's
+``__post_init__`` checks what types alone cannot (shapes, dtypes, finiteness, ranges). The same checks
+run when a message is built in Python and when one is decoded, so a sender cannot put what a receiver
+would reject. `decode` turns any failure into `MessageError`, whose text names the field.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar, Literal, NamedTuple, Union
+
+import msgspec
+import numpy as np
+
+from common.tasks import TASKS
+
+SCHEMA_VERSION = 1
+
+MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
+"""Upper bound on any payload; camera frames are the largest messages (a 1280x720 PNG is ~2 MB)."""
+MAX_STR = 256
+"""Upper bound on identifier strings (task names, episode ids, camera names, error texts: 4096)."""
+
+POLICY_SCRIPTED = -1
+"""``policy_version`` of an action no learned policy produced (oracle, NMPC, human)."""
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid bus message. The text names the offending field.
+
+    Receivers catch exactly this, count it, log it, and carry on with the next message.
+    """
+
+
+# --- arrays --------------------------------------------------------------------------------------
+
+_WIRE_DTYPES = {
+    np.dtype(d).str: np.dtype(d)
+    for d in ("<f4", "<f8", "<i4", "<i8", "|u1", "<u2", "|b1")
+}
+
+
+class ArraySpec(NamedTuple):
+    """What an array field must hold: dtype, shape (``None`` = any length on that axis), finiteness."""
+
+    dtype: np.dtype
+    shape: tuple[int | None, ...]
+    finite: bool = True
+
+
+F32 = np.dtype("<f4")
+F64 = np.dtype("<f8")
+
+
+def _enc_hook(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.str not in _WIRE_DTYPES:
+            raise MessageError(f"dtype {obj.dtype} cannot travel on the bus")
+        return {"dtype": obj.dtype.str, "shape": list(obj.shape), "data": obj.tobytes()}
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+
+
+def _dec_hook(tp: type, obj: Any) -> Any:
+    if tp is np.ndarray:
+        if type(obj) is not dict or obj.keys() != _ARRAY_KEYS:
+            raise ValueError("array must be a map with exactly `dtype`, `shape`, `data`")
+        dtype = _WIRE_DTYPES.get(obj["dtype"]) if type(obj["dtype"]) is str else None
+        if dtype is None:
+            raise ValueError(f"array dtype {obj['dtype']!r} is not one of {sorted(_WIRE_DTYPES)}")
+        shape, data = obj["shape"], obj["data"]
+        if type(shape) is not list or len(shape) > 4 or not all(
+            type(n) is int and 0 <= n <= MAX_PAYLOAD_BYTES for n in shape
+        ):
+            raise ValueError(f"array shape {shape!r} is not a list of at most 4 sizes")
+        if type(data) is not bytes:
+            raise ValueError("array data must be raw bytes")
+        if math.prod(shape) * dtype.itemsize != len(data):
+            raise ValueError(f"array data holds {len(data)} bytes, shape {shape} of {dtype} needs "
+                             f"{math.prod(shape) * dtype.itemsize}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    raise NotImplementedError(f"cannot decode {tp}")
+
+
+def _check_array(name: str, value: Any, spec: ArraySpec) -> None:
+    if type(value) is not np.ndarray:
+        raise ValueError(f"field `{name}` must be an array, got {type(value).__name__}")
+    if value.dtype is not spec.dtype and value.dtype != spec.dtype:
+        raise ValueError(f"field `{name}` must have dtype {spec.dtype.str}, got {value.dtype.str}")
+    shape = value.shape
+    if len(shape) != len(spec.shape) or (
+        shape != spec.shape and any(w is not None and g != w for g, w in zip(shape, spec.shape))
+    ):
+        want = tuple("N" if n is None else n for n in spec.shape)
+        raise ValueError(f"field `{name}` must have shape {want}, got {shape}")
+    if spec.finite and spec.dtype.kind == "f" and not _all_finite(value):
+        raise ValueError(f"field `{name}` holds NaN or inf")
+
+
+def _all_finite(value: np.ndarray) -> bool:
+    # A float32 sum in float64 cannot overflow, and any NaN/inf survives it; for small arrays this
+    # pure-Python sum is several times cheaper than a numpy call.
+    if value.ndim == 1 and value.dtype.itemsize == 4 and value.size <= 64:
+        return math.isfinite(sum(value.tolist()))
+    return bool(np.isfinite(value).all())
+
+
+def _check_finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ValueError(f"field `{name}` must be finite, got {value!r}")
+
+
+def _check_str(name: str, value: str, limit: int = MAX_STR, empty: bool = False) -> None:
+    if len(value) > limit:
+        raise ValueError(f"field `{name}` is {len(value)} characters long, at most {limit} allowed")
+    if not empty and not value:
+        raise ValueError(f"field `{name}` must not be empty")
+
+
+def _check_range(name: str, value: int, lo: int, hi: int | None = None) -> None:
+    if value < lo or (hi is not None and value > hi):
+        raise ValueError(f"field `{name}` = {value} is outside [{lo}, {'∞' if hi is None else hi}]")
+
+
+# --- message kinds -------------------------------------------------------------------------------
+
+
+class Message(msgspec.Struct, tag_field="kind", forbid_unknown_fields=True, kw_only=True):
+    """Common header. ``seq`` and ``t`` are stamped by the sender (`common.bus.pubsub`)."""
+
+    v: Literal[1] = SCHEMA_VERSION
+    seq: int = 0
+    t: int = 0
+
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {}
+    FINITE: ClassVar[tuple[str, ...]] = ()
+    NAMES: ClassVar[tuple[str, ...]] = ()
+
+    def __post_init__(self) -> None:
+        if self.seq < 0 or self.t < 0:
+            raise ValueError("fields `seq` and `t` must be non-negative")
+        for name in self.NAMES:
+            _check_str(name, getattr(self, name))
+        for name in self.FINITE:
+            _check_finite(name, getattr(self, name))
+        for name, spec in self.ARRAYS.items():
+            _check_array(name, getattr(self, name), spec)
+        self.check()
+
+    def check(self) -> None:
+        """Kind-specific rules beyond types, shapes and finiteness."""
+
+
+def _check_task(task: str) -> int:
+    spec = TASKS.get(task)
+    if spec is None:
+        raise ValueError(f"field `task` = {task!r} is not one of {sorted(TASKS)}")
+    return spec.state_dim
+
+
+class Transition(Message, tag="transition"):
+    """One grasp-and-place step: s_t, a_t = (p_g, δ, p_p), r_t, s_{t+1}, done, and e_t / f_t of s_{t+1}."""
+
+    task: str
+    episode: str
+    step: int
+    state: np.ndarray
+    p_g: int
+    delta: np.ndarray
+    p_p: np.ndarray
+    reward: float
+    next_state: np.ndarray
+    done: bool
+    policy_version: int
+    e_t: float
+    f_t: float
+
+    ARRAYS = {
+        "state": ArraySpec(F32, (None,)),
+        "delta": ArraySpec(F32, (3,)),
+        "p_p": ArraySpec(F32, (3,)),
+        "next_state": ArraySpec(F32, (None,)),
+    }
+    FINITE = ("reward", "e_t", "f_t")
+    NAMES = ("task", "episode")
+
+    def check(self) -> None:
+        dim = _check_task(self.task)
+        for name in ("state", "next_state"):
+            if getattr(self, name).shape[0] != dim:
+                raise ValueError(f"field `{name}` must have {dim} entries for task {self.task!r}")
+        _check_range("p_g", self.p_g, 0, TASKS[self.task].endpoints - 1)
+        _check_range("step", self.step, 0)
+        _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
+
+
+class Episode(Message, tag="episode"):
+    """Summary of a finished episode, put once on ``episodes/<source>/<worker>``."""
+
+    task: str
+    mode: str
+    episode: str
+    steps: int
+    ret: float
+    success: bool
+    e_t: float
+    f_t: float
+    policy_version: int
+    test: bool = False
+
+    FINITE = ("ret", "e_t", "f_t")
+    NAMES = ("task", "mode", "episode")
+
+    def check(self) -> None:
+        _check_task(self.task)
+        if self.mode not in ("simple", "challenging"):
+            raise ValueError(f"field `mode` = {self.mode!r} is not 'simple' or 'challenging'")
+        _check_range("steps", self.steps, 0)
+        _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
+
+
+def _check_tensors(name: str, tensors: dict[str, np.ndarray]) -> None:
+    for key, value in tensors.items():
+        _check_str(f"{name}.{key}", key)
+        if not isinstance(value, np.ndarray) or value.dtype.kind != "f":
+            raise ValueError(f"field `{name}.{key}` must be a float array")
+        if not _all_finite(value):
+            raise ValueError(f"field `{name}.{key}` holds NaN or inf")
+
+
+class Weights(Message, tag="weights"):
+    """Versioned policy weights: actor μ and grasp-point selector H, as name → array maps."""
+
+    version: int
+    algo: str
+    task: str
+    actor: dict[str, np.ndarray]
+    selector: dict[str, np.ndarray]
+    meta: dict[str, str] = {}
+
+    NAMES = ("algo", "task")
+
+    def check(self) -> None:
+        _check_task(self.task)
+        _check_range("version", self.version, 0)
+        _check_tensors("actor", self.actor)
+        _check_tensors("selector", self.selector)
+
+
+class Metrics(Message, tag="metrics"):
+    """Counters and rates of one service instance."""
+
+    service: str
+    id: str
+    values: dict[str, float]
+
+    NAMES = ("service", "id")
+
+    def check(self) -> None:
+        for key, value in self.values.items():
+            _check_str(f"values.{key}", key)
+            _check_finite(f"values.{key}", value)
+
+
+class CameraFrame(Message, tag="camera_frame"):
+    """One encoded image: colour as JPEG/PNG, depth as 16-bit PNG in units of ``depth_scale`` metres."""
+
+    cam: str
+    stream: Literal["color", "depth"]
+    format: Literal["jpeg", "png"]
+    width: int
+    height: int
+    data: bytes
+    depth_scale: float = 0.001
+
+    FINITE = ("depth_scale",)
+    NAMES = ("cam",)
+
+    def check(self) -> None:
+        _check_range("width", self.width, 1, 8192)
+        _check_range("height", self.height, 1, 8192)
+        if not self.data:
+            raise ValueError("field `data` must not be empty")
+        if self.depth_scale <= 0:
+            raise ValueError("field `depth_scale` must be positive")
+
+
+class CameraInfo(Message, tag="camera_info"):
+    """Pinhole intrinsics K, distortion D and the camera pose T_base_cam in the robot base frame."""
+
+    cam: str
+    width: int
+    height: int
+    K: np.ndarray
+    D: np.ndarray
+    T_base_cam: np.ndarray
+
+    ARRAYS = {
+        "K": ArraySpec(F64, (3, 3)),
+        "D": ArraySpec(F64, (None,)),
+        "T_base_cam": ArraySpec(F64, (4, 4)),
+    }
+    NAMES = ("cam",)
+
+    def check(self) -> None:
+        _check_range("width", self.width, 1, 8192)
+        _check_range("height", self.height, 1, 8192)
+
+
+class PerceptionState(Message, tag="perception_state"):
+    """State s_t measured from a camera frame, with the endpoints it came from."""
+
+    cam: str
+    task: str
+    frame_seq: int
+    state: np.ndarray
+    endpoints: np.ndarray
+    f_t: float
+
+    ARRAYS = {"state": ArraySpec(F32, (None,)), "endpoints": ArraySpec(F32, (None, 3))}
+    FINITE = ("f_t",)
+    NAMES = ("cam", "task")
+
+    def check(self) -> None:
+        dim = _check_task(self.task)
+        if self.state.shape[0] != dim:
+            raise ValueError(f"field `state` must have {dim} entries for task {self.task!r}")
+        if self.endpoints.shape[0] != TASKS[self.task].endpoints:
+            raise ValueError(f"field `endpoints` must have {TASKS[self.task].endpoints} rows")
+        _check_range("frame_seq", self.frame_seq, 0)
+
+
+class RobotCommand(Message, tag="robot_command"):
+    """Execute a_t: grasp at g_t = p_{p_g} + δ, place at p_p (robot base frame, metres)."""
+
+    robot: str
+    command_id: int
+    task: str
+    p_g: int
+    delta: np.ndarray
+    g_t: np.ndarray
+    p_p: np.ndarray
+    policy_version: int
+
+    ARRAYS = {
+        "delta": ArraySpec(F32, (3,)),
+        "g_t": ArraySpec(F32, (3,)),
+        "p_p": ArraySpec(F32, (3,)),
+    }
+    NAMES = ("robot", "task")
+
+    def check(self) -> None:
+        _check_task(self.task)
+        _check_range("command_id", self.command_id, 0)
+        _check_range("p_g", self.p_g, 0, TASKS[self.task].endpoints - 1)
+        _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
+
+
+class RobotResult(Message, tag="robot_result"):
+    """Outcome of one RobotCommand."""
+
+    robot: str
+    command_id: int
+    ok: bool
+    duration_s: float
+    error: str = ""
+
+    FINITE = ("duration_s",)
+    NAMES = ("robot",)
+
+    def check(self) -> None:
+        _check_range("command_id", self.command_id, 0)
+        _check_str("error", self.error, limit=4096, empty=True)
+
+
+class RobotState(Message, tag="robot_state"):
+    """Joint positions q (rad), tool pose (x, y, z, qx, qy, qz, qw) and gripper opening (m)."""
+
+    robot: str
+    q: np.ndarray
+    tcp: np.ndarray
+    gripper: float
+    moving: bool
+
+    ARRAYS = {"q": ArraySpec(F64, (6,)), "tcp": ArraySpec(F64, (7,))}
+    FINITE = ("gripper",)
+    NAMES = ("robot",)
+
+
+KINDS: tuple[type[Message], ...] = (
+    Transition, Episode, Weights, Metrics, CameraFrame, CameraInfo, PerceptionState,
+    RobotCommand, RobotResult, RobotState,
+)
+AnyMessage = Union[
+    Transition, Episode, Weights, Metrics, CameraFrame, CameraInfo, PerceptionState,
+    RobotCommand, RobotResult, RobotState,
+]
+
+# --- codec ---------------------------------------------------------------------------------------
+
+_encoder = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+_any_decoder = msgspec.msgpack.Decoder(AnyMessage, dec_hook=_dec_hook)
+_decoders = {k: msgspec.msgpack.Decoder(k, dec_hook=_dec_hook) for k in KINDS}
+
+
+def encode(msg: Message) -> bytes:
+    """The msgpack bytes of ``msg`` (validated when it was built)."""
+    return _encoder.encode(msg)
+
+
+def decode(payload: bytes | bytearray | memoryview, kind: type[Message] | None = None) -> Any:
+    """Parse and validate ``payload``; with ``kind`` it must be that kind.
+
+    Raises `MessageError` (and nothing else) for anything that is not a valid message.
+    """
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    decoder = _any_decoder if kind is None else _decoders[kind]
+    try:
+        return decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, OverflowError) as e:
+        raise MessageError(_describe(e, payload)) from None
+    except RecursionError:
+        raise MessageError("payload is nested too deeply") from None
+
+
+def _describe(e: Exception, payload: Any) -> str:
+    text = str(e)
+    if isinstance(e, msgspec.DecodeError) and not isinstance(e, msgspec.ValidationError):
+        return f"not a valid msgpack message: {text}"
+    if "`$.v`" in text:
+        return f"unsupported schema version (this side speaks v{SCHEMA_VERSION}): {text}"
+    return text
+
+
+def kind_name(kind: type[Message]) -> str:
+    """The ``kind`` tag of a message class, e.g. ``"transition"``."""
+    return kind.__struct_config__.tag  # type: ignore[return-value]
+
+
+def json_schema(kind: type[Message]) -> dict[str, Any]:
+    """JSON schema of a kind (arrays described as their wire map), for MCAP channels and Foxglove."""
+
+    def hook(tp: type) -> dict[str, Any]:
+        if tp is np.ndarray:
+            return {
+                "type": "object",
+                "properties": {
+                    "dtype": {"type": "string"},
+                    "shape": {"type": "array", "items": {"type": "integer"}},
+                    "data": {"type": "string", "contentEncoding": "base64"},
+                },
+                "required": ["dtype", "shape", "data"],
+            }
+        raise NotImplementedError
+
+    return msgspec.json.schema(kind, schema_hook=hook)
+
+
+_FAMILY_KINDS: dict[str, type[Message]] = {
+    "transitions": Transition,
+    "episodes": Episode,
+    "weights": Weights,
+    "metrics": Metrics,
+    "perception": PerceptionState,
+}
+_ROBOT_KINDS: dict[str, type[Message]] = {
+    "command": RobotCommand, "result": RobotResult, "state": RobotState,
+}
+
+
+def kind_for_key(key: str) -> type[Message] | None:
+    """The message kind that travels on a concrete key of the key space, or None if it has none."""
+    from common.bus.keys import parse
+
+    try:
+        k = parse(key)
+    except ValueError:
+        return None
+    if k.family == "camera" and k.parts:
+        return CameraInfo if k.parts[-1] == "info" else CameraFrame
+    if k.family == "robot" and k.parts:
+        return _ROBOT_KINDS.get(k.parts[-1])
+    return _FAMILY_KINDS.get(k.family)

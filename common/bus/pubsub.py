@@ -1,0 +1,261 @@
+"""Publishers and subscribers with the flow-control rules of DESIGN.md.
+
+- `ReliableSender`: transitions and episodes. Reliable, BLOCK congestion control, and a bounded
+  sender queue in front of it. Zenoh's BLOCK waits and then closes the transport (5 s), so the caller
+  must never wait on Zenoh without bound: `put` waits at most ``timeout`` for room in the queue and
+  otherwise raises `Backpressure`, leaving the decision (slow down, drop, stop) to the application.
+- `LatestSender`: weights and metrics. DROP (latest wins): a slow receiver skips versions, never
+  stalls the sender.
+- `Inbox`: subscribes, decodes every sample, counts and logs bad payloads without stopping, and checks
+  each sender's ``seq`` for gaps with a `SeqTracker`.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import zenoh
+
+from common.bus.messages import Message, MessageError, decode, encode
+
+log = logging.getLogger(__name__)
+
+_STOP = object()
+
+
+class Backpressure(RuntimeError):
+    """The sender queue stayed full for the whole timeout: the receivers are not keeping up."""
+
+
+class ReliableSender:
+    """One key, reliable and lossless: stamps ``seq``/``t``, encodes, and queues for a sender thread."""
+
+    def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
+                 priority: zenoh.Priority = zenoh.Priority.DATA) -> None:
+        self.key = key
+        self.seq = 0
+        self._publisher = session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            priority=priority,
+        )
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, name=f"send {key}", daemon=True)
+        self._thread.start()
+
+    def put(self, msg: Message, timeout: float | None = 30.0) -> int:
+        """Stamp and queue ``msg``; return its ``seq``. Raises `Backpressure` after ``timeout`` s."""
+        if self._error is not None:
+            raise RuntimeError(f"sender for {self.key} failed: {self._error}") from self._error
+        msg.seq = self.seq
+        msg.t = time.time_ns()
+        payload = encode(msg)
+        try:
+            self._queue.put(payload, timeout=timeout)
+        except queue.Full:
+            raise Backpressure(
+                f"{self.key}: {self._queue.maxsize} messages still queued after {timeout} s"
+            ) from None
+        self.seq += 1
+        return msg.seq
+
+    @property
+    def pending(self) -> int:
+        return self._queue.qsize()
+
+    def flush(self, timeout: float = 30.0) -> bool:
+        """Wait until every queued message has been handed to Zenoh; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while self._queue.unfinished_tasks and time.monotonic() < deadline:
+            time.sleep(0.002)
+        return self._queue.unfinished_tasks == 0
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Flush, stop the sender thread and undeclare the publisher."""
+        self.flush(timeout)
+        self._queue.put(_STOP)
+        self._thread.join(timeout)
+        self._publisher.undeclare()
+
+    def _drain(self) -> None:
+        get, put, done = self._queue.get, self._publisher.put, self._queue.task_done
+        while True:
+            payload = get()
+            try:
+                if payload is _STOP:
+                    return
+                put(payload)
+            except Exception as e:  # the session was closed under us
+                self._error = e
+                log.error("sender for %s stopped: %s", self.key, e)
+                return
+            finally:
+                done()
+
+
+class LatestSender:
+    """One key, DROP congestion control: for weights and metrics, where the newest value wins."""
+
+    def __init__(self, session: zenoh.Session, key: str,
+                 priority: zenoh.Priority = zenoh.Priority.DATA) -> None:
+        self.key = key
+        self.seq = 0
+        self._publisher = session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.DROP, priority=priority
+        )
+
+    def put(self, msg: Message) -> bytes:
+        """Stamp, encode and put ``msg``; return the payload (e.g. to answer ``weights/latest``)."""
+        msg.seq = self.seq
+        msg.t = time.time_ns()
+        payload = encode(msg)
+        self._publisher.put(payload)
+        self.seq += 1
+        return payload
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+
+@dataclass
+class SenderSeq:
+    """What one sender's ``seq`` stream looked like to a receiver."""
+
+    first: int
+    last: int
+    count: int = 1
+    missing: int = 0
+    gaps: list[tuple[int, int]] = field(default_factory=list)
+    """Missing ranges, inclusive."""
+    duplicates: int = 0
+    restarts: int = 0
+
+
+class SeqTracker:
+    """Checks that every sender's ``seq`` runs 0, 1, 2, … with nothing missing."""
+
+    MAX_GAPS_KEPT = 1000
+
+    def __init__(self) -> None:
+        self.senders: dict[str, SenderSeq] = {}
+
+    def observe(self, sender: str, seq: int) -> int:
+        """Record ``seq`` from ``sender``; return how many messages went missing just before it."""
+        state = self.senders.get(sender)
+        if state is None:
+            self.senders[sender] = state = SenderSeq(first=seq, last=seq)
+            if seq > 0:
+                self._gap(state, 0, seq - 1)
+            return seq
+        expected = state.last + 1
+        state.count += 1
+        if seq == expected:
+            state.last = seq
+            return 0
+        if seq > expected:
+            self._gap(state, expected, seq - 1)
+            state.last = seq
+            return seq - expected
+        if seq == 0:  # the sender restarted: a new stream from 0
+            state.restarts += 1
+            state.last = 0
+            return 0
+        state.duplicates += 1
+        return 0
+
+    def _gap(self, state: SenderSeq, lo: int, hi: int) -> None:
+        state.missing += hi - lo + 1
+        if len(state.gaps) < self.MAX_GAPS_KEPT:
+            state.gaps.append((lo, hi))
+
+    @property
+    def missing(self) -> int:
+        return sum(s.missing for s in self.senders.values())
+
+
+Handler = Callable[[str, Any], None]
+
+
+class Inbox:
+    """Subscribe to ``key_expr``; decode, seq-check and hand each good message to ``on_message``.
+
+    Without ``on_message`` the messages are kept in a FIFO (``get`` / ``drain``). A bad payload is
+    counted in ``errors`` (per key) and logged, and the subscriber goes on with the next sample.
+    """
+
+    LOG_FIRST_ERRORS = 20
+
+    def __init__(self, session: zenoh.Session, key_expr: str, on_message: Handler | None = None,
+                 kind: type[Message] | None = None, maxsize: int = 0) -> None:
+        self.key_expr = key_expr
+        self.kind = kind
+        self.received = 0
+        self.errors: dict[str, int] = defaultdict(int)
+        self.last_error = ""
+        self.seq = SeqTracker()
+        self._lock = threading.Lock()
+        self._on_message = on_message
+        self._fifo: queue.Queue[tuple[str, Any]] | None = None if on_message else queue.Queue(maxsize)
+        self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
+
+    @property
+    def decode_errors(self) -> int:
+        return sum(self.errors.values())
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = decode(sample.payload.to_bytes(), self.kind)
+        except MessageError as e:
+            self._reject(key, str(e))
+            return
+        with self._lock:
+            self.received += 1
+            missing = self.seq.observe(key, msg.seq)
+        if missing:
+            log.warning("%s: %d message(s) missing before seq %d", key, missing, msg.seq)
+        try:
+            if self._on_message is not None:
+                self._on_message(key, msg)
+            else:
+                assert self._fifo is not None
+                self._fifo.put((key, msg))
+        except Exception:  # a handler bug must not kill the subscriber thread
+            log.exception("handler for %s failed on seq %d", key, msg.seq)
+
+    def _reject(self, key: str, why: str) -> None:
+        with self._lock:
+            self.errors[key] += 1
+            n = self.decode_errors
+            self.last_error = f"{key}: {why}"
+        if n <= self.LOG_FIRST_ERRORS or n % 1000 == 0:
+            log.warning("bad message #%d on %s: %s", n, key, why)
+
+    def get(self, timeout: float | None = None) -> tuple[str, Any]:
+        """Next (key, message) from the FIFO; raises queue.Empty on timeout."""
+        if self._fifo is None:
+            raise RuntimeError("this Inbox delivers to a handler, not a FIFO")
+        return self._fifo.get(timeout=timeout)
+
+    def drain(self, limit: int = 1 << 30) -> list[tuple[str, Any]]:
+        """Every (key, message) waiting in the FIFO, at most ``limit``, without blocking."""
+        out: list[tuple[str, Any]] = []
+        if self._fifo is None:
+            return out
+        try:
+            while len(out) < limit:
+                out.append(self._fifo.get_nowait())
+        except queue.Empty:
+            pass
+        return out
+
+    def close(self) -> None:
+        self._subscriber.undeclare()

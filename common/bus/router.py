@@ -1,0 +1,57 @@
+"""An embedded Zenoh router: eclipse-zenoh's own session in router mode, for `hgcr up` and tests."""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+
+import zenoh
+
+from common.bus.config import DEFAULT_ENDPOINT
+
+log = logging.getLogger(__name__)
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """A ``tcp/<host>:<port>`` endpoint on a port that is free right now (for tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+class EmbeddedRouter:
+    """A Zenoh router listening on ``listen`` with scouting off; a context manager."""
+
+    def __init__(self, listen: str | list[str] = DEFAULT_ENDPOINT) -> None:
+        self.endpoints = [listen] if isinstance(listen, str) else list(listen)
+        self._session: zenoh.Session | None = None
+
+    def start(self) -> "EmbeddedRouter":
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"router"')
+        conf.insert_json5("listen/endpoints", json.dumps(self.endpoints))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        try:
+            self._session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise RuntimeError(f"cannot start the embedded Zenoh router on {self.endpoints}: {e}") from e
+        log.info("embedded zenoh router listening on %s", ", ".join(self.endpoints))
+        return self
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("router not started")
+        return self._session
+
+    def close(self) -> None:
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> "EmbeddedRouter":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,93 @@
+"""Read MCAP logs of bus messages in log order, tolerating files cut off by a crash.
+
+The reader streams records instead of seeking to the summary, so a file with no footer (its writer
+was killed) yields every message of every complete chunk and then stops, recording why in
+`LogReader.truncation` instead of raising.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import zenoh
+from mcap.exceptions import McapError
+from mcap.records import Channel, Footer, Message, Metadata
+from mcap.stream_reader import StreamReader
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LogMessage:
+    key: str
+    payload: bytes
+    log_time: int
+    publish_time: int
+    sequence: int
+
+
+class LogReader:
+    """Iterate the messages of one file, optionally only those whose key matches ``keys``.
+
+    ``keys`` is a Zenoh key expression (``hgcr/run1/transitions/**``). Metadata records are collected
+    in `metadata` as they are passed; `truncation` says why reading stopped early, or is None.
+    """
+
+    def __init__(self, path: str | Path, keys: str | None = None) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"MCAP log {self.path} does not exist")
+        self._pattern = zenoh.KeyExpr(keys) if keys else None
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.channels: dict[int, str] = {}
+        self.truncation: str | None = None
+        self.complete = False
+
+    def _matches(self, topic: str, cache: dict[int, bool], channel_id: int) -> bool:
+        hit = cache.get(channel_id)
+        if hit is None:
+            try:
+                hit = self._pattern is None or self._pattern.intersects(zenoh.KeyExpr(topic))
+            except zenoh.ZError:
+                hit = False
+            cache[channel_id] = hit
+        return hit
+
+    def __iter__(self) -> Iterator[LogMessage]:
+        cache: dict[int, bool] = {}
+        with open(self.path, "rb") as f:
+            records = StreamReader(f, validate_crcs=True).records
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    break
+                except (McapError, EOFError, struct.error, ValueError, OSError) as e:
+                    self.truncation = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+                    log.warning("%s is cut off after %d complete records (%s)", self.path,
+                                len(self.channels), self.truncation)
+                    break
+                except Exception as e:  # zstd errors and the like from a damaged chunk
+                    self.truncation = f"{type(e).__name__}: {e}"
+                    break
+                if isinstance(record, Message):
+                    topic = self.channels.get(record.channel_id)
+                    if topic is not None and self._matches(topic, cache, record.channel_id):
+                        yield LogMessage(topic, record.data, record.log_time, record.publish_time,
+                                         record.sequence)
+                elif isinstance(record, Channel):
+                    self.channels[record.id] = record.topic
+                elif isinstance(record, Metadata):
+                    self.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Footer):
+                    self.complete = True
+
+
+def read_messages(paths: str | Path | list[str | Path], keys: str | None = None) -> Iterator[LogMessage]:
+    """Messages of several files, one file after another, each in log order."""
+    for path in [paths] if isinstance(paths, (str, Path)) else paths:
+        yield from LogReader(path, keys)

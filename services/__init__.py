@@ -1,0 +1,1 @@
+"""The processes of the pipeline, one folder each, and the `hgcr` command line."""

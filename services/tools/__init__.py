@@ -1,0 +1,1 @@
+"""Jobs of the `hgcr` command line that are not long-running services (benchmarks, log tools)."""

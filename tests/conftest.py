@@ -1,0 +1,42 @@
+"""Shared fixtures: a real embedded Zenoh router on a random loopback port."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.bus.config import BusSettings, open_session
+from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def router_endpoint():
+    """Endpoint of a fresh embedded router, closed after the test."""
+    endpoint = free_tcp_endpoint()
+    with EmbeddedRouter(endpoint):
+        yield endpoint
+
+
+@pytest.fixture
+def session(router_endpoint):
+    """A client session connected to the test's router."""
+    s = open_session(BusSettings(connect=[router_endpoint]))
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def child_env(router_endpoint):
+    """Environment for a child process that should join the test's router."""
+    env = dict(os.environ)
+    env["ZENOH_CONNECT"] = router_endpoint
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+PYTHON = sys.executable

@@ -1,0 +1,152 @@
+"""The Zenoh layer with real sessions over an embedded router on a random loopback port."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from common.bus import keys
+from common.bus.liveliness import PresenceWatcher, declare_presence
+from common.bus.messages import Metrics, Transition, encode
+from common.bus.pubsub import Backpressure, Inbox, LatestSender, ReliableSender, SeqTracker
+from conftest import PYTHON, REPO
+
+PROCS = str(REPO / "tests" / "busprocs.py")
+
+
+def wait_until(predicate, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def test_two_processes_exchange_100k_transitions_without_loss(child_env):
+    n = 100_000
+    sub = subprocess.Popen([PYTHON, PROCS, "sub", "t1", str(n), "240"], env=child_env,
+                           stdout=subprocess.PIPE, text=True)
+    pub = subprocess.Popen([PYTHON, PROCS, "pub", "t1", "w0", str(n)], env=child_env,
+                           stdout=subprocess.PIPE, text=True)
+    pub_out, _ = pub.communicate(timeout=300)
+    sub_out, _ = sub.communicate(timeout=300)
+    assert pub.returncode == 0 and sub.returncode == 0
+    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n}
+    got = json.loads(sub_out.splitlines()[-1])
+    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}
+
+
+def test_seq_tracker_reports_gaps_duplicates_and_restarts():
+    t = SeqTracker()
+    for s in [0, 1, 2, 5, 6, 6, 0, 1]:
+        t.observe("a", s)
+    t.observe("b", 3)
+    a, b = t.senders["a"], t.senders["b"]
+    assert a.gaps == [(3, 4)] and a.missing == 2 and a.duplicates == 1 and a.restarts == 1
+    assert b.gaps == [(0, 2)] and t.missing == 5
+
+
+def transition(i=0, **over):
+    fields = dict(task="diagonal-fold", episode="e", step=0, state=np.zeros(13, np.float32), p_g=0,
+                  delta=np.zeros(3, np.float32), p_p=np.zeros(3, np.float32), reward=float(i),
+                  next_state=np.zeros(13, np.float32), done=False, policy_version=0, e_t=0.0, f_t=1.0)
+    fields.update(over)
+    return Transition(**fields)
+
+
+def test_inbox_counts_bad_payloads_and_keeps_every_good_one(session):
+    key = keys.transitions("t2", "actor", "0")
+    inbox = Inbox(session, keys.transitions_all("t2"), kind=Transition)
+    time.sleep(0.2)
+    good = [encode(transition(i, seq=i)) for i in range(5)]
+    nan = msgpack.unpackb(good[0])
+    nan["reward"] = float("nan")
+    bad = [b"\x00\x01garbage", msgpack.packb({**msgpack.unpackb(good[0]), "v": 99}),
+           msgpack.packb(nan), msgpack.packb({**msgpack.unpackb(good[0]), "state": {"dtype": "<f4", "shape": [2], "data": b"\0" * 8}})]
+    pub = session.declare_publisher(key)
+    for g, b in zip(good, bad + [b""]):
+        pub.put(g)
+        pub.put(b)
+    assert wait_until(lambda: inbox.received == 5 and inbox.decode_errors == 5)
+    got = [msg.seq for _, msg in inbox.drain()]
+    assert got == [0, 1, 2, 3, 4] and inbox.seq.missing == 0
+    assert inbox.errors == {key: 5}
+    inbox.close()
+
+
+def test_handler_exception_does_not_stop_the_subscriber(session):
+    seen = []
+
+    def handler(key, msg):
+        seen.append(msg.seq)
+        if msg.seq == 0:
+            raise RuntimeError("boom")
+
+    inbox = Inbox(session, keys.transitions_all("t3"), on_message=handler)
+    time.sleep(0.2)
+    sender = ReliableSender(session, keys.transitions("t3", "demo", "1"))
+    for i in range(3):
+        sender.put(transition(i))
+    sender.close()
+    assert wait_until(lambda: seen == [0, 1, 2])
+    inbox.close()
+
+
+def test_reliable_sender_raises_backpressure_instead_of_waiting_forever(session):
+    sender = ReliableSender(session, keys.transitions("t4", "actor", "0"), maxsize=1)
+    sender._publisher.undeclare()  # the drain thread now fails: nothing empties the queue
+    sender.put(transition(0))
+    assert wait_until(lambda: sender._error is not None)
+    with pytest.raises(RuntimeError, match="failed"):
+        sender.put(transition(1))
+    blocked = ReliableSender.__new__(ReliableSender)
+    import queue
+    blocked.key, blocked.seq, blocked._error = "k", 0, None
+    blocked._queue = queue.Queue(1)
+    blocked._queue.put(b"x")
+    t0 = time.monotonic()
+    with pytest.raises(Backpressure, match="still queued"):
+        blocked.put(transition(2), timeout=0.2)
+    assert time.monotonic() - t0 < 2 and blocked.seq == 0
+
+
+def test_latest_sender_stamps_seq_and_delivers(session):
+    inbox = Inbox(session, keys.metrics_all("t5"))
+    time.sleep(0.2)
+    pub = LatestSender(session, keys.metrics("t5", "learner", "0"))
+    for i in range(3):
+        pub.put(Metrics(service="learner", id="0", values={"i": float(i)}))
+    assert wait_until(lambda: inbox.received == 3)
+    assert [m.values["i"] for _, m in inbox.drain()] == [0.0, 1.0, 2.0]
+
+
+def test_liveliness_reports_join_and_sigkill_as_leave(session, child_env):
+    watcher = PresenceWatcher(session, "t6")
+    token = declare_presence(session, "t6", "learner", "0")
+    assert watcher.wait_for(lambda alive: "learner/0" in alive, 5)
+    child = subprocess.Popen([PYTHON, PROCS, "presence", "t6", "a1"], env=child_env,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        assert watcher.wait_for(lambda alive: "actor/a1" in alive, 5)
+        t_kill = time.time()
+        os.kill(child.pid, signal.SIGKILL)
+        assert watcher.wait_for(lambda alive: "actor/a1" not in alive, 5)
+        leave = [e for e in watcher.events if e.change == "leave" and e.worker == "actor/a1"][0]
+        assert leave.t - t_kill < 3.0
+    finally:
+        child.kill()
+        child.wait()
+    # a watcher that starts later still sees workers that are already up
+    late = PresenceWatcher(session, "t6")
+    assert late.wait_for(lambda alive: alive == {"learner/0"}, 5)
+    token.undeclare()
+    assert watcher.wait_for(lambda alive: not alive, 5)

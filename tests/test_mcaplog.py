@@ -1,0 +1,106 @@
+"""MCAP logs of bus messages: exact round trips, key filters, metadata, and files cut off by a crash."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from common.bus import keys
+from common.bus.messages import Metrics, Transition, decode, encode
+from common.mcaplog import LogReader, LogWriter, read_messages, recover
+
+
+def transition(i: int) -> bytes:
+    rng = np.random.default_rng(i)  # incompressible content, so chunks fill up
+    return encode(Transition(
+        task="flatten", episode=f"e{i // 10}", step=i % 10, state=rng.random(28, np.float32), p_g=i % 8,
+        delta=np.zeros(3, np.float32), p_p=np.zeros(3, np.float32), reward=float(i),
+        next_state=rng.random(28, np.float32), done=False, policy_version=0, e_t=0.0, f_t=0.5, seq=i))
+
+
+def write_log(path, n=3000, chunk_size=16 * 1024):
+    written = []
+    with LogWriter(path, metadata={"run": {"task": "flatten", "seed": "7"}}, chunk_size=chunk_size) as w:
+        for i in range(n):
+            key = keys.transitions("r", "actor", str(i % 3))
+            payload = transition(i)
+            w.write(key, payload, log_time_ns=1_000 + i)
+            written.append((key, payload))
+            if i % 100 == 0:
+                m = encode(Metrics(service="actor", id="0", values={"i": float(i)}))
+                w.write(keys.metrics("r", "actor", "0"), m, log_time_ns=1_000 + i)
+                written.append((keys.metrics("r", "actor", "0"), m))
+    return written
+
+
+def test_round_trip_is_byte_exact_in_log_order(tmp_path):
+    path = tmp_path / "run.mcap"
+    written = write_log(path)
+    reader = LogReader(path)
+    got = [(m.key, m.payload) for m in reader]
+    assert got == written
+    assert reader.complete and reader.truncation is None
+    assert reader.metadata == {"run": {"task": "flatten", "seed": "7"}}
+
+
+def test_file_is_standard_mcap_with_zstd_chunks_and_a_channel_per_key(tmp_path):
+    path = tmp_path / "run.mcap"
+    write_log(path, n=300)
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        assert topics == {keys.transitions("r", "actor", str(i)) for i in range(3)} | {keys.metrics("r", "actor", "0")}
+        assert {c.message_encoding for c in summary.channels.values()} == {"msgpack"}
+        assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+        schema = next(s for s in summary.schemas.values() if s.name == "hgcr.transition")
+        assert schema.encoding == "jsonschema" and "next_state" in json.loads(schema.data)["$defs"]["Transition"]["properties"]
+        assert sum(1 for _ in r.iter_messages()) == 303
+
+
+def test_key_expression_filter(tmp_path):
+    path = tmp_path / "run.mcap"
+    write_log(path, n=300)
+    only = list(read_messages(path, keys.transitions("r", "actor", "1")))
+    assert len(only) == 100 and {m.key for m in only} == {keys.transitions("r", "actor", "1")}
+    assert len(list(read_messages([path, path], "hgcr/r/metrics/**"))) == 6
+
+
+@pytest.mark.parametrize("cut", [0.35, 0.8, 0.999])
+def test_truncated_file_reads_up_to_its_last_complete_chunk_and_recovers(tmp_path, cut):
+    whole = tmp_path / "whole.mcap"
+    written = write_log(whole)
+    size = os.path.getsize(whole)
+    broken = tmp_path / "broken.mcap"
+    with open(whole, "rb") as f, open(broken, "wb") as g:
+        g.write(f.read(int(size * cut)))
+    reader = LogReader(broken)
+    got = [(m.key, m.payload) for m in reader]
+    assert reader.truncation is not None and not reader.complete
+    assert got == written[: len(got)]  # a prefix, nothing corrupted
+    assert len(got) > 0.9 * cut * len(written) - 300  # lost at most about one chunk (~200 messages)
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(broken, fixed)
+    assert report["truncated"] and report["messages"] == len(got)
+    again = LogReader(fixed)
+    assert [(m.key, m.payload) for m in again] == got and again.complete
+    assert again.metadata.get("run", {}) in ({}, {"task": "flatten", "seed": "7"})
+    for m in LogReader(fixed, "hgcr/r/transitions/**"):
+        decode(m.payload, Transition)
+
+
+def test_missing_file_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothing.mcap"):
+        LogReader(tmp_path / "nothing.mcap")
+
+
+def test_not_an_mcap_file_reports_truncation_instead_of_crashing(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not mcap at all")
+    reader = LogReader(junk)
+    assert list(reader) == [] and reader.truncation
