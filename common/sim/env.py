@@ -1,0 +1,207 @@
+"""Gymnasium environments for the paper's three cloth tasks.
+
+Observation: the state s_t of the paper (13-d for the folds: p1..p4 and f_t; 28-d for flattening:
+eight octagon points, the contour centre and f_t), float32, robot base frame.
+Action: ``{"p_g": int, "delta": (3,), "p_p": (3,)}``; the robot grasps at g_t = p_{p_g} + δ and places
+at p_p. An action with NaN/inf, or whose grasp or placement point lies outside the table workspace,
+raises ValueError naming the field, unless the env was made with ``clip_actions=True``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from common.sim import geometry
+from common.sim.rewards import reward, task_error
+from common.sim.world import ClothWorld, SimConfig, SimulationError
+from common.tasks import MODES, task_spec
+
+log = logging.getLogger(__name__)
+
+DELTA_MAX = 0.06
+"""Largest offset |δ_i| from the chosen endpoint (m)."""
+PLACE_Z_MAX = 0.15
+
+
+class ClothEnv(gym.Env):
+    """One cloth task in one PyBullet world. See the module docstring for spaces."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, task: str = "diagonal-fold", mode: str = "simple", t_z: float = 0.01,
+                 state_source: str = "mesh", pose_noise: tuple[float, float] = (0.01, math.radians(5)),
+                 clip_actions: bool = False, sim: SimConfig | None = None,
+                 render_mode: str | None = None, disturbances: int = 10) -> None:
+        self.spec_task = task_spec(task)
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
+        if state_source not in ("mesh", "camera"):
+            raise ValueError("state_source must be 'mesh' (ground truth) or 'camera'")
+        if state_source == "camera":
+            raise ValueError("state_source='camera' needs common.perception, which is not built yet")
+        self.task, self.mode, self.t_z = task, mode, float(t_z)
+        self.t_max = self.spec_task.max_actions(mode)
+        self.state_source = state_source
+        self.pose_noise = pose_noise
+        self.clip_actions = clip_actions
+        self.disturbances = disturbances
+        self.render_mode = render_mode
+        if sim is None:
+            sim = SimConfig(self_collision=task != "flatten")
+        self.world = ClothWorld(sim)
+        c = sim
+        lo = np.array([c.centre[0] - c.table_half, c.centre[1] - c.table_half, 0.0], np.float32)
+        hi = np.array([c.centre[0] + c.table_half, c.centre[1] + c.table_half, PLACE_Z_MAX], np.float32)
+        self.workspace = (lo, hi)
+        self.observation_space = spaces.Box(-5.0, 5.0, (self.spec_task.state_dim,), np.float32)
+        self.action_space = spaces.Dict({
+            "p_g": spaces.Discrete(self.spec_task.endpoints),
+            "delta": spaces.Box(-DELTA_MAX, DELTA_MAX, (3,), np.float32),
+            "p_p": spaces.Box(lo, hi, dtype=np.float32),
+        })
+        self._state: np.ndarray | None = None
+        self._t = 0
+
+    # --- state ------------------------------------------------------------------------------------
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(state s_t, endpoints (k, 3), f_t) from the current cloth."""
+        nodes = self.world.nodes()
+        f_t = geometry.area_ratio(nodes, self.world.faces, self.world.config.side)
+        if self.task == "flatten":
+            idx = geometry.octagon(nodes[:, :2])
+            endpoints = nodes[idx]
+            centre = _contour_centre(nodes)
+            state = np.concatenate([endpoints.ravel(), centre, [f_t]])
+        else:
+            endpoints = nodes[list(self.world.corners)]
+            state = np.concatenate([endpoints.ravel(), [f_t]])
+        return state.astype(np.float32), endpoints, f_t
+
+    def endpoints(self, state: np.ndarray | None = None) -> np.ndarray:
+        """p_1..p_k of a state vector (default: the current one), shape (k, 3)."""
+        s = self._state if state is None else state
+        return np.asarray(s[: 3 * self.spec_task.endpoints], np.float64).reshape(-1, 3)
+
+    def error(self, state: np.ndarray) -> float:
+        return task_error(self.task, self.endpoints(state), float(state[-1]))
+
+    # --- gym API ----------------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        trans, rot = self.pose_noise
+        self.world.reset(offset_xy=tuple(rng.uniform(-trans, trans, 2)), yaw=float(rng.uniform(-rot, rot)))
+        if self.task == "flatten":
+            self._disturb(rng)
+        self._t = 0
+        self._state, _, f_t = self.measure()
+        return self._state.copy(), {"e_t": self.error(self._state), "f_t": f_t,
+                                    "state_source": self.state_source}
+
+    def _disturb(self, rng: np.random.Generator) -> None:
+        """The paper's flattening start: 10 random actions, each moving a cloth point 0.1–0.2 m."""
+        lo, hi = self.workspace
+        for _ in range(self.disturbances):
+            nodes = self.world.nodes()
+            node = nodes[rng.integers(len(nodes))]
+            for _ in range(20):
+                angle, dist = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.2)
+                target = node + dist * np.array([np.cos(angle), np.sin(angle), 0.0])
+                if (target[:2] > lo[:2] + 0.05).all() and (target[:2] < hi[:2] - 0.05).all():
+                    break
+            self.world.grasp_place(node, target)
+
+    def check_action(self, action: dict[str, Any]) -> tuple[int, np.ndarray, np.ndarray]:
+        """Validate (or, with clip_actions, clip) an action; return (p_g, δ, p_p)."""
+        if not isinstance(action, dict) or set(action) != {"p_g", "delta", "p_p"}:
+            raise ValueError("action must be a dict with exactly `p_g`, `delta` and `p_p`")
+        try:
+            p_g = int(action["p_g"])
+        except (TypeError, ValueError):
+            raise ValueError(f"action `p_g` must be an integer, got {action['p_g']!r}") from None
+        if p_g != action["p_g"] or not 0 <= p_g < self.spec_task.endpoints:
+            raise ValueError(f"action `p_g` = {action['p_g']!r} is not an endpoint index "
+                             f"0..{self.spec_task.endpoints - 1}")
+        out = {}
+        for name in ("delta", "p_p"):
+            v = np.asarray(action[name], np.float64)
+            if v.shape != (3,):
+                raise ValueError(f"action `{name}` must have shape (3,), got {v.shape}")
+            if not np.isfinite(v).all():
+                raise ValueError(f"action `{name}` holds NaN or inf: {v.tolist()}")
+            out[name] = v
+        delta, p_p = out["delta"], out["p_p"]
+        lo, hi = self.workspace
+        if self.clip_actions:
+            delta = np.clip(delta, -DELTA_MAX, DELTA_MAX)
+            p_p = np.clip(p_p, lo, hi)
+        elif (np.abs(delta) > DELTA_MAX + 1e-6).any():
+            raise ValueError(f"action `delta` = {np.round(delta, 3).tolist()} exceeds ±{DELTA_MAX} m")
+        elif (p_p < lo - 1e-6).any() or (p_p > hi + 1e-6).any():
+            raise ValueError(f"action `p_p` = {np.round(p_p, 3).tolist()} is outside the table workspace "
+                             f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()}")
+        return p_g, delta, p_p
+
+    def step(self, action: dict[str, Any]):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        p_g, delta, p_p = self.check_action(action)
+        g_t = self.endpoints()[p_g] + delta
+        e_prev, f_prev = self.error(self._state), float(self._state[-1])
+        start = time.perf_counter()
+        info: dict[str, Any] = {"g_t": g_t}
+        try:
+            outcome = self.world.grasp_place(g_t, p_p)
+        except SimulationError as e:
+            log.warning("episode cut short: %s", e)
+            info.update(error=str(e), e_t=e_prev, f_t=f_prev, seconds=time.perf_counter() - start)
+            self._t += 1
+            return self._state.copy(), 0.0, False, True, info
+        self._t += 1
+        self._state, _, f_t = self.measure()
+        e_t = self.error(self._state)
+        done = self._t >= self.t_max
+        r = reward(self.task, done, e_prev, e_t, f_prev, f_t, self.t_z)
+        info.update(e_t=e_t, f_t=f_t, grasped_node=outcome.node, sim_steps=outcome.sim_steps,
+                    seconds=time.perf_counter() - start, notes=outcome.notes)
+        return self._state.copy(), float(r), done, False, info
+
+    def terminal_reward(self) -> float:
+        """The decisive reward the current state would earn if the episode ended now."""
+        assert self._state is not None
+        e_t, f_t = self.error(self._state), float(self._state[-1])
+        return reward(self.task, True, e_t, e_t, f_t, f_t, self.t_z)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from common.sim.camera import SimCamera
+
+        if not hasattr(self, "_camera"):
+            self._camera = SimCamera.overhead(self.world.config)
+        return self._camera.render(self.world.nodes(), self.world.faces)[0]
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def _contour_centre(nodes: np.ndarray) -> np.ndarray:
+    """Centroid of the projected outline (convex hull) and the mean node height."""
+    import cv2
+
+    hull = cv2.convexHull(nodes[:, :2].astype(np.float32))
+    m = cv2.moments(hull)
+    if m["m00"] <= 1e-12:
+        xy = nodes[:, :2].mean(axis=0)
+    else:
+        xy = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+    return np.array([xy[0], xy[1], nodes[:, 2].mean()])

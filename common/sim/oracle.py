@@ -1,0 +1,76 @@
+"""Scripted demonstrations for the three tasks (an oracle that may look at the mesh).
+
+- diagonal fold: corner 1 onto corner 3, then the same corner again onto where corner 3 now is;
+- axis fold: corner 1 onto corner 2 and corner 4 onto corner 3, then corrections of the worse pair;
+- flattening: fit the flat square to the nodes (rotation + translation) and carry the boundary node
+  farthest from its fitted flat position there, a little beyond.
+Every action is expressed as the paper's (p_g, δ, p_p) against the observed state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.sim import cloth
+from common.sim.env import DELTA_MAX, ClothEnv
+
+FLATTEN_OVERSHOOT = 0.02
+
+
+def _action(p_g: int, delta: np.ndarray, p_p: np.ndarray) -> dict:
+    return {"p_g": int(p_g), "delta": np.asarray(delta, np.float32), "p_p": np.asarray(p_p, np.float32)}
+
+
+def oracle_action(env: ClothEnv, t: int) -> dict:
+    """The scripted action for step ``t`` of the current episode."""
+    ends = env.endpoints()
+    if env.task == "diagonal-fold":
+        return _action(0, np.zeros(3), [ends[2][0], ends[2][1], 0.0])
+    if env.task == "axis-fold":
+        pairs = [(0, 1), (3, 2)]
+        if t < 2:
+            src, dst = pairs[t]
+        else:
+            src, dst = max(pairs, key=lambda pd: np.linalg.norm(ends[pd[0]] - ends[pd[1]]))
+        return _action(src, np.zeros(3), [ends[dst][0], ends[dst][1], 0.0])
+    return _flatten_action(env)
+
+
+def _flatten_action(env: ClothEnv) -> dict:
+    nodes = env.world.nodes()
+    n, side = env.world.config.n, env.world.config.side
+    flat = cloth.grid_vertices(n, side)[:, :2]
+    fitted = _fit_rigid(flat, nodes[:, :2])
+    boundary = cloth.boundary_nodes(n)
+    ends = env.endpoints()
+    lo, hi = env.workspace
+    best = None
+    for node in boundary[np.argsort(-np.linalg.norm(nodes[boundary, :2] - fitted[boundary], axis=1))]:
+        d = np.linalg.norm(ends[:, :2] - nodes[node, :2], axis=1)
+        p_g = int(np.argmin(d))
+        delta = nodes[node] - ends[p_g]
+        if np.abs(delta).max() <= DELTA_MAX:
+            best = (node, p_g, delta)
+            break
+    if best is None:  # no boundary node close to an endpoint: pull the farthest endpoint itself
+        p_g = int(np.argmax(np.linalg.norm(ends[:, :2] - fitted.mean(axis=0), axis=1)))
+        node = int(np.argmin(np.linalg.norm(nodes - ends[p_g], axis=1)))
+        best = (node, p_g, np.zeros(3))
+    node, p_g, delta = best
+    goal = fitted[node]
+    away = goal - nodes[node, :2]
+    if np.linalg.norm(away) > 1e-6:
+        goal = goal + FLATTEN_OVERSHOOT * away / np.linalg.norm(away)
+    goal = np.clip(goal, lo[:2], hi[:2])
+    return _action(p_g, delta, [goal[0], goal[1], 0.0])
+
+
+def _fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """``src`` moved by the rotation + translation that best matches ``dst`` (Kabsch in 2-D)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    r = (u @ vt).T
+    if np.linalg.det(r) < 0:
+        vt[-1] *= -1
+        r = (u @ vt).T
+    return (src - cs) @ r.T + cd

@@ -1,0 +1,295 @@
+"""The PyBullet cloth world: a table, a UR5e, and a square cloth, with the grasp-and-place primitive.
+
+Everything is in the robot base frame (metres): the table top is z = 0 and the cloth starts centred
+on `SimConfig.centre`. The grasp follows the paper: soft-body anchors between the cloth node at the
+grasp point and the end effector; release removes them. The end effector is a small collision-free
+body held by a fixed constraint; the UR5e follows it through IK at every control step, so an action
+the arm cannot reach is refused before anything moves.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+from pybullet_utils.bullet_client import BulletClient
+
+from common.sim import cloth, ur5e
+from common.tasks import CLOTH_SIDE_M
+
+log = logging.getLogger(__name__)
+
+_ASSETS = tempfile.mkdtemp(prefix="hgcr-sim-")
+
+
+class SimulationError(RuntimeError):
+    """The cloth simulation became unphysical (exploded or flew off the table)."""
+
+
+class Unreachable(ValueError):
+    """The UR5e cannot reach a pose of the requested action."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physics and motion settings; the defaults are the measured ones of docs/sim.md."""
+
+    n: int = 9
+    """Vertices per side of the cloth grid (odd: both diagonals and axes are mesh edges)."""
+    side: float = CLOTH_SIDE_M
+    mass: float = 0.1
+    """Total cloth mass (kg), spread over the nodes."""
+    spring_k: float = 40.0
+    spring_c: float = 0.5
+    friction: float = 1.5
+    margin_frac: float = 0.2
+    """Collision margin as a fraction of the mesh edge length."""
+    self_collision: bool = True
+    dt: float = 1.0 / 240.0
+    carry_speed: float = 0.2
+    """Speed of the end effector along its path (m/s)."""
+    arc_height: float = 0.6
+    """Peak of the carry arc as a fraction of half the horizontal grasp-to-place distance."""
+    min_lift: float = 0.02
+    release_clearance: float = 0.003
+    settle_s: float = 0.25
+    grasp_radius: float = 0.025
+    """Nodes within this horizontal distance of g_t can be grasped; the highest (top layer) is."""
+    centre: tuple[float, float] = (-0.45, -0.10)
+    """Cloth centre on the table at reset."""
+    table_half: float = 0.30
+    """Half side of the square table workspace around `centre`."""
+    ik_every: int = 4
+    """Control steps between IK solves (the arm moves at 60 Hz, the cloth at 240 Hz)."""
+    max_node_speed: float = 30.0
+
+    @property
+    def edge(self) -> float:
+        return self.side / (self.n - 1)
+
+    @property
+    def margin(self) -> float:
+        return self.edge * self.margin_frac
+
+
+@dataclass
+class GraspOutcome:
+    node: int | None
+    """The grasped cloth node, or None when no cloth was under g_t."""
+    sim_steps: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
+DOWN = p.getQuaternionFromEuler((math.pi, 0.0, 0.0))
+
+
+class ClothWorld:
+    """One PyBullet client holding the table, the arm and the cloth."""
+
+    def __init__(self, config: SimConfig | None = None) -> None:
+        self.config = config or SimConfig()
+        self.faces = cloth.grid_faces(self.config.n)
+        self.corners = cloth.corner_nodes(self.config.n)
+        self.pb = BulletClient(connection_mode=p.DIRECT)
+        self.steps = 0
+        self._urdf = ur5e.write_urdf(tempfile.mkdtemp(dir=_ASSETS))
+        self._obj = cloth.write_obj(self.config.n, self.config.side, _ASSETS)
+
+    # --- building ---------------------------------------------------------------------------------
+
+    def reset(self, offset_xy: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> None:
+        """Rebuild the world from scratch (so that a seed fully determines what follows)."""
+        c, pb = self.config, self.pb
+        pb.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
+        pb.setGravity(0, 0, -9.81)
+        pb.setPhysicsEngineParameter(fixedTimeStep=c.dt, numSubSteps=0, deterministicOverlappingPairs=1)
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self.table = pb.loadURDF("plane.urdf")
+        self.arm = self._load_arm()
+        pos = (c.centre[0] + offset_xy[0], c.centre[1] + offset_xy[1], c.margin + 0.001)
+        self.cloth = pb.loadSoftBody(
+            str(self._obj), basePosition=pos, baseOrientation=pb.getQuaternionFromEuler((0, 0, yaw)),
+            mass=c.mass, useNeoHookean=0, useBendingSprings=1, useMassSpring=1,
+            springElasticStiffness=c.spring_k, springDampingStiffness=c.spring_c,
+            springBendingStiffness=0.0, useSelfCollision=int(c.self_collision),
+            frictionCoeff=c.friction, useFaceContact=1, collisionMargin=c.margin,
+        )
+        home = self.tcp_position()
+        self.gripper = pb.createMultiBody(
+            0.1, pb.createCollisionShape(p.GEOM_SPHERE, radius=0.004), basePosition=home
+        )
+        pb.setCollisionFilterGroupMask(self.gripper, -1, 0, 0)
+        self._hold = pb.createConstraint(self.gripper, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
+                                         (0, 0, 0), home)
+        self._target = np.asarray(home)
+        self.steps = 0
+        self._step(int(0.25 / c.dt))
+
+    def _load_arm(self) -> ur5e.Arm:
+        pb = self.pb
+        body = pb.loadURDF(str(self._urdf), useFixedBase=True)
+        names = {pb.getJointInfo(body, j)[12].decode(): j for j in range(pb.getNumJoints(body))}
+        for link in range(-1, pb.getNumJoints(body)):
+            pb.setCollisionFilterGroupMask(body, link, 0, 0)  # kinematic: never touches the cloth
+        arm = ur5e.Arm(body=body, joints=tuple(range(6)), tcp_link=names["tcp"], flange_link=names["flange"])
+        for j, q in zip(arm.joints, ur5e.HOME_Q):
+            pb.resetJointState(body, j, q)
+        return arm
+
+    # --- reading ----------------------------------------------------------------------------------
+
+    def nodes(self) -> np.ndarray:
+        """Cloth node positions (N, 3) in the base frame."""
+        return np.asarray(self.pb.getMeshData(self.cloth, -1, flags=p.MESH_DATA_SIMULATION_MESH)[1])
+
+    def tcp_position(self) -> np.ndarray:
+        return np.asarray(self.pb.getLinkState(self.arm.body, self.arm.tcp_link,
+                                               computeForwardKinematics=True)[4])
+
+    def joint_positions(self) -> np.ndarray:
+        return np.array([self.pb.getJointState(self.arm.body, j)[0] for j in self.arm.joints])
+
+    # --- moving -----------------------------------------------------------------------------------
+
+    def _ik(self, target: np.ndarray) -> float:
+        """Put the arm at the IK solution for ``target``; return the remaining tcp error (m)."""
+        pb, arm = self.pb, self.arm
+        q = pb.calculateInverseKinematics(arm.body, arm.tcp_link, target.tolist(), DOWN,
+                                          maxNumIterations=50, residualThreshold=1e-4)
+        for j, qj in zip(arm.joints, q):
+            pb.resetJointState(arm.body, j, qj)
+        return float(np.linalg.norm(self.tcp_position() - target))
+
+    def check_reachable(self, points: list[np.ndarray], tol: float = 0.01) -> None:
+        saved = self.joint_positions()
+        try:
+            for pt in points:
+                err = self._ik(np.asarray(pt, float))
+                if err > tol:
+                    raise Unreachable(f"the UR5e cannot reach {np.round(pt, 3).tolist()} "
+                                      f"(IK leaves {err * 1000:.0f} mm)")
+        finally:
+            for j, qj in zip(self.arm.joints, saved):
+                self.pb.resetJointState(self.arm.body, j, qj)
+
+    def _step(self, count: int) -> None:
+        pb = self.pb
+        for _ in range(count):
+            pb.stepSimulation()
+        self.steps += count
+
+    def _follow(self, path: np.ndarray) -> None:
+        """Drive the end effector through ``path`` (K, 3), one control step per row."""
+        pb, c = self.pb, self.config
+        for k, pos in enumerate(path):
+            pb.changeConstraint(self._hold, pos.tolist(), maxForce=100)
+            if k % c.ik_every == 0 or k == len(path) - 1:
+                self._ik(pos)
+            pb.stepSimulation()
+        self.steps += len(path)
+        if len(path):
+            self._target = path[-1]
+
+    def _line(self, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+        dist = float(np.linalg.norm(end - start))
+        count = max(int(dist / self.config.carry_speed / self.config.dt), 2)
+        s = _ease(np.linspace(0, 1, count + 1)[1:])
+        return start + (end - start) * s[:, None]
+
+    def _arc(self, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+        """Half-ellipse from ``start`` to ``end`` over their midpoint: the path of a fold's free
+        corner around the crease, which keeps the cloth between them slack instead of dragging it."""
+        c = self.config
+        d = float(np.linalg.norm((end - start)[:2]))
+        height = max(c.arc_height * d / 2, c.min_lift)
+        length = math.pi / 2 * (d / 2 + height)
+        count = max(int(length / c.carry_speed / c.dt), 2)
+        theta = np.pi * _ease(np.linspace(0, 1, count + 1)[1:])
+        path = start + (end - start) * ((1 - np.cos(theta)) / 2)[:, None]
+        path[:, 2] += height * np.sin(theta)
+        return path
+
+    def release_height(self, xy: np.ndarray, nodes: np.ndarray) -> float:
+        """Lowest safe release height over ``xy``: just above the highest cloth layer there."""
+        c = self.config
+        near = np.linalg.norm(nodes[:, :2] - xy, axis=1) < 2 * c.edge
+        top = float(nodes[near, 2].max()) if near.any() else 0.0
+        return top + 2 * c.margin + c.release_clearance
+
+    def pick_node(self, g_t: np.ndarray, nodes: np.ndarray) -> int | None:
+        """The node a gripper descending on g_t closes on: the highest within `grasp_radius`."""
+        d = np.linalg.norm(nodes[:, :2] - g_t[:2], axis=1)
+        near = np.flatnonzero(d < self.config.grasp_radius)
+        if near.size == 0:
+            return None
+        return int(near[np.argmax(nodes[near, 2] - 0.1 * d[near])])
+
+    def grasp_place(self, g_t: np.ndarray, p_p: np.ndarray) -> GraspOutcome:
+        """The action primitive: above g_t, descend, grasp, lift and carry to p_p, lower, release,
+        move away and let the cloth settle."""
+        c = self.config
+        g_t, p_p = np.asarray(g_t, float), np.asarray(p_p, float)
+        nodes = self.nodes()
+        node = self.pick_node(g_t, nodes)
+        grasp = nodes[node].copy() if node is not None else np.array([g_t[0], g_t[1], c.margin])
+        above = grasp + (0, 0, 0.05)
+        place = np.array([p_p[0], p_p[1], max(p_p[2], self.release_height(p_p[:2], nodes))])
+        self.check_reachable([above, grasp, place, place + (0, 0, 0.05)])
+        start_steps = self.steps
+        # approach: the cloth is at rest, so the arm moves there without stepping the cloth
+        self._ik(above)
+        self.pb.changeConstraint(self._hold, grasp.tolist(), maxForce=100)
+        self.pb.resetBasePositionAndOrientation(self.gripper, grasp.tolist(), (0, 0, 0, 1))
+        self._ik(grasp)
+        outcome = GraspOutcome(node=node)
+        anchor = None
+        if node is not None:
+            anchor = self.pb.createSoftBodyAnchor(self.cloth, node, self.gripper, -1)
+        else:
+            outcome.notes.append("no cloth under the grasp point")
+        before = self.nodes()
+        self._follow(self._arc(grasp, place))
+        if anchor is not None:
+            self.pb.removeConstraint(anchor)
+        self._follow(self._line(place, place + (0, 0, 0.05)))
+        self._step(int(c.settle_s / c.dt))
+        self._ik(np.asarray(self.tcp_position()))
+        outcome.sim_steps = self.steps - start_steps
+        self.check_physics(before)
+        return outcome
+
+    def settle(self, seconds: float) -> None:
+        before = self.nodes()
+        self._step(int(seconds / self.config.dt))
+        self.check_physics(before, seconds)
+
+    def check_physics(self, before: np.ndarray | None = None, horizon_s: float | None = None) -> None:
+        """Raise SimulationError if the cloth holds NaN, left the table, or is still flying."""
+        now = self.nodes()
+        c = self.config
+        if not np.isfinite(now).all():
+            raise SimulationError("cloth node positions became NaN")
+        centre = np.asarray(c.centre)
+        if np.abs(now[:, :2] - centre).max() > 3 * c.table_half or now[:, 2].min() < -0.05:
+            raise SimulationError("the cloth left the table")
+        probe = self.nodes()
+        self._step(1)
+        speed = np.linalg.norm(self.nodes() - probe, axis=1).max() / c.dt
+        if speed > c.max_node_speed:
+            raise SimulationError(f"cloth nodes move at {speed:.0f} m/s after settling: exploded")
+
+    def close(self) -> None:
+        try:
+            self.pb.disconnect()
+        except p.error:
+            pass
+
+
+def _ease(s: np.ndarray) -> np.ndarray:
+    """Smoothstep: zero velocity at both ends of a move."""
+    return s * s * (3 - 2 * s)
