@@ -60,9 +60,9 @@ class SimConfig:
     settle_s: float = 0.25
     grasp_radius: float = 0.025
     """Nodes within this horizontal distance of g_t can be grasped; the highest (top layer) is."""
-    centre: tuple[float, float] = (-0.45, -0.10)
+    centre: tuple[float, float] = (-0.50, 0.0)
     """Cloth centre on the table at reset."""
-    table_half: float = 0.30
+    table_half: float = 0.25
     """Half side of the square table workspace around `centre`."""
     ik_every: int = 4
     """Control steps between IK solves (the arm moves at 60 Hz, the cloth at 240 Hz)."""
@@ -127,6 +127,7 @@ class ClothWorld:
         self._hold = pb.createConstraint(self.gripper, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
                                          (0, 0, 0), home)
         self._target = np.asarray(home)
+        self._anchor: int | None = None
         self.steps = 0
         self._step(int(0.25 / c.dt))
 
@@ -159,11 +160,16 @@ class ClothWorld:
     def _ik(self, target: np.ndarray) -> float:
         """Put the arm at the IK solution for ``target``; return the remaining tcp error (m)."""
         pb, arm = self.pb, self.arm
-        q = pb.calculateInverseKinematics(arm.body, arm.tcp_link, target.tolist(), DOWN,
-                                          maxNumIterations=50, residualThreshold=1e-4)
-        for j, qj in zip(arm.joints, q):
-            pb.resetJointState(arm.body, j, qj)
-        return float(np.linalg.norm(self.tcp_position() - target))
+        err = math.inf
+        for _ in range(4):  # PyBullet's IK stops early far from home; restarting from its answer converges
+            q = pb.calculateInverseKinematics(arm.body, arm.tcp_link, target.tolist(), DOWN,
+                                              maxNumIterations=50, residualThreshold=1e-4)
+            for j, qj in zip(arm.joints, q):
+                pb.resetJointState(arm.body, j, qj)
+            err = float(np.linalg.norm(self.tcp_position() - target))
+            if err < 1e-3:
+                break
+        return err
 
     def check_reachable(self, points: list[np.ndarray], tol: float = 0.01) -> None:
         saved = self.joint_positions()
@@ -237,31 +243,56 @@ class ClothWorld:
         nodes = self.nodes()
         node = self.pick_node(g_t, nodes)
         grasp = nodes[node].copy() if node is not None else np.array([g_t[0], g_t[1], c.margin])
-        above = grasp + (0, 0, 0.05)
         place = np.array([p_p[0], p_p[1], max(p_p[2], self.release_height(p_p[:2], nodes))])
-        self.check_reachable([above, grasp, place, place + (0, 0, 0.05)])
+        self.check_reachable([grasp + (0, 0, 0.05), grasp, place, place + (0, 0, 0.05)])
         start_steps = self.steps
-        # approach: the cloth is at rest, so the arm moves there without stepping the cloth
-        self._ik(above)
-        self.pb.changeConstraint(self._hold, grasp.tolist(), maxForce=100)
-        self.pb.resetBasePositionAndOrientation(self.gripper, grasp.tolist(), (0, 0, 0, 1))
-        self._ik(grasp)
+        before = nodes
         outcome = GraspOutcome(node=node)
-        anchor = None
+        self.approach(grasp)
         if node is not None:
-            anchor = self.pb.createSoftBodyAnchor(self.cloth, node, self.gripper, -1)
+            self.grasp(node)
         else:
             outcome.notes.append("no cloth under the grasp point")
-        before = self.nodes()
-        self._follow(self._arc(grasp, place))
-        if anchor is not None:
-            self.pb.removeConstraint(anchor)
-        self._follow(self._line(place, place + (0, 0, 0.05)))
+        self.move_arc(place)
+        self.release()
+        self.move_line(place + (0, 0, 0.05))
         self._step(int(c.settle_s / c.dt))
-        self._ik(np.asarray(self.tcp_position()))
         outcome.sim_steps = self.steps - start_steps
         self.check_physics(before)
         return outcome
+
+    # The primitive's parts, public so that tests and the simulated robot can use them one by one.
+
+    def approach(self, point: np.ndarray) -> None:
+        """Bring the open gripper to ``point`` from above. The cloth is at rest and untouched on the
+        way down, so this costs no physics steps."""
+        point = np.asarray(point, float)
+        self._ik(point + (0, 0, 0.05))
+        self.pb.changeConstraint(self._hold, point.tolist(), maxForce=100)
+        self.pb.resetBasePositionAndOrientation(self.gripper, point.tolist(), (0, 0, 0, 1))
+        self._ik(point)
+        self._target = point
+
+    def grasp(self, node: int) -> None:
+        """Close the gripper on cloth node ``node`` (a soft-body anchor to the end effector)."""
+        if self._anchor is not None:
+            raise RuntimeError("the gripper already holds the cloth")
+        self._anchor = self.pb.createSoftBodyAnchor(self.cloth, int(node), self.gripper, -1)
+
+    def release(self) -> None:
+        if self._anchor is not None:
+            self.pb.removeConstraint(self._anchor)
+            self._anchor = None
+
+    def move_arc(self, target: np.ndarray) -> None:
+        self._follow(self._arc(self._target, np.asarray(target, float)))
+
+    def move_line(self, target: np.ndarray) -> None:
+        self._follow(self._line(self._target, np.asarray(target, float)))
+
+    @property
+    def gripper_position(self) -> np.ndarray:
+        return np.asarray(self.pb.getBasePositionAndOrientation(self.gripper)[0])
 
     def settle(self, seconds: float) -> None:
         before = self.nodes()

@@ -1,0 +1,64 @@
+"""Run one episode of a policy in a ClothEnv and express it as bus messages."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
+from common.sim.env import ClothEnv
+
+Policy = Callable[[ClothEnv, np.ndarray, int], dict]
+"""policy(env, state, t) -> action dict."""
+
+
+@dataclass
+class EpisodeResult:
+    transitions: list[Transition]
+    summary: Episode
+    seconds: list[float] = field(default_factory=list)
+    """Wall time of each action."""
+    sim_steps: int = 0
+    error: str = ""
+
+
+def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None = None,
+                policy_version: int = POLICY_SCRIPTED, test: bool = False) -> EpisodeResult:
+    state, info = env.reset(seed=seed)
+    transitions: list[Transition] = []
+    seconds: list[float] = []
+    steps = 0
+    ret = 0.0
+    error = ""
+    done = truncated = False
+    t = 0
+    while not (done or truncated):
+        action = policy(env, state, t)
+        start = time.perf_counter()
+        next_state, r, done, truncated, info = env.step(action)
+        seconds.append(time.perf_counter() - start)
+        steps += info.get("sim_steps", 0)
+        error = info.get("error", "")
+        transitions.append(Transition(
+            task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
+            p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
+            p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
+            next_state=next_state.astype(np.float32), done=bool(done or truncated),
+            policy_version=policy_version, e_t=float(info["e_t"]), f_t=float(info["f_t"]),
+        ))
+        ret += r
+        state = next_state
+        t += 1
+    last = transitions[-1]
+    summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=t, ret=float(ret),
+                      success=not error and final_reward(last) >= 80.0, e_t=last.e_t, f_t=last.f_t,
+                      policy_version=policy_version, test=test)
+    return EpisodeResult(transitions, summary, seconds, steps, error)
+
+
+def final_reward(last: Transition) -> float:
+    """The episode's decisive reward (the last step's), the figure the paper's tables report."""
+    return last.reward

@@ -1,0 +1,89 @@
+"""`hgcr sim oracle` and `hgcr bench sim`: scripted demonstrations and simulator speed."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from common.sim.env import ClothEnv
+from common.sim.oracle import oracle_action
+from common.sim.rollout import final_reward, run_episode
+from services.tools.output import console
+
+
+def _oracle_policy(env, state, t):
+    return oracle_action(env, t)
+
+
+def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = None,
+           run: str = "oracle") -> dict[str, Any]:
+    """Roll out the scripted policy; optionally write the episodes as a demonstration dataset."""
+    from common.mcaplog.dataset import DatasetWriter
+
+    env = ClothEnv(task=task, mode=mode)
+    writer = None
+    if out is not None:
+        writer = DatasetWriter(out, run=run, source="demo", worker=f"oracle-{seed}", metadata={
+            "task": task, "mode": mode, "seed": str(seed), "episodes": str(episodes), "policy": "oracle"})
+    rewards, steps, seconds, f_final, errors = [], [], [], [], 0
+    try:
+        with Progress(TextColumn("oracle {task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), TextColumn("{task.fields[last]}"), console=console) as bar:
+            job = bar.add_task(f"{task}/{mode}", total=episodes, last="")
+            for ep in range(episodes):
+                result = run_episode(env, _oracle_policy, f"oracle-{seed}-{ep}", seed=seed + ep)
+                errors += bool(result.error)
+                r = final_reward(result.transitions[-1])
+                rewards.append(r)
+                steps.append(result.summary.steps)
+                seconds += result.seconds
+                f_final.append(result.summary.f_t)
+                if writer is not None:
+                    for tr in result.transitions:
+                        writer.add(tr)
+                    writer.add(result.summary)
+                bar.update(job, advance=1, last=f"reward {r:.1f}")
+    finally:
+        env.close()
+        if writer is not None:
+            writer.close()
+    return {
+        "task": task, "mode": mode, "episodes": episodes,
+        "mean_reward": round(statistics.fmean(rewards), 3),
+        "std_reward": round(statistics.pstdev(rewards), 3),
+        "mean_steps": round(statistics.fmean(steps), 3),
+        "seconds_per_action": round(statistics.fmean(seconds), 3),
+        "mean_final_f": round(statistics.fmean(f_final), 4),
+        "min_reward": round(min(rewards), 3),
+        "sim_errors": errors,
+        "out": str(out) if out else None,
+    }
+
+
+def bench(actions: int = 10, task: str = "diagonal-fold", seed: int = 0) -> dict[str, Any]:
+    """Wall time per physics step and per grasp-and-place action over oracle actions."""
+    env = ClothEnv(task=task, mode="simple")
+    done_actions, wall, steps, ep = 0, 0.0, 0, 0
+    try:
+        while done_actions < actions:
+            state, _ = env.reset(seed=seed + ep)
+            ep += 1
+            done = truncated = False
+            t = 0
+            while not (done or truncated) and done_actions < actions:
+                start = time.perf_counter()
+                state, _, done, truncated, info = env.step(oracle_action(env, t))
+                wall += time.perf_counter() - start
+                steps += info.get("sim_steps", 0)
+                done_actions += 1
+                t += 1
+    finally:
+        env.close()
+    return {"ms_per_step": round(1000 * wall / max(steps, 1), 4),
+            "seconds_per_action": round(wall / done_actions, 4),
+            "nodes": env.world.config.n ** 2, "actions": done_actions, "task": task,
+            "steps_per_action": round(steps / done_actions, 1)}
