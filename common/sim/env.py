@@ -53,10 +53,8 @@ class ClothEnv(gym.Env):
         self.clip_actions = clip_actions
         self.disturbances = disturbances
         self.render_mode = render_mode
-        if sim is None:
-            sim = SimConfig(self_collision=task != "flatten")
-        self.world = ClothWorld(sim)
-        c = sim
+        self.world = ClothWorld(sim or SimConfig())
+        c = self.world.config
         lo = np.array([c.centre[0] - c.table_half, c.centre[1] - c.table_half, 0.0], np.float32)
         hi = np.array([c.centre[0] + c.table_half, c.centre[1] + c.table_half, PLACE_Z_MAX], np.float32)
         self.workspace = (lo, hi)
@@ -68,6 +66,7 @@ class ClothEnv(gym.Env):
         })
         self._state: np.ndarray | None = None
         self._t = 0
+        self.last_action_seconds = 0.0
 
     # --- state ------------------------------------------------------------------------------------
 
@@ -163,7 +162,8 @@ class ClothEnv(gym.Env):
             outcome = self.world.grasp_place(g_t, p_p)
         except SimulationError as e:
             log.warning("episode cut short: %s", e)
-            info.update(error=str(e), e_t=e_prev, f_t=f_prev, seconds=time.perf_counter() - start)
+            info.update(error=str(e), e_t=e_prev, f_t=f_prev)
+            self.last_action_seconds = time.perf_counter() - start
             self._t += 1
             return self._state.copy(), 0.0, False, True, info
         self._t += 1
@@ -172,7 +172,8 @@ class ClothEnv(gym.Env):
         done = self._t >= self.t_max
         r = reward(self.task, done, e_prev, e_t, f_prev, f_t, self.t_z)
         info.update(e_t=e_t, f_t=f_t, grasped_node=outcome.node, sim_steps=outcome.sim_steps,
-                    seconds=time.perf_counter() - start, notes=outcome.notes)
+                    notes=outcome.notes)
+        self.last_action_seconds = time.perf_counter() - start  # kept out of info: not deterministic
         return self._state.copy(), float(r), done, False, info
 
     def terminal_reward(self) -> float:

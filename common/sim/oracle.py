@@ -49,7 +49,8 @@ def _flatten_action(env: ClothEnv) -> dict:
         d = np.linalg.norm(ends[:, :2] - nodes[node, :2], axis=1)
         p_g = int(np.argmin(d))
         delta = nodes[node] - ends[p_g]
-        if np.abs(delta).max() <= DELTA_MAX:
+        # only a node the gripper would really close on (not one under another layer)
+        if np.abs(delta).max() <= DELTA_MAX and env.world.pick_node(ends[p_g] + delta, nodes) == node:
             best = (node, p_g, delta)
             break
     if best is None:  # no boundary node close to an endpoint: pull the farthest endpoint itself

@@ -49,7 +49,9 @@ class SimConfig:
     friction: float = 1.5
     margin_frac: float = 0.2
     """Collision margin as a fraction of the mesh edge length."""
-    self_collision: bool = True
+    self_collision: bool = False
+    """Off by default: with it on, PyBullet's deformable contacts are not reproducible (the same
+    seed and actions give different folds) and flattening explodes; see docs/sim.md."""
     dt: float = 1.0 / 240.0
     carry_speed: float = 0.2
     """Speed of the end effector along its path (m/s)."""
@@ -103,8 +105,11 @@ class ClothWorld:
     # --- building ---------------------------------------------------------------------------------
 
     def reset(self, offset_xy: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> None:
-        """Rebuild the world from scratch (so that a seed fully determines what follows)."""
-        c, pb = self.config, self.pb
+        """Rebuild the world from scratch in a new physics client: `resetSimulation` alone leaves
+        state behind in PyBullet's deformable solver, and the same seed then diverges."""
+        c = self.config
+        self.pb.disconnect()
+        self.pb = pb = BulletClient(connection_mode=p.DIRECT)
         pb.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
         pb.setGravity(0, 0, -9.81)
         pb.setPhysicsEngineParameter(fixedTimeStep=c.dt, numSubSteps=0, deterministicOverlappingPairs=1)
@@ -228,12 +233,15 @@ class ClothWorld:
         return top + 2 * c.margin + c.release_clearance
 
     def pick_node(self, g_t: np.ndarray, nodes: np.ndarray) -> int | None:
-        """The node a gripper descending on g_t closes on: the highest within `grasp_radius`."""
+        """The node a gripper descending on g_t closes on: of the nodes within `grasp_radius`, the
+        one nearest g_t in the upper layer."""
         d = np.linalg.norm(nodes[:, :2] - g_t[:2], axis=1)
         near = np.flatnonzero(d < self.config.grasp_radius)
         if near.size == 0:
             return None
-        return int(near[np.argmax(nodes[near, 2] - 0.1 * d[near])])
+        z = nodes[near, 2]
+        top = near[z >= z.max() - 2 * self.config.margin]  # the upper layer, as fingers close on it
+        return int(top[np.argmin(d[top])])
 
     def grasp_place(self, g_t: np.ndarray, p_p: np.ndarray) -> GraspOutcome:
         """The action primitive: above g_t, descend, grasp, lift and carry to p_p, lower, release,

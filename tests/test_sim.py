@@ -1,0 +1,177 @@
+"""The cloth world with real PyBullet: robot geometry, physics, camera, Gymnasium API, determinism."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import common.sim
+from common.sim import geometry, ur5e
+from common.sim.camera import SimCamera
+from common.sim.env import ClothEnv
+from common.sim.oracle import oracle_action
+from common.sim.world import ClothWorld, SimConfig
+
+
+def test_urdf_matches_the_dh_table():
+    client = p.connect(p.DIRECT)
+    try:
+        body = p.loadURDF(str(ur5e.write_urdf()), useFixedBase=True, physicsClientId=client)
+        flange = [j for j in range(p.getNumJoints(body, physicsClientId=client))
+                  if p.getJointInfo(body, j, physicsClientId=client)[12] == b"flange"][0]
+        rng = np.random.default_rng(0)
+        for q in [ur5e.HOME_Q, *rng.uniform(-math.pi, math.pi, (5, 6))]:
+            for j, qj in enumerate(q):
+                p.resetJointState(body, j, qj, physicsClientId=client)
+            got = p.getLinkState(body, flange, computeForwardKinematics=True, physicsClientId=client)[4]
+            assert np.allclose(got, ur5e.dh_forward(q)[:3, 3], atol=1e-6)
+    finally:
+        p.disconnect(client)
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = ClothWorld(SimConfig())
+    yield w
+    w.close()
+
+
+def test_cloth_at_rest_stays_finite_and_on_the_table_for_10_s(world):
+    world.reset()
+    start = world.nodes()
+    world.settle(10.0)
+    end = world.nodes()
+    assert np.isfinite(end).all()
+    assert end[:, 2].min() > -0.002 and end[:, 2].max() < 0.02
+    assert np.abs(end[:, :2] - start[:, :2]).max() < 0.005
+
+
+def test_grasped_node_reaches_the_lift_height_within_5_mm(world):
+    world.reset()
+    node = world.corners[0]
+    corner = world.nodes()[node]
+    world.approach(corner)
+    world.grasp(node)
+    target = corner + (0, 0, 0.08)
+    world.move_line(target)
+    world._step(48)
+    assert np.linalg.norm(world.nodes()[node] - target) < 0.005
+    world.release()
+
+
+@pytest.fixture(scope="module")
+def folded(world):
+    """A diagonal fold: corner 1 onto corner 3. Returns (before, right after, 1 s after)."""
+    world.reset()
+    before = world.nodes()
+    p1, _, p3, _ = world.corners
+    world.grasp_place(before[p1], before[p3] * (1, 1, 0))
+    after = world.nodes()
+    world.settle(1.0)
+    return before, after, world.nodes()
+
+
+def test_folding_a_corner_over_barely_drags_the_far_corners(world, folded):
+    before, after, _ = folded
+    _, p2, p3, p4 = world.corners
+    for far in (p2, p4):
+        assert np.linalg.norm(after[far, :2] - before[far, :2]) < 0.02
+    assert np.linalg.norm(after[world.corners[0]] - before[p3]) < 0.03
+
+
+def test_the_fold_still_holds_1_s_after_release(world, folded):
+    _, after, later = folded
+    assert np.abs(later - after).max() < 0.01
+    faces, side = world.faces, world.config.side
+    assert abs(geometry.area_ratio(later, faces, side) - geometry.area_ratio(after, faces, side)) < 0.02
+
+
+def test_camera_red_area_matches_the_mesh_projected_area(world):
+    world.reset(offset_xy=(0.02, -0.01), yaw=0.3)
+    cam = SimCamera.overhead(world.config)
+    nodes = world.nodes()
+    rgb, depth = cam.render(nodes, world.faces)
+    red = (rgb[..., 0] > 120) & (rgb[..., 1] < 90) & (rgb[..., 2] < 90)
+    height = cam.T_base_cam[2, 3] - nodes[:, 2].mean()
+    image_area = red.sum() * height**2 / (cam.K[0, 0] * cam.K[1, 1])
+    mesh_area = geometry.projected_area(nodes, world.faces)
+    assert abs(image_area / mesh_area - 1) < 0.05
+    assert depth.dtype == np.uint16 and 850 < np.median(depth[red]) < 905  # mm to the cloth
+
+
+def test_projected_area_counts_overlapping_layers_once():
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    sq = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0.0]])
+    nodes = np.concatenate([sq, sq + (0, 0, 0.01)])  # two identical layers
+    assert abs(geometry.projected_area(nodes, faces) - 0.01) < 0.0005
+
+
+@pytest.mark.parametrize("env_id", sorted(common.sim.ENV_IDS.values()))
+def test_gymnasium_env_checker_passes(env_id):
+    env = gym.make(env_id, disturbances=2) if "Flatten" in env_id else gym.make(env_id)
+    try:
+        check_env(env.unwrapped, skip_render_check=True)
+    finally:
+        env.close()
+
+
+def test_same_seed_same_cloth_and_same_outcome():
+    outcomes = []
+    for _ in range(2):
+        env = ClothEnv("diagonal-fold")
+        s0, _ = env.reset(seed=123)
+        s1, r, *_ = env.step(oracle_action(env, 0))
+        outcomes.append((s0, s1, r, env.world.nodes()))
+        env.close()
+    (a0, a1, ra, na), (b0, b1, rb, nb) = outcomes
+    assert np.array_equal(a0, b0) and np.array_equal(a1, b1) and ra == rb and np.array_equal(na, nb)
+    env = ClothEnv("diagonal-fold")
+    c0, _ = env.reset(seed=124)
+    assert not np.array_equal(a0, c0)  # the seed moves the initial pose
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = ClothEnv("diagonal-fold")
+    e.reset(seed=0)
+    yield e
+    e.close()
+
+
+@pytest.mark.parametrize("action, field", [
+    ({"p_g": 0, "delta": [0, 0, float("nan")], "p_p": [-0.5, 0, 0]}, "delta"),
+    ({"p_g": 0, "delta": [0, 0, 0], "p_p": [-0.5, float("inf"), 0]}, "p_p"),
+    ({"p_g": 0, "delta": [0, 0, 0], "p_p": [0.4, 0, 0]}, "p_p"),
+    ({"p_g": 0, "delta": [0.2, 0, 0], "p_p": [-0.5, 0, 0]}, "delta"),
+    ({"p_g": 4, "delta": [0, 0, 0], "p_p": [-0.5, 0, 0]}, "p_g"),
+    ({"p_g": 1.5, "delta": [0, 0, 0], "p_p": [-0.5, 0, 0]}, "p_g"),
+    ({"p_g": 0, "delta": [0, 0], "p_p": [-0.5, 0, 0]}, "delta"),
+    ({"p_g": 0, "p_p": [-0.5, 0, 0]}, "p_g"),
+])
+def test_invalid_actions_raise_naming_the_field(env, action, field):
+    with pytest.raises(ValueError, match=field):
+        env.step(action)
+
+
+def test_clip_actions_clips_instead_of_raising():
+    env = ClothEnv("diagonal-fold", clip_actions=True)
+    env.reset(seed=0)
+    p_g, delta, p_p = env.check_action({"p_g": 0, "delta": [1, 0, 0], "p_p": [5, 5, 5]})
+    lo, hi = env.workspace
+    assert delta[0] == pytest.approx(0.06) and np.allclose(p_p, hi)
+    env.close()
+
+
+def test_states_have_the_papers_shapes():
+    for task, dim in [("diagonal-fold", 13), ("axis-fold", 13), ("flatten", 28)]:
+        env = ClothEnv(task, disturbances=1)
+        s, info = env.reset(seed=0)
+        assert s.shape == (dim,) and s.dtype == np.float32 and env.observation_space.contains(s)
+        assert 0.0 < s[-1] <= 1.05 and info["state_source"] == "mesh"
+        env.close()
