@@ -25,15 +25,30 @@ def oracle_action(env: ClothEnv, t: int) -> dict:
     """The scripted action for step ``t`` of the current episode."""
     ends = env.endpoints()
     if env.task == "diagonal-fold":
-        return _action(0, np.zeros(3), [ends[2][0], ends[2][1], 0.0])
-    if env.task == "axis-fold":
+        src, dst = 0, 2
+    elif env.task == "axis-fold":
         pairs = [(0, 1), (3, 2)]
         if t < 2:
             src, dst = pairs[t]
         else:
             src, dst = max(pairs, key=lambda pd: np.linalg.norm(ends[pd[0]] - ends[pd[1]]))
-        return _action(src, np.zeros(3), [ends[dst][0], ends[dst][1], 0.0])
-    return _flatten_action(env)
+    else:
+        return _flatten_action(env)
+    corner = env.world.corners[src]
+    return _action(src, _grasp_offset(env, src, corner), [ends[dst][0], ends[dst][1], 0.0])
+
+
+def _grasp_offset(env: ClothEnv, p_g: int, node: int) -> np.ndarray:
+    """The smallest δ with which the gripper closes on ``node`` (another layer may lie over the
+    endpoint itself); zero when no offset within the search grid reaches it."""
+    nodes, ends = env.world.nodes(), env.endpoints()
+    steps = np.linspace(-0.03, 0.03, 13)
+    offsets = sorted(((dx, dy) for dx in steps for dy in steps), key=lambda o: o[0] ** 2 + o[1] ** 2)
+    for dx, dy in offsets:
+        delta = np.array([dx, dy, 0.0])
+        if env.world.pick_node(ends[p_g] + delta, nodes) == node:
+            return delta
+    return np.zeros(3)
 
 
 def _flatten_action(env: ClothEnv) -> dict:

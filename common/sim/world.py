@@ -234,11 +234,13 @@ class ClothWorld:
 
     def pick_node(self, g_t: np.ndarray, nodes: np.ndarray) -> int | None:
         """The node a gripper descending on g_t closes on: of the nodes within `grasp_radius`, the
-        one nearest g_t in the upper layer."""
+        one nearest g_t (in the upper layer, where layers are simulated)."""
         d = np.linalg.norm(nodes[:, :2] - g_t[:2], axis=1)
         near = np.flatnonzero(d < self.config.grasp_radius)
         if near.size == 0:
             return None
+        if not self.config.self_collision:  # layers interpenetrate: there is no "upper" one
+            return int(near[np.argmin(d[near])])
         z = nodes[near, 2]
         top = near[z >= z.max() - 2 * self.config.margin]  # the upper layer, as fingers close on it
         return int(top[np.argmin(d[top])])
