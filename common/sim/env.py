@@ -53,7 +53,7 @@ class ClothEnv(gym.Env):
         self.clip_actions = clip_actions
         self.disturbances = disturbances
         self.render_mode = render_mode
-        self.world = ClothWorld(sim or SimConfig())
+        self.world = ClothWorld(sim or SimConfig.for_task(task))
         c = self.world.config
         lo = np.array([c.centre[0] - c.table_half, c.centre[1] - c.table_half, 0.0], np.float32)
         hi = np.array([c.centre[0] + c.table_half, c.centre[1] + c.table_half, PLACE_Z_MAX], np.float32)

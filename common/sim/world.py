@@ -55,7 +55,7 @@ class SimConfig:
     dt: float = 1.0 / 240.0
     carry_speed: float = 0.2
     """Speed of the end effector along its path (m/s)."""
-    arc_height: float = 0.6
+    arc_height: float = 0.3
     """Peak of the carry arc as a fraction of half the horizontal grasp-to-place distance."""
     min_lift: float = 0.02
     release_clearance: float = 0.003
@@ -69,6 +69,11 @@ class SimConfig:
     ik_every: int = 4
     """Control steps between IK solves (the arm moves at 60 Hz, the cloth at 240 Hz)."""
     max_node_speed: float = 30.0
+
+    @classmethod
+    def for_task(cls, task: str) -> "SimConfig":
+        """The measured defaults of a task: flattening pulls on a higher arc (docs/sim.md)."""
+        return cls(arc_height=0.6) if task == "flatten" else cls()
 
     @property
     def edge(self) -> float:
