@@ -64,7 +64,7 @@ def _enc_hook(obj: Any) -> Any:
         if obj.dtype.str not in _WIRE_DTYPES:
             raise MessageError(f"dtype {obj.dtype} cannot travel on the bus")
         return {"dtype": obj.dtype.str, "shape": list(obj.shape), "data": obj.tobytes()}
-    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")  # msgspec's "unsupported type"
 
 
 _ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
@@ -88,7 +88,7 @@ def _dec_hook(tp: type, obj: Any) -> Any:
             raise ValueError(f"array data holds {len(data)} bytes, shape {shape} of {dtype} needs "
                              f"{math.prod(shape) * dtype.itemsize}")
         return np.frombuffer(data, dtype=dtype).reshape(shape)
-    raise NotImplementedError(f"cannot decode {tp}")
+    raise NotImplementedError(f"cannot decode {tp}")  # msgspec's "unsupported type"
 
 
 def _check_array(name: str, value: Any, spec: ArraySpec) -> None:
@@ -461,7 +461,7 @@ def json_schema(kind: type[Message]) -> dict[str, Any]:
                 },
                 "required": ["dtype", "shape", "data"],
             }
-        raise NotImplementedError
+        raise NotImplementedError  # msgspec's "no schema for this type"
 
     return msgspec.json.schema(kind, schema_hook=hook)
 
