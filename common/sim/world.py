@@ -261,7 +261,6 @@ class ClothWorld:
         place = np.array([p_p[0], p_p[1], max(p_p[2], self.release_height(p_p[:2], nodes))])
         self.check_reachable([grasp + (0, 0, 0.05), grasp, place, place + (0, 0, 0.05)])
         start_steps = self.steps
-        before = nodes
         outcome = GraspOutcome(node=node)
         self.approach(grasp)
         if node is not None:
@@ -273,7 +272,7 @@ class ClothWorld:
         self.move_line(place + (0, 0, 0.05))
         self._step(int(c.settle_s / c.dt))
         outcome.sim_steps = self.steps - start_steps
-        self.check_physics(before)
+        self.check_physics()
         return outcome
 
     # The primitive's parts, public so that tests and the simulated robot can use them one by one.
@@ -310,11 +309,10 @@ class ClothWorld:
         return np.asarray(self.pb.getBasePositionAndOrientation(self.gripper)[0])
 
     def settle(self, seconds: float) -> None:
-        before = self.nodes()
         self._step(int(seconds / self.config.dt))
-        self.check_physics(before, seconds)
+        self.check_physics()
 
-    def check_physics(self, before: np.ndarray | None = None, horizon_s: float | None = None) -> None:
+    def check_physics(self) -> None:
         """Raise SimulationError if the cloth holds NaN, left the table, or is still flying."""
         now = self.nodes()
         c = self.config
