@@ -42,7 +42,7 @@ def bench_bus(
 @bench.command("sim")
 def bench_sim(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    actions: int = typer.Option(10, min=1, help="Oracle grasp-and-place actions to time."),
+    actions: int = typer.Option(10, min=1, help="Time at least this many oracle actions (whole episodes)."),
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
 ) -> None:
     """Simulator speed: ms per physics step and seconds per grasp-and-place action."""

@@ -70,8 +70,8 @@ class ClothEnv(gym.Env):
 
     # --- state ------------------------------------------------------------------------------------
 
-    def measure(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """(state s_t, endpoints (k, 3), f_t) from the current cloth."""
+    def measure(self) -> tuple[np.ndarray, float]:
+        """(state s_t, f_t) from the current cloth."""
         nodes = self.world.nodes()
         f_t = geometry.area_ratio(nodes, self.world.faces, self.world.config.side)
         if self.task == "flatten":
@@ -82,7 +82,7 @@ class ClothEnv(gym.Env):
         else:
             endpoints = nodes[list(self.world.corners)]
             state = np.concatenate([endpoints.ravel(), [f_t]])
-        return state.astype(np.float32), endpoints, f_t
+        return state.astype(np.float32), f_t
 
     def endpoints(self, state: np.ndarray | None = None) -> np.ndarray:
         """p_1..p_k of a state vector (default: the current one), shape (k, 3)."""
@@ -102,7 +102,7 @@ class ClothEnv(gym.Env):
         if self.task == "flatten":
             self._disturb(rng)
         self._t = 0
-        self._state, _, f_t = self.measure()
+        self._state, f_t = self.measure()
         return self._state.copy(), {"e_t": self.error(self._state), "f_t": f_t,
                                     "state_source": self.state_source}
 
@@ -167,7 +167,7 @@ class ClothEnv(gym.Env):
             self._t += 1
             return self._state.copy(), 0.0, False, True, info
         self._t += 1
-        self._state, _, f_t = self.measure()
+        self._state, f_t = self.measure()
         e_t = self.error(self._state)
         done = self._t >= self.t_max
         r = reward(self.task, done, e_prev, e_t, f_prev, f_t, self.t_z)

@@ -15,6 +15,9 @@ from common.sim import cloth
 from common.sim.env import DELTA_MAX, ClothEnv
 
 FLATTEN_OVERSHOOT = 0.02
+_STEPS = np.linspace(-0.03, 0.03, 13)
+GRASP_OFFSETS = sorted(((dx, dy) for dx in _STEPS for dy in _STEPS), key=lambda o: o[0] ** 2 + o[1] ** 2)
+"""Candidate horizontal δ for reaching a given node, smallest first."""
 
 
 def _action(p_g: int, delta: np.ndarray, p_p: np.ndarray) -> dict:
@@ -42,9 +45,7 @@ def _grasp_offset(env: ClothEnv, p_g: int, node: int) -> np.ndarray:
     """The smallest δ with which the gripper closes on ``node`` (another layer may lie over the
     endpoint itself); zero when no offset within the search grid reaches it."""
     nodes, ends = env.world.nodes(), env.endpoints()
-    steps = np.linspace(-0.03, 0.03, 13)
-    offsets = sorted(((dx, dy) for dx in steps for dy in steps), key=lambda o: o[0] ** 2 + o[1] ** 2)
-    for dx, dy in offsets:
+    for dx, dy in GRASP_OFFSETS:
         delta = np.array([dx, dy, 0.0])
         if env.world.pick_node(ends[p_g] + delta, nodes) == node:
             return delta

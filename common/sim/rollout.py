@@ -18,6 +18,7 @@ Policy = Callable[[ClothEnv, np.ndarray, int], dict]
 @dataclass
 class EpisodeResult:
     transitions: list[Transition]
+    """The last one's reward is the episode's decisive reward, the figure the paper's tables report."""
     summary: Episode
     seconds: list[float] = field(default_factory=list)
     """Wall time of each action."""
@@ -54,11 +55,7 @@ def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None
         t += 1
     last = transitions[-1]
     summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=t, ret=float(ret),
-                      success=not error and final_reward(last) >= 80.0, e_t=last.e_t, f_t=last.f_t,
+                      success=not error and last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
                       policy_version=policy_version, test=test)
     return EpisodeResult(transitions, summary, seconds, steps, error)
 
-
-def final_reward(last: Transition) -> float:
-    """The episode's decisive reward (the last step's), the figure the paper's tables report."""
-    return last.reward

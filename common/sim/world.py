@@ -13,6 +13,7 @@ import logging
 import math
 import tempfile
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import pybullet as p
@@ -24,7 +25,17 @@ from common.tasks import CLOTH_SIDE_M
 
 log = logging.getLogger(__name__)
 
-_ASSETS = tempfile.mkdtemp(prefix="hgcr-sim-")
+
+
+@lru_cache(maxsize=1)
+def _assets() -> str:
+    """One folder per process for the generated URDF and OBJ files, made on first use."""
+    return tempfile.mkdtemp(prefix="hgcr-sim-")
+
+
+@lru_cache(maxsize=1)
+def _arm_urdf() -> str:
+    return str(ur5e.write_urdf(_assets()))
 
 
 class SimulationError(RuntimeError):
@@ -102,10 +113,9 @@ class ClothWorld:
         self.config = config or SimConfig()
         self.faces = cloth.grid_faces(self.config.n)
         self.corners = cloth.corner_nodes(self.config.n)
-        self.pb = BulletClient(connection_mode=p.DIRECT)
+        self.pb: BulletClient | None = None
         self.steps = 0
-        self._urdf = ur5e.write_urdf(tempfile.mkdtemp(dir=_ASSETS))
-        self._obj = cloth.write_obj(self.config.n, self.config.side, _ASSETS)
+        self._obj = cloth.write_obj(self.config.n, self.config.side, _assets())
 
     # --- building ---------------------------------------------------------------------------------
 
@@ -113,7 +123,7 @@ class ClothWorld:
         """Rebuild the world from scratch in a new physics client: `resetSimulation` alone leaves
         state behind in PyBullet's deformable solver, and the same seed then diverges."""
         c = self.config
-        self.pb.disconnect()
+        self.close()
         self.pb = pb = BulletClient(connection_mode=p.DIRECT)
         pb.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
         pb.setGravity(0, 0, -9.81)
@@ -143,7 +153,7 @@ class ClothWorld:
 
     def _load_arm(self) -> ur5e.Arm:
         pb = self.pb
-        body = pb.loadURDF(str(self._urdf), useFixedBase=True)
+        body = pb.loadURDF(_arm_urdf(), useFixedBase=True)
         names = {pb.getJointInfo(body, j)[12].decode(): j for j in range(pb.getNumJoints(body))}
         for link in range(-1, pb.getNumJoints(body)):
             pb.setCollisionFilterGroupMask(body, link, 0, 0)  # kinematic: never touches the cloth
@@ -328,10 +338,12 @@ class ClothWorld:
             raise SimulationError(f"cloth nodes move at {speed:.0f} m/s after settling: exploded")
 
     def close(self) -> None:
-        try:
-            self.pb.disconnect()
-        except p.error:
-            pass
+        if self.pb is not None:
+            try:
+                self.pb.disconnect()
+            except p.error:
+                pass
+            self.pb = None
 
 
 def _ease(s: np.ndarray) -> np.ndarray:

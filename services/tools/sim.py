@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import statistics
-import time
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +10,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
-from common.sim.rollout import final_reward, run_episode
+from common.sim.rollout import run_episode
 from services.tools.output import console
 
 
@@ -37,7 +36,7 @@ def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = No
             for ep in range(episodes):
                 result = run_episode(env, _oracle_policy, f"oracle-{seed}-{ep}", seed=seed + ep)
                 errors += bool(result.error)
-                r = final_reward(result.transitions[-1])
+                r = result.transitions[-1].reward
                 rewards.append(r)
                 steps.append(result.summary.steps)
                 seconds += result.seconds
@@ -65,25 +64,20 @@ def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = No
 
 
 def bench(actions: int = 10, task: str = "diagonal-fold", seed: int = 0) -> dict[str, Any]:
-    """Wall time per physics step and per grasp-and-place action over oracle actions."""
+    """Wall time per physics step and per grasp-and-place action over whole oracle episodes
+    (at least ``actions`` actions)."""
     env = ClothEnv(task=task, mode="simple")
-    done_actions, wall, steps, ep = 0, 0.0, 0, 0
+    seconds: list[float] = []
+    steps = 0
     try:
-        while done_actions < actions:
-            state, _ = env.reset(seed=seed + ep)
-            ep += 1
-            done = truncated = False
-            t = 0
-            while not (done or truncated) and done_actions < actions:
-                start = time.perf_counter()
-                state, _, done, truncated, info = env.step(oracle_action(env, t))
-                wall += time.perf_counter() - start
-                steps += info.get("sim_steps", 0)
-                done_actions += 1
-                t += 1
+        while len(seconds) < actions:
+            result = run_episode(env, _oracle_policy, f"bench-{len(seconds)}", seed=seed + len(seconds))
+            seconds += result.seconds
+            steps += result.sim_steps
     finally:
         env.close()
+    wall = sum(seconds)
     return {"ms_per_step": round(1000 * wall / max(steps, 1), 4),
-            "seconds_per_action": round(wall / done_actions, 4),
-            "nodes": env.world.config.n ** 2, "actions": done_actions, "task": task,
-            "steps_per_action": round(steps / done_actions, 1)}
+            "seconds_per_action": round(wall / len(seconds), 4),
+            "nodes": env.world.config.n ** 2, "actions": len(seconds), "task": task,
+            "steps_per_action": round(steps / len(seconds), 1)}
