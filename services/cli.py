@@ -53,6 +53,77 @@ def bench_sim(
     emit(result, json_out, "bench sim")
 
 
+@bench.command("learner")
+def bench_learner(
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+    updates: int = typer.Option(300, min=10, help="Updates timed per implementation."),
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    depth: int = typer.Option(50, min=1, help="Hidden layers per network."),
+    width: int = typer.Option(16, min=1, help="Units per hidden layer."),
+) -> None:
+    """HGCR-DDPG updates/s: batched implementation vs a plain per-module loop of the same losses."""
+    from services.tools import learnerbench
+
+    _check_task(task)
+    with console.status(f"timing {updates} updates of each implementation…"):
+        result = learnerbench.run(updates, task, depth, width)
+    emit(result, json_out, "bench learner")
+
+
+@app.command("train")
+def train_cmd(
+    algo: str = typer.Option("1", help="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg)."),
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    mode: str = typer.Option("simple", help="simple or challenging"),
+    demos: Path = typer.Option(..., help="MCAP file of demonstration transitions (e.g. from `hgcr sim oracle --out`)."),
+    demo_episodes: int = typer.Option(20, min=1, help="Use the first K episodes of the file."),
+    seed: int = typer.Option(0),
+    epochs: int = typer.Option(30, min=0, help="Training epochs after pre-training (20 rounds each)."),
+    pretrain_rounds: int = typer.Option(20, min=0, help="M_p: rounds with GABC, sampling D_demo only."),
+    rounds_per_epoch: int = typer.Option(20, min=1),
+    updates_per_step: int | None = typer.Option(None, min=1, help="t_n; default 80/40/20 by task."),
+    test_episodes: int = typer.Option(10, min=1),
+    depth: int = typer.Option(50, min=1, help="Hidden layers per network."),
+    width: int = typer.Option(16, min=1, help="Units per hidden layer."),
+    out: Path | None = typer.Option(None, help="Output folder (checkpoint, curve.png, result.json)."),
+    set_: list[str] = typer.Option([], "--set", help="Override an HGCRConfig field, NAME=VALUE (repeatable)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Algorithm 1 in one process against the cloth env; tests after pre-training blocks and epochs."""
+    from common.algo.variants import variant
+    from services.tools import train as trainer
+
+    _check_task(task)
+    _check_mode(mode)
+    try:
+        v = variant(algo)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--algo") from None
+    out = out or Path("runs") / f"train-{task}-{mode}-a{v.code}-s{seed}"
+    try:
+        result = trainer.run(str(v.code), task, mode, demos, demo_episodes, seed, epochs, out,
+                             pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, depth, width,
+                             set_)
+    except (FileNotFoundError, ValueError) as e:
+        console.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(2) from None
+    emit(result, json_out, "train")
+
+
+def _check_task(task: str) -> None:
+    from common.tasks import TASKS
+
+    if task not in TASKS:
+        raise typer.BadParameter(f"unknown task {task!r}; expected {TASK_HELP}", param_hint="--task")
+
+
+def _check_mode(mode: str) -> None:
+    from common.tasks import MODES
+
+    if mode not in MODES:
+        raise typer.BadParameter(f"unknown mode {mode!r}", param_hint="--mode")
+
+
 @sim.command("oracle")
 def sim_oracle(
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
@@ -64,13 +135,10 @@ def sim_oracle(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Roll out the scripted oracle policy and report the paper's dataset figures."""
-    from common.tasks import MODES, TASKS
     from services.tools import sim as simtools
 
-    if task not in TASKS:
-        raise typer.BadParameter(f"unknown task {task!r}; expected {TASK_HELP}", param_hint="--task")
-    if mode not in MODES:
-        raise typer.BadParameter(f"unknown mode {mode!r}", param_hint="--mode")
+    _check_task(task)
+    _check_mode(mode)
     emit(simtools.oracle(task, mode, episodes, seed, out, run), json_out, "sim oracle")
 
 

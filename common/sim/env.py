@@ -19,8 +19,8 @@ import numpy as np
 from gymnasium import spaces
 
 from common.sim import geometry
-from common.sim.rewards import reward, task_error
-from common.sim.world import ClothWorld, SimConfig, SimulationError
+from common.sim.rewards import advances_task, reward, task_error
+from common.sim.world import ClothWorld, SimConfig, SimulationError, Unreachable
 from common.tasks import MODES, task_spec
 
 log = logging.getLogger(__name__)
@@ -158,11 +158,15 @@ class ClothEnv(gym.Env):
         e_prev, f_prev = self.error(self._state), float(self._state[-1])
         start = time.perf_counter()
         info: dict[str, Any] = {"g_t": g_t}
+        outcome = None
         try:
             outcome = self.world.grasp_place(g_t, p_p)
+        except Unreachable as e:  # checked before the arm moves: the cloth is as it was
+            log.warning("action skipped: %s", e)
+            info["error"] = str(e)
         except SimulationError as e:
             log.warning("episode cut short: %s", e)
-            info.update(error=str(e), e_t=e_prev, f_t=f_prev)
+            info.update(error=str(e), e_t=e_prev, f_t=f_prev, advanced=False)
             self.last_action_seconds = time.perf_counter() - start
             self._t += 1
             return self._state.copy(), 0.0, False, True, info
@@ -171,8 +175,9 @@ class ClothEnv(gym.Env):
         e_t = self.error(self._state)
         done = self._t >= self.t_max
         r = reward(self.task, done, e_prev, e_t, f_prev, f_t, self.t_z)
-        info.update(e_t=e_t, f_t=f_t, grasped_node=outcome.node, sim_steps=outcome.sim_steps,
-                    notes=outcome.notes)
+        info.update(e_t=e_t, f_t=f_t, advanced=advances_task(self.task, e_prev, e_t, f_prev, f_t, self.t_z))
+        if outcome is not None:
+            info.update(grasped_node=outcome.node, sim_steps=outcome.sim_steps, notes=outcome.notes)
         self.last_action_seconds = time.perf_counter() - start  # kept out of info: not deterministic
         return self._state.copy(), float(r), done, False, info
 

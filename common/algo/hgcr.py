@@ -1,0 +1,344 @@
+"""HGCR-DDPG (Section III.A, Algorithm 1) and its ablation variants, in one readable place.
+
+Policy (CPL):   p_g = H(s; θ^h),   (δ, p_p) = μ(s, p_g; θ^μ) + N(0, σ²)
+Critic:         Q(s, a; θ^q), a = (p_g, δ, p_p), twin critics Q_1, Q_2 and their targets Q'_1, Q'_2
+Targets:        w'      = (H(s'), μ'(s', H(s')))
+                y_1s    = r_i + γ min_j Q'_j(s_{i+1}, w'_{i+1})
+                y_ns    = Σ_{k<n} γ^k r_{i+k} + γ^n min_j Q'_j(s_{i+n}, w'_{i+n})   (cut at episode ends)
+Critic loss:    L = λ_1step L_1s + λ_nstep L_ns + λ_diff Q_diff
+GABC:           Q_diff = max(0, 100 − (Q(s_i, a_i) − Q(s_i, w_i))),  w_i = (p_g,i, μ(s_i, p_g,i)),
+                on demonstration samples; λ_diff = 1 during pre-training, 0 after
+Actor loss:     −Q_1(s_i, (p_g,i, μ(s_i, p_g,i))) + λ_bc L_bc
+Q-filtered BC:  L_bc = ‖μ(s_i, p_g,i) − b_i‖²  where Q(s_i, a_i) > Q(s_i, w_i) and (s_i, a_i) ∈ D_demo
+Rainbow-DDPG:   prioritised replay with importance weights, n-step returns, twin critics, delayed
+                actor updates, target policy smoothing.
+
+Actions are handled in normalised form b = (δ, p_p) ∈ [−1, 1]⁶ (tanh output), mapped to metres by
+:class:`ActionScale`; states are standardised with statistics of D_demo.
+The fast update evaluates both critics on both inputs in one batched pass (EnsembleMLP); the plain
+per-module loop of the same losses is in ``common/algo/naive.py`` for the benchmark and the tests.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from common.algo.htsk import GraspSelector, HTSKConfig
+from common.algo.networks import EnsembleMLP, mlp, soft_update
+from common.algo.replay import Batch
+from common.algo.variants import Variant, variant
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class HGCRConfig:
+    gamma: float = 0.99
+    n_step: int = 3
+    tau: float = 0.005
+    """Soft-update rate of the targets, applied after every update."""
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    grasp_lr: float = 1e-3
+    """Learning rate of the neural grasp head (variants without CPL)."""
+    width: int = 16
+    depth: int = 50
+    batch: int = 64
+    lambda_1step: float = 1.0
+    lambda_nstep: float = 1.0
+    lambda_bc: float = 1.0
+    q_margin: float = 100.0
+    """The 100 of Q_diff, in reward units."""
+    reward_scale: float = 0.01
+    """The critics learn Q × reward_scale (rewards, and the Q_diff margin, scaled alike), so that the
+    actor's −Q term and its BC term are of one order; 1.0 gives the unscaled losses."""
+    policy_delay: int = 2
+    target_noise: float = 0.1
+    target_noise_clip: float = 0.2
+    explore_sigma: float = 0.1
+    """σ of the exploration noise N(0, σ²), in normalised action units."""
+    htsk: HTSKConfig = field(default_factory=HTSKConfig)
+
+
+class ActionScale:
+    """b ∈ [−1, 1]⁶ ↔ (δ, p_p) in metres: δ within ±delta_max, p_p within the workspace box."""
+
+    def __init__(self, delta_max: float, p_p_low: np.ndarray, p_p_high: np.ndarray) -> None:
+        self.low = np.concatenate([[-delta_max] * 3, p_p_low]).astype(np.float64)
+        self.high = np.concatenate([[delta_max] * 3, p_p_high]).astype(np.float64)
+
+    def to_unit(self, delta: np.ndarray, p_p: np.ndarray) -> np.ndarray:
+        x = np.concatenate([delta, p_p], axis=-1)
+        return np.clip(2 * (x - self.low) / (self.high - self.low) - 1, -1, 1).astype(np.float32)
+
+    def from_unit(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = self.low + (np.clip(b, -1, 1) + 1) / 2 * (self.high - self.low)
+        return x[..., :3].astype(np.float32), x[..., 3:].astype(np.float32)
+
+
+@dataclass
+class Losses:
+    """Every term of one update, for logging and for comparing implementations."""
+
+    l_1s: torch.Tensor
+    l_ns: torch.Tensor
+    q_diff: torch.Tensor
+    critic: torch.Tensor
+    td_error: torch.Tensor
+    bc_mask: torch.Tensor
+    actor: torch.Tensor | None = None
+    l_bc: torch.Tensor | None = None
+    grasp_ce: torch.Tensor | None = None
+
+
+def td_target(r: torch.Tensor, discount: torch.Tensor | float, done: torch.Tensor,
+              q_next: torch.Tensor) -> torch.Tensor:
+    """y = r + γ^m (1 − done) min_j Q'_j(s', w'): ``q_next`` is already the min over the twin targets."""
+    return r + discount * (1 - done) * q_next
+
+
+def q_diff(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, margin: float) -> torch.Tensor:
+    """GABC: mean over demonstration samples of max(0, margin − (Q(s, a) − Q(s, w))), summed over
+    the critics (rows of q_a / q_w)."""
+    d = demo.float()
+    return (F.relu(margin - (q_a - q_w)) * d).sum(dim=-1).div(d.sum().clamp(min=1)).sum()
+
+
+def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:
+    """Where the BC term applies: demonstrations whose action the critic rates above the actor's,
+    Q(s_i, a_i) > Q(s_i, w_i) (values of Q_1)."""
+    return demo & (q_a.detach() > q_w.detach())
+
+
+def bc_loss(b_pi: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """L_bc = ‖μ(s_i, p_g,i) − b_i‖² on the filtered samples, averaged over the batch."""
+    return (((b_pi - b) ** 2).sum(dim=1) * mask.float()).mean()
+
+
+class HGCRDDPG:
+    """One of the eight algorithms; holds H, μ, μ', Q_1, Q_2, Q'_1, Q'_2 and their optimisers."""
+
+    def __init__(self, algo: int | str | Variant, state_dim: int, endpoints: int, scale: ActionScale,
+                 config: HGCRConfig | None = None, seed: int = 0) -> None:
+        self.variant = algo if isinstance(algo, Variant) else variant(algo)
+        self.cfg = config or HGCRConfig()
+        self.state_dim, self.k, self.scale = state_dim, endpoints, scale
+        self.rng = np.random.default_rng(seed)
+        torch.manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)
+        c = self.cfg
+        actor_in = state_dim + (endpoints if self.variant.cpl else 0)
+        self.actor = EnsembleMLP(1, actor_in, 6, c.width, c.depth)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic = EnsembleMLP(2, state_dim + endpoints + 6, 1, c.width, c.depth)
+        self.critic_target = copy.deepcopy(self.critic)
+        for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
+            p.requires_grad_(False)
+        # fused Adam: one kernel for all ~100 parameter tensors instead of ~10 small ops each
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr, fused=True)
+        self.selector = GraspSelector(state_dim, endpoints, c.htsk, seed=seed)  # holds D_grasp
+        self.grasp_net: nn.Module | None = None
+        if self.variant.grasp == "neural":
+            self.grasp_net = mlp(state_dim, endpoints, c.width, c.depth)
+            self.grasp_opt = torch.optim.Adam(self.grasp_net.parameters(), lr=c.grasp_lr, fused=True)
+        self.mean = np.zeros(state_dim, np.float32)
+        self.std = np.ones(state_dim, np.float32)
+        self.updates = 0
+        self.version = 0
+
+    # --- data ---------------------------------------------------------------------------------------
+
+    def fit_normalizer(self, states: np.ndarray) -> None:
+        """Standardise inputs with the statistics of D_demo (fixed afterwards)."""
+        states = np.asarray(states, np.float64)
+        self.mean = states.mean(axis=0).astype(np.float32)
+        self.std = np.maximum(states.std(axis=0), 1e-2).astype(np.float32)
+
+    def norm(self, s: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor((np.asarray(s, np.float32) - self.mean) / self.std)
+
+    def onehot(self, p_g: np.ndarray | torch.Tensor) -> torch.Tensor:
+        return F.one_hot(torch.as_tensor(p_g, dtype=torch.int64), self.k).float()
+
+    def observe_grasp(self, state: np.ndarray, p_g: int) -> bool:
+        """Add (s, p_g) to D_grasp; retrain H when more than 50 new samples came in (returns whether)."""
+        self.selector.add(state, p_g)
+        if self.variant.grasp == "htsk" and self.selector.due:
+            self.selector.fit()
+            return True
+        return False
+
+    def fit_grasp(self) -> None:
+        """Train H on D_grasp until it converges (Algorithm 1, lines 2–4)."""
+        if self.variant.grasp == "htsk":
+            self.selector.fit()
+
+    # --- acting -------------------------------------------------------------------------------------
+
+    def select_grasp(self, states: np.ndarray) -> np.ndarray:
+        """p_g for each state row, by the variant's rule."""
+        states = np.atleast_2d(states)
+        rule = self.variant.grasp
+        if rule == "htsk":
+            return self.selector(states)
+        if rule == "uniform":
+            return self.rng.integers(self.k, size=len(states))
+        if rule == "random":
+            labels = self.selector.labels
+            if not labels:
+                return self.rng.integers(self.k, size=len(states))
+            return np.asarray(labels)[self.rng.integers(len(labels), size=len(states))]
+        assert self.grasp_net is not None
+        with torch.no_grad():
+            return self.grasp_net(self.norm(states)).argmax(dim=1).numpy()
+
+    def _actor_in(self, s: torch.Tensor, p_g: torch.Tensor) -> torch.Tensor:
+        return torch.cat([s, self.onehot(p_g)], dim=-1) if self.variant.cpl else s
+
+    def policy(self, s: torch.Tensor, p_g: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """μ(s, p_g) (or μ' with ``target``), in [−1, 1]⁶."""
+        net = self.actor_target if target else self.actor
+        return torch.tanh(net(self._actor_in(s, p_g)[None])[0])
+
+    def act(self, state: np.ndarray, explore: bool = True) -> dict[str, Any]:
+        """An env action {p_g, delta, p_p} for one state; ``explore`` adds N(0, σ²) to μ's output."""
+        p_g = int(self.select_grasp(state[None])[0])
+        with torch.no_grad():
+            b = self.policy(self.norm(state[None]), torch.tensor([p_g]))[0].numpy()
+        if explore:
+            b = np.clip(b + self.rng.normal(0.0, self.cfg.explore_sigma, 6), -1, 1)
+        delta, p_p = self.scale.from_unit(b)
+        return {"p_g": p_g, "delta": delta, "p_p": p_p}
+
+    # --- learning -----------------------------------------------------------------------------------
+
+    def tensors(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """The batch as tensors, with the target grasp choice H(s') and the smoothing noise drawn."""
+        n = len(batch.r)
+        nxt = np.concatenate([batch.next_state, batch.state_n])
+        c = self.cfg
+        noise = (torch.randn(2 * n, 6, generator=self.generator) * c.target_noise).clamp(
+            -c.target_noise_clip, c.target_noise_clip)
+        return {
+            "s": self.norm(batch.state), "p_g": torch.as_tensor(batch.p_g), "b": torch.as_tensor(batch.b),
+            "r": torch.as_tensor(batch.r), "done": torch.as_tensor(batch.done, dtype=torch.float32),
+            "r_n": torch.as_tensor(batch.r_n), "done_n": torch.as_tensor(batch.done_n, dtype=torch.float32),
+            "gamma_n": torch.as_tensor(batch.gamma_n), "s_next": self.norm(nxt),
+            "p_g_next": torch.as_tensor(self.select_grasp(nxt)), "noise": noise,
+            "demo": torch.as_tensor(batch.demo), "grasp": torch.as_tensor(batch.grasp),
+            "weight": torch.as_tensor(batch.weight),
+        }
+
+    def critic_in(self, s: torch.Tensor, p_g: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.cat([s, self.onehot(p_g), b], dim=-1)
+
+    def critic_losses(self, t: dict[str, torch.Tensor], pretrain: bool,
+                      b_pi: torch.Tensor | None = None) -> Losses:
+        """L_Critic; ``b_pi`` = μ(s_i, p_g,i) if the caller already has it (the actor step reuses it)."""
+        c, n = self.cfg, len(t["r"])
+        lambda_diff = 1.0 if (pretrain and self.variant.gabc) else 0.0
+        with torch.no_grad():
+            # w' = (H(s'), μ'(s', H(s'))) for s_{i+1} and s_{i+n} in one pass; min over Q'_1, Q'_2
+            b_next = (self.policy(t["s_next"], t["p_g_next"], target=True) + t["noise"]).clamp(-1, 1)
+            x_next = self.critic_in(t["s_next"], t["p_g_next"], b_next)
+            q_next = self.critic_target(x_next.expand(2, -1, -1)).squeeze(-1).min(dim=0).values
+            y_1s = td_target(c.reward_scale * t["r"], c.gamma, t["done"], q_next[:n])
+            y_ns = td_target(c.reward_scale * t["r_n"], t["gamma_n"], t["done_n"], q_next[n:])
+            w = self.policy(t["s"], t["p_g"]) if b_pi is None else b_pi.detach()  # w_i = (p_g,i, μ(s_i, p_g,i))
+        # Q_j(s_i, a_i) and Q_j(s_i, w_i) for both critics in one pass: shape (2 critics, 2n)
+        x = torch.cat([self.critic_in(t["s"], t["p_g"], t["b"]), self.critic_in(t["s"], t["p_g"], w)])
+        q = self.critic(x.expand(2, -1, -1)).squeeze(-1)
+        q_a, q_w = q[:, :n], q[:, n:]
+        l_1s = (t["weight"] * (q_a - y_1s) ** 2).mean(dim=1).sum()
+        l_ns = (t["weight"] * (q_a - y_ns) ** 2).mean(dim=1).sum()
+        l_diff = q_diff(q_a, q_w, t["demo"], c.reward_scale * c.q_margin)
+        critic = c.lambda_1step * l_1s + c.lambda_nstep * l_ns + lambda_diff * l_diff
+        td = (q_a.detach() - y_1s).abs().mean(dim=0)
+        return Losses(l_1s, l_ns, l_diff, critic, td, bc_filter(q_a[0], q_w[0], t["demo"]))
+
+    def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
+                   b_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """−Q_1(s, (p_g, μ(s, p_g))) + λ_bc · Q-filtered BC; returns (loss, L_bc)."""
+        if b_pi is None:
+            b_pi = self.policy(t["s"], t["p_g"])
+        q = self.critic(self.critic_in(t["s"], t["p_g"], b_pi).expand(2, -1, -1))[0].squeeze(-1)
+        l_bc = bc_loss(b_pi, t["b"], bc_mask)
+        return -q.mean() + self.cfg.lambda_bc * l_bc, l_bc
+
+    def grasp_loss(self, t: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Cross-entropy of the neural grasp head on the batch's D_grasp samples (Rainbow-DDPG)."""
+        assert self.grasp_net is not None
+        mask = t["grasp"].float()
+        ce = F.cross_entropy(self.grasp_net(t["s"]), t["p_g"], reduction="none")
+        return (ce * mask).sum() / mask.sum().clamp(min=1)
+
+    def update(self, batch: Batch, pretrain: bool = False) -> Losses:
+        """One update of the critics (and, every policy_delay updates, of μ and the grasp head)."""
+        return self.update_from_tensors(self.tensors(batch), pretrain)
+
+    def update_from_tensors(self, t: dict[str, torch.Tensor], pretrain: bool = False) -> Losses:
+        self.updates += 1
+        actor_step = self.updates % self.cfg.policy_delay == 0
+        # μ(s_i, p_g,i) once: w_i of the critic loss (detached) and the actor's action (the actor
+        # does not change between the two)
+        b_pi = self.policy(t["s"], t["p_g"]) if actor_step else None
+        out = self.critic_losses(t, pretrain, b_pi)
+        self.critic_opt.zero_grad(set_to_none=True)
+        out.critic.backward()
+        self.critic_opt.step()
+        if actor_step:
+            for p in self.critic.parameters():
+                p.requires_grad_(False)
+            out.actor, out.l_bc = self.actor_loss(t, out.bc_mask, b_pi)
+            self.actor_opt.zero_grad(set_to_none=True)
+            out.actor.backward()
+            self.actor_opt.step()
+            for p in self.critic.parameters():
+                p.requires_grad_(True)
+            soft_update(self.actor_target, self.actor, self.cfg.tau)
+        if self.grasp_net is not None and bool(t["grasp"].any()):
+            out.grasp_ce = self.grasp_loss(t)
+            self.grasp_opt.zero_grad(set_to_none=True)
+            out.grasp_ce.backward()
+            self.grasp_opt.step()
+        soft_update(self.critic_target, self.critic, self.cfg.tau)
+        return out
+
+    # --- checkpoints --------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        d = {"variant": self.variant.code, "config": asdict(self.cfg), "state_dim": self.state_dim,
+             "k": self.k, "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
+             "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
+             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+             "selector": self.selector.state_dict(), "mean": self.mean, "std": self.std,
+             "updates": self.updates, "version": self.version, "rng": self.rng.bit_generator.state,
+             "generator": self.generator.get_state()}
+        if self.grasp_net is not None:
+            d["grasp_net"] = self.grasp_net.state_dict()
+            d["grasp_opt"] = self.grasp_opt.state_dict()
+        return d
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        if d["variant"] != self.variant.code or d["state_dim"] != self.state_dim or d["k"] != self.k:
+            raise ValueError(f"checkpoint is for algorithm {d['variant']} with state_dim {d['state_dim']}, "
+                             f"k {d['k']}; this agent is {self.variant.code}, {self.state_dim}, {self.k}")
+        for name in ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt"):
+            getattr(self, name).load_state_dict(d[name])
+        if self.grasp_net is not None:
+            self.grasp_net.load_state_dict(d["grasp_net"])
+            self.grasp_opt.load_state_dict(d["grasp_opt"])
+        self.selector.load_state_dict(d["selector"])
+        self.mean, self.std = np.asarray(d["mean"]), np.asarray(d["std"])
+        self.updates, self.version = int(d["updates"]), int(d["version"])
+        self.rng.bit_generator.state = d["rng"]
+        self.generator.set_state(d["generator"])

@@ -1,0 +1,156 @@
+"""Algorithm 1 in one process: pre-training on D_demo, then interaction with t_n updates per step.
+
+Works with any env that has the ClothEnv interface (``reset(seed)``, ``step({p_g, delta, p_p})`` with
+``info["advanced"]`` saying whether the step significantly advanced the task), so the tests can run
+it on a small synthetic task and ``hgcr train`` on the cloth.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from common.algo.adder import NStepAdder, Step
+from common.algo.hgcr import HGCRDDPG
+from common.algo.replay import PrioritizedReplay
+
+log = logging.getLogger(__name__)
+
+
+class Env(Protocol):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]: ...
+    def step(self, action: dict) -> tuple[np.ndarray, float, bool, bool, dict]: ...
+
+
+@dataclass
+class Schedule:
+    """The paper's schedule (Section IV.A): M_p = 20 pre-training rounds tested every 5, then epochs of
+    20 rounds each followed by 10 test rounds; t_n updates per interaction."""
+
+    pretrain_rounds: int = 20
+    epochs: int = 30
+    rounds_per_epoch: int = 20
+    updates_per_step: int = 80
+    test_episodes: int = 10
+    pretrain_test_every: int = 5
+    test_seed: int = 1_000_000
+    """Test episodes use seeds test_seed + j (the same start states in every test epoch)."""
+
+    @property
+    def rounds(self) -> int:
+        return self.pretrain_rounds + self.epochs * self.rounds_per_epoch
+
+
+@dataclass
+class TestResult:
+    round: int
+    """Training rounds completed before this test (0 = the initial policy)."""
+    rewards: list[float]
+    """Final (decisive) reward of each test episode."""
+    returns: list[float]
+    updates: int
+    seconds: float
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.rewards))
+
+
+@dataclass
+class TrainLog:
+    tests: list[TestResult] = field(default_factory=list)
+    train_rewards: list[float] = field(default_factory=list)
+    updates: int = 0
+    grasp_refits: int = 0
+    sim_errors: int = 0
+
+
+def demo_steps(agent: HGCRDDPG, episodes: list[list[dict[str, Any]]]) -> list[tuple[str, Step]]:
+    """Demonstration episodes (lists of {state, p_g, delta, p_p, reward, next_state, done}) as Steps."""
+    out = []
+    for i, ep in enumerate(episodes):
+        for t, tr in enumerate(ep):
+            b = agent.scale.to_unit(np.asarray(tr["delta"]), np.asarray(tr["p_p"]))
+            out.append((f"demo-{i}", Step(np.asarray(tr["state"], np.float32), int(tr["p_g"]), b,
+                                          float(tr["reward"]), np.asarray(tr["next_state"], np.float32),
+                                          bool(tr["done"]) or t == len(ep) - 1, t, demo=True, grasp=True)))
+    return out
+
+
+def run_test(agent: HGCRDDPG, env: Env, schedule: Schedule, round_: int) -> TestResult:
+    start = time.perf_counter()
+    rewards, returns = [], []
+    for j in range(schedule.test_episodes):
+        state, _ = env.reset(seed=schedule.test_seed + j)
+        done = truncated = False
+        ret, r = 0.0, 0.0
+        while not (done or truncated):
+            state, r, done, truncated, _ = env.step(agent.act(state, explore=False))
+            ret += r
+        rewards.append(float(r))
+        returns.append(ret)
+    return TestResult(round_, rewards, returns, agent.updates, time.perf_counter() - start)
+
+
+def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, Any]]], schedule: Schedule,
+          seed: int = 0, buffer: PrioritizedReplay | None = None,
+          on_round: Callable[[int, TrainLog], None] | None = None,
+          on_test: Callable[[TestResult, TrainLog], None] | None = None) -> TrainLog:
+    """Run Algorithm 1. ``on_round`` is called after every training round, ``on_test`` after every
+    test (checkpoints, progress bars)."""
+    if not demos:
+        raise ValueError("Algorithm 1 needs demonstrations: D_demo is empty")
+    buffer = buffer or PrioritizedReplay(agent.state_dim, seed=seed)
+    adder = NStepAdder(agent.cfg.n_step, agent.cfg.gamma)
+    steps = demo_steps(agent, demos)
+    agent.fit_normalizer(np.stack([s.state for _, s in steps]))
+    for episode, step in steps:  # line 1: D_demo into R and into D_grasp
+        agent.selector.add(step.state, step.p_g)
+        for item in adder.add(episode, step):
+            buffer.add(item)
+    agent.fit_grasp()  # lines 2–4
+    out = TrainLog()
+
+    def test(round_: int) -> None:
+        result = run_test(agent, test_env, schedule, round_)
+        out.tests.append(result)
+        log.info("test after %d rounds: %.2f", round_, result.mean)
+        if on_test:
+            on_test(result, out)
+
+    test(0)
+    for e in range(1, schedule.rounds + 1):
+        pretrain = e <= schedule.pretrain_rounds
+        state, _ = env.reset(seed=seed * 100_003 + e)
+        done = truncated = False
+        t, r = 0, 0.0
+        while not (done or truncated):
+            action = agent.act(state, explore=True)
+            next_state, r, done, truncated, info = env.step(action)
+            out.sim_errors += bool(info.get("error"))
+            advanced = bool(info.get("advanced", False))
+            step = Step(state, action["p_g"], agent.scale.to_unit(action["delta"], action["p_p"]), float(r),
+                        next_state, bool(done or truncated), t, demo=False, grasp=advanced)
+            for item in adder.add(f"train-{e}", step):
+                buffer.add(item)
+            if advanced and agent.observe_grasp(state, action["p_g"]):
+                out.grasp_refits += 1
+            for _ in range(schedule.updates_per_step):
+                batch = buffer.sample(agent.cfg.batch, demo_only=pretrain)
+                losses = agent.update(batch, pretrain=pretrain)
+                buffer.update_priorities(batch.index, losses.td_error.numpy())
+                out.updates += 1
+            agent.version += 1
+            state, t = next_state, t + 1
+        out.train_rewards.append(float(r))
+        if on_round:
+            on_round(e, out)
+        if pretrain and e % schedule.pretrain_test_every == 0:
+            test(e)
+        elif not pretrain and (e - schedule.pretrain_rounds) % schedule.rounds_per_epoch == 0:
+            test(e)
+    return out

@@ -1,0 +1,207 @@
+"""Prioritised replay with a protected demonstration store (Rainbow-DDPG's buffer).
+
+Two stores share one sampling distribution P(i) = p_i^α / Σ_j p_j^α:
+- D_demo: demonstration items, never evicted (adding beyond its capacity raises);
+- agent items: a ring that overwrites its oldest item when full.
+Priorities are |TD error| + ε, plus a bonus for demonstrations; new items get the largest priority
+seen so far. Importance weights w_i = (N·P(i))^(−β) / max_batch w are ≤ 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.algo.adder import Item
+
+FIELDS = ("state", "p_g", "b", "r", "next_state", "done", "r_n", "state_n", "done_n", "gamma_n",
+          "demo", "grasp")
+
+
+@dataclass
+class Batch:
+    """A sampled batch: numpy arrays named as in :class:`~common.algo.adder.Item`, plus where the
+    items live (``index``) and their importance weights."""
+
+    state: np.ndarray
+    p_g: np.ndarray
+    b: np.ndarray
+    r: np.ndarray
+    next_state: np.ndarray
+    done: np.ndarray
+    r_n: np.ndarray
+    state_n: np.ndarray
+    done_n: np.ndarray
+    gamma_n: np.ndarray
+    demo: np.ndarray
+    grasp: np.ndarray
+    index: np.ndarray
+    weight: np.ndarray
+
+
+class SumTree:
+    """Binary sum tree over ``capacity`` leaves with vectorised update and prefix-sum search."""
+
+    def __init__(self, capacity: int) -> None:
+        self.size = 1
+        while self.size < capacity:
+            self.size *= 2
+        self.tree = np.zeros(2 * self.size)
+
+    def update(self, idx: np.ndarray, value: np.ndarray) -> None:
+        i = np.asarray(idx) + self.size
+        self.tree[i] = value
+        i = np.unique(i // 2)
+        while i[0] >= 1:
+            self.tree[i] = self.tree[2 * i] + self.tree[2 * i + 1]
+            if i[0] == 1:
+                break
+            i = np.unique(i // 2)
+
+    @property
+    def total(self) -> float:
+        return float(self.tree[1])
+
+    def leaves(self, idx: np.ndarray) -> np.ndarray:
+        return self.tree[np.asarray(idx) + self.size]
+
+    def find(self, u: np.ndarray) -> np.ndarray:
+        """Leaf index whose prefix-sum interval holds each u in [0, total)."""
+        i = np.ones(len(u), dtype=np.int64)
+        u = np.array(u, dtype=np.float64)
+        while i[0] < self.size:
+            left = self.tree[2 * i]
+            go_right = u >= left
+            u = np.where(go_right, u - left, u)
+            i = 2 * i + go_right
+        return i - self.size
+
+
+class _Store:
+    def __init__(self, capacity: int, state_dim: int) -> None:
+        self.capacity = capacity
+        self.data = {
+            "state": np.zeros((capacity, state_dim), np.float32), "p_g": np.zeros(capacity, np.int64),
+            "b": np.zeros((capacity, 6), np.float32), "r": np.zeros(capacity, np.float32),
+            "next_state": np.zeros((capacity, state_dim), np.float32), "done": np.zeros(capacity, bool),
+            "r_n": np.zeros(capacity, np.float32), "state_n": np.zeros((capacity, state_dim), np.float32),
+            "done_n": np.zeros(capacity, bool), "gamma_n": np.zeros(capacity, np.float32),
+            "demo": np.zeros(capacity, bool), "grasp": np.zeros(capacity, bool),
+        }
+        self.tree = SumTree(capacity)
+        self.count = 0
+        self.cursor = 0
+
+    def put(self, item: Item, priority: float) -> int:
+        i = self.cursor
+        for name in FIELDS:
+            self.data[name][i] = getattr(item, name)
+        self.tree.update(np.array([i]), np.array([priority]))
+        self.cursor = (self.cursor + 1) % self.capacity
+        self.count = min(self.count + 1, self.capacity)
+        return i
+
+
+class PrioritizedReplay:
+    """The replay buffer R (agent data) and D_demo in one prioritised distribution."""
+
+    def __init__(self, state_dim: int, capacity: int = 100_000, demo_capacity: int = 20_000,
+                 alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-3, demo_bonus: float = 1.0,
+                 seed: int = 0) -> None:
+        self.alpha, self.beta, self.eps, self.demo_bonus = alpha, beta, eps, demo_bonus
+        self.demos = _Store(demo_capacity, state_dim)
+        self.agent = _Store(capacity, state_dim)
+        self.rng = np.random.default_rng(seed)
+        self.max_priority = 1.0
+        self.added = 0
+
+    def __len__(self) -> int:
+        return self.demos.count + self.agent.count
+
+    @property
+    def demo_count(self) -> int:
+        return self.demos.count
+
+    def add(self, item: Item) -> None:
+        """Store an item; demonstrations go to D_demo, which never evicts."""
+        self.added += 1
+        if item.demo:
+            if self.demos.count >= self.demos.capacity:
+                raise OverflowError(f"D_demo is full ({self.demos.capacity} items); demonstrations are "
+                                    "never evicted, so raise demo_capacity")
+            self.demos.put(item, (self.max_priority + self.demo_bonus) ** self.alpha)
+        else:
+            self.agent.put(item, self.max_priority ** self.alpha)
+
+    def sample(self, n: int, demo_only: bool = False) -> Batch:
+        """n items drawn with P(i) ∝ p_i^α (from D_demo alone during pre-training)."""
+        d_total = self.demos.tree.total
+        a_total = 0.0 if demo_only else self.agent.tree.total
+        total = d_total + a_total
+        if total <= 0:
+            raise ValueError("cannot sample: " + ("D_demo is empty" if demo_only else "the buffer is empty"))
+        u = (np.arange(n) + self.rng.random(n)) * (total / n)  # stratified, as in PER
+        u = np.minimum(u, np.nextafter(total, 0))
+        in_demo = u < d_total
+        # global index: demos 0..demo_cap-1, agent items demo_cap..
+        index = np.empty(n, np.int64)
+        prob = np.empty(n)
+        parts = {}
+        if in_demo.any():
+            leaf = self.demos.tree.find(np.minimum(u[in_demo], np.nextafter(d_total, 0)))
+            leaf = np.minimum(leaf, self.demos.count - 1)
+            index[in_demo] = leaf
+            prob[in_demo] = self.demos.tree.leaves(leaf) / total
+            parts["demo"] = (in_demo, self.demos, leaf)
+        if (~in_demo).any():
+            leaf = self.agent.tree.find(np.clip(u[~in_demo] - d_total, 0, np.nextafter(a_total, 0)))
+            leaf = np.minimum(leaf, self.agent.count - 1)
+            index[~in_demo] = leaf + self.demos.capacity
+            prob[~in_demo] = self.agent.tree.leaves(leaf) / total
+            parts["agent"] = (~in_demo, self.agent, leaf)
+        size = self.demos.count + (0 if demo_only else self.agent.count)
+        w = (size * np.maximum(prob, 1e-12)) ** (-self.beta)
+        w = (w / w.max()).astype(np.float32)
+        out = {}
+        for name in FIELDS:
+            first = next(iter(parts.values()))[1].data[name]
+            arr = np.empty((n,) + first.shape[1:], first.dtype)
+            for mask, store, leaf in parts.values():
+                arr[mask] = store.data[name][leaf]
+            out[name] = arr
+        return Batch(**out, index=index, weight=w)
+
+    def update_priorities(self, index: np.ndarray, td_error: np.ndarray) -> None:
+        """p_i = |δ_i| + ε (+ the demonstration bonus), as priorities^α in the trees."""
+        p = np.abs(np.asarray(td_error, np.float64)) + self.eps
+        self.max_priority = max(self.max_priority, float(p.max()))
+        demo = index < self.demos.capacity
+        if demo.any():
+            self.demos.tree.update(index[demo], (p[demo] + self.demo_bonus) ** self.alpha)
+        if (~demo).any():
+            self.agent.tree.update(index[~demo] - self.demos.capacity, p[~demo] ** self.alpha)
+
+    def state_dict(self) -> dict:
+        return {"demos": _store_state(self.demos), "agent": _store_state(self.agent),
+                "max_priority": self.max_priority, "added": self.added, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, d: dict) -> None:
+        _load_store(self.demos, d["demos"])
+        _load_store(self.agent, d["agent"])
+        self.max_priority, self.added = float(d["max_priority"]), int(d["added"])
+        self.rng.bit_generator.state = d["rng"]
+
+
+def _store_state(s: _Store) -> dict:
+    return {"data": {k: v[: s.count].copy() if s.count < s.capacity else v.copy() for k, v in s.data.items()},
+            "tree": s.tree.tree.copy(), "count": s.count, "cursor": s.cursor}
+
+
+def _load_store(s: _Store, d: dict) -> None:
+    if len(d["tree"]) != len(s.tree.tree):
+        raise ValueError("checkpoint buffer capacity differs from this buffer's")
+    for k, v in d["data"].items():
+        s.data[k][: len(v)] = v
+    s.tree.tree[:] = d["tree"]
+    s.count, s.cursor = int(d["count"]), int(d["cursor"])

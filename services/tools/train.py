@@ -1,0 +1,139 @@
+"""`hgcr train`: the single-process reference trainer (Algorithm 1 against the cloth env)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import OrderedDict
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
+from common.algo.loop import Schedule, TestResult, TrainLog, train
+from common.algo.metrics import smooth
+from common.mcaplog.dataset import read_transitions
+from common.sim.env import DELTA_MAX, ClothEnv
+from common.tasks import task_spec
+from services.tools.output import console
+
+UPDATES_PER_STEP = {"diagonal-fold": 80, "axis-fold": 40, "flatten": 20}
+"""t_n of the paper for each task."""
+
+
+def load_demos(path: Path, task: str, episodes: int) -> list[list[dict[str, Any]]]:
+    """The first ``episodes`` episodes of ``task`` in an MCAP file of transitions, in log order."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"demonstration file {path} does not exist")
+    by_episode: OrderedDict[str, list[dict[str, Any]]] = OrderedDict()
+    for _, tr in read_transitions(path):
+        if tr.task != task:
+            continue
+        by_episode.setdefault(tr.episode, []).append(
+            {"state": tr.state, "p_g": tr.p_g, "delta": tr.delta, "p_p": tr.p_p, "reward": tr.reward,
+             "next_state": tr.next_state, "done": tr.done, "step": tr.step})
+    if len(by_episode) < episodes:
+        raise ValueError(f"{path} holds {len(by_episode)} episodes of {task}; "
+                         f"--demo-episodes {episodes} asks for more")
+    out = []
+    for ep in list(by_episode.values())[:episodes]:
+        out.append(sorted(ep, key=lambda tr: tr["step"]))
+    return out
+
+
+def apply_overrides(config: HGCRConfig, overrides: list[str]) -> HGCRConfig:
+    """``name=value`` settings of HGCRConfig (``htsk.name=value`` for the grasp selector's)."""
+    for item in overrides:
+        name, sep, value = item.partition("=")
+        target = config
+        if name.startswith("htsk."):
+            target, name = config.htsk, name[5:]
+        if not sep or not hasattr(target, name) or name == "htsk":
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE with NAME one of "
+                             f"{sorted(k for k in asdict(config) if k != 'htsk')} or htsk.<{'|'.join(asdict(config.htsk))}>")
+        kind = type(getattr(target, name))
+        try:
+            setattr(target, name, kind(value))
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {value!r} is not a valid {kind.__name__}") from None
+    return config
+
+
+def plot_curve(tests: list[TestResult], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [t.round for t in tests]
+    y = [t.mean for t in tests]
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    ax.plot(x, y, "o", color="tab:red", alpha=0.5, label="test reward (10 episodes)")
+    ax.plot(x, smooth(np.array(y), 3), "-", color="tab:red", label="smoothed (window 3)")
+    ax.axhline(80, color="grey", ls=":", lw=1)
+    ax.set_xlabel("training rounds")
+    ax.set_ylabel("mean final reward")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: int, epochs: int,
+        out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
+        test_episodes: int = 10, depth: int = 50, width: int = 16,
+        overrides: list[str] | None = None) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    config = apply_overrides(HGCRConfig(depth=depth, width=width), overrides or [])
+    spec = task_spec(task)
+    demo_eps = load_demos(demos, task, demo_episodes)
+    env, test_env = ClothEnv(task, mode), ClothEnv(task, mode)
+    lo, hi = env.workspace
+    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, ActionScale(DELTA_MAX, lo, hi),
+                     config, seed=seed)
+    schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
+                        updates_per_step=updates_per_step or UPDATES_PER_STEP[task], test_episodes=test_episodes)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    bar = Progress(TextColumn(f"train {agent.variant.name} {task}/{mode}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+
+    def on_round(e: int, lg: TrainLog) -> None:
+        rate = lg.updates / max(time.perf_counter() - start, 1e-9)
+        last = lg.tests[-1].mean if lg.tests else float("nan")
+        bar.update(job, completed=e, status=f"test {last:.1f} · train {lg.train_rewards[-1]:.1f} · "
+                                          f"{rate:.0f} upd/s · D_grasp {len(agent.selector)}")
+
+    def on_test(result: TestResult, lg: TrainLog) -> None:
+        torch.save({"agent": agent.state_dict(), "tests": [asdict(t) for t in lg.tests],
+                    "round": result.round}, out / "checkpoint.pt")
+        bar.console.log(f"test after {result.round:4d} rounds: {result.mean:7.2f}")
+
+    with bar:
+        job = bar.add_task("train", total=schedule.rounds, status="")
+        try:
+            lg = train(agent, env, test_env, demo_eps, schedule, seed=seed, on_round=on_round, on_test=on_test)
+        finally:
+            env.close()
+            test_env.close()
+    wall = time.perf_counter() - start
+    means = [t.mean for t in lg.tests]
+    png = out / "curve.png"
+    plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}")
+    result = {
+        "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
+        "demo_episodes": demo_episodes, "epochs": epochs, "test_rounds": [t.round for t in lg.tests],
+        "test_rewards": [round(m, 3) for m in means],
+        "test_rewards_all": [[round(r, 3) for r in t.rewards] for t in lg.tests],
+        "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
+        "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
+        "config": asdict(config), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"), "curve_png": str(png),
+    }
+    (out / "result.json").write_text(json.dumps(result, indent=1))
+    return result

@@ -1,0 +1,331 @@
+"""HGCR-DDPG pieces on hand-computed numbers, the two update implementations against each other,
+and a learning test on a synthetic task."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.algo import metrics
+from common.algo.adder import Item, NStepAdder, Step
+from common.algo.hgcr import (HGCRConfig, HGCRDDPG, ActionScale, bc_filter, bc_loss, q_diff, td_target)
+from common.algo.htsk import HTSK, GraspSelector
+from common.algo.naive import NaiveHGCR
+from common.algo.networks import EnsembleMLP, mlp
+from common.algo.replay import PrioritizedReplay
+from common.algo.variants import ALGORITHMS, variant
+
+sys.path.insert(0, str(Path(__file__).parent))
+from synthetic import DELTA_MAX, P_P_HIGH, P_P_LOW, PlaceTask, demo_episodes  # noqa: E402
+
+SCALE = ActionScale(DELTA_MAX, P_P_LOW, P_P_HIGH)
+
+
+def _step(t, r, done=False, demo=False):
+    return Step(np.full(2, t, np.float32), 0, np.zeros(6, np.float32), r, np.full(2, t + 1, np.float32),
+                done, t, demo=demo)
+
+
+# --- n-step targets ------------------------------------------------------------------------------
+
+def test_n_step_return_is_cut_at_a_terminal_inside_the_window():
+    adder = NStepAdder(n=3, gamma=0.5)
+    items = []
+    for t, r in enumerate([1.0, 2.0]):
+        items += adder.add("ep", _step(t, r))
+    assert items == []  # window not full yet
+    items += adder.add("ep", _step(2, 4.0, done=True))
+    assert len(items) == 3
+    first, second, last = items
+    assert first.r_n == pytest.approx(1 + 0.5 * 2 + 0.25 * 4) and first.gamma_n == pytest.approx(0.125)
+    assert first.done_n and first.state_n[0] == 3 and not first.done
+    assert second.r_n == pytest.approx(2 + 0.5 * 4) and second.gamma_n == pytest.approx(0.25) and second.done_n
+    assert last.r_n == pytest.approx(4.0) and last.done and last.done_n
+    # y_ns = R_n + γ^m (1 − done_n) Q' : nothing is bootstrapped past the terminal
+    y = td_target(torch.tensor([first.r_n]), torch.tensor([first.gamma_n]), torch.tensor([1.0]), torch.tensor([99.0]))
+    assert float(y) == pytest.approx(first.r_n)
+
+
+def test_full_window_bootstraps_and_gaps_close_windows():
+    adder = NStepAdder(n=2, gamma=0.9)
+    assert adder.add("a", _step(0, 1.0)) == []
+    (item,) = adder.add("a", _step(1, 1.0))
+    assert item.r_n == pytest.approx(1.9) and not item.done_n and item.gamma_n == pytest.approx(0.81)
+    assert item.state_n[0] == 2
+    # step 3 after step 1: step 2 was lost; the pending window is closed without crossing the gap
+    out = adder.add("a", _step(3, 5.0))
+    assert len(out) == 1 and out[0].r_n == pytest.approx(1.0) and out[0].state_n[0] == 2 and not out[0].done_n
+    assert len(adder.flush()) == 1
+
+
+def test_min_over_twin_target_critics():
+    agent = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8, reward_scale=1.0, target_noise=0.0))
+    with torch.no_grad():  # Q'_1 ≡ 3, Q'_2 ≡ 5 whatever the input
+        for w in agent.critic_target.weights:
+            w.zero_()
+        agent.critic_target.biases[-1][0].fill_(3.0)
+        agent.critic_target.biases[-1][1].fill_(5.0)
+    buf = PrioritizedReplay(13)
+    buf.add(Item(np.zeros(13), 1, np.zeros(6), 2.0, np.zeros(13), False, 10.0, np.zeros(13), False, 0.25,
+                 demo=True, grasp=True))
+    agent.selector.add(np.zeros(13), 1)
+    agent.fit_grasp()
+    t = agent.tensors(buf.sample(1))
+    losses = agent.critic_losses(t, pretrain=False)
+    q = agent.critic(agent.critic_in(t["s"], t["p_g"], t["b"]).expand(2, -1, -1)).squeeze(-1)[:, 0].detach()
+    y_1s, y_ns = 2.0 + 0.99 * 3.0, 10.0 + 0.25 * 3.0
+    assert float(losses.l_1s.detach()) == pytest.approx(float(((q - y_1s) ** 2).sum()), rel=1e-5)
+    assert float(losses.l_ns.detach()) == pytest.approx(float(((q - y_ns) ** 2).sum()), rel=1e-5)
+
+
+# --- GABC and the Q filter -------------------------------------------------------------------------
+
+def test_q_diff_at_and_around_the_margin():
+    demo = torch.tensor([True, True, True, False])
+    q_w = torch.zeros(1, 4)
+    q_a = torch.tensor([[100.0, 99.0, 150.0, -500.0]])  # exactly at, 1 below, above; not a demo
+    # per-sample max(0, 100 − (Q_a − Q_w)) = 0, 1, 0; the non-demonstration is ignored; mean over 3 demos
+    assert float(q_diff(q_a, q_w, demo, 100.0)) == pytest.approx(1 / 3)
+    assert float(q_diff(q_a, q_w, torch.zeros(4, dtype=torch.bool), 100.0)) == 0.0
+    # gradient raises Q(s, a) and lowers Q(s, w) where the margin is not met
+    q_a.requires_grad_(True)
+    q_w.requires_grad_(True)
+    q_diff(q_a, q_w, demo, 100.0).backward()
+    assert q_a.grad[0, 1] < 0 and q_w.grad[0, 1] > 0 and q_a.grad[0, 0] == 0 and q_a.grad[0, 3] == 0
+
+
+def test_bc_filter_direction():
+    demo = torch.tensor([True, True, False])
+    q_a = torch.tensor([2.0, 1.0, 5.0])
+    q_w = torch.tensor([1.0, 2.0, 0.0])
+    # BC only where the demonstration's action is rated above the actor's, and only for demos
+    assert bc_filter(q_a, q_w, demo).tolist() == [True, False, False]
+    b_pi, b = torch.zeros(3, 6), torch.ones(3, 6)
+    assert float(bc_loss(b_pi, b, bc_filter(q_a, q_w, demo))) == pytest.approx(6 / 3)
+    assert float(bc_loss(b_pi, b, bc_filter(q_w, q_a, demo))) == pytest.approx(6 / 3)  # the other demo
+    assert float(bc_loss(b_pi, b, torch.zeros(3, dtype=torch.bool))) == 0.0
+
+
+# --- prioritised replay ----------------------------------------------------------------------------
+
+def _item(i, demo=False):
+    return Item(np.full(3, i, np.float32), 0, np.zeros(6), float(i), np.zeros(3), True, 0.0, np.zeros(3), True,
+                1.0, demo, demo)
+
+
+def test_per_weights_at_most_one_and_demonstrations_never_evicted():
+    buf = PrioritizedReplay(3, capacity=16, demo_capacity=4, seed=1)
+    for i in range(4):
+        buf.add(_item(1000 + i, demo=True))
+    for i in range(100):  # the agent ring wraps around six times
+        buf.add(_item(i))
+    assert len(buf) == 20 and buf.demo_count == 4
+    batch = buf.sample(64)
+    assert (batch.weight <= 1.0 + 1e-6).all() and batch.weight.max() == pytest.approx(1.0)
+    buf.update_priorities(batch.index, np.random.default_rng(0).uniform(0, 10, 64))
+    seen = set()
+    for _ in range(50):
+        seen |= set(buf.sample(64).state[:, 0].astype(int).tolist())
+    assert {1000, 1001, 1002, 1003} <= seen  # all demonstrations still there
+    assert not seen & set(range(84))  # evicted agent items are gone
+    with pytest.raises(OverflowError, match="never evicted"):
+        buf.add(_item(2000, demo=True))
+    demo_only = buf.sample(32, demo_only=True)
+    assert demo_only.demo.all()
+
+
+def test_priorities_shape_sampling():
+    buf = PrioritizedReplay(3, capacity=8, demo_capacity=1, alpha=1.0, eps=0.0, seed=0)
+    for i in range(8):
+        buf.add(_item(i))
+    buf.update_priorities(np.arange(1, 9), np.array([0, 0, 0, 0, 0, 0, 0, 1.0]))
+    assert set(buf.sample(32).state[:, 0].astype(int)) == {7}
+
+
+# --- HTSK ------------------------------------------------------------------------------------------
+
+def test_htsk_one_rule_fires_fully_and_mean_is_sum_over_d():
+    torch.manual_seed(0)
+    x = torch.randn(5, 7)
+    one = HTSK(7, 3, rules=1)
+    assert torch.allclose(one.firing(x), torch.ones(5, 1))
+    h, tsk = HTSK(7, 3, rules=4), HTSK(7, 3, rules=4, high_dim=False)
+    tsk.load_state_dict(h.state_dict())
+    with torch.no_grad():
+        h.centres.normal_()
+        tsk.centres.copy_(h.centres)
+    assert torch.allclose(h.rule_activation(x), tsk.rule_activation(x) / 7)
+
+
+def test_htsk_does_not_saturate_in_high_dimension_where_tsk_does():
+    torch.manual_seed(0)
+    d = 1000
+    x = torch.randn(32, d)
+    h, tsk = HTSK(d, 4, rules=8), HTSK(d, 4, rules=8, high_dim=False)
+    with torch.no_grad():
+        h.centres.normal_()
+        tsk.centres.copy_(h.centres)
+    tsk_top = tsk.firing(x).max(dim=1).values
+    htsk_top = h.firing(x).max(dim=1).values
+    assert tsk_top.mean() > 0.95 and (tsk_top > 0.99).float().mean() > 0.6  # one rule takes (almost) all
+    assert (htsk_top < 0.5).all()  # HTSK keeps several rules active
+
+
+def test_grasp_selector_learns_a_separable_rule_and_round_trips():
+    rng = np.random.default_rng(0)
+    sel = GraspSelector(13, 4, seed=0)
+    for _ in range(200):
+        s = rng.normal(size=13)
+        sel.add(s, int(s[0] > 0) + 2 * int(s[1] > 0))
+    assert sel.fit() > 0.9
+    x = rng.normal(size=(200, 13))
+    acc = (sel(x) == (x[:, 0] > 0) + 2 * (x[:, 1] > 0)).mean()
+    assert acc > 0.75  # chance is 0.25
+    other = GraspSelector(13, 4, seed=5)
+    other.load_state_dict(sel.state_dict())
+    assert (other(x) == sel(x)).all()
+    with pytest.raises(ValueError, match="p_g = 4"):
+        sel.add(x[0], 4)
+    assert not GraspSelector(13, 4).labels
+    with pytest.raises(ValueError, match="D_grasp is empty"):
+        GraspSelector(13, 4).fit()
+
+
+# --- networks and the two update implementations ---------------------------------------------------
+
+def test_paper_network_size_and_signal_through_50_layers():
+    net = mlp(19, 6)  # 13-d state + 4 endpoints → (δ, p_p)
+    n = sum(p.numel() for p in net.parameters())
+    assert 13_000 < n < 15_000  # "about 14k parameters"
+    y = net(torch.randn(256, 19))
+    assert y.std(dim=0).min() > 1e-2  # the output still depends on the input after 50 layers
+
+
+def test_ensemble_matches_its_members_and_autograd():
+    torch.manual_seed(0)
+    e = EnsembleMLP(2, 11, 1, 16, 10).double()
+    x = torch.randn(2, 32, 11, dtype=torch.float64, requires_grad=True)
+    members = [e.member(i).double() for i in range(2)]
+    y = e(x)
+    for i, m in enumerate(members):
+        assert torch.allclose(y[i], m(x[i]))
+    assert torch.autograd.gradcheck(lambda inp: e(inp), (x[:, :4].detach().requires_grad_(True),))
+    grads = torch.autograd.grad(y.sum(), [x, *e.parameters()])
+    ref = torch.autograd.grad(sum(m(x[i]).sum() for i, m in enumerate(members)), [x])
+    assert torch.allclose(grads[0], ref[0])
+
+
+def _agent_and_batch(algo=1):
+    rng = np.random.default_rng(0)
+    agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=0)
+    buf = PrioritizedReplay(13, seed=0)
+    for i in range(256):
+        buf.add(Item(rng.normal(size=13), int(rng.integers(4)), rng.uniform(-1, 1, 6), float(rng.normal(0, 50)),
+                     rng.normal(size=13), bool(rng.random() < 0.5), float(rng.normal(0, 50)), rng.normal(size=13),
+                     bool(rng.random() < 0.5), 0.97, i < 64, i < 64))
+        if i < 64:
+            agent.selector.add(rng.normal(size=13), int(rng.integers(4)))
+    agent.fit_grasp()
+    return agent, buf
+
+
+@pytest.mark.parametrize("algo", [1, 8])
+def test_batched_and_naive_updates_compute_the_same_losses(algo):
+    agent, buf = _agent_and_batch(algo)
+    naive = NaiveHGCR(agent)
+    t = agent.tensors(buf.sample(64))
+    for pretrain in (True, False):
+        fast, slow = agent.critic_losses(t, pretrain), naive.critic_losses(t, pretrain)
+        for name in ("l_1s", "l_ns", "q_diff", "critic", "td_error"):
+            assert torch.allclose(getattr(fast, name), getattr(slow, name), rtol=1e-4, atol=1e-5), name
+        assert torch.equal(fast.bc_mask, slow.bc_mask)
+        a_fast, bc_fast = agent.actor_loss(t, fast.bc_mask)
+        a_slow, bc_slow = naive.actor_loss(t, slow.bc_mask)
+        assert torch.allclose(a_fast, a_slow, rtol=1e-4) and torch.allclose(bc_fast, bc_slow, rtol=1e-4)
+    assert fast.q_diff > 0  # the batch has demonstrations and an untrained critic misses the margin
+    # after one update each, both implementations hold the same networks
+    agent.cfg.policy_delay = naive.agent.cfg.policy_delay = 1
+    agent.update_from_tensors(t, pretrain=True)
+    naive.update(t, pretrain=True)
+    assert torch.allclose(agent.critic(agent.critic_in(t["s"], t["p_g"], t["b"]).expand(2, -1, -1))[0].squeeze(-1),
+                          naive._q(naive.critics[0], t["s"], t["p_g"], t["b"]), rtol=1e-4, atol=1e-5)
+    assert torch.allclose(agent.policy(t["s"], t["p_g"]), naive._mu(naive.actor, t["s"], t["p_g"]), atol=1e-5)
+
+
+def test_checkpoint_round_trip_gives_the_same_policy():
+    agent, buf = _agent_and_batch()
+    for _ in range(3):
+        agent.update(buf.sample(64), pretrain=True)
+    other = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=9)
+    other.load_state_dict(agent.state_dict())
+    s = np.random.default_rng(3).normal(size=13).astype(np.float32)
+    a, b = agent.act(s, explore=False), other.act(s, explore=False)
+    assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"]) and np.allclose(a["delta"], b["delta"])
+    with pytest.raises(ValueError, match="checkpoint is for algorithm 1"):
+        HGCRDDPG(8, 13, 4, SCALE, HGCRConfig(depth=6, width=16)).load_state_dict(agent.state_dict())
+
+
+def test_actions_are_always_inside_the_action_space():
+    agent, _ = _agent_and_batch()
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        a = agent.act(rng.normal(0, 100, 13).astype(np.float32), explore=True)
+        assert 0 <= a["p_g"] < 4 and np.abs(a["delta"]).max() <= DELTA_MAX + 1e-6
+        assert (a["p_p"] >= P_P_LOW - 1e-6).all() and (a["p_p"] <= P_P_HIGH + 1e-6).all()
+
+
+# --- the eight algorithms --------------------------------------------------------------------------
+
+def test_eight_algorithms_by_number_and_name():
+    assert sorted(ALGORITHMS) == list(range(1, 9))
+    assert variant(1).name == "hgcr-ddpg" and variant("8").name == "rainbow-ddpg"
+    assert variant("Rainbow-DDPG+CPL+Uniform").code == 5
+    v1, v8 = variant(1), variant(8)
+    assert (v1.gabc, v1.cpl, v1.grasp) == (True, True, "htsk") and (v8.gabc, v8.cpl, v8.grasp) == (False, False, "neural")
+    with pytest.raises(ValueError, match="unknown algorithm 9"):
+        variant(9)
+    for code in ALGORITHMS:  # every variant builds and updates
+        agent, buf = _agent_and_batch(code)
+        agent.update(buf.sample(64), pretrain=True)
+        agent.update(buf.sample(64), pretrain=False)
+
+
+def test_algorithm_1_beats_algorithm_8_on_the_synthetic_task():
+    from common.algo.loop import Schedule, train
+
+    torch.set_num_threads(1)
+    finals = {}
+    schedule = Schedule(pretrain_rounds=20, epochs=1, rounds_per_epoch=20, updates_per_step=40, test_episodes=40)
+    for algo in (1, 8):
+        scores = []
+        for seed in (0, 1):
+            agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=2, width=32, actor_lr=1e-3), seed=seed)
+            log = train(agent, PlaceTask(), PlaceTask(), demo_episodes(20, seed), schedule, seed=seed)
+            scores.append(max(t.mean for t in log.tests[1:]))
+        finals[algo] = float(np.mean(scores))
+    assert finals[1] > finals[8] + 10, finals
+
+
+# --- metrics ---------------------------------------------------------------------------------------
+
+def test_metrics_on_hand_numbers():
+    # 2 seeds × 3 test epochs × 2 episodes
+    r = np.array([[[10, 20], [30, 30], [50, 70]],
+                  [[20, 30], [50, 50], [60, 60]]], float)
+    assert metrics.curve(r).tolist() == [20.0, 40.0, 60.0]
+    assert metrics.std_curve(r).tolist() == [5.0, 10.0, 0.0]
+    assert metrics.summary(r) == {"R_avg": 40.0, "sigma_avg": 5.0}
+    assert metrics.rank({"a": 1.0, "b": 3.0, "c": 3.0}) == {"a": 3.0, "b": 1.5, "c": 1.5}
+    assert metrics.rank({"a": 1.0, "b": 3.0}, higher_is_better=False) == {"a": 1.0, "b": 2.0}
+    same = metrics.similarity(r, r)
+    assert same["RCS"] == pytest.approx(1) and same["RDT"] == 0 and same["RPC"] == pytest.approx(1)
+    shifted = metrics.similarity(r, r + 5)
+    assert shifted["RPC"] == pytest.approx(1) and shifted["RDT"] > 0 and shifted["SDT"] == 0
+    assert metrics.cosine([1, 0], [0, 1]) == 0 and metrics.pearson([1, 2, 3], [3, 2, 1]) == pytest.approx(-1)
+    assert metrics.smooth(np.array([0.0, 3.0, 6.0])).tolist() == [1.5, 3.0, 4.5]
+    assert math.isclose(metrics.dtw_distance([0, 1, 2], [0, 1, 1, 2]), 0.0)
