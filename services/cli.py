@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from services.tools.output import console, emit
+from services.tools.output import console, emit, error
 
 app = typer.Typer(help="HGCR-DDPG cloth manipulation over Zenoh.", no_args_is_help=True,
                   add_completion=False, pretty_exceptions_enable=False)
@@ -105,7 +105,7 @@ def train_cmd(
                              pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, depth, width,
                              set_)
     except (FileNotFoundError, ValueError) as e:
-        console.print(f"[red]error:[/red] {e}")
+        error(str(e))
         raise typer.Exit(2) from None
     emit(result, json_out, "train")
 

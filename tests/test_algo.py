@@ -295,6 +295,7 @@ def test_eight_algorithms_by_number_and_name():
         agent.update(buf.sample(64), pretrain=False)
 
 
+@pytest.mark.slow
 def test_algorithm_1_beats_algorithm_8_on_the_synthetic_task():
     from common.algo.loop import Schedule, train
 

@@ -23,3 +23,10 @@ def emit(result: dict[str, Any], as_json: bool, title: str = "") -> None:
     for key, value in result.items():
         table.add_row(key, f"{value:,.3f}" if isinstance(value, float) else str(value))
     Console().print(table)
+
+
+def error(message: str) -> None:
+    """Print ``error: message`` on stderr, unwrapped and without markup (paths may hold brackets)."""
+    from rich.text import Text
+
+    console.print(Text("error: ", style="bold red") + Text(message), soft_wrap=True)

@@ -63,7 +63,7 @@ def apply_overrides(config: HGCRConfig, overrides: list[str]) -> HGCRConfig:
     return config
 
 
-def plot_curve(tests: list[TestResult], path: Path, title: str) -> None:
+def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds: int = 0) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -72,6 +72,8 @@ def plot_curve(tests: list[TestResult], path: Path, title: str) -> None:
     x = [t.round for t in tests]
     y = [t.mean for t in tests]
     fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    if pretrain_rounds:
+        ax.axvspan(0, pretrain_rounds, color="tab:blue", alpha=0.08, label="pre-training (D_demo only)")
     ax.plot(x, y, "o", color="tab:red", alpha=0.5, label="test reward (10 episodes)")
     ax.plot(x, smooth(np.array(y), 3), "-", color="tab:red", label="smoothed (window 3)")
     ax.axhline(80, color="grey", ls=":", lw=1)
@@ -125,7 +127,8 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
     wall = time.perf_counter() - start
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
-    plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}")
+    plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",
+               schedule.pretrain_rounds)
     result = {
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
         "demo_episodes": demo_episodes, "epochs": epochs, "test_rounds": [t.round for t in lg.tests],

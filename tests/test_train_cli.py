@@ -1,0 +1,67 @@
+"""`hgcr train` and `hgcr bench learner` as a user runs them (tiny networks, a few rounds)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from conftest import PYTHON, REPO
+
+
+def hgcr(*args, timeout=600, ok=True):
+    out = subprocess.run([PYTHON, "-m", "services.cli", *args], cwd=REPO, capture_output=True, text=True,
+                         timeout=timeout)
+    if ok:
+        assert out.returncode == 0, out.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "oracle.mcap"
+    hgcr("sim", "oracle", "--episodes", "2", "--out", str(path), "--json")
+    return path
+
+
+def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
+    out = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
+               "--pretrain-rounds", "1", "--epochs", "1", "--rounds-per-epoch", "1", "--updates-per-step", "3",
+               "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
+               "--set", "lambda_bc=2", "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["algo"] == 1 and result["algo_name"] == "hgcr-ddpg" and result["seed"] == 3
+    assert result["test_rounds"] == [0, 2] and len(result["test_rewards"]) == 2
+    assert result["updates"] == 2 * 2 * 3  # 2 rounds × t_m = 2 actions × t_n = 3
+    assert result["R_avg"] == pytest.approx(np.mean(result["test_rewards"]), abs=1e-3)
+    assert result["config"]["lambda_bc"] == 2.0 and result["config"]["depth"] == 2
+    image = cv2.imread(result["curve_png"])
+    assert image is not None and image.shape[0] > 100
+    ckpt = torch.load(result["checkpoint"], weights_only=False)
+    assert ckpt["agent"]["variant"] == 1 and ckpt["round"] == 2
+    assert json.loads((tmp_path / "result.json").read_text())["test_rewards"] == result["test_rewards"]
+
+
+def test_train_errors_name_the_problem(demos, tmp_path):
+    missing = hgcr("train", "--demos", str(tmp_path / "none.mcap"), ok=False)
+    assert missing.returncode == 2 and "none.mcap" in missing.stderr and "does not exist" in missing.stderr
+    few = hgcr("train", "--demos", str(demos), "--demo-episodes", "5", ok=False)
+    assert few.returncode == 2 and "holds 2 episodes" in few.stderr
+    wrong_task = hgcr("train", "--demos", str(demos), "--task", "flatten", ok=False)
+    assert wrong_task.returncode == 2 and "holds 0 episodes of flatten" in wrong_task.stderr
+    algo = hgcr("train", "--demos", str(demos), "--algo", "9", ok=False)
+    assert algo.returncode == 2 and "unknown algorithm" in algo.stderr
+    bad_set = hgcr("train", "--demos", str(demos), "--set", "nope=1", ok=False)
+    assert bad_set.returncode == 2 and "nope=1" in bad_set.stderr
+
+
+def test_bench_learner_json():
+    out = hgcr("bench", "learner", "--updates", "20", "--depth", "4", "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(result) >= {"updates_per_s", "naive_updates_per_s", "speedup"}
+    assert result["updates_per_s"] > 0 and result["naive_updates_per_s"] > 0
+    assert result["speedup"] == pytest.approx(result["updates_per_s"] / result["naive_updates_per_s"], rel=0.02)
