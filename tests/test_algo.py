@@ -330,3 +330,27 @@ def test_metrics_on_hand_numbers():
     assert metrics.cosine([1, 0], [0, 1]) == 0 and metrics.pearson([1, 2, 3], [3, 2, 1]) == pytest.approx(-1)
     assert metrics.smooth(np.array([0.0, 3.0, 6.0])).tolist() == [1.5, 3.0, 4.5]
     assert math.isclose(metrics.dtw_distance([0, 1, 2], [0, 1, 1, 2]), 0.0)
+
+
+@pytest.mark.parametrize("algo", [1, 4, 8])
+def test_policy_weights_reproduce_the_policy_elsewhere(algo):
+    agent, buf = _agent_and_batch(algo)
+    agent.fit_normalizer(np.random.default_rng(2).normal(1, 3, (50, 13)))
+    for _ in range(2):
+        agent.update(buf.sample(64), pretrain=True)
+    actor, selector = agent.policy_weights()
+    assert all(v.dtype == np.float32 for v in {**actor, **selector}.values())
+    other = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=7)
+    other.load_policy_weights(actor, selector)
+    s = np.random.default_rng(3).normal(size=(5, 13)).astype(np.float32)
+    if algo != 4:  # random selection draws from D_grasp labels: same set, not the same draws
+        assert (other.select_grasp(s) == agent.select_grasp(s)).all()
+        for row in s:
+            a, b = agent.act(row, explore=False), other.act(row, explore=False)
+            assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"]) and np.allclose(a["delta"], b["delta"])
+    else:
+        assert sorted(other.selector.labels) == sorted(agent.selector.labels)
+    broken = dict(actor)
+    broken.pop("state_std")
+    with pytest.raises(ValueError, match="state_std"):
+        other.load_policy_weights(broken, selector)

@@ -125,7 +125,8 @@ def test_same_seed_same_cloth_and_same_outcome():
     for _ in range(2):
         env = ClothEnv("diagonal-fold")
         s0, _ = env.reset(seed=123)
-        s1, r, *_ = env.step(oracle_action(env, 0))
+        s1, r, _, _, info = env.step(oracle_action(env, 0))
+        assert info["advanced"] and r == 3.0  # the first fold action advances the task (CPL's D_grasp rule)
         outcomes.append((s0, s1, r, env.world.nodes()))
         env.close()
     (a0, a1, ra, na), (b0, b1, rb, nb) = outcomes

@@ -54,7 +54,9 @@ class HGCRConfig:
     batch: int = 64
     lambda_1step: float = 1.0
     lambda_nstep: float = 1.0
-    lambda_bc: float = 1.0
+    lambda_bc: float = 10.0
+    """Weight of the Q-filtered BC term; 10 reached a test reward of 80 sooner than 1 on the diagonal
+    fold (docs/training.md)."""
     q_margin: float = 100.0
     """The 100 of Q_diff, in reward units."""
     reward_scale: float = 0.01
@@ -312,6 +314,55 @@ class HGCRDDPG:
             self.grasp_opt.step()
         soft_update(self.critic_target, self.critic, self.cfg.tau)
         return out
+
+    # --- policy weights (what actors need to act) ----------------------------------------------------
+
+    def policy_weights(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """(actor, selector) as name → float32 arrays: μ with the state standardisation, and H.
+
+        Together they are everything an actor needs to reproduce :meth:`act`; the learner publishes
+        them as a ``Weights`` message."""
+        actor = {f"mu.{k}": v.detach().numpy().astype(np.float32) for k, v in self.actor.state_dict().items()}
+        actor["state_mean"], actor["state_std"] = self.mean.astype(np.float32), self.std.astype(np.float32)
+        rule = self.variant.grasp
+        selector: dict[str, np.ndarray] = {}
+        if rule == "htsk":
+            selector = {f"htsk.{k}": v.detach().numpy().astype(np.float32)
+                        for k, v in self.selector.model.state_dict().items()}
+            selector["mean"] = np.asarray(self.selector.mean, np.float32)
+            selector["std"] = np.asarray(self.selector.std, np.float32)
+        elif rule == "random":
+            selector["labels"] = np.asarray(self.selector.labels, np.float32)
+        elif rule == "neural":
+            assert self.grasp_net is not None
+            selector = {f"net.{k}": v.detach().numpy().astype(np.float32) for k, v in self.grasp_net.state_dict().items()}
+        return actor, selector
+
+    def load_policy_weights(self, actor: dict[str, np.ndarray], selector: dict[str, np.ndarray]) -> None:
+        """Inverse of :meth:`policy_weights`; raises ValueError naming a missing or misshapen tensor."""
+        def load(module: nn.Module, prefix: str, arrays: dict[str, np.ndarray]) -> None:
+            state = module.state_dict()
+            for k, v in state.items():
+                a = arrays.get(prefix + k)
+                if a is None or tuple(a.shape) != tuple(v.shape):
+                    raise ValueError(f"weights: `{prefix}{k}` is missing or has shape "
+                                     f"{None if a is None else a.shape}, expected {tuple(v.shape)}")
+            module.load_state_dict({k: torch.as_tensor(arrays[prefix + k]) for k in state})
+
+        load(self.actor, "mu.", actor)
+        for name in ("state_mean", "state_std"):
+            if name not in actor or actor[name].shape != (self.state_dim,):
+                raise ValueError(f"weights: `{name}` is missing or is not ({self.state_dim},)")
+        self.mean, self.std = actor["state_mean"].copy(), actor["state_std"].copy()
+        rule = self.variant.grasp
+        if rule == "htsk":
+            load(self.selector.model, "htsk.", selector)
+            self.selector.mean, self.selector.std = selector["mean"].copy(), selector["std"].copy()
+        elif rule == "random":
+            self.selector.labels = [int(v) for v in selector.get("labels", [])]
+        elif rule == "neural":
+            assert self.grasp_net is not None
+            load(self.grasp_net, "net.", selector)
 
     # --- checkpoints --------------------------------------------------------------------------------
 

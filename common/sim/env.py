@@ -5,6 +5,9 @@ eight octagon points, the contour centre and f_t), float32, robot base frame.
 Action: ``{"p_g": int, "delta": (3,), "p_p": (3,)}``; the robot grasps at g_t = p_{p_g} + δ and places
 at p_p. An action with NaN/inf, or whose grasp or placement point lies outside the table workspace,
 raises ValueError naming the field, unless the env was made with ``clip_actions=True``.
+Step info: ``e_t``, ``f_t``, ``advanced`` (the step significantly advanced the task: CPL adds it to
+D_grasp), and ``error`` when the action could not be carried out (an arm pose the UR5e cannot reach
+leaves the cloth as it was; a physics failure truncates the episode).
 """
 
 from __future__ import annotations
