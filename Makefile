@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 BIN   := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test install clean bench
+.PHONY: test install clean bench up
 
 install: $(STAMP)
 
@@ -24,6 +24,11 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# the main job: embedded router, learner, actors, demo workers and recorder on this machine
+UP_ARGS ?=
+up: $(STAMP)
+	$(BIN)/hgcr up $(UP_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/hgcr bench bus

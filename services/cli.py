@@ -110,6 +110,74 @@ def train_cmd(
     emit(result, json_out, "train")
 
 
+@app.command("up")
+def up_cmd(
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    mode: str = typer.Option("simple", help="simple or challenging"),
+    algo: str = typer.Option("1", help="Algorithm 1–8 or its name."),
+    actors: int = typer.Option(2, min=0, help="Actor processes (PyBullet)."),
+    demo_workers: int = typer.Option(1, min=0, help="Demonstration workers (scripted oracle)."),
+    demo_episodes: int = typer.Option(10, min=1, help="Episodes each demonstration worker contributes."),
+    duration: float = typer.Option(0.0, min=0, help="Stop after this many seconds (0: until Ctrl-C)."),
+    out: Path = typer.Option(Path("runs/up"), help="Logs (MCAP), checkpoints, process logs, curve."),
+    run: str = typer.Option("up", help="Run name: every key lives under hgcr/<run>/."),
+    listen: str = typer.Option("tcp/127.0.0.1:7447", help="Where the embedded router listens."),
+    seed: int = typer.Option(0),
+    depth: int = typer.Option(50, min=1, help="Hidden layers per network."),
+    width: int = typer.Option(16, min=1, help="Units per hidden layer."),
+    test_every: int = typer.Option(5, min=0, help="Every N-th actor episode is a test episode."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """The whole system on this machine: embedded router, learner, actors, demo workers, recorder."""
+    from common.algo.variants import variant
+    from services.tools.up import UpConfig, up
+
+    _check_task(task)
+    _check_mode(mode)
+    try:
+        code = str(variant(algo).code)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--algo") from None
+    try:
+        result = up(UpConfig(task=task, mode=mode, algo=code, actors=actors, demo_workers=demo_workers,
+                             demo_episodes=demo_episodes, duration=duration, out=out, run=run, listen=listen,
+                             seed=seed, depth=depth, width=width, test_every=test_every))
+    except RuntimeError as e:
+        error(str(e))
+        raise typer.Exit(1) from None
+    console.print(f"logs: {', '.join(result['logs']) or '-'} · checkpoint: {result['checkpoint']} · "
+                  f"curve: {result.get('curve_png', '-')} · process logs: {result['process_logs']}")
+    emit(result, json_out, "up")
+
+
+SERVICE = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},
+           "add_help_option": False}
+
+
+@app.command("actor", **SERVICE)
+def actor_cmd(ctx: typer.Context) -> None:
+    """Service: a cloth env acting with the learner's weights (or the oracle); `hgcr actor --help`."""
+    from services.actor.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
+@app.command("learner", **SERVICE)
+def learner_cmd(ctx: typer.Context) -> None:
+    """Service: ingest transitions, run HGCR-DDPG, publish weights; `hgcr learner --help`."""
+    from services.learner.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
+@app.command("recorder", **SERVICE)
+def recorder_cmd(ctx: typer.Context) -> None:
+    """Service: write every message of a run to rotating MCAP files; `hgcr recorder --help`."""
+    from services.recorder.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
 def _check_task(task: str) -> None:
     from common.tasks import TASKS
 

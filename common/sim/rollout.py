@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Union
 
 import numpy as np
 
@@ -27,7 +27,12 @@ class EpisodeResult:
 
 
 def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None = None,
-                policy_version: int = POLICY_SCRIPTED, test: bool = False) -> EpisodeResult:
+                policy_version: Union[int, Callable[[], int]] = POLICY_SCRIPTED, test: bool = False,
+                on_transition: Callable[[Transition], None] | None = None,
+                should_stop: Callable[[], bool] | None = None) -> EpisodeResult:
+    """Roll out one episode. ``policy_version`` may be a callable read after each action (a policy
+    whose weights change mid-episode); ``on_transition`` sees each transition as it happens;
+    ``should_stop`` ends the episode early between actions (its summary then has fewer steps)."""
     state, info = env.reset(seed=seed)
     transitions: list[Transition] = []
     seconds: list[float] = []
@@ -37,25 +42,31 @@ def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None
     done = truncated = False
     t = 0
     while not (done or truncated):
+        if should_stop is not None and t > 0 and should_stop():
+            break
         action = policy(env, state, t)
+        version = policy_version() if callable(policy_version) else policy_version
         start = time.perf_counter()
         next_state, r, done, truncated, info = env.step(action)
         seconds.append(time.perf_counter() - start)
         steps += info.get("sim_steps", 0)
         error = info.get("error", "")
-        transitions.append(Transition(
+        tr = Transition(
             task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
             p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
             p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
             next_state=next_state.astype(np.float32), done=bool(done or truncated),
-            policy_version=policy_version, e_t=float(info["e_t"]), f_t=float(info["f_t"]),
-        ))
+            policy_version=version, e_t=float(info["e_t"]), f_t=float(info["f_t"]),
+        )
+        transitions.append(tr)
+        if on_transition is not None:
+            on_transition(tr)
         ret += r
         state = next_state
         t += 1
     last = transitions[-1]
     summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=t, ret=float(ret),
                       success=not error and last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                      policy_version=policy_version, test=test)
+                      policy_version=last.policy_version, test=test)
     return EpisodeResult(transitions, summary, seconds, steps, error)
 

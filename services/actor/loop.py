@@ -1,0 +1,162 @@
+"""The actor loop: reset, act with the newest weights, publish each transition and the episode."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
+from common.bus import keys
+from common.bus.config import open_session
+from common.bus.lifecycle import MetricsPublisher
+from common.bus.liveliness import declare_presence
+from common.bus.messages import POLICY_SCRIPTED, MessageError, Weights, decode
+from common.bus.pubsub import Inbox, ReliableSender
+from common.sim.env import DELTA_MAX, ClothEnv
+from common.sim.oracle import oracle_action
+from common.sim.rollout import run_episode
+from common.sim.world import SimConfig
+from common.tasks import task_spec
+from services.actor.settings import ActorSettings
+
+log = logging.getLogger(__name__)
+
+
+def episode_seed(root: int, worker: str, episode: int) -> int:
+    """A seed per (root seed, worker id, episode), stable across runs and machines."""
+    digest = hashlib.blake2b(f"{root}/{worker}/{episode}".encode(), digest_size=4).digest()
+    return int.from_bytes(digest, "little")
+
+
+class PolicyHolder:
+    """The newest weights, swapped in between actions (the subscriber thread only stores them)."""
+
+    def __init__(self, env: ClothEnv, seed: int) -> None:
+        self.env, self.seed = env, seed
+        self.agent: HGCRDDPG | None = None
+        self.version = -1
+        self._pending: Weights | None = None
+        self._lock = threading.Lock()
+        self.ready = threading.Event()
+
+    def offer(self, key: str, msg: Weights) -> None:
+        if msg.task != self.env.task:
+            log.warning("ignoring weights for task %s (this actor runs %s)", msg.task, self.env.task)
+            return
+        with self._lock:
+            if self._pending is None or msg.version > self._pending.version:
+                self._pending = msg
+        self.ready.set()
+
+    def swap(self) -> None:
+        with self._lock:
+            msg, self._pending = self._pending, None
+        if msg is None or msg.version <= self.version:
+            return
+        spec = task_spec(self.env.task)
+        meta = msg.meta
+        if self.agent is None or str(self.agent.variant.code) != msg.algo:
+            lo, hi = self.env.workspace
+            cfg = HGCRConfig(depth=int(meta.get("depth", 50)), width=int(meta.get("width", 16)),
+                             explore_sigma=float(meta.get("explore_sigma", 0.1)))
+            self.agent = HGCRDDPG(msg.algo, spec.state_dim, spec.endpoints, ActionScale(DELTA_MAX, lo, hi),
+                                  cfg, seed=self.seed)
+        try:
+            self.agent.load_policy_weights(msg.actor, msg.selector)
+        except ValueError as e:
+            log.error("weights version %d rejected: %s", msg.version, e)
+            return
+        self.version = msg.version
+
+    def act(self, env: ClothEnv, state: np.ndarray, t: int, explore: bool) -> dict[str, Any]:
+        self.swap()
+        assert self.agent is not None
+        return self.agent.act(state, explore=explore)
+
+
+def fetch_latest(session: zenoh.Session, run: str, holder: PolicyHolder, timeout: float = 2.0) -> bool:
+    """Ask ``weights/latest`` once; True if an answer arrived."""
+    for reply in session.get(keys.weights_latest(run), timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            holder.offer(str(reply.ok.key_expr), decode(reply.ok.payload.to_bytes(), Weights))
+            return True
+        except MessageError as e:
+            log.warning("bad reply on weights/latest: %s", e)
+    return False
+
+
+def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
+    """Run episodes until ``stop`` is set or ``settings.episodes`` are done; returns counters."""
+    s = settings
+    source = "demo" if s.policy == "oracle" else "actor"
+    session = open_session()
+    token = declare_presence(session, s.run, source, s.worker)
+    env = ClothEnv(s.task, s.mode, clip_actions=True,
+                   sim=replace(SimConfig.for_task(s.task), self_collision=s.sim_self_collision))
+    holder = PolicyHolder(env, episode_seed(s.seed, s.worker, -1))
+    inbox = None
+    transitions = ReliableSender(session, keys.transitions(s.run, source, s.worker))
+    episodes = ReliableSender(session, keys.episodes(s.run, source, s.worker))
+    metrics = MetricsPublisher(session, s.run, source, s.worker)
+    counts = {"transitions": 0, "episodes": 0, "test_episodes": 0, "last_return": 0.0, "last_test_reward": 0.0,
+              "policy_version": -1, "sim_errors": 0}
+    try:
+        if s.policy == "learned":
+            inbox = Inbox(session, keys.weights(s.run), on_message=holder.offer, kind=Weights)
+            deadline = time.monotonic() + s.weights_timeout
+            while not holder.ready.is_set() and not stop.is_set():
+                if fetch_latest(session, s.run, holder):
+                    break
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"no weights on {keys.weights(s.run)} after {s.weights_timeout:.0f} s: "
+                                       "is the learner of this run up (and does it have demonstrations)?")
+                holder.ready.wait(1.0)
+            holder.swap()
+            log.info("actor %s starts with weights version %d", s.worker, holder.version)
+
+        def publish(tr):
+            transitions.put(tr)
+            counts["transitions"] += 1
+
+        n = 0
+        while not stop.is_set() and (s.episodes == 0 or n < s.episodes):
+            test = s.policy == "learned" and s.test_every > 0 and n % s.test_every == s.test_every - 1
+            if s.policy == "oracle":
+                policy, version = (lambda e, st, t: oracle_action(e, t)), POLICY_SCRIPTED
+            else:
+                policy = (lambda e, st, t, x=not test: holder.act(e, st, t, x))
+                version = lambda: holder.version  # noqa: E731
+            result = run_episode(env, policy, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n),
+                                 policy_version=version, test=test, on_transition=publish,
+                                 should_stop=stop.is_set)
+            episodes.put(result.summary)
+            n += 1
+            counts["episodes"] += 1
+            counts["sim_errors"] += bool(result.error)
+            counts["policy_version"] = holder.version
+            if test:
+                counts["test_episodes"] += 1
+                counts["last_test_reward"] = result.transitions[-1].reward
+            else:
+                counts["last_return"] = result.summary.ret
+            metrics.maybe(counts)
+        metrics.maybe(counts, force=True)
+        return counts
+    finally:
+        transitions.close()
+        episodes.close()
+        if inbox is not None:
+            inbox.close()
+        metrics.close()
+        env.close()
+        del token
+        session.close()

@@ -1,0 +1,24 @@
+"""Settings of `hgcr actor`: CLI flags or HGCR_* environment variables."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ActorSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HGCR_", extra="ignore")
+
+    run: str = "default"
+    task: str = "diagonal-fold"
+    mode: Literal["simple", "challenging"] = "simple"
+    worker: str = Field("actor-0", description="Worker id: the last part of this actor's keys.")
+    policy: Literal["learned", "oracle"] = Field(
+        "learned", description="learned: the learner's weights; oracle: scripted demonstrations (source demo).")
+    seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
+    episodes: int = Field(0, description="Stop after this many episodes (0: until stopped).")
+    test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")
+    weights_timeout: float = Field(120.0, description="Seconds to wait for the first weights.")
+    sim_self_collision: bool = False

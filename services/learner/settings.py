@@ -1,0 +1,34 @@
+"""Settings of `hgcr learner`: CLI flags or HGCR_* environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class LearnerSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HGCR_", extra="ignore")
+
+    run: str = "default"
+    task: str = "diagonal-fold"
+    mode: Literal["simple", "challenging"] = "simple"
+    algo: str = Field("1", description="Algorithm 1–8 or its name.")
+    seed: int = 0
+    ident: str = Field("learner-0", description="Id of this learner on the bus.")
+    depth: int = Field(50, description="Hidden layers per network.")
+    width: int = Field(16, description="Units per hidden layer.")
+    preload: list[Path] = Field([], description="MCAP logs or datasets whose transitions fill the buffers first.")
+    min_demos: int = Field(20, description="Demonstration transitions needed before H is fitted and weights go out.")
+    min_size: int = Field(20, description="Replay items needed before learning.")
+    updates_per_insert: float = Field(0.0, description="Updates per agent transition received "
+                                      "(rate limiter; 0: the paper's t_n for the task).")
+    pretrain_updates: int = Field(-1, description="GABC pre-training updates on D_demo only "
+                                  "(-1: M_p = 20 rounds × t_m × t_n).")
+    publish_every: int = Field(20, description="Publish weights every N updates.")
+    checkpoint_dir: Path | None = Field(None, description="Where checkpoints go (none: no checkpoints).")
+    checkpoint_every: float = Field(60.0, description="Seconds between checkpoints.")
+    max_updates: int = Field(0, description="Stop after this many updates (0: until stopped).")
+    silence_warn: float = Field(30.0, description="Warn when a live worker sent nothing for this many seconds.")

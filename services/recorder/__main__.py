@@ -1,0 +1,15 @@
+"""`python -m services.recorder` (the same as `hgcr recorder`)."""
+
+import sys
+
+from services.runner import serve
+from services.recorder.loop import run
+from services.recorder.settings import RecorderSettings
+
+
+def main(argv: list[str] | None = None) -> int:
+    return serve("recorder", RecorderSettings, run, sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

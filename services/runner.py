@@ -1,0 +1,38 @@
+"""Start a service: parse its settings (flags over HGCR_* variables), run its loop until SIGTERM/SIGINT."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from typing import Any, Callable
+
+from pydantic import ValidationError
+
+from common.bus.lifecycle import stop_on_signals
+
+log = logging.getLogger(__name__)
+
+
+def serve(name: str, settings_cls: type, run: Callable[[Any, Any], dict[str, Any]], argv: list[str]) -> int:
+    """``hgcr <name> [--flag value ...] [--json]``: exit 0 after a clean stop, 2 on bad settings."""
+    as_json = "--json" in argv
+    argv = [a for a in argv if a != "--json"]
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        settings = settings_cls(_cli_parse_args=argv, _cli_kebab_case=True, _cli_prog_name=f"hgcr {name}",
+                                _cli_exit_on_error=False)
+    except (ValidationError, ValueError) as e:
+        print(f"error: hgcr {name}: {e}", file=sys.stderr)
+        return 2
+    stop = stop_on_signals()
+    try:
+        result = run(settings, stop)
+    except (TimeoutError, FileNotFoundError, ValueError) as e:
+        print(f"error: hgcr {name}: {e}", file=sys.stderr)
+        return 1
+    if as_json:
+        sys.stdout.write(json.dumps(result, default=str) + "\n")
+        sys.stdout.flush()
+    return 0
