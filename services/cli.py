@@ -15,6 +15,8 @@ bench = typer.Typer(help="Benchmarks; each prints one JSON object with --json.",
 sim = typer.Typer(help="The cloth simulator: scripted demonstrations.", no_args_is_help=True)
 app.add_typer(bench, name="bench")
 app.add_typer(sim, name="sim")
+logcmd = typer.Typer(help="MCAP logs: inspect, verify, repair.", no_args_is_help=True)
+app.add_typer(logcmd, name="log")
 
 TASK_HELP = "diagonal-fold, axis-fold or flatten"
 
@@ -148,6 +150,43 @@ def up_cmd(
     console.print(f"logs: {', '.join(result['logs']) or '-'} · checkpoint: {result['checkpoint']} · "
                   f"curve: {result.get('curve_png', '-')} · process logs: {result['process_logs']}")
     emit(result, json_out, "up")
+
+
+@logcmd.command("info")
+def log_info(file: Path = typer.Argument(..., help="An MCAP log."),
+             json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
+    """Messages per key, time span, metadata, and whether the file is complete."""
+    from services.tools import logs
+
+    _run_tool(lambda: logs.info(file), json_out, "log info")
+
+
+@logcmd.command("verify")
+def log_verify(files: list[Path] = typer.Argument(..., help="MCAP logs of one run, in order."),
+               json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
+    """Decode everything and check every sender's seq: counts, first/last seq, gaps, decode errors."""
+    from services.tools import logs
+
+    _run_tool(lambda: logs.verify(files), json_out, "log verify")
+
+
+@logcmd.command("recover")
+def log_recover(src: Path = typer.Argument(..., help="A cut-off MCAP log (its writer was killed)."),
+                dst: Path = typer.Argument(..., help="Where the repaired, complete file goes."),
+                json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
+    """Rewrite every readable message of a cut-off log into a complete MCAP file."""
+    from services.tools import logs
+
+    _run_tool(lambda: logs.recover(src, dst), json_out, "log recover")
+
+
+def _run_tool(fn, json_out: bool, title: str) -> None:
+    try:
+        result = fn()
+    except (FileNotFoundError, ValueError) as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    emit(result, json_out, title)
 
 
 SERVICE = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},

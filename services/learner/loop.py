@@ -155,6 +155,17 @@ class Learner:
     def can_update(self) -> bool:
         return self.ready and len(self.buffer) >= self.s.min_size and self.agent.updates < self.allowed_updates
 
+    def waiting_for(self) -> str:
+        """Why no update can run now ('' if one can)."""
+        if not self.ready:
+            return f"demonstrations ({self.demo_inserts}/{self.s.min_demos} before H is fitted)"
+        if len(self.buffer) < self.s.min_size:
+            return f"replay items ({len(self.buffer)}/{self.s.min_size}, --min-size)"
+        if self.agent.updates >= self.allowed_updates:
+            return (f"agent transitions (rate limit: {self.agent.updates} updates = {self.pretrain} pre-training "
+                    f"+ {self.t_n:g} × {self.agent_inserts} transitions)")
+        return ""
+
     def update(self) -> None:
         pretrain = self.agent.updates < self.pretrain
         batch = self.buffer.sample(self.agent.cfg.batch, demo_only=pretrain)
@@ -207,11 +218,15 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     torch.set_num_threads(1)
     learner = Learner(s)
     ckpt = s.checkpoint_dir / "learner.pt" if s.checkpoint_dir else None
+    resumed = False
     if ckpt is not None:
         s.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         if ckpt.is_file():
             learner.restore(ckpt)
-    if s.preload:
+            resumed = True
+    if s.preload and resumed:
+        log.info("preload skipped: resumed from a checkpoint whose buffers already hold those transitions")
+    elif s.preload:
         learner.preload(s.preload)
     session = open_session()
     watcher = PresenceWatcher(session, s.run)
@@ -238,6 +253,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     start, start_updates = time.monotonic(), learner.agent.updates
     rate_t, rate_u, rate = time.monotonic(), learner.agent.updates, 0.0
     warned: set[str] = set()
+    last_idle_log = time.monotonic() - 25.0
     try:
         while not stop.is_set():
             for key, tr in transitions.drain(2000):
@@ -258,9 +274,12 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                     publish()
             if s.max_updates and learner.agent.updates >= s.max_updates:
                 break
-            if burst == 0:
-                time.sleep(0.005)
             now = time.monotonic()
+            if burst == 0:
+                if now - last_idle_log >= 30.0:
+                    last_idle_log = now
+                    log.info("waiting for %s", learner.waiting_for())
+                time.sleep(0.005)
             if now - rate_t >= 2.0:
                 rate = (learner.agent.updates - rate_u) / (now - rate_t)
                 rate_t, rate_u = now, learner.agent.updates

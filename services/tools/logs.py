@@ -1,0 +1,74 @@
+"""`hgcr log info | verify | recover`: look into MCAP logs, check them for loss, repair cut-off files."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from common.bus.messages import MessageError, decode, kind_for_key
+from common.bus.pubsub import SeqTracker
+from common.mcaplog.reader import LogReader
+from common.mcaplog.writer import recover as recover_file
+
+
+def _exists(path: Path) -> None:
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"log file {path} does not exist")
+
+
+def info(path: Path) -> dict[str, Any]:
+    """Per-key message counts, time span, metadata, and whether the file is complete."""
+    _exists(path)
+    reader = LogReader(path)
+    counts: dict[str, int] = defaultdict(int)
+    first = last = None
+    total = 0
+    for m in reader:
+        counts[m.key] += 1
+        total += 1
+        first = m.log_time if first is None else min(first, m.log_time)
+        last = m.log_time if last is None else max(last, m.log_time)
+    return {"file": str(path), "messages": total, "channels": len(counts), "per_key": dict(sorted(counts.items())),
+            "duration_s": round((last - first) / 1e9, 3) if total else 0.0, "complete": reader.complete,
+            "truncation": reader.truncation, "metadata": reader.metadata}
+
+
+def verify(paths: list[Path]) -> dict[str, Any]:
+    """Decode every message and check each sender's ``seq`` (per key, across the files in order)."""
+    tracker = SeqTracker()
+    errors: dict[str, int] = defaultdict(int)
+    messages = 0
+    truncated = []
+    for path in paths:
+        _exists(path)
+        reader = LogReader(path)
+        for m in reader:
+            messages += 1
+            kind = kind_for_key(m.key)
+            if kind is None:
+                continue
+            try:
+                msg = decode(m.payload, kind)
+            except MessageError:
+                errors[m.key] += 1
+                continue
+            if "/metrics/" in m.key or m.key.endswith("/weights"):
+                continue  # latest-wins keys: gaps there are by design
+            tracker.observe(m.key, msg.seq)
+        if reader.truncation:
+            truncated.append({"file": str(path), "reason": reader.truncation})
+    senders = {key: {"count": st.count, "first_seq": st.first, "last_seq": st.last, "missing": st.missing,
+                     "gaps": [list(g) for g in st.gaps], "restarts": st.restarts, "duplicates": st.duplicates}
+               for key, st in sorted(tracker.senders.items())}
+    return {"files": [str(p) for p in paths], "messages": messages, "senders": senders,
+            "gaps": sum(s["missing"] for s in senders.values()), "decode_errors": sum(errors.values()),
+            "decode_errors_per_key": dict(errors), "truncated": truncated}
+
+
+def recover(src: Path, dst: Path) -> dict[str, Any]:
+    _exists(src)
+    if Path(dst).resolve() == Path(src).resolve():
+        raise ValueError("recover writes a new file: give an output path other than the input")
+    return {"src": str(src), "dst": str(dst), **recover_file(src, dst)}
+

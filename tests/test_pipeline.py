@@ -1,0 +1,159 @@
+"""The distributed pipeline with real processes, a real router and real MCAP files."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from common.bus import keys
+from common.bus.liveliness import PresenceWatcher
+from common.bus.messages import Transition, encode
+from common.bus.pubsub import ReliableSender
+from common.bus.router import free_tcp_endpoint
+from common.mcaplog.reader import LogReader
+from conftest import PYTHON, REPO
+
+
+def hgcr(*args, env=None, timeout=600):
+    return subprocess.run([PYTHON, "-m", "services.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def last_json(out: str) -> dict:
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def demo_transition(i: int, task: str = "diagonal-fold") -> Transition:
+    rng = np.random.default_rng(i)
+    s = np.concatenate([rng.uniform(-0.6, -0.4, 12), [1.0]]).astype(np.float32)
+    return Transition(task=task, episode=f"demo-{i // 2}", step=i % 2, state=s, p_g=0,
+                      delta=np.zeros(3, np.float32), p_p=np.array([-0.5, 0.0, 0.0], np.float32), reward=50.0,
+                      next_state=s, done=i % 2 == 1, policy_version=-1, e_t=0.5, f_t=0.9)
+
+
+@pytest.mark.slow
+def test_up_delivers_and_records_every_transition(tmp_path):
+    out = hgcr("up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5", "--duration", "60",
+               "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless", "--out", str(tmp_path),
+               "--json")
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = last_json(out.stdout)
+    assert set(result["exit_codes"].values()) == {0}, result["exit_codes"]
+    assert len(result["sent"]) == 3 and all(n > 0 for n in result["sent"].values())
+    assert result["sent"] == result["received"] == result["recorded"]
+    assert result["missing"] == 0 and result["decode_errors"] == 0
+    assert result["updates"] > 0 and result["weights_version"] > 1 and result["test_rewards"]
+    verify = hgcr("log", "verify", *result["logs"], "--json")
+    v = last_json(verify.stdout)
+    assert v["gaps"] == 0 and v["decode_errors"] == 0
+    for key, n in result["sent"].items():
+        assert v["senders"][key]["first_seq"] == 0 and v["senders"][key]["last_seq"] == n - 1
+    assert (tmp_path / "test_rewards.png").is_file() and (tmp_path / "checkpoints" / "learner.pt").is_file()
+
+
+def _start_learner(child_env, run, *extra):
+    return subprocess.Popen([PYTHON, "-m", "services.learner", "--run", run, "--depth", "2", "--json", *extra],
+                            cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(session, run, worker, timeout=60):
+    watcher = PresenceWatcher(session, run)
+    try:
+        assert watcher.wait_for(lambda alive: worker in alive, timeout), f"{worker} did not come up"
+    finally:
+        watcher.close()
+
+
+def test_learner_counts_bad_payloads_and_keeps_every_good_one(session, child_env):
+    run = "bad"
+    proc = _start_learner(child_env, run, "--min-demos", "4")
+    try:
+        _wait_for(session, run, "learner/learner-0")
+        key = keys.transitions(run, "demo", "w0")
+        good = ReliableSender(session, key)
+        good_tr = demo_transition(0)
+        wrong_version = msgpack.unpackb(encode(good_tr))
+        wrong_version["v"] = 99
+        nan_reward = msgpack.unpackb(encode(good_tr))
+        nan_reward["reward"] = float("nan")
+        wrong_shape = msgpack.unpackb(encode(good_tr))
+        wrong_shape["state"]["shape"] = [5]
+        bad = [b"\x00\xffgarbage", msgpack.packb(wrong_version), msgpack.packb(nan_reward),
+               msgpack.packb(wrong_shape), b""]
+        for i in range(10):
+            good.put(demo_transition(i))
+            good.flush()
+            session.put(key, bad[i % len(bad)])
+            session.put(keys.episodes(run, "demo", "w0"), b"not an episode")
+        good.close()
+        time.sleep(2.0)
+        assert proc.poll() is None  # still running
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err[-2000:]
+        result = last_json(out)
+        assert result["received_per_sender"] == {key: 10}
+        assert result["decode_errors"] == 20 and result["missing"] == 0
+        assert "bad message" in err and "`reward`" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_learner_resumes_from_its_checkpoint(session, child_env, tmp_path):
+    from common.mcaplog.dataset import DatasetWriter
+
+    demos = tmp_path / "demos.mcap"
+    with DatasetWriter(demos, run="offline", source="demo", worker="w0") as w:
+        for i in range(8):
+            w.add(demo_transition(i))
+    ckpt = tmp_path / "ckpt"
+    args = ("--preload", str(demos), "--checkpoint-dir", str(ckpt), "--min-demos", "4", "--min-size", "4",
+            "--publish-every", "10")
+    first = _start_learner(child_env, "resume", *args, "--max-updates", "30")
+    out, err = first.communicate(timeout=120)
+    assert first.returncode == 0, err[-2000:]
+    a = last_json(out)
+    assert a["updates"] == 30 and a["demos"] == 8 and (ckpt / "learner.pt").is_file()
+    second = _start_learner(child_env, "resume", *args, "--max-updates", "50")
+    out, err = second.communicate(timeout=120)
+    assert second.returncode == 0, err[-2000:]
+    b = last_json(out)
+    assert "resumed from" in err and "preload skipped" in err
+    assert b["updates"] == 50 and b["weights_version"] > a["weights_version"]
+    assert b["demos"] == a["demos"] and b["buffer"] == a["buffer"]  # restored, not loaded twice
+
+
+def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_completes(session, child_env, tmp_path):
+    run = "rec"
+    proc = subprocess.Popen([PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path)], cwd=REPO,
+                            env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(session, run, "recorder/recorder-0")
+        sender = ReliableSender(session, keys.transitions(run, "actor", "a0"))
+        for i in range(4000):  # flatten-sized transitions: several 256 KiB chunks
+            tr = demo_transition(i)
+            sender.put(tr)
+        sender.close()
+        time.sleep(2.0)
+    finally:
+        proc.kill()  # SIGKILL: no footer, no summary
+        proc.wait(30)
+    (path,) = tmp_path.glob("rec-*.mcap")
+    reader = LogReader(path)
+    seqs = [m for m in reader]
+    assert len(seqs) > 1000 and not reader.complete
+    fixed = tmp_path / "fixed.mcap"
+    out = hgcr("log", "recover", str(path), str(fixed), "--json")
+    assert out.returncode == 0, out.stderr
+    assert last_json(out.stdout)["messages"] == len(seqs)
+    info = last_json(hgcr("log", "info", str(fixed), "--json").stdout)
+    assert info["complete"] and info["messages"] == len(seqs)
+    v = last_json(hgcr("log", "verify", str(fixed), "--json").stdout)
+    assert v["gaps"] == 0 and v["senders"][keys.transitions(run, "actor", "a0")]["first_seq"] == 0
