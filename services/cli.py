@@ -152,6 +152,23 @@ def up_cmd(
     emit(result, json_out, "up")
 
 
+@app.command("replay")
+def replay_cmd(
+    files: list[Path] = typer.Argument(..., help="MCAP logs, played in the order given."),
+    topics: str = typer.Option("hgcr/**", help="Zenoh key expression of the channels to play."),
+    speed: float = typer.Option(1.0, help="Playback rate (2 = twice as fast)."),
+    as_fast_as_possible: bool = typer.Option(False, "--as-fast-as-possible", help="Ignore the log's timing."),
+    start: float = typer.Option(0.0, min=0, help="Skip the first S seconds of the log."),
+    loop: bool = typer.Option(False, "--loop", help="Play again from the start until Ctrl-C."),
+    run: str | None = typer.Option(None, help="Publish under hgcr/<run>/ instead of the recorded run."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Republish MCAP logs onto Zenoh with their original timing (reliable, blocking publishers)."""
+    from services.tools import replay as player
+
+    _run_tool(lambda: player.replay(files, topics, speed, as_fast_as_possible, start, loop, run), json_out, "replay")
+
+
 @logcmd.command("info")
 def log_info(file: Path = typer.Argument(..., help="An MCAP log."),
              json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:

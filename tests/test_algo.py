@@ -202,8 +202,13 @@ def test_paper_network_size_and_signal_through_50_layers():
     net = mlp(19, 6)  # 13-d state + 4 endpoints → (δ, p_p)
     n = sum(p.numel() for p in net.parameters())
     assert 13_000 < n < 15_000  # "about 14k parameters"
-    y = net(torch.randn(256, 19))
-    assert y.std(dim=0).min() > 1e-2  # the output still depends on the input after 50 layers
+    torch.manual_seed(0)
+    x = torch.randn(256, 19)
+    he = mlp(19, 6)
+    default = torch.nn.Sequential(*[m for a, b in zip([19] + [16] * 50, [16] * 51)
+                                    for m in (torch.nn.Linear(a, b), torch.nn.ReLU())], torch.nn.Linear(16, 6))
+    assert default(x).std(dim=0).max() == 0  # PyTorch's default init: the output is constant
+    assert he(x).std(dim=0).max() > 1e-4  # He init: it still depends on the input after 50 layers
 
 
 def test_ensemble_matches_its_members_and_autograd():

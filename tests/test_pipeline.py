@@ -62,6 +62,16 @@ def _start_learner(child_env, run, *extra):
                             cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def _finish(proc, timeout=120):
+    """communicate(), killing the process if it does not end in time (no stray learners)."""
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+
+
 def _wait_for(session, run, worker, timeout=60):
     watcher = PresenceWatcher(session, run)
     try:
@@ -117,12 +127,12 @@ def test_learner_resumes_from_its_checkpoint(session, child_env, tmp_path):
     args = ("--preload", str(demos), "--checkpoint-dir", str(ckpt), "--min-demos", "4", "--min-size", "4",
             "--publish-every", "10")
     first = _start_learner(child_env, "resume", *args, "--max-updates", "30")
-    out, err = first.communicate(timeout=120)
+    out, err = _finish(first)
     assert first.returncode == 0, err[-2000:]
     a = last_json(out)
     assert a["updates"] == 30 and a["demos"] == 8 and (ckpt / "learner.pt").is_file()
     second = _start_learner(child_env, "resume", *args, "--max-updates", "50")
-    out, err = second.communicate(timeout=120)
+    out, err = _finish(second)
     assert second.returncode == 0, err[-2000:]
     b = last_json(out)
     assert "resumed from" in err and "preload skipped" in err
@@ -157,3 +167,75 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_complet
     assert info["complete"] and info["messages"] == len(seqs)
     v = last_json(hgcr("log", "verify", str(fixed), "--json").stdout)
     assert v["gaps"] == 0 and v["senders"][keys.transitions(run, "actor", "a0")]["first_seq"] == 0
+
+
+def _metrics(session, run):
+    from common.bus.messages import Metrics, decode
+
+    latest = {}
+
+    def on_sample(sample):
+        try:
+            m = decode(sample.payload.to_bytes(), Metrics)
+        except Exception:
+            return
+        latest[f"{m.service}/{m.id}"] = m.values
+
+    return latest, session.declare_subscriber(keys.metrics_all(run), on_sample)
+
+
+def _until(predicate, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.mark.slow
+def test_actor_killed_mid_episode_then_restarted(session, child_env, tmp_path):
+    from common.mcaplog.dataset import DatasetWriter
+
+    run = "crash"
+    demos = tmp_path / "demos.mcap"
+    with DatasetWriter(demos, run="offline", source="demo", worker="w0") as w:
+        for i in range(8):
+            w.add(demo_transition(i))
+    learner = _start_learner(child_env, run, "--preload", str(demos), "--min-demos", "4", "--min-size", "4")
+    latest, sub = _metrics(session, run)
+
+    def actor():
+        return subprocess.Popen([PYTHON, "-m", "services.actor", "--run", run, "--worker", "a", "--test-every", "0",
+                                 "--json"], cwd=REPO, env=child_env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+
+    other = subprocess.Popen([PYTHON, "-m", "services.actor", "--run", run, "--worker", "b", "--test-every", "0"],
+                             cwd=REPO, env=child_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = actor()
+    try:
+        _until(lambda: latest.get("actor/a", {}).get("transitions", 0) >= 3, 120, "actor a's transitions")
+        first.kill()  # SIGKILL mid-episode (an episode is 2 actions; it is in the middle of one most of the time)
+        first.wait(10)
+        before = latest["learner/learner-0"]["updates"]
+        _until(lambda: latest["learner/learner-0"]["workers"] == 2, 30, "the learner to see actor a leave")
+        _until(lambda: latest["learner/learner-0"]["updates"] > before, 60, "the learner to keep learning")
+        version = latest["learner/learner-0"]["weights_version"]
+        second = actor()
+        _until(lambda: latest.get("actor/a", {}).get("episodes", 0) >= 2, 120, "the restarted actor's episodes")
+        assert latest["actor/a"]["policy_version"] >= version  # it fetched the newest weights
+        second.send_signal(signal.SIGTERM)
+        out, err = second.communicate(timeout=60)
+        assert second.returncode == 0, err[-2000:]
+    finally:
+        for p in (first, other):
+            if p.poll() is None:
+                p.kill()
+        other.wait(10)
+        learner.send_signal(signal.SIGTERM)
+        out, err = learner.communicate(timeout=60)
+        sub.undeclare()
+    assert learner.returncode == 0, err[-2000:]
+    assert "worker actor/a left" in err and "worker actor/a joined (join #2)" in err
+    result = last_json(out)
+    assert result["received_per_sender"][keys.transitions(run, "actor", "a")] >= 5

@@ -54,6 +54,9 @@ class TestResult:
     returns: list[float]
     updates: int
     seconds: float
+    bc_active: float = float("nan")
+    """Share of demonstration samples on which the Q filter let BC act, over the updates since the
+    previous test (how much the critic still rates the demonstrations above the actor)."""
 
     @property
     def mean(self) -> float:
@@ -115,8 +118,13 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
     agent.fit_grasp()  # lines 2–4
     out = TrainLog()
 
+    bc = {"active": 0, "demos": 0}
+
     def test(round_: int) -> None:
         result = run_test(agent, test_env, schedule, round_)
+        if bc["demos"]:
+            result.bc_active = bc["active"] / bc["demos"]
+        bc["active"] = bc["demos"] = 0
         out.tests.append(result)
         log.info("test after %d rounds: %.2f", round_, result.mean)
         if on_test:
@@ -143,6 +151,8 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
                 batch = buffer.sample(agent.cfg.batch, demo_only=pretrain)
                 losses = agent.update(batch, pretrain=pretrain)
                 buffer.update_priorities(batch.index, losses.td_error.numpy())
+                bc["active"] += int(losses.bc_mask.sum())
+                bc["demos"] += int(batch.demo.sum())
                 out.updates += 1
             agent.version += 1
             state, t = next_state, t + 1

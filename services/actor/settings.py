@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import re
+import socket
 from typing import Literal
 
 from pydantic import Field
@@ -14,7 +17,8 @@ class ActorSettings(BaseSettings):
     run: str = "default"
     task: str = "diagonal-fold"
     mode: Literal["simple", "challenging"] = "simple"
-    worker: str = Field("actor-0", description="Worker id: the last part of this actor's keys.")
+    worker: str = Field(default_factory=lambda: default_worker(),
+                        description="Worker id: the last part of this actor's keys (default: host name and pid).")
     policy: Literal["learned", "oracle"] = Field(
         "learned", description="learned: the learner's weights; oracle: scripted demonstrations (source demo).")
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
@@ -22,3 +26,9 @@ class ActorSettings(BaseSettings):
     test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")
     weights_timeout: float = Field(120.0, description="Seconds to wait for the first weights.")
     sim_self_collision: bool = False
+
+
+def default_worker() -> str:
+    """Unique per process and per container (compose replicas differ in host name)."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"

@@ -134,6 +134,7 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
         "demo_episodes": demo_episodes, "epochs": epochs, "test_rounds": [t.round for t in lg.tests],
         "test_rewards": [round(m, 3) for m in means],
         "test_rewards_all": [[round(r, 3) for r in t.rewards] for t in lg.tests],
+        "bc_active": [None if np.isnan(t.bc_active) else round(t.bc_active, 3) for t in lg.tests],
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
         "config": asdict(config), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"), "curve_png": str(png),
