@@ -221,6 +221,7 @@ def test_actor_killed_mid_episode_then_restarted(session, child_env, tmp_path):
         _until(lambda: latest["learner/learner-0"]["workers"] == 2, 30, "the learner to see actor a leave")
         _until(lambda: latest["learner/learner-0"]["updates"] > before, 60, "the learner to keep learning")
         version = latest["learner/learner-0"]["weights_version"]
+        latest.pop("actor/a")  # from now on, only the restarted actor's metrics
         second = actor()
         _until(lambda: latest.get("actor/a", {}).get("episodes", 0) >= 2, 120, "the restarted actor's episodes")
         assert latest["actor/a"]["policy_version"] >= version  # it fetched the newest weights
