@@ -72,6 +72,21 @@ def bench_learner(
     emit(result, json_out, "bench learner")
 
 
+@bench.command("pipeline")
+def bench_pipeline(
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+    actors: int = typer.Option(8, min=1, help="Synthetic actor processes."),
+    seconds: float = typer.Option(10.0, min=1, help="How long the actors send."),
+    subscribers: int = typer.Option(16, min=1, help="Weights subscribers."),
+) -> None:
+    """Learner ingest and recorder rates from N synthetic actors, weights fan-out latency, raw Zenoh rate."""
+    from services.tools import pipebench
+
+    with console.status(f"{actors} synthetic actors → learner + recorder, then weights to {subscribers} subscribers…"):
+        result = pipebench.run(actors, seconds, subscribers)
+    emit(result, json_out, "bench pipeline")
+
+
 @app.command("train")
 def train_cmd(
     algo: str = typer.Option("1", help="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg)."),

@@ -359,3 +359,18 @@ def test_policy_weights_reproduce_the_policy_elsewhere(algo):
     broken.pop("state_std")
     with pytest.raises(ValueError, match="state_std"):
         other.load_policy_weights(broken, selector)
+
+
+def test_sum_tree_single_and_batched_updates_agree():
+    from common.algo.replay import SumTree
+
+    rng = np.random.default_rng(0)
+    a, b = SumTree(37), SumTree(37)
+    idx, val = rng.integers(0, 37, 200), rng.uniform(0, 5, 200)
+    for i, v in zip(idx, val):
+        a.update(np.array([i]), np.array([v]))
+    last = {int(i): v for i, v in zip(idx, val)}
+    b.update(np.array(list(last)), np.array(list(last.values())))
+    assert np.allclose(a.tree, b.tree) and a.total == pytest.approx(sum(last.values()))
+    u = np.linspace(0, a.total, 50, endpoint=False)
+    assert (a.find(u) == b.find(u)).all()

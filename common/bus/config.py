@@ -9,6 +9,7 @@ single-machine setup never reach another interface.
 from __future__ import annotations
 
 import json
+import time
 import logging
 from pathlib import Path
 from typing import Annotated, Literal
@@ -79,3 +80,18 @@ def open_session(settings: BusSettings | None = None) -> zenoh.Session:
     settings = settings or BusSettings.from_env()
     log.info("opening zenoh session (%s)", settings.describe())
     return zenoh.open(settings.zenoh_config())
+
+
+CLOSE_GRACE_S = 1.0
+"""How long `close_session` lets Zenoh drain its transmit queue."""
+
+
+def close_session(session: zenoh.Session, grace: float = CLOSE_GRACE_S) -> None:
+    """Close ``session`` without losing what was just put.
+
+    ``put`` returns once Zenoh has queued a sample, and closing a session drops what is still queued
+    (measured: about 5,000 of 44,000 transitions sent at full rate by two processes that closed right after
+    their last put). Waiting ``grace`` seconds lets the queue drain first.
+    """
+    time.sleep(grace)
+    session.close()

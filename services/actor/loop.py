@@ -14,7 +14,7 @@ import zenoh
 
 from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
 from common.bus import keys
-from common.bus.config import open_session
+from common.bus.config import close_session, open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
 from common.bus.messages import POLICY_SCRIPTED, MessageError, Weights, decode
@@ -159,4 +159,4 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
         metrics.close()
         env.close()
         del token
-        session.close()
+        close_session(session)

@@ -24,7 +24,7 @@ from common.algo.adder import NStepAdder, Step
 from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
 from common.algo.replay import PrioritizedReplay
 from common.bus import keys
-from common.bus.config import open_session
+from common.bus.config import close_session, open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
 from common.bus.messages import Episode, Transition, Weights
@@ -312,4 +312,4 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             except Exception:  # closing after the session died must not hide the real error
                 log.debug("close failed", exc_info=True)
         del token
-        session.close()
+        close_session(session)

@@ -11,7 +11,7 @@ import zenoh
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.bus import keys
-from common.bus.config import open_session
+from common.bus.config import close_session, open_session
 from common.mcaplog.reader import LogReader
 from services.tools.output import console
 
@@ -78,6 +78,6 @@ def replay(files: list[Path], topics: str = "hgcr/**", speed: float = 1.0, fast:
         for pub in publishers.values():
             pub.undeclare()
         if own:
-            session.close()
+            close_session(session)
     return {"published": sum(per_key.values()), "per_key": dict(per_key), "loops": loops,
             "wall_s": round(time.monotonic() - wall0, 3), "files": [str(f) for f in files]}

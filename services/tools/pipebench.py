@@ -1,0 +1,195 @@
+"""`hgcr bench pipeline`: synthetic actors into a real learner's ingest path and the recorder, weights
+fan-out latency, and the raw Zenoh rate of the same payload measured in the same run."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.bus import keys
+from common.bus.config import BusSettings, close_session, open_session
+from common.bus.liveliness import PresenceWatcher
+from common.bus.messages import Metrics, MessageError, Weights, decode, encode
+from common.bus.pubsub import LatestSender, ReliableSender
+from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+from services.tools.busbench import bus_rate, sample_transition
+
+RUN = "bench"
+
+
+def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, release: Any, out: Any) -> None:
+    """Publish real flatten transitions (no simulation) as fast as the reliable sender allows."""
+    session = open_session(BusSettings(connect=[endpoint]))
+    rng = np.random.default_rng(abs(hash(worker)) % 2**32)
+    msgs = [sample_transition(rng, i) for i in range(256)]
+    sender = ReliableSender(session, keys.transitions(RUN, "actor", worker), maxsize=4096)
+    ready.wait(60)
+    deadline = time.monotonic() + seconds
+    n = 0
+    while time.monotonic() < deadline:
+        msg = msgs[n & 255]
+        msg.step, msg.done = n % 10, n % 10 == 9
+        sender.put(msg)
+        n += 1
+    sender.flush()
+    out.put(n)
+    # Zenoh holds a backlog (BLOCK back-pressure) that closing the session would drop: stay open until
+    # the learner and the recorder report everything received
+    release.wait(300)
+    sender.close()
+    close_session(session)
+
+
+def _weights_subscribers(endpoint: str, sessions: int, count: int, ready: Any, out: Any) -> None:
+    """``sessions`` subscriber sessions in one process; each records receive time − sender time."""
+    opened = [open_session(BusSettings(connect=[endpoint])) for _ in range(sessions)]
+    lat: list[float] = []
+    subs = []
+    for s in opened:
+        def on_sample(sample: zenoh.Sample) -> None:
+            now = time.time_ns()
+            try:
+                msg = decode(sample.payload.to_bytes(), Weights)
+            except MessageError:
+                return
+            lat.append((now - msg.t) / 1e6)
+        subs.append(s.declare_subscriber(keys.weights(RUN), on_sample))
+    ready.set()
+    deadline = time.monotonic() + 60
+    while len(lat) < sessions * count and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    for s in opened:
+        s.close()
+    out.put(lat)
+
+
+class _Metrics:
+    def __init__(self, session: zenoh.Session) -> None:
+        self.latest: dict[str, dict[str, float]] = {}
+        self.sub = session.declare_subscriber(keys.metrics_all(RUN), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            m = decode(sample.payload.to_bytes(), Metrics)
+        except MessageError:
+            return
+        self.latest[f"{m.service}/{m.id}"] = dict(m.values)
+
+    def get(self, who: str, name: str) -> float:
+        return self.latest.get(who, {}).get(name, 0.0)
+
+
+def _weights_message() -> Weights:
+    from common.algo.hgcr import ActionScale, HGCRDDPG
+
+    agent = HGCRDDPG(1, 13, 4, ActionScale(0.06, np.array([-0.75, -0.25, 0.0]), np.array([-0.25, 0.25, 0.15])))
+    agent.selector.add(np.zeros(13), 0)
+    actor, selector = agent.policy_weights()
+    return Weights(version=1, algo="1", task="diagonal-fold", actor=actor, selector=selector)
+
+
+def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100) -> dict[str, Any]:
+    raw = bus_rate(100_000)
+    endpoint = free_tcp_endpoint()
+    ctx = mp.get_context("spawn")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ZENOH_")}
+    env["ZENOH_CONNECT"] = endpoint
+    tmp = Path(tempfile.mkdtemp(prefix="hgcr-bench-"))
+    with EmbeddedRouter(endpoint):
+        session = open_session(BusSettings(connect=[endpoint]))
+        metrics = _Metrics(session)
+        watcher = PresenceWatcher(session, RUN)
+        learner = subprocess.Popen([sys.executable, "-m", "services.learner", "--run", RUN, "--task", "flatten",
+                                    "--min-demos", str(10**9), "--json"], env=env, stdout=subprocess.PIPE,
+                                   stderr=open(tmp / "learner.log", "w"), text=True)
+        recorder = subprocess.Popen([sys.executable, "-m", "services.recorder", "--run", RUN, "--out", str(tmp),
+                                     "--include-metrics", "false", "--json"], env=env, stdout=subprocess.PIPE,
+                                    stderr=open(tmp / "recorder.log", "w"), text=True)
+        try:
+            if not watcher.wait_for(lambda a: {"learner/learner-0", "recorder/recorder-0"} <= a, 120):
+                raise RuntimeError(f"learner or recorder did not start; see {tmp}")
+            # ingest: N synthetic actors for `seconds`
+            ready, release, out = ctx.Event(), ctx.Event(), ctx.Queue()
+            procs = [ctx.Process(target=_synthetic_actor,
+                                 args=(endpoint, f"synth-{i}", seconds, ready, release, out))
+                     for i in range(actors)]
+            for p in procs:
+                p.start()
+            time.sleep(3.0)  # sessions open
+            start = time.monotonic()
+            ready.set()
+            sent = sum(out.get(timeout=seconds + 120) for _ in procs)
+            deadline = time.monotonic() + 120
+            t_learner = t_recorder = None
+            while time.monotonic() < deadline and (t_learner is None or t_recorder is None):
+                if t_learner is None and metrics.get("learner/learner-0", "received") >= sent:
+                    t_learner = time.monotonic()
+                if t_recorder is None and metrics.get("recorder/recorder-0", "messages") >= sent:
+                    t_recorder = time.monotonic()
+                time.sleep(0.05)
+            release.set()
+            for p in procs:
+                p.join(30)
+            ingest = sent / ((t_learner or time.monotonic()) - start)
+            recorded = sent / ((t_recorder or time.monotonic()) - start)
+            # weights fan-out: `subscribers` sessions in processes of 4
+            per = 4
+            ready2, out2 = ctx.Event(), ctx.Queue()
+            groups = [ctx.Process(target=_weights_subscribers,
+                                  args=(endpoint, min(per, subscribers - i), weights_messages, ready2, out2))
+                      for i in range(0, subscribers, per)]
+            for g in groups:
+                g.start()
+            ready2.wait(60)
+            time.sleep(3.0)
+            pub = LatestSender(session, keys.weights(RUN))
+            w = _weights_message()
+            for _ in range(weights_messages):
+                pub.put(w)
+                time.sleep(0.02)
+            lat = [x for _ in groups for x in out2.get(timeout=120)]
+            for g in groups:
+                g.join(30)
+            pub.close()
+        finally:
+            for p in (learner, recorder):
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            results = []
+            for p in (learner, recorder):
+                try:
+                    o, _ = p.communicate(timeout=60)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    o, _ = p.communicate()
+                lines = [line for line in (o or "").splitlines() if line.startswith("{")]
+                results.append(json.loads(lines[-1]) if lines else {})
+            watcher.close()
+            metrics.sub.undeclare()
+            session.close()
+    received = sum(results[0].get("received_per_sender", {}).values())
+    lat_arr = np.array(lat) if lat else np.array([np.nan])
+    return {
+        "ingest_transitions_per_s": round(ingest, 1),
+        "raw_zenoh_msgs_per_s": round(raw["bus_msgs_per_s"], 1),
+        "ratio": round(ingest / raw["bus_msgs_per_s"], 4),
+        "weights_latency_ms_p50": round(float(np.percentile(lat_arr, 50)), 2),
+        "weights_latency_ms_p99": round(float(np.percentile(lat_arr, 99)), 2),
+        "recorder_msgs_per_s": round(recorded, 1),
+        "actors": actors, "sent": sent, "received_by_learner": received, "lost": sent - received,
+        "recorded": int(results[1].get("messages", 0)), "weights_subscribers": subscribers,
+        "weights_received": len(lat), "weights_bytes": len(encode(w)),
+        "seconds": seconds,
+    }
