@@ -212,6 +212,16 @@ def log_recover(src: Path = typer.Argument(..., help="A cut-off MCAP log (its wr
     _run_tool(lambda: logs.recover(src, dst), json_out, "log recover")
 
 
+@logcmd.command("export")
+def log_export(src: Path = typer.Argument(..., help="An MCAP log of this project (msgpack channels)."),
+               foxglove: Path = typer.Option(..., "--foxglove", help="Write a Foxglove-readable MCAP here."),
+               json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
+    """JSON channels with jsonschema (Foxglove cannot decode msgpack); camera frames as foxglove.CompressedImage."""
+    from services.tools import logs
+
+    _run_tool(lambda: logs.export_foxglove(src, foxglove), json_out, "log export")
+
+
 def _run_tool(fn, json_out: bool, title: str) -> None:
     try:
         result = fn()
