@@ -39,9 +39,11 @@ services:
       <<: *run
       HGCR_ALGO: "1"
       HGCR_CHECKPOINT_DIR: /data/checkpoints
+      HGCR_CATCH_UP: '["/data/logs"]'   # what was sent while the learner was down, from the recorder's files
       HGCR_MIN_DEMOS: "20"
     volumes:
       - checkpoints:/data/checkpoints
+      - logs:/data/logs:ro
     depends_on: [zenoh, recorder]
     stop_grace_period: 60s
 

@@ -63,8 +63,7 @@ def test_compose_services_run_as_local_processes_and_do_their_job(tmp_path, rout
         env["HGCR_MIN_DEMOS"] = "6"
         env["HGCR_EPISODES"] = env.get("HGCR_EPISODES", "0") if name != "oracle_demo" else "5"
         for k, v in env.items():
-            if v.startswith("/data/"):
-                env[k] = str(tmp_path / v.removeprefix("/data/"))
+            env[k] = v.replace("/data/", f"{tmp_path}/")
         replicas = svc.get("deploy", {}).get("replicas", 1)
         for i in range(replicas):
             procs[f"{name}-{i}"] = subprocess.Popen(

@@ -240,3 +240,46 @@ def test_actor_killed_mid_episode_then_restarted(session, child_env, tmp_path):
     assert "worker actor/a left" in err and "worker actor/a joined (join #2)" in err
     result = last_json(out)
     assert result["received_per_sender"][keys.transitions(run, "actor", "a")] >= 5
+
+
+def test_restarted_learner_catches_up_from_the_recorders_log(session, child_env, tmp_path):
+    run = "catchup"
+    logs, ckpt = tmp_path / "logs", tmp_path / "ckpt"
+    recorder = subprocess.Popen([PYTHON, "-m", "services.recorder", "--run", run, "--out", str(logs),
+                                 "--flush-every", "0.5"], cwd=REPO, env=child_env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+    args = ("--checkpoint-dir", str(ckpt), "--min-demos", "1000", "--catch-up", str(logs), "--catch-up-wait", "1.5")
+    key = keys.transitions(run, "demo", "w0")
+    try:
+        _wait_for(session, run, "recorder/recorder-0")
+        first = _start_learner(child_env, run, *args)
+        _wait_for(session, run, "learner/learner-0")
+        time.sleep(2.0)  # past its catch-up
+        sender = ReliableSender(session, key)
+        for i in range(20):
+            sender.put(demo_transition(i))
+        sender.flush()
+        time.sleep(1.0)
+        first.send_signal(signal.SIGTERM)
+        a = last_json(_finish(first)[0])
+        assert a["received_per_sender"] == {key: 20}
+        for i in range(20, 50):  # while no learner is up
+            sender.put(demo_transition(i))
+        sender.flush()
+        time.sleep(1.5)  # the recorder flushes them
+        second = _start_learner(child_env, run, *args)
+        _wait_for(session, run, "learner/learner-0")
+        time.sleep(2.5)
+        for i in range(50, 60):  # live again
+            sender.put(demo_transition(i))
+        sender.close()
+        time.sleep(1.0)
+        second.send_signal(signal.SIGTERM)
+        out, err = _finish(second)
+        b = last_json(out)
+        assert "caught up 30 transitions" in err
+        assert b["received_per_sender"] == {key: 60} and b["missing"] == 0 and b["duplicates"] >= 20
+        assert b["demos"] == 60  # the buffers hold every transition exactly once
+    finally:
+        recorder.send_signal(signal.SIGTERM)
+        recorder.wait(30)

@@ -194,13 +194,15 @@ class Inbox:
     LOG_FIRST_ERRORS = 20
 
     def __init__(self, session: zenoh.Session, key_expr: str, on_message: Handler | None = None,
-                 kind: type[Message] | None = None, maxsize: int = 0) -> None:
+                 kind: type[Message] | None = None, maxsize: int = 0, check_seq: bool = True) -> None:
         self.key_expr = key_expr
         self.kind = kind
         self.received = 0
         self.errors: dict[str, int] = defaultdict(int)
         self.last_error = ""
         self.seq = SeqTracker()
+        self.check_seq = check_seq
+        """False where the receiver tracks seq itself (the learner, which also reads logs)."""
         self._lock = threading.Lock()
         self._on_message = on_message
         self._fifo: queue.Queue[tuple[str, Any]] | None = None if on_message else queue.Queue(maxsize)
@@ -219,7 +221,7 @@ class Inbox:
             return
         with self._lock:
             self.received += 1
-            missing = self.seq.observe(key, msg.seq)
+            missing = self.seq.observe(key, msg.seq) if self.check_seq else 0
         if missing:
             log.warning("%s: %d message(s) missing before seq %d", key, missing, msg.seq)
         try:

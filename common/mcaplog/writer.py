@@ -82,6 +82,10 @@ class LogWriter:
         self.messages += 1
         self.bytes += len(payload)
 
+    def flush(self) -> None:
+        """End the chunk in progress and write it out, so that readers (and a crash) see everything so far."""
+        self._writer.flush()
+
     @property
     def file_bytes(self) -> int:
         return self._file.tell()

@@ -13,6 +13,7 @@ import os
 import threading
 import time
 from collections import defaultdict, deque
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +28,10 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
-from common.bus.messages import Episode, Transition, Weights
-from common.bus.pubsub import Inbox, LatestSender
+from common.bus.messages import Episode, MessageError, Transition, Weights, decode
+from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
 from common.mcaplog.dataset import read_transitions
+from common.mcaplog.reader import LogReader
 from common.sim.env import DELTA_MAX, PLACE_Z_MAX
 from common.sim.rewards import advances_task, reward, task_error
 from common.sim.world import SimConfig
@@ -72,6 +74,9 @@ class Learner:
         self.demo_inserts = 0
         self.rejected = 0
         self.dropped_demos = 0
+        self.duplicates = 0
+        self.seq = SeqTracker()
+        self.last_t: dict[str, int] = {}
         self.failed = 0
         self.lag: deque[int] = deque(maxlen=200)
         self.test_rewards: list[tuple[int, float]] = []
@@ -87,8 +92,15 @@ class Learner:
             if self.rejected <= 10:
                 log.warning("%s: transition for task %s ignored (this learner trains %s)", key, tr.task, self.s.task)
             return
+        if key in self.last_t and tr.t <= self.last_t[key] and tr.seq <= self.last_seq[key]:
+            self.duplicates += 1  # already ingested (from the live stream or from the logs)
+            return
+        missing = self.seq.observe(key, tr.seq)
+        if missing:
+            log.warning("%s: %d transition(s) missing before seq %d", key, missing, tr.seq)
         self.received[key] += 1
         self.last_seq[key] = tr.seq
+        self.last_t[key] = tr.t
         self.last_seen[key] = time.monotonic()
         demo = source == "demo"
         e_prev = task_error(self.s.task, tr.state[: 3 * self.spec.endpoints].reshape(-1, 3), float(tr.state[-1]))
@@ -135,6 +147,31 @@ class Learner:
             self.buffer.add(item)
         log.info("preloaded %d transitions from %d file(s): %d demonstrations", n, len(paths), self.demo_inserts)
         return n
+
+    def catch_up(self, paths: list[Path]) -> int:
+        """Ingest what the recorder logged and this learner has not seen (e.g. while it was down)."""
+        files: list[Path] = []
+        for p in paths:
+            p = Path(p)
+            files += sorted(p.glob("*.mcap")) if p.is_dir() else ([p] if p.is_file() else [])
+        if not files:
+            log.warning("catch-up: no MCAP files in %s", ", ".join(map(str, paths)))
+            return 0
+        before, bad = sum(self.received.values()), 0
+        for path in files:
+            for m in LogReader(path, "hgcr/*/transitions/**"):
+                if keys.parse(m.key).run != self.s.run:
+                    continue
+                try:
+                    tr = decode(m.payload, Transition)
+                except MessageError:
+                    bad += 1
+                    continue
+                self.ingest(m.key, tr)
+        got = sum(self.received.values()) - before
+        log.info("caught up %d transitions from %d log file(s) (%d already held, %d undecodable)", got, len(files),
+                 self.duplicates, bad)
+        return got
 
     def maybe_ready(self) -> bool:
         """Fit the normaliser and H once enough demonstrations are in (Algorithm 1, lines 1–4)."""
@@ -185,7 +222,8 @@ class Learner:
     def checkpoint(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
         torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(),
-                    "received": dict(self.received), "last_seq": dict(self.last_seq),
+                    "received": dict(self.received), "last_seq": dict(self.last_seq), "last_t": dict(self.last_t),
+                    "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
                     "agent_inserts": self.agent_inserts, "demo_inserts": self.demo_inserts,
                     "test_rewards": self.test_rewards, "ready": self.ready}, tmp)
         os.replace(tmp, path)
@@ -196,6 +234,9 @@ class Learner:
         self.buffer.load_state_dict(d["buffer"])
         self.received.update(d["received"])
         self.last_seq.update(d["last_seq"])
+        self.last_t.update(d.get("last_t", {}))
+        self.seq.senders = {k: SenderSeq(**{**v, "gaps": [tuple(g) for g in v["gaps"]]})
+                            for k, v in d.get("seq", {}).items()}
         self.agent_inserts, self.demo_inserts = int(d["agent_inserts"]), int(d["demo_inserts"])
         self.test_rewards = [tuple(x) for x in d["test_rewards"]]
         self.ready = bool(d["ready"])
@@ -210,7 +251,8 @@ class Learner:
                 "allowed_updates": self.allowed_updates, "ready": float(self.ready),
                 "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
                 "test_episodes": len(self.test_rewards), "rejected": self.rejected,
-                "dropped_demos": self.dropped_demos, "failed": self.failed,
+                "dropped_demos": self.dropped_demos, "failed": self.failed, "duplicates": self.duplicates,
+                "missing": self.seq.missing,
                 "mean_train_return": float(np.mean(self.train_returns)) if self.train_returns else 0.0}
 
 
@@ -230,7 +272,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         learner.preload(s.preload)
     session = open_session()
     watcher = PresenceWatcher(session, s.run)
-    transitions = Inbox(session, keys.transitions_all(s.run), kind=Transition)
+    transitions = Inbox(session, keys.transitions_all(s.run), kind=Transition, check_seq=False)
     episodes = Inbox(session, keys.episodes_all(s.run), kind=Episode)
     weights_pub = LatestSender(session, keys.weights(s.run))
     latest: dict[str, bytes] = {}
@@ -242,6 +284,9 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     queryable = session.declare_queryable(keys.weights_latest(s.run), on_query)
     metrics = MetricsPublisher(session, s.run, "learner", s.ident)
     token = declare_presence(session, s.run, "learner", s.ident)  # alive = subscribed
+    if s.catch_up:  # subscribed first, so everything after this point also arrives live (deduplicated)
+        stop.wait(s.catch_up_wait)
+        learner.catch_up(s.catch_up)
 
     def publish() -> None:
         learner.agent.version += 1
@@ -290,7 +335,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                         log.warning("%s is alive but sent nothing for %.0f s (hung simulator?)", worker, now - seen)
             values = learner.status()
             values.update(updates_per_s=rate, decode_errors=transitions.decode_errors + episodes.decode_errors,
-                          missing=transitions.seq.missing, workers=len(watcher.alive))
+                          workers=len(watcher.alive))
             metrics.maybe(values)
             if ckpt is not None and now - last_ckpt >= s.checkpoint_every:
                 learner.checkpoint(ckpt)
@@ -298,7 +343,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         if ckpt is not None:
             learner.checkpoint(ckpt)
         result = learner.status()
-        result.update(received_per_sender=dict(learner.received), missing=transitions.seq.missing,
+        result.update(received_per_sender=dict(learner.received),
                       decode_errors=transitions.decode_errors + episodes.decode_errors,
                       test_rewards=[r for _, r in learner.test_rewards],
                       updates_per_s=(learner.agent.updates - start_updates) / max(time.monotonic() - start, 1e-9))

@@ -30,5 +30,9 @@ class LearnerSettings(BaseSettings):
     publish_every: int = Field(20, description="Publish weights every N updates.")
     checkpoint_dir: Path | None = Field(None, description="Where checkpoints go (none: no checkpoints).")
     checkpoint_every: float = Field(60.0, description="Seconds between checkpoints.")
+    catch_up: list[Path] = Field([], description="Recorder log folders or files: on start, transitions the "
+                                 "learner has not seen (sent while it was down) are read from them.")
+    catch_up_wait: float = Field(3.0, description="Seconds to wait after subscribing before reading the logs "
+                                 "(longer than the recorder's flush interval).")
     max_updates: int = Field(0, description="Stop after this many updates (0: until stopped).")
     silence_warn: float = Field(30.0, description="Warn when a live worker sent nothing for this many seconds.")

@@ -73,8 +73,14 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
     sub = session.declare_subscriber(keys.run_all(s.run), recorder.on_sample)
     token = declare_presence(session, s.run, "recorder", s.ident)  # alive = subscribed
     metrics = MetricsPublisher(session, s.run, "recorder", s.ident)
+    last_flush = time.monotonic()
     try:
         while not stop.wait(0.5):
+            if time.monotonic() - last_flush >= s.flush_every:
+                last_flush = time.monotonic()
+                with recorder.lock:
+                    if recorder.writer is not None:
+                        recorder.writer.flush()
             with recorder.lock:
                 values = {"messages": recorder.messages, "bytes": recorder.bytes, "files": len(recorder.files)}
                 values.update({f"count:{k}": v for k, v in recorder.per_key.items() if "/transitions/" in k})

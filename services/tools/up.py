@@ -71,6 +71,7 @@ def plan(c: UpConfig) -> list[Proc]:
         Proc("learner", "learner", _service_cmd(
             "learner", *common, "--task", c.task, "--mode", c.mode, "--algo", c.algo, "--seed", str(c.seed),
             "--depth", str(c.depth), "--width", str(c.width), "--checkpoint-dir", str(c.out / "checkpoints"),
+            "--catch-up", str(c.out / "logs"),
             "--min-demos", str(max(1, min(20, c.demo_workers * c.demo_episodes)) if c.demo_workers else 1))),
     ]
     for i in range(c.demo_workers):
