@@ -249,6 +249,7 @@ class Learner:
                 "buffer": len(self.buffer), "demos": self.buffer.demo_count, "d_grasp": len(self.agent.selector),
                 "received": sum(self.received.values()), "agent_inserts": self.agent_inserts,
                 "allowed_updates": self.allowed_updates, "ready": float(self.ready),
+                "behind": max(0, self.allowed_updates - self.agent.updates),
                 "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
                 "test_episodes": len(self.test_rewards), "rejected": self.rejected,
                 "dropped_demos": self.dropped_demos, "failed": self.failed, "duplicates": self.duplicates,
@@ -299,6 +300,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     rate_t, rate_u, rate = time.monotonic(), learner.agent.updates, 0.0
     warned: set[str] = set()
     last_idle_log = time.monotonic() - 25.0
+    last_behind_log = 0.0
     try:
         while not stop.is_set():
             for key, tr in transitions.drain(2000):
@@ -320,7 +322,12 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             if s.max_updates and learner.agent.updates >= s.max_updates:
                 break
             now = time.monotonic()
-            if burst == 0:
+            behind = learner.allowed_updates - learner.agent.updates
+            if burst and behind > 20 * learner.t_n and now - last_behind_log >= 30.0:
+                last_behind_log = now
+                log.warning("learning is %d updates behind the data (t_n = %g per agent transition, %.0f updates/s): "
+                            "fewer actors, smaller networks (--depth) or --updates-per-insert would match them",
+                            behind, learner.t_n, rate)
                 if now - last_idle_log >= 30.0:
                     last_idle_log = now
                     log.info("waiting for %s", learner.waiting_for())

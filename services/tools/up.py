@@ -120,7 +120,7 @@ class Status:
                           f"{v.get('test_reward', float('nan')):.1f}",
                           f"buffer {v.get('buffer', 0):.0f} (demos {v.get('demos', 0):.0f}) · {v.get('updates', 0):.0f} "
                           f"updates · {v.get('updates_per_s', 0):.0f}/s · weights v{v.get('weights_version', 0):.0f} · "
-                          f"lag {v.get('policy_lag', 0):.1f} · workers {v.get('workers', 0):.0f}")
+                          f"lag {v.get('policy_lag', 0):.1f} · behind {v.get('behind', 0):.0f} · workers {v.get('workers', 0):.0f}")
             else:
                 v = values.get("recorder/recorder-0", {})
                 t.add_row(p.name, state, f"{v.get('messages', 0):.0f} msgs", "", "", "",
