@@ -37,7 +37,10 @@ class LogReader:
     in `metadata` as they are passed; `truncation` says why reading stopped early, or is None.
     """
 
-    def __init__(self, path: str | Path, keys: str | None = None) -> None:
+    def __init__(self, path: str | Path, keys: str | None = None, live: bool = False) -> None:
+        """``live``: the file may still be being written, so an end without footer is expected
+        (logged at debug level instead of as a warning)."""
+        self.live = live
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"MCAP log {self.path} does not exist")
@@ -68,7 +71,7 @@ class LogReader:
                     break
                 except (McapError, EOFError, struct.error, ValueError, OSError) as e:
                     self.truncation = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-                    log.warning("%s is cut off after %d complete records (%s)", self.path,
+                    (log.debug if self.live else log.warning)("%s is cut off after %d complete records (%s)", self.path,
                                 len(self.channels), self.truncation)
                     break
                 except Exception as e:  # zstd errors and the like from a damaged chunk

@@ -159,7 +159,7 @@ class Learner:
             return 0
         before, bad = sum(self.received.values()), 0
         for path in files:
-            for m in LogReader(path, "hgcr/*/transitions/**"):
+            for m in LogReader(path, "hgcr/*/transitions/**", live=True):
                 if keys.parse(m.key).run != self.s.run:
                     continue
                 try:
@@ -328,6 +328,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                 log.warning("learning is %d updates behind the data (t_n = %g per agent transition, %.0f updates/s): "
                             "fewer actors, smaller networks (--depth) or --updates-per-insert would match them",
                             behind, learner.t_n, rate)
+            if burst == 0:
                 if now - last_idle_log >= 30.0:
                     last_idle_log = now
                     log.info("waiting for %s", learner.waiting_for())
