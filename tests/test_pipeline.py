@@ -283,3 +283,51 @@ def test_restarted_learner_catches_up_from_the_recorders_log(session, child_env,
     finally:
         recorder.send_signal(signal.SIGTERM)
         recorder.wait(30)
+
+
+def test_actor_skips_bad_weights_and_acts_with_good_ones(session, child_env):
+    from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
+    from common.bus.messages import Weights
+    from common.bus.pubsub import Inbox
+    from services.learner.loop import workspace
+
+    run = "badweights"
+    lo, hi = workspace("diagonal-fold")
+    agent = HGCRDDPG(1, 13, 4, ActionScale(0.06, lo, hi), HGCRConfig(depth=2))
+    agent.selector.add(np.zeros(13), 0)
+    agent.fit_grasp()
+    actor, selector = agent.policy_weights()
+    good = Weights(version=3, algo="1", task="diagonal-fold", actor=actor, selector=selector,
+                   meta={"depth": "2", "width": "16"})
+    misshapen = Weights(version=9, algo="1", task="diagonal-fold",
+                        actor={k: v[..., :1] if v.ndim else v for k, v in actor.items()}, selector=selector,
+                        meta={"depth": "2", "width": "16"})
+    transitions = Inbox(session, keys.transitions_all(run), kind=Transition)
+    proc = subprocess.Popen([PYTHON, "-m", "services.actor", "--run", run, "--worker", "a", "--episodes", "4",
+                             "--test-every", "0", "--json"], cwd=REPO, env=child_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(session, run, "actor/a")
+        time.sleep(1.0)
+        for payload in (b"junk", msgpack.packb({"v": 1, "kind": "weights"}), encode(good)):
+            session.put(keys.weights(run), payload)
+            time.sleep(0.3)
+        time.sleep(1.0)
+        session.put(keys.weights(run), encode(misshapen))  # arrives mid-run: rejected, v3 kept
+        out, err = _finish(proc, 180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    result = last_json(out)
+    assert result["episodes"] == 4 and result["policy_version"] == 3
+    assert result["weights_decode_errors"] == 2 and result["weights_rejected"] == 1
+    assert "rejected" in err and {m.policy_version for _, m in transitions.drain()} == {3}
+    transitions.close()
+
+
+def test_actor_without_a_learner_says_so_and_exits(child_env):
+    out = subprocess.run([PYTHON, "-m", "services.actor", "--run", "nolearner", "--weights-timeout", "2"], cwd=REPO,
+                         env=child_env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1
+    assert "no weights on hgcr/nolearner/weights after 2 s" in out.stderr and "learner" in out.stderr

@@ -42,6 +42,7 @@ class PolicyHolder:
         self.env, self.seed = env, seed
         self.agent: HGCRDDPG | None = None
         self.version = -1
+        self.rejected = 0
         self._pending: Weights | None = None
         self._lock = threading.Lock()
         self.ready = threading.Event()
@@ -71,6 +72,7 @@ class PolicyHolder:
         try:
             self.agent.load_policy_weights(msg.actor, msg.selector)
         except ValueError as e:
+            self.rejected += 1
             log.error("weights version %d rejected: %s", msg.version, e)
             return
         self.version = msg.version
@@ -143,6 +145,8 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             counts["episodes"] += 1
             counts["sim_errors"] += bool(result.error)
             counts["policy_version"] = holder.version
+            counts["weights_rejected"] = holder.rejected
+            counts["weights_decode_errors"] = inbox.decode_errors if inbox is not None else 0
             if test:
                 counts["test_episodes"] += 1
                 counts["last_test_reward"] = result.transitions[-1].reward
