@@ -22,6 +22,8 @@ class TaskSpec:
     """13 for the folds (4 corners in 3-D + f_t), 28 for flattening (8 points, centre, f_t)."""
     t_m: int
     """Maximum number of grasp-and-place actions in simple mode (challenging mode halves it)."""
+    t_n: int
+    """Policy updates per interaction in the paper's training (Section IV.A)."""
 
     def max_actions(self, mode: str) -> int:
         if mode == "simple":
@@ -32,9 +34,9 @@ class TaskSpec:
 
 
 TASKS: dict[str, TaskSpec] = {
-    "diagonal-fold": TaskSpec("diagonal-fold", endpoints=4, state_dim=13, t_m=2),
-    "axis-fold": TaskSpec("axis-fold", endpoints=4, state_dim=13, t_m=4),
-    "flatten": TaskSpec("flatten", endpoints=8, state_dim=28, t_m=10),
+    "diagonal-fold": TaskSpec("diagonal-fold", endpoints=4, state_dim=13, t_m=2, t_n=80),
+    "axis-fold": TaskSpec("axis-fold", endpoints=4, state_dim=13, t_m=4, t_n=40),
+    "flatten": TaskSpec("flatten", endpoints=8, state_dim=28, t_m=10, t_n=20),
 }
 MODES = ("simple", "challenging")
 

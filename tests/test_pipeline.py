@@ -289,10 +289,11 @@ def test_actor_skips_bad_weights_and_acts_with_good_ones(session, child_env):
     from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
     from common.bus.messages import Weights
     from common.bus.pubsub import Inbox
-    from services.learner.loop import workspace
+    from common.sim.env import workspace_box
+    from common.sim.world import SimConfig
 
     run = "badweights"
-    lo, hi = workspace("diagonal-fold")
+    lo, hi = workspace_box(SimConfig.for_task("diagonal-fold"))
     agent = HGCRDDPG(1, 13, 4, ActionScale(0.06, lo, hi), HGCRConfig(depth=2))
     agent.selector.add(np.zeros(13), 0)
     agent.fit_grasp()

@@ -33,6 +33,14 @@ DELTA_MAX = 0.06
 PLACE_Z_MAX = 0.15
 
 
+def workspace_box(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The placement box (low, high corners) on the table of ``config``, robot base frame."""
+    c = config
+    lo = np.array([c.centre[0] - c.table_half, c.centre[1] - c.table_half, 0.0], np.float32)
+    hi = np.array([c.centre[0] + c.table_half, c.centre[1] + c.table_half, PLACE_Z_MAX], np.float32)
+    return lo, hi
+
+
 class ClothEnv(gym.Env):
     """One cloth task in one PyBullet world. See the module docstring for spaces."""
 
@@ -57,10 +65,7 @@ class ClothEnv(gym.Env):
         self.disturbances = disturbances
         self.render_mode = render_mode
         self.world = ClothWorld(sim or SimConfig.for_task(task))
-        c = self.world.config
-        lo = np.array([c.centre[0] - c.table_half, c.centre[1] - c.table_half, 0.0], np.float32)
-        hi = np.array([c.centre[0] + c.table_half, c.centre[1] + c.table_half, PLACE_Z_MAX], np.float32)
-        self.workspace = (lo, hi)
+        lo, hi = self.workspace = workspace_box(self.world.config)
         self.observation_space = spaces.Box(-5.0, 5.0, (self.spec_task.state_dim,), np.float32)
         self.action_space = spaces.Dict({
             "p_g": spaces.Discrete(self.spec_task.endpoints),

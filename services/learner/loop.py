@@ -32,7 +32,7 @@ from common.bus.messages import Episode, MessageError, Transition, Weights, deco
 from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
 from common.mcaplog.dataset import read_transitions
 from common.mcaplog.reader import LogReader
-from common.sim.env import DELTA_MAX, PLACE_Z_MAX
+from common.sim.env import DELTA_MAX, workspace_box
 from common.sim.rewards import advances_task, reward, task_error
 from common.sim.world import SimConfig
 from common.tasks import task_spec
@@ -40,16 +40,7 @@ from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
 
-UPDATES_PER_STEP = {"diagonal-fold": 80, "axis-fold": 40, "flatten": 20}
 T_Z = 0.01
-
-
-def workspace(task: str) -> tuple[np.ndarray, np.ndarray]:
-    """The placement box of the cloth env for ``task`` (without building a PyBullet world)."""
-    c = SimConfig.for_task(task)
-    lo = np.array([c.centre[0] - c.table_half, c.centre[1] - c.table_half, 0.0])
-    hi = np.array([c.centre[0] + c.table_half, c.centre[1] + c.table_half, PLACE_Z_MAX])
-    return lo, hi
 
 
 class Learner:
@@ -58,12 +49,12 @@ class Learner:
     def __init__(self, s: LearnerSettings) -> None:
         self.s = s
         self.spec = task_spec(s.task)
-        lo, hi = workspace(s.task)
+        lo, hi = workspace_box(SimConfig.for_task(s.task))
         self.agent = HGCRDDPG(s.algo, self.spec.state_dim, self.spec.endpoints, ActionScale(DELTA_MAX, lo, hi),
                               HGCRConfig(depth=s.depth, width=s.width), seed=s.seed)
         self.buffer = PrioritizedReplay(self.spec.state_dim, seed=s.seed)
         self.adder = NStepAdder(self.agent.cfg.n_step, self.agent.cfg.gamma)
-        self.t_n = s.updates_per_insert or UPDATES_PER_STEP[s.task]
+        self.t_n = s.updates_per_insert or self.spec.t_n
         self.pretrain = (s.pretrain_updates if s.pretrain_updates >= 0
                          else 20 * self.spec.max_actions(s.mode) * int(self.t_n))
         self.ready = False

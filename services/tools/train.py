@@ -21,8 +21,6 @@ from common.sim.env import DELTA_MAX, ClothEnv
 from common.tasks import task_spec
 from services.tools.output import console
 
-UPDATES_PER_STEP = {"diagonal-fold": 80, "axis-fold": 40, "flatten": 20}
-"""t_n of the paper for each task."""
 
 
 def load_demos(path: Path, task: str, episodes: int) -> list[list[dict[str, Any]]]:
@@ -100,7 +98,7 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, ActionScale(DELTA_MAX, lo, hi),
                      config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
-                        updates_per_step=updates_per_step or UPDATES_PER_STEP[task], test_episodes=test_episodes)
+                        updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     bar = Progress(TextColumn(f"train {agent.variant.name} {task}/{mode}"), BarColumn(), MofNCompleteColumn(),
