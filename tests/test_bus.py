@@ -109,7 +109,7 @@ def test_reliable_sender_raises_backpressure_instead_of_waiting_forever(session)
         sender.put(transition(1))
     blocked = ReliableSender.__new__(ReliableSender)
     import queue
-    blocked.key, blocked.seq, blocked._error = "k", 0, None
+    blocked.key, blocked.seq, blocked._error, blocked.window = "k", 0, None, None
     blocked._queue = queue.Queue(1)
     blocked._queue.put(b"x")
     t0 = time.monotonic()
@@ -150,3 +150,32 @@ def test_liveliness_reports_join_and_sigkill_as_leave(session, child_env):
     assert late.wait_for(lambda alive: alive == {"learner/0"}, 5)
     token.undeclare()
     assert watcher.wait_for(lambda alive: not alive, 5)
+
+
+
+def test_window_holds_a_sender_until_the_receiver_acks(session):
+    import time
+
+    from busprocs import transition
+    from common.bus import keys
+    from common.bus.messages import Ack
+    from common.bus.pubsub import Backpressure, LatestSender, ReliableSender
+
+    key = keys.transitions("win", "actor", "a")
+    sender = ReliableSender(session, key, window=5, ack_timeout=30)
+    for i in range(20):  # no ack yet: no receiver known, the window does not apply
+        sender.put(transition(i), timeout=1)
+    acks = LatestSender(session, keys.acks_for(key))
+    deadline = time.monotonic() + 10
+    while sender.acked != 14 and time.monotonic() < deadline:  # acks are DROP: the learner repeats them
+        acks.put(Ack(receiver="learner-0", ingested=14))
+        time.sleep(0.05)
+    assert sender.acked == 14
+    # seqs 15..19 are the 5 the window allows beyond the ack: seq 20 must wait for credit
+    with pytest.raises(Backpressure, match="unacknowledged"):
+        sender.put(transition(20), timeout=0.5)
+    acks.put(Ack(receiver="learner-0", ingested=16))
+    sender.put(transition(20), timeout=5)  # credit again
+    assert sender.acked == 16 and sender.seq == 21
+    acks.close()
+    sender.close()

@@ -112,6 +112,7 @@ STRATEGIES = {
     m.Transition: transitions(), m.Episode: episodes(), m.Weights: weights(), m.Metrics: metrics(),
     m.CameraFrame: camera_frames(), m.CameraInfo: camera_infos(), m.PerceptionState: perception_states(),
     m.RobotCommand: robot_commands(), m.RobotResult: robot_results(), m.RobotState: robot_states(),
+    m.Ack: st.builds(lambda r, i: m.Ack(receiver=r, ingested=i), name, st.integers(-1, 2**40)),
 }
 
 
@@ -224,6 +225,7 @@ SAMPLES = [
     m.Weights(version=2, algo="hgcr-ddpg", task="flatten", actor={"l0.w": np.ones((2, 3), np.float32)},
               selector={"m": np.zeros(4, np.float32)}),
     m.Metrics(service="learner", id="0", values={"updates_per_s": 50.0}),
+    m.Ack(receiver="learner-0", ingested=41),
     m.CameraFrame(cam="top", stream="color", format="jpeg", width=4, height=3, data=b"\xff\xd8jpeg"),
     m.CameraInfo(cam="top", width=640, height=480, K=np.eye(3), D=np.zeros(5), T_base_cam=np.eye(4)),
     m.PerceptionState(cam="top", task="diagonal-fold", frame_seq=9, state=np.zeros(13, np.float32),

@@ -56,6 +56,19 @@ def episodes_all(run: str) -> str:
     return f"{run_prefix(run)}/episodes/**"
 
 
+def acks(run: str, source: str, worker: str) -> str:
+    """The learner's acknowledgement of one sender's transitions (its flow-control credit)."""
+    return f"{run_prefix(run)}/acks/{_one_of('source', source, SOURCES)}/{_chunk('worker', worker)}"
+
+
+def acks_for(transitions_key: str) -> str:
+    """The ack key that answers a ``transitions/<source>/<worker>`` key."""
+    k = parse(transitions_key)
+    if k.family != "transitions" or len(k.parts) != 2:
+        raise ValueError(f"{transitions_key!r} is not a transitions/<source>/<worker> key")
+    return acks(k.run, *k.parts)
+
+
 def weights(run: str) -> str:
     return f"{run_prefix(run)}/weights"
 

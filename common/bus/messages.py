@@ -271,6 +271,18 @@ class Metrics(Message, tag="metrics"):
             _check_finite(f"values.{key}", value)
 
 
+class Ack(Message, tag="ack"):
+    """The learner's credit to one sender: every transition up to ``ingested`` is in its buffers."""
+
+    receiver: str
+    ingested: int
+
+    NAMES = ("receiver",)
+
+    def check(self) -> None:
+        _check_range("ingested", self.ingested, -1)
+
+
 class CameraFrame(Message, tag="camera_frame"):
     """One encoded image: colour as JPEG/PNG, depth as 16-bit PNG in units of ``depth_scale`` metres."""
 
@@ -397,11 +409,11 @@ class RobotState(Message, tag="robot_state"):
 
 
 KINDS: tuple[type[Message], ...] = (
-    Transition, Episode, Weights, Metrics, CameraFrame, CameraInfo, PerceptionState,
+    Transition, Episode, Weights, Metrics, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotResult, RobotState,
 )
 AnyMessage = Union[
-    Transition, Episode, Weights, Metrics, CameraFrame, CameraInfo, PerceptionState,
+    Transition, Episode, Weights, Metrics, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotResult, RobotState,
 ]
 
@@ -471,6 +483,7 @@ _FAMILY_KINDS: dict[str, type[Message]] = {
     "episodes": Episode,
     "weights": Weights,
     "metrics": Metrics,
+    "acks": Ack,
     "perception": PerceptionState,
 }
 _ROBOT_KINDS: dict[str, type[Message]] = {

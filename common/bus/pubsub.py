@@ -34,12 +34,29 @@ class Backpressure(RuntimeError):
 
 
 class ReliableSender:
-    """One key, reliable and lossless: stamps ``seq``/``t``, encodes, and queues for a sender thread."""
+    """One key, reliable and lossless: stamps ``seq``/``t``, encodes, and queues for a sender thread.
+
+    With ``window`` (transitions keys), at most that many messages may be ahead of the receiver's
+    last ``Ack`` on ``acks/<source>/<worker>``: ``put`` waits for credit instead of letting Zenoh's
+    queues overflow (under sustained overload a router closes a congested transport and messages are
+    lost). Until a first ack arrives, or when acks stop for ``ack_timeout`` s (no learner), the window
+    is not applied, so a sender never waits on a receiver that is not there.
+    """
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
-                 priority: zenoh.Priority = zenoh.Priority.DATA) -> None:
+                 priority: zenoh.Priority = zenoh.Priority.DATA, window: int | None = None,
+                 ack_timeout: float = 10.0) -> None:
         self.key = key
         self.seq = 0
+        self.window, self.ack_timeout = window, ack_timeout
+        self.acked: int | None = None
+        self._ack_at = 0.0
+        self._credit = threading.Condition()
+        self._ack_sub = None
+        if window is not None:
+            from common.bus.keys import acks_for
+
+            self._ack_sub = session.declare_subscriber(acks_for(key), self._on_ack)
         self._publisher = session.declare_publisher(
             key,
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -51,10 +68,37 @@ class ReliableSender:
         self._thread = threading.Thread(target=self._drain, name=f"send {key}", daemon=True)
         self._thread.start()
 
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        from common.bus.messages import Ack
+
+        try:
+            ack = decode(sample.payload.to_bytes(), Ack)
+        except MessageError as e:
+            log.warning("bad ack on %s: %s", sample.key_expr, e)
+            return
+        with self._credit:
+            if self.acked is None or ack.ingested > self.acked or ack.ingested < self.seq - 2 * (self.window or 0):
+                self.acked = ack.ingested  # (a restarted receiver may ack less than before)
+            self._ack_at = time.monotonic()
+            self._credit.notify_all()
+
+    def _wait_for_credit(self, timeout: float | None) -> None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._credit:
+            while (self.acked is not None and self.seq - self.acked > self.window
+                   and time.monotonic() - self._ack_at < self.ack_timeout):
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    raise Backpressure(f"{self.key}: {self.seq - self.acked} messages unacknowledged "
+                                       f"(window {self.window}) after {timeout} s")
+                self._credit.wait(0.1 if left is None else min(left, 0.1))
+
     def put(self, msg: Message, timeout: float | None = 30.0) -> int:
         """Stamp and queue ``msg``; return its ``seq``. Raises `Backpressure` after ``timeout`` s."""
         if self._error is not None:
             raise RuntimeError(f"sender for {self.key} failed: {self._error}") from self._error
+        if self.window is not None:
+            self._wait_for_credit(timeout)
         msg.seq = self.seq
         msg.t = time.time_ns()
         payload = encode(msg)
@@ -83,6 +127,8 @@ class ReliableSender:
         self.flush(timeout)
         self._queue.put(_STOP)
         self._thread.join(timeout)
+        if self._ack_sub is not None:
+            self._ack_sub.undeclare()
         self._publisher.undeclare()
 
     def _drain(self) -> None:

@@ -106,7 +106,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                    sim=replace(SimConfig.for_task(s.task), self_collision=s.sim_self_collision))
     holder = PolicyHolder(env, episode_seed(s.seed, s.worker, -1))
     inbox = None
-    transitions = ReliableSender(session, keys.transitions(s.run, source, s.worker))
+    transitions = ReliableSender(session, keys.transitions(s.run, source, s.worker), window=s.window)
     episodes = ReliableSender(session, keys.episodes(s.run, source, s.worker))
     metrics = MetricsPublisher(session, s.run, source, s.worker)
     counts = {"transitions": 0, "episodes": 0, "test_episodes": 0, "last_return": 0.0, "last_test_reward": 0.0,

@@ -24,6 +24,7 @@ class ActorSettings(BaseSettings):
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
     episodes: int = Field(0, description="Stop after this many episodes (0: until stopped).")
     test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")
+    window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
     weights_timeout: float = Field(120.0, description="Seconds to wait for the first weights.")
     sim_self_collision: bool = False
 

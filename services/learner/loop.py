@@ -28,7 +28,7 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
-from common.bus.messages import Episode, MessageError, Transition, Weights, decode
+from common.bus.messages import Ack, Episode, MessageError, Transition, Weights, decode
 from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
 from common.mcaplog.dataset import read_transitions
 from common.mcaplog.reader import LogReader
@@ -280,6 +280,20 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         stop.wait(s.catch_up_wait)
         learner.catch_up(s.catch_up)
 
+    ack_senders: dict[str, LatestSender] = {}
+    acked: dict[str, int] = {}
+
+    def send_acks() -> None:
+        """Credit for each sender's window: the last seq now in the buffers (DROP, latest wins)."""
+        for key, seq in list(learner.last_seq.items()):
+            if acked.get(key) == seq or keys.parse(key).run != s.run:
+                continue
+            sender = ack_senders.get(key)
+            if sender is None:
+                sender = ack_senders[key] = LatestSender(session, keys.acks_for(key))
+            sender.put(Ack(receiver=s.ident, ingested=seq))
+            acked[key] = seq
+
     def publish() -> None:
         learner.agent.version += 1
         latest["payload"] = weights_pub.put(learner.weights())
@@ -292,6 +306,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     warned: set[str] = set()
     last_idle_log = time.monotonic() - 25.0
     last_behind_log = 0.0
+    last_ack = 0.0
     try:
         while not stop.is_set():
             for key, tr in transitions.drain(2000):
@@ -313,6 +328,9 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             if s.max_updates and learner.agent.updates >= s.max_updates:
                 break
             now = time.monotonic()
+            if now - last_ack >= s.ack_every:
+                last_ack = now
+                send_acks()
             behind = learner.allowed_updates - learner.agent.updates
             if burst and behind > 20 * learner.t_n and now - last_behind_log >= 30.0:
                 last_behind_log = now
@@ -349,6 +367,8 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         metrics.maybe({k: v for k, v in learner.status().items()}, force=True)
         return result
     finally:
+        for sender in ack_senders.values():
+            sender.close()
         for closer in (transitions.close, episodes.close, weights_pub.close, queryable.undeclare, watcher.close,
                        metrics.close):
             try:

@@ -34,5 +34,6 @@ class LearnerSettings(BaseSettings):
                                  "learner has not seen (sent while it was down) are read from them.")
     catch_up_wait: float = Field(3.0, description="Seconds to wait after subscribing before reading the logs "
                                  "(longer than the recorder's flush interval).")
+    ack_every: float = Field(0.2, description="Seconds between acknowledgements to the senders (their credit).")
     max_updates: int = Field(0, description="Stop after this many updates (0: until stopped).")
     silence_warn: float = Field(30.0, description="Warn when a live worker sent nothing for this many seconds.")

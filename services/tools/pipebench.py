@@ -26,6 +26,8 @@ from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 from services.tools.busbench import bus_rate, sample_transition
 
 RUN = "bench"
+WINDOW = 500
+"""Each synthetic actor's flow-control window (transitions ahead of the learner's ack)."""
 
 
 def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, release: Any, out: Any) -> None:
@@ -33,7 +35,7 @@ def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, rel
     session = open_session(BusSettings(connect=[endpoint]))
     rng = np.random.default_rng(abs(hash(worker)) % 2**32)
     msgs = [sample_transition(rng, i) for i in range(256)]
-    sender = ReliableSender(session, keys.transitions(RUN, "actor", worker), maxsize=4096)
+    sender = ReliableSender(session, keys.transitions(RUN, "actor", worker), maxsize=4096, window=WINDOW)
     ready.wait(60)
     deadline = time.monotonic() + seconds
     n = 0
