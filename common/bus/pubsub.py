@@ -39,8 +39,9 @@ class ReliableSender:
     With ``window`` (transitions keys), at most that many messages may be ahead of the receiver's
     last ``Ack`` on ``acks/<source>/<worker>``: ``put`` waits for credit instead of letting Zenoh's
     queues overflow (under sustained overload a router closes a congested transport and messages are
-    lost). Until a first ack arrives, or when acks stop for ``ack_timeout`` s (no learner), the window
-    is not applied, so a sender never waits on a receiver that is not there.
+    lost). Until a first ack arrives, or when the ack has not advanced for ``ack_timeout`` s (no
+    learner any more, or what was in flight is lost), the window is not applied, so a sender never
+    waits on a receiver that is not there.
     """
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
@@ -50,6 +51,8 @@ class ReliableSender:
         self.seq = 0
         self.window, self.ack_timeout = window, ack_timeout
         self.acked: int | None = None
+        self.window_lapses = 0
+        """How often ``put`` went ahead without credit because the ack had not advanced for ack_timeout s."""
         self._ack_at = 0.0
         self._credit = threading.Condition()
         self._ack_sub = None
@@ -79,7 +82,7 @@ class ReliableSender:
         with self._credit:
             if self.acked is None or ack.ingested > self.acked or ack.ingested < self.seq - 2 * (self.window or 0):
                 self.acked = ack.ingested  # (a restarted receiver may ack less than before)
-            self._ack_at = time.monotonic()
+                self._ack_at = time.monotonic()
             self._credit.notify_all()
 
     def _wait_for_credit(self, timeout: float | None) -> None:
@@ -92,6 +95,12 @@ class ReliableSender:
                     raise Backpressure(f"{self.key}: {self.seq - self.acked} messages unacknowledged "
                                        f"(window {self.window}) after {timeout} s")
                 self._credit.wait(0.1 if left is None else min(left, 0.1))
+            if (self.acked is not None and self.seq - self.acked > self.window
+                    and time.monotonic() - self._ack_at >= self.ack_timeout):
+                self.window_lapses += 1
+                if self.window_lapses == 1:
+                    log.warning("%s: the ack stayed at %d for %.0f s; sending without the window until it moves",
+                                self.key, self.acked, self.ack_timeout)
 
     def put(self, msg: Message, timeout: float | None = 30.0) -> int:
         """Stamp and queue ``msg``; return its ``seq``. Raises `Backpressure` after ``timeout`` s."""

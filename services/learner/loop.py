@@ -281,18 +281,21 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         learner.catch_up(s.catch_up)
 
     ack_senders: dict[str, LatestSender] = {}
-    acked: dict[str, int] = {}
+    acked: dict[str, tuple[int, float]] = {}
 
     def send_acks() -> None:
-        """Credit for each sender's window: the last seq now in the buffers (DROP, latest wins)."""
+        """Credit for each sender's window: the last seq now in the buffers. Acks are DROP (latest
+        wins), so an unchanged one is repeated every second: a dropped ack must not stall its sender."""
+        now = time.monotonic()
         for key, seq in list(learner.last_seq.items()):
-            if acked.get(key) == seq or keys.parse(key).run != s.run:
+            last = acked.get(key)
+            if (last is not None and last[0] == seq and now - last[1] < 1.0) or keys.parse(key).run != s.run:
                 continue
             sender = ack_senders.get(key)
             if sender is None:
                 sender = ack_senders[key] = LatestSender(session, keys.acks_for(key))
             sender.put(Ack(receiver=s.ident, ingested=seq))
-            acked[key] = seq
+            acked[key] = (seq, now)
 
     def publish() -> None:
         learner.agent.version += 1

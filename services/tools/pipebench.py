@@ -37,15 +37,19 @@ def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, rel
     msgs = [sample_transition(rng, i) for i in range(256)]
     sender = ReliableSender(session, keys.transitions(RUN, "actor", worker), maxsize=4096, window=WINDOW)
     ready.wait(60)
+    sender.put(msgs[0])  # start once the learner acknowledges this sender, so the window applies
+    first = time.monotonic() + 30
+    while sender.acked is None and time.monotonic() < first:
+        time.sleep(0.01)
     deadline = time.monotonic() + seconds
-    n = 0
+    n = 1
     while time.monotonic() < deadline:
         msg = msgs[n & 255]
         msg.step, msg.done = n % 10, n % 10 == 9
         sender.put(msg)
         n += 1
     sender.flush()
-    out.put(n)
+    out.put((n, sender.window_lapses, sender.acked))
     # Zenoh holds a backlog (BLOCK back-pressure) that closing the session would drop: stay open until
     # the learner and the recorder report everything received
     release.wait(300)
@@ -132,7 +136,9 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             time.sleep(3.0)  # sessions open
             start = time.monotonic()
             ready.set()
-            sent = sum(out.get(timeout=seconds + 120) for _ in procs)
+            per_actor = [out.get(timeout=seconds + 120) for _ in procs]
+            sent = sum(n for n, _, _ in per_actor)
+            lapses = sum(lapse for _, lapse, _ in per_actor)
             deadline = time.monotonic() + 120
             t_learner = t_recorder = None
             while time.monotonic() < deadline and (t_learner is None or t_recorder is None):
@@ -190,7 +196,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         "weights_latency_ms_p50": round(float(np.percentile(lat_arr, 50)), 2),
         "weights_latency_ms_p99": round(float(np.percentile(lat_arr, 99)), 2),
         "recorder_msgs_per_s": round(recorded, 1),
-        "actors": actors, "sent": sent, "received_by_learner": received, "lost": sent - received,
+        "actors": actors, "window": WINDOW, "window_lapses": lapses, "sent": sent, "received_by_learner": received, "lost": sent - received,
         "recorded": int(results[1].get("messages", 0)), "weights_subscribers": subscribers,
         "weights_received": len(lat), "weights_bytes": len(encode(w)),
         "seconds": seconds,
