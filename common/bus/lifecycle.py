@@ -5,11 +5,12 @@ from __future__ import annotations
 import signal
 import threading
 import time
+from typing import Callable
 
 import zenoh
 
 from common.bus import keys
-from common.bus.messages import Metrics
+from common.bus.messages import MessageError, Metrics, decode
 from common.bus.pubsub import LatestSender
 
 
@@ -33,12 +34,43 @@ class MetricsPublisher:
         self._sender = LatestSender(session, keys.metrics(run, service, ident))
         self._last = 0.0
 
-    def maybe(self, values: dict[str, float], force: bool = False) -> None:
+    def maybe(self, values: dict[str, float] | Callable[[], dict[str, float]], force: bool = False) -> None:
+        """Put ``values`` if the period is up; a callable is only evaluated then (hot loops)."""
         now = time.monotonic()
         if force or now - self._last >= self.period:
             self._last = now
+            if callable(values):
+                values = values()
             self._sender.put(Metrics(service=self.service, id=self.ident,
                                      values={k: float(v) for k, v in values.items()}))
 
     def close(self) -> None:
         self._sender.close()
+
+
+class MetricsWatcher:
+    """The newest ``metrics/**`` values of every service of a run, keyed ``<service>/<id>``."""
+
+    def __init__(self, session: zenoh.Session, run: str) -> None:
+        self.latest: dict[str, dict[str, float]] = {}
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(keys.metrics_all(run), self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            m = decode(sample.payload.to_bytes(), Metrics)
+        except MessageError:
+            return
+        with self._lock:
+            self.latest[f"{m.service}/{m.id}"] = dict(m.values)
+
+    def snapshot(self) -> dict[str, dict[str, float]]:
+        with self._lock:
+            return dict(self.latest)
+
+    def get(self, who: str, name: str, default: float = 0.0) -> float:
+        with self._lock:
+            return self.latest.get(who, {}).get(name, default)
+
+    def close(self) -> None:
+        self._sub.undeclare()

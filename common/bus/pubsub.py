@@ -22,7 +22,8 @@ from typing import Any, Callable
 
 import zenoh
 
-from common.bus.messages import Message, MessageError, decode, encode
+from common.bus import keys
+from common.bus.messages import Ack, Message, MessageError, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +58,7 @@ class ReliableSender:
         self._credit = threading.Condition()
         self._ack_sub = None
         if window is not None:
-            from common.bus.keys import acks_for
-
-            self._ack_sub = session.declare_subscriber(acks_for(key), self._on_ack)
+            self._ack_sub = session.declare_subscriber(keys.acks_for(key), self._on_ack)
         self._publisher = session.declare_publisher(
             key,
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -72,8 +71,6 @@ class ReliableSender:
         self._thread.start()
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
-        from common.bus.messages import Ack
-
         try:
             ack = decode(sample.payload.to_bytes(), Ack)
         except MessageError as e:

@@ -50,6 +50,22 @@ class LogReader:
         self.truncation: str | None = None
         self.complete = False
 
+    def count(self) -> int | None:
+        """Messages on the matching channels, from the file's summary without reading the data;
+        None when the file has no summary (cut off, or still being written)."""
+        from mcap.reader import make_reader
+
+        try:
+            with open(self.path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except Exception:  # a cut-off file: no footer to read the summary from
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        cache: dict[int, bool] = {}
+        return sum(n for cid, n in summary.statistics.channel_message_counts.items()
+                   if cid in summary.channels and self._matches(summary.channels[cid].topic, cache, cid))
+
     def _matches(self, topic: str, cache: dict[int, bool], channel_id: int) -> bool:
         hit = cache.get(channel_id)
         if hit is None:

@@ -353,10 +353,9 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                     if worker in watcher.alive and now - seen > s.silence_warn and key not in warned:
                         warned.add(key)
                         log.warning("%s is alive but sent nothing for %.0f s (hung simulator?)", worker, now - seen)
-            values = learner.status()
-            values.update(updates_per_s=rate, decode_errors=transitions.decode_errors + episodes.decode_errors,
-                          workers=len(watcher.alive))
-            metrics.maybe(values)
+            metrics.maybe(lambda: learner.status() | {
+                "updates_per_s": rate, "decode_errors": transitions.decode_errors + episodes.decode_errors,
+                "workers": len(watcher.alive)})
             if ckpt is not None and now - last_ckpt >= s.checkpoint_every:
                 learner.checkpoint(ckpt)
                 last_ckpt = now
@@ -367,7 +366,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                       decode_errors=transitions.decode_errors + episodes.decode_errors,
                       test_rewards=[r for _, r in learner.test_rewards],
                       updates_per_s=(learner.agent.updates - start_updates) / max(time.monotonic() - start, 1e-9))
-        metrics.maybe({k: v for k, v in learner.status().items()}, force=True)
+        metrics.maybe(learner.status, force=True)
         return result
     finally:
         for sender in ack_senders.values():

@@ -25,6 +25,17 @@ def emit(result: dict[str, Any], as_json: bool, title: str = "") -> None:
     Console().print(table)
 
 
+def last_json(text: str | None) -> dict[str, Any]:
+    """The JSON object on the last ``{``-line of a command's stdout (``--json``), or {} if none."""
+    lines = [line for line in (text or "").splitlines() if line.startswith("{")]
+    if not lines:
+        return {}
+    try:
+        return json.loads(lines[-1])
+    except json.JSONDecodeError:
+        return {}
+
+
 def error(message: str) -> None:
     """Print ``error: message`` on stderr, unwrapped and without markup (paths may hold brackets)."""
     from rich.text import Text

@@ -3,7 +3,6 @@ fan-out latency, and the raw Zenoh rate of the same payload measured in the same
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 import signal
@@ -20,10 +19,12 @@ import zenoh
 from common.bus import keys
 from common.bus.config import BusSettings, close_session, open_session
 from common.bus.liveliness import PresenceWatcher
-from common.bus.messages import Metrics, MessageError, Weights, decode, encode
+from common.bus.lifecycle import MetricsWatcher
+from common.bus.messages import MessageError, Weights, decode, encode
 from common.bus.pubsub import LatestSender, ReliableSender
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 from services.tools.busbench import bus_rate, sample_transition
+from services.tools.output import last_json
 
 RUN = "bench"
 WINDOW = 500
@@ -81,22 +82,6 @@ def _weights_subscribers(endpoint: str, sessions: int, count: int, ready: Any, o
     out.put(lat)
 
 
-class _Metrics:
-    def __init__(self, session: zenoh.Session) -> None:
-        self.latest: dict[str, dict[str, float]] = {}
-        self.sub = session.declare_subscriber(keys.metrics_all(RUN), self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        try:
-            m = decode(sample.payload.to_bytes(), Metrics)
-        except MessageError:
-            return
-        self.latest[f"{m.service}/{m.id}"] = dict(m.values)
-
-    def get(self, who: str, name: str) -> float:
-        return self.latest.get(who, {}).get(name, 0.0)
-
-
 def _weights_message() -> Weights:
     from common.algo.hgcr import ActionScale, HGCRDDPG
 
@@ -115,7 +100,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
     tmp = Path(tempfile.mkdtemp(prefix="hgcr-bench-"))
     with EmbeddedRouter(endpoint):
         session = open_session(BusSettings(connect=[endpoint]))
-        metrics = _Metrics(session)
+        metrics = MetricsWatcher(session, RUN)
         watcher = PresenceWatcher(session, RUN)
         learner = subprocess.Popen([sys.executable, "-m", "services.learner", "--run", RUN, "--task", "flatten",
                                     "--min-demos", str(10**9), "--json"], env=env, stdout=subprocess.PIPE,
@@ -182,10 +167,9 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
                 except subprocess.TimeoutExpired:
                     p.kill()
                     o, _ = p.communicate()
-                lines = [line for line in (o or "").splitlines() if line.startswith("{")]
-                results.append(json.loads(lines[-1]) if lines else {})
+                results.append(last_json(o))
             watcher.close()
-            metrics.sub.undeclare()
+            metrics.close()
             session.close()
     received = sum(results[0].get("received_per_sender", {}).values())
     lat_arr = np.array(lat) if lat else np.array([np.nan])

@@ -36,7 +36,8 @@ def replay(files: list[Path], topics: str = "hgcr/**", speed: float = 1.0, fast:
         raise ValueError("--speed must be > 0")
     if run is not None:
         keys.run_prefix(run)  # validates the name
-    total = sum(1 for f in files for _ in LogReader(f, topics))
+    counts = [LogReader(f, topics).count() for f in files]
+    total = None if None in counts else sum(counts)  # from the summaries; a cut-off file: no total
     own = session is None
     session = session or open_session()
     publishers: dict[str, zenoh.Publisher] = {}
@@ -46,7 +47,7 @@ def replay(files: list[Path], topics: str = "hgcr/**", speed: float = 1.0, fast:
     try:
         with Progress(TextColumn("replay"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       console=console) as bar:
-            job = bar.add_task("replay", total=total * (1 if not loop else None) if total else None)
+            job = bar.add_task("replay", total=None if loop else total)
             while True:
                 t0 = None
                 w0 = time.monotonic()
@@ -70,7 +71,7 @@ def replay(files: list[Path], topics: str = "hgcr/**", speed: float = 1.0, fast:
                         per_key[key] += 1
                         bar.advance(job)
                 loops += 1
-                if not loop or total == 0:
+                if not loop or not per_key:  # (an empty selection would loop for ever)
                     break
     except KeyboardInterrupt:
         pass

@@ -22,9 +22,9 @@ from rich.console import Group
 from common.bus import keys
 from common.bus.config import BusSettings, open_session
 from common.bus.liveliness import PresenceWatcher
-from common.bus.messages import Metrics, MessageError, decode
+from common.bus.lifecycle import MetricsWatcher
 from common.bus.router import EmbeddedRouter
-from services.tools.output import console
+from services.tools.output import console, last_json
 
 log = logging.getLogger(__name__)
 
@@ -85,47 +85,31 @@ def plan(c: UpConfig) -> list[Proc]:
     return procs
 
 
-class Status:
-    """The newest metrics of every service, from ``metrics/**``."""
-
-    def __init__(self) -> None:
-        self.values: dict[str, dict[str, float]] = {}
-        self.lock = threading.Lock()
-
-    def on_sample(self, sample) -> None:
-        try:
-            m = decode(sample.payload.to_bytes(), Metrics)
-        except MessageError:
-            return
-        with self.lock:
-            self.values[f"{m.service}/{m.id}"] = dict(m.values)
-
-    def table(self, procs: list[Proc]) -> Table:
-        t = Table(title="hgcr up", expand=False)
-        for col in ("process", "state", "transitions", "episodes", "last return", "test reward", "details"):
-            t.add_column(col)
-        with self.lock:
-            values = dict(self.values)
-        for p in procs:
-            rc = p.popen.poll() if p.popen else None
-            state = "running" if rc is None else f"exited {rc}"
-            if p.kind in ("actor", "demo"):
-                v = values.get(f"{'demo' if p.kind == 'demo' else 'actor'}/{p.name}", {})
-                t.add_row(p.name, state, f"{v.get('transitions', 0):.0f}", f"{v.get('episodes', 0):.0f}",
-                          f"{v.get('last_return', 0):.1f}", f"{v.get('last_test_reward', 0):.1f}" if v.get("test_episodes") else "-",
-                          f"policy v{v.get('policy_version', -1):.0f}")
-            elif p.kind == "learner":
-                v = values.get(f"learner/{p.name}-0", values.get("learner/learner-0", {}))
-                t.add_row(p.name, state, f"{v.get('received', 0):.0f}", "", f"{v.get('mean_train_return', 0):.1f}",
-                          f"{v.get('test_reward', float('nan')):.1f}",
-                          f"buffer {v.get('buffer', 0):.0f} (demos {v.get('demos', 0):.0f}) · {v.get('updates', 0):.0f} "
-                          f"updates · {v.get('updates_per_s', 0):.0f}/s · weights v{v.get('weights_version', 0):.0f} · "
-                          f"lag {v.get('policy_lag', 0):.1f} · behind {v.get('behind', 0):.0f} · workers {v.get('workers', 0):.0f}")
-            else:
-                v = values.get("recorder/recorder-0", {})
-                t.add_row(p.name, state, f"{v.get('messages', 0):.0f} msgs", "", "", "",
-                          f"{v.get('bytes', 0) / 1e6:.1f} MB in {v.get('files', 0):.0f} file(s)")
-        return t
+def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Table:
+    """One row per process from the newest metrics of each (see MetricsWatcher)."""
+    t = Table(title="hgcr up", expand=False)
+    for col in ("process", "state", "transitions", "episodes", "last return", "test reward", "details"):
+        t.add_column(col)
+    for p in procs:
+        rc = p.popen.poll() if p.popen else None
+        state = "running" if rc is None else f"exited {rc}"
+        if p.kind in ("actor", "demo"):
+            v = values.get(f"{'demo' if p.kind == 'demo' else 'actor'}/{p.name}", {})
+            t.add_row(p.name, state, f"{v.get('transitions', 0):.0f}", f"{v.get('episodes', 0):.0f}",
+                      f"{v.get('last_return', 0):.1f}", f"{v.get('last_test_reward', 0):.1f}" if v.get("test_episodes") else "-",
+                      f"policy v{v.get('policy_version', -1):.0f}")
+        elif p.kind == "learner":
+            v = values.get("learner/learner-0", {})
+            t.add_row(p.name, state, f"{v.get('received', 0):.0f}", "", f"{v.get('mean_train_return', 0):.1f}",
+                      f"{v.get('test_reward', float('nan')):.1f}",
+                      f"buffer {v.get('buffer', 0):.0f} (demos {v.get('demos', 0):.0f}) · {v.get('updates', 0):.0f} "
+                      f"updates · {v.get('updates_per_s', 0):.0f}/s · weights v{v.get('weights_version', 0):.0f} · "
+                      f"lag {v.get('policy_lag', 0):.1f} · behind {v.get('behind', 0):.0f} · workers {v.get('workers', 0):.0f}")
+        else:
+            v = values.get("recorder/recorder-0", {})
+            t.add_row(p.name, state, f"{v.get('messages', 0):.0f} msgs", "", "", "",
+                      f"{v.get('bytes', 0) / 1e6:.1f} MB in {v.get('files', 0):.0f} file(s)")
+    return t
 
 
 def _start(p: Proc, env: dict[str, str], logs: Path) -> None:
@@ -147,20 +131,7 @@ def _stop(procs: list[Proc], timeout: float = 60.0) -> None:
             log.warning("%s did not stop within %.0f s; killing it", p.name, timeout)
             p.popen.kill()
             out, _ = p.popen.communicate()
-        lines = [line for line in (out or "").splitlines() if line.startswith("{")]
-        if lines:
-            try:
-                p.result = json.loads(lines[-1])
-            except json.JSONDecodeError:
-                pass
-
-
-def _collect_finished(procs: list[Proc]) -> None:
-    for p in procs:
-        if p.popen and p.popen.poll() is not None and not p.result and p.popen.stdout:
-            lines = [line for line in p.popen.stdout.read().splitlines() if line.startswith("{")]
-            if lines:
-                p.result = json.loads(lines[-1])
+        p.result = last_json(out) or p.result
 
 
 def up(c: UpConfig) -> dict[str, Any]:
@@ -171,9 +142,8 @@ def up(c: UpConfig) -> dict[str, Any]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("ZENOH_")}
     env.update(ZENOH_CONNECT=c.listen, PYTHONUNBUFFERED="1")
     procs = plan(c)
-    status = Status()
     session = open_session(BusSettings(connect=[c.listen]))
-    sub = session.declare_subscriber(keys.metrics_all(c.run), status.on_sample)
+    status = MetricsWatcher(session, c.run)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     start = time.monotonic()
@@ -192,11 +162,11 @@ def up(c: UpConfig) -> dict[str, Any]:
                 _start(p, env, logs)
         bar = Progress(TextColumn("run {task.description}"), BarColumn(), TimeElapsedColumn(), console=console)
         job = bar.add_task(c.run, total=c.duration or None)
-        with Live(Group(status.table(procs), bar), console=console, refresh_per_second=2, transient=False) as live:
+        with Live(Group(status_table(status.snapshot(), procs), bar), console=console, refresh_per_second=2, transient=False) as live:
             while not stop.is_set():
                 elapsed = time.monotonic() - start
                 bar.update(job, completed=elapsed)
-                live.update(Group(status.table(procs), bar))
+                live.update(Group(status_table(status.snapshot(), procs), bar))
                 if c.duration and elapsed >= c.duration:
                     break
                 if any(p.popen.poll() is not None for p in core):
@@ -204,7 +174,6 @@ def up(c: UpConfig) -> dict[str, Any]:
                     break
                 stop.wait(0.5)
         # stop order: workers first (they flush what they sent), then the learner, then the recorder
-        _collect_finished(procs)
         workers = [p for p in procs if p.kind in ("actor", "demo")]
         _stop(workers)
         time.sleep(1.0)  # let the last transitions reach the learner and the recorder
@@ -217,7 +186,7 @@ def up(c: UpConfig) -> dict[str, Any]:
         for p in procs:
             if p.popen and p.popen.poll() is None:
                 p.popen.kill()
-        sub.undeclare()
+        status.close()
         watcher.close()
         session.close()
         router.close()
