@@ -15,6 +15,9 @@ bench = typer.Typer(help="Benchmarks; each prints one JSON object with --json.",
 sim = typer.Typer(help="The cloth simulator: scripted demonstrations.", no_args_is_help=True)
 app.add_typer(bench, name="bench")
 app.add_typer(sim, name="sim")
+nmpc = typer.Typer(help="NMPC demonstrations on the spring-mass model, executed in the cloth env.",
+                   no_args_is_help=True)
+app.add_typer(nmpc, name="nmpc")
 logcmd = typer.Typer(help="MCAP logs: inspect, verify, repair.", no_args_is_help=True)
 app.add_typer(logcmd, name="log")
 
@@ -53,6 +56,20 @@ def bench_sim(
     with console.status(f"timing {actions} oracle actions…"):
         result = simtools.bench(actions, task)
     emit(result, json_out, "bench sim")
+
+
+@bench.command("nmpc")
+def bench_nmpc(
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    starts: int = typer.Option(3, min=1, help="Start states (the first states of one NMPC episode)."),
+    horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
+) -> None:
+    """Solve time of the production NMPC against a straightforward Opti/MX formulation."""
+    from services.tools import nmpc as nmpctools
+
+    _check_task(task)
+    emit(nmpctools.bench(task, starts, horizon), json_out, "bench nmpc")
 
 
 @bench.command("learner")
@@ -249,6 +266,33 @@ def learner_cmd(ctx: typer.Context) -> None:
     from services.learner.__main__ import main as service
 
     raise typer.Exit(service(ctx.args))
+
+
+@app.command("nmpc-demo", **SERVICE)
+def nmpc_demo_cmd(ctx: typer.Context) -> None:
+    """Service: NMPC demonstrations streamed to the learner (source demo); `hgcr nmpc-demo --help`."""
+    from services.nmpc_demo.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
+@nmpc.command("collect")
+def nmpc_collect(
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    episodes: int = typer.Option(20, min=1),
+    out: Path | None = typer.Option(None, help="Write the kept episodes as a demonstration dataset (MCAP)."),
+    seed: int = typer.Option(0, help="Episode i starts from seed + i."),
+    top: int | None = typer.Option(None, min=1, help="Keep only the best N kept episodes (the paper: 100)."),
+    horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
+    r_ts: float | None = typer.Option(None, help="Keep threshold on the final reward (default: the task's)."),
+    max_steps: int = typer.Option(15, min=1, help="Cap on actions per episode."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
+    from services.tools import nmpc as nmpctools
+
+    _check_task(task)
+    emit(nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps), json_out, "nmpc collect")
 
 
 @app.command("recorder", **SERVICE)

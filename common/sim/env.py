@@ -49,7 +49,8 @@ class ClothEnv(gym.Env):
     def __init__(self, task: str = "diagonal-fold", mode: str = "simple", t_z: float = 0.01,
                  state_source: str = "mesh", pose_noise: tuple[float, float] = (0.01, math.radians(5)),
                  clip_actions: bool = False, sim: SimConfig | None = None,
-                 render_mode: str | None = None, disturbances: int = 10) -> None:
+                 render_mode: str | None = None, disturbances: int = 10,
+                 max_actions: int | None = None) -> None:
         self.spec_task = task_spec(task)
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
@@ -58,7 +59,11 @@ class ClothEnv(gym.Env):
         if state_source == "camera":
             raise ValueError("state_source='camera' needs common.perception, which is not built yet")
         self.task, self.mode, self.t_z = task, mode, float(t_z)
-        self.t_max = self.spec_task.max_actions(mode)
+        self.t_max = self.spec_task.max_actions(mode) if max_actions is None else int(max_actions)
+        """Actions per episode: t_m of the mode, unless ``max_actions`` says otherwise (NMPC
+        demonstrations run until their own stopping rule, with this as a cap)."""
+        if self.t_max < 1:
+            raise ValueError(f"max_actions must be at least 1, got {max_actions}")
         self.state_source = state_source
         self.pose_noise = pose_noise
         self.clip_actions = clip_actions

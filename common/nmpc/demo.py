@@ -1,0 +1,182 @@
+"""Algorithm 2: NMPC demonstrations executed in the PyBullet cloth env.
+
+Each control cycle re-synchronises the model from the simulated mesh (each model particle is the mesh
+node nearest its place on the flat cloth), solves the NMPC from there at rest, maps U*_t to one
+grasp-and-place (p_g, δ, p_p) and executes it in the env. An episode ends when the task stops moving,
+|e_t − e_{t−1}| ≤ 0.01 for the folds or |f_t − f_{t−1}| ≤ 0.01 for flattening, or at a step cap; the
+last transition then carries the decisive reward, and the episode is kept when it is ≥ r_ts. An
+Ipopt failure or a physics failure discards the episode and says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
+from common.nmpc.mapping import MappedAction, map_action
+from common.nmpc.model import NUMPY, ModelParams, SpringMass, flat_grid
+from common.nmpc.problem import NMPC, NMPCConfig, Solution, SolveError
+from common.sim import cloth
+from common.sim.env import DELTA_MAX, ClothEnv
+
+log = logging.getLogger(__name__)
+
+R_TS = {"diagonal-fold": 80.0, "axis-fold": 70.0, "flatten": 60.0}
+"""r_ts: the decisive reward an episode needs to be kept (the paper names the threshold, not its
+value; docs/nmpc.md shows the reward distributions these cut)."""
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    model: ModelParams = field(default_factory=ModelParams)
+    nmpc: NMPCConfig = field(default_factory=NMPCConfig)
+    stop_tol: float = 0.01
+    """The stopping rule's threshold on |e_t − e_{t−1}| (|f_t − f_{t−1}| for flattening)."""
+    max_steps: int = 15
+    """Cap on actions per episode, for episodes that never settle."""
+    r_ts: float | None = None
+    """Keep threshold; None: the task's `R_TS`."""
+    held_factor: float = 30.0
+    """ρ_i multiplier for particles still where the episode found them (see `Demonstrator`)."""
+    moved_tol: float = 0.02
+    min_force: float = 2.5
+    """|u*^{i_max}| (N) below which the NMPC has nothing worth a grasp: the episode ends there."""
+    """A particle counts as moved once it is this far (m) from its place at the episode's start."""
+
+
+def particle_nodes(n: int, mesh_n: int, side: float) -> np.ndarray:
+    """For each of the n x n model particles, the index of the mesh node nearest its flat position."""
+    model, mesh = flat_grid(n, side), cloth.grid_vertices(mesh_n, side)
+    return np.argmin(np.linalg.norm(model[:, None, :2] - mesh[None, :, :2], axis=2), axis=1)
+
+
+@dataclass
+class Step:
+    """What one control cycle decided, for logs and statistics."""
+
+    solution: Solution
+    mapped: MappedAction
+    rho: np.ndarray
+    """The per-particle force weights ρ_i of this solve."""
+
+
+class Demonstrator:
+    """The NMPC policy for one env: built once per task, re-solved every action."""
+
+    def __init__(self, env: ClothEnv, config: DemoConfig = DemoConfig()) -> None:
+        world = env.world.config
+        n = config.model.n
+        self.env, self.config = env, config
+        self.index = particle_nodes(n, world.n, world.side)
+        params = replace(config.model, table_z=world.margin)
+        self.model = SpringMass(cloth.grid_vertices(world.n, world.side)[self.index], params)
+        self.nmpc = NMPC(self.model, env.task, env.workspace, config.nmpc, side=world.side)
+        self.last: Step | None = None
+        self._start: np.ndarray | None = None
+
+    def particles(self) -> np.ndarray:
+        """X_t: the model's particles read from the simulated mesh."""
+        return self.env.world.nodes()[self.index]
+
+    def reset(self) -> None:
+        self.nmpc.reset()
+        self.last = None
+        self._start = None
+
+    def __call__(self, env: ClothEnv, state: np.ndarray, t: int) -> dict | None:
+        """The action for state ``state`` (the rollout Policy signature), or None when the largest
+        force the mapping may use is below `DemoConfig.min_force`. Raises SolveError."""
+        x_t = self.particles()
+        v_t = np.zeros_like(x_t)
+        if self._start is None:
+            self._start = x_t.copy()
+        moved = np.linalg.norm(x_t - self._start, axis=1) > self.config.moved_tol
+        rho = self.config.nmpc.force_weight * np.where(moved, 1.0, self.config.held_factor)
+        sol = self.nmpc.solve(x_t, v_t, rho)
+        if self.config.nmpc.place_step == 1:
+            x_next, _ = self.model.step(NUMPY, x_t, v_t, sol.u[0])  # X*_{t+1} = f(X_t, U*_t)
+        else:
+            x_next = self.model.simulate(x_t, v_t, sol.u[: self.config.nmpc.place_step])[0][-1]
+        mapped = map_action(x_t, sol.u[0], x_next, env.endpoints(state), self.model.neighbours, DELTA_MAX)
+        lo, hi = env.workspace
+        mapped = replace(mapped, p_p=np.clip(mapped.p_p, lo, hi),
+                         delta=np.clip(mapped.delta, -DELTA_MAX, DELTA_MAX))
+        self.last = Step(sol, mapped, rho)
+        if np.linalg.norm(sol.u[0][mapped.i_max]) < self.config.min_force:
+            return None
+        return mapped.as_action()
+
+
+@dataclass
+class DemoEpisode:
+    transitions: list[Transition]
+    summary: Episode | None
+    """None when the episode was discarded for a failure."""
+    solve_seconds: list[float]
+    iterations: list[int]
+    failure: str = ""
+    """'' or 'ipopt: <status>' or 'simulation: <error>'."""
+    final_reward: float = float("nan")
+    kept: bool = False
+
+
+def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: int | None = None) -> DemoEpisode:
+    """One episode of Algorithm 2's inner loop; see the module docstring."""
+    cfg = demo.config
+    r_ts = R_TS[env.task] if cfg.r_ts is None else cfg.r_ts
+    state, info = env.reset(seed=seed)
+    demo.reset()
+    prev = info["f_t"] if env.task == "flatten" else info["e_t"]
+    out = DemoEpisode([], None, [], [])
+    ret = 0.0
+    for t in range(cfg.max_steps):
+        start = time.perf_counter()
+        try:
+            action = demo(env, state, t)
+        except SolveError as e:
+            if e.solution is not None:
+                out.solve_seconds.append(e.solution.seconds)
+                out.iterations.append(e.solution.iterations)
+            out.failure = f"ipopt: {e.status}"
+            log.warning("episode %s discarded at step %d: %s", episode_id, t, out.failure)
+            return out
+        out.solve_seconds.append(demo.last.solution.seconds if demo.last else time.perf_counter() - start)
+        out.iterations.append(demo.last.solution.iterations if demo.last else 0)
+        if action is None:  # the NMPC is done: the previous step was the last one
+            if not out.transitions:
+                out.failure = "nmpc: nothing to do at the start"
+                return out
+            last = out.transitions[-1]
+            ret += env.terminal_reward() - last.reward
+            last.reward, last.done = env.terminal_reward(), True
+            break
+        next_state, r, done, truncated, info = env.step(action)
+        if truncated:
+            out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
+            log.warning("episode %s discarded at step %d: %s", episode_id, t, out.failure)
+            return out
+        now = info["f_t"] if env.task == "flatten" else info["e_t"]
+        settled = abs(now - prev) <= cfg.stop_tol
+        if (settled or t + 1 == cfg.max_steps) and not done:
+            done, r = True, env.terminal_reward()
+        out.transitions.append(Transition(
+            task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
+            p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
+            p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
+            next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
+            e_t=float(info["e_t"]), f_t=float(info["f_t"])))
+        ret += r
+        state, prev = next_state, now
+        if done:
+            break
+    last = out.transitions[-1]
+    out.final_reward = last.reward
+    out.kept = last.reward >= r_ts
+    out.summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=len(out.transitions),
+                          ret=float(ret), success=last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
+                          policy_version=POLICY_SCRIPTED)
+    return out

@@ -1,0 +1,87 @@
+"""The NMPC demonstration worker: Algorithm 2 in a loop, kept episodes streamed to the learner.
+
+Outputs: ``transitions/demo/<worker>`` (every transition of each kept episode, after it ends: the
+paper adds D_temp to D_NMPC only when its final reward reaches r_ts) and ``episodes/demo/<worker>``
+(the kept episodes' summaries); ``metrics/demo/<worker>`` carries kept/discarded counts, Ipopt
+failures by status and solve times. An Ipopt or physics failure discards that episode only.
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import threading
+from collections import Counter
+from dataclasses import replace
+from typing import Any
+
+from common.bus import keys
+from common.bus.config import close_session, open_session
+from common.bus.lifecycle import MetricsPublisher
+from common.bus.liveliness import declare_presence
+from common.bus.pubsub import ReliableSender
+from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
+from common.sim.env import ClothEnv
+from services.actor.loop import episode_seed
+from services.nmpc_demo.settings import NMPCDemoSettings
+
+log = logging.getLogger(__name__)
+
+SOURCE = "demo"
+
+
+def demo_config(s: NMPCDemoSettings) -> DemoConfig:
+    base = DemoConfig()
+    return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon), max_steps=s.max_steps, r_ts=s.r_ts)
+
+
+def _metric_values(counts: dict[str, Any], failures: Counter[str]) -> dict[str, float]:
+    """Counters as floats, one ``failed:<reason>`` entry per failure kind."""
+    return {**counts, **{f"failed:{reason}"[:60]: n for reason, n in failures.items()}}
+
+
+def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
+    """Collect until ``stop`` is set or ``settings.episodes`` episodes have finished; returns counters."""
+    s = settings
+    session = open_session()
+    token = declare_presence(session, s.run, SOURCE, s.worker)
+    env = ClothEnv(s.task, "simple", max_actions=s.max_steps)
+    transitions = ReliableSender(session, keys.transitions(s.run, SOURCE, s.worker), window=s.window)
+    episodes = ReliableSender(session, keys.episodes(s.run, SOURCE, s.worker))
+    metrics = MetricsPublisher(session, s.run, SOURCE, s.worker)
+    failures: Counter[str] = Counter()
+    solve_s: list[float] = []
+    counts: dict[str, Any] = {"transitions": 0, "episodes": 0, "kept": 0, "discarded": 0, "failed": 0,
+                              "last_reward": 0.0}
+    try:
+        demo = Demonstrator(env, demo_config(s))
+        n = 0
+        while not stop.is_set() and (s.episodes == 0 or n < s.episodes):
+            result = run_demo_episode(env, demo, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n))
+            n += 1
+            counts["episodes"] += 1
+            solve_s += result.solve_seconds
+            if result.failure:
+                counts["failed"] += 1
+                failures[result.failure] += 1
+            elif result.kept:
+                for tr in result.transitions:
+                    transitions.put(tr)
+                episodes.put(result.summary)
+                counts["kept"] += 1
+                counts["transitions"] += len(result.transitions)
+            else:
+                counts["discarded"] += 1
+            if not result.failure:
+                counts["last_reward"] = result.final_reward
+            counts["solve_s_median"] = round(statistics.median(solve_s), 4) if solve_s else 0.0
+            metrics.maybe(lambda: _metric_values(counts, failures))
+        metrics.maybe(_metric_values(counts, failures), force=True)
+        return {**counts, "failures": dict(failures)}
+    finally:
+        transitions.close()
+        episodes.close()
+        metrics.close()
+        env.close()
+        del token
+        close_session(session)

@@ -1,0 +1,23 @@
+"""Settings of `hgcr nmpc-demo`: CLI flags or HGCR_* environment variables."""
+
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from services.actor.settings import default_worker
+
+
+class NMPCDemoSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HGCR_", extra="ignore")
+
+    run: str = "default"
+    task: str = "diagonal-fold"
+    worker: str = Field(default_factory=lambda: default_worker(),
+                        description="Worker id: the last part of this worker's keys (default: host name and pid).")
+    seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
+    episodes: int = Field(0, description="Stop after this many finished episodes, kept or not (0: until stopped).")
+    horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
+    max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")
+    r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
+    window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")

@@ -1,0 +1,134 @@
+"""`hgcr nmpc collect` (Algorithm 2 without the bus) and `hgcr bench nmpc`."""
+
+from __future__ import annotations
+
+import logging
+import statistics
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
+from common.nmpc.problem import naive_solve
+from common.sim.env import ClothEnv
+from services.tools.output import console
+
+log = logging.getLogger(__name__)
+
+
+def _stats(xs: list[float], digits: int = 4) -> dict[str, float | None]:
+    if not xs:
+        return {"median": None, "p90": None, "max": None}
+    return {"median": round(float(np.median(xs)), digits), "p90": round(float(np.percentile(xs, 90)), digits),
+            "max": round(float(max(xs)), digits)}
+
+
+def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
+            horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
+            run: str = "nmpc") -> dict[str, Any]:
+    """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``."""
+    from common.mcaplog.dataset import DatasetWriter
+
+    base = DemoConfig()
+    cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon),
+                  max_steps=max_steps, r_ts=r_ts)
+    env = ClothEnv(task, "simple", max_actions=max_steps)
+    kept: list[DemoEpisode] = []
+    finals: list[float] = []
+    failures: Counter[str] = Counter()
+    solve_s: list[float] = []
+    iterations: list[int] = []
+    try:
+        demo = Demonstrator(env, cfg)
+        with Progress(TextColumn("nmpc {task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), TextColumn("{task.fields[last]}"), console=console) as bar:
+            job = bar.add_task(task, total=episodes, last="")
+            for ep in range(episodes):
+                result = run_demo_episode(env, demo, f"nmpc-{seed}-{ep}", seed=seed + ep)
+                solve_s += result.solve_seconds
+                iterations += result.iterations
+                if result.failure:
+                    failures[result.failure] += 1
+                    last = result.failure
+                else:
+                    finals.append(result.final_reward)
+                    if result.kept:
+                        kept.append(result)
+                    last = f"reward {result.final_reward:.1f} in {len(result.transitions)} steps" + \
+                        ("" if result.kept else " (below r_ts)")
+                bar.update(job, advance=1, last=last)
+    finally:
+        env.close()
+    kept.sort(key=lambda r: -r.final_reward)
+    chosen = kept[:top] if top else kept
+    if out is not None:
+        writer = DatasetWriter(out, run=run, source="demo", worker=f"nmpc-{seed}", metadata={
+            "task": task, "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "nmpc",
+            "horizon": str(cfg.nmpc.horizon)})
+        try:
+            for result in chosen:
+                for tr in result.transitions:
+                    writer.add(tr)
+                writer.add(result.summary)
+        finally:
+            writer.close()
+    rewards = [r.final_reward for r in chosen]
+    steps = [len(r.transitions) for r in chosen]
+    solve = _stats(solve_s)
+    return {
+        "task": task, "episodes": episodes, "kept": len(kept), "written": len(chosen),
+        "keep_rate": round(len(kept) / episodes, 3),
+        "r_ts": R_TS[task] if r_ts is None else r_ts,
+        "mean_reward": round(statistics.fmean(rewards), 2) if rewards else None,
+        "std_reward": round(statistics.pstdev(rewards), 2) if rewards else None,
+        "mean_steps": round(statistics.fmean(steps), 2) if steps else None,
+        "all_mean_reward": round(statistics.fmean(finals), 2) if finals else None,
+        "failures": dict(failures),
+        "solves": len(solve_s), "solve_s_median": solve["median"], "solve_s_p90": solve["p90"],
+        "solve_s_max": solve["max"], "ipopt_iterations_median": float(np.median(iterations)) if iterations else None,
+        "horizon": cfg.nmpc.horizon, "out": str(out) if out else None,
+    }
+
+
+def bench(task: str = "diagonal-fold", starts: int = 3, horizon: int | None = None, seed: int = 0) -> dict[str, Any]:
+    """Production NMPC vs the straightforward Opti/MX formulation, same horizon and start states.
+
+    Start states are the first ``starts`` cloth states the production controller meets in one NMPC
+    episode (flat, then folded part-way), so that the warm start is the one the closed loop uses."""
+    base = DemoConfig()
+    cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon))
+    env = ClothEnv(task, "simple", max_actions=starts)
+    try:
+        demo = Demonstrator(env, cfg)
+        states, prod, weights = [], [], []
+        state, _ = env.reset(seed=seed)
+        demo.reset()
+        with console.status(f"production NMPC on {starts} start states…"):
+            for t in range(starts):
+                x_t = demo.particles()
+                action = demo(env, state, t)
+                states.append(x_t)
+                weights.append(demo.last.rho)
+                prod.append(demo.last.solution)
+                state, *_ = env.step(action)
+        naive = []
+        for i, (x_t, rho) in enumerate(zip(states, weights)):
+            with console.status(f"naive Opti/MX formulation, start {i + 1}/{starts}…"):
+                naive.append(naive_solve(demo.model, task, env.workspace, x_t, cfg.nmpc, demo.nmpc.side, rho))
+    finally:
+        env.close()
+    p_s, n_s = [s.seconds for s in prod], [s.seconds for s in naive]
+    return {
+        "task": task, "horizon": cfg.nmpc.horizon, "starts": starts,
+        "solve_s_median": round(statistics.median(p_s), 4), "solve_s_p90": round(float(np.percentile(p_s, 90)), 4),
+        "naive_solve_s_median": round(statistics.median(n_s), 4),
+        "speedup": round(statistics.median(n_s) / statistics.median(p_s), 2),
+        "iterations": [s.iterations for s in prod], "naive_iterations": [s.iterations for s in naive],
+        "cost": [round(s.cost, 5) for s in prod], "naive_cost": [round(s.cost, 5) for s in naive],
+        "naive_status": [s.status for s in naive],
+    }
+

@@ -1,0 +1,191 @@
+"""The NMPC demonstrations: spring-mass model, Ipopt problem, force-to-action mapping, closed loop."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from common.nmpc.mapping import map_action, particle_candidates
+from common.nmpc.model import CASADI, NUMPY, ModelParams, SpringMass, flat_grid
+from common.nmpc.problem import NMPC, NMPCConfig, SolveError, naive_solve, stage_cost, task_pairs
+from common.sim.env import workspace_box
+from common.sim.world import SimConfig
+from conftest import PYTHON, REPO
+
+CENTRE = np.array([-0.5, 0.0, 0.006])
+WORKSPACE = workspace_box(SimConfig())
+
+
+def flat_model(**kw) -> SpringMass:
+    return SpringMass(flat_grid(6, 0.24) + CENTRE, ModelParams(table_z=CENTRE[2], **kw))
+
+
+def test_flat_cloth_on_the_table_stays_at_rest_without_force():
+    m = flat_model()
+    x0 = m.rest.copy()
+    xs, vs = m.simulate(x0, np.zeros_like(x0), np.zeros((500, 36, 3)))  # 6 s of model time
+    assert np.abs(xs[-1] - x0).max() < 1e-8 and np.abs(vs[-1]).max() < 1e-6
+
+
+def test_without_the_table_the_cloth_falls():
+    m = SpringMass(flat_grid(6, 0.24) + CENTRE, ModelParams(table_z=-10.0))
+    xs, _ = m.simulate(m.rest, np.zeros((36, 3)), np.zeros((50, 36, 3)))
+    assert (xs[-1][:, 2] < CENTRE[2] - 0.01).all()
+
+
+def test_a_pulled_particle_drags_its_neighbours_more_than_far_particles():
+    m = flat_model()
+    us = np.zeros((40, 36, 3))
+    us[:, 0] = [-0.3, -0.3, 0.0]  # pull corner p1 outwards
+    xs, _ = m.simulate(m.rest, np.zeros((36, 3)), us)
+    moved = np.linalg.norm(xs[-1] - m.rest, axis=1)
+    assert moved[0] > 0.05
+    assert moved[1] > 1e-3 and moved[6] > 1e-3 and moved[7] > 1e-3  # its neighbours follow
+    assert moved[35] < moved[7] < moved[0]  # less the farther away
+    assert set(m.neighbours[0]) == {1, 6, 7}
+
+
+def test_numpy_and_casadi_predictions_agree():
+    m = flat_model()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = m.rest + rng.normal(0, 0.02, m.rest.shape)
+        v, u = rng.normal(0, 0.2, x.shape), rng.uniform(-10, 10, x.shape)
+        nx, nv = m.step(NUMPY, x, v, u)
+        cx, cv = m.casadi_step(x, v, u)
+        assert np.abs(nx - np.asarray(cx)).max() < 1e-9 and np.abs(nv - np.asarray(cv)).max() < 1e-9
+    # and symbolically through MX, as the naive formulation uses it
+    X = ca.MX.sym("x", 36, 3)
+    f = ca.Function("f", [X], [m.step(CASADI, X, ca.MX(ca.DM(v)), ca.MX(ca.DM(u)))[0]])
+    assert np.abs(np.asarray(f(x)) - m.step(NUMPY, x, v, u)[0]).max() < 1e-9
+
+
+def test_the_task_pairs_are_the_papers():
+    diag = {tuple(p) for p in task_pairs("diagonal-fold", 6, 0.24).index}
+    assert (0, 35) in diag and (7, 28) in diag  # l^{1,36}, l^{8,29} of the paper (1-based)
+    assert len(diag) == 15 and all(i != j for i, j in diag)
+    axis = {tuple(p) for p in task_pairs("axis-fold", 6, 0.24).index}
+    assert (0, 5) in axis and (7, 10) in axis and len(axis) == 18  # l^{1,6}, l^{8,11}
+    flat = task_pairs("flatten", 6, 0.24)
+    assert {tuple(p) for p in flat.index} == {(0, 35), (5, 30)}
+    assert np.allclose(flat.l_ref, np.sqrt(2) * 0.24)
+
+
+def test_mapping_follows_the_papers_rule_on_a_hand_built_force():
+    x_t = flat_grid(6, 0.24) + CENTRE
+    neighbours = flat_model().neighbours
+    endpoints = x_t[[0, 5, 35, 30]]
+    u = np.zeros((36, 3))
+    u[7] = [3.0, 0.0, 4.0]   # |u| = 5 at particle 7, next to corner p1 (particle 0)
+    u[0] = [0.0, 2.0, 0.0]
+    u[15] = [0.0, 0.0, 9.0]  # the largest, but too far from every endpoint to be grasped with |δ| ≤ 0.06
+    x_next = x_t + 0.01 * np.arange(36)[:, None]
+    m = map_action(x_t, u, x_next, endpoints, neighbours, delta_max=0.06)
+    assert m.i_max == 7 and m.p_g == 0
+    assert np.allclose(m.delta, x_t[7] - x_t[0]) and np.allclose(m.p_p, x_next[7])
+    assert 15 not in m.candidates
+    # the paper's rule without the δ bound takes particle 15, nearest endpoint p1
+    m = map_action(x_t, u, x_next, endpoints, neighbours)
+    assert m.i_max == 15 and np.allclose(m.p_p, x_next[15])
+    assert m.p_g == int(np.argmin(np.linalg.norm(endpoints - x_t[15], axis=1)))
+
+
+def test_candidates_are_the_ten_nearest_and_their_neighbours():
+    x_t = flat_grid(6, 0.24)
+    neighbours = flat_model().neighbours
+    cand = set(particle_candidates(x_t, x_t[[0]], neighbours).tolist())
+    nearest = set(np.argsort(np.linalg.norm(x_t - x_t[0], axis=1), kind="stable")[:10].tolist())
+    assert nearest <= cand and cand == nearest | {j for i in nearest for j in neighbours[i]}
+    assert 35 not in cand
+
+
+@pytest.mark.parametrize("task", ["diagonal-fold", "axis-fold", "flatten"])
+def test_nmpc_solves_within_bounds_and_lowers_the_cost(task):
+    m = flat_model()
+    ctl = NMPC(m, task, WORKSPACE)
+    x0 = m.rest.copy()
+    if task == "flatten":  # a crumpled start: corners pulled in
+        x0[[0, 5, 30, 35], :2] = 0.6 * x0[[0, 5, 30, 35], :2] + 0.4 * CENTRE[:2]
+    sol = ctl.solve(x0)
+    assert sol.success and sol.iterations < ctl.config.max_iter
+    assert np.abs(sol.u).max() <= ctl.config.u_max + 1e-6
+    lo, hi = WORKSPACE
+    assert (sol.x[1:, :, :2] >= lo[:2] - 1e-6).all() and (sol.x[1:, :, :2] <= hi[:2] + 1e-6).all()
+    assert stage_cost(sol.x[-1], ctl.pairs, 0.24) < 0.5 * stage_cost(x0, ctl.pairs, 0.24)
+    # the predicted states are the model's own rollout of the forces
+    xs, _ = m.simulate(x0, np.zeros_like(x0), sol.u)
+    assert np.abs(xs - sol.x).max() < 1e-5
+    warm = NMPC(m, task, WORKSPACE, NMPCConfig(warm_start=True))
+    warm.solve(x0)
+    again = warm.solve(x0)  # warm start: the first solution shifted by one step
+    assert again.success
+
+
+def test_naive_formulation_reaches_the_same_optimum():
+    m = flat_model()
+    cfg = NMPCConfig(horizon=2)
+    ctl = NMPC(m, "diagonal-fold", WORKSPACE, cfg)
+    prod = ctl.solve(m.rest)
+    naive = naive_solve(m, "diagonal-fold", WORKSPACE, m.rest, cfg)
+    assert naive.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert abs(naive.cost - prod.cost) < 0.02 * prod.cost
+
+
+def test_ipopt_failures_raise_with_the_status():
+    m = flat_model()
+    ctl = NMPC(m, "diagonal-fold", WORKSPACE, NMPCConfig(max_iter=2))
+    with pytest.raises(SolveError) as err:
+        ctl.solve(m.rest)
+    assert err.value.status == "Maximum_Iterations_Exceeded" and "Maximum_Iterations_Exceeded" in str(err.value)
+    bad = m.rest.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(SolveError, match="invalid start state"):
+        NMPC(m, "diagonal-fold", WORKSPACE).solve(bad)
+
+
+@pytest.mark.slow
+def test_closed_loop_folds_the_diagonal_and_discards_failed_episodes():
+    from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
+    from common.sim.env import ClothEnv
+
+    env = ClothEnv("diagonal-fold", max_actions=15)
+    try:
+        demo = Demonstrator(env)
+        result = run_demo_episode(env, demo, "t-0", seed=0)
+        assert not result.failure and result.kept and result.final_reward >= 85
+        assert result.transitions[-1].done and not any(t.done for t in result.transitions[:-1])
+        for t in result.transitions:
+            t.check()
+        assert [t.step for t in result.transitions] == list(range(len(result.transitions)))
+        assert result.summary.steps == len(result.transitions) and result.summary.policy_version == -1
+        failing = Demonstrator(env, replace(DemoConfig(), nmpc=replace(NMPCConfig(), max_iter=2)))
+        failed = run_demo_episode(env, failing, "t-1", seed=1)
+        assert failed.failure == "ipopt: Maximum_Iterations_Exceeded" and failed.summary is None
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_collect_writes_the_kept_episodes_and_reports_the_dataset_table(tmp_path):
+    from common.bus.messages import Episode, decode
+    from common.mcaplog.dataset import read_transitions
+    from common.mcaplog.reader import LogReader
+
+    out = tmp_path / "nmpc.mcap"
+    proc = subprocess.run([PYTHON, "-m", "services.cli", "nmpc", "collect", "--task", "diagonal-fold",
+                           "--episodes", "2", "--out", str(out), "--json"], cwd=REPO, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("mean_reward", "std_reward", "mean_steps", "keep_rate", "solve_s_median", "solve_s_p90"):
+        assert key in result
+    assert result["episodes"] == 2 and result["kept"] >= 1 and result["mean_reward"] >= result["r_ts"]
+    transitions = [t for _, t in read_transitions(out)]
+    episodes = [decode(m.payload, Episode) for m in LogReader(out, "hgcr/*/episodes/**")]
+    assert len(episodes) == result["written"] and len(transitions) == round(result["mean_steps"] * len(episodes))
+    assert all(t.policy_version == -1 for t in transitions)
