@@ -1,7 +1,7 @@
 # The deployment: a pinned Zenoh router and one service per folder of services/.
 # Every service is configured only through environment variables (ZENOH_*, HGCR_*).
 #   docker compose up                                  # router, learner, 2 actors, demo worker, recorder
-#   docker compose up --scale actor=8 --scale oracle_demo=2
+#   docker compose up --scale actor=8 --scale nmpc_demo=2
 # Actors and demo workers take their worker id (and so their seed stream) from the container hostname.
 name: hgcr
 
@@ -58,14 +58,13 @@ services:
     deploy:
       replicas: 2
 
-  oracle_demo:
+  nmpc_demo:
     image: hgcr:latest
     build: .
-    command: ["actor"]
+    command: ["nmpc-demo"]
     environment:
       <<: *run
-      HGCR_POLICY: oracle
-      HGCR_EPISODES: "20"
+      HGCR_EPISODES: "50"   # kept NMPC episodes per worker; each worker has its own seed stream
     depends_on: [learner]
     restart: "no"
 

@@ -150,8 +150,9 @@ def up_cmd(
     mode: str = typer.Option("simple", help="simple or challenging"),
     algo: str = typer.Option("1", help="Algorithm 1–8 or its name."),
     actors: int = typer.Option(2, min=0, help="Actor processes (PyBullet)."),
-    demo_workers: int = typer.Option(1, min=0, help="Demonstration workers (scripted oracle)."),
-    demo_episodes: int = typer.Option(10, min=1, help="Episodes each demonstration worker contributes."),
+    demo_workers: int = typer.Option(1, min=0, help="Demonstration workers."),
+    demo_episodes: int = typer.Option(10, min=1, help="Episodes each demonstration worker contributes (NMPC: kept ones)."),
+    demos: str = typer.Option("nmpc", help="nmpc (NMPC demonstrations, the paper's) or oracle (scripted, faster)."),
     duration: float = typer.Option(0.0, min=0, help="Stop after this many seconds (0: until Ctrl-C)."),
     out: Path = typer.Option(Path("runs/up"), help="Logs (MCAP), checkpoints, process logs, curve."),
     run: str = typer.Option("up", help="Run name: every key lives under hgcr/<run>/."),
@@ -173,8 +174,10 @@ def up_cmd(
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--algo") from None
     try:
+        if demos not in ("nmpc", "oracle"):
+            raise typer.BadParameter(f"{demos!r} is not nmpc or oracle", param_hint="--demos")
         result = up(UpConfig(task=task, mode=mode, algo=code, actors=actors, demo_workers=demo_workers,
-                             demo_episodes=demo_episodes, duration=duration, out=out, run=run, listen=listen,
+                             demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run, listen=listen,
                              seed=seed, depth=depth, width=width, test_every=test_every))
     except RuntimeError as e:
         error(str(e))

@@ -30,11 +30,11 @@ def test_router_image_is_pinned():
 
 def test_every_service_has_a_command_an_image_and_only_env_configuration():
     services = compose()["services"]
-    assert {"zenoh", "learner", "actor", "oracle_demo", "recorder"} <= set(services)
+    assert {"zenoh", "learner", "actor", "nmpc_demo", "recorder"} <= set(services)
     for name, svc in services.items():
         if name == "zenoh":
             continue
-        assert svc["image"].startswith("hgcr") and svc["command"][0] == name.replace("oracle_demo", "actor")
+        assert svc["image"].startswith("hgcr") and svc["command"][0] == name.replace("nmpc_demo", "nmpc-demo")
         assert svc["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
         assert len(svc["command"]) == 1, f"{name}: configure through environment variables, not flags"
 
@@ -53,15 +53,15 @@ def test_compose_services_run_as_local_processes_and_do_their_job(tmp_path, rout
 
     procs = {}
     services = compose()["services"]
-    order = ["recorder", "learner", "oracle_demo", "actor"]
+    order = ["recorder", "learner", "nmpc_demo", "actor"]
     for name in order:
         svc = services[name]
         env = {k: v for k, v in os.environ.items() if not k.startswith(("ZENOH_", "HGCR_"))}
         env.update({k: str(v) for k, v in svc["environment"].items()})
         env["ZENOH_CONNECT"] = router_endpoint
         env["HGCR_DEPTH"] = "4"
-        env["HGCR_MIN_DEMOS"] = "6"
-        env["HGCR_EPISODES"] = env.get("HGCR_EPISODES", "0") if name != "oracle_demo" else "5"
+        env["HGCR_MIN_DEMOS"] = "4"
+        env["HGCR_EPISODES"] = env.get("HGCR_EPISODES", "0") if name != "nmpc_demo" else "3"
         for k, v in env.items():
             env[k] = v.replace("/data/", f"{tmp_path}/")
         replicas = svc.get("deploy", {}).get("replicas", 1)
@@ -72,7 +72,7 @@ def test_compose_services_run_as_local_processes_and_do_their_job(tmp_path, rout
         time.sleep(4.0 if name in ("recorder", "learner") else 0.5)
     time.sleep(50)
     results = {}
-    for name in ["actor-0", "actor-1", "oracle_demo-0", "learner-0", "recorder-0"]:
+    for name in ["actor-0", "actor-1", "nmpc_demo-0", "learner-0", "recorder-0"]:
         p = procs[name]
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)

@@ -41,7 +41,7 @@ def _metric_values(counts: dict[str, Any], failures: Counter[str]) -> dict[str, 
 
 
 def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
-    """Collect until ``stop`` is set or ``settings.episodes`` episodes have finished; returns counters."""
+    """Collect until ``stop`` is set or ``settings.episodes`` episodes have been kept; returns counters."""
     s = settings
     session = open_session()
     token = declare_presence(session, s.run, SOURCE, s.worker)
@@ -56,7 +56,7 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
     try:
         demo = Demonstrator(env, demo_config(s))
         n = 0
-        while not stop.is_set() and (s.episodes == 0 or n < s.episodes):
+        while not stop.is_set() and (s.episodes == 0 or counts["kept"] < s.episodes):
             result = run_demo_episode(env, demo, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n))
             n += 1
             counts["episodes"] += 1

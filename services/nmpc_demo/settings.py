@@ -16,7 +16,7 @@ class NMPCDemoSettings(BaseSettings):
     worker: str = Field(default_factory=lambda: default_worker(),
                         description="Worker id: the last part of this worker's keys (default: host name and pid).")
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
-    episodes: int = Field(0, description="Stop after this many finished episodes, kept or not (0: until stopped).")
+    episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
     horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")

@@ -47,7 +47,9 @@ class UpConfig:
     actors: int = 2
     demo_workers: int = 1
     demo_episodes: int = 10
-    """Episodes each oracle demonstration worker contributes."""
+    """Episodes each demonstration worker contributes (NMPC: kept episodes)."""
+    demos: str = "nmpc"
+    """Demonstration workers: ``nmpc`` (services/nmpc_demo, the paper's) or ``oracle`` (scripted)."""
     duration: float = 0.0
     out: Path = Path("runs/up")
     run: str = "up"
@@ -74,10 +76,15 @@ def plan(c: UpConfig) -> list[Proc]:
             "--catch-up", str(c.out / "logs"),
             "--min-demos", str(max(1, min(20, c.demo_workers * c.demo_episodes)) if c.demo_workers else 1))),
     ]
+    if c.demos not in ("nmpc", "oracle"):
+        raise ValueError(f"demos must be 'nmpc' or 'oracle', got {c.demos!r}")
     for i in range(c.demo_workers):
-        procs.append(Proc(f"demo-{i}", "demo", _service_cmd(
-            "actor", *common, "--task", c.task, "--mode", c.mode, "--policy", "oracle", "--worker", f"demo-{i}",
-            "--seed", str(c.seed + 1000 + i), "--episodes", str(c.demo_episodes))))
+        seeds = ["--worker", f"demo-{i}", "--seed", str(c.seed + 1000 + i), "--episodes", str(c.demo_episodes)]
+        if c.demos == "nmpc":
+            cmd = _service_cmd("nmpc_demo", *common, "--task", c.task, *seeds)
+        else:
+            cmd = _service_cmd("actor", *common, "--task", c.task, "--mode", c.mode, "--policy", "oracle", *seeds)
+        procs.append(Proc(f"demo-{i}", "demo", cmd))
     for i in range(c.actors):
         procs.append(Proc(f"actor-{i}", "actor", _service_cmd(
             "actor", *common, "--task", c.task, "--mode", c.mode, "--worker", f"actor-{i}", "--seed", str(c.seed + i),
