@@ -114,6 +114,8 @@ def bench(task: str = "diagonal-fold", starts: int = 3, horizon: int | None = No
                 states.append(x_t)
                 weights.append(demo.last.rho)
                 prod.append(demo.last.solution)
+                if action is None:  # the NMPC has nothing left to do: no further start states
+                    break
                 state, *_ = env.step(action)
         naive = []
         for i, (x_t, rho) in enumerate(zip(states, weights)):
@@ -123,7 +125,7 @@ def bench(task: str = "diagonal-fold", starts: int = 3, horizon: int | None = No
         env.close()
     p_s, n_s = [s.seconds for s in prod], [s.seconds for s in naive]
     return {
-        "task": task, "horizon": cfg.nmpc.horizon, "starts": starts,
+        "task": task, "horizon": cfg.nmpc.horizon, "starts": len(prod),
         "solve_s_median": round(statistics.median(p_s), 4), "solve_s_p90": round(float(np.percentile(p_s, 90)), 4),
         "naive_solve_s_median": round(statistics.median(n_s), 4),
         "speedup": round(statistics.median(n_s) / statistics.median(p_s), 2),
