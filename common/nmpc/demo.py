@@ -11,7 +11,6 @@ Ipopt failure or a physics failure discards the episode and says why.
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -134,7 +133,6 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
     out = DemoEpisode([], None, [], [])
     ret = 0.0
     for t in range(cfg.max_steps):
-        start = time.perf_counter()
         try:
             action = demo(env, state, t)
         except SolveError as e:
@@ -144,15 +142,15 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
             out.failure = f"ipopt: {e.status}"
             log.warning("episode %s discarded at step %d: %s", episode_id, t, out.failure)
             return out
-        out.solve_seconds.append(demo.last.solution.seconds if demo.last else time.perf_counter() - start)
-        out.iterations.append(demo.last.solution.iterations if demo.last else 0)
+        out.solve_seconds.append(demo.last.solution.seconds)  # set by every call that returns
+        out.iterations.append(demo.last.solution.iterations)
         if action is None:  # the NMPC is done: the previous step was the last one
             if not out.transitions:
                 out.failure = "nmpc: nothing to do at the start"
                 return out
-            last = out.transitions[-1]
-            ret += env.terminal_reward() - last.reward
-            last.reward, last.done = env.terminal_reward(), True
+            last, final = out.transitions[-1], env.terminal_reward()
+            ret += final - last.reward
+            last.reward, last.done = final, True
             break
         next_state, r, done, truncated, info = env.step(action)
         if truncated:

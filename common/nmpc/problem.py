@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from common.nmpc.model import CASADI, SpringMass, lengths
+from common.nmpc.model import CASADI, NUMPY, SpringMass, lengths
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,7 @@ def _cost(x, pairs: Pairs, side: float):
     a[np.arange(len(a)), pairs.index[:, 0]] = 1.0
     a[np.arange(len(a)), pairs.index[:, 1]] = -1.0
     if isinstance(x, np.ndarray):
-        from common.nmpc.model import NUMPY as ops
+        ops = NUMPY
         d = a @ x
     else:
         ops = CASADI
