@@ -18,7 +18,9 @@ def hgcr(*args, timeout=900):
     out = subprocess.run([PYTHON, "-m", "services.cli", *args], cwd=REPO, capture_output=True,
                          text=True, timeout=timeout)
     assert out.returncode == 0, out.stderr[-2000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    lines = out.stdout.splitlines()
+    assert len(lines) == 1, f"--json must print exactly one line on stdout, got {lines[:5]}"
+    return json.loads(lines[0])
 
 
 def test_sim_oracle_cli_writes_a_readable_demonstration_dataset(tmp_path):

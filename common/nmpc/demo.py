@@ -42,9 +42,9 @@ class DemoConfig:
     held_factor: float = 30.0
     """ρ_i multiplier for particles still where the episode found them (see `Demonstrator`)."""
     moved_tol: float = 0.02
+    """A particle counts as moved once it is this far (m) from its place at the episode's start."""
     min_force: float = 2.5
     """|u*^{i_max}| (N) below which the NMPC has nothing worth a grasp: the episode ends there."""
-    """A particle counts as moved once it is this far (m) from its place at the episode's start."""
 
 
 def particle_nodes(n: int, mesh_n: int, side: float) -> np.ndarray:

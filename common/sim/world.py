@@ -9,8 +9,11 @@ the arm cannot reach is refused before anything moves.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -25,6 +28,20 @@ from common.tasks import CLOTH_SIDE_M
 
 log = logging.getLogger(__name__)
 
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Send file descriptor 1 to stderr for the duration: PyBullet's C code prints `argv[0]=` on
+    stdout when a client connects, which would corrupt the one-JSON-line output of `--json` commands."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 @lru_cache(maxsize=1)
@@ -124,7 +141,8 @@ class ClothWorld:
         state behind in PyBullet's deformable solver, and the same seed then diverges."""
         c = self.config
         self.close()
-        self.pb = pb = BulletClient(connection_mode=p.DIRECT)
+        with _stdout_to_stderr():
+            self.pb = pb = BulletClient(connection_mode=p.DIRECT)
         pb.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
         pb.setGravity(0, 0, -9.81)
         pb.setPhysicsEngineParameter(fixedTimeStep=c.dt, numSubSteps=0, deterministicOverlappingPairs=1)
