@@ -289,13 +289,20 @@ def nmpc_collect(
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
     r_ts: float | None = typer.Option(None, help="Keep threshold on the final reward (default: the task's)."),
     max_steps: int = typer.Option(15, min=1, help="Cap on actions per episode."),
+    flatten_target: str = typer.Option("diagonals", help="Flattening cost: diagonals (the paper's two corner "
+                                       "pairs) or shape (every particle pair at its flat distance)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
+    from common.nmpc.problem import FLATTEN_TARGETS
     from services.tools import nmpc as nmpctools
 
     _check_task(task)
-    emit(nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps), json_out, "nmpc collect")
+    if flatten_target not in FLATTEN_TARGETS:
+        raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
+                                 param_hint="--flatten-target")
+    emit(nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
+                           flatten_target=flatten_target), json_out, "nmpc collect")
 
 
 @app.command("recorder", **SERVICE)

@@ -63,6 +63,23 @@ def test_full_window_bootstraps_and_gaps_close_windows():
     assert len(adder.flush()) == 1
 
 
+def test_adder_checkpoint_keeps_open_windows(tmp_path):
+    """A learner restarted from a checkpoint completes the n-step returns of episodes in flight."""
+    rewards = [1.0, 2.0, 4.0, 8.0]
+    whole = NStepAdder(n=3, gamma=0.5)
+    expected = [it for t, r in enumerate(rewards) for it in whole.add("ep", _step(t, r, done=t == 3))]
+    first = NStepAdder(n=3, gamma=0.5)
+    got = [it for t, r in enumerate(rewards[:2]) for it in first.add("ep", _step(t, r))]
+    torch.save(first.state_dict(), tmp_path / "adder.pt")
+    second = NStepAdder(n=3, gamma=0.5)
+    second.load_state_dict(torch.load(tmp_path / "adder.pt", weights_only=False))
+    got += [it for t, r in list(enumerate(rewards))[2:] for it in second.add("ep", _step(t, r, done=t == 3))]
+    assert [(i.r_n, i.gamma_n, i.done_n) for i in got] == [(i.r_n, i.gamma_n, i.done_n) for i in expected]
+    assert got[0].r_n == pytest.approx(1 + 0.5 * 2 + 0.25 * 4)
+    with pytest.raises(ValueError, match="n=3"):
+        NStepAdder(n=2, gamma=0.5).load_state_dict(first.state_dict())
+
+
 def test_min_over_twin_target_critics():
     agent = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8, reward_scale=1.0, target_noise=0.0))
     with torch.no_grad():  # Q'_1 ≡ 3, Q'_2 ≡ 5 whatever the input

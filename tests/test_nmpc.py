@@ -76,6 +76,22 @@ def test_the_task_pairs_are_the_papers():
     assert np.allclose(flat.l_ref, np.sqrt(2) * 0.24)
 
 
+def test_the_shape_flattening_target_is_zero_only_on_a_flat_cloth():
+    shape = task_pairs("flatten", 6, 0.24, flatten_target="shape")
+    assert len(shape.index) == 36 * 35 // 2
+    d = dict(zip(map(tuple, shape.index), shape.l_ref))
+    assert d[(0, 35)] == pytest.approx(np.sqrt(2) * 0.24) and d[(0, 1)] == pytest.approx(0.048)
+    flat = flat_grid(6, 0.24) + CENTRE
+    assert stage_cost(flat, shape, 0.24) == pytest.approx(0.0, abs=1e-12)
+    folded = flat.copy()
+    folded[[2, 3], 1] = 2 * flat[8, 1] - flat[[2, 3], 1]  # the middle of the first edge folded inwards
+    assert stage_cost(folded, shape, 0.24) > 1e-3
+    # the paper's two diagonals cannot see that fold: both corner pairs keep their length
+    assert stage_cost(folded, task_pairs("flatten", 6, 0.24), 0.24) == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="unknown flatten target"):
+        task_pairs("flatten", 6, 0.24, flatten_target="round")
+
+
 def test_mapping_follows_the_papers_rule_on_a_hand_built_force():
     x_t = flat_grid(6, 0.24) + CENTRE
     neighbours = flat_model().neighbours

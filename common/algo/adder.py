@@ -75,6 +75,17 @@ class NStepAdder:
             window.popleft()
         return out
 
+    def state_dict(self) -> dict:
+        """The open windows (episodes whose end has not come yet), for a learner checkpoint: without
+        them a restarted learner would cut those episodes' n-step returns short."""
+        return {"n": self.n, "gamma": self.gamma,
+                "open": [(episode, list(window)) for episode, window in self._open.items()]}
+
+    def load_state_dict(self, d: dict) -> None:
+        if d["n"] != self.n or d["gamma"] != self.gamma:
+            raise ValueError(f"adder checkpoint has n={d['n']}, γ={d['gamma']}; this adder n={self.n}, γ={self.gamma}")
+        self._open = OrderedDict((episode, deque(window)) for episode, window in d["open"])
+
     def flush(self) -> list[Item]:
         """Items of every open episode, bootstrapped from their last state."""
         out: list[Item] = []

@@ -18,6 +18,7 @@ shooting, cold start) for `hgcr bench nmpc`.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -58,6 +59,9 @@ class NMPCConfig:
     """w_ij of the fold pairs (`task_pairs`); 0 weighs every pair 1."""
     place_step: int = 1
     """Which predicted state gives p_p = x*^{i_max}_{t+place_step}: 1 is the paper's X*_{t+1}."""
+    flatten_target: str = "diagonals"
+    """P for flattening: "diagonals", the paper's two corner pairs at √2 l_s, or "shape", every pair
+    of particles at its flat distance (docs/nmpc.md: the two diagonals say nothing of a crumpled middle)."""
 
 
 @dataclass(frozen=True)
@@ -70,14 +74,19 @@ class Pairs:
     weight: np.ndarray
 
 
-def task_pairs(task: str, n: int, side: float, weight_power: float = 0.0) -> Pairs:
+FLATTEN_TARGETS = ("diagonals", "shape")
+
+
+def task_pairs(task: str, n: int, side: float, weight_power: float = 0.0,
+               flatten_target: str = "diagonals") -> Pairs:
     """The paper's targets (eqs. l_folding_diagonal, l_folding_central_axis, l_flattening).
 
     Particles are row-major (row r along +y, column c along +x), so particle 0 is corner p1 (−,−),
     n−1 is p2, n²−1 is p3 and n(n−1) is p4, as in the cloth env. Diagonal fold: p1 onto p3, so the
     pairs are mirror images across the diagonal through p2 and p4, (r, c) ↔ (n−1−c, n−1−r), to 0.
     Axis fold: p1 onto p2 and p4 onto p3, pairs mirrored across x = centre, (r, c) ↔ (r, n−1−c), to 0.
-    Flattening: the two diagonals' end pairs (p1, p3) and (p2, p4) to √2 l_s.
+    Flattening: the two diagonals' end pairs (p1, p3) and (p2, p4) to √2 l_s, or with
+    ``flatten_target="shape"`` all n²(n²−1)/2 pairs to their distances on the flat cloth.
     Fold weights: w_ij = (flat distance of the pair / the largest one)^weight_power, so that with a
     positive power the far pairs, the corners that e_t measures, count most.
     """
@@ -87,8 +96,14 @@ def task_pairs(task: str, n: int, side: float, weight_power: float = 0.0) -> Pai
     elif task == "axis-fold":
         mirror = lambda r, c: (r, n - 1 - c)  # noqa: E731
     elif task == "flatten":
-        idx = np.array([(0, n * n - 1), (n - 1, n * (n - 1))])
-        return Pairs(idx, np.full(2, math.sqrt(2) * side), np.ones(2))
+        if flatten_target == "diagonals":
+            idx = np.array([(0, n * n - 1), (n - 1, n * (n - 1))])
+            return Pairs(idx, np.full(2, math.sqrt(2) * side), np.ones(2))
+        if flatten_target != "shape":
+            raise ValueError(f"unknown flatten target {flatten_target!r} (one of {', '.join(FLATTEN_TARGETS)})")
+        idx = np.array(list(itertools.combinations(range(n * n), 2)))
+        flat = np.array([(i % n, i // n) for i in range(n * n)], np.float64) * side / (n - 1)
+        return Pairs(idx, np.linalg.norm(flat[idx[:, 0]] - flat[idx[:, 1]], axis=1), np.ones(len(idx)))
     else:
         raise ValueError(f"unknown task {task!r}")
     for r in range(n):
@@ -170,7 +185,7 @@ class NMPC:
 
     def __post_init__(self) -> None:
         cfg, n2 = self.config, self.model.params.n ** 2
-        self.pairs = task_pairs(self.task, self.model.params.n, self.side, cfg.weight_power)
+        self.pairs = task_pairs(self.task, self.model.params.n, self.side, cfg.weight_power, cfg.flatten_target)
         h = cfg.horizon
         x0, v0 = ca.SX.sym("x0", n2, 3), ca.SX.sym("v0", n2, 3)
         rho = ca.SX.sym("rho", n2, 1)
@@ -248,7 +263,7 @@ def naive_solve(model: SpringMass, task: str, workspace: tuple[np.ndarray, np.nd
     """The same problem as `NMPC`, written the straightforward way: a new `casadi.Opti` on MX,
     single shooting (states are expressions of U), forces in newtons, cold start."""
     cfg, n2 = config, model.params.n ** 2
-    pairs = task_pairs(task, model.params.n, side, cfg.weight_power)
+    pairs = task_pairs(task, model.params.n, side, cfg.weight_power, cfg.flatten_target)
     lo, hi = (np.asarray(b, np.float64) for b in workspace)
     rho = np.full(n2, cfg.force_weight) if force_weights is None else np.asarray(force_weights, np.float64)
     opti = ca.Opti()

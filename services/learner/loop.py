@@ -213,6 +213,7 @@ class Learner:
     def checkpoint(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
         torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(),
+                    "adder": self.adder.state_dict(),
                     "received": dict(self.received), "last_seq": dict(self.last_seq), "last_t": dict(self.last_t),
                     "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
                     "agent_inserts": self.agent_inserts, "demo_inserts": self.demo_inserts,
@@ -223,6 +224,8 @@ class Learner:
         d = torch.load(path, weights_only=False)
         self.agent.load_state_dict(d["agent"])
         self.buffer.load_state_dict(d["buffer"])
+        if "adder" in d:  # checkpoints from before the adder was saved have no open windows
+            self.adder.load_state_dict(d["adder"])
         self.received.update(d["received"])
         self.last_seq.update(d["last_seq"])
         self.last_t.update(d.get("last_t", {}))

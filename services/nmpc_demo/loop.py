@@ -32,7 +32,8 @@ SOURCE = "demo"
 
 def demo_config(s: NMPCDemoSettings) -> DemoConfig:
     base = DemoConfig()
-    return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon), max_steps=s.max_steps, r_ts=s.r_ts)
+    return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon, flatten_target=s.flatten_target),
+                   max_steps=s.max_steps, r_ts=s.r_ts)
 
 
 def _metric_values(counts: dict[str, Any], failures: Counter[str]) -> dict[str, float]:

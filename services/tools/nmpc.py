@@ -29,12 +29,13 @@ def _stats(xs: list[float], digits: int = 4) -> dict[str, float | None]:
 
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
-            run: str = "nmpc") -> dict[str, Any]:
+            run: str = "nmpc", flatten_target: str = "diagonals") -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``."""
     from common.mcaplog.dataset import DatasetWriter
 
     base = DemoConfig()
-    cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon),
+    cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
+                                     flatten_target=flatten_target),
                   max_steps=max_steps, r_ts=r_ts)
     env = ClothEnv(task, "simple", max_actions=max_steps)
     kept: list[DemoEpisode] = []
@@ -68,7 +69,8 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     if out is not None:
         writer = DatasetWriter(out, run=run, source="demo", worker=f"nmpc-{seed}", metadata={
             "task": task, "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "nmpc",
-            "horizon": str(cfg.nmpc.horizon)})
+            "horizon": str(cfg.nmpc.horizon),
+            "flatten_target": cfg.nmpc.flatten_target})
         try:
             for result in chosen:
                 for tr in result.transitions:
