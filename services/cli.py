@@ -289,8 +289,8 @@ def nmpc_collect(
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
     r_ts: float | None = typer.Option(None, help="Keep threshold on the final reward (default: the task's)."),
     max_steps: int = typer.Option(15, min=1, help="Cap on actions per episode."),
-    flatten_target: str = typer.Option("diagonals", help="Flattening cost: diagonals (the paper's two corner "
-                                       "pairs) or shape (every particle pair at its flat distance)."),
+    flatten_target: str = typer.Option("shape", help="Flattening cost: shape (every particle pair at its flat "
+                                       "distance) or diagonals (the paper's two corner pairs)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""

@@ -32,6 +32,27 @@ def test_flat_cloth_on_the_table_stays_at_rest_without_force():
     assert np.abs(xs[-1] - x0).max() < 1e-8 and np.abs(vs[-1]).max() < 1e-6
 
 
+@pytest.mark.parametrize("task", ["diagonal-fold", "axis-fold", "flatten"])
+def test_each_tasks_model_is_stable_at_rest(task):
+    """Spectral radius of the linearised step at rest ≤ 1 (the rigid translations sit at 1): an
+    unstable mode would blow the prediction up over the horizon."""
+    from common.nmpc.demo import DemoConfig
+
+    m = SpringMass(flat_grid(6, 0.24) + CENTRE, replace(DemoConfig.for_task(task).model, table_z=CENTRE[2]))
+    X, V, U = (ca.SX.sym(name, 36, 3) for name in "xvu")
+    nx, nv = m.step(CASADI, X, V, U)
+    s, ns = ca.vertcat(ca.vec(X), ca.vec(V)), ca.vertcat(ca.vec(nx), ca.vec(nv))
+    jac = ca.Function("J", [X, V, U], [ca.jacobian(ns, s)])(m.rest, np.zeros((36, 3)), np.zeros((36, 3)))
+    assert np.abs(np.linalg.eigvals(np.array(jac))).max() <= 1.0 + 1e-6  # 1 is a Jordan block: ~1e-8 of round-off
+    # the diagonal fold's longer step with the default contact damping would not be
+    if task == "diagonal-fold":
+        loose = SpringMass(m.rest, replace(m.params, table_c=ModelParams().table_c))
+        nx, nv = loose.step(CASADI, X, V, U)
+        ns = ca.vertcat(ca.vec(nx), ca.vec(nv))
+        jac = ca.Function("J", [X, V, U], [ca.jacobian(ns, s)])(m.rest, np.zeros((36, 3)), np.zeros((36, 3)))
+        assert np.abs(np.linalg.eigvals(np.array(jac))).max() > 1.1
+
+
 def test_without_the_table_the_cloth_falls():
     m = SpringMass(flat_grid(6, 0.24) + CENTRE, ModelParams(table_z=-10.0))
     xs, _ = m.simulate(m.rest, np.zeros((36, 3)), np.zeros((50, 36, 3)))
@@ -111,6 +132,22 @@ def test_mapping_follows_the_papers_rule_on_a_hand_built_force():
     assert m.p_g == int(np.argmin(np.linalg.norm(endpoints - x_t[15], axis=1)))
 
 
+def test_mapping_breaks_a_mirror_tie_towards_the_first_endpoint():
+    x_t = flat_grid(6, 0.24) + CENTRE
+    neighbours = flat_model().neighbours
+    endpoints = x_t[[0, 5, 35, 30]]
+    x_next = x_t + 0.01
+    for noise in (+1e-3, -1e-3):  # p3's force a hair above or below p1's, as rounding leaves them
+        u = np.zeros((36, 3))
+        u[0] = [3.0, 3.0, 0.0]
+        u[35] = [-3.0 - noise, -3.0, 0.0]
+        m = map_action(x_t, u, x_next, endpoints, neighbours, delta_max=0.06)
+        assert m.i_max == 0 and m.p_g == 0
+    u[35] = [-3.5, -3.5, 0.0]  # a real difference (17 %) is no tie
+    assert map_action(x_t, u, x_next, endpoints, neighbours, delta_max=0.06).i_max == 35
+    assert map_action(x_t, u, x_next, endpoints, neighbours, delta_max=0.06, tie_tol=0.2).i_max == 0
+
+
 def test_candidates_are_the_ten_nearest_and_their_neighbours():
     x_t = flat_grid(6, 0.24)
     neighbours = flat_model().neighbours
@@ -171,9 +208,10 @@ def test_closed_loop_folds_the_diagonal_and_discards_failed_episodes():
 
     env = ClothEnv("diagonal-fold", max_actions=15)
     try:
-        demo = Demonstrator(env)
+        demo = Demonstrator(env, DemoConfig.for_task("diagonal-fold"))
         result = run_demo_episode(env, demo, "t-0", seed=0)
-        assert not result.failure and result.kept and result.final_reward >= 85
+        assert not result.failure and result.kept and result.final_reward >= 90
+        assert result.transitions[0].p_g == 0  # p1 onto p3: the still half is held
         assert result.transitions[-1].done and not any(t.done for t in result.transitions[:-1])
         for t in result.transitions:
             t.check()

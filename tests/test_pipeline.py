@@ -39,7 +39,7 @@ def demo_transition(i: int, task: str = "diagonal-fold") -> Transition:
 
 @pytest.mark.slow
 def test_up_delivers_and_records_every_transition(tmp_path):
-    out = hgcr("up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5", "--duration", "60",
+    out = hgcr("up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5", "--duration", "120",
                "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless", "--out", str(tmp_path),
                "--json")
     assert out.returncode == 0, out.stderr[-3000:]

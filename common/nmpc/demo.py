@@ -40,11 +40,39 @@ class DemoConfig:
     r_ts: float | None = None
     """Keep threshold; None: the task's `R_TS`."""
     held_factor: float = 30.0
-    """ρ_i multiplier for particles still where the episode found them (see `Demonstrator`)."""
+    """ρ_i multiplier for held particles (see `Demonstrator`)."""
+    hold: str = "unmoved"
+    """Which particles are held: "unmoved", every one still where the episode found it, or
+    "still-half", those of them on the half a fold leaves in place (`still_half`)."""
+    overshoot: float = 0.0
+    """How far (m) p_p is carried beyond the predicted x*^{i_max}_{t+1}, along the move: the released
+    cloth springs back, and the 6 × 6 model's prediction falls short of where the mesh must go."""
     moved_tol: float = 0.02
     """A particle counts as moved once it is this far (m) from its place at the episode's start."""
     min_force: float = 2.5
     """|u*^{i_max}| (N) below which the NMPC has nothing worth a grasp: the episode ends there."""
+
+
+    @classmethod
+    def for_task(cls, task: str) -> DemoConfig:
+        """The measured settings of a task (docs/nmpc.md has the runs behind each)."""
+        if task == "diagonal-fold":  # one action carries p1 across the diagonal onto p3
+            return cls(model=ModelParams(dt=0.015, table_c=0.25), hold="still-half", overshoot=0.02)
+        if task == "flatten":
+            return cls(overshoot=0.04)
+        return cls()
+
+
+def still_half(task: str, n: int) -> np.ndarray:
+    """Mask of the particles a fold leaves where they are: the side of the fold line that p3 lies on
+    (diagonal fold: r + c ≥ n − 1) or p2 and p3 (axis fold: c ≥ (n − 1)/2), the line included; none
+    for flattening."""
+    r, c = np.divmod(np.arange(n * n), n)
+    if task == "diagonal-fold":
+        return r + c >= n - 1
+    if task == "axis-fold":
+        return 2 * c >= n - 1
+    return np.zeros(n * n, bool)
 
 
 def particle_nodes(n: int, mesh_n: int, side: float) -> np.ndarray:
@@ -76,6 +104,9 @@ class Demonstrator:
         self.nmpc = NMPC(self.model, env.task, env.workspace, config.nmpc, side=world.side)
         self.last: Step | None = None
         self._start: np.ndarray | None = None
+        if config.hold not in ("unmoved", "still-half"):
+            raise ValueError(f"hold must be 'unmoved' or 'still-half', not {config.hold!r}")
+        self._still = still_half(env.task, n)
 
     def particles(self) -> np.ndarray:
         """X_t: the model's particles read from the simulated mesh."""
@@ -94,7 +125,8 @@ class Demonstrator:
         if self._start is None:
             self._start = x_t.copy()
         moved = np.linalg.norm(x_t - self._start, axis=1) > self.config.moved_tol
-        rho = self.config.nmpc.force_weight * np.where(moved, 1.0, self.config.held_factor)
+        held = ~moved & (self._still if self.config.hold == "still-half" else True)
+        rho = self.config.nmpc.force_weight * np.where(held, self.config.held_factor, 1.0)
         sol = self.nmpc.solve(x_t, v_t, rho)
         if self.config.nmpc.place_step == 1:
             x_next, _ = self.model.step(NUMPY, x_t, v_t, sol.u[0])  # X*_{t+1} = f(X_t, U*_t)
@@ -102,6 +134,9 @@ class Demonstrator:
             x_next = self.model.simulate(x_t, v_t, sol.u[: self.config.nmpc.place_step])[0][-1]
         mapped = map_action(x_t, sol.u[0], x_next, env.endpoints(state), self.model.neighbours, DELTA_MAX)
         lo, hi = env.workspace
+        move = mapped.p_p[:2] - x_t[mapped.i_max, :2]
+        if self.config.overshoot > 0 and np.linalg.norm(move) > 1e-6:
+            mapped = replace(mapped, p_p=mapped.p_p + np.r_[self.config.overshoot * move / np.linalg.norm(move), 0.0])
         mapped = replace(mapped, p_p=np.clip(mapped.p_p, lo, hi),
                          delta=np.clip(mapped.delta, -DELTA_MAX, DELTA_MAX))
         self.last = Step(sol, mapped, rho)

@@ -9,6 +9,12 @@ One restriction the paper does not need: the action space bounds each component 
 ``delta_max`` (0.06 m in the env), so particles that no endpoint reaches within that bound are not
 candidates. Without it i_max can be a particle the robot's policy could never grasp, and the
 demonstration would carry an action outside the policy's range.
+
+One tie-break the paper leaves open: the fold costs are mirror-symmetric, so the first solve of a fold
+gives p1 and p3 the same force to the third digit (4.958 N against 4.959 N) and the argmax picks
+either by rounding noise; half the dataset then folds one way and half the other, which a policy
+learning from it by behaviour cloning has to split. Candidates within ``tie_tol`` (1 %) of the
+largest force count as tied, and the tie goes to the one nearest the lowest-numbered endpoint.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 K_NEAREST = 10
+TIE_TOL = 0.01
 
 
 @dataclass(frozen=True)
@@ -49,7 +56,7 @@ def particle_candidates(x_t: np.ndarray, endpoints: np.ndarray, neighbours: list
 
 def map_action(x_t: np.ndarray, u_t: np.ndarray, x_next: np.ndarray, endpoints: np.ndarray,
                neighbours: list[list[int]], delta_max: float | None = None,
-               k_nearest: int = K_NEAREST) -> MappedAction:
+               k_nearest: int = K_NEAREST, tie_tol: float = TIE_TOL) -> MappedAction:
     """(p_g, δ, p_p) from U*_t by the paper's rule; see the module docstring.
 
     ``x_t`` (N, 3) particles now, ``u_t`` (N, 3) the first optimal forces, ``x_next`` (N, 3) the
@@ -65,7 +72,9 @@ def map_action(x_t: np.ndarray, u_t: np.ndarray, x_next: np.ndarray, endpoints: 
         candidates, nearest_end = candidates[keep], nearest_end[keep]
     if len(candidates) == 0:
         raise ValueError("no model particle lies within reach of an endpoint")
-    best = int(np.argmax(np.linalg.norm(u_t[candidates], axis=1)))
+    force = np.linalg.norm(u_t[candidates], axis=1)
+    tied = np.flatnonzero(force >= (1.0 - tie_tol) * force.max())
+    best = int(min(tied, key=lambda j: (nearest_end[j], -force[j])))
     i_max, p_g = int(candidates[best]), int(nearest_end[best])
     return MappedAction(p_g=p_g, delta=x_t[i_max] - endpoints[p_g], p_p=x_next[i_max].copy(),
                         i_max=i_max, candidates=candidates)

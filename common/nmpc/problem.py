@@ -59,9 +59,9 @@ class NMPCConfig:
     """w_ij of the fold pairs (`task_pairs`); 0 weighs every pair 1."""
     place_step: int = 1
     """Which predicted state gives p_p = x*^{i_max}_{t+place_step}: 1 is the paper's X*_{t+1}."""
-    flatten_target: str = "diagonals"
-    """P for flattening: "diagonals", the paper's two corner pairs at √2 l_s, or "shape", every pair
-    of particles at its flat distance (docs/nmpc.md: the two diagonals say nothing of a crumpled middle)."""
+    flatten_target: str = "shape"
+    """P for flattening: "shape", every pair of particles at its flat distance, or "diagonals", the
+    paper's two corner pairs at √2 l_s, which say nothing of a crumpled middle (docs/nmpc.md)."""
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ SOURCE = "demo"
 
 
 def demo_config(s: NMPCDemoSettings) -> DemoConfig:
-    base = DemoConfig()
+    base = DemoConfig.for_task(s.task)
     return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon, flatten_target=s.flatten_target),
                    max_steps=s.max_steps, r_ts=s.r_ts)
 

@@ -21,7 +21,7 @@ class NMPCDemoSettings(BaseSettings):
     episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
     horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")
-    flatten_target: Literal["diagonals", "shape"] = Field(
-        "diagonals", description="Flattening cost: the paper's two diagonals, or every particle pair at its flat distance.")
+    flatten_target: Literal["shape", "diagonals"] = Field(
+        "shape", description="Flattening cost: every particle pair at its flat distance, or the paper's two diagonals.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")

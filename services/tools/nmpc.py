@@ -29,11 +29,11 @@ def _stats(xs: list[float], digits: int = 4) -> dict[str, float | None]:
 
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
-            run: str = "nmpc", flatten_target: str = "diagonals") -> dict[str, Any]:
+            run: str = "nmpc", flatten_target: str = "shape") -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``."""
     from common.mcaplog.dataset import DatasetWriter
 
-    base = DemoConfig()
+    base = DemoConfig.for_task(task)
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
                                      flatten_target=flatten_target),
                   max_steps=max_steps, r_ts=r_ts)
@@ -101,7 +101,7 @@ def bench(task: str = "diagonal-fold", starts: int = 3, horizon: int | None = No
 
     Start states are the first ``starts`` cloth states the production controller meets in one NMPC
     episode (flat, then folded part-way), so that the warm start is the one the closed loop uses."""
-    base = DemoConfig()
+    base = DemoConfig.for_task(task)
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon))
     env = ClothEnv(task, "simple", max_actions=starts)
     try:

@@ -59,9 +59,9 @@ def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, rel
 
 
 def _weights_subscribers(endpoint: str, sessions: int, count: int, ready: Any, out: Any) -> None:
-    """``sessions`` subscriber sessions in one process; each records receive time − sender time."""
+    """``sessions`` subscriber sessions in one process; each records (seq, receive time − sender time)."""
     opened = [open_session(BusSettings(connect=[endpoint])) for _ in range(sessions)]
-    lat: list[float] = []
+    lat: list[tuple[int, float]] = []
     subs = []
     for s in opened:
         def on_sample(sample: zenoh.Sample) -> None:
@@ -70,7 +70,7 @@ def _weights_subscribers(endpoint: str, sessions: int, count: int, ready: Any, o
                 msg = decode(sample.payload.to_bytes(), Weights)
             except MessageError:
                 return
-            lat.append((now - msg.t) / 1e6)
+            lat.append((msg.seq, (now - msg.t) / 1e6))
         subs.append(s.declare_subscriber(keys.weights(RUN), on_sample))
     ready.set()
     deadline = time.monotonic() + 60
@@ -89,6 +89,11 @@ def _weights_message() -> Weights:
     agent.selector.add(np.zeros(13), 0)
     actor, selector = agent.policy_weights()
     return Weights(version=1, algo="1", task="diagonal-fold", actor=actor, selector=selector)
+
+
+WEIGHTS_WARMUP = 10
+"""Weights messages sent before the measured ones: the first puts to fresh sessions pay for route and
+buffer set-up (p99 28–31 ms in the first block of a run against 13–16 ms in later ones, docs/benchmarks.md)."""
 
 
 def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100) -> dict[str, Any]:
@@ -141,7 +146,8 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             per = 4
             ready2, out2 = ctx.Event(), ctx.Queue()
             groups = [ctx.Process(target=_weights_subscribers,
-                                  args=(endpoint, min(per, subscribers - i), weights_messages, ready2, out2))
+                                  args=(endpoint, min(per, subscribers - i), WEIGHTS_WARMUP + weights_messages,
+                                        ready2, out2))
                       for i in range(0, subscribers, per)]
             for g in groups:
                 g.start()
@@ -149,10 +155,12 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             time.sleep(3.0)
             pub = LatestSender(session, keys.weights(RUN))
             w = _weights_message()
-            for _ in range(weights_messages):
+            for _ in range(WEIGHTS_WARMUP + weights_messages):
                 pub.put(w)
                 time.sleep(0.02)
-            lat = [x for _ in groups for x in out2.get(timeout=120)]
+            got = [x for _ in groups for x in out2.get(timeout=120)]
+            lat = [ms for seq, ms in got if seq >= WEIGHTS_WARMUP]
+            warmup = [ms for seq, ms in got if seq < WEIGHTS_WARMUP]
             for g in groups:
                 g.join(30)
             pub.close()
@@ -183,5 +191,6 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         "actors": actors, "window": WINDOW, "window_lapses": lapses, "sent": sent, "received_by_learner": received, "lost": sent - received,
         "recorded": int(results[1].get("messages", 0)), "weights_subscribers": subscribers,
         "weights_received": len(lat), "weights_bytes": len(encode(w)),
+        "weights_warmup_messages": WEIGHTS_WARMUP, "weights_warmup_ms_max": round(max(warmup, default=float("nan")), 2),
         "seconds": seconds,
     }
