@@ -62,7 +62,7 @@ def bench_sim(
 def bench_nmpc(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    starts: int = typer.Option(3, min=1, help="Start states (the first states of one NMPC episode)."),
+    starts: int = typer.Option(6, min=1, help="Start states: those the NMPC meets in episodes from seed 0, 1, …"),
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
 ) -> None:
     """Solve time of the production NMPC against a straightforward Opti/MX formulation."""

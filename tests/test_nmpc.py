@@ -212,6 +212,12 @@ def test_closed_loop_folds_the_diagonal_and_discards_failed_episodes():
         result = run_demo_episode(env, demo, "t-0", seed=0)
         assert not result.failure and result.kept and result.final_reward >= 90
         assert result.transitions[0].p_g == 0  # p1 onto p3: the still half is held
+        # the fold is one action; then the NMPC has nothing worth a grasp and holds: the last action
+        # puts the grasped point back where it lies
+        assert len(result.transitions) == 2
+        hold = result.transitions[-1]
+        grasp = hold.state[3 * hold.p_g: 3 * hold.p_g + 3] + hold.delta
+        assert np.linalg.norm(grasp[:2] - hold.p_p[:2]) < 0.01
         assert result.transitions[-1].done and not any(t.done for t in result.transitions[:-1])
         for t in result.transitions:
             t.check()

@@ -51,6 +51,10 @@ class DemoConfig:
     """A particle counts as moved once it is this far (m) from its place at the episode's start."""
     min_force: float = 2.5
     """|u*^{i_max}| (N) below which the NMPC has nothing worth a grasp: the episode ends there."""
+    hold_at_end: bool = True
+    """When the NMPC has nothing left worth a grasp, end with one action that leaves the cloth as it
+    is (`Demonstrator.hold_action`) rather than with no action: a policy must act in every step of
+    its episode, and without this its demonstrations never show a finished cloth (docs/nmpc.md)."""
 
 
     @classmethod
@@ -107,6 +111,7 @@ class Demonstrator:
         if config.hold not in ("unmoved", "still-half"):
             raise ValueError(f"hold must be 'unmoved' or 'still-half', not {config.hold!r}")
         self._still = still_half(env.task, n)
+        self._moved_last: int | None = None
 
     def particles(self) -> np.ndarray:
         """X_t: the model's particles read from the simulated mesh."""
@@ -116,6 +121,7 @@ class Demonstrator:
         self.nmpc.reset()
         self.last = None
         self._start = None
+        self._moved_last: int | None = None
 
     def __call__(self, env: ClothEnv, state: np.ndarray, t: int) -> dict | None:
         """The action for state ``state`` (the rollout Policy signature), or None when the largest
@@ -142,7 +148,20 @@ class Demonstrator:
         self.last = Step(sol, mapped, rho)
         if np.linalg.norm(sol.u[0][mapped.i_max]) < self.config.min_force:
             return None
+        self._moved_last = mapped.i_max
         return mapped.as_action()
+
+    def hold_action(self, env: ClothEnv, state: np.ndarray) -> dict:
+        """The paper's mapping with U = 0: the particle the last action moved, grasped from its
+        nearest endpoint and placed where it lies (x*_{t+1} = x_t for a cloth at rest)."""
+        if self._moved_last is None:
+            raise RuntimeError("hold_action before any action")
+        x_i = self.particles()[self._moved_last]
+        ends = env.endpoints(state)
+        p_g = int(np.argmin(np.linalg.norm(ends - x_i, axis=1)))
+        lo, hi = env.workspace
+        return {"p_g": p_g, "delta": np.clip(x_i - ends[p_g], -DELTA_MAX, DELTA_MAX).astype(np.float32),
+                "p_p": np.clip(x_i, lo, hi).astype(np.float32)}
 
 
 @dataclass
@@ -179,14 +198,17 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
             return out
         out.solve_seconds.append(demo.last.solution.seconds)  # set by every call that returns
         out.iterations.append(demo.last.solution.iterations)
-        if action is None:  # the NMPC is done: the previous step was the last one
+        last_step = False
+        if action is None:  # the NMPC is done
             if not out.transitions:
                 out.failure = "nmpc: nothing to do at the start"
                 return out
-            last, final = out.transitions[-1], env.terminal_reward()
-            ret += final - last.reward
-            last.reward, last.done = final, True
-            break
+            if not cfg.hold_at_end:  # the previous step was the last one
+                last, final = out.transitions[-1], env.terminal_reward()
+                ret += final - last.reward
+                last.reward, last.done = final, True
+                break
+            action, last_step = demo.hold_action(env, state), True
         next_state, r, done, truncated, info = env.step(action)
         if truncated:
             out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
@@ -194,7 +216,7 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
             return out
         now = info["f_t"] if env.task == "flatten" else info["e_t"]
         settled = abs(now - prev) <= cfg.stop_tol
-        if (settled or t + 1 == cfg.max_steps) and not done:
+        if (settled or last_step or t + 1 == cfg.max_steps) and not done:
             done, r = True, env.terminal_reward()
         out.transitions.append(Transition(
             task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),

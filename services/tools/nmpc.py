@@ -96,29 +96,35 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     }
 
 
-def bench(task: str = "diagonal-fold", starts: int = 3, horizon: int | None = None, seed: int = 0) -> dict[str, Any]:
+def bench(task: str = "diagonal-fold", starts: int = 6, horizon: int | None = None, seed: int = 0) -> dict[str, Any]:
     """Production NMPC vs the straightforward Opti/MX formulation, same horizon and start states.
 
-    Start states are the first ``starts`` cloth states the production controller meets in one NMPC
-    episode (flat, then folded part-way), so that the warm start is the one the closed loop uses."""
+    Start states are the first ``starts`` cloth states the production controller meets in NMPC
+    episodes from seeds ``seed``, ``seed + 1``, … (flat, folded part-way, done), so that they are the
+    states the closed loop solves from."""
     base = DemoConfig.for_task(task)
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon))
-    env = ClothEnv(task, "simple", max_actions=starts)
+    env = ClothEnv(task, "simple", max_actions=cfg.max_steps)
     try:
         demo = Demonstrator(env, cfg)
         states, prod, weights = [], [], []
-        state, _ = env.reset(seed=seed)
-        demo.reset()
         with console.status(f"production NMPC on {starts} start states…"):
-            for t in range(starts):
-                x_t = demo.particles()
-                action = demo(env, state, t)
-                states.append(x_t)
-                weights.append(demo.last.rho)
-                prod.append(demo.last.solution)
-                if action is None:  # the NMPC has nothing left to do: no further start states
-                    break
-                state, *_ = env.step(action)
+            episode = 0
+            while len(prod) < starts:
+                state, _ = env.reset(seed=seed + episode)
+                demo.reset()
+                for t in range(cfg.max_steps):
+                    x_t = demo.particles()
+                    action = demo(env, state, t)
+                    states.append(x_t)
+                    weights.append(demo.last.rho)
+                    prod.append(demo.last.solution)
+                    if action is None or len(prod) == starts:  # the NMPC is done with this episode
+                        break
+                    state, _, done, truncated, _ = env.step(action)
+                    if done or truncated:
+                        break
+                episode += 1
         naive = []
         for i, (x_t, rho) in enumerate(zip(states, weights)):
             with console.status(f"naive Opti/MX formulation, start {i + 1}/{starts}…"):
