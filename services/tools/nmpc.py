@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import statistics
 from collections import Counter
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -69,8 +70,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     if out is not None:
         writer = DatasetWriter(out, run=run, source="demo", worker=f"nmpc-{seed}", metadata={
             "task": task, "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "nmpc",
-            "horizon": str(cfg.nmpc.horizon),
-            "flatten_target": cfg.nmpc.flatten_target})
+            "horizon": str(cfg.nmpc.horizon), "demo_config": json.dumps(asdict(cfg))})
         try:
             for result in chosen:
                 for tr in result.transitions:
