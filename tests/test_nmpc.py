@@ -255,4 +255,4 @@ def test_collect_writes_the_kept_episodes_and_reports_the_dataset_table(tmp_path
         pass
     meta = reader.metadata["dataset"]
     config = json.loads(meta["demo_config"])
-    assert meta["task"] == "diagonal-fold" and config["hold"] == "still-half" and config["model"]["dt"] == 0.015
+    assert meta["task"] == "diagonal-fold" and config["held"] == "still-half" and config["model"]["dt"] == 0.015

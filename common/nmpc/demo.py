@@ -3,9 +3,11 @@
 Each control cycle re-synchronises the model from the simulated mesh (each model particle is the mesh
 node nearest its place on the flat cloth), solves the NMPC from there at rest, maps U*_t to one
 grasp-and-place (p_g, δ, p_p) and executes it in the env. An episode ends when the task stops moving,
-|e_t − e_{t−1}| ≤ 0.01 for the folds or |f_t − f_{t−1}| ≤ 0.01 for flattening, or at a step cap; the
-last transition then carries the decisive reward, and the episode is kept when it is ≥ r_ts. An
-Ipopt failure or a physics failure discards the episode and says why.
+|e_t − e_{t−1}| ≤ 0.01 for the folds or |f_t − f_{t−1}| ≤ 0.01 for flattening, when the NMPC has
+nothing worth a grasp left (then after one action that holds the cloth as it is), or at a step cap;
+the last transition then carries the decisive reward, and the episode is kept when it is ≥ r_ts. An
+Ipopt failure or a physics failure discards the episode and says why. `DemoConfig.for_task` has the
+measured settings of each task.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ class DemoConfig:
     """Keep threshold; None: the task's `R_TS`."""
     held_factor: float = 30.0
     """ρ_i multiplier for held particles (see `Demonstrator`)."""
-    hold: str = "unmoved"
+    held: str = "unmoved"
     """Which particles are held: "unmoved", every one still where the episode found it, or
     "still-half", those of them on the half a fold leaves in place (`still_half`)."""
     overshoot: float = 0.0
@@ -56,12 +58,11 @@ class DemoConfig:
     is (`Demonstrator.hold_action`) rather than with no action: a policy must act in every step of
     its episode, and without this its demonstrations never show a finished cloth (docs/nmpc.md)."""
 
-
     @classmethod
     def for_task(cls, task: str) -> DemoConfig:
         """The measured settings of a task (docs/nmpc.md has the runs behind each)."""
         if task == "diagonal-fold":  # one action carries p1 across the diagonal onto p3
-            return cls(model=ModelParams(dt=0.015, table_c=0.25), hold="still-half", overshoot=0.02)
+            return cls(model=ModelParams(dt=0.015, table_c=0.25), held="still-half", overshoot=0.02)
         if task == "flatten":
             return cls(overshoot=0.04)
         return cls()
@@ -108,8 +109,8 @@ class Demonstrator:
         self.nmpc = NMPC(self.model, env.task, env.workspace, config.nmpc, side=world.side)
         self.last: Step | None = None
         self._start: np.ndarray | None = None
-        if config.hold not in ("unmoved", "still-half"):
-            raise ValueError(f"hold must be 'unmoved' or 'still-half', not {config.hold!r}")
+        if config.held not in ("unmoved", "still-half"):
+            raise ValueError(f"held must be 'unmoved' or 'still-half', not {config.held!r}")
         self._still = still_half(env.task, n)
         self._moved_last: int | None = None
 
@@ -121,7 +122,7 @@ class Demonstrator:
         self.nmpc.reset()
         self.last = None
         self._start = None
-        self._moved_last: int | None = None
+        self._moved_last = None
 
     def __call__(self, env: ClothEnv, state: np.ndarray, t: int) -> dict | None:
         """The action for state ``state`` (the rollout Policy signature), or None when the largest
@@ -131,7 +132,7 @@ class Demonstrator:
         if self._start is None:
             self._start = x_t.copy()
         moved = np.linalg.norm(x_t - self._start, axis=1) > self.config.moved_tol
-        held = ~moved & (self._still if self.config.hold == "still-half" else True)
+        held = ~moved & (self._still if self.config.held == "still-half" else True)
         rho = self.config.nmpc.force_weight * np.where(held, self.config.held_factor, 1.0)
         sol = self.nmpc.solve(x_t, v_t, rho)
         if self.config.nmpc.place_step == 1:
