@@ -38,19 +38,18 @@ def test_each_tasks_model_is_stable_at_rest(task):
     unstable mode would blow the prediction up over the horizon."""
     from common.nmpc.demo import DemoConfig
 
+    def spectral_radius(model: SpringMass) -> float:
+        X, V, U = (ca.SX.sym(name, 36, 3) for name in "xvu")
+        nx, nv = model.step(CASADI, X, V, U)
+        jac = ca.jacobian(ca.vertcat(ca.vec(nx), ca.vec(nv)), ca.vertcat(ca.vec(X), ca.vec(V)))
+        at_rest = ca.Function("J", [X, V, U], [jac])(model.rest, np.zeros((36, 3)), np.zeros((36, 3)))
+        return float(np.abs(np.linalg.eigvals(np.array(at_rest))).max())
+
     m = SpringMass(flat_grid(6, 0.24) + CENTRE, replace(DemoConfig.for_task(task).model, table_z=CENTRE[2]))
-    X, V, U = (ca.SX.sym(name, 36, 3) for name in "xvu")
-    nx, nv = m.step(CASADI, X, V, U)
-    s, ns = ca.vertcat(ca.vec(X), ca.vec(V)), ca.vertcat(ca.vec(nx), ca.vec(nv))
-    jac = ca.Function("J", [X, V, U], [ca.jacobian(ns, s)])(m.rest, np.zeros((36, 3)), np.zeros((36, 3)))
-    assert np.abs(np.linalg.eigvals(np.array(jac))).max() <= 1.0 + 1e-6  # 1 is a Jordan block: ~1e-8 of round-off
+    assert spectral_radius(m) <= 1.0 + 1e-6  # 1 is a Jordan block: ~1e-8 of round-off
     # the diagonal fold's longer step with the default contact damping would not be
     if task == "diagonal-fold":
-        loose = SpringMass(m.rest, replace(m.params, table_c=ModelParams().table_c))
-        nx, nv = loose.step(CASADI, X, V, U)
-        ns = ca.vertcat(ca.vec(nx), ca.vec(nv))
-        jac = ca.Function("J", [X, V, U], [ca.jacobian(ns, s)])(m.rest, np.zeros((36, 3)), np.zeros((36, 3)))
-        assert np.abs(np.linalg.eigvals(np.array(jac))).max() > 1.1
+        assert spectral_radius(SpringMass(m.rest, replace(m.params, table_c=ModelParams().table_c))) > 1.1
 
 
 def test_without_the_table_the_cloth_falls():

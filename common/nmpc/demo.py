@@ -19,7 +19,7 @@ import numpy as np
 
 from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
 from common.nmpc.mapping import MappedAction, map_action
-from common.nmpc.model import NUMPY, ModelParams, SpringMass, flat_grid
+from common.nmpc.model import ModelParams, SpringMass, flat_grid
 from common.nmpc.problem import NMPC, NMPCConfig, Solution, SolveError
 from common.sim import cloth
 from common.sim.env import DELTA_MAX, ClothEnv
@@ -135,10 +135,8 @@ class Demonstrator:
         held = ~moved & (self._still if self.config.held == "still-half" else True)
         rho = self.config.nmpc.force_weight * np.where(held, self.config.held_factor, 1.0)
         sol = self.nmpc.solve(x_t, v_t, rho)
-        if self.config.nmpc.place_step == 1:
-            x_next, _ = self.model.step(NUMPY, x_t, v_t, sol.u[0])  # X*_{t+1} = f(X_t, U*_t)
-        else:
-            x_next = self.model.simulate(x_t, v_t, sol.u[: self.config.nmpc.place_step])[0][-1]
+        # X*_{t+1} = f(X_t, U*_t) (or the state `place_step` model steps ahead)
+        x_next = self.model.simulate(x_t, v_t, sol.u[: self.config.nmpc.place_step])[0][-1]
         mapped = map_action(x_t, sol.u[0], x_next, env.endpoints(state), self.model.neighbours, DELTA_MAX)
         lo, hi = env.workspace
         move = mapped.p_p[:2] - x_t[mapped.i_max, :2]

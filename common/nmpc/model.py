@@ -129,8 +129,9 @@ class ModelParams:
     k: float = 2.0
     c: float = 0.018
     dt: float = 0.012
-    """Δt (s). This update is stable only while h k / 2 < c < 2 m / (h λ_max) per spring mode
-    (docs/nmpc.md): at h = 0.01 with k = 2, c = 0.02 it is (spectral radius 1.0 at rest)."""
+    """Δt (s). This update is stable only while h k / 2 < c < 2 m / (h λ_max) per spring mode, and
+    while the table's contact damping h · table_c / m stays well below 2 (docs/nmpc.md): at h = 0.012
+    with k = 2, c = 0.018, table_c = 0.35 the spectral radius at rest is 1.0; h = 0.015 needs table_c 0.25."""
     spring_eps: float = 0.01
     """Smoothing ε (m) of the spring length sqrt(d·d + ε²): the direction (x^i − x^j)/l^{ij} of a
     spring crushed to zero length is undefined, and the fold targets crush some springs (mirror

@@ -211,7 +211,6 @@ class NMPC:
         self._lbw, self._ubw = np.tile(step_lo, h), np.tile(step_hi, h)
         self._n2, self._h = n2, h
         self._prev_u: np.ndarray | None = None
-        self._lam_x: np.ndarray | None = None
 
     def reset(self) -> None:
         """Forget the warm start (a new episode)."""
