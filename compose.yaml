@@ -1,72 +1,119 @@
-# The deployment: a pinned Zenoh router and one service per folder of services/.
-# Every service is configured only through environment variables (ZENOH_*, HGCR_*).
-#   docker compose up                                  # router, learner, 2 actors, demo worker, recorder
-#   docker compose up --scale actor=8 --scale nmpc_demo=2
+# The deployment, and the one place the topology is written: `hgcr up` plans its local processes from
+# this file (services, environment, replicas, start order), so the two cannot drift.
+#   docker compose up                                        # router, recorder, learner, 2 actors, NMPC demo worker
+#   docker compose up --scale actor=8 --scale nmpc_demo=2    # more workers
+#   docker compose --profile oracle up --scale nmpc_demo=0   # scripted demonstrations instead of NMPC
+#   HGCR_ROUTER_BIND=0.0.0.0 docker compose up               # let workers on other hosts reach the router
+# Every hgcr service is configured only through environment variables (ZENOH_*, HGCR_*, RUST_LOG).
 # Actors and demo workers take their worker id (and so their seed stream) from the container hostname.
 name: hgcr
 
-x-run: &run
+x-env: &env
   ZENOH_CONNECT: tcp/zenoh:7447
   HGCR_RUN: compose
   HGCR_TASK: diagonal-fold
   HGCR_MODE: simple
+  RUST_LOG: warn            # Zenoh's own log: a transport closed under load says so
+  OMP_NUM_THREADS: "1"      # one thread per process for torch and numpy: many processes share the cores
+  MKL_NUM_THREADS: "1"
+  OPENBLAS_NUM_THREADS: "1"
+
+x-service: &service
+  image: hgcr:latest        # built once, by the recorder's `build`
+  pull_policy: never
+  restart: on-failure       # a worker that lost its router or timed out waiting for weights comes back
+  depends_on:
+    zenoh:
+      condition: service_healthy
 
 services:
   zenoh:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "127.0.0.1:8000"]
     ports:
-      - "7447:7447"
+      - "${HGCR_ROUTER_BIND:-127.0.0.1}:7447:7447"
+    healthcheck:            # the admin space answers through the REST plugin once the router routes
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
+      interval: 2s
+      timeout: 2s
+      retries: 30
+      start_period: 3s
 
   recorder:
-    image: hgcr:latest
+    <<: *service
     build: .
     command: ["recorder"]
     environment:
-      <<: *run
+      <<: *env
       HGCR_OUT: /data/logs
     volumes:
       - logs:/data/logs
-    depends_on: [zenoh]
     stop_grace_period: 30s
 
   learner:
-    image: hgcr:latest
-    build: .
+    <<: *service
     command: ["learner"]
     environment:
-      <<: *run
+      <<: *env
       HGCR_ALGO: "1"
       HGCR_CHECKPOINT_DIR: /data/checkpoints
       HGCR_CATCH_UP: '["/data/logs"]'   # what was sent while the learner was down, from the recorder's files
-      HGCR_MIN_DEMOS: "20"
+      HGCR_AWAIT_WORKERS: '["recorder"]'   # alive only once the log is: workers send only to a live learner
+      HGCR_MIN_DEMOS: "10"   # demonstration transitions before H is fitted and the first weights go out
     volumes:
       - checkpoints:/data/checkpoints
       - logs:/data/logs:ro
-    depends_on: [zenoh, recorder]
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      recorder:
+        condition: service_started
     stop_grace_period: 60s
 
   actor:
-    image: hgcr:latest
-    build: .
+    <<: *service
     command: ["actor"]
     environment:
-      <<: *run
+      <<: *env
       HGCR_POLICY: learned
-    depends_on: [learner]
+      HGCR_TEST_EVERY: "5"
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      learner:
+        condition: service_started
     deploy:
       replicas: 2
 
   nmpc_demo:
-    image: hgcr:latest
-    build: .
+    <<: *service
     command: ["nmpc-demo"]
     environment:
-      <<: *run
-      HGCR_EPISODES: "50"   # kept NMPC episodes per worker; each worker has its own seed stream
-    depends_on: [learner]
-    restart: "no"
+      <<: *env
+      HGCR_EPISODES: "10"   # kept NMPC episodes per worker; each worker has its own seed stream
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      learner:
+        condition: service_started
+
+  oracle_demo:              # scripted demonstrations (faster than NMPC, not the paper's)
+    <<: *service
+    profiles: [oracle]
+    command: ["actor"]
+    environment:
+      <<: *env
+      HGCR_POLICY: oracle
+      HGCR_EPISODES: "10"
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      learner:
+        condition: service_started
+
+  # Profile `real` (docker compose --profile real up): the robot gateway and the camera perception
+  # service join here, against the same router, with the cell's TLS router configuration.
 
 volumes:
   logs:

@@ -6,8 +6,9 @@ import logging
 from pathlib import Path
 
 import typer
+from pydantic import ValidationError
 
-from services.tools.output import console, emit, error
+from services.output import console, emit, error
 
 app = typer.Typer(help="HGCR-DDPG cloth manipulation over Zenoh.", no_args_is_help=True,
                   add_completion=False, pretty_exceptions_enable=False)
@@ -28,6 +29,9 @@ TASK_HELP = "diagonal-fold, axis-fold or flatten"
 def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging.")) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from common.bus.config import init_zenoh_log
+
+    init_zenoh_log()
 
 
 @bench.command("bus")
@@ -37,7 +41,7 @@ def bench_bus(
     bus_messages: int = typer.Option(200_000, help="Messages for the two-process bus rate."),
 ) -> None:
     """Codec encode+decode rate vs the two-process Zenoh rate for a flatten transition."""
-    from services.tools import busbench
+    from services.bench import bus as busbench
 
     with console.status("measuring codec and bus rates…"):
         result = busbench.run(codec_messages, bus_messages)
@@ -51,10 +55,10 @@ def bench_sim(
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
 ) -> None:
     """Simulator speed: ms per physics step and seconds per grasp-and-place action."""
-    from services.tools import sim as simtools
+    from services.bench import physics
 
     with console.status(f"timing {actions} oracle actions…"):
-        result = simtools.bench(actions, task)
+        result = physics.bench(actions, task)
     emit(result, json_out, "bench sim")
 
 
@@ -66,10 +70,10 @@ def bench_nmpc(
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
 ) -> None:
     """Solve time of the production NMPC against a straightforward Opti/MX formulation."""
-    from services.tools import nmpc as nmpctools
+    from services.bench import nmpc_solve
 
     _check_task(task)
-    emit(nmpctools.bench(task, starts, horizon), json_out, "bench nmpc")
+    emit(nmpc_solve.bench(task, starts, horizon), json_out, "bench nmpc")
 
 
 @bench.command("learner")
@@ -81,7 +85,7 @@ def bench_learner(
     width: int = typer.Option(16, min=1, help="Units per hidden layer."),
 ) -> None:
     """HGCR-DDPG updates/s: batched implementation vs a plain per-module loop of the same losses."""
-    from services.tools import learnerbench
+    from services.bench import updates as learnerbench
 
     _check_task(task)
     with console.status(f"timing {updates} updates of each implementation…"):
@@ -97,7 +101,7 @@ def bench_pipeline(
     subscribers: int = typer.Option(16, min=1, help="Weights subscribers."),
 ) -> None:
     """Learner ingest and recorder rates from N synthetic actors, weights fan-out latency, raw Zenoh rate."""
-    from services.tools import pipebench
+    from services.bench import pipeline as pipebench
 
     with console.status(f"{actors} synthetic actors → learner + recorder, then weights to {subscribers} subscribers…"):
         result = pipebench.run(actors, seconds, subscribers)
@@ -117,15 +121,18 @@ def train_cmd(
     rounds_per_epoch: int = typer.Option(20, min=1),
     updates_per_step: int | None = typer.Option(None, min=1, help="t_n; default 80/40/20 by task."),
     test_episodes: int = typer.Option(10, min=1),
-    depth: int = typer.Option(50, min=1, help="Hidden layers per network."),
-    width: int = typer.Option(16, min=1, help="Units per hidden layer."),
+    depth: int | None = typer.Option(None, min=1, help="Hidden layers per network (default 50)."),
+    width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
     out: Path | None = typer.Option(None, help="Output folder (checkpoint, curve.png, result.json)."),
-    set_: list[str] = typer.Option([], "--set", help="Override an HGCRConfig field, NAME=VALUE (repeatable)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a hyperparameter, NAME=VALUE (repeatable; "
+                                   "htsk.NAME=VALUE for the grasp selector)."),
+    config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters (the learner "
+                                       "service reads the same; HGCR_* variables and --set override it)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 1 in one process against the cloth env; tests after pre-training blocks and epochs."""
     from common.algo.variants import variant
-    from services.tools import train as trainer
+    from services.commands import train as trainer
 
     _check_task(task)
     _check_mode(mode)
@@ -135,9 +142,13 @@ def train_cmd(
         raise typer.BadParameter(str(e), param_hint="--algo") from None
     out = out or Path("runs") / f"train-{task}-{mode}-a{v.code}-s{seed}"
     try:
+        hyper = trainer.hyperparameters(config, set_, depth, width)
+    except (ValueError, ValidationError) as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    try:
         result = trainer.run(str(v.code), task, mode, demos, demo_episodes, seed, epochs, out,
-                             pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, depth, width,
-                             set_)
+                             pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -146,44 +157,61 @@ def train_cmd(
 
 @app.command("up")
 def up_cmd(
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    mode: str = typer.Option("simple", help="simple or challenging"),
-    algo: str = typer.Option("1", help="Algorithm 1–8 or its name."),
-    actors: int = typer.Option(2, min=0, help="Actor processes (PyBullet)."),
-    demo_workers: int = typer.Option(1, min=0, help="Demonstration workers."),
-    demo_episodes: int = typer.Option(10, min=1, help="Episodes each demonstration worker contributes (NMPC: kept ones)."),
+    task: str | None = typer.Option(None, help=TASK_HELP + " (default: compose.yaml's, diagonal-fold)"),
+    mode: str | None = typer.Option(None, help="simple or challenging (default: compose.yaml's)"),
+    algo: str | None = typer.Option(None, help="Algorithm 1–8 or its name (default: compose.yaml's, 1)."),
+    actors: int | None = typer.Option(None, min=0, help="Actor processes (default: compose.yaml's replicas, 2)."),
+    demo_workers: int | None = typer.Option(None, min=0, help="Demonstration workers (default 1)."),
+    demo_episodes: int | None = typer.Option(None, min=1, help="Episodes each demonstration worker contributes "
+                                             "(NMPC: kept ones; default: compose.yaml's, 10)."),
     demos: str = typer.Option("nmpc", help="nmpc (NMPC demonstrations, the paper's) or oracle (scripted, faster)."),
     duration: float = typer.Option(0.0, min=0, help="Stop after this many seconds (0: until Ctrl-C)."),
-    out: Path = typer.Option(Path("runs/up"), help="Logs (MCAP), checkpoints, process logs, curve."),
+    out: Path = typer.Option(Path("runs/up"), help="Logs (MCAP), checkpoints, process logs, curves."),
     run: str = typer.Option("up", help="Run name: every key lives under hgcr/<run>/."),
     listen: str = typer.Option("tcp/127.0.0.1:7447", help="Where the embedded router listens."),
-    seed: int = typer.Option(0),
-    depth: int = typer.Option(50, min=1, help="Hidden layers per network."),
-    width: int = typer.Option(16, min=1, help="Units per hidden layer."),
-    test_every: int = typer.Option(5, min=0, help="Every N-th actor episode is a test episode."),
+    seed: int | None = typer.Option(None, help="Root seed of every service (default 0)."),
+    depth: int | None = typer.Option(None, min=1, help="Hidden layers per network (default 50)."),
+    width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
+    test_every: int | None = typer.Option(None, min=0, help="Every N-th actor episode is a test episode."),
+    scale: list[str] = typer.Option([], "--scale", help="SERVICE=N replicas, as docker compose takes it (repeatable)."),
+    env: list[str] = typer.Option([], "--env", help="[SERVICE:]NAME=VALUE over compose.yaml's environment "
+                                  "(repeatable), e.g. learner:HGCR_LAMBDA_BC=5."),
+    compose: Path | None = typer.Option(None, help="The compose file to plan from (default: the repository's)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
-    """The whole system on this machine: embedded router, learner, actors, demo workers, recorder."""
+    """The whole system on this machine, planned from compose.yaml: embedded router, recorder, learner, workers."""
     from common.algo.variants import variant
-    from services.tools.up import UpConfig, up
+    from services.supervisor.up import UpConfig, up
 
-    _check_task(task)
-    _check_mode(mode)
+    if task is not None:
+        _check_task(task)
+    if mode is not None:
+        _check_mode(mode)
     try:
-        code = str(variant(algo).code)
+        code = None if algo is None else str(variant(algo).code)
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--algo") from None
+    if demos not in ("nmpc", "oracle"):
+        raise typer.BadParameter(f"{demos!r} is not nmpc or oracle", param_hint="--demos")
+    scales: dict[str, int] = {}
+    for item in scale:
+        name, sep, n = item.partition("=")
+        if not sep or not n.isdigit():
+            raise typer.BadParameter(f"{item!r}: expected SERVICE=N", param_hint="--scale")
+        scales[name] = int(n)
     try:
-        if demos not in ("nmpc", "oracle"):
-            raise typer.BadParameter(f"{demos!r} is not nmpc or oracle", param_hint="--demos")
         result = up(UpConfig(task=task, mode=mode, algo=code, actors=actors, demo_workers=demo_workers,
-                             demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run, listen=listen,
-                             seed=seed, depth=depth, width=width, test_every=test_every))
+                             demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run,
+                             listen=listen, seed=seed, depth=depth, width=width, test_every=test_every,
+                             compose=compose, scale=scales, env=env))
+    except (FileNotFoundError, ValueError) as e:
+        error(str(e))
+        raise typer.Exit(2) from None
     except RuntimeError as e:
         error(str(e))
         raise typer.Exit(1) from None
     console.print(f"logs: {', '.join(result['logs']) or '-'} · checkpoint: {result['checkpoint']} · "
-                  f"curve: {result.get('curve_png', '-')} · process logs: {result['process_logs']}")
+                  f"curves: {result.get('curve_png', '-')} · process logs: {result['process_logs']}")
     emit(result, json_out, "up")
 
 
@@ -199,7 +227,7 @@ def replay_cmd(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Republish MCAP logs onto Zenoh with their original timing (reliable, blocking publishers)."""
-    from services.tools import replay as player
+    from services.commands import replay as player
 
     _run_tool(lambda: player.replay(files, topics, speed, as_fast_as_possible, start, loop, run), json_out, "replay")
 
@@ -208,7 +236,7 @@ def replay_cmd(
 def log_info(file: Path = typer.Argument(..., help="An MCAP log."),
              json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
     """Messages per key, time span, metadata, and whether the file is complete."""
-    from services.tools import logs
+    from services.commands import logs
 
     _run_tool(lambda: logs.info(file), json_out, "log info")
 
@@ -217,7 +245,7 @@ def log_info(file: Path = typer.Argument(..., help="An MCAP log."),
 def log_verify(files: list[Path] = typer.Argument(..., help="MCAP logs of one run, in order."),
                json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
     """Decode everything and check every sender's seq: counts, first/last seq, gaps, decode errors."""
-    from services.tools import logs
+    from services.commands import logs
 
     _run_tool(lambda: logs.verify(files), json_out, "log verify")
 
@@ -227,7 +255,7 @@ def log_recover(src: Path = typer.Argument(..., help="A cut-off MCAP log (its wr
                 dst: Path = typer.Argument(..., help="Where the repaired, complete file goes."),
                 json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
     """Rewrite every readable message of a cut-off log into a complete MCAP file."""
-    from services.tools import logs
+    from services.commands import logs
 
     _run_tool(lambda: logs.recover(src, dst), json_out, "log recover")
 
@@ -237,7 +265,7 @@ def log_export(src: Path = typer.Argument(..., help="An MCAP log of this project
                foxglove: Path = typer.Option(..., "--foxglove", help="Write a Foxglove-readable MCAP here."),
                json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
     """JSON channels with jsonschema (Foxglove cannot decode msgpack); camera frames as foxglove.CompressedImage."""
-    from services.tools import logs
+    from services.commands import logs
 
     _run_tool(lambda: logs.export_foxglove(src, foxglove), json_out, "log export")
 
@@ -295,7 +323,7 @@ def nmpc_collect(
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
     from common.nmpc.problem import FLATTEN_TARGETS
-    from services.tools import nmpc as nmpctools
+    from services.commands import collect as nmpctools
 
     _check_task(task)
     if flatten_target not in FLATTEN_TARGETS:
@@ -338,7 +366,7 @@ def sim_oracle(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Roll out the scripted oracle policy and report the paper's dataset figures."""
-    from services.tools import sim as simtools
+    from services.commands import oracle as simtools
 
     _check_task(task)
     _check_mode(mode)

@@ -9,6 +9,7 @@ from typing import Any, Callable
 
 from pydantic import ValidationError
 
+from common.bus.config import init_zenoh_log
 from common.bus.lifecycle import stop_on_signals
 
 log = logging.getLogger(__name__)
@@ -26,10 +27,11 @@ def serve(name: str, settings_cls: type, run: Callable[[Any, Any], dict[str, Any
     except (ValidationError, ValueError) as e:
         print(f"error: hgcr {name}: {e}", file=sys.stderr)
         return 2
+    init_zenoh_log()
     stop = stop_on_signals()
     try:
         result = run(settings, stop)
-    except (TimeoutError, FileNotFoundError, ValueError) as e:
+    except (TimeoutError, FileNotFoundError, ValueError, ConnectionError) as e:
         print(f"error: hgcr {name}: {e}", file=sys.stderr)
         return 1
     if as_json:

@@ -22,7 +22,7 @@ def transition(i: int) -> Transition:
     s = np.full(28, i % 1000, np.float32)
     return Transition(task="flatten", episode=f"ep-{i // 10}", step=i % 10, state=s, p_g=i % 8,
                       delta=np.zeros(3, np.float32), p_p=np.ones(3, np.float32), reward=float(i),
-                      next_state=s, done=i % 10 == 9, policy_version=0, e_t=0.5, f_t=0.5)
+                      next_state=s, done=i % 10 == 9, policy_version=0, e_t=0.5, f_t=0.5, advanced=False)
 
 
 def pub(run: str, worker: str, n: int) -> None:
@@ -60,9 +60,9 @@ def sub(run: str, n: int, timeout: float) -> None:
     session.close()
 
 
-def presence(run: str, ident: str) -> None:
+def presence(run: str, worker: str) -> None:
     session = open_session()
-    token = declare_presence(session, run, "actor", ident)  # dropping it would undeclare it
+    token = declare_presence(session, run, "actor", worker)  # dropping it would undeclare it
     print("ready", flush=True)
     time.sleep(600)
     token.undeclare()

@@ -13,7 +13,8 @@ import torch
 
 from common.algo import metrics
 from common.algo.adder import Item, NStepAdder, Step
-from common.algo.hgcr import (HGCRConfig, HGCRDDPG, ActionScale, bc_filter, bc_loss, q_diff, td_target)
+from common.algo.hgcr import HGCRConfig, HGCRDDPG, bc_filter, bc_loss, q_diff, td_target
+from common.tasks import ActionScale
 from common.algo.htsk import HTSK, GraspSelector
 from common.algo.naive import NaiveHGCR
 from common.algo.networks import EnsembleMLP, mlp
@@ -354,28 +355,89 @@ def test_metrics_on_hand_numbers():
     assert math.isclose(metrics.dtw_distance([0, 1, 2], [0, 1, 1, 2]), 0.0)
 
 
-@pytest.mark.parametrize("algo", [1, 4, 8])
-def test_policy_weights_reproduce_the_policy_elsewhere(algo):
+def _weights_message(agent: HGCRDDPG, version: int = 3):
+    """The learner's weights message for ``agent``, through the wire codec."""
+    from common.bus.messages import Weights, decode, encode
+
+    return decode(encode(Weights(version=version, task="diagonal-fold", **agent.policy_weights())), Weights)
+
+
+@pytest.mark.parametrize("algo", [1, 4, 5, 8])
+def test_a_policy_from_weights_acts_as_the_agent_did(algo):
+    from common.algo.policy import Policy
+
     agent, buf = _agent_and_batch(algo)
     agent.fit_normalizer(np.random.default_rng(2).normal(1, 3, (50, 13)))
     for _ in range(2):
         agent.update(buf.sample(64), pretrain=True)
-    actor, selector = agent.policy_weights()
-    assert all(v.dtype == np.float32 for v in {**actor, **selector}.values())
-    other = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=7)
-    other.load_policy_weights(actor, selector)
+    w = agent.policy_weights()
+    assert all(v.dtype == np.float32 for v in {**w["actor"], **w["selector"]}.values())
+    msg = _weights_message(agent)
+    policy = Policy.from_weights(msg, seed=5)
+    assert policy.version == 3 and policy.scale == agent.scale and policy.task == "diagonal-fold"
     s = np.random.default_rng(3).normal(size=(5, 13)).astype(np.float32)
-    if algo != 4:  # random selection draws from D_grasp labels: same set, not the same draws
-        assert (other.select_grasp(s) == agent.select_grasp(s)).all()
+    if algo in (1, 8):  # deterministic grasp rules: the same choice and the same action
+        assert (policy.select_grasp(s) == agent.select_grasp(s)).all()
         for row in s:
-            a, b = agent.act(row, explore=False), other.act(row, explore=False)
+            a, b = agent.act(row, explore=False), policy.act(row, explore=False)
             assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"]) and np.allclose(a["delta"], b["delta"])
-    else:
-        assert sorted(other.selector.labels) == sorted(agent.selector.labels)
-    broken = dict(actor)
-    broken.pop("state_std")
+    elif algo == 4:  # random selection draws from D_grasp's labels: the same set, not the same draws
+        assert sorted(policy.labels) == sorted(agent.selector.labels)
+    for row in s:  # exploration stays inside the action space
+        a = policy.act(row, explore=True)
+        assert 0 <= a["p_g"] < 4 and np.abs(a["delta"]).max() <= DELTA_MAX + 1e-6
+    # exploration draws are reproducible from the seed
+    first, again = Policy.from_weights(msg, seed=5), Policy.from_weights(msg, seed=5)
+    assert all(np.array_equal(first.act(r, explore=True)["p_p"], again.act(r, explore=True)["p_p"]) for r in s)
+
+
+def test_a_policy_refuses_bad_weights_and_keeps_the_last_good_ones():
+    from common.algo.policy import Policy
+
+    agent, _ = _agent_and_batch(1)
+    msg = _weights_message(agent)
+    policy = Policy.from_weights(msg)
+    before = policy.act(np.zeros(13, np.float32))
+    broken = _weights_message(agent, version=4)
+    broken.actor.pop("state_std")
     with pytest.raises(ValueError, match="state_std"):
-        other.load_policy_weights(broken, selector)
+        policy.load_weights(broken)
+    misshapen = _weights_message(agent, version=5)
+    name = next(k for k in misshapen.selector if k.startswith("htsk."))
+    misshapen.selector[name] = np.zeros((1, 1), np.float32)
+    with pytest.raises(ValueError, match=name):
+        policy.load_weights(misshapen)
+    other = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=3, width=16))
+    assert not policy.fits(_weights_message(other))
+    with pytest.raises(ValueError, match="3×16"):
+        policy.load_weights(_weights_message(other))
+    after = policy.act(np.zeros(13, np.float32))
+    assert policy.version == 3 and np.array_equal(before["p_p"], after["p_p"])
+    with pytest.raises(ValueError, match="13 finite numbers"):
+        policy.act(np.full(13, np.nan, np.float32))
+
+
+def test_a_policy_from_a_checkpoint_acts_as_the_agent_did(tmp_path):
+    import torch
+
+    from common.algo.policy import Policy
+
+    agent, buf = _agent_and_batch(1)
+    agent.fit_normalizer(np.random.default_rng(2).normal(1, 3, (50, 13)))
+    agent.update(buf.sample(64), pretrain=True)
+    torch.save({"agent": agent.state_dict(), "task": "diagonal-fold"}, tmp_path / "checkpoint.pt")
+    policy = Policy.from_checkpoint(tmp_path / "checkpoint.pt")
+    s = np.random.default_rng(4).normal(size=(4, 13)).astype(np.float32)
+    for row in s:
+        a, b = agent.act(row, explore=False), policy.act(row, explore=False)
+        assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"]) and np.allclose(a["delta"], b["delta"])
+    torch.save({"agent": agent.state_dict()}, tmp_path / "untitled.pt")
+    with pytest.raises(ValueError, match="does not name its task"):
+        Policy.from_checkpoint(tmp_path / "untitled.pt")
+    with pytest.raises(ValueError, match="not for flatten"):
+        Policy.from_checkpoint(tmp_path / "untitled.pt", task="flatten")
+    with pytest.raises(FileNotFoundError):
+        Policy.from_checkpoint(tmp_path / "missing.pt")
 
 
 def test_sum_tree_single_and_batched_updates_agree():
@@ -391,3 +453,24 @@ def test_sum_tree_single_and_batched_updates_agree():
     assert np.allclose(a.tree, b.tree) and a.total == pytest.approx(sum(last.values()))
     u = np.linspace(0, a.total, 50, endpoint=False)
     assert (a.find(u) == b.find(u)).all()
+
+
+def test_hyperparameters_come_from_flags_over_environment_over_a_file(tmp_path, monkeypatch):
+    """One settings model for `hgcr train` and the learner: flags > HGCR_* > --config file > defaults,
+    the grasp selector's table included; a bad file or name is refused with its name."""
+    from common.algo.settings import AlgoSettings, parse_overrides
+
+    (tmp_path / "algo.toml").write_text("lambda_bc = 2.0\nwidth = 8\n[htsk]\nrules = 4\npatience = 5\n")
+    monkeypatch.setenv("HGCR_WIDTH", "12")
+    monkeypatch.setenv("HGCR_HTSK__RULES", "6")
+    cfg = AlgoSettings(config=tmp_path / "algo.toml", **parse_overrides(["htsk.patience=7", "gamma=0.9"])).hgcr_config()
+    assert isinstance(cfg, HGCRConfig)
+    assert (cfg.lambda_bc, cfg.width, cfg.gamma) == (2.0, 12, 0.9)  # file, environment, flag
+    assert (cfg.htsk.rules, cfg.htsk.patience, cfg.htsk.lr) == (6, 7, 0.04)  # environment, flag, default
+    (tmp_path / "bad.toml").write_text("lambda_bc = 2.0\nlamda_bc = 3.0\n")
+    with pytest.raises(ValueError, match="lamda_bc"):
+        AlgoSettings(config=tmp_path / "bad.toml")
+    with pytest.raises(ValueError, match="does not exist"):
+        AlgoSettings(config=tmp_path / "missing.toml")
+    with pytest.raises(ValueError, match="lamda_bc"):
+        parse_overrides(["lamda_bc=3"])

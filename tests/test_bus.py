@@ -57,7 +57,8 @@ def test_seq_tracker_reports_gaps_duplicates_and_restarts():
 def transition(i=0, **over):
     fields = dict(task="diagonal-fold", episode="e", step=0, state=np.zeros(13, np.float32), p_g=0,
                   delta=np.zeros(3, np.float32), p_p=np.zeros(3, np.float32), reward=float(i),
-                  next_state=np.zeros(13, np.float32), done=False, policy_version=0, e_t=0.0, f_t=1.0)
+                  next_state=np.zeros(13, np.float32), done=False, policy_version=0, e_t=0.0, f_t=1.0,
+                  advanced=False)
     fields.update(over)
     return Transition(**fields)
 
@@ -123,7 +124,7 @@ def test_latest_sender_stamps_seq_and_delivers(session):
     time.sleep(0.2)
     pub = LatestSender(session, keys.metrics("t5", "learner", "0"))
     for i in range(3):
-        pub.put(Metrics(service="learner", id="0", values={"i": float(i)}))
+        pub.put(Metrics(service="learner", worker="0", values={"i": float(i)}))
     assert wait_until(lambda: inbox.received == 3)
     assert [m.values["i"] for _, m in inbox.drain()] == [0.0, 1.0, 2.0]
 

@@ -31,60 +31,89 @@ def test_router_image_is_pinned():
 def test_every_service_has_a_command_an_image_and_only_env_configuration():
     services = compose()["services"]
     assert {"zenoh", "learner", "actor", "nmpc_demo", "recorder"} <= set(services)
+    built = [name for name, svc in services.items() if "build" in svc]
+    assert built == ["recorder"], "the image is built once; the other services reuse it"
     for name, svc in services.items():
         if name == "zenoh":
             continue
-        assert svc["image"].startswith("hgcr") and svc["command"][0] == name.replace("nmpc_demo", "nmpc-demo")
-        assert svc["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
+        assert svc["image"] == "hgcr:latest" and svc["command"][0] in ("recorder", "learner", "actor", "nmpc-demo")
         assert len(svc["command"]) == 1, f"{name}: configure through environment variables, not flags"
+        assert svc["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
+        assert svc["environment"]["OMP_NUM_THREADS"] == "1" and "RUST_LOG" in svc["environment"]
+        assert svc["restart"] == "on-failure"
+        assert svc["depends_on"]["zenoh"]["condition"] == "service_healthy"
+
+
+def test_the_router_has_a_healthcheck_and_listens_on_loopback_unless_asked():
+    router = compose()["services"]["zenoh"]
+    assert router["healthcheck"]["test"][0] == "CMD" and "8000" in " ".join(router["healthcheck"]["test"])
+    assert "--rest-http-port" in router["command"]
+    assert router["ports"] == ["${HGCR_ROUTER_BIND:-127.0.0.1}:7447:7447"]
+
+
+def test_up_plans_exactly_the_compose_topology(tmp_path):
+    """`hgcr up` runs what compose.yaml says: its services (the router excepted), replicas, environment
+    and start order; --scale and profiles work as with docker compose."""
+    from services.supervisor.topology import plan, start_order
+
+    c = compose()
+    procs = plan(c, endpoint="tcp/127.0.0.1:1", out=tmp_path, run="r")
+    names = [p.name for p in procs]
+    assert names == ["recorder-0", "learner-0", "actor-0", "actor-1", "nmpc_demo-0"]
+    for p in procs:
+        svc = c["services"][p.service]
+        for k, v in svc["environment"].items():
+            if k not in ("ZENOH_CONNECT", "HGCR_RUN"):
+                assert p.env[k] == str(v).replace("/data/", f"{tmp_path}/"), (p.name, k)
+        assert p.env["ZENOH_CONNECT"] == "tcp/127.0.0.1:1" and p.env["HGCR_RUN"] == "r"
+        assert p.env["HGCR_WORKER"] == p.name and p.args[3] == svc["command"][0]
+    assert start_order(c["services"]).index("recorder") < start_order(c["services"]).index("learner")
+    more = plan(c, endpoint="e", out=tmp_path, run="r", scale={"actor": 3, "nmpc_demo": 0}, profiles=("oracle",))
+    assert [p.name for p in more] == ["recorder-0", "learner-0", "actor-0", "actor-1", "actor-2", "oracle_demo-0"]
+    with pytest.raises(ValueError, match="oracle_demo"):
+        plan(c, endpoint="e", out=tmp_path, run="r", scale={"oracle_demo": 1})
 
 
 @pytest.mark.slow
-def test_compose_services_run_as_local_processes_and_do_their_job(tmp_path, router_endpoint):
-    """Each service's command with its compose environment, the router address rewritten to a local
-    embedded router and the volumes to a temporary folder; small networks (HGCR_DEPTH=4) for speed."""
-    import os
+def test_services_started_in_the_wrong_order_still_run_losslessly(tmp_path):
+    """The compose topology started backwards (workers first, then learner, then recorder) and the
+    router last, 8 s later: clients retry until the router is up, workers send only once a learner is
+    alive and the learner declares itself only once the recorder is. Everything sent is received and
+    recorded, every process exits 0. Small networks (HGCR_DEPTH=4) for speed."""
     import signal
     import subprocess
     import time
 
-    from common.mcaplog.reader import LogReader
-    from conftest import PYTHON
+    from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+    from services.supervisor.topology import plan
+    from conftest import REPO
 
-    procs = {}
-    services = compose()["services"]
-    order = ["recorder", "learner", "nmpc_demo", "actor"]
-    for name in order:
-        svc = services[name]
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("ZENOH_", "HGCR_"))}
-        env.update({k: str(v) for k, v in svc["environment"].items()})
-        env["ZENOH_CONNECT"] = router_endpoint
-        env["HGCR_DEPTH"] = "4"
-        env["HGCR_MIN_DEMOS"] = "4"
-        env["HGCR_EPISODES"] = env.get("HGCR_EPISODES", "0") if name != "nmpc_demo" else "3"
-        for k, v in env.items():
-            env[k] = v.replace("/data/", f"{tmp_path}/")
-        replicas = svc.get("deploy", {}).get("replicas", 1)
-        for i in range(replicas):
-            procs[f"{name}-{i}"] = subprocess.Popen(
-                [PYTHON, "-m", "services.cli", *svc["command"], "--json"], cwd=REPO, env=env,
-                stdout=subprocess.PIPE, stderr=open(tmp_path / f"{name}-{i}.log", "w"), text=True)
-        time.sleep(4.0 if name in ("recorder", "learner") else 0.5)
-    time.sleep(50)
-    results = {}
-    for name in ["actor-0", "actor-1", "nmpc_demo-0", "learner-0", "recorder-0"]:
-        p = procs[name]
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-        out, _ = p.communicate(timeout=60)
-        assert p.returncode == 0, (tmp_path / f"{name}.log").read_text()[-2000:]
-        results[name] = json.loads(out.strip().splitlines()[-1])
+    endpoint = free_tcp_endpoint()
+    procs = plan(compose(), endpoint=endpoint, out=tmp_path, run="order", env={
+        "learner": {"HGCR_DEPTH": "4", "HGCR_MIN_DEMOS": "4"}, "nmpc_demo": {"HGCR_EPISODES": "3"}})
+    running = {}
+    for p in reversed(procs):
+        running[p.name] = subprocess.Popen(p.args, cwd=REPO, env=p.env, stdout=subprocess.PIPE,
+                                           stderr=open(tmp_path / f"{p.name}.log", "w"), text=True)
         time.sleep(0.5)
-    learner = results["learner-0"]
-    sources = {k.split("/")[3] for k in learner["received_per_sender"]}
-    assert sources == {"actor", "demo"} and learner["updates"] > 0 and learner["weights_version"] > 1
-    assert sum(1 for k in learner["received_per_sender"] if "/actor/" in k) == 2  # two replicas, two ids
-    assert results["actor-0"]["transitions"] > 0 and results["actor-1"]["transitions"] > 0
-    logs = list((tmp_path / "logs").glob("*.mcap"))
-    assert logs and sum(1 for m in LogReader(logs[0], "hgcr/compose/transitions/**")) >= sum(
-        learner["received_per_sender"].values())
+    time.sleep(8.0)
+    results = {}
+    with EmbeddedRouter(endpoint):
+        time.sleep(55)
+        for p in procs[::-1]:  # workers first, recorder last
+            proc = running[p.name]
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=90)
+            log = (tmp_path / f"{p.name}.log").read_text()
+            assert proc.returncode == 0, log[-2000:]
+            results[p.name] = json.loads(out.strip().splitlines()[-1])
+            time.sleep(0.5)
+    assert "not reachable yet" in (tmp_path / "nmpc_demo-0.log").read_text()
+    learner, recorder = results["learner-0"], results["recorder-0"]
+    sent = {f"hgcr/order/transitions/{r['source']}/{name}": r["transitions"]
+            for name, r in results.items() if "source" in r}
+    assert len(sent) == 3 and all(n > 0 for n in sent.values()), sent
+    recorded = {k: v for k, v in recorder["per_key"].items() if "/transitions/" in k}
+    assert sent == learner["received_per_sender"] == recorded
+    assert learner["missing"] == 0 and learner["updates"] > 0 and learner["weights_version"] > 1

@@ -22,7 +22,7 @@ def test_export_foxglove(tmp_path):
     s = np.arange(13, dtype=np.float32)
     tr = Transition(task="diagonal-fold", episode="e0", step=0, state=s, p_g=1, delta=np.zeros(3, np.float32),
                     p_p=np.ones(3, np.float32), reward=3.0, next_state=s, done=False, policy_version=2,
-                    e_t=0.2, f_t=0.9)
+                    e_t=0.2, f_t=0.9, advanced=True)
     frame = CameraFrame(cam="top", stream="color", format="png", width=8, height=8, data=png.tobytes())
     with LogWriter(src, metadata={"run": {"run": "x"}}) as w:
         w.write(keys.transitions("x", "actor", "a"), encode(tr))

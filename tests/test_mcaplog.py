@@ -19,7 +19,7 @@ def transition(i: int) -> bytes:
     return encode(Transition(
         task="flatten", episode=f"e{i // 10}", step=i % 10, state=rng.random(28, np.float32), p_g=i % 8,
         delta=np.zeros(3, np.float32), p_p=np.zeros(3, np.float32), reward=float(i),
-        next_state=rng.random(28, np.float32), done=False, policy_version=0, e_t=0.0, f_t=0.5, seq=i))
+        next_state=rng.random(28, np.float32), done=False, policy_version=0, e_t=0.0, f_t=0.5, advanced=False, seq=i))
 
 
 def write_log(path, n=3000, chunk_size=16 * 1024):
@@ -31,7 +31,7 @@ def write_log(path, n=3000, chunk_size=16 * 1024):
             w.write(key, payload, log_time_ns=1_000 + i)
             written.append((key, payload))
             if i % 100 == 0:
-                m = encode(Metrics(service="actor", id="0", values={"i": float(i)}))
+                m = encode(Metrics(service="actor", worker="0", values={"i": float(i)}))
                 w.write(keys.metrics("r", "actor", "0"), m, log_time_ns=1_000 + i)
                 written.append((keys.metrics("r", "actor", "0"), m))
     return written

@@ -37,7 +37,7 @@ def transitions(draw):
         task=task, episode=draw(name), step=draw(u32), state=draw(arr((spec.state_dim,))),
         p_g=draw(st.integers(0, spec.endpoints - 1)), delta=draw(arr((3,))), p_p=draw(arr((3,))),
         reward=draw(finite), next_state=draw(arr((spec.state_dim,))), done=draw(st.booleans()),
-        policy_version=draw(st.integers(-1, 2**40)), e_t=draw(finite), f_t=draw(finite),
+        policy_version=draw(st.integers(-1, 2**40)), e_t=draw(finite), f_t=draw(finite), advanced=draw(st.booleans()),
         seq=draw(header["seq"]), t=draw(header["t"]),
     )
 
@@ -57,12 +57,15 @@ tensors = st.dictionaries(name, st.integers(0, 5).flatmap(lambda n: arr((n, 2)))
 def weights(draw):
     return m.Weights(version=draw(st.integers(0, 2**40)), algo=draw(name), task=draw(st.sampled_from(sorted(TASKS))),
                      actor=draw(tensors), selector=draw(tensors),
-                     meta=draw(st.dictionaries(name, st.text(max_size=20), max_size=3)))
+                     meta=draw(st.dictionaries(name, st.text(max_size=20), max_size=3)),
+                     depth=draw(st.integers(1, 100)), width=draw(st.integers(1, 64)),
+                     explore_sigma=draw(st.floats(0, 1)), delta_max=0.06, p_p_low=np.zeros(3, np.float32),
+                     p_p_high=np.ones(3, np.float32), updates=draw(st.integers(0, 2**40)))
 
 
 @st.composite
 def metrics(draw):
-    return m.Metrics(service=draw(name), id=draw(name), values=draw(st.dictionaries(name, finite, max_size=6)))
+    return m.Metrics(service=draw(name), worker=draw(name), values=draw(st.dictionaries(name, finite, max_size=6)))
 
 
 @st.composite
@@ -113,6 +116,8 @@ STRATEGIES = {
     m.CameraFrame: camera_frames(), m.CameraInfo: camera_infos(), m.PerceptionState: perception_states(),
     m.RobotCommand: robot_commands(), m.RobotResult: robot_results(), m.RobotState: robot_states(),
     m.Ack: st.builds(lambda r, i: m.Ack(receiver=r, ingested=i), name, st.integers(-1, 2**40)),
+    m.RunConfig: st.builds(lambda s, w, v: m.RunConfig(service=s, worker=w, values=v), name, name,
+                           st.dictionaries(name, st.text(max_size=40), max_size=4)),
 }
 
 
@@ -150,7 +155,8 @@ def test_round_trip_is_exact(kind):
 def sample_transition(**over):
     fields = dict(task="diagonal-fold", episode="ep", step=0, state=np.zeros(13, np.float32), p_g=1,
                   delta=np.zeros(3, np.float32), p_p=np.ones(3, np.float32), reward=3.0,
-                  next_state=np.zeros(13, np.float32), done=False, policy_version=0, e_t=0.2, f_t=0.9)
+                  next_state=np.zeros(13, np.float32), done=False, policy_version=0, e_t=0.2, f_t=0.9,
+                  advanced=False)
     fields.update(over)
     return m.Transition(**fields)
 
@@ -170,7 +176,7 @@ def payload_of(**over):
 
 @pytest.mark.parametrize("payload, words", [
     (b"\xc1\x00", "msgpack"),
-    (payload_of(v=2), "schema version"),
+    (payload_of(v=3), "schema version"),
     (payload_of(kind="nonsense"), "kind"),
     (payload_of(reward=float("nan")), "reward"),
     (payload_of(e_t=float("inf")), "e_t"),
@@ -223,8 +229,10 @@ SAMPLES = [
     m.Episode(task="axis-fold", mode="simple", episode="e", steps=4, ret=80.0, success=True, e_t=0.1,
               f_t=0.5, policy_version=3),
     m.Weights(version=2, algo="hgcr-ddpg", task="flatten", actor={"l0.w": np.ones((2, 3), np.float32)},
-              selector={"m": np.zeros(4, np.float32)}),
-    m.Metrics(service="learner", id="0", values={"updates_per_s": 50.0}),
+              selector={"m": np.zeros(4, np.float32)}, depth=50, width=16, explore_sigma=0.1, delta_max=0.06,
+              p_p_low=np.zeros(3, np.float32), p_p_high=np.ones(3, np.float32), updates=0),
+    m.RunConfig(service="learner", worker="learner-0", values={"lambda_bc": "10.0", "seed": "0"}),
+    m.Metrics(service="learner", worker="0", values={"updates_per_s": 50.0}),
     m.Ack(receiver="learner-0", ingested=41),
     m.CameraFrame(cam="top", stream="color", format="jpeg", width=4, height=3, data=b"\xff\xd8jpeg"),
     m.CameraInfo(cam="top", width=640, height=480, K=np.eye(3), D=np.zeros(5), T_base_cam=np.eye(4)),
@@ -290,3 +298,36 @@ def test_fuzzed_payloads_only_raise_message_error(kind):
             assert str(e)
             rejected += 1
     assert rejected > n // 2
+
+
+def test_v1_transitions_from_older_logs_get_the_tasks_advanced_rule():
+    """A v1 transition has no `advanced`: the receiver applies D_grasp's rule to its states, as the
+    learner did before the field existed; a v2 sender must say it."""
+    from common.tasks import task_spec
+
+    spec = task_spec("diagonal-fold")
+    state = np.array([0.1, 0, 0, 0, 0.1, 0, -0.1, 0, 0, 0, -0.1, 0, 1.0], np.float32)  # e_t ≈ 0.90
+    wire = msgpack.unpackb(m.encode(sample_transition(state=state, e_t=0.3, f_t=0.5, advanced=False)))
+    wire["v"] = 1
+    del wire["advanced"]
+    old = m.decode(msgpack.packb(wire), m.Transition)
+    assert old.advanced is spec.advanced(spec.error(state), 0.3, 1.0, 0.5) is True
+    wire["v"] = 2
+    with pytest.raises(m.MessageError, match="advanced"):
+        m.decode(msgpack.packb(wire), m.Transition)
+
+
+def test_v1_weights_take_their_policy_fields_from_meta():
+    wire = msgpack.unpackb(m.encode(next(x for x in SAMPLES if isinstance(x, m.Weights))))
+    wire["v"] = 1
+    for name in m.Weights.POLICY_FIELDS:
+        del wire[name]
+    wire["meta"] = {"depth": "4", "width": "8", "explore_sigma": "0.2"}
+    old = m.decode(msgpack.packb(wire), m.Weights)
+    assert (old.depth, old.width, old.explore_sigma, old.updates) == (4, 8, 0.2, 0)
+    from common.tasks import ActionScale
+
+    assert old.action_scale() == ActionScale.default()
+    wire["v"] = 2
+    with pytest.raises(m.MessageError, match="depth"):
+        m.decode(msgpack.packb(wire), m.Weights)

@@ -13,12 +13,11 @@ import pytest
 from common.nmpc.mapping import map_action, particle_candidates
 from common.nmpc.model import CASADI, NUMPY, ModelParams, SpringMass, flat_grid
 from common.nmpc.problem import NMPC, NMPCConfig, SolveError, naive_solve, stage_cost, task_pairs
-from common.sim.env import workspace_box
-from common.sim.world import SimConfig
+from common.tasks import workspace_box
 from conftest import PYTHON, REPO
 
 CENTRE = np.array([-0.5, 0.0, 0.006])
-WORKSPACE = workspace_box(SimConfig())
+WORKSPACE = workspace_box()
 
 
 def flat_model(**kw) -> SpringMass:

@@ -11,7 +11,7 @@ import pytest
 from common.bus.messages import POLICY_SCRIPTED
 from common.mcaplog.dataset import read_transitions
 from conftest import PYTHON, REPO
-from services.tools import sim as simtools
+from services.commands import oracle as simtools
 
 
 def hgcr(*args, timeout=900):

@@ -6,6 +6,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -34,7 +35,7 @@ def demo_transition(i: int, task: str = "diagonal-fold") -> Transition:
     s = np.concatenate([rng.uniform(-0.6, -0.4, 12), [1.0]]).astype(np.float32)
     return Transition(task=task, episode=f"demo-{i // 2}", step=i % 2, state=s, p_g=0,
                       delta=np.zeros(3, np.float32), p_p=np.array([-0.5, 0.0, 0.0], np.float32), reward=50.0,
-                      next_state=s, done=i % 2 == 1, policy_version=-1, e_t=0.5, f_t=0.9)
+                      next_state=s, done=i % 2 == 1, policy_version=-1, e_t=0.5, f_t=0.9, advanced=False)
 
 
 @pytest.mark.slow
@@ -54,7 +55,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     assert v["gaps"] == 0 and v["decode_errors"] == 0
     for key, n in result["sent"].items():
         assert v["senders"][key]["first_seq"] == 0 and v["senders"][key]["last_seq"] == n - 1
-    assert (tmp_path / "test_rewards.png").is_file() and (tmp_path / "checkpoints" / "learner.pt").is_file()
+    assert (tmp_path / "curves.png").is_file() and (tmp_path / "checkpoints" / "learner.pt").is_file()
 
 
 def _start_learner(child_env, run, *extra):
@@ -169,6 +170,44 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_complet
     assert v["gaps"] == 0 and v["senders"][keys.transitions(run, "actor", "a0")]["first_seq"] == 0
 
 
+def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_env, tmp_path):
+    """Same run, same folder, restarted at once (same second, as compose's `restart` would): each start
+    gets new files, the earlier ones stay byte for byte, and every file names the run's settings."""
+    import hashlib
+
+    from common.bus.lifecycle import ConfigAnnouncement
+
+    run = "again"
+    config = ConfigAnnouncement(session, run, "learner", "l0", {"lambda_bc": 10.0, "seed": 3})
+    sender = ReliableSender(session, keys.transitions(run, "actor", "a0"))
+    files: dict[Path, str] = {}
+    for start in range(3):
+        proc = subprocess.Popen([PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path), "--json"],
+                                cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            _wait_for(session, run, "recorder/recorder-0")
+            for i in range(50):
+                sender.put(demo_transition(100 * start + i))
+            time.sleep(1.0)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            out, err = _finish(proc, 60)
+        assert proc.returncode == 0, err[-2000:]
+        (new,) = [Path(f) for f in last_json(out)["files"]]
+        assert new not in files
+        for old, digest in files.items():  # the earlier logs are untouched
+            assert hashlib.sha256(old.read_bytes()).hexdigest() == digest
+        files[new] = hashlib.sha256(new.read_bytes()).hexdigest()
+    sender.close()
+    config.close()
+    assert sorted(files) == sorted(tmp_path.glob("again-*.mcap"))
+    for path in files:
+        reader = LogReader(path)
+        assert sum(1 for _ in reader) >= 50 and reader.complete
+        assert json.loads(reader.metadata["config/learner/l0"]["lambda_bc"]) == 10.0
+        assert json.loads(reader.metadata["config/learner/l0"]["seed"]) == 3
+
+
 def _metrics(session, run):
     from common.bus.messages import Metrics, decode
 
@@ -179,7 +218,7 @@ def _metrics(session, run):
             m = decode(sample.payload.to_bytes(), Metrics)
         except Exception:
             return
-        latest[f"{m.service}/{m.id}"] = m.values
+        latest[f"{m.service}/{m.worker}"] = m.values
 
     return latest, session.declare_subscriber(keys.metrics_all(run), on_sample)
 
@@ -286,27 +325,23 @@ def test_restarted_learner_catches_up_from_the_recorders_log(session, child_env,
 
 
 def test_actor_skips_bad_weights_and_acts_with_good_ones(session, child_env):
-    from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
+    from common.algo.hgcr import HGCRConfig, HGCRDDPG
     from common.bus.messages import Weights
     from common.bus.pubsub import Inbox
-    from common.sim.env import workspace_box
-    from common.sim.world import SimConfig
+    from common.tasks import task_spec
 
     run = "badweights"
-    lo, hi = workspace_box(SimConfig.for_task("diagonal-fold"))
-    agent = HGCRDDPG(1, 13, 4, ActionScale(0.06, lo, hi), HGCRConfig(depth=2))
+    agent = HGCRDDPG(1, 13, 4, task_spec("diagonal-fold").action_scale(), HGCRConfig(depth=2))
     agent.selector.add(np.zeros(13), 0)
     agent.fit_grasp()
-    actor, selector = agent.policy_weights()
-    good = Weights(version=3, algo="1", task="diagonal-fold", actor=actor, selector=selector,
-                   meta={"depth": "2", "width": "16"})
-    misshapen = Weights(version=9, algo="1", task="diagonal-fold",
-                        actor={k: v[..., :1] if v.ndim else v for k, v in actor.items()}, selector=selector,
-                        meta={"depth": "2", "width": "16"})
+    w = agent.policy_weights()
+    good = Weights(version=3, task="diagonal-fold", **w)
+    misshapen = Weights(version=9, task="diagonal-fold",
+                        **(w | {"actor": {k: v[..., :1] if v.ndim else v for k, v in w["actor"].items()}}))
     transitions = Inbox(session, keys.transitions_all(run), kind=Transition)
     proc = subprocess.Popen([PYTHON, "-m", "services.actor", "--run", run, "--worker", "a", "--episodes", "4",
-                             "--test-every", "0", "--json"], cwd=REPO, env=child_env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                             "--test-every", "0", "--await-workers", "[]", "--json"], cwd=REPO, env=child_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for(session, run, "actor/a")
         time.sleep(1.0)

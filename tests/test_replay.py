@@ -13,7 +13,7 @@ from common.bus.messages import Transition, encode
 from common.bus.pubsub import Inbox
 from common.mcaplog.writer import LogWriter
 from conftest import PYTHON, REPO
-from services.tools.replay import rename_run, replay
+from services.commands.replay import rename_run, replay
 
 
 def _log(path, n=10, spacing_s=0.1):
@@ -23,7 +23,7 @@ def _log(path, n=10, spacing_s=0.1):
             s = np.zeros(13, np.float32)
             tr = Transition(task="diagonal-fold", episode=f"e{i // 2}", step=i % 2, state=s, p_g=0,
                             delta=np.zeros(3, np.float32), p_p=np.zeros(3, np.float32), reward=float(i),
-                            next_state=s, done=i % 2 == 1, policy_version=-1, e_t=0.1, f_t=0.5, seq=i)
+                            next_state=s, done=i % 2 == 1, policy_version=-1, e_t=0.1, f_t=0.5, advanced=False, seq=i)
             w.write(keys.transitions("old", "demo", "w0"), encode(tr), log_time_ns=t0 + int(i * spacing_s * 1e9))
             w.write(keys.metrics("old", "actor", "a0"), b"\x80", log_time_ns=t0 + int(i * spacing_s * 1e9))
 

@@ -14,7 +14,7 @@ Rainbow-DDPG:   prioritised replay with importance weights, n-step returns, twin
                 actor updates, target policy smoothing.
 
 Actions are handled in normalised form b = (δ, p_p) ∈ [−1, 1]⁶ (tanh output), mapped to metres by
-:class:`ActionScale`; states are standardised with statistics of D_demo.
+:class:`common.tasks.ActionScale`; states are standardised with statistics of D_demo.
 The fast update evaluates both critics on both inputs in one batched pass (EnsembleMLP); the plain
 per-module loop of the same losses is in ``common/algo/naive.py`` for the benchmark and the tests.
 """
@@ -23,24 +23,32 @@ from __future__ import annotations
 
 import copy
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+from pydantic import BaseModel, ConfigDict, Field
 from torch.nn import functional as F
 
 from common.algo.htsk import GraspSelector, HTSKConfig
 from common.algo.networks import EnsembleMLP, mlp, soft_update
 from common.algo.replay import Batch
 from common.algo.variants import Variant, variant
+from common.tasks import ActionScale
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class HGCRConfig:
+class HGCRConfig(BaseModel):
+    """The algorithm's hyperparameters (the paper's, where it gives them; docs/training.md).
+
+    Services and `hgcr train` read them through `common.algo.settings.AlgoSettings` (flags,
+    ``HGCR_*`` variables, a settings file); the algorithm code takes this plain model."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, use_attribute_docstrings=True)
+
     gamma: float = 0.99
     n_step: int = 3
     tau: float = 0.005
@@ -67,23 +75,7 @@ class HGCRConfig:
     target_noise_clip: float = 0.2
     explore_sigma: float = 0.1
     """σ of the exploration noise N(0, σ²), in normalised action units."""
-    htsk: HTSKConfig = field(default_factory=HTSKConfig)
-
-
-class ActionScale:
-    """b ∈ [−1, 1]⁶ ↔ (δ, p_p) in metres: δ within ±delta_max, p_p within the workspace box."""
-
-    def __init__(self, delta_max: float, p_p_low: np.ndarray, p_p_high: np.ndarray) -> None:
-        self.low = np.concatenate([[-delta_max] * 3, p_p_low]).astype(np.float64)
-        self.high = np.concatenate([[delta_max] * 3, p_p_high]).astype(np.float64)
-
-    def to_unit(self, delta: np.ndarray, p_p: np.ndarray) -> np.ndarray:
-        x = np.concatenate([delta, p_p], axis=-1)
-        return np.clip(2 * (x - self.low) / (self.high - self.low) - 1, -1, 1).astype(np.float32)
-
-    def from_unit(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x = self.low + (np.clip(b, -1, 1) + 1) / 2 * (self.high - self.low)
-        return x[..., :3].astype(np.float32), x[..., 3:].astype(np.float32)
+    htsk: HTSKConfig = Field(default_factory=HTSKConfig)
 
 
 @dataclass
@@ -99,6 +91,8 @@ class Losses:
     actor: torch.Tensor | None = None
     l_bc: torch.Tensor | None = None
     grasp_ce: torch.Tensor | None = None
+    q: torch.Tensor | None = None
+    """Mean Q_1(s_i, a_i) of the batch, in the critic's (scaled) units."""
 
 
 def td_target(r: torch.Tensor, discount: torch.Tensor | float, done: torch.Tensor,
@@ -265,7 +259,7 @@ class HGCRDDPG:
         l_diff = q_diff(q_a, q_w, t["demo"], c.reward_scale * c.q_margin)
         critic = c.lambda_1step * l_1s + c.lambda_nstep * l_ns + lambda_diff * l_diff
         td = (q_a.detach() - y_1s).abs().mean(dim=0)
-        return Losses(l_1s, l_ns, l_diff, critic, td, bc_filter(q_a[0], q_w[0], t["demo"]))
+        return Losses(l_1s, l_ns, l_diff, critic, td, bc_filter(q_a[0], q_w[0], t["demo"]), q=q_a[0].detach().mean())
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
                    b_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -317,11 +311,11 @@ class HGCRDDPG:
 
     # --- policy weights (what actors need to act) ----------------------------------------------------
 
-    def policy_weights(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """(actor, selector) as name → float32 arrays: μ with the state standardisation, and H.
-
-        Together they are everything an actor needs to reproduce :meth:`act`; the learner publishes
-        them as a ``Weights`` message."""
+    def policy_weights(self) -> dict[str, Any]:
+        """Everything an actor needs to reproduce :meth:`act` (`common.algo.policy.Policy`), as the
+        fields of a ``Weights`` message other than ``version`` and ``task``: ``actor`` and ``selector``
+        (name → float32 arrays: μ with the state standardisation, and H), the network shape, σ, the
+        action scale and the update count."""
         actor = {f"mu.{k}": v.detach().numpy().astype(np.float32) for k, v in self.actor.state_dict().items()}
         actor["state_mean"], actor["state_std"] = self.mean.astype(np.float32), self.std.astype(np.float32)
         rule = self.variant.grasp
@@ -336,39 +330,19 @@ class HGCRDDPG:
         elif rule == "neural":
             assert self.grasp_net is not None
             selector = {f"net.{k}": v.detach().numpy().astype(np.float32) for k, v in self.grasp_net.state_dict().items()}
-        return actor, selector
-
-    def load_policy_weights(self, actor: dict[str, np.ndarray], selector: dict[str, np.ndarray]) -> None:
-        """Inverse of :meth:`policy_weights`; raises ValueError naming a missing or misshapen tensor."""
-        def load(module: nn.Module, prefix: str, arrays: dict[str, np.ndarray]) -> None:
-            state = module.state_dict()
-            for k, v in state.items():
-                a = arrays.get(prefix + k)
-                if a is None or tuple(a.shape) != tuple(v.shape):
-                    raise ValueError(f"weights: `{prefix}{k}` is missing or has shape "
-                                     f"{None if a is None else a.shape}, expected {tuple(v.shape)}")
-            module.load_state_dict({k: torch.as_tensor(arrays[prefix + k]) for k in state})
-
-        load(self.actor, "mu.", actor)
-        for name in ("state_mean", "state_std"):
-            if name not in actor or actor[name].shape != (self.state_dim,):
-                raise ValueError(f"weights: `{name}` is missing or is not ({self.state_dim},)")
-        self.mean, self.std = actor["state_mean"].copy(), actor["state_std"].copy()
-        rule = self.variant.grasp
-        if rule == "htsk":
-            load(self.selector.model, "htsk.", selector)
-            self.selector.mean, self.selector.std = selector["mean"].copy(), selector["std"].copy()
-        elif rule == "random":
-            self.selector.labels = [int(v) for v in selector.get("labels", [])]
-        elif rule == "neural":
-            assert self.grasp_net is not None
-            load(self.grasp_net, "net.", selector)
+        c, scale = self.cfg, self.scale
+        return {"algo": str(self.variant.code), "actor": actor, "selector": selector, "depth": c.depth,
+                "width": c.width, "explore_sigma": c.explore_sigma, "delta_max": scale.delta_max,
+                "p_p_low": scale.p_p_low.astype(np.float32), "p_p_high": scale.p_p_high.astype(np.float32),
+                "updates": self.updates}
 
     # --- checkpoints --------------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
-        d = {"variant": self.variant.code, "config": asdict(self.cfg), "state_dim": self.state_dim,
-             "k": self.k, "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
+        d = {"variant": self.variant.code, "config": self.cfg.model_dump(), "state_dim": self.state_dim,
+             "k": self.k, "scale": {"delta_max": self.scale.delta_max, "p_p_low": self.scale.p_p_low.tolist(),
+                                    "p_p_high": self.scale.p_p_high.tolist()},
+             "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
              "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
              "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
              "selector": self.selector.state_dict(), "mean": self.mean, "std": self.std,

@@ -11,7 +11,7 @@ over the k candidate endpoints: logits = Σ_r ω̄_r y_r. Centres start at k-mea
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from pydantic import BaseModel, ConfigDict
 
 import numpy as np
 import torch
@@ -66,8 +66,11 @@ def kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 50) -> 
     return c
 
 
-@dataclass
-class HTSKConfig:
+class HTSKConfig(BaseModel):
+    """Hyperparameters of the grasp-point selector H and its training on D_grasp."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, use_attribute_docstrings=True)
+
     rules: int = 8
     lr: float = 0.04
     batch: int = 64

@@ -1,8 +1,10 @@
 """Algorithm 1 in one process: pre-training on D_demo, then interaction with t_n updates per step.
 
-Works with any env that has the ClothEnv interface (``reset(seed)``, ``step({p_g, delta, p_p})`` with
-``info["advanced"]`` saying whether the step significantly advanced the task), so the tests can run
-it on a small synthetic task and ``hgcr train`` on the cloth.
+The in-process driver of `common.algo.core.Algorithm1` (the learner service is the other): it runs
+the env, feeds each step to the core and lets the core's rate limit give exactly t_n updates per
+step. Works with any env that has the ClothEnv interface (``reset(seed)``, ``step({p_g, delta, p_p})``
+with ``info["advanced"]`` saying whether the step significantly advanced the task), so the tests can
+run it on a small synthetic task and ``hgcr train`` on the cloth.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from common.algo.adder import NStepAdder, Step
+from common.algo.adder import Step
+from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRDDPG
 from common.algo.replay import PrioritizedReplay
 
@@ -57,6 +60,8 @@ class TestResult:
     bc_active: float = float("nan")
     """Share of demonstration samples on which the Q filter let BC act, over the updates since the
     previous test (how much the critic still rates the demonstrations above the actor)."""
+    losses: dict[str, float] = field(default_factory=dict)
+    """Mean losses and Q over the updates since the previous test (`UpdateStats.means`)."""
 
     @property
     def mean(self) -> float:
@@ -107,24 +112,21 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
     test (checkpoints, progress bars)."""
     if not demos:
         raise ValueError("Algorithm 1 needs demonstrations: D_demo is empty")
-    buffer = buffer or PrioritizedReplay(agent.state_dim, seed=seed)
-    adder = NStepAdder(agent.cfg.n_step, agent.cfg.gamma)
     steps = demo_steps(agent, demos)
-    agent.fit_normalizer(np.stack([s.state for _, s in steps]))
+    core = Algorithm1(agent, t_n=schedule.updates_per_step, head_start=agent.updates, buffer=buffer,
+                      min_demos=len(steps), seed=seed)
     for episode, step in steps:  # line 1: D_demo into R and into D_grasp
-        agent.selector.add(step.state, step.p_g)
-        for item in adder.add(episode, step):
-            buffer.add(item)
-    agent.fit_grasp()  # lines 2–4
+        core.add(episode, step)
+    core.maybe_ready()  # lines 2–4: the normaliser and H, fitted on D_demo
     out = TrainLog()
-
-    bc = {"active": 0, "demos": 0}
 
     def test(round_: int) -> None:
         result = run_test(agent, test_env, schedule, round_)
-        if bc["demos"]:
-            result.bc_active = bc["active"] / bc["demos"]
-        bc["active"] = bc["demos"] = 0
+        if core.stats.updates:
+            means = core.stats.means(agent.cfg.reward_scale)
+            result.bc_active = means.pop("bc_active")
+            result.losses = means
+        core.stats.reset()
         out.tests.append(result)
         log.info("test after %d rounds: %.2f", round_, result.mean)
         if on_test:
@@ -140,23 +142,16 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
             action = agent.act(state, explore=True)
             next_state, r, done, truncated, info = env.step(action)
             out.sim_errors += bool(info.get("error"))
-            advanced = bool(info.get("advanced", False))
-            step = Step(state, action["p_g"], agent.scale.to_unit(action["delta"], action["p_p"]), float(r),
-                        next_state, bool(done or truncated), t, demo=False, grasp=advanced)
-            for item in adder.add(f"train-{e}", step):
-                buffer.add(item)
-            if advanced and agent.observe_grasp(state, action["p_g"]):
-                out.grasp_refits += 1
-            for _ in range(schedule.updates_per_step):
-                batch = buffer.sample(agent.cfg.batch, demo_only=pretrain)
-                losses = agent.update(batch, pretrain=pretrain)
-                buffer.update_priorities(batch.index, losses.td_error.numpy())
-                bc["active"] += int(losses.bc_mask.sum())
-                bc["demos"] += int(batch.demo.sum())
+            core.add(f"train-{e}", Step(state, action["p_g"], agent.scale.to_unit(action["delta"], action["p_p"]),
+                                        float(r), next_state, bool(done or truncated), t, demo=False,
+                                        grasp=bool(info.get("advanced", False))))
+            while core.can_update():  # t_n updates for this step
+                core.update(pretrain=pretrain)
                 out.updates += 1
             agent.version += 1
             state, t = next_state, t + 1
         out.train_rewards.append(float(r))
+        out.grasp_refits = core.n.grasp_refits
         if on_round:
             on_round(e, out)
         if pretrain and e % schedule.pretrain_test_every == 0:

@@ -9,8 +9,8 @@ single-machine setup never reach another interface.
 from __future__ import annotations
 
 import json
-import time
 import logging
+import time
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -32,6 +32,9 @@ class BusSettings(BaseSettings):
     mode: Literal["client", "peer", "router"] | None = None
     connect: Annotated[list[str], NoDecode] = []
     listen: Annotated[list[str], NoDecode] = []
+    connect_retry_s: float = 120.0
+    """``ZENOH_CONNECT_RETRY_S``: how long a client keeps trying to reach its router at start (a router
+    that comes up after its clients, as compose may start them); 0 fails at once."""
 
     @field_validator("connect", "listen", mode="before")
     @classmethod
@@ -75,11 +78,37 @@ class BusSettings(BaseSettings):
         return " ".join(parts)
 
 
+def init_zenoh_log() -> None:
+    """Zenoh's own log from ``RUST_LOG`` (e.g. ``RUST_LOG=zenoh=info``), warnings and errors otherwise:
+    a transport closed under load, or a refused connection, then says so on stderr."""
+    try:
+        zenoh.init_log_from_env_or("warn")
+    except Exception:  # already initialised in this process
+        log.debug("zenoh log already initialised", exc_info=True)
+
+
 def open_session(settings: BusSettings | None = None) -> zenoh.Session:
-    """Open a Zenoh session as the environment (or ``settings``) says."""
+    """Open a Zenoh session as the environment (or ``settings``) says.
+
+    A client whose router is not up yet retries every second for ``connect_retry_s`` seconds, saying
+    so every 10 s, then raises ConnectionError naming the endpoints it tried."""
     settings = settings or BusSettings.from_env()
     log.info("opening zenoh session (%s)", settings.describe())
-    return zenoh.open(settings.zenoh_config())
+    deadline = time.monotonic() + settings.connect_retry_s
+    attempt = 0
+    while True:
+        try:
+            return zenoh.open(settings.zenoh_config())
+        except zenoh.ZError as e:
+            attempt += 1
+            if time.monotonic() >= deadline:
+                raise ConnectionError(f"cannot reach the Zenoh router ({settings.describe()}) after "
+                                      f"{settings.connect_retry_s:.0f} s: {e}; is it running, and is "
+                                      "ZENOH_CONNECT right?") from None
+            if attempt == 1 or attempt % 10 == 0:
+                log.warning("the Zenoh router is not reachable yet (%s): %s; retrying every 1 s for up to %.0f s",
+                            settings.describe(), e, max(0.0, deadline - time.monotonic()))
+            time.sleep(1.0)
 
 
 CLOSE_GRACE_S = 1.0

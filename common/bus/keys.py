@@ -77,12 +77,21 @@ def weights_latest(run: str) -> str:
     return f"{run_prefix(run)}/weights/latest"
 
 
-def metrics(run: str, service: str, ident: str) -> str:
-    return f"{run_prefix(run)}/metrics/{_chunk('service', service)}/{_chunk('id', ident)}"
+def metrics(run: str, service: str, worker: str) -> str:
+    return f"{run_prefix(run)}/metrics/{_chunk('service', service)}/{_chunk('worker', worker)}"
 
 
 def metrics_all(run: str) -> str:
     return f"{run_prefix(run)}/metrics/**"
+
+
+def config(run: str, service: str, worker: str) -> str:
+    """The settings one process runs with (put once at start, and queryable): hyperparameters, seeds."""
+    return f"{run_prefix(run)}/config/{_chunk('service', service)}/{_chunk('worker', worker)}"
+
+
+def config_all(run: str) -> str:
+    return f"{run_prefix(run)}/config/**"
 
 
 def camera(run: str, cam: str, stream: str) -> str:
@@ -97,9 +106,9 @@ def robot(run: str, name: str, channel: str) -> str:
     return f"{run_prefix(run)}/robot/{_chunk('robot', name)}/{_one_of('channel', channel, ROBOT_CHANNELS)}"
 
 
-def worker_token(run: str, kind: str, ident: str) -> str:
+def worker_token(run: str, kind: str, worker: str) -> str:
     """Liveliness token of one process: ``workers/<kind>/<id>``."""
-    return f"{run_prefix(run)}/workers/{_chunk('kind', kind)}/{_chunk('id', ident)}"
+    return f"{run_prefix(run)}/workers/{_chunk('kind', kind)}/{_chunk('worker', worker)}"
 
 
 def workers_all(run: str) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import threading
 import time
@@ -10,7 +11,7 @@ from typing import Callable
 import zenoh
 
 from common.bus import keys
-from common.bus.messages import MessageError, Metrics, decode
+from common.bus.messages import MessageError, Metrics, RunConfig, decode, encode
 from common.bus.pubsub import LatestSender
 
 
@@ -29,9 +30,9 @@ def stop_on_signals() -> threading.Event:
 class MetricsPublisher:
     """Puts ``metrics/<service>/<id>`` (DROP, latest wins) at most every ``period`` seconds."""
 
-    def __init__(self, session: zenoh.Session, run: str, service: str, ident: str, period: float = 1.0) -> None:
-        self.service, self.ident, self.period = service, ident, period
-        self._sender = LatestSender(session, keys.metrics(run, service, ident))
+    def __init__(self, session: zenoh.Session, run: str, service: str, worker: str, period: float = 1.0) -> None:
+        self.service, self.worker, self.period = service, worker, period
+        self._sender = LatestSender(session, keys.metrics(run, service, worker))
         self._last = 0.0
 
     def maybe(self, values: dict[str, float] | Callable[[], dict[str, float]], force: bool = False) -> None:
@@ -41,7 +42,7 @@ class MetricsPublisher:
             self._last = now
             if callable(values):
                 values = values()
-            self._sender.put(Metrics(service=self.service, id=self.ident,
+            self._sender.put(Metrics(service=self.service, worker=self.worker,
                                      values={k: float(v) for k, v in values.items()}))
 
     def close(self) -> None:
@@ -62,7 +63,7 @@ class MetricsWatcher:
         except MessageError:
             return
         with self._lock:
-            self.latest[f"{m.service}/{m.id}"] = dict(m.values)
+            self.latest[f"{m.service}/{m.worker}"] = dict(m.values)
 
     def snapshot(self) -> dict[str, dict[str, float]]:
         with self._lock:
@@ -74,3 +75,21 @@ class MetricsWatcher:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+class ConfigAnnouncement:
+    """``config/<service>/<worker>``: this process's settings, put once and answered to every query
+    (a recorder that starts later asks), so that every log file holds the run's hyperparameters and seeds."""
+
+    def __init__(self, session: zenoh.Session, run: str, service: str, worker: str,
+                 settings: dict[str, object]) -> None:
+        self.key = keys.config(run, service, worker)
+        msg = RunConfig(service=service, worker=worker,
+                        values={str(k): json.dumps(v, default=str) for k, v in settings.items()})
+        msg.t = time.time_ns()
+        self.payload = encode(msg)
+        self._queryable = session.declare_queryable(self.key, lambda q: q.reply(self.key, self.payload))
+        session.put(self.key, self.payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def close(self) -> None:
+        self._queryable.undeclare()

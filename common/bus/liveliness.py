@@ -20,9 +20,9 @@ from common.bus import keys
 log = logging.getLogger(__name__)
 
 
-def declare_presence(session: zenoh.Session, run: str, kind: str, ident: str) -> zenoh.LivelinessToken:
+def declare_presence(session: zenoh.Session, run: str, kind: str, worker: str) -> zenoh.LivelinessToken:
     """Declare ``workers/<kind>/<id>``; keep the returned token alive as long as the process is up."""
-    return session.liveliness().declare_token(keys.worker_token(run, kind, ident))
+    return session.liveliness().declare_token(keys.worker_token(run, kind, worker))
 
 
 @dataclass(frozen=True)
@@ -78,3 +78,24 @@ class PresenceWatcher:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+
+
+def await_workers(watcher: PresenceWatcher, kinds: list[str], stop: threading.Event | None = None,
+                  what: str = "this process", every: float = 10.0) -> bool:
+    """Block until, for each kind, some ``<kind>/<id>`` is alive (a learner before a demo worker sends,
+    a recorder before a learner declares itself), saying every ``every`` s what is awaited. False if
+    ``stop`` was set first. This is what makes a deployment lossless in whatever order it starts."""
+    if not kinds:
+        return True
+    missing = lambda alive: [k for k in kinds if not any(w.split("/", 1)[0] == k for w in alive)]  # noqa: E731
+    start = last_said = time.monotonic()
+    while not watcher.wait_for(lambda alive: not missing(alive), timeout=0.5):
+        if stop is not None and stop.is_set():
+            return False
+        if time.monotonic() - last_said >= every:
+            last_said = time.monotonic()
+            log.info("%s waits for %s of its run (liveliness workers/<kind>/*) before it goes on; %.0f s so far",
+                     what, " and ".join(missing(watcher.alive)), last_said - start)
+    if time.monotonic() - start > 1.0:
+        log.info("%s: %s alive, going on", what, " and ".join(kinds))
+    return True

@@ -19,9 +19,12 @@ from typing import Any, ClassVar, Literal, NamedTuple, Union
 import msgspec
 import numpy as np
 
-from common.tasks import TASKS
+from common.tasks import TASKS, ActionScale
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""What senders stamp. v2 added `Transition.advanced` and typed policy fields on `Weights`; receivers
+still decode v1 (logs written before), filling those fields as a v1 receiver would have derived them."""
+SCHEMA_VERSIONS = (1, 2)
 
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 """Upper bound on any payload; camera frames are the largest messages (a 1280x720 PNG is ~2 MB)."""
@@ -137,7 +140,7 @@ def _check_range(name: str, value: int, lo: int, hi: int | None = None) -> None:
 class Message(msgspec.Struct, tag_field="kind", forbid_unknown_fields=True, kw_only=True):
     """Common header. ``seq`` and ``t`` are stamped by the sender (`common.bus.pubsub`)."""
 
-    v: Literal[1] = SCHEMA_VERSION
+    v: Literal[1, 2] = SCHEMA_VERSION
     seq: int = 0
     t: int = 0
 
@@ -168,7 +171,8 @@ def _check_task(task: str) -> int:
 
 
 class Transition(Message, tag="transition"):
-    """One grasp-and-place step: s_t, a_t = (p_g, δ, p_p), r_t, s_{t+1}, done, and e_t / f_t of s_{t+1}."""
+    """One grasp-and-place step: s_t, a_t = (p_g, δ, p_p), r_t, s_{t+1}, done, e_t / f_t of s_{t+1},
+    and whether the step significantly advanced the task (D_grasp's rule, decided where it happened)."""
 
     task: str
     episode: str
@@ -183,6 +187,8 @@ class Transition(Message, tag="transition"):
     policy_version: int
     e_t: float
     f_t: float
+    advanced: bool | None = None
+    """Required from v2. A v1 message (an older log) gets the task's rule applied to its states."""
 
     ARRAYS = {
         "state": ArraySpec(F32, (None,)),
@@ -198,9 +204,14 @@ class Transition(Message, tag="transition"):
         for name in ("state", "next_state"):
             if getattr(self, name).shape[0] != dim:
                 raise ValueError(f"field `{name}` must have {dim} entries for task {self.task!r}")
-        _check_range("p_g", self.p_g, 0, TASKS[self.task].endpoints - 1)
+        spec = TASKS[self.task]
+        _check_range("p_g", self.p_g, 0, spec.endpoints - 1)
         _check_range("step", self.step, 0)
         _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
+        if self.advanced is None:
+            if self.v >= 2:
+                raise ValueError("field `advanced` is required (schema v2)")
+            self.advanced = spec.advanced(spec.error(self.state), self.e_t, spec.f_of(self.state), self.f_t)
 
 
 class Episode(Message, tag="episode"):
@@ -238,37 +249,96 @@ def _check_tensors(name: str, tensors: dict[str, np.ndarray]) -> None:
 
 
 class Weights(Message, tag="weights"):
-    """Versioned policy weights: actor μ and grasp-point selector H, as name → array maps."""
+    """Versioned policy weights: actor μ and grasp-point selector H as name → array maps, and what it
+    takes to rebuild the policy from them (network shape, exploration noise, action scale)."""
 
     version: int
     algo: str
+    """The algorithm's code, "1"–"8" (common/algo/variants.py)."""
     task: str
     actor: dict[str, np.ndarray]
     selector: dict[str, np.ndarray]
     meta: dict[str, str] = {}
+    """Free-form information for people (not read by any receiver)."""
+    depth: int | None = None
+    """Hidden layers of μ (and of the neural grasp head). Required from v2, like the fields below."""
+    width: int | None = None
+    explore_sigma: float | None = None
+    """σ of the exploration noise, in normalised action units."""
+    delta_max: float | None = None
+    """The action scale the policy was trained with: |δ_i| ≤ delta_max, p_p within [p_p_low, p_p_high]."""
+    p_p_low: np.ndarray | None = None
+    p_p_high: np.ndarray | None = None
+    updates: int | None = None
+    """Learner updates behind these weights."""
 
     NAMES = ("algo", "task")
+    POLICY_FIELDS: ClassVar[tuple[str, ...]] = (
+        "depth", "width", "explore_sigma", "delta_max", "p_p_low", "p_p_high", "updates")
 
     def check(self) -> None:
         _check_task(self.task)
         _check_range("version", self.version, 0)
         _check_tensors("actor", self.actor)
         _check_tensors("selector", self.selector)
+        if self.v < 2:  # the v1 defaults and meta strings, as v1 actors read them
+            scale = ActionScale.default()
+            self.depth = int(self.meta.get("depth", 50)) if self.depth is None else self.depth
+            self.width = int(self.meta.get("width", 16)) if self.width is None else self.width
+            if self.explore_sigma is None:
+                self.explore_sigma = float(self.meta.get("explore_sigma", 0.1))
+            self.delta_max = scale.delta_max if self.delta_max is None else self.delta_max
+            self.p_p_low = scale.p_p_low.astype(F32) if self.p_p_low is None else self.p_p_low
+            self.p_p_high = scale.p_p_high.astype(F32) if self.p_p_high is None else self.p_p_high
+            self.updates = int(self.meta.get("updates", 0)) if self.updates is None else self.updates
+        missing = [name for name in self.POLICY_FIELDS if getattr(self, name) is None]
+        if missing:
+            raise ValueError(f"field `{missing[0]}` is required (schema v2)")
+        _check_range("depth", self.depth, 1, 1000)
+        _check_range("width", self.width, 1, 100_000)
+        _check_range("updates", self.updates, 0)
+        _check_finite("explore_sigma", self.explore_sigma)
+        _check_finite("delta_max", self.delta_max)
+        if self.explore_sigma < 0 or self.delta_max <= 0:
+            raise ValueError("fields `explore_sigma` must be ≥ 0 and `delta_max` > 0")
+        for name in ("p_p_low", "p_p_high"):
+            _check_array(name, getattr(self, name), ArraySpec(F32, (3,)))
+        if not (self.p_p_low < self.p_p_high).all():
+            raise ValueError("field `p_p_low` must lie below `p_p_high` on every axis")
+
+    def action_scale(self) -> ActionScale:
+        return ActionScale(self.delta_max, self.p_p_low, self.p_p_high)
 
 
 class Metrics(Message, tag="metrics"):
     """Counters and rates of one service instance."""
 
     service: str
-    id: str
+    worker: str = msgspec.field(name="id")
+    """The instance's worker id (``id`` on the wire)."""
     values: dict[str, float]
 
-    NAMES = ("service", "id")
+    NAMES = ("service", "worker")
 
     def check(self) -> None:
         for key, value in self.values.items():
             _check_str(f"values.{key}", key)
             _check_finite(f"values.{key}", value)
+
+
+class RunConfig(Message, tag="config"):
+    """The settings a process runs with, each value as JSON text (the recorder keeps them as MCAP metadata)."""
+
+    service: str
+    worker: str
+    values: dict[str, str]
+
+    NAMES = ("service", "worker")
+
+    def check(self) -> None:
+        for key, value in self.values.items():
+            _check_str(f"values.{key}", key)
+            _check_str(f"values.{key}", value, limit=65536, empty=True)
 
 
 class Ack(Message, tag="ack"):
@@ -409,11 +479,11 @@ class RobotState(Message, tag="robot_state"):
 
 
 KINDS: tuple[type[Message], ...] = (
-    Transition, Episode, Weights, Metrics, Ack, CameraFrame, CameraInfo, PerceptionState,
+    Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotResult, RobotState,
 )
 AnyMessage = Union[
-    Transition, Episode, Weights, Metrics, Ack, CameraFrame, CameraInfo, PerceptionState,
+    Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotResult, RobotState,
 ]
 
@@ -483,6 +553,7 @@ _FAMILY_KINDS: dict[str, type[Message]] = {
     "episodes": Episode,
     "weights": Weights,
     "metrics": Metrics,
+    "config": RunConfig,
     "acks": Ack,
     "perception": PerceptionState,
 }

@@ -29,10 +29,11 @@ class LogWriter:
     """An MCAP file being written. Use as a context manager or call `close` to finalise it."""
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 chunk_size: int = DEFAULT_CHUNK_BYTES) -> None:
+                 chunk_size: int = DEFAULT_CHUNK_BYTES, exclusive: bool = False) -> None:
+        """``exclusive``: refuse (FileExistsError) rather than overwrite an existing file."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = open(self.path, "wb")
+        self._file: BinaryIO = open(self.path, "xb" if exclusive else "wb")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="hgcr")
         self._channels: dict[str, int] = {}

@@ -22,7 +22,8 @@ from common.nmpc.mapping import MappedAction, map_action
 from common.nmpc.model import ModelParams, SpringMass, flat_grid
 from common.nmpc.problem import NMPC, NMPCConfig, Solution, SolveError
 from common.sim import cloth
-from common.sim.env import DELTA_MAX, ClothEnv
+from common.sim.env import ClothEnv
+from common.tasks import DELTA_MAX
 
 log = logging.getLogger(__name__)
 
@@ -222,7 +223,7 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
             p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
             p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
             next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
-            e_t=float(info["e_t"]), f_t=float(info["f_t"])))
+            e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"])))
         ret += r
         state, prev = next_state, now
         if done:

@@ -22,24 +22,10 @@ import numpy as np
 from gymnasium import spaces
 
 from common.sim import geometry
-from common.sim.rewards import advances_task, reward, task_error
 from common.sim.world import ClothWorld, SimConfig, SimulationError, Unreachable
-from common.tasks import MODES, task_spec
+from common.tasks import DELTA_MAX, MODES, task_spec, workspace_box
 
 log = logging.getLogger(__name__)
-
-DELTA_MAX = 0.06
-"""Largest offset |δ_i| from the chosen endpoint (m)."""
-PLACE_Z_MAX = 0.15
-
-
-def workspace_box(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The placement box (low, high corners) on the table of ``config``, robot base frame."""
-    c = config
-    lo = np.array([c.centre[0] - c.table_half, c.centre[1] - c.table_half, 0.0], np.float32)
-    hi = np.array([c.centre[0] + c.table_half, c.centre[1] + c.table_half, PLACE_Z_MAX], np.float32)
-    return lo, hi
-
 
 class ClothEnv(gym.Env):
     """One cloth task in one PyBullet world. See the module docstring for spaces."""
@@ -70,7 +56,7 @@ class ClothEnv(gym.Env):
         self.disturbances = disturbances
         self.render_mode = render_mode
         self.world = ClothWorld(sim or SimConfig.for_task(task))
-        lo, hi = self.workspace = workspace_box(self.world.config)
+        lo, hi = self.workspace = workspace_box(self.world.config.centre, self.world.config.table_half)
         self.observation_space = spaces.Box(-5.0, 5.0, (self.spec_task.state_dim,), np.float32)
         self.action_space = spaces.Dict({
             "p_g": spaces.Discrete(self.spec_task.endpoints),
@@ -99,11 +85,10 @@ class ClothEnv(gym.Env):
 
     def endpoints(self, state: np.ndarray | None = None) -> np.ndarray:
         """p_1..p_k of a state vector (default: the current one), shape (k, 3)."""
-        s = self._state if state is None else state
-        return np.asarray(s[: 3 * self.spec_task.endpoints], np.float64).reshape(-1, 3)
+        return self.spec_task.endpoints_of(self._state if state is None else state)
 
     def error(self, state: np.ndarray) -> float:
-        return task_error(self.task, self.endpoints(state), float(state[-1]))
+        return self.spec_task.error(state)
 
     # --- gym API ----------------------------------------------------------------------------------
 
@@ -187,8 +172,8 @@ class ClothEnv(gym.Env):
         self._state, f_t = self.measure()
         e_t = self.error(self._state)
         done = self._t >= self.t_max
-        r = reward(self.task, done, e_prev, e_t, f_prev, f_t, self.t_z)
-        info.update(e_t=e_t, f_t=f_t, advanced=advances_task(self.task, e_prev, e_t, f_prev, f_t, self.t_z))
+        r = self.spec_task.reward(done, e_prev, e_t, f_prev, f_t, self.t_z)
+        info.update(e_t=e_t, f_t=f_t, advanced=self.spec_task.advanced(e_prev, e_t, f_prev, f_t, self.t_z))
         if outcome is not None:
             info.update(grasped_node=outcome.node, sim_steps=outcome.sim_steps, notes=outcome.notes)
         self.last_action_seconds = time.perf_counter() - start  # kept out of info: not deterministic
@@ -198,7 +183,7 @@ class ClothEnv(gym.Env):
         """The decisive reward the current state would earn if the episode ended now."""
         assert self._state is not None
         e_t, f_t = self.error(self._state), float(self._state[-1])
-        return reward(self.task, True, e_t, e_t, f_t, f_t, self.t_z)
+        return self.spec_task.reward(True, e_t, e_t, f_t, f_t, self.t_z)
 
     def render(self):
         if self.render_mode != "rgb_array":

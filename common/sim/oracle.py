@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from common.sim import cloth
-from common.sim.env import DELTA_MAX, ClothEnv
+from common.sim.env import ClothEnv
+from common.tasks import DELTA_MAX
 
 FLATTEN_OVERSHOOT = 0.02
 _STEPS = np.linspace(-0.03, 0.03, 13)

@@ -57,6 +57,7 @@ def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None
             p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
             next_state=next_state.astype(np.float32), done=bool(done or truncated),
             policy_version=version, e_t=float(info["e_t"]), f_t=float(info["f_t"]),
+            advanced=bool(info.get("advanced", False)),
         )
         transitions.append(tr)
         if on_transition is not None:

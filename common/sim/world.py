@@ -24,7 +24,7 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from common.sim import cloth, ur5e
-from common.tasks import CLOTH_SIDE_M
+from common.tasks import CLOTH_SIDE_M, TABLE_CENTRE, TABLE_HALF
 
 log = logging.getLogger(__name__)
 
@@ -90,9 +90,9 @@ class SimConfig:
     settle_s: float = 0.25
     grasp_radius: float = 0.025
     """Nodes within this horizontal distance of g_t can be grasped; the highest (top layer) is."""
-    centre: tuple[float, float] = (-0.50, 0.0)
+    centre: tuple[float, float] = TABLE_CENTRE
     """Cloth centre on the table at reset."""
-    table_half: float = 0.25
+    table_half: float = TABLE_HALF
     """Half side of the square table workspace around `centre`."""
     ik_every: int = 4
     """Control steps between IK solves (the arm moves at 60 Hz, the cloth at 240 Hz)."""

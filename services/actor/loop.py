@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import threading
 import time
@@ -12,44 +11,41 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
+from common.algo.policy import Policy
 from common.bus import keys
 from common.bus.config import close_session, open_session
-from common.bus.lifecycle import MetricsPublisher
-from common.bus.liveliness import declare_presence
+from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
+from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import POLICY_SCRIPTED, MessageError, Weights, decode
 from common.bus.pubsub import Inbox, ReliableSender
-from common.sim.env import DELTA_MAX, ClothEnv
+from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
-from common.tasks import task_spec
+from common.workers import episode_seed
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
 
 
-def episode_seed(root: int, worker: str, episode: int) -> int:
-    """A seed per (root seed, worker id, episode), stable across runs and machines."""
-    digest = hashlib.blake2b(f"{root}/{worker}/{episode}".encode(), digest_size=4).digest()
-    return int.from_bytes(digest, "little")
-
-
 class PolicyHolder:
     """The newest weights, swapped in between actions (the subscriber thread only stores them)."""
 
-    def __init__(self, env: ClothEnv, seed: int) -> None:
-        self.env, self.seed = env, seed
-        self.agent: HGCRDDPG | None = None
-        self.version = -1
+    def __init__(self, task: str, seed: int) -> None:
+        self.task, self.seed = task, seed
+        self.policy: Policy | None = None
         self.rejected = 0
         self._pending: Weights | None = None
         self._lock = threading.Lock()
         self.ready = threading.Event()
 
+    @property
+    def version(self) -> int:
+        return -1 if self.policy is None else self.policy.version
+
     def offer(self, key: str, msg: Weights) -> None:
-        if msg.task != self.env.task:
-            log.warning("ignoring weights for task %s (this actor runs %s)", msg.task, self.env.task)
+        if msg.task != self.task:
+            log.warning("ignoring weights for task %s (this actor runs %s)", msg.task, self.task)
             return
         with self._lock:
             if self._pending is None or msg.version > self._pending.version:
@@ -61,26 +57,19 @@ class PolicyHolder:
             msg, self._pending = self._pending, None
         if msg is None or msg.version <= self.version:
             return
-        spec = task_spec(self.env.task)
-        meta = msg.meta
-        if self.agent is None or str(self.agent.variant.code) != msg.algo:
-            lo, hi = self.env.workspace
-            cfg = HGCRConfig(depth=int(meta.get("depth", 50)), width=int(meta.get("width", 16)),
-                             explore_sigma=float(meta.get("explore_sigma", 0.1)))
-            self.agent = HGCRDDPG(msg.algo, spec.state_dim, spec.endpoints, ActionScale(DELTA_MAX, lo, hi),
-                                  cfg, seed=self.seed)
         try:
-            self.agent.load_policy_weights(msg.actor, msg.selector)
+            if self.policy is not None and self.policy.fits(msg):
+                self.policy.load_weights(msg)  # same networks: new tensors in place
+            else:
+                self.policy = Policy.from_weights(msg, seed=self.seed)
         except ValueError as e:
             self.rejected += 1
             log.error("weights version %d rejected: %s", msg.version, e)
-            return
-        self.version = msg.version
 
     def act(self, env: ClothEnv, state: np.ndarray, t: int, explore: bool) -> dict[str, Any]:
         self.swap()
-        assert self.agent is not None
-        return self.agent.act(state, explore=explore)
+        assert self.policy is not None
+        return self.policy.act(state, explore=explore)
 
 
 def fetch_latest(session: zenoh.Session, run: str, holder: PolicyHolder, timeout: float = 2.0) -> bool:
@@ -102,14 +91,16 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     source = "demo" if s.policy == "oracle" else "actor"
     session = open_session()
     token = declare_presence(session, s.run, source, s.worker)
+    config = ConfigAnnouncement(session, s.run, source, s.worker, s.model_dump(mode="json"))
     env = ClothEnv(s.task, s.mode, clip_actions=True,
                    sim=replace(SimConfig.for_task(s.task), self_collision=s.sim_self_collision))
-    holder = PolicyHolder(env, episode_seed(s.seed, s.worker, -1))
+    holder = PolicyHolder(s.task, episode_seed(s.seed, s.worker, -1))
     inbox = None
     transitions = ReliableSender(session, keys.transitions(s.run, source, s.worker), window=s.window)
     episodes = ReliableSender(session, keys.episodes(s.run, source, s.worker))
     metrics = MetricsPublisher(session, s.run, source, s.worker)
-    counts = {"transitions": 0, "episodes": 0, "test_episodes": 0, "last_return": 0.0, "last_test_reward": 0.0,
+    watcher = PresenceWatcher(session, s.run)
+    counts: dict[str, Any] = {"source": source, "transitions": 0, "episodes": 0, "test_episodes": 0, "last_return": 0.0, "last_test_reward": 0.0,
               "policy_version": -1, "sim_errors": 0}
     try:
         if s.policy == "learned":
@@ -124,6 +115,9 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                 holder.ready.wait(1.0)
             holder.swap()
             log.info("actor %s starts with weights version %d", s.worker, holder.version)
+
+        if not await_workers(watcher, s.await_workers, stop, f"{source} {s.worker}"):
+            return counts
 
         def publish(tr):
             transitions.put(tr)
@@ -152,8 +146,8 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                 counts["last_test_reward"] = result.transitions[-1].reward
             else:
                 counts["last_return"] = result.summary.ret
-            metrics.maybe(counts)
-        metrics.maybe(counts, force=True)
+            metrics.maybe(lambda: {k: v for k, v in counts.items() if k != "source"})
+        metrics.maybe({k: v for k, v in counts.items() if k != "source"}, force=True)
         return counts
     finally:
         transitions.close()
@@ -161,6 +155,8 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
         if inbox is not None:
             inbox.close()
         metrics.close()
+        config.close()
+        watcher.close()
         env.close()
         del token
         close_session(session)

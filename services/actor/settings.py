@@ -1,18 +1,16 @@
-"""Settings of `hgcr actor`: CLI flags or HGCR_* environment variables."""
+"""Settings of `hgcr actor`: CLI flags over HGCR_* environment variables over a --config file."""
 
 from __future__ import annotations
 
-import os
-import re
-import socket
 from typing import Literal
 
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from common.settings import Settings
+from common.workers import default_worker
 
 
-class ActorSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="HGCR_", extra="ignore")
+class ActorSettings(Settings):
 
     run: str = "default"
     task: str = "diagonal-fold"
@@ -25,11 +23,8 @@ class ActorSettings(BaseSettings):
     episodes: int = Field(0, description="Stop after this many episodes (0: until stopped).")
     test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
+    await_workers: list[str] = Field(["learner"], description="Worker kinds that must be alive before the "
+                                     "first transition goes out (nothing is sent into an empty bus).")
     weights_timeout: float = Field(120.0, description="Seconds to wait for the first weights.")
     sim_self_collision: bool = False
 
-
-def default_worker() -> str:
-    """Unique per process and per container (compose replicas differ in host name)."""
-    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:40] or "host"
-    return f"{host}-{os.getpid()}"

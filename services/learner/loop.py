@@ -21,50 +21,43 @@ import numpy as np
 import torch
 import zenoh
 
-from common.algo.adder import NStepAdder, Step
-from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
-from common.algo.replay import PrioritizedReplay
+from common.algo.adder import Step
+from common.algo.core import Algorithm1
+from common.algo.hgcr import HGCRDDPG
 from common.bus import keys
 from common.bus.config import close_session, open_session
-from common.bus.lifecycle import MetricsPublisher
-from common.bus.liveliness import PresenceWatcher, declare_presence
+from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
+from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import Ack, Episode, MessageError, Transition, Weights, decode
 from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
 from common.mcaplog.dataset import read_transitions
 from common.mcaplog.reader import LogReader
-from common.sim.env import DELTA_MAX, workspace_box
-from common.sim.rewards import advances_task, reward, task_error
-from common.sim.world import SimConfig
 from common.tasks import task_spec
 from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
 
-T_Z = 0.01
-
 
 class Learner:
-    """Everything the learner holds; ``ingest`` and ``step`` are called from one loop thread."""
+    """The bus side of the learner around Algorithm 1's core: which transitions are new (per-sender
+    seq and time, across live stream, logs and restarts), what each sender is owed in acks, what the
+    run's test episodes scored. ``ingest`` and ``step`` are called from one loop thread."""
 
     def __init__(self, s: LearnerSettings) -> None:
         self.s = s
         self.spec = task_spec(s.task)
-        lo, hi = workspace_box(SimConfig.for_task(s.task))
-        self.agent = HGCRDDPG(s.algo, self.spec.state_dim, self.spec.endpoints, ActionScale(DELTA_MAX, lo, hi),
-                              HGCRConfig(depth=s.depth, width=s.width), seed=s.seed)
-        self.buffer = PrioritizedReplay(self.spec.state_dim, seed=s.seed)
-        self.adder = NStepAdder(self.agent.cfg.n_step, self.agent.cfg.gamma)
+        self.agent = HGCRDDPG(s.algo, self.spec.state_dim, self.spec.endpoints, self.spec.action_scale(),
+                              s.hgcr_config(), seed=s.seed)
         self.t_n = s.updates_per_insert or self.spec.t_n
         self.pretrain = (s.pretrain_updates if s.pretrain_updates >= 0
                          else 20 * self.spec.max_actions(s.mode) * int(self.t_n))
-        self.ready = False
+        self.core = Algorithm1(self.agent, t_n=self.t_n, head_start=self.pretrain, pretrain_updates=self.pretrain,
+                               min_demos=s.min_demos, min_size=s.min_size, seed=s.seed)
+        self.buffer = self.core.buffer
         self.received: dict[str, int] = defaultdict(int)
         self.last_seq: dict[str, int] = {}
         self.last_seen: dict[str, float] = {}
-        self.agent_inserts = 0
-        self.demo_inserts = 0
         self.rejected = 0
-        self.dropped_demos = 0
         self.duplicates = 0
         self.seq = SeqTracker()
         self.last_t: dict[str, int] = {}
@@ -72,7 +65,10 @@ class Learner:
         self.lag: deque[int] = deque(maxlen=200)
         self.test_rewards: list[tuple[int, float]] = []
         self.train_returns: deque[float] = deque(maxlen=50)
-        self.demo_states: list[np.ndarray] = []
+
+    @property
+    def ready(self) -> bool:
+        return self.core.ready
 
     # --- data ---------------------------------------------------------------------------------------
 
@@ -94,35 +90,16 @@ class Learner:
         self.last_t[key] = tr.t
         self.last_seen[key] = time.monotonic()
         demo = source == "demo"
-        e_prev = task_error(self.s.task, tr.state[: 3 * self.spec.endpoints].reshape(-1, 3), float(tr.state[-1]))
-        advanced = advances_task(self.s.task, e_prev, tr.e_t, float(tr.state[-1]), tr.f_t, T_Z)
-        step = Step(tr.state, tr.p_g, self.agent.scale.to_unit(tr.delta, tr.p_p), tr.reward, tr.next_state,
-                    tr.done, tr.step, demo=demo, grasp=demo or advanced)
-        for item in self.adder.add(f"{key}/{tr.episode}", step):
-            try:
-                self.buffer.add(item)
-            except OverflowError as e:  # D_demo full: keep learning, say so once
-                self.dropped_demos += 1
-                if self.dropped_demos == 1:
-                    log.warning("%s; further demonstrations are dropped", e)
-        if demo:
-            self.demo_inserts += 1
-            if not self.ready:
-                self.demo_states.append(tr.state)
-                self.agent.selector.add(tr.state, tr.p_g)
-            else:
-                self.agent.observe_grasp(tr.state, tr.p_g)
-        else:
-            self.agent_inserts += 1
-            if tr.policy_version >= 0:
-                self.lag.append(self.agent.version - tr.policy_version)
-            if advanced and self.ready:
-                self.agent.observe_grasp(tr.state, tr.p_g)
+        self.core.add(f"{key}/{tr.episode}", Step(
+            tr.state, tr.p_g, self.agent.scale.to_unit(tr.delta, tr.p_p), tr.reward, tr.next_state, tr.done,
+            tr.step, demo=demo, grasp=demo or bool(tr.advanced)))
+        if not demo and tr.policy_version >= 0:
+            self.lag.append(self.agent.version - tr.policy_version)
 
     def ingest_episode(self, key: str, ep: Episode) -> None:
         if ep.task != self.s.task:
             return
-        final = reward(ep.task, True, ep.e_t, ep.e_t, ep.f_t, ep.f_t, T_Z)
+        final = self.spec.final_reward(ep.e_t, ep.f_t)
         if ep.test:
             self.test_rewards.append((ep.policy_version, final))
             log.info("test episode %s (policy v%d): final reward %.1f", ep.episode, ep.policy_version, final)
@@ -134,9 +111,9 @@ class Learner:
         for key, tr in read_transitions(paths):
             self.ingest(key, tr)
             n += 1
-        for item in self.adder.flush():
-            self.buffer.add(item)
-        log.info("preloaded %d transitions from %d file(s): %d demonstrations", n, len(paths), self.demo_inserts)
+        self.core.flush()
+        log.info("preloaded %d transitions from %d file(s): %d demonstrations", n, len(paths),
+                 self.core.n.demo_inserts)
         return n
 
     def catch_up(self, paths: list[Path]) -> int:
@@ -164,91 +141,73 @@ class Learner:
                  self.duplicates, bad)
         return got
 
-    def maybe_ready(self) -> bool:
-        """Fit the normaliser and H once enough demonstrations are in (Algorithm 1, lines 1–4)."""
-        if not self.ready and self.demo_inserts >= self.s.min_demos:
-            self.agent.fit_normalizer(np.stack(self.demo_states))
-            self.agent.fit_grasp()
-            self.ready = True
-            log.info("ready: %d demonstrations, H fitted on %d samples", self.demo_inserts, len(self.agent.selector))
-            return True
-        return False
+    # --- learning (Algorithm 1's core) ---------------------------------------------------------------
 
-    # --- learning -----------------------------------------------------------------------------------
+    def maybe_ready(self) -> bool:
+        return self.core.maybe_ready()
 
     @property
     def allowed_updates(self) -> int:
-        return int(self.pretrain + self.t_n * self.agent_inserts)
+        return self.core.allowed_updates
 
     def can_update(self) -> bool:
-        return self.ready and len(self.buffer) >= self.s.min_size and self.agent.updates < self.allowed_updates
+        return self.core.can_update()
 
     def waiting_for(self) -> str:
-        """Why no update can run now ('' if one can)."""
-        if not self.ready:
-            return f"demonstrations ({self.demo_inserts}/{self.s.min_demos} before H is fitted)"
-        if len(self.buffer) < self.s.min_size:
-            return f"replay items ({len(self.buffer)}/{self.s.min_size}, --min-size)"
-        if self.agent.updates >= self.allowed_updates:
-            return (f"agent transitions (rate limit: {self.agent.updates} updates = {self.pretrain} pre-training "
-                    f"+ {self.t_n:g} × {self.agent_inserts} transitions)")
-        return ""
+        return self.core.waiting_for()
 
     def update(self) -> None:
-        pretrain = self.agent.updates < self.pretrain
-        batch = self.buffer.sample(self.agent.cfg.batch, demo_only=pretrain)
-        losses = self.agent.update(batch, pretrain=pretrain)
-        self.buffer.update_priorities(batch.index, losses.td_error.numpy())
+        self.core.update()
 
     def weights(self) -> Weights:
-        actor, selector = self.agent.policy_weights()
-        c = self.agent.cfg
-        return Weights(version=self.agent.version, algo=str(self.agent.variant.code), task=self.s.task,
-                       actor=actor, selector=selector,
-                       meta={"depth": str(c.depth), "width": str(c.width), "explore_sigma": str(c.explore_sigma),
-                             "updates": str(self.agent.updates)})
+        return Weights(version=self.agent.version, task=self.s.task, **self.agent.policy_weights(),
+                       meta={"learner": self.s.worker, "run": self.s.run})
+
+    def take_losses(self) -> dict[str, float]:
+        """Mean losses, Q and BC activity over the updates since the last call (none: {})."""
+        stats = self.core.stats
+        if not stats.updates:
+            return {}
+        out = {k: v for k, v in stats.means(self.agent.cfg.reward_scale).items() if np.isfinite(v)}
+        stats.reset()
+        return out
 
     # --- checkpoints --------------------------------------------------------------------------------
 
     def checkpoint(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
-        torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(),
-                    "adder": self.adder.state_dict(),
-                    "received": dict(self.received), "last_seq": dict(self.last_seq), "last_t": dict(self.last_t),
-                    "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
-                    "agent_inserts": self.agent_inserts, "demo_inserts": self.demo_inserts,
-                    "test_rewards": self.test_rewards, "ready": self.ready}, tmp)
+        torch.save(self.core.state_dict() | {
+            "task": self.s.task, "received": dict(self.received), "last_seq": dict(self.last_seq),
+            "last_t": dict(self.last_t), "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
+            "test_rewards": self.test_rewards}, tmp)
         os.replace(tmp, path)
 
     def restore(self, path: Path) -> None:
         d = torch.load(path, weights_only=False)
-        self.agent.load_state_dict(d["agent"])
-        self.buffer.load_state_dict(d["buffer"])
-        if "adder" in d:  # checkpoints from before the adder was saved have no open windows
-            self.adder.load_state_dict(d["adder"])
+        self.core.load_state_dict(d)
         self.received.update(d["received"])
         self.last_seq.update(d["last_seq"])
         self.last_t.update(d.get("last_t", {}))
         self.seq.senders = {k: SenderSeq(**{**v, "gaps": [tuple(g) for g in v["gaps"]]})
                             for k, v in d.get("seq", {}).items()}
-        self.agent_inserts, self.demo_inserts = int(d["agent_inserts"]), int(d["demo_inserts"])
         self.test_rewards = [tuple(x) for x in d["test_rewards"]]
-        self.ready = bool(d["ready"])
         log.info("resumed from %s: weights version %d, %d updates, buffer %d (%d demonstrations)", path,
                  self.agent.version, self.agent.updates, len(self.buffer), self.buffer.demo_count)
 
     def status(self) -> dict[str, float]:
+        n = self.core.n
         out = {"test_reward": self.test_rewards[-1][1]} if self.test_rewards else {}
         return out | {"updates": self.agent.updates, "weights_version": self.agent.version,
-                "buffer": len(self.buffer), "demos": self.buffer.demo_count, "d_grasp": len(self.agent.selector),
-                "received": sum(self.received.values()), "agent_inserts": self.agent_inserts,
-                "allowed_updates": self.allowed_updates, "ready": float(self.ready),
-                "behind": max(0, self.allowed_updates - self.agent.updates),
-                "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
-                "test_episodes": len(self.test_rewards), "rejected": self.rejected,
-                "dropped_demos": self.dropped_demos, "failed": self.failed, "duplicates": self.duplicates,
-                "missing": self.seq.missing,
-                "mean_train_return": float(np.mean(self.train_returns)) if self.train_returns else 0.0}
+                      "buffer": len(self.buffer), "demos": self.buffer.demo_count, "d_grasp": len(self.agent.selector),
+                      "received": sum(self.received.values()), "agent_inserts": n.agent_inserts,
+                      "allowed_updates": self.allowed_updates, "ready": float(self.ready),
+                      "pretraining": float(self.core.pretraining),
+                      "behind": max(0, self.allowed_updates - self.agent.updates),
+                      "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
+                      "test_episodes": len(self.test_rewards), "rejected": self.rejected,
+                      "dropped_demos": n.dropped_demos, "grasp_refits": n.grasp_refits, "failed": self.failed,
+                      "duplicates": self.duplicates, "missing": self.seq.missing,
+                      "mean_train_return": float(np.mean(self.train_returns)) if self.train_returns else 0.0}
 
 
 def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
@@ -277,8 +236,11 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             query.reply(keys.weights_latest(s.run), latest["payload"])
 
     queryable = session.declare_queryable(keys.weights_latest(s.run), on_query)
-    metrics = MetricsPublisher(session, s.run, "learner", s.ident)
-    token = declare_presence(session, s.run, "learner", s.ident)  # alive = subscribed
+    metrics = MetricsPublisher(session, s.run, "learner", s.worker)
+    config = ConfigAnnouncement(session, s.run, "learner", s.worker, s.model_dump(mode="json"))
+    if not await_workers(watcher, s.await_workers, stop, f"learner {s.worker}"):
+        stop.set()
+    token = declare_presence(session, s.run, "learner", s.worker)  # alive = subscribed
     if s.catch_up:  # subscribed first, so everything after this point also arrives live (deduplicated)
         stop.wait(s.catch_up_wait)
         learner.catch_up(s.catch_up)
@@ -297,7 +259,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             sender = ack_senders.get(key)
             if sender is None:
                 sender = ack_senders[key] = LatestSender(session, keys.acks_for(key))
-            sender.put(Ack(receiver=s.ident, ingested=seq))
+            sender.put(Ack(receiver=s.worker, ingested=seq))
             acked[key] = (seq, now)
 
     def publish() -> None:
@@ -356,7 +318,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                     if worker in watcher.alive and now - seen > s.silence_warn and key not in warned:
                         warned.add(key)
                         log.warning("%s is alive but sent nothing for %.0f s (hung simulator?)", worker, now - seen)
-            metrics.maybe(lambda: learner.status() | {
+            metrics.maybe(lambda: learner.status() | learner.take_losses() | {
                 "updates_per_s": rate, "decode_errors": transitions.decode_errors + episodes.decode_errors,
                 "workers": len(watcher.alive)})
             if ckpt is not None and now - last_ckpt >= s.checkpoint_every:
@@ -365,7 +327,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         if ckpt is not None:
             learner.checkpoint(ckpt)
         result = learner.status()
-        result.update(received_per_sender=dict(learner.received),
+        result.update(task=s.task, received_per_sender=dict(learner.received),
                       decode_errors=transitions.decode_errors + episodes.decode_errors,
                       test_rewards=[r for _, r in learner.test_rewards],
                       updates_per_s=(learner.agent.updates - start_updates) / max(time.monotonic() - start, 1e-9))
@@ -375,7 +337,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         for sender in ack_senders.values():
             sender.close()
         for closer in (transitions.close, episodes.close, weights_pub.close, queryable.undeclare, watcher.close,
-                       metrics.close):
+                       metrics.close, config.close):
             try:
                 closer()
             except Exception:  # closing after the session died must not hide the real error

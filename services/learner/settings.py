@@ -1,4 +1,4 @@
-"""Settings of `hgcr learner`: CLI flags or HGCR_* environment variables."""
+"""Settings of `hgcr learner`: CLI flags over HGCR_* environment variables over a --config file."""
 
 from __future__ import annotations
 
@@ -6,20 +6,20 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from common.algo.settings import AlgoSettings
 
 
-class LearnerSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="HGCR_", extra="ignore")
+class LearnerSettings(AlgoSettings):
+    """The learner's own settings, and (inherited) every hyperparameter of the algorithm
+    (`--lambda-bc`, `--htsk.rules`, … / ``HGCR_LAMBDA_BC``, ``HGCR_HTSK__RULES``, …)."""
 
     run: str = "default"
     task: str = "diagonal-fold"
     mode: Literal["simple", "challenging"] = "simple"
     algo: str = Field("1", description="Algorithm 1–8 or its name.")
     seed: int = 0
-    ident: str = Field("learner-0", description="Id of this learner on the bus.")
-    depth: int = Field(50, description="Hidden layers per network.")
-    width: int = Field(16, description="Units per hidden layer.")
+    worker: str = Field("learner-0", description="Id of this learner on the bus.")
     preload: list[Path] = Field([], description="MCAP logs or datasets whose transitions fill the buffers first.")
     min_demos: int = Field(20, description="Demonstration transitions needed before H is fitted and weights go out.")
     min_size: int = Field(20, description="Replay items needed before learning.")
@@ -35,5 +35,8 @@ class LearnerSettings(BaseSettings):
     catch_up_wait: float = Field(3.0, description="Seconds to wait after subscribing before reading the logs "
                                  "(longer than the recorder's flush interval).")
     ack_every: float = Field(0.2, description="Seconds between acknowledgements to the senders (their credit).")
+    await_workers: list[str] = Field([], description="Worker kinds (e.g. recorder) that must be alive before "
+                                     "this learner declares itself alive; workers send only once a learner is, "
+                                     "so nothing they send is missed by the log.")
     max_updates: int = Field(0, description="Stop after this many updates (0: until stopped).")
     silence_warn: float = Field(30.0, description="Warn when a live worker sent nothing for this many seconds.")

@@ -12,17 +12,17 @@ import logging
 import statistics
 import threading
 from collections import Counter
-from dataclasses import replace
+from dataclasses import asdict, replace
 from typing import Any
 
 from common.bus import keys
 from common.bus.config import close_session, open_session
-from common.bus.lifecycle import MetricsPublisher
-from common.bus.liveliness import declare_presence
+from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
+from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.pubsub import ReliableSender
 from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
 from common.sim.env import ClothEnv
-from services.actor.loop import episode_seed
+from common.workers import episode_seed
 from services.nmpc_demo.settings import NMPCDemoSettings
 
 log = logging.getLogger(__name__)
@@ -46,6 +46,9 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
     s = settings
     session = open_session()
     token = declare_presence(session, s.run, SOURCE, s.worker)
+    watcher = PresenceWatcher(session, s.run)
+    config = ConfigAnnouncement(session, s.run, SOURCE, s.worker,
+                                s.model_dump(mode="json") | {"demo_config": asdict(demo_config(s))})
     env = ClothEnv(s.task, "simple", max_actions=s.max_steps)
     transitions = ReliableSender(session, keys.transitions(s.run, SOURCE, s.worker), window=s.window)
     episodes = ReliableSender(session, keys.episodes(s.run, SOURCE, s.worker))
@@ -66,6 +69,8 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
                 counts["failed"] += 1
                 failures[result.failure] += 1
             elif result.kept:
+                if not await_workers(watcher, s.await_workers, stop, f"demo worker {s.worker}"):
+                    break
                 for tr in result.transitions:
                     transitions.put(tr)
                 episodes.put(result.summary)
@@ -78,11 +83,13 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
             counts["solve_s_median"] = round(statistics.median(solve_s), 4) if solve_s else 0.0
             metrics.maybe(lambda: _metric_values(counts, failures))
         metrics.maybe(_metric_values(counts, failures), force=True)
-        return {**counts, "failures": dict(failures)}
+        return {**counts, "source": SOURCE, "failures": dict(failures)}
     finally:
         transitions.close()
         episodes.close()
         metrics.close()
+        config.close()
+        watcher.close()
         env.close()
         del token
         close_session(session)

@@ -1,17 +1,17 @@
-"""Settings of `hgcr nmpc-demo`: CLI flags or HGCR_* environment variables."""
+"""Settings of `hgcr nmpc-demo`: CLI flags over HGCR_* environment variables over a --config file."""
 
 from __future__ import annotations
 
 from typing import Literal
 
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services.actor.settings import default_worker
+from common.settings import Settings
+
+from common.workers import default_worker
 
 
-class NMPCDemoSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="HGCR_", extra="ignore")
+class NMPCDemoSettings(Settings):
 
     run: str = "default"
     task: str = "diagonal-fold"
@@ -25,3 +25,5 @@ class NMPCDemoSettings(BaseSettings):
         "shape", description="Flattening cost: every particle pair at its flat distance, or the paper's two diagonals.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
+    await_workers: list[str] = Field(["learner"], description="Worker kinds that must be alive before the "
+                                     "first transition goes out (nothing is sent into an empty bus).")

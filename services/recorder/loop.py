@@ -1,4 +1,10 @@
-"""The recorder loop: subscribe to ``hgcr/<run>/**`` and append each sample to MCAP as received."""
+"""The recorder loop: subscribe to ``hgcr/<run>/**`` and append each sample to MCAP as received.
+
+Files are ``<run>-<UTC start time>-<worker>-NNNN.mcap``, created exclusively: a restarted recorder
+(or two recorders of one run) never writes over an earlier log. Every process's settings
+(``config/<service>/<worker>``, asked for at start and received live) go into each file's metadata as
+``config/<service>/<worker>``, next to the recorder's own ``run`` entry.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ from common.bus import keys
 from common.bus.config import open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
+from common.bus.messages import MessageError, RunConfig, decode
 from common.mcaplog.writer import LogWriter
 from services.recorder.settings import RecorderSettings
 
@@ -32,23 +39,57 @@ class Recorder:
         self.per_key: dict[str, int] = defaultdict(int)
         self.messages = 0
         self.bytes = 0
-        self.metadata = {"run": {"run": s.run, "started_ns": str(time.time_ns())}}
+        started = time.time_ns()
+        self.stem = f"{s.run}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime(started / 1e9))}-{s.worker}"
+        self.metadata = {"run": {"run": s.run, "recorder": s.worker, "started_ns": str(started)}}
         if s.config_json:
             self.metadata["config"] = {k: json.dumps(v) if not isinstance(v, str) else v
                                        for k, v in json.loads(s.config_json).items()}
+        self.configs: dict[str, bytes] = {}
         self.writer = self._open()
 
     def _open(self) -> LogWriter:
-        path = self.s.out / f"{self.s.run}-{len(self.files):04d}.mcap"
+        """The next file of this recorder; never one that exists (a restart within the same second
+        takes the next free index)."""
+        index = len(self.files)
+        while True:
+            path = self.s.out / f"{self.stem}-{index:04d}.mcap"
+            try:
+                writer = LogWriter(path, metadata=self.metadata, exclusive=True)
+                break
+            except FileExistsError:
+                index += 1
         self.files.append(path)
         log.info("recording to %s", path)
-        return LogWriter(path, metadata=self.metadata)
+        for key, payload in self.configs.items():  # each file names every process's settings
+            self._config_metadata(writer, key, payload)
+        return writer
+
+    @staticmethod
+    def _config_metadata(writer: LogWriter, key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload, RunConfig)
+        except MessageError as e:
+            log.warning("%s: settings not kept as metadata: %s", key, e)
+            return
+        writer.add_metadata(f"config/{msg.service}/{msg.worker}", msg.values)
+
+    def on_config(self, key: str, payload: bytes) -> None:
+        """Settings of a process (a reply to the start-up query, or a live put): metadata once per file."""
+        with self.lock:
+            if self.configs.get(key) == payload:
+                return
+            self.configs[key] = payload
+            if self.writer is not None:
+                self._config_metadata(self.writer, key, payload)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         if not self.s.include_metrics and "/metrics/" in key:
             return
         payload = sample.payload.to_bytes()
+        if "/config/" in key:
+            self.on_config(key, payload)
         with self.lock:
             if self.writer is None:
                 return
@@ -71,8 +112,11 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
     recorder = Recorder(s)
     session = open_session()
     sub = session.declare_subscriber(keys.run_all(s.run), recorder.on_sample)
-    token = declare_presence(session, s.run, "recorder", s.ident)  # alive = subscribed
-    metrics = MetricsPublisher(session, s.run, "recorder", s.ident)
+    for reply in session.get(keys.config_all(s.run), timeout=2.0):  # processes that started before us
+        if reply.ok is not None:
+            recorder.on_config(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+    token = declare_presence(session, s.run, "recorder", s.worker)  # alive = subscribed
+    metrics = MetricsPublisher(session, s.run, "recorder", s.worker)
     last_flush = time.monotonic()
     try:
         while not stop.wait(0.5):

@@ -6,7 +6,10 @@ import math
 
 import numpy as np
 
-from common.tasks import CLOTH_SIDE_M
+CLOTH_SIDE_M = 0.24
+"""l_s: side length of the square cloth (m)."""
+T_Z = 0.01
+"""t_z: the smallest change of e_t (or f_t) that counts as a significant step (±3 reward, D_grasp)."""
 
 
 def diagonal_fold_error(p: np.ndarray, f_t: float, l_s: float = CLOTH_SIDE_M) -> float:
@@ -34,7 +37,7 @@ def task_error(task: str, endpoints: np.ndarray, f_t: float) -> float:
 
 
 def reward(task: str, done: bool, e_prev: float, e_t: float, f_prev: float, f_t: float,
-           t_z: float) -> float:
+           t_z: float = T_Z) -> float:
     """r(s_t, a_t): the decisive reward at the end, ±3 for a significant change, 0 otherwise."""
     if task == "flatten":
         if done:
@@ -51,6 +54,6 @@ def reward(task: str, done: bool, e_prev: float, e_t: float, f_prev: float, f_t:
     return 0.0
 
 
-def advances_task(task: str, e_prev: float, e_t: float, f_prev: float, f_t: float, t_z: float) -> bool:
+def advances_task(task: str, e_prev: float, e_t: float, f_prev: float, f_t: float, t_z: float = T_Z) -> bool:
     """Whether a step belongs in D_grasp (CPL): e_{t−1} − e_t > t_z, or f_t − f_{t−1} > t_z."""
     return (f_t - f_prev > t_z) if task == "flatten" else (e_prev - e_t > t_z)

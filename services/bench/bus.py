@@ -22,7 +22,7 @@ def sample_transition(rng: np.random.Generator, seq: int = 0) -> Transition:
         state=rng.standard_normal(28).astype(np.float32), p_g=int(seq % 8),
         delta=rng.standard_normal(3).astype(np.float32), p_p=rng.standard_normal(3).astype(np.float32),
         reward=float(rng.standard_normal()), next_state=rng.standard_normal(28).astype(np.float32),
-        done=False, policy_version=7, e_t=0.25, f_t=0.75, seq=seq,
+        done=False, policy_version=7, e_t=0.25, f_t=0.75, advanced=False, seq=seq,
     )
 
 

@@ -13,13 +13,15 @@ import numpy as np
 import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
+from common.algo.hgcr import HGCRConfig, HGCRDDPG
 from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
+from common.algo.settings import AlgoSettings, parse_overrides
 from common.mcaplog.dataset import read_transitions
-from common.sim.env import DELTA_MAX, ClothEnv
+from common.sim.env import ClothEnv
 from common.tasks import task_spec
-from services.tools.output import console
+from services.output import console
+from services.plots import learning_panels
 
 
 
@@ -43,25 +45,17 @@ def load_demos(path: Path, task: str, episodes: int) -> list[list[dict[str, Any]
     return out
 
 
-def apply_overrides(config: HGCRConfig, overrides: list[str]) -> HGCRConfig:
-    """``name=value`` settings of HGCRConfig (``htsk.name=value`` for the grasp selector's)."""
-    for item in overrides:
-        name, sep, value = item.partition("=")
-        target = config
-        if name.startswith("htsk."):
-            target, name = config.htsk, name[5:]
-        if not sep or not hasattr(target, name) or name == "htsk":
-            raise ValueError(f"--set {item!r}: expected NAME=VALUE with NAME one of "
-                             f"{sorted(k for k in asdict(config) if k != 'htsk')} or htsk.<{'|'.join(asdict(config.htsk))}>")
-        kind = type(getattr(target, name))
-        try:
-            setattr(target, name, kind(value))
-        except ValueError:
-            raise ValueError(f"--set {item!r}: {value!r} is not a valid {kind.__name__}") from None
-    return config
+def hyperparameters(config: Path | None = None, overrides: list[str] | None = None,
+                    depth: int | None = None, width: int | None = None) -> HGCRConfig:
+    """The run's hyperparameters: ``--set``/``--depth``/``--width`` over ``HGCR_*`` over the ``--config``
+    file over the defaults (the learner service reads the same model)."""
+    given = parse_overrides(overrides or [])
+    given |= {k: v for k, v in (("depth", depth), ("width", width)) if v is not None}
+    return AlgoSettings(config=config, **given).hgcr_config()
 
 
 def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds: int = 0) -> None:
+    """Test rewards, and below them the mean losses, Q and BC activity between tests."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -69,13 +63,16 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
 
     x = [t.round for t in tests]
     y = [t.mean for t in tests]
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    fig, (ax, lax, qax) = plt.subplots(3, 1, figsize=(7, 8), dpi=120, sharex=True,
+                                      gridspec_kw={"height_ratios": [2, 1, 1]})
+    later = [t for t in tests if t.losses]
+    learning_panels(lax, qax, [t.round for t in later], [t.losses | {"bc_active": t.bc_active} for t in later],
+                    "training rounds")
     if pretrain_rounds:
         ax.axvspan(0, pretrain_rounds, color="tab:blue", alpha=0.08, label="pre-training (D_demo only)")
     ax.plot(x, y, "o", color="tab:red", alpha=0.5, label="test reward (10 episodes)")
     ax.plot(x, smooth(np.array(y), 3), "-", color="tab:red", label="smoothed (window 3)")
     ax.axhline(80, color="grey", ls=":", lw=1)
-    ax.set_xlabel("training rounds")
     ax.set_ylabel("mean final reward")
     ax.set_title(title)
     ax.grid(alpha=0.3)
@@ -87,16 +84,13 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
 
 def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
-        test_episodes: int = 10, depth: int = 50, width: int = 16,
-        overrides: list[str] | None = None) -> dict[str, Any]:
+        test_episodes: int = 10, config: HGCRConfig | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
-    config = apply_overrides(HGCRConfig(depth=depth, width=width), overrides or [])
+    config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
     env, test_env = ClothEnv(task, mode), ClothEnv(task, mode)
-    lo, hi = env.workspace
-    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, ActionScale(DELTA_MAX, lo, hi),
-                     config, seed=seed)
+    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(), config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
                         updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes)
     out.mkdir(parents=True, exist_ok=True)
@@ -111,7 +105,7 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
                                           f"{rate:.0f} upd/s · D_grasp {len(agent.selector)}")
 
     def on_test(result: TestResult, lg: TrainLog) -> None:
-        torch.save({"agent": agent.state_dict(), "tests": [asdict(t) for t in lg.tests],
+        torch.save({"agent": agent.state_dict(), "task": task, "mode": mode, "tests": [asdict(t) for t in lg.tests],
                     "round": result.round}, out / "checkpoint.pt")
         bar.console.log(f"test after {result.round:4d} rounds: {result.mean:7.2f}")
 
@@ -135,7 +129,8 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
         "bc_active": [None if np.isnan(t.bc_active) else round(t.bc_active, 3) for t in lg.tests],
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
-        "config": asdict(config), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"), "curve_png": str(png),
+        "losses": [t.losses for t in lg.tests],
+        "config": config.model_dump(), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"), "curve_png": str(png),
     }
     (out / "result.json").write_text(json.dumps(result, indent=1))
     return result

@@ -13,7 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.mcaplog.reader import LogReader
-from services.tools.output import console
+from services.output import console
 
 
 def rename_run(key: str, run: str | None) -> str:

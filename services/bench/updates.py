@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from common.algo.adder import Item
-from common.algo.hgcr import ActionScale, HGCRConfig, HGCRDDPG
+from common.algo.hgcr import HGCRConfig, HGCRDDPG
 from common.algo.naive import NaiveHGCR
 from common.algo.replay import PrioritizedReplay
 from common.tasks import task_spec
@@ -30,7 +30,7 @@ def run(updates: int = 300, task: str = "diagonal-fold", depth: int = 50, width:
     torch.set_num_threads(1)
     spec = task_spec(task)
     rng = np.random.default_rng(seed)
-    scale = ActionScale(0.06, np.array([-0.75, -0.25, 0.0]), np.array([-0.25, 0.25, 0.15]))
+    scale = spec.action_scale()
     agent = HGCRDDPG(1, spec.state_dim, spec.endpoints, scale, HGCRConfig(depth=depth, width=width), seed=seed)
     buf = _filled_buffer(spec.state_dim, spec.endpoints, rng)
     for _ in range(64):

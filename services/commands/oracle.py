@@ -1,4 +1,4 @@
-"""`hgcr sim oracle` and `hgcr bench sim`: scripted demonstrations and simulator speed."""
+"""`hgcr sim oracle`: scripted demonstrations, optionally written as a dataset."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
-from services.tools.output import console
+from services.output import console
 
 
 def _oracle_policy(env, state, t):
@@ -61,23 +61,3 @@ def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = No
         "sim_errors": errors,
         "out": str(out) if out else None,
     }
-
-
-def bench(actions: int = 10, task: str = "diagonal-fold", seed: int = 0) -> dict[str, Any]:
-    """Wall time per physics step and per grasp-and-place action over whole oracle episodes
-    (at least ``actions`` actions)."""
-    env = ClothEnv(task=task, mode="simple")
-    seconds: list[float] = []
-    steps = 0
-    try:
-        while len(seconds) < actions:
-            result = run_episode(env, _oracle_policy, f"bench-{len(seconds)}", seed=seed + len(seconds))
-            seconds += result.seconds
-            steps += result.sim_steps
-    finally:
-        env.close()
-    wall = sum(seconds)
-    return {"ms_per_step": round(1000 * wall / max(steps, 1), 4),
-            "seconds_per_action": round(wall / len(seconds), 4),
-            "nodes": env.world.config.n ** 2, "actions": len(seconds), "task": task,
-            "steps_per_action": round(steps / len(seconds), 1)}

@@ -23,8 +23,8 @@ from common.bus.lifecycle import MetricsWatcher
 from common.bus.messages import MessageError, Weights, decode, encode
 from common.bus.pubsub import LatestSender, ReliableSender
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
-from services.tools.busbench import bus_rate, sample_transition
-from services.tools.output import last_json
+from services.bench.bus import bus_rate, sample_transition
+from services.output import last_json
 
 RUN = "bench"
 WINDOW = 500
@@ -83,12 +83,12 @@ def _weights_subscribers(endpoint: str, sessions: int, count: int, ready: Any, o
 
 
 def _weights_message() -> Weights:
-    from common.algo.hgcr import ActionScale, HGCRDDPG
+    from common.algo.hgcr import HGCRDDPG
+    from common.tasks import ActionScale
 
-    agent = HGCRDDPG(1, 13, 4, ActionScale(0.06, np.array([-0.75, -0.25, 0.0]), np.array([-0.25, 0.25, 0.15])))
+    agent = HGCRDDPG(1, 13, 4, ActionScale.default())
     agent.selector.add(np.zeros(13), 0)
-    actor, selector = agent.policy_weights()
-    return Weights(version=1, algo="1", task="diagonal-fold", actor=actor, selector=selector)
+    return Weights(version=1, task="diagonal-fold", **agent.policy_weights())
 
 
 WEIGHTS_WARMUP = 10

@@ -1,0 +1,1 @@
+"""`hgcr bench ...`: benchmarks, each against a baseline measured in the same run."""

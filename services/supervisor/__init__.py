@@ -1,0 +1,1 @@
+"""`hgcr up`: the whole system on one machine, planned from compose.yaml."""

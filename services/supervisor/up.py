@@ -1,0 +1,275 @@
+"""`hgcr up`: the whole system on one machine — an embedded router and every service as a process."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rich.live import Live
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+from rich.console import Group
+
+from common.bus import keys
+from common.bus.config import BusSettings, open_session
+from common.bus.liveliness import PresenceWatcher
+from common.bus.lifecycle import MetricsWatcher
+from common.bus.router import EmbeddedRouter
+from services.output import console, last_json
+from services.plots import learning_panels
+from services.supervisor import topology
+from services.supervisor.topology import Proc
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class UpConfig:
+    """What `hgcr up` changes in the compose topology; None keeps the compose file's value."""
+
+    task: str | None = None
+    mode: str | None = None
+    algo: str | None = None
+    actors: int | None = None
+    """Replicas of the `actor` service."""
+    demo_workers: int | None = None
+    """Replicas of the demonstration service (`nmpc_demo`, or `oracle_demo` with demos='oracle')."""
+    demo_episodes: int | None = None
+    """Episodes each demonstration worker contributes (NMPC: kept episodes)."""
+    demos: str = "nmpc"
+    """Demonstration workers: ``nmpc`` (services/nmpc_demo, the paper's) or ``oracle`` (scripted)."""
+    duration: float = 0.0
+    out: Path = Path("runs/up")
+    run: str = "up"
+    listen: str = "tcp/127.0.0.1:7447"
+    seed: int | None = None
+    depth: int | None = None
+    width: int | None = None
+    test_every: int | None = None
+    compose: Path | None = None
+    scale: dict[str, int] = field(default_factory=dict)
+    """``--scale SERVICE=N``, as docker compose takes it (over actors / demo_workers)."""
+    env: list[str] = field(default_factory=list)
+    """``[SERVICE:]NAME=VALUE`` variables over the compose file's (every service without SERVICE)."""
+
+
+def plan(c: UpConfig) -> list[Proc]:
+    """The compose topology with this run's changes (see `services.supervisor.topology`)."""
+    if c.demos not in ("nmpc", "oracle"):
+        raise ValueError(f"demos must be 'nmpc' or 'oracle', got {c.demos!r}")
+    demo_service = "nmpc_demo" if c.demos == "nmpc" else "oracle_demo"
+    compose = topology.load(c.compose)
+    env: dict[str, dict[str, str]] = {"*": {}, "learner": {}, "actor": {}, demo_service: {}}
+    for name, value in (("HGCR_TASK", c.task), ("HGCR_MODE", c.mode), ("HGCR_SEED", c.seed)):
+        if value is not None:
+            env["*"][name] = str(value)
+    for name, value in (("HGCR_ALGO", c.algo), ("HGCR_DEPTH", c.depth), ("HGCR_WIDTH", c.width)):
+        if value is not None:
+            env["learner"][name] = str(value)
+    if c.test_every is not None:
+        env["actor"]["HGCR_TEST_EVERY"] = str(c.test_every)
+    if c.demo_episodes is not None:
+        env[demo_service]["HGCR_EPISODES"] = str(c.demo_episodes)
+    scale = {}
+    if c.actors is not None:
+        scale["actor"] = c.actors
+    if c.demos == "oracle":
+        scale["nmpc_demo"] = 0
+        scale["oracle_demo"] = 1 if c.demo_workers is None else c.demo_workers
+    elif c.demo_workers is not None:
+        scale["nmpc_demo"] = c.demo_workers
+    scale |= c.scale
+    if c.demo_workers is not None or c.demo_episodes is not None:
+        # the learner starts once the demonstrations it can expect are in, at most 20 (one per episode)
+        workers = scale.get(demo_service, 1)
+        episodes = c.demo_episodes or int(compose["services"][demo_service]["environment"].get("HGCR_EPISODES", 10))
+        env["learner"]["HGCR_MIN_DEMOS"] = str(max(1, min(20, workers * episodes)) if workers else 1)
+    for item in c.env:
+        target, _, assignment = item.rpartition(":") if ":" in item.split("=", 1)[0] else ("*", "", item)
+        name, sep, value = assignment.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--env {item!r}: expected [SERVICE:]NAME=VALUE")
+        env.setdefault(target, {})[name] = value
+    profiles = ("oracle",) if c.demos == "oracle" else ()
+    return topology.plan(compose, endpoint=c.listen, out=c.out, run=c.run, scale=scale, profiles=profiles, env=env)
+
+
+def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Table:
+    """One row per process: those `hgcr up` started, and any other that publishes metrics in the run
+    (a robot actor attached from elsewhere). Values are each process's newest metrics."""
+    t = Table(title="hgcr up", expand=False)
+    for col in ("process", "state", "transitions", "episodes", "last return", "test reward", "details"):
+        t.add_column(col)
+    by_worker = {key.split("/", 1)[1]: (key, v) for key, v in values.items()}
+    rows: list[tuple[str, str, str, dict[str, float]]] = []
+    for p in procs:
+        rc = p.popen.poll() if p.popen else None
+        key, v = by_worker.pop(p.name, (None, {}))
+        rows.append((p.name, "running" if rc is None else f"exited {rc}", key.split("/")[0] if key else "", v))
+    for worker, (key, v) in sorted(by_worker.items()):
+        rows.append((worker, "attached", key.split("/")[0], v))
+    for name, state, service, v in rows:
+        if service == "learner":
+            t.add_row(name, state, f"{v.get('received', 0):.0f}", "", f"{v.get('mean_train_return', 0):.1f}",
+                      f"{v.get('test_reward', float('nan')):.1f}",
+                      f"buffer {v.get('buffer', 0):.0f} (demos {v.get('demos', 0):.0f}) · {v.get('updates', 0):.0f} "
+                      f"updates · {v.get('updates_per_s', 0):.0f}/s · weights v{v.get('weights_version', 0):.0f} · "
+                      f"lag {v.get('policy_lag', 0):.1f} · behind {v.get('behind', 0):.0f} · "
+                      f"workers {v.get('workers', 0):.0f}" + (f" · critic {v['loss_critic']:.3g} · Q {v['q_mean']:.1f}"
+                                                              if "loss_critic" in v else ""))
+        elif service == "recorder":
+            t.add_row(name, state, f"{v.get('messages', 0):.0f} msgs", "", "", "",
+                      f"{v.get('bytes', 0) / 1e6:.1f} MB in {v.get('files', 0):.0f} file(s)")
+        else:
+            t.add_row(name, state, f"{v.get('transitions', 0):.0f}", f"{v.get('episodes', 0):.0f}",
+                      f"{v.get('last_return', v.get('last_reward', 0)):.1f}",
+                      f"{v.get('last_test_reward', 0):.1f}" if v.get("test_episodes") else "-",
+                      f"{service} · policy v{v.get('policy_version', -1):.0f}" if service else "")
+    return t
+
+
+def _start(p: Proc, logs: Path) -> None:
+    p.log_path = logs / f"{p.name}.log"
+    with open(p.log_path, "a") as f:  # a second run into the same folder keeps the first one's log
+        f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(p.args)}\n")
+    p.popen = subprocess.Popen(p.args, env=p.env, stdout=subprocess.PIPE, stderr=open(p.log_path, "a"), text=True,
+                               start_new_session=True)
+
+
+def _stop(procs: list[Proc], timeout: float = 60.0) -> None:
+    for p in procs:
+        if p.popen and p.popen.poll() is None:
+            p.popen.send_signal(signal.SIGTERM)
+    for p in procs:
+        if not p.popen:
+            continue
+        try:
+            out, _ = p.popen.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop within %.0f s; killing it", p.name, timeout)
+            p.popen.kill()
+            out, _ = p.popen.communicate()
+        p.result = last_json(out) or p.result
+
+
+def _alive(p: Proc, alive: set[str]) -> bool:
+    """Whether ``p`` declared its liveliness token (``<kind>/<worker>``; a token means "subscribed")."""
+    return any(w.rsplit("/", 1)[-1] == p.name for w in alive)
+
+
+def up(c: UpConfig) -> dict[str, Any]:
+    procs = plan(c)
+    c.out.mkdir(parents=True, exist_ok=True)
+    logs = c.out / "process-logs"
+    logs.mkdir(exist_ok=True)
+    services = list(dict.fromkeys(p.service for p in procs))  # in start order
+    needed = {d for p in procs for d in p.depends_on}
+    """Services others depend on (learner, recorder): the run stops if one of them exits."""
+    router = EmbeddedRouter(c.listen).start()
+    session = open_session(BusSettings(connect=[c.listen]))
+    status = MetricsWatcher(session, c.run)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    start = time.monotonic()
+    watcher = PresenceWatcher(session, c.run)
+    history: list[tuple[float, dict[str, float]]] = []
+    try:
+        for service in services:
+            group = [p for p in procs if p.service == service]
+            deps = [p for p in procs if p.service in group[0].depends_on] if group else []
+            # a service starts once what it depends on is subscribed, so nothing it sends is missed
+            with console.status(f"starting {service} once {', '.join(p.name for p in deps) or 'the router'} is up…"):
+                if not watcher.wait_for(lambda alive: all(_alive(p, alive) for p in deps), timeout=120):
+                    raise RuntimeError(f"{', '.join(p.name for p in deps if not _alive(p, watcher.alive))} did not "
+                                       f"come up within 120 s; see {logs}")
+            for p in group:
+                _start(p, logs)
+        bar = Progress(TextColumn("run {task.description}"), BarColumn(), TimeElapsedColumn(), console=console)
+        job = bar.add_task(c.run, total=c.duration or None)
+        with Live(Group(status_table(status.snapshot(), procs), bar), console=console, refresh_per_second=2,
+                  transient=False) as live:
+            while not stop.is_set():
+                elapsed = time.monotonic() - start
+                bar.update(job, completed=elapsed)
+                snapshot = status.snapshot()
+                learner = snapshot.get("learner/learner-0")
+                if learner and "loss_critic" in learner and (not history or history[-1][1] != learner):
+                    history.append((elapsed, learner))
+                live.update(Group(status_table(snapshot, procs), bar))
+                if c.duration and elapsed >= c.duration:
+                    break
+                if any(p.popen.poll() is not None for p in procs if p.service in needed):
+                    console.log("[red]a service the others depend on exited; stopping the run[/red] "
+                                "(see process-logs/)")
+                    break
+                stop.wait(0.5)
+        # stop in reverse start order: workers first (they flush what they sent), then the learner, then
+        # the recorder, with a pause between so the last messages of one group reach the next
+        for i, service in enumerate(reversed(services)):
+            _stop([p for p in procs if p.service == service])
+            if i + 1 < len(services):
+                time.sleep(1.0 if service not in needed else 0.5)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        for p in procs:
+            if p.popen and p.popen.poll() is None:
+                p.popen.kill()
+        status.close()
+        watcher.close()
+        session.close()
+        router.close()
+    return summarise(c, procs, time.monotonic() - start, history)
+
+
+def summarise(c: UpConfig, procs: list[Proc], wall: float,
+              history: list[tuple[float, dict[str, float]]] | None = None) -> dict[str, Any]:
+    sent: dict[str, int] = {}
+    for p in procs:
+        if p.result.get("source") in keys.SOURCES:
+            sent[keys.transitions(c.run, p.result["source"], p.name)] = int(p.result.get("transitions", 0))
+    learner = next((p.result for p in procs if p.service == "learner"), {})
+    recorder = next((p.result for p in procs if p.service == "recorder"), {})
+    recorded = {k: v for k, v in recorder.get("per_key", {}).items() if "/transitions/" in k}
+    result = {
+        "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
+        "received": learner.get("received_per_sender", {}), "recorded": recorded,
+        "updates": int(learner.get("updates", 0)), "weights_version": int(learner.get("weights_version", 0)),
+        "test_rewards": learner.get("test_rewards", []), "missing": learner.get("missing"),
+        "decode_errors": learner.get("decode_errors"), "logs": recorder.get("files", []),
+        "checkpoint": str(c.out / "checkpoints" / "learner.pt"),
+        "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
+        "process_logs": str(c.out / "process-logs"),
+    }
+    if result["test_rewards"] or history:
+        title = f"hgcr up · {learner.get('task', c.task or '')} · algo {c.algo or '1'} · {len(sent)} senders"
+        result["curve_png"] = str(plot_run(result["test_rewards"], history or [], c.out / "curves.png", title))
+    return result
+
+
+def plot_run(rewards: list[float], history: list[tuple[float, dict[str, float]]], path: Path, title: str) -> Path:
+    """Test rewards in arrival order, and the learner's losses, Q and BC activity over the run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, lax, qax) = plt.subplots(3, 1, figsize=(7, 8), dpi=120, gridspec_kw={"height_ratios": [2, 1, 1]})
+    ax.plot(range(1, len(rewards) + 1), rewards, "o-", color="tab:red", alpha=0.7)
+    ax.axhline(80, color="grey", ls=":", lw=1)
+    ax.set_xlabel("test episode (in arrival order)")
+    ax.set_ylabel("final reward")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    learning_panels(lax, qax, [h[0] for h in history], [h[1] for h in history], "run time (s)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
