@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 class Learner:
     """The bus side of the learner around Algorithm 1's core: which transitions are new (per-sender
     seq and time, across live stream, logs and restarts), what each sender is owed in acks, what the
-    run's test episodes scored. ``ingest`` and ``step`` are called from one loop thread."""
+    run's test episodes scored. Everything is called from the one loop thread of `run`."""
 
     def __init__(self, s: LearnerSettings) -> None:
         self.s = s

@@ -199,7 +199,7 @@ def up(c: UpConfig) -> dict[str, Any]:
                 elapsed = time.monotonic() - start
                 bar.update(job, completed=elapsed)
                 snapshot = status.snapshot()
-                learner = snapshot.get("learner/learner-0")
+                learner = next((v for k, v in sorted(snapshot.items()) if k.startswith("learner/")), None)
                 if learner and "loss_critic" in learner and (not history or history[-1][1] != learner):
                     history.append((elapsed, learner))
                 live.update(Group(status_table(snapshot, procs), bar))
