@@ -76,6 +76,22 @@ def bench_nmpc(
     emit(nmpc_solve.bench(task, starts, horizon), json_out, "bench nmpc")
 
 
+@bench.command("perception")
+def bench_perception(
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    episodes: int = typer.Option(4, min=1, help="Oracle episodes whose frames are timed."),
+    repeats: int = typer.Option(20, min=1, help="Passes over the frames."),
+) -> None:
+    """Camera pipeline per 640×480 sim frame: detection to s_t, LK tracking, stream fps (one core)."""
+    from services.bench import perception
+
+    _check_task(task)
+    with console.status(f"rendering {episodes} oracle episodes, timing detection and tracking…"):
+        result = perception.bench(task, episodes, repeats)
+    emit(result, json_out, "bench perception")
+
+
 @bench.command("learner")
 def bench_learner(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),

@@ -8,6 +8,10 @@ raises ValueError naming the field, unless the env was made with ``clip_actions=
 Step info: ``e_t``, ``f_t``, ``advanced`` (the step significantly advanced the task: CPL adds it to
 D_grasp), and ``error`` when the action could not be carried out (an arm pose the UR5e cannot reach
 leaves the cloth as it was; a physics failure truncates the episode).
+With ``state_source="camera"`` s_t (and so e_t, f_t and the rewards) comes from the simulated
+camera's frames through `common.perception`, the real cell's pipeline; ``info["state_mesh"]`` then
+holds the ground-truth state, so the gap between the two can be measured. A frame in which the
+pipeline finds no cloth truncates the episode with ``error`` saying so.
 """
 
 from __future__ import annotations
@@ -42,8 +46,6 @@ class ClothEnv(gym.Env):
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
         if state_source not in ("mesh", "camera"):
             raise ValueError("state_source must be 'mesh' (ground truth) or 'camera'")
-        if state_source == "camera":
-            raise ValueError("state_source='camera' needs common.perception, which is not built yet")
         self.task, self.mode, self.t_z = task, mode, float(t_z)
         self.t_max = self.spec_task.max_actions(mode) if max_actions is None else int(max_actions)
         """Actions per episode: t_m of the mode, unless ``max_actions`` says otherwise (NMPC
@@ -66,11 +68,38 @@ class ClothEnv(gym.Env):
         self._state: np.ndarray | None = None
         self._t = 0
         self.last_action_seconds = 0.0
+        self._perception = None
+        if state_source == "camera":  # the real cell's pipeline on the simulated camera's frames
+            from common.perception.camera import CameraModel
+            from common.perception.state import StateBuilder
+            from common.perception.tracking import EndpointTracker
+            from common.sim.camera import SimCamera
+
+            self._camera = SimCamera.overhead(self.world.config)
+            cam = self._camera
+            self._perception = StateBuilder(self.spec_task, CameraModel(cam.K, cam.T_base_cam, cam.width, cam.height))
+            self._tracker = EndpointTracker()
 
     # --- state ------------------------------------------------------------------------------------
 
+    def perceive(self, action: tuple[int, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
+        """(s_t, f_t) as the camera pipeline sees the current cloth (`common.perception`). Folds keep
+        their corners' identities by tracking from the previous frame, the grasped one (``action`` =
+        (p_g, p_p)) taking the placement point; at reset, and for flattening, endpoints are detected."""
+        assert self._perception is not None
+        rgb, depth = self._camera.render(self.world.nodes(), self.world.faces)
+        if action is None or self.task == "flatten":
+            seen = self._perception.measure(rgb, depth)
+        else:
+            p_g, p_p = action
+            self._tracker.update(rgb)
+            self._tracker.placed(p_g, self._perception.camera.project(np.asarray(p_p)[None])[0])
+            seen = self._perception.measure(rgb, depth, pixels=self._tracker.pixels)
+        self._tracker.start(rgb, seen.pixels)
+        return seen.state, seen.f_t
+
     def measure(self) -> tuple[np.ndarray, float]:
-        """(state s_t, f_t) from the current cloth."""
+        """(state s_t, f_t) from the current cloth: the mesh's ground truth."""
         nodes = self.world.nodes()
         f_t = geometry.area_ratio(nodes, self.world.faces, self.world.config.side)
         if self.task == "flatten":
@@ -101,8 +130,11 @@ class ClothEnv(gym.Env):
             self._disturb(rng)
         self._t = 0
         self._state, f_t = self.measure()
-        return self._state.copy(), {"e_t": self.error(self._state), "f_t": f_t,
-                                    "state_source": self.state_source}
+        info = {"state_source": self.state_source}
+        if self._perception is not None:
+            info["state_mesh"] = self._state
+            self._state, f_t = self.perceive()
+        return self._state.copy(), info | {"e_t": self.error(self._state), "f_t": f_t}
 
     def _disturb(self, rng: np.random.Generator) -> None:
         """The paper's flattening start: 10 random actions, each moving a cloth point 0.1–0.2 m."""
@@ -154,6 +186,7 @@ class ClothEnv(gym.Env):
         p_g, delta, p_p = self.check_action(action)
         g_t = self.endpoints()[p_g] + delta
         e_prev, f_prev = self.error(self._state), float(self._state[-1])
+        previous = self._state
         start = time.perf_counter()
         info: dict[str, Any] = {"g_t": g_t}
         outcome = None
@@ -170,6 +203,16 @@ class ClothEnv(gym.Env):
             return self._state.copy(), 0.0, False, True, info
         self._t += 1
         self._state, f_t = self.measure()
+        if self._perception is not None:  # rewards from what the camera sees, as on the real cell
+            from common.perception.endpoints import NoCloth
+
+            info["state_mesh"] = self._state
+            try:
+                self._state, f_t = self.perceive((p_g, p_p))
+            except NoCloth as e:
+                self._state = previous
+                info.update(error=f"perception: {e}", e_t=e_prev, f_t=f_prev, advanced=False)
+                return self._state.copy(), 0.0, False, True, info
         e_t = self.error(self._state)
         done = self._t >= self.t_max
         r = self.spec_task.reward(done, e_prev, e_t, f_prev, f_t, self.t_z)

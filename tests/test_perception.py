@@ -1,0 +1,169 @@
+"""The camera pipeline (common/perception) on real simulated frames: PyBullet cloth, the sim camera."""
+
+from __future__ import annotations
+
+import math
+from itertools import combinations
+
+import cv2
+import numpy as np
+import pytest
+
+from common.perception.camera import CameraModel
+from common.perception.endpoints import MMDVS_EXHAUSTIVE, NoCloth, detect, mmdvs
+from common.perception.shape import SUCCESS, completion, target_shape
+from common.perception.state import StateBuilder
+from common.perception.tracking import EndpointTracker
+from common.sim.camera import SimCamera
+from common.sim.env import ClothEnv
+from common.sim.oracle import oracle_action
+
+
+def _pipeline(env: ClothEnv) -> tuple[SimCamera, StateBuilder]:
+    cam = SimCamera.overhead(env.world.config)
+    return cam, StateBuilder(env.spec_task, CameraModel(cam.K, cam.T_base_cam, cam.width, cam.height))
+
+
+def _true_outline(nodes: np.ndarray, faces: np.ndarray, res: float = 2000.0) -> np.ndarray:
+    """The mesh's outline projected on the table (x, y), from a 0.5 mm raster of its triangles."""
+    xy = nodes[:, :2]
+    lo = xy.min(axis=0) - 0.01
+    size = np.ceil((xy.max(axis=0) + 0.01 - lo) * res).astype(int) + 1
+    img = np.zeros((size[1], size[0]), np.uint8)
+    for tri in np.round((xy - lo) * res).astype(np.int32)[faces]:
+        cv2.fillConvexPoly(img, tri, 1)
+    contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return max(contours, key=cv2.contourArea)[:, 0, :] / res + lo
+
+
+def test_flat_cloth_corners_and_area_match_the_mesh_at_random_poses():
+    env = ClothEnv("diagonal-fold", pose_noise=(0.03, math.radians(20)))
+    cam, builder = _pipeline(env)
+    errors, areas = [], []
+    try:
+        for seed in range(6):
+            state, info = env.reset(seed=seed)
+            seen = builder.measure(*cam.render(env.world.nodes(), env.world.faces))
+            errors += list(np.linalg.norm(seen.endpoints - env.endpoints(state), axis=1))  # same numbering
+            areas.append(abs(seen.f_t - info["f_t"]))
+            assert seen.state.shape == (13,) and seen.state[-1] == pytest.approx(seen.f_t)
+    finally:
+        env.close()
+    assert np.median(errors) < 0.005 and max(errors) < 0.01, np.round(errors, 4)
+    assert max(areas) < 0.03, areas
+
+
+def test_crumpled_cloth_octagon_points_lie_on_its_true_contour():
+    env = ClothEnv("flatten")
+    cam, builder = _pipeline(env)
+    distances, areas = [], []
+    try:
+        for seed in range(2):
+            state, info = env.reset(seed=seed)
+            nodes = env.world.nodes()
+            seen = builder.measure(*cam.render(nodes, env.world.faces))
+            outline = _true_outline(nodes, env.world.faces)
+            distances += [float(np.min(np.linalg.norm(outline - p[:2], axis=1))) for p in seen.endpoints]
+            areas.append(abs(seen.f_t - info["f_t"]))
+            assert seen.state.shape == (28,) and len({tuple(p) for p in np.round(seen.endpoints, 4)}) == 8
+            assert np.linalg.norm(seen.centre[:2] - state[24:26]) < 0.01  # the contour centre
+    finally:
+        env.close()
+    assert np.median(distances) < 0.005, np.round(distances, 4)
+    assert max(areas) < 0.03, areas
+
+
+def test_tracking_keeps_corner_identities_through_a_diagonal_fold():
+    """p1 is carried onto p3: the tracker gives it the placement point, the others follow by LK;
+    every perceived corner stays nearest to its own mesh corner."""
+    env = ClothEnv("diagonal-fold")
+    cam, builder = _pipeline(env)
+    try:
+        for seed in range(2):
+            state, _ = env.reset(seed=seed)
+            rgb, depth = cam.render(env.world.nodes(), env.world.faces)
+            seen = builder.measure(rgb, depth)
+            assert completion(seen.outline, "diagonal-fold") < SUCCESS  # a square is not the triangle
+            tracker = EndpointTracker()
+            tracker.start(rgb, seen.pixels)
+            for t in range(2):
+                action = oracle_action(env, t)
+                state, *_ = env.step(action)
+                rgb, depth = cam.render(env.world.nodes(), env.world.faces)
+                tracker.update(rgb)
+                tracker.placed(action["p_g"], builder.camera.project(np.asarray(action["p_p"])[None])[0])
+                seen = builder.measure(rgb, depth, pixels=tracker.pixels)
+                tracker.start(rgb, seen.pixels)
+                err = np.linalg.norm(seen.endpoints - env.endpoints(state), axis=1)
+                assert err.max() < 0.01, (seed, t, np.round(err, 4))
+                # no swaps: corners that are apart (p2, p4 across the crease) stay apart
+                assert np.linalg.norm(seen.endpoints[1] - seen.endpoints[3]) > 0.2
+            assert completion(seen.outline, "diagonal-fold") > SUCCESS  # the folded triangle
+    finally:
+        env.close()
+
+
+def test_camera_state_env_runs_the_pipeline_and_reports_the_gap():
+    env = ClothEnv("diagonal-fold", state_source="camera")
+    try:
+        state, info = env.reset(seed=0)
+        assert np.abs(state - info["state_mesh"]).max() < 0.005
+        done = False
+        t = 0
+        while not done:
+            state, r, done, truncated, info = env.step(oracle_action(env, t))
+            t += 1
+            done = done or truncated
+        assert not info.get("error") and r > 90 and np.abs(state - info["state_mesh"]).max() < 0.01
+    finally:
+        env.close()
+
+
+def test_mmdvs_is_exact_while_enumerable_and_bounded_beyond():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        pts = rng.uniform(0, 100, (11, 2))
+        got = mmdvs(pts, 4)
+        brute = max(combinations(range(11), 4),
+                    key=lambda c: min(np.linalg.norm(pts[a] - pts[b]) for a, b in combinations(c, 2)))
+        md = lambda idx: min(np.linalg.norm(pts[a] - pts[b]) for a, b in combinations(idx, 2))  # noqa: E731
+        assert md(got) == pytest.approx(md(brute))
+    # the worst case: a dense outline, far past what enumeration could do (C(2000, 8) ≈ 5e21 subsets)
+    circle = np.stack([np.cos(np.linspace(0, 2 * np.pi, 2000, endpoint=False)),
+                       np.sin(np.linspace(0, 2 * np.pi, 2000, endpoint=False))], axis=1)
+    assert math.comb(2000, 8) > MMDVS_EXHAUSTIVE
+    idx = mmdvs(circle, 8)
+    chosen = circle[idx]
+    gaps = [np.linalg.norm(a - b) for a, b in combinations(chosen, 2)]
+    assert len(set(idx.tolist())) == 8 and min(gaps) > 0.5 * 2 * np.sin(np.pi / 8)  # ≥ half the optimum
+    # greedy farthest-point with swaps keeps at least half the optimum where both can be computed
+    pts = rng.uniform(0, 1, (30, 2))
+    from common.perception import endpoints
+
+    exact = mmdvs(pts, 4)
+    approx = endpoints._greedy_swap(pts, 4)
+    md = lambda idx: min(np.linalg.norm(pts[a] - pts[b]) for a, b in combinations(idx, 2))  # noqa: E731
+    assert md(approx) >= 0.5 * md(exact)
+
+
+def test_a_frame_without_cloth_is_refused_by_name():
+    table = np.full((480, 640, 3), 176, np.uint8)
+    with pytest.raises(NoCloth, match="no edges"):
+        detect(table, 4)
+    with pytest.raises(ValueError, match="RGB"):
+        detect(np.zeros((480, 640), np.uint8), 4)
+
+
+def test_shape_completion_scores_targets_and_refuses_bad_outlines():
+    rot = np.array([[np.cos(0.7), -np.sin(0.7)], [np.sin(0.7), np.cos(0.7)]])
+    for task in ("diagonal-fold", "axis-fold", "flatten"):
+        target = target_shape(task)
+        dense = np.concatenate([np.linspace(a, b, 50) for a, b in zip(target, np.roll(target, -1, axis=0))])
+        assert completion(dense @ rot.T + 0.3, task) > 0.99  # moved and turned: the same shape
+    # a fold's start (the flat square) is not its target
+    assert completion(target_shape("flatten"), "diagonal-fold") < SUCCESS
+    assert completion(target_shape("flatten"), "axis-fold") < SUCCESS
+    with pytest.raises(ValueError, match="3 points"):
+        completion(np.zeros((2, 2)), "flatten")
+    with pytest.raises(ValueError, match="unknown task"):
+        target_shape("juggle")
