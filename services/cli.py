@@ -19,6 +19,8 @@ app.add_typer(sim, name="sim")
 nmpc = typer.Typer(help="NMPC demonstrations on the spring-mass model, executed in the cloth env.",
                    no_args_is_help=True)
 app.add_typer(nmpc, name="nmpc")
+secure = typer.Typer(help="A real cell's bus: TLS, user/password, access control.", no_args_is_help=True)
+app.add_typer(secure, name="secure")
 logcmd = typer.Typer(help="MCAP logs: inspect, verify, repair.", no_args_is_help=True)
 app.add_typer(logcmd, name="log")
 
@@ -284,6 +286,21 @@ def log_export(src: Path = typer.Argument(..., help="An MCAP log of this project
     from services.commands import logs
 
     _run_tool(lambda: logs.export_foxglove(src, foxglove), json_out, "log export")
+
+
+@secure.command("init")
+def secure_init(
+    folder: Path = typer.Argument(..., help="A new, empty folder for the cell's keys and configuration."),
+    host: list[str] = typer.Option(["localhost", "127.0.0.1"], "--host",
+                                   help="Names and addresses the router is reached at (certificate names)."),
+    port: int = typer.Option(7448, help="The router's TLS port."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """A CA, the router's certificate, a password per service user, and a router configuration that
+    admits only those users and lets only the learner put weights and only the robot actor command the robot."""
+    from services.commands import secure as cell
+
+    _run_tool(lambda: cell.init(folder, host, port), json_out, "secure init")
 
 
 def _run_tool(fn, json_out: bool, title: str) -> None:

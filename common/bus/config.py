@@ -32,6 +32,12 @@ class BusSettings(BaseSettings):
     mode: Literal["client", "peer", "router"] | None = None
     connect: Annotated[list[str], NoDecode] = []
     listen: Annotated[list[str], NoDecode] = []
+    user: str | None = None
+    """``ZENOH_USER``: the user this process authenticates as (a real cell's router admits only its users)."""
+    password_file: Path | None = None
+    """``ZENOH_PASSWORD_FILE``: the file holding that user's password (never the password itself)."""
+    tls_root_ca: Path | None = None
+    """``ZENOH_TLS_ROOT_CA``: the CA certificate the router's TLS certificate is checked against."""
     connect_retry_s: float = 120.0
     """``ZENOH_CONNECT_RETRY_S``: how long a client keeps trying to reach its router at start (a router
     that comes up after its clients, as compose may start them); 0 fails at once."""
@@ -65,6 +71,19 @@ class BusSettings(BaseSettings):
             conf.insert_json5("connect/endpoints", json.dumps(connect))
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(self.listen))
+        if self.user or self.password_file:
+            if not (self.user and self.password_file):
+                raise ValueError("ZENOH_USER and ZENOH_PASSWORD_FILE go together")
+            if not self.password_file.is_file():
+                raise ValueError(f"ZENOH_PASSWORD_FILE {self.password_file} does not exist")
+            password = self.password_file.read_text().strip()
+            if not password:
+                raise ValueError(f"ZENOH_PASSWORD_FILE {self.password_file} is empty")
+            conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": self.user, "password": password}))
+        if self.tls_root_ca is not None:
+            if not self.tls_root_ca.is_file():
+                raise ValueError(f"ZENOH_TLS_ROOT_CA {self.tls_root_ca} does not exist")
+            conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(self.tls_root_ca)))
         return conf
 
     def describe(self) -> str:
@@ -75,6 +94,8 @@ class BusSettings(BaseSettings):
         parts.append(f"connect={','.join(self.connect) or (DEFAULT_ENDPOINT if not self.config else '-')}")
         if self.listen:
             parts.append(f"listen={','.join(self.listen)}")
+        if self.user:
+            parts.append(f"user={self.user}")
         return " ".join(parts)
 
 

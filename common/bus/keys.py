@@ -12,7 +12,7 @@ ROOT = "hgcr"
 SOURCES = ("actor", "demo", "robot")
 """Who produced a transition: a PyBullet actor, a demonstration worker (NMPC, oracle, human), a robot."""
 CAMERA_STREAMS = ("color", "depth", "info")
-ROBOT_CHANNELS = ("command", "result", "state")
+ROBOT_CHANNELS = ("command", "result", "state", "stop")
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 

@@ -478,13 +478,26 @@ class RobotState(Message, tag="robot_state"):
     NAMES = ("robot",)
 
 
+class RobotStop(Message, tag="robot_stop"):
+    """Halt the robot now: the gateway stops any running move and refuses commands until the next
+    command id after this stop. Anyone the bus lets put it may send it."""
+
+    robot: str
+    reason: str = ""
+
+    NAMES = ("robot",)
+
+    def check(self) -> None:
+        _check_str("reason", self.reason, limit=4096, empty=True)
+
+
 KINDS: tuple[type[Message], ...] = (
     Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
-    RobotCommand, RobotResult, RobotState,
+    RobotCommand, RobotResult, RobotState, RobotStop,
 )
 AnyMessage = Union[
     Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
-    RobotCommand, RobotResult, RobotState,
+    RobotCommand, RobotResult, RobotState, RobotStop,
 ]
 
 # --- codec ---------------------------------------------------------------------------------------
@@ -558,7 +571,7 @@ _FAMILY_KINDS: dict[str, type[Message]] = {
     "perception": PerceptionState,
 }
 _ROBOT_KINDS: dict[str, type[Message]] = {
-    "command": RobotCommand, "result": RobotResult, "state": RobotState,
+    "command": RobotCommand, "result": RobotResult, "state": RobotState, "stop": RobotStop,
 }
 
 

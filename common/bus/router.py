@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import socket
+from pathlib import Path
 
 import zenoh
 
@@ -23,15 +24,24 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 class EmbeddedRouter:
     """A Zenoh router listening on ``listen`` with scouting off; a context manager."""
 
-    def __init__(self, listen: str | list[str] = DEFAULT_ENDPOINT) -> None:
+    def __init__(self, listen: str | list[str] = DEFAULT_ENDPOINT, config_file: str | Path | None = None) -> None:
+        """``config_file``: a full router configuration (JSON5; e.g. a real cell's, with TLS, users and
+        access control from `common.bus.security`), whose listeners are used instead of ``listen``."""
         self.endpoints = [listen] if isinstance(listen, str) else list(listen)
+        self.config_file = Path(config_file) if config_file is not None else None
         self._session: zenoh.Session | None = None
 
     def start(self) -> "EmbeddedRouter":
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"router"')
-        conf.insert_json5("listen/endpoints", json.dumps(self.endpoints))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        if self.config_file is not None:
+            if not self.config_file.is_file():
+                raise RuntimeError(f"router configuration {self.config_file} does not exist")
+            conf = zenoh.Config.from_file(str(self.config_file))
+            self.endpoints = json.loads(conf.get_json("listen/endpoints"))
+        else:
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"router"')
+            conf.insert_json5("listen/endpoints", json.dumps(self.endpoints))
+            conf.insert_json5("scouting/multicast/enabled", "false")
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as e:

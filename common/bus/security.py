@@ -1,0 +1,149 @@
+"""Who may drive the robot: the router configuration of a real cell (TLS, user/password, access control).
+
+A real robot on a shared network must not move for anyone who reaches the router. The router of a real
+run listens on TLS only, admits only users of its credentials dictionary, and denies by default:
+
+- everyone authenticated may subscribe, query, declare liveliness and queryables under ``hgcr/**``,
+  receive every put, and put what workers, the recorder, the gateway and perception put (transitions,
+  episodes, metrics, config, camera frames, perception states, robot results and states, and the
+  robot stop: anyone allowed on the bus may halt the robot);
+- only the learner's user may put ``weights`` and ``acks/**`` and answer ``weights/latest``;
+- only the robot actor's user may put ``robot/*/command``.
+
+`router_config` writes that policy; `make_cell` makes a throwaway CA, a router certificate, a password
+per service user, the router's credentials dictionary, and what each service needs on its side
+(``ZENOH_USER``, ``ZENOH_PASSWORD_FILE``, ``ZENOH_TLS_ROOT_CA``; see `common.bus.config`).
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+SERVICE_USERS = ("learner", "robot-actor", "actor", "demo", "recorder", "gateway", "perception", "operator")
+"""One user per kind of process; `learner` and `robot-actor` hold the protected rights."""
+
+EVERYONE_PUTS = ("transitions/**", "episodes/**", "metrics/**", "config/**", "camera/**", "perception/**",
+                 "robot/*/result", "robot/*/state", "robot/*/stop")
+
+
+def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-actor") -> dict:
+    """The access-control section of the module docstring for these users."""
+    run = "hgcr/*/"
+    run = "hgcr/*/"
+    everyone_puts = [f"{run}{k}" for k in EVERYONE_PUTS]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {"id": "subscribe", "permission": "allow", "flows": ["ingress", "egress"],
+             "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_token",
+                          "liveliness_query", "query"], "key_exprs": ["hgcr/**"]},
+            {"id": "deliver", "permission": "allow", "flows": ["egress"],
+             "messages": ["put", "delete", "reply", "declare_queryable"], "key_exprs": ["hgcr/**"]},
+            {"id": "worker-puts", "permission": "allow", "flows": ["ingress"], "messages": ["put", "delete"],
+             "key_exprs": everyone_puts},
+            {"id": "serve-config", "permission": "allow", "flows": ["ingress"],
+             "messages": ["declare_queryable", "reply"], "key_exprs": [f"{run}config/**"]},
+            {"id": "learner", "permission": "allow", "flows": ["ingress"],
+             "messages": ["put", "declare_queryable", "reply"],
+             "key_exprs": [f"{run}weights", f"{run}weights/latest", f"{run}acks/**"]},
+            {"id": "robot-command", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+             "key_exprs": [f"{run}robot/*/command"]},
+        ],
+        "subjects": [{"id": "everyone", "usernames": list(users)},
+                     {"id": "learner", "usernames": [learner]},
+                     {"id": "robot-actor", "usernames": [robot_actor]}],
+        "policies": [{"rules": ["subscribe", "deliver", "worker-puts", "serve-config"], "subjects": ["everyone"]},
+                     {"rules": ["learner"], "subjects": ["learner"]},
+                     {"rules": ["robot-command"], "subjects": ["robot-actor"]}],
+    }
+
+
+def router_config(listen: list[str], certificate: Path, private_key: Path, dictionary: Path,
+                  users: list[str]) -> dict:
+    """A zenohd / embedded-router configuration: TLS listeners, user/password, the ACL."""
+    for ep in listen:
+        if not ep.startswith("tls/"):
+            raise ValueError(f"a real cell's router listens on TLS only; {ep!r} is not a tls/ endpoint")
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "link": {"tls": {"listen_certificate": str(certificate), "listen_private_key": str(private_key)}},
+            "auth": {"usrpwd": {"user": "router", "password": secrets.token_urlsafe(16),
+                                "dictionary_file": str(dictionary)}},
+        },
+        "access_control": acl(users),
+    }
+
+
+@dataclass
+class Cell:
+    folder: Path
+    ca: Path
+    """The CA certificate clients verify the router with (``ZENOH_TLS_ROOT_CA``)."""
+    router_config: Path
+    passwords: dict[str, Path]
+    """Per user, the file holding its password (``ZENOH_PASSWORD_FILE``)."""
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    path.write_bytes(data)
+    path.chmod(0o600)
+
+
+def make_cell(folder: str | Path, hosts: list[str] = ("localhost", "127.0.0.1"), port: int = 7448,
+              users: tuple[str, ...] = SERVICE_USERS, days: int = 365) -> Cell:
+    """Certificates, passwords and the router configuration of a real cell, in ``folder`` (kept 0600)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.timezone.utc)
+
+    def cert(subject: str, key, issuer_name, issuer_key, ca: bool, sans=()):
+        b = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
+             .issuer_name(issuer_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+             .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
+             .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+        if sans:
+            names = []
+            for h in sans:
+                try:
+                    names.append(x509.IPAddress(ipaddress.ip_address(h)))
+                except ValueError:
+                    names.append(x509.DNSName(h))
+            b = b.add_extension(x509.SubjectAlternativeName(names), critical=False)
+        return b.sign(issuer_key, hashes.SHA256())
+
+    pem = serialization.Encoding.PEM
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "hgcr cell CA")])
+    ca_cert = cert("hgcr cell CA", ca_key, ca_name, ca_key, True)
+    router_key = ec.generate_private_key(ec.SECP256R1())
+    router_cert = cert(hosts[0], router_key, ca_name, ca_key, False, hosts)
+    (folder / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
+    (folder / "router.pem").write_bytes(router_cert.public_bytes(pem))
+    _write_private(folder / "router.key", router_key.private_bytes(
+        pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+    passwords: dict[str, Path] = {}
+    lines = []
+    for user in users:
+        pw = secrets.token_urlsafe(24)
+        passwords[user] = folder / f"{user}.password"
+        _write_private(passwords[user], pw.encode())
+        lines.append(f"{user}:{pw}")
+    _write_private(folder / "credentials.txt", ("\n".join(lines) + "\n").encode())
+    config = router_config([f"tls/{hosts[0]}:{port}"], folder / "router.pem", folder / "router.key",
+                           folder / "credentials.txt", list(users))
+    _write_private(folder / "router.json5", json.dumps(config, indent=1).encode())
+    return Cell(folder, folder / "ca.pem", folder / "router.json5", passwords)

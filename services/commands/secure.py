@@ -1,0 +1,21 @@
+"""`hgcr secure init`: certificates, passwords and the router configuration of a real cell."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from common.bus.security import SERVICE_USERS, make_cell
+
+
+def init(folder: Path, hosts: list[str], port: int) -> dict[str, Any]:
+    if folder.exists() and any(folder.iterdir()):
+        raise ValueError(f"{folder} is not empty: a cell's keys are never overwritten (choose a new folder)")
+    cell = make_cell(folder, hosts=hosts, port=port)
+    endpoint = f"tls/{hosts[0]}:{port}"
+    return {
+        "folder": str(folder), "router_config": str(cell.router_config), "ca": str(cell.ca),
+        "router": f"zenohd -c {cell.router_config}   (or: eclipse/zenoh with the folder mounted)",
+        "env": {user: {"ZENOH_CONNECT": endpoint, "ZENOH_USER": user, "ZENOH_PASSWORD_FILE": str(cell.passwords[user]),
+                       "ZENOH_TLS_ROOT_CA": str(cell.ca)} for user in SERVICE_USERS},
+    }

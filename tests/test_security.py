@@ -1,0 +1,120 @@
+"""A real cell's router (common/bus/security.py) with real sessions: TLS, user/password, access control.
+
+The test makes its own throwaway CA, router certificate and passwords (`make_cell`), starts the router
+with the configuration a cell would use, and connects clients the way services do (BusSettings from
+ZENOH_USER / ZENOH_PASSWORD_FILE / ZENOH_TLS_ROOT_CA)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+import zenoh
+
+from common.bus import keys
+from common.bus.config import BusSettings, open_session
+from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+from common.bus.security import make_cell, router_config
+
+
+@pytest.fixture
+def cell(tmp_path):
+    port = int(free_tcp_endpoint().rsplit(":", 1)[1])
+    c = make_cell(tmp_path / "cell", port=port)
+    with EmbeddedRouter(config_file=c.router_config) as router:
+        yield c, router.endpoints[0]
+
+
+def _client(cell, endpoint, user=None, password=None, ca=True):
+    if password is not None:
+        (cell.folder / "given.password").write_text(password)
+    s = BusSettings(connect=[endpoint], user=user, connect_retry_s=0,
+                    password_file=(cell.folder / "given.password") if password is not None else
+                    (cell.passwords[user] if user else None),
+                    tls_root_ca=cell.ca if ca else None)
+    return open_session(s)
+
+
+def test_unauthenticated_and_wrong_clients_are_refused(cell):
+    c, endpoint = cell
+    for args in ({}, {"user": "actor", "password": "not-it"}, {"user": "learner", "ca": False},
+                 {"user": "mallory", "password": "guess"}):
+        with pytest.raises(ConnectionError, match="cannot reach the Zenoh router"):
+            _client(c, endpoint, **args).close()
+    with pytest.raises(ValueError, match="go together"):
+        BusSettings(connect=[endpoint], user="actor").zenoh_config()
+
+
+def test_only_the_learner_puts_weights_and_only_the_robot_actor_commands_the_robot(cell):
+    c, endpoint = cell
+    run = "cell"
+    watcher = _client(c, endpoint, "recorder")
+    got: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        with lock:
+            got.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    sub = watcher.declare_subscriber(keys.run_all(run), on_sample)
+    time.sleep(0.5)
+    protected = [keys.weights(run), keys.robot(run, "ur5e", "command"), keys.acks(run, "actor", "a")]
+    allowed = [keys.transitions(run, "actor", "a"), keys.robot(run, "ur5e", "stop")]
+    for user in ("actor", "gateway", "learner", "robot-actor"):
+        s = _client(c, endpoint, user)
+        for key in protected + allowed:
+            s.put(key, user.encode())
+        time.sleep(0.4)
+        s.close()
+    time.sleep(0.5)
+    sub.undeclare()
+    senders = {}
+    for key, payload in got:
+        senders.setdefault(key, set()).add(payload.decode())
+    assert senders[keys.weights(run)] == {"learner"}
+    assert senders[keys.acks(run, "actor", "a")] == {"learner"}
+    assert senders[keys.robot(run, "ur5e", "command")] == {"robot-actor"}
+    for key in allowed:
+        assert senders[key] == {"actor", "gateway", "learner", "robot-actor"}
+
+    # weights/latest: only the learner's answer reaches a querier
+    learner, mallory = _client(c, endpoint, "learner"), _client(c, endpoint, "actor")
+    key = keys.weights_latest(run)
+    q1 = learner.declare_queryable(key, lambda q: q.reply(key, b"real"))
+    q2 = mallory.declare_queryable(key, lambda q: q.reply(key, b"fake"))
+    time.sleep(0.5)
+    answers = [r.ok.payload.to_bytes() for r in watcher.get(key, timeout=2.0) if r.ok is not None]
+    assert answers == [b"real"]
+    for x in (q1, q2):
+        x.undeclare()
+    for s in (learner, mallory, watcher):
+        s.close()
+
+
+def test_the_router_configuration_refuses_plain_tcp(tmp_path):
+    with pytest.raises(ValueError, match="TLS only"):
+        router_config(["tcp/0.0.0.0:7447"], tmp_path / "c.pem", tmp_path / "k.pem", tmp_path / "d.txt", ["a"])
+    cell = make_cell(tmp_path / "c")
+    config = json.loads(cell.router_config.read_text())
+    assert config["access_control"]["default_permission"] == "deny"
+    assert all(p.stat().st_mode & 0o077 == 0 for p in cell.passwords.values())  # passwords are 0600
+    assert (cell.folder / "router.key").stat().st_mode & 0o077 == 0
+
+
+def test_secure_init_writes_a_cell_once_and_never_over_it(tmp_path):
+    import subprocess
+
+    from conftest import PYTHON, REPO
+
+    run = lambda: subprocess.run([PYTHON, "-m", "services.cli", "secure", "init", str(tmp_path / "cell"), "--json"],  # noqa: E731
+                                 cwd=REPO, capture_output=True, text=True, timeout=60)
+    first = run()
+    assert first.returncode == 0, first.stderr
+    out = json.loads(first.stdout.strip().splitlines()[-1])
+    assert out["env"]["robot-actor"]["ZENOH_USER"] == "robot-actor"
+    before = (tmp_path / "cell" / "router.key").read_bytes()
+    second = run()
+    assert second.returncode == 2 and "never overwritten" in second.stderr
+    assert (tmp_path / "cell" / "router.key").read_bytes() == before
