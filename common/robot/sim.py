@@ -1,0 +1,103 @@
+"""The simulated UR5e behind the driver interface: a PyBullet cloth world whose arm follows moveL.
+
+moveL drives the end effector along the line at the requested speed, one control step of the world
+at a time (the cloth simulated at 240 Hz, the arm's IK at 60 Hz); a stopL from another thread ends
+the move at the next step. grip() closes on the cloth node nearest the fingers if there is one
+within the grasp radius and 1 cm below or at the fingers, and reports an empty grip otherwise.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from common.robot.driver import TOOL_DOWN
+from common.sim.world import ClothWorld
+
+GRIP_REACH_Z = 0.01
+"""How far below the open fingers a cloth node can be and still be grasped (m)."""
+FINGER_GAP = 0.002
+"""Width the fingers report when they closed on the cloth (its thickness)."""
+
+
+class SimDriver:
+    def __init__(self, world: ClothWorld) -> None:
+        self.world = world
+        self._stop = threading.Event()
+        self.protective_stop = False
+        self.moving = False
+
+    # --- motion -----------------------------------------------------------------------------------
+
+    def moveL(self, pose: list, speed: float = 0.25, acceleration: float = 1.2,
+              asynchronous: bool = False) -> bool:
+        """A pose, or (as ur_rtde's overload) a path of [x, y, z, rx, ry, rz, speed, acceleration, blend]
+        rows moved through as one blended motion."""
+        w, c = self.world, self.world.config
+        self._stop.clear()
+        start = np.asarray(w._target, float)
+        if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)):  # a path: each row at its speed
+            pieces, prev = [], start
+            for row in pose:
+                q = np.asarray(row[:3], float)
+                v = float(row[6]) if len(row) > 6 else speed
+                n = max(int(round(np.linalg.norm(q - prev) / max(v, 1e-6) / c.dt)), 1)
+                pieces.append(prev + (q - prev) * (np.arange(1, n + 1) / n)[:, None])
+                prev = q
+            path = np.vstack(pieces)
+        else:  # one line with a smooth start and stop
+            target = np.asarray(pose[:3], float)
+            count = max(int(np.linalg.norm(target - start) / max(speed, 1e-6) / c.dt), 1)
+            s = np.linspace(0, 1, count + 1)[1:]
+            s = s * s * (3 - 2 * s)
+            path = start + (target - start) * s[:, None]
+        self.moving = True
+        try:
+            for k, pos in enumerate(path):
+                if self._stop.is_set():
+                    return False
+                w.pb.changeConstraint(w._hold, pos.tolist(), maxForce=100)
+                if k % c.ik_every == 0 or k == len(path) - 1:
+                    w._ik(pos)
+                w.pb.stepSimulation()
+                w.steps += 1
+                w._target = pos
+        finally:
+            self.moving = False
+        return True
+
+    def stopL(self, acceleration: float = 10.0, asynchronous: bool = False) -> None:
+        self._stop.set()
+
+    def settle(self, seconds: float = 0.25) -> None:
+        self.world.settle(seconds)
+
+    # --- state ------------------------------------------------------------------------------------
+
+    def getActualTCPPose(self) -> list[float]:
+        return [*self.world.tcp_position().tolist(), *TOOL_DOWN]
+
+    def getActualQ(self) -> list[float]:
+        return self.world.joint_positions().tolist()
+
+    def isProtectiveStopped(self) -> bool:
+        return self.protective_stop
+
+    # --- gripper ----------------------------------------------------------------------------------
+
+    def grip(self) -> bool:
+        w = self.world
+        fingers = w.tcp_position()  # where the arm put the fingers (the held body trails it by a few mm)
+        nodes = w.nodes()
+        node = w.pick_node(fingers, nodes)
+        if node is None or not (fingers[2] - GRIP_REACH_Z <= nodes[node, 2] <= fingers[2] + GRIP_REACH_Z):
+            return False
+        w.grasp(node)
+        return True
+
+    def release(self) -> None:
+        self.world.release()
+
+    def gripper_width(self) -> float:
+        return FINGER_GAP if self.world._anchor is not None else 0.0

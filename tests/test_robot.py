@@ -1,0 +1,102 @@
+"""The robot side (common/robot): command checks, the grasp–lift–carry–place motion on the simulated
+UR5e through the driver interface, the thin-cloth retry, and stopping a running move."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.robot.motion import MotionConfig, grasp_place
+from common.robot.safety import CommandChecker, SafetyLimits
+from common.robot.sim import SimDriver
+from common.sim.env import ClothEnv
+from common.sim.oracle import oracle_action
+
+
+@pytest.fixture
+def env():
+    e = ClothEnv("diagonal-fold")
+    yield e
+    e.close()
+
+
+def test_the_motion_through_the_driver_folds_as_the_simulator_does(env):
+    ref = ClothEnv("diagonal-fold")
+    spec = env.spec_task
+    try:
+        for seed in range(2):
+            state, _ = env.reset(seed=seed)
+            ref.reset(seed=seed)
+            driver = SimDriver(env.world)
+            for t in range(2):
+                action, same = oracle_action(env, t), oracle_action(ref, t)
+                g_t = env.endpoints(state)[action["p_g"]] + action["delta"]
+                result = grasp_place(driver, g_t, action["p_p"])
+                assert result.ok and result.grasp_attempts == 1, result
+                driver.settle(0.25)
+                state, _ = env.measure()
+                env._state = state
+                ref.step(same)
+            got = spec.final_reward(spec.error(state), float(state[-1]))
+            assert got > 90 and abs(got - ref.terminal_reward()) < 10, (seed, got, ref.terminal_reward())
+    finally:
+        ref.close()
+
+
+def test_a_grip_that_closes_on_nothing_is_retried_2_mm_lower(env):
+    state, _ = env.reset(seed=0)
+    driver = SimDriver(env.world)
+    corner = env.endpoints(state)[0]
+    high = corner + (0, 0, 0.0135)  # 13.5 mm above the cloth: out of the fingers' reach (10 mm)
+    result = grasp_place(driver, high, corner + (0.05, 0.05, 0), MotionConfig(grasp_retries=3))
+    assert result.ok and result.grasp_attempts == 4 and len(result.notes) == 3, result  # at 14, 12, 10, 8 mm
+    nothing = grasp_place(driver, np.array([-0.3, -0.2, 0.006]), np.array([-0.4, 0.0, 0.0]))  # no cloth there
+    assert not nothing.ok and "nothing grasped" in nothing.error and nothing.grasp_attempts == 4
+
+
+def test_stop_halts_a_running_move(env):
+    state, _ = env.reset(seed=0)
+    driver = SimDriver(env.world)
+    corner = env.endpoints(state)[0]
+    place = np.array([-0.37, 0.1, 0.0])
+    out = {}
+    worker = threading.Thread(target=lambda: out.update(r=grasp_place(driver, corner, place, MotionConfig(speed=0.05))))
+    worker.start()
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    driver.stopL()
+    worker.join(10)
+    assert not worker.is_alive() and time.monotonic() - t0 < 1.0
+    assert not out["r"].ok and out["r"].error.startswith("stopped")
+    assert np.linalg.norm(np.asarray(driver.getActualTCPPose()[:2]) - place[:2]) > 0.05  # it did not get there
+
+
+def test_commands_are_refused_with_their_reason_before_anything_moves():
+    lim = SafetyLimits()
+    checker = CommandChecker(lim)
+    now = time.time_ns()
+    inside, place = np.array([-0.5, 0.0, 0.01]), np.array([-0.45, 0.05, 0.0])
+    assert checker.check(1, inside, place, now, now_ns=now) == ""
+    cases = [
+        (dict(g_t=[np.nan, 0, 0]), "finite"),
+        (dict(p_p=[0.2, 0.0, 0.0]), "outside the workspace box"),
+        (dict(g_t=[-0.5, 0.0, -0.01]), "outside the workspace box"),
+        (dict(speed=2.0), "`speed`"),
+        (dict(acceleration=50.0), "`acceleration`"),
+        (dict(sent=now - int(5e9)), "stale"),
+    ]
+    for i, (over, words) in enumerate(cases, start=2):
+        args = dict(g_t=inside, p_p=place, sent=now, speed=None, acceleration=None) | over
+        why = checker.check(i, args["g_t"], args["p_p"], args["sent"], args["speed"], args["acceleration"], now_ns=now)
+        assert words in why, (over, why)
+    assert "already seen" in checker.check(3, inside, place, now, now_ns=now)  # a refused id stays used
+    assert checker.check(100, inside, place, now, now_ns=now) == ""
+
+
+def test_the_retry_never_goes_below_the_table(env):
+    env.reset(seed=0)
+    result = grasp_place(SimDriver(env.world), np.array([-0.3, -0.2, 0.001]), np.array([-0.4, 0.0, 0.0]))
+    assert not result.ok and result.grasp_attempts == 1 and "nothing grasped" in result.error
