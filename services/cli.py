@@ -332,6 +332,14 @@ def learner_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
+@app.command("gateway", **SERVICE)
+def gateway_cmd(ctx: typer.Context) -> None:
+    """Service: the robot gateway (validated commands → grasp-and-place on a driver); `hgcr gateway --help`."""
+    from services.robot_gateway.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
 @app.command("nmpc-demo", **SERVICE)
 def nmpc_demo_cmd(ctx: typer.Context) -> None:
     """Service: NMPC demonstrations streamed to the learner (source demo); `hgcr nmpc-demo --help`."""

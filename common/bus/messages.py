@@ -432,6 +432,9 @@ class RobotCommand(Message, tag="robot_command"):
     g_t: np.ndarray
     p_p: np.ndarray
     policy_version: int
+    speed: float | None = None
+    """Tool speed (m/s) for this action; None: the gateway's default. Above the gateway's cap it is refused."""
+    acceleration: float | None = None
 
     ARRAYS = {
         "delta": ArraySpec(F32, (3,)),

@@ -1,0 +1,33 @@
+"""Settings of `hgcr gateway`: CLI flags over HGCR_* environment variables over a --config file."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from common.robot.safety import SafetyLimits
+from common.settings import Settings
+
+_LIMITS = SafetyLimits()
+
+
+class GatewaySettings(Settings):
+    run: str = "default"
+    robot: str = Field("ur5e", description="Robot id: robot/<robot>/{command,result,state,stop}.")
+    driver: Literal["sim"] = Field("sim", description="sim: a PyBullet cloth world with the UR5e behind the "
+                                   "ur_rtde-shaped driver interface.")
+    task: str = Field("diagonal-fold", description="The sim driver's cloth task (its start pose).")
+    seed: int = Field(0, description="The sim driver's start pose.")
+    box_low: tuple[float, float, float] = Field(_LIMITS.box_low, description="Workspace box, low corner (m, base frame).")
+    box_high: tuple[float, float, float] = Field(_LIMITS.box_high, description="Workspace box, high corner.")
+    max_speed: float = Field(_LIMITS.max_speed, description="Tool speed cap (m/s).")
+    max_acceleration: float = Field(_LIMITS.max_acceleration, description="Tool acceleration cap (m/s²).")
+    speed: float = Field(0.2, description="Tool speed of an action that names none (m/s).")
+    command_timeout: float = Field(_LIMITS.timeout_s, description="Commands older than this are refused (s).")
+    state_hz: float = Field(10.0, description="How often robot/<robot>/state is put.")
+    commander: str = Field("robot", description="Liveliness kind of the commanding process (the robot actor): "
+                           "when the last one leaves during a move, the gateway stops and holds.")
+
+    def limits(self) -> SafetyLimits:
+        return SafetyLimits(self.box_low, self.box_high, self.max_speed, self.max_acceleration, self.command_timeout)

@@ -1,0 +1,131 @@
+"""The robot gateway as a process on a real router, with the simulated UR5e behind the driver interface."""
+
+from __future__ import annotations
+
+import queue
+import subprocess
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from common.bus import keys
+from common.bus.liveliness import PresenceWatcher, declare_presence
+from common.bus.messages import RobotCommand, RobotResult, RobotState, RobotStop, decode, encode
+from conftest import PYTHON, REPO
+
+RUN, ROBOT = "gw", "ur5e"
+CORNER = np.array([-0.6265, -0.1146, 0.0032], np.float32)  # p1 of the diagonal fold's start, seed 0
+PLACE = np.array([-0.368, 0.105, 0.0], np.float32)
+
+
+def command(cid: int, g_t=CORNER, p_p=PLACE, **over) -> RobotCommand:
+    fields = dict(robot=ROBOT, command_id=cid, task="diagonal-fold", p_g=0, delta=np.zeros(3, np.float32),
+                  g_t=np.asarray(g_t, np.float32), p_p=np.asarray(p_p, np.float32), policy_version=-1)
+    return RobotCommand(**(fields | over))
+
+
+@pytest.fixture
+def gateway(session, child_env):
+    proc = subprocess.Popen([PYTHON, "-m", "services.robot_gateway", "--run", RUN, "--robot", ROBOT, "--json"],
+                            cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watcher = PresenceWatcher(session, RUN)
+    try:
+        assert watcher.wait_for(lambda alive: f"gateway/{ROBOT}" in alive, 90), "the gateway did not come up"
+    finally:
+        watcher.close()
+    results: queue.Queue[RobotResult] = queue.Queue()
+    states: list[RobotState] = []
+    subs = [session.declare_subscriber(keys.robot(RUN, ROBOT, "result"),
+                                       lambda s: results.put(decode(s.payload.to_bytes(), RobotResult))),
+            session.declare_subscriber(keys.robot(RUN, ROBOT, "state"),
+                                       lambda s: states.append(decode(s.payload.to_bytes(), RobotState)))]
+    commander = {"token": declare_presence(session, RUN, "robot", "test")}  # the robot actor, as far as it knows
+    time.sleep(0.5)
+    yield proc, results, states, commander
+    for sub in subs:
+        sub.undeclare()
+    commander.clear()
+    proc.terminate()
+    proc.communicate(timeout=60)
+
+
+def _result(results, cid, timeout=60.0) -> RobotResult:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            r = results.get(timeout=1.0)
+        except queue.Empty:
+            continue
+        if r.command_id == cid:
+            return r
+    raise AssertionError(f"no result for command {cid}")
+
+
+def test_gateway_refuses_bad_commands_by_name_without_moving(session, gateway):
+    proc, results, states, _ = gateway
+    time.sleep(0.5)
+    before = states[-1].tcp.copy()
+    put = lambda payload: session.put(keys.robot(RUN, ROBOT, "command"), payload)  # noqa: E731
+    wire = msgpack.unpackb(encode(command(1)))
+    wire["g_t"] = {"dtype": "<f4", "shape": [3], "data": np.array([np.nan, 0, 0], np.float32).tobytes()}
+    put(msgpack.packb(wire))
+    assert "NaN" in _result(results, 1).error
+    put(encode(command(2, p_p=[0.3, 0.0, 0.0])))
+    assert "outside the workspace box" in _result(results, 2).error
+    put(encode(command(3, speed=3.0)))
+    assert "`speed`" in _result(results, 3).error
+    stale = command(4)
+    stale.t = time.time_ns() - int(10e9)
+    put(encode(stale))
+    assert "stale" in _result(results, 4).error
+    fresh = command(4)
+    fresh.t = time.time_ns()
+    put(encode(fresh))
+    assert "already seen" in _result(results, 4).error
+    put(b"\xc1 not msgpack")
+    time.sleep(1.0)
+    assert np.allclose(states[-1].tcp, before) and not states[-1].moving  # nothing moved
+    assert proc.poll() is None
+
+
+def test_gateway_folds_on_command_and_the_stop_key_halts_a_move(session, gateway):
+    proc, results, states, _ = gateway
+    ok = command(10)
+    ok.t = time.time_ns()
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(ok))
+    r = _result(results, 10)
+    assert r.ok and r.error == "" and r.duration_s > 0.5, r
+    time.sleep(0.5)
+    assert any(s.moving for s in states) and not states[-1].moving
+    assert np.linalg.norm(states[-1].tcp[:2] - PLACE[:2]) < 0.01  # it ended above the placement point
+    slow = command(11, g_t=[-0.4, -0.1, 0.004], p_p=[-0.6, 0.1, 0.0], speed=0.02)
+    slow.t = time.time_ns()
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(slow))
+    time.sleep(1.5)
+    session.put(keys.robot(RUN, ROBOT, "stop"), encode(RobotStop(robot=ROBOT, reason="test")))
+    t0 = time.monotonic()
+    r = _result(results, 11, timeout=20)
+    assert not r.ok and r.error.startswith("stopped") and time.monotonic() - t0 < 5, r
+
+
+def test_gateway_stops_and_holds_when_its_commander_disappears(session, gateway):
+    proc, results, states, commander = gateway
+    slow = command(20, g_t=[-0.4, -0.1, 0.004], p_p=[-0.6, 0.1, 0.0], speed=0.02)
+    slow.t = time.time_ns()
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(slow))
+    time.sleep(1.5)
+    commander["token"].undeclare()  # the robot actor went away mid-move
+    r = _result(results, 20, timeout=20)
+    assert not r.ok and r.error.startswith("stopped"), r
+    later = command(21)
+    later.t = time.time_ns()
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(later))
+    assert "no commander" in _result(results, 21).error
+    commander["token"] = declare_presence(session, RUN, "robot", "test")
+    time.sleep(0.5)
+    again = command(22)
+    again.t = time.time_ns()
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(again))
+    assert _result(results, 22).ok
