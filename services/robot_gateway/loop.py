@@ -36,6 +36,13 @@ log = logging.getLogger(__name__)
 
 def make_driver(s: GatewaySettings):
     """The driver the settings name, with what it needs closed at the end."""
+    if s.driver == "ur5e":
+        from common.robot.ur5e import UR5eDriver
+
+        if not s.ur_host or not s.rg2_host:
+            raise ValueError("the ur5e driver needs --ur-host (the robot) and --rg2-host (the Compute Box)")
+        driver = UR5eDriver(s.ur_host, gripper_host=s.rg2_host)
+        return driver, driver.close
     from common.robot.sim import SimDriver
     from common.sim.env import ClothEnv
 

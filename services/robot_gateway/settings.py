@@ -15,8 +15,11 @@ _LIMITS = SafetyLimits()
 class GatewaySettings(Settings):
     run: str = "default"
     robot: str = Field("ur5e", description="Robot id: robot/<robot>/{command,result,state,stop}.")
-    driver: Literal["sim"] = Field("sim", description="sim: a PyBullet cloth world with the UR5e behind the "
-                                   "ur_rtde-shaped driver interface.")
+    driver: Literal["sim", "ur5e"] = Field("sim", description="sim: a PyBullet cloth world with the UR5e behind "
+                                           "the ur_rtde-shaped driver interface; ur5e: the real arm (ur_rtde) "
+                                           "and its RG2 (Modbus TCP).")
+    ur_host: str = Field("", description="ur5e driver: the robot's address (RTDE).")
+    rg2_host: str = Field("", description="ur5e driver: the OnRobot Compute Box's address (Modbus TCP, port 502).")
     task: str = Field("diagonal-fold", description="The sim driver's cloth task (its start pose).")
     seed: int = Field(0, description="The sim driver's start pose.")
     box_low: tuple[float, float, float] = Field(_LIMITS.box_low, description="Workspace box, low corner (m, base frame).")
