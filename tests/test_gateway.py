@@ -99,7 +99,7 @@ def test_gateway_folds_on_command_and_the_stop_key_halts_a_move(session, gateway
     assert r.ok and r.error == "" and r.duration_s > 0.5, r
     time.sleep(0.5)
     assert any(s.moving for s in states) and not states[-1].moving
-    assert np.linalg.norm(states[-1].tcp[:2] - PLACE[:2]) < 0.01  # it ended above the placement point
+    assert np.linalg.norm(states[-1].tcp[:3] - [-0.15, 0.0, 0.40]) < 0.01  # it waits out of the camera's view
     slow = command(11, g_t=[-0.4, -0.1, 0.004], p_p=[-0.6, 0.1, 0.0], speed=0.02)
     slow.t = time.time_ns()
     session.put(keys.robot(RUN, ROBOT, "command"), encode(slow))

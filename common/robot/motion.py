@@ -34,6 +34,9 @@ class MotionConfig:
     arc_points: int = 24
     blend: float = 0.02
     """Blend radius between the arc's waypoints (m): one smooth carry, not twelve stops."""
+    retreat: tuple[float, float, float] | None = None
+    """Where the tool goes after each action (out of the camera's view, so that the next frame shows the
+    cloth whole); None: it stays above the placement point."""
     grasp_retries: int = 3
     retry_step: float = 0.002
     """The paper's thin-cloth rule: lower the grasp by this much when a grip closed on nothing."""
@@ -116,6 +119,8 @@ def grasp_place(driver: RobotDriver, g_t: np.ndarray, p_p: np.ndarray, cfg: Moti
         _move_path(driver, path)
         driver.release()
         _move(driver, place + up, cfg, speed)
+        if cfg.retreat is not None:
+            _move(driver, np.asarray(cfg.retreat, float), cfg, speed)
         out.ok = True
     except Stopped as e:
         out.error = f"stopped: {e}"

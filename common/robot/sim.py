@@ -13,6 +13,7 @@ import threading
 import numpy as np
 
 from common.robot.driver import TOOL_DOWN
+from common.sim.camera import SimCamera
 from common.sim.world import ClothWorld
 
 GRIP_REACH_Z = 0.01
@@ -22,8 +23,10 @@ FINGER_GAP = 0.002
 
 
 class SimDriver:
-    def __init__(self, world: ClothWorld) -> None:
-        self.world = world
+    def __init__(self, world: ClothWorld, env=None) -> None:
+        """``env``: the `ClothEnv` the world belongs to, for `reset` (a new start state by seed)."""
+        self.world, self.env = world, env
+        self.camera = SimCamera.overhead(world.config)
         self._stop = threading.Event()
         self.protective_stop = False
         self.moving = False
@@ -72,6 +75,18 @@ class SimDriver:
 
     def settle(self, seconds: float = 0.25) -> None:
         self.world.settle(seconds)
+
+    def reset(self, seed: int) -> None:
+        """A new episode's cloth (the env's start state for ``seed``); only a simulated cell can do this."""
+        if self.env is None:
+            raise RuntimeError("this SimDriver was made without its env: it cannot reset the cloth")
+        self.env.reset(seed=seed)
+        self.world = self.env.world
+
+    def frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """(RGB, depth in mm) of the overhead camera, with the arm drawn over the cloth."""
+        w = self.world
+        return self.camera.render(w.nodes(), w.faces, w.arm_points())
 
     # --- state ------------------------------------------------------------------------------------
 

@@ -3,7 +3,7 @@
 PyBullet's renderers draw no soft bodies (TinyRenderer and EGL both give zero cloth pixels), so the
 camera rasterises the scene itself: the table plane analytically per pixel (neutral grey, depth from
 the ray–plane intersection), then the cloth mesh's triangles with a z-buffer, flat-shaded red as in
-the paper. Frames follow OpenCV: x right, y down, z forward; ``T_base_cam`` maps camera coordinates
+the paper, then (optionally) the arm's links and the gripper as thick segments over it. Frames follow OpenCV: x right, y down, z forward; ``T_base_cam`` maps camera coordinates
 to the robot base frame. Depth is 16-bit in millimetres (0 = no return).
 """
 
@@ -16,6 +16,8 @@ import numpy as np
 
 CLOTH_RGB = np.array([200.0, 28.0, 32.0])
 TABLE_RGB = np.array([178.0, 176.0, 170.0])
+ARM_RGB = np.array([90.0, 150.0, 200.0])
+GRIPPER_RGB = np.array([40.0, 40.0, 44.0])
 LIGHT = np.array([0.25, -0.35, 1.0]) / np.linalg.norm([0.25, -0.35, 1.0])
 DEPTH_SCALE = 0.001
 """Metres per depth unit."""
@@ -73,8 +75,11 @@ class SimCamera:
         rgb, depth = self._table_cache
         return rgb.copy(), depth.copy()
 
-    def render(self, nodes: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(RGB uint8 (H, W, 3), depth uint16 (H, W) in mm) of the table with the cloth on it."""
+    def render(self, nodes: np.ndarray, faces: np.ndarray,
+               arm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(RGB uint8 (H, W, 3), depth uint16 (H, W) in mm) of the table with the cloth on it, and the
+        arm over it when ``arm`` (points from the fingertips to the base, `ClothWorld.arm_points`) is
+        given: the gripper and links hide what lies under them, as in a real cell."""
         rgb, zbuf = self._table()
         zbuf[zbuf == 0] = np.inf
         uv, z = self.project(nodes)
@@ -104,9 +109,30 @@ class SimCamera:
             ys, xs, depth = ys[closer], xs[closer], depth[closer]
             patch[ys, xs] = depth
             rgb[y0 + ys, x0 + xs] = CLOTH_RGB * intensity[f]
+        if arm is not None:
+            self._draw_arm(rgb, zbuf, np.asarray(arm, float))
         zbuf[~np.isfinite(zbuf)] = 0
         depth_mm = np.clip(np.round(zbuf / DEPTH_SCALE), 0, 65535).astype(np.uint16)
         return rgb.astype(np.uint8), depth_mm
+
+    def _draw_arm(self, rgb: np.ndarray, zbuf: np.ndarray, points: np.ndarray) -> None:
+        """Links as thick segments (the RG2 4 cm wide, the UR5e's links 7 cm), nearer than what is behind them."""
+        uv, z = self.project(points)
+        f = self.K[0, 0]
+        for i in range(len(points) - 1):
+            if z[i] <= 0.05 or z[i + 1] <= 0.05:
+                continue
+            radius_m = 0.02 if i == 0 else 0.035
+            width = max(int(round(2 * f * radius_m / max(min(z[i], z[i + 1]), 0.05))), 1)
+            mask = np.zeros(zbuf.shape, np.uint8)
+            cv2.line(mask, tuple(np.round(uv[i]).astype(int)), tuple(np.round(uv[i + 1]).astype(int)), 1, width)
+            ys, xs = np.nonzero(mask)
+            if ys.size == 0:
+                continue
+            depth = float(min(z[i], z[i + 1]))  # the link's near end: above everything on the table
+            closer = depth < zbuf[ys, xs]
+            zbuf[ys[closer], xs[closer]] = depth
+            rgb[ys[closer], xs[closer]] = ARM_RGB if i else GRIPPER_RGB
 
 
 def _interpolate_depth(tri_uv: np.ndarray, tri_z: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:

@@ -190,6 +190,15 @@ class ClothWorld:
         return np.asarray(self.pb.getLinkState(self.arm.body, self.arm.tcp_link,
                                                computeForwardKinematics=True)[4])
 
+    def arm_points(self) -> np.ndarray:
+        """World positions (M, 3) along the arm from the fingertips up to the base: what a camera above
+        the table sees of it (the simulated camera draws them over the cloth)."""
+        pb, arm = self.pb, self.arm
+        links = [arm.tcp_link, arm.flange_link] + [j for j in reversed(arm.joints)]
+        pts = [np.asarray(pb.getLinkState(arm.body, link, computeForwardKinematics=True)[4]) for link in links]
+        pts.append(np.asarray(pb.getBasePositionAndOrientation(arm.body)[0]))
+        return np.stack(pts)
+
     def joint_positions(self) -> np.ndarray:
         return np.array([self.pb.getJointState(self.arm.body, j)[0] for j in self.arm.joints])
 

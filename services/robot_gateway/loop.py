@@ -25,7 +25,9 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
-from common.bus.messages import MessageError, RobotCommand, RobotResult, RobotState, RobotStop, decode
+from common.bus.messages import (CameraFrame, CameraInfo, MessageError, RobotCommand, RobotResult, RobotState,
+                                 RobotStop, decode)
+from common.perception.frames import encode_color, encode_depth
 from common.bus.pubsub import LatestSender, ReliableSender
 from common.robot.motion import MotionConfig, grasp_place
 from common.robot.safety import CommandChecker
@@ -48,7 +50,7 @@ def make_driver(s: GatewaySettings):
 
     env = ClothEnv(s.task)
     env.reset(seed=s.seed)
-    return SimDriver(env.world), env.close
+    return SimDriver(env.world, env), env.close
 
 
 def _pose_state(robot: str, driver, moving: bool) -> RobotState:
@@ -62,15 +64,47 @@ def _pose_state(robot: str, driver, moving: bool) -> RobotState:
                       moving=moving)
 
 
+class SimFrames:
+    """The simulated camera's frames on ``camera/<cam>/{color,depth,info}`` (DROP: the newest wins);
+    colour and depth of one frame carry the same ``seq``."""
+
+    def __init__(self, session: zenoh.Session, s: GatewaySettings) -> None:
+        self.cam, self.period = s.camera, 1.0 / max(s.camera_hz, 0.1)
+        self.color = LatestSender(session, keys.camera(s.run, s.camera, "color"))
+        self.depth = LatestSender(session, keys.camera(s.run, s.camera, "depth"))
+        self.info = LatestSender(session, keys.camera(s.run, s.camera, "info"))
+        self.last = 0.0
+
+    def due(self) -> bool:
+        return time.monotonic() - self.last >= self.period
+
+    def publish(self, driver) -> None:
+        rgb, depth = driver.frames()
+        h, w = depth.shape
+        cam = driver.camera
+        self.info.put(CameraInfo(cam=self.cam, width=w, height=h, K=np.asarray(cam.K, np.float64), D=np.zeros(5),
+                                 T_base_cam=np.asarray(cam.T_base_cam, np.float64)))
+        self.color.put(CameraFrame(cam=self.cam, stream="color", format="png", width=w, height=h,
+                                   data=encode_color(rgb)))
+        self.depth.put(CameraFrame(cam=self.cam, stream="depth", format="png", width=w, height=h,
+                                   data=encode_depth(depth), depth_scale=0.001))
+        self.last = time.monotonic()
+
+    def close(self) -> None:
+        for pub in (self.color, self.depth, self.info):
+            pub.close()
+
+
 def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
     driver, close_driver = make_driver(s)
     checker = CommandChecker(s.limits())
-    motion = MotionConfig(speed=s.speed)
+    motion = MotionConfig(speed=s.speed, retreat=s.retreat)
     session = open_session()
     counts = {"commands": 0, "ok": 0, "refused": 0, "failed": 0, "stops": 0, "undecodable": 0}
     results = ReliableSender(session, keys.robot(s.run, s.robot, "result"))
     state_pub = LatestSender(session, keys.robot(s.run, s.robot, "state"))
-    work: queue.Queue[RobotCommand | None] = queue.Queue()
+    work: queue.Queue[tuple | None] = queue.Queue()
+    camera = SimFrames(session, s) if hasattr(driver, "frames") else None
     moving = threading.Event()
     lock = threading.Lock()  # the driver is used by the worker, the state loop and the stop handler
 
@@ -106,7 +140,15 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             counts["refused"] += 1
             answer(cmd.command_id, False, why)
             return
-        work.put(cmd)
+        work.put(("command", cmd))
+
+    def on_reset(query: zenoh.Query) -> None:
+        try:
+            seed = int(dict(query.parameters).get("seed", s.seed))
+        except (TypeError, ValueError):
+            query.reply_err(b"seed must be an integer")
+            return
+        work.put(("reset", query, seed))
 
     def on_stop(sample: zenoh.Sample) -> None:
         try:
@@ -144,19 +186,32 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         def moveL(self, *args, **kwargs) -> bool:
             done = driver.moveL(*args, **kwargs)
             last["state"] = _pose_state(s.robot, driver, True)
+            if camera is not None:
+                camera.publish(driver)
             return done
 
     def worker() -> None:
         while True:
-            cmd = work.get()
-            if cmd is None:
+            item = work.get()
+            if item is None:
                 return
+            if item[0] == "reset":
+                _, query, seed = item
+                with lock:
+                    driver.reset(seed)
+                    camera.publish(driver)
+                query.reply(keys.robot(s.run, s.robot, "reset"), f'{{"ok": true, "seed": {seed}}}'.encode())
+                log.info("cloth reset to the start state of seed %d", seed)
+                continue
+            cmd = item[1]
             moving.set()
             try:
                 with lock:
                     result = grasp_place(Recording(), cmd.g_t.astype(float), cmd.p_p.astype(float), motion, cmd.speed)
                     if result.ok and hasattr(driver, "settle"):
                         driver.settle(0.25)
+                    if camera is not None:
+                        camera.publish(driver)
             except Exception as e:  # a driver failure must answer, not kill the gateway
                 log.exception("command %d failed", cmd.command_id)
                 result = None
@@ -172,6 +227,8 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
     thread.start()
     subs = [session.declare_subscriber(keys.robot(s.run, s.robot, "command"), on_command),
             session.declare_subscriber(keys.robot(s.run, s.robot, "stop"), on_stop)]
+    if hasattr(driver, "reset"):
+        subs.append(session.declare_queryable(keys.robot(s.run, s.robot, "reset"), on_reset))
     metrics = MetricsPublisher(session, s.run, "gateway", s.robot)
     config = ConfigAnnouncement(session, s.run, "gateway", s.robot, s.model_dump(mode="json"))
     token = declare_presence(session, s.run, "gateway", s.robot)  # alive = listening
@@ -181,6 +238,8 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             if not moving.is_set() and lock.acquire(blocking=False):  # during a move the worker owns the driver
                 try:
                     last["state"] = _pose_state(s.robot, driver, False)
+                    if camera is not None and camera.due():
+                        camera.publish(driver)
                 finally:
                     lock.release()
             state = last.get("state")
@@ -197,6 +256,8 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             sub.undeclare()
         results.close()
         state_pub.close()
+        if camera is not None:
+            camera.close()
         watcher.close()
         metrics.close()
         config.close()

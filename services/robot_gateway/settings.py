@@ -29,6 +29,11 @@ class GatewaySettings(Settings):
     speed: float = Field(0.2, description="Tool speed of an action that names none (m/s).")
     command_timeout: float = Field(_LIMITS.timeout_s, description="Commands older than this are refused (s).")
     state_hz: float = Field(10.0, description="How often robot/<robot>/state is put.")
+    retreat: tuple[float, float, float] | None = Field(
+        (-0.15, 0.0, 0.40), description="Where the tool waits between actions, out of the camera's view (m, base "
+        "frame); the default clears the simulated overhead camera: measure yours.")
+    camera: str = Field("top", description="sim driver: the camera id of its frames (camera/<camera>/…).")
+    camera_hz: float = Field(5.0, description="sim driver: frames per second while idle (and after every move).")
     commander: str = Field("robot", description="Liveliness kind of the commanding process (the robot actor): "
                            "when the last one leaves during a move, the gateway stops and holds.")
 
