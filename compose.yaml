@@ -112,8 +112,56 @@ services:
       learner:
         condition: service_started
 
-  # Profile `real` (docker compose --profile real up): the robot gateway and the camera perception
-  # service join here, against the same router, with the cell's TLS router configuration.
+  # Profile `real` (docker compose --profile real up): a robot cell on the same bus. As written it is
+  # the dry run: the simulated UR5e (its overhead camera on the bus) folds with the learner's policy.
+  # For a real cell (docs/real-robot.md): HGCR_DRIVER=ur5e with HGCR_UR_HOST / HGCR_RG2_HOST on the
+  # gateway, HGCR_SOURCE=realsense with the camera pose file and the USB device on perception,
+  # HGCR_RESET=operator on the robot actor, and every service on the cell's TLS router (`hgcr secure init`:
+  # ZENOH_CONNECT=tls/…, ZENOH_USER, ZENOH_PASSWORD_FILE, ZENOH_TLS_ROOT_CA from a mounted secrets folder).
+  robot_gateway:
+    <<: *service
+    profiles: [real]
+    command: ["gateway"]
+    environment:
+      <<: *env
+      HGCR_ROBOT: ur5e
+      HGCR_DRIVER: sim
+      HGCR_CAMERA: top
+    stop_grace_period: 30s
+
+  perception:
+    <<: *service
+    profiles: [real]
+    command: ["perception"]
+    environment:
+      <<: *env
+      HGCR_CAMERA: top
+      HGCR_ROBOT: ur5e
+      HGCR_SOURCE: bus
+    # a RealSense: HGCR_SOURCE=realsense, HGCR_CAMERA_POSE=/data/cell/top.json, and
+    # devices: ["/dev/bus/usb:/dev/bus/usb"]
+
+  robot_actor:
+    <<: *service
+    profiles: [real]
+    command: ["actor"]
+    environment:
+      <<: *env
+      HGCR_ENV: robot
+      HGCR_ROBOT: ur5e
+      HGCR_CAMERA: top
+      HGCR_RESET: sim
+      HGCR_POLICY: learned
+      HGCR_TEST_EVERY: "5"
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      learner:
+        condition: service_started
+      robot_gateway:
+        condition: service_started
+      perception:
+        condition: service_started
 
 volumes:
   logs:

@@ -340,6 +340,14 @@ def gateway_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
+@app.command("perception", **SERVICE)
+def perception_cmd(ctx: typer.Context) -> None:
+    """Service: camera frames → the task's state s_t on perception/<cam>/state; `hgcr perception --help`."""
+    from services.perception.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
 @app.command("nmpc-demo", **SERVICE)
 def nmpc_demo_cmd(ctx: typer.Context) -> None:
     """Service: NMPC demonstrations streamed to the learner (source demo); `hgcr nmpc-demo --help`."""

@@ -36,7 +36,8 @@ def test_every_service_has_a_command_an_image_and_only_env_configuration():
     for name, svc in services.items():
         if name == "zenoh":
             continue
-        assert svc["image"] == "hgcr:latest" and svc["command"][0] in ("recorder", "learner", "actor", "nmpc-demo")
+        assert svc["image"] == "hgcr:latest" and svc["command"][0] in (
+            "recorder", "learner", "actor", "nmpc-demo", "gateway", "perception")
         assert len(svc["command"]) == 1, f"{name}: configure through environment variables, not flags"
         assert svc["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
         assert svc["environment"]["OMP_NUM_THREADS"] == "1" and "RUST_LOG" in svc["environment"]

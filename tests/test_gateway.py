@@ -28,11 +28,12 @@ def command(cid: int, g_t=CORNER, p_p=PLACE, **over) -> RobotCommand:
 
 @pytest.fixture
 def gateway(session, child_env):
-    proc = subprocess.Popen([PYTHON, "-m", "services.robot_gateway", "--run", RUN, "--robot", ROBOT, "--json"],
+    proc = subprocess.Popen([PYTHON, "-m", "services.robot_gateway", "--run", RUN, "--robot", ROBOT, "--worker", "gw-0",
+                             "--json"],
                             cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     watcher = PresenceWatcher(session, RUN)
     try:
-        assert watcher.wait_for(lambda alive: f"gateway/{ROBOT}" in alive, 90), "the gateway did not come up"
+        assert watcher.wait_for(lambda alive: "gateway/gw-0" in alive, 90), "the gateway did not come up"
     finally:
         watcher.close()
     results: queue.Queue[RobotResult] = queue.Queue()

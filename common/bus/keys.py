@@ -103,6 +103,11 @@ def perception_state(run: str, cam: str) -> str:
     return f"{run_prefix(run)}/perception/{_chunk('camera', cam)}/state"
 
 
+def perception_detect(run: str, cam: str) -> str:
+    """Queryable of the perception service: detect and number the endpoints afresh (an episode's start)."""
+    return f"{run_prefix(run)}/perception/{_chunk('camera', cam)}/detect"
+
+
 def robot(run: str, name: str, channel: str) -> str:
     return f"{run_prefix(run)}/robot/{_chunk('robot', name)}/{_one_of('channel', channel, ROBOT_CHANNELS)}"
 

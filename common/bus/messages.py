@@ -407,6 +407,9 @@ class PerceptionState(Message, tag="perception_state"):
     state: np.ndarray
     endpoints: np.ndarray
     f_t: float
+    placed: int = -1
+    """Id of the last robot command whose placement this state includes (taken from a frame after its
+    result): a robot actor waits for the state of its own command."""
 
     ARRAYS = {"state": ArraySpec(F32, (None,)), "endpoints": ArraySpec(F32, (None, 3))}
     FINITE = ("f_t",)

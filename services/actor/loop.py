@@ -23,6 +23,7 @@ from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
 from common.workers import episode_seed
+from services.actor.robot_env import RobotEnv
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
@@ -88,12 +89,17 @@ def fetch_latest(session: zenoh.Session, run: str, holder: PolicyHolder, timeout
 def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     """Run episodes until ``stop`` is set or ``settings.episodes`` are done; returns counters."""
     s = settings
-    source = "demo" if s.policy == "oracle" else "actor"
+    if s.env == "robot" and s.policy == "oracle":
+        raise ValueError("the scripted oracle reads the simulator's mesh: it cannot drive a robot (--env robot)")
+    source = "robot" if s.env == "robot" else "demo" if s.policy == "oracle" else "actor"
     session = open_session()
     token = declare_presence(session, s.run, source, s.worker)
     config = ConfigAnnouncement(session, s.run, source, s.worker, s.model_dump(mode="json"))
-    env = ClothEnv(s.task, s.mode, clip_actions=True,
-                   sim=replace(SimConfig.for_task(s.task), self_collision=s.sim_self_collision))
+    if s.env == "robot":
+        env = RobotEnv(session, s.run, s.task, s.mode, s.robot, s.camera, s.reset, s.reset_wait)
+    else:
+        env = ClothEnv(s.task, s.mode, clip_actions=True,
+                       sim=replace(SimConfig.for_task(s.task), self_collision=s.sim_self_collision))
     holder = PolicyHolder(s.task, episode_seed(s.seed, s.worker, -1))
     inbox = None
     transitions = ReliableSender(session, keys.transitions(s.run, source, s.worker), window=s.window)
@@ -103,7 +109,12 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     counts: dict[str, Any] = {"source": source, "transitions": 0, "episodes": 0, "test_episodes": 0, "last_return": 0.0, "last_test_reward": 0.0,
               "policy_version": -1, "sim_errors": 0}
     try:
-        if s.policy == "learned":
+        if s.policy == "checkpoint":
+            if s.checkpoint is None:
+                raise ValueError("--policy checkpoint needs --checkpoint PATH")
+            holder.policy = Policy.from_checkpoint(s.checkpoint, s.task, seed=holder.seed)
+            log.info("actor %s acts with %s (weights version %d)", s.worker, s.checkpoint, holder.version)
+        elif s.policy == "learned":
             inbox = Inbox(session, keys.weights(s.run), on_message=holder.offer, kind=Weights)
             deadline = time.monotonic() + s.weights_timeout
             while not holder.ready.is_set() and not stop.is_set():
@@ -125,7 +136,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
 
         n = 0
         while not stop.is_set() and (s.episodes == 0 or n < s.episodes):
-            test = s.policy == "learned" and s.test_every > 0 and n % s.test_every == s.test_every - 1
+            test = s.policy != "oracle" and s.test_every > 0 and n % s.test_every == s.test_every - 1
             if s.policy == "oracle":
                 policy, version = (lambda e, st, t: oracle_action(e, t)), POLICY_SCRIPTED
             else:

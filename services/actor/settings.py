@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
@@ -17,8 +18,18 @@ class ActorSettings(Settings):
     mode: Literal["simple", "challenging"] = "simple"
     worker: str = Field(default_factory=lambda: default_worker(),
                         description="Worker id: the last part of this actor's keys (default: host name and pid).")
-    policy: Literal["learned", "oracle"] = Field(
-        "learned", description="learned: the learner's weights; oracle: scripted demonstrations (source demo).")
+    policy: Literal["learned", "oracle", "checkpoint"] = Field(
+        "learned", description="learned: the learner's weights; oracle: scripted demonstrations (source demo); "
+        "checkpoint: a fixed policy from --checkpoint (evaluation).")
+    checkpoint: Path | None = Field(None, description="checkpoint policy: a checkpoint of `hgcr train` or the learner.")
+    env: Literal["sim", "robot"] = Field("sim", description="sim: a PyBullet cloth env in this process; robot: "
+                                         "actions to the gateway of --robot, states from perception of --camera "
+                                         "(source robot).")
+    robot: str = Field("ur5e", description="robot env: the gateway's robot id.")
+    camera: str = Field("top", description="robot env: the perception service's camera id.")
+    reset: Literal["sim", "operator"] = Field("sim", description="robot env: how a new episode's cloth is laid "
+                                              "out: by the sim driver (robot/<robot>/reset), or by a person.")
+    reset_wait: float = Field(30.0, description="robot env, operator reset: seconds to lay out the cloth.")
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
     episodes: int = Field(0, description="Stop after this many episodes (0: until stopped).")
     test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")

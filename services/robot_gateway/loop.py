@@ -143,12 +143,20 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         work.put(("command", cmd))
 
     def on_reset(query: zenoh.Query) -> None:
+        """A new start state, answered in the callback (a query is answered before its callback returns)."""
         try:
             seed = int(dict(query.parameters).get("seed", s.seed))
         except (TypeError, ValueError):
             query.reply_err(b"seed must be an integer")
             return
-        work.put(("reset", query, seed))
+        if moving.is_set():
+            query.reply_err(b"the robot is moving: reset between actions")
+            return
+        with lock:
+            driver.reset(seed)
+            camera.publish(driver)
+        log.info("cloth reset to the start state of seed %d", seed)
+        query.reply(keys.robot(s.run, s.robot, "reset"), f'{{"ok": true, "seed": {seed}}}'.encode())
 
     def on_stop(sample: zenoh.Sample) -> None:
         try:
@@ -195,14 +203,6 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             item = work.get()
             if item is None:
                 return
-            if item[0] == "reset":
-                _, query, seed = item
-                with lock:
-                    driver.reset(seed)
-                    camera.publish(driver)
-                query.reply(keys.robot(s.run, s.robot, "reset"), f'{{"ok": true, "seed": {seed}}}'.encode())
-                log.info("cloth reset to the start state of seed %d", seed)
-                continue
             cmd = item[1]
             moving.set()
             try:
@@ -229,9 +229,9 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             session.declare_subscriber(keys.robot(s.run, s.robot, "stop"), on_stop)]
     if hasattr(driver, "reset"):
         subs.append(session.declare_queryable(keys.robot(s.run, s.robot, "reset"), on_reset))
-    metrics = MetricsPublisher(session, s.run, "gateway", s.robot)
-    config = ConfigAnnouncement(session, s.run, "gateway", s.robot, s.model_dump(mode="json"))
-    token = declare_presence(session, s.run, "gateway", s.robot)  # alive = listening
+    metrics = MetricsPublisher(session, s.run, "gateway", s.worker)
+    config = ConfigAnnouncement(session, s.run, "gateway", s.worker, s.model_dump(mode="json"))
+    token = declare_presence(session, s.run, "gateway", s.worker)  # alive = listening
     period = 1.0 / max(s.state_hz, 0.1)
     try:
         while not stop.wait(period):

@@ -8,12 +8,15 @@ from pydantic import Field
 
 from common.robot.safety import SafetyLimits
 from common.settings import Settings
+from common.workers import default_worker
 
 _LIMITS = SafetyLimits()
 
 
 class GatewaySettings(Settings):
     run: str = "default"
+    worker: str = Field(default_factory=lambda: default_worker(),
+                        description="Worker id of this gateway (its liveliness token and metrics).")
     robot: str = Field("ur5e", description="Robot id: robot/<robot>/{command,result,state,stop}.")
     driver: Literal["sim", "ur5e"] = Field("sim", description="sim: a PyBullet cloth world with the UR5e behind "
                                            "the ur_rtde-shaped driver interface; ur5e: the real arm (ur_rtde) "

@@ -1,0 +1,149 @@
+"""The robot as an env: each action goes to the gateway, the next state comes from perception.
+
+It has the ClothEnv interface the actor's rollout uses (``reset(seed)``, ``step(action)`` with
+``e_t``, ``f_t``, ``advanced`` in the info), and computes rewards from the perceived states with the
+task's definition. ``reset``: a simulated cell is put back to the seed's start state through
+``robot/<robot>/reset``; a real one waits ``reset_wait`` seconds for the operator. Then perception is
+asked to detect and number the endpoints afresh.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.bus import keys
+from common.bus.messages import MessageError, PerceptionState, RobotCommand, RobotResult, decode
+from common.bus.pubsub import LatestSender
+from common.tasks import DELTA_MAX, task_spec, workspace_box
+
+log = logging.getLogger(__name__)
+
+
+class RobotEnvError(RuntimeError):
+    """The gateway or perception did not answer; the text names which and what was awaited."""
+
+
+class RobotEnv:
+    def __init__(self, session: zenoh.Session, run: str, task: str, mode: str, robot: str, camera: str,
+                 reset: str = "sim", reset_wait: float = 30.0, result_timeout: float = 120.0,
+                 state_timeout: float = 20.0) -> None:
+        self.session, self.run, self.robot, self.camera = session, run, robot, camera
+        self.task, self.mode, self.spec = task, mode, task_spec(task)
+        self.t_max = self.spec.max_actions(mode)
+        self.reset_mode, self.reset_wait = reset, reset_wait
+        self.result_timeout, self.state_timeout = result_timeout, state_timeout
+        self.workspace = workspace_box()
+        self._commands = LatestSender(session, keys.robot(run, robot, "command"))
+        self._command_id = time.time_ns() // 1_000_000  # above any id an earlier actor used
+        self._results: queue.Queue[RobotResult] = queue.Queue()
+        self._states: queue.Queue[PerceptionState] = queue.Queue()
+        self._subs = [
+            session.declare_subscriber(keys.robot(run, robot, "result"), self._on(RobotResult, self._results)),
+            session.declare_subscriber(keys.perception_state(run, camera), self._on(PerceptionState, self._states))]
+        self._state: np.ndarray | None = None
+        self._t = 0
+
+    @staticmethod
+    def _on(kind, q: queue.Queue):
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                q.put(decode(sample.payload.to_bytes(), kind))
+            except MessageError as e:
+                log.warning("bad %s: %s", kind.__name__, e)
+        return handler
+
+    def endpoints(self, state: np.ndarray | None = None) -> np.ndarray:
+        return self.spec.endpoints_of(self._state if state is None else state)
+
+    def _query(self, key: str, params: str = "", timeout: float = 30.0) -> bytes:
+        for reply in self.session.get(f"{key}?{params}" if params else key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            raise RobotEnvError(f"{key} answered with an error: {reply.err.payload.to_bytes()!r}")
+        raise RobotEnvError(f"no answer on {key} within {timeout:.0f} s: is that service up?")
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if self.reset_mode == "sim":
+            self._query(keys.robot(self.run, self.robot, "reset"), f"seed={int(seed or 0)}")
+        else:
+            log.info("reset the cloth for the next episode: %.0f s", self.reset_wait)
+            time.sleep(self.reset_wait)
+        msg = decode(self._query(keys.perception_detect(self.run, self.camera), timeout=self.state_timeout),
+                     PerceptionState)
+        self._state, self._t = msg.state.astype(np.float32), 0
+        while not self._states.empty():  # states older than this one
+            self._states.get_nowait()
+        return self._state.copy(), {"e_t": self.spec.error(self._state), "f_t": msg.f_t, "state_source": "camera"}
+
+    def _clip(self, action: dict[str, Any]) -> tuple[int, np.ndarray, np.ndarray]:
+        lo, hi = self.workspace
+        p_g = int(action["p_g"])
+        if not 0 <= p_g < self.spec.endpoints:
+            raise ValueError(f"action `p_g` = {p_g} is not an endpoint index")
+        delta = np.clip(np.asarray(action["delta"], np.float64), -DELTA_MAX, DELTA_MAX)
+        p_p = np.clip(np.asarray(action["p_p"], np.float64), lo, hi)
+        if not (np.isfinite(delta).all() and np.isfinite(p_p).all()):
+            raise ValueError("action holds NaN or inf")
+        return p_g, delta, p_p
+
+    def step(self, action: dict[str, Any]):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        p_g, delta, p_p = self._clip(action)
+        lo, hi = self.workspace
+        g_t = np.clip(self.endpoints()[p_g] + delta, lo, hi)
+        e_prev, f_prev = self.spec.error(self._state), self.spec.f_of(self._state)
+        self._command_id += 1
+        cid = self._command_id
+        self._commands.put(RobotCommand(robot=self.robot, command_id=cid, task=self.task, p_g=p_g,
+                                        delta=delta.astype(np.float32), g_t=g_t.astype(np.float32),
+                                        p_p=p_p.astype(np.float32), policy_version=-1))
+        result = self._await_result(cid)
+        self._t += 1
+        info: dict[str, Any] = {"g_t": g_t, "command_id": cid}
+        if not result.ok:
+            info.update(error=f"robot: {result.error}", e_t=e_prev, f_t=f_prev, advanced=False)
+            return self._state.copy(), 0.0, False, True, info  # truncated: the episode cannot go on
+        state = self._await_state(cid)
+        self._state = state.state.astype(np.float32)
+        e_t, f_t = self.spec.error(self._state), float(state.f_t)
+        done = self._t >= self.t_max
+        r = self.spec.reward(done, e_prev, e_t, f_prev, f_t)
+        info.update(e_t=e_t, f_t=f_t, advanced=self.spec.advanced(e_prev, e_t, f_prev, f_t))
+        return self._state.copy(), float(r), done, False, info
+
+    def _await_result(self, cid: int) -> RobotResult:
+        deadline = time.monotonic() + self.result_timeout
+        while time.monotonic() < deadline:
+            try:
+                r = self._results.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if r.command_id == cid:
+                return r
+        raise RobotEnvError(f"no result for command {cid} on {keys.robot(self.run, self.robot, 'result')} "
+                            f"within {self.result_timeout:.0f} s: is the gateway up?")
+
+    def _await_state(self, cid: int) -> PerceptionState:
+        """The first perceived state that includes command ``cid``'s placement (a frame after its result)."""
+        deadline = time.monotonic() + self.state_timeout
+        while time.monotonic() < deadline:
+            try:
+                msg = self._states.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if msg.placed >= cid:
+                return msg
+        raise RobotEnvError(f"no state on {keys.perception_state(self.run, self.camera)} after the action within "
+                            f"{self.state_timeout:.0f} s: is perception up?")
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._commands.close()
