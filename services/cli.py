@@ -19,6 +19,8 @@ app.add_typer(sim, name="sim")
 nmpc = typer.Typer(help="NMPC demonstrations on the spring-mass model, executed in the cloth env.",
                    no_args_is_help=True)
 app.add_typer(nmpc, name="nmpc")
+real = typer.Typer(help="The real-run path: a robot cell on the bus.", no_args_is_help=True)
+app.add_typer(real, name="real")
 secure = typer.Typer(help="A real cell's bus: TLS, user/password, access control.", no_args_is_help=True)
 app.add_typer(secure, name="secure")
 logcmd = typer.Typer(help="MCAP logs: inspect, verify, repair.", no_args_is_help=True)
@@ -286,6 +288,24 @@ def log_export(src: Path = typer.Argument(..., help="An MCAP log of this project
     from services.commands import logs
 
     _run_tool(lambda: logs.export_foxglove(src, foxglove), json_out, "log export")
+
+
+@real.command("dry-run")
+def real_dry_run(
+    checkpoint: Path = typer.Option(..., help="A policy checkpoint (hgcr train's checkpoint.pt, or learner.pt)."),
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    episodes: int = typer.Option(5, min=1, help="Robot episodes (each a test episode)."),
+    seed: int = typer.Option(0, help="Root seed of the start states."),
+    out: Path = typer.Option(Path("runs/dry-run"), help="Logs, process logs, dry_run.json."),
+    listen: str = typer.Option("tcp/127.0.0.1:7447", help="Where the embedded router listens."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """The whole real path with the simulated UR5e (gateway → camera → perception → robot actor), then the
+    same policy in the plain env on the same start states: rewards side by side, transitions counted."""
+    from services.commands import dryrun
+
+    _check_task(task)
+    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen), json_out, "real dry-run")
 
 
 @secure.command("init")

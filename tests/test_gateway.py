@@ -130,3 +130,30 @@ def test_gateway_stops_and_holds_when_its_commander_disappears(session, gateway)
     again.t = time.time_ns()
     session.put(keys.robot(RUN, ROBOT, "command"), encode(again))
     assert _result(results, 22).ok
+
+
+@pytest.mark.slow
+def test_the_real_path_with_the_sim_driver_runs_by_one_command(tmp_path):
+    """`hgcr real dry-run`: gateway (sim driver) → camera frames → perception → robot actor acting with a
+    checkpoint; every robot transition reaches the learner and the log, every process exits 0."""
+    import json
+
+    import torch
+
+    from common.algo.hgcr import HGCRConfig, HGCRDDPG
+    from common.bus.router import free_tcp_endpoint
+    from common.tasks import task_spec
+
+    spec = task_spec("diagonal-fold")
+    agent = HGCRDDPG(1, spec.state_dim, spec.endpoints, spec.action_scale(), HGCRConfig(depth=2))
+    agent.selector.add(np.zeros(13), 0)
+    agent.fit_grasp()
+    torch.save({"agent": agent.state_dict(), "task": "diagonal-fold"}, tmp_path / "policy.pt")
+    out = subprocess.run([PYTHON, "-m", "services.cli", "real", "dry-run", "--checkpoint", str(tmp_path / "policy.pt"),
+                          "--episodes", "2", "--out", str(tmp_path / "run"), "--listen", free_tcp_endpoint(), "--json"],
+                         cwd=REPO, capture_output=True, text=True, timeout=400)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(r["exit_codes"].values()) == {0}, r["exit_codes"]
+    assert len(r["robot_path_rewards"]) == len(r["plain_env_rewards"]) == 2
+    assert r["robot_transitions_sent"] == r["received"] == r["recorded"] >= 2 and r["missing"] == 0

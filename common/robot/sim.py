@@ -3,7 +3,8 @@
 moveL drives the end effector along the line at the requested speed, one control step of the world
 at a time (the cloth simulated at 240 Hz, the arm's IK at 60 Hz); a stopL from another thread ends
 the move at the next step. grip() closes on the cloth node nearest the fingers if there is one
-within the grasp radius and 1 cm below or at the fingers, and reports an empty grip otherwise.
+within the grasp radius and 1 cm of the fingers' height (the fingers then close on that node, as the
+simulator's primitive grasps), and reports an empty grip otherwise.
 """
 
 from __future__ import annotations
@@ -108,6 +109,9 @@ class SimDriver:
         node = w.pick_node(fingers, nodes)
         if node is None or not (fingers[2] - GRIP_REACH_Z <= nodes[node, 2] <= fingers[2] + GRIP_REACH_Z):
             return False
+        # the cloth between the fingers is the mesh node nearest them: the fingers close on it (as the
+        # simulator's own primitive grasps), so that it travels at the tool point and lands at p_p
+        w.approach(nodes[node])
         w.grasp(node)
         return True
 

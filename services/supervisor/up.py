@@ -58,6 +58,10 @@ class UpConfig:
     """``--scale SERVICE=N``, as docker compose takes it (over actors / demo_workers)."""
     env: list[str] = field(default_factory=list)
     """``[SERVICE:]NAME=VALUE`` variables over the compose file's (every service without SERVICE)."""
+    profiles: tuple[str, ...] = ()
+    """Compose profiles to run as well (``real``: the robot cell's services)."""
+    until: tuple[str, ...] = ()
+    """Services whose processes ending ends the run (e.g. a robot actor with a number of episodes)."""
 
 
 def plan(c: UpConfig) -> list[Proc]:
@@ -97,7 +101,7 @@ def plan(c: UpConfig) -> list[Proc]:
         if not sep or not name:
             raise ValueError(f"--env {item!r}: expected [SERVICE:]NAME=VALUE")
         env.setdefault(target, {})[name] = value
-    profiles = ("oracle",) if c.demos == "oracle" else ()
+    profiles = (("oracle",) if c.demos == "oracle" else ()) + tuple(c.profiles)
     return topology.plan(compose, endpoint=c.listen, out=c.out, run=c.run, scale=scale, profiles=profiles, env=env)
 
 
@@ -204,6 +208,8 @@ def up(c: UpConfig) -> dict[str, Any]:
                     history.append((elapsed, learner))
                 live.update(Group(status_table(snapshot, procs), bar))
                 if c.duration and elapsed >= c.duration:
+                    break
+                if c.until and all(p.popen.poll() is not None for p in procs if p.service in c.until):
                     break
                 if any(p.popen.poll() is not None for p in procs if p.service in needed):
                     console.log("[red]a service the others depend on exited; stopping the run[/red] "

@@ -1,0 +1,68 @@
+"""`hgcr real dry-run`: the whole real path with the simulated UR5e, and the same policy in the plain env.
+
+The compose topology's `real` profile (robot gateway with the sim driver, perception on its camera
+frames, a robot actor) runs with the recorder and the learner against an embedded router; the robot
+actor acts with a checkpoint's policy, every episode a test episode. The same policy then acts in the
+plain simulated env (ground-truth states) on the same start states, and the two sets of final
+rewards are compared; the learner's counts of the robot's transitions and the log are checked for gaps.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+from typing import Any
+
+from common.algo.policy import Policy
+from common.sim.env import ClothEnv
+from common.workers import episode_seed
+from services.supervisor.up import UpConfig, up
+
+ROBOT_ACTOR = "robot_actor-0"
+
+
+def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int) -> list[float]:
+    """The policy's final rewards in the plain env on the robot actor's start states."""
+    policy = Policy.from_checkpoint(checkpoint, task)
+    env = ClothEnv(task)
+    out = []
+    try:
+        for n in range(episodes):
+            state, _ = env.reset(seed=episode_seed(seed, ROBOT_ACTOR, n))
+            done = truncated = False
+            r = 0.0
+            while not (done or truncated):
+                state, r, done, truncated, _ = env.step(policy.act(state, explore=False))
+            out.append(float(r))
+    finally:
+        env.close()
+    return out
+
+
+def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0,
+            listen: str = "tcp/127.0.0.1:7447") -> dict[str, Any]:
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
+    Policy.from_checkpoint(checkpoint, task)  # refuse a wrong checkpoint before anything starts
+    config = UpConfig(task=task, seed=seed, out=out, run="dryrun", listen=listen, actors=0, demo_workers=0,
+                      profiles=("real",), until=("robot_actor",), env=[
+                          "robot_actor:HGCR_POLICY=checkpoint", f"robot_actor:HGCR_CHECKPOINT={checkpoint.resolve()}",
+                          f"robot_actor:HGCR_EPISODES={episodes}", "robot_actor:HGCR_TEST_EVERY=1"])
+    run = up(config)
+    robot = run["test_rewards"]
+    plain = plain_env_rewards(checkpoint, task, seed, episodes)
+    diffs = [abs(a - b) for a, b in zip(robot, plain)]
+    key = f"hgcr/dryrun/transitions/robot/{ROBOT_ACTOR}"
+    result = {
+        "task": task, "episodes": episodes, "robot_path_rewards": [round(x, 2) for x in robot],
+        "plain_env_rewards": [round(x, 2) for x in plain],
+        "max_abs_difference": round(max(diffs), 2) if diffs else None,
+        "mean_robot": round(statistics.fmean(robot), 2) if robot else None,
+        "mean_plain": round(statistics.fmean(plain), 2),
+        "robot_transitions_sent": run["sent"].get(key, 0), "received": run["received"].get(key, 0),
+        "recorded": run["recorded"].get(key, 0), "missing": run["missing"], "exit_codes": run["exit_codes"],
+        "logs": run["logs"], "process_logs": run["process_logs"],
+    }
+    (out / "dry_run.json").write_text(json.dumps(result, indent=1))
+    return result
