@@ -157,3 +157,16 @@ def test_the_real_path_with_the_sim_driver_runs_by_one_command(tmp_path):
     assert set(r["exit_codes"].values()) == {0}, r["exit_codes"]
     assert len(r["robot_path_rewards"]) == len(r["plain_env_rewards"]) == 2
     assert r["robot_transitions_sent"] == r["received"] == r["recorded"] >= 2 and r["missing"] == 0
+    # the camera frames are in the log too, and the mcap source of the perception service reads them back
+    from services.perception.sources import McapSource, SourceError
+
+    source = McapSource(r["logs"][0], "dryrun", "top")
+    frame = source.read()
+    assert frame.rgb.shape == (480, 640, 3) and frame.depth.dtype == np.uint16 and source.model is not None
+    count = 1
+    try:
+        while True:
+            source.read()
+            count += 1
+    except SourceError as e:
+        assert "no more camera frames" in str(e) and count > 2

@@ -43,12 +43,32 @@ class Frame:
     t_ns: int
 
 
+class FramePairs:
+    """Colour and depth messages of one frame (same ``seq``) joined into a `Frame`; a half whose other
+    half never comes is forgotten after a few frames."""
+
+    def __init__(self) -> None:
+        self._parts: dict[int, dict[str, CameraFrame]] = {}
+
+    def add(self, msg: CameraFrame) -> Frame | None:
+        parts = self._parts.setdefault(msg.seq, {})
+        parts[msg.stream] = msg
+        if len(parts) < 2:
+            for old in [seq for seq in self._parts if seq < msg.seq - 8]:
+                del self._parts[old]
+            return None
+        del self._parts[msg.seq]
+        c, d = parts["color"], parts["depth"]
+        return Frame(msg.seq, decode_color(c.data, c.width, c.height), decode_depth(d.data, d.width, d.height),
+                     max(c.t, d.t))
+
+
 class BusSource:
     def __init__(self, session: zenoh.Session, run: str, cam: str) -> None:
         self.cam = cam
         self.model: CameraModel | None = None
         self.bad = 0
-        self._parts: dict[int, dict[str, CameraFrame]] = {}
+        self._pairs = FramePairs()
         self._frames: queue.Queue[Frame] = queue.Queue(maxsize=4)
         self._lock = threading.Lock()
         self._subs = [session.declare_subscriber(keys.camera(run, cam, "info"), self._on_info),
@@ -71,21 +91,14 @@ class BusSource:
             self.bad += 1
             log.warning("bad camera frame: %s", e)
             return
-        with self._lock:
-            parts = self._parts.setdefault(msg.seq, {})
-            parts[msg.stream] = msg
-            if len(parts) < 2:
-                for old in [s for s in self._parts if s < msg.seq - 8]:  # a half that never got its pair
-                    del self._parts[old]
-                return
-            del self._parts[msg.seq]
         try:
-            c, d = parts["color"], parts["depth"]
-            frame = Frame(msg.seq, decode_color(c.data, c.width, c.height), decode_depth(d.data, d.width, d.height),
-                          max(c.t, d.t))
+            with self._lock:
+                frame = self._pairs.add(msg)
         except FrameError as e:
             self.bad += 1
             log.warning("camera frame %d skipped: %s", msg.seq, e)
+            return
+        if frame is None:
             return
         try:
             self._frames.put_nowait(frame)
@@ -181,7 +194,7 @@ class McapSource:
             raise SourceError(f"log {path} does not exist")
         self._it = iter(LogReader(path, f"hgcr/*/camera/{cam}/**"))
         self.model: CameraModel | None = None
-        self._parts: dict[int, dict[str, CameraFrame]] = {}
+        self._pairs = FramePairs()
 
     def read(self, timeout: float = 5.0) -> Frame:
         for m in self._it:
@@ -192,16 +205,13 @@ class McapSource:
             if isinstance(msg, CameraInfo):
                 self.model = CameraModel(msg.K, msg.T_base_cam, msg.width, msg.height, msg.D)
                 continue
-            parts = self._parts.setdefault(msg.seq, {})
-            parts[msg.stream] = msg
-            if len(parts) == 2:
-                del self._parts[msg.seq]
-                c, d = parts["color"], parts["depth"]
-                try:
-                    return Frame(msg.seq, decode_color(c.data, c.width, c.height),
-                                 decode_depth(d.data, d.width, d.height), max(c.t, d.t))
-                except FrameError as e:
-                    log.warning("logged frame %d skipped: %s", msg.seq, e)
+            try:
+                frame = self._pairs.add(msg)
+            except FrameError as e:
+                log.warning("logged frame %d skipped: %s", msg.seq, e)
+                continue
+            if frame is not None:
+                return frame
         raise SourceError("the log has no more camera frames")
 
     def close(self) -> None:
