@@ -100,7 +100,7 @@ def test_services_started_in_the_wrong_order_still_run_losslessly(tmp_path):
     time.sleep(8.0)
     results = {}
     with EmbeddedRouter(endpoint):
-        time.sleep(55)
+        time.sleep(35)
         for p in procs[::-1]:  # workers first, recorder last
             proc = running[p.name]
             if proc.poll() is None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from itertools import combinations
 
 import cv2
@@ -167,3 +168,62 @@ def test_shape_completion_scores_targets_and_refuses_bad_outlines():
         completion(np.zeros((2, 2)), "flatten")
     with pytest.raises(ValueError, match="unknown task"):
         target_shape("juggle")
+
+
+def test_tracking_through_a_fold_seen_with_the_arm_over_the_cloth():
+    """Frames along the gateway's motion on the simulated UR5e, the arm and gripper drawn over the cloth
+    (hiding part of it): none is tracked while the robot moves; after the place every corner keeps its
+    identity, nearest its own mesh corner, within 2 cm."""
+    from common.perception.endpoints import NoCloth
+    from common.robot.motion import MotionConfig, grasp_place
+    from common.robot.sim import SimDriver
+    from services.perception.loop import Perceiver
+
+    env = ClothEnv("diagonal-fold")
+    try:
+        state, _ = env.reset(seed=0)
+        driver = SimDriver(env.world, env)
+        cam = driver.camera
+        model = CameraModel(cam.K, cam.T_base_cam, cam.width, cam.height)
+        perceiver = Perceiver("diagonal-fold")
+        seen, hidden = [], 0
+
+        class Filming:
+            def __getattr__(self, name):
+                return getattr(driver, name)
+
+            def moveL(self, *args, **kwargs):
+                done = driver.moveL(*args, **kwargs)
+                nonlocal hidden
+                rgb, depth = driver.frames()
+                try:
+                    seen.append(perceiver.frame(rgb, depth, model, time.time_ns()))
+                except NoCloth:
+                    hidden += 1
+                return done
+
+        rgb, depth = driver.frames()
+        first, _ = perceiver.frame(rgb, depth, model, time.time_ns())
+        assert np.linalg.norm(first.endpoints - env.endpoints(state), axis=1).max() < 0.005
+        action = oracle_action(env, 0)
+        g_t = env.endpoints(state)[0] + action["delta"]
+        perceiver.begin_move()  # the service does this when the command arrives
+        result = grasp_place(Filming(), g_t, action["p_p"], MotionConfig(retreat=(-0.15, 0.0, 0.4)))
+        assert result.ok, result
+        driver.settle(0.25)
+        perceiver.placed(0, np.asarray(action["p_p"]), 1, time.time_ns())
+        time.sleep(0.001)
+        rgb, depth = driver.frames()
+        last, _ = perceiver.frame(rgb, depth, model, time.time_ns())
+        truth, _ = env.measure()
+        ends = env.endpoints(truth)
+        err = np.linalg.norm(last.endpoints - ends, axis=1)
+        assert err.max() < 0.02, np.round(err, 4)
+        for i in range(4):  # each perceived corner is nearest its own mesh corner: no swap
+            others = [j for j in range(4) if j != i and np.linalg.norm(ends[j] - ends[i]) > 0.05]
+            assert all(np.linalg.norm(last.endpoints[i] - ends[i]) < np.linalg.norm(last.endpoints[i] - ends[j])
+                       for j in others)
+        # frames during the move were taken (some with the cloth hidden) and none was tracked
+        assert perceiver.last_placed == 1 and hidden + len(seen) > 3 and all(x is None for x in seen)
+    finally:
+        env.close()

@@ -1,7 +1,9 @@
 """The perception service: camera frames → s_t on ``perception/<cam>/state``, one per usable frame.
 
-Folds keep their corners' identities from frame to frame (LK tracking, `common.perception`); when the
-watched robot reports a successful action (``robot/<robot>/result``), the grasped point takes that
+Folds keep their corners' identities from frame to frame (LK tracking, `common.perception`). While the
+watched robot executes a command, frames are not tracked (the moving layer would drag the points under
+it along, measured: p3 3.6 cm off after a diagonal fold); the first frame after its result
+(``robot/<robot>/result``) is tracked from the last one before, and the grasped point takes that
 command's placement point. ``perception/<cam>/detect`` (a queryable) starts over: the next frame is
 detected and numbered afresh (the start of an episode) and the query is answered with its state.
 Flattening is detected afresh in every frame. A frame without a cloth in view (the arm over it) is
@@ -65,7 +67,14 @@ class Perceiver:
         self.placements: list[tuple[int, np.ndarray, int, int]] = []
         """(p_g, p_p, command id, result time): applied to the first frame taken after the result."""
         self.last_placed = -1
+        self.moving = False
+        """Between a robot command and its result: frames are not tracked (the moving layer would drag
+        the points under it along); the next frame after the result is tracked from the last one before."""
         self._lock = threading.Lock()
+
+    def begin_move(self) -> None:
+        with self._lock:
+            self.moving = True
 
     def placed(self, p_g: int, p_p: np.ndarray, command_id: int, result_ns: int) -> None:
         with self._lock:
@@ -75,13 +84,18 @@ class Perceiver:
         with self._lock:
             due = [p for p in self.placements if p[3] < frame_ns]
             self.placements = [p for p in self.placements if p[3] >= frame_ns]
+            if due:
+                self.moving = False
         return due
 
     def frame(self, rgb: np.ndarray, depth: np.ndarray, model: CameraModel, frame_ns: int):
+        """(state, fresh) of a frame, or None for a frame taken while the robot moves."""
         if self.builder is None or self.builder.camera is not model:
             self.builder = StateBuilder(self.spec, model)
-        fresh = not self.started or self.renumber.is_set() or self.spec.name == "flatten"
         due = self._due(frame_ns)
+        fresh = not self.started or self.renumber.is_set() or self.spec.name == "flatten"
+        if self.moving and not fresh:
+            return None
         if fresh:
             seen = self.builder.measure(rgb, depth)
             self.renumber.clear()
@@ -113,6 +127,7 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
         except MessageError:
             return
         commands[cmd.command_id] = cmd
+        perceiver.begin_move()
         for old in [c for c in commands if c < cmd.command_id - 50]:
             del commands[old]
 
@@ -170,11 +185,15 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
                 continue  # the bus source's intrinsics have not come yet
             counts["frames"] += 1
             try:
-                seen, fresh = perceiver.frame(frame.rgb, frame.depth, model, frame.t_ns or time.time_ns())
+                got = perceiver.frame(frame.rgb, frame.depth, model, frame.t_ns or time.time_ns())
             except NoCloth as e:
                 counts["no_cloth"] += 1
                 log.debug("frame %d: %s", frame.seq, e)
                 continue
+            if got is None:
+                counts["during_moves"] = counts.get("during_moves", 0) + 1
+                continue
+            seen, fresh = got
             msg = PerceptionState(cam=s.camera, task=s.task, frame_seq=frame.seq, state=seen.state,
                                   endpoints=seen.endpoints.astype(np.float32), f_t=float(seen.f_t),
                                   placed=perceiver.last_placed)
