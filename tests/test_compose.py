@@ -10,14 +10,14 @@ import yaml
 
 from conftest import REPO
 
-SCHEMA = REPO.parent / "shared" / "schemas" / "compose-spec.json"
+SCHEMA = REPO / "tests" / "data" / "compose-spec.json"
+"""The Compose Specification's schema (tests/data/README.md says where it comes from)."""
 
 
 def compose():
     return yaml.safe_load((REPO / "compose.yaml").read_text())
 
 
-@pytest.mark.skipif(not SCHEMA.is_file(), reason=f"{SCHEMA} is not present")
 def test_compose_file_follows_the_compose_spec():
     jsonschema.validate(compose(), json.loads(SCHEMA.read_text()))
 
