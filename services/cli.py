@@ -308,6 +308,32 @@ def real_dry_run(
     _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen), json_out, "real dry-run")
 
 
+@app.command("calibrate")
+def calibrate_cmd(
+    out: Path = typer.Option(..., help="Where the camera pose file goes (read by `hgcr perception --camera-pose`)."),
+    run: str = typer.Option("default", help="The run the gateway and the camera are on."),
+    robot: str = typer.Option("ur5e", help="The gateway's robot id."),
+    camera: str = typer.Option("top", help="The camera id (camera/<camera>/… on the bus)."),
+    poses: int = typer.Option(12, min=3, help="Calibration poses."),
+    centre: tuple[float, float, float] = typer.Option((-0.35, 0.0, 0.35), help="Where the poses are centred (m)."),
+    tilt: float = typer.Option(0.6, min=0.05, help="Largest tilt of a pose from tool-down (rad)."),
+    inner: tuple[int, int] = typer.Option((7, 5), help="Inner corners of the chessboard (columns rows)."),
+    square: float = typer.Option(0.025, min=0.001, help="Side of a chessboard square (m)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Eye-to-hand calibration: the robot shows the board on its flange to the camera from several poses;
+    cv2.calibrateHandEye gives the camera's pose in the robot base frame, with its residual."""
+    from services.commands import calibrate as cal
+
+    def go():
+        try:
+            return cal.calibrate(run, robot, camera, out, poses, centre, tilt, inner, square)
+        except RuntimeError as e:
+            raise ValueError(str(e)) from None
+
+    _run_tool(go, json_out, "calibrate")
+
+
 @secure.command("init")
 def secure_init(
     folder: Path = typer.Argument(..., help="A new, empty folder for the cell's keys and configuration."),

@@ -170,3 +170,31 @@ def test_the_real_path_with_the_sim_driver_runs_by_one_command(tmp_path):
             count += 1
     except SourceError as e:
         assert "no more camera frames" in str(e) and count > 2
+
+
+@pytest.mark.slow
+def test_calibrate_through_the_gateway_finds_the_simulated_cameras_pose(session, child_env, tmp_path):
+    """`hgcr calibrate` against the sim driver with a chessboard on its flange: the board is seen from
+    12 poses and cv2.calibrateHandEye recovers the overhead camera's known pose."""
+    import json
+
+    gw = subprocess.Popen([PYTHON, "-m", "services.robot_gateway", "--run", "cal", "--worker", "gw-cal",
+                           "--board", "true"], cwd=REPO, env=child_env, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+    try:
+        watcher = PresenceWatcher(session, "cal")
+        assert watcher.wait_for(lambda alive: "gateway/gw-cal" in alive, 90)
+        watcher.close()
+        out = subprocess.run([PYTHON, "-m", "services.cli", "calibrate", "--run", "cal", "--out",
+                              str(tmp_path / "top.json"), "--json"], cwd=REPO, env=child_env, capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-3000:]
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        assert r["used"] >= 8 and r["residual_mm"] < 3 and r["error_vs_camera_info_mm"] < 8, r
+        assert r["error_vs_camera_info_deg"] < 1.0
+        from common.perception.handeye import read_camera_pose
+
+        assert read_camera_pose(tmp_path / "top.json").shape == (4, 4)
+    finally:
+        gw.terminate()
+        gw.wait(60)

@@ -116,6 +116,8 @@ STRATEGIES = {
     m.CameraFrame: camera_frames(), m.CameraInfo: camera_infos(), m.PerceptionState: perception_states(),
     m.RobotCommand: robot_commands(), m.RobotResult: robot_results(), m.RobotState: robot_states(),
     m.Ack: st.builds(lambda r, i: m.Ack(receiver=r, ingested=i), name, st.integers(-1, 2**40)),
+    m.RobotMove: st.builds(lambda r, c, pose: m.RobotMove(robot=r, command_id=c, pose=pose), name,
+                           st.integers(0, 2**40), arr((6,), np.float64)),
     m.RobotStop: st.builds(lambda r, why: m.RobotStop(robot=r, reason=why), name, st.text(max_size=40)),
     m.RunConfig: st.builds(lambda s, w, v: m.RunConfig(service=s, worker=w, values=v), name, name,
                            st.dictionaries(name, st.text(max_size=40), max_size=4)),
@@ -244,6 +246,7 @@ SAMPLES = [
     m.RobotResult(robot="ur5e", command_id=1, ok=False, duration_s=3.2, error="protective stop"),
     m.RobotState(robot="ur5e", q=np.zeros(6), tcp=np.zeros(7), gripper=0.05, moving=False),
     m.RobotStop(robot="ur5e", reason="operator"),
+    m.RobotMove(robot="ur5e", command_id=3, pose=np.array([-0.35, 0.0, 0.35, np.pi, 0.0, 0.0]), speed=0.1),
 ]
 
 

@@ -453,6 +453,23 @@ class RobotCommand(Message, tag="robot_command"):
         _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
 
 
+class RobotMove(Message, tag="robot_move"):
+    """Move the tool to ``pose`` = (x, y, z, rx, ry, rz), metres and axis-angle, robot base frame (the
+    poses of a calibration); checked like a command, answered on ``result``."""
+
+    robot: str
+    command_id: int
+    pose: np.ndarray
+    speed: float | None = None
+    acceleration: float | None = None
+
+    ARRAYS = {"pose": ArraySpec(F64, (6,))}
+    NAMES = ("robot",)
+
+    def check(self) -> None:
+        _check_range("command_id", self.command_id, 0)
+
+
 class RobotResult(Message, tag="robot_result"):
     """Outcome of one RobotCommand."""
 
@@ -499,11 +516,11 @@ class RobotStop(Message, tag="robot_stop"):
 
 KINDS: tuple[type[Message], ...] = (
     Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
-    RobotCommand, RobotResult, RobotState, RobotStop,
+    RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
 )
 AnyMessage = Union[
     Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
-    RobotCommand, RobotResult, RobotState, RobotStop,
+    RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
 ]
 
 # --- codec ---------------------------------------------------------------------------------------
@@ -577,7 +594,7 @@ _FAMILY_KINDS: dict[str, type[Message]] = {
     "perception": PerceptionState,
 }
 _ROBOT_KINDS: dict[str, type[Message]] = {
-    "command": RobotCommand, "result": RobotResult, "state": RobotState, "stop": RobotStop,
+    "command": RobotCommand, "move": RobotMove, "result": RobotResult, "state": RobotState, "stop": RobotStop,
 }
 
 

@@ -29,6 +29,8 @@ SERVICE_USERS = ("learner", "robot-actor", "actor", "demo", "recorder", "gateway
 
 EVERYONE_PUTS = ("transitions/**", "episodes/**", "metrics/**", "config/**", "camera/**", "perception/**",
                  "robot/*/result", "robot/*/state", "robot/*/stop")
+"""What every authenticated user may put. `robot/*/command` and `robot/*/move` (calibration poses) are
+the robot actor's only; `weights` and `acks/**` the learner's only."""
 
 
 def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-actor") -> dict:
@@ -53,7 +55,7 @@ def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-ac
              "messages": ["put", "declare_queryable", "reply"],
              "key_exprs": [f"{run}weights", f"{run}weights/latest", f"{run}acks/**"]},
             {"id": "robot-command", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-             "key_exprs": [f"{run}robot/*/command"]},
+             "key_exprs": [f"{run}robot/*/command", f"{run}robot/*/move"]},
         ],
         "subjects": [{"id": "everyone", "usernames": list(users)},
                      {"id": "learner", "usernames": [learner]},

@@ -10,10 +10,10 @@ simulator's primitive grasps), and reports an empty grip otherwise.
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.robot.driver import TOOL_DOWN
 from common.sim.camera import SimCamera
 from common.sim.world import ClothWorld
 
@@ -23,10 +23,54 @@ FINGER_GAP = 0.002
 """Width the fingers report when they closed on the cloth (its thickness)."""
 
 
+def rotvec_to_quat(r) -> np.ndarray:
+    r = np.asarray(r, float)
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    return np.concatenate([r / angle * np.sin(angle / 2), [np.cos(angle / 2)]])
+
+
+def quat_to_rotvec(q) -> np.ndarray:
+    q = np.asarray(q, float) / np.linalg.norm(q)
+    if q[3] < 0:
+        q = -q
+    angle = 2 * np.arccos(np.clip(q[3], -1.0, 1.0))
+    s = np.sqrt(max(1 - q[3] * q[3], 0.0))
+    return np.zeros(3) if s < 1e-12 else q[:3] / s * angle
+
+
+@dataclass
+class Board:
+    """A chessboard on the flange, as a calibration target: ``inner`` (columns, rows) inner corners of
+    ``square`` metres, at ``T_tcp_target`` from the tool centre point (target z out of the board)."""
+
+    inner: tuple[int, int] = (7, 5)
+    square: float = 0.025
+    T_tcp_target: np.ndarray = field(default_factory=lambda: np.array(
+        [[1, 0, 0, -0.27], [0, 1, 0, -0.05], [0, 0, 1, 0.0], [0, 0, 0, 1.0]]))
+
+    def quads(self, T_base_tcp: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The white board and its black squares as (corners (4, 3), colour) in the base frame."""
+        cols, rows = self.inner
+        T = T_base_tcp @ self.T_tcp_target
+        to_base = lambda pts: np.asarray(pts, float) @ T[:3, :3].T + T[:3, 3]  # noqa: E731
+        q = self.square
+        out = [(to_base([[-2 * q, -2 * q, 0], [(cols + 1) * q, -2 * q, 0], [(cols + 1) * q, (rows + 1) * q, 0],
+                         [-2 * q, (rows + 1) * q, 0]]), np.array([250.0, 250.0, 250.0]))]
+        for i in range(-1, cols):
+            for j in range(-1, rows):
+                if (i + j) % 2 == 0:
+                    sq = np.array([[i, j, 0], [i + 1, j, 0], [i + 1, j + 1, 0], [i, j + 1, 0]], float) * q
+                    out.append((to_base(sq), np.array([10.0, 10.0, 10.0])))
+        return out
+
+
 class SimDriver:
-    def __init__(self, world: ClothWorld, env=None) -> None:
-        """``env``: the `ClothEnv` the world belongs to, for `reset` (a new start state by seed)."""
-        self.world, self.env = world, env
+    def __init__(self, world: ClothWorld, env=None, board: Board | None = None) -> None:
+        """``env``: the `ClothEnv` the world belongs to, for `reset` (a new start state by seed);
+        ``board``: a calibration chessboard on the flange, drawn in the camera's frames."""
+        self.world, self.env, self.board = world, env, board
         self.camera = SimCamera.overhead(world.config)
         self._stop = threading.Event()
         self.protective_stop = False
@@ -41,6 +85,8 @@ class SimDriver:
         w, c = self.world, self.world.config
         self._stop.clear()
         start = np.asarray(w._target, float)
+        last = pose[-1] if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)) else pose
+        orientation = tuple(rotvec_to_quat(last[3:6]).tolist()) if len(last) >= 6 else None
         if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)):  # a path: each row at its speed
             pieces, prev = [], start
             for row in pose:
@@ -63,7 +109,7 @@ class SimDriver:
                     return False
                 w.pb.changeConstraint(w._hold, pos.tolist(), maxForce=100)
                 if k % c.ik_every == 0 or k == len(path) - 1:
-                    w._ik(pos)
+                    w._ik(pos) if orientation is None else w._ik(pos, orientation)
                 w.pb.stepSimulation()
                 w.steps += 1
                 w._target = pos
@@ -85,14 +131,25 @@ class SimDriver:
         self.world = self.env.world
 
     def frames(self) -> tuple[np.ndarray, np.ndarray]:
-        """(RGB, depth in mm) of the overhead camera, with the arm drawn over the cloth."""
+        """(RGB, depth in mm) of the overhead camera, with the arm (and the board, if any) drawn."""
         w = self.world
-        return self.camera.render(w.nodes(), w.faces, w.arm_points())
+        quads = self.board.quads(self.tcp_matrix()) if self.board is not None else None
+        return self.camera.render(w.nodes(), w.faces, w.arm_points(), quads)
+
+    def tcp_matrix(self) -> np.ndarray:
+        import pybullet as p
+
+        pos, quat = self.world.tcp_pose()
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(quat.tolist())).reshape(3, 3)
+        T[:3, 3] = pos
+        return T
 
     # --- state ------------------------------------------------------------------------------------
 
     def getActualTCPPose(self) -> list[float]:
-        return [*self.world.tcp_position().tolist(), *TOOL_DOWN]
+        pos, quat = self.world.tcp_pose()
+        return [*pos.tolist(), *quat_to_rotvec(quat).tolist()]
 
     def getActualQ(self) -> list[float]:
         return self.world.joint_positions().tolist()

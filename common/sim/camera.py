@@ -75,8 +75,8 @@ class SimCamera:
         rgb, depth = self._table_cache
         return rgb.copy(), depth.copy()
 
-    def render(self, nodes: np.ndarray, faces: np.ndarray,
-               arm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def render(self, nodes: np.ndarray, faces: np.ndarray, arm: np.ndarray | None = None,
+               quads: list[tuple[np.ndarray, np.ndarray]] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(RGB uint8 (H, W, 3), depth uint16 (H, W) in mm) of the table with the cloth on it, and the
         arm over it when ``arm`` (points from the fingertips to the base, `ClothWorld.arm_points`) is
         given: the gripper and links hide what lies under them, as in a real cell."""
@@ -111,9 +111,26 @@ class SimCamera:
             rgb[y0 + ys, x0 + xs] = CLOTH_RGB * intensity[f]
         if arm is not None:
             self._draw_arm(rgb, zbuf, np.asarray(arm, float))
+        for corners, colour in quads or ():  # e.g. a calibration board on the flange, drawn in order
+            self._draw_quad(rgb, zbuf, np.asarray(corners, float), np.asarray(colour, float))
         zbuf[~np.isfinite(zbuf)] = 0
         depth_mm = np.clip(np.round(zbuf / DEPTH_SCALE), 0, 65535).astype(np.uint16)
         return rgb.astype(np.uint8), depth_mm
+
+    def _draw_quad(self, rgb: np.ndarray, zbuf: np.ndarray, corners: np.ndarray, colour: np.ndarray) -> None:
+        """A flat quadrilateral (4, 3) in the base frame, over whatever it is not behind (ties drawn)."""
+        uv, z = self.project(corners)
+        if (z <= 0.05).any():
+            return
+        mask = np.zeros(zbuf.shape, np.uint8)
+        cv2.fillConvexPoly(mask, np.round(uv * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
+        ys, xs = np.nonzero(mask)
+        if ys.size == 0:
+            return
+        depth = _interpolate_depth(uv[:3], z[:3], xs, ys)
+        closer = depth <= zbuf[ys, xs] + 1e-4
+        zbuf[ys[closer], xs[closer]] = depth[closer]
+        rgb[ys[closer], xs[closer]] = colour
 
     def _draw_arm(self, rgb: np.ndarray, zbuf: np.ndarray, points: np.ndarray) -> None:
         """Links as thick segments (the RG2 4 cm wide, the UR5e's links 7 cm), nearer than what is behind them."""

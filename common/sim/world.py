@@ -186,6 +186,11 @@ class ClothWorld:
         """Cloth node positions (N, 3) in the base frame."""
         return np.asarray(self.pb.getMeshData(self.cloth, -1, flags=p.MESH_DATA_SIMULATION_MESH)[1])
 
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, quaternion x, y, z, w) of the tool centre point."""
+        state = self.pb.getLinkState(self.arm.body, self.arm.tcp_link, computeForwardKinematics=True)
+        return np.asarray(state[4]), np.asarray(state[5])
+
     def tcp_position(self) -> np.ndarray:
         return np.asarray(self.pb.getLinkState(self.arm.body, self.arm.tcp_link,
                                                computeForwardKinematics=True)[4])
@@ -204,12 +209,13 @@ class ClothWorld:
 
     # --- moving -----------------------------------------------------------------------------------
 
-    def _ik(self, target: np.ndarray) -> float:
-        """Put the arm at the IK solution for ``target``; return the remaining tcp error (m)."""
+    def _ik(self, target: np.ndarray, orientation: tuple[float, ...] = DOWN) -> float:
+        """Put the arm at the IK solution for ``target`` (tool ``orientation``, a quaternion, pointing
+        down by default); return the remaining tcp error (m)."""
         pb, arm = self.pb, self.arm
         err = math.inf
         for _ in range(4):  # PyBullet's IK stops early far from home; restarting from its answer converges
-            q = pb.calculateInverseKinematics(arm.body, arm.tcp_link, target.tolist(), DOWN,
+            q = pb.calculateInverseKinematics(arm.body, arm.tcp_link, target.tolist(), list(orientation),
                                               maxNumIterations=50, residualThreshold=1e-4)
             for j, qj in zip(arm.joints, q):
                 pb.resetJointState(arm.body, j, qj)

@@ -25,8 +25,8 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
-from common.bus.messages import (CameraFrame, CameraInfo, MessageError, RobotCommand, RobotResult, RobotState,
-                                 RobotStop, decode)
+from common.bus.messages import (CameraFrame, CameraInfo, MessageError, RobotCommand, RobotMove, RobotResult,
+                                 RobotState, RobotStop, decode)
 from common.perception.frames import encode_color, encode_depth
 from common.bus.pubsub import LatestSender, ReliableSender
 from common.robot.motion import MotionConfig, grasp_place
@@ -45,12 +45,12 @@ def make_driver(s: GatewaySettings):
             raise ValueError("the ur5e driver needs --ur-host (the robot) and --rg2-host (the Compute Box)")
         driver = UR5eDriver(s.ur_host, gripper_host=s.rg2_host)
         return driver, driver.close
-    from common.robot.sim import SimDriver
+    from common.robot.sim import Board, SimDriver
     from common.sim.env import ClothEnv
 
     env = ClothEnv(s.task)
     env.reset(seed=s.seed)
-    return SimDriver(env.world, env), env.close
+    return SimDriver(env.world, env, board=Board() if s.board else None), env.close
 
 
 def _pose_state(robot: str, driver, moving: bool) -> RobotState:
@@ -142,6 +142,24 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             return
         work.put(("command", cmd))
 
+    def on_move(sample: zenoh.Sample) -> None:
+        counts["commands"] += 1
+        try:
+            msg = decode(sample.payload.to_bytes(), RobotMove)
+        except MessageError as e:
+            counts["refused"] += 1
+            answer(0, False, f"not a valid move: {e}")
+            return
+        why = "" if msg.robot == s.robot else f"move for robot {msg.robot!r}, this gateway drives {s.robot!r}"
+        why = why or checker.check_move(msg.command_id, msg.pose, msg.t, msg.speed, msg.acceleration)
+        if not why and not watcher_ok():
+            why = f"no commander ({s.commander}) is alive: holding"
+        if why:
+            counts["refused"] += 1
+            answer(msg.command_id, False, why)
+            return
+        work.put(("move", msg))
+
     def on_reset(query: zenoh.Query) -> None:
         """A new start state, answered in the callback (a query is answered before its callback returns)."""
         try:
@@ -203,6 +221,23 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             item = work.get()
             if item is None:
                 return
+            if item[0] == "move":
+                msg = item[1]
+                moving.set()
+                start = time.monotonic()
+                try:
+                    with lock:
+                        ok = driver.moveL([float(x) for x in msg.pose], msg.speed or s.speed, msg.acceleration or 0.5)
+                        if camera is not None:
+                            camera.publish(driver)
+                    answer(msg.command_id, bool(ok), "" if ok else "stopped: the move was stopped",
+                           time.monotonic() - start)
+                except Exception as e:  # a driver failure must answer, not kill the gateway
+                    log.exception("move %d failed", msg.command_id)
+                    answer(msg.command_id, False, f"driver error: {e}")
+                finally:
+                    moving.clear()
+                continue
             cmd = item[1]
             moving.set()
             try:
@@ -226,7 +261,8 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
     thread = threading.Thread(target=worker, name="gateway motion", daemon=True)
     thread.start()
     subs = [session.declare_subscriber(keys.robot(s.run, s.robot, "command"), on_command),
-            session.declare_subscriber(keys.robot(s.run, s.robot, "stop"), on_stop)]
+            session.declare_subscriber(keys.robot(s.run, s.robot, "stop"), on_stop),
+            session.declare_subscriber(keys.robot(s.run, s.robot, "move"), on_move)]
     if hasattr(driver, "reset"):
         subs.append(session.declare_queryable(keys.robot(s.run, s.robot, "reset"), on_reset))
     metrics = MetricsPublisher(session, s.run, "gateway", s.worker)

@@ -35,10 +35,14 @@ class GatewaySettings(Settings):
     retreat: tuple[float, float, float] | None = Field(
         (-0.15, 0.0, 0.40), description="Where the tool waits between actions, out of the camera's view (m, base "
         "frame); the default clears the simulated overhead camera: measure yours.")
+    board: bool = Field(False, description="sim driver: a calibration chessboard on the flange (7×5 inner "
+                        "corners, 25 mm squares), drawn in the camera's frames, for `hgcr calibrate`.")
+    move_z_max: float = Field(0.5, description="Highest tool position of a plain move (calibration poses).")
     camera: str = Field("top", description="sim driver: the camera id of its frames (camera/<camera>/…).")
     camera_hz: float = Field(5.0, description="sim driver: frames per second while idle (and after every move).")
     commander: str = Field("robot", description="Liveliness kind of the commanding process (the robot actor): "
                            "when the last one leaves during a move, the gateway stops and holds.")
 
     def limits(self) -> SafetyLimits:
-        return SafetyLimits(self.box_low, self.box_high, self.max_speed, self.max_acceleration, self.command_timeout)
+        return SafetyLimits(self.box_low, self.box_high, self.max_speed, self.max_acceleration, self.command_timeout,
+                            self.move_z_max)
