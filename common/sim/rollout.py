@@ -24,6 +24,8 @@ class EpisodeResult:
     """Wall time of each action."""
     sim_steps: int = 0
     error: str = ""
+    last_info: dict = field(default_factory=dict)
+    """The env's info of the last step (a robot env's ground truth, where a simulated cell gives one)."""
 
 
 def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None = None,
@@ -69,5 +71,5 @@ def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None
     summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=t, ret=float(ret),
                       success=not error and last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
                       policy_version=last.policy_version, test=test)
-    return EpisodeResult(transitions, summary, seconds, steps, error)
+    return EpisodeResult(transitions, summary, seconds, steps, error, dict(info))
 

@@ -106,6 +106,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     episodes = ReliableSender(session, keys.episodes(s.run, source, s.worker))
     metrics = MetricsPublisher(session, s.run, source, s.worker)
     watcher = PresenceWatcher(session, s.run)
+    truth: list[float] = []
     counts: dict[str, Any] = {"source": source, "transitions": 0, "episodes": 0, "test_episodes": 0, "last_return": 0.0, "last_test_reward": 0.0,
               "policy_version": -1, "sim_errors": 0}
     try:
@@ -155,11 +156,13 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             if test:
                 counts["test_episodes"] += 1
                 counts["last_test_reward"] = result.transitions[-1].reward
+                if "true_final_reward" in result.last_info:  # a simulated robot cell: the mesh's verdict too
+                    truth.append(round(result.last_info["true_final_reward"], 3))
             else:
                 counts["last_return"] = result.summary.ret
             metrics.maybe(lambda: {k: v for k, v in counts.items() if k != "source"})
         metrics.maybe({k: v for k, v in counts.items() if k != "source"}, force=True)
-        return counts
+        return counts | ({"true_test_rewards": truth} if truth else {})
     finally:
         transitions.close()
         episodes.close()

@@ -9,6 +9,7 @@ asked to detect and number the endpoints afresh.
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import time
@@ -109,6 +110,7 @@ class RobotEnv:
         info: dict[str, Any] = {"g_t": g_t, "command_id": cid}
         if not result.ok:
             info.update(error=f"robot: {result.error}", e_t=e_prev, f_t=f_prev, advanced=False)
+            self._truth(info)
             return self._state.copy(), 0.0, False, True, info  # truncated: the episode cannot go on
         state = self._await_state(cid)
         self._state = state.state.astype(np.float32)
@@ -116,7 +118,16 @@ class RobotEnv:
         done = self._t >= self.t_max
         r = self.spec.reward(done, e_prev, e_t, f_prev, f_t)
         info.update(e_t=e_t, f_t=f_t, advanced=self.spec.advanced(e_prev, e_t, f_prev, f_t))
+        if done:
+            self._truth(info)
         return self._state.copy(), float(r), done, False, info
+
+    def _truth(self, info: dict[str, Any]) -> None:
+        """At an episode's end, a simulated cell's ground truth: where the cloth really is, its final reward."""
+        if self.reset_mode == "sim":
+            truth = json.loads(self._query(keys.robot(self.run, self.robot, "reset"), "truth"))
+            info["state_mesh"] = np.asarray(truth["state"], np.float32)
+            info["true_final_reward"] = float(truth["final_reward"])
 
     def _await_result(self, cid: int) -> RobotResult:
         deadline = time.monotonic() + self.result_timeout

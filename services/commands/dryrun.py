@@ -5,6 +5,8 @@ frames, a robot actor) runs with the recorder and the learner against an embedde
 actor acts with a checkpoint's policy, every episode a test episode. The same policy then acts in the
 plain simulated env (ground-truth states) on the same start states, and the two sets of final
 rewards are compared; the learner's counts of the robot's transitions and the log are checked for gaps.
+The robot path's rewards come from perceived states, as on a real cell; the sim driver also reports the
+mesh's final reward of each robot episode (`robot_path_true_rewards`), the fold as it really is.
 """
 
 from __future__ import annotations
@@ -51,13 +53,16 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
                           f"robot_actor:HGCR_EPISODES={episodes}", "robot_actor:HGCR_TEST_EVERY=1"])
     run = up(config)
     robot = run["test_rewards"]
+    truth = run["results"].get(ROBOT_ACTOR, {}).get("true_test_rewards", [])
     plain = plain_env_rewards(checkpoint, task, seed, episodes)
     diffs = [abs(a - b) for a, b in zip(robot, plain)]
     key = f"hgcr/dryrun/transitions/robot/{ROBOT_ACTOR}"
     result = {
         "task": task, "episodes": episodes, "robot_path_rewards": [round(x, 2) for x in robot],
         "plain_env_rewards": [round(x, 2) for x in plain],
+        "robot_path_true_rewards": truth,
         "max_abs_difference": round(max(diffs), 2) if diffs else None,
+        "max_abs_difference_true": round(max(abs(a - b) for a, b in zip(truth, plain)), 2) if truth else None,
         "mean_robot": round(statistics.fmean(robot), 2) if robot else None,
         "mean_plain": round(statistics.fmean(plain), 2),
         "robot_transitions_sent": run["sent"].get(key, 0), "received": run["received"].get(key, 0),

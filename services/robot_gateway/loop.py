@@ -11,6 +11,7 @@ and state never wait for a move.
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -161,9 +162,19 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         work.put(("move", msg))
 
     def on_reset(query: zenoh.Query) -> None:
-        """A new start state, answered in the callback (a query is answered before its callback returns)."""
+        """A new start state (``?seed=N``), or with ``?truth`` the cloth's ground-truth state and final
+        reward now (a simulated cell's diagonostic); answered in the callback."""
+        params = dict(query.parameters)
+        if "truth" in params:
+            with lock:
+                state, f_t = driver.env.measure()
+            spec = driver.env.spec_task
+            e_t = spec.error(state)
+            query.reply(keys.robot(s.run, s.robot, "reset"), json.dumps(
+                {"state": state.tolist(), "e_t": e_t, "f_t": f_t, "final_reward": spec.final_reward(e_t, f_t)}).encode())
+            return
         try:
-            seed = int(dict(query.parameters).get("seed", s.seed))
+            seed = int(params.get("seed", s.seed))
         except (TypeError, ValueError):
             query.reply_err(b"seed must be an integer")
             return

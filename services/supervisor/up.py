@@ -253,6 +253,7 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "checkpoint": str(c.out / "checkpoints" / "learner.pt"),
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
         "process_logs": str(c.out / "process-logs"),
+        "results": {p.name: p.result for p in procs if p.service in c.until},
     }
     if result["test_rewards"] or history:
         title = f"hgcr up · {learner.get('task', c.task or '')} · algo {c.algo or '1'} · {len(sent)} senders"
