@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.sim.camera import SimCamera
-from common.sim.world import ClothWorld
+from common.sim.world import DOWN, ClothWorld
 
 GRIP_REACH_Z = 0.01
 """How far below the open fingers a cloth node can be and still be grasped (m)."""
@@ -86,7 +86,7 @@ class SimDriver:
         self._stop.clear()
         start = np.asarray(w._target, float)
         last = pose[-1] if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)) else pose
-        orientation = tuple(rotvec_to_quat(last[3:6]).tolist()) if len(last) >= 6 else None
+        orientation = tuple(rotvec_to_quat(last[3:6]).tolist()) if len(last) >= 6 else DOWN
         if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)):  # a path: each row at its speed
             pieces, prev = [], start
             for row in pose:
@@ -109,7 +109,7 @@ class SimDriver:
                     return False
                 w.pb.changeConstraint(w._hold, pos.tolist(), maxForce=100)
                 if k % c.ik_every == 0 or k == len(path) - 1:
-                    w._ik(pos) if orientation is None else w._ik(pos, orientation)
+                    w._ik(pos, orientation)
                 w.pb.stepSimulation()
                 w.steps += 1
                 w._target = pos

@@ -115,7 +115,7 @@ class Perceiver:
 def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
     session = open_session()
     perceiver = Perceiver(s.task)
-    counts = {"frames": 0, "states": 0, "no_cloth": 0, "source_errors": 0, "placements": 0}
+    counts = {"frames": 0, "states": 0, "no_cloth": 0, "during_moves": 0, "source_errors": 0, "placements": 0}
     out = LatestSender(session, keys.perception_state(s.run, s.camera))
     commands: dict[int, RobotCommand] = {}
     fresh_state: dict[str, Any] = {}
@@ -191,7 +191,7 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
                 log.debug("frame %d: %s", frame.seq, e)
                 continue
             if got is None:
-                counts["during_moves"] = counts.get("during_moves", 0) + 1
+                counts["during_moves"] += 1
                 continue
             seen, fresh = got
             msg = PerceptionState(cam=s.camera, task=s.task, frame_seq=frame.seq, state=seen.state,

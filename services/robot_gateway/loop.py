@@ -115,11 +115,12 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         if not ok:
             log.warning("command %d: %s", command_id, error)
 
-    def on_command(sample: zenoh.Sample) -> None:
+    def admit(sample: zenoh.Sample, kind, what: str, check) -> None:
+        """Decode, check (robot id, the safety checks, a live commander) and queue, or answer why not."""
         payload = sample.payload.to_bytes()
         counts["commands"] += 1
         try:
-            cmd = decode(payload, RobotCommand)
+            msg = decode(payload, kind)
         except MessageError as e:
             counts["undecodable"] += 1
             counts["refused"] += 1
@@ -128,38 +129,25 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
                 cid = int(raw.get("command_id", 0)) if isinstance(raw, dict) else 0
             except Exception:  # not even msgpack: nothing to answer to but the log
                 cid = 0
-            answer(cid, False, f"not a valid command: {e}")
+            answer(cid, False, f"not a valid {what}: {e}")
             return
-        if cmd.robot != s.robot:
-            counts["refused"] += 1
-            answer(cmd.command_id, False, f"command for robot {cmd.robot!r}, this gateway drives {s.robot!r}")
-            return
-        why = checker.check(cmd.command_id, cmd.g_t, cmd.p_p, cmd.t, cmd.speed, cmd.acceleration)
-        if not why and not watcher_ok():
-            why = f"no commander ({s.commander}) is alive: holding"
-        if why:
-            counts["refused"] += 1
-            answer(cmd.command_id, False, why)
-            return
-        work.put(("command", cmd))
-
-    def on_move(sample: zenoh.Sample) -> None:
-        counts["commands"] += 1
-        try:
-            msg = decode(sample.payload.to_bytes(), RobotMove)
-        except MessageError as e:
-            counts["refused"] += 1
-            answer(0, False, f"not a valid move: {e}")
-            return
-        why = "" if msg.robot == s.robot else f"move for robot {msg.robot!r}, this gateway drives {s.robot!r}"
-        why = why or checker.check_move(msg.command_id, msg.pose, msg.t, msg.speed, msg.acceleration)
+        why = "" if msg.robot == s.robot else f"{what} for robot {msg.robot!r}, this gateway drives {s.robot!r}"
+        why = why or check(msg)
         if not why and not watcher_ok():
             why = f"no commander ({s.commander}) is alive: holding"
         if why:
             counts["refused"] += 1
             answer(msg.command_id, False, why)
             return
-        work.put(("move", msg))
+        work.put((what, msg))
+
+    def on_command(sample: zenoh.Sample) -> None:
+        admit(sample, RobotCommand, "command",
+              lambda c: checker.check(c.command_id, c.g_t, c.p_p, c.t, c.speed, c.acceleration))
+
+    def on_move(sample: zenoh.Sample) -> None:
+        admit(sample, RobotMove, "move",
+              lambda m: checker.check_move(m.command_id, m.pose, m.t, m.speed, m.acceleration))
 
     def on_reset(query: zenoh.Query) -> None:
         """A new start state (``?seed=N``), or with ``?truth`` the cloth's ground-truth state and final
