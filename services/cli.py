@@ -25,6 +25,9 @@ secure = typer.Typer(help="A real cell's bus: TLS, user/password, access control
 app.add_typer(secure, name="secure")
 logcmd = typer.Typer(help="MCAP logs: inspect, verify, repair.", no_args_is_help=True)
 app.add_typer(logcmd, name="log")
+experiment = typer.Typer(help="The paper's experiments: a grid of training runs and its report.",
+                         no_args_is_help=True)
+app.add_typer(experiment, name="experiment")
 
 TASK_HELP = "diagonal-fold, axis-fold or flatten"
 
@@ -138,6 +141,7 @@ def train_cmd(
     seed: int = typer.Option(0),
     epochs: int = typer.Option(30, min=0, help="Training epochs after pre-training (20 rounds each)."),
     pretrain_rounds: int = typer.Option(20, min=0, help="M_p: rounds with GABC, sampling D_demo only."),
+    pretrain_test_every: int = typer.Option(5, min=1, help="A test after every this many pre-training rounds."),
     rounds_per_epoch: int = typer.Option(20, min=1),
     updates_per_step: int | None = typer.Option(None, min=1, help="t_n; default 80/40/20 by task."),
     test_episodes: int = typer.Option(10, min=1),
@@ -168,7 +172,8 @@ def train_cmd(
         raise typer.Exit(2) from None
     try:
         result = trainer.run(str(v.code), task, mode, demos, demo_episodes, seed, epochs, out,
-                             pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper)
+                             pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
+                             pretrain_test_every=pretrain_test_every)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -466,6 +471,60 @@ def sim_oracle(
     _check_task(task)
     _check_mode(mode)
     emit(simtools.oracle(task, mode, episodes, seed, out, run), json_out, "sim oracle")
+
+
+@experiment.command("run")
+def experiment_run(
+    grid: Path = typer.Argument(..., help="Grid file (YAML): protocol, demonstrations, blocks of cells."),
+    out: Path = typer.Option(..., "--out", help="Results folder; rerun with the same one to resume."),
+    workers: int | None = typer.Option(None, min=1, help="Cells at once (default: one per CPU core)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Run every unfinished cell of a grid through the reference trainer; resumes where it stopped."""
+    from services.experiment import runner
+
+    try:
+        result = runner.run(grid, out, workers)
+    except (FileNotFoundError, ValueError, RuntimeError, ValidationError) as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    emit(result, json_out, "experiment run")
+    if result["failed"]:
+        raise typer.Exit(1)
+
+
+@experiment.command("report")
+def experiment_report(
+    out: Path = typer.Argument(..., help="A grid's results folder (`hgcr experiment run --out`)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Rebuild report.md (tables, global table, source comparison, reward curves) from DIR alone."""
+    from services.experiment import report
+
+    try:
+        result = report.report(out)
+    except (FileNotFoundError, ValueError) as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    emit(result, json_out, "experiment report")
+
+
+@sim.command("person")
+def sim_person(
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    mode: str = typer.Option("simple", help="simple or challenging"),
+    episodes: int = typer.Option(10, min=1),
+    seed: int = typer.Option(0, help="Episode i starts from seed + i; the placement noise is seeded too."),
+    out: Path | None = typer.Option(None, help="Write the episodes as a demonstration dataset (MCAP)."),
+    run: str = typer.Option("person", help="Run name used in the dataset's keys."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """A person-like demonstrator: grasps chosen by the cloth's pose, placements with a hand's noise."""
+    from services.commands import oracle as simtools
+
+    _check_task(task)
+    _check_mode(mode)
+    emit(simtools.oracle(task, mode, episodes, seed, out, run, style="person"), json_out, "sim person")
 
 
 def main() -> None:

@@ -25,7 +25,9 @@ def learning_panels(lax, qax, x: Sequence[float], rows: Sequence[dict[str, float
     bax = qax.twinx()
     bax.plot(x, [r.get("bc_active", nan) for r in rows], "s--", ms=3, color="tab:gray",
              label="BC active (share of demos)")
+    bax.plot(x, [r.get("demo_share", nan) for r in rows], "^:", ms=3, color="tab:brown",
+             label="D_demo share of batches")
     bax.set_ylim(0, 1.05)
-    bax.set_ylabel("BC active")
+    bax.set_ylabel("share")
     qax.legend(loc="upper left", fontsize=7)
     bax.legend(loc="lower right", fontsize=7)

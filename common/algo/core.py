@@ -13,6 +13,7 @@ driver asks :meth:`Algorithm1.can_update` and calls :meth:`Algorithm1.update` wh
   ``updates ≤ head_start + t_n × agent steps``. ``head_start`` lets a learner run its GABC
   pre-training before any actor has sent anything; the in-process trainer interacts while it
   pre-trains and uses none.
+- Targets soft-update after every update, or (``target_update = "interaction"``) once per t_n updates.
 - Pre-training (GABC, λ_diff = 1, batches from D_demo only) lasts ``pretrain_updates`` updates,
   unless the driver says per update which phase it is in (the trainer counts rounds).
 """
@@ -50,6 +51,7 @@ class UpdateStats:
     bc_active: int = 0
     """Demonstration samples on which the Q filter let BC act."""
     demo_samples: int = 0
+    samples: int = 0
 
     def add(self, losses: Losses, batch: Batch) -> None:
         self.updates += 1
@@ -66,6 +68,7 @@ class UpdateStats:
             self.l_bc += float(losses.l_bc.detach())
         self.bc_active += int(losses.bc_mask.sum())
         self.demo_samples += int(batch.demo.sum())
+        self.samples += len(batch.demo)
 
     def means(self, reward_scale: float = 1.0) -> dict[str, float]:
         """Per-update means; ``q`` in reward units (the critics learn Q × reward_scale)."""
@@ -73,7 +76,8 @@ class UpdateStats:
         return {"loss_critic": self.critic / n, "loss_1step": self.l_1s / n, "loss_nstep": self.l_ns / n,
                 "q_diff": self.q_diff / n, "loss_actor": self.actor / a, "loss_bc": self.l_bc / a,
                 "q_mean": self.q / n / reward_scale, "td_error": self.td / n / reward_scale,
-                "bc_active": self.bc_active / self.demo_samples if self.demo_samples else math.nan}
+                "bc_active": self.bc_active / self.demo_samples if self.demo_samples else math.nan,
+                "demo_share": self.demo_samples / self.samples if self.samples else math.nan}
 
     def reset(self) -> None:
         for name, f in self.__dataclass_fields__.items():
@@ -180,6 +184,8 @@ class Algorithm1:
         losses = self.agent.update(batch, pretrain=pretrain)
         self.buffer.update_priorities(batch.index, losses.td_error.numpy())
         self.stats.add(losses, batch)
+        if self.agent.cfg.target_update == "interaction" and self.agent.updates % max(round(self.t_n), 1) == 0:
+            self.agent.update_targets()  # Algorithm 1, line 25: once per interaction (t_n updates)
         return losses
 
     # --- checkpoints ------------------------------------------------------------------------------

@@ -15,6 +15,12 @@ Rainbow-DDPG:   prioritised replay with importance weights, n-step returns, twin
 
 Actions are handled in normalised form b = (δ, p_p) ∈ [−1, 1]⁶ (tanh output), mapped to metres by
 :class:`common.tasks.ActionScale`; states are standardised with statistics of D_demo.
+
+Units: the critics learn Q̃ = s·Q (s = ``reward_scale``), which scales the TD terms by s², Q_diff and
+−Q by s. The λ's are the paper's, on losses in reward units, so the code weighs the scaled terms
+to keep the paper's balance (s² L_Critic and s × the actor loss; Adam does not see a constant factor):
+                L̃_Critic = λ_1step L̃_1s + λ_nstep L̃_ns + s λ_diff Q̃_diff
+                L̃_actor  = −Q̃_1 + s λ_bc L_bc
 The fast update evaluates both critics on both inputs in one batched pass (EnsembleMLP); the plain
 per-module loop of the same losses is in ``common/algo/naive.py`` for the benchmark and the tests.
 """
@@ -24,7 +30,7 @@ from __future__ import annotations
 import copy
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -52,7 +58,10 @@ class HGCRConfig(BaseModel):
     gamma: float = 0.99
     n_step: int = 3
     tau: float = 0.005
-    """Soft-update rate of the targets, applied after every update."""
+    """Soft-update rate of the targets (at every ``target_update``)."""
+    target_update: Literal["update", "interaction"] = "update"
+    """When the targets move: after every update (TD3), or once per interaction, i.e. after each
+    t_n updates (Algorithm 1, line 25); docs/training.md has both measured."""
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     grasp_lr: float = 1e-3
@@ -62,14 +71,16 @@ class HGCRConfig(BaseModel):
     batch: int = 64
     lambda_1step: float = 1.0
     lambda_nstep: float = 1.0
-    lambda_bc: float = 10.0
-    """Weight of the Q-filtered BC term; 10 reached a test reward of 80 sooner than 1 on the diagonal
-    fold (docs/training.md)."""
+    lambda_bc: float = 1000.0
+    """Weight of the Q-filtered BC term against −Q in reward units (BC on normalised actions b); the
+    paper gives no value (docs/training.md has the measurements behind this one)."""
+    lambda_diff: float = 1.0
+    """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
     """The 100 of Q_diff, in reward units."""
     reward_scale: float = 0.01
-    """The critics learn Q × reward_scale (rewards, and the Q_diff margin, scaled alike), so that the
-    actor's −Q term and its BC term are of one order; 1.0 gives the unscaled losses."""
+    """s: the critics learn Q × s (rewards and the Q_diff margin scaled alike) to keep the networks'
+    outputs near 1; the loss weights compensate, so the λ's keep the paper's meaning."""
     policy_delay: int = 2
     target_noise: float = 0.1
     target_noise_clip: float = 0.2
@@ -241,7 +252,8 @@ class HGCRDDPG:
                       b_pi: torch.Tensor | None = None) -> Losses:
         """L_Critic; ``b_pi`` = μ(s_i, p_g,i) if the caller already has it (the actor step reuses it)."""
         c, n = self.cfg, len(t["r"])
-        lambda_diff = 1.0 if (pretrain and self.variant.gabc) else 0.0
+        # λ_diff in reward units on the scaled Q̃_diff (module docstring: units)
+        lambda_diff = c.reward_scale * c.lambda_diff if (pretrain and self.variant.gabc) else 0.0
         with torch.no_grad():
             # w' = (H(s'), μ'(s', H(s'))) for s_{i+1} and s_{i+n} in one pass; min over Q'_1, Q'_2
             b_next = (self.policy(t["s_next"], t["p_g_next"], target=True) + t["noise"]).clamp(-1, 1)
@@ -268,7 +280,7 @@ class HGCRDDPG:
             b_pi = self.policy(t["s"], t["p_g"])
         q = self.critic(self.critic_in(t["s"], t["p_g"], b_pi).expand(2, -1, -1))[0].squeeze(-1)
         l_bc = bc_loss(b_pi, t["b"], bc_mask)
-        return -q.mean() + self.cfg.lambda_bc * l_bc, l_bc
+        return -q.mean() + self.cfg.reward_scale * self.cfg.lambda_bc * l_bc, l_bc
 
     def grasp_loss(self, t: dict[str, torch.Tensor]) -> torch.Tensor:
         """Cross-entropy of the neural grasp head on the batch's D_grasp samples (Rainbow-DDPG)."""
@@ -300,14 +312,22 @@ class HGCRDDPG:
             self.actor_opt.step()
             for p in self.critic.parameters():
                 p.requires_grad_(True)
-            soft_update(self.actor_target, self.actor, self.cfg.tau)
+            if self.cfg.target_update == "update":
+                soft_update(self.actor_target, self.actor, self.cfg.tau)
         if self.grasp_net is not None and bool(t["grasp"].any()):
             out.grasp_ce = self.grasp_loss(t)
             self.grasp_opt.zero_grad(set_to_none=True)
             out.grasp_ce.backward()
             self.grasp_opt.step()
-        soft_update(self.critic_target, self.critic, self.cfg.tau)
+        if self.cfg.target_update == "update":
+            soft_update(self.critic_target, self.critic, self.cfg.tau)
         return out
+
+    def update_targets(self) -> None:
+        """Soft-update μ', Q'_1 and Q'_2 (the driver calls it once per interaction when
+        ``target_update = "interaction"``)."""
+        soft_update(self.actor_target, self.actor, self.cfg.tau)
+        soft_update(self.critic_target, self.critic, self.cfg.tau)
 
     # --- policy weights (what actors need to act) ----------------------------------------------------
 

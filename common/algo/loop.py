@@ -55,6 +55,7 @@ class TestResult:
     rewards: list[float]
     """Final (decisive) reward of each test episode."""
     returns: list[float]
+    """Total reward of each test episode: what the paper records as R_j (Section IV.A)."""
     updates: int
     seconds: float
     bc_active: float = float("nan")
@@ -65,6 +66,12 @@ class TestResult:
 
     @property
     def mean(self) -> float:
+        """R^i,t_avg: the mean total reward of the test episodes."""
+        return float(np.mean(self.returns))
+
+    @property
+    def final_mean(self) -> float:
+        """The mean final (decisive) reward of the test episodes."""
         return float(np.mean(self.rewards))
 
 

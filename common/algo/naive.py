@@ -35,7 +35,7 @@ class NaiveHGCR:
 
     def critic_losses(self, t: dict[str, torch.Tensor], pretrain: bool) -> Losses:
         a, c = self.agent, self.agent.cfg
-        lambda_diff = 1.0 if (pretrain and a.variant.gabc) else 0.0
+        lambda_diff = c.reward_scale * c.lambda_diff if (pretrain and a.variant.gabc) else 0.0
         n = len(t["r"])
         s1, sn = t["s_next"][:n], t["s_next"][n:]
         g1, gn = t["p_g_next"][:n], t["p_g_next"][n:]
@@ -67,7 +67,8 @@ class NaiveHGCR:
         b_pi = self._mu(self.actor, t["s"], t["p_g"])
         q = self._q(self.critics[0], t["s"], t["p_g"], b_pi)
         l_bc = (((b_pi - t["b"]) ** 2).sum(dim=1) * bc_mask.float()).mean()
-        return -q.mean() + self.agent.cfg.lambda_bc * l_bc, l_bc
+        c = self.agent.cfg
+        return -q.mean() + c.reward_scale * c.lambda_bc * l_bc, l_bc
 
     def update(self, t: dict[str, torch.Tensor], pretrain: bool = False) -> Losses:
         out = self.critic_losses(t, pretrain)
@@ -82,7 +83,9 @@ class NaiveHGCR:
             self.actor_opt.zero_grad()
             out.actor.backward()
             self.actor_opt.step()
-            soft_update(self.actor_target, self.actor, self.agent.cfg.tau)
-        for q, qt in zip(self.critics, self.critic_targets):
-            soft_update(qt, q, self.agent.cfg.tau)
+            if self.agent.cfg.target_update == "update":
+                soft_update(self.actor_target, self.actor, self.agent.cfg.tau)
+        if self.agent.cfg.target_update == "update":
+            for q, qt in zip(self.critics, self.critic_targets):
+                soft_update(qt, q, self.agent.cfg.tau)
         return out

@@ -52,7 +52,7 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
                           "robot_actor:HGCR_POLICY=checkpoint", f"robot_actor:HGCR_CHECKPOINT={checkpoint.resolve()}",
                           f"robot_actor:HGCR_EPISODES={episodes}", "robot_actor:HGCR_TEST_EVERY=1"])
     run = up(config)
-    robot = run["test_rewards"]
+    robot = run["test_final_rewards"]
     truth = run["results"].get(ROBOT_ACTOR, {}).get("true_test_rewards", [])
     plain = plain_env_rewards(checkpoint, task, seed, episodes)
     diffs = [abs(a - b) for a, b in zip(robot, plain)]

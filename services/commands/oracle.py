@@ -1,4 +1,4 @@
-"""`hgcr sim oracle`: scripted demonstrations, optionally written as a dataset."""
+"""`hgcr sim oracle` and `hgcr sim person`: scripted demonstrations, optionally written as a dataset."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.sim.env import ClothEnv
-from common.sim.oracle import oracle_action
+from common.sim.oracle import PersonDemonstrator, oracle_action
 from common.sim.rollout import run_episode
 from services.output import console
 
@@ -19,22 +19,29 @@ def _oracle_policy(env, state, t):
 
 
 def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = None,
-           run: str = "oracle") -> dict[str, Any]:
-    """Roll out the scripted policy; optionally write the episodes as a demonstration dataset."""
+           run: str = "oracle", style: str = "oracle") -> dict[str, Any]:
+    """Roll out the scripted policy (``style`` oracle, or person: `PersonDemonstrator`); optionally
+    write the episodes as a demonstration dataset."""
     from common.mcaplog.dataset import DatasetWriter
 
+    if style not in ("oracle", "person"):
+        raise ValueError(f"unknown demonstrator {style!r}; expected oracle or person")
+    policy = _oracle_policy if style == "oracle" else PersonDemonstrator(seed)
     env = ClothEnv(task=task, mode=mode)
     writer = None
     if out is not None:
-        writer = DatasetWriter(out, run=run, source="demo", worker=f"oracle-{seed}", metadata={
-            "task": task, "mode": mode, "seed": str(seed), "episodes": str(episodes), "policy": "oracle"})
+        writer = DatasetWriter(out, run=run, source="demo", worker=f"{style}-{seed}", metadata={
+            "task": task, "mode": mode, "seed": str(seed), "episodes": str(episodes), "policy": style})
+    grasps: dict[str, int] = {}
     rewards, steps, seconds, f_final, errors = [], [], [], [], 0
     try:
-        with Progress(TextColumn("oracle {task.description}"), BarColumn(), MofNCompleteColumn(),
+        with Progress(TextColumn(f"{style} {{task.description}}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), TextColumn("{task.fields[last]}"), console=console) as bar:
             job = bar.add_task(f"{task}/{mode}", total=episodes, last="")
             for ep in range(episodes):
-                result = run_episode(env, _oracle_policy, f"oracle-{seed}-{ep}", seed=seed + ep)
+                result = run_episode(env, policy, f"{style}-{seed}-{ep}", seed=seed + ep)
+                first = f"p{result.transitions[0].p_g + 1}"
+                grasps[first] = grasps.get(first, 0) + 1
                 errors += bool(result.error)
                 r = result.transitions[-1].reward
                 rewards.append(r)
@@ -59,5 +66,6 @@ def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = No
         "mean_final_f": round(statistics.fmean(f_final), 4),
         "min_reward": round(min(rewards), 3),
         "sim_errors": errors,
+        "first_grasps": dict(sorted(grasps.items())),
         "out": str(out) if out else None,
     }

@@ -70,10 +70,11 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
                     "training rounds")
     if pretrain_rounds:
         ax.axvspan(0, pretrain_rounds, color="tab:blue", alpha=0.08, label="pre-training (D_demo only)")
-    ax.plot(x, y, "o", color="tab:red", alpha=0.5, label="test reward (10 episodes)")
+    ax.plot(x, y, "o", color="tab:red", alpha=0.5, label="test reward: total (10 episodes)")
+    ax.plot(x, [t.final_mean for t in tests], "x", color="tab:gray", alpha=0.7, label="final reward")
     ax.plot(x, smooth(np.array(y), 3), "-", color="tab:red", label="smoothed (window 3)")
     ax.axhline(80, color="grey", ls=":", lw=1)
-    ax.set_ylabel("mean final reward")
+    ax.set_ylabel("mean test reward")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
@@ -84,7 +85,7 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
 
 def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
-        test_episodes: int = 10, config: HGCRConfig | None = None) -> dict[str, Any]:
+        test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5) -> dict[str, Any]:
     torch.set_num_threads(1)
     config = config or HGCRConfig()
     spec = task_spec(task)
@@ -92,7 +93,8 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
     env, test_env = ClothEnv(task, mode), ClothEnv(task, mode)
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(), config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
-                        updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes)
+                        updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
+                        pretrain_test_every=pretrain_test_every)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     bar = Progress(TextColumn(f"train {agent.variant.name} {task}/{mode}"), BarColumn(), MofNCompleteColumn(),
@@ -123,14 +125,19 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
                schedule.pretrain_rounds)
     result = {
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
-        "demo_episodes": demo_episodes, "epochs": epochs, "test_rounds": [t.round for t in lg.tests],
+        "demo_episodes": demo_episodes, "epochs": epochs, "schedule": asdict(schedule),
+        "demos": str(demos), "test_rounds": [t.round for t in lg.tests],
         "test_rewards": [round(m, 3) for m in means],
-        "test_rewards_all": [[round(r, 3) for r in t.rewards] for t in lg.tests],
+        "test_rewards_all": [[round(r, 3) for r in t.returns] for t in lg.tests],
+        "test_final_rewards": [round(t.final_mean, 3) for t in lg.tests],
+        "test_final_rewards_all": [[round(r, 3) for r in t.rewards] for t in lg.tests],
         "bc_active": [None if np.isnan(t.bc_active) else round(t.bc_active, 3) for t in lg.tests],
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
         "losses": [t.losses for t in lg.tests],
         "config": config.model_dump(), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"), "curve_png": str(png),
     }
-    (out / "result.json").write_text(json.dumps(result, indent=1))
+    tmp = out / "result.json.tmp"  # written last and whole: its presence means the run finished
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(out / "result.json")
     return result

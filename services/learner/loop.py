@@ -63,7 +63,8 @@ class Learner:
         self.last_t: dict[str, int] = {}
         self.failed = 0
         self.lag: deque[int] = deque(maxlen=200)
-        self.test_rewards: list[tuple[int, float]] = []
+        self.test_rewards: list[tuple[int, float, float]] = []
+        """(policy version, total reward, final reward) of each test episode."""
         self.train_returns: deque[float] = deque(maxlen=50)
 
     @property
@@ -99,10 +100,10 @@ class Learner:
     def ingest_episode(self, key: str, ep: Episode) -> None:
         if ep.task != self.s.task:
             return
-        final = self.spec.final_reward(ep.e_t, ep.f_t)
-        if ep.test:
-            self.test_rewards.append((ep.policy_version, final))
-            log.info("test episode %s (policy v%d): final reward %.1f", ep.episode, ep.policy_version, final)
+        if ep.test:  # the paper's test reward R_j: the episode's total reward (Section IV.A)
+            self.test_rewards.append((ep.policy_version, ep.ret, self.spec.final_reward(ep.e_t, ep.f_t)))
+            log.info("test episode %s (policy v%d): total reward %.1f, final %.1f", ep.episode,
+                     ep.policy_version, ep.ret, self.spec.final_reward(ep.e_t, ep.f_t))
         elif keys.parse(key).parts[0] == "actor":
             self.train_returns.append(ep.ret)
 
@@ -190,7 +191,8 @@ class Learner:
         self.last_t.update(d.get("last_t", {}))
         self.seq.senders = {k: SenderSeq(**{**v, "gaps": [tuple(g) for g in v["gaps"]]})
                             for k, v in d.get("seq", {}).items()}
-        self.test_rewards = [tuple(x) for x in d["test_rewards"]]
+        # checkpoints from before totals were kept hold (version, final reward) only
+        self.test_rewards = [(int(x[0]), float(x[1]), float(x[-1])) for x in d["test_rewards"]]
         log.info("resumed from %s: weights version %d, %d updates, buffer %d (%d demonstrations)", path,
                  self.agent.version, self.agent.updates, len(self.buffer), self.buffer.demo_count)
 
@@ -329,7 +331,8 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         result = learner.status()
         result.update(task=s.task, received_per_sender=dict(learner.received),
                       decode_errors=transitions.decode_errors + episodes.decode_errors,
-                      test_rewards=[r for _, r in learner.test_rewards],
+                      test_rewards=[r for _, r, _ in learner.test_rewards],
+                      test_final_rewards=[f for _, _, f in learner.test_rewards],
                       updates_per_s=(learner.agent.updates - start_updates) / max(time.monotonic() - start, 1e-9))
         metrics.maybe(learner.status, force=True)
         return result

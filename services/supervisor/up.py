@@ -248,7 +248,8 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
         "received": learner.get("received_per_sender", {}), "recorded": recorded,
         "updates": int(learner.get("updates", 0)), "weights_version": int(learner.get("weights_version", 0)),
-        "test_rewards": learner.get("test_rewards", []), "missing": learner.get("missing"),
+        "test_rewards": learner.get("test_rewards", []), "test_final_rewards": learner.get("test_final_rewards", []),
+        "missing": learner.get("missing"),
         "decode_errors": learner.get("decode_errors"), "logs": recorder.get("files", []),
         "checkpoint": str(c.out / "checkpoints" / "learner.pt"),
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
@@ -272,7 +273,7 @@ def plot_run(rewards: list[float], history: list[tuple[float, dict[str, float]]]
     ax.plot(range(1, len(rewards) + 1), rewards, "o-", color="tab:red", alpha=0.7)
     ax.axhline(80, color="grey", ls=":", lw=1)
     ax.set_xlabel("test episode (in arrival order)")
-    ax.set_ylabel("final reward")
+    ax.set_ylabel("test reward (total)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     learning_panels(lax, qax, [h[0] for h in history], [h[1] for h in history], "run time (s)")

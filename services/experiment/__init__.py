@@ -1,0 +1,1 @@
+"""The paper's experiments: grid files, the resumable runner, the report."""

@@ -1,0 +1,194 @@
+"""A grid file: which cells an experiment runs, with which protocol, from which demonstrations.
+
+A grid is a union of blocks; each block is a product algorithm × task × mode × demonstration
+episodes × demonstration source × seed, so one file can hold "all eight algorithms on the diagonal
+fold" beside "algorithms 1 and 8 on every task". The protocol (the schedule of Algorithm 1's
+reference trainer) is the paper's unless the file scales it, and is the same for every cell, so that
+the report compares like with like.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from common.algo.variants import variant
+from common.tasks import MODES, TASKS
+
+SOURCES = ("nmpc", "oracle", "person")
+"""Demonstration sources: NMPC (Algorithm 2), the scripted oracle, and the person-like source."""
+
+
+class Protocol(BaseModel):
+    """The paper's protocol (Section IV.A) with every count scalable."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    pretrain_rounds: int = Field(20, ge=0)
+    """M_p: pre-training rounds (GABC, D_demo only)."""
+    pretrain_test_every: int = Field(5, ge=1)
+    """A test after every this many pre-training rounds."""
+    epochs: int = Field(30, ge=0)
+    """Training epochs after pre-training; a test after each (the paper: 30, so 35 test epochs)."""
+    rounds_per_epoch: int = Field(20, ge=1)
+    test_episodes: int = Field(10, ge=1)
+    updates_per_step: dict[str, int] = Field(default_factory=dict)
+    """t_n by task; a task not named takes the paper's (80 / 40 / 20)."""
+    set: dict[str, Any] = Field(default_factory=dict)
+    """Hyperparameter overrides for every cell (the names of `hgcr train --set`)."""
+
+    @field_validator("updates_per_step")
+    @classmethod
+    def _known_tasks(cls, v: dict[str, int]) -> dict[str, int]:
+        for task, n in v.items():
+            if task not in TASKS:
+                raise ValueError(f"updates_per_step names unknown task {task!r}; expected one of {sorted(TASKS)}")
+            if n < 1:
+                raise ValueError(f"updates_per_step[{task}] must be ≥ 1, got {n}")
+        return v
+
+    def t_n(self, task: str) -> int:
+        return self.updates_per_step.get(task, TASKS[task].t_n)
+
+    def test_epochs(self) -> int:
+        """Tests per cell: the initial policy, one per pre-training block, one per epoch."""
+        return 1 + self.pretrain_rounds // self.pretrain_test_every + self.epochs
+
+
+class Block(BaseModel):
+    """One product of cells."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    algos: list[int | str] = Field(default_factory=lambda: [1, 8])
+    tasks: list[str] = Field(default_factory=lambda: ["diagonal-fold"])
+    modes: list[str] = Field(default_factory=lambda: ["simple"])
+    demo_episodes: list[int] = Field(default_factory=lambda: [20])
+    sources: list[str] = Field(default_factory=lambda: ["nmpc"])
+    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2])
+
+    @field_validator("algos")
+    @classmethod
+    def _algos(cls, v: list[int | str]) -> list[int]:
+        return [variant(a).code for a in v]
+
+    @field_validator("tasks")
+    @classmethod
+    def _tasks(cls, v: list[str]) -> list[str]:
+        for t in v:
+            if t not in TASKS:
+                raise ValueError(f"unknown task {t!r}; expected one of {sorted(TASKS)}")
+        return v
+
+    @field_validator("modes")
+    @classmethod
+    def _modes(cls, v: list[str]) -> list[str]:
+        for m in v:
+            if m not in MODES:
+                raise ValueError(f"unknown mode {m!r}; expected one of {list(MODES)}")
+        return v
+
+    @field_validator("sources")
+    @classmethod
+    def _sources(cls, v: list[str]) -> list[str]:
+        for s in v:
+            if s not in SOURCES:
+                raise ValueError(f"unknown demonstration source {s!r}; expected one of {list(SOURCES)}")
+        return v
+
+    @field_validator("demo_episodes")
+    @classmethod
+    def _episodes(cls, v: list[int]) -> list[int]:
+        if any(n < 1 for n in v):
+            raise ValueError(f"demo_episodes must be ≥ 1, got {v}")
+        return v
+
+
+class DemoSettings(BaseModel):
+    """How the grid's demonstration datasets are made (one per task and source, in DIR/demos/)."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    seed: int = 0
+    """Episode i of a dataset starts from seed + i."""
+    nmpc_attempts: float = Field(1.5, ge=1.0)
+    """NMPC episodes tried per episode needed (it keeps those above r_ts, the best N of them)."""
+
+
+class Grid(BaseModel):
+    """A grid file (YAML or JSON)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = "grid"
+    protocol: Protocol = Field(default_factory=Protocol)
+    demos: DemoSettings = Field(default_factory=DemoSettings)
+    blocks: list[Block] = Field(min_length=1)
+    workers: int | None = Field(None, ge=1)
+    """Cells run at once; default: one per CPU core (each cell is single-threaded)."""
+
+    @classmethod
+    def load(cls, path: Path) -> "Grid":
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"grid file {path} does not exist")
+        try:
+            data = yaml.safe_load(Path(path).read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"{path} is not valid YAML: {e}") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path} must hold a mapping (name, protocol, demos, blocks)")
+        return cls.model_validate(data)
+
+    def cells(self) -> list["Cell"]:
+        seen: dict[str, Cell] = {}
+        for b in self.blocks:
+            for task in b.tasks:
+                for mode in b.modes:
+                    for n in b.demo_episodes:
+                        for source in b.sources:
+                            for algo in b.algos:
+                                for seed in b.seeds:
+                                    c = Cell(algo, task, mode, n, source, seed)
+                                    seen.setdefault(c.id, c)
+        return list(seen.values())
+
+    def datasets(self) -> dict[tuple[str, str], int]:
+        """(task, source) → how many demonstration episodes the largest cell needs."""
+        out: dict[tuple[str, str], int] = {}
+        for c in self.cells():
+            out[(c.task, c.source)] = max(out.get((c.task, c.source), 0), c.demo_episodes)
+        return out
+
+    def protocol_key(self) -> str:
+        """A digest of what makes results comparable (protocol and demonstration settings)."""
+        blob = json.dumps({"protocol": self.protocol.model_dump(), "demos": self.demos.model_dump()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Cell:
+    algo: int
+    task: str
+    mode: str
+    demo_episodes: int
+    source: str
+    seed: int
+
+    @property
+    def experiment(self) -> str:
+        """The cell's experiment (what the paper's tables have a column for): all but algo and seed."""
+        return f"{self.task}/{self.mode}/{self.source}-{self.demo_episodes}"
+
+    @property
+    def id(self) -> str:
+        return f"{self.task}-{self.mode}-{self.source}{self.demo_episodes}-a{self.algo}-s{self.seed}"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"algo": self.algo, "task": self.task, "mode": self.mode, "demo_episodes": self.demo_episodes,
+                "source": self.source, "seed": self.seed}

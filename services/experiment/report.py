@@ -1,0 +1,267 @@
+"""`hgcr experiment report DIR`: the paper's tables and curves, rebuilt from a grid's cells alone.
+
+Every number comes from DIR/cells/*/result.json (the test rewards of each test epoch and episode);
+the paper's figures beside them are the only typed-in numbers, marked as the paper's.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from common.algo import metrics
+from common.algo.variants import ALGORITHMS
+
+PAPER_GLOBAL = {1: (76.3, 4.8), 2: (60.1, 11.2), 3: (57.1, 11.9), 4: (57.8, 8.1), 5: (67.4, 6.7),
+                6: (52.2, 14.0), 7: (52.4, 12.7), 8: (37.9, 10.6)}
+"""The paper's global table (Table "Global Performance Metrics"): global average reward and std by code."""
+PAPER_NMPC = {"demo": (76.3, 4.8), "nmpc": (76.1, 4.0)}
+"""HGCR-DDPG trained with human (D_demo) and NMPC demonstrations: global average reward and std."""
+
+
+def components(code: int) -> str:
+    """An algorithm named by what it is made of (the paper's codes 2–7 are ambiguous; see the report)."""
+    v = ALGORITHMS[code]
+    parts = ["GABC" if v.gabc else None, "CPL" if v.cpl else None,
+             {"htsk": "HTSK", "random": "random p_g", "uniform": "uniform p_g", "neural": "neural p_g"}[v.grasp]]
+    return "Rainbow-DDPG + " + " + ".join(p for p in parts if p) if code != 1 else "HGCR-DDPG (GABC + CPL + HTSK)"
+
+
+@dataclass
+class CellResult:
+    algo: int
+    task: str
+    mode: str
+    source: str
+    demo_episodes: int
+    seed: int
+    rewards: np.ndarray
+    """(test epochs, episodes): total test rewards."""
+    rounds: list[int]
+    best: float
+    wall_s: float
+
+    @property
+    def experiment(self) -> str:
+        return f"{self.task}/{self.mode}/{self.source}-{self.demo_episodes}"
+
+
+def load(out: Path) -> list[CellResult]:
+    cells = []
+    for res in sorted((out / "cells").glob("*/result.json")):
+        cell = json.loads((res.parent / "cell.json").read_text())
+        r = json.loads(res.read_text())
+        cells.append(CellResult(cell["algo"], cell["task"], cell["mode"], cell["source"], cell["demo_episodes"],
+                                cell["seed"], np.asarray(r["test_rewards_all"], np.float64), r["test_rounds"],
+                                float(r["best"]), float(r["wall_s"])))
+    return cells
+
+
+def by_experiment(cells: list[CellResult]) -> dict[str, dict[int, np.ndarray]]:
+    """experiment → algorithm → rewards (seeds, test epochs, episodes), seeds in order."""
+    groups: dict[str, dict[int, list[CellResult]]] = defaultdict(lambda: defaultdict(list))
+    for c in cells:
+        groups[c.experiment][c.algo].append(c)
+    out: dict[str, dict[int, np.ndarray]] = {}
+    for exp, algos in sorted(groups.items()):
+        out[exp] = {a: np.stack([c.rewards for c in sorted(cs, key=lambda c: c.seed)])
+                    for a, cs in sorted(algos.items())}
+    return out
+
+
+def experiment_tables(groups: dict[str, dict[int, np.ndarray]]) -> dict[str, dict[int, dict[str, float]]]:
+    """experiment → algorithm → R_avg, σ_avg and their ranks within the experiment."""
+    out: dict[str, dict[int, dict[str, float]]] = {}
+    for exp, algos in groups.items():
+        s = {a: metrics.summary(r) | {"seeds": r.shape[0]} for a, r in algos.items()}
+        r_rank = metrics.rank({a: v["R_avg"] for a, v in s.items()})
+        s_rank = metrics.rank({a: v["sigma_avg"] for a, v in s.items()}, higher_is_better=False)
+        out[exp] = {a: v | {"rank_R": r_rank[a], "rank_sigma": s_rank[a]} for a, v in s.items()}
+    return out
+
+
+def global_table(tables: dict[str, dict[int, dict[str, float]]], experiments: list[str]) -> dict[int, dict[str, float]]:
+    """Per algorithm over ``experiments``: global average reward and std, average ranks."""
+    out: dict[int, dict[str, float]] = {}
+    algos = sorted({a for e in experiments for a in tables[e]})
+    for a in algos:
+        rows = [tables[e][a] for e in experiments if a in tables[e]]
+        out[a] = {k: float(np.mean([r[k] for r in rows])) for k in ("R_avg", "sigma_avg", "rank_R", "rank_sigma")}
+        out[a]["experiments"] = len(rows)
+    return out
+
+
+def _fmt(x: float, nd: int = 1) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+
+
+def plot_curves(exp: str, algos: dict[int, np.ndarray], rounds: list[int], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    colors = plt.get_cmap("tab10")
+    for i, (a, r) in enumerate(sorted(algos.items())):
+        mean, std = metrics.smooth(metrics.curve(r)), metrics.smooth(metrics.std_curve(r))
+        x = rounds[: len(mean)]
+        ax.plot(x, mean, "-o", ms=3, color=colors(i), label=f"{a}: {ALGORITHMS[a].name} ({r.shape[0]} seeds)")
+        ax.fill_between(x, mean - std, mean + std, color=colors(i), alpha=0.15)
+    ax.set_xlabel("training rounds")
+    ax.set_ylabel("R_avg^t (total test reward, smoothed, window 3)")
+    ax.set_title(exp)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    import torch
+
+    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__}, "
+            f"{platform.system()} {platform.release()}")
+
+
+def report(out: Path) -> dict[str, Any]:
+    """Write DIR/report.md and DIR/img/*.png from DIR's finished cells; returns the figures."""
+    stamp = out / "grid.yaml"
+    if not stamp.is_file():
+        raise FileNotFoundError(f"{out} holds no grid run (no {stamp}); run `hgcr experiment run` first")
+    grid = yaml.safe_load(stamp.read_text())
+    cells = load(out)
+    if not cells:
+        raise ValueError(f"{out} has no finished cells yet")
+    groups = by_experiment(cells)
+    tables = experiment_tables(groups)
+    rounds = {c.experiment: c.rounds for c in cells}
+    img = out / "img"
+    img.mkdir(exist_ok=True)
+    lines: list[str] = [f"# Experiment report: {grid.get('name', 'grid')}", ""]
+    p = grid["protocol"]
+    n_test = 1 + p["pretrain_rounds"] // p["pretrain_test_every"] + p["epochs"]
+    lines += [
+        f"Built by `hgcr experiment report {out}` from {len(cells)} finished cells "
+        f"(`hgcr experiment run GRID.yaml --out {out}`; the grid as run is `{stamp.name}`).", "",
+        f"**Scale.** {p['pretrain_rounds']} pre-training rounds tested every {p['pretrain_test_every']}, "
+        f"{p['epochs']} epochs of {p['rounds_per_epoch']} rounds, {p['test_episodes']} test episodes per test "
+        f"epoch ({n_test} test epochs); t_n {p.get('updates_per_step') or 'the paper’s (80 / 40 / 20)'}; "
+        f"hyperparameter overrides {p.get('set') or 'none'}. The paper: 20 rounds tested every 5, 30 epochs of "
+        "20 rounds, 10 test episodes, 35 test epochs, 3 seeds.", "",
+        f"**Machine.** {machine()}. Wall time of the cells: {sum(c.wall_s for c in cells) / 3600:.1f} core-hours.", "",
+        "**Test reward** = the total reward of a test episode (the paper's R_j); R_avg = mean over test epochs "
+        "of R_avg^t (the mean over seeds of each seed's 10-episode mean); σ_avg = mean over test epochs of the "
+        "std over seeds; ranks within an experiment (1 = best; for σ, 1 = smallest).", "",
+        "**Algorithm codes.** Tables name each algorithm by its parts. Codes 1 (HGCR-DDPG) and 8 (Rainbow-DDPG) "
+        "are the paper's; 2–7 follow the order of the paper's list of compared algorithms (docs/training.md), "
+        "and the comparison of 2–7 with the paper's global table assumes that mapping. Read that way the "
+        "paper's table contradicts its text (code 5, CPL + uniform p_g, scores 67.4, above code 3's 57.1 for "
+        "CPL + HTSK, while the text credits HTSK), so the rows 2–7 beside the paper's are a guess at its codes.", "",
+    ]
+    # --- per-task tables (the supplementary tables) ---
+    by_task: dict[str, list[str]] = defaultdict(list)
+    for exp in tables:
+        by_task[exp.split("/")[0]].append(exp)
+    figures: dict[str, Any] = {"experiments": {}}
+    for task, exps in by_task.items():
+        lines += [f"## {task}", ""]
+        for what, key, rank_key in (("R_avg / rank", "R_avg", "rank_R"), ("σ_avg / rank", "sigma_avg", "rank_sigma")):
+            algos = sorted({a for e in exps for a in tables[e]})
+            lines.append(f"| algorithm ({what}) | " + " | ".join(f"{e.split('/', 1)[1]}" for e in exps) + " | average |")
+            lines.append("|---" * (len(exps) + 2) + "|")
+            for a in algos:
+                row = [tables[e].get(a) for e in exps]
+                vals = [r[key] for r in row if r]
+                ranks = [r[rank_key] for r in row if r]
+                cells_txt = [f"{_fmt(r[key])} / {_fmt(r[rank_key])}" if r else "–" for r in row]
+                lines.append(f"| {a}: {components(a)} | " + " | ".join(cells_txt)
+                             + f" | {_fmt(np.mean(vals))} / {_fmt(np.mean(ranks))} |")
+            lines.append("")
+        seeds = {e: sorted({v["seeds"] for v in tables[e].values()}) for e in exps}
+        lines += ["Seeds per cell: " + "; ".join(f"{e.split('/', 1)[1]}: {', '.join(map(str, s))}"
+                                                 for e, s in seeds.items()), ""]
+        for e in exps:
+            png = img / (e.replace("/", "_") + ".png")
+            plot_curves(e, groups[e], rounds[e], png)
+            lines += [f"![{e}](img/{png.name})", ""]
+            figures["experiments"][e] = {str(a): {k: round(v, 3) for k, v in t.items()} for a, t in tables[e].items()}
+    # --- the global table ---
+    full = [e for e in tables if len(tables[e]) == len(ALGORITHMS)]
+    lines += ["## Global table", ""]
+    if full:
+        g = global_table(tables, full)
+        figures["global"] = {str(a): {k: round(v, 3) for k, v in r.items()} for a, r in g.items()}
+        lines += [f"Over the {len(full)} experiment(s) that ran all eight algorithms ({', '.join(full)}):", "",
+                  "| code | algorithm | global average reward | global average std | average reward rank | "
+                  "average std rank | the paper's reward / std |", "|---|---|---|---|---|---|---|"]
+        for a, r in g.items():
+            pr, ps = PAPER_GLOBAL[a]
+            lines.append(f"| {a} | {components(a)} | {_fmt(r['R_avg'])} | {_fmt(r['sigma_avg'])} | "
+                         f"{_fmt(r['rank_R'])} | {_fmt(r['rank_sigma'])} | {pr} / {ps} |")
+        lines.append("")
+    else:
+        lines += ["No experiment of this grid ran all eight algorithms yet.", ""]
+    both = [e for e in tables if 1 in tables[e] and 8 in tables[e]]
+    if both:
+        g18 = global_table({e: {a: tables[e][a] for a in (1, 8)} for e in both}, both)
+        r1, r8 = g18[1], g18[8]
+        ratio_r = r1["R_avg"] / r8["R_avg"] if r8["R_avg"] else float("nan")
+        ratio_s = r1["sigma_avg"] / r8["sigma_avg"] if r8["sigma_avg"] else float("nan")
+        figures["headline"] = {"experiments": both, "R_avg_1": round(r1["R_avg"], 3), "R_avg_8": round(r8["R_avg"], 3),
+                               "sigma_avg_1": round(r1["sigma_avg"], 3), "sigma_avg_8": round(r8["sigma_avg"], 3),
+                               "reward_ratio": round(ratio_r, 3), "std_ratio": round(ratio_s, 3)}
+        lines += [f"**Headline, over the {len(both)} experiment(s) with both 1 and 8** ({', '.join(both)}): "
+                  f"HGCR-DDPG {_fmt(r1['R_avg'])} ± {_fmt(r1['sigma_avg'])}, Rainbow-DDPG {_fmt(r8['R_avg'])} ± "
+                  f"{_fmt(r8['sigma_avg'])}: reward ratio **{_fmt(ratio_r, 2)}×** (the paper: 2.01×), std ratio "
+                  f"**{_fmt(100 * ratio_s, 0)} %** (the paper: 45 %).", ""]
+    # --- demonstration sources ---
+    pairs = defaultdict(dict)
+    for e, t in tables.items():
+        task, mode, src = e.split("/")
+        source, n = src.rsplit("-", 1)
+        if 1 in groups[e]:
+            pairs[(task, mode, n)][source] = groups[e][1]
+    comp = {k: v for k, v in pairs.items() if len(v) > 1}
+    if comp:
+        lines += ["## Demonstration sources (HGCR-DDPG)", "",
+                  "| experiment | source | R_avg | σ_avg | vs nmpc: reward % / std % | RCS | RDT | RPC | SCS | SDT | SPC |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        figures["sources"] = {}
+        for (task, mode, n), srcs in sorted(comp.items()):
+            ref = srcs.get("nmpc")
+            for source, r in sorted(srcs.items()):
+                s = metrics.summary(r)
+                row = f"| {task}/{mode}/{n} | {source} | {_fmt(s['R_avg'])} | {_fmt(s['sigma_avg'])} |"
+                if ref is not None and source != "nmpc" and ref.shape[1] == r.shape[1]:
+                    sr = metrics.summary(ref)
+                    sim = metrics.similarity(ref, r)
+                    row += (f" {_fmt(100 * sr['R_avg'] / s['R_avg'], 1)} / {_fmt(100 * sr['sigma_avg'] / s['sigma_avg'], 1)} | "
+                            + " | ".join(_fmt(sim[k], 3) for k in ("RCS", "RDT", "RPC", "SCS", "SDT", "SPC")) + " |")
+                    figures["sources"][f"{task}/{mode}/{n}/{source}"] = {k: round(v, 4) for k, v in sim.items()}
+                else:
+                    row += " – | – | – | – | – | – | – |"
+                lines.append(row)
+        lines += ["", "The paper (human D_demo against D_NMPC): NMPC reaches 99.7 % of the reward (76.1 against "
+                  "76.3) with 83.3 % of the std (4.0 against 4.8).", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return {"report": str(path), "cells": len(cells), "experiments": len(tables)} | figures

@@ -1,0 +1,220 @@
+"""`hgcr experiment run`: every cell of a grid through the reference trainer, resumable.
+
+DIR/
+  grid.yaml            the grid as first run (a later run may add cells, not change the protocol)
+  demos/<task>-<source>.mcap     one demonstration dataset per task and source, made once
+  cells/<cell id>/     one `hgcr train` run: result.json (written last, so its presence means
+                       finished), checkpoint.pt, curve.png, train.log, command.txt
+
+Each cell is a separate `hgcr train` process (single-threaded torch), so a cell can be rerun by hand
+with the command in its command.txt; as many run at once as there are cores. A stopped grid (Ctrl-C,
+a closed session) resumes where it stopped: finished cells are kept, unfinished ones start again.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from services.experiment.grid import Cell, Grid
+from services.output import console
+
+log = logging.getLogger(__name__)
+
+THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+
+
+def _hgcr() -> list[str]:
+    return [sys.executable, "-m", "services.cli"]
+
+
+def dataset_path(out: Path, task: str, source: str) -> Path:
+    return out / "demos" / f"{task}-{source}.mcap"
+
+
+def dataset_command(grid: Grid, task: str, source: str, episodes: int, path: Path) -> list[str]:
+    """The command that makes the (task, source) dataset with at least ``episodes`` episodes."""
+    seed = str(grid.demos.seed)
+    if source == "nmpc":
+        attempts = math.ceil(episodes * grid.demos.nmpc_attempts)
+        return _hgcr() + ["nmpc", "collect", "--task", task, "--episodes", str(attempts), "--top", str(episodes),
+                          "--seed", seed, "--out", str(path), "--json"]
+    if source in ("oracle", "person"):
+        return _hgcr() + ["sim", source, "--task", task, "--episodes", str(episodes), "--seed", seed,
+                          "--out", str(path), "--json"]
+    raise ValueError(f"no command makes demonstrations of source {source!r}")
+
+
+def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
+    p = grid.protocol
+    cmd = _hgcr() + ["train", "--algo", str(cell.algo), "--task", cell.task, "--mode", cell.mode,
+                     "--demos", str(demos), "--demo-episodes", str(cell.demo_episodes), "--seed", str(cell.seed),
+                     "--epochs", str(p.epochs), "--pretrain-rounds", str(p.pretrain_rounds),
+                     "--pretrain-test-every", str(p.pretrain_test_every),
+                     "--rounds-per-epoch", str(p.rounds_per_epoch), "--updates-per-step", str(p.t_n(cell.task)),
+                     "--test-episodes", str(p.test_episodes), "--out", str(out), "--json"]
+    for k, v in p.set.items():
+        cmd += ["--set", f"{k}={v}"]
+    return cmd
+
+
+def finished(cell_dir: Path) -> bool:
+    return (cell_dir / "result.json").is_file()
+
+
+def prepare(grid: Grid, grid_file: Path, out: Path) -> None:
+    """Create DIR, or check that DIR holds the same protocol (cells may be added)."""
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = out / "grid.yaml"
+    mine = {"protocol_key": grid.protocol_key(), **json.loads(grid.model_dump_json())}
+    if stamp.is_file():
+        theirs = yaml.safe_load(stamp.read_text()) or {}
+        if theirs.get("protocol_key") != mine["protocol_key"]:
+            raise ValueError(f"{out} holds a grid run with another protocol or demonstration settings "
+                             f"({stamp}); results would not be comparable: use another --out")
+        blocks = theirs.get("blocks", [])
+        for b in mine["blocks"]:  # keep every block ever run, so the report knows all cells
+            if b not in blocks:
+                blocks.append(b)
+        mine["blocks"] = blocks
+    stamp.write_text(yaml.safe_dump(mine, sort_keys=False))
+
+
+@dataclass
+class Running:
+    cell: Cell
+    proc: subprocess.Popen
+    started: float
+    log_file: Any
+
+
+@dataclass
+class RunSummary:
+    cells: int = 0
+    finished_before: int = 0
+    finished_now: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    datasets: dict[str, str] = field(default_factory=dict)
+    stopped: bool = False
+    wall_s: float = 0.0
+
+
+def make_datasets(grid: Grid, out: Path, summary: RunSummary) -> None:
+    """Each (task, source) dataset once, written to a temporary name and renamed when complete."""
+    for (task, source), n in sorted(grid.datasets().items()):
+        path = dataset_path(out, task, source)
+        summary.datasets[f"{task}/{source}"] = str(path)
+        if path.is_file():
+            continue
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".partial.mcap")
+        tmp.unlink(missing_ok=True)
+        cmd = dataset_command(grid, task, source, n, tmp)
+        log_path = path.with_suffix(".log")
+        with console.status(f"demonstrations: {source} × {n} for {task} (log {log_path})"):
+            with open(log_path, "w") as f:
+                rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV)
+        if rc != 0 or not tmp.is_file():
+            raise RuntimeError(f"making {path} failed (exit {rc}); see {log_path}")
+        os.replace(tmp, path)
+
+
+def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any]:
+    """Run every unfinished cell of the grid in ``grid_file`` into ``out``."""
+    grid = Grid.load(grid_file)
+    prepare(grid, grid_file, out)
+    start = time.monotonic()
+    summary = RunSummary()
+    cells = grid.cells()
+    summary.cells = len(cells)
+    todo = []
+    for c in cells:
+        d = out / "cells" / c.id
+        if finished(d):
+            summary.finished_before += 1
+        else:
+            todo.append(c)
+    n_workers = workers or grid.workers or os.cpu_count() or 1
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):  # finish nothing new; the running cells are stopped below
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    running: list[Running] = []
+    try:
+        if todo:
+            make_datasets(grid, out, summary)
+        with Progress(TextColumn("grid {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      TextColumn("{task.fields[status]}"), console=console) as bar:
+            job = bar.add_task(grid.name, total=len(cells), completed=summary.finished_before, status="")
+            queue = list(todo)
+            while (queue or running) and not stop["flag"]:
+                while queue and len(running) < n_workers and not stop["flag"]:
+                    running.append(_start(grid, queue.pop(0), out))
+                time.sleep(0.5)
+                for r in list(running):
+                    rc = r.proc.poll()
+                    if rc is None:
+                        continue
+                    running.remove(r)
+                    r.log_file.close()
+                    d = out / "cells" / r.cell.id
+                    if rc == 0 and finished(d):
+                        summary.finished_now.append(r.cell.id)
+                        bar.advance(job)
+                        res = json.loads((d / "result.json").read_text())
+                        bar.console.log(f"{r.cell.id}: best {res['best']:.1f}, R_avg {res['R_avg']:.1f} "
+                                        f"({time.monotonic() - r.started:.0f} s)")
+                    else:
+                        summary.failed[r.cell.id] = f"exit {rc}; see {d / 'train.log'}"
+                        bar.console.log(f"[red]{r.cell.id} failed (exit {rc}); see {d / 'train.log'}")
+                bar.update(job, status=" · ".join(r.cell.id for r in running))
+    finally:
+        for r in running:  # stopped: the unfinished cells rerun next time
+            r.proc.send_signal(signal.SIGTERM)
+        for r in running:
+            try:
+                r.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                r.proc.kill()
+                r.proc.wait()
+            r.log_file.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    summary.stopped = stop["flag"]
+    summary.wall_s = round(time.monotonic() - start, 1)
+    # from the folder: a cell stopped after it wrote its result.json is finished too
+    done = sum(finished(out / "cells" / c.id) for c in cells)
+    return {"grid": grid.name, "out": str(out), "cells": summary.cells, "finished": done,
+            "finished_before": summary.finished_before, "finished_now": done - summary.finished_before,
+            "remaining": summary.cells - done, "failed": summary.failed, "stopped": summary.stopped,
+            "workers": n_workers, "datasets": summary.datasets, "wall_s": summary.wall_s}
+
+
+def _start(grid: Grid, cell: Cell, out: Path) -> Running:
+    d = out / "cells" / cell.id
+    if d.exists():  # an unfinished earlier attempt
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    cmd = cell_command(grid, cell, dataset_path(out, cell.task, cell.source), d)
+    (d / "command.txt").write_text(shlex.join(cmd) + "\n")
+    (d / "cell.json").write_text(json.dumps(cell.as_dict() | {"experiment": cell.experiment}))
+    f = open(d / "train.log", "w")
+    proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV,
+                            start_new_session=True)
+    return Running(cell, proc, time.monotonic(), f)

@@ -1,0 +1,107 @@
+"""`hgcr experiment run / report` on a tiny grid: the same code path as the paper-scale grid, stopped
+mid-way with Ctrl-C and resumed, then a report rebuilt from the folder alone."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from common.algo import metrics
+from conftest import PYTHON, REPO
+from services.experiment.grid import Grid
+from services.experiment.runner import prepare
+
+TINY = {
+    "name": "tiny",
+    "protocol": {"pretrain_rounds": 1, "pretrain_test_every": 1, "epochs": 1, "rounds_per_epoch": 1,
+                 "test_episodes": 1, "updates_per_step": {"diagonal-fold": 2}, "set": {"depth": 2, "width": 8}},
+    "demos": {"seed": 100},
+    "blocks": [{"algos": [1, 8], "tasks": ["diagonal-fold"], "sources": ["oracle"], "demo_episodes": [2],
+                "seeds": [0]},
+               {"algos": [1], "tasks": ["diagonal-fold"], "sources": ["oracle"], "demo_episodes": [2], "seeds": [1]}],
+    "workers": 1,
+}
+
+
+def hgcr(*args, timeout=600):
+    return subprocess.run([PYTHON, "-m", "services.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.slow
+def test_tiny_grid_stops_resumes_and_reports(tmp_path):
+    grid, out = tmp_path / "grid.yaml", tmp_path / "results"
+    grid.write_text(yaml.safe_dump(TINY))
+    cells = out / "cells"
+    # first run: stopped with Ctrl-C once the first cell has finished
+    proc = subprocess.Popen([PYTHON, "-m", "services.cli", "experiment", "run", str(grid), "--out", str(out), "--json"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not list(cells.glob("*/result.json")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    first = json.loads(stdout.strip().splitlines()[-1])
+    assert first["stopped"] and first["cells"] == 3 and 1 <= first["finished"] < 3, stderr
+    done = {p.parent.name: p.stat().st_mtime_ns for p in cells.glob("*/result.json")}
+    assert len(done) == first["finished"]
+    assert (out / "demos" / "diagonal-fold-oracle.mcap").is_file()
+    # the resumed run keeps the finished cells and runs only the rest
+    again = hgcr("experiment", "run", str(grid), "--out", str(out), "--json")
+    assert again.returncode == 0, again.stderr
+    second = json.loads(again.stdout.strip().splitlines()[-1])
+    assert second["finished_before"] == first["finished"] and second["remaining"] == 0 and not second["failed"]
+    assert {n: (cells / n / "result.json").stat().st_mtime_ns for n in done} == done
+    for d in cells.iterdir():
+        assert "train" in (d / "command.txt").read_text()
+    # a third run has nothing to do
+    third = json.loads(hgcr("experiment", "run", str(grid), "--out", str(out), "--json").stdout.strip().splitlines()[-1])
+    assert third["finished_now"] == 0 and third["finished_before"] == 3
+    # the report, from the folder alone, agrees with the cells' own rewards
+    rep = hgcr("experiment", "report", str(out), "--json")
+    assert rep.returncode == 0, rep.stderr
+    figures = json.loads(rep.stdout.strip().splitlines()[-1])
+    exp = "diagonal-fold/simple/oracle-2"
+    rewards = {a: np.stack([json.loads((cells / f"diagonal-fold-simple-oracle2-a{a}-s{s}" / "result.json").read_text())
+                            ["test_rewards_all"] for s in seeds]) for a, seeds in ((1, (0, 1)), (8, (0,)))}
+    for a, r in rewards.items():
+        assert figures["experiments"][exp][str(a)]["R_avg"] == pytest.approx(metrics.summary(r)["R_avg"], abs=1e-3)
+        assert figures["experiments"][exp][str(a)]["seeds"] == r.shape[0]
+    assert figures["headline"]["reward_ratio"] == pytest.approx(
+        metrics.summary(rewards[1])["R_avg"] / metrics.summary(rewards[8])["R_avg"], abs=1e-3)
+    text = (out / "report.md").read_text()
+    assert "HGCR-DDPG (GABC + CPL + HTSK)" in text and "Scale." in text and "Machine." in text
+    png = out / "img" / "diagonal-fold_simple_oracle-2.png"
+    assert f"img/{png.name}" in text and cv2.imread(str(png)) is not None
+
+
+def test_a_grid_folder_refuses_another_protocol(tmp_path):
+    grid = Grid.model_validate(TINY)
+    prepare(grid, tmp_path / "g.yaml", tmp_path)
+    prepare(grid.model_copy(update={"blocks": grid.blocks + [grid.blocks[0].model_copy(update={"seeds": [5]})]}),
+            tmp_path / "g.yaml", tmp_path)  # more cells: fine
+    assert len(yaml.safe_load((tmp_path / "grid.yaml").read_text())["blocks"]) == 3
+    other = Grid.model_validate(TINY | {"protocol": TINY["protocol"] | {"epochs": 2}})
+    with pytest.raises(ValueError, match="another protocol"):
+        prepare(other, tmp_path / "g.yaml", tmp_path)
+
+
+def test_grid_files_name_their_mistakes(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    for text, words in (("blocks: [{tasks: [fold]}]", "unknown task"), ("blocks: [{algos: [9]}]", "unknown algorithm"),
+                        ("blocks: [{sources: [human]}]", "unknown demonstration source"),
+                        ("protocol: {epochs: -1}\nblocks: [{}]", "greater than or equal"), ("[1, 2]", "mapping")):
+        bad.write_text(text)
+        r = hgcr("experiment", "run", str(bad), "--out", str(tmp_path / "o"))
+        assert r.returncode == 2 and words in r.stderr, (text, r.stderr)
+    r = hgcr("experiment", "run", str(tmp_path / "none.yaml"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "does not exist" in r.stderr
+    r = hgcr("experiment", "report", str(tmp_path / "empty"))
+    assert r.returncode == 2 and "no grid run" in r.stderr
