@@ -41,6 +41,26 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug log
     init_zenoh_log()
 
 
+@bench.command("all")
+def bench_all(
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+    out: Path = typer.Option(Path("bench.json"), "--out", help="Where the JSON file of every figure goes."),
+    only: list[str] = typer.Option([], "--only", help="Run only these benchmarks (repeatable)."),
+) -> None:
+    """Every benchmark (bus, sim, learner, pipeline, nmpc, perception), one after another, one JSON file.
+
+    Run it with nothing else on the machine: the figures time the cores."""
+    from services.bench import all as allbench
+
+    for name in only:
+        if name not in allbench.BENCHES:
+            raise typer.BadParameter(f"{name!r} is not one of {', '.join(allbench.BENCHES)}", param_hint="--only")
+    result = allbench.run(tuple(only) or allbench.BENCHES, out)
+    emit(result, json_out, "bench all")
+    if result["failed"]:
+        raise typer.Exit(1)
+
+
 @bench.command("bus")
 def bench_bus(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),

@@ -25,3 +25,15 @@ def test_bench_bus_json_is_the_last_line():
     assert result["bus_received"] == result["bus_sent"] == 20000
     assert result["codec_msgs_per_s"] > 0 and result["bus_msgs_per_s"] > 0
     assert result["codec_to_bus"] == round(result["codec_msgs_per_s"] / result["bus_msgs_per_s"], 3)
+
+
+def test_bench_all_writes_one_json_file(tmp_path):
+    out = hgcr("bench", "all", "--only", "sim", "--out", str(tmp_path / "bench.json"), "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    on_disk = json.loads((tmp_path / "bench.json").read_text())
+    assert on_disk["benches"].keys() == {"sim"} and not on_disk["failed"]
+    assert on_disk["benches"]["sim"]["seconds_per_action"] > 0 and on_disk["benches"] == result["benches"]
+    assert on_disk["machine"] and on_disk["commit"]
+    bad = subprocess.run([PYTHON, "-m", "services.cli", "bench", "all", "--only", "gpu"], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "'gpu' is not one of" in bad.stderr

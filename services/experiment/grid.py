@@ -78,28 +78,14 @@ class Block(BaseModel):
     def _algos(cls, v: list[int | str]) -> list[int]:
         return [variant(a).code for a in v]
 
-    @field_validator("tasks")
+    @field_validator("tasks", "modes", "sources")
     @classmethod
-    def _tasks(cls, v: list[str]) -> list[str]:
-        for t in v:
-            if t not in TASKS:
-                raise ValueError(f"unknown task {t!r}; expected one of {sorted(TASKS)}")
-        return v
-
-    @field_validator("modes")
-    @classmethod
-    def _modes(cls, v: list[str]) -> list[str]:
-        for m in v:
-            if m not in MODES:
-                raise ValueError(f"unknown mode {m!r}; expected one of {list(MODES)}")
-        return v
-
-    @field_validator("sources")
-    @classmethod
-    def _sources(cls, v: list[str]) -> list[str]:
-        for s in v:
-            if s not in SOURCES:
-                raise ValueError(f"unknown demonstration source {s!r}; expected one of {list(SOURCES)}")
+    def _known(cls, v: list[str], info) -> list[str]:
+        allowed, what = {"tasks": (sorted(TASKS), "task"), "modes": (list(MODES), "mode"),
+                         "sources": (list(SOURCES), "demonstration source")}[info.field_name]
+        for x in v:
+            if x not in allowed:
+                raise ValueError(f"unknown {what} {x!r}; expected one of {allowed}")
         return v
 
     @field_validator("demo_episodes")

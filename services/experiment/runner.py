@@ -96,76 +96,93 @@ def prepare(grid: Grid, grid_file: Path, out: Path) -> None:
 
 @dataclass
 class Running:
-    cell: Cell
+    """A cell's `hgcr train`, or (``cell`` None) the command making dataset ``dataset``."""
+
+    cell: Cell | None
     proc: subprocess.Popen
     started: float
     log_file: Any
+    dataset: tuple[str, str] | None = None
+    tmp: Path | None = None
 
 
 @dataclass
 class RunSummary:
     cells: int = 0
     finished_before: int = 0
-    finished_now: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     datasets: dict[str, str] = field(default_factory=dict)
     stopped: bool = False
-    wall_s: float = 0.0
 
 
-def make_datasets(grid: Grid, out: Path, summary: RunSummary) -> None:
-    """Each (task, source) dataset once, written to a temporary name and renamed when complete."""
-    for (task, source), n in sorted(grid.datasets().items()):
-        path = dataset_path(out, task, source)
-        summary.datasets[f"{task}/{source}"] = str(path)
-        if path.is_file():
-            continue
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".partial.mcap")
-        tmp.unlink(missing_ok=True)
-        cmd = dataset_command(grid, task, source, n, tmp)
-        log_path = path.with_suffix(".log")
-        with console.status(f"demonstrations: {source} × {n} for {task} (log {log_path})"):
-            with open(log_path, "w") as f:
-                rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV)
-        if rc != 0 or not tmp.is_file():
-            raise RuntimeError(f"making {path} failed (exit {rc}); see {log_path}")
-        os.replace(tmp, path)
+def _start_dataset(grid: Grid, out: Path, task: str, source: str) -> Running:
+    """Make the (task, source) dataset: written under a temporary name, renamed when complete."""
+    path = dataset_path(out, task, source)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".partial.mcap")
+    tmp.unlink(missing_ok=True)
+    cmd = dataset_command(grid, task, source, grid.datasets()[(task, source)], tmp)
+    f = open(path.with_suffix(".log"), "w")
+    f.write(shlex.join(cmd) + "\n")
+    f.flush()
+    proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV,
+                            start_new_session=True)
+    return Running(None, proc, time.monotonic(), f, (task, source), tmp)
+
+
+def _next_job(grid: Grid, out: Path, queue: list[Cell], running: list[Running],
+              broken: set[tuple[str, str]]) -> Running | None:
+    """The first queued cell whose dataset exists; else the dataset the first waiting cell needs."""
+    making = {r.dataset for r in running if r.dataset}
+    for c in queue:
+        if dataset_path(out, c.task, c.source).is_file():
+            queue.remove(c)
+            return _start(grid, c, out)
+    for c in queue:
+        key = (c.task, c.source)
+        if key not in making and key not in broken:
+            return _start_dataset(grid, out, *key)
+    return None
 
 
 def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any]:
-    """Run every unfinished cell of the grid in ``grid_file`` into ``out``."""
+    """Run every unfinished cell of the grid in ``grid_file`` into ``out``.
+
+    Datasets are jobs like cells: a cell starts once its dataset exists, and a free core makes the
+    dataset the first waiting cell needs, so the cores stay busy and a slow dataset holds back only
+    its own cells."""
     grid = Grid.load(grid_file)
     prepare(grid, grid_file, out)
     start = time.monotonic()
     summary = RunSummary()
     cells = grid.cells()
     summary.cells = len(cells)
-    todo = []
-    for c in cells:
-        d = out / "cells" / c.id
-        if finished(d):
-            summary.finished_before += 1
-        else:
-            todo.append(c)
+    summary.datasets = {f"{t}/{s}": str(dataset_path(out, t, s)) for t, s in grid.datasets()}
+    queue = [c for c in cells if not finished(out / "cells" / c.id)]
+    summary.finished_before = len(cells) - len(queue)
     n_workers = workers or grid.workers or os.cpu_count() or 1
     stop = {"flag": False}
 
-    def on_signal(signum, frame):  # finish nothing new; the running cells are stopped below
+    def on_signal(signum, frame):  # start nothing new; the running jobs are stopped below
         stop["flag"] = True
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     running: list[Running] = []
+    broken: set[tuple[str, str]] = set()
     try:
-        if todo:
-            make_datasets(grid, out, summary)
         with Progress(TextColumn("grid {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       TextColumn("{task.fields[status]}"), console=console) as bar:
             job = bar.add_task(grid.name, total=len(cells), completed=summary.finished_before, status="")
-            queue = list(todo)
             while (queue or running) and not stop["flag"]:
-                while queue and len(running) < n_workers and not stop["flag"]:
-                    running.append(_start(grid, queue.pop(0), out))
+                while len(running) < n_workers and not stop["flag"]:
+                    nxt = _next_job(grid, out, queue, running, broken)
+                    if nxt is None:
+                        break
+                    running.append(nxt)
+                if not running:  # every remaining cell waits on a dataset that failed
+                    for c in queue:
+                        summary.failed[c.id] = f"its dataset {dataset_path(out, c.task, c.source)} could not be made"
+                    break
                 time.sleep(0.5)
                 for r in list(running):
                     rc = r.proc.poll()
@@ -173,19 +190,14 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
                         continue
                     running.remove(r)
                     r.log_file.close()
-                    d = out / "cells" / r.cell.id
-                    if rc == 0 and finished(d):
-                        summary.finished_now.append(r.cell.id)
-                        bar.advance(job)
-                        res = json.loads((d / "result.json").read_text())
-                        bar.console.log(f"{r.cell.id}: best {res['best']:.1f}, R_avg {res['R_avg']:.1f} "
-                                        f"({time.monotonic() - r.started:.0f} s)")
+                    if r.cell is None:
+                        _dataset_done(r, rc, out, broken, bar)
                     else:
-                        summary.failed[r.cell.id] = f"exit {rc}; see {d / 'train.log'}"
-                        bar.console.log(f"[red]{r.cell.id} failed (exit {rc}); see {d / 'train.log'}")
-                bar.update(job, status=" · ".join(r.cell.id for r in running))
+                        _cell_done(r, rc, out, summary, bar, job)
+                bar.update(job, status=" · ".join(r.cell.id if r.cell else f"demos {r.dataset[0]}/{r.dataset[1]}"
+                                                  for r in running))
     finally:
-        for r in running:  # stopped: the unfinished cells rerun next time
+        for r in running:  # stopped: the unfinished jobs rerun next time
             r.proc.send_signal(signal.SIGTERM)
         for r in running:
             try:
@@ -197,13 +209,34 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
         for s, h in old.items():
             signal.signal(s, h)
     summary.stopped = stop["flag"]
-    summary.wall_s = round(time.monotonic() - start, 1)
     # from the folder: a cell stopped after it wrote its result.json is finished too
     done = sum(finished(out / "cells" / c.id) for c in cells)
     return {"grid": grid.name, "out": str(out), "cells": summary.cells, "finished": done,
             "finished_before": summary.finished_before, "finished_now": done - summary.finished_before,
             "remaining": summary.cells - done, "failed": summary.failed, "stopped": summary.stopped,
-            "workers": n_workers, "datasets": summary.datasets, "wall_s": summary.wall_s}
+            "workers": n_workers, "datasets": summary.datasets, "wall_s": round(time.monotonic() - start, 1)}
+
+
+def _dataset_done(r: Running, rc: int, out: Path, broken: set, bar) -> None:
+    path = dataset_path(out, *r.dataset)
+    if rc == 0 and r.tmp is not None and r.tmp.is_file():
+        os.replace(r.tmp, path)
+        bar.console.log(f"demonstrations {path.name} made ({time.monotonic() - r.started:.0f} s)")
+    else:
+        broken.add(r.dataset)
+        bar.console.log(f"[red]making {path} failed (exit {rc}); see {path.with_suffix('.log')}")
+
+
+def _cell_done(r: Running, rc: int, out: Path, summary: RunSummary, bar, job) -> None:
+    d = out / "cells" / r.cell.id
+    if rc == 0 and finished(d):
+        bar.advance(job)
+        res = json.loads((d / "result.json").read_text())
+        bar.console.log(f"{r.cell.id}: best {res['best']:.1f}, R_avg {res['R_avg']:.1f} "
+                        f"({time.monotonic() - r.started:.0f} s)")
+    else:
+        summary.failed[r.cell.id] = f"exit {rc}; see {d / 'train.log'}"
+        bar.console.log(f"[red]{r.cell.id} failed (exit {rc}); see {d / 'train.log'}")
 
 
 def _start(grid: Grid, cell: Cell, out: Path) -> Running:

@@ -1,0 +1,63 @@
+"""`hgcr bench all`: every benchmark in one run, one JSON file.
+
+Each benchmark runs as its own `hgcr bench NAME --json` process, one after another (they time the
+machine's cores, so never two at once), and its JSON object goes under its name, with the machine
+and the commit it measured.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from services.output import console, last_json
+
+BENCHES = ("bus", "sim", "learner", "pipeline", "nmpc", "perception")
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parents[2], timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run(names: tuple[str, ...] = BENCHES, out: Path | None = None, timeout_s: float = 1800) -> dict[str, Any]:
+    from services.experiment.report import machine
+
+    result: dict[str, Any] = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                              "machine": machine(), "commit": _commit(), "benches": {}, "failed": {}}
+    with Progress(TextColumn("bench {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console) as bar:
+        job = bar.add_task("all", total=len(names))
+        for name in names:
+            bar.update(job, description=name)
+            start = time.monotonic()
+            try:
+                proc = subprocess.run([sys.executable, "-m", "services.cli", "bench", name, "--json"],
+                                      capture_output=True, text=True, timeout=timeout_s)
+                figures = last_json(proc.stdout)
+                if proc.returncode != 0 or not figures:
+                    tail = (proc.stderr or "").strip().splitlines()[-3:]
+                    result["failed"][name] = f"exit {proc.returncode}: {' / '.join(tail)}"
+                else:
+                    result["benches"][name] = figures | {"bench_wall_s": round(time.monotonic() - start, 1)}
+            except subprocess.TimeoutExpired:
+                result["failed"][name] = f"no result within {timeout_s:.0f} s"
+            bar.console.log(f"{name}: {'failed' if name in result['failed'] else 'done'} "
+                            f"({time.monotonic() - start:.0f} s)")
+            bar.advance(job)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1))
+        result["out"] = str(out)
+    return result
