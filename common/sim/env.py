@@ -40,8 +40,11 @@ class ClothEnv(gym.Env):
                  state_source: str = "mesh", pose_noise: tuple[float, float] = (0.01, math.radians(5)),
                  clip_actions: bool = False, sim: SimConfig | None = None,
                  render_mode: str | None = None, disturbances: int = 10,
-                 max_actions: int | None = None) -> None:
+                 max_actions: int | None = None, end_on_success: bool = True) -> None:
         self.spec_task = task_spec(task)
+        self.end_on_success = bool(end_on_success)
+        """End an episode once the task is complete (e_t ≤ 0.1, f_t ≥ 0.9), not only at t_m
+        (docs/sim.md says why); False gives the literal 't_m actions always'."""
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
         if state_source not in ("mesh", "camera"):
@@ -214,7 +217,7 @@ class ClothEnv(gym.Env):
                 info.update(error=f"perception: {e}", e_t=e_prev, f_t=f_prev, advanced=False)
                 return self._state.copy(), 0.0, False, True, info
         e_t = self.error(self._state)
-        done = self._t >= self.t_max
+        done = self.spec_task.episode_done(self._t, self.t_max, e_t, f_t, self.end_on_success)
         r = self.spec_task.reward(done, e_prev, e_t, f_prev, f_t, self.t_z)
         info.update(e_t=e_t, f_t=f_t, advanced=self.spec_task.advanced(e_prev, e_t, f_prev, f_t, self.t_z))
         if outcome is not None:

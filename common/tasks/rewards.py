@@ -10,6 +10,10 @@ CLOTH_SIDE_M = 0.24
 """l_s: side length of the square cloth (m)."""
 T_Z = 0.01
 """t_z: the smallest change of e_t (or f_t) that counts as a significant step (±3 reward, D_grasp)."""
+E_COMPLETE = 0.1
+"""A fold is complete at e_t ≤ 0.1 (the paper's end condition of a demonstration round)."""
+F_COMPLETE = 0.9
+"""Flattening is complete at f_t ≥ 0.9 (the same; also the physical experiments' success rule)."""
 
 
 def diagonal_fold_error(p: np.ndarray, f_t: float, l_s: float = CLOTH_SIDE_M) -> float:
@@ -57,3 +61,8 @@ def reward(task: str, done: bool, e_prev: float, e_t: float, f_prev: float, f_t:
 def advances_task(task: str, e_prev: float, e_t: float, f_prev: float, f_t: float, t_z: float = T_Z) -> bool:
     """Whether a step belongs in D_grasp (CPL): e_{t−1} − e_t > t_z, or f_t − f_{t−1} > t_z."""
     return (f_t - f_prev > t_z) if task == "flatten" else (e_prev - e_t > t_z)
+
+
+def task_complete(task: str, e_t: float, f_t: float) -> bool:
+    """Whether the task is done: e_t ≤ 0.1 for the folds, f_t ≥ 0.9 for flattening."""
+    return f_t >= F_COMPLETE if task == "flatten" else e_t <= E_COMPLETE

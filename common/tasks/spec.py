@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.tasks.rewards import T_Z, advances_task, reward, task_error
+from common.tasks.rewards import T_Z, advances_task, reward, task_complete, task_error
 from common.tasks.workspace import ActionScale
 
 MODES = ("simple", "challenging")
@@ -65,6 +65,14 @@ class TaskSpec:
     def advanced(self, e_prev: float, e_t: float, f_prev: float, f_t: float, t_z: float = T_Z) -> bool:
         """Whether a step significantly advanced the task (CPL adds it to D_grasp)."""
         return advances_task(self.name, e_prev, e_t, f_prev, f_t, t_z)
+
+    def complete(self, e_t: float, f_t: float) -> bool:
+        """The task is done (e_t ≤ 0.1, or f_t ≥ 0.9 for flattening)."""
+        return task_complete(self.name, e_t, f_t)
+
+    def episode_done(self, t: int, t_max: int, e_t: float, f_t: float, end_on_success: bool = True) -> bool:
+        """done of r(s_t, a_t): the task complete, or t_max actions taken (docs/sim.md: episode end)."""
+        return t >= t_max or (end_on_success and self.complete(e_t, f_t))
 
     def action_scale(self) -> ActionScale:
         """The scale between the actor's b ∈ [−1, 1]⁶ and (δ, p_p) in metres: the workspace of the paper."""

@@ -115,7 +115,7 @@ class RobotEnv:
         state = self._await_state(cid)
         self._state = state.state.astype(np.float32)
         e_t, f_t = self.spec.error(self._state), float(state.f_t)
-        done = self._t >= self.t_max
+        done = self.spec.episode_done(self._t, self.t_max, e_t, f_t)
         r = self.spec.reward(done, e_prev, e_t, f_prev, f_t)
         info.update(e_t=e_t, f_t=f_t, advanced=self.spec.advanced(e_prev, e_t, f_prev, f_t))
         if done:

@@ -103,8 +103,13 @@ class DemoSettings(BaseModel):
 
     seed: int = 0
     """Episode i of a dataset starts from seed + i."""
-    nmpc_attempts: float = Field(1.5, ge=1.0)
-    """NMPC episodes tried per episode needed (it keeps those above r_ts, the best N of them)."""
+    nmpc_attempts: dict[str, float] = Field(default_factory=lambda: {"diagonal-fold": 1.5, "axis-fold": 1.5,
+                                                                     "flatten": 2.0})
+    """NMPC episodes tried per episode needed, by task (it keeps those above r_ts, the best N of them;
+    docs/nmpc.md: 100 %, 95 % and 55 % kept)."""
+
+    def attempts(self, task: str) -> float:
+        return max(float(self.nmpc_attempts.get(task, 2.0)), 1.0)
 
 
 class Grid(BaseModel):
@@ -152,8 +157,12 @@ class Grid(BaseModel):
         return out
 
     def protocol_key(self) -> str:
-        """A digest of what makes results comparable (protocol and demonstration settings)."""
-        blob = json.dumps({"protocol": self.protocol.model_dump(), "demos": self.demos.model_dump()}, sort_keys=True)
+        """A digest of what makes results comparable: the protocol, the demonstration settings and the
+        hyperparameters the cells train with (the defaults of this version under the grid's ``set``)."""
+        from common.algo.hgcr import HGCRConfig
+
+        blob = json.dumps({"protocol": self.protocol.model_dump(), "demos": self.demos.model_dump(),
+                           "hyperparameters": HGCRConfig().model_dump()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

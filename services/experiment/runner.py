@@ -50,7 +50,7 @@ def dataset_command(grid: Grid, task: str, source: str, episodes: int, path: Pat
     """The command that makes the (task, source) dataset with at least ``episodes`` episodes."""
     seed = str(grid.demos.seed)
     if source == "nmpc":
-        attempts = math.ceil(episodes * grid.demos.nmpc_attempts)
+        attempts = math.ceil(episodes * grid.demos.attempts(task))
         return _hgcr() + ["nmpc", "collect", "--task", task, "--episodes", str(attempts), "--top", str(episodes),
                           "--seed", seed, "--out", str(path), "--json"]
     if source in ("oracle", "person"):
@@ -84,8 +84,8 @@ def prepare(grid: Grid, grid_file: Path, out: Path) -> None:
     if stamp.is_file():
         theirs = yaml.safe_load(stamp.read_text()) or {}
         if theirs.get("protocol_key") != mine["protocol_key"]:
-            raise ValueError(f"{out} holds a grid run with another protocol or demonstration settings "
-                             f"({stamp}); results would not be comparable: use another --out")
+            raise ValueError(f"{out} holds a grid run with another protocol, demonstration settings or default "
+                             f"hyperparameters ({stamp}); results would not be comparable: use another --out")
         blocks = theirs.get("blocks", [])
         for b in mine["blocks"]:  # keep every block ever run, so the report knows all cells
             if b not in blocks:
