@@ -210,8 +210,16 @@ def test_closed_loop_folds_the_diagonal_and_discards_failed_episodes():
         result = run_demo_episode(env, demo, "t-0", seed=0)
         assert not result.failure and result.kept and result.final_reward >= 90
         assert result.transitions[0].p_g == 0  # p1 onto p3: the still half is held
-        # the fold is one action; then the NMPC has nothing worth a grasp and holds: the last action
-        # puts the grasped point back where it lies
+        # the fold is one action, and it completes the task (e_t ≤ 0.1): the episode ends there
+        assert len(result.transitions) == 1 and result.transitions[0].done and result.transitions[0].e_t <= 0.1
+    finally:
+        env.close()
+    env = ClothEnv("diagonal-fold", max_actions=15, end_on_success=False)
+    try:
+        demo = Demonstrator(env, DemoConfig.for_task("diagonal-fold"))
+        result = run_demo_episode(env, demo, "t-0", seed=0)
+        # without the end on completion the NMPC has nothing worth a grasp after the fold and holds:
+        # the last action puts the grasped point back where it lies
         assert len(result.transitions) == 2
         hold = result.transitions[-1]
         grasp = hold.state[3 * hold.p_g: 3 * hold.p_g + 3] + hold.delta

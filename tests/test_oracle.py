@@ -29,12 +29,13 @@ def test_sim_oracle_cli_writes_a_readable_demonstration_dataset(tmp_path):
                   "--out", str(out), "--json")
     assert {"task", "mode", "episodes", "mean_reward", "std_reward", "mean_steps",
             "seconds_per_action"} <= result.keys()
-    assert result["episodes"] == 2 and result["mean_steps"] == 2.0
+    # the first fold completes the task (e_t ≤ 0.1), which ends the episode
+    assert result["episodes"] == 2 and result["mean_steps"] == 1.0
     got = list(read_transitions(out))
-    assert len(got) == 4
-    assert [t.seq for _, t in got] == [0, 1, 2, 3]
+    assert len(got) == 2
+    assert [t.seq for _, t in got] == [0, 1]
     assert all(k == "hgcr/oracle/transitions/demo/oracle-3" for k, _ in got)
-    assert [t.done for _, t in got] == [False, True, False, True]
+    assert [t.done for _, t in got] == [True, True] and all(t.e_t <= 0.1 for _, t in got)
     assert all(t.policy_version == POLICY_SCRIPTED and t.state.shape == (13,) for _, t in got)
     finals = [t.reward for _, t in got if t.done]
     assert np.mean(finals) == pytest.approx(result["mean_reward"], abs=1e-3)

@@ -125,8 +125,9 @@ def test_same_seed_same_cloth_and_same_outcome():
     for _ in range(2):
         env = ClothEnv("diagonal-fold")
         s0, _ = env.reset(seed=123)
-        s1, r, _, _, info = env.step(oracle_action(env, 0))
-        assert info["advanced"] and r == 3.0  # the first fold action advances the task (CPL's D_grasp rule)
+        s1, r, done, _, info = env.step(oracle_action(env, 0))
+        # the fold advances the task (CPL's D_grasp rule) and completes it: the episode ends with its reward
+        assert info["advanced"] and done and r == pytest.approx(100 - 200 * info["e_t"]) and info["e_t"] <= 0.1
         outcomes.append((s0, s1, r, env.world.nodes()))
         env.close()
     (a0, a1, ra, na), (b0, b1, rb, nb) = outcomes
