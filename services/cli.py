@@ -493,6 +493,36 @@ def sim_oracle(
     emit(simtools.oracle(task, mode, episodes, seed, out, run), json_out, "sim oracle")
 
 
+@app.command("probe")
+def probe_cmd(
+    demos: Path = typer.Option(..., help="MCAP file of demonstration transitions."),
+    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
+    demo_episodes: int = typer.Option(20, min=2, help="Use the first K episodes of the file."),
+    holdout: int = typer.Option(4, min=0, help="Keep the last N of them out of training, to measure on."),
+    updates: int = typer.Option(3200, min=1, help="Pre-training updates (the axis fold's 20 rounds: 3,200)."),
+    reports: int = typer.Option(4, min=1, help="Measurements along the way."),
+    algo: str = typer.Option("1", help="Algorithm 1–8 or its name."),
+    seed: int = typer.Option(0),
+    set_: list[str] = typer.Option([], "--set", help="Override a hyperparameter, NAME=VALUE (repeatable)."),
+    config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Pre-train on a dataset without the simulator and measure how well μ and H reproduce it,
+    on its own episodes and on held-out ones, per step index."""
+    from services.commands import probe as prober
+    from services.commands import train as trainer
+
+    _check_task(task)
+    try:
+        hyper = trainer.hyperparameters(config, set_)
+        episodes = trainer.load_demos(demos, task, demo_episodes)
+        result = prober.probe(task, episodes, algo, updates, holdout, reports, hyper, seed)
+    except (FileNotFoundError, ValueError, ValidationError) as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    emit(result, json_out, "probe")
+
+
 @experiment.command("run")
 def experiment_run(
     grid: Path = typer.Argument(..., help="Grid file (YAML): protocol, demonstrations, blocks of cells."),

@@ -65,3 +65,15 @@ def test_bench_learner_json():
     assert set(result) >= {"updates_per_s", "naive_updates_per_s", "speedup"}
     assert result["updates_per_s"] > 0 and result["naive_updates_per_s"] > 0
     assert result["speedup"] == pytest.approx(result["updates_per_s"] / result["naive_updates_per_s"], rel=0.02)
+
+
+def test_probe_measures_a_dataset_on_held_out_episodes(demos):
+    out = hgcr("probe", "--demos", str(demos), "--demo-episodes", "2", "--holdout", "1", "--updates", "20",
+               "--reports", "2", "--set", "depth=2", "--set", "width=8", "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["episodes"] == 1 and result["held_out"] == 1 and [r["updates"] for r in result["reports"]] == [10, 20]
+    last = result["reports"][-1]
+    for part in ("train", "held_out"):
+        assert 0 <= last[part]["grasp_accuracy"] <= 1 and last[part]["p_p_error_cm"]["0"] >= 0
+    bad = hgcr("probe", "--demos", str(demos), "--demo-episodes", "2", "--holdout", "2", ok=False)
+    assert bad.returncode == 2 and "leaves no episode to train on" in bad.stderr

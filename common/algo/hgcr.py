@@ -62,7 +62,10 @@ class HGCRConfig(BaseModel):
     target_update: Literal["update", "interaction"] = "update"
     """When the targets move: after every update (TD3), or once per interaction, i.e. after each
     t_n updates (Algorithm 1, line 25); docs/training.md has both measured."""
-    actor_lr: float = 1e-4
+    actor_lr: float = 1e-3
+    """The paper gives none; with 1e-4, 3,200 pre-training updates on 100 NMPC axis-fold episodes left
+    μ 9–13 cm from the demonstrated placements of the third action, with 1e-3 1–3 cm, also on held-out
+    episodes (`hgcr probe`, docs/training.md)."""
     critic_lr: float = 1e-3
     grasp_lr: float = 1e-3
     """Learning rate of the neural grasp head (variants without CPL)."""

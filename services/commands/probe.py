@@ -1,0 +1,79 @@
+"""`hgcr probe`: can a demonstration dataset be learned? Pre-training alone, measured on the data.
+
+Fits H and runs Algorithm 1's pre-training (GABC on D_demo) on all but the last ``holdout``
+episodes, without the simulator, and reports after each block of updates how well the policy
+reproduces the demonstrations, per step index, on the episodes it trained on and on the held-out
+ones: H's grasp accuracy, μ's placement error ‖p_p − p_p,demo‖ and offset error ‖δ − δ_demo‖ (cm),
+and the share of demonstration samples the Q filter let BC act on. A policy that cannot reproduce
+held-out demonstrations will not fold in the env either (docs/training.md).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from common.algo.core import Algorithm1
+from common.algo.hgcr import HGCRConfig, HGCRDDPG
+from common.algo.loop import demo_steps
+from common.tasks import task_spec
+from services.output import console
+
+
+def _errors(agent: HGCRDDPG, steps) -> dict[str, Any]:
+    s = np.stack([st.state for _, st in steps])
+    g = np.array([st.p_g for _, st in steps])
+    b = np.stack([st.b for _, st in steps])
+    t = np.array([st.t for _, st in steps])
+    with torch.no_grad():
+        b_pi = agent.policy(agent.norm(s), torch.as_tensor(g)).numpy()
+    d_pi, p_pi = agent.scale.from_unit(b_pi)
+    d, p = agent.scale.from_unit(b)
+    e_p = 100 * np.linalg.norm(p_pi - p, axis=1)
+    e_d = 100 * np.linalg.norm(d_pi - d, axis=1)
+    acc = agent.select_grasp(s) == g
+    return {"grasp_accuracy": round(float(acc.mean()), 3),
+            "p_p_error_cm": {int(k): round(float(e_p[t == k].mean()), 2) for k in np.unique(t)},
+            "delta_error_cm": round(float(e_d.mean()), 2)}
+
+
+def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: int, holdout: int, reports: int,
+          config: HGCRConfig, seed: int = 0) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    if holdout >= len(episodes):
+        raise ValueError(f"--holdout {holdout} leaves no episode to train on (the file holds {len(episodes)})")
+    spec = task_spec(task)
+    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(), config, seed=seed)
+    train_eps, held_eps = episodes[: len(episodes) - holdout], episodes[len(episodes) - holdout:]
+    steps, held = demo_steps(agent, train_eps), demo_steps(agent, held_eps)
+    core = Algorithm1(agent, t_n=0, head_start=updates, min_demos=len(steps), seed=seed)
+    for stream, st in steps:
+        core.add(stream, st)
+    core.maybe_ready()
+    rows = []
+    every = max(updates // max(reports, 1), 1)
+    start = time.perf_counter()
+    with Progress(TextColumn(f"probe {task}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console) as bar:
+        job = bar.add_task("updates", total=updates)
+        for i in range(1, updates + 1):
+            core.update(pretrain=True)
+            bar.advance(job)
+            if i % every == 0 or i == updates:
+                means = core.stats.means(config.reward_scale)
+                core.stats.reset()
+                row = {"updates": i, "bc_active": round(means["bc_active"], 3), "loss_bc": round(means["loss_bc"], 4),
+                       "train": _errors(agent, steps)}
+                if held:
+                    row["held_out"] = _errors(agent, held)
+                rows.append(row)
+                bar.console.log(f"{i} updates: train {row['train']['p_p_error_cm']}"
+                                + (f" · held-out {row['held_out']['p_p_error_cm']}" if held else "")
+                                + f" · BC active {row['bc_active']:.2f}")
+    return {"task": task, "algo": agent.variant.code, "episodes": len(train_eps), "held_out": len(held_eps),
+            "transitions": len(steps), "updates": updates, "seconds": round(time.perf_counter() - start, 1),
+            "reports": rows}
