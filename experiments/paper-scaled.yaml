@@ -27,3 +27,9 @@ blocks:
   # flattening
   - {algos: [1, 8], tasks: [flatten], modes: [simple], demo_episodes: [100], sources: [nmpc], seeds: [0, 1]}
   - {algos: [1], tasks: [flatten], modes: [challenging], demo_episodes: [100], sources: [nmpc], seeds: [0, 1]}
+# one cell per task also on the distributed pipeline (hgcr up, the learner preloading the dataset),
+# run alone once every trainer cell has finished
+pipeline:
+  - {task: diagonal-fold, source: nmpc, demo_episodes: 20, algo: 1, seed: 0, duration_s: 900}
+  - {task: axis-fold, source: nmpc, demo_episodes: 100, algo: 1, seed: 0, duration_s: 1200}
+  - {task: flatten, source: nmpc, demo_episodes: 100, algo: 1, seed: 0, duration_s: 1800}

@@ -105,3 +105,17 @@ def test_grid_files_name_their_mistakes(tmp_path):
     assert r.returncode == 2 and "does not exist" in r.stderr
     r = hgcr("experiment", "report", str(tmp_path / "empty"))
     assert r.returncode == 2 and "no grid run" in r.stderr
+
+
+def test_pipeline_cells_run_hgcr_up_on_the_whole_dataset(tmp_path):
+    from services.experiment.runner import pipeline_command
+
+    spec = TINY | {"pipeline": [{"task": "diagonal-fold", "source": "oracle", "demo_episodes": 2, "duration_s": 60}]}
+    grid = Grid.model_validate(spec)
+    cell = grid.pipeline[0]
+    assert cell.id == "pipeline-" + cell.cell().id and grid.protocol_key() == Grid.model_validate(TINY).protocol_key()
+    cmd = pipeline_command(grid, cell, tmp_path / "d.mcap", tmp_path / "o", "tcp/127.0.0.1:9")
+    assert cmd[cmd.index("up") - 1] == "services.cli" and "--demo-workers" in cmd and cmd[cmd.index("--duration") + 1] == "60"
+    assert f'learner:HGCR_PRELOAD=["{tmp_path / "d.mcap"}"]' in cmd and "learner:HGCR_DEPTH=2" in cmd
+    with pytest.raises(ValueError, match="demo_episodes must be 2"):
+        Grid.model_validate(spec | {"pipeline": [spec["pipeline"][0] | {"demo_episodes": 1}]})

@@ -112,6 +112,39 @@ class DemoSettings(BaseModel):
         return max(float(self.nmpc_attempts.get(task, 2.0)), 1.0)
 
 
+class PipelineCell(BaseModel):
+    """One cell trained on the distributed pipeline (`hgcr up`) instead of the reference trainer: the
+    learner preloads the cell's dataset (all of it: ``demo_episodes`` must be the dataset's size),
+    actors train and test against it for ``duration_s``; the report sets it beside the trainer's cell."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    task: str = "diagonal-fold"
+    mode: str = "simple"
+    source: str = "nmpc"
+    demo_episodes: int = Field(20, ge=1)
+    algo: int = 1
+    seed: int = 0
+    duration_s: float = Field(900.0, gt=0)
+    actors: int = Field(2, ge=1)
+
+    @field_validator("algo", mode="before")
+    @classmethod
+    def _algo(cls, v: int | str) -> int:
+        return variant(v).code
+
+    def model_post_init(self, _context: Any) -> None:
+        Block(algos=[self.algo], tasks=[self.task], modes=[self.mode], sources=[self.source])  # names checked
+
+    def cell(self) -> "Cell":
+        """The reference trainer's cell this one is compared with."""
+        return Cell(self.algo, self.task, self.mode, self.demo_episodes, self.source, self.seed)
+
+    @property
+    def id(self) -> str:
+        return "pipeline-" + self.cell().id
+
+
 class Grid(BaseModel):
     """A grid file (YAML or JSON)."""
 
@@ -121,6 +154,8 @@ class Grid(BaseModel):
     protocol: Protocol = Field(default_factory=Protocol)
     demos: DemoSettings = Field(default_factory=DemoSettings)
     blocks: list[Block] = Field(min_length=1)
+    pipeline: list[PipelineCell] = Field(default_factory=list)
+    """Cells that also run on `hgcr up` (one per task, the issue's check that the two agree)."""
     workers: int | None = Field(None, ge=1)
     """Cells run at once; default: one per CPU core (each cell is single-threaded)."""
 
@@ -152,9 +187,17 @@ class Grid(BaseModel):
     def datasets(self) -> dict[tuple[str, str], int]:
         """(task, source) → how many demonstration episodes the largest cell needs."""
         out: dict[tuple[str, str], int] = {}
-        for c in self.cells():
+        for c in self.cells() + [p.cell() for p in self.pipeline]:
             out[(c.task, c.source)] = max(out.get((c.task, c.source), 0), c.demo_episodes)
         return out
+
+    def model_post_init(self, _context: Any) -> None:
+        sizes = self.datasets()
+        for p in self.pipeline:
+            if p.demo_episodes != sizes[(p.task, p.source)]:
+                raise ValueError(f"pipeline cell {p.id}: the learner preloads the whole {p.task}/{p.source} "
+                                 f"dataset ({sizes[(p.task, p.source)]} episodes), so demo_episodes must be "
+                                 f"{sizes[(p.task, p.source)]}, not {p.demo_episodes}")
 
     def protocol_key(self) -> str:
         """A digest of what makes results comparable: the protocol, the demonstration settings and the

@@ -57,6 +57,8 @@ def load(out: Path) -> list[CellResult]:
     cells = []
     for res in sorted((out / "cells").glob("*/result.json")):
         cell = json.loads((res.parent / "cell.json").read_text())
+        if cell.get("pipeline"):
+            continue
         r = json.loads(res.read_text())
         cells.append(CellResult(cell["algo"], cell["task"], cell["mode"], cell["source"], cell["demo_episodes"],
                                 cell["seed"], np.asarray(r["test_rewards_all"], np.float64), r["test_rounds"],
@@ -262,6 +264,33 @@ def report(out: Path) -> dict[str, Any]:
                 lines.append(row)
         lines += ["", "The paper (human D_demo against D_NMPC): NMPC reaches 99.7 % of the reward (76.1 against "
                   "76.3) with 83.3 % of the std (4.0 against 4.8).", ""]
+    # --- the distributed pipeline against the reference trainer ---
+    pipe = sorted((out / "cells").glob("pipeline-*/result.json"))
+    if pipe:
+        lines += ["## The distributed pipeline against the reference trainer", "",
+                  "The same dataset, algorithm and seed on `hgcr up` (the learner preloads the dataset; actors "
+                  "test every 5th episode, from their own start states): the mean of its last 10 test episodes "
+                  "and the best mean of 10 consecutive ones, beside the trainer cell's last and best test epoch "
+                  "(total rewards).", "",
+                  "| cell | pipeline: test episodes | last 10 | best 10 | updates | wall | trainer: last | best |",
+                  "|---|---|---|---|---|---|---|---|"]
+        figures["pipeline"] = {}
+        trainer = {f"{c.task}-{c.mode}-{c.source}{c.demo_episodes}-a{c.algo}-s{c.seed}": c for c in cells}
+        for res in pipe:
+            r = json.loads(res.read_text())
+            tr = np.asarray(r.get("test_rewards", []), np.float64)
+            last = float(tr[-10:].mean()) if len(tr) else float("nan")
+            best = max((float(tr[i:i + 10].mean()) for i in range(max(len(tr) - 9, 1))), default=float("nan")) \
+                if len(tr) else float("nan")
+            ref = trainer.get(res.parent.name.removeprefix("pipeline-"))
+            t_last = float(ref.rewards[-1].mean()) if ref else float("nan")
+            t_best = float(ref.rewards.mean(axis=1).max()) if ref else float("nan")
+            figures["pipeline"][res.parent.name] = {"test_episodes": len(tr), "last10": round(last, 3),
+                                                    "best10": round(best, 3), "trainer_last": round(t_last, 3),
+                                                    "trainer_best": round(t_best, 3)}
+            lines.append(f"| {res.parent.name.removeprefix('pipeline-')} | {len(tr)} | {_fmt(last)} | {_fmt(best)} | "
+                         f"{r.get('updates', 0)} | {r.get('wall_s', 0):.0f} s | {_fmt(t_last)} | {_fmt(t_best)} |")
+        lines.append("")
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return {"report": str(path), "cells": len(cells), "experiments": len(tables)} | figures

@@ -30,7 +30,7 @@ from typing import Any
 import yaml
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from services.experiment.grid import Cell, Grid
+from services.experiment.grid import Cell, Grid, PipelineCell
 from services.output import console
 
 log = logging.getLogger(__name__)
@@ -72,6 +72,27 @@ def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
     return cmd
 
 
+def pipeline_command(grid: Grid, cell: PipelineCell, demos: Path, out: Path, listen: str) -> list[str]:
+    """`hgcr up` for a pipeline cell: the learner preloads the dataset, no demonstration workers, the
+    grid's hyperparameter overrides as the learner's HGCR_* variables."""
+    hyper = []
+    for k, v in grid.protocol.set.items():
+        hyper += ["--env", f"learner:HGCR_{k.replace('.', '__').upper()}={v}"]
+    return _hgcr() + ["up", "--task", cell.task, "--mode", cell.mode, "--algo", str(cell.algo), "--seed", str(cell.seed),
+                      "--actors", str(cell.actors), "--demo-workers", "0", "--duration", f"{cell.duration_s:g}",
+                      "--out", str(out), "--run", f"grid-{cell.task}-s{cell.seed}", "--listen", listen,
+                      "--env", f"learner:HGCR_PRELOAD={json.dumps([str(demos.resolve())])}",
+                      "--env", "learner:HGCR_MIN_DEMOS=1", "--json"] + hyper
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def finished(cell_dir: Path) -> bool:
     return (cell_dir / "result.json").is_file()
 
@@ -98,7 +119,7 @@ def prepare(grid: Grid, grid_file: Path, out: Path) -> None:
 class Running:
     """A cell's `hgcr train`, or (``cell`` None) the command making dataset ``dataset``."""
 
-    cell: Cell | None
+    cell: Cell | PipelineCell | None
     proc: subprocess.Popen
     started: float
     log_file: Any
@@ -134,8 +155,15 @@ def _next_job(grid: Grid, out: Path, queue: list[Cell], running: list[Running],
               broken: set[tuple[str, str]]) -> Running | None:
     """The first queued cell whose dataset exists; else the dataset the first waiting cell needs."""
     making = {r.dataset for r in running if r.dataset}
+    if any(isinstance(r.cell, PipelineCell) for r in running):
+        return None  # a pipeline cell has the machine to itself
     for c in queue:
         if dataset_path(out, c.task, c.source).is_file():
+            if isinstance(c, PipelineCell):  # only on an idle machine, after every trainer cell
+                if running or any(isinstance(q, Cell) for q in queue):
+                    continue
+                queue.remove(c)
+                return _start_pipeline(grid, c, out)
             queue.remove(c)
             return _start(grid, c, out)
     for c in queue:
@@ -158,6 +186,8 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
     cells = grid.cells()
     summary.cells = len(cells)
     summary.datasets = {f"{t}/{s}": str(dataset_path(out, t, s)) for t, s in grid.datasets()}
+    cells = cells + list(grid.pipeline)
+    summary.cells = len(cells)
     queue = [c for c in cells if not finished(out / "cells" / c.id)]
     summary.finished_before = len(cells) - len(queue)
     n_workers = workers or grid.workers or os.cpu_count() or 1
@@ -229,6 +259,19 @@ def _dataset_done(r: Running, rc: int, out: Path, broken: set, bar) -> None:
 
 def _cell_done(r: Running, rc: int, out: Path, summary: RunSummary, bar, job) -> None:
     d = out / "cells" / r.cell.id
+    if isinstance(r.cell, PipelineCell) and rc == 0:  # `hgcr up --json`: its last line is the result
+        from services.output import last_json
+
+        r.log_file.close()
+        up = last_json((d / "up.json").read_text() if (d / "up.json").is_file() else "")
+        if up:
+            tmp = d / "result.json.tmp"
+            tmp.write_text(json.dumps(up | {"cell": r.cell.model_dump()}, indent=1))
+            tmp.replace(d / "result.json")
+            bar.advance(job)
+            bar.console.log(f"{r.cell.id}: {len(up.get('test_rewards', []))} test episodes, "
+                            f"{up.get('updates', 0)} updates ({time.monotonic() - r.started:.0f} s)")
+            return
     if rc == 0 and finished(d):
         bar.advance(job)
         res = json.loads((d / "result.json").read_text())
@@ -237,6 +280,21 @@ def _cell_done(r: Running, rc: int, out: Path, summary: RunSummary, bar, job) ->
     else:
         summary.failed[r.cell.id] = f"exit {rc}; see {d / 'train.log'}"
         bar.console.log(f"[red]{r.cell.id} failed (exit {rc}); see {d / 'train.log'}")
+
+
+def _start_pipeline(grid: Grid, cell: PipelineCell, out: Path) -> Running:
+    d = out / "cells" / cell.id
+    if d.exists():
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    cmd = pipeline_command(grid, cell, dataset_path(out, cell.task, cell.source), d, f"tcp/127.0.0.1:{_free_port()}")
+    (d / "command.txt").write_text(shlex.join(cmd) + "\n")
+    (d / "cell.json").write_text(json.dumps(cell.model_dump() | {"pipeline": True}))
+    f = open(d / "up.json", "w")  # stdout: the JSON result; the progress goes to up.log
+    log_f = open(d / "up.log", "w")
+    proc = subprocess.Popen(cmd, stdout=f, stderr=log_f, env=os.environ | THREAD_ENV, start_new_session=True)
+    log_f.close()
+    return Running(cell, proc, time.monotonic(), f)
 
 
 def _start(grid: Grid, cell: Cell, out: Path) -> Running:
