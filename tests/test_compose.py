@@ -91,7 +91,7 @@ def test_services_started_in_the_wrong_order_still_run_losslessly(tmp_path):
 
     endpoint = free_tcp_endpoint()
     procs = plan(compose(), endpoint=endpoint, out=tmp_path, run="order", env={
-        "learner": {"HGCR_DEPTH": "4", "HGCR_MIN_DEMOS": "4"}, "nmpc_demo": {"HGCR_EPISODES": "3"}})
+        "learner": {"HGCR_DEPTH": "4", "HGCR_MIN_DEMOS": "3"}, "nmpc_demo": {"HGCR_EPISODES": "3"}})  # a diagonal fold: one transition
     running = {}
     for p in reversed(procs):
         running[p.name] = subprocess.Popen(p.args, cwd=REPO, env=p.env, stdout=subprocess.PIPE,
