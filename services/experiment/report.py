@@ -231,9 +231,15 @@ def report(out: Path) -> dict[str, Any]:
         figures["headline"] = {"experiments": both, "R_avg_1": round(r1["R_avg"], 3), "R_avg_8": round(r8["R_avg"], 3),
                                "sigma_avg_1": round(r1["sigma_avg"], 3), "sigma_avg_8": round(r8["sigma_avg"], 3),
                                "reward_ratio": round(ratio_r, 3), "std_ratio": round(ratio_s, 3)}
+        if r8["R_avg"] > 0:
+            reward_txt = f"reward ratio **{_fmt(ratio_r, 2)}×** (the paper: 2.01×)"
+        else:  # a ratio to a non-positive reward says nothing
+            figures["headline"]["reward_ratio"] = None
+            reward_txt = (f"no reward ratio, since Rainbow-DDPG's R_avg is not positive; the difference is "
+                          f"**{_fmt(r1['R_avg'] - r8['R_avg'])}** (the paper: 76.3 − 37.9 = 38.4, a ratio of 2.01×)")
         lines += [f"**Headline, over the {len(both)} experiment(s) with both 1 and 8** ({', '.join(both)}): "
                   f"HGCR-DDPG {_fmt(r1['R_avg'])} ± {_fmt(r1['sigma_avg'])}, Rainbow-DDPG {_fmt(r8['R_avg'])} ± "
-                  f"{_fmt(r8['sigma_avg'])}: reward ratio **{_fmt(ratio_r, 2)}×** (the paper: 2.01×), std ratio "
+                  f"{_fmt(r8['sigma_avg'])}: {reward_txt}, std ratio "
                   f"**{_fmt(100 * ratio_s, 0)} %** (the paper: 45 %).", ""]
     # --- demonstration sources ---
     pairs = defaultdict(dict)
@@ -291,6 +297,9 @@ def report(out: Path) -> dict[str, Any]:
             lines.append(f"| {res.parent.name.removeprefix('pipeline-')} | {len(tr)} | {_fmt(last)} | {_fmt(best)} | "
                          f"{r.get('updates', 0)} | {r.get('wall_s', 0):.0f} s | {_fmt(t_last)} | {_fmt(t_best)} |")
         lines.append("")
+    notes = out / "notes.md"
+    if notes.is_file():  # what the runs showed and why, written by whoever ran them; figures from above
+        lines += ["## Findings", "", notes.read_text().strip(), ""]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return {"report": str(path), "cells": len(cells), "experiments": len(tables)} | figures
