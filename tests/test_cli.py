@@ -28,11 +28,11 @@ def test_bench_bus_json_is_the_last_line():
 
 
 def test_bench_all_writes_one_json_file(tmp_path):
-    out = hgcr("bench", "all", "--only", "sim", "--out", str(tmp_path / "bench.json"), "--json")
+    out = hgcr("bench", "all", "--only", "perception", "--out", str(tmp_path / "bench.json"), "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     on_disk = json.loads((tmp_path / "bench.json").read_text())
-    assert on_disk["benches"].keys() == {"sim"} and not on_disk["failed"]
-    assert on_disk["benches"]["sim"]["seconds_per_action"] > 0 and on_disk["benches"] == result["benches"]
+    assert on_disk["benches"].keys() == {"perception"} and not on_disk["failed"]
+    assert on_disk["benches"]["perception"]["detect_ms"] > 0 and on_disk["benches"] == result["benches"]
     assert on_disk["machine"] and on_disk["commit"]
     bad = subprocess.run([PYTHON, "-m", "services.cli", "bench", "all", "--only", "gpu"], cwd=REPO,
                          capture_output=True, text=True, timeout=60)

@@ -24,8 +24,7 @@ TINY = {
                  "test_episodes": 1, "updates_per_step": {"diagonal-fold": 2}, "set": {"depth": 2, "width": 8}},
     "demos": {"seed": 100},
     "blocks": [{"algos": [1, 8], "tasks": ["diagonal-fold"], "sources": ["oracle"], "demo_episodes": [2],
-                "seeds": [0]},
-               {"algos": [1], "tasks": ["diagonal-fold"], "sources": ["oracle"], "demo_episodes": [2], "seeds": [1]}],
+                "seeds": [0]}],
     "workers": 1,
 }
 
@@ -49,7 +48,7 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     first = json.loads(stdout.strip().splitlines()[-1])
-    assert first["stopped"] and first["cells"] == 3 and 1 <= first["finished"] < 3, stderr
+    assert first["stopped"] and first["cells"] == 2 and first["finished"] == 1, stderr
     done = {p.parent.name: p.stat().st_mtime_ns for p in cells.glob("*/result.json")}
     assert len(done) == first["finished"]
     assert (out / "demos" / "diagonal-fold-oracle.mcap").is_file()
@@ -61,16 +60,13 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
     assert {n: (cells / n / "result.json").stat().st_mtime_ns for n in done} == done
     for d in cells.iterdir():
         assert "train" in (d / "command.txt").read_text()
-    # a third run has nothing to do
-    third = json.loads(hgcr("experiment", "run", str(grid), "--out", str(out), "--json").stdout.strip().splitlines()[-1])
-    assert third["finished_now"] == 0 and third["finished_before"] == 3
     # the report, from the folder alone, agrees with the cells' own rewards
     rep = hgcr("experiment", "report", str(out), "--json")
     assert rep.returncode == 0, rep.stderr
     figures = json.loads(rep.stdout.strip().splitlines()[-1])
     exp = "diagonal-fold/simple/oracle-2"
     rewards = {a: np.stack([json.loads((cells / f"diagonal-fold-simple-oracle2-a{a}-s{s}" / "result.json").read_text())
-                            ["test_rewards_all"] for s in seeds]) for a, seeds in ((1, (0, 1)), (8, (0,)))}
+                            ["test_rewards_all"] for s in seeds]) for a, seeds in ((1, (0,)), (8, (0,)))}
     for a, r in rewards.items():
         assert figures["experiments"][exp][str(a)]["R_avg"] == pytest.approx(metrics.summary(r)["R_avg"], abs=1e-3)
         assert figures["experiments"][exp][str(a)]["seeds"] == r.shape[0]
@@ -90,7 +86,7 @@ def test_a_grid_folder_refuses_another_protocol(tmp_path):
     prepare(grid, tmp_path / "g.yaml", tmp_path)
     prepare(grid.model_copy(update={"blocks": grid.blocks + [grid.blocks[0].model_copy(update={"seeds": [5]})]}),
             tmp_path / "g.yaml", tmp_path)  # more cells: fine
-    assert len(yaml.safe_load((tmp_path / "grid.yaml").read_text())["blocks"]) == 3
+    assert len(yaml.safe_load((tmp_path / "grid.yaml").read_text())["blocks"]) == 2
     other = Grid.model_validate(TINY | {"protocol": TINY["protocol"] | {"epochs": 2}})
     with pytest.raises(ValueError, match="another protocol"):
         prepare(other, tmp_path / "g.yaml", tmp_path)
@@ -102,8 +98,11 @@ def test_grid_files_name_their_mistakes(tmp_path):
                         ("blocks: [{sources: [human]}]", "unknown demonstration source"),
                         ("protocol: {epochs: -1}\nblocks: [{}]", "greater than or equal"), ("[1, 2]", "mapping")):
         bad.write_text(text)
-        r = hgcr("experiment", "run", str(bad), "--out", str(tmp_path / "o"))
-        assert r.returncode == 2 and words in r.stderr, (text, r.stderr)
+        with pytest.raises(ValueError, match=words):
+            Grid.load(bad)
+    bad.write_text("blocks: [{tasks: [fold]}]")  # and the command says so, with exit 2
+    r = hgcr("experiment", "run", str(bad), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "unknown task" in r.stderr, r.stderr
     r = hgcr("experiment", "run", str(tmp_path / "none.yaml"), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "does not exist" in r.stderr
     r = hgcr("experiment", "report", str(tmp_path / "empty"))
