@@ -116,4 +116,29 @@ blocks:
   seeds:
   - 0
   - 1
+pipeline:
+- task: diagonal-fold
+  mode: simple
+  source: nmpc
+  demo_episodes: 20
+  algo: 1
+  seed: 0
+  duration_s: 900.0
+  actors: 2
+- task: axis-fold
+  mode: simple
+  source: nmpc
+  demo_episodes: 100
+  algo: 1
+  seed: 0
+  duration_s: 1200.0
+  actors: 2
+- task: flatten
+  mode: simple
+  source: nmpc
+  demo_episodes: 100
+  algo: 1
+  seed: 0
+  duration_s: 1800.0
+  actors: 2
 workers: null
