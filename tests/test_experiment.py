@@ -83,13 +83,13 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
 
 def test_a_grid_folder_refuses_another_protocol(tmp_path):
     grid = Grid.model_validate(TINY)
-    prepare(grid, tmp_path / "g.yaml", tmp_path)
+    prepare(grid, tmp_path)
     prepare(grid.model_copy(update={"blocks": grid.blocks + [grid.blocks[0].model_copy(update={"seeds": [5]})]}),
-            tmp_path / "g.yaml", tmp_path)  # more cells: fine
+            tmp_path)  # more cells: fine
     assert len(yaml.safe_load((tmp_path / "grid.yaml").read_text())["blocks"]) == 2
     other = Grid.model_validate(TINY | {"protocol": TINY["protocol"] | {"epochs": 2}})
     with pytest.raises(ValueError, match="another protocol"):
-        prepare(other, tmp_path / "g.yaml", tmp_path)
+        prepare(other, tmp_path)
 
 
 def test_grid_files_name_their_mistakes(tmp_path):

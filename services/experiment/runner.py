@@ -5,6 +5,7 @@ DIR/
   demos/<task>-<source>.mcap     one demonstration dataset per task and source, made once
   cells/<cell id>/     one `hgcr train` run: result.json (written last, so its presence means
                        finished), checkpoint.pt, curve.png, train.log, command.txt
+  cells/pipeline-<cell id>/   a pipeline cell: one `hgcr up` run (up.json, up.log, logs, checkpoints)
 
 Each cell is a separate `hgcr train` process (single-threaded torch), so a cell can be rerun by hand
 with the command in its command.txt; as many run at once as there are cores. A stopped grid (Ctrl-C,
@@ -97,7 +98,7 @@ def finished(cell_dir: Path) -> bool:
     return (cell_dir / "result.json").is_file()
 
 
-def prepare(grid: Grid, grid_file: Path, out: Path) -> None:
+def prepare(grid: Grid, out: Path) -> None:
     """Create DIR, or check that DIR holds the same protocol (cells may be added)."""
     out.mkdir(parents=True, exist_ok=True)
     stamp = out / "grid.yaml"
@@ -180,11 +181,10 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
     dataset the first waiting cell needs, so the cores stay busy and a slow dataset holds back only
     its own cells."""
     grid = Grid.load(grid_file)
-    prepare(grid, grid_file, out)
+    prepare(grid, out)
     start = time.monotonic()
     summary = RunSummary()
     cells = grid.cells()
-    summary.cells = len(cells)
     summary.datasets = {f"{t}/{s}": str(dataset_path(out, t, s)) for t, s in grid.datasets()}
     cells = cells + list(grid.pipeline)
     summary.cells = len(cells)
@@ -262,7 +262,6 @@ def _cell_done(r: Running, rc: int, out: Path, summary: RunSummary, bar, job) ->
     if isinstance(r.cell, PipelineCell) and rc == 0:  # `hgcr up --json`: its last line is the result
         from services.output import last_json
 
-        r.log_file.close()
         up = last_json((d / "up.json").read_text() if (d / "up.json").is_file() else "")
         if up:
             tmp = d / "result.json.tmp"
