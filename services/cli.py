@@ -439,6 +439,10 @@ def nmpc_collect(
     max_steps: int = typer.Option(15, min=1, help="Cap on actions per episode."),
     flatten_target: str = typer.Option("shape", help="Flattening cost: shape (every particle pair at its flat "
                                        "distance) or diagonals (the paper's two corner pairs)."),
+    held: str | None = typer.Option(None, help="Particles the force penalty holds: unmoved or still-half "
+                                    "(default: the task's)."),
+    overshoot: float | None = typer.Option(None, min=0.0, max=0.1, help="Carry p_p this far (m) beyond the "
+                                           "predicted x*_{t+1} (default: the task's)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
@@ -449,8 +453,10 @@ def nmpc_collect(
     if flatten_target not in FLATTEN_TARGETS:
         raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
                                  param_hint="--flatten-target")
+    if held not in (None, "unmoved", "still-half"):
+        raise typer.BadParameter(f"{held!r} is not unmoved or still-half", param_hint="--held")
     emit(nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
-                           flatten_target=flatten_target), json_out, "nmpc collect")
+                           flatten_target=flatten_target, held=held, overshoot=overshoot), json_out, "nmpc collect")
 
 
 @app.command("recorder", **SERVICE)

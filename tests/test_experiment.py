@@ -52,12 +52,20 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
     done = {p.parent.name: p.stat().st_mtime_ns for p in cells.glob("*/result.json")}
     assert len(done) == first["finished"]
     assert (out / "demos" / "diagonal-fold-oracle.mcap").is_file()
-    # the resumed run keeps the finished cells and runs only the rest
-    again = hgcr("experiment", "run", str(grid), "--out", str(out), "--json")
-    assert again.returncode == 0, again.stderr
-    second = json.loads(again.stdout.strip().splitlines()[-1])
-    assert second["finished_before"] == first["finished"] and second["remaining"] == 0 and not second["failed"]
+    # resumed by two runners at once into the same folder: the finished cell is kept, and the other
+    # one runs once (each job is claimed), by whichever runner claimed it
+    procs = [subprocess.Popen([PYTHON, "-m", "services.cli", "experiment", "run", str(grid), "--out", str(out),
+                               "--workers", "1", "--json"], cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+    outputs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outputs
+    for text in outputs:
+        second = json.loads(text.strip().splitlines()[-1])
+        assert second["finished_before"] == first["finished"] and second["remaining"] == 0 and not second["failed"]
+    (rest,) = {c.name for c in cells.iterdir()} - set(done)
+    assert sum(f"{rest}: best" in text for text in outputs) == 1, outputs
     assert {n: (cells / n / "result.json").stat().st_mtime_ns for n in done} == done
+    assert not list((out / "claims").iterdir())
     for d in cells.iterdir():
         assert "train" in (d / "command.txt").read_text()
     # the report, from the folder alone, agrees with the cells' own rewards

@@ -64,6 +64,8 @@ class DemoConfig:
         """The measured settings of a task (docs/nmpc.md has the runs behind each)."""
         if task == "diagonal-fold":  # one action carries p1 across the diagonal onto p3
             return cls(model=ModelParams(dt=0.015, table_c=0.25), held="still-half", overshoot=0.02)
+        if task == "axis-fold":  # one action carries each corner of the moving half across
+            return cls(held="still-half", overshoot=0.02)
         if task == "flatten":
             return cls(overshoot=0.04)
         return cls()

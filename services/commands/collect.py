@@ -30,14 +30,17 @@ def _stats(xs: list[float], digits: int = 4) -> dict[str, float | None]:
 
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
-            run: str = "nmpc", flatten_target: str = "shape") -> dict[str, Any]:
-    """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``."""
+            run: str = "nmpc", flatten_target: str = "shape", held: str | None = None,
+            overshoot: float | None = None) -> dict[str, Any]:
+    """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
+    ``held`` and ``overshoot`` override the task's `DemoConfig` (the settings docs/nmpc.md compares)."""
     from common.mcaplog.dataset import DatasetWriter
 
     base = DemoConfig.for_task(task)
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
                                      flatten_target=flatten_target),
-                  max_steps=max_steps, r_ts=r_ts)
+                  max_steps=max_steps, r_ts=r_ts, held=held or base.held,
+                  overshoot=base.overshoot if overshoot is None else overshoot)
     env = ClothEnv(task, "simple", max_actions=max_steps)
     kept: list[DemoEpisode] = []
     finals: list[float] = []

@@ -6,10 +6,13 @@ DIR/
   cells/<cell id>/     one `hgcr train` run: result.json (written last, so its presence means
                        finished), checkpoint.pt, curve.png, train.log, command.txt
   cells/pipeline-<cell id>/   a pipeline cell: one `hgcr up` run (up.json, up.log, logs, checkpoints)
+  claims/<job>         "host pid" of the runner that runs a cell or makes a dataset now
 
 Each cell is a separate `hgcr train` process (single-threaded torch), so a cell can be rerun by hand
 with the command in its command.txt; as many run at once as there are cores. A stopped grid (Ctrl-C,
 a closed session) resumes where it stopped: finished cells are kept, unfinished ones start again.
+Several runners may work on one DIR at once (a second terminal, a second machine on a shared disk):
+each job is claimed before it starts, so no two runners run the same cell or make the same dataset.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import os
 import shlex
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -45,6 +49,53 @@ def _hgcr() -> list[str]:
 
 def dataset_path(out: Path, task: str, source: str) -> Path:
     return out / "demos" / f"{task}-{source}.mcap"
+
+
+def cell_claim(out: Path, cell: Cell | PipelineCell) -> Path:
+    return out / "claims" / cell.id
+
+
+def dataset_claim(out: Path, task: str, source: str) -> Path:
+    return out / "claims" / f"demos-{task}-{source}"
+
+
+def claim_held(path: Path) -> bool:
+    """Whether a live runner holds the claim ``path``. A claim of another host cannot be checked and
+    counts as held until it is removed; one of a process that is gone (a killed runner) does not."""
+    try:
+        host, pid = path.read_text().split()
+    except FileNotFoundError:
+        return False
+    except (OSError, ValueError):  # being written this instant, or unreadable: leave it alone
+        return True
+    if host != socket.gethostname():
+        return True
+    if int(pid) == os.getpid():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def take_claim(path: Path) -> bool:
+    """Claim a job for this process: False while another live runner holds it (`claim_held`)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if claim_held(path):
+                return False
+            path.unlink(missing_ok=True)  # a stopped runner's
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{socket.gethostname()} {os.getpid()}\n")
+        return True
+    return False
 
 
 def dataset_command(grid: Grid, task: str, source: str, episodes: int, path: Path) -> list[str]:
@@ -126,6 +177,7 @@ class Running:
     log_file: Any
     dataset: tuple[str, str] | None = None
     tmp: Path | None = None
+    claim: Path | None = None
 
 
 @dataclass
@@ -149,37 +201,58 @@ def _start_dataset(grid: Grid, out: Path, task: str, source: str) -> Running:
     f.flush()
     proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV,
                             start_new_session=True)
-    return Running(None, proc, time.monotonic(), f, (task, source), tmp)
+    return Running(None, proc, time.monotonic(), f, (task, source), tmp, dataset_claim(out, task, source))
 
 
 def _next_job(grid: Grid, out: Path, queue: list[Cell], running: list[Running],
               broken: set[tuple[str, str]]) -> Running | None:
-    """The first queued cell whose dataset exists; else the dataset the first waiting cell needs."""
+    """The dataset the first waiting cell needs, if no job makes it yet; else the first queued cell
+    whose dataset exists. Datasets go first: a dataset is the long job that unblocks its cells, and
+    started last it would run alone on a machine whose other cells are done. Jobs another runner
+    holds are skipped; cells it finished leave the queue."""
     making = {r.dataset for r in running if r.dataset}
     if any(isinstance(r.cell, PipelineCell) for r in running):
         return None  # a pipeline cell has the machine to itself
-    for c in queue:
-        if dataset_path(out, c.task, c.source).is_file():
-            if isinstance(c, PipelineCell):  # only on an idle machine, after every trainer cell
-                if running or any(isinstance(q, Cell) for q in queue):
-                    continue
-                queue.remove(c)
-                return _start_pipeline(grid, c, out)
-            queue.remove(c)
-            return _start(grid, c, out)
+    queue[:] = [c for c in queue if not finished(out / "cells" / c.id)]
     for c in queue:
         key = (c.task, c.source)
-        if key not in making and key not in broken:
-            return _start_dataset(grid, out, *key)
+        if dataset_path(out, *key).is_file() or key in making or key in broken:
+            continue
+        if take_claim(dataset_claim(out, *key)):
+            if not dataset_path(out, *key).is_file():  # another runner may have just finished it
+                return _start_dataset(grid, out, *key)
+            dataset_claim(out, *key).unlink(missing_ok=True)
+    for c in queue:
+        if not dataset_path(out, c.task, c.source).is_file():
+            continue
+        if isinstance(c, PipelineCell):  # only on an idle machine, after every trainer cell
+            if running or any(isinstance(q, Cell) for q in queue) or _others_busy(out):
+                continue
+        if not take_claim(cell_claim(out, c)):
+            continue
+        queue.remove(c)
+        if finished(out / "cells" / c.id):  # finished by another runner just before the claim
+            cell_claim(out, c).unlink(missing_ok=True)
+            return None
+        return _start_pipeline(grid, c, out) if isinstance(c, PipelineCell) else _start(grid, c, out)
     return None
+
+
+def _others_busy(out: Path) -> bool:
+    """Whether another runner holds a job in ``out`` (a pipeline cell wants the machine alone)."""
+    return any(claim_held(p) for p in (out / "claims").glob("*"))
+
+
+def _held_elsewhere(out: Path, queue: list[Cell]) -> bool:
+    return any(claim_held(cell_claim(out, c)) or claim_held(dataset_claim(out, c.task, c.source)) for c in queue)
 
 
 def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any]:
     """Run every unfinished cell of the grid in ``grid_file`` into ``out``.
 
-    Datasets are jobs like cells: a cell starts once its dataset exists, and a free core makes the
-    dataset the first waiting cell needs, so the cores stay busy and a slow dataset holds back only
-    its own cells."""
+    Datasets are jobs like cells: a cell starts once its dataset exists, and a free core makes a
+    missing dataset before it starts another cell, so the cores stay busy and a slow dataset holds
+    back only its own cells."""
     grid = Grid.load(grid_file)
     prepare(grid, out)
     start = time.monotonic()
@@ -209,6 +282,9 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
                     if nxt is None:
                         break
                     running.append(nxt)
+                if not running and queue and _held_elsewhere(out, queue):
+                    time.sleep(2)  # another runner has the rest
+                    continue
                 if not running:  # every remaining cell waits on a dataset that failed
                     for c in queue:
                         summary.failed[c.id] = f"its dataset {dataset_path(out, c.task, c.source)} could not be made"
@@ -220,6 +296,8 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
                         continue
                     running.remove(r)
                     r.log_file.close()
+                    if r.claim is not None:
+                        r.claim.unlink(missing_ok=True)
                     if r.cell is None:
                         _dataset_done(r, rc, out, broken, bar)
                     else:
@@ -236,6 +314,8 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
                 r.proc.kill()
                 r.proc.wait()
             r.log_file.close()
+            if r.claim is not None:
+                r.claim.unlink(missing_ok=True)
         for s, h in old.items():
             signal.signal(s, h)
     summary.stopped = stop["flag"]
@@ -293,7 +373,7 @@ def _start_pipeline(grid: Grid, cell: PipelineCell, out: Path) -> Running:
     log_f = open(d / "up.log", "w")
     proc = subprocess.Popen(cmd, stdout=f, stderr=log_f, env=os.environ | THREAD_ENV, start_new_session=True)
     log_f.close()
-    return Running(cell, proc, time.monotonic(), f)
+    return Running(cell, proc, time.monotonic(), f, claim=cell_claim(out, cell))
 
 
 def _start(grid: Grid, cell: Cell, out: Path) -> Running:
@@ -307,4 +387,4 @@ def _start(grid: Grid, cell: Cell, out: Path) -> Running:
     f = open(d / "train.log", "w")
     proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV,
                             start_new_session=True)
-    return Running(cell, proc, time.monotonic(), f)
+    return Running(cell, proc, time.monotonic(), f, claim=cell_claim(out, cell))
