@@ -78,6 +78,8 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
     for a, r in rewards.items():
         assert figures["experiments"][exp][str(a)]["R_avg"] == pytest.approx(metrics.summary(r)["R_avg"], abs=1e-3)
         assert figures["experiments"][exp][str(a)]["seeds"] == r.shape[0]
+        assert figures["experiments"][exp][str(a)]["best"] == pytest.approx(
+            [json.loads((cells / f"diagonal-fold-simple-oracle2-a{a}-s0" / "result.json").read_text())["best"]], abs=1e-3)
     r1, r8 = metrics.summary(rewards[1])["R_avg"], metrics.summary(rewards[8])["R_avg"]
     if r8 > 0:
         assert figures["headline"]["reward_ratio"] == pytest.approx(r1 / r8, abs=1e-3)

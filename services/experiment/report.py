@@ -155,6 +155,9 @@ def report(out: Path) -> dict[str, Any]:
         raise ValueError(f"{out} has no finished cells yet")
     groups = by_experiment(cells)
     tables = experiment_tables(groups)
+    bests: dict[tuple[str, int], list[float]] = defaultdict(list)
+    for c in sorted(cells, key=lambda c: c.seed):
+        bests[(c.experiment, c.algo)].append(round(c.best, 3))
     rounds = {c.experiment: c.rounds for c in cells}
     img = out / "img"
     img.mkdir(exist_ok=True)
@@ -198,6 +201,14 @@ def report(out: Path) -> dict[str, Any]:
                 lines.append(f"| {a}: {components(a)} | " + " | ".join(cells_txt)
                              + f" | {_fmt(np.mean(vals))} / {_fmt(np.mean(ranks))} |")
             lines.append("")
+        # the best test epoch of each seed (the figure the paper's "learns the task" claims rest on)
+        algos = sorted({a for e in exps for a in tables[e]})
+        lines.append("| algorithm (best test reward of each seed) | " + " | ".join(e.split("/", 1)[1] for e in exps) + " |")
+        lines.append("|---" * (len(exps) + 1) + "|")
+        for a in algos:
+            lines.append(f"| {a}: {components(a)} | " + " | ".join(
+                ", ".join(_fmt(b) for b in bests[(e, a)]) if (e, a) in bests else "–" for e in exps) + " |")
+        lines.append("")
         seeds = {e: sorted({v["seeds"] for v in tables[e].values()}) for e in exps}
         lines += ["Seeds per cell: " + "; ".join(f"{e.split('/', 1)[1]}: {', '.join(map(str, s))}"
                                                  for e, s in seeds.items()), ""]
@@ -205,7 +216,8 @@ def report(out: Path) -> dict[str, Any]:
             png = img / (e.replace("/", "_") + ".png")
             plot_curves(e, groups[e], rounds[e], png)
             lines += [f"![{e}](img/{png.name})", ""]
-            figures["experiments"][e] = {str(a): {k: round(v, 3) for k, v in t.items()} for a, t in tables[e].items()}
+            figures["experiments"][e] = {str(a): {k: round(v, 3) for k, v in t.items()} | {"best": bests[(e, a)]}
+                                         for a, t in tables[e].items()}
     # --- the global table ---
     full = [e for e in tables if len(tables[e]) == len(ALGORITHMS)]
     lines += ["## Global table", ""]
