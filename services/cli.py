@@ -446,6 +446,7 @@ def nmpc_collect(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
+    from common.nmpc.demo import HELD_RULES
     from common.nmpc.problem import FLATTEN_TARGETS
     from services.commands import collect as nmpctools
 
@@ -453,8 +454,8 @@ def nmpc_collect(
     if flatten_target not in FLATTEN_TARGETS:
         raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
                                  param_hint="--flatten-target")
-    if held not in (None, "unmoved", "still-half"):
-        raise typer.BadParameter(f"{held!r} is not unmoved or still-half", param_hint="--held")
+    if held is not None and held not in HELD_RULES:
+        raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
     emit(nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                            flatten_target=flatten_target, held=held, overshoot=overshoot), json_out, "nmpc collect")
 

@@ -27,6 +27,9 @@ from common.tasks import DELTA_MAX
 
 log = logging.getLogger(__name__)
 
+HELD_RULES = ("unmoved", "still-half")
+"""The values of `DemoConfig.held`."""
+
 R_TS = {"diagonal-fold": 80.0, "axis-fold": 70.0, "flatten": 60.0}
 """r_ts: the decisive reward an episode needs to be kept (the paper names the threshold, not its
 value; docs/nmpc.md shows the reward distributions these cut)."""
@@ -112,7 +115,7 @@ class Demonstrator:
         self.nmpc = NMPC(self.model, env.task, env.workspace, config.nmpc, side=world.side)
         self.last: Step | None = None
         self._start: np.ndarray | None = None
-        if config.held not in ("unmoved", "still-half"):
+        if config.held not in HELD_RULES:
             raise ValueError(f"held must be 'unmoved' or 'still-half', not {config.held!r}")
         self._still = still_half(env.task, n)
         self._moved_last: int | None = None

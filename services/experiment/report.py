@@ -189,8 +189,8 @@ def report(out: Path) -> dict[str, Any]:
     figures: dict[str, Any] = {"experiments": {}}
     for task, exps in by_task.items():
         lines += [f"## {task}", ""]
+        algos = sorted({a for e in exps for a in tables[e]})
         for what, key, rank_key in (("R_avg / rank", "R_avg", "rank_R"), ("σ_avg / rank", "sigma_avg", "rank_sigma")):
-            algos = sorted({a for e in exps for a in tables[e]})
             lines.append(f"| algorithm ({what}) | " + " | ".join(f"{e.split('/', 1)[1]}" for e in exps) + " | average |")
             lines.append("|---" * (len(exps) + 2) + "|")
             for a in algos:
@@ -202,7 +202,6 @@ def report(out: Path) -> dict[str, Any]:
                              + f" | {_fmt(np.mean(vals))} / {_fmt(np.mean(ranks))} |")
             lines.append("")
         # the best test epoch of each seed (the figure the paper's "learns the task" claims rest on)
-        algos = sorted({a for e in exps for a in tables[e]})
         lines.append("| algorithm (best test reward of each seed) | " + " | ".join(e.split("/", 1)[1] for e in exps) + " |")
         lines.append("|---" * (len(exps) + 1) + "|")
         for a in algos:
