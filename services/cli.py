@@ -323,6 +323,9 @@ def real_dry_run(
     seed: int = typer.Option(0, help="Root seed of the start states."),
     out: Path = typer.Option(Path("runs/dry-run"), help="Logs, process logs, dry_run.json."),
     listen: str = typer.Option("tcp/127.0.0.1:7447", help="Where the embedded router listens."),
+    noise_floor: float = typer.Option(0.0, min=0.0, max=0.05, help="σ (m): also run the plain env with this "
+                                      "noise on the endpoints the policy sees, to show how far single "
+                                      "episodes move for millimetres of state error alone."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """The whole real path with the simulated UR5e (gateway → camera → perception → robot actor), then the
@@ -330,7 +333,8 @@ def real_dry_run(
     from services.commands import dryrun
 
     _check_task(task)
-    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen), json_out, "real dry-run")
+    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen, noise_floor), json_out,
+              "real dry-run")
 
 
 @app.command("calibrate")

@@ -104,6 +104,31 @@ def test_tracking_keeps_corner_identities_through_a_diagonal_fold():
         env.close()
 
 
+def test_points_left_on_bare_table_when_the_cloth_is_dragged_take_their_corners_again():
+    """A policy that drags the whole cloth: LK loses the far corners and they keep their last positions,
+    which are now bare table. Each such point takes the nearest outline corner no other point holds,
+    so the corners lie within 5 mm of the mesh's again and no two share one."""
+    env = ClothEnv("diagonal-fold")
+    cam, builder = _pipeline(env)
+    try:
+        env.reset(seed=3)
+        nodes = env.world.nodes()
+        rgb, depth = cam.render(nodes, env.world.faces)
+        before = builder.measure(rgb, depth)
+        shift = np.array([-0.06, -0.05, 0.0])  # dragged 8 cm, drawn without physics: a rigid move
+        rgb, depth = cam.render(nodes + shift, env.world.faces)
+        moved = env.endpoints(env.measure()[0]) + shift
+        seen = builder.measure(rgb, depth, pixels=before.pixels)  # every point where it was
+        contour = seen.detection.contour.reshape(-1, 1, 2).astype(np.int32)
+        off = [i for i, p in enumerate(before.pixels) if cv2.pointPolygonTest(contour, tuple(map(float, p)), True) < -20]
+        assert len(off) >= 2, off  # the trailing corners were left on bare table
+        err = np.linalg.norm(seen.endpoints - moved, axis=1)
+        assert err[off].max() < 0.005, np.round(err, 4)
+        assert len({tuple(np.round(p, 1)) for p in seen.pixels}) == 4
+    finally:
+        env.close()
+
+
 def test_camera_state_env_runs_the_pipeline_and_reports_the_gap():
     env = ClothEnv("diagonal-fold", state_source="camera")
     try:

@@ -61,15 +61,32 @@ class StateBuilder:
     def snap(self, pixels: np.ndarray, contour: np.ndarray) -> np.ndarray:
         """Tracked points moved onto the nearest corner of the cloth's outline (a vertex of a fine
         Douglas–Peucker polygon) within ``snap_px``: LK keeps identities, the outline gives accuracy
-        where the cloth's shape changed under a point. Points farther from every corner stay."""
+        where the cloth's shape changed under a point. Points farther from every corner stay, unless
+        they lie off the cloth (more than ``snap_px`` outside its outline): a point LK lost when the
+        whole cloth was dragged kept its last position on bare table, where no corner can be, and
+        takes the nearest outline corner no other point holds (the paper's keep-the-last-position
+        rule is for points hidden under the gripper, and the frames tracked are taken with the arm
+        out of the way)."""
         c = contour.reshape(-1, 1, 2).astype(np.int32)
         corners = cv2.approxPolyDP(c, 0.01 * cv2.arcLength(c, True), True)[:, 0, :].astype(np.float64)
         out = np.asarray(pixels, np.float64).copy()
+        held: set[int] = set()
+        off: list[int] = []
         for i, p in enumerate(out):
             d = np.linalg.norm(corners - p, axis=1)
             j = int(np.argmin(d))
             if d[j] <= self.snap_px:
                 out[i] = corners[j]
+                held.add(j)
+            elif cv2.pointPolygonTest(c, (float(p[0]), float(p[1])), True) < -self.snap_px:
+                off.append(i)
+        for i in off:
+            free = [j for j in range(len(corners)) if j not in held]
+            if not free:
+                break
+            j = min(free, key=lambda j: float(np.linalg.norm(corners[j] - out[i])))
+            out[i] = corners[j]
+            held.add(j)
         return out
 
     def lift(self, near: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -7,6 +7,11 @@ plain simulated env (ground-truth states) on the same start states, and the two 
 rewards are compared; the learner's counts of the robot's transitions and the log are checked for gaps.
 The robot path's rewards come from perceived states, as on a real cell; the sim driver also reports the
 mesh's final reward of each robot episode (`robot_path_true_rewards`), the fold as it really is.
+
+Compare means, not episodes: a fold is chaotic in its state. ``noise_floor`` σ > 0 runs the plain env
+once more with N(0, σ²) added to every endpoint coordinate the policy sees (perception's error is a
+few millimetres); measured with σ = 2 mm, single episodes moved by up to 70 points and the mean by 5.4
+(docs/real-robot.md), so no perception, however good, makes single episodes agree.
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from common.algo.policy import Policy
 from common.sim.env import ClothEnv
 from common.workers import episode_seed
@@ -24,10 +31,14 @@ from services.supervisor.up import UpConfig, up
 ROBOT_ACTOR = "robot_actor-0"
 
 
-def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int) -> list[float]:
-    """The policy's final rewards in the plain env on the robot actor's start states."""
+def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int,
+                      state_noise: float = 0.0) -> list[float]:
+    """The policy's final rewards in the plain env on the robot actor's start states; with
+    ``state_noise`` σ (m), the endpoints it sees carry N(0, σ²) noise (the env's own state does not)."""
     policy = Policy.from_checkpoint(checkpoint, task)
     env = ClothEnv(task)
+    spec = env.spec_task
+    rng = np.random.default_rng(seed)
     out = []
     try:
         for n in range(episodes):
@@ -35,7 +46,10 @@ def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int) -> 
             done = truncated = False
             r = 0.0
             while not (done or truncated):
-                state, r, done, truncated, _ = env.step(policy.act(state, explore=False))
+                seen = state.copy()
+                if state_noise > 0:
+                    seen[:3 * spec.endpoints] += rng.normal(0.0, state_noise, 3 * spec.endpoints)
+                state, r, done, truncated, _ = env.step(policy.act(seen, explore=False))
             out.append(float(r))
     finally:
         env.close()
@@ -43,7 +57,7 @@ def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int) -> 
 
 
 def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0,
-            listen: str = "tcp/127.0.0.1:7447") -> dict[str, Any]:
+            listen: str = "tcp/127.0.0.1:7447", noise_floor: float = 0.0) -> dict[str, Any]:
     if not checkpoint.is_file():
         raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
     Policy.from_checkpoint(checkpoint, task)  # refuse a wrong checkpoint before anything starts
@@ -55,7 +69,9 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
     robot = run["test_final_rewards"]
     truth = run["results"].get(ROBOT_ACTOR, {}).get("true_test_rewards", [])
     plain = plain_env_rewards(checkpoint, task, seed, episodes)
+    noisy = plain_env_rewards(checkpoint, task, seed, episodes, noise_floor) if noise_floor > 0 else []
     diffs = [abs(a - b) for a, b in zip(robot, plain)]
+    mean = lambda xs: round(statistics.fmean(xs), 2) if xs else None  # noqa: E731
     key = f"hgcr/dryrun/transitions/robot/{ROBOT_ACTOR}"
     result = {
         "task": task, "episodes": episodes, "robot_path_rewards": [round(x, 2) for x in robot],
@@ -63,11 +79,16 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
         "robot_path_true_rewards": truth,
         "max_abs_difference": round(max(diffs), 2) if diffs else None,
         "max_abs_difference_true": round(max(abs(a - b) for a, b in zip(truth, plain)), 2) if truth else None,
-        "mean_robot": round(statistics.fmean(robot), 2) if robot else None,
-        "mean_plain": round(statistics.fmean(plain), 2),
+        "mean_robot": mean(robot), "mean_robot_true": mean(truth), "mean_plain": mean(plain),
+        "mean_difference": round(mean(robot) - mean(plain), 2) if robot else None,
+        "mean_difference_true": round(mean(truth) - mean(plain), 2) if truth else None,
         "robot_transitions_sent": run["sent"].get(key, 0), "received": run["received"].get(key, 0),
         "recorded": run["recorded"].get(key, 0), "missing": run["missing"], "exit_codes": run["exit_codes"],
         "logs": run["logs"], "process_logs": run["process_logs"],
     }
+    if noisy:
+        result.update(noise_floor_m=noise_floor, plain_env_noisy_rewards=[round(x, 2) for x in noisy],
+                      mean_plain_noisy=mean(noisy), max_abs_difference_noisy=round(
+                          max(abs(a - b) for a, b in zip(noisy, plain)), 2))
     (out / "dry_run.json").write_text(json.dumps(result, indent=1))
     return result
