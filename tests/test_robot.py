@@ -58,20 +58,41 @@ def test_a_grip_that_closes_on_nothing_is_retried_2_mm_lower(env):
 
 
 def test_stop_halts_a_running_move(env):
+    """The gateway's stop: the latch the motion looks at between moves, and stopL for the move running."""
     state, _ = env.reset(seed=0)
     driver = SimDriver(env.world)
     corner = env.endpoints(state)[0]
     place = np.array([-0.37, 0.1, 0.0])
-    out = {}
-    worker = threading.Thread(target=lambda: out.update(r=grasp_place(driver, corner, place, MotionConfig(speed=0.05))))
+    out, stop = {}, threading.Event()
+    worker = threading.Thread(target=lambda: out.update(r=grasp_place(
+        driver, corner, place, MotionConfig(speed=0.05), should_stop=stop.is_set)))
     worker.start()
     time.sleep(0.3)
     t0 = time.monotonic()
+    stop.set()
     driver.stopL()
     worker.join(10)
     assert not worker.is_alive() and time.monotonic() - t0 < 1.0
     assert not out["r"].ok and out["r"].error.startswith("stopped")
     assert np.linalg.norm(np.asarray(driver.getActualTCPPose()[:2]) - place[:2]) > 0.05  # it did not get there
+
+
+def test_a_stop_that_lands_between_two_moves_is_not_lost(env):
+    """Stopped while the gripper closes (no move running for stopL to end): the carry must not start."""
+    state, _ = env.reset(seed=0)
+    stop = threading.Event()
+
+    class StoppedDuringGrip(SimDriver):
+        def grip(self) -> bool:
+            stop.set()
+            self.stopL()
+            return super().grip()
+
+    driver = StoppedDuringGrip(env.world)
+    corner = env.endpoints(state)[0]
+    result = grasp_place(driver, corner, np.array([-0.37, 0.1, 0.0]), should_stop=stop.is_set)
+    assert not result.ok and result.error.startswith("stopped"), result
+    assert np.linalg.norm(np.asarray(driver.getActualTCPPose()[:3]) - corner) < 0.01  # held at the grasp
 
 
 def test_commands_are_refused_with_their_reason_before_anything_moves():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,54 +74,61 @@ def carry_arc(start: np.ndarray, end: np.ndarray, cfg: MotionConfig,
     return path[1:], np.maximum(seg / (duration / cfg.arc_points), 1e-3)
 
 
-def _move(driver: RobotDriver, point: np.ndarray, cfg: MotionConfig, speed: float | None = None) -> None:
-    if not driver.moveL([*map(float, point), *TOOL_DOWN], speed or cfg.speed, cfg.acceleration):
+def _checked(driver: RobotDriver, moved: Callable[[], bool], should_stop: Callable[[], bool]) -> None:
+    """One moveL between two looks at the stop latch: a stop that lands between two moves (during the
+    grip, say) would otherwise be lost, since a driver's stopL only ends the move running then."""
+    if should_stop():
+        raise Stopped("a stop was requested")
+    if not moved() or should_stop():
         raise Stopped("the move was stopped")
     if driver.isProtectiveStopped():
         raise ProtectiveStop("the robot is in a protective stop: clear the cause, then unlock it on the "
                              "teach pendant before sending commands again")
 
 
-def _move_path(driver: RobotDriver, path: list[list[float]]) -> None:
-    if not driver.moveL(path):
-        raise Stopped("the move was stopped")
-    if driver.isProtectiveStopped():
-        raise ProtectiveStop("the robot is in a protective stop: clear the cause, then unlock it on the "
-                             "teach pendant before sending commands again")
+def _never() -> bool:
+    return False
 
 
 def grasp_place(driver: RobotDriver, g_t: np.ndarray, p_p: np.ndarray, cfg: MotionConfig | None = None,
-                speed: float | None = None) -> MotionResult:
-    """Run the action; never raises for a stop, a protective stop or a missed grasp (the result says)."""
+                speed: float | None = None, should_stop: Callable[[], bool] = _never) -> MotionResult:
+    """Run the action; never raises for a stop, a protective stop or a missed grasp (the result says).
+    ``should_stop``: the caller's stop latch, looked at before and after every move, so that a stop
+    requested at any point of the action ends it (the arm holds where it is, the gripper as it is)."""
     cfg = cfg or MotionConfig()
+
+    def _move(point: np.ndarray) -> None:
+        _checked(driver, lambda: driver.moveL([*map(float, point), *TOOL_DOWN], speed or cfg.speed,
+                                              cfg.acceleration), should_stop)
+
     g_t, p_p = np.asarray(g_t, float), np.asarray(p_p, float)
     start = time.monotonic()
     up = np.array([0.0, 0.0, cfg.approach_height])
     out = MotionResult(ok=False)
     place = np.array([p_p[0], p_p[1], max(p_p[2], cfg.min_place_z)])
     try:
-        _move(driver, g_t + up, cfg, speed)
+        _move(g_t + up)
         grasp = g_t.copy()
-        _move(driver, grasp, cfg, speed)
+        _move(grasp)
         for attempt in range(cfg.grasp_retries + 1):
             out.grasp_attempts = attempt + 1
             if driver.grip():
                 break
             driver.release()
             if attempt == cfg.grasp_retries or grasp[2] - cfg.retry_step < 0.0:
-                _move(driver, g_t + up, cfg, speed)
+                _move(g_t + up)
                 out.error = f"nothing grasped at {np.round(g_t, 3).tolist()} after {out.grasp_attempts} tries"
                 return out
             grasp = grasp - (0, 0, cfg.retry_step)  # thin cloth: 2 mm lower
             out.notes.append(f"grip closed on nothing; retrying at z = {grasp[2]:.3f}")
-            _move(driver, grasp, cfg, speed)
+            _move(grasp)
         points, speeds = carry_arc(grasp, place, cfg, speed)
         path = [[*map(float, q), *TOOL_DOWN, float(v), cfg.acceleration, cfg.blend] for q, v in zip(points, speeds)]
-        _move_path(driver, path)
+        _checked(driver, lambda: driver.moveL(path), should_stop)
         driver.release()
-        _move(driver, place + up, cfg, speed)
+        _move(place + up)
         if cfg.retreat is not None:
-            _move(driver, np.asarray(cfg.retreat, float), cfg, speed)
+            _move(np.asarray(cfg.retreat, float))
         out.ok = True
     except Stopped as e:
         out.error = f"stopped: {e}"

@@ -175,6 +175,14 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         log.info("cloth reset to the start state of seed %d", seed)
         query.reply(keys.robot(s.run, s.robot, "reset"), f'{{"ok": true, "seed": {seed}}}'.encode())
 
+    stops = {"last_ns": 0}
+
+    def halt() -> None:
+        """End the running action: the move running now (stopL) and every later move of it (the latch
+        the motion looks at between moves)."""
+        stops["last_ns"] = time.monotonic_ns()
+        driver.stopL()
+
     def on_stop(sample: zenoh.Sample) -> None:
         try:
             msg = decode(sample.payload.to_bytes(), RobotStop)
@@ -183,7 +191,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             reason = f"(undecodable stop: {e})"  # a stop is honoured even when it does not decode
         counts["stops"] += 1
         log.warning("stop: %s", reason or "no reason given")
-        driver.stopL()
+        halt()
 
     commanders: dict[str, bool] = {"seen": False}
 
@@ -196,7 +204,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         if event.change == "leave" and event.worker.split("/", 1)[0] == s.commander and not watcher_ok():
             if moving.is_set():
                 log.warning("the commander %s left during a move: stopping and holding", event.worker)
-                driver.stopL()
+                halt()
 
     watcher = PresenceWatcher(session, s.run, on_event=on_presence)
 
@@ -239,9 +247,11 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
                 continue
             cmd = item[1]
             moving.set()
+            started = time.monotonic_ns()
             try:
                 with lock:
-                    result = grasp_place(Recording(), cmd.g_t.astype(float), cmd.p_p.astype(float), motion, cmd.speed)
+                    result = grasp_place(Recording(), cmd.g_t.astype(float), cmd.p_p.astype(float), motion, cmd.speed,
+                                         should_stop=lambda: stops["last_ns"] >= started)
                     if result.ok and hasattr(driver, "settle"):
                         driver.settle(0.25)
                     if camera is not None:
