@@ -10,7 +10,7 @@ mesh's final reward of each robot episode (`robot_path_true_rewards`), the fold 
 
 Compare means, not episodes: a fold is chaotic in its state. ``noise_floor`` σ > 0 runs the plain env
 once more with N(0, σ²) added to every endpoint coordinate the policy sees (perception's error is a
-few millimetres); measured with σ = 2 mm, single episodes moved by up to 70 points and the mean by 5.4
+few millimetres); measured with σ = 2 mm, single episodes moved by up to 55 points and the mean by 3.4
 (docs/real-robot.md), so no perception, however good, makes single episodes agree.
 """
 
