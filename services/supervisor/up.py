@@ -276,7 +276,13 @@ def plot_run(rewards: list[float], history: list[tuple[float, dict[str, float]]]
     ax.set_ylabel("test reward (total)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    learning_panels(lax, qax, [h[0] for h in history], [h[1] for h in history], "run time (s)")
+    if any(isinstance(row.get("loss_critic"), (int, float)) and row["loss_critic"] == row["loss_critic"]
+           for _, row in history):  # a finite loss: the learner updated
+        learning_panels(lax, qax, [h[0] for h in history], [h[1] for h in history], "run time (s)")
+    else:  # e.g. a dry run: the learner counts and records, and makes no updates
+        for a in (lax, qax):
+            a.text(0.5, 0.5, "no learner updates in this run", ha="center", va="center", transform=a.transAxes)
+            a.set_axis_off()
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
