@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import subprocess
 import sys
@@ -276,8 +277,7 @@ def plot_run(rewards: list[float], history: list[tuple[float, dict[str, float]]]
     ax.set_ylabel("test reward (total)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    if any(isinstance(row.get("loss_critic"), (int, float)) and row["loss_critic"] == row["loss_critic"]
-           for _, row in history):  # a finite loss: the learner updated
+    if any(math.isfinite(row.get("loss_critic") or math.nan) for _, row in history):  # the learner updated
         learning_panels(lax, qax, [h[0] for h in history], [h[1] for h in history], "run time (s)")
     else:  # e.g. a dry run: the learner counts and records, and makes no updates
         for a in (lax, qax):
