@@ -98,7 +98,12 @@ class RobotEnv:
             raise RuntimeError("call reset() before step()")
         p_g, delta, p_p = self._clip(action)
         lo, hi = self.workspace
-        g_t = np.clip(self.endpoints()[p_g] + delta, lo, hi)
+        endpoint = self.endpoints()[p_g]
+        g_t = np.clip(endpoint + delta, lo, hi)
+        # the simulator grasps the cloth node nearest g_t horizontally, whatever g_t's height (docs/sim.md),
+        # so a policy trained there says nothing with δ_z: grasp at the cloth's perceived height instead of
+        # closing on air above it (or pressing into the table below it)
+        g_t[2] = np.clip(endpoint[2], lo[2], hi[2])
         e_prev, f_prev = self.spec.error(self._state), self.spec.f_of(self._state)
         self._command_id += 1
         cid = self._command_id
