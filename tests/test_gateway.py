@@ -198,3 +198,44 @@ def test_calibrate_through_the_gateway_finds_the_simulated_cameras_pose(session,
     finally:
         gw.terminate()
         gw.wait(60)
+
+
+def test_the_robot_actor_grasps_at_the_perceived_height_whatever_delta_z(session):
+    """The simulator ignores g_t's height (it grasps the node nearest horizontally), so the robot env
+    sends g_t at the chosen endpoint's perceived z, with δ_x, δ_y applied. This test answers as the
+    gateway and the perception service would, on the bus."""
+    from common.bus.messages import PerceptionState
+    from services.actor.robot_env import RobotEnv
+
+    state = np.array([-0.62, -0.12, 0.004, -0.38, -0.12, 0.003, -0.38, 0.12, 0.004, -0.62, 0.12, 0.005, 1.0],
+                     np.float32)
+
+    def perceived(placed: int) -> bytes:
+        return encode(PerceptionState(cam="top", task="diagonal-fold", frame_seq=max(placed, 0), state=state,
+                                      endpoints=state[:12].reshape(4, 3), f_t=1.0, placed=placed))
+
+    commands: queue.Queue = queue.Queue()
+    state_key = keys.perception_state(RUN, "top")
+
+    def on_command(sample):
+        cmd = decode(sample.payload.to_bytes(), RobotCommand)
+        commands.put(cmd)
+        session.put(keys.robot(RUN, ROBOT, "result"), encode(RobotResult(robot=ROBOT, command_id=cmd.command_id,
+                                                                          ok=True, duration_s=0.1)))
+        session.put(state_key, perceived(cmd.command_id))
+
+    subs = [session.declare_subscriber(keys.robot(RUN, ROBOT, "command"), on_command),
+            session.declare_queryable(keys.perception_detect(RUN, "top"),
+                                      lambda q: q.reply(keys.perception_detect(RUN, "top"), perceived(-1)))]
+    env = RobotEnv(session, RUN, "diagonal-fold", "simple", ROBOT, "top", reset="operator", reset_wait=0.0,
+                   result_timeout=10, state_timeout=10)
+    try:
+        env.reset(seed=0)
+        for dz in (0.05, -0.05):
+            env.step({"p_g": 0, "delta": np.array([0.01, -0.02, dz]), "p_p": np.array([-0.38, 0.12, 0.0])})
+            cmd = commands.get(timeout=10)
+            assert cmd.g_t == pytest.approx([-0.61, -0.14, 0.004], abs=1e-6), cmd.g_t
+    finally:
+        env.close()
+        for sub in subs:
+            sub.undeclare()
