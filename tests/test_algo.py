@@ -243,6 +243,35 @@ def test_ensemble_matches_its_members_and_autograd():
     assert torch.allclose(grads[0], ref[0])
 
 
+def test_a_checkpoint_of_the_per_layer_layout_loads_and_resumes():
+    """A checkpoint written before the networks were stored fused (one tensor per layer, one Adam entry
+    per tensor: a committed grid cell's) loads into the agent, moments included, and into a Policy, and
+    both act alike; the agent's own state_dict keeps that per-layer layout."""
+    from common.algo.policy import Policy
+    from common.tasks import task_spec
+
+    path = Path(__file__).resolve().parents[1] / "docs/results/paper-scaled/cells/diagonal-fold-simple-nmpc20-a1-s0/checkpoint.pt"
+    saved = torch.load(path, weights_only=False)["agent"]
+    assert len(saved["actor_opt"]["state"]) == 104 and "weights.51" in saved["actor"]
+    spec = task_spec("diagonal-fold")
+    agent = HGCRDDPG(saved["variant"], saved["state_dim"], saved["k"], spec.action_scale(), HGCRConfig(**saved["config"]))
+    agent.load_state_dict(saved)
+    moments = agent.actor_opt.state[agent.actor.w_h]["exp_avg"]
+    assert torch.equal(moments[7], saved["actor_opt"]["state"][8]["exp_avg"])  # hidden layer 8 of 52
+    assert torch.equal(agent.actor.weights[8], saved["actor"]["weights.8"])
+    assert set(agent.state_dict()["actor"]) == set(saved["actor"])
+    policy = Policy.from_checkpoint(path, "diagonal-fold")
+    state = np.random.default_rng(0).normal(size=spec.state_dim).astype(np.float32)
+    assert np.array_equal(policy.act(state, explore=False)["p_p"], agent.act(state, explore=False)["p_p"])
+    buf = PrioritizedReplay(spec.state_dim, seed=0)
+    rng = np.random.default_rng(0)
+    for i in range(64):
+        buf.add(Item(rng.normal(size=spec.state_dim), 0, rng.uniform(-1, 1, 6), 1.0, rng.normal(size=spec.state_dim),
+                     False, 1.0, rng.normal(size=spec.state_dim), False, 0.97, True, True))
+    for _ in range(2):  # an update with the converted moments (a critic step, then the actor's too)
+        assert math.isfinite(float(agent.update(buf.sample(16)).critic.detach()))
+
+
 def _agent_and_batch(algo=1):
     rng = np.random.default_rng(0)
     agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=0)

@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch.nn import functional as F
 
 from common.algo.htsk import GraspSelector, HTSKConfig
-from common.algo.networks import EnsembleMLP, mlp, soft_update
+from common.algo.networks import EnsembleMLP, fuse_adam_state, mlp, soft_update
 from common.algo.replay import Batch
 from common.algo.variants import Variant, variant
 from common.tasks import ActionScale
@@ -380,8 +380,10 @@ class HGCRDDPG:
         if d["variant"] != self.variant.code or d["state_dim"] != self.state_dim or d["k"] != self.k:
             raise ValueError(f"checkpoint is for algorithm {d['variant']} with state_dim {d['state_dim']}, "
                              f"k {d['k']}; this agent is {self.variant.code}, {self.state_dim}, {self.k}")
-        for name in ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt"):
+        for name in ("actor", "actor_target", "critic", "critic_target"):
             getattr(self, name).load_state_dict(d[name])
+        for name in ("actor_opt", "critic_opt"):  # earlier versions kept one Adam entry per layer tensor
+            getattr(self, name).load_state_dict(fuse_adam_state(d[name], self.cfg.depth))
         if self.grasp_net is not None:
             self.grasp_net.load_state_dict(d["grasp_net"])
             self.grasp_opt.load_state_dict(d["grasp_opt"])

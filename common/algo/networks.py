@@ -38,34 +38,55 @@ def mlp(in_dim: int, out_dim: int, width: int = 16, depth: int = 50) -> nn.Seque
 
 
 class EnsembleMLP(nn.Module):
-    """``members`` independent MLPs of the same shape; input (E, B, in) → output (E, B, out)."""
+    """``members`` independent MLPs of the same shape; input (E, B, in) → output (E, B, out).
+
+    Stored fused: the input layer, *all* hidden layers as one (depth, E, width, width) tensor, and the
+    output layer, so that autograd and Adam see six tensors instead of two per layer (their per-tensor
+    bookkeeping cost more than the 16-unit products) and every hidden layer's weight gradient is one
+    batched product. ``state_dict`` keeps the per-layer layout of earlier versions (``weights.i``,
+    ``biases.i``: (E, in, out) and (E, 1, out) for layer i), which checkpoints and Weights messages use.
+    """
 
     def __init__(self, members: int, in_dim: int, out_dim: int, width: int = 16, depth: int = 50) -> None:
         super().__init__()
-        self.members = members
-        dims = [in_dim] + [width] * (depth + 1) + [out_dim]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
-            w = torch.empty(members, a, b)
-            _he_(w, a, gain=1.0 if i == len(dims) - 2 else math.sqrt(2.0))
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(torch.zeros(members, 1, b)))
+        if depth < 1:
+            raise ValueError(f"depth must be at least 1, not {depth}")
+        self.members, self.depth = members, depth
+        self.w_in = nn.Parameter(torch.empty(members, in_dim, width))
+        self.b_in = nn.Parameter(torch.zeros(members, 1, width))
+        self.w_h = nn.Parameter(torch.empty(depth, members, width, width))
+        self.b_h = nn.Parameter(torch.zeros(depth, members, 1, width))
+        self.w_out = nn.Parameter(torch.empty(members, width, out_dim))
+        self.b_out = nn.Parameter(torch.zeros(members, 1, out_dim))
+        _he_(self.w_in, in_dim)
+        _he_(self.w_h, width)
+        _he_(self.w_out, width, gain=1.0)
+        self._register_state_dict_hook(_per_layer_state)
+        self.register_load_state_dict_pre_hook(_fused_state)
+
+    @property
+    def weights(self) -> list[torch.Tensor]:
+        """Layer i's weight (E, in, out), as views of the fused storage (writes go through)."""
+        return [self.w_in, *self.w_h.unbind(0), self.w_out]
+
+    @property
+    def biases(self) -> list[torch.Tensor]:
+        return [self.b_in, *self.b_h.unbind(0), self.b_out]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _StackForward.apply(x, *self.weights, *self.biases)
+        return _StackForward.apply(x, self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out)
 
     def member(self, i: int) -> nn.Sequential:
         """Member ``i`` as an ``nn.Sequential`` sharing nothing (a copy of its current weights)."""
-        dims = [self.weights[0].shape[1]] + [w.shape[2] for w in self.weights]
+        weights, biases = self.weights, self.biases
         layers: list[nn.Module] = []
-        for j, (w, b) in enumerate(zip(self.weights, self.biases)):
-            lin = nn.Linear(dims[j], dims[j + 1])
+        for j, (w, b) in enumerate(zip(weights, biases)):
+            lin = nn.Linear(w.shape[1], w.shape[2])
             with torch.no_grad():
                 lin.weight.copy_(w[i].T)
                 lin.bias.copy_(b[i, 0])
             layers.append(lin)
-            if j < len(self.weights) - 1:
+            if j < len(weights) - 1:
                 layers.append(nn.ReLU())
         return nn.Sequential(*layers)
 
@@ -79,43 +100,93 @@ class EnsembleMLP(nn.Module):
                     b[i, 0].copy_(lins[j].bias)
 
 
+_FUSED = ("w_in", "b_in", "w_h", "b_h", "w_out", "b_out")
+
+
+def _per_layer_state(module: EnsembleMLP, state: dict, prefix: str, _meta) -> None:
+    """state_dict hook: the fused tensors as the per-layer ``weights.i`` / ``biases.i`` entries."""
+    for kind, parts in (("weights", ("w_in", "w_h", "w_out")), ("biases", ("b_in", "b_h", "b_out"))):
+        first, hidden, last = (state.pop(prefix + name) for name in parts)
+        for i, t in enumerate([first, *hidden.unbind(0), last]):
+            state[f"{prefix}{kind}.{i}"] = t
+
+
+def _fused_state(module: EnsembleMLP, state: dict, prefix: str, *_args) -> None:
+    """load_state_dict pre-hook: per-layer entries (this version's state_dict and earlier versions'
+    checkpoints) back into the fused tensors; a wrong layer count is left for the strict check."""
+    n = module.depth + 2
+    for kind, parts in (("weights", ("w_in", "w_h", "w_out")), ("biases", ("b_in", "b_h", "b_out"))):
+        keys = [f"{prefix}{kind}.{i}" for i in range(n)]
+        if not all(k in state for k in keys) or f"{prefix}{kind}.{n}" in state:
+            continue
+        layers = [state.pop(k) for k in keys]
+        state[prefix + parts[0]], state[prefix + parts[2]] = layers[0], layers[-1]
+        state[prefix + parts[1]] = torch.stack([torch.as_tensor(t) for t in layers[1:-1]])
+
+
+def fuse_adam_state(saved: dict, depth: int) -> dict:
+    """An Adam state_dict of an earlier version (one entry per layer tensor: the 2 (depth + 2) weights,
+    then the biases) in the fused layout of :class:`EnsembleMLP` (w_in, b_in, w_h, b_h, w_out, b_out);
+    a state_dict already fused is returned as it is."""
+    n = depth + 2
+    old = saved["state"]
+    if len(saved["param_groups"][0]["params"]) != 2 * n:
+        return saved
+
+    def fused(first: int, last: int) -> dict:
+        if first not in old:
+            return {}
+        entries = [old[i] for i in range(first, last)]
+        return {k: (torch.stack([e[k] for e in entries]) if k != "step" else entries[0][k]) for k in entries[0]}
+
+    w, b = 0, n  # where the weights and the biases begin
+    state = {0: old.get(w), 1: old.get(b), 2: fused(w + 1, w + n - 1), 3: fused(b + 1, b + n - 1),
+             4: old.get(w + n - 1), 5: old.get(b + n - 1)}
+    groups = [dict(saved["param_groups"][0], params=list(range(6)))]
+    return {"state": {i: v for i, v in state.items() if v}, "param_groups": groups}
+
+
 class _StackForward(torch.autograd.Function):
     """Forward and backward of a ReLU stack of batched affine layers, written out by hand.
 
     Autograd's per-layer bookkeeping (graph nodes, gradient accumulation) costs more than the
-    16-unit matrix products themselves; one Function for the whole stack keeps only the products.
+    16-unit matrix products themselves; one Function for the whole stack keeps only the products,
+    and the hidden layers' weight and bias gradients are one batched product and one sum each.
     """
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
-        half = len(params) // 2
-        weights, biases = params[:half], params[half:]
-        acts = [x]
-        for i, (w, b) in enumerate(zip(weights, biases)):
-            x = torch.baddbmm(b, x, w)
-            if i < half - 1:
-                x.relu_()
-            acts.append(x)
-        ctx.save_for_backward(*acts[:-1], *weights)
-        ctx.layers = half
-        return x
+    def forward(ctx, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
+                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
+        h = torch.baddbmm(b_in, x, w_in).relu_()
+        acts = [h]
+        for w, b in zip(w_h.unbind(0), b_h.unbind(0)):
+            h = torch.baddbmm(b, h, w).relu_()
+            acts.append(h)
+        ctx.save_for_backward(x, w_in, w_h, w_out, *acts)
+        return torch.baddbmm(b_out, h, w_out)
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        saved = ctx.saved_tensors
-        n = ctx.layers
-        acts, weights = saved[:n], saved[n:]
-        gw: list[torch.Tensor | None] = [None] * n
-        gb: list[torch.Tensor | None] = [None] * n
-        for i in range(n - 1, -1, -1):
-            if i < n - 1:
-                g = torch.ops.aten.threshold_backward(g, acts[i + 1], 0)
-            gw[i] = torch.bmm(acts[i].transpose(1, 2), g)
-            gb[i] = g.sum(dim=1, keepdim=True)
-            if i > 0 or ctx.needs_input_grad[0]:
-                g = torch.bmm(g, weights[i].transpose(1, 2))
-        gx = g if ctx.needs_input_grad[0] else None
-        return (gx, *gw, *gb)
+        x, w_in, w_h, w_out, *acts = ctx.saved_tensors
+        need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:])
+        threshold = torch.ops.aten.threshold_backward
+        gw_out = torch.bmm(acts[-1].transpose(1, 2), g) if need_w else None
+        gb_out = g.sum(dim=1, keepdim=True) if need_w else None
+        g = threshold(torch.bmm(g, w_out.transpose(1, 2)), acts[-1], 0)
+        w_t = w_h.transpose(-1, -2).unbind(0)
+        grads: list[torch.Tensor] = [g] * len(w_t)  # at each hidden layer's output, before its ReLU
+        for i in range(len(w_t) - 1, -1, -1):
+            grads[i] = g
+            g = threshold(torch.bmm(g, w_t[i]), acts[i], 0)
+        gx = torch.bmm(g, w_in.transpose(1, 2)) if need_x else None
+        if not need_w:  # a frozen stack (the critic in the actor's step): only the input's gradient
+            return gx, None, None, None, None, None, None
+        G = torch.stack(grads)
+        gw_h = torch.matmul(torch.stack(acts[:-1]).transpose(-1, -2), G)
+        gb_h = G.sum(dim=2, keepdim=True)
+        gw_in = torch.bmm(x.transpose(1, 2), g)
+        gb_in = g.sum(dim=1, keepdim=True)
+        return gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
