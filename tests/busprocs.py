@@ -14,8 +14,8 @@ import numpy as np
 from common.bus import keys
 from common.bus.config import open_session
 from common.bus.liveliness import declare_presence
-from common.bus.messages import Transition
-from common.bus.pubsub import Inbox, ReliableSender
+from common.bus.messages import Ack, Transition
+from common.bus.pubsub import Backpressure, Inbox, LatestSender, ReliableSender
 
 
 def transition(i: int) -> Transition:
@@ -42,20 +42,48 @@ def pub(run: str, worker: str, n: int) -> None:
     session.close()
 
 
-def sub(run: str, n: int, timeout: float) -> None:
+def paced_pub(run: str, worker: str, n: int, window: int, ack_timeout: float) -> None:
+    """A sender that waits for credit as an actor does: a message every millisecond, at most ``window``
+    ahead of the receiver's acks, retrying when it is held back (counted)."""
+    session = open_session()
+    watch = session.liveliness().declare_subscriber(keys.workers_all(run), history=True)
+    while watch.try_recv() is None:
+        time.sleep(0.01)
+    sender = ReliableSender(session, keys.transitions(run, "actor", worker), window=window, ack_timeout=ack_timeout)
+    held = 0
+    for i in range(n):
+        while True:
+            try:
+                sender.put(transition(i), timeout=0.5)
+                break
+            except Backpressure:
+                held += 1
+        time.sleep(0.001)
+    sender.close()
+    print(json.dumps({"sent": sender.seq, "held": held, "window_lapses": sender.window_lapses}), flush=True)
+    session.close()
+
+
+def sub(run: str, n: int, timeout: float, ack_key: str | None = None) -> None:
+    """Counts what arrives; with ``ack_key``, acks the highest seq received, as the learner does."""
     session = open_session()
     seqs: list[int] = []
     inbox = Inbox(session, keys.transitions_all(run), on_message=lambda k, m: seqs.append(m.seq),
                   kind=Transition)
+    acks = LatestSender(session, ack_key) if ack_key else None
     token = declare_presence(session, run, "sub", "0")
     deadline = time.monotonic() + timeout
-    while len(seqs) < n and time.monotonic() < deadline:
+    while (not seqs or seqs[-1] < n - 1) and time.monotonic() < deadline:
+        if acks is not None and seqs:
+            acks.put(Ack(receiver="sub-0", ingested=seqs[-1]))
         time.sleep(0.05)
     time.sleep(0.2)
     in_order = all(b == a + 1 for a, b in zip(seqs, seqs[1:]))
     print(json.dumps({"received": len(seqs), "first": seqs[0] if seqs else None,
                       "last": seqs[-1] if seqs else None, "in_order": in_order,
-                      "missing": inbox.seq.missing, "errors": inbox.decode_errors}), flush=True)
+                      "missing": inbox.seq.missing, "errors": inbox.decode_errors}
+                     | ({"gaps": [list(g) for st in inbox.seq.senders.values() for g in st.gaps]} if ack_key else {})),
+          flush=True)
     token.undeclare()
     session.close()
 
@@ -73,6 +101,8 @@ if __name__ == "__main__":
     if cmd == "pub":
         pub(args[0], args[1], int(args[2]))
     elif cmd == "sub":
-        sub(args[0], int(args[1]), float(args[2]))
+        sub(args[0], int(args[1]), float(args[2]), *args[3:4])
+    elif cmd == "paced_pub":
+        paced_pub(args[0], args[1], int(args[2]), int(args[3]), float(args[4]))
     elif cmd == "presence":
         presence(args[0], args[1])

@@ -180,3 +180,61 @@ def test_window_holds_a_sender_until_the_receiver_acks(session):
     assert sender.acked == 16 and sender.seq == 21
     acks.close()
     sender.close()
+
+
+def _env_for(endpoint: str) -> dict:
+    env = dict(os.environ)
+    env["ZENOH_CONNECT"] = endpoint
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def test_transitions_cross_two_linked_routers_without_loss():
+    """Across hosts: the receiver on router A, the sender on router B, B linked to A."""
+    from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+
+    a, b = free_tcp_endpoint(), free_tcp_endpoint()
+    n = 20_000
+    with EmbeddedRouter(a), EmbeddedRouter(b, connect=[a]):
+        sub = subprocess.Popen([PYTHON, PROCS, "sub", "t2", str(n), "120"], env=_env_for(a),
+                               stdout=subprocess.PIPE, text=True)
+        pub = subprocess.Popen([PYTHON, PROCS, "pub", "t2", "w0", str(n)], env=_env_for(b),
+                               stdout=subprocess.PIPE, text=True)
+        pub_out, _ = pub.communicate(timeout=120)
+        sub_out, _ = sub.communicate(timeout=120)
+    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n}
+    got = json.loads(sub_out.splitlines()[-1])
+    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}
+
+
+def test_a_cut_link_between_routers_loses_nothing_acknowledged_and_reports_its_gaps():
+    """Router B (the sender's) stops mid-run and comes back on the same port. The sender holds back
+    when the acks stop (window 50), resumes after the link is back, and finishes; every message either
+    arrived or is reported in a gap, no more than a window's worth is lost, and the run ends on the last."""
+    from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+
+    a, b = free_tcp_endpoint(), free_tcp_endpoint()
+    n, window = 3000, 50
+    with EmbeddedRouter(a):
+        router_b = EmbeddedRouter(b, connect=[a]).start()
+        ack_key = keys.acks_for(keys.transitions("t3", "actor", "w0"))
+        sub = subprocess.Popen([PYTHON, PROCS, "sub", "t3", str(n), "120", ack_key], env=_env_for(a),
+                               stdout=subprocess.PIPE, text=True)
+        pub = subprocess.Popen([PYTHON, PROCS, "paced_pub", "t3", "w0", str(n), str(window), "3"],
+                               env=_env_for(b), stdout=subprocess.PIPE, text=True)
+        time.sleep(2.0)  # the run is under way (a message per millisecond or so)
+        router_b.close()
+        time.sleep(2.0)
+        router_b = EmbeddedRouter(b, connect=[a]).start()
+        try:
+            pub_out, _ = pub.communicate(timeout=120)
+            sub_out, _ = sub.communicate(timeout=120)
+        finally:
+            router_b.close()
+    sent = json.loads(pub_out.splitlines()[-1])
+    got = json.loads(sub_out.splitlines()[-1])
+    assert sent["sent"] == n and sent["held"] > 0, sent  # it waited for credit while the link was down
+    assert got["last"] == n - 1 and got["errors"] == 0, got
+    assert got["received"] + got["missing"] == n, got  # what did not arrive is reported, by seq
+    assert got["missing"] <= window, got
+    assert sum(hi - lo + 1 for lo, hi in got["gaps"]) == got["missing"]

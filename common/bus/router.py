@@ -24,10 +24,14 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 class EmbeddedRouter:
     """A Zenoh router listening on ``listen`` with scouting off; a context manager."""
 
-    def __init__(self, listen: str | list[str] = DEFAULT_ENDPOINT, config_file: str | Path | None = None) -> None:
+    def __init__(self, listen: str | list[str] = DEFAULT_ENDPOINT, config_file: str | Path | None = None,
+                 connect: list[str] | None = None) -> None:
         """``config_file``: a full router configuration (JSON5; e.g. a real cell's, with TLS, users and
-        access control from `common.bus.security`), whose listeners are used instead of ``listen``."""
+        access control from `common.bus.security`), whose listeners are used instead of ``listen``.
+        ``connect``: other routers to link to (a worker host's router linked to the learner's); the
+        link is retried for as long as the router runs, so the other side may come and go."""
         self.endpoints = [listen] if isinstance(listen, str) else list(listen)
+        self.connect = list(connect or [])
         self.config_file = Path(config_file) if config_file is not None else None
         self._session: zenoh.Session | None = None
 
@@ -42,6 +46,10 @@ class EmbeddedRouter:
             conf.insert_json5("mode", '"router"')
             conf.insert_json5("listen/endpoints", json.dumps(self.endpoints))
             conf.insert_json5("scouting/multicast/enabled", "false")
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+            conf.insert_json5("connect/timeout_ms", "-1")  # keep trying at start: the other router may be later
+            conf.insert_json5("connect/exit_on_failure", "false")
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as e:
