@@ -238,3 +238,27 @@ def test_a_cut_link_between_routers_loses_nothing_acknowledged_and_reports_its_g
     assert got["received"] + got["missing"] == n, got  # what did not arrive is reported, by seq
     assert got["missing"] <= window, got
     assert sum(hi - lo + 1 for lo, hi in got["gaps"]) == got["missing"]
+
+
+def test_latest_inbox_keeps_only_the_newest_and_decodes_it_when_taken(session):
+    """Weights: a receiver that takes between actions decodes one message, the newest, however many came."""
+    from common.bus.messages import Ack
+    from common.bus.pubsub import LatestInbox
+
+    inbox = LatestInbox(session, "hgcr/t9/weights", Ack)
+    sender = LatestSender(session, "hgcr/t9/weights")
+    assert inbox.take() is None
+    for i in range(50):
+        sender.put(Ack(receiver="learner-0", ingested=i))
+    time.sleep(0.3)  # let them land
+    msg = inbox.take()
+    assert msg is not None and msg.ingested == 49 and inbox.taken == 1
+    assert inbox.take() is None  # nothing new since
+    session.put("hgcr/t9/weights", b"junk")
+    time.sleep(0.3)
+    assert inbox.take() is None and inbox.decode_errors == 1
+    sender.put(Ack(receiver="learner-0", ingested=50))
+    time.sleep(0.3)
+    assert inbox.take().ingested == 50
+    sender.close()
+    inbox.close()

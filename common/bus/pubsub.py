@@ -8,6 +8,8 @@
   stalls the sender.
 - `Inbox`: subscribes, decodes every sample, counts and logs bad payloads without stopping, and checks
   each sender's ``seq`` for gaps with a `SeqTracker`.
+- `LatestInbox`: weights. Keeps only the newest sample (Zenoh's ring channel of one) and decodes it
+  when the receiver asks, so versions it will never use are never decoded.
 """
 
 from __future__ import annotations
@@ -310,6 +312,38 @@ class Inbox:
         except queue.Empty:
             pass
         return out
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+class LatestInbox:
+    """The newest message on ``key_expr``, decoded only when taken.
+
+    Zenoh's `RingChannel` of one holds the last sample and drops older ones as new ones come, so a
+    receiver that takes weights between actions decodes one message per action however fast they are
+    published. A payload that does not decode is counted in ``decode_errors``, logged, and skipped."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, kind: type[Message]) -> None:
+        self.key_expr, self.kind = key_expr, kind
+        self.decode_errors = 0
+        self.taken = 0
+        self._subscriber = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+
+    def take(self) -> Message | None:
+        """The newest message that came since the last call, or None (none came, or it did not decode)."""
+        sample = self._subscriber.try_recv()
+        if sample is None:
+            return None
+        try:
+            msg = decode(sample.payload.to_bytes(), self.kind)
+        except MessageError as e:
+            self.decode_errors += 1
+            if self.decode_errors <= Inbox.LOG_FIRST_ERRORS:
+                log.warning("bad payload on %s: %s", sample.key_expr, e)
+            return None
+        self.taken += 1
+        return msg
 
     def close(self) -> None:
         self._subscriber.undeclare()

@@ -17,7 +17,7 @@ from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import POLICY_SCRIPTED, MessageError, Weights, decode
-from common.bus.pubsub import Inbox, ReliableSender
+from common.bus.pubsub import LatestInbox, ReliableSender
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
@@ -30,15 +30,23 @@ log = logging.getLogger(__name__)
 
 
 class PolicyHolder:
-    """The newest weights, swapped in between actions (the subscriber thread only stores them)."""
+    """The newest weights, swapped in between actions. With an ``inbox`` (a `LatestInbox` on the
+    weights key) only the newest message is decoded, when the actor is about to act."""
 
-    def __init__(self, task: str, seed: int) -> None:
-        self.task, self.seed = task, seed
+    def __init__(self, task: str, seed: int, inbox: LatestInbox | None = None) -> None:
+        self.task, self.seed, self.inbox = task, seed, inbox
         self.policy: Policy | None = None
         self.rejected = 0
         self._pending: Weights | None = None
         self._lock = threading.Lock()
         self.ready = threading.Event()
+
+    def poll(self) -> bool:
+        """Offer the inbox's newest message, if one came; True if one did."""
+        msg = self.inbox.take() if self.inbox is not None else None
+        if msg is not None:
+            self.offer(self.inbox.key_expr, msg)
+        return msg is not None
 
     @property
     def version(self) -> int:
@@ -54,6 +62,7 @@ class PolicyHolder:
         self.ready.set()
 
     def swap(self) -> None:
+        self.poll()
         with self._lock:
             msg, self._pending = self._pending, None
         if msg is None or msg.version <= self.version:
@@ -116,15 +125,20 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             holder.policy = Policy.from_checkpoint(s.checkpoint, s.task, seed=holder.seed)
             log.info("actor %s acts with %s (weights version %d)", s.worker, s.checkpoint, holder.version)
         elif s.policy == "learned":
-            inbox = Inbox(session, keys.weights(s.run), on_message=holder.offer, kind=Weights)
+            inbox = holder.inbox = LatestInbox(session, keys.weights(s.run), Weights)
             deadline = time.monotonic() + s.weights_timeout
+            asked = 0.0
             while not holder.ready.is_set() and not stop.is_set():
-                if fetch_latest(session, s.run, holder):
+                if holder.poll():
                     break
+                if time.monotonic() - asked >= 1.0:  # and ask weights/latest once a second
+                    asked = time.monotonic()
+                    if fetch_latest(session, s.run, holder):
+                        break
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"no weights on {keys.weights(s.run)} after {s.weights_timeout:.0f} s: "
                                        "is the learner of this run up (and does it have demonstrations)?")
-                holder.ready.wait(1.0)
+                stop.wait(0.05)
             holder.swap()
             log.info("actor %s starts with weights version %d", s.worker, holder.version)
 
