@@ -3,6 +3,7 @@
 #   docker compose up                                        # router, recorder, learner, 2 actors, NMPC demo worker
 #   docker compose up --scale actor=8 --scale nmpc_demo=2    # more workers
 #   docker compose --profile oracle up --scale nmpc_demo=0   # scripted demonstrations instead of NMPC
+#   docker compose --profile ui up                         # and the live page on http://127.0.0.1:8080
 #   HGCR_ROUTER_BIND=0.0.0.0 docker compose up               # let workers on other hosts reach the router
 # Every hgcr service is configured only through environment variables (ZENOH_*, HGCR_*, RUST_LOG).
 # Actors and demo workers take their worker id (and so their seed stream) from the container hostname.
@@ -111,6 +112,19 @@ services:
         condition: service_healthy
       learner:
         condition: service_started
+
+  # Profile `ui` (docker compose --profile ui up, or `hgcr up --ui`): the run's live page on
+  # http://127.0.0.1:8080 and its Foxglove bridge on ws://127.0.0.1:8765 (docs/ui.md).
+  dashboard:
+    <<: *service
+    profiles: [ui]
+    command: ["dashboard"]
+    environment:
+      <<: *env
+      HGCR_HOST: 0.0.0.0      # inside the container; the ports below publish it on the host's loopback only
+    ports:
+      - "127.0.0.1:8080:8080"
+      - "127.0.0.1:8765:8765"
 
   # Profile `real` (docker compose --profile real up): a robot cell on the same bus. As written it is
   # the dry run: the simulated UR5e (its overhead camera on the bus) folds with the learner's policy.

@@ -222,6 +222,8 @@ def up_cmd(
     env: list[str] = typer.Option([], "--env", help="[SERVICE:]NAME=VALUE over compose.yaml's environment "
                                   "(repeatable), e.g. learner:HGCR_LAMBDA_BC=5."),
     compose: Path | None = typer.Option(None, help="The compose file to plan from (default: the repository's)."),
+    ui: bool = typer.Option(False, "--ui", help="Also serve the run's live page and Foxglove bridge (docs/ui.md)."),
+    ui_port: int | None = typer.Option(None, min=1, max=65535, help="Port of the live page (default 8080)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """The whole system on this machine, planned from compose.yaml: embedded router, recorder, learner, workers."""
@@ -244,11 +246,13 @@ def up_cmd(
         if not sep or not n.isdigit():
             raise typer.BadParameter(f"{item!r}: expected SERVICE=N", param_hint="--scale")
         scales[name] = int(n)
+    if ui:
+        console.print(f"live page: http://127.0.0.1:{ui_port or 8080}/ · Foxglove bridge: ws://127.0.0.1:8765 (docs/ui.md)")
     try:
         result = up(UpConfig(task=task, mode=mode, algo=code, actors=actors, demo_workers=demo_workers,
                              demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run,
                              listen=listen, seed=seed, depth=depth, width=width, test_every=test_every,
-                             compose=compose, scale=scales, env=env))
+                             compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port))
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -419,6 +423,22 @@ def gateway_cmd(ctx: typer.Context) -> None:
 def perception_cmd(ctx: typer.Context) -> None:
     """Service: camera frames → the task's state s_t on perception/<cam>/state; `hgcr perception --help`."""
     from services.perception.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
+@app.command("demo-ui", **SERVICE)
+def demo_ui_cmd(ctx: typer.Context) -> None:
+    """Service: a web page to demonstrate by clicking grasp and placement points; `hgcr demo-ui --help`."""
+    from services.demo_ui.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
+@app.command("dashboard", **SERVICE)
+def dashboard_cmd(ctx: typer.Context) -> None:
+    """Service: a live web page of a run, and a Foxglove WebSocket bridge; `hgcr dashboard --help`."""
+    from services.dashboard.__main__ import main as service
 
     raise typer.Exit(service(ctx.args))
 

@@ -66,6 +66,11 @@ class PresenceWatcher:
         if self._on_event is not None:
             self._on_event(event)
 
+    def snapshot(self) -> set[str]:
+        """The tokens alive now (``<kind>/<worker>``)."""
+        with self._lock:
+            return set(self.alive)
+
     def wait_for(self, predicate: Callable[[set[str]], bool], timeout: float) -> bool:
         """Poll until ``predicate(alive)`` holds; False after ``timeout`` seconds."""
         deadline = time.monotonic() + timeout

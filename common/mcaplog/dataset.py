@@ -54,3 +54,45 @@ def read_transitions(paths: str | Path | list[str | Path], source: str | None = 
             if source is not None and keys.parse(m.key).parts[0] != source:
                 continue
             yield m.key, decode(m.payload, Transition)
+
+
+def append_episode(path: str | Path, transitions: list[Transition], episode: Episode, run: str, worker: str,
+                   metadata: dict[str, str] | None = None, source: str = "demo") -> int:
+    """Append one episode to the dataset at ``path`` (created if missing) and return the dataset's
+    transition count. MCAP files cannot grow after their footer, so the old messages and the new
+    ones go to a file beside it that then replaces it: a crash mid-write leaves the old file whole.
+    ``seq`` continues per key where the file left off. Raises ValueError when the file holds
+    another task's episodes."""
+    import os
+
+    path = Path(path)
+    old: list = []
+    meta: dict[str, dict[str, str]] = {"dataset": dict(metadata or {})}
+    seq: dict[str, int] = {}
+    if path.exists():
+        reader = LogReader(path)
+        old = list(reader)
+        if reader.truncation:
+            raise ValueError(f"dataset {path} is cut off ({reader.truncation}); repair it with `hgcr log recover`")
+        meta = reader.metadata or meta
+        task = meta.get("dataset", {}).get("task")
+        if task is not None and task != episode.task:
+            raise ValueError(f"dataset {path} holds {task} episodes, not {episode.task}")
+        for m in old:
+            seq[m.key] = seq.get(m.key, 0) + 1
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    log_file = LogWriter(tmp, metadata=meta)
+    try:
+        for m in old:
+            log_file.write(m.key, m.payload, log_time_ns=m.log_time)
+        t_key, e_key = keys.transitions(run, source, worker), keys.episodes(run, source, worker)
+        for msg, key in [(tr, t_key) for tr in transitions] + [(episode, e_key)]:
+            msg.seq, msg.t = seq.get(key, 0), time.time_ns()
+            seq[key] = msg.seq + 1
+            log_file.write(key, encode(msg), log_time_ns=msg.t)
+        log_file.close()
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return sum(n for k, n in seq.items() if "/transitions/" in k)

@@ -42,6 +42,17 @@ class CameraModel:
         pc = np.column_stack([xy * np.asarray(depth_m, np.float64)[:, None], depth_m])
         return pc @ self.T_base_cam[:3, :3].T + self.T_base_cam[:3, 3]
 
+    def plane_point(self, uv: np.ndarray, z: float = 0.0) -> np.ndarray:
+        """Base-frame points (N, 3) where the rays of pixels (N, 2) meet the horizontal plane at
+        height ``z`` (the table top at 0); NaN for a ray that never reaches it (above the horizon)."""
+        xy = self.normalised(uv)
+        rays = np.column_stack([xy, np.ones(len(xy))]) @ self.T_base_cam[:3, :3].T
+        origin = self.T_base_cam[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (z - origin[2]) / rays[:, 2]
+        s = np.where(s > 0, s, np.nan)
+        return origin + rays * s[:, None]
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of base-frame points (N, 3)."""
         R, t = self.T_base_cam[:3, :3], self.T_base_cam[:3, 3]

@@ -26,6 +26,35 @@ def workspace_box(centre: tuple[float, float] = TABLE_CENTRE,
     return lo, hi
 
 
+class ClickError(ValueError):
+    """A clicked grasp or placement point that no action of the task can carry out; says why."""
+
+
+def action_from_points(endpoints: np.ndarray, grasp: np.ndarray, place: np.ndarray,
+                       workspace: tuple[np.ndarray, np.ndarray] | None = None,
+                       delta_max: float = DELTA_MAX) -> dict:
+    """The paper's action (p_g, δ, p_p) for a person's grasp and placement points (Section IV.A):
+    p_g is the endpoint nearest the grasp point on the table plane, δ = grasp − p_{p_g}, p_p the
+    placement point. Raises ClickError when the grasp is farther than ``delta_max`` per axis from
+    every endpoint, or the placement lies outside the workspace box."""
+    ends = np.asarray(endpoints, np.float64).reshape(-1, 3)
+    grasp, place = np.asarray(grasp, np.float64).ravel(), np.asarray(place, np.float64).ravel()
+    if grasp.shape != (3,) or place.shape != (3,) or not (np.isfinite(grasp).all() and np.isfinite(place).all()):
+        raise ClickError("the grasp and placement points must be finite 3-D points")
+    lo, hi = workspace if workspace is not None else workspace_box()
+    if (place[:2] < lo[:2]).any() or (place[:2] > hi[:2]).any():
+        raise ClickError(f"the placement ({place[0]:.3f}, {place[1]:.3f}) m lies outside the workspace "
+                         f"x ∈ [{lo[0]:.2f}, {hi[0]:.2f}], y ∈ [{lo[1]:.2f}, {hi[1]:.2f}] m")
+    p_g = int(np.argmin(np.linalg.norm(ends[:, :2] - grasp[:2], axis=1)))
+    delta = grasp - ends[p_g]
+    delta[2] = 0.0 if abs(delta[2]) > delta_max else delta[2]  # the height comes from the cloth, not the click
+    if np.abs(delta[:2]).max() > delta_max:
+        raise ClickError(f"the grasp point is {100 * np.linalg.norm(delta[:2]):.1f} cm from the nearest "
+                         f"endpoint p{p_g + 1}: click within {100 * delta_max:.0f} cm of an endpoint")
+    return {"p_g": p_g, "delta": delta.astype(np.float32),
+            "p_p": np.array([place[0], place[1], max(place[2], float(lo[2]))], np.float32)}
+
+
 class ActionScale:
     """b ∈ [−1, 1]⁶ ↔ (δ, p_p) in metres: δ within ±delta_max, p_p within the workspace box.
 

@@ -74,60 +74,12 @@ def recover(src: Path, dst: Path) -> dict[str, Any]:
     return {"src": str(src), "dst": str(dst), **recover_file(src, dst)}
 
 
-
-FOXGLOVE_IMAGE_SCHEMA = {
-    "title": "foxglove.CompressedImage", "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-        "frame_id": {"type": "string"},
-        "data": {"type": "string", "contentEncoding": "base64"},
-        "format": {"type": "string"},
-    },
-}
-
-
-def _jsonable(value: Any) -> Any:
-    import numpy as np
-
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (bytes, bytearray, memoryview)):
-        import base64
-
-        return base64.b64encode(bytes(value)).decode()
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and value != value:
-        return None
-    return value
-
-
-def _schema_of(value: Any) -> dict[str, Any]:
-    """A JSON schema describing an exported value (arrays of numbers, nested objects)."""
-    if isinstance(value, bool):
-        return {"type": "boolean"}
-    if isinstance(value, int):
-        return {"type": "integer"}
-    if isinstance(value, float):
-        return {"type": "number"}
-    if isinstance(value, str):
-        return {"type": "string"}
-    if isinstance(value, list):
-        return {"type": "array", "items": _schema_of(value[0]) if value else {}}
-    if isinstance(value, dict):
-        return {"type": "object", "properties": {k: _schema_of(v) for k, v in value.items()}}
-    return {}
-
-
 def export_foxglove(src: Path, dst: Path) -> dict[str, Any]:
     """Rewrite a log with JSON channels (and jsonschema) that Foxglove opens; camera frames become
     ``foxglove.CompressedImage``. Undecodable messages are skipped and counted."""
-    import msgspec
     from mcap.writer import CompressionType, Writer
 
-    from common.bus.messages import CameraFrame, kind_name
+    from common.mcaplog.foxglove import foxglove_message
 
     _exists(src)
     if Path(dst).resolve() == Path(src).resolve():
@@ -148,14 +100,7 @@ def export_foxglove(src: Path, dst: Path) -> dict[str, Any]:
             if msg is None:
                 skipped += 1
                 continue
-            if isinstance(msg, CameraFrame):
-                body = {"timestamp": {"sec": m.log_time // 10**9, "nsec": m.log_time % 10**9},
-                        "frame_id": msg.cam, "data": _jsonable(msg.data), "format": msg.format}
-                schema_name, schema = "foxglove.CompressedImage", FOXGLOVE_IMAGE_SCHEMA
-            else:
-                body = _jsonable(msgspec.structs.asdict(msg))
-                body["kind"] = kind_name(type(msg))
-                schema_name, schema = f"hgcr.{kind_name(type(msg))}", {"type": "object", **_schema_of(body)}
+            schema_name, schema, body = foxglove_message(msg, m.log_time)
             if m.key not in channels:
                 sid = w.register_schema(name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
                 channels[m.key] = w.register_channel(topic=m.key, message_encoding="json", schema_id=sid)

@@ -61,6 +61,10 @@ class UpConfig:
     """``[SERVICE:]NAME=VALUE`` variables over the compose file's (every service without SERVICE)."""
     profiles: tuple[str, ...] = ()
     """Compose profiles to run as well (``real``: the robot cell's services)."""
+    ui: bool = False
+    """Also run the `ui` profile: the dashboard (live page and Foxglove bridge) on this machine's loopback."""
+    ui_port: int | None = None
+    """The page's port (default: compose.yaml's, 8080); the Foxglove bridge's is ``--env dashboard:HGCR_FOXGLOVE_PORT=…``."""
     until: tuple[str, ...] = ()
     """Services whose processes ending ends the run (e.g. a robot actor with a number of episodes)."""
 
@@ -102,7 +106,11 @@ def plan(c: UpConfig) -> list[Proc]:
         if not sep or not name:
             raise ValueError(f"--env {item!r}: expected [SERVICE:]NAME=VALUE")
         env.setdefault(target, {})[name] = value
-    profiles = (("oracle",) if c.demos == "oracle" else ()) + tuple(c.profiles)
+    if c.ui:  # served on this machine's loopback, not on every interface as inside a container
+        env.setdefault("dashboard", {})["HGCR_HOST"] = "127.0.0.1"
+        if c.ui_port is not None:
+            env["dashboard"]["HGCR_PORT"] = str(c.ui_port)
+    profiles = (("oracle",) if c.demos == "oracle" else ()) + (("ui",) if c.ui else ()) + tuple(c.profiles)
     return topology.plan(compose, endpoint=c.listen, out=c.out, run=c.run, scale=scale, profiles=profiles, env=env)
 
 

@@ -1,0 +1,109 @@
+"""What the live page shows of a run, gathered from the bus: processes and their liveliness, each
+sender's transitions/s, the learner's numbers, the test-reward curve and the newest camera frame.
+
+Camera frames and metrics are kept as the newest message per key and decoded only when a snapshot is
+taken, so a busy run costs this process little.
+"""
+
+from __future__ import annotations
+
+import base64
+import threading
+import time
+from collections import defaultdict, deque
+from typing import Any
+
+import zenoh
+
+from common.bus import keys
+from common.bus.lifecycle import MetricsWatcher
+from common.bus.liveliness import PresenceWatcher
+from common.bus.messages import CameraFrame, Episode, MessageError, decode
+
+RATE_WINDOW_S = 5.0
+
+
+class RunView:
+    def __init__(self, session: zenoh.Session, run: str) -> None:
+        self.run = run
+        self.started = time.time()
+        self.metrics = MetricsWatcher(session, run)
+        self.presence = PresenceWatcher(session, run)
+        self._lock = threading.Lock()
+        self.test_rewards: list[tuple[float, float, str]] = []
+        self.episodes: dict[str, int] = defaultdict(int)
+        self._frames: dict[str, bytes] = {}
+        self._counts: dict[str, deque] = defaultdict(lambda: deque(maxlen=64))
+        self.bad_messages = 0
+        self._subs = [session.declare_subscriber(keys.episodes_all(run), self._on_episode),
+                      session.declare_subscriber(f"{keys.run_prefix(run)}/camera/*/color", self._on_frame)]
+
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        try:
+            ep = decode(sample.payload.to_bytes(), Episode)
+        except MessageError:
+            with self._lock:
+                self.bad_messages += 1
+            return
+        worker = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            self.episodes[worker] += 1
+            if ep.test:
+                self.test_rewards.append((time.time() - self.started, float(ep.ret), worker))
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._frames[str(sample.key_expr)] = sample.payload.to_bytes()
+
+    def _camera(self) -> dict[str, Any] | None:
+        with self._lock:
+            frames = dict(self._frames)
+        for key, payload in sorted(frames.items()):
+            try:
+                frame = decode(payload, CameraFrame)
+            except MessageError:
+                continue
+            mime = "image/jpeg" if frame.format == "jpeg" else "image/png"
+            return {"key": key, "cam": frame.cam, "t": frame.t,
+                    "data": f"data:{mime};base64," + base64.b64encode(frame.data).decode()}
+        return None
+
+    def snapshot(self) -> dict[str, Any]:
+        now = time.time()
+        metrics = self.metrics.snapshot()
+        alive = self.presence.snapshot()
+        processes, senders = [], []
+        for who, values in sorted(metrics.items()):
+            service, worker = who.split("/", 1)
+            token = next((a for a in alive if a.endswith("/" + worker)), None)
+            processes.append({"name": worker, "service": service, "alive": token is not None,
+                              "values": {k: (round(v, 4) if v == v else None) for k, v in values.items()}})
+            if service in ("actor", "nmpc-demo", "nmpc_demo", "demo") or "transitions" in values:
+                n = values.get("transitions", values.get("sent", 0.0))
+                history = self._counts[who]
+                if not history or history[-1][1] != n:
+                    history.append((now, n))
+                old = [h for h in history if now - h[0] <= RATE_WINDOW_S] or [history[-1]]
+                t0, n0 = old[0]
+                rate = (n - n0) / (now - t0) if now - t0 > 0.5 else 0.0
+                senders.append({"name": worker, "service": service, "transitions": n, "per_s": round(rate, 2)})
+        listed = {p["name"] for p in processes}
+        for token in sorted(alive):
+            kind, worker = token.split("/", 1) if "/" in token else ("", token)
+            if worker not in listed:
+                processes.append({"name": worker, "service": kind, "alive": True, "values": {}})
+        learner = next((p["values"] for p in processes if p["service"] == "learner"), {})
+        with self._lock:
+            curve = [{"t": round(t, 1), "reward": r, "worker": w} for t, r, w in self.test_rewards]
+            bad = self.bad_messages
+        return {"run": self.run, "t": round(now - self.started, 1), "processes": processes, "senders": senders,
+                "learner": {k: learner.get(k) for k in ("received", "updates", "updates_per_s", "behind",
+                                                        "policy_lag", "weights_version", "test_reward", "buffer",
+                                                        "demos")},
+                "test_rewards": curve, "camera": self._camera(), "bad_messages": bad}
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self.metrics.close()
+        self.presence.close()

@@ -1,0 +1,95 @@
+// The demo page: draws the camera image and the state over it, turns two clicks into one action.
+"use strict";
+const M = 40;                       // grey margin around the image: a click there is outside the image
+const canvas = document.getElementById("scene");
+const ctx = canvas.getContext("2d");
+const $ = (id) => document.getElementById(id);
+let view = null, img = new Image(), clicks = [], busy = false, ws = null;
+
+function connect() {
+  ws = new WebSocket(`ws://${location.host}/ws`);
+  ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "badge ok"; };
+  ws.onclose = () => { $("conn").textContent = "disconnected, retrying…"; $("conn").className = "badge bad";
+                       setTimeout(connect, 1000); };
+  ws.onmessage = (ev) => {
+    const msg = JSON.parse(ev.data);
+    if (msg.op === "view") { busy = false; clicks = []; showView(msg); }
+    else if (msg.op === "error") { busy = false; clicks = []; showError(msg.message); draw(); }
+  };
+}
+
+function showError(text) { const e = $("error"); e.textContent = text; e.hidden = false; }
+function clearError() { $("error").hidden = true; $("error").textContent = ""; }
+const fmt = (x, d = 3) => (x === null || x === undefined) ? "–" : Number(x).toFixed(d);
+
+function showView(v) {
+  view = v;
+  $("task").textContent = `${v.task} · ${v.mode}`;
+  $("episode").textContent = v.episode;
+  $("step").textContent = v.step; $("tmax").textContent = v.t_max;
+  const flatten = v.task === "flatten";
+  $("err-name").innerHTML = flatten ? "coverage f<sub>t</sub> (goal ≥ 0.9)" : "e<sub>t</sub> (goal ≤ 0.1)";
+  $("err").textContent = fmt(flatten ? v.f_t : v.e_t);
+  $("f_t").textContent = fmt(v.f_t);
+  $("reward").textContent = fmt(v.reward_so_far, 1);
+  $("final").textContent = v.done ? fmt(v.final_reward, 1) : "–";
+  $("message").textContent = v.message || "";
+  $("keep").disabled = !v.done;
+  $("dataset").textContent = v.dataset;
+  const s = v.stats;
+  $("s-episodes").textContent = s.episodes;
+  $("s-mean").textContent = fmt(s.mean_reward, 1); $("s-std").textContent = fmt(s.std, 1);
+  $("s-steps").textContent = fmt(s.mean_steps, 2);
+  $("p-mean").textContent = fmt(s.paper.mean_reward, 1); $("p-std").textContent = fmt(s.paper.std, 1);
+  $("p-steps").textContent = fmt(s.paper.mean_steps, 2);
+  $("hint").innerHTML = v.done ? "The episode is over: <b>keep</b> it for the dataset or <b>discard</b> it."
+    : 'Click a <b class="g">grasp point</b> near an endpoint, then a <b class="p">placement point</b>.';
+  const next = new Image();
+  next.onload = () => { img = next; draw(); canvas.dataset.ready = v.episode + ":" + v.step; };
+  next.src = v.image;
+}
+
+function poly(points, style, dash, close = true) {
+  if (!points || points.length < 2) return;
+  ctx.save(); ctx.strokeStyle = style; ctx.lineWidth = 2; ctx.setLineDash(dash);
+  ctx.beginPath(); points.forEach(([u, v], i) => i ? ctx.lineTo(M + u, M + v) : ctx.moveTo(M + u, M + v));
+  if (close) ctx.closePath(); ctx.stroke(); ctx.restore();
+}
+
+function marker([u, v], colour, label) {
+  ctx.save(); ctx.fillStyle = colour; ctx.strokeStyle = "#000";
+  ctx.beginPath(); ctx.arc(M + u, M + v, 6, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+  if (label) { ctx.font = "bold 13px system-ui"; ctx.fillStyle = "#fff"; ctx.strokeStyle = "#000"; ctx.lineWidth = 3;
+               ctx.strokeText(label, M + u + 8, M + v - 8); ctx.fillText(label, M + u + 8, M + v - 8); }
+  ctx.restore();
+}
+
+function draw() {
+  ctx.fillStyle = "#555"; ctx.fillRect(0, 0, canvas.width, canvas.height);
+  if (!view) return;
+  ctx.drawImage(img, M, M, view.width, view.height);
+  poly(view.workspace, "#eee", [6, 4]);
+  poly(view.goal, "#19c37d", [10, 5]);
+  view.endpoints.forEach((p, i) => marker(p, "#ffd400", `p${i + 1}`));
+  if (view.centre) marker(view.centre, "#ff8c00", "c");
+  if (view.last_action && !clicks.length) {
+    ctx.save(); ctx.globalAlpha = 0.5; marker(view.last_action.grasp_uv, "#19c37d", "");
+    marker(view.last_action.place_uv, "#2f7de1", ""); ctx.restore();
+  }
+  if (clicks[0]) marker(clicks[0], "#19c37d", "grasp");
+  if (clicks[1]) marker(clicks[1], "#2f7de1", "place");
+}
+
+canvas.addEventListener("click", (ev) => {
+  if (!view || busy || !ws || ws.readyState !== WebSocket.OPEN) return;
+  const r = canvas.getBoundingClientRect();
+  const u = (ev.clientX - r.left) * canvas.width / r.width - M;
+  const v = (ev.clientY - r.top) * canvas.height / r.height - M;
+  clearError();
+  clicks.push([u, v]); draw();
+  if (clicks.length === 2) { busy = true; $("message").textContent = "the arm is moving…";
+                              ws.send(JSON.stringify({ op: "act", grasp: clicks[0], place: clicks[1] })); }
+});
+$("keep").addEventListener("click", () => { clearError(); ws.send(JSON.stringify({ op: "keep" })); });
+$("discard").addEventListener("click", () => { clearError(); clicks = []; ws.send(JSON.stringify({ op: "discard" })); });
+connect();
