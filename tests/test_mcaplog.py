@@ -103,3 +103,31 @@ def test_not_an_mcap_file_reports_truncation_instead_of_crashing(tmp_path):
     junk.write_bytes(b"this is not mcap at all")
     reader = LogReader(junk)
     assert list(reader) == [] and reader.truncation
+
+
+def test_append_episode_grows_a_dataset_across_sessions_and_refuses_another_task(tmp_path):
+    """The demo page appends each kept episode: a second session into the same file carries on its seq
+    (`hgcr log verify` finds no gap), and a file of another task is refused untouched."""
+    from common.bus.messages import Episode, Transition
+    from common.mcaplog.dataset import append_episode, read_transitions
+    from services.commands.logs import verify
+
+    def episode(i: int, task: str = "diagonal-fold"):
+        s = np.full(13, 0.1 * i, np.float32)
+        trs = [Transition(task=task, episode=f"h-{i}", step=k, state=s, p_g=0, delta=np.zeros(3, np.float32),
+                          p_p=np.array([-0.5, 0.0, 0.0], np.float32), reward=90.0 if k else 3.0, next_state=s,
+                          done=bool(k), policy_version=-1, e_t=0.05, f_t=0.5, advanced=True) for k in range(2)]
+        return trs, Episode(task=task, mode="simple", episode=f"h-{i}", steps=2, ret=93.0, success=True, e_t=0.05,
+                            f_t=0.5, policy_version=-1)
+
+    path = tmp_path / "human.mcap"
+    assert append_episode(path, *episode(0), run="human", worker="w", metadata={"task": "diagonal-fold"}) == 2
+    assert append_episode(path, *episode(1), run="human", worker="w", metadata={"task": "diagonal-fold"}) == 4
+    assert [tr.episode for _, tr in read_transitions(path)] == ["h-0", "h-0", "h-1", "h-1"]
+    v = verify([path])
+    assert v["gaps"] == 0 and v["decode_errors"] == 0
+    assert v["senders"]["hgcr/human/transitions/demo/w"]["last_seq"] == 3
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match="holds diagonal-fold episodes"):
+        append_episode(path, *episode(2, "axis-fold"), run="human", worker="w")
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["human.mcap"]

@@ -6,7 +6,10 @@ import json
 import signal
 import subprocess
 import time
+import warnings
 from pathlib import Path
+
+import httpx
 
 import msgpack
 import numpy as np
@@ -18,6 +21,7 @@ from common.bus.messages import Transition, encode
 from common.bus.pubsub import ReliableSender
 from common.bus.router import free_tcp_endpoint
 from common.mcaplog.reader import LogReader
+from common.web import free_port
 from conftest import PYTHON, REPO
 
 
@@ -40,11 +44,28 @@ def demo_transition(i: int, task: str = "diagonal-fold") -> Transition:
 
 @pytest.mark.slow
 def test_up_delivers_and_records_every_transition(tmp_path):
-    out = hgcr("up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5", "--duration", "120",
-               "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless", "--out", str(tmp_path),
-               "--json")
-    assert out.returncode == 0, out.stderr[-3000:]
-    result = last_json(out.stdout)
+    """`hgcr up --ui`: lossless from senders to learner and log; meanwhile the live page, in a real
+    browser, shows the weights version and the transition counts advance, and a Foxglove-protocol
+    client receives transitions that decode with the schema the bridge advertised."""
+    ui_port, fox_port = free_port(), free_port()
+    cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5",
+           "--duration", "120", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
+           "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
+           "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--json"]
+    stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"  # files: a full pipe would stall the run
+    with open(stdout, "w") as o, open(stderr, "w") as e:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)
+    try:
+        live = _watch_live_page(f"http://127.0.0.1:{ui_port}/", tmp_path)
+        transition = _foxglove_transition(f"ws://127.0.0.1:{fox_port}")
+        proc.wait(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    out, err = stdout.read_text(), stderr.read_text()
+    assert proc.returncode == 0, err[-3000:]
+    result = last_json(out)
     assert set(result["exit_codes"].values()) == {0}, result["exit_codes"]
     assert len(result["sent"]) == 3 and all(n > 0 for n in result["sent"].values())
     assert result["sent"] == result["received"] == result["recorded"]
@@ -56,6 +77,72 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     for key, n in result["sent"].items():
         assert v["senders"][key]["first_seq"] == 0 and v["senders"][key]["last_seq"] == n - 1
     assert (tmp_path / "curves.png").is_file() and (tmp_path / "checkpoints" / "learner.pt").is_file()
+    if live is not None:  # what the page showed is what the run did
+        (w0, r0), (w1, r1) = live
+        assert 0 < w0 < w1 <= result["weights_version"] and 0 < r0 < r1 <= sum(result["received"].values())
+    assert transition["kind"] == "transition" and transition["task"] == "diagonal-fold"
+    assert len(transition["state"]) == 13 and transition["seq"] < max(result["sent"].values())
+
+
+def _number(page, selector: str) -> float:
+    text = page.locator(selector).inner_text()
+    return float(text) if text not in ("", "–") else 0.0
+
+
+def _watch_live_page(url: str, tmp_path: Path):
+    """(weights version, transitions received) twice, as the page showed them while the run went on;
+    None (and a warning) where no Chromium can be had."""
+    from browser import NO_CHROMIUM, browser_page, chromium_path, screenshot
+
+    deadline = time.monotonic() + 60
+    while True:  # the dashboard starts with the run
+        try:
+            if httpx.get(url + "api/snapshot", timeout=2).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        assert time.monotonic() < deadline, f"the live page {url} did not come up"
+        time.sleep(0.5)
+    if chromium_path() is None:
+        warnings.warn(f"live page not checked in a browser: {NO_CHROMIUM}")
+        return None
+    with browser_page() as page:
+        page.goto(url)
+        page.wait_for_function("Number(document.getElementById('weights').textContent) > 1", timeout=90_000)
+        first = (_number(page, "#weights"), _number(page, "#received"))
+        page.wait_for_function(f"Number(document.getElementById('weights').textContent) > {first[0]} && "
+                               f"Number(document.getElementById('received').textContent) > {first[1]}", timeout=60_000)
+        page.wait_for_function("document.querySelectorAll('#senders tbody tr').length >= 3", timeout=30_000)
+        second = (_number(page, "#weights"), _number(page, "#received"))
+        screenshot(page, tmp_path, "ui-live.png")
+        assert not page.js_errors, page.js_errors
+    return first, second
+
+
+def _foxglove_transition(url: str, timeout: float = 60.0) -> dict:
+    """Subscribe, as a Foxglove client does, to an actor's transition channel of the live bridge;
+    return the first message, checked against the schema the server advertised for it."""
+    import jsonschema
+    import struct
+    from websockets.sync.client import connect
+
+    with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+        deadline = time.monotonic() + timeout
+        channel = None
+        while channel is None:
+            msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+            if isinstance(msg, str) and json.loads(msg)["op"] == "advertise":
+                channel = next((c for c in json.loads(msg)["channels"] if "/transitions/actor/" in c["topic"]), None)
+        assert channel["encoding"] == "json" and channel["schemaName"] == "hgcr.transition"
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel["id"]}]}))
+        while True:
+            msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+            if isinstance(msg, bytes) and msg[0] == 1:
+                sub_id, _log_time = struct.unpack_from("<IQ", msg, 1)
+                assert sub_id == 7
+                body = json.loads(msg[13:])
+                jsonschema.validate(body, json.loads(channel["schema"]))
+                return body
 
 
 def _start_learner(child_env, run, *extra):
