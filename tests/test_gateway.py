@@ -205,7 +205,7 @@ def test_the_robot_actor_grasps_at_the_perceived_height_whatever_delta_z(session
     sends g_t at the chosen endpoint's perceived z, with δ_x, δ_y applied. This test answers as the
     gateway and the perception service would, on the bus."""
     from common.bus.messages import PerceptionState
-    from services.actor.robot_env import RobotEnv
+    from common.robot.bus_env import RobotEnv
 
     state = np.array([-0.62, -0.12, 0.004, -0.38, -0.12, 0.003, -0.38, 0.12, 0.004, -0.62, 0.12, 0.005, 1.0],
                      np.float32)

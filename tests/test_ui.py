@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from browser import NO_CHROMIUM, browser_page, chromium_path, screenshot
@@ -80,3 +82,50 @@ def test_demo_page_records_a_clicked_diagonal_fold_and_refuses_bad_input(demo_se
     assert len(episodes) == 1
     (steps,) = episodes.values()
     assert steps[-1].done and steps[-1].reward >= 80.0 and abs(steps[-1].reward - final) < 0.05
+
+
+def test_demo_ui_with_gateway_acts_on_the_robot_cell(child_env, tmp_path):
+    """`hgcr demo-ui --gateway`: the clicks go to the robot through the gateway (sim driver), the page's
+    image is the cell's camera on the bus, the state comes from the perception service, and the kept
+    episode lands in the dataset like a simulated one. (The page is the one the browser test drives.)"""
+    import json
+    import signal
+    import subprocess
+
+    import httpx
+    from websockets.sync.client import connect
+
+    from conftest import PYTHON, REPO
+
+    env = dict(child_env, HGCR_RUN="cell", HGCR_TASK="diagonal-fold")
+    port, out = free_port(), tmp_path / "cell-human.mcap"
+    commands = (["gateway", "--robot", "ur5e", "--driver", "sim", "--camera", "top"],
+                ["perception", "--source", "bus", "--camera", "top", "--robot", "ur5e"],
+                ["demo-ui", "--port", str(port), "--run", "cell", "--gateway", "ur5e", "--out", str(out), "--json"])
+    procs = [subprocess.Popen([PYTHON, "-m", "services.cli", *c], cwd=REPO, env=env, text=True,
+                              stdout=open(tmp_path / f"{c[0]}.out", "w"), stderr=subprocess.STDOUT) for c in commands]
+    try:
+        view = None
+        for _ in range(240):
+            try:
+                view = httpx.get(f"http://127.0.0.1:{port}/api/view", timeout=2).json()
+                break
+            except httpx.HTTPError:
+                assert all(p.poll() is None for p in procs), (tmp_path / "demo-ui.out").read_text()[-2000:]
+                time.sleep(0.5)
+        assert view is not None and view["where"].startswith("robot ur5e")
+        assert view["image"].startswith("data:image/png;base64,") and view["e_t"] > 0.5
+        with connect(f"ws://127.0.0.1:{port}/ws", max_size=None) as ws:
+            ws.recv(timeout=10)
+            ws.send(json.dumps({"op": "act", "grasp": view["endpoints"][0], "place": view["endpoints"][2]}))
+            done = json.loads(ws.recv(timeout=120))
+            assert done["op"] == "view" and done["done"] and done["final_reward"] >= 80, done.get("message")
+            ws.send(json.dumps({"op": "keep"}))
+            assert json.loads(ws.recv(timeout=30))["stats"]["episodes"] == 1
+    finally:
+        for p in reversed(procs):
+            p.send_signal(signal.SIGTERM)
+        codes = [p.wait(60) for p in procs]
+    assert codes == [0, 0, 0], [(tmp_path / f"{c[0]}.out").read_text()[-1500:] for c in commands]
+    (steps,) = [[tr for _, tr in read_transitions(out)]]
+    assert len(steps) == 1 and steps[0].done and steps[0].reward >= 80

@@ -23,7 +23,7 @@ from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
 from common.workers import episode_seed
-from services.actor.robot_env import RobotEnv
+from common.robot.bus_env import RobotEnv
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)

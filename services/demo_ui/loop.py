@@ -18,13 +18,12 @@ class BusPublisher:
     """Kept episodes as `demo` transitions on ``transitions/demo/<worker>``, sent once a learner of the
     run is alive (nothing goes into an empty bus); a thread, so the page never waits on the bus."""
 
-    def __init__(self, run: str, worker: str) -> None:
+    def __init__(self, session, run: str, worker: str) -> None:
         from common.bus import keys
-        from common.bus.config import BusSettings, open_session
         from common.bus.liveliness import PresenceWatcher
         from common.bus.pubsub import ReliableSender
 
-        self.session = open_session(BusSettings())
+        self.session = session
         self.watcher = PresenceWatcher(self.session, run)
         self.sender = ReliableSender(self.session, keys.transitions(run, "demo", worker))
         self.episodes = ReliableSender(self.session, keys.episodes(run, "demo", worker))
@@ -60,24 +59,39 @@ class BusPublisher:
         self.sender.close()
         self.episodes.close()  # both flush first
         self.watcher.close()
-        self.session.close()
 
 
 def run(s: DemoUISettings, stop: threading.Event) -> dict[str, Any]:
     from common.web import WebServer, free_port
     from services.demo_ui.app import create_app
+    from services.demo_ui.scenes import RobotScene
 
-    publisher = BusPublisher(s.run, s.worker) if s.run else None
-    session = DemoSession(s.task, s.mode, s.dataset(), seed=s.seed, run=s.run or "human", worker=s.worker,
-                          publish=publisher)
-    server = WebServer(create_app(session), s.host, s.port or free_port(s.host)).start()
-    print(f"demo page: {server.url}", flush=True)
+    if s.gateway and not s.run:
+        raise ValueError("--gateway needs --run: the run the robot's gateway and perception serve")
+    session = publisher = scene = demo = server = None
     try:
+        if s.run:
+            from common.bus.config import BusSettings, open_session
+
+            session = open_session(BusSettings())
+            publisher = BusPublisher(session, s.run, s.worker)
+        if s.gateway:
+            scene = RobotScene(session, s.run, s.task, s.mode, s.gateway, s.camera, s.reset, s.reset_wait)
+        demo = DemoSession(s.task, s.mode, s.dataset(), seed=s.seed, run=s.run or "human", worker=s.worker,
+                           publish=publisher, scene=scene)
+        server = WebServer(create_app(demo), s.host, s.port or free_port(s.host)).start()
+        print(f"demo page: {server.url} ({demo.scene.where})", flush=True)
         stop.wait()
     finally:
-        server.close()
+        if server is not None:
+            server.close()
         if publisher is not None:
             publisher.close()
-        session.close()
-    return {"url": server.url, "dataset": str(session.dataset), **session.stats.as_dict(s.task),
-            "published": publisher.sent if publisher else 0}
+        if demo is not None:
+            demo.close()
+        elif scene is not None:
+            scene.close()
+        if session is not None:
+            session.close()
+    return {"url": server.url, "dataset": str(demo.dataset), "where": demo.scene.where,
+            **demo.stats.as_dict(s.task), "published": publisher.sent if publisher else 0}

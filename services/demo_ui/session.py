@@ -21,9 +21,6 @@ import numpy as np
 from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
 from common.mcaplog.dataset import append_episode
 from common.mcaplog.reader import LogReader
-from common.perception.camera import CameraModel
-from common.sim.camera import SimCamera
-from common.sim.env import ClothEnv
 from common.tasks import CLOTH_SIDE_M, task_spec, workspace_box
 from common.tasks.workspace import ClickError, action_from_points
 
@@ -70,14 +67,16 @@ class DemoSession:
     """The env and the episode a person is demonstrating; thread-safe (one action at a time)."""
 
     def __init__(self, task: str, mode: str, dataset: Path, seed: int = 0, run: str = "human",
-                 worker: str = "human-0", publish=None) -> None:
+                 worker: str = "human-0", publish=None, scene=None) -> None:
+        """``scene``: where the clicks act (`SimScene`, the default, or `RobotScene`)."""
+        from services.demo_ui.scenes import SimScene
+
         self.task, self.mode, self.dataset, self.run, self.worker = task, mode, Path(dataset), run, worker
         self.spec = task_spec(task)
         self.publish = publish
         """Called with (transitions, episode) for each kept episode (the bus), or None."""
-        self.env = ClothEnv(task, mode)
-        self.camera = SimCamera.overhead(self.env.world.config)
-        self.model = CameraModel(self.camera.K, self.camera.T_base_cam, self.camera.width, self.camera.height)
+        self.scene = scene or SimScene(task, mode)
+        self.env, self.model = self.scene.env, self.scene.model
         self.workspace = workspace_box()
         self.lock = threading.Lock()
         self.seed = seed
@@ -100,8 +99,7 @@ class DemoSession:
         self._render()
 
     def _render(self) -> None:
-        rgb, depth = self.camera.render(self.env.world.nodes(), self.env.world.faces)
-        self.rgb, self.depth = rgb, depth
+        self.rgb, self.depth = self.scene.frame()
 
     def grasp_point(self, uv: np.ndarray) -> np.ndarray:
         """The cloth's surface under a pixel (its top layer), or the table where there is no cloth."""
@@ -120,7 +118,7 @@ class DemoSession:
             raise ClickError(f"the {name} click must be two pixel coordinates [u, v]") from None
         if not np.isfinite(uv).all():
             raise ClickError(f"the {name} click is not a finite pixel")
-        w, h = self.camera.width, self.camera.height
+        w, h = self.model.width, self.model.height
         if not (0 <= uv[0] <= w - 1 and 0 <= uv[1] <= h - 1):
             raise ClickError(f"the {name} click ({uv[0]:.0f}, {uv[1]:.0f}) lies outside the {w} × {h} image")
         table = self.model.plane_point(uv[None])[0]
@@ -139,7 +137,12 @@ class DemoSession:
             grasp = self.grasp_point(g_uv)
             place = self.model.plane_point(p_uv[None])[0]
             action = action_from_points(self.env.endpoints(self.state), grasp, place, self.workspace)
-            next_state, r, done, truncated, info = self.env.step(action)
+            try:
+                next_state, r, done, truncated, info = self.env.step(action)
+            except RuntimeError as e:  # the robot's gateway or perception did not answer
+                self.message = f"{self.scene.where}: {e}"
+                log.warning(self.message)
+                return {"ok": False, "message": self.message}
             if truncated:
                 self.message = f"the simulation failed ({info.get('error', 'truncated')}); the episode is discarded"
                 log.warning("%s: %s", self.episode_id, self.message)
@@ -210,14 +213,14 @@ class DemoSession:
         with self.lock:
             ok, png = cv2.imencode(".png", cv2.cvtColor(self.rgb, cv2.COLOR_RGB2BGR))
             ends = self.env.endpoints(self.state)
-            px = lambda p: np.round(self.camera.project(np.asarray(p, float).reshape(-1, 3))[0], 1).tolist()  # noqa: E731
+            px = lambda p: np.round(self.model.project(np.asarray(p, float).reshape(-1, 3)), 1).tolist()  # noqa: E731
             lo, hi = self.workspace
             box = [[lo[0], lo[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0], [lo[0], hi[1], 0]]
             final = self.transitions[-1].reward if self.done and self.transitions else None
             return {
                 "op": "view", "task": self.task, "mode": self.mode, "episode": self.episode_id,
                 "image": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode(),
-                "width": self.camera.width, "height": self.camera.height,
+                "width": self.model.width, "height": self.model.height, "where": self.scene.where,
                 "endpoints": px(ends), "centre": px(self.state[24:27]) if self.task == "flatten" else None,
                 "goal": px(self.goal_shape()), "workspace": px(box),
                 "step": len(self.transitions), "t_max": self.env.t_max,
@@ -227,4 +230,4 @@ class DemoSession:
                 "dataset": str(self.dataset), "stats": self.stats.as_dict(self.task)}
 
     def close(self) -> None:
-        self.env.close()
+        self.scene.close()

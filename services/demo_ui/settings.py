@@ -22,6 +22,13 @@ class DemoUISettings(Settings):
     run: str | None = Field(None, description="Also publish kept episodes on the bus as `demo` transitions of "
                             "this run (once a learner of the run is alive).")
     worker: str = Field("human-0", description="Worker id of the dataset's (and the bus's) keys.")
+    gateway: str | None = Field(None, description="Act on this robot through its gateway (robot id, e.g. ur5e) "
+                                "instead of in the simulator; needs --run, the cell's run.")
+    camera: str = Field("top", description="With --gateway: the camera whose frames (camera/<cam>/…) the page shows "
+                        "and whose perception states the episode reads.")
+    reset: Literal["sim", "operator"] = Field("sim", description="With --gateway: put the cloth back through the "
+                                              "sim driver's reset, or wait --reset-wait s for the operator.")
+    reset_wait: float = Field(30.0, ge=0, description="With --gateway --reset operator: seconds to wait.")
 
     def dataset(self) -> Path:
         return self.out or Path("demos") / f"human-{self.task}.mcap"
