@@ -37,7 +37,7 @@ def test_every_service_has_a_command_an_image_and_only_env_configuration():
         if name == "zenoh":
             continue
         assert svc["image"] == "hgcr:latest" and svc["command"][0] in (
-            "recorder", "learner", "actor", "nmpc-demo", "gateway", "perception")
+            "recorder", "learner", "actor", "nmpc-demo", "gateway", "perception", "dashboard")
         assert len(svc["command"]) == 1, f"{name}: configure through environment variables, not flags"
         assert svc["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
         assert svc["environment"]["OMP_NUM_THREADS"] == "1" and "RUST_LOG" in svc["environment"]
@@ -118,3 +118,15 @@ def test_services_started_in_the_wrong_order_still_run_losslessly(tmp_path):
     recorded = {k: v for k, v in recorder["per_key"].items() if "/transitions/" in k}
     assert sent == learner["received_per_sender"] == recorded
     assert learner["missing"] == 0 and learner["updates"] > 0 and learner["weights_version"] > 1
+
+
+def test_up_ui_runs_the_dashboard_on_loopback(tmp_path):
+    """`hgcr up --ui` adds compose.yaml's `dashboard` (profile ui), served on this machine's loopback and not
+    on every interface as inside its container; without --ui it is not planned."""
+    from services.supervisor.up import UpConfig, plan as up_plan
+
+    assert "dashboard" not in {p.service for p in up_plan(UpConfig(out=tmp_path))}
+    (dash,) = [p for p in up_plan(UpConfig(out=tmp_path, ui=True, ui_port=9123)) if p.service == "dashboard"]
+    assert compose()["services"]["dashboard"]["environment"]["HGCR_HOST"] == "0.0.0.0"
+    assert dash.env["HGCR_HOST"] == "127.0.0.1" and dash.env["HGCR_PORT"] == "9123"
+    assert dash.args[-2:] == ["dashboard", "--json"]
