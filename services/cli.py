@@ -141,13 +141,15 @@ def bench_pipeline(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
     actors: int = typer.Option(8, min=1, help="Synthetic actor processes."),
     seconds: float = typer.Option(10.0, min=1, help="How long the actors send."),
+    batch: int = typer.Option(64, min=1, max=4096, help="Most transitions per message, as actors pack them "
+                              "(episodes of 10 close a batch; 1: one message per transition)."),
     subscribers: int = typer.Option(16, min=1, help="Weights subscribers."),
 ) -> None:
     """Learner ingest and recorder rates from N synthetic actors, weights fan-out latency, raw Zenoh rate."""
     from services.bench import pipeline as pipebench
 
     with console.status(f"{actors} synthetic actors → learner + recorder, then weights to {subscribers} subscribers…"):
-        result = pipebench.run(actors, seconds, subscribers)
+        result = pipebench.run(actors, seconds, subscribers, batch=batch)
     emit(result, json_out, "bench pipeline")
 
 

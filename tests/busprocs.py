@@ -12,10 +12,10 @@ import time
 import numpy as np
 
 from common.bus import keys
-from common.bus.config import open_session
+from common.bus.config import close_session, open_session
 from common.bus.liveliness import declare_presence
-from common.bus.messages import Ack, Transition
-from common.bus.pubsub import Backpressure, Inbox, LatestSender, ReliableSender
+from common.bus.messages import Ack, Transition, TransitionData, seq_span
+from common.bus.pubsub import Backpressure, BatchingSender, Inbox, LatestSender, ReliableSender
 
 
 def transition(i: int) -> Transition:
@@ -25,7 +25,8 @@ def transition(i: int) -> Transition:
                       next_state=s, done=i % 10 == 9, policy_version=0, e_t=0.5, f_t=0.5, advanced=False)
 
 
-def pub(run: str, worker: str, n: int) -> None:
+def pub(run: str, worker: str, n: int, batch: int = 1) -> None:
+    """``n`` transitions as fast as the bus takes them; ``batch`` > 1 packs them (episodes of 10 close a batch)."""
     session = open_session()
     watch = session.liveliness().declare_subscriber(keys.workers_all(run), history=True)
     # wait until the subscriber has announced itself, so that no message goes out before it listens
@@ -35,11 +36,12 @@ def pub(run: str, worker: str, n: int) -> None:
             break
         time.sleep(0.01)
     sender = ReliableSender(session, keys.transitions(run, "actor", worker), maxsize=1024)
+    out = BatchingSender(sender, max_n=batch) if batch > 1 else sender
     for i in range(n):
-        sender.put(transition(i))
-    sender.close()
-    print(json.dumps({"sent": sender.seq}), flush=True)
-    session.close()
+        out.put(transition(i))
+    out.close()
+    print(json.dumps({"sent": sender.seq, "messages": getattr(out, "batches", n)}), flush=True)
+    close_session(session)  # closing at once would drop what Zenoh still queues
 
 
 def paced_pub(run: str, worker: str, n: int, window: int, ack_timeout: float) -> None:
@@ -68,8 +70,8 @@ def sub(run: str, n: int, timeout: float, ack_key: str | None = None) -> None:
     """Counts what arrives; with ``ack_key``, acks the highest seq received, as the learner does."""
     session = open_session()
     seqs: list[int] = []
-    inbox = Inbox(session, keys.transitions_all(run), on_message=lambda k, m: seqs.append(m.seq),
-                  kind=Transition)
+    inbox = Inbox(session, keys.transitions_all(run), on_message=lambda k, m: seqs.extend(range(m.seq, m.seq + seq_span(m))),
+                  kind=TransitionData)
     acks = LatestSender(session, ack_key) if ack_key else None
     token = declare_presence(session, run, "sub", "0")
     deadline = time.monotonic() + timeout
@@ -99,7 +101,7 @@ def presence(run: str, worker: str) -> None:
 if __name__ == "__main__":
     cmd, *args = sys.argv[1:]
     if cmd == "pub":
-        pub(args[0], args[1], int(args[2]))
+        pub(args[0], args[1], int(args[2]), *map(int, args[3:4]))
     elif cmd == "sub":
         sub(args[0], int(args[1]), float(args[2]), *args[3:4])
     elif cmd == "paced_pub":

@@ -31,17 +31,18 @@ def wait_until(predicate, timeout=10.0):
 
 
 def test_two_processes_exchange_100k_transitions_without_loss(child_env):
+    """100,000 transitions in batches (an episode of 10 closes one), as actors send them by default."""
     n = 100_000
-    sub = subprocess.Popen([PYTHON, PROCS, "sub", "t1", str(n), "240"], env=child_env,
+    sub = subprocess.Popen([PYTHON, PROCS, "sub", "t1", str(n), "60"], env=child_env,
                            stdout=subprocess.PIPE, text=True)
-    pub = subprocess.Popen([PYTHON, PROCS, "pub", "t1", "w0", str(n)], env=child_env,
+    pub = subprocess.Popen([PYTHON, PROCS, "pub", "t1", "w0", str(n), "64"], env=child_env,
                            stdout=subprocess.PIPE, text=True)
     pub_out, _ = pub.communicate(timeout=300)
     sub_out, _ = sub.communicate(timeout=300)
     assert pub.returncode == 0 and sub.returncode == 0
-    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n}
+    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n, "messages": n // 10}
     got = json.loads(sub_out.splitlines()[-1])
-    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}
+    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}, got
 
 
 def test_seq_tracker_reports_gaps_duplicates_and_restarts():
@@ -198,13 +199,13 @@ def test_transitions_cross_two_linked_routers_without_loss():
     with EmbeddedRouter(a), EmbeddedRouter(b, connect=[a]):
         sub = subprocess.Popen([PYTHON, PROCS, "sub", "t2", str(n), "120"], env=_env_for(a),
                                stdout=subprocess.PIPE, text=True)
-        pub = subprocess.Popen([PYTHON, PROCS, "pub", "t2", "w0", str(n)], env=_env_for(b),
+        pub = subprocess.Popen([PYTHON, PROCS, "pub", "t2", "w0", str(n), "64"], env=_env_for(b),
                                stdout=subprocess.PIPE, text=True)
         pub_out, _ = pub.communicate(timeout=120)
         sub_out, _ = sub.communicate(timeout=120)
-    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n}
+    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n, "messages": n // 10}  # batches, as actors send
     got = json.loads(sub_out.splitlines()[-1])
-    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}
+    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}, got
 
 
 def test_a_cut_link_between_routers_loses_nothing_acknowledged_and_reports_its_gaps():

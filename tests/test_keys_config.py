@@ -9,7 +9,7 @@ import zenoh
 
 from common.bus import keys
 from common.bus.config import DEFAULT_ENDPOINT, BusSettings
-from common.bus.messages import CameraInfo, RobotCommand, Transition, Weights, kind_for_key
+from common.bus.messages import CameraInfo, RobotCommand, TransitionData, Weights, kind_for_key
 
 
 def test_keys_follow_the_design():
@@ -39,7 +39,7 @@ def test_unknown_source_is_refused():
 
 
 def test_kind_for_key():
-    assert kind_for_key(keys.transitions("r", "demo", "0")) is Transition
+    assert kind_for_key(keys.transitions("r", "demo", "0")) is TransitionData  # one, or a batch
     assert kind_for_key(keys.weights_latest("r")) is Weights
     assert kind_for_key(keys.camera("r", "c", "info")) is CameraInfo
     assert kind_for_key(keys.robot("r", "u", "command")) is RobotCommand

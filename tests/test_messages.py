@@ -43,6 +43,15 @@ def transitions(draw):
 
 
 @st.composite
+def transition_batches(draw):
+    first = draw(transitions())
+    more = [t for t in draw(st.lists(transitions(), max_size=3)) if t.task == first.task]
+    b = m.TransitionBatch.of([first] + more)
+    b.seq, b.t = draw(header["seq"]), draw(header["t"])
+    return b
+
+
+@st.composite
 def episodes(draw):
     return m.Episode(task=draw(st.sampled_from(sorted(TASKS))), mode=draw(st.sampled_from(["simple", "challenging"])),
                      episode=draw(name), steps=draw(u32), ret=draw(finite), success=draw(st.booleans()),
@@ -112,7 +121,7 @@ def robot_states(draw):
 
 
 STRATEGIES = {
-    m.Transition: transitions(), m.Episode: episodes(), m.Weights: weights(), m.Metrics: metrics(),
+    m.Transition: transitions(), m.TransitionBatch: transition_batches(), m.Episode: episodes(), m.Weights: weights(), m.Metrics: metrics(),
     m.CameraFrame: camera_frames(), m.CameraInfo: camera_infos(), m.PerceptionState: perception_states(),
     m.RobotCommand: robot_commands(), m.RobotResult: robot_results(), m.RobotState: robot_states(),
     m.Ack: st.builds(lambda r, i: m.Ack(receiver=r, ingested=i), name, st.integers(-1, 2**40)),
@@ -229,6 +238,7 @@ z3 = np.zeros(3, np.float32)
 SAMPLES = [
     sample_transition(),
     sample_transition(task="flatten", state=np.ones(28, np.float32), next_state=np.ones(28, np.float32), p_g=7),
+    m.TransitionBatch.of([sample_transition(), sample_transition(step=1, done=True)]),
     m.Episode(task="axis-fold", mode="simple", episode="e", steps=4, ret=80.0, success=True, e_t=0.1,
               f_t=0.5, policy_version=3),
     m.Weights(version=2, algo="hgcr-ddpg", task="flatten", actor={"l0.w": np.ones((2, 3), np.float32)},
@@ -336,3 +346,48 @@ def test_v1_weights_take_their_policy_fields_from_meta():
     wire["v"] = 2
     with pytest.raises(m.MessageError, match="depth"):
         m.decode(msgpack.packb(wire), m.Weights)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(transitions(), min_size=1, max_size=6), header["seq"])
+def test_a_batch_carries_its_transitions_row_by_row(trs, seq):
+    """TransitionBatch.of → encode → decode → rows gives back every transition, seq counting on from the
+    batch's; a transitions key decodes either kind."""
+    task = trs[0].task
+    trs = [t for t in trs if t.task == task]
+    b = m.TransitionBatch.of(trs)
+    b.seq, b.t = seq, 7
+    payload = m.encode(b)
+    back = m.decode(payload, m.TransitionData)
+    assert isinstance(back, m.TransitionBatch) and m.seq_span(back) == len(trs) == m.count_transitions(payload)
+    for i, (a, r) in enumerate(zip(trs, back.rows())):
+        assert r.seq == seq + i and r.t == 7
+        for field in ("task", "episode", "step", "p_g", "reward", "done", "policy_version", "e_t", "f_t", "advanced"):
+            assert getattr(r, field) == getattr(a, field), field
+        for field in ("state", "delta", "p_p", "next_state"):
+            assert np.array_equal(getattr(r, field), getattr(a, field)), field
+    single = m.encode(trs[0])
+    assert m.count_transitions(single) == 1 and isinstance(m.decode(single, m.TransitionData), m.Transition)
+
+
+def _batch(n=4, task="diagonal-fold"):
+    tr = m.Transition(task=task, episode="e", step=0, state=np.zeros(13, np.float32), p_g=0,
+                      delta=np.zeros(3, np.float32), p_p=np.zeros(3, np.float32), reward=1.0,
+                      next_state=np.zeros(13, np.float32), done=False, policy_version=0, e_t=0.5, f_t=1.0, advanced=False)
+    return msgpack.unpackb(m.encode(m.TransitionBatch.of([tr] * n)))
+
+
+@pytest.mark.parametrize("change, names", [
+    (lambda b: b.__setitem__("episode", b["episode"][:3]), "`step` has 4 rows, `episode` 3"),
+    (lambda b: b["reward"].__setitem__("data", np.array([1, 2, np.nan, 4], "<f8").tobytes()), "`reward` holds NaN"),
+    (lambda b: b["p_g"].__setitem__("data", np.array([0, 1, 9, 0], "<i4").tobytes()), "`p_g[2]` = 9"),
+    (lambda b: b["state"].__setitem__("shape", [4, 12]), "array data holds"),
+    (lambda b: b.__setitem__("episode", []), "episode (rows)"),
+    (lambda b: b["state"].update(shape=[4, 12], data=b"\0" * 4 * 48), "13 columns"),
+])
+def test_a_malformed_batch_is_refused_naming_the_field(change, names):
+    b = _batch()
+    change(b)
+    with pytest.raises(m.MessageError, match=__import__("re").escape(names)):
+        m.decode(msgpack.packb(b), m.TransitionData)
+    assert m.count_transitions(b"\x00garbage") == 0

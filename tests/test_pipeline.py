@@ -60,9 +60,13 @@ def test_up_delivers_and_records_every_transition(tmp_path):
         transition = _foxglove_transition(f"ws://127.0.0.1:{fox_port}")
         proc.wait(timeout=600)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        if proc.poll() is None:  # a failed check: stop the run as Ctrl-C does, so its services stop too
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
     out, err = stdout.read_text(), stderr.read_text()
     assert proc.returncode == 0, err[-3000:]
     result = last_json(out)
@@ -199,6 +203,42 @@ def test_learner_counts_bad_payloads_and_keeps_every_good_one(session, child_env
         assert result["received_per_sender"] == {key: 10}
         assert result["decode_errors"] == 20 and result["missing"] == 0
         assert "bad message" in err and "`reward`" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_learner_takes_batches_and_reports_a_gap_a_duplicate_and_a_malformed_one(session, child_env):
+    """Batched transitions into a real learner: a resent batch counts as duplicates, a skipped range as
+    missing, a batch with a malformed array as one decode error; every other row is ingested."""
+    from common.bus.messages import TransitionBatch
+
+    run = "batches"
+    proc = _start_learner(child_env, run, "--min-demos", "4")
+    try:
+        _wait_for(session, run, "learner/learner-0")
+        key = keys.transitions(run, "demo", "w0")
+
+        def batch(first: int, n: int, t: int) -> TransitionBatch:
+            b = TransitionBatch.of([demo_transition(i) for i in range(first, first + n)])
+            b.seq, b.t = first, t
+            return b
+
+        now = time.time_ns()
+        b1 = encode(batch(0, 10, now))
+        bad = msgpack.unpackb(encode(batch(30, 4, now + 3)))
+        bad["state"]["shape"] = [4, 12]
+        for payload in (b1, b1, encode(batch(15, 5, now + 1)), msgpack.packb(bad), encode(batch(20, 10, now + 2))):
+            session.put(key, payload)
+            time.sleep(0.05)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err[-2000:]
+        result = last_json(out)
+        assert result["received_per_sender"] == {key: 25}
+        assert result["duplicates"] == 10 and result["missing"] == 5 and result["decode_errors"] == 1
+        assert "5 transition(s) missing before seq 15" in err and "`$.state`" in err
     finally:
         if proc.poll() is None:
             proc.kill()

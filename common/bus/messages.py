@@ -214,6 +214,123 @@ class Transition(Message, tag="transition"):
             self.advanced = spec.advanced(spec.error(self.state), self.e_t, spec.f_of(self.state), self.f_t)
 
 
+MAX_BATCH = 4096
+"""Most transitions one `TransitionBatch` may carry."""
+I32 = np.dtype("<i4")
+I64 = np.dtype("<i8")
+BOOL = np.dtype("|b1")
+
+
+class TransitionBatch(Message, tag="transitions"):
+    """Consecutive transitions of one sender on one key, as columns: row i is the transition with
+    ``seq + i``. ``seq`` keeps counting transitions (not messages), so gap checks, acks and the credit
+    window mean what they mean for single `Transition` messages, which still decode everywhere."""
+
+    task: str
+    episode: list[str]
+    step: np.ndarray
+    state: np.ndarray
+    p_g: np.ndarray
+    delta: np.ndarray
+    p_p: np.ndarray
+    reward: np.ndarray
+    next_state: np.ndarray
+    done: np.ndarray
+    policy_version: np.ndarray
+    e_t: np.ndarray
+    f_t: np.ndarray
+    advanced: np.ndarray
+
+    ARRAYS = {
+        "step": ArraySpec(I64, (None,)), "state": ArraySpec(F32, (None, None)), "p_g": ArraySpec(I32, (None,)),
+        "delta": ArraySpec(F32, (None, 3)), "p_p": ArraySpec(F32, (None, 3)), "reward": ArraySpec(F64, (None,)),
+        "next_state": ArraySpec(F32, (None, None)), "done": ArraySpec(BOOL, (None,)),
+        "policy_version": ArraySpec(I64, (None,)), "e_t": ArraySpec(F64, (None,)), "f_t": ArraySpec(F64, (None,)),
+        "advanced": ArraySpec(BOOL, (None,)),
+    }
+    NAMES = ("task",)
+
+    def __len__(self) -> int:
+        return len(self.episode)
+
+    def check(self) -> None:
+        dim = _check_task(self.task)
+        n = len(self.episode)
+        _check_range("episode (rows)", n, 1, MAX_BATCH)
+        for i, ep in enumerate(self.episode):
+            _check_str(f"episode[{i}]", ep)
+        for name, spec in self.ARRAYS.items():
+            if getattr(self, name).shape[0] != n:
+                raise ValueError(f"field `{name}` has {getattr(self, name).shape[0]} rows, `episode` {n}")
+        for name in ("state", "next_state"):
+            if getattr(self, name).shape[1] != dim:
+                raise ValueError(f"field `{name}` must have {dim} columns for task {self.task!r}")
+        spec = TASKS[self.task]
+        for name, lo, hi in (("p_g", 0, spec.endpoints - 1), ("step", 0, None), ("policy_version", POLICY_SCRIPTED, None)):
+            col = getattr(self, name)
+            if col.min() < lo or (hi is not None and col.max() > hi):
+                bad = int(np.flatnonzero((col < lo) | ((col > hi) if hi is not None else False))[0])
+                raise ValueError(f"field `{name}[{bad}]` = {int(col[bad])} is outside [{lo}, {'∞' if hi is None else hi}]")
+
+    @classmethod
+    def of(cls, transitions: list[Transition]) -> "TransitionBatch":
+        """Pack transitions of one task into columns (``seq`` and ``t`` are the sender's to stamp)."""
+        if not transitions:
+            raise ValueError("a batch needs at least one transition")
+        task = transitions[0].task
+        if any(tr.task != task for tr in transitions):
+            raise ValueError("a batch holds transitions of one task")
+        col = lambda name, dtype: np.array([getattr(tr, name) for tr in transitions], dtype)  # noqa: E731
+        return cls(task=task, episode=[tr.episode for tr in transitions], step=col("step", I64),
+                   state=np.stack([tr.state for tr in transitions]), p_g=col("p_g", I32),
+                   delta=np.stack([tr.delta for tr in transitions]), p_p=np.stack([tr.p_p for tr in transitions]),
+                   reward=col("reward", F64), next_state=np.stack([tr.next_state for tr in transitions]),
+                   done=col("done", BOOL), policy_version=col("policy_version", I64), e_t=col("e_t", F64),
+                   f_t=col("f_t", F64), advanced=col("advanced", BOOL))
+
+    def rows(self) -> list[Transition]:
+        """The transitions, one message each (seq = ``seq + i``, every one stamped with the batch's ``t``)."""
+        out = []
+        for i in range(len(self.episode)):
+            out.append(Transition(
+                seq=self.seq + i, t=self.t, task=self.task, episode=self.episode[i], step=int(self.step[i]),
+                state=self.state[i], p_g=int(self.p_g[i]), delta=self.delta[i], p_p=self.p_p[i],
+                reward=float(self.reward[i]), next_state=self.next_state[i], done=bool(self.done[i]),
+                policy_version=int(self.policy_version[i]), e_t=float(self.e_t[i]), f_t=float(self.f_t[i]),
+                advanced=bool(self.advanced[i])))
+        return out
+
+
+TransitionData = Union[Transition, TransitionBatch]
+"""What a ``transitions/<source>/<worker>`` key carries: one transition or a batch of them."""
+
+
+def transition_rows(msg: Transition | TransitionBatch) -> list[Transition]:
+    """The transitions of either kind of message on a transitions key."""
+    return msg.rows() if isinstance(msg, TransitionBatch) else [msg]
+
+
+def seq_span(msg: Message) -> int:
+    """How many ``seq`` numbers a message uses: its rows for a batch, else 1."""
+    return len(msg.episode) if isinstance(msg, TransitionBatch) else 1
+
+
+_count_decoder = msgspec.msgpack.Decoder(Union[msgspec.defstruct("_T", [("episode", Any, None)], tag="transition",
+                                                                 tag_field="kind"),
+                                               msgspec.defstruct("_B", [("episode", list, None)], tag="transitions",
+                                                                 tag_field="kind")])
+
+
+def count_transitions(payload: bytes) -> int:
+    """Transitions in a payload of a transitions key without decoding its arrays (the recorder's count);
+    0 when it is not one."""
+    try:
+        msg = _count_decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return 0
+    return len(msg.episode) if isinstance(msg.episode, list) else 1
+
+
 class Episode(Message, tag="episode"):
     """Summary of a finished episode, put once on ``episodes/<source>/<worker>``."""
 
@@ -515,11 +632,11 @@ class RobotStop(Message, tag="robot_stop"):
 
 
 KINDS: tuple[type[Message], ...] = (
-    Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
+    Transition, TransitionBatch, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
 )
 AnyMessage = Union[
-    Transition, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
+    Transition, TransitionBatch, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
 ]
 
@@ -527,7 +644,8 @@ AnyMessage = Union[
 
 _encoder = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 _any_decoder = msgspec.msgpack.Decoder(AnyMessage, dec_hook=_dec_hook)
-_decoders = {k: msgspec.msgpack.Decoder(k, dec_hook=_dec_hook) for k in KINDS}
+_decoders: dict[Any, msgspec.msgpack.Decoder] = {k: msgspec.msgpack.Decoder(k, dec_hook=_dec_hook) for k in KINDS}
+_decoders[TransitionData] = msgspec.msgpack.Decoder(TransitionData, dec_hook=_dec_hook)
 
 
 def encode(msg: Message) -> bytes:
@@ -562,6 +680,8 @@ def _describe(e: Exception, payload: Any) -> str:
 
 def kind_name(kind: type[Message]) -> str:
     """The ``kind`` tag of a message class, e.g. ``"transition"``."""
+    if kind is TransitionData:  # a transitions key's channel: named as before batches existed
+        return "transition"
     return kind.__struct_config__.tag  # type: ignore[return-value]
 
 
@@ -584,8 +704,8 @@ def json_schema(kind: type[Message]) -> dict[str, Any]:
     return msgspec.json.schema(kind, schema_hook=hook)
 
 
-_FAMILY_KINDS: dict[str, type[Message]] = {
-    "transitions": Transition,
+_FAMILY_KINDS: dict[str, Any] = {
+    "transitions": TransitionData,
     "episodes": Episode,
     "weights": Weights,
     "metrics": Metrics,

@@ -25,7 +25,7 @@ from typing import Any, Callable
 import zenoh
 
 from common.bus import keys
-from common.bus.messages import Ack, Message, MessageError, decode, encode
+from common.bus.messages import Ack, Message, MessageError, Transition, TransitionBatch, decode, encode, seq_span
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,8 @@ class ReliableSender:
                                 self.key, self.acked, self.ack_timeout)
 
     def put(self, msg: Message, timeout: float | None = 30.0) -> int:
-        """Stamp and queue ``msg``; return its ``seq``. Raises `Backpressure` after ``timeout`` s."""
+        """Stamp and queue ``msg``; return its ``seq`` (a batch of n transitions takes n numbers).
+        Raises `Backpressure` after ``timeout`` s."""
         if self._error is not None:
             raise RuntimeError(f"sender for {self.key} failed: {self._error}") from self._error
         if self.window is not None:
@@ -116,7 +117,7 @@ class ReliableSender:
             raise Backpressure(
                 f"{self.key}: {self._queue.maxsize} messages still queued after {timeout} s"
             ) from None
-        self.seq += 1
+        self.seq += seq_span(msg)
         return msg.seq
 
     @property
@@ -153,6 +154,72 @@ class ReliableSender:
                 return
             finally:
                 done()
+
+
+class BatchingSender:
+    """Transitions of one key packed into `TransitionBatch` messages over a `ReliableSender`.
+
+    A batch goes out at an episode's end (a ``done`` transition), when it holds ``max_n``, or
+    ``max_delay`` s after its first transition, whichever comes first, so a slow actor's transitions are
+    never held back for long; a batch of one goes out as a plain `Transition`. ``seq`` counts
+    transitions, so acks and the credit window keep their meaning."""
+
+    def __init__(self, sender: ReliableSender, max_n: int = 64, max_delay: float = 0.05) -> None:
+        self.sender, self.max_n, self.max_delay = sender, int(max_n), float(max_delay)
+        self.key = sender.key
+        self._rows: list[Transition] = []
+        self._since = 0.0
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self.batches = 0
+        self._timer = threading.Thread(target=self._tick, name=f"batch {sender.key}", daemon=True)
+        self._timer.start()
+
+    @property
+    def seq(self) -> int:
+        """The seq the next transition will get (those still in the open batch counted)."""
+        with self._lock:
+            return self.sender.seq + len(self._rows)
+
+    def put(self, tr: Transition, timeout: float | None = 30.0) -> int:
+        """Add ``tr`` to the open batch (sent now if this completes it); return the seq it will carry."""
+        with self._lock:
+            if not self._rows:
+                self._since = time.monotonic()
+            self._rows.append(tr)
+            seq = self.sender.seq + len(self._rows) - 1
+            if tr.done or len(self._rows) >= self.max_n:
+                self._send(timeout)
+        return seq
+
+    def _send(self, timeout: float | None) -> None:
+        rows, self._rows = self._rows, []
+        if rows:
+            self.sender.put(rows[0] if len(rows) == 1 else TransitionBatch.of(rows), timeout)
+            self.batches += 1
+
+    def _tick(self) -> None:
+        while not self._closed.wait(self.max_delay / 2):
+            with self._lock:
+                if self._rows and time.monotonic() - self._since >= self.max_delay:
+                    self._send(30.0)
+
+    def flush(self, timeout: float = 30.0) -> bool:
+        """Send the open batch and wait until Zenoh has everything."""
+        with self._lock:
+            self._send(timeout)
+        return self.sender.flush(timeout)
+
+    @property
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._rows) + self.sender.pending
+
+    def close(self, timeout: float = 30.0) -> None:
+        self.flush(timeout)
+        self._closed.set()
+        self._timer.join(timeout)
+        self.sender.close(timeout)
 
 
 class LatestSender:
@@ -201,28 +268,35 @@ class SeqTracker:
     def __init__(self) -> None:
         self.senders: dict[str, SenderSeq] = {}
 
-    def observe(self, sender: str, seq: int) -> int:
-        """Record ``seq`` from ``sender``; return how many messages went missing just before it."""
+    def observe(self, sender: str, seq: int, n: int = 1) -> int:
+        """Record ``seq`` … ``seq + n − 1`` from ``sender`` (a batch of n transitions uses n numbers);
+        return how many went missing just before them."""
+        end = seq + n - 1
         state = self.senders.get(sender)
         if state is None:
-            self.senders[sender] = state = SenderSeq(first=seq, last=seq)
+            self.senders[sender] = state = SenderSeq(first=seq, last=end, count=n)
             if seq > 0:
                 self._gap(state, 0, seq - 1)
             return seq
         expected = state.last + 1
-        state.count += 1
         if seq == expected:
-            state.last = seq
+            state.count += n
+            state.last = end
             return 0
         if seq > expected:
+            state.count += n
             self._gap(state, expected, seq - 1)
-            state.last = seq
+            state.last = end
             return seq - expected
         if seq == 0:  # the sender restarted: a new stream from 0
+            state.count += n
             state.restarts += 1
-            state.last = 0
+            state.last = end
             return 0
-        state.duplicates += 1
+        seen = min(end, state.last) - seq + 1  # already seen: all of it, or the part up to `last`
+        state.duplicates += seen
+        state.count += n - seen
+        state.last = max(state.last, end)
         return 0
 
     def _gap(self, state: SenderSeq, lo: int, hi: int) -> None:
@@ -275,7 +349,7 @@ class Inbox:
             return
         with self._lock:
             self.received += 1
-            missing = self.seq.observe(key, msg.seq) if self.check_seq else 0
+            missing = self.seq.observe(key, msg.seq, seq_span(msg)) if self.check_seq else 0
         if missing:
             log.warning("%s: %d message(s) missing before seq %d", key, missing, msg.seq)
         try:

@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Iterator
 
 from common.bus import keys
-from common.bus.messages import Episode, Message, Transition, decode, encode
+from common.bus.messages import (Episode, Message, Transition, TransitionData, count_transitions, decode, encode,
+                                 transition_rows)
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import LogWriter
 
@@ -48,12 +49,14 @@ class DatasetWriter:
 
 
 def read_transitions(paths: str | Path | list[str | Path], source: str | None = None) -> Iterator[tuple[str, Transition]]:
-    """(key, Transition) of every transition in the files, in log order; bad payloads raise."""
+    """(key, Transition) of every transition in the files, in log order (a batch message gives its rows,
+    each with its own seq); bad payloads raise."""
     for path in [paths] if isinstance(paths, (str, Path)) else paths:
         for m in LogReader(path, "hgcr/*/transitions/**"):
             if source is not None and keys.parse(m.key).parts[0] != source:
                 continue
-            yield m.key, decode(m.payload, Transition)
+            for tr in transition_rows(decode(m.payload, TransitionData)):
+                yield m.key, tr
 
 
 def append_episode(path: str | Path, transitions: list[Transition], episode: Episode, run: str, worker: str,
@@ -79,7 +82,7 @@ def append_episode(path: str | Path, transitions: list[Transition], episode: Epi
         if task is not None and task != episode.task:
             raise ValueError(f"dataset {path} holds {task} episodes, not {episode.task}")
         for m in old:
-            seq[m.key] = seq.get(m.key, 0) + 1
+            seq[m.key] = seq.get(m.key, 0) + (count_transitions(m.payload) if "/transitions/" in m.key else 1)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     log_file = LogWriter(tmp, metadata=meta)
     try:

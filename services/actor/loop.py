@@ -17,7 +17,7 @@ from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import POLICY_SCRIPTED, MessageError, Weights, decode
-from common.bus.pubsub import LatestInbox, ReliableSender
+from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
@@ -111,7 +111,8 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                        sim=replace(SimConfig.for_task(s.task), self_collision=s.sim_self_collision))
     holder = PolicyHolder(s.task, episode_seed(s.seed, s.worker, -1))
     inbox = None
-    transitions = ReliableSender(session, keys.transitions(s.run, source, s.worker), window=s.window)
+    transitions = BatchingSender(ReliableSender(session, keys.transitions(s.run, source, s.worker), window=s.window),
+                                 max_n=s.batch, max_delay=s.batch_delay)
     episodes = ReliableSender(session, keys.episodes(s.run, source, s.worker))
     metrics = MetricsPublisher(session, s.run, source, s.worker)
     watcher = PresenceWatcher(session, s.run)

@@ -34,6 +34,9 @@ class ActorSettings(Settings):
     episodes: int = Field(0, description="Stop after this many episodes (0: until stopped).")
     test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
+    batch: int = Field(64, ge=1, le=4096, description="Most transitions in one message: a batch goes out at an "
+                       "episode's end, when full, or --batch-delay s after its first transition (1: one per message).")
+    batch_delay: float = Field(0.05, gt=0, description="Longest a transition waits in an open batch (s).")
     await_workers: list[str] = Field(["learner"], description="Worker kinds that must be alive before the "
                                      "first transition goes out (nothing is sent into an empty bus).")
     weights_timeout: float = Field(120.0, description="Seconds to wait for the first weights.")

@@ -21,7 +21,7 @@ from common.bus.config import BusSettings, close_session, open_session
 from common.bus.liveliness import PresenceWatcher
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.messages import MessageError, Weights, decode, encode
-from common.bus.pubsub import LatestSender, ReliableSender
+from common.bus.pubsub import BatchingSender, LatestSender, ReliableSender
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 from services.bench.bus import bus_rate, sample_transition
 from services.output import last_json
@@ -31,14 +31,17 @@ WINDOW = 500
 """Each synthetic actor's flow-control window (transitions ahead of the learner's ack)."""
 
 
-def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, release: Any, out: Any) -> None:
-    """Publish real flatten transitions (no simulation) as fast as the reliable sender allows."""
+def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, release: Any, out: Any,
+                     batch: int = 64) -> None:
+    """Publish real flatten transitions (no simulation) as fast as the reliable sender allows, in
+    episodes of 10 (flattening's t_m), packed as actors pack them (``batch`` 1: one per message)."""
     session = open_session(BusSettings(connect=[endpoint]))
     rng = np.random.default_rng(abs(hash(worker)) % 2**32)
     msgs = [sample_transition(rng, i) for i in range(256)]
     sender = ReliableSender(session, keys.transitions(RUN, "actor", worker), maxsize=4096, window=WINDOW)
     ready.wait(60)
     sender.put(msgs[0])  # start once the learner acknowledges this sender, so the window applies
+    packed = BatchingSender(sender, max_n=batch) if batch > 1 else sender
     first = time.monotonic() + 30
     while sender.acked is None and time.monotonic() < first:
         time.sleep(0.01)
@@ -47,9 +50,9 @@ def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, rel
     while time.monotonic() < deadline:
         msg = msgs[n & 255]
         msg.step, msg.done = n % 10, n % 10 == 9
-        sender.put(msg)
+        packed.put(msg)
         n += 1
-    sender.flush()
+    packed.flush()
     out.put((n, sender.window_lapses, sender.acked))
     # Zenoh holds a backlog (BLOCK back-pressure) that closing the session would drop: stay open until
     # the learner and the recorder report everything received
@@ -96,7 +99,8 @@ WEIGHTS_WARMUP = 10
 buffer set-up (p99 28–31 ms in the first block of a run against 13–16 ms in later ones, docs/benchmarks.md)."""
 
 
-def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100) -> dict[str, Any]:
+def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100,
+        batch: int = 64) -> dict[str, Any]:
     raw = bus_rate(100_000)
     endpoint = free_tcp_endpoint()
     ctx = mp.get_context("spawn")
@@ -119,7 +123,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             # ingest: N synthetic actors for `seconds`
             ready, release, out = ctx.Event(), ctx.Event(), ctx.Queue()
             procs = [ctx.Process(target=_synthetic_actor,
-                                 args=(endpoint, f"synth-{i}", seconds, ready, release, out))
+                                 args=(endpoint, f"synth-{i}", seconds, ready, release, out, batch))
                      for i in range(actors)]
             for p in procs:
                 p.start()
@@ -134,7 +138,9 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             while time.monotonic() < deadline and (t_learner is None or t_recorder is None):
                 if t_learner is None and metrics.get("learner/learner-0", "received") >= sent:
                     t_learner = time.monotonic()
-                if t_recorder is None and metrics.get("recorder/recorder-0", "messages") >= sent:
+                recorded_now = sum(v for k, v in metrics.snapshot().get("recorder/recorder-0", {}).items()
+                                   if k.startswith("count:"))  # transitions per key (a batch counts its rows)
+                if t_recorder is None and recorded_now >= sent:
                     t_recorder = time.monotonic()
                 time.sleep(0.05)
             release.set()
@@ -187,9 +193,10 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         "ratio": round(ingest / raw["bus_msgs_per_s"], 4),
         "weights_latency_ms_p50": round(float(np.percentile(lat_arr, 50)), 2),
         "weights_latency_ms_p99": round(float(np.percentile(lat_arr, 99)), 2),
-        "recorder_msgs_per_s": round(recorded, 1),
+        "recorder_transitions_per_s": round(recorded, 1), "batch": batch,
         "actors": actors, "window": WINDOW, "window_lapses": lapses, "sent": sent, "received_by_learner": received, "lost": sent - received,
-        "recorded": int(results[1].get("messages", 0)), "weights_subscribers": subscribers,
+        "recorded": int(sum(v for k, v in results[1].get("per_key", {}).items() if "/transitions/" in k)),
+        "recorded_messages": int(results[1].get("messages", 0)), "weights_subscribers": subscribers,
         "weights_received": len(lat), "weights_bytes": len(encode(w)),
         "weights_warmup_messages": WEIGHTS_WARMUP, "weights_warmup_ms_max": round(max(warmup, default=float("nan")), 2),
         "seconds": seconds,

@@ -7,7 +7,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from common.bus.messages import MessageError, decode, kind_for_key
+from common.bus.messages import MessageError, decode, kind_for_key, seq_span, transition_rows
 from common.bus.pubsub import SeqTracker
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import recover as recover_file
@@ -56,7 +56,7 @@ def verify(paths: list[Path]) -> dict[str, Any]:
                 continue
             if "/metrics/" in m.key or m.key.endswith("/weights"):
                 continue  # latest-wins keys: gaps there are by design
-            tracker.observe(m.key, msg.seq)
+            tracker.observe(m.key, msg.seq, seq_span(msg))
         if reader.truncation:
             truncated.append({"file": str(path), "reason": reader.truncation})
     senders = {key: {"count": st.count, "first_seq": st.first, "last_seq": st.last, "missing": st.missing,
@@ -100,13 +100,14 @@ def export_foxglove(src: Path, dst: Path) -> dict[str, Any]:
             if msg is None:
                 skipped += 1
                 continue
-            schema_name, schema, body = foxglove_message(msg, m.log_time)
-            if m.key not in channels:
-                sid = w.register_schema(name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
-                channels[m.key] = w.register_channel(topic=m.key, message_encoding="json", schema_id=sid)
-            w.add_message(channel_id=channels[m.key], log_time=m.log_time, publish_time=m.publish_time,
-                          data=json.dumps(body).encode())
-            counts[m.key] += 1
+            for one in transition_rows(msg) if "/transitions/" in m.key else [msg]:  # a batch: one per row
+                schema_name, schema, body = foxglove_message(one, m.log_time)
+                if m.key not in channels:
+                    sid = w.register_schema(name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
+                    channels[m.key] = w.register_channel(topic=m.key, message_encoding="json", schema_id=sid)
+                w.add_message(channel_id=channels[m.key], log_time=m.log_time, publish_time=m.publish_time,
+                              data=json.dumps(body).encode())
+                counts[m.key] += 1
         for name, data in reader.metadata.items():
             w.add_metadata(name, data)
         w.finish()

@@ -15,7 +15,7 @@ import threading
 import zenoh
 
 from common.bus import keys
-from common.bus.messages import MessageError, decode, kind_for_key
+from common.bus.messages import MessageError, decode, kind_for_key, transition_rows
 from common.mcaplog.foxglove import foxglove_message
 
 log = logging.getLogger(__name__)
@@ -50,16 +50,17 @@ class FoxgloveBridge:
                 self.skipped += 1
             return
         t = int(msg.t) if getattr(msg, "t", 0) else None
-        name, schema, body = foxglove_message(msg, t or 0)
-        with self._lock:
-            channel = self.channels.get(key)
-            if channel is None:
-                channel = self._fg.Channel(key, schema=self._fg.Schema(name=name, encoding="jsonschema",
-                                                                        data=json.dumps(schema).encode()),
-                                           message_encoding="json", context=self.context)
-                self.channels[key] = channel
-            self.forwarded += 1
-        channel.log(json.dumps(body).encode(), log_time=t)
+        for one in transition_rows(msg) if "/transitions/" in key else [msg]:  # a batch: one message per row
+            name, schema, body = foxglove_message(one, t or 0)
+            with self._lock:
+                channel = self.channels.get(key)
+                if channel is None:
+                    channel = self._fg.Channel(key, schema=self._fg.Schema(name=name, encoding="jsonschema",
+                                                                            data=json.dumps(schema).encode()),
+                                               message_encoding="json", context=self.context)
+                    self.channels[key] = channel
+                self.forwarded += 1
+            channel.log(json.dumps(body).encode(), log_time=t)
 
     def close(self) -> None:
         self._sub.undeclare()

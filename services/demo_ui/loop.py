@@ -21,11 +21,11 @@ class BusPublisher:
     def __init__(self, session, run: str, worker: str) -> None:
         from common.bus import keys
         from common.bus.liveliness import PresenceWatcher
-        from common.bus.pubsub import ReliableSender
+        from common.bus.pubsub import BatchingSender, ReliableSender
 
         self.session = session
         self.watcher = PresenceWatcher(self.session, run)
-        self.sender = ReliableSender(self.session, keys.transitions(run, "demo", worker))
+        self.sender = BatchingSender(ReliableSender(self.session, keys.transitions(run, "demo", worker)))
         self.episodes = ReliableSender(self.session, keys.episodes(run, "demo", worker))
         self.queue: queue.Queue = queue.Queue()
         self.sent = 0

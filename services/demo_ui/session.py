@@ -19,8 +19,7 @@ import cv2
 import numpy as np
 
 from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
-from common.mcaplog.dataset import append_episode
-from common.mcaplog.reader import LogReader
+from common.mcaplog.dataset import append_episode, read_transitions
 from common.tasks import CLOTH_SIDE_M, task_spec, workspace_box
 from common.tasks.workspace import ClickError, action_from_points
 
@@ -48,14 +47,11 @@ class DatasetStats:
 
 def read_stats(path: Path) -> DatasetStats:
     """Episodes, final rewards and steps of an existing dataset (empty when there is none)."""
-    from common.bus.messages import decode
-
     stats = DatasetStats()
     if not path.exists():
         return stats
     last: dict[str, Transition] = {}
-    for m in LogReader(path, "hgcr/*/transitions/**"):
-        tr = decode(m.payload, Transition)
+    for _, tr in read_transitions(path):
         last[tr.episode] = tr
     stats.episodes = len(last)
     stats.rewards = [tr.reward for tr in last.values()]

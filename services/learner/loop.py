@@ -28,7 +28,8 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.messages import Ack, Episode, MessageError, Transition, Weights, decode
+from common.bus.messages import (Ack, Episode, MessageError, Transition, TransitionBatch, TransitionData, Weights,
+                                 decode)
 from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
 from common.mcaplog.dataset import read_transitions
 from common.mcaplog.reader import LogReader
@@ -73,7 +74,11 @@ class Learner:
 
     # --- data ---------------------------------------------------------------------------------------
 
-    def ingest(self, key: str, tr: Transition) -> None:
+    def ingest(self, key: str, tr: Transition | TransitionBatch) -> None:
+        """One transition, or a batch of them, from the sender of ``key`` (live, or from a log)."""
+        if isinstance(tr, TransitionBatch):
+            self.ingest_batch(key, tr)
+            return
         source = keys.parse(key).parts[0]
         if tr.task != self.s.task:
             self.rejected += 1
@@ -96,6 +101,39 @@ class Learner:
             tr.step, demo=demo, grasp=demo or bool(tr.advanced)))
         if not demo and tr.policy_version >= 0:
             self.lag.append(self.agent.version - tr.policy_version)
+
+    def ingest_batch(self, key: str, b: TransitionBatch) -> None:
+        """A batch: rows ``seq`` … ``seq + n − 1``. Rows this learner already holds (the same batch from
+        the stream and a log, or a resend) are skipped; the rest go in with one pass per array."""
+        n = len(b)
+        if b.task != self.s.task:
+            self.rejected += n
+            if self.rejected <= 10 * n:
+                log.warning("%s: %d transitions for task %s ignored (this learner trains %s)", key, n, b.task,
+                            self.s.task)
+            return
+        skip = 0
+        if key in self.last_t and b.t <= self.last_t[key]:
+            skip = max(0, min(n, self.last_seq[key] - b.seq + 1))
+            self.duplicates += skip
+            if skip == n:
+                return
+        missing = self.seq.observe(key, b.seq + skip, n - skip)
+        if missing:
+            log.warning("%s: %d transition(s) missing before seq %d", key, missing, b.seq + skip)
+        self.received[key] += n - skip
+        self.last_seq[key] = b.seq + n - 1
+        self.last_t[key] = b.t
+        self.last_seen[key] = time.monotonic()
+        demo = keys.parse(key).parts[0] == "demo"
+        units = self.agent.scale.to_unit(b.delta[skip:], b.p_p[skip:])
+        for i in range(skip, n):
+            self.core.add(f"{key}/{b.episode[i]}", Step(
+                b.state[i], int(b.p_g[i]), units[i - skip], float(b.reward[i]), b.next_state[i], bool(b.done[i]),
+                int(b.step[i]), demo=demo, grasp=demo or bool(b.advanced[i])))
+        if not demo:
+            versions = b.policy_version[skip:]
+            self.lag.extend((self.agent.version - versions[versions >= 0]).tolist())
 
     def ingest_episode(self, key: str, ep: Episode) -> None:
         if ep.task != self.s.task:
@@ -132,7 +170,7 @@ class Learner:
                 if keys.parse(m.key).run != self.s.run:
                     continue
                 try:
-                    tr = decode(m.payload, Transition)
+                    tr = decode(m.payload, TransitionData)
                 except MessageError:
                     bad += 1
                     continue
@@ -228,7 +266,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         learner.preload(s.preload)
     session = open_session()
     watcher = PresenceWatcher(session, s.run)
-    transitions = Inbox(session, keys.transitions_all(s.run), kind=Transition, check_seq=False)
+    transitions = Inbox(session, keys.transitions_all(s.run), kind=TransitionData, check_seq=False)
     episodes = Inbox(session, keys.episodes_all(s.run), kind=Episode)
     weights_pub = LatestSender(session, keys.weights(s.run))
     latest: dict[str, bytes] = {}

@@ -19,7 +19,7 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.pubsub import ReliableSender
+from common.bus.pubsub import BatchingSender, ReliableSender
 from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
 from common.sim.env import ClothEnv
 from common.workers import episode_seed
@@ -50,7 +50,8 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
     config = ConfigAnnouncement(session, s.run, SOURCE, s.worker,
                                 s.model_dump(mode="json") | {"demo_config": asdict(demo_config(s))})
     env = ClothEnv(s.task, "simple", max_actions=s.max_steps)
-    transitions = ReliableSender(session, keys.transitions(s.run, SOURCE, s.worker), window=s.window)
+    transitions = BatchingSender(ReliableSender(session, keys.transitions(s.run, SOURCE, s.worker), window=s.window),
+                                 max_n=s.batch, max_delay=s.batch_delay)
     episodes = ReliableSender(session, keys.episodes(s.run, SOURCE, s.worker))
     metrics = MetricsPublisher(session, s.run, SOURCE, s.worker)
     failures: Counter[str] = Counter()

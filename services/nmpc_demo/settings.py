@@ -25,5 +25,8 @@ class NMPCDemoSettings(Settings):
         "shape", description="Flattening cost: every particle pair at its flat distance, or the paper's two diagonals.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
+    batch: int = Field(64, ge=1, le=4096, description="Most transitions in one message: a batch goes out at an "
+                       "episode's end, when full, or --batch-delay s after its first transition (1: one per message).")
+    batch_delay: float = Field(0.05, gt=0, description="Longest a transition waits in an open batch (s).")
     await_workers: list[str] = Field(["learner"], description="Worker kinds that must be alive before the "
                                      "first transition goes out (nothing is sent into an empty bus).")

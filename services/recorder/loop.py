@@ -22,7 +22,7 @@ from common.bus import keys
 from common.bus.config import open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
-from common.bus.messages import MessageError, RunConfig, decode
+from common.bus.messages import MessageError, RunConfig, count_transitions, decode
 from common.mcaplog.writer import LogWriter
 from services.recorder.settings import RecorderSettings
 
@@ -94,7 +94,8 @@ class Recorder:
             if self.writer is None:
                 return
             self.writer.write(key, payload)
-            self.per_key[key] += 1
+            # transitions keys count transitions (a batch holds many), the way senders and the learner count
+            self.per_key[key] += count_transitions(payload) if "/transitions/" in key else 1
             self.messages += 1
             self.bytes += len(payload)
             if self.writer.file_bytes >= self.s.rotate_mb * 1e6:

@@ -148,12 +148,21 @@ def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Tabl
     return t
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when `hgcr up` dies, even by SIGKILL, so no service outlives
+    the run that started it (Linux; elsewhere a no-op)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def _start(p: Proc, logs: Path) -> None:
     p.log_path = logs / f"{p.name}.log"
     with open(p.log_path, "a") as f:  # a second run into the same folder keeps the first one's log
         f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(p.args)}\n")
     p.popen = subprocess.Popen(p.args, env=p.env, stdout=subprocess.PIPE, stderr=open(p.log_path, "a"), text=True,
-                               start_new_session=True)
+                               start_new_session=True, preexec_fn=_die_with_parent)
 
 
 def _stop(procs: list[Proc], timeout: float = 60.0) -> None:
