@@ -11,7 +11,7 @@ import zenoh
 
 from common.bus import keys
 from common.bus.config import BusSettings, open_session
-from common.bus.messages import Transition, decode, encode
+from common.bus.messages import Transition, TransitionBatch, TransitionData, decode, encode
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 
 
@@ -36,6 +36,17 @@ def codec_rate(n: int = 50_000, seed: int = 0) -> float:
     return n / (time.perf_counter() - start)
 
 
+def batch_codec_rate(rows: int = 10, n: int = 5_000, seed: int = 0) -> float:
+    """Transitions/s through build + encode + decode of `TransitionBatch` messages of ``rows`` rows
+    (the rows themselves built beforehand, as a sender holds them)."""
+    rng = np.random.default_rng(seed)
+    msgs = [sample_transition(rng, i) for i in range(rows)]
+    start = time.perf_counter()
+    for _ in range(n):
+        decode(encode(TransitionBatch.of(msgs)), TransitionData)
+    return n * rows / (time.perf_counter() - start)
+
+
 def _publisher(endpoint: str, key: str, payload: bytes, n: int, ready: Any) -> None:
     session = open_session(BusSettings(connect=[endpoint]))
     pub = session.declare_publisher(
@@ -49,13 +60,16 @@ def _publisher(endpoint: str, key: str, payload: bytes, n: int, ready: Any) -> N
     session.close()
 
 
-def bus_rate(n: int = 200_000, endpoint: str | None = None) -> dict[str, Any]:
-    """Messages/s of one flatten transition payload from a publisher process to a subscriber process.
+def bus_rate(n: int = 200_000, endpoint: str | None = None, rows: int = 1) -> dict[str, Any]:
+    """Messages/s of one flatten transition payload (``rows`` > 1: a batch of that many) from a publisher
+    process to a subscriber process.
 
     The publisher is reliable and BLOCK, as transitions are; the subscriber counts samples.
     """
     endpoint = endpoint or free_tcp_endpoint()
-    payload = encode(sample_transition(np.random.default_rng(1)))
+    rng = np.random.default_rng(1)
+    one = sample_transition(rng)
+    payload = encode(one) if rows == 1 else encode(TransitionBatch.of([sample_transition(rng, i) for i in range(rows)]))
     key = keys.transitions("bench", "actor", "0")
     ctx = mp.get_context("spawn")
     with EmbeddedRouter(endpoint):
@@ -96,10 +110,22 @@ def _subscriber(endpoint: str, key: str, n: int, ready: Any, result: Any) -> Non
     session.close()
 
 
+BATCH_ROWS = 10
+"""Rows of the batches measured: a flattening episode (t_m = 10) closes its batch, so actors send ≤ 10."""
+
+
 def run(n_codec: int = 50_000, n_bus: int = 200_000) -> dict[str, Any]:
     codec = codec_rate(n_codec)
     bus = bus_rate(n_bus)
+    batch_codec = batch_codec_rate(BATCH_ROWS, n_codec // BATCH_ROWS)
+    batch_bus = bus_rate(n_bus // BATCH_ROWS, rows=BATCH_ROWS)
+    batch_bus_tps = batch_bus["bus_msgs_per_s"] * BATCH_ROWS
     return {
+        "batch_rows": BATCH_ROWS,
+        "codec_transitions_per_s_batched": round(batch_codec, 1),
+        "bus_transitions_per_s_batched": round(batch_bus_tps, 1),
+        "codec_to_bus_batched": round(batch_codec / batch_bus_tps, 3),
+        "batch_payload_bytes": batch_bus["payload_bytes"],
         "codec_msgs_per_s": round(codec, 1),
         "bus_msgs_per_s": round(bus["bus_msgs_per_s"], 1),
         "codec_to_bus": round(codec / bus["bus_msgs_per_s"], 3),
