@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 
 from browser import NO_CHROMIUM, browser_page, chromium_path, screenshot
@@ -129,3 +130,21 @@ def test_demo_ui_with_gateway_acts_on_the_robot_cell(child_env, tmp_path):
     assert codes == [0, 0, 0], [(tmp_path / f"{c[0]}.out").read_text()[-1500:] for c in commands]
     (steps,) = [[tr for _, tr in read_transitions(out)]]
     assert len(steps) == 1 and steps[0].done and steps[0].reward >= 80
+
+
+def test_the_flattening_page_draws_eight_points_the_centre_and_a_flat_square(tmp_path):
+    """What the page draws for flattening (no browser needed: the overlay is data): the octagon's 8 points
+    and the contour centre as single pixels, the goal a square of side l_s around the centre."""
+    from services.demo_ui.session import DemoSession
+
+    session = DemoSession("flatten", "simple", tmp_path / "f.mcap", seed=3)
+    try:
+        v = session.view()
+    finally:
+        session.close()
+    assert len(v["endpoints"]) == 8 and all(len(p) == 2 for p in v["endpoints"])
+    assert len(v["centre"]) == 2 and all(isinstance(x, float) for x in v["centre"])
+    goal = np.array(v["goal"])
+    side_px = np.linalg.norm(goal[1] - goal[0])
+    assert goal.shape == (4, 2) and abs(np.linalg.norm(goal[2] - goal[1]) - side_px) < 1.0
+    assert abs(goal.mean(axis=0) - v["centre"]).max() < 2.0 and v["t_max"] == 10 and v["f_t"] < 0.9

@@ -217,7 +217,7 @@ class DemoSession:
                 "op": "view", "task": self.task, "mode": self.mode, "episode": self.episode_id,
                 "image": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode(),
                 "width": self.model.width, "height": self.model.height, "where": self.scene.where,
-                "endpoints": px(ends), "centre": px(self.state[24:27]) if self.task == "flatten" else None,
+                "endpoints": px(ends), "centre": px(self.state[24:27])[0] if self.task == "flatten" else None,
                 "goal": px(self.goal_shape()), "workspace": px(box),
                 "step": len(self.transitions), "t_max": self.env.t_max,
                 "e_t": float(self.info["e_t"]), "f_t": float(self.info["f_t"]),
