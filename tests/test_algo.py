@@ -503,3 +503,41 @@ def test_hyperparameters_come_from_flags_over_environment_over_a_file(tmp_path, 
         AlgoSettings(config=tmp_path / "missing.toml")
     with pytest.raises(ValueError, match="lamda_bc"):
         parse_overrides(["lamda_bc=3"])
+
+
+def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
+    """The learner ingests a batch message with `Algorithm1.add_many` (one buffer insert): buffers, sum
+    trees, D_grasp, counters and open n-step windows end up exactly as with `add` per step — with episodes
+    interleaved, demonstrations overflowing a small D_demo, and an agent ring that wraps."""
+    from common.algo.core import Algorithm1
+
+    rng = np.random.default_rng(3)
+    steps, streams = [], []
+    for i in range(90):
+        ep = int(rng.integers(0, 6))
+        demo = ep < 2
+        t = sum(1 for s in streams if s == f"e{ep}")
+        steps.append(Step(rng.standard_normal(13).astype(np.float32), int(rng.integers(0, 4)),
+                          rng.uniform(-1, 1, 6).astype(np.float32), float(rng.standard_normal()),
+                          rng.standard_normal(13).astype(np.float32), bool(rng.random() < 0.15), t, demo=demo,
+                          grasp=demo or bool(rng.random() < 0.5)))
+        streams.append(f"e{ep}")
+
+    def core() -> Algorithm1:
+        agent = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8), seed=0)
+        return Algorithm1(agent, t_n=2, buffer=PrioritizedReplay(13, capacity=16, demo_capacity=6, seed=0))
+
+    one, many = core(), core()
+    for stream, step in zip(streams, steps):
+        one.add(stream, step)
+    for lo in range(0, len(steps), 7):  # batches of 7 rows
+        many.add_many(streams[lo:lo + 7], steps[lo:lo + 7])
+    for a, b in ((one.buffer.demos, many.buffer.demos), (one.buffer.agent, many.buffer.agent)):
+        assert (a.count, a.cursor) == (b.count, b.cursor)
+        np.testing.assert_array_equal(a.tree.tree, b.tree.tree)
+        for name in a.data:
+            np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)
+    assert one.buffer.added == many.buffer.added and one.n == many.n and one.n.dropped_demos > 0
+    assert one.buffer.agent.count == 16 and len(one.agent.selector) == len(many.agent.selector)
+    assert [(e, [s.t for s in w]) for e, w in one.adder._open.items()] == \
+        [(e, [s.t for s in w]) for e, w in many.adder._open.items()]

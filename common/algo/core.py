@@ -101,7 +101,7 @@ class Algorithm1:
                  min_demos: int = 1, min_size: int = 1, buffer: PrioritizedReplay | None = None,
                  seed: int = 0) -> None:
         self.agent = agent
-        self.buffer = buffer or PrioritizedReplay(agent.state_dim, seed=seed)
+        self.buffer = buffer if buffer is not None else PrioritizedReplay(agent.state_dim, seed=seed)  # (an empty one is falsy)
         self.adder = NStepAdder(agent.cfg.n_step, agent.cfg.gamma)
         self.t_n, self.head_start, self.pretrain_updates = float(t_n), int(head_start), int(pretrain_updates)
         self.min_demos, self.min_size = int(min_demos), int(min_size)
@@ -127,6 +127,32 @@ class Algorithm1:
             self.n.agent_inserts += 1
             if step.grasp and self.ready:
                 self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
+
+    def add_many(self, streams: list[str], steps: list[Step]) -> None:
+        """`add` for consecutive steps (a batch from one sender), with one buffer insert for all of
+        them: the same buffers, D_grasp and counters as adding them one by one (nothing in between reads
+        the replay buffer)."""
+        items = []
+        for stream, step in zip(streams, steps):
+            items += self.adder.add(stream, step)
+        dropped = self.buffer.add_many(items)
+        if dropped:
+            if self.n.dropped_demos == 0:
+                log.warning("D_demo is full (%d items); further demonstrations are dropped", self.buffer.demos.capacity)
+            self.n.dropped_demos += dropped
+        agent = self.agent
+        for step in steps:
+            if step.demo:
+                self.n.demo_inserts += 1
+                if not self.ready:
+                    self.n.demo_states.append(step.state)
+                    agent.selector.add(step.state, step.p_g)
+                else:
+                    self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
+            else:
+                self.n.agent_inserts += 1
+                if step.grasp and self.ready:
+                    self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
 
     def flush(self) -> None:
         """Close every open n-step window (the end of a preload: nothing more of those episodes comes)."""

@@ -68,6 +68,17 @@ class SumTree:
                 break
             i = np.unique(i // 2)
 
+    def set_run(self, start: int, values: np.ndarray) -> None:
+        """Leaves ``start`` … ``start + len(values) − 1`` set to ``values``; their parents are a
+        contiguous run on every level, so each level is one slice sum (no index sorting)."""
+        t = self.tree
+        lo = start + self.size
+        hi = lo + len(values) - 1
+        t[lo:hi + 1] = values
+        while lo > 1:
+            lo, hi = lo // 2, hi // 2
+            t[lo:hi + 1] = t[2 * lo:2 * hi + 2:2] + t[2 * lo + 1:2 * hi + 2:2]
+
     @property
     def total(self) -> float:
         return float(self.tree[1])
@@ -112,6 +123,26 @@ class _Store:
         return i
 
 
+    def put_many(self, items: list[Item], priority: float) -> None:
+        """`put` for many items at once, one numpy pass per field and one tree update; the same
+        contents as putting them one by one (of more items than the ring holds, the last ones stay)."""
+        n = len(items)
+        if n == 0:
+            return
+        skip = max(0, n - self.capacity)  # overwritten within this call anyway
+        start, m = (self.cursor + skip) % self.capacity, n - skip
+        first = min(m, self.capacity - start)  # the run up to the ring's end, then the rest from 0
+        for name in FIELDS:
+            col = np.asarray([getattr(it, name) for it in items[skip:]])
+            self.data[name][start:start + first] = col[:first]
+            self.data[name][:m - first] = col[first:]
+        self.tree.set_run(start, np.full(first, priority))
+        if m > first:
+            self.tree.set_run(0, np.full(m - first, priority))
+        self.cursor = (self.cursor + n) % self.capacity
+        self.count = min(self.count + n, self.capacity)
+
+
 class PrioritizedReplay:
     """The replay buffer R (agent data) and D_demo in one prioritised distribution."""
 
@@ -142,6 +173,17 @@ class PrioritizedReplay:
             self.demos.put(item, (self.max_priority + self.demo_bonus) ** self.alpha)
         else:
             self.agent.put(item, self.max_priority ** self.alpha)
+
+    def add_many(self, items: list[Item]) -> int:
+        """`add` for many items (a batch of transitions): the same contents and priorities as adding
+        them in order. Returns how many demonstrations did not fit in D_demo (dropped, as `add` raises)."""
+        self.added += len(items)
+        demos = [it for it in items if it.demo]
+        agent = [it for it in items if not it.demo] if demos else items
+        room = self.demos.capacity - self.demos.count
+        self.demos.put_many(demos[:room], (self.max_priority + self.demo_bonus) ** self.alpha)
+        self.agent.put_many(agent, self.max_priority ** self.alpha)
+        return max(0, len(demos) - room)
 
     def sample(self, n: int, demo_only: bool = False) -> Batch:
         """n items drawn with P(i) ∝ p_i^α (from D_demo alone during pre-training)."""

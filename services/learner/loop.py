@@ -127,10 +127,11 @@ class Learner:
         self.last_seen[key] = time.monotonic()
         demo = keys.parse(key).parts[0] == "demo"
         units = self.agent.scale.to_unit(b.delta[skip:], b.p_p[skip:])
-        for i in range(skip, n):
-            self.core.add(f"{key}/{b.episode[i]}", Step(
-                b.state[i], int(b.p_g[i]), units[i - skip], float(b.reward[i]), b.next_state[i], bool(b.done[i]),
-                int(b.step[i]), demo=demo, grasp=demo or bool(b.advanced[i])))
+        p_g, reward, done, step, advanced = (b.p_g.tolist(), b.reward.tolist(), b.done.tolist(), b.step.tolist(),
+                                             b.advanced.tolist())
+        self.core.add_many([f"{key}/{b.episode[i]}" for i in range(skip, n)], [
+            Step(b.state[i], p_g[i], units[i - skip], reward[i], b.next_state[i], done[i], step[i], demo=demo,
+                 grasp=demo or advanced[i]) for i in range(skip, n)])
         if not demo:
             versions = b.policy_version[skip:]
             self.lag.extend((self.agent.version - versions[versions >= 0]).tolist())
