@@ -115,18 +115,7 @@ class Algorithm1:
         """One step of the episode ``stream`` (any id unique per episode and sender)."""
         for item in self.adder.add(stream, step):
             self._insert(item)
-        agent = self.agent
-        if step.demo:
-            self.n.demo_inserts += 1
-            if not self.ready:
-                self.n.demo_states.append(step.state)
-                agent.selector.add(step.state, step.p_g)
-            else:
-                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
-        else:
-            self.n.agent_inserts += 1
-            if step.grasp and self.ready:
-                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
+        self._grasp_data(step)
 
     def add_many(self, streams: list[str], steps: list[Step]) -> None:
         """`add` for consecutive steps (a batch from one sender), with one buffer insert for all of
@@ -140,19 +129,23 @@ class Algorithm1:
             if self.n.dropped_demos == 0:
                 log.warning("D_demo is full (%d items); further demonstrations are dropped", self.buffer.demos.capacity)
             self.n.dropped_demos += dropped
-        agent = self.agent
         for step in steps:
-            if step.demo:
-                self.n.demo_inserts += 1
-                if not self.ready:
-                    self.n.demo_states.append(step.state)
-                    agent.selector.add(step.state, step.p_g)
-                else:
-                    self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
+            self._grasp_data(step)
+
+    def _grasp_data(self, step: Step) -> None:
+        """A step's part in D_grasp and the counters: demonstrations always, the agent's when they advanced."""
+        agent = self.agent
+        if step.demo:
+            self.n.demo_inserts += 1
+            if not self.ready:
+                self.n.demo_states.append(step.state)
+                agent.selector.add(step.state, step.p_g)
             else:
-                self.n.agent_inserts += 1
-                if step.grasp and self.ready:
-                    self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
+                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
+        else:
+            self.n.agent_inserts += 1
+            if step.grasp and self.ready:
+                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
 
     def flush(self) -> None:
         """Close every open n-step window (the end of a preload: nothing more of those episodes comes)."""
