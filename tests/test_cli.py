@@ -37,3 +37,11 @@ def test_bench_all_writes_one_json_file(tmp_path):
     bad = subprocess.run([PYTHON, "-m", "services.cli", "bench", "all", "--only", "gpu"], cwd=REPO,
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "'gpu' is not one of" in bad.stderr
+
+
+def test_the_weights_sweep_names_the_rate_where_latency_starts_to_queue():
+    from services.bench.pipeline import queue_onset
+
+    rows = [{"rate_hz": r, "p99_ms": p} for r, p in ((20, 8.0), (50, 9.5), (100, 15.9), (200, 16.5), (400, 80.0))]
+    assert queue_onset(rows) == 200
+    assert queue_onset(rows[:3]) is None

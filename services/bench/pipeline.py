@@ -21,7 +21,7 @@ from common.bus.config import BusSettings, close_session, open_session
 from common.bus.liveliness import PresenceWatcher
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.messages import MessageError, Weights, decode, encode
-from common.bus.pubsub import BatchingSender, LatestSender, ReliableSender
+from common.bus.pubsub import BatchingSender, LatestInbox, LatestSender, ReliableSender
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 from services.bench.bus import bus_rate, sample_transition
 from services.output import last_json
@@ -83,6 +83,69 @@ def _weights_subscribers(endpoint: str, sessions: int, count: int, ready: Any, o
     for s in opened:
         s.close()
     out.put(lat)
+
+
+def _latest_subscribers(endpoint: str, sessions: int, seconds: float, ready: Any, out: Any,
+                        poll_s: float = 0.001) -> None:
+    """``sessions`` subscribers that keep only the newest weights (`LatestInbox`, as actors do) and take
+    them every ``poll_s``; each records (seq, take time − sender time) of what it decoded."""
+    opened = [open_session(BusSettings(connect=[endpoint])) for _ in range(sessions)]
+    inboxes = [LatestInbox(s, keys.weights(RUN), Weights) for s in opened]
+    lat: list[tuple[int, float]] = []
+    ready.set()
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        for inbox in inboxes:
+            msg = inbox.take()
+            if msg is not None:
+                lat.append((msg.seq, (time.time_ns() - msg.t) / 1e6))
+        time.sleep(poll_s)
+    for inbox in inboxes:
+        inbox.close()
+    for s in opened:
+        s.close()
+    out.put(lat)
+
+
+RATES_HZ = (20, 50, 100, 200, 400)
+"""Weights publish rates of the sweep (the learner publishes every 20 updates: 200 updates/s is 10 Hz)."""
+SWEEP_S = 2.0
+
+
+def weights_sweep(session: zenoh.Session, endpoint: str, ctx: Any, subscribers: int, w: Weights) -> list[dict]:
+    """Per publish rate: latency of what newest-only subscribers decode, and the share of versions
+    each took (the rest were overwritten in their ring of one, never decoded)."""
+    rows = []
+    pub = LatestSender(session, keys.weights(RUN))
+    for rate in RATES_HZ:
+        ready, out = ctx.Event(), ctx.Queue()
+        groups = [ctx.Process(target=_latest_subscribers, args=(endpoint, min(4, subscribers - i), SWEEP_S + 4.0,
+                                                                ready, out)) for i in range(0, subscribers, 4)]
+        for g in groups:
+            g.start()
+        ready.wait(60)
+        time.sleep(1.5)
+        first = pub.seq
+        n = int(rate * SWEEP_S)
+        t0 = time.monotonic()
+        for i in range(n):
+            pub.put(w)
+            time.sleep(max(0.0, t0 + (i + 1) / rate - time.monotonic()))
+        got = [x for _ in groups for x in out.get(timeout=60)]
+        for g in groups:
+            g.join(30)
+        lat = np.array([ms for seq, ms in got if seq >= first + WEIGHTS_WARMUP] or [np.nan])
+        rows.append({"rate_hz": rate, "p50_ms": round(float(np.percentile(lat, 50)), 2),
+                     "p99_ms": round(float(np.percentile(lat, 99)), 2),
+                     "taken_share": round(len([1 for seq, _ in got if seq >= first]) / (n * subscribers), 3)})
+    pub.close()
+    return rows
+
+
+def queue_onset(rows: list[dict]) -> float | None:
+    """The lowest publish rate whose p99 is more than twice the lowest rate's: where latency starts to queue."""
+    base = rows[0]["p99_ms"]
+    return next((r["rate_hz"] for r in rows[1:] if r["p99_ms"] > 2 * base), None)
 
 
 def _weights_message() -> Weights:
@@ -170,6 +233,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             for g in groups:
                 g.join(30)
             pub.close()
+            sweep = weights_sweep(session, endpoint, ctx, subscribers, w)
         finally:
             for p in (learner, recorder):
                 if p.poll() is None:
@@ -200,4 +264,5 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         "weights_received": len(lat), "weights_bytes": len(encode(w)),
         "weights_warmup_messages": WEIGHTS_WARMUP, "weights_warmup_ms_max": round(max(warmup, default=float("nan")), 2),
         "seconds": seconds,
+        "weights_newest_only": sweep, "weights_queue_onset_hz": queue_onset(sweep),
     }
