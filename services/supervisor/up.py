@@ -273,6 +273,9 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
         "process_logs": str(c.out / "process-logs"),
         "results": {p.name: p.result for p in procs if p.service in c.until},
+        "first_test_80_s": next((round(t, 1) for t, v in history or [] if v.get("test_reward", -math.inf) >= 80), None),
+        "learner_behind": int(learner.get("behind", 0)),
+        "learner_updates_per_s": round(float(learner.get("updates_per_s", 0.0)), 1),
     }
     if result["test_rewards"] or history:
         title = f"hgcr up · {learner.get('task', c.task or '')} · algo {c.algo or '1'} · {len(sent)} senders"
