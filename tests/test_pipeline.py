@@ -49,7 +49,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     client receives transitions that decode with the schema the bridge advertised."""
     ui_port, fox_port = free_port(), free_port()
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5",
-           "--duration", "120", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
+           "--duration", "80", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
            "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
            "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--json"]
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"  # files: a full pipe would stall the run
