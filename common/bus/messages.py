@@ -259,7 +259,7 @@ class TransitionBatch(Message, tag="transitions"):
         _check_range("episode (rows)", n, 1, MAX_BATCH)
         for i, ep in enumerate(self.episode):
             _check_str(f"episode[{i}]", ep)
-        for name, spec in self.ARRAYS.items():
+        for name in self.ARRAYS:
             if getattr(self, name).shape[0] != n:
                 raise ValueError(f"field `{name}` has {getattr(self, name).shape[0]} rows, `episode` {n}")
         for name in ("state", "next_state"):

@@ -78,8 +78,8 @@ class RunView:
             token = next((a for a in alive if a.endswith("/" + worker)), None)
             processes.append({"name": worker, "service": service, "alive": token is not None,
                               "values": {k: (round(v, 4) if v == v else None) for k, v in values.items()}})
-            if service in ("actor", "nmpc-demo", "nmpc_demo", "demo") or "transitions" in values:
-                n = values.get("transitions", values.get("sent", 0.0))
+            if "transitions" in values:  # a sender (actor, demo worker): its count and rate
+                n = values["transitions"]
                 history = self._counts[who]
                 if not history or history[-1][1] != n:
                     history.append((now, n))

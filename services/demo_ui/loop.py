@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Any
 
+from common.bus.liveliness import await_workers
 from services.demo_ui.session import DemoSession
 from services.demo_ui.settings import DemoUISettings
 
@@ -42,9 +43,8 @@ class BusPublisher:
                 transitions, episode = self.queue.get(timeout=0.2)
             except queue.Empty:
                 continue
-            while not self._stop.is_set() and not self.watcher.wait_for(
-                    lambda alive: any(w.startswith("learner/") for w in alive), 1.0):
-                pass
+            if not await_workers(self.watcher, ["learner"], self._stop, "the demo page"):
+                return
             for tr in transitions:
                 self.sender.put(tr)
             self.episodes.put(episode)
@@ -92,6 +92,8 @@ def run(s: DemoUISettings, stop: threading.Event) -> dict[str, Any]:
         elif scene is not None:
             scene.close()
         if session is not None:
-            session.close()
+            from common.bus.config import close_session
+
+            close_session(session)  # closing at once would drop what Zenoh still queues
     return {"url": server.url, "dataset": str(demo.dataset), "where": demo.scene.where,
             **demo.stats.as_dict(s.task), "published": publisher.sent if publisher else 0}

@@ -32,9 +32,13 @@ PAPER_HUMAN = {"diagonal-fold": (93.662, 3.105, 1.000), "axis-fold": (87.741, 3.
 
 @dataclass
 class DatasetStats:
-    episodes: int = 0
     rewards: list[float] = field(default_factory=list)
+    """Final reward of each episode."""
     steps: list[int] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return len(self.rewards)
 
     def as_dict(self, task: str) -> dict[str, Any]:
         r = np.array(self.rewards, float)
@@ -53,7 +57,6 @@ def read_stats(path: Path) -> DatasetStats:
     last: dict[str, Transition] = {}
     for _, tr in read_transitions(path):
         last[tr.episode] = tr
-    stats.episodes = len(last)
     stats.rewards = [tr.reward for tr in last.values()]
     stats.steps = [tr.step + 1 for tr in last.values()]
     return stats
@@ -173,7 +176,6 @@ class DemoSession:
                 "task": self.task, "mode": self.mode, "policy": "human", "source": "hgcr demo-ui"})
             if self.publish is not None:
                 self.publish(list(self.transitions), summary)
-            self.stats.episodes += 1
             self.stats.rewards.append(last.reward)
             self.stats.steps.append(len(self.transitions))
             self.message = f"kept {self.episode_id} (final reward {last.reward:.1f}) in {self.dataset}"
