@@ -103,7 +103,9 @@ def test_handler_exception_does_not_stop_the_subscriber(session):
 
 
 def test_reliable_sender_raises_backpressure_instead_of_waiting_forever(session):
+    receiver = Inbox(session, keys.transitions_all("t4"))  # a subscriber matches: the sender puts
     sender = ReliableSender(session, keys.transitions("t4", "actor", "0"), maxsize=1)
+    assert wait_until(sender._matched.is_set)
     sender._publisher.undeclare()  # the drain thread now fails: nothing empties the queue
     sender.put(transition(0))
     assert wait_until(lambda: sender._error is not None)
@@ -111,13 +113,16 @@ def test_reliable_sender_raises_backpressure_instead_of_waiting_forever(session)
         sender.put(transition(1))
     blocked = ReliableSender.__new__(ReliableSender)
     import queue
+    import threading
     blocked.key, blocked.seq, blocked._error, blocked.window = "k", 0, None, None
     blocked._queue = queue.Queue(1)
     blocked._queue.put(b"x")
+    blocked._matched = threading.Event()  # nothing subscribes: the error says why the queue is held
     t0 = time.monotonic()
-    with pytest.raises(Backpressure, match="still queued"):
+    with pytest.raises(Backpressure, match="still queued after 0.2 s .held: no subscriber matches the key"):
         blocked.put(transition(2), timeout=0.2)
     assert time.monotonic() - t0 < 2 and blocked.seq == 0
+    receiver.close()
 
 
 def test_latest_sender_stamps_seq_and_delivers(session):

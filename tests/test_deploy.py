@@ -4,9 +4,11 @@
 from __future__ import annotations
 
 import json
+import time
 
 import jsonschema
 import kubernetes_validate
+import pytest
 import yaml
 
 from conftest import REPO
@@ -55,3 +57,98 @@ def test_the_worker_host_compose_file_links_its_router_to_the_learners():
     assert {"actor", "nmpc_demo"} <= set(worker["services"]) and "learner" not in worker["services"]
     for name in ("actor", "nmpc_demo"):
         assert worker["services"][name]["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
+
+
+def _wait(what: str, predicate, timeout: float) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothing_acknowledged(tmp_path):
+    """Two hosts as a user deploys them, on loopback: compose.yaml's learner host (recorder and learner
+    on router A) and compose.worker.yaml's worker host (two actors and an NMPC demo worker on router B,
+    B linked to A). Weights cross the link one way and transitions the other. Router B then stops for
+    3 s and comes back on its port: the workers reconnect by themselves, and what they produced while
+    no subscriber matched their keys was held and arrives after the link is back, in order, so the
+    run stays lossless (an earlier version lost the 4 transitions each actor sent during the cut);
+    the learner holds what was acknowledged before the cut, recorder and learner agree key by key, and
+    every process exits 0. (Messages already inside Zenoh when a link breaks can still be lost; the
+    learner reports them as gaps: tests/test_bus.py's cut-link test.)"""
+    import signal
+    import subprocess
+
+    from common.bus.config import BusSettings, close_session, open_session
+    from common.bus.lifecycle import MetricsWatcher
+    from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+    from services.supervisor.topology import plan
+
+    run = "hosts"
+    a, b = free_tcp_endpoint(), free_tcp_endpoint()
+    learner_host = plan(yaml.safe_load((REPO / "compose.yaml").read_text()), endpoint=a, out=tmp_path, run=run,
+                        scale={"actor": 0, "nmpc_demo": 0},
+                        env={"learner": {"HGCR_DEPTH": "4", "HGCR_MIN_DEMOS": "3"}})
+    worker_host = plan(yaml.safe_load((REPO / "compose.worker.yaml").read_text()), endpoint=b, out=tmp_path,
+                       run=run, env={"*": {"HGCR_TASK": "diagonal-fold", "HGCR_MODE": "simple"},
+                                     "nmpc_demo": {"HGCR_EPISODES": "3"}})
+    assert [p.name for p in learner_host] == ["recorder-0", "learner-0"]
+    assert [p.name for p in worker_host] == ["actor-0", "actor-1", "nmpc_demo-0"]
+    running: dict[str, subprocess.Popen] = {}
+
+    def start(procs) -> None:
+        for p in procs:
+            running[p.name] = subprocess.Popen(p.args, cwd=REPO, env=p.env, stdout=subprocess.PIPE,
+                                               stderr=open(tmp_path / f"{p.name}.log", "w"), text=True)
+
+    results = {}
+    with EmbeddedRouter(a):
+        session = open_session(BusSettings(connect=[a]))
+        metrics = MetricsWatcher(session, run)
+        router_b = EmbeddedRouter(b, connect=[a]).start()
+        try:
+            start(learner_host)
+            start(worker_host)
+            actors = ("actor/actor-0", "actor/actor-1")
+            _wait("both actors to send with the learner's weights",
+                  lambda: all(metrics.get(w, "transitions") >= 2 and metrics.get(w, "policy_version") > 0
+                              for w in actors) and metrics.get("learner/learner-0", "updates") > 0, 150)
+            at_cut = {w: metrics.get(w, "transitions") for w in actors}
+            acked_before = {w: metrics.get(w, "acked") for w in actors}
+            router_b.close()  # the link (and the worker host's router) goes away …
+            time.sleep(3.0)
+            router_b = EmbeddedRouter(b, connect=[a]).start()  # … and comes back on the same port
+            _wait("the actors to reconnect and have transitions sent after the cut acknowledged",
+                  lambda: all(metrics.get(w, "acked") >= at_cut[w] for w in actors), 90)
+        finally:
+            for p in worker_host[::-1] + learner_host[::-1]:  # workers first, the recorder last
+                proc = running.get(p.name)
+                if proc is None:
+                    continue
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+                try:
+                    out, _ = proc.communicate(timeout=90)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    out, _ = proc.communicate()
+                results[p.name] = (proc.returncode, out)
+            router_b.close()
+            metrics.close()
+            close_session(session)
+    for name, (code, _) in results.items():
+        assert code == 0, (name, (tmp_path / f"{name}.log").read_text()[-2000:])
+    got = {name: json.loads(out.strip().splitlines()[-1]) for name, (_, out) in results.items()}
+    learner, recorder = got["learner-0"], got["recorder-0"]
+    sent = {f"hgcr/{run}/transitions/{r['source']}/{name}": r["transitions"] for name, r in got.items() if "source" in r}
+    assert len(sent) == 3 and all(n > 0 for n in sent.values()), sent
+    recorded = {k: v for k, v in recorder["per_key"].items() if "/transitions/" in k}
+    assert recorded == learner["received_per_sender"]  # the log holds what the learner holds
+    assert learner["received_per_sender"] == sent, (learner["gaps_per_sender"], sent)  # nothing lost
+    assert learner["missing"] == 0 and not learner["gaps_per_sender"]
+    for w in actors:  # sent before and after the cut, and acknowledged before it
+        assert 0 <= acked_before[w] < at_cut[w] <= sent[f"hgcr/{run}/transitions/{w}"] - 1, (w, acked_before, at_cut)
+    assert learner["updates"] > 0 and learner["weights_version"] > 1, learner

@@ -61,5 +61,11 @@ def test_oracle_axis_fold_reaches_80():
 
 @pytest.mark.slow
 def test_oracle_flattening_reaches_final_area_085():
-    r = simtools.oracle("flatten", "simple", episodes=10, seed=0)
-    assert r["mean_final_f"] >= 0.85 and r["sim_errors"] == 0
+    """Ten episodes (seeds 0–9), as two processes of five on the machine's two cores: episode j of a
+    call with seed s has seed s + j, so the halves are the same ten episodes as one call's."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        halves = list(pool.map(simtools.oracle, ["flatten"] * 2, ["simple"] * 2, [5, 5], [0, 5]))
+    assert np.mean([r["mean_final_f"] for r in halves]) >= 0.85 and sum(r["sim_errors"] for r in halves) == 0

@@ -466,6 +466,7 @@ def test_actor_skips_bad_weights_and_acts_with_good_ones(session, child_env):
     misshapen = Weights(version=9, task="diagonal-fold",
                         **(w | {"actor": {k: v[..., :1] if v.ndim else v for k, v in w["actor"].items()}}))
     transitions = Inbox(session, keys.transitions_all(run), kind=Transition)
+    episodes = Inbox(session, keys.episodes_all(run))  # a receiver for every key the actor sends on
     proc = subprocess.Popen([PYTHON, "-m", "services.actor", "--run", run, "--worker", "a", "--episodes", "4",
                              "--test-every", "0", "--await-workers", "[]", "--json"], cwd=REPO, env=child_env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -487,6 +488,7 @@ def test_actor_skips_bad_weights_and_acts_with_good_ones(session, child_env):
     assert result["weights_decode_errors"] == 2 and result["weights_rejected"] == 1
     assert "rejected" in err and {m.policy_version for _, m in transitions.drain()} == {3}
     transitions.close()
+    episodes.close()
 
 
 def test_actor_without_a_learner_says_so_and_exits(child_env):

@@ -61,6 +61,8 @@ class EnsembleMLP(nn.Module):
         _he_(self.w_in, in_dim)
         _he_(self.w_h, width)
         _he_(self.w_out, width, gain=1.0)
+        self._views_of: tuple[int, int] | None = None
+        self._views: tuple[tuple[torch.Tensor, ...], ...] = ()
         self._register_state_dict_hook(_per_layer_state)
         self.register_load_state_dict_pre_hook(_fused_state)
 
@@ -74,7 +76,20 @@ class EnsembleMLP(nn.Module):
         return [self.b_in, *self.b_h.unbind(0), self.b_out]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _StackForward.apply(x, self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out)
+        return _StackForward.apply(x, self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out,
+                                   self._hidden_views())
+
+    def _hidden_views(self) -> tuple[tuple[torch.Tensor, ...], ...]:
+        """The hidden layers' weights, biases and transposed weights as per-layer views, made once:
+        unbinding 50 layers costs as much as several of their products, and every optimiser step, soft
+        update and checkpoint load writes the fused tensors in place, so the views stay current. They
+        are made again when the storage changes (a copy of the module, a move to another device)."""
+        key = (self.w_h.data_ptr(), self.b_h.data_ptr())
+        if self._views_of != key:
+            w, b = self.w_h.detach(), self.b_h.detach()
+            self._views = (w.unbind(0), b.unbind(0), w.transpose(-1, -2).unbind(0))
+            self._views_of = key
+        return self._views
 
     def member(self, i: int) -> nn.Sequential:
         """Member ``i`` as an ``nn.Sequential`` sharing nothing (a copy of its current weights)."""
@@ -156,37 +171,41 @@ class _StackForward(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
-                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
+                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor,
+                views: tuple[tuple[torch.Tensor, ...], ...]) -> torch.Tensor:
+        """``views``: the hidden layers' weights, biases and transposed weights, per layer
+        (`EnsembleMLP._hidden_views`)."""
         h = torch.baddbmm(b_in, x, w_in).relu_()
         acts = [h]
-        for w, b in zip(w_h.unbind(0), b_h.unbind(0)):
+        for w, b in zip(views[0], views[1]):
             h = torch.baddbmm(b, h, w).relu_()
             acts.append(h)
         ctx.save_for_backward(x, w_in, w_h, w_out, *acts)
+        ctx.w_t = views[2]
         return torch.baddbmm(b_out, h, w_out)
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        x, w_in, w_h, w_out, *acts = ctx.saved_tensors
+        x, w_in, w_h, w_out, *acts = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:])
         threshold = torch.ops.aten.threshold_backward
         gw_out = torch.bmm(acts[-1].transpose(1, 2), g) if need_w else None
         gb_out = g.sum(dim=1, keepdim=True) if need_w else None
         g = threshold(torch.bmm(g, w_out.transpose(1, 2)), acts[-1], 0)
-        w_t = w_h.transpose(-1, -2).unbind(0)
+        w_t = ctx.w_t
         grads: list[torch.Tensor] = [g] * len(w_t)  # at each hidden layer's output, before its ReLU
         for i in range(len(w_t) - 1, -1, -1):
             grads[i] = g
             g = threshold(torch.bmm(g, w_t[i]), acts[i], 0)
         gx = torch.bmm(g, w_in.transpose(1, 2)) if need_x else None
         if not need_w:  # a frozen stack (the critic in the actor's step): only the input's gradient
-            return gx, None, None, None, None, None, None
+            return gx, None, None, None, None, None, None, None
         G = torch.stack(grads)
         gw_h = torch.matmul(torch.stack(acts[:-1]).transpose(-1, -2), G)
         gb_h = G.sum(dim=2, keepdim=True)
         gw_in = torch.bmm(x.transpose(1, 2), g)
         gb_in = g.sum(dim=1, keepdim=True)
-        return gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out
+        return gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out, None
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:

@@ -45,6 +45,11 @@ class ReliableSender:
     lost). Until a first ack arrives, or when the ack has not advanced for ``ack_timeout`` s (no
     learner any more, or what was in flight is lost), the window is not applied, so a sender never
     waits on a receiver that is not there.
+
+    While no subscriber matches the key (Zenoh's matching status: the link to the receivers' router is
+    down, or none has subscribed yet) queued messages are held, not put into the void, and go out in
+    order once one matches again; `close` gives held messages ``timeout`` s and then drops them, saying
+    how many (``dropped``).
     """
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
@@ -69,8 +74,23 @@ class ReliableSender:
         )
         self._queue: queue.Queue[Any] = queue.Queue(maxsize)
         self._error: BaseException | None = None
+        self.dropped = 0
+        """Messages given up at `close` because no subscriber matched the key within its timeout."""
+        self.holds = 0
+        """How often the sender held its queue because nothing matched the key."""
+        self._matched = threading.Event()
+        self._abandon = threading.Event()
+        self._matching = self._publisher.declare_matching_listener(self._on_matching)
+        if self._publisher.matching_status.matching:
+            self._matched.set()
         self._thread = threading.Thread(target=self._drain, name=f"send {key}", daemon=True)
         self._thread.start()
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            self._matched.set()
+        else:
+            self._matched.clear()
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
@@ -114,9 +134,8 @@ class ReliableSender:
         try:
             self._queue.put(payload, timeout=timeout)
         except queue.Full:
-            raise Backpressure(
-                f"{self.key}: {self._queue.maxsize} messages still queued after {timeout} s"
-            ) from None
+            why = "" if self._matched.is_set() else " (held: no subscriber matches the key; is the receivers' router reachable?)"
+            raise Backpressure(f"{self.key}: {self._queue.maxsize} messages still queued after {timeout} s{why}") from None
         self.seq += seq_span(msg)
         return msg.seq
 
@@ -131,22 +150,48 @@ class ReliableSender:
             time.sleep(0.002)
         return self._queue.unfinished_tasks == 0
 
-    def close(self, timeout: float = 30.0) -> None:
-        """Flush, stop the sender thread and undeclare the publisher."""
-        self.flush(timeout)
+    def close(self, timeout: float = 30.0, unmatched_grace: float = 5.0) -> None:
+        """Flush, stop the sender thread and undeclare the publisher. Messages still held because no
+        subscriber matches get ``unmatched_grace`` s for one to appear (a stop must not hang on a link
+        that is down), the rest of the queue up to ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        unmatched_since = None
+        while self._queue.unfinished_tasks and time.monotonic() < deadline:
+            if self._matched.is_set():
+                unmatched_since = None
+            elif unmatched_since is None:
+                unmatched_since = time.monotonic()
+            elif time.monotonic() - unmatched_since >= unmatched_grace:
+                break
+            time.sleep(0.002)
+        if self._queue.unfinished_tasks:
+            self._abandon.set()
+            log.warning("%s: %d message(s) not delivered at close (%s); dropped", self.key,
+                        self._queue.unfinished_tasks, "no subscriber matches the key" if not self._matched.is_set()
+                        else f"still queued after {timeout:.0f} s")
         self._queue.put(_STOP)
         self._thread.join(timeout)
         if self._ack_sub is not None:
             self._ack_sub.undeclare()
+        self._matching.undeclare()
         self._publisher.undeclare()
 
     def _drain(self) -> None:
-        get, put, done = self._queue.get, self._publisher.put, self._queue.task_done
+        get, put, done, matched = self._queue.get, self._publisher.put, self._queue.task_done, self._matched
         while True:
             payload = get()
             try:
                 if payload is _STOP:
                     return
+                if not matched.is_set() and not self._abandon.is_set():
+                    self.holds += 1
+                    log.info("%s: no subscriber matches; holding %d message(s) until one does", self.key,
+                             self._queue.qsize() + 1)
+                    while not matched.wait(0.1) and not self._abandon.is_set():
+                        pass
+                    if not matched.is_set():
+                        self.dropped += 1
+                        continue
                 put(payload)
             except Exception as e:  # the session was closed under us
                 self._error = e

@@ -32,13 +32,14 @@ WINDOW = 500
 
 
 def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, release: Any, out: Any,
-                     batch: int = 64) -> None:
+                     batch: int = 64, run: str = RUN, source: str = "actor", limit: int = 0) -> None:
     """Publish real flatten transitions (no simulation) as fast as the reliable sender allows, in
-    episodes of 10 (flattening's t_m), packed as actors pack them (``batch`` 1: one per message)."""
+    episodes of 10 (flattening's t_m), packed as actors pack them (``batch`` 1: one per message), for
+    ``seconds`` or until ``limit`` transitions (0: no limit)."""
     session = open_session(BusSettings(connect=[endpoint]))
     rng = np.random.default_rng(abs(hash(worker)) % 2**32)
     msgs = [sample_transition(rng, i) for i in range(256)]
-    sender = ReliableSender(session, keys.transitions(RUN, "actor", worker), maxsize=4096, window=WINDOW)
+    sender = ReliableSender(session, keys.transitions(run, source, worker), maxsize=4096, window=WINDOW)
     ready.wait(60)
     sender.put(msgs[0])  # start once the learner acknowledges this sender, so the window applies
     packed = BatchingSender(sender, max_n=batch) if batch > 1 else sender
@@ -47,7 +48,7 @@ def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, rel
         time.sleep(0.01)
     deadline = time.monotonic() + seconds
     n = 1
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and (not limit or n < limit):
         msg = msgs[n & 255]
         msg.step, msg.done = n % 10, n % 10 == 9
         packed.put(msg)
@@ -162,6 +163,77 @@ WEIGHTS_WARMUP = 10
 buffer set-up (p99 28–31 ms in the first block of a run against 13–16 ms in later ones, docs/benchmarks.md)."""
 
 
+UPDATES_RUN = "bench-updates"
+
+
+def updates_under_ingest(endpoint: str, ctx: Any, env: dict[str, str], tmp: Path, actors: int,
+                         seconds: float) -> dict[str, Any]:
+    """A learner that may update without limit (a pre-training budget it never exhausts), first on its
+    own and then while ``actors`` synthetic actors stream at full speed: its updates/s in both phases
+    (the median of its 2-s rate over each) show how much the bus work takes from learning."""
+    session = open_session(BusSettings(connect=[endpoint]))
+    metrics = MetricsWatcher(session, UPDATES_RUN)
+    watcher = PresenceWatcher(session, UPDATES_RUN)
+    learner = subprocess.Popen([sys.executable, "-m", "services.learner", "--run", UPDATES_RUN, "--task", "flatten",
+                                "--min-demos", "64", "--pretrain-updates", str(10**9), "--json"], env=env,
+                               stdout=subprocess.PIPE, stderr=open(tmp / "learner-updates.log", "w"), text=True)
+    who = "learner/learner-0"
+
+    def rates(duration: float) -> list[float]:
+        out, end = [], time.monotonic() + duration
+        while time.monotonic() < end:
+            time.sleep(2.0)
+            out.append(metrics.get(who, "updates_per_s"))
+        return out
+
+    try:
+        if not watcher.wait_for(lambda a: who in a, 120):
+            raise RuntimeError(f"learner did not start; see {tmp}")
+        ready, release, out = ctx.Event(), ctx.Event(), ctx.Queue()
+        # 100 demonstrations: ready at 64, one refit of H at 50 more (a stream of thousands would keep
+        # the learner refitting H and measure that instead)
+        demo = ctx.Process(target=_synthetic_actor, args=(endpoint, "synth-demo", 30.0, ready, release, out, 64,
+                                                          UPDATES_RUN, "demo", 100))
+        demo.start()
+        ready.set()
+        out.get(timeout=120)
+        deadline = time.monotonic() + 60
+        while metrics.get(who, "updates") < 1 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(3.0)  # past the first rate window
+        alone = rates(8.0)
+        ready2, out2 = ctx.Event(), ctx.Queue()
+        procs = [ctx.Process(target=_synthetic_actor, args=(endpoint, f"synth-{i}", seconds, ready2, release, out2,
+                                                            64, UPDATES_RUN)) for i in range(actors)]
+        for p in procs:
+            p.start()
+        time.sleep(3.0)
+        received0 = metrics.get(who, "received")
+        ready2.set()
+        t0 = time.monotonic()
+        loaded = rates(seconds)
+        ingested = (metrics.get(who, "received") - received0) / (time.monotonic() - t0)
+        for _ in procs:
+            out2.get(timeout=120)
+        release.set()
+        for p in [demo, *procs]:
+            p.join(30)
+    finally:
+        if learner.poll() is None:
+            learner.send_signal(signal.SIGTERM)
+        try:
+            learner.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            learner.kill()
+        watcher.close()
+        metrics.close()
+        close_session(session)
+    a, b = float(np.median(alone)), float(np.median(loaded[1:] or loaded))
+    return {"learner_updates_per_s_alone": round(a, 1), "learner_updates_per_s_ingesting": round(b, 1),
+            "learner_updates_ratio_ingesting": round(b / a, 3) if a else None,
+            "learner_ingest_per_s_while_updating": round(ingested, 1)}
+
+
 def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100,
         batch: int = 64) -> dict[str, Any]:
     raw = bus_rate(100_000)
@@ -234,6 +306,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
                 g.join(30)
             pub.close()
             sweep = weights_sweep(session, endpoint, ctx, subscribers, w)
+            learning = updates_under_ingest(endpoint, ctx, env, tmp, actors, seconds)
         finally:
             for p in (learner, recorder):
                 if p.poll() is None:
@@ -265,4 +338,4 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         "weights_warmup_messages": WEIGHTS_WARMUP, "weights_warmup_ms_max": round(max(warmup, default=float("nan")), 2),
         "seconds": seconds,
         "weights_newest_only": sweep, "weights_queue_onset_hz": queue_onset(sweep),
-    }
+    } | learning

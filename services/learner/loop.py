@@ -369,6 +369,8 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             learner.checkpoint(ckpt)
         result = learner.status()
         result.update(task=s.task, received_per_sender=dict(learner.received),
+                      missing_per_sender={k: v.missing for k, v in learner.seq.senders.items()},
+                      gaps_per_sender={k: [list(g) for g in v.gaps] for k, v in learner.seq.senders.items() if v.gaps},
                       decode_errors=transitions.decode_errors + episodes.decode_errors,
                       test_rewards=[r for _, r, _ in learner.test_rewards],
                       test_final_rewards=[f for _, _, f in learner.test_rewards],
