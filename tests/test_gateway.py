@@ -239,3 +239,52 @@ def test_the_robot_actor_grasps_at_the_perceived_height_whatever_delta_z(session
         env.close()
         for sub in subs:
             sub.undeclare()
+
+
+def test_a_camera_the_perception_service_reads_itself_is_put_on_the_bus(session, child_env, tmp_path):
+    """A cell whose perception service reads its camera directly (RealSense, a video device; here a video
+    file of the simulated overhead camera's frames) puts the frames on camera/<cam>/… too, with the
+    intrinsics and pose from its calibration files, so the demo and live pages of that cell have an
+    image: what a bus camera reader gets back is the video's frame, K and T_base_cam."""
+    import json
+    import signal
+
+    import cv2
+
+    from common.sim.camera import SimCamera
+    from common.sim.env import ClothEnv
+    from services.perception.sources import BusSource
+
+    env = ClothEnv("diagonal-fold")
+    env.reset(seed=0)
+    cam = SimCamera.overhead(env.world.config)
+    rgb, _ = cam.render(env.world.nodes(), env.world.faces)
+    env.close()
+    video = tmp_path / "top.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (cam.width, cam.height))
+    for _ in range(5):
+        writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    writer.release()
+    (tmp_path / "intrinsics.json").write_text(json.dumps({"K": cam.K.tolist(), "D": [0.0] * 5,
+                                                         "width": cam.width, "height": cam.height}))
+    (tmp_path / "pose.json").write_text(json.dumps({"T_base_cam": cam.T_base_cam.tolist()}))
+    reader = BusSource(session, "vidcell", "top")
+    proc = subprocess.Popen([PYTHON, "-m", "services.cli", "perception", "--run", "vidcell", "--source", "video",
+                             "--device", str(video), "--intrinsics", str(tmp_path / "intrinsics.json"),
+                             "--camera-pose", str(tmp_path / "pose.json"), "--table-depth", "0.9",
+                             "--camera", "top", "--publish-hz", "5", "--json"],
+                            cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        frame = reader.read(timeout=60)
+        while reader.model is None:
+            frame = reader.read(timeout=10)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+        reader.close()
+    assert proc.returncode == 0, err[-2000:]
+    assert frame.rgb.shape == rgb.shape and np.abs(frame.rgb.astype(int) - rgb).mean() < 3  # (MJPG is lossy)
+    assert np.allclose(reader.model.K, cam.K) and np.allclose(reader.model.T_base_cam, cam.T_base_cam)
+    assert frame.depth.dtype == np.uint16 and (frame.depth == 900).all()  # the video source's table depth, mm
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["frames_published"] >= 1 and result["frames"] >= result["frames_published"]

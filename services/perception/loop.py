@@ -21,6 +21,7 @@ import numpy as np
 import zenoh
 
 from common.bus import keys
+from common.bus.camera import CameraPublisher
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import declare_presence
@@ -159,6 +160,9 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
     metrics = MetricsPublisher(session, s.run, "perception", s.worker)
     config = ConfigAnnouncement(session, s.run, "perception", s.worker, s.model_dump(mode="json"))
     token = declare_presence(session, s.run, "perception", s.worker)
+    # a camera read here is put on the bus too (a bus camera is already there)
+    frames_out = CameraPublisher(session, s.run, s.camera, s.publish_hz) if s.source != "bus" and s.publish_hz else None
+    counts["frames_published"] = 0
     source = None
     try:
         while not stop.is_set():
@@ -184,6 +188,9 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
             if model is None:
                 continue  # the bus source's intrinsics have not come yet
             counts["frames"] += 1
+            if frames_out is not None and frames_out.due():
+                frames_out.publish(frame.rgb, frame.depth, model.K, model.T_base_cam, model.D, model.depth_scale)
+                counts["frames_published"] += 1
             try:
                 got = perceiver.frame(frame.rgb, frame.depth, model, frame.t_ns or time.time_ns())
             except NoCloth as e:
@@ -208,6 +215,8 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
     finally:
         if source is not None:
             source.close()
+        if frames_out is not None:
+            frames_out.close()
         for sub in subs:
             sub.undeclare()
         out.close()

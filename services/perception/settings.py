@@ -31,3 +31,6 @@ class PerceptionSettings(Settings):
     robot: str = Field("ur5e", description="The robot whose commands and results this camera watches (the "
                        "grasped point takes the placement point after a place).")
     retry_s: float = Field(2.0, description="Seconds between attempts to reopen a camera that went away.")
+    publish_hz: float = Field(2.0, ge=0.0, description="A camera this service reads itself (every source but "
+                              "bus): its frames on camera/<camera>/{color,depth,info} at most this often, for "
+                              "the demo and live pages (0: none).")

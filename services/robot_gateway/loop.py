@@ -23,12 +23,11 @@ import numpy as np
 import zenoh
 
 from common.bus import keys
+from common.bus.camera import CameraPublisher
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
-from common.bus.messages import (CameraFrame, CameraInfo, MessageError, RobotCommand, RobotMove, RobotResult,
-                                 RobotState, RobotStop, decode)
-from common.perception.frames import encode_color, encode_depth
+from common.bus.messages import MessageError, RobotCommand, RobotMove, RobotResult, RobotState, RobotStop, decode
 from common.bus.pubsub import LatestSender, ReliableSender
 from common.robot.motion import MotionConfig, grasp_place
 from common.robot.safety import CommandChecker
@@ -65,35 +64,15 @@ def _pose_state(robot: str, driver, moving: bool) -> RobotState:
                       moving=moving)
 
 
-class SimFrames:
-    """The simulated camera's frames on ``camera/<cam>/{color,depth,info}`` (DROP: the newest wins);
-    colour and depth of one frame carry the same ``seq``."""
+class SimFrames(CameraPublisher):
+    """The simulated camera's frames, rendered by the sim driver, on ``camera/<cam>/…``."""
 
     def __init__(self, session: zenoh.Session, s: GatewaySettings) -> None:
-        self.cam, self.period = s.camera, 1.0 / max(s.camera_hz, 0.1)
-        self.color = LatestSender(session, keys.camera(s.run, s.camera, "color"))
-        self.depth = LatestSender(session, keys.camera(s.run, s.camera, "depth"))
-        self.info = LatestSender(session, keys.camera(s.run, s.camera, "info"))
-        self.last = 0.0
+        super().__init__(session, s.run, s.camera, max(s.camera_hz, 0.1))
 
-    def due(self) -> bool:
-        return time.monotonic() - self.last >= self.period
-
-    def publish(self, driver) -> None:
+    def publish_from(self, driver) -> None:
         rgb, depth = driver.frames()
-        h, w = depth.shape
-        cam = driver.camera
-        self.info.put(CameraInfo(cam=self.cam, width=w, height=h, K=np.asarray(cam.K, np.float64), D=np.zeros(5),
-                                 T_base_cam=np.asarray(cam.T_base_cam, np.float64)))
-        self.color.put(CameraFrame(cam=self.cam, stream="color", format="png", width=w, height=h,
-                                   data=encode_color(rgb)))
-        self.depth.put(CameraFrame(cam=self.cam, stream="depth", format="png", width=w, height=h,
-                                   data=encode_depth(depth), depth_scale=0.001))
-        self.last = time.monotonic()
-
-    def close(self) -> None:
-        for pub in (self.color, self.depth, self.info):
-            pub.close()
+        self.publish(rgb, depth, driver.camera.K, driver.camera.T_base_cam)
 
 
 def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
@@ -171,7 +150,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             return
         with lock:
             driver.reset(seed)
-            camera.publish(driver)
+            camera.publish_from(driver)
         log.info("cloth reset to the start state of seed %d", seed)
         query.reply(keys.robot(s.run, s.robot, "reset"), f'{{"ok": true, "seed": {seed}}}'.encode())
 
@@ -220,7 +199,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             done = driver.moveL(*args, **kwargs)
             last["state"] = _pose_state(s.robot, driver, True)
             if camera is not None:
-                camera.publish(driver)
+                camera.publish_from(driver)
             return done
 
     def worker() -> None:
@@ -236,7 +215,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
                     with lock:
                         ok = driver.moveL([float(x) for x in msg.pose], msg.speed or s.speed, msg.acceleration or 0.5)
                         if camera is not None:
-                            camera.publish(driver)
+                            camera.publish_from(driver)
                     answer(msg.command_id, bool(ok), "" if ok else "stopped: the move was stopped",
                            time.monotonic() - start)
                 except Exception as e:  # a driver failure must answer, not kill the gateway
@@ -255,7 +234,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
                     if result.ok and hasattr(driver, "settle"):
                         driver.settle(0.25)
                     if camera is not None:
-                        camera.publish(driver)
+                        camera.publish_from(driver)
             except Exception as e:  # a driver failure must answer, not kill the gateway
                 log.exception("command %d failed", cmd.command_id)
                 result = None
@@ -284,7 +263,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
                 try:
                     last["state"] = _pose_state(s.robot, driver, False)
                     if camera is not None and camera.due():
-                        camera.publish(driver)
+                        camera.publish_from(driver)
                 finally:
                     lock.release()
             state = last.get("state")
