@@ -541,3 +541,20 @@ def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
     assert one.buffer.agent.count == 16 and len(one.agent.selector) == len(many.agent.selector)
     assert [(e, [s.t for s in w]) for e, w in one.adder._open.items()] == \
         [(e, [s.t for s in w]) for e, w in many.adder._open.items()]
+
+
+def test_behind_counts_what_the_agents_transitions_ask_for_not_the_head_start():
+    """`behind` (the learner's metric and hgcr up's summary): t_n updates per agent transition not yet
+    done; a pre-training head start still to run is a budget, not a debt."""
+    from common.algo.core import Algorithm1
+
+    agent = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8), seed=0)
+    core = Algorithm1(agent, t_n=10, head_start=100)
+    assert core.allowed_updates == 100 and core.behind == 0  # nothing sent yet: not behind
+    core.n.agent_inserts = 3
+    agent.updates = 40  # pre-training under way: the 30 the transitions ask for are still owed
+    assert core.behind == 30
+    agent.updates = 110  # past the head start: 10 of the 30 done
+    assert core.behind == 20 and core.allowed_updates - agent.updates == 20
+    agent.updates = 130
+    assert core.behind == 0

@@ -179,6 +179,12 @@ class Algorithm1:
         return int(self.head_start + self.t_n * self.n.agent_inserts)
 
     @property
+    def behind(self) -> int:
+        """Updates the agent's data asks for that have not run: t_n per agent transition beyond what was
+        done after the head start (the head start itself is a budget, not a debt: it does not count)."""
+        return max(0, self.allowed_updates - max(self.agent.updates, self.head_start))
+
+    @property
     def pretraining(self) -> bool:
         return self.agent.updates < self.pretrain_updates
 

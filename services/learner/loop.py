@@ -243,7 +243,7 @@ class Learner:
                       "received": sum(self.received.values()), "agent_inserts": n.agent_inserts,
                       "allowed_updates": self.allowed_updates, "ready": float(self.ready),
                       "pretraining": float(self.core.pretraining),
-                      "behind": max(0, self.allowed_updates - self.agent.updates),
+                      "behind": self.core.behind, "head_start_left": max(0, self.core.head_start - self.agent.updates),
                       "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
                       "test_episodes": len(self.test_rewards), "rejected": self.rejected,
                       "dropped_demos": n.dropped_demos, "grasp_refits": n.grasp_refits, "failed": self.failed,
@@ -340,7 +340,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             if now - last_ack >= s.ack_every:
                 last_ack = now
                 send_acks()
-            behind = learner.allowed_updates - learner.agent.updates
+            behind = learner.core.behind
             if burst and behind > 20 * learner.t_n and now - last_behind_log >= 30.0:
                 last_behind_log = now
                 log.warning("learning is %d updates behind the data (t_n = %g per agent transition, %.0f updates/s): "
