@@ -75,51 +75,6 @@ def test_up_plans_exactly_the_compose_topology(tmp_path):
         plan(c, endpoint="e", out=tmp_path, run="r", scale={"oracle_demo": 1})
 
 
-@pytest.mark.slow
-def test_services_started_in_the_wrong_order_still_run_losslessly(tmp_path):
-    """The compose topology started backwards (workers first, then learner, then recorder) and the
-    router last, 8 s later: clients retry until the router is up, workers send only once a learner is
-    alive and the learner declares itself only once the recorder is. Everything sent is received and
-    recorded, every process exits 0. Small networks (HGCR_DEPTH=4) for speed."""
-    import signal
-    import subprocess
-    import time
-
-    from common.bus.router import EmbeddedRouter, free_tcp_endpoint
-    from services.supervisor.topology import plan
-    from conftest import REPO
-
-    endpoint = free_tcp_endpoint()
-    procs = plan(compose(), endpoint=endpoint, out=tmp_path, run="order", env={
-        "learner": {"HGCR_DEPTH": "4", "HGCR_MIN_DEMOS": "3"}, "nmpc_demo": {"HGCR_EPISODES": "3"}})  # a diagonal fold: one transition
-    running = {}
-    for p in reversed(procs):
-        running[p.name] = subprocess.Popen(p.args, cwd=REPO, env=p.env, stdout=subprocess.PIPE,
-                                           stderr=open(tmp_path / f"{p.name}.log", "w"), text=True)
-        time.sleep(0.5)
-    time.sleep(8.0)
-    results = {}
-    with EmbeddedRouter(endpoint):
-        time.sleep(35)
-        for p in procs[::-1]:  # workers first, recorder last
-            proc = running[p.name]
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            out, _ = proc.communicate(timeout=90)
-            log = (tmp_path / f"{p.name}.log").read_text()
-            assert proc.returncode == 0, log[-2000:]
-            results[p.name] = json.loads(out.strip().splitlines()[-1])
-            time.sleep(0.5)
-    assert "not reachable yet" in (tmp_path / "nmpc_demo-0.log").read_text()
-    learner, recorder = results["learner-0"], results["recorder-0"]
-    sent = {f"hgcr/order/transitions/{r['source']}/{name}": r["transitions"]
-            for name, r in results.items() if "source" in r}
-    assert len(sent) == 3 and all(n > 0 for n in sent.values()), sent
-    recorded = {k: v for k, v in recorder["per_key"].items() if "/transitions/" in k}
-    assert sent == learner["received_per_sender"] == recorded
-    assert learner["missing"] == 0 and learner["updates"] > 0 and learner["weights_version"] > 1
-
-
 def test_up_ui_runs_the_dashboard_on_loopback(tmp_path):
     """`hgcr up --ui` adds compose.yaml's `dashboard` (profile ui), served on this machine's loopback and not
     on every interface as inside its container; without --ui it is not planned."""

@@ -72,13 +72,16 @@ def _wait(what: str, predicate, timeout: float) -> None:
 def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothing_acknowledged(tmp_path):
     """Two hosts as a user deploys them, on loopback: compose.yaml's learner host (recorder and learner
     on router A) and compose.worker.yaml's worker host (two actors and an NMPC demo worker on router B,
-    B linked to A). Weights cross the link one way and transitions the other. Router B then stops for
-    3 s and comes back on its port: the workers reconnect by themselves, and what they produced while
-    no subscriber matched their keys was held and arrives after the link is back, in order, so the
-    run stays lossless (an earlier version lost the 4 transitions each actor sent during the cut);
-    the learner holds what was acknowledged before the cut, recorder and learner agree key by key, and
-    every process exits 0. (Messages already inside Zenoh when a link breaks can still be lost; the
-    learner reports them as gaps: tests/test_bus.py's cut-link test.)"""
+    B linked to A), started the wrong way round: workers first, then the learner, then the recorder,
+    and both routers 5 s after them (clients retry until their router is up, workers send only once a
+    learner is alive, the learner declares itself only once the recorder is). Weights cross the link
+    one way and transitions the other. Router B then stops for 3 s and comes back on its port: the
+    workers reconnect by themselves, and what they produced while no subscriber matched their keys
+    was held and arrives after the link is back, in order, so the run stays lossless (an earlier
+    version lost the 4 transitions each actor sent during the cut); the learner holds what was
+    acknowledged before the cut, recorder and learner agree key by key, and every process exits 0.
+    (Messages already inside Zenoh when a link breaks can still be lost; the learner reports them as
+    gaps: tests/test_bus.py's cut-link test.)"""
     import signal
     import subprocess
 
@@ -104,43 +107,50 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
             running[p.name] = subprocess.Popen(p.args, cwd=REPO, env=p.env, stdout=subprocess.PIPE,
                                                stderr=open(tmp_path / f"{p.name}.log", "w"), text=True)
 
-    results = {}
-    with EmbeddedRouter(a):
+    results: dict[str, tuple[int, str]] = {}
+    router_a = router_b = session = metrics = None
+    try:
+        start(worker_host)
+        start(learner_host[::-1])  # the learner before its recorder
+        time.sleep(5.0)
+        router_a = EmbeddedRouter(a).start()
+        router_b = EmbeddedRouter(b, connect=[a]).start()
         session = open_session(BusSettings(connect=[a]))
         metrics = MetricsWatcher(session, run)
-        router_b = EmbeddedRouter(b, connect=[a]).start()
-        try:
-            start(learner_host)
-            start(worker_host)
-            actors = ("actor/actor-0", "actor/actor-1")
-            _wait("both actors to send with the learner's weights",
-                  lambda: all(metrics.get(w, "transitions") >= 2 and metrics.get(w, "policy_version") > 0
-                              for w in actors) and metrics.get("learner/learner-0", "updates") > 0, 150)
-            at_cut = {w: metrics.get(w, "transitions") for w in actors}
-            acked_before = {w: metrics.get(w, "acked") for w in actors}
-            router_b.close()  # the link (and the worker host's router) goes away …
-            time.sleep(3.0)
-            router_b = EmbeddedRouter(b, connect=[a]).start()  # … and comes back on the same port
-            _wait("the actors to reconnect and have transitions sent after the cut acknowledged",
-                  lambda: all(metrics.get(w, "acked") >= at_cut[w] for w in actors), 90)
-        finally:
-            for p in worker_host[::-1] + learner_host[::-1]:  # workers first, the recorder last
-                proc = running.get(p.name)
-                if proc is None:
-                    continue
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-                try:
-                    out, _ = proc.communicate(timeout=90)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    out, _ = proc.communicate()
-                results[p.name] = (proc.returncode, out)
-            router_b.close()
+        actors = ("actor/actor-0", "actor/actor-1")
+        _wait("both actors to send with the learner's weights",
+              lambda: all(metrics.get(w, "transitions") >= 2 and metrics.get(w, "policy_version") > 0
+                          for w in actors) and metrics.get("learner/learner-0", "updates") > 0, 150)
+        at_cut = {w: metrics.get(w, "transitions") for w in actors}
+        acked_before = {w: metrics.get(w, "acked") for w in actors}
+        router_b.close()  # the link (and the worker host's router) goes away …
+        time.sleep(3.0)
+        router_b = EmbeddedRouter(b, connect=[a]).start()  # … and comes back on the same port
+        _wait("the actors to reconnect and have transitions sent after the cut acknowledged",
+              lambda: all(metrics.get(w, "acked") >= at_cut[w] for w in actors), 90)
+    finally:
+        for p in worker_host[::-1] + learner_host[::-1]:  # workers first, the recorder last
+            proc = running.get(p.name)
+            if proc is None:
+                continue
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                out, _ = proc.communicate(timeout=90)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
+            results[p.name] = (proc.returncode, out)
+        if metrics is not None:
             metrics.close()
+        if session is not None:
             close_session(session)
+        for router in (router_b, router_a):
+            if router is not None:
+                router.close()
     for name, (code, _) in results.items():
         assert code == 0, (name, (tmp_path / f"{name}.log").read_text()[-2000:])
+    assert "not reachable yet" in (tmp_path / "nmpc_demo-0.log").read_text()  # it started before its router
     got = {name: json.loads(out.strip().splitlines()[-1]) for name, (_, out) in results.items()}
     learner, recorder = got["learner-0"], got["recorder-0"]
     sent = {f"hgcr/{run}/transitions/{r['source']}/{name}": r["transitions"] for name, r in got.items() if "source" in r}

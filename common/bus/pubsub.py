@@ -86,6 +86,25 @@ class ReliableSender:
         self._thread = threading.Thread(target=self._drain, name=f"send {key}", daemon=True)
         self._thread.start()
 
+    @property
+    def matched(self) -> bool:
+        """Whether a subscriber matches the key now (False: what is put is held)."""
+        return self._matched.is_set()
+
+    def wait_matched(self, stop: threading.Event, what: str) -> bool:
+        """Block until a subscriber matches the key again (or ``stop``); a worker calls it between
+        episodes, so it does not simulate for nobody while its link is down. False when stopped."""
+        if self._matched.is_set():
+            return True
+        log.warning("%s: nothing subscribes to %s (link to the learner's router down?); pausing until "
+                    "something does", what, self.key)
+        start = time.monotonic()
+        while not self._matched.wait(0.5):
+            if stop.is_set():
+                return False
+        log.info("%s: %s has a subscriber again after %.0f s; going on", what, self.key, time.monotonic() - start)
+        return True
+
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
         if status.matching:
             self._matched.set()

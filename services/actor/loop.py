@@ -152,6 +152,8 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
 
         n = 0
         while not stop.is_set() and (s.episodes == 0 or n < s.episodes):
+            if not transitions.sender.wait_matched(stop, f"{source} {s.worker}"):
+                break
             test = s.policy != "oracle" and s.test_every > 0 and n % s.test_every == s.test_every - 1
             if s.policy == "oracle":
                 policy, version = (lambda e, st, t: oracle_action(e, t)), POLICY_SCRIPTED

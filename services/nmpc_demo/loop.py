@@ -62,6 +62,8 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
         demo = Demonstrator(env, demo_config(s))
         n = 0
         while not stop.is_set() and (s.episodes == 0 or counts["kept"] < s.episodes):
+            if not transitions.sender.wait_matched(stop, f"demo worker {s.worker}"):
+                break
             result = run_demo_episode(env, demo, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n))
             n += 1
             counts["episodes"] += 1
