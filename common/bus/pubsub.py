@@ -48,8 +48,8 @@ class ReliableSender:
 
     While no subscriber matches the key (Zenoh's matching status: the link to the receivers' router is
     down, or none has subscribed yet) queued messages are held, not put into the void, and go out in
-    order once one matches again; `close` gives held messages ``timeout`` s and then drops them, saying
-    how many (``dropped``).
+    order once one matches again; `close` gives held messages a short grace for one to appear and then
+    drops them, saying how many (``dropped``).
     """
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
@@ -183,11 +183,13 @@ class ReliableSender:
             elif time.monotonic() - unmatched_since >= unmatched_grace:
                 break
             time.sleep(0.002)
-        if self._queue.unfinished_tasks:
+        if self._queue.unfinished_tasks and not self._matched.is_set():
             self._abandon.set()
-            log.warning("%s: %d message(s) not delivered at close (%s); dropped", self.key,
-                        self._queue.unfinished_tasks, "no subscriber matches the key" if not self._matched.is_set()
-                        else f"still queued after {timeout:.0f} s")
+            log.warning("%s: %d message(s) held at close with no subscriber for the key; dropped", self.key,
+                        self._queue.unfinished_tasks)
+        elif self._queue.unfinished_tasks:
+            log.warning("%s: %d message(s) still queued after %.0f s; closing anyway", self.key,
+                        self._queue.unfinished_tasks, timeout)
         self._queue.put(_STOP)
         self._thread.join(timeout)
         if self._ack_sub is not None:
