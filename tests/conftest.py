@@ -40,3 +40,15 @@ def child_env(router_endpoint):
 
 
 PYTHON = sys.executable
+
+
+def until(predicate, timeout: float, what: str) -> None:
+    """Poll ``predicate`` every 0.2 s; fail the test naming ``what`` after ``timeout`` s."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")

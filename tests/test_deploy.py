@@ -11,7 +11,7 @@ import kubernetes_validate
 import pytest
 import yaml
 
-from conftest import REPO
+from conftest import REPO, until
 
 K8S = sorted((REPO / "deploy" / "k8s").glob("*.yaml"))
 
@@ -57,15 +57,6 @@ def test_the_worker_host_compose_file_links_its_router_to_the_learners():
     assert {"actor", "nmpc_demo"} <= set(worker["services"]) and "learner" not in worker["services"]
     for name in ("actor", "nmpc_demo"):
         assert worker["services"][name]["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
-
-
-def _wait(what: str, predicate, timeout: float) -> None:
-    import time
-
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.2)
 
 
 @pytest.mark.slow
@@ -118,16 +109,16 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
         session = open_session(BusSettings(connect=[a]))
         metrics = MetricsWatcher(session, run)
         actors = ("actor/actor-0", "actor/actor-1")
-        _wait("both actors to send with the learner's weights",
-              lambda: all(metrics.get(w, "transitions") >= 2 and metrics.get(w, "policy_version") > 0
-                          for w in actors) and metrics.get("learner/learner-0", "updates") > 0, 150)
+        until(lambda: all(metrics.get(w, "transitions") >= 2 and metrics.get(w, "policy_version") > 0
+                          for w in actors) and metrics.get("learner/learner-0", "updates") > 0, 150,
+              "both actors to send with the learner's weights")
         at_cut = {w: metrics.get(w, "transitions") for w in actors}
         acked_before = {w: metrics.get(w, "acked") for w in actors}
         router_b.close()  # the link (and the worker host's router) goes away …
         time.sleep(3.0)
         router_b = EmbeddedRouter(b, connect=[a]).start()  # … and comes back on the same port
-        _wait("the actors to reconnect and have transitions sent after the cut acknowledged",
-              lambda: all(metrics.get(w, "acked") >= at_cut[w] for w in actors), 90)
+        until(lambda: all(metrics.get(w, "acked") >= at_cut[w] for w in actors), 90,
+              "the actors to reconnect and have transitions sent after the cut acknowledged")
     finally:
         for p in worker_host[::-1] + learner_host[::-1]:  # workers first, the recorder last
             proc = running.get(p.name)

@@ -22,7 +22,7 @@ from common.bus.pubsub import ReliableSender
 from common.bus.router import free_tcp_endpoint
 from common.mcaplog.reader import LogReader
 from common.web import free_port
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, until
 
 
 def hgcr(*args, env=None, timeout=600):
@@ -350,15 +350,6 @@ def _metrics(session, run):
     return latest, session.declare_subscriber(keys.metrics_all(run), on_sample)
 
 
-def _until(predicate, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 @pytest.mark.slow
 def test_actor_killed_mid_episode_then_restarted(session, child_env, tmp_path):
     from common.mcaplog.dataset import DatasetWriter
@@ -380,16 +371,16 @@ def test_actor_killed_mid_episode_then_restarted(session, child_env, tmp_path):
                              cwd=REPO, env=child_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     first = actor()
     try:
-        _until(lambda: latest.get("actor/a", {}).get("transitions", 0) >= 3, 120, "actor a's transitions")
+        until(lambda: latest.get("actor/a", {}).get("transitions", 0) >= 3, 120, "actor a's transitions")
         first.kill()  # SIGKILL mid-episode (an episode is 2 actions; it is in the middle of one most of the time)
         first.wait(10)
         before = latest["learner/learner-0"]["updates"]
-        _until(lambda: latest["learner/learner-0"]["workers"] == 2, 30, "the learner to see actor a leave")
-        _until(lambda: latest["learner/learner-0"]["updates"] > before, 60, "the learner to keep learning")
+        until(lambda: latest["learner/learner-0"]["workers"] == 2, 30, "the learner to see actor a leave")
+        until(lambda: latest["learner/learner-0"]["updates"] > before, 60, "the learner to keep learning")
         version = latest["learner/learner-0"]["weights_version"]
         latest.pop("actor/a")  # from now on, only the restarted actor's metrics
         second = actor()
-        _until(lambda: latest.get("actor/a", {}).get("episodes", 0) >= 2, 120, "the restarted actor's episodes")
+        until(lambda: latest.get("actor/a", {}).get("episodes", 0) >= 2, 120, "the restarted actor's episodes")
         assert latest["actor/a"]["policy_version"] >= version  # it fetched the newest weights
         second.send_signal(signal.SIGTERM)
         out, err = second.communicate(timeout=60)

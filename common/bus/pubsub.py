@@ -76,8 +76,6 @@ class ReliableSender:
         self._error: BaseException | None = None
         self.dropped = 0
         """Messages given up at `close` because no subscriber matched the key within its timeout."""
-        self.holds = 0
-        """How often the sender held its queue because nothing matched the key."""
         self._matched = threading.Event()
         self._abandon = threading.Event()
         self._matching = self._publisher.declare_matching_listener(self._on_matching)
@@ -205,7 +203,6 @@ class ReliableSender:
                 if payload is _STOP:
                     return
                 if not matched.is_set() and not self._abandon.is_set():
-                    self.holds += 1
                     log.info("%s: no subscriber matches; holding %d message(s) until one does", self.key,
                              self._queue.qsize() + 1)
                     while not matched.wait(0.1) and not self._abandon.is_set():
