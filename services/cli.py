@@ -216,6 +216,10 @@ def up_cmd(
     out: Path = typer.Option(Path("runs/up"), help="Logs (MCAP), checkpoints, process logs, curves."),
     run: str = typer.Option("up", help="Run name: every key lives under hgcr/<run>/."),
     listen: str = typer.Option("tcp/127.0.0.1:7447", help="Where the embedded router listens."),
+    connect: list[str] = typer.Option([], "--connect", help="Another router to link the embedded one to "
+                                      "(repeatable; a worker host: the learner host's, e.g. tcp/10.0.0.5:7447). "
+                                      "Default: the compose file's router --connect (compose.worker.yaml: "
+                                      "$HGCR_LEARNER_ROUTER)."),
     seed: int | None = typer.Option(None, help="Root seed of every service (default 0)."),
     depth: int | None = typer.Option(None, min=1, help="Hidden layers per network (default 50)."),
     width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
@@ -253,7 +257,8 @@ def up_cmd(
     try:
         result = up(UpConfig(task=task, mode=mode, algo=code, actors=actors, demo_workers=demo_workers,
                              demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run,
-                             listen=listen, seed=seed, depth=depth, width=width, test_every=test_every,
+                             listen=listen, connect=connect or None, seed=seed, depth=depth, width=width,
+                             test_every=test_every,
                              compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port))
     except (FileNotFoundError, ValueError) as e:
         error(str(e))

@@ -62,16 +62,21 @@ def paced_pub(run: str, worker: str, n: int, window: int, ack_timeout: float) ->
                 held += 1
         time.sleep(0.001)
     sender.close()
-    print(json.dumps({"sent": sender.seq, "held": held, "window_lapses": sender.window_lapses}), flush=True)
+    print(json.dumps({"sent": sender.seq, "held": held, "window_lapses": sender.window_lapses,
+                      "resent": sender.resent}), flush=True)
     session.close()
 
 
 def sub(run: str, n: int, timeout: float, ack_key: str | None = None) -> None:
-    """Counts what arrives; with ``ack_key``, acks the highest seq received, as the learner does."""
+    """Counts what arrives, skipping what it already has (a resend), as the learner does; with
+    ``ack_key``, acks the highest seq received."""
     session = open_session()
     seqs: list[int] = []
-    inbox = Inbox(session, keys.transitions_all(run), on_message=lambda k, m: seqs.extend(range(m.seq, m.seq + seq_span(m))),
-                  kind=TransitionData)
+
+    def on_message(key: str, m: TransitionData) -> None:
+        seqs.extend(i for i in range(m.seq, m.seq + seq_span(m)) if not seqs or i > seqs[-1])
+
+    inbox = Inbox(session, keys.transitions_all(run), on_message=on_message, kind=TransitionData)
     acks = LatestSender(session, ack_key) if ack_key else None
     token = declare_presence(session, run, "sub", "0")
     deadline = time.monotonic() + timeout
@@ -83,7 +88,8 @@ def sub(run: str, n: int, timeout: float, ack_key: str | None = None) -> None:
     in_order = all(b == a + 1 for a, b in zip(seqs, seqs[1:]))
     print(json.dumps({"received": len(seqs), "first": seqs[0] if seqs else None,
                       "last": seqs[-1] if seqs else None, "in_order": in_order,
-                      "missing": inbox.seq.missing, "errors": inbox.decode_errors}
+                      "missing": inbox.seq.missing, "errors": inbox.decode_errors,
+                      "duplicates": sum(st.duplicates for st in inbox.seq.senders.values())}
                      | ({"gaps": [list(g) for st in inbox.seq.senders.values() for g in st.gaps]} if ack_key else {})),
           flush=True)
     token.undeclare()

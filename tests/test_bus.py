@@ -42,7 +42,8 @@ def test_two_processes_exchange_100k_transitions_without_loss(child_env):
     assert pub.returncode == 0 and sub.returncode == 0
     assert json.loads(pub_out.splitlines()[-1]) == {"sent": n, "messages": n // 10}
     got = json.loads(sub_out.splitlines()[-1])
-    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}, got
+    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0,
+                   "duplicates": 0}, got
 
 
 def test_seq_tracker_reports_gaps_duplicates_and_restarts():
@@ -210,13 +211,15 @@ def test_transitions_cross_two_linked_routers_without_loss():
         sub_out, _ = sub.communicate(timeout=120)
     assert json.loads(pub_out.splitlines()[-1]) == {"sent": n, "messages": n // 10}  # batches, as actors send
     got = json.loads(sub_out.splitlines()[-1])
-    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0}, got
+    assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0,
+                   "duplicates": 0}, got
 
 
-def test_a_cut_link_between_routers_loses_nothing_acknowledged_and_reports_its_gaps():
-    """Router B (the sender's) stops mid-run and comes back on the same port. The sender holds back
-    when the acks stop (window 50), resumes after the link is back, and finishes; every message either
-    arrived or is reported in a gap, no more than a window's worth is lost, and the run ends on the last."""
+def test_a_cut_link_between_routers_loses_nothing():
+    """Router B (the sender's) stops mid-run, at full speed, and comes back on the same port. The
+    sender holds back when the acks stop (window 50), sends again what was not acked when a subscriber
+    matches again (what was in the dying router's buffers is gone: 2–3 of 3,000 before it did), and
+    finishes; every message arrives once, in order, and what came twice is counted, not kept."""
     from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 
     a, b = free_tcp_endpoint(), free_tcp_endpoint()
@@ -240,10 +243,10 @@ def test_a_cut_link_between_routers_loses_nothing_acknowledged_and_reports_its_g
     sent = json.loads(pub_out.splitlines()[-1])
     got = json.loads(sub_out.splitlines()[-1])
     assert sent["sent"] == n and sent["held"] > 0, sent  # it waited for credit while the link was down
+    assert 0 < sent["resent"] <= 2 * window, sent  # the unacked, sent again once the link was back
     assert got["last"] == n - 1 and got["errors"] == 0, got
-    assert got["received"] + got["missing"] == n, got  # what did not arrive is reported, by seq
-    assert got["missing"] <= window, got
-    assert sum(hi - lo + 1 for lo, hi in got["gaps"]) == got["missing"]
+    assert got["received"] == n and got["in_order"] and got["missing"] == 0 and got["gaps"] == [], got
+    assert got["duplicates"] <= sent["resent"], got
 
 
 def test_latest_inbox_keeps_only_the_newest_and_decodes_it_when_taken(session):

@@ -59,8 +59,40 @@ def test_the_worker_host_compose_file_links_its_router_to_the_learners():
         assert worker["services"][name]["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
 
 
+def test_hgcr_up_plans_a_worker_host_from_its_compose_file_as_compose_does(tmp_path):
+    """`HGCR_LEARNER_ROUTER=… hgcr up --compose compose.worker.yaml` means what the same line means to
+    docker compose: the ``${VAR:-default}`` in the file are filled from the caller's environment, the
+    embedded router links to the learner's router, and without the variable the plan stops, naming it."""
+    from services.supervisor import topology
+    from services.supervisor.up import UpConfig, plan, router_links
+
+    path = REPO / "compose.worker.yaml"
+    c = UpConfig(compose=path, out=tmp_path, run="w", listen="tcp/127.0.0.1:7448")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HGCR_LEARNER_ROUTER", "tcp/10.0.0.5:7447")
+        mp.setenv("HGCR_TASK", "axis-fold")
+        mp.delenv("HGCR_MODE", raising=False)
+        procs = plan(c)
+        assert router_links(c) == ["tcp/10.0.0.5:7447"]
+        assert router_links(UpConfig(compose=path, connect=["tcp/10.0.0.6:7447"])) == ["tcp/10.0.0.6:7447"]
+        mp.delenv("HGCR_LEARNER_ROUTER")
+        with pytest.raises(ValueError, match="HGCR_LEARNER_ROUTER is not set: set HGCR_LEARNER_ROUTER to"):
+            router_links(c)
+    assert [p.name for p in procs] == ["actor-0", "actor-1", "nmpc_demo-0"]
+    for p in procs:
+        assert p.env["HGCR_TASK"] == "axis-fold" and p.env["HGCR_MODE"] == "simple", p.env
+        assert p.env["ZENOH_CONNECT"] == "tcp/127.0.0.1:7448" and p.env["HGCR_RUN"] == "w"
+        assert not any("${" in v for v in p.env.values())
+    assert topology.router_links(topology.load()) == []  # compose.yaml's router links nowhere
+    env = {"A": "1", "E": ""}
+    assert topology.interpolate("$A ${A} ${B:-x y} ${E:-d} ${E-d} $$A ${B-}", env) == "1 1 x y d  $A "
+    with pytest.raises(ValueError, match="E is not set: must be set"):
+        topology.interpolate("${E:?must be set}", env)
+    assert topology.interpolate("${E?never}", env) == ""
+
+
 @pytest.mark.slow
-def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothing_acknowledged(tmp_path):
+def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothing(tmp_path):
     """Two hosts as a user deploys them, on loopback: compose.yaml's learner host (recorder and learner
     on router A) and compose.worker.yaml's worker host (two actors and an NMPC demo worker on router B,
     B linked to A), started the wrong way round: workers first, then the learner, then the recorder,
@@ -68,11 +100,11 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
     learner is alive, the learner declares itself only once the recorder is). Weights cross the link
     one way and transitions the other. Router B then stops for 3 s and comes back on its port: the
     workers reconnect by themselves, and what they produced while no subscriber matched their keys
-    was held and arrives after the link is back, in order, so the run stays lossless (an earlier
-    version lost the 4 transitions each actor sent during the cut); the learner holds what was
-    acknowledged before the cut, recorder and learner agree key by key, and every process exits 0.
-    (Messages already inside Zenoh when a link breaks can still be lost; the learner reports them as
-    gaps: tests/test_bus.py's cut-link test.)"""
+    was held and arrives after the link is back, in order (an earlier version lost the 4 transitions
+    each actor sent during the cut); what was inside the dying router, and what went out in the first
+    moments after the match came back (lost in one run in fifteen before senders confirmed it), is sent
+    again until acked and skipped where it had arrived, so the run stays lossless: every transition
+    sent is in the learner once and in the log once, key by key, and every process exits 0."""
     import signal
     import subprocess
 
@@ -150,6 +182,7 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
     assert recorded == learner["received_per_sender"]  # the log holds what the learner holds
     assert learner["received_per_sender"] == sent, (learner["gaps_per_sender"], sent)  # nothing lost
     assert learner["missing"] == 0 and not learner["gaps_per_sender"]
+    assert recorder["duplicates"] <= sum(got[w.split("/")[1]]["resent"] for w in actors) + got["nmpc_demo-0"]["resent"]
     for w in actors:  # sent before and after the cut, and acknowledged before it
         assert 0 <= acked_before[w] < at_cut[w] <= sent[f"hgcr/{run}/transitions/{w}"] - 1, (w, acked_before, at_cut)
     assert learner["updates"] > 0 and learner["weights_version"] > 1, learner

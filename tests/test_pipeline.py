@@ -335,6 +335,39 @@ def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_e
         assert json.loads(reader.metadata["config/learner/l0"]["seed"]) == 3
 
 
+def test_the_recorder_logs_a_resend_once_and_a_restarted_senders_new_stream_again(session, child_env, tmp_path):
+    """After a cut link a sender sends its unacknowledged transitions again; the log keeps each once.
+    A sender that restarts counts from 0 again with newer times: that is new data, and is kept."""
+    from common.bus.messages import TransitionBatch
+
+    run, key = "resend", keys.transitions("resend", "actor", "a0")
+
+    def batch(first: int, n: int, t: int) -> bytes:
+        b = TransitionBatch.of([demo_transition(first + i) for i in range(n)])
+        b.seq, b.t = first, t
+        return encode(b)
+
+    proc = subprocess.Popen([PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path), "--json"],
+                            cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(session, run, "recorder/recorder-0")
+        t0 = time.time_ns()
+        for payload in (batch(0, 5, t0), batch(5, 5, t0 + 1),  # seq 0–9
+                        batch(5, 5, t0 + 1),  # 5–9 again: a resend
+                        batch(0, 4, t0 + 2)):  # the sender restarted: 0–3 anew
+            session.put(key, payload)
+            time.sleep(0.05)
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = _finish(proc, 60)
+    assert proc.returncode == 0, err[-2000:]
+    got = last_json(out)
+    assert got["per_key"][key] == 14 and got["duplicates"] == 5, got
+    (path,) = got["files"]
+    assert sum(1 for m in LogReader(Path(path)) if m.key == key) == 3
+
+
 def _metrics(session, run):
     from common.bus.messages import Metrics, decode
 

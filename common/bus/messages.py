@@ -315,20 +315,26 @@ def seq_span(msg: Message) -> int:
     return len(msg.episode) if isinstance(msg, TransitionBatch) else 1
 
 
-_count_decoder = msgspec.msgpack.Decoder(Union[msgspec.defstruct("_T", [("episode", Any, None)], tag="transition",
-                                                                 tag_field="kind"),
-                                               msgspec.defstruct("_B", [("episode", list, None)], tag="transitions",
-                                                                 tag_field="kind")])
+_span_fields = [("seq", int, 0), ("t", int, 0)]
+_span_decoder = msgspec.msgpack.Decoder(Union[
+    msgspec.defstruct("_T", [("episode", Any, None), *_span_fields], tag="transition", tag_field="kind"),
+    msgspec.defstruct("_B", [("episode", list, None), *_span_fields], tag="transitions", tag_field="kind")])
+
+
+def transition_span(payload: bytes) -> tuple[int, int, int] | None:
+    """``(seq, t, n)`` of a payload of a transitions key without decoding its arrays (the recorder
+    counts and deduplicates with it); None when it is not one."""
+    try:
+        msg = _span_decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+    return msg.seq, msg.t, len(msg.episode) if isinstance(msg.episode, list) else 1
 
 
 def count_transitions(payload: bytes) -> int:
-    """Transitions in a payload of a transitions key without decoding its arrays (the recorder's count);
-    0 when it is not one."""
-    try:
-        msg = _count_decoder.decode(payload)
-    except (msgspec.DecodeError, msgspec.ValidationError):
-        return 0
-    return len(msg.episode) if isinstance(msg.episode, list) else 1
+    """Transitions in a payload of a transitions key without decoding its arrays; 0 when it is not one."""
+    span = transition_span(payload)
+    return 0 if span is None else span[2]
 
 
 class Episode(Message, tag="episode"):

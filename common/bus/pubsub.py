@@ -18,7 +18,7 @@ import logging
 import queue
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -50,14 +50,25 @@ class ReliableSender:
     down, or none has subscribed yet) queued messages are held, not put into the void, and go out in
     order once one matches again; `close` gives held messages a short grace for one to appear and then
     drops them, saying how many (``dropped``).
+
+    A link that breaks and comes back loses messages at both ends: those inside a router's or a
+    socket's buffers when it died, and those sent in the first moments after the subscriber matches
+    again, before the far router routes from this side (seen: the first one or two after a 3 s cut,
+    in about one run in fifteen on a loaded machine). So with ``window`` the sender keeps what it
+    has sent and the receiver has not acked (at most ``maxsize`` messages) and, when a subscriber
+    matches again after a lost match, sends those again, and the next new one, and sends nothing newer
+    until the receiver's ack covers them, sending them again every ``rto`` s until it does (up to
+    ``ack_timeout``; ``resent`` counts them). The receiver gets them in order and skips what it already
+    holds by ``seq`` (the learner, the recorder), so a cut link loses nothing. A sender without acks
+    (episodes) can only wait ``settle`` s after the match before it sends what it holds.
     """
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
                  priority: zenoh.Priority = zenoh.Priority.DATA, window: int | None = None,
-                 ack_timeout: float = 10.0) -> None:
+                 ack_timeout: float = 10.0, rto: float = 2.0, settle: float = 1.0) -> None:
         self.key = key
         self.seq = 0
-        self.window, self.ack_timeout = window, ack_timeout
+        self.window, self.ack_timeout, self.rto, self.settle = window, ack_timeout, rto, settle
         self.acked: int | None = None
         self.window_lapses = 0
         """How often ``put`` went ahead without credit because the ack had not advanced for ack_timeout s."""
@@ -73,6 +84,13 @@ class ReliableSender:
             priority=priority,
         )
         self._queue: queue.Queue[Any] = queue.Queue(maxsize)
+        self._unacked: deque[tuple[int, bytes]] = deque(maxlen=maxsize)
+        """(last seq in it, payload) of each message handed to Zenoh and not yet acked, oldest first."""
+        self._unacked_lock = threading.Lock()
+        self._resend = threading.Event()
+        self.resent = 0
+        """Messages sent again after a subscriber matched again, before the receiver acked them."""
+        self._was_matched = False
         self._error: BaseException | None = None
         self.dropped = 0
         """Messages given up at `close` because no subscriber matched the key within its timeout."""
@@ -80,6 +98,7 @@ class ReliableSender:
         self._abandon = threading.Event()
         self._matching = self._publisher.declare_matching_listener(self._on_matching)
         if self._publisher.matching_status.matching:
+            self._was_matched = True
             self._matched.set()
         self._thread = threading.Thread(target=self._drain, name=f"send {key}", daemon=True)
         self._thread.start()
@@ -105,6 +124,9 @@ class ReliableSender:
 
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
         if status.matching:
+            if not self._matched.is_set() and self._was_matched:
+                self._resend.set()  # before `matched`, so the drain thread sees it when it wakes
+            self._was_matched = True
             self._matched.set()
         else:
             self._matched.clear()
@@ -119,6 +141,9 @@ class ReliableSender:
             if self.acked is None or ack.ingested > self.acked or ack.ingested < self.seq - 2 * (self.window or 0):
                 self.acked = ack.ingested  # (a restarted receiver may ack less than before)
                 self._ack_at = time.monotonic()
+                with self._unacked_lock:
+                    while self._unacked and self._unacked[0][0] <= self.acked:
+                        self._unacked.popleft()
             self._credit.notify_all()
 
     def _wait_for_credit(self, timeout: float | None) -> None:
@@ -149,7 +174,7 @@ class ReliableSender:
         msg.t = time.time_ns()
         payload = encode(msg)
         try:
-            self._queue.put(payload, timeout=timeout)
+            self._queue.put((payload, msg.seq + seq_span(msg) - 1), timeout=timeout)
         except queue.Full:
             why = "" if self._matched.is_set() else " (held: no subscriber matches the key; is the receivers' router reachable?)"
             raise Backpressure(f"{self.key}: {self._queue.maxsize} messages still queued after {timeout} s{why}") from None
@@ -195,13 +220,67 @@ class ReliableSender:
         self._matching.undeclare()
         self._publisher.undeclare()
 
+    def _unacked_beyond_ack(self) -> bool:
+        with self._unacked_lock:
+            return bool(self._unacked) and (self.acked is None or self._unacked[-1][0] > self.acked)
+
+    def _recover(self, new: tuple[int, bytes] | None) -> None:
+        """A subscriber matches again after the match was lost: send what is not acked, and ``new`` (the
+        next message, if one is waiting), and nothing after them until the ack covers them."""
+        self._resend.clear()
+        with self._unacked_lock:
+            block = [m for m in self._unacked if self.acked is None or m[0] > self.acked]
+            if new is not None and self.window is not None:
+                self._unacked.append(new)
+        if new is not None:
+            block.append(new)
+        if not block:
+            return
+        if self.window is None:  # no acks to confirm with: give the routes a moment
+            self._abandon.wait(self.settle)
+            for _, payload in block:
+                self._publisher.put(payload)
+            return
+        target, give_up, sent = block[-1][0], time.monotonic() + self.ack_timeout, 0
+        while True:
+            again = [payload for end, payload in block if self.acked is None or end > self.acked]
+            for payload in again:
+                self._publisher.put(payload)
+            sent += len(again)
+            with self._credit:
+                self._credit.wait_for(lambda: self.acked is not None and self.acked >= target, self.rto)
+                covered = self.acked is not None and self.acked >= target
+            if covered or self._abandon.is_set() or not self._matched.is_set():
+                break
+            if time.monotonic() >= give_up:
+                log.warning("%s: no ack covered the %d message(s) sent again after the link came back within "
+                            "%.0f s; going on", self.key, len(block), self.ack_timeout)
+                break
+        self.resent += sent - (new is not None)
+        log.info("%s: a subscriber matches again; %d unacknowledged message(s) sent again%s", self.key,
+                 len(block) - (new is not None), "" if covered else " (not yet acked)")
+
     def _drain(self) -> None:
         get, put, done, matched = self._queue.get, self._publisher.put, self._queue.task_done, self._matched
+        retain = self.window is not None
         while True:
-            payload = get()
             try:
-                if payload is _STOP:
+                item = get(timeout=0.2)
+            except queue.Empty:  # (with nothing unacked, the next message is the one to confirm)
+                if self._resend.is_set() and matched.is_set() and self._unacked_beyond_ack():
+                    try:
+                        self._recover(None)
+                    except Exception as e:  # the session was closed under us
+                        self._error = e
+                        log.error("sender for %s stopped: %s", self.key, e)
+                        return
+                continue
+            try:
+                if item is _STOP:
+                    if self._resend.is_set() and matched.is_set():
+                        self._recover(None)
                     return
+                payload, end = item
                 if not matched.is_set() and not self._abandon.is_set():
                     log.info("%s: no subscriber matches; holding %d message(s) until one does", self.key,
                              self._queue.qsize() + 1)
@@ -210,7 +289,13 @@ class ReliableSender:
                     if not matched.is_set():
                         self.dropped += 1
                         continue
+                if self._resend.is_set():
+                    self._recover((end, payload))
+                    continue
                 put(payload)
+                if retain:
+                    with self._unacked_lock:
+                        self._unacked.append((end, payload))
             except Exception as e:  # the session was closed under us
                 self._error = e
                 log.error("sender for %s stopped: %s", self.key, e)

@@ -170,6 +170,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             counts["policy_version"] = holder.version
             acked = transitions.sender.acked  # the last seq the learner said it holds
             counts["acked"] = -1 if acked is None else acked
+            counts["resent"] = transitions.sender.resent  # sent again after a link came back
             counts["weights_rejected"] = holder.rejected
             counts["weights_decode_errors"] = inbox.decode_errors if inbox is not None else 0
             if test:

@@ -22,7 +22,7 @@ from common.bus import keys
 from common.bus.config import open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
-from common.bus.messages import MessageError, RunConfig, count_transitions, decode
+from common.bus.messages import MessageError, RunConfig, decode, transition_span
 from common.mcaplog.writer import LogWriter
 from services.recorder.settings import RecorderSettings
 
@@ -37,6 +37,9 @@ class Recorder:
         self.lock = threading.Lock()
         self.files: list[Path] = []
         self.per_key: dict[str, int] = defaultdict(int)
+        self.last: dict[str, tuple[int, int]] = {}
+        """(last seq, t) written for each transitions key: a sender's resend after a cut link is skipped."""
+        self.duplicates = 0
         self.messages = 0
         self.bytes = 0
         started = time.time_ns()
@@ -90,12 +93,20 @@ class Recorder:
         payload = sample.payload.to_bytes()
         if "/config/" in key:
             self.on_config(key, payload)
+        span = transition_span(payload) if "/transitions/" in key else None
         with self.lock:
             if self.writer is None:
                 return
+            if span is not None:
+                seq, t, n = span
+                last = self.last.get(key)
+                if last is not None and seq + n - 1 <= last[0] and t <= last[1]:
+                    self.duplicates += n  # sent again (a cut link): the log has it already
+                    return
+                self.last[key] = (seq + n - 1, t)
             self.writer.write(key, payload)
             # transitions keys count transitions (a batch holds many), the way senders and the learner count
-            self.per_key[key] += count_transitions(payload) if "/transitions/" in key else 1
+            self.per_key[key] += (0 if span is None else span[2]) if "/transitions/" in key else 1
             self.messages += 1
             self.bytes += len(payload)
             if self.writer.file_bytes >= self.s.rotate_mb * 1e6:
@@ -139,4 +150,4 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
     log.info("recorder wrote %d messages (%d bytes) to %s", recorder.messages, recorder.bytes,
              ", ".join(map(str, recorder.files)))
     return {"messages": recorder.messages, "bytes": recorder.bytes, "files": [str(p) for p in recorder.files],
-            "per_key": dict(recorder.per_key)}
+            "per_key": dict(recorder.per_key), "duplicates": recorder.duplicates}

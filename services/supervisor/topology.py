@@ -7,13 +7,20 @@ For each compose service with an ``hgcr`` command (the router is replaced by the
   ``HGCR_WORKER`` set to ``<service>-<i>`` per replica (compose derives ids from host names);
 - the replica count is ``deploy.replicas`` (1 by default), or ``--scale SERVICE=N``;
 - services of a profile run only when the profile is asked for, as with ``docker compose --profile``;
-- start order follows ``depends_on``; stop order is its reverse.
+- start order follows ``depends_on``; stop order is its reverse;
+- ``${VAR}``, ``${VAR:-default}``, ``${VAR-default}``, ``${VAR:?message}``, ``${VAR?message}`` and ``$$``
+  in environment values and commands are interpolated from the caller's environment, as
+  ``docker compose`` does, so compose.worker.yaml's ``HGCR_LEARNER_ROUTER=… hgcr up --compose …``
+  means what the same line means to compose; the router service's ``--connect`` endpoints become the
+  embedded router's links (`router_links`).
 """
 
 from __future__ import annotations
 
 import os
+import re
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +44,43 @@ class Proc:
     popen: Any = None
     log_path: Path | None = None
     result: dict[str, Any] = field(default_factory=dict)
+
+
+_VARIABLE = re.compile(r"\$(?:(?P<escaped>\$)|(?P<bare>[A-Za-z_][A-Za-z0-9_]*)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)"
+                       r"(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\})")
+
+
+def interpolate(value: str, environ: Mapping[str, str], where: str = "") -> str:
+    """``value`` with compose's variable substitution from ``environ``; a ``${VAR:?message}`` whose
+    variable is unset (or empty) raises ValueError with the message, as compose refuses to start."""
+
+    def substitute(m: re.Match[str]) -> str:
+        if m["escaped"]:
+            return "$"
+        name = m["bare"] or m["braced"]
+        op, arg = m["op"], m["arg"] or ""
+        got = environ.get(name)
+        missing = got is None or (got == "" and op is not None and op.startswith(":"))
+        if op in (":?", "?") and missing:
+            raise ValueError(f"{where}{name} is not set: {arg or 'required'}")
+        if op in (":-", "-") and missing:
+            return arg
+        return got or ""
+
+    return _VARIABLE.sub(substitute, value)
+
+
+def router_links(compose: dict[str, Any], environ: Mapping[str, str] | None = None) -> list[str]:
+    """The ``--connect`` endpoints of the compose file's router service (a worker host's link to the
+    learner's router), interpolated; none for compose.yaml."""
+    environ = os.environ if environ is None else environ
+    links: list[str] = []
+    for name, svc in compose["services"].items():
+        if not str(svc.get("image", "")).startswith(ROUTER_IMAGE):
+            continue
+        command = [interpolate(str(a), environ, f"service {name}: ") for a in svc.get("command") or []]
+        links += [command[i + 1] for i, a in enumerate(command[:-1]) if a in ("--connect", "-e")]
+    return links
 
 
 def default_compose_file() -> Path:
@@ -83,10 +127,12 @@ def start_order(services: dict[str, dict[str, Any]]) -> list[str]:
 
 def plan(compose: dict[str, Any], *, endpoint: str, out: Path, run: str, scale: dict[str, int] | None = None,
          profiles: tuple[str, ...] = (), env: dict[str, dict[str, str]] | None = None,
-         python: str = sys.executable) -> list[Proc]:
+         python: str = sys.executable, environ: Mapping[str, str] | None = None) -> list[Proc]:
     """The processes of ``compose`` in start order. ``env`` adds variables per service (key ``*``:
-    every service), over the compose file's."""
+    every service), over the compose file's; ``environ`` (default: this process's) is what the compose
+    file's ``${...}`` are interpolated from."""
     scale, env = dict(scale or {}), env or {}
+    environ = os.environ if environ is None else environ
     services = {name: svc for name, svc in compose["services"].items()
                 if not str(svc.get("image", "")).startswith(ROUTER_IMAGE)
                 and (not svc.get("profiles") or set(svc["profiles"]) & set(profiles))}
@@ -101,8 +147,10 @@ def plan(compose: dict[str, Any], *, endpoint: str, out: Path, run: str, scale: 
         command = svc.get("command")
         if not isinstance(command, list) or not command:
             raise ValueError(f"service {name}: `command` must be a list such as [\"actor\"]")
+        where = f"service {name}: "
+        command = [interpolate(str(a), environ, where) for a in command]
         replicas = scale.get(name, (svc.get("deploy") or {}).get("replicas", 1))
-        variables = {str(k): str(v) for k, v in (svc.get("environment") or {}).items()}
+        variables = {str(k): interpolate(str(v), environ, where) for k, v in (svc.get("environment") or {}).items()}
         variables |= env.get("*", {}) | env.get(name, {})
         for i in range(int(replicas)):
             e = {k: v.replace(VOLUME_ROOT, f"{out}/") for k, v in variables.items()}

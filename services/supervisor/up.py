@@ -50,6 +50,9 @@ class UpConfig:
     out: Path = Path("runs/up")
     run: str = "up"
     listen: str = "tcp/127.0.0.1:7447"
+    connect: list[str] | None = None
+    """Other routers the embedded one links to (a worker host's link to the learner's); None: the
+    compose file's router ``--connect`` (compose.worker.yaml's ``HGCR_LEARNER_ROUTER``), none for compose.yaml."""
     seed: int | None = None
     depth: int | None = None
     width: int | None = None
@@ -186,15 +189,23 @@ def _alive(p: Proc, alive: set[str]) -> bool:
     return any(w.rsplit("/", 1)[-1] == p.name for w in alive)
 
 
+def router_links(c: UpConfig) -> list[str]:
+    """What the embedded router links to: ``--connect``, else the compose file's router's."""
+    return list(c.connect) if c.connect is not None else topology.router_links(topology.load(c.compose))
+
+
 def up(c: UpConfig) -> dict[str, Any]:
     procs = plan(c)
+    links = router_links(c)
     c.out.mkdir(parents=True, exist_ok=True)
     logs = c.out / "process-logs"
     logs.mkdir(exist_ok=True)
     services = list(dict.fromkeys(p.service for p in procs))  # in start order
     needed = {d for p in procs for d in p.depends_on}
     """Services others depend on (learner, recorder): the run stops if one of them exits."""
-    router = EmbeddedRouter(c.listen).start()
+    router = EmbeddedRouter(c.listen, connect=links).start()
+    if links:
+        console.log(f"router on {c.listen}, linked to {', '.join(links)}")
     session = open_session(BusSettings(connect=[c.listen]))
     status = MetricsWatcher(session, c.run)
     stop = threading.Event()
