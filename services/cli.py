@@ -266,7 +266,7 @@ def up_cmd(
     except RuntimeError as e:
         error(str(e))
         raise typer.Exit(1) from None
-    console.print(f"logs: {', '.join(result['logs']) or '-'} · checkpoint: {result['checkpoint']} · "
+    console.print(f"logs: {', '.join(result['logs']) or '-'} · checkpoint: {result['checkpoint'] or '-'} · "
                   f"curves: {result.get('curve_png', '-')} · process logs: {result['process_logs']}")
     emit(result, json_out, "up")
 

@@ -270,6 +270,7 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
     for p in procs:
         if p.result.get("source") in keys.SOURCES:
             sent[keys.transitions(c.run, p.result["source"], p.name)] = int(p.result.get("transitions", 0))
+    has_learner = any(p.service == "learner" for p in procs)  # not on a worker host (compose.worker.yaml)
     learner = next((p.result for p in procs if p.service == "learner"), {})
     recorder = next((p.result for p in procs if p.service == "recorder"), {})
     recorded = {k: v for k, v in recorder.get("per_key", {}).items() if "/transitions/" in k}
@@ -280,7 +281,7 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "test_rewards": learner.get("test_rewards", []), "test_final_rewards": learner.get("test_final_rewards", []),
         "missing": learner.get("missing"),
         "decode_errors": learner.get("decode_errors"), "logs": recorder.get("files", []),
-        "checkpoint": str(c.out / "checkpoints" / "learner.pt"),
+        "checkpoint": str(c.out / "checkpoints" / "learner.pt") if has_learner else None,
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
         "process_logs": str(c.out / "process-logs"),
         "results": {p.name: p.result for p in procs if p.service in c.until},
@@ -288,7 +289,7 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "learner_behind": int(learner.get("behind", 0)),
         "learner_updates_per_s": round(float(learner.get("updates_per_s", 0.0)), 1),
     }
-    if result["test_rewards"] or history:
+    if has_learner and (result["test_rewards"] or history):  # a worker host: the learner's host draws them
         title = f"hgcr up · {learner.get('task', c.task or '')} · algo {c.algo or '1'} · {len(sent)} senders"
         result["curve_png"] = str(plot_run(result["test_rewards"], history or [], c.out / "curves.png", title))
     return result
