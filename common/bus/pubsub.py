@@ -59,16 +59,17 @@ class ReliableSender:
     matches again after a lost match, sends those again, and the next new one, and sends nothing newer
     until the receiver's ack covers them, sending them again every ``rto`` s until it does (up to
     ``ack_timeout``; ``resent`` counts them). The receiver gets them in order and skips what it already
-    holds by ``seq`` (the learner, the recorder), so a cut link loses nothing. A sender without acks
-    (episodes) can only wait ``settle`` s after the match before it sends what it holds.
+    holds by ``seq`` (the learner, the recorder), so a cut link loses nothing. A sender that has never
+    had an ack (no learner: a recorder alone), or has no window (episodes), sends at once and cannot
+    tell; the receiver's seq check reports what it misses.
     """
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
                  priority: zenoh.Priority = zenoh.Priority.DATA, window: int | None = None,
-                 ack_timeout: float = 10.0, rto: float = 2.0, settle: float = 1.0) -> None:
+                 ack_timeout: float = 10.0, rto: float = 2.0) -> None:
         self.key = key
         self.seq = 0
-        self.window, self.ack_timeout, self.rto, self.settle = window, ack_timeout, rto, settle
+        self.window, self.ack_timeout, self.rto = window, ack_timeout, rto
         self.acked: int | None = None
         self.window_lapses = 0
         """How often ``put`` went ahead without credit because the ack had not advanced for ack_timeout s."""
@@ -236,10 +237,10 @@ class ReliableSender:
             block.append(new)
         if not block:
             return
-        if self.window is None:  # no acks to confirm with: give the routes a moment
-            self._abandon.wait(self.settle)
+        if self.window is None or self.acked is None:  # no acks to confirm with
             for _, payload in block:
                 self._publisher.put(payload)
+            self.resent += len(block) - (new is not None)
             return
         target, give_up, sent = block[-1][0], time.monotonic() + self.ack_timeout, 0
         while True:
