@@ -93,7 +93,8 @@ class Recorder:
         payload = sample.payload.to_bytes()
         if "/config/" in key:
             self.on_config(key, payload)
-        span = transition_span(payload) if "/transitions/" in key else None
+        transitions = "/transitions/" in key
+        span = transition_span(payload) if transitions else None
         with self.lock:
             if self.writer is None:
                 return
@@ -106,7 +107,7 @@ class Recorder:
                 self.last[key] = (seq + n - 1, t)
             self.writer.write(key, payload)
             # transitions keys count transitions (a batch holds many), the way senders and the learner count
-            self.per_key[key] += (0 if span is None else span[2]) if "/transitions/" in key else 1
+            self.per_key[key] += (0 if span is None else span[2]) if transitions else 1
             self.messages += 1
             self.bytes += len(payload)
             if self.writer.file_bytes >= self.s.rotate_mb * 1e6:
