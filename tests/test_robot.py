@@ -58,14 +58,17 @@ def test_a_grip_that_closes_on_nothing_is_retried_2_mm_lower(env):
 
 
 def test_stop_halts_a_running_move(env):
-    """The gateway's stop: the latch the motion looks at between moves, and stopL for the move running."""
+    """The gateway's stop: the latch the motion looks at between moves, and stopL for the move running.
+    The moves are slow (1 cm/s: the action takes 16.9 s of wall time, 3.4 s at 5 cm/s) so that the
+    stop lands while one runs even when this thread is scheduled late (at 5 cm/s a fresh-clone run
+    once saw the action end, ok, 3.3 s after it started, before the stop was sent)."""
     state, _ = env.reset(seed=0)
     driver = SimDriver(env.world)
     corner = env.endpoints(state)[0]
     place = np.array([-0.37, 0.1, 0.0])
     out, stop = {}, threading.Event()
     worker = threading.Thread(target=lambda: out.update(r=grasp_place(
-        driver, corner, place, MotionConfig(speed=0.05), should_stop=stop.is_set)))
+        driver, corner, place, MotionConfig(speed=0.01), should_stop=stop.is_set)))
     worker.start()
     time.sleep(0.3)
     t0 = time.monotonic()
