@@ -243,14 +243,13 @@ class ReliableSender:
             self.resent += len(block) - (new is not None)
             return
         target, give_up, sent = block[-1][0], time.monotonic() + self.ack_timeout, 0
-        while True:
-            again = [payload for end, payload in block if self.acked is None or end > self.acked]
+        while True:  # (acked is set from here on: acks never unset it)
+            again = [payload for end, payload in block if end > self.acked]
             for payload in again:
                 self._publisher.put(payload)
             sent += len(again)
             with self._credit:
-                self._credit.wait_for(lambda: self.acked is not None and self.acked >= target, self.rto)
-                covered = self.acked is not None and self.acked >= target
+                covered = self._credit.wait_for(lambda: self.acked >= target, self.rto)
             if covered or self._abandon.is_set() or not self._matched.is_set():
                 break
             if time.monotonic() >= give_up:
@@ -267,16 +266,13 @@ class ReliableSender:
         while True:
             try:
                 item = get(timeout=0.2)
-            except queue.Empty:  # (with nothing unacked, the next message is the one to confirm)
-                if self._resend.is_set() and matched.is_set() and self._unacked_beyond_ack():
-                    try:
-                        self._recover(None)
-                    except Exception as e:  # the session was closed under us
-                        self._error = e
-                        log.error("sender for %s stopped: %s", self.key, e)
-                        return
-                continue
+            except queue.Empty:
+                item = None
             try:
+                if item is None:  # idle (with nothing unacked, the next message is the one to confirm)
+                    if self._resend.is_set() and matched.is_set() and self._unacked_beyond_ack():
+                        self._recover(None)
+                    continue
                 if item is _STOP:
                     if self._resend.is_set() and matched.is_set():
                         self._recover(None)
@@ -302,7 +298,8 @@ class ReliableSender:
                 log.error("sender for %s stopped: %s", self.key, e)
                 return
             finally:
-                done()
+                if item is not None:
+                    done()
 
 
 class BatchingSender:

@@ -70,13 +70,17 @@ def interpolate(value: str, environ: Mapping[str, str], where: str = "") -> str:
     return _VARIABLE.sub(substitute, value)
 
 
+def _is_router(svc: dict[str, Any]) -> bool:
+    return str(svc.get("image", "")).startswith(ROUTER_IMAGE)
+
+
 def router_links(compose: dict[str, Any], environ: Mapping[str, str] | None = None) -> list[str]:
     """The ``--connect`` endpoints of the compose file's router service (a worker host's link to the
     learner's router), interpolated; none for compose.yaml."""
     environ = os.environ if environ is None else environ
     links: list[str] = []
     for name, svc in compose["services"].items():
-        if not str(svc.get("image", "")).startswith(ROUTER_IMAGE):
+        if not _is_router(svc):
             continue
         command = [interpolate(str(a), environ, f"service {name}: ") for a in svc.get("command") or []]
         links += [command[i + 1] for i, a in enumerate(command[:-1]) if a in ("--connect", "-e")]
@@ -134,7 +138,7 @@ def plan(compose: dict[str, Any], *, endpoint: str, out: Path, run: str, scale: 
     scale, env = dict(scale or {}), env or {}
     environ = os.environ if environ is None else environ
     services = {name: svc for name, svc in compose["services"].items()
-                if not str(svc.get("image", "")).startswith(ROUTER_IMAGE)
+                if not _is_router(svc)
                 and (not svc.get("profiles") or set(svc["profiles"]) & set(profiles))}
     unknown = sorted(set(scale) - set(services))
     if unknown:
