@@ -18,10 +18,10 @@ from common.sim.oracle import oracle_action
 from common.sim.world import ClothWorld, SimConfig
 
 
-def test_urdf_matches_the_dh_table():
+def test_urdf_matches_the_dh_table(tmp_path):
     client = p.connect(p.DIRECT)
     try:
-        body = p.loadURDF(str(ur5e.write_urdf()), useFixedBase=True, physicsClientId=client)
+        body = p.loadURDF(str(ur5e.write_urdf(tmp_path)), useFixedBase=True, physicsClientId=client)
         flange = [j for j in range(p.getNumJoints(body, physicsClientId=client))
                   if p.getJointInfo(body, j, physicsClientId=client)[12] == b"flange"][0]
         rng = np.random.default_rng(0)

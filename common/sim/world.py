@@ -9,10 +9,12 @@ the arm cannot reach is refused before anything moves.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import math
 import os
+import shutil
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -46,8 +48,11 @@ def _stdout_to_stderr():
 
 @lru_cache(maxsize=1)
 def _assets() -> str:
-    """One folder per process for the generated URDF and OBJ files, made on first use."""
-    return tempfile.mkdtemp(prefix="hgcr-sim-")
+    """One folder per process for the generated URDF and OBJ files, made on first use and removed at
+    exit (every worker process makes one: thousands of them piled up in /tmp otherwise)."""
+    folder = tempfile.mkdtemp(prefix="hgcr-sim-")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return folder
 
 
 @lru_cache(maxsize=1)

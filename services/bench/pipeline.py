@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -322,6 +323,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             watcher.close()
             metrics.close()
             session.close()
+    shutil.rmtree(tmp, ignore_errors=True)  # logs and MCAP files (40-60 MB) matter only when a step failed
     received = sum(results[0].get("received_per_sender", {}).values())
     lat_arr = np.array(lat) if lat else np.array([np.nan])
     return {
