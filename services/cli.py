@@ -30,6 +30,8 @@ experiment = typer.Typer(help="The paper's experiments: a grid of training runs 
 app.add_typer(experiment, name="experiment")
 
 TASK_HELP = "diagonal-fold, axis-fold or flatten"
+STATE_SOURCE_HELP = ("s_t from the simulator's mesh (ground truth) or from the camera pipeline on the simulated "
+                     "camera's frames (what the real cell's policy sees; docs/perception.md)")
 
 
 @app.callback()
@@ -174,6 +176,7 @@ def train_cmd(
                                    "htsk.NAME=VALUE for the grasp selector)."),
     config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters (the learner "
                                        "service reads the same; HGCR_* variables and --set override it)."),
+    state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 1 in one process against the cloth env; tests after pre-training blocks and epochs."""
@@ -182,6 +185,7 @@ def train_cmd(
 
     _check_task(task)
     _check_mode(mode)
+    _check_state_source(state_source)
     try:
         v = variant(algo)
     except ValueError as e:
@@ -195,7 +199,7 @@ def train_cmd(
     try:
         result = trainer.run(str(v.code), task, mode, demos, demo_episodes, seed, epochs, out,
                              pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
-                             pretrain_test_every=pretrain_test_every)
+                             pretrain_test_every=pretrain_test_every, state_source=state_source)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -474,6 +478,7 @@ def nmpc_collect(
                                     "(default: the task's)."),
     overshoot: float | None = typer.Option(None, min=0.0, max=0.1, help="Carry p_p this far (m) beyond the "
                                            "predicted x*_{t+1} (default: the task's)."),
+    state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
@@ -482,13 +487,15 @@ def nmpc_collect(
     from services.commands import collect as nmpctools
 
     _check_task(task)
+    _check_state_source(state_source)
     if flatten_target not in FLATTEN_TARGETS:
         raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
                                  param_hint="--flatten-target")
     if held is not None and held not in HELD_RULES:
         raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
     emit(nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
-                           flatten_target=flatten_target, held=held, overshoot=overshoot), json_out, "nmpc collect")
+                           flatten_target=flatten_target, held=held, overshoot=overshoot,
+                           state_source=state_source), json_out, "nmpc collect")
 
 
 @app.command("recorder", **SERVICE)
@@ -504,6 +511,11 @@ def _check_task(task: str) -> None:
 
     if task not in TASKS:
         raise typer.BadParameter(f"unknown task {task!r}; expected {TASK_HELP}", param_hint="--task")
+
+
+def _check_state_source(state_source: str) -> None:
+    if state_source not in ("mesh", "camera"):
+        raise typer.BadParameter(f"{state_source!r} is not mesh or camera", param_hint="--state-source")
 
 
 def _check_mode(mode: str) -> None:

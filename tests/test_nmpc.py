@@ -262,3 +262,35 @@ def test_collect_writes_the_kept_episodes_and_reports_the_dataset_table(tmp_path
     meta = reader.metadata["dataset"]
     config = json.loads(meta["demo_config"])
     assert meta["task"] == "diagonal-fold" and config["held"] == "still-half" and config["model"]["dt"] == 0.015
+
+
+@pytest.mark.slow
+def test_collect_and_train_can_take_the_state_from_the_camera_pipeline(tmp_path):
+    """A policy for the real cell should learn from the states its camera pipeline gives: with
+    `--state-source camera` the dataset holds the perceived s_t, and training acts on perceived states."""
+    from common.mcaplog.dataset import read_transitions
+    from common.sim.env import ClothEnv
+
+    out = tmp_path / "nmpc-camera.mcap"
+    proc = subprocess.run([PYTHON, "-m", "services.cli", "nmpc", "collect", "--task", "diagonal-fold", "--episodes", "2",
+                           "--state-source", "camera", "--out", str(out), "--json"], cwd=REPO, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["state_source"] == "camera" and result["written"] >= 1
+    first = next(t for _, t in read_transitions(out) if t.step == 0)
+    env = ClothEnv("diagonal-fold", state_source="camera")
+    try:
+        perceived, info = env.reset(seed=int(first.episode.rsplit("-", 1)[1]))
+    finally:
+        env.close()
+    np.testing.assert_array_equal(first.state, perceived)  # the camera's state, not the mesh's
+    assert np.abs(info["state_mesh"] - perceived).max() > 1e-4
+    run = tmp_path / "train"
+    proc = subprocess.run([PYTHON, "-m", "services.cli", "train", "--task", "diagonal-fold", "--demos", str(out),
+                           "--demo-episodes", "1", "--epochs", "0", "--pretrain-rounds", "1", "--test-episodes", "1",
+                           "--state-source", "camera", "--out", str(run), "--json"], cwd=REPO, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    trained = json.loads((run / "result.json").read_text())
+    assert trained["state_source"] == "camera" and all(np.isfinite(trained["test_rewards"]))

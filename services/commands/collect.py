@@ -31,9 +31,12 @@ def _stats(xs: list[float], digits: int = 4) -> dict[str, float | None]:
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
             run: str = "nmpc", flatten_target: str = "shape", held: str | None = None,
-            overshoot: float | None = None) -> dict[str, Any]:
+            overshoot: float | None = None, state_source: str = "mesh") -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
-    ``held`` and ``overshoot`` override the task's `DemoConfig` (the settings docs/nmpc.md compares)."""
+    ``held`` and ``overshoot`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
+    ``state_source`` "camera" records s_t as the camera pipeline perceives it (the state a policy
+    meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
+    itself still reads the mesh."""
     from common.mcaplog.dataset import DatasetWriter
 
     base = DemoConfig.for_task(task)
@@ -41,7 +44,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
                                      flatten_target=flatten_target),
                   max_steps=max_steps, r_ts=r_ts, held=held or base.held,
                   overshoot=base.overshoot if overshoot is None else overshoot)
-    env = ClothEnv(task, "simple", max_actions=max_steps)
+    env = ClothEnv(task, "simple", max_actions=max_steps, state_source=state_source)
     kept: list[DemoEpisode] = []
     finals: list[float] = []
     failures: Counter[str] = Counter()
@@ -73,7 +76,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     if out is not None:
         writer = DatasetWriter(out, run=run, source="demo", worker=f"nmpc-{seed}", metadata={
             "task": task, "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "nmpc",
-            "horizon": str(cfg.nmpc.horizon), "demo_config": json.dumps(asdict(cfg))})
+            "state_source": state_source, "horizon": str(cfg.nmpc.horizon), "demo_config": json.dumps(asdict(cfg))})
         try:
             for result in chosen:
                 for tr in result.transitions:
@@ -95,5 +98,5 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
         "failures": dict(failures),
         "solves": len(solve_s), "solve_s_median": solve["median"], "solve_s_p90": solve["p90"],
         "solve_s_max": solve["max"], "ipopt_iterations_median": float(np.median(iterations)) if iterations else None,
-        "horizon": cfg.nmpc.horizon, "out": str(out) if out else None,
+        "horizon": cfg.nmpc.horizon, "state_source": state_source, "out": str(out) if out else None,
     }

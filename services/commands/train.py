@@ -85,12 +85,15 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
 
 def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
-        test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5) -> dict[str, Any]:
+        test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5,
+        state_source: str = "mesh") -> dict[str, Any]:
+    """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
+    pipeline perceives (the real cell's), "mesh" on the simulator's ground truth."""
     torch.set_num_threads(1)
     config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
-    env, test_env = ClothEnv(task, mode), ClothEnv(task, mode)
+    env, test_env = (ClothEnv(task, mode, state_source=state_source) for _ in range(2))
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(), config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
                         updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
@@ -125,7 +128,7 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
                schedule.pretrain_rounds)
     result = {
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
-        "demo_episodes": demo_episodes, "epochs": epochs, "schedule": asdict(schedule),
+        "demo_episodes": demo_episodes, "epochs": epochs, "state_source": state_source, "schedule": asdict(schedule),
         "demos": str(demos), "test_rounds": [t.round for t in lg.tests],
         "test_rewards": [round(m, 3) for m in means],
         "test_rewards_all": [[round(r, 3) for r in t.returns] for t in lg.tests],
