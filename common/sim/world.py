@@ -50,8 +50,13 @@ def _stdout_to_stderr():
 def _assets() -> str:
     """One folder per process for the generated URDF and OBJ files, made on first use and removed at
     exit (every worker process makes one: thousands of them piled up in /tmp otherwise)."""
-    folder = tempfile.mkdtemp(prefix="hgcr-sim-")
-    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    folder, owner = tempfile.mkdtemp(prefix="hgcr-sim-"), os.getpid()
+
+    def remove() -> None:  # only in the process that made it: a forked child shares the folder
+        if os.getpid() == owner:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    atexit.register(remove)
     return folder
 
 
