@@ -64,7 +64,8 @@ class PersonDemonstrator:
       the cloth is turned anticlockwise (edge p1→p2 at a positive angle), else the second;
     - axis fold: the far edge (p1, p4) onto the near one (p2, p3), or the near edge onto the far one,
       whichever keeps the folded half nearer the table's centre (by the cloth's offset along x);
-    - flattening: the oracle's rule (the grasp already follows the cloth's state).
+    - flattening: the oracle's rule, whose grasp follows the whole mesh; the 28-d state does not show
+      it (docs/training.md, "What limits flattening").
     The choice is made on the episode's first state and kept; every placement gets N(0, σ²) per axis
     on the table (σ = ``place_sigma``).
     """
