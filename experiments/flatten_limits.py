@@ -62,6 +62,7 @@ def rule_action(env: ClothEnv, state: np.ndarray, identities: bool, over: float 
 
 @app.command()
 def rule(episodes: int = 48, seed: int = 0, identities: bool = False, over: float | None = None) -> None:
+    """Flatten by a rule on the 28-d state (--identities: and the octagon points' cloth nodes)."""
     env = ClothEnv("flatten", "simple")
     finals, totals, fs, steps = [], [], [], []
     for k in range(episodes):
@@ -80,6 +81,7 @@ def rule(episodes: int = 48, seed: int = 0, identities: bool = False, over: floa
 
 @app.command()
 def stability(sigma: float = 0.002, seeds: str = "6,123,142,188,95,12,42,116", repeats: int = 3) -> None:
+    """Re-solve the NMPC's first action with its particles moved by noise: does the grasp change?"""
     from common.nmpc.demo import DemoConfig, Demonstrator
 
     env = ClothEnv("flatten", "simple", max_actions=15)
@@ -120,6 +122,7 @@ class MeshStateEnv(ClothEnv):
 @app.command("mesh-state")
 def mesh_state(demos: str = "docs/results/paper-scaled/demos/flatten-nmpc.mcap", episodes: int = 100,
                epochs: int = 1) -> None:
+    """Train HGCR-DDPG from NMPC demonstrations replayed with the whole mesh in the state."""
     import torch
 
     from common.algo.hgcr import HGCRDDPG
