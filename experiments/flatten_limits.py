@@ -28,11 +28,11 @@ import typer
 from common.sim import cloth, geometry
 from common.sim.env import ClothEnv
 from common.sim.oracle import _fit_rigid
+from common.tasks import CLOTH_SIDE_M
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-SIDE = 0.24
 THETA = np.arange(8) * np.pi / 4
-FLAT_SUPPORT = 0.5 * SIDE * (np.abs(np.cos(THETA)) + np.abs(np.sin(THETA)))
+FLAT_SUPPORT = 0.5 * CLOTH_SIDE_M * (np.abs(np.cos(THETA)) + np.abs(np.sin(THETA)))
 """h(θ) of the flat square at the start pose in the octagon's eight directions."""
 
 

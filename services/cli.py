@@ -514,7 +514,9 @@ def _check_task(task: str) -> None:
 
 
 def _check_state_source(state_source: str) -> None:
-    if state_source not in ("mesh", "camera"):
+    from common.sim.env import STATE_SOURCES
+
+    if state_source not in STATE_SOURCES:
         raise typer.BadParameter(f"{state_source!r} is not mesh or camera", param_hint="--state-source")
 
 

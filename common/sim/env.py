@@ -31,6 +31,9 @@ from common.tasks import DELTA_MAX, MODES, task_spec, workspace_box
 
 log = logging.getLogger(__name__)
 
+STATE_SOURCES = ("mesh", "camera")
+"""Where s_t comes from: the mesh's ground truth, or the camera pipeline on the simulated camera."""
+
 class ClothEnv(gym.Env):
     """One cloth task in one PyBullet world. See the module docstring for spaces."""
 
@@ -47,7 +50,7 @@ class ClothEnv(gym.Env):
         (docs/sim.md says why); False gives the literal 't_m actions always'."""
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
-        if state_source not in ("mesh", "camera"):
+        if state_source not in STATE_SOURCES:
             raise ValueError("state_source must be 'mesh' (ground truth) or 'camera'")
         self.task, self.mode, self.t_z = task, mode, float(t_z)
         self.t_max = self.spec_task.max_actions(mode) if max_actions is None else int(max_actions)
