@@ -63,16 +63,14 @@ def rule_action(env: ClothEnv, state: np.ndarray, identities: bool, over: float 
 @app.command()
 def rule(episodes: int = 48, seed: int = 0, identities: bool = False, over: float | None = None) -> None:
     """Flatten by a rule on the 28-d state (--identities: and the octagon points' cloth nodes)."""
+    from common.sim.rollout import run_episode
+
     env = ClothEnv("flatten", "simple")
-    finals, totals, fs, steps = [], [], [], []
-    for k in range(episodes):
-        state, _ = env.reset(seed=seed + k)
-        total, done, trunc, n = 0.0, False, False, 0
-        while not (done or trunc):
-            state, r, done, trunc, info = env.step(rule_action(env, state, identities, over))
-            total, n = total + r, n + 1
-        finals.append(r), totals.append(total), fs.append(info["f_t"]), steps.append(n)
+    runs = [run_episode(env, lambda e, s, t: rule_action(e, s, identities, over), f"rule-{seed + k}", seed=seed + k)
+            for k in range(episodes)]
     env.close()
+    finals = [r.transitions[-1].reward for r in runs]
+    totals, fs, steps = [r.summary.ret for r in runs], [r.summary.f_t for r in runs], [r.summary.steps for r in runs]
     print(json.dumps({"rule": "identities" if identities else "state", "episodes": episodes, "seed": seed,
                       "final": [round(float(np.mean(finals)), 1), round(float(np.std(finals)), 1)],
                       "total": [round(float(np.mean(totals)), 1), round(float(np.std(totals)), 1)],
