@@ -6,6 +6,12 @@ ENV PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1 \
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 WORKDIR /app
 
+# A C compiler: the learner's network kernel (common/algo/stack_kernel.c) is compiled for the CPU it
+# runs on at first use (about a second); without one the learner falls back to slower PyTorch ops.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends gcc libc6-dev \
+ && rm -rf /var/lib/apt/lists/*
+
 # Dependencies in their own layers, before the code: an edit to the code reuses them.
 # The CPU build of torch first, so the project's `torch>=2.3` does not pull a CUDA build.
 ARG TORCH="torch==2.13.0"

@@ -162,6 +162,7 @@ class HGCRDDPG:
             self.grasp_opt = torch.optim.Adam(self.grasp_net.parameters(), lr=c.grasp_lr, fused=True)
         self.mean = np.zeros(state_dim, np.float32)
         self.std = np.ones(state_dim, np.float32)
+        self._eye = torch.eye(endpoints)  # one-hot rows by indexing: F.one_hot's checks cost more than the update's products
         self.updates = 0
         self.version = 0
 
@@ -216,8 +217,11 @@ class HGCRDDPG:
 
     def policy(self, s: torch.Tensor, p_g: torch.Tensor, target: bool = False) -> torch.Tensor:
         """μ(s, p_g) (or μ' with ``target``), in [−1, 1]⁶."""
-        net = self.actor_target if target else self.actor
-        return torch.tanh(net(self._actor_in(s, p_g)[None])[0])
+        return self._mu(self._actor_in(s, p_g), target)
+
+    def _mu(self, mu_in: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """μ (or μ') on its input rows, (s, onehot(p_g)) for CPL and s otherwise."""
+        return torch.tanh((self.actor_target if target else self.actor)(mu_in)[0])
 
     def act(self, state: np.ndarray, explore: bool = True) -> dict[str, Any]:
         """An env action {p_g, delta, p_p} for one state; ``explore`` adds N(0, σ²) to μ's output."""
@@ -238,12 +242,16 @@ class HGCRDDPG:
         c = self.cfg
         noise = (torch.randn(2 * n, 6, generator=self.generator) * c.target_noise).clamp(
             -c.target_noise_clip, c.target_noise_clip)
+        s, s_next = self.norm(batch.state), self.norm(nxt)
+        p_g, p_g_next = torch.as_tensor(batch.p_g), torch.as_tensor(self.select_grasp(nxt))
+        # the inputs every pass of the update shares, built once: (s, onehot(p_g)) and μ's input
+        sg, sg_next = torch.cat([s, self._eye[p_g]], -1), torch.cat([s_next, self._eye[p_g_next]], -1)
         return {
-            "s": self.norm(batch.state), "p_g": torch.as_tensor(batch.p_g), "b": torch.as_tensor(batch.b),
+            "s": s, "p_g": p_g, "b": torch.as_tensor(batch.b), "sg": sg, "sg_next": sg_next,
+            "mu_in": sg if self.variant.cpl else s, "mu_in_next": sg_next if self.variant.cpl else s_next,
             "r": torch.as_tensor(batch.r), "done": torch.as_tensor(batch.done, dtype=torch.float32),
             "r_n": torch.as_tensor(batch.r_n), "done_n": torch.as_tensor(batch.done_n, dtype=torch.float32),
-            "gamma_n": torch.as_tensor(batch.gamma_n), "s_next": self.norm(nxt),
-            "p_g_next": torch.as_tensor(self.select_grasp(nxt)), "noise": noise,
+            "gamma_n": torch.as_tensor(batch.gamma_n), "s_next": s_next, "p_g_next": p_g_next, "noise": noise,
             "demo": torch.as_tensor(batch.demo), "grasp": torch.as_tensor(batch.grasp),
             "weight": torch.as_tensor(batch.weight),
         }
@@ -259,15 +267,14 @@ class HGCRDDPG:
         lambda_diff = c.reward_scale * c.lambda_diff if (pretrain and self.variant.gabc) else 0.0
         with torch.no_grad():
             # w' = (H(s'), μ'(s', H(s'))) for s_{i+1} and s_{i+n} in one pass; min over Q'_1, Q'_2
-            b_next = (self.policy(t["s_next"], t["p_g_next"], target=True) + t["noise"]).clamp(-1, 1)
-            x_next = self.critic_in(t["s_next"], t["p_g_next"], b_next)
-            q_next = self.critic_target(x_next.expand(2, -1, -1)).squeeze(-1).min(dim=0).values
+            b_next = (self._mu(t["mu_in_next"], target=True) + t["noise"]).clamp(-1, 1)
+            q_next = self.critic_target(torch.cat([t["sg_next"], b_next], -1)).squeeze(-1).min(dim=0).values
             y_1s = td_target(c.reward_scale * t["r"], c.gamma, t["done"], q_next[:n])
             y_ns = td_target(c.reward_scale * t["r_n"], t["gamma_n"], t["done_n"], q_next[n:])
-            w = self.policy(t["s"], t["p_g"]) if b_pi is None else b_pi.detach()  # w_i = (p_g,i, μ(s_i, p_g,i))
+            w = self._mu(t["mu_in"]) if b_pi is None else b_pi.detach()  # w_i = (p_g,i, μ(s_i, p_g,i))
         # Q_j(s_i, a_i) and Q_j(s_i, w_i) for both critics in one pass: shape (2 critics, 2n)
-        x = torch.cat([self.critic_in(t["s"], t["p_g"], t["b"]), self.critic_in(t["s"], t["p_g"], w)])
-        q = self.critic(x.expand(2, -1, -1)).squeeze(-1)
+        x = torch.cat([torch.cat([t["sg"], t["b"]], -1), torch.cat([t["sg"], w], -1)])
+        q = self.critic(x).squeeze(-1)
         q_a, q_w = q[:, :n], q[:, n:]
         l_1s = (t["weight"] * (q_a - y_1s) ** 2).mean(dim=1).sum()
         l_ns = (t["weight"] * (q_a - y_ns) ** 2).mean(dim=1).sum()
@@ -280,8 +287,8 @@ class HGCRDDPG:
                    b_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """−Q_1(s, (p_g, μ(s, p_g))) + λ_bc · Q-filtered BC; returns (loss, L_bc)."""
         if b_pi is None:
-            b_pi = self.policy(t["s"], t["p_g"])
-        q = self.critic(self.critic_in(t["s"], t["p_g"], b_pi).expand(2, -1, -1))[0].squeeze(-1)
+            b_pi = self._mu(t["mu_in"])
+        q = self.critic(torch.cat([t["sg"], b_pi], -1))[0].squeeze(-1)
         l_bc = bc_loss(b_pi, t["b"], bc_mask)
         return -q.mean() + self.cfg.reward_scale * self.cfg.lambda_bc * l_bc, l_bc
 
@@ -301,7 +308,7 @@ class HGCRDDPG:
         actor_step = self.updates % self.cfg.policy_delay == 0
         # μ(s_i, p_g,i) once: w_i of the critic loss (detached) and the actor's action (the actor
         # does not change between the two)
-        b_pi = self.policy(t["s"], t["p_g"]) if actor_step else None
+        b_pi = self._mu(t["mu_in"]) if actor_step else None
         out = self.critic_losses(t, pretrain, b_pi)
         self.critic_opt.zero_grad(set_to_none=True)
         out.critic.backward()

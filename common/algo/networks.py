@@ -15,6 +15,8 @@ import math
 import torch
 from torch import nn
 
+from common.algo import stack_kernel
+
 
 def _he_(weight: torch.Tensor, fan_in: int, gain: float = math.sqrt(2.0)) -> None:
     with torch.no_grad():
@@ -76,8 +78,19 @@ class EnsembleMLP(nn.Module):
         return [self.b_in, *self.b_h.unbind(0), self.b_out]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _StackForward.apply(x, self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out,
-                                   self._hidden_views())
+        """x (E, B, in), or (B, in) for the same input to every member → (E, B, out).
+
+        The compiled kernel (`common.algo.stack_kernel`) does the whole stack in one call where it
+        is available; a pass that needs no gradient skips autograd and keeps no activations."""
+        params = (self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out)
+        lib = stack_kernel.load()
+        if lib is not None and stack_kernel.usable(x, self.w_h):
+            if torch.is_grad_enabled() and (x.requires_grad or self.w_h.requires_grad):
+                return _KernelStack.apply(x, *params, lib)
+            return stack_kernel.forward(lib, x, *(p.detach() for p in params), keep_acts=False)[0]
+        if x.dim() == 2:
+            x = x.expand(self.members, -1, -1)
+        return _StackForward.apply(x, *params, self._hidden_views())
 
     def _hidden_views(self) -> tuple[tuple[torch.Tensor, ...], ...]:
         """The hidden layers' weights, biases and transposed weights as per-layer views, made once:
@@ -161,8 +174,29 @@ def fuse_adam_state(saved: dict, depth: int) -> dict:
     return {"state": {i: v for i, v in state.items() if v}, "param_groups": groups}
 
 
+class _KernelStack(torch.autograd.Function):
+    """The stack's forward and backward as one call each of the compiled kernel."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
+                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, lib) -> torch.Tensor:
+        x = x.detach().contiguous()
+        y, acts = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True)
+        ctx.save_for_backward(x, w_in, w_h, w_out, acts)  # (weights saved: autograd checks they were not changed since)
+        ctx.lib = lib
+        return y
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        x, w_in, w_h, w_out, acts = ctx.saved_tensors
+        need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:7])
+        return (*stack_kernel.backward(ctx.lib, g, x, w_in.detach(), w_h.detach(), w_out.detach(), acts,
+                                       need_x, need_w), None)
+
+
 class _StackForward(torch.autograd.Function):
-    """Forward and backward of a ReLU stack of batched affine layers, written out by hand.
+    """Forward and backward of a ReLU stack of batched affine layers, written out by hand (the
+    PyTorch ops: where the kernel is not available, or for float64 and GPU tensors).
 
     Autograd's per-layer bookkeeping (graph nodes, gradient accumulation) costs more than the
     16-unit matrix products themselves; one Function for the whole stack keeps only the products,

@@ -1,0 +1,208 @@
+/* The paper's ReLU stacks (input layer, `depth` hidden layers of `width` units, linear output layer),
+ * forward and backward for E members at once, in one call each.
+ *
+ * Why C: a 16-unit layer at batch 64-128 is a few thousand multiply-adds, less work than one PyTorch
+ * op's dispatch; MKL's batched products and autograd cost 3-5 us per layer and op, this loop a few
+ * hundred nanoseconds (docs/benchmarks.md, "Learner update"). Python calls it through ctypes
+ * (common/algo/stack_kernel.py), which compiles it on first use and falls back to the PyTorch ops
+ * when it cannot.
+ *
+ * Layout (float32, C-contiguous, the fused storage of common.algo.networks.EnsembleMLP):
+ *   x (E, B, n_in); w_in (E, n_in, W); b_in (E, 1, W); w_h (L, E, W, W); b_h (L, E, 1, W);
+ *   w_out (E, W, n_out); b_out (E, 1, n_out); acts (L + 1, E, B, W): each hidden layer's output
+ *   after its ReLU (acts[0] is the input layer's); y (E, B, n_out). W is a multiple of 16.
+ * Rows of 16 floats are GCC/Clang vectors: the compiler maps them onto the machine's SIMD registers.
+ */
+#include <string.h>
+#include <stddef.h>
+
+typedef float vf __attribute__((vector_size(64), aligned(4)));  /* 16 floats, unaligned access ok */
+typedef int vi __attribute__((vector_size(64), aligned(4)));
+static inline __attribute__((always_inline)) vf keep_pos(vf a, vf h) { const vf z = {0}; return (vf)((vi)a & (vi)(h > z)); }
+#define RELU(a) keep_pos((a), (a))
+#define LD(p) (*(const vf *)(p))
+#define ST(p, v) (*(vf *)(p) = (v))
+
+/* y = relu?(x @ w + bias) for one member; x (B, n_in) any n_in, w (n_in, 16*nv), y (B, 16*nv) */
+static inline __attribute__((always_inline)) void dense_v(int B, int n_in, int nv, const float *x,
+        const float *w, const float *bias, float *y, int relu) {
+    const int n = 16 * nv;
+    for (int b = 0; b < B; b++) {
+        vf acc[nv];
+        for (int v = 0; v < nv; v++) acc[v] = LD(bias + 16 * v);
+        const float *xb = x + (size_t)b * n_in;
+        for (int k = 0; k < n_in; k++) {
+            const float xv = xb[k];
+            const float *wk = w + (size_t)k * n;
+            for (int v = 0; v < nv; v++) acc[v] += xv * LD(wk + 16 * v);
+        }
+        for (int v = 0; v < nv; v++) {
+            vf a = acc[v];
+            if (relu) a = RELU(a);
+            ST(y + (size_t)b * n + 16 * v, a);
+        }
+    }
+}
+
+/* the 16 -> 16 layer, four rows at a time */
+static inline __attribute__((always_inline)) void dense16(int B, const float *x, const float *w,
+        const float *bias, float *y) {
+    vf wr[16];
+    for (int k = 0; k < 16; k++) wr[k] = LD(w + 16 * k);
+    const vf bv = LD(bias);
+    int b = 0;
+    for (; b + 4 <= B; b += 4) {
+        vf a0 = bv, a1 = bv, a2 = bv, a3 = bv;
+        const float *x0 = x + (size_t)b * 16;
+        for (int k = 0; k < 16; k++) {
+            a0 += x0[k] * wr[k]; a1 += x0[16 + k] * wr[k]; a2 += x0[32 + k] * wr[k]; a3 += x0[48 + k] * wr[k];
+        }
+        float *y0 = y + (size_t)b * 16;
+        ST(y0, RELU(a0)); ST(y0 + 16, RELU(a1));
+        ST(y0 + 32, RELU(a2)); ST(y0 + 48, RELU(a3));
+    }
+    for (; b < B; b++) {
+        vf a = bv;
+        for (int k = 0; k < 16; k++) a += x[(size_t)b * 16 + k] * wr[k];
+        ST(y + (size_t)b * 16, RELU(a));
+    }
+}
+
+/* y = x @ w + bias, small n_out (output layer): x (B, n), w (n, n_out) */
+static void dense_out(int B, int n, int n_out, const float *x, const float *w, const float *bias, float *y) {
+    for (int b = 0; b < B; b++)
+        for (int j = 0; j < n_out; j++) {
+            float s = bias[j];
+            for (int k = 0; k < n; k++) s += x[(size_t)b * n + k] * w[(size_t)k * n_out + j];
+            y[(size_t)b * n_out + j] = s;
+        }
+}
+
+/* acts NULL (no gradient wanted): two scratch buffers of B * W floats take turns instead, so a
+ * target network's pass keeps no 50-layer record that would push the learner's data out of cache.
+ * x_stride: floats between the members' inputs (B * n_in; 0 when every member reads the same x). */
+void stack_forward(int E, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x,
+                   const float *w_in, const float *b_in, const float *w_h, const float *b_h,
+                   const float *w_out, const float *b_out, float *acts, float *y, float *scratch) {
+    const size_t act = (size_t)B * W;
+    const int nv = W / 16;
+    for (int e = 0; e < E; e++) {
+#define OUT(l) (acts ? acts + ((size_t)(l) * E + e) * act : scratch + ((l) & 1) * act)
+        const float *xe = x + (size_t)e * x_stride;
+        if (nv == 1) dense_v(B, n_in, 1, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), 1);
+        else dense_v(B, n_in, nv, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), 1);
+        for (int l = 0; l < L; l++) {
+            const float *w = w_h + ((size_t)l * E + e) * W * W, *bb = b_h + ((size_t)l * E + e) * W;
+            if (nv == 1) dense16(B, OUT(l), w, bb, OUT(l + 1)); else dense_v(B, W, nv, OUT(l), w, bb, OUT(l + 1), 1);
+        }
+        dense_out(B, W, n_out, OUT(L), w_out + (size_t)e * W * n_out, b_out + (size_t)e * n_out, y + (size_t)e * B * n_out);
+#undef OUT
+    }
+}
+
+/* gw = h^T d, gb = sum_b d; h (B, n_in), d (B, 16*nv) */
+static inline __attribute__((always_inline)) void grad_w_v(int B, int n_in, int nv, const float *h,
+        const float *d, float *gw, float *gb) {
+    const int n = 16 * nv;
+    memset(gw, 0, sizeof(float) * (size_t)n_in * n);
+    memset(gb, 0, sizeof(float) * n);
+    for (int b = 0; b < B; b++) {
+        const float *hb = h + (size_t)b * n_in, *db = d + (size_t)b * n;
+        for (int v = 0; v < nv; v++) {
+            const vf dv = LD(db + 16 * v);
+            ST(gb + 16 * v, LD(gb + 16 * v) + dv);
+            for (int k = 0; k < n_in; k++) ST(gw + (size_t)k * n + 16 * v, LD(gw + (size_t)k * n + 16 * v) + hb[k] * dv);
+        }
+    }
+}
+static inline __attribute__((always_inline)) void grad_w16(int B, const float *h, const float *d, float *gw, float *gb) {
+    vf g[16] = {{0}}; vf s = {0};
+    for (int b = 0; b < B; b++) {
+        const vf dv = LD(d + (size_t)b * 16);
+        const float *hb = h + (size_t)b * 16;
+        s += dv;
+        for (int k = 0; k < 16; k++) g[k] += hb[k] * dv;
+    }
+    for (int k = 0; k < 16; k++) ST(gw + 16 * k, g[k]);
+    ST(gb, s);
+}
+
+/* dx = mask(h) * (d @ w^T); w (n_in, n_out) with n_out = 16*nv rows... generic scalar-dot form */
+static void grad_x_gen(int B, int n_in, int n_out, const float *d, const float *w, const float *h, float *dx) {
+    for (int b = 0; b < B; b++)
+        for (int k = 0; k < n_in; k++) {
+            float s = 0.f;
+            if (h && h[(size_t)b * n_in + k] <= 0.f) { dx[(size_t)b * n_in + k] = 0.f; continue; }
+            for (int j = 0; j < n_out; j++) s += d[(size_t)b * n_out + j] * w[(size_t)k * n_out + j];
+            dx[(size_t)b * n_in + k] = s;
+        }
+}
+/* the 16 -> 16 layer: dx[b,:] = mask(h[b,:]) * sum_j d[b,j] w[:,j] (w^T rows, four rows at a time) */
+static inline __attribute__((always_inline)) void grad_x16(int B, const float *d, const float *w, const float *h, float *dx) {
+    vf wt[16];
+    for (int j = 0; j < 16; j++) for (int k = 0; k < 16; k++) wt[j][k] = w[16 * k + j];
+    const vf zero = {0};
+    int b = 0;
+    for (; b + 4 <= B; b += 4) {
+        vf a0 = zero, a1 = zero, a2 = zero, a3 = zero;
+        const float *d0 = d + (size_t)b * 16;
+        for (int j = 0; j < 16; j++) {
+            a0 += d0[j] * wt[j]; a1 += d0[16 + j] * wt[j]; a2 += d0[32 + j] * wt[j]; a3 += d0[48 + j] * wt[j];
+        }
+        const float *h0 = h + (size_t)b * 16; float *o = dx + (size_t)b * 16;
+        ST(o, keep_pos(a0, LD(h0))); ST(o + 16, keep_pos(a1, LD(h0 + 16)));
+        ST(o + 32, keep_pos(a2, LD(h0 + 32))); ST(o + 48, keep_pos(a3, LD(h0 + 48)));
+    }
+    for (; b < B; b++) {
+        vf a = zero;
+        for (int j = 0; j < 16; j++) a += d[(size_t)b * 16 + j] * wt[j];
+        ST(dx + (size_t)b * 16, keep_pos(a, LD(h + (size_t)b * 16)));
+    }
+}
+/* the output layer's input gradient: dx[b,:] = mask(h) * sum_j d[b,j] w[:, j], w (16*nv, n_out) */
+static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, const float *h, float *dx) {
+    for (int b = 0; b < B; b++) {
+        for (int k = 0; k < n; k++) {
+            float s = 0.f;
+            for (int j = 0; j < n_out; j++) s += d[(size_t)b * n_out + j] * w[(size_t)k * n_out + j];
+            dx[(size_t)b * n + k] = h[(size_t)b * n + k] > 0.f ? s : 0.f;
+        }
+    }
+}
+
+void stack_backward(int E, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x, const float *w_in,
+                    const float *w_h, const float *w_out, const float *acts, const float *g, int need_x,
+                    int need_w, float *gx, float *gw_in, float *gb_in, float *gw_h, float *gb_h,
+                    float *gw_out, float *gb_out, float *scratch) {
+    const size_t act = (size_t)B * W;
+    const int nv = W / 16;
+    float *d0 = scratch, *d1 = scratch + act;
+    for (int e = 0; e < E; e++) {
+        const float *ge = g + (size_t)e * B * n_out;
+        const float *hl = acts + ((size_t)L * E + e) * act;
+        if (need_w) {  /* output layer: gw_out = h^T g (n_out small: scalar) */
+            float *gw = gw_out + (size_t)e * W * n_out, *gb = gb_out + (size_t)e * n_out;
+            memset(gw, 0, sizeof(float) * W * n_out); memset(gb, 0, sizeof(float) * n_out);
+            for (int b = 0; b < B; b++) for (int j = 0; j < n_out; j++) {
+                const float gv = ge[(size_t)b * n_out + j];
+                gb[j] += gv;
+                for (int k = 0; k < W; k++) gw[(size_t)k * n_out + j] += hl[(size_t)b * W + k] * gv;
+            }
+        }
+        grad_x_out(B, W, n_out, ge, w_out + (size_t)e * W * n_out, hl, d0);
+        for (int l = L - 1; l >= 0; l--) {
+            const float *h = acts + ((size_t)l * E + e) * act, *w = w_h + ((size_t)l * E + e) * W * W;
+            if (need_w) {
+                float *gw = gw_h + ((size_t)l * E + e) * W * W, *gb = gb_h + ((size_t)l * E + e) * W;
+                if (nv == 1) grad_w16(B, h, d0, gw, gb); else grad_w_v(B, W, nv, h, d0, gw, gb);
+            }
+            if (nv == 1) grad_x16(B, d0, w, h, d1); else grad_x_gen(B, W, W, d0, w, h, d1);
+            float *t = d0; d0 = d1; d1 = t;
+        }
+        if (need_w) {
+            if (nv == 1) grad_w_v(B, n_in, 1, x + (size_t)e * x_stride, d0, gw_in + (size_t)e * n_in * W, gb_in + (size_t)e * W);
+            else grad_w_v(B, n_in, nv, x + (size_t)e * x_stride, d0, gw_in + (size_t)e * n_in * W, gb_in + (size_t)e * W);
+        }
+        if (need_x) grad_x_gen(B, n_in, W, d0, w_in + (size_t)e * n_in * W, NULL, gx + (size_t)e * B * n_in);
+    }
+}

@@ -1,0 +1,166 @@
+"""The ReLU stack as one compiled call (``stack_kernel.c``), built on first use, with a fallback.
+
+A 16-unit layer is less arithmetic than one PyTorch op's dispatch, so the learner's update was
+bound by op count, not by work (docs/benchmarks.md, "Learner update"). The C loop does a stack's
+forward or backward for every member in one call: the source is compiled with the machine's C
+compiler (``$CC``, else ``cc``) into a cache folder keyed by the source, the flags and the CPU, and
+loaded with ctypes. Where there is no compiler, the build fails or ``HGCR_STACK_KERNEL=off``,
+:func:`load` returns None once with a log line and the PyTorch ops are used instead (same results
+to float32 rounding; a test checks both).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("stack_kernel.c")
+FLAGS = ("-O3", "-march=native", "-std=gnu11", "-shared", "-fPIC")
+PORTABLE_FLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC")  # compilers without -march=native
+
+_lib: ctypes.CDLL | None = None
+_tried = False
+
+
+def enabled() -> bool:
+    """False when ``HGCR_STACK_KERNEL`` is off / 0 / false (the PyTorch path everywhere)."""
+    return os.environ.get("HGCR_STACK_KERNEL", "auto").strip().lower() not in ("off", "0", "false", "no")
+
+
+def cache_dir() -> Path:
+    """``$HGCR_CACHE_DIR``, else ``$XDG_CACHE_HOME/hgcr``, else ``~/.cache/hgcr``."""
+    if os.environ.get("HGCR_CACHE_DIR"):
+        return Path(os.environ["HGCR_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hgcr"
+
+
+def _cpu_identity() -> str:
+    """What -march=native depends on: a library built for one CPU may not run on another."""
+    ident = platform.machine() + platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features", "model name")):
+                ident += line
+    except OSError:
+        pass
+    return ident
+
+
+def _build(cc: str, flags: tuple[str, ...], out: Path) -> None:
+    """Compile into a temporary file beside ``out`` and rename it: processes building at the same
+    time never load a half-written library."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        subprocess.run([cc, *flags, "-o", tmp, str(SOURCE)], check=True, capture_output=True, text=True,
+                       timeout=120)
+        os.replace(tmp, out)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def _compile() -> ctypes.CDLL:
+    cc = os.environ.get("CC", "cc")
+    if shutil.which(cc) is None:
+        raise RuntimeError(f"no C compiler `{cc}` on PATH (set CC, or install gcc)")
+    source = SOURCE.read_bytes()
+    errors = []
+    for flags in (FLAGS, PORTABLE_FLAGS):
+        key = hashlib.sha256(source + " ".join((cc, *flags)).encode() + _cpu_identity().encode()).hexdigest()[:16]
+        path = cache_dir() / f"stack_kernel-{key}.so"
+        if not path.exists():
+            try:
+                try:
+                    _build(cc, flags, path)
+                except PermissionError:  # a read-only home: the temporary folder of this user
+                    path = Path(tempfile.gettempdir()) / f"hgcr-cache-{os.getuid()}" / path.name
+                    if not path.exists():
+                        _build(cc, flags, path)
+            except subprocess.CalledProcessError as e:
+                errors.append(f"{' '.join(flags)}: {e.stderr.strip()[-300:]}")
+                continue
+        lib = ctypes.CDLL(str(path))
+        i, p = ctypes.c_int, ctypes.c_void_p
+        lib.stack_forward.argtypes = [i] * 6 + [ctypes.c_long] + [p] * 10
+        lib.stack_forward.restype = None
+        lib.stack_backward.argtypes = [i] * 6 + [ctypes.c_long] + [p] * 6 + [i, i] + [p] * 8
+        lib.stack_backward.restype = None
+        return lib
+    raise RuntimeError("the C compiler failed: " + " | ".join(errors))
+
+
+def load() -> ctypes.CDLL | None:
+    """The compiled kernel, or None (logged once) where it cannot be built or is switched off."""
+    global _lib, _tried
+    if not _tried:
+        _tried = True
+        if not enabled():
+            log.info("stack kernel off (HGCR_STACK_KERNEL): PyTorch ops for the networks")
+        else:
+            try:
+                _lib = _compile()
+            except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+                log.warning("stack kernel unavailable, using PyTorch ops (slower updates): %s", e)
+    return _lib if enabled() else None
+
+
+def usable(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether the kernel can take this input and stack: float32 on the CPU, widths in rows of 16."""
+    return (x.dtype == weight.dtype == torch.float32 and x.device.type == weight.device.type == "cpu"
+            and weight.shape[-1] % 16 == 0)
+
+
+def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
+            b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor,
+            keep_acts: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(y, acts) of the stack (fused storage, contiguous) for x (E, B, n_in), or (B, n_in) read by
+    every member; acts (L + 1, E, B, W) is what backward needs, None unless ``keep_acts``."""
+    depth, e, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
+    n_out = w_out.shape[2]
+    x = x.detach().contiguous()
+    b, n_in = x.shape[-2], x.shape[-1]
+    acts = torch.empty(depth + 1, e, b, width) if keep_acts else None
+    y = torch.empty(e, b, n_out)
+    scratch = None if keep_acts else torch.empty(2 * b * width)
+    lib.stack_forward(e, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
+                      w_in.data_ptr(), b_in.data_ptr(), w_h.data_ptr(), b_h.data_ptr(), w_out.data_ptr(),
+                      b_out.data_ptr(), 0 if acts is None else acts.data_ptr(), y.data_ptr(),
+                      0 if scratch is None else scratch.data_ptr())
+    return y, acts
+
+
+def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_h: torch.Tensor,
+             w_out: torch.Tensor, acts: torch.Tensor, need_x: bool, need_w: bool) -> tuple[torch.Tensor | None, ...]:
+    """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out) for the output gradient g (E, B, n_out) of
+    :func:`forward`'s x and acts; entries not asked for are None (gx summed over members when they
+    shared x)."""
+    depth, e, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
+    n_out = w_out.shape[2]
+    b, n_in = x.shape[-2], x.shape[-1]
+    g = g.contiguous()
+    gx = torch.empty(e, b, n_in) if need_x else None
+    if need_w:
+        grads = (torch.empty(e, n_in, width), torch.empty(e, 1, width), torch.empty(depth, e, width, width),
+                 torch.empty(depth, e, 1, width), torch.empty(e, width, n_out), torch.empty(e, 1, n_out))
+    else:
+        grads = (None,) * 6
+    scratch = torch.empty(2 * b * width)
+    ptrs = [0 if t is None else t.data_ptr() for t in (gx, *grads)]
+    lib.stack_backward(e, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
+                       w_in.data_ptr(), w_h.data_ptr(), w_out.data_ptr(), acts.data_ptr(), g.data_ptr(),
+                       int(need_x), int(need_w), *ptrs, scratch.data_ptr())
+    if gx is not None and x.dim() == 2:
+        gx = gx.sum(dim=0)
+    return (gx, *grads)

@@ -1,0 +1,91 @@
+"""The compiled stack kernel against the PyTorch ops it replaces, its build and its fallback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from common.algo import stack_kernel
+from common.algo.networks import EnsembleMLP
+
+ROOT = Path(__file__).resolve().parents[1]
+
+needs_kernel = pytest.mark.skipif(stack_kernel.load() is None, reason="no C compiler for the stack kernel")
+
+
+def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, monkeypatch) -> list[torch.Tensor]:
+    monkeypatch.setenv("HGCR_STACK_KERNEL", "auto" if kernel else "off")
+    net.zero_grad(set_to_none=True)
+    x = x.detach().clone().requires_grad_(True)
+    y = net(x)
+    y.backward(g)
+    return [y.detach(), x.grad, *(p.grad for p in net.parameters())]
+
+
+@needs_kernel
+@pytest.mark.parametrize("members, rows, n_in, width, n_out, shared", [
+    (2, 128, 40, 16, 1, False),   # the twin critics on (s, a) and (s, w)
+    (2, 64, 40, 16, 1, True),     # the critics on one input (targets, the actor's step)
+    (1, 37, 34, 16, 6, False),    # μ at an odd batch (rows not a multiple of four)
+    (3, 9, 5, 32, 3, False),      # wider layers: two vectors per row
+])
+def test_the_kernel_computes_what_the_pytorch_ops_compute(monkeypatch, members, rows, n_in, width, n_out, shared):
+    torch.manual_seed(0)
+    net = EnsembleMLP(members, n_in, n_out, width, depth=12)
+    x = torch.randn(rows, n_in) if shared else torch.randn(members, rows, n_in)
+    g = torch.randn(members, rows, n_out)
+    ref = _grads(net, x, g, kernel=False, monkeypatch=monkeypatch)
+    got = _grads(net, x, g, kernel=True, monkeypatch=monkeypatch)
+    names = ["y", "x", "w_in", "b_in", "w_h", "b_h", "w_out", "b_out"]
+    for name, a, b in zip(names, ref, got):
+        assert a.shape == b.shape, name
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * float(a.abs().max())), name
+
+
+@needs_kernel
+def test_a_frozen_stack_gives_only_its_input_gradient_and_no_grad_passes_keep_nothing(monkeypatch):
+    monkeypatch.setenv("HGCR_STACK_KERNEL", "auto")
+    torch.manual_seed(1)
+    net = EnsembleMLP(2, 10, 1, 16, depth=6)
+    for p in net.parameters():
+        p.requires_grad_(False)
+    x = torch.randn(2, 8, 10, requires_grad=True)
+    net(x).sum().backward()
+    assert x.grad is not None and all(p.grad is None for p in net.parameters())
+    with torch.no_grad():
+        y = net(x)
+    assert y.grad_fn is None
+    monkeypatch.setenv("HGCR_STACK_KERNEL", "off")
+    with torch.no_grad():
+        assert torch.allclose(y, net(x), atol=1e-6)
+
+
+def _python(code: str, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, **env})
+
+
+def test_the_kernel_is_built_once_into_its_cache_and_missing_compilers_fall_back(tmp_path):
+    probe = ("import logging; logging.basicConfig(level=logging.INFO)\n"
+             "import torch; from common.algo import stack_kernel; from common.algo.networks import EnsembleMLP\n"
+             "print('kernel', stack_kernel.load() is not None)\n"
+             "print('y', float(EnsembleMLP(2, 5, 1, 16, 4)(torch.ones(2, 3, 5)).sum()))")
+    if subprocess.run(["sh", "-c", "command -v cc"], capture_output=True).returncode == 0:
+        first = _python(probe, HGCR_CACHE_DIR=str(tmp_path))
+        assert "kernel True" in first.stdout, first.stderr
+        built = sorted(tmp_path.glob("stack_kernel-*.so"))
+        assert len(built) == 1 and not list(tmp_path.glob("*.tmp*"))
+        stamp = built[0].stat().st_mtime_ns
+        again = _python(probe, HGCR_CACHE_DIR=str(tmp_path))
+        assert "kernel True" in again.stdout and built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
+    missing = _python(probe, HGCR_CACHE_DIR=str(tmp_path / "other"), CC="/nonexistent/cc")
+    assert missing.returncode == 0, missing.stderr
+    assert "kernel False" in missing.stdout and "y " in missing.stdout
+    assert "stack kernel unavailable" in missing.stderr and "/nonexistent/cc" in missing.stderr
+    off = _python(probe, HGCR_STACK_KERNEL="off", HGCR_CACHE_DIR=str(tmp_path / "off"))
+    assert "kernel False" in off.stdout and not (tmp_path / "off").exists()
