@@ -33,6 +33,7 @@ def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, mon
     (2, 64, 40, 16, 1, True),     # the critics on one input (targets, the actor's step)
     (1, 37, 34, 16, 6, False),    # μ at an odd batch (rows not a multiple of four)
     (3, 9, 5, 32, 3, False),      # wider layers: two vectors per row
+    (1, 37, 34, 16, 6, True),     # one member reading a 2-D input
 ])
 def test_the_kernel_computes_what_the_pytorch_ops_compute(monkeypatch, members, rows, n_in, width, n_out, shared):
     torch.manual_seed(0)
@@ -89,3 +90,31 @@ def test_the_kernel_is_built_once_into_its_cache_and_missing_compilers_fall_back
     assert "stack kernel unavailable" in missing.stderr and "/nonexistent/cc" in missing.stderr
     off = _python(probe, HGCR_STACK_KERNEL="off", HGCR_CACHE_DIR=str(tmp_path / "off"))
     assert "kernel False" in off.stdout and not (tmp_path / "off").exists()
+
+
+@pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
+@pytest.mark.parametrize("shared", [False, True])
+def test_a_recorded_pass_back_propagates_what_autograd_computes(monkeypatch, kernel, shared):
+    """`record` + `backprop` (the update's path, outside autograd) against autograd through
+    `forward`, on both backends; a pass of the first member alone gives that member's input gradient."""
+    monkeypatch.setenv("HGCR_STACK_KERNEL", "auto" if kernel else "off")
+    torch.manual_seed(2)
+    net = EnsembleMLP(2, 9, 3, 16, depth=5)
+    x = torch.randn(12, 9) if shared else torch.randn(2, 12, 9)
+    g = torch.randn(2, 12, 3)
+    xa = x.clone().requires_grad_(True)
+    y = net(xa)
+    y.backward(g)
+    y_rec, rec = net.record(x)
+    gx, grads = net.backprop(rec, g, need_x=True, need_w=True)
+    assert torch.allclose(y_rec, y.detach(), atol=1e-6) and torch.allclose(gx, xa.grad, atol=1e-5)
+    for p, grad in zip(net.parameters(), grads):
+        assert torch.allclose(grad, p.grad, rtol=1e-4, atol=1e-6)
+    xa.grad = None
+    (net(xa)[0] * g[0]).sum().backward()
+    y1, rec1 = net.record(x, members=1)
+    gx1, none = net.backprop(rec1, g[:1], need_x=True, need_w=False)
+    assert y1.shape == (1, 12, 3) and torch.allclose(y1[0], y[0].detach(), atol=1e-6) and none is None
+    assert torch.allclose(gx1 if shared else gx1[0], xa.grad if shared else xa.grad[0], atol=1e-5)
+    with pytest.raises(ValueError, match="every member"):
+        net.backprop(rec1, g[:1], need_x=False, need_w=True)

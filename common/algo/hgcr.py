@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import copy
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -107,6 +107,10 @@ class Losses:
     grasp_ce: torch.Tensor | None = None
     q: torch.Tensor | None = None
     """Mean Q_1(s_i, a_i) of the batch, in the critic's (scaled) units."""
+    grad_q: torch.Tensor | None = field(default=None, repr=False)
+    """∂L_Critic/∂Q for Q_j(s_i, a_i) then Q_j(s_i, w_i): (2 critics, 2n, 1)."""
+    record: Any = field(default=None, repr=False)
+    """The critics' recorded pass that ``grad_q`` goes back through (`EnsembleMLP.record`)."""
 
 
 def td_target(r: torch.Tensor, discount: torch.Tensor | float, done: torch.Tensor,
@@ -246,13 +250,23 @@ class HGCRDDPG:
         p_g, p_g_next = torch.as_tensor(batch.p_g), torch.as_tensor(self.select_grasp(nxt))
         # the inputs every pass of the update shares, built once: (s, onehot(p_g)) and μ's input
         sg, sg_next = torch.cat([s, self._eye[p_g]], -1), torch.cat([s_next, self._eye[p_g_next]], -1)
+        b = torch.as_tensor(batch.b)
+        # the 1-step and n-step targets side by side (2n): rewards in critic units, discounts, ends,
+        # and each squared error's weight in λ_1step L_1s + λ_nstep L_ns (PER weight / batch)
+        r_1n = np.concatenate([batch.r, batch.r_n]).astype(np.float32) * np.float32(c.reward_scale)
+        gamma_1n = np.concatenate([np.full(n, c.gamma, np.float32), batch.gamma_n]).astype(np.float32)
+        done_1n = np.concatenate([batch.done, batch.done_n]).astype(np.float32)
+        td_coef = np.concatenate([c.lambda_1step * batch.weight, c.lambda_nstep * batch.weight]).astype(np.float32) / n
         return {
-            "s": s, "p_g": p_g, "b": torch.as_tensor(batch.b), "sg": sg, "sg_next": sg_next,
+            "s": s, "p_g": p_g, "b": b, "sg": sg, "sg_next": sg_next, "sgb": torch.cat([sg, b], -1),
+            "r_1n": torch.from_numpy(r_1n), "gamma_1n": torch.from_numpy(gamma_1n),
+            "done_1n": torch.from_numpy(done_1n), "td_coef": torch.from_numpy(td_coef),
             "mu_in": sg if self.variant.cpl else s, "mu_in_next": sg_next if self.variant.cpl else s_next,
             "r": torch.as_tensor(batch.r), "done": torch.as_tensor(batch.done, dtype=torch.float32),
             "r_n": torch.as_tensor(batch.r_n), "done_n": torch.as_tensor(batch.done_n, dtype=torch.float32),
             "gamma_n": torch.as_tensor(batch.gamma_n), "s_next": s_next, "p_g_next": p_g_next, "noise": noise,
             "demo": torch.as_tensor(batch.demo), "grasp": torch.as_tensor(batch.grasp),
+            "demo_w": torch.from_numpy((batch.demo / max(int(batch.demo.sum()), 1)).astype(np.float32)),
             "weight": torch.as_tensor(batch.weight),
         }
 
@@ -261,36 +275,62 @@ class HGCRDDPG:
 
     def critic_losses(self, t: dict[str, torch.Tensor], pretrain: bool,
                       b_pi: torch.Tensor | None = None) -> Losses:
-        """L_Critic; ``b_pi`` = μ(s_i, p_g,i) if the caller already has it (the actor step reuses it)."""
+        """L_Critic and, written out beside each term, its gradient with respect to the critics'
+        outputs (``Losses.grad_q``, with the recorded pass it goes back through): the update
+        back-propagates it without autograd, whose engine costs more than these networks' arithmetic.
+        ``b_pi`` = μ(s_i, p_g,i) if the caller already has it (the actor step reuses it)."""
         c, n = self.cfg, len(t["r"])
         # λ_diff in reward units on the scaled Q̃_diff (module docstring: units)
         lambda_diff = c.reward_scale * c.lambda_diff if (pretrain and self.variant.gabc) else 0.0
+        margin = c.reward_scale * c.q_margin
         with torch.no_grad():
             # w' = (H(s'), μ'(s', H(s'))) for s_{i+1} and s_{i+n} in one pass; min over Q'_1, Q'_2
             b_next = (self._mu(t["mu_in_next"], target=True) + t["noise"]).clamp(-1, 1)
             q_next = self.critic_target(torch.cat([t["sg_next"], b_next], -1)).squeeze(-1).min(dim=0).values
-            y_1s = td_target(c.reward_scale * t["r"], c.gamma, t["done"], q_next[:n])
-            y_ns = td_target(c.reward_scale * t["r_n"], t["gamma_n"], t["done_n"], q_next[n:])
+            y = td_target(t["r_1n"], t["gamma_1n"], t["done_1n"], q_next)  # [y_1s, y_ns]
             w = self._mu(t["mu_in"]) if b_pi is None else b_pi.detach()  # w_i = (p_g,i, μ(s_i, p_g,i))
-        # Q_j(s_i, a_i) and Q_j(s_i, w_i) for both critics in one pass: shape (2 critics, 2n)
-        x = torch.cat([torch.cat([t["sg"], t["b"]], -1), torch.cat([t["sg"], w], -1)])
-        q = self.critic(x).squeeze(-1)
-        q_a, q_w = q[:, :n], q[:, n:]
-        l_1s = (t["weight"] * (q_a - y_1s) ** 2).mean(dim=1).sum()
-        l_ns = (t["weight"] * (q_a - y_ns) ** 2).mean(dim=1).sum()
-        l_diff = q_diff(q_a, q_w, t["demo"], c.reward_scale * c.q_margin)
-        critic = c.lambda_1step * l_1s + c.lambda_nstep * l_ns + lambda_diff * l_diff
-        td = (q_a.detach() - y_1s).abs().mean(dim=0)
-        return Losses(l_1s, l_ns, l_diff, critic, td, bc_filter(q_a[0], q_w[0], t["demo"]), q=q_a[0].detach().mean())
+            # Q_j(s_i, a_i) and Q_j(s_i, w_i) for both critics in one pass: shape (2 critics, 2n)
+            q, record = self.critic.record(torch.cat([t["sgb"], torch.cat([t["sg"], w], -1)]))
+            q = q.squeeze(-1)
+            q_a, q_w = q[:, :n], q[:, n:]
+            # λ_1step L_1s + λ_nstep L_ns: each critic's Q(s_i, a_i) against [y_1s, y_ns], PER-weighted
+            err = q_a.repeat(1, 2) - y
+            l_td = (err.square() * t["td_coef"]).sum()
+            g_a = 2 * (err * t["td_coef"]).view(2, 2, n).sum(dim=1)  # ∂/∂Q_j(s_i, a_i)
+            # GABC's Q_diff: its hinge is active where Q(s_i, a_i) − Q(s_i, w_i) < margin, on demonstrations
+            l_diff = q_diff(q_a, q_w, t["demo"], margin)
+            g_diff = lambda_diff * (margin - (q_a - q_w) > 0) * t["demo_w"]  # −∂/∂Q(s_i, a_i) = ∂/∂Q(s_i, w_i)
+            grad_q = torch.cat([g_a - g_diff, g_diff], dim=1).unsqueeze(-1)
+            sq = err.square() * t["weight"].repeat(2) / n  # the terms apart, for the logs
+            l_1s, l_ns = sq[:, :n].sum(), sq[:, n:].sum()
+            td = err[:, :n].abs().mean(dim=0)
+        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"]),
+                      q=q_a[0].mean(), grad_q=grad_q, record=record)
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
                    b_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """−Q_1(s, (p_g, μ(s, p_g))) + λ_bc · Q-filtered BC; returns (loss, L_bc)."""
-        if b_pi is None:
-            b_pi = self._mu(t["mu_in"])
-        q = self.critic(torch.cat([t["sg"], b_pi], -1))[0].squeeze(-1)
-        l_bc = bc_loss(b_pi, t["b"], bc_mask)
-        return -q.mean() + self.cfg.reward_scale * self.cfg.lambda_bc * l_bc, l_bc
+        return self._actor_terms(t, bc_mask, self._mu(t["mu_in"]) if b_pi is None else b_pi)[:2]
+
+    def _actor_terms(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor, b_pi: torch.Tensor):
+        with torch.no_grad():
+            q, record = self.critic.record(torch.cat([t["sg"], b_pi], -1), members=1)  # Q_1 alone
+            l_bc = bc_loss(b_pi, t["b"], bc_mask)
+            return -q[0].mean() + self.cfg.reward_scale * self.cfg.lambda_bc * l_bc, l_bc, record
+
+    def _actor_step(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor, b_pi: torch.Tensor,
+                    mu_record) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's loss and step: ∂L/∂b back through Q_1's action input and the BC term, then
+        through tanh and μ (the critics only pass the gradient on)."""
+        loss, l_bc, q_record = self._actor_terms(t, bc_mask, b_pi)
+        n, c = len(b_pi), self.cfg
+        g_q = torch.full((1, n, 1), -1.0 / n)  # ∂(−mean Q_1)/∂Q_1
+        gx, _ = self.critic.backprop(q_record, g_q, need_x=True, need_w=False)
+        g_b = gx[:, -6:] + (2 * c.reward_scale * c.lambda_bc / n) * bc_mask.unsqueeze(1) * (b_pi - t["b"])
+        _, grads = self.actor.backprop(mu_record, (g_b * (1 - b_pi.square())).unsqueeze(0), need_x=False, need_w=True)
+        self.actor.set_grads(grads)
+        self.actor_opt.step()
+        return loss, l_bc
 
     def grasp_loss(self, t: dict[str, torch.Tensor]) -> torch.Tensor:
         """Cross-entropy of the neural grasp head on the batch's D_grasp samples (Rainbow-DDPG)."""
@@ -306,22 +346,19 @@ class HGCRDDPG:
     def update_from_tensors(self, t: dict[str, torch.Tensor], pretrain: bool = False) -> Losses:
         self.updates += 1
         actor_step = self.updates % self.cfg.policy_delay == 0
-        # μ(s_i, p_g,i) once: w_i of the critic loss (detached) and the actor's action (the actor
-        # does not change between the two)
-        b_pi = self._mu(t["mu_in"]) if actor_step else None
+        # μ(s_i, p_g,i) once: w_i of the critic loss and the actor's action (the actor does not
+        # change between the two)
+        b_pi = mu_record = None
+        if actor_step:
+            pre, mu_record = self.actor.record(t["mu_in"])
+            b_pi = torch.tanh(pre[0])
         out = self.critic_losses(t, pretrain, b_pi)
-        self.critic_opt.zero_grad(set_to_none=True)
-        out.critic.backward()
+        _, grads = self.critic.backprop(out.record, out.grad_q, need_x=False, need_w=True)
+        out.record = out.grad_q = None
+        self.critic.set_grads(grads)
         self.critic_opt.step()
         if actor_step:
-            for p in self.critic.parameters():
-                p.requires_grad_(False)
-            out.actor, out.l_bc = self.actor_loss(t, out.bc_mask, b_pi)
-            self.actor_opt.zero_grad(set_to_none=True)
-            out.actor.backward()
-            self.actor_opt.step()
-            for p in self.critic.parameters():
-                p.requires_grad_(True)
+            out.actor, out.l_bc = self._actor_step(t, out.bc_mask, b_pi, mu_record)
             if self.cfg.target_update == "update":
                 soft_update(self.actor_target, self.actor, self.cfg.tau)
         if self.grasp_net is not None and bool(t["grasp"].any()):

@@ -10,7 +10,10 @@ shrinks by a constant factor per layer and the output is constant in the input.
 
 from __future__ import annotations
 
+import ctypes
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -82,7 +85,7 @@ class EnsembleMLP(nn.Module):
 
         The compiled kernel (`common.algo.stack_kernel`) does the whole stack in one call where it
         is available; a pass that needs no gradient skips autograd and keeps no activations."""
-        params = (self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out)
+        params = self._params()
         lib = stack_kernel.load()
         if lib is not None and stack_kernel.usable(x, self.w_h):
             if torch.is_grad_enabled() and (x.requires_grad or self.w_h.requires_grad):
@@ -91,6 +94,57 @@ class EnsembleMLP(nn.Module):
         if x.dim() == 2:
             x = x.expand(self.members, -1, -1)
         return _StackForward.apply(x, *params, self._hidden_views())
+
+    def record(self, x: torch.Tensor, members: int | None = None) -> tuple[torch.Tensor, "Pass"]:
+        """A pass outside autograd that keeps what :meth:`backprop` needs: for updates that write out
+        their losses' gradient instead of recording a graph (autograd's engine and its per-node
+        bookkeeping cost more than these networks' arithmetic). x as for :meth:`forward`; with
+        ``members`` only the first that many members are evaluated (y is (members, B, out))."""
+        m = self.members if members is None else members
+        if not 1 <= m <= self.members:
+            raise ValueError(f"members must be 1..{self.members}, not {members}")
+        params = [p.detach() for p in self._params()]
+        lib = stack_kernel.load()
+        if lib is not None and stack_kernel.usable(x, self.w_h):
+            x = x.detach().contiguous()
+            y, acts = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m)
+            return y, Pass(x, acts, lib, m)
+        views = self._hidden_views()
+        if m < self.members:
+            params = [p[:m] if i not in (2, 3) else p[:, :m] for i, p in enumerate(params)]
+            views = tuple(tuple(v[:m] for v in vs) for vs in views)
+        with torch.no_grad():
+            y, acts = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], params, views)
+        return y, Pass(x.detach(), acts, None, m)
+
+    def backprop(self, p: "Pass", g: torch.Tensor, need_x: bool,
+                 need_w: bool) -> tuple[torch.Tensor | None, tuple[torch.Tensor, ...] | None]:
+        """(∂L/∂x, ∂L/∂ each parameter in ``parameters()`` order) of a recorded pass, for
+        g = ∂L/∂y (E, B, out); what is not asked for is None. ∂L/∂x is summed over the members when
+        they read one x."""
+        if need_w and p.members < self.members:
+            raise ValueError(f"weight gradients need every member's pass ({p.members} of {self.members} recorded)")
+        w_in, w_h, w_out = self.w_in.detach(), self.w_h.detach(), self.w_out.detach()
+        if p.lib is not None:
+            gx, *grads = stack_kernel.backward(p.lib, g, p.x, w_in, w_h, w_out, p.acts, need_x, need_w)
+        else:
+            m, w_t = p.members, self._hidden_views()[2]
+            x = p.x.expand(m, -1, -1) if p.x.dim() == 2 else p.x[:m]
+            if m < self.members:
+                w_in, w_out, w_t = w_in[:m], w_out[:m], tuple(v[:m] for v in w_t)
+            with torch.no_grad():
+                gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w)
+            if gx is not None and p.x.dim() == 2:
+                gx = gx.sum(dim=0)
+        return gx, (tuple(grads) if need_w else None)
+
+    def set_grads(self, grads: tuple[torch.Tensor, ...]) -> None:
+        """Give each parameter its gradient (from :meth:`backprop`) for the optimiser's step."""
+        for param, grad in zip(self._params(), grads):
+            param.grad = grad
+
+    def _params(self) -> tuple[torch.Tensor, ...]:
+        return self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out
 
     def _hidden_views(self) -> tuple[tuple[torch.Tensor, ...], ...]:
         """The hidden layers' weights, biases and transposed weights as per-layer views, made once:
@@ -209,37 +263,72 @@ class _StackForward(torch.autograd.Function):
                 views: tuple[tuple[torch.Tensor, ...], ...]) -> torch.Tensor:
         """``views``: the hidden layers' weights, biases and transposed weights, per layer
         (`EnsembleMLP._hidden_views`)."""
-        h = torch.baddbmm(b_in, x, w_in).relu_()
-        acts = [h]
-        for w, b in zip(views[0], views[1]):
-            h = torch.baddbmm(b, h, w).relu_()
-            acts.append(h)
+        y, acts = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views)
         ctx.save_for_backward(x, w_in, w_h, w_out, *acts)
         ctx.w_t = views[2]
-        return torch.baddbmm(b_out, h, w_out)
+        return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
         x, w_in, w_h, w_out, *acts = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:])
-        threshold = torch.ops.aten.threshold_backward
-        gw_out = torch.bmm(acts[-1].transpose(1, 2), g) if need_w else None
-        gb_out = g.sum(dim=1, keepdim=True) if need_w else None
-        g = threshold(torch.bmm(g, w_out.transpose(1, 2)), acts[-1], 0)
-        w_t = ctx.w_t
-        grads: list[torch.Tensor] = [g] * len(w_t)  # at each hidden layer's output, before its ReLU
-        for i in range(len(w_t) - 1, -1, -1):
-            grads[i] = g
-            g = threshold(torch.bmm(g, w_t[i]), acts[i], 0)
-        gx = torch.bmm(g, w_in.transpose(1, 2)) if need_x else None
-        if not need_w:  # a frozen stack (the critic in the actor's step): only the input's gradient
-            return gx, None, None, None, None, None, None, None
-        G = torch.stack(grads)
-        gw_h = torch.matmul(torch.stack(acts[:-1]).transpose(-1, -2), G)
-        gb_h = G.sum(dim=2, keepdim=True)
-        gw_in = torch.bmm(x.transpose(1, 2), g)
-        gb_in = g.sum(dim=1, keepdim=True)
-        return gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out, None
+        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w), None)
+
+
+@dataclass
+class Pass:
+    """What :meth:`EnsembleMLP.record` keeps of a pass for its backward."""
+
+    x: torch.Tensor
+    acts: Any
+    """Every hidden layer's output after its ReLU: one (L + 1, E, B, W) tensor from the kernel, a
+    list of (E, B, W) tensors from the PyTorch ops."""
+    lib: ctypes.CDLL | None
+    members: int
+    """How many members (the first) the pass evaluated."""
+
+
+def _torch_forward(x: torch.Tensor, params, views) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    w_in, b_in, _, _, w_out, b_out = params
+    h = torch.baddbmm(b_in, x, w_in).relu_()
+    acts = [h]
+    for w, b in zip(views[0], views[1]):
+        h = torch.baddbmm(b, h, w).relu_()
+        acts.append(h)
+    return torch.baddbmm(b_out, h, w_out), acts
+
+
+def _torch_backward(g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_out: torch.Tensor,
+                    acts: list[torch.Tensor], w_t: tuple[torch.Tensor, ...], need_x: bool,
+                    need_w: bool) -> tuple[torch.Tensor | None, ...]:
+    """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out); the weights' entries None unless ``need_w``."""
+    threshold = torch.ops.aten.threshold_backward
+    gw_out = torch.bmm(acts[-1].transpose(1, 2), g) if need_w else None
+    gb_out = g.sum(dim=1, keepdim=True) if need_w else None
+    g = threshold(torch.bmm(g, w_out.transpose(1, 2)), acts[-1], 0)
+    grads: list[torch.Tensor] = [g] * len(w_t)  # at each hidden layer's output, before its ReLU
+    for i in range(len(w_t) - 1, -1, -1):
+        grads[i] = g
+        g = threshold(torch.bmm(g, w_t[i]), acts[i], 0)
+    gx = torch.bmm(g, w_in.transpose(1, 2)) if need_x else None
+    if not need_w:  # a frozen stack (the critic in the actor's step): only the input's gradient
+        return gx, None, None, None, None, None, None
+    G = torch.stack(grads)
+    gw_h = torch.matmul(torch.stack(acts[:-1]).transpose(-1, -2), G)
+    gb_h = G.sum(dim=2, keepdim=True)
+    gw_in = torch.bmm(x.transpose(1, 2), g)
+    gb_in = g.sum(dim=1, keepdim=True)
+    return gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out
+
+
+def cpu_setup(threads: int = 1) -> None:
+    """For a process that trains the networks: ``threads`` CPU threads, and subnormal floats flushed
+    to zero. The Adam moments of units whose gradient is zero (dead ReLUs: two thirds of a hidden
+    layer's weight gradients here) decay geometrically into the subnormal range, where x86 cores take
+    ~100 cycles per operation: after some thousand updates one critic Adam step cost 170-300 us
+    instead of 72 us (docs/benchmarks.md, "Learner update"). Values below 1.2e-38 become 0."""
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:

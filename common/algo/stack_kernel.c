@@ -20,6 +20,15 @@ typedef float vf __attribute__((vector_size(64), aligned(4)));  /* 16 floats, un
 typedef int vi __attribute__((vector_size(64), aligned(4)));
 static inline __attribute__((always_inline)) vf keep_pos(vf a, vf h) { const vf z = {0}; return (vf)((vi)a & (vi)(h > z)); }
 #define RELU(a) keep_pos((a), (a))
+/* Ask for memory a layer or two before it is needed: between two passes of a stack the learner
+ * touches megabytes (the other networks, their activations, Adam's moments), so a stack's weights
+ * come from L3 or memory, and 50 layers of 1 kB waiting on one miss after another cost more than
+ * the arithmetic (measured: 181 us instead of 54 for mu' after 4 MB of other traffic). */
+static inline __attribute__((always_inline)) void prefetch(const void *p, size_t bytes, int write) {
+    for (size_t o = 0; o < bytes; o += 64) {
+        if (write) __builtin_prefetch((const char *)p + o, 1, 3); else __builtin_prefetch((const char *)p + o, 0, 3);
+    }
+}
 #define LD(p) (*(const vf *)(p))
 #define ST(p, v) (*(vf *)(p) = (v))
 
@@ -80,8 +89,10 @@ static void dense_out(int B, int n, int n_out, const float *x, const float *w, c
 
 /* acts NULL (no gradient wanted): two scratch buffers of B * W floats take turns instead, so a
  * target network's pass keeps no 50-layer record that would push the learner's data out of cache.
- * x_stride: floats between the members' inputs (B * n_in; 0 when every member reads the same x). */
-void stack_forward(int E, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x,
+ * x_stride: floats between the members' inputs (B * n_in; 0 when every member reads the same x).
+ * Es: the members in the weights' storage, of which the first E are computed (the actor's step needs
+ * Q_1 alone); activations and gradients hold the E computed. */
+void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x,
                    const float *w_in, const float *b_in, const float *w_h, const float *b_h,
                    const float *w_out, const float *b_out, float *acts, float *y, float *scratch) {
     const size_t act = (size_t)B * W;
@@ -91,8 +102,15 @@ void stack_forward(int E, int B, int n_in, int W, int L, int n_out, long x_strid
         const float *xe = x + (size_t)e * x_stride;
         if (nv == 1) dense_v(B, n_in, 1, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), 1);
         else dense_v(B, n_in, nv, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), 1);
+        prefetch(w_h + (size_t)e * W * W, sizeof(float) * W * W, 0);
+        if (L > 1) prefetch(w_h + ((size_t)Es + e) * W * W, sizeof(float) * W * W, 0);
         for (int l = 0; l < L; l++) {
-            const float *w = w_h + ((size_t)l * E + e) * W * W, *bb = b_h + ((size_t)l * E + e) * W;
+            const float *w = w_h + ((size_t)l * Es + e) * W * W, *bb = b_h + ((size_t)l * Es + e) * W;
+            if (l + 2 < L) {
+                prefetch(w_h + ((size_t)(l + 2) * Es + e) * W * W, sizeof(float) * W * W, 0);
+                prefetch(b_h + ((size_t)(l + 2) * Es + e) * W, sizeof(float) * W, 0);
+            }
+            if (acts && l + 2 <= L) prefetch(OUT(l + 2), sizeof(float) * act, 1);
             if (nv == 1) dense16(B, OUT(l), w, bb, OUT(l + 1)); else dense_v(B, W, nv, OUT(l), w, bb, OUT(l + 1), 1);
         }
         dense_out(B, W, n_out, OUT(L), w_out + (size_t)e * W * n_out, b_out + (size_t)e * n_out, y + (size_t)e * B * n_out);
@@ -170,7 +188,7 @@ static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, 
     }
 }
 
-void stack_backward(int E, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x, const float *w_in,
+void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x, const float *w_in,
                     const float *w_h, const float *w_out, const float *acts, const float *g, int need_x,
                     int need_w, float *gx, float *gw_in, float *gb_in, float *gw_h, float *gb_h,
                     float *gw_out, float *gb_out, float *scratch) {
@@ -191,7 +209,12 @@ void stack_backward(int E, int B, int n_in, int W, int L, int n_out, long x_stri
         }
         grad_x_out(B, W, n_out, ge, w_out + (size_t)e * W * n_out, hl, d0);
         for (int l = L - 1; l >= 0; l--) {
-            const float *h = acts + ((size_t)l * E + e) * act, *w = w_h + ((size_t)l * E + e) * W * W;
+            const float *h = acts + ((size_t)l * E + e) * act, *w = w_h + ((size_t)l * Es + e) * W * W;
+            if (l >= 1) {
+                prefetch(w_h + ((size_t)(l - 1) * Es + e) * W * W, sizeof(float) * W * W, 0);
+                prefetch(acts + ((size_t)(l - 1) * E + e) * act, sizeof(float) * act, 0);
+                if (need_w) prefetch(gw_h + ((size_t)(l - 1) * E + e) * W * W, sizeof(float) * W * W, 1);
+            }
             if (need_w) {
                 float *gw = gw_h + ((size_t)l * E + e) * W * W, *gb = gb_h + ((size_t)l * E + e) * W;
                 if (nv == 1) grad_w16(B, h, d0, gw, gb); else grad_w_v(B, W, nv, h, d0, gw, gb);

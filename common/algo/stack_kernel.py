@@ -93,9 +93,9 @@ def _compile() -> ctypes.CDLL:
                 continue
         lib = ctypes.CDLL(str(path))
         i, p = ctypes.c_int, ctypes.c_void_p
-        lib.stack_forward.argtypes = [i] * 6 + [ctypes.c_long] + [p] * 10
+        lib.stack_forward.argtypes = [i] * 7 + [ctypes.c_long] + [p] * 10
         lib.stack_forward.restype = None
-        lib.stack_backward.argtypes = [i] * 6 + [ctypes.c_long] + [p] * 6 + [i, i] + [p] * 8
+        lib.stack_backward.argtypes = [i] * 7 + [ctypes.c_long] + [p] * 6 + [i, i] + [p] * 8
         lib.stack_backward.restype = None
         return lib
     raise RuntimeError("the C compiler failed: " + " | ".join(errors))
@@ -123,18 +123,20 @@ def usable(x: torch.Tensor, weight: torch.Tensor) -> bool:
 
 
 def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
-            b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor,
-            keep_acts: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+            b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, keep_acts: bool,
+            members: int | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(y, acts) of the stack (fused storage, contiguous) for x (E, B, n_in), or (B, n_in) read by
-    every member; acts (L + 1, E, B, W) is what backward needs, None unless ``keep_acts``."""
-    depth, e, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
+    every member; acts (L + 1, E, B, W) is what backward needs, None unless ``keep_acts``. With
+    ``members`` only the first that many members are computed."""
+    depth, stored, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
+    e = stored if members is None else members
     n_out = w_out.shape[2]
     x = x.detach().contiguous()
     b, n_in = x.shape[-2], x.shape[-1]
     acts = torch.empty(depth + 1, e, b, width) if keep_acts else None
     y = torch.empty(e, b, n_out)
     scratch = None if keep_acts else torch.empty(2 * b * width)
-    lib.stack_forward(e, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
+    lib.stack_forward(e, stored, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
                       w_in.data_ptr(), b_in.data_ptr(), w_h.data_ptr(), b_h.data_ptr(), w_out.data_ptr(),
                       b_out.data_ptr(), 0 if acts is None else acts.data_ptr(), y.data_ptr(),
                       0 if scratch is None else scratch.data_ptr())
@@ -144,9 +146,10 @@ def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.T
 def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_h: torch.Tensor,
              w_out: torch.Tensor, acts: torch.Tensor, need_x: bool, need_w: bool) -> tuple[torch.Tensor | None, ...]:
     """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out) for the output gradient g (E, B, n_out) of
-    :func:`forward`'s x and acts; entries not asked for are None (gx summed over members when they
-    shared x)."""
-    depth, e, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
+    :func:`forward`'s x and acts, E the members it computed; entries not asked for are None (gx
+    summed over members when they shared x)."""
+    depth, stored, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
+    e = acts.shape[1]
     n_out = w_out.shape[2]
     b, n_in = x.shape[-2], x.shape[-1]
     g = g.contiguous()
@@ -158,7 +161,7 @@ def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Ten
         grads = (None,) * 6
     scratch = torch.empty(2 * b * width)
     ptrs = [0 if t is None else t.data_ptr() for t in (gx, *grads)]
-    lib.stack_backward(e, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
+    lib.stack_backward(e, stored, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
                        w_in.data_ptr(), w_h.data_ptr(), w_out.data_ptr(), acts.data_ptr(), g.data_ptr(),
                        int(need_x), int(need_w), *ptrs, scratch.data_ptr())
     if gx is not None and x.dim() == 2:

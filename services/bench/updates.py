@@ -11,6 +11,7 @@ import torch
 from common.algo.adder import Item
 from common.algo.hgcr import HGCRConfig, HGCRDDPG
 from common.algo.naive import NaiveHGCR
+from common.algo.networks import cpu_setup
 from common.algo.replay import PrioritizedReplay
 from common.tasks import task_spec
 
@@ -27,7 +28,7 @@ def _filled_buffer(state_dim: int, k: int, rng: np.random.Generator, size: int =
 def run(updates: int = 300, task: str = "diagonal-fold", depth: int = 50, width: int = 16,
         seed: int = 0) -> dict[str, Any]:
     """Both implementations on the same batches, one CPU thread, pre-training losses (all terms on)."""
-    torch.set_num_threads(1)
+    cpu_setup()
     spec = task_spec(task)
     rng = np.random.default_rng(seed)
     scale = spec.action_scale()

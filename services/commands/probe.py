@@ -20,6 +20,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRConfig, HGCRDDPG
 from common.algo.loop import demo_steps
+from common.algo.networks import cpu_setup
 from common.tasks import task_spec
 from services.output import console
 
@@ -43,7 +44,7 @@ def _errors(agent: HGCRDDPG, steps) -> dict[str, Any]:
 
 def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: int, holdout: int, reports: int,
           config: HGCRConfig, seed: int = 0) -> dict[str, Any]:
-    torch.set_num_threads(1)
+    cpu_setup()
     if holdout >= len(episodes):
         raise ValueError(f"--holdout {holdout} leaves no episode to train on (the file holds {len(episodes)})")
     spec = task_spec(task)

@@ -16,6 +16,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.algo.hgcr import HGCRConfig, HGCRDDPG
 from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
+from common.algo.networks import cpu_setup
 from common.algo.settings import AlgoSettings, parse_overrides
 from common.mcaplog.dataset import read_transitions
 from common.sim.env import ClothEnv
@@ -89,7 +90,7 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
         state_source: str = "mesh") -> dict[str, Any]:
     """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
     pipeline perceives (the real cell's), "mesh" on the simulator's ground truth."""
-    torch.set_num_threads(1)
+    cpu_setup()
     config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)

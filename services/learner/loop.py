@@ -24,6 +24,7 @@ import zenoh
 from common.algo.adder import Step
 from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRDDPG
+from common.algo.networks import cpu_setup
 from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
@@ -252,7 +253,7 @@ class Learner:
 
 
 def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
-    torch.set_num_threads(1)
+    cpu_setup()
     learner = Learner(s)
     ckpt = s.checkpoint_dir / "learner.pt" if s.checkpoint_dir else None
     resumed = False
