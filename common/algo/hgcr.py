@@ -21,8 +21,14 @@ Units: the critics learn Q̃ = s·Q (s = ``reward_scale``), which scales the TD 
 to keep the paper's balance (s² L_Critic and s × the actor loss; Adam does not see a constant factor):
                 L̃_Critic = λ_1step L̃_1s + λ_nstep L̃_ns + s λ_diff Q̃_diff
                 L̃_actor  = −Q̃_1 + s λ_bc L_bc
-The fast update evaluates both critics on both inputs in one batched pass (EnsembleMLP); the plain
-per-module loop of the same losses is in ``common/algo/naive.py`` for the benchmark and the tests.
+The update evaluates both critics on both inputs in one batched pass (EnsembleMLP) and does not use
+autograd: each loss term's gradient with respect to the critics' outputs is written out beside the
+term (L_1s, L_ns: 2 w_i (Q − y) / n; Q_diff: ∓λ_diff where its hinge is active), and the actor's goes
+back through Q_1's action input, the BC term and tanh; the stacks then back-propagate them in one call
+each (`EnsembleMLP.record` / `backprop`). Autograd's engine cost more per update than the networks'
+arithmetic (docs/benchmarks.md, "Learner update"). The plain per-module loop of the same losses, on
+autograd, is in ``common/algo/naive.py``: the benchmark's baseline and what the tests check the
+update's losses and resulting networks against.
 """
 
 from __future__ import annotations

@@ -3,7 +3,9 @@ units, output layer), as plain ``nn.Sequential`` and as an ensemble that evaluat
 (the twin critics) in one batched matrix product per layer.
 
 The ensemble exists for speed: with 16-unit layers a forward pass is dominated by per-layer overhead,
-not arithmetic, so evaluating both critics on both inputs in one pass is what makes the learner fast.
+not arithmetic, so evaluating both critics on both inputs in one pass is what makes the learner fast;
+where a C compiler is available a whole stack's forward or backward is one call of a compiled loop
+(`common.algo.stack_kernel`), the PyTorch ops otherwise.
 Both forms use He initialisation: with PyTorch's default init the signal of a 50-layer ReLU stack
 shrinks by a constant factor per layer and the output is constant in the input.
 """
@@ -324,9 +326,10 @@ def _torch_backward(g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_out:
 def cpu_setup(threads: int = 1) -> None:
     """For a process that trains the networks: ``threads`` CPU threads, and subnormal floats flushed
     to zero. The Adam moments of units whose gradient is zero (dead ReLUs: two thirds of a hidden
-    layer's weight gradients here) decay geometrically into the subnormal range, where x86 cores take
-    ~100 cycles per operation: after some thousand updates one critic Adam step cost 170-300 us
-    instead of 72 us (docs/benchmarks.md, "Learner update"). Values below 1.2e-38 become 0."""
+    layer's weight gradients here) decay geometrically into the subnormal range, which x86 cores
+    compute slowly: a third of the critic's first moments after 1,200 steps, and Adam's share of an
+    update's time 23.5 % against 14.2 % flushed (docs/benchmarks.md, "Learner update"). Values below
+    1.2e-38 become 0."""
     torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
 
