@@ -177,3 +177,24 @@ def test_states_have_the_papers_shapes():
         assert s.shape == (dim,) and s.dtype == np.float32 and env.observation_space.contains(s)
         assert 0.0 < s[-1] <= 1.05 and info["state_source"] == "mesh"
         env.close()
+
+
+def test_asset_folders_of_processes_that_are_gone_are_swept(tmp_path):
+    """A worker killed by a signal cannot remove its hgcr-sim folder at exit; the next process removes
+    folders whose pid is gone and keeps those of live processes and of other names."""
+    import os
+    import subprocess
+    import sys
+
+    from common.sim import world as world_module
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True)
+    dead = tmp_path / f"hgcr-sim-{gone.stdout.strip()}-abc"
+    live = tmp_path / f"hgcr-sim-{os.getppid()}-def"
+    other = tmp_path / "hgcr-sim-k3j2x1ab"
+    for folder in (dead, live, other):
+        folder.mkdir()
+        (folder / "cloth.obj").write_text("v 0 0 0\n")
+    assert world_module._sweep_orphans(str(tmp_path)) == 1
+    assert not dead.exists() and live.exists() and other.exists()

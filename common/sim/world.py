@@ -19,6 +19,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import pybullet as p
@@ -48,9 +49,11 @@ def _stdout_to_stderr():
 
 @lru_cache(maxsize=1)
 def _assets() -> str:
-    """One folder per process for the generated URDF and OBJ files, made on first use and removed at
-    exit (every worker process makes one: thousands of them piled up in /tmp otherwise)."""
-    folder, owner = tempfile.mkdtemp(prefix="hgcr-sim-"), os.getpid()
+    """A folder for the generated URDF and OBJ files, removed at exit by the process that made it
+    (every worker process makes some: thousands piled up in /tmp otherwise). A process killed by a
+    signal cannot remove its own; its pid is in the name, and the next process sweeps it."""
+    _sweep_orphans()
+    folder, owner = tempfile.mkdtemp(prefix=f"hgcr-sim-{os.getpid()}-"), os.getpid()
 
     def remove() -> None:  # only in the process that made it: a forked child shares the folder
         if os.getpid() == owner:
@@ -58,6 +61,31 @@ def _assets() -> str:
 
     atexit.register(remove)
     return folder
+
+
+@lru_cache(maxsize=1)
+def _sweep_orphans(tmp: str | None = None) -> int:
+    """Remove ``hgcr-sim-<pid>-*`` folders whose process is gone (once per process); returns how many."""
+    removed = 0
+    for path in Path(tmp or tempfile.gettempdir()).glob("hgcr-sim-*-*"):
+        pid = path.name.split("-")[2]
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        shutil.rmtree(path, ignore_errors=True)
+        removed += 1
+    if removed:
+        log.info("removed %d simulator asset folders of processes that are gone", removed)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 @lru_cache(maxsize=1)
