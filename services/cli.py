@@ -466,7 +466,8 @@ def nmpc_demo_cmd(ctx: typer.Context) -> None:
 def nmpc_collect(
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
     episodes: int = typer.Option(20, min=1),
-    out: Path | None = typer.Option(None, help="Write the kept episodes as a demonstration dataset (MCAP)."),
+    out: Path | None = typer.Option(None, help="Write the kept episodes as a demonstration dataset (MCAP); "
+                                    "finished episodes wait in OUT.parts/, so a stopped collection resumes."),
     seed: int = typer.Option(0, help="Episode i starts from seed + i."),
     top: int | None = typer.Option(None, min=1, help="Keep only the best N kept episodes (the paper: 100)."),
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
@@ -493,9 +494,14 @@ def nmpc_collect(
                                  param_hint="--flatten-target")
     if held is not None and held not in HELD_RULES:
         raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
-    emit(nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
-                           flatten_target=flatten_target, held=held, overshoot=overshoot,
-                           state_source=state_source), json_out, "nmpc collect")
+    try:
+        result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
+                                   flatten_target=flatten_target, held=held, overshoot=overshoot,
+                                   state_source=state_source)
+    except ValueError as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    emit(result, json_out, "nmpc collect")
 
 
 @app.command("recorder", **SERVICE)

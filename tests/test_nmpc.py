@@ -264,6 +264,43 @@ def test_collect_writes_the_kept_episodes_and_reports_the_dataset_table(tmp_path
     assert meta["task"] == "diagonal-fold" and config["held"] == "still-half" and config["model"]["dt"] == 0.015
 
 
+def test_a_stopped_collection_resumes_where_it_stopped(tmp_path):
+    """Killed after its first episode, `hgcr nmpc collect` run again with the same settings does only
+    the rest, and the dataset holds the first episode exactly as it was saved; other settings on the
+    same folder are refused, naming the difference."""
+    import signal
+    import time
+
+    from common.mcaplog.dataset import read_transitions
+
+    out = tmp_path / "nmpc.mcap"
+    parts = tmp_path / "nmpc.mcap.parts"
+    cmd = [PYTHON, "-m", "services.cli", "nmpc", "collect", "--task", "diagonal-fold", "--out", str(out), "--json"]
+    proc = subprocess.Popen(cmd + ["--episodes", "3"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        while not (parts / "ep-000000.json").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.1)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert (parts / "ep-000000.json").exists() and not out.exists()
+    first = [t.state for _, t in read_transitions(parts / "ep-000000.mcap")]
+    other = subprocess.run(cmd + ["--episodes", "2", "--horizon", "2"], cwd=REPO, capture_output=True, text=True,
+                           timeout=300)
+    assert other.returncode == 2 and "other settings" in other.stderr and "horizon" in other.stderr
+    again = subprocess.run(cmd + ["--episodes", "2"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    result = json.loads(again.stdout.strip().splitlines()[-1])
+    assert result["resumed_episodes"] == 1 and result["episodes"] == 2 and not parts.exists()
+    written = {}
+    for _, t in read_transitions(out):
+        written.setdefault(t.episode, []).append(t.state)
+    if "nmpc-0-0" in written:  # kept: exactly what the killed run saved
+        assert all(np.array_equal(a, b) for a, b in zip(written["nmpc-0-0"], first, strict=True))
+    assert len(written) == result["written"]
+
+
 @pytest.mark.slow
 def test_collect_and_train_can_take_the_state_from_the_camera_pipeline(tmp_path):
     """A policy for the real cell should learn from the states its camera pipeline gives: with

@@ -1,9 +1,17 @@
-"""`hgcr nmpc collect`: Algorithm 2 without the bus, the dataset table of the kept episodes."""
+"""`hgcr nmpc collect`: Algorithm 2 without the bus, the dataset table of the kept episodes.
+
+With ``--out``, every finished episode is saved at once in a folder beside the dataset
+(``<out>.parts/``: one small MCAP and one JSON per episode, the JSON written last), so a collection that
+is stopped — a flattening episode takes minutes — resumes where it stopped when run again with the
+same settings (``--episodes`` may grow); the folder is removed when the dataset is written.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
 import statistics
 from collections import Counter
 from dataclasses import asdict, replace
@@ -13,6 +21,8 @@ from typing import Any
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from common.bus.messages import Episode, TransitionData, decode, transition_rows
+from common.mcaplog.reader import LogReader
 from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
 from common.nmpc.problem import naive_solve
 from common.sim.env import ClothEnv
@@ -26,6 +36,57 @@ def _stats(xs: list[float], digits: int = 4) -> dict[str, float | None]:
         return {"median": None, "p90": None, "max": None}
     return {"median": round(float(np.median(xs)), digits), "p90": round(float(np.percentile(xs, 90)), digits),
             "max": round(float(max(xs)), digits)}
+
+
+def parts_dir(out: Path) -> Path:
+    """Where a collection into ``out`` keeps its finished episodes until the dataset is written."""
+    return out.with_name(out.name + ".parts")
+
+
+def _open_parts(parts: Path, settings: dict[str, Any]) -> dict[int, DemoEpisode]:
+    """The episodes a stopped collection with the same settings finished (index → episode); a folder
+    of other settings is an error, not silently mixed in."""
+    stamp = parts / "collect.json"
+    if stamp.exists():
+        saved = json.loads(stamp.read_text())
+        if saved != settings:
+            diff = ", ".join(f"{k}: {saved.get(k)!r} → {settings.get(k)!r}" for k in sorted(set(saved) | set(settings))
+                             if saved.get(k) != settings.get(k))
+            raise ValueError(f"{parts} holds a stopped collection with other settings ({diff}); "
+                             "rerun with those settings to resume it, or remove the folder")
+    else:
+        parts.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(json.dumps(settings, sort_keys=True))
+    done: dict[int, DemoEpisode] = {}
+    for record in sorted(parts.glob("ep-*.json")):
+        ep = int(record.stem.split("-")[1])
+        r = json.loads(record.read_text())
+        transitions, summary = [], None
+        if (parts / f"ep-{ep:06d}.mcap").exists():
+            for m in LogReader(parts / f"ep-{ep:06d}.mcap"):
+                if "/transitions/" in m.key:
+                    transitions += transition_rows(decode(m.payload, TransitionData))
+                elif "/episodes/" in m.key:
+                    summary = decode(m.payload, Episode)
+        done[ep] = DemoEpisode(transitions, summary, r["solve_seconds"], r["iterations"], r["failure"],
+                               float(r["final_reward"]), bool(r["kept"]))
+    return done
+
+
+def _save_part(parts: Path, ep: int, result: DemoEpisode, run: str, seed: int) -> None:
+    from common.mcaplog.dataset import DatasetWriter
+
+    if result.transitions or result.summary is not None:
+        with DatasetWriter(parts / f"ep-{ep:06d}.mcap", run=run, source="demo", worker=f"nmpc-{seed}") as w:
+            for tr in result.transitions:
+                w.add(tr)
+            if result.summary is not None:
+                w.add(result.summary)
+    record = {"solve_seconds": result.solve_seconds, "iterations": result.iterations, "failure": result.failure,
+              "final_reward": result.final_reward, "kept": result.kept}
+    tmp = parts / f".ep-{ep:06d}.json.tmp"
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, parts / f"ep-{ep:06d}.json")  # the episode counts as done only once this exists
 
 
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
@@ -44,31 +105,46 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
                                      flatten_target=flatten_target),
                   max_steps=max_steps, r_ts=r_ts, held=held or base.held,
                   overshoot=base.overshoot if overshoot is None else overshoot)
-    env = ClothEnv(task, "simple", max_actions=max_steps, state_source=state_source)
+    parts = parts_dir(out) if out is not None else None
+    done: dict[int, DemoEpisode] = {}
+    if parts is not None:
+        done = _open_parts(parts, {"task": task, "seed": seed, "run": run, "state_source": state_source,
+                                   "demo_config": asdict(cfg)})
+        resumed = sum(ep < episodes for ep in done)
+        if resumed:
+            log.info("resuming: %d of %d episodes already in %s", resumed, episodes, parts)
     kept: list[DemoEpisode] = []
     finals: list[float] = []
     failures: Counter[str] = Counter()
     solve_s: list[float] = []
     iterations: list[int] = []
+
+    def count(result: DemoEpisode) -> str:
+        solve_s.extend(result.solve_seconds)
+        iterations.extend(result.iterations)
+        if result.failure:
+            failures[result.failure] += 1
+            return result.failure
+        finals.append(result.final_reward)
+        if result.kept:
+            kept.append(result)
+        return f"reward {result.final_reward:.1f} in {len(result.transitions)} steps" + \
+            ("" if result.kept else " (below r_ts)")
+
+    env = ClothEnv(task, "simple", max_actions=max_steps, state_source=state_source)
     try:
         demo = Demonstrator(env, cfg)
         with Progress(TextColumn("nmpc {task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), TextColumn("{task.fields[last]}"), console=console) as bar:
             job = bar.add_task(task, total=episodes, last="")
             for ep in range(episodes):
-                result = run_demo_episode(env, demo, f"nmpc-{seed}-{ep}", seed=seed + ep)
-                solve_s += result.solve_seconds
-                iterations += result.iterations
-                if result.failure:
-                    failures[result.failure] += 1
-                    last = result.failure
+                if ep in done:
+                    result = done[ep]
                 else:
-                    finals.append(result.final_reward)
-                    if result.kept:
-                        kept.append(result)
-                    last = f"reward {result.final_reward:.1f} in {len(result.transitions)} steps" + \
-                        ("" if result.kept else " (below r_ts)")
-                bar.update(job, advance=1, last=last)
+                    result = run_demo_episode(env, demo, f"nmpc-{seed}-{ep}", seed=seed + ep)
+                    if parts is not None:
+                        _save_part(parts, ep, result, run, seed)
+                bar.update(job, advance=1, last=count(result))
     finally:
         env.close()
     kept.sort(key=lambda r: -r.final_reward)
@@ -84,6 +160,8 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
                 writer.add(result.summary)
         finally:
             writer.close()
+        if parts is not None:
+            shutil.rmtree(parts)
     rewards = [r.final_reward for r in chosen]
     steps = [len(r.transitions) for r in chosen]
     solve = _stats(solve_s)
@@ -99,4 +177,5 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
         "solves": len(solve_s), "solve_s_median": solve["median"], "solve_s_p90": solve["p90"],
         "solve_s_max": solve["max"], "ipopt_iterations_median": float(np.median(iterations)) if iterations else None,
         "horizon": cfg.nmpc.horizon, "state_source": state_source, "out": str(out) if out else None,
+        "resumed_episodes": sum(ep < episodes for ep in done),
     }
