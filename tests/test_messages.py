@@ -56,7 +56,7 @@ def episodes(draw):
     return m.Episode(task=draw(st.sampled_from(sorted(TASKS))), mode=draw(st.sampled_from(["simple", "challenging"])),
                      episode=draw(name), steps=draw(u32), ret=draw(finite), success=draw(st.booleans()),
                      e_t=draw(finite), f_t=draw(finite), policy_version=draw(st.integers(-1, 10**9)),
-                     test=draw(st.booleans()), seq=draw(header["seq"]))
+                     test=draw(st.booleans()), seed=draw(st.integers(-1, 2**40)), seq=draw(header["seq"]))
 
 
 tensors = st.dictionaries(name, st.integers(0, 5).flatmap(lambda n: arr((n, 2))), max_size=4)
@@ -330,6 +330,18 @@ def test_v1_transitions_from_older_logs_get_the_tasks_advanced_rule():
     wire["v"] = 2
     with pytest.raises(m.MessageError, match="advanced"):
         m.decode(msgpack.packb(wire), m.Transition)
+
+
+def test_episodes_of_older_logs_have_no_seed_and_a_bad_one_is_named():
+    ep = m.Episode(task="axis-fold", mode="simple", episode="e", steps=4, ret=80.0, success=True, e_t=0.1,
+                   f_t=0.5, policy_version=-1, seed=7)
+    wire = msgpack.unpackb(m.encode(ep))
+    assert m.decode(msgpack.packb(wire), m.Episode).seed == 7
+    del wire["seed"]
+    assert m.decode(msgpack.packb(wire), m.Episode).seed == -1
+    wire["seed"] = -5
+    with pytest.raises(m.MessageError, match="seed"):
+        m.decode(msgpack.packb(wire), m.Episode)
 
 
 def test_v1_weights_take_their_policy_fields_from_meta():

@@ -255,6 +255,7 @@ def test_collect_writes_the_kept_episodes_and_reports_the_dataset_table(tmp_path
     episodes = [decode(m.payload, Episode) for m in LogReader(out, "hgcr/*/episodes/**")]
     assert len(episodes) == result["written"] and len(transitions) == round(result["mean_steps"] * len(episodes))
     assert all(t.policy_version == -1 for t in transitions)
+    assert all(e.seed == int(e.episode.rsplit("-", 1)[1]) for e in episodes)  # episode i starts from seed 0 + i
     # the dataset says how it was made: the task's demonstration settings, in full
     reader = LogReader(out)
     for _ in reader:  # metadata records are collected as the file is read

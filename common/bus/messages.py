@@ -350,6 +350,9 @@ class Episode(Message, tag="episode"):
     f_t: float
     policy_version: int
     test: bool = False
+    seed: int = -1
+    """The env seed the episode started from (``reset(seed=...)``), so it can be replayed; −1 when
+    the start was not seeded (and in logs written before the field existed)."""
 
     FINITE = ("ret", "e_t", "f_t")
     NAMES = ("task", "mode", "episode")
@@ -360,6 +363,7 @@ class Episode(Message, tag="episode"):
             raise ValueError(f"field `mode` = {self.mode!r} is not 'simple' or 'challenging'")
         _check_range("steps", self.steps, 0)
         _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
+        _check_range("seed", self.seed, -1)
 
 
 def _check_tensors(name: str, tensors: dict[str, np.ndarray]) -> None:

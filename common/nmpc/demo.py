@@ -238,5 +238,5 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
     out.kept = last.reward >= r_ts
     out.summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=len(out.transitions),
                           ret=float(ret), success=last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                          policy_version=POLICY_SCRIPTED)
+                          policy_version=POLICY_SCRIPTED, seed=-1 if seed is None else seed)
     return out

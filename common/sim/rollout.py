@@ -70,6 +70,6 @@ def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None
     last = transitions[-1]
     summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=t, ret=float(ret),
                       success=not error and last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                      policy_version=last.policy_version, test=test)
+                      policy_version=last.policy_version, test=test, seed=-1 if seed is None else seed)
     return EpisodeResult(transitions, summary, seconds, steps, error, dict(info))
 

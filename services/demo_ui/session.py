@@ -171,7 +171,7 @@ class DemoSession:
             last = self.transitions[-1]
             summary = Episode(task=self.task, mode=self.mode, episode=self.episode_id, steps=len(self.transitions),
                               ret=float(self.ret), success=last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                              policy_version=POLICY_SCRIPTED)
+                              policy_version=POLICY_SCRIPTED, seed=self.seed)
             append_episode(self.dataset, self.transitions, summary, run=self.run, worker=self.worker, metadata={
                 "task": self.task, "mode": self.mode, "policy": "human", "source": "hgcr demo-ui"})
             if self.publish is not None:
