@@ -32,7 +32,7 @@ def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, mon
     (2, 128, 40, 16, 1, False),   # the twin critics on (s, a) and (s, w)
     (2, 64, 40, 16, 1, True),     # the critics on one input (targets, the actor's step)
     (1, 37, 34, 16, 6, False),    # μ at an odd batch (rows not a multiple of four)
-    (3, 9, 5, 32, 3, False),      # wider layers: two vectors per row
+    (3, 9, 5, 16, 3, False),      # three members, a small batch
     (1, 37, 34, 16, 6, True),     # one member reading a 2-D input
 ])
 def test_the_kernel_computes_what_the_pytorch_ops_compute(monkeypatch, members, rows, n_in, width, n_out, shared):
@@ -46,6 +46,13 @@ def test_the_kernel_computes_what_the_pytorch_ops_compute(monkeypatch, members, 
     for name, a, b in zip(names, ref, got):
         assert a.shape == b.shape, name
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * float(a.abs().max())), name
+
+
+def test_the_kernel_takes_float32_16_unit_stacks_on_the_cpu_only():
+    x = torch.zeros(2, 3, 5)
+    assert stack_kernel.usable(x, EnsembleMLP(2, 5, 1, 16, 2).w_h)
+    assert not stack_kernel.usable(x, EnsembleMLP(2, 5, 1, 32, 2).w_h)  # PyTorch's products are faster there
+    assert not stack_kernel.usable(x.double(), EnsembleMLP(2, 5, 1, 16, 2).double().w_h)
 
 
 @needs_kernel

@@ -10,7 +10,9 @@
  * Layout (float32, C-contiguous, the fused storage of common.algo.networks.EnsembleMLP):
  *   x (E, B, n_in); w_in (E, n_in, W); b_in (E, 1, W); w_h (L, E, W, W); b_h (L, E, 1, W);
  *   w_out (E, W, n_out); b_out (E, 1, n_out); acts (L + 1, E, B, W): each hidden layer's output
- *   after its ReLU (acts[0] is the input layer's); y (E, B, n_out). W is a multiple of 16.
+ *   after its ReLU (acts[0] is the input layer's); y (E, B, n_out). W is 16, the paper's width (one
+ *   SIMD vector per row; at 32 and 64 units MKL's products are faster than these loops, measured, so
+ *   the Python side uses the kernel for W = 16 only).
  * Rows of 16 floats are GCC/Clang vectors: the compiler maps them onto the machine's SIMD registers.
  */
 #include <string.h>
@@ -32,24 +34,13 @@ static inline __attribute__((always_inline)) void prefetch(const void *p, size_t
 #define LD(p) (*(const vf *)(p))
 #define ST(p, v) (*(vf *)(p) = (v))
 
-/* y = relu?(x @ w + bias) for one member; x (B, n_in) any n_in, w (n_in, 16*nv), y (B, 16*nv) */
-static inline __attribute__((always_inline)) void dense_v(int B, int n_in, int nv, const float *x,
-        const float *w, const float *bias, float *y, int relu) {
-    const int n = 16 * nv;
+/* the input layer: y = relu(x @ w + bias) for one member; x (B, n_in) any n_in, w (n_in, 16) */
+static void dense_in(int B, int n_in, const float *x, const float *w, const float *bias, float *y) {
     for (int b = 0; b < B; b++) {
-        vf acc[nv];
-        for (int v = 0; v < nv; v++) acc[v] = LD(bias + 16 * v);
+        vf acc = LD(bias);
         const float *xb = x + (size_t)b * n_in;
-        for (int k = 0; k < n_in; k++) {
-            const float xv = xb[k];
-            const float *wk = w + (size_t)k * n;
-            for (int v = 0; v < nv; v++) acc[v] += xv * LD(wk + 16 * v);
-        }
-        for (int v = 0; v < nv; v++) {
-            vf a = acc[v];
-            if (relu) a = RELU(a);
-            ST(y + (size_t)b * n + 16 * v, a);
-        }
+        for (int k = 0; k < n_in; k++) acc += xb[k] * LD(w + (size_t)k * 16);
+        ST(y + (size_t)b * 16, RELU(acc));
     }
 }
 
@@ -96,12 +87,10 @@ void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long
                    const float *w_in, const float *b_in, const float *w_h, const float *b_h,
                    const float *w_out, const float *b_out, float *acts, float *y, float *scratch) {
     const size_t act = (size_t)B * W;
-    const int nv = W / 16;
     for (int e = 0; e < E; e++) {
 #define OUT(l) (acts ? acts + ((size_t)(l) * E + e) * act : scratch + ((l) & 1) * act)
         const float *xe = x + (size_t)e * x_stride;
-        if (nv == 1) dense_v(B, n_in, 1, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), 1);
-        else dense_v(B, n_in, nv, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), 1);
+        dense_in(B, n_in, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0));
         prefetch(w_h + (size_t)e * W * W, sizeof(float) * W * W, 0);
         if (L > 1) prefetch(w_h + ((size_t)Es + e) * W * W, sizeof(float) * W * W, 0);
         for (int l = 0; l < L; l++) {
@@ -111,27 +100,24 @@ void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long
                 prefetch(b_h + ((size_t)(l + 2) * Es + e) * W, sizeof(float) * W, 0);
             }
             if (acts && l + 2 <= L) prefetch(OUT(l + 2), sizeof(float) * act, 1);
-            if (nv == 1) dense16(B, OUT(l), w, bb, OUT(l + 1)); else dense_v(B, W, nv, OUT(l), w, bb, OUT(l + 1), 1);
+            dense16(B, OUT(l), w, bb, OUT(l + 1));
         }
         dense_out(B, W, n_out, OUT(L), w_out + (size_t)e * W * n_out, b_out + (size_t)e * n_out, y + (size_t)e * B * n_out);
 #undef OUT
     }
 }
 
-/* gw = h^T d, gb = sum_b d; h (B, n_in), d (B, 16*nv) */
-static inline __attribute__((always_inline)) void grad_w_v(int B, int n_in, int nv, const float *h,
-        const float *d, float *gw, float *gb) {
-    const int n = 16 * nv;
-    memset(gw, 0, sizeof(float) * (size_t)n_in * n);
-    memset(gb, 0, sizeof(float) * n);
+/* the input layer's weights: gw = h^T d, gb = sum_b d; h (B, n_in), d (B, 16) */
+static void grad_w_in(int B, int n_in, const float *h, const float *d, float *gw, float *gb) {
+    memset(gw, 0, sizeof(float) * (size_t)n_in * 16);
+    vf s = {0};
     for (int b = 0; b < B; b++) {
-        const float *hb = h + (size_t)b * n_in, *db = d + (size_t)b * n;
-        for (int v = 0; v < nv; v++) {
-            const vf dv = LD(db + 16 * v);
-            ST(gb + 16 * v, LD(gb + 16 * v) + dv);
-            for (int k = 0; k < n_in; k++) ST(gw + (size_t)k * n + 16 * v, LD(gw + (size_t)k * n + 16 * v) + hb[k] * dv);
-        }
+        const float *hb = h + (size_t)b * n_in;
+        const vf dv = LD(d + (size_t)b * 16);
+        s += dv;
+        for (int k = 0; k < n_in; k++) ST(gw + (size_t)k * 16, LD(gw + (size_t)k * 16) + hb[k] * dv);
     }
+    ST(gb, s);
 }
 static inline __attribute__((always_inline)) void grad_w16(int B, const float *h, const float *d, float *gw, float *gb) {
     vf g[16] = {{0}}; vf s = {0};
@@ -145,7 +131,7 @@ static inline __attribute__((always_inline)) void grad_w16(int B, const float *h
     ST(gb, s);
 }
 
-/* dx = mask(h) * (d @ w^T); w (n_in, n_out) with n_out = 16*nv rows... generic scalar-dot form */
+/* the input's gradient: dx = d @ w^T (scalar dot products; only the actor's step asks for it) */
 static void grad_x_gen(int B, int n_in, int n_out, const float *d, const float *w, const float *h, float *dx) {
     for (int b = 0; b < B; b++)
         for (int k = 0; k < n_in; k++) {
@@ -177,7 +163,7 @@ static inline __attribute__((always_inline)) void grad_x16(int B, const float *d
         ST(dx + (size_t)b * 16, keep_pos(a, LD(h + (size_t)b * 16)));
     }
 }
-/* the output layer's input gradient: dx[b,:] = mask(h) * sum_j d[b,j] w[:, j], w (16*nv, n_out) */
+/* the output layer's input gradient: dx[b,:] = mask(h) * sum_j d[b,j] w[:, j], w (16, n_out) */
 static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, const float *h, float *dx) {
     for (int b = 0; b < B; b++) {
         for (int k = 0; k < n; k++) {
@@ -193,7 +179,6 @@ void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, lon
                     int need_w, float *gx, float *gw_in, float *gb_in, float *gw_h, float *gb_h,
                     float *gw_out, float *gb_out, float *scratch) {
     const size_t act = (size_t)B * W;
-    const int nv = W / 16;
     float *d0 = scratch, *d1 = scratch + act;
     for (int e = 0; e < E; e++) {
         const float *ge = g + (size_t)e * B * n_out;
@@ -217,14 +202,13 @@ void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, lon
             }
             if (need_w) {
                 float *gw = gw_h + ((size_t)l * E + e) * W * W, *gb = gb_h + ((size_t)l * E + e) * W;
-                if (nv == 1) grad_w16(B, h, d0, gw, gb); else grad_w_v(B, W, nv, h, d0, gw, gb);
+                grad_w16(B, h, d0, gw, gb);
             }
-            if (nv == 1) grad_x16(B, d0, w, h, d1); else grad_x_gen(B, W, W, d0, w, h, d1);
+            grad_x16(B, d0, w, h, d1);
             float *t = d0; d0 = d1; d1 = t;
         }
         if (need_w) {
-            if (nv == 1) grad_w_v(B, n_in, 1, x + (size_t)e * x_stride, d0, gw_in + (size_t)e * n_in * W, gb_in + (size_t)e * W);
-            else grad_w_v(B, n_in, nv, x + (size_t)e * x_stride, d0, gw_in + (size_t)e * n_in * W, gb_in + (size_t)e * W);
+            grad_w_in(B, n_in, x + (size_t)e * x_stride, d0, gw_in + (size_t)e * n_in * W, gb_in + (size_t)e * W);
         }
         if (need_x) grad_x_gen(B, n_in, W, d0, w_in + (size_t)e * n_in * W, NULL, gx + (size_t)e * B * n_in);
     }

@@ -117,9 +117,11 @@ def load() -> ctypes.CDLL | None:
 
 
 def usable(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """Whether the kernel can take this input and stack: float32 on the CPU, widths in rows of 16."""
+    """Whether the kernel takes this input and stack: float32 on the CPU, 16-unit layers (the paper's;
+    at 32 and 64 units PyTorch's products are faster: 347 against 315 and 231 against 140 updates/s
+    for 10 hidden layers, `hgcr bench learner --depth 10 --width W`)."""
     return (x.dtype == weight.dtype == torch.float32 and x.device.type == weight.device.type == "cpu"
-            and weight.shape[-1] % 16 == 0)
+            and weight.shape[-1] == 16)
 
 
 def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
