@@ -125,3 +125,13 @@ def test_a_recorded_pass_back_propagates_what_autograd_computes(monkeypatch, ker
     assert torch.allclose(gx1 if shared else gx1[0], xa.grad if shared else xa.grad[0], atol=1e-5)
     with pytest.raises(ValueError, match="every member"):
         net.backprop(rec1, g[:1], need_x=False, need_w=True)
+
+
+def test_no_code_is_loaded_from_a_cache_folder_others_can_write(tmp_path):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    probe = "from common.algo import stack_kernel; print('kernel', stack_kernel.load() is not None)"
+    proc = _python(probe, HGCR_CACHE_DIR=str(shared))
+    assert "kernel False" in proc.stdout and "not this user's alone" in proc.stderr
+    assert not list(shared.glob("*.so"))

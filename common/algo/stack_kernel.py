@@ -57,10 +57,26 @@ def _cpu_identity() -> str:
     return ident
 
 
+def _kernel_dir() -> Path:
+    """The cache folder, else this user's folder in the temporary directory; either must belong to
+    this user and be writable by no one else, since code is loaded from it."""
+    for folder in (cache_dir(), Path(tempfile.gettempdir()) / f"hgcr-cache-{os.getuid()}"):
+        try:
+            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except OSError:
+            continue
+        st = folder.stat()
+        if st.st_uid != os.getuid() or st.st_mode & 0o022:
+            raise RuntimeError(f"{folder} is not this user's alone (owner uid {st.st_uid}, mode "
+                               f"{oct(st.st_mode & 0o777)}): no code is loaded from it")
+        if os.access(folder, os.W_OK):
+            return folder
+    raise RuntimeError(f"no writable cache folder ({cache_dir()} or the temporary directory)")
+
+
 def _build(cc: str, flags: tuple[str, ...], out: Path) -> None:
     """Compile into a temporary file beside ``out`` and rename it: processes building at the same
     time never load a half-written library."""
-    out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     try:
@@ -76,18 +92,14 @@ def _compile() -> ctypes.CDLL:
     if shutil.which(cc) is None:
         raise RuntimeError(f"no C compiler `{cc}` on PATH (set CC, or install gcc)")
     source = SOURCE.read_bytes()
+    folder = _kernel_dir()
     errors = []
     for flags in (FLAGS, PORTABLE_FLAGS):
         key = hashlib.sha256(source + " ".join((cc, *flags)).encode() + _cpu_identity().encode()).hexdigest()[:16]
-        path = cache_dir() / f"stack_kernel-{key}.so"
+        path = folder / f"stack_kernel-{key}.so"
         if not path.exists():
             try:
-                try:
-                    _build(cc, flags, path)
-                except PermissionError:  # a read-only home: the temporary folder of this user
-                    path = Path(tempfile.gettempdir()) / f"hgcr-cache-{os.getuid()}" / path.name
-                    if not path.exists():
-                        _build(cc, flags, path)
+                _build(cc, flags, path)
             except subprocess.CalledProcessError as e:
                 errors.append(f"{' '.join(flags)}: {e.stderr.strip()[-300:]}")
                 continue
