@@ -135,3 +135,30 @@ def test_no_code_is_loaded_from_a_cache_folder_others_can_write(tmp_path):
     proc = _python(probe, HGCR_CACHE_DIR=str(shared))
     assert "kernel False" in proc.stdout and "not this user's alone" in proc.stderr
     assert not list(shared.glob("*.so"))
+
+
+@pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
+def test_gradients_into_grad_and_released_passes(monkeypatch, kernel):
+    """The update's memory reuse: weight gradients written into ``.grad`` equal the returned ones and
+    keep their storage from step to step; a released pass cannot be back-propagated, and the next
+    pass of its shape takes its buffer."""
+    monkeypatch.setenv("HGCR_STACK_KERNEL", "auto" if kernel else "off")
+    torch.manual_seed(3)
+    net = EnsembleMLP(2, 7, 1, 16, depth=4)
+    x, g = torch.randn(2, 10, 7), torch.randn(2, 10, 1)
+    _, rec = net.record(x)
+    _, grads = net.backprop(rec, g, need_x=False, need_w=True)
+    _, into = net.backprop(rec, g, need_x=False, need_w=True, into_grad=True)
+    storage = [p.grad.data_ptr() for p in net.parameters()]
+    for p, a, b in zip(net.parameters(), grads, into):
+        assert b is p.grad and torch.allclose(a, b)
+    net.backprop(rec, 2 * g, need_x=False, need_w=True, into_grad=True)
+    assert [p.grad.data_ptr() for p in net.parameters()] == storage
+    assert torch.allclose(net.w_h.grad, 2 * grads[2], rtol=1e-5, atol=1e-7)
+    acts = rec.acts
+    net.release(rec)
+    with pytest.raises(ValueError, match="released"):
+        net.backprop(rec, g, need_x=False, need_w=True)
+    _, again = net.record(x)
+    if kernel:
+        assert again.acts is acts  # the released buffer, refilled

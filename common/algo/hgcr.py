@@ -332,9 +332,11 @@ class HGCRDDPG:
         n, c = len(b_pi), self.cfg
         g_q = torch.full((1, n, 1), -1.0 / n)  # ∂(−mean Q_1)/∂Q_1
         gx, _ = self.critic.backprop(q_record, g_q, need_x=True, need_w=False)
+        self.critic.release(q_record)
         g_b = gx[:, -6:] + (2 * c.reward_scale * c.lambda_bc / n) * bc_mask.unsqueeze(1) * (b_pi - t["b"])
-        _, grads = self.actor.backprop(mu_record, (g_b * (1 - b_pi.square())).unsqueeze(0), need_x=False, need_w=True)
-        self.actor.set_grads(grads)
+        self.actor.backprop(mu_record, (g_b * (1 - b_pi.square())).unsqueeze(0), need_x=False, need_w=True,
+                            into_grad=True)
+        self.actor.release(mu_record)
         self.actor_opt.step()
         return loss, l_bc
 
@@ -359,9 +361,9 @@ class HGCRDDPG:
             pre, mu_record = self.actor.record(t["mu_in"])
             b_pi = torch.tanh(pre[0])
         out = self.critic_losses(t, pretrain, b_pi)
-        _, grads = self.critic.backprop(out.record, out.grad_q, need_x=False, need_w=True)
+        self.critic.backprop(out.record, out.grad_q, need_x=False, need_w=True, into_grad=True)
+        self.critic.release(out.record)
         out.record = out.grad_q = None
-        self.critic.set_grads(grads)
         self.critic_opt.step()
         if actor_step:
             out.actor, out.l_bc = self._actor_step(t, out.bc_mask, b_pi, mu_record)

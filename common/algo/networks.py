@@ -68,6 +68,7 @@ class EnsembleMLP(nn.Module):
         _he_(self.w_in, in_dim)
         _he_(self.w_h, width)
         _he_(self.w_out, width, gain=1.0)
+        self._spare_acts: dict[tuple[int, int], torch.Tensor] = {}
         self._views_of: tuple[int, int] | None = None
         self._views: tuple[tuple[torch.Tensor, ...], ...] = ()
         self._register_state_dict_hook(_per_layer_state)
@@ -109,7 +110,9 @@ class EnsembleMLP(nn.Module):
         lib = stack_kernel.load()
         if lib is not None and stack_kernel.usable(x, self.w_h):
             x = x.detach().contiguous()
-            y, acts = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m)
+            key = (m, x.shape[-2])
+            y, acts = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m,
+                                           acts_buffer=self._spare_acts.pop(key, None))
             return y, Pass(x, acts, lib, m)
         views = self._hidden_views()
         if m < self.members:
@@ -119,16 +122,23 @@ class EnsembleMLP(nn.Module):
             y, acts = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], params, views)
         return y, Pass(x.detach(), acts, None, m)
 
-    def backprop(self, p: "Pass", g: torch.Tensor, need_x: bool,
-                 need_w: bool) -> tuple[torch.Tensor | None, tuple[torch.Tensor, ...] | None]:
+    def backprop(self, p: "Pass", g: torch.Tensor, need_x: bool, need_w: bool,
+                 into_grad: bool = False) -> tuple[torch.Tensor | None, tuple[torch.Tensor, ...] | None]:
         """(∂L/∂x, ∂L/∂ each parameter in ``parameters()`` order) of a recorded pass, for
         g = ∂L/∂y (E, B, out); what is not asked for is None. ∂L/∂x is summed over the members when
-        they read one x."""
+        they read one x. ``into_grad`` writes the weight gradients into the parameters' ``.grad``
+        (made on first use), overwriting what was there: an update's step reuses their memory."""
+        if p.acts is None:
+            raise ValueError("this pass was released; record it again")
         if need_w and p.members < self.members:
             raise ValueError(f"weight gradients need every member's pass ({p.members} of {self.members} recorded)")
         w_in, w_h, w_out = self.w_in.detach(), self.w_h.detach(), self.w_out.detach()
         if p.lib is not None:
-            gx, *grads = stack_kernel.backward(p.lib, g, p.x, w_in, w_h, w_out, p.acts, need_x, need_w)
+            out = None
+            if into_grad and need_w:
+                out = tuple(q.grad if q.grad is not None and q.grad.shape == q.shape and q.grad.is_contiguous()
+                            else torch.empty_like(q) for q in self._params())
+            gx, *grads = stack_kernel.backward(p.lib, g, p.x, w_in, w_h, w_out, p.acts, need_x, need_w, out)
         else:
             m, w_t = p.members, self._hidden_views()[2]
             x = p.x.expand(m, -1, -1) if p.x.dim() == 2 else p.x[:m]
@@ -138,7 +148,18 @@ class EnsembleMLP(nn.Module):
                 gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w)
             if gx is not None and p.x.dim() == 2:
                 gx = gx.sum(dim=0)
+        if into_grad and need_w:
+            grads = [q.grad.copy_(grad) if q.grad is not None and q.grad is not grad and q.grad.shape == grad.shape
+                     else grad for q, grad in zip(self._params(), grads)]
+            self.set_grads(tuple(grads))
         return gx, (tuple(grads) if need_w else None)
+
+    def release(self, p: "Pass") -> None:
+        """Hand a recorded pass's activations back for the next :meth:`record` of the same shape
+        (a few hundred kB each time; fresh memory costs cache misses): ``p`` cannot be used after."""
+        if p.lib is not None and p.acts is not None:
+            self._spare_acts[(p.members, p.acts.shape[2])] = p.acts
+        p.acts = None
 
     def set_grads(self, grads: tuple[torch.Tensor, ...]) -> None:
         """Give each parameter its gradient (from :meth:`backprop`) for the optimiser's step."""

@@ -138,16 +138,20 @@ def usable(x: torch.Tensor, weight: torch.Tensor) -> bool:
 
 def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
             b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, keep_acts: bool,
-            members: int | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+            members: int | None = None, acts_buffer: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(y, acts) of the stack (fused storage, contiguous) for x (E, B, n_in), or (B, n_in) read by
-    every member; acts (L + 1, E, B, W) is what backward needs, None unless ``keep_acts``. With
-    ``members`` only the first that many members are computed."""
+    every member; acts (L + 1, E, B, W) is what backward needs, None unless ``keep_acts`` (written
+    into ``acts_buffer`` when it has that shape). With ``members`` only the first that many members
+    are computed."""
     depth, stored, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
     e = stored if members is None else members
     n_out = w_out.shape[2]
     x = x.detach().contiguous()
     b, n_in = x.shape[-2], x.shape[-1]
-    acts = torch.empty(depth + 1, e, b, width) if keep_acts else None
+    shape = (depth + 1, e, b, width)
+    acts = None
+    if keep_acts:
+        acts = acts_buffer if acts_buffer is not None and acts_buffer.shape == shape else torch.empty(shape)
     y = torch.empty(e, b, n_out)
     scratch = None if keep_acts else torch.empty(2 * b * width)
     lib.stack_forward(e, stored, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
@@ -158,17 +162,21 @@ def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.T
 
 
 def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_h: torch.Tensor,
-             w_out: torch.Tensor, acts: torch.Tensor, need_x: bool, need_w: bool) -> tuple[torch.Tensor | None, ...]:
+             w_out: torch.Tensor, acts: torch.Tensor, need_x: bool, need_w: bool,
+             grads_out: tuple[torch.Tensor, ...] | None = None) -> tuple[torch.Tensor | None, ...]:
     """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out) for the output gradient g (E, B, n_out) of
     :func:`forward`'s x and acts, E the members it computed; entries not asked for are None (gx
-    summed over members when they shared x)."""
+    summed over members when they shared x). The weight gradients go into ``grads_out`` when given
+    (float32, contiguous, of the right shapes; the caller checks)."""
     depth, stored, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
     e = acts.shape[1]
     n_out = w_out.shape[2]
     b, n_in = x.shape[-2], x.shape[-1]
     g = g.contiguous()
     gx = torch.empty(e, b, n_in) if need_x else None
-    if need_w:
+    if need_w and grads_out is not None:
+        grads = tuple(grads_out)
+    elif need_w:
         grads = (torch.empty(e, n_in, width), torch.empty(e, 1, width), torch.empty(depth, e, width, width),
                  torch.empty(depth, e, 1, width), torch.empty(e, width, n_out), torch.empty(e, 1, n_out))
     else:
