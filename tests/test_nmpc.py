@@ -287,9 +287,10 @@ def test_a_stopped_collection_resumes_where_it_stopped(tmp_path):
         proc.wait()
     assert (parts / "ep-000000.json").exists() and not out.exists()
     first = [t.state for _, t in read_transitions(parts / "ep-000000.mcap")]
-    other = subprocess.run(cmd + ["--episodes", "2", "--horizon", "2"], cwd=REPO, capture_output=True, text=True,
-                           timeout=300)
-    assert other.returncode == 2 and "other settings" in other.stderr and "horizon" in other.stderr
+    from services.commands.collect import collect
+
+    with pytest.raises(ValueError, match="other settings.*horizon"):  # refused before any episode runs
+        collect("diagonal-fold", 2, out, horizon=2)
     again = subprocess.run(cmd + ["--episodes", "2"], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     result = json.loads(again.stdout.strip().splitlines()[-1])

@@ -78,25 +78,37 @@ def _python(code: str, **env: str) -> subprocess.CompletedProcess:
                           env={**os.environ, **env})
 
 
-def test_the_kernel_is_built_once_into_its_cache_and_missing_compilers_fall_back(tmp_path):
-    probe = ("import logging; logging.basicConfig(level=logging.INFO)\n"
-             "import torch; from common.algo import stack_kernel; from common.algo.networks import EnsembleMLP\n"
+@needs_kernel
+def test_the_kernel_is_built_once_into_its_cache(tmp_path):
+    probe = ("import torch; from common.algo import stack_kernel; from common.algo.networks import EnsembleMLP\n"
              "print('kernel', stack_kernel.load() is not None)\n"
              "print('y', float(EnsembleMLP(2, 5, 1, 16, 4)(torch.ones(2, 3, 5)).sum()))")
-    if subprocess.run(["sh", "-c", "command -v cc"], capture_output=True).returncode == 0:
-        first = _python(probe, HGCR_CACHE_DIR=str(tmp_path))
-        assert "kernel True" in first.stdout, first.stderr
-        built = sorted(tmp_path.glob("stack_kernel-*.so"))
-        assert len(built) == 1 and not list(tmp_path.glob("*.tmp*"))
-        stamp = built[0].stat().st_mtime_ns
-        again = _python(probe, HGCR_CACHE_DIR=str(tmp_path))
-        assert "kernel True" in again.stdout and built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
-    missing = _python(probe, HGCR_CACHE_DIR=str(tmp_path / "other"), CC="/nonexistent/cc")
-    assert missing.returncode == 0, missing.stderr
-    assert "kernel False" in missing.stdout and "y " in missing.stdout
-    assert "stack kernel unavailable" in missing.stderr and "/nonexistent/cc" in missing.stderr
-    off = _python(probe, HGCR_STACK_KERNEL="off", HGCR_CACHE_DIR=str(tmp_path / "off"))
-    assert "kernel False" in off.stdout and not (tmp_path / "off").exists()
+    first = _python(probe, HGCR_CACHE_DIR=str(tmp_path))
+    assert "kernel True" in first.stdout, first.stderr
+    built = sorted(tmp_path.glob("stack_kernel-*.so"))
+    assert len(built) == 1 and not list(tmp_path.glob("*.tmp*"))
+    stamp = built[0].stat().st_mtime_ns
+    again = _python(probe, HGCR_CACHE_DIR=str(tmp_path))
+    assert "kernel True" in again.stdout and built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
+
+
+def _fresh_load(monkeypatch, caplog, **env: str):
+    """`load()` as a new process would run it, with ``env`` (the module's memo reset)."""
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.setattr(stack_kernel, "_tried", False)
+    monkeypatch.setattr(stack_kernel, "_lib", None)
+    with caplog.at_level("INFO", logger=stack_kernel.__name__):
+        return stack_kernel.load()
+
+
+def test_without_a_compiler_or_switched_off_the_networks_run_on_pytorch_ops(tmp_path, monkeypatch, caplog):
+    assert _fresh_load(monkeypatch, caplog, HGCR_CACHE_DIR=str(tmp_path / "other"), CC="/nonexistent/cc") is None
+    assert "stack kernel unavailable" in caplog.text and "/nonexistent/cc" in caplog.text
+    assert torch.isfinite(EnsembleMLP(2, 5, 1, 16, 4)(torch.ones(2, 3, 5))).all()
+    caplog.clear()
+    assert _fresh_load(monkeypatch, caplog, HGCR_STACK_KERNEL="off", HGCR_CACHE_DIR=str(tmp_path / "off")) is None
+    assert "stack kernel off" in caplog.text and not (tmp_path / "off").exists()
 
 
 @pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
@@ -127,14 +139,12 @@ def test_a_recorded_pass_back_propagates_what_autograd_computes(monkeypatch, ker
         net.backprop(rec1, g[:1], need_x=False, need_w=True)
 
 
-def test_no_code_is_loaded_from_a_cache_folder_others_can_write(tmp_path):
+def test_no_code_is_loaded_from_a_cache_folder_others_can_write(tmp_path, monkeypatch, caplog):
     shared = tmp_path / "shared"
     shared.mkdir()
     shared.chmod(0o777)
-    probe = "from common.algo import stack_kernel; print('kernel', stack_kernel.load() is not None)"
-    proc = _python(probe, HGCR_CACHE_DIR=str(shared))
-    assert "kernel False" in proc.stdout and "not this user's alone" in proc.stderr
-    assert not list(shared.glob("*.so"))
+    assert _fresh_load(monkeypatch, caplog, HGCR_CACHE_DIR=str(shared)) is None
+    assert "not this user's alone" in caplog.text and not list(shared.glob("*.so"))
 
 
 @pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
