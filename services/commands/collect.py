@@ -3,7 +3,8 @@
 With ``--out``, every finished episode is saved at once in a folder beside the dataset
 (``<out>.parts/``: one small MCAP and one JSON per episode, the JSON written last), so a collection that
 is stopped — a flattening episode takes minutes — resumes where it stopped when run again with the
-same settings (``--episodes`` may grow); the folder is removed when the dataset is written.
+same settings (``--episodes`` may grow); the folder is removed when the dataset is written (kept
+when it holds episodes beyond ``--episodes``).
 """
 
 from __future__ import annotations
@@ -161,7 +162,11 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
         finally:
             writer.close()
         if parts is not None:
-            shutil.rmtree(parts)
+            beyond = sum(ep >= episodes for ep in done)
+            if beyond:  # a smaller --episodes than an earlier run: those episodes stay for a later one
+                log.info("kept %s: it holds %d episodes beyond --episodes %d", parts, beyond, episodes)
+            else:
+                shutil.rmtree(parts)
     rewards = [r.final_reward for r in chosen]
     steps = [len(r.transitions) for r in chosen]
     solve = _stats(solve_s)
