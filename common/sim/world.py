@@ -69,7 +69,12 @@ def _sweep_orphans(tmp: str | None = None) -> int:
     removed = 0
     for path in Path(tmp or tempfile.gettempdir()).glob("hgcr-sim-*-*"):
         pid = path.name.split("-")[2]
-        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)) or path.stat().st_uid != os.getuid():
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        try:
+            if path.stat().st_uid != os.getuid():
+                continue
+        except OSError:  # another process swept it first
             continue
         shutil.rmtree(path, ignore_errors=True)
         removed += 1
