@@ -93,7 +93,7 @@ class EnsembleMLP(nn.Module):
         if lib is not None and stack_kernel.usable(x, self.w_h):
             if torch.is_grad_enabled() and (x.requires_grad or self.w_h.requires_grad):
                 return _KernelStack.apply(x, *params, lib)
-            return stack_kernel.forward(lib, x, *(p.detach() for p in params), keep_acts=False)[0]
+            return stack_kernel.forward(lib, x, *params, keep_acts=False)[0]
         if x.dim() == 2:
             x = x.expand(self.members, -1, -1)
         return _StackForward.apply(x, *params, self._hidden_views())

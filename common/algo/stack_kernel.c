@@ -132,11 +132,10 @@ static inline __attribute__((always_inline)) void grad_w16(int B, const float *h
 }
 
 /* the input's gradient: dx = d @ w^T (scalar dot products; only the actor's step asks for it) */
-static void grad_x_gen(int B, int n_in, int n_out, const float *d, const float *w, const float *h, float *dx) {
+static void grad_x_in(int B, int n_in, int n_out, const float *d, const float *w, float *dx) {
     for (int b = 0; b < B; b++)
         for (int k = 0; k < n_in; k++) {
             float s = 0.f;
-            if (h && h[(size_t)b * n_in + k] <= 0.f) { dx[(size_t)b * n_in + k] = 0.f; continue; }
             for (int j = 0; j < n_out; j++) s += d[(size_t)b * n_out + j] * w[(size_t)k * n_out + j];
             dx[(size_t)b * n_in + k] = s;
         }
@@ -210,6 +209,6 @@ void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, lon
         if (need_w) {
             grad_w_in(B, n_in, x + (size_t)e * x_stride, d0, gw_in + (size_t)e * n_in * W, gb_in + (size_t)e * W);
         }
-        if (need_x) grad_x_gen(B, n_in, W, d0, w_in + (size_t)e * n_in * W, NULL, gx + (size_t)e * B * n_in);
+        if (need_x) grad_x_in(B, n_in, W, d0, w_in + (size_t)e * n_in * W, gx + (size_t)e * B * n_in);
     }
 }
