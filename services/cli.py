@@ -473,8 +473,9 @@ def nmpc_collect(
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
     r_ts: float | None = typer.Option(None, help="Keep threshold on the final reward (default: the task's)."),
     max_steps: int = typer.Option(15, min=1, help="Cap on actions per episode."),
-    flatten_target: str = typer.Option("shape", help="Flattening cost: shape (every particle pair at its flat "
-                                       "distance) or diagonals (the paper's two corner pairs)."),
+    flatten_target: str = typer.Option("square", help="Flattening cost: square (every particle at its place "
+                                       "on a flat square whose pose the solve chooses), shape (every particle "
+                                       "pair at its flat distance) or diagonals (the paper's two corner pairs)."),
     held: str | None = typer.Option(None, help="Particles the force penalty holds: unmoved or still-half "
                                     "(default: the task's)."),
     overshoot: float | None = typer.Option(None, min=0.0, max=0.1, help="Carry p_p this far (m) beyond the "

@@ -12,7 +12,8 @@ import pytest
 
 from common.nmpc.mapping import map_action, particle_candidates
 from common.nmpc.model import CASADI, NUMPY, ModelParams, SpringMass, flat_grid
-from common.nmpc.problem import NMPC, NMPCConfig, SolveError, naive_solve, stage_cost, task_pairs
+from common.nmpc.problem import (NMPC, NMPCConfig, SolveError, naive_solve, square_pose, stage_cost,
+                                 task_pairs)
 from common.tasks import workspace_box
 from conftest import PYTHON, REPO
 
@@ -109,6 +110,34 @@ def test_the_shape_flattening_target_is_zero_only_on_a_flat_cloth():
     assert stage_cost(folded, task_pairs("flatten", 6, 0.24), 0.24) == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError, match="unknown flatten target"):
         task_pairs("flatten", 6, 0.24, flatten_target="round")
+    assert len(task_pairs("flatten", 6, 0.24, flatten_target="square").index) == 0  # a cost of its own
+
+
+def test_the_square_flattening_target_finds_the_pose_and_solves_faster_to_a_flat_shape():
+    flat = flat_grid(6, 0.24)
+    theta = 0.7
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    placed = flat.copy()
+    placed[:, :2] = flat[:, :2] @ rot.T + CENTRE[:2]
+    placed[:, 2] = CENTRE[2]
+    assert square_pose(placed, flat) == pytest.approx([theta, *CENTRE], abs=1e-9)
+    m = flat_model()
+    assert NMPC(m, "flatten", WORKSPACE).target_cost(placed) == pytest.approx(0.0, abs=1e-12)  # any pose
+    x0 = m.rest.copy()
+    x0[[0, 5, 30, 35], :2] = 0.6 * x0[[0, 5, 30, 35], :2] + 0.4 * CENTRE[:2]  # corners pulled in
+    shape = task_pairs("flatten", 6, 0.24, flatten_target="shape")
+    cfg = NMPCConfig()
+    assert cfg.flatten_target == "square"  # the default
+    sol = NMPC(m, "flatten", WORKSPACE, cfg).solve(x0)
+    slow = NMPC(m, "flatten", WORKSPACE, replace(cfg, flatten_target="shape")).solve(x0)
+    assert sol.iterations < slow.iterations
+    assert sol.success and np.abs(sol.u).max() <= cfg.u_max + 1e-6
+    # it flattens by the pair distances' measure too, and the pose variables stay out of U* and X*
+    assert sol.u.shape == (cfg.horizon, 36, 3) and sol.x.shape == (cfg.horizon + 1, 36, 3)
+    assert stage_cost(sol.x[-1], shape, 0.24) < 0.5 * stage_cost(x0, shape, 0.24)
+    naive = naive_solve(m, "flatten", WORKSPACE, x0, cfg)
+    assert naive.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert abs(naive.cost - sol.cost) < 0.02 * sol.cost
 
 
 def test_mapping_follows_the_papers_rule_on_a_hand_built_force():
@@ -167,7 +196,7 @@ def test_nmpc_solves_within_bounds_and_lowers_the_cost(task):
     assert np.abs(sol.u).max() <= ctl.config.u_max + 1e-6
     lo, hi = WORKSPACE
     assert (sol.x[1:, :, :2] >= lo[:2] - 1e-6).all() and (sol.x[1:, :, :2] <= hi[:2] + 1e-6).all()
-    assert stage_cost(sol.x[-1], ctl.pairs, 0.24) < 0.5 * stage_cost(x0, ctl.pairs, 0.24)
+    assert ctl.target_cost(sol.x[-1]) < 0.5 * ctl.target_cost(x0)
     # the predicted states are the model's own rollout of the forces
     xs, _ = m.simulate(x0, np.zeros_like(x0), sol.u)
     assert np.abs(xs - sol.x).max() < 1e-5

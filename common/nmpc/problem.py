@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from common.nmpc.model import CASADI, NUMPY, SpringMass, lengths
+from common.nmpc.model import CASADI, NUMPY, SpringMass, flat_grid, lengths
 
 log = logging.getLogger(__name__)
 
@@ -59,9 +59,13 @@ class NMPCConfig:
     """w_ij of the fold pairs (`task_pairs`); 0 weighs every pair 1."""
     place_step: int = 1
     """Which predicted state gives p_p = x*^{i_max}_{t+place_step}: 1 is the paper's X*_{t+1}."""
-    flatten_target: str = "shape"
+    flatten_target: str = "square"
     """P for flattening: "shape", every pair of particles at its flat distance, or "diagonals", the
-    paper's two corner pairs at √2 l_s, which say nothing of a crumpled middle (docs/nmpc.md)."""
+    paper's two corner pairs at √2 l_s, which say nothing of a crumpled middle, or "square", every
+    particle at its place on a flat square whose pose the solve chooses (docs/nmpc.md)."""
+    square_weight: float = 6.0
+    """Weight of the "square" target's Σ_i ‖x_i − (c + R(θ) q_i)‖² / l_s² against ρ's force penalty
+    (2, 6, 18 and 60 measured over NMPC episodes, docs/nmpc.md)."""
 
 
 @dataclass(frozen=True)
@@ -74,7 +78,7 @@ class Pairs:
     weight: np.ndarray
 
 
-FLATTEN_TARGETS = ("diagonals", "shape")
+FLATTEN_TARGETS = ("diagonals", "shape", "square")
 
 
 def task_pairs(task: str, n: int, side: float, weight_power: float = 0.0,
@@ -99,6 +103,8 @@ def task_pairs(task: str, n: int, side: float, weight_power: float = 0.0,
         if flatten_target == "diagonals":
             idx = np.array([(0, n * n - 1), (n - 1, n * (n - 1))])
             return Pairs(idx, np.full(2, math.sqrt(2) * side), np.ones(2))
+        if flatten_target == "square":  # no pairs: the cost is `_square_cost`
+            return Pairs(np.zeros((0, 2), int), np.zeros(0), np.zeros(0))
         if flatten_target != "shape":
             raise ValueError(f"unknown flatten target {flatten_target!r} (one of {', '.join(FLATTEN_TARGETS)})")
         idx = np.array(list(itertools.combinations(range(n * n), 2)))
@@ -161,6 +167,33 @@ def _cost(x, pairs: Pairs, side: float):
     return float((w * err * err).sum() / side ** 2)
 
 
+def _square_cost(x, pose, flat: np.ndarray, side: float):
+    """Σ_i ‖x_i − (c + R(θ) q_i)‖² / l_s² for one (N, 3) state (numpy or CasADi), pose = (θ, c_x, c_y, c_z):
+    zero only for the flat square (q_i its particles centred on the origin) at that pose. Unlike the
+    630 pair distances of "shape", each particle couples only with the four pose variables, so the
+    Hessian stays sparse."""
+    if isinstance(x, np.ndarray):
+        th, cx, cy, cz = (float(v) for v in pose)
+        rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+        d = x - np.column_stack([flat[:, :2] @ rot.T + [cx, cy], np.full(len(flat), cz)])
+        return float((d * d).sum() / side ** 2)
+    cos, sin = ca.cos(pose[0]), ca.sin(pose[0])
+    q = ca.DM(flat)
+    tx = pose[1] + cos * q[:, 0] - sin * q[:, 1]
+    ty = pose[2] + sin * q[:, 0] + cos * q[:, 1]
+    d = ca.horzcat(x[:, 0] - tx, x[:, 1] - ty, x[:, 2] - pose[3])
+    return ca.sumsqr(d) / side ** 2
+
+
+def square_pose(x: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """(θ, c_x, c_y, c_z) of the flat square best matching ``x`` (Kabsch in x, y; mean height):
+    the initial guess of the "square" target's pose."""
+    cx, cq = x[:, :2].mean(axis=0), flat[:, :2].mean(axis=0)
+    m = (flat[:, :2] - cq).T @ (x[:, :2] - cx)
+    theta = math.atan2(m[0, 1] - m[1, 0], m[0, 0] + m[1, 1])
+    return np.array([theta, cx[0], cx[1], float(x[:, 2].mean())])
+
+
 def stage_cost(x: np.ndarray, pairs: Pairs, side: float) -> float:
     """L(X) of the paper for a numpy state (scaled by 1/l_s² as in the solver)."""
     return _cost(np.asarray(x, np.float64), pairs, side)
@@ -192,14 +225,19 @@ class NMPC:
         us = [ca.SX.sym(f"u{k}", n2, 3) for k in range(h)]
         xs = [ca.SX.sym(f"x{k + 1}", n2, 3) for k in range(h)]
         vs = [ca.SX.sym(f"v{k + 1}", n2, 3) for k in range(h)]
+        self._square = self.task == "flatten" and cfg.flatten_target == "square"
+        self._flat = flat_grid(self.model.params.n, self.side)
+        pose = ca.SX.sym("pose", 4 if self._square else 0)
         g, cost = [], 0
         x, v = x0, v0
         for k in range(h):
             nx, nv = self.model.casadi_step(x, v, cfg.u_max * us[k])
             g += [ca.vec(xs[k] - nx), ca.vec(vs[k] - nv)]
-            cost += _cost(xs[k], self.pairs, self.side) + ca.sum1(rho * ca.sum2(us[k] * us[k]))
+            target = (cfg.square_weight * _square_cost(xs[k], pose, self._flat, self.side) if self._square
+                      else _cost(xs[k], self.pairs, self.side))
+            cost += target + ca.sum1(rho * ca.sum2(us[k] * us[k]))
             x, v = xs[k], vs[k]
-        w = ca.vertcat(*[ca.vertcat(ca.vec(us[k]), ca.vec(xs[k]), ca.vec(vs[k])) for k in range(h)])
+        w = ca.vertcat(*[ca.vertcat(ca.vec(us[k]), ca.vec(xs[k]), ca.vec(vs[k])) for k in range(h)], pose)
         nlp = {"x": w, "p": ca.vertcat(ca.vec(x0), ca.vec(v0), rho), "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("nmpc", "ipopt", nlp, _ipopt_options(cfg))
         lo, hi = (np.asarray(b, np.float64) for b in self.workspace)
@@ -208,9 +246,19 @@ class NMPC:
         big = np.full((n2, 3), np.inf)
         step_lo = np.concatenate([np.full(3 * n2, -1.0), x_lo.ravel("F"), -big.ravel("F")])
         step_hi = np.concatenate([np.full(3 * n2, 1.0), x_hi.ravel("F"), big.ravel("F")])
-        self._lbw, self._ubw = np.tile(step_lo, h), np.tile(step_hi, h)
+        free = np.full(pose.numel(), np.inf)
+        self._lbw = np.concatenate([np.tile(step_lo, h), -free])
+        self._ubw = np.concatenate([np.tile(step_hi, h), free])
         self._n2, self._h = n2, h
         self._prev_u: np.ndarray | None = None
+
+    def target_cost(self, x: np.ndarray) -> float:
+        """L(X) of the controller's target for a numpy state (scaled as in the solver; the "square"
+        target at its best-fitting pose, which `square_pose` gives exactly)."""
+        x = np.asarray(x, np.float64)
+        if self._square:
+            return self.config.square_weight * _square_cost(x, square_pose(x, self._flat), self._flat, self.side)
+        return _cost(x, self.pairs, self.side)
 
     def reset(self) -> None:
         """Forget the warm start (a new episode)."""
@@ -225,9 +273,11 @@ class NMPC:
         else:
             u = np.zeros((h, n2, 3))
         xs, vs = self.model.simulate(x_t, v_t, self.config.u_max * u)
-        lo, hi = self._lbw.reshape(h, -1), self._ubw.reshape(h, -1)
+        m = 9 * n2 * h
+        lo, hi = self._lbw[:m].reshape(h, -1), self._ubw[:m].reshape(h, -1)
         parts = [np.concatenate([u[k].ravel("F"), xs[k + 1].ravel("F"), vs[k + 1].ravel("F")]) for k in range(h)]
-        return np.clip(np.stack(parts), lo, hi).ravel()
+        pose = square_pose(x_t, self._flat) if self._square else np.zeros(0)
+        return np.concatenate([np.clip(np.stack(parts), lo, hi).ravel(), pose])
 
     def solve(self, x_t: np.ndarray, v_t: np.ndarray | None = None,
               force_weights: np.ndarray | None = None) -> Solution:
@@ -246,7 +296,7 @@ class NMPC:
         seconds = time.perf_counter() - start
         stats = self.solver.stats()
         h, n2 = self._h, self._n2
-        w = np.asarray(res["x"]).reshape(h, 9 * n2)
+        w = np.asarray(res["x"]).ravel()[: 9 * n2 * h].reshape(h, 9 * n2)
         u = np.stack([w[k, : 3 * n2].reshape(n2, 3, order="F") for k in range(h)]) * self.config.u_max
         x = np.stack([x_t] + [w[k, 3 * n2: 6 * n2].reshape(n2, 3, order="F") for k in range(h)])
         sol = Solution(u, x, stats["return_status"], int(stats["iter_count"]), seconds, float(res["f"]))
@@ -267,11 +317,17 @@ def naive_solve(model: SpringMass, task: str, workspace: tuple[np.ndarray, np.nd
     rho = np.full(n2, cfg.force_weight) if force_weights is None else np.asarray(force_weights, np.float64)
     opti = ca.Opti()
     us = [opti.variable(n2, 3) for _ in range(cfg.horizon)]
+    square = task == "flatten" and cfg.flatten_target == "square"
+    flat = flat_grid(model.params.n, side)
+    if square:
+        pose = opti.variable(4)
+        opti.set_initial(pose, square_pose(np.asarray(x_t, np.float64), flat))
     x, v = ca.MX(ca.DM(x_t)), ca.MX(ca.DM(np.zeros_like(x_t)))
     cost = 0
     for u in us:
         x, v = model.step(CASADI, x, v, u)
-        cost += _cost(x, pairs, side) + ca.sum1(ca.DM(rho) * ca.sum2((u / cfg.u_max) ** 2))
+        target = cfg.square_weight * _square_cost(x, pose, flat, side) if square else _cost(x, pairs, side)
+        cost += target + ca.sum1(ca.DM(rho) * ca.sum2((u / cfg.u_max) ** 2))
         opti.subject_to(opti.bounded(-cfg.u_max, ca.vec(u), cfg.u_max))
         opti.subject_to(opti.bounded(lo[0], x[:, 0], hi[0]))
         opti.subject_to(opti.bounded(lo[1], x[:, 1], hi[1]))

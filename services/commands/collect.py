@@ -92,7 +92,7 @@ def _save_part(parts: Path, ep: int, result: DemoEpisode, run: str, seed: int) -
 
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
-            run: str = "nmpc", flatten_target: str = "shape", held: str | None = None,
+            run: str = "nmpc", flatten_target: str = "square", held: str | None = None,
             overshoot: float | None = None, state_source: str = "mesh") -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
     ``held`` and ``overshoot`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).

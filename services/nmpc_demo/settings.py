@@ -21,8 +21,9 @@ class NMPCDemoSettings(Settings):
     episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
     horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")
-    flatten_target: Literal["shape", "diagonals"] = Field(
-        "shape", description="Flattening cost: every particle pair at its flat distance, or the paper's two diagonals.")
+    flatten_target: Literal["square", "shape", "diagonals"] = Field(
+        "square", description="Flattening cost: every particle at its place on a flat square of the solve's "
+        "choosing, every particle pair at its flat distance, or the paper's two diagonals.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
     batch: int = Field(64, ge=1, le=4096, description="Most transitions in one message: a batch goes out at an "
