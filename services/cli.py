@@ -49,7 +49,7 @@ def bench_all(
     out: Path = typer.Option(Path("bench.json"), "--out", help="Where the JSON file of every figure goes."),
     only: list[str] = typer.Option([], "--only", help="Run only these benchmarks (repeatable)."),
 ) -> None:
-    """Every benchmark (bus, sim, learner, pipeline, nmpc, perception), one after another, one JSON file.
+    """Every benchmark (bus, sim, learner, pipeline, nmpc, nmpc-flatten, perception), one after another, one JSON file.
 
     Run it with nothing else on the machine: the figures time the cores."""
     from services.bench import all as allbench

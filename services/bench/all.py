@@ -2,7 +2,8 @@
 
 Each benchmark runs as its own `hgcr bench NAME --json` process, one after another (they time the
 machine's cores, so never two at once), and its JSON object goes under its name, with the machine
-and the commit it measured.
+and the commit it measured. `nmpc-flatten` is `hgcr bench nmpc --task flatten`; with `nmpc` beside it
+the result carries `nmpc_flatten_to_diagonal`, the ratio of their median solves.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from services.output import console, last_json
 
-BENCHES = ("bus", "sim", "learner", "pipeline", "nmpc", "perception")
+BENCHES = ("bus", "sim", "learner", "pipeline", "nmpc", "nmpc-flatten", "perception")
+ARGS = {"nmpc-flatten": ["nmpc", "--task", "flatten"]}
+"""CLI arguments of the entries that are not simply `hgcr bench NAME`."""
 
 
 def _commit() -> str:
@@ -43,7 +46,7 @@ def run(names: tuple[str, ...] = BENCHES, out: Path | None = None, timeout_s: fl
             bar.update(job, description=name)
             start = time.monotonic()
             try:
-                proc = subprocess.run([sys.executable, "-m", "services.cli", "bench", name, "--json"],
+                proc = subprocess.run([sys.executable, "-m", "services.cli", "bench", *ARGS.get(name, [name]), "--json"],
                                       capture_output=True, text=True, timeout=timeout_s)
                 figures = last_json(proc.stdout)
                 if proc.returncode != 0 or not figures:
@@ -56,6 +59,9 @@ def run(names: tuple[str, ...] = BENCHES, out: Path | None = None, timeout_s: fl
             bar.console.log(f"{name}: {'failed' if name in result['failed'] else 'done'} "
                             f"({time.monotonic() - start:.0f} s)")
             bar.advance(job)
+    nmpc, flat = result["benches"].get("nmpc"), result["benches"].get("nmpc-flatten")
+    if nmpc and flat:  # the issue's target: flattening's median solve at most twice the diagonal fold's
+        result["nmpc_flatten_to_diagonal"] = round(flat["solve_s_median"] / nmpc["solve_s_median"], 3)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=1))
