@@ -34,19 +34,66 @@ static inline __attribute__((always_inline)) void prefetch(const void *p, size_t
 #define LD(p) (*(const vf *)(p))
 #define ST(p, v) (*(vf *)(p) = (v))
 
+/* Where a vector of 16 floats is one register (AVX-512, 32 registers) the 16 -> 16 layers below keep
+ * a layer's 16 weight rows in registers for the whole batch. Without AVX-512 a 16-float vector is
+ * two registers, 16 of them would take every register twice over, and GCC spilled them on every use
+ * (an AVX2 machine: 13 GFLOP/s); there the same loops run on halves of 8 floats (`v8`), with the
+ * weight rows read from L1 at each use and four rows' accumulators (8 registers) held. */
+#if !defined(__AVX512F__)
+typedef float v8 __attribute__((vector_size(32), aligned(4)));
+typedef int v8i __attribute__((vector_size(32), aligned(4)));
+#define LD8(p) (*(const v8 *)(p))
+#define ST8(p, v) (*(v8 *)(p) = (v))
+static inline __attribute__((always_inline)) v8 keep_pos8(v8 a, v8 h) { const v8 z = {0}; return (v8)((v8i)a & (v8i)(h > z)); }
+#endif
+
 /* the input layer: y = relu(x @ w + bias) for one member; x (B, n_in) any n_in, w (n_in, 16) */
 static void dense_in(int B, int n_in, const float *x, const float *w, const float *bias, float *y) {
+#if !defined(__AVX512F__)
+    for (int b = 0; b < B; b++) {
+        v8 al = LD8(bias), ah = LD8(bias + 8);
+        const float *xb = x + (size_t)b * n_in;
+        for (int k = 0; k < n_in; k++) { al += xb[k] * LD8(w + (size_t)k * 16); ah += xb[k] * LD8(w + (size_t)k * 16 + 8); }
+        ST8(y + (size_t)b * 16, keep_pos8(al, al)); ST8(y + (size_t)b * 16 + 8, keep_pos8(ah, ah));
+    }
+#else
     for (int b = 0; b < B; b++) {
         vf acc = LD(bias);
         const float *xb = x + (size_t)b * n_in;
         for (int k = 0; k < n_in; k++) acc += xb[k] * LD(w + (size_t)k * 16);
         ST(y + (size_t)b * 16, RELU(acc));
     }
+#endif
 }
 
 /* the 16 -> 16 layer, four rows at a time */
 static inline __attribute__((always_inline)) void dense16(int B, const float *x, const float *w,
         const float *bias, float *y) {
+#if !defined(__AVX512F__)
+    const v8 bl = LD8(bias), bh = LD8(bias + 8);
+    int r = 0;
+    for (; r + 4 <= B; r += 4) {
+        v8 a0l = bl, a0h = bh, a1l = bl, a1h = bh, a2l = bl, a2h = bh, a3l = bl, a3h = bh;
+        const float *x0 = x + (size_t)r * 16;
+        for (int k = 0; k < 16; k++) {
+            const v8 wl = LD8(w + 16 * k), wh = LD8(w + 16 * k + 8);
+            a0l += x0[k] * wl; a0h += x0[k] * wh; a1l += x0[16 + k] * wl; a1h += x0[16 + k] * wh;
+            a2l += x0[32 + k] * wl; a2h += x0[32 + k] * wh; a3l += x0[48 + k] * wl; a3h += x0[48 + k] * wh;
+        }
+        float *y0 = y + (size_t)r * 16;
+        ST8(y0, keep_pos8(a0l, a0l)); ST8(y0 + 8, keep_pos8(a0h, a0h));
+        ST8(y0 + 16, keep_pos8(a1l, a1l)); ST8(y0 + 24, keep_pos8(a1h, a1h));
+        ST8(y0 + 32, keep_pos8(a2l, a2l)); ST8(y0 + 40, keep_pos8(a2h, a2h));
+        ST8(y0 + 48, keep_pos8(a3l, a3l)); ST8(y0 + 56, keep_pos8(a3h, a3h));
+    }
+    for (; r < B; r++) {
+        v8 al = bl, ah = bh;
+        for (int k = 0; k < 16; k++) {
+            al += x[(size_t)r * 16 + k] * LD8(w + 16 * k); ah += x[(size_t)r * 16 + k] * LD8(w + 16 * k + 8);
+        }
+        ST8(y + (size_t)r * 16, keep_pos8(al, al)); ST8(y + (size_t)r * 16 + 8, keep_pos8(ah, ah));
+    }
+#else
     vf wr[16];
     for (int k = 0; k < 16; k++) wr[k] = LD(w + 16 * k);
     const vf bv = LD(bias);
@@ -66,6 +113,7 @@ static inline __attribute__((always_inline)) void dense16(int B, const float *x,
         for (int k = 0; k < 16; k++) a += x[(size_t)b * 16 + k] * wr[k];
         ST(y + (size_t)b * 16, RELU(a));
     }
+#endif
 }
 
 /* y = x @ w + bias, small n_out (output layer): x (B, n), w (n, n_out) */
@@ -110,6 +158,19 @@ void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long
 /* the input layer's weights: gw = h^T d, gb = sum_b d; h (B, n_in), d (B, 16) */
 static void grad_w_in(int B, int n_in, const float *h, const float *d, float *gw, float *gb) {
     memset(gw, 0, sizeof(float) * (size_t)n_in * 16);
+#if !defined(__AVX512F__)
+    v8 sl = {0}, sh = {0};
+    for (int b = 0; b < B; b++) {
+        const float *hb = h + (size_t)b * n_in;
+        const v8 dl = LD8(d + (size_t)b * 16), dh = LD8(d + (size_t)b * 16 + 8);
+        sl += dl; sh += dh;
+        for (int k = 0; k < n_in; k++) {
+            float *g = gw + (size_t)k * 16;
+            ST8(g, LD8(g) + hb[k] * dl); ST8(g + 8, LD8(g + 8) + hb[k] * dh);
+        }
+    }
+    ST8(gb, sl); ST8(gb + 8, sh);
+#else
     vf s = {0};
     for (int b = 0; b < B; b++) {
         const float *hb = h + (size_t)b * n_in;
@@ -118,8 +179,23 @@ static void grad_w_in(int B, int n_in, const float *h, const float *d, float *gw
         for (int k = 0; k < n_in; k++) ST(gw + (size_t)k * 16, LD(gw + (size_t)k * 16) + hb[k] * dv);
     }
     ST(gb, s);
+#endif
 }
 static inline __attribute__((always_inline)) void grad_w16(int B, const float *h, const float *d, float *gw, float *gb) {
+#if !defined(__AVX512F__)  /* two rows of gw (4 registers) at a time over the batch, d from L1 */
+    v8 sl = {0}, sh = {0};
+    for (int b = 0; b < B; b++) { sl += LD8(d + (size_t)b * 16); sh += LD8(d + (size_t)b * 16 + 8); }
+    ST8(gb, sl); ST8(gb + 8, sh);
+    for (int k = 0; k < 16; k += 2) {
+        v8 g0l = {0}, g0h = {0}, g1l = {0}, g1h = {0};
+        for (int b = 0; b < B; b++) {
+            const v8 dl = LD8(d + (size_t)b * 16), dh = LD8(d + (size_t)b * 16 + 8);
+            const float h0 = h[(size_t)b * 16 + k], h1 = h[(size_t)b * 16 + k + 1];
+            g0l += h0 * dl; g0h += h0 * dh; g1l += h1 * dl; g1h += h1 * dh;
+        }
+        ST8(gw + 16 * k, g0l); ST8(gw + 16 * k + 8, g0h); ST8(gw + 16 * (k + 1), g1l); ST8(gw + 16 * (k + 1) + 8, g1h);
+    }
+#else
     vf g[16] = {{0}}; vf s = {0};
     for (int b = 0; b < B; b++) {
         const vf dv = LD(d + (size_t)b * 16);
@@ -129,6 +205,7 @@ static inline __attribute__((always_inline)) void grad_w16(int B, const float *h
     }
     for (int k = 0; k < 16; k++) ST(gw + 16 * k, g[k]);
     ST(gb, s);
+#endif
 }
 
 /* the input's gradient: dx = d @ w^T (scalar dot products; only the actor's step asks for it) */
@@ -142,6 +219,33 @@ static void grad_x_in(int B, int n_in, int n_out, const float *d, const float *w
 }
 /* the 16 -> 16 layer: dx[b,:] = mask(h[b,:]) * sum_j d[b,j] w[:,j] (w^T rows, four rows at a time) */
 static inline __attribute__((always_inline)) void grad_x16(int B, const float *d, const float *w, const float *h, float *dx) {
+#if !defined(__AVX512F__)
+    float t[256];  /* w^T: row j is column j of w */
+    for (int j = 0; j < 16; j++) for (int k = 0; k < 16; k++) t[16 * j + k] = w[16 * k + j];
+    int r = 0;
+    for (; r + 4 <= B; r += 4) {
+        v8 a0l = {0}, a0h = {0}, a1l = {0}, a1h = {0}, a2l = {0}, a2h = {0}, a3l = {0}, a3h = {0};
+        const float *d0 = d + (size_t)r * 16;
+        for (int j = 0; j < 16; j++) {
+            const v8 wl = LD8(t + 16 * j), wh = LD8(t + 16 * j + 8);
+            a0l += d0[j] * wl; a0h += d0[j] * wh; a1l += d0[16 + j] * wl; a1h += d0[16 + j] * wh;
+            a2l += d0[32 + j] * wl; a2h += d0[32 + j] * wh; a3l += d0[48 + j] * wl; a3h += d0[48 + j] * wh;
+        }
+        const float *h0 = h + (size_t)r * 16; float *o = dx + (size_t)r * 16;
+        ST8(o, keep_pos8(a0l, LD8(h0))); ST8(o + 8, keep_pos8(a0h, LD8(h0 + 8)));
+        ST8(o + 16, keep_pos8(a1l, LD8(h0 + 16))); ST8(o + 24, keep_pos8(a1h, LD8(h0 + 24)));
+        ST8(o + 32, keep_pos8(a2l, LD8(h0 + 32))); ST8(o + 40, keep_pos8(a2h, LD8(h0 + 40)));
+        ST8(o + 48, keep_pos8(a3l, LD8(h0 + 48))); ST8(o + 56, keep_pos8(a3h, LD8(h0 + 56)));
+    }
+    for (; r < B; r++) {
+        v8 al = {0}, ah = {0};
+        for (int j = 0; j < 16; j++) {
+            al += d[(size_t)r * 16 + j] * LD8(t + 16 * j); ah += d[(size_t)r * 16 + j] * LD8(t + 16 * j + 8);
+        }
+        ST8(dx + (size_t)r * 16, keep_pos8(al, LD8(h + (size_t)r * 16)));
+        ST8(dx + (size_t)r * 16 + 8, keep_pos8(ah, LD8(h + (size_t)r * 16 + 8)));
+    }
+#else
     vf wt[16];
     for (int j = 0; j < 16; j++) for (int k = 0; k < 16; k++) wt[j][k] = w[16 * k + j];
     const vf zero = {0};
@@ -161,6 +265,7 @@ static inline __attribute__((always_inline)) void grad_x16(int B, const float *d
         for (int j = 0; j < 16; j++) a += d[(size_t)b * 16 + j] * wt[j];
         ST(dx + (size_t)b * 16, keep_pos(a, LD(h + (size_t)b * 16)));
     }
+#endif
 }
 /* the output layer's input gradient: dx[b,:] = mask(h) * sum_j d[b,j] w[:, j], w (16, n_out) */
 static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, const float *h, float *dx) {
