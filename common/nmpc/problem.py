@@ -3,6 +3,11 @@
     minimise_U   J = Σ_{k=t+1}^{t+H_p} Σ_{(i,j)∈P} w_ij (l^{ij}_{k|t} − l^{ij}_ref)²  (+ ρ Σ ‖u/u_max‖²)
     subject to   X_{k+1|t} = f(X_{k|t}, U_k),  X_{t|t} = X_t,  |u^i_{k,·}| ≤ 10 N,  x^i_{k|t} ∈ X_workspace
 
+For flattening the default target (`NMPCConfig.flatten_target = "square"`) replaces the pair sum by
+Σ_i ‖x^i_{k|t} − (c + R(θ) q_i)‖², the particles' distances to a flat square whose pose (θ, c) is
+solved for too: zero exactly where all pair distances are the flat ones, with a sparse Hessian
+(docs/nmpc.md measures it against the 630-pair "shape" target).
+
 Production formulation (`NMPC`): built once as an SX `nlpsol` with X_t, V_t as parameters; multiple
 shooting (states are variables, the dynamics are equality constraints) so that Ipopt sees a sparse,
 banded problem with exact sparse derivatives; forces scaled to ũ = u/u_max ∈ [−1, 1]; the cost scaled
