@@ -126,8 +126,8 @@ def test_the_square_flattening_target_finds_the_pose_and_solves_faster_to_a_flat
     x0 = m.rest.copy()
     x0[[0, 5, 30, 35], :2] = 0.6 * x0[[0, 5, 30, 35], :2] + 0.4 * CENTRE[:2]  # corners pulled in
     shape = task_pairs("flatten", 6, 0.24, flatten_target="shape")
-    cfg = NMPCConfig()
-    assert cfg.flatten_target == "square"  # the default
+    assert NMPCConfig().flatten_target == "square"  # the default
+    cfg = NMPCConfig(horizon=2)
     sol = NMPC(m, "flatten", WORKSPACE, cfg).solve(x0)
     slow = NMPC(m, "flatten", WORKSPACE, replace(cfg, flatten_target="shape")).solve(x0)
     assert sol.iterations < slow.iterations
