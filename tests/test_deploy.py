@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import jsonschema
@@ -82,7 +83,9 @@ def test_hgcr_up_plans_a_worker_host_from_its_compose_file_as_compose_does(tmp_p
     for p in procs:
         assert p.env["HGCR_TASK"] == "axis-fold" and p.env["HGCR_MODE"] == "simple", p.env
         assert p.env["ZENOH_CONNECT"] == "tcp/127.0.0.1:7448" and p.env["HGCR_RUN"] == "w"
-        assert not any("${" in v for v in p.env.values())
+        # every ${…} of the file was filled (the caller's own variables pass through as they are:
+        # make, for one, exports MAKEOVERRIDES=${-*-command-variables-*-})
+        assert not any("${" in v for k, v in p.env.items() if os.environ.get(k) != v), p.env
     assert topology.router_links(topology.load()) == []  # compose.yaml's router links nowhere
     env = {"A": "1", "E": ""}
     assert topology.interpolate("$A ${A} ${B:-x y} ${E:-d} ${E-d} $$A ${B-}", env) == "1 1 x y d  $A "
