@@ -473,9 +473,10 @@ def nmpc_collect(
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
     r_ts: float | None = typer.Option(None, help="Keep threshold on the final reward (default: the task's)."),
     max_steps: int = typer.Option(15, min=1, help="Cap on actions per episode."),
-    flatten_target: str = typer.Option("square", help="Flattening cost: square (every particle at its place "
-                                       "on a flat square whose pose the solve chooses), shape (every particle "
-                                       "pair at its flat distance) or diagonals (the paper's two corner pairs)."),
+    flatten_target: str | None = typer.Option(None, help="Flattening cost: square (every particle at its place "
+                                              "on a flat square whose pose the solve chooses; the default), shape "
+                                              "(every particle pair at its flat distance) or diagonals (the paper's "
+                                              "two corner pairs)."),
     held: str | None = typer.Option(None, help="Particles the force penalty holds: unmoved or still-half "
                                     "(default: the task's)."),
     overshoot: float | None = typer.Option(None, min=0.0, max=0.1, help="Carry p_p this far (m) beyond the "
@@ -490,7 +491,7 @@ def nmpc_collect(
 
     _check_task(task)
     _check_state_source(state_source)
-    if flatten_target not in FLATTEN_TARGETS:
+    if flatten_target is not None and flatten_target not in FLATTEN_TARGETS:
         raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
                                  param_hint="--flatten-target")
     if held is not None and held not in HELD_RULES:

@@ -92,10 +92,10 @@ def _save_part(parts: Path, ep: int, result: DemoEpisode, run: str, seed: int) -
 
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
-            run: str = "nmpc", flatten_target: str = "square", held: str | None = None,
+            run: str = "nmpc", flatten_target: str | None = None, held: str | None = None,
             overshoot: float | None = None, state_source: str = "mesh") -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
-    ``held`` and ``overshoot`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
+    ``flatten_target``, ``held`` and ``overshoot`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
     ``state_source`` "camera" records s_t as the camera pipeline perceives it (the state a policy
     meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
     itself still reads the mesh."""
@@ -103,7 +103,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
 
     base = DemoConfig.for_task(task)
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
-                                     flatten_target=flatten_target),
+                                     flatten_target=flatten_target or base.nmpc.flatten_target),
                   max_steps=max_steps, r_ts=r_ts, held=held or base.held,
                   overshoot=base.overshoot if overshoot is None else overshoot)
     parts = parts_dir(out) if out is not None else None

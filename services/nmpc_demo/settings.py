@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from common.nmpc.problem import NMPCConfig
 from common.settings import Settings
 
 from common.workers import default_worker
@@ -22,7 +23,7 @@ class NMPCDemoSettings(Settings):
     horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")
     flatten_target: Literal["square", "shape", "diagonals"] = Field(
-        "square", description="Flattening cost: every particle at its place on a flat square of the solve's "
+        NMPCConfig.flatten_target, description="Flattening cost: every particle at its place on a flat square of the solve's "
         "choosing, every particle pair at its flat distance, or the paper's two diagonals.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
