@@ -4,6 +4,7 @@
     python experiments/flatten_limits.py rule --episodes 48 --seed 0
     python experiments/flatten_limits.py rule --episodes 10 --seed 1000000 --identities --over 0.05
     python experiments/flatten_limits.py mesh-state --demos docs/results/paper-scaled/demos/flatten-nmpc.mcap
+    python experiments/flatten_limits.py teacher --target shape --mode challenging
 
 - stability: is the NMPC's grasp a stable function of the cloth? The same start states solved again
   with the model's particles moved by Gaussian noise of ``sigma`` (m) in x and y.
@@ -11,6 +12,8 @@
   square's support outward, 0.3 (1 − f_t) beyond it); ``--identities`` adds what the state does not
   carry, which cloth node each octagon point is: fit the flat square to the eight and pull the worst
   placed one to its fitted place.
+- teacher: the NMPC demonstrator itself as the policy on the reference trainer's 10 test starts, the
+  score a learner that imitated it perfectly would get.
 - mesh-state: HGCR-DDPG (2 × 64, λ_bc 10,000, seed 0, 20 pre-training rounds and one epoch) from an
   NMPC dataset replayed with the whole mesh appended to the state (every node's x, y from the contour
   centre): the bound on what a better state could give with these demonstrations and this learner.
@@ -75,6 +78,36 @@ def rule(episodes: int = 48, seed: int = 0, identities: bool = False, over: floa
                       "final": [round(float(np.mean(finals)), 1), round(float(np.std(finals)), 1)],
                       "total": [round(float(np.mean(totals)), 1), round(float(np.std(totals)), 1)],
                       "f_t": round(float(np.mean(fs)), 3), "actions": round(float(np.mean(steps)), 2)}))
+
+
+@app.command()
+def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, seed: int = 1_000_000) -> None:
+    """The NMPC demonstrator as the policy on the reference trainer's test starts (seeds seed + j,
+    t_m of the mode, no stopping rule; once it has nothing worth a grasp it holds): what a learner
+    imitating it could reach."""
+    from dataclasses import replace
+
+    from common.nmpc.demo import DemoConfig, Demonstrator
+
+    base = DemoConfig.for_task("flatten")
+    demo_cfg = replace(base, nmpc=replace(base.nmpc, flatten_target=target))
+    env = ClothEnv("flatten", mode)
+    demo = Demonstrator(env, demo_cfg)
+    totals, finals = [], []
+    for j in range(episodes):
+        state, _ = env.reset(seed=seed + j)
+        demo.reset()
+        done = truncated = False
+        total, r, t = 0.0, 0.0, 0
+        while not (done or truncated):
+            action = demo(env, state, t)
+            state, r, done, truncated, _ = env.step(demo.hold_action(env, state) if action is None else action)
+            total, t = total + r, t + 1
+        totals.append(total)
+        finals.append(r)
+    env.close()
+    print(json.dumps({"target": target, "mode": mode, "episodes": episodes, "seed": seed,
+                      "total": round(float(np.mean(totals)), 1), "final": round(float(np.mean(finals)), 1)}))
 
 
 @app.command()

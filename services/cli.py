@@ -97,12 +97,14 @@ def bench_nmpc(
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
     starts: int = typer.Option(6, min=1, help="Start states: those the NMPC meets in episodes from seed 0, 1, …"),
     horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
+    flatten_target: str | None = typer.Option(None, help="Flattening cost: square (the default), shape or diagonals."),
 ) -> None:
     """Solve time of the production NMPC against a straightforward Opti/MX formulation."""
     from services.bench import nmpc_solve
 
     _check_task(task)
-    emit(nmpc_solve.bench(task, starts, horizon), json_out, "bench nmpc")
+    _check_flatten_target(flatten_target)
+    emit(nmpc_solve.bench(task, starts, horizon, flatten_target=flatten_target), json_out, "bench nmpc")
 
 
 @bench.command("perception")
@@ -486,14 +488,11 @@ def nmpc_collect(
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
     from common.nmpc.demo import HELD_RULES
-    from common.nmpc.problem import FLATTEN_TARGETS
     from services.commands import collect as nmpctools
 
     _check_task(task)
     _check_state_source(state_source)
-    if flatten_target is not None and flatten_target not in FLATTEN_TARGETS:
-        raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
-                                 param_hint="--flatten-target")
+    _check_flatten_target(flatten_target)
     if held is not None and held not in HELD_RULES:
         raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
     try:
@@ -519,6 +518,14 @@ def _check_task(task: str) -> None:
 
     if task not in TASKS:
         raise typer.BadParameter(f"unknown task {task!r}; expected {TASK_HELP}", param_hint="--task")
+
+
+def _check_flatten_target(flatten_target: str | None) -> None:
+    from common.nmpc.problem import FLATTEN_TARGETS
+
+    if flatten_target is not None and flatten_target not in FLATTEN_TARGETS:
+        raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
+                                 param_hint="--flatten-target")
 
 
 def _check_state_source(state_source: str) -> None:

@@ -14,14 +14,16 @@ from common.sim.env import ClothEnv
 from services.output import console
 
 
-def bench(task: str = "diagonal-fold", starts: int = 6, horizon: int | None = None, seed: int = 0) -> dict[str, Any]:
+def bench(task: str = "diagonal-fold", starts: int = 6, horizon: int | None = None, seed: int = 0,
+          flatten_target: str | None = None) -> dict[str, Any]:
     """Production NMPC vs the straightforward Opti/MX formulation, same horizon and start states.
 
     Start states are the first ``starts`` cloth states the production controller meets in NMPC
     episodes from seeds ``seed``, ``seed + 1``, … (flat, folded part-way, done), so that they are the
     states the closed loop solves from."""
     base = DemoConfig.for_task(task)
-    cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon))
+    cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
+                                     flatten_target=flatten_target or base.nmpc.flatten_target))
     env = ClothEnv(task, "simple", max_actions=cfg.max_steps)
     try:
         demo = Demonstrator(env, cfg)
@@ -52,6 +54,7 @@ def bench(task: str = "diagonal-fold", starts: int = 6, horizon: int | None = No
     p_s, n_s = [s.seconds for s in prod], [s.seconds for s in naive]
     return {
         "task": task, "horizon": cfg.nmpc.horizon, "starts": len(prod),
+        **({"flatten_target": cfg.nmpc.flatten_target} if task == "flatten" else {}),
         "solve_s_median": round(statistics.median(p_s), 4), "solve_s_p90": round(float(np.percentile(p_s, 90)), 4),
         "naive_solve_s_median": round(statistics.median(n_s), 4),
         "speedup": round(statistics.median(n_s) / statistics.median(p_s), 2),
