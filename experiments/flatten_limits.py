@@ -88,24 +88,21 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
     from dataclasses import replace
 
     from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.sim.rollout import run_episode
 
     base = DemoConfig.for_task("flatten")
-    demo_cfg = replace(base, nmpc=replace(base.nmpc, flatten_target=target))
     env = ClothEnv("flatten", mode)
-    demo = Demonstrator(env, demo_cfg)
-    totals, finals = [], []
-    for j in range(episodes):
-        state, _ = env.reset(seed=seed + j)
-        demo.reset()
-        done = truncated = False
-        total, r, t = 0.0, 0.0, 0
-        while not (done or truncated):
-            action = demo(env, state, t)
-            state, r, done, truncated, _ = env.step(demo.hold_action(env, state) if action is None else action)
-            total, t = total + r, t + 1
-        totals.append(total)
-        finals.append(r)
+    demo = Demonstrator(env, replace(base, nmpc=replace(base.nmpc, flatten_target=target)))
+
+    def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
+        if t == 0:
+            demo.reset()
+        action = demo(e, state, t)
+        return demo.hold_action(e, state) if action is None else action
+
+    runs = [run_episode(env, policy, f"teacher-{seed + j}", seed=seed + j) for j in range(episodes)]
     env.close()
+    totals, finals = [r.summary.ret for r in runs], [r.transitions[-1].reward for r in runs]
     print(json.dumps({"target": target, "mode": mode, "episodes": episodes, "seed": seed,
                       "total": round(float(np.mean(totals)), 1), "final": round(float(np.mean(finals)), 1)}))
 
