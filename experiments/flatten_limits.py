@@ -4,6 +4,7 @@
     python experiments/flatten_limits.py rule --episodes 48 --seed 0
     python experiments/flatten_limits.py rule --episodes 10 --seed 1000000 --identities --over 0.05
     python experiments/flatten_limits.py mesh-state --demos docs/results/paper-scaled/demos/flatten-nmpc.mcap
+    python experiments/flatten_limits.py mesh-state --demos D1.mcap --demos D2.mcap --extra identities
     python experiments/flatten_limits.py teacher --target shape --mode challenging
 
 - stability: is the NMPC's grasp a stable function of the cloth? The same start states solved again
@@ -15,8 +16,10 @@
 - teacher: the NMPC demonstrator itself as the policy on the reference trainer's 10 test starts, the
   score a learner that imitated it perfectly would get.
 - mesh-state: HGCR-DDPG (2 × 64, λ_bc 10,000, seed 0, 20 pre-training rounds and one epoch) from an
-  NMPC dataset replayed with the whole mesh appended to the state (every node's x, y from the contour
-  centre): the bound on what a better state could give with these demonstrations and this learner.
+  NMPC dataset replayed with more in the state: the whole mesh (every node's x, y from the contour
+  centre), or with ``--extra identities`` each octagon point's place (u, v) on the flat cloth, what a
+  printed pattern would let a camera read; ``--extra none`` runs the 28-d state through the same code.
+  The replay needs datasets made on a machine whose simulator gives the same cloth (docs/sim.md).
 """
 
 from __future__ import annotations
@@ -147,26 +150,49 @@ class MeshStateEnv(ClothEnv):
         return np.concatenate([state[:27], rel.ravel(), [f_t]]).astype(np.float32), f_t
 
 
+class IdentityStateEnv(ClothEnv):
+    """Flattening with the identity of each octagon point in the state: the 28-d state with, before
+    f_t, the place (u, v) on the flat cloth of the node each point is (from the cloth's centre, m):
+    what a cloth printed with a coordinate pattern would let a camera read (44-d)."""
+
+    def measure(self) -> tuple[np.ndarray, float]:
+        state, f_t = super().measure()
+        idx = geometry.octagon(self.world.nodes()[:, :2])
+        uv = cloth.grid_vertices(self.world.config.n, self.world.config.side)[idx, :2]  # centred on 0
+        return np.concatenate([state[:27], uv.ravel(), [f_t]]).astype(np.float32), f_t
+
+
+EXTRA_STATE = {"none": ClothEnv, "mesh": MeshStateEnv, "identities": IdentityStateEnv}
+
+
 @app.command("mesh-state")
-def mesh_state(demos: str = "docs/results/paper-scaled/demos/flatten-nmpc.mcap", episodes: int = 100,
-               epochs: int = 1) -> None:
-    """Train HGCR-DDPG from NMPC demonstrations replayed with the whole mesh in the state."""
+def mesh_state(demos: list[str] = typer.Option(["docs/results/paper-scaled/demos/flatten-nmpc.mcap"]),
+               episodes: int = 100,
+               epochs: int = 1, extra: str = "mesh", depth: int = 2, width: int = 64,
+               lambda_bc: float = 10000.0, seed: int = 0) -> None:
+    """Train HGCR-DDPG from NMPC demonstrations replayed with more in the state: the whole mesh
+    (``--extra mesh``) or each octagon point's place on the flat cloth (``--extra identities``);
+    ``--extra none`` is the 28-d state through the same code. The episodes are replayed, so the
+    datasets must come from a machine whose simulator gives the same cloth (PyBullet's cloth is
+    deterministic on one machine, not across machines of different CPUs)."""
     import torch
 
     from common.algo.hgcr import HGCRDDPG
     from common.algo.loop import Schedule, train
-    from common.mcaplog.dataset import read_transitions
     from common.tasks import task_spec
     from services.commands.train import hyperparameters
 
     by_episode: OrderedDict[str, list] = OrderedDict()
-    for _, tr in read_transitions(demos):
-        by_episode.setdefault(tr.episode, []).append(tr)
-    env = MeshStateEnv("flatten", "simple", max_actions=15)
+    for name, trs in load_demos(demos).items():
+        by_episode[name] = trs
+    if extra not in EXTRA_STATE:
+        raise SystemExit(f"--extra must be one of {sorted(EXTRA_STATE)}, got {extra!r}")
+    Env = EXTRA_STATE[extra]
+    env = Env("flatten", "simple", max_actions=15)
     replayed = []
     for name, trs in list(by_episode.items())[:episodes]:  # NMPC episode "nmpc-<seed>-<i>" starts at seed + i
-        seed = sum(int(x) for x in name.split("-")[1:])
-        state, _ = env.reset(seed=seed)
+        episode_seed = sum(int(x) for x in name.split("-")[1:])
+        state, _ = env.reset(seed=episode_seed)
         steps = []
         for tr in sorted(trs, key=lambda t: t.step):
             if np.abs(state[:27] - tr.state[:27]).max() > 1e-4:
@@ -181,14 +207,178 @@ def mesh_state(demos: str = "docs/results/paper-scaled/demos/flatten-nmpc.mcap",
     torch.set_num_threads(1)
     spec = task_spec("flatten")
     agent = HGCRDDPG("1", len(replayed[0][0]["state"]), spec.endpoints, spec.action_scale(),
-                     hyperparameters(None, ["lambda_bc=10000"], 2, 64), seed=0)
+                     hyperparameters(None, [f"lambda_bc={lambda_bc:g}"], depth, width), seed=seed)
     schedule = Schedule(pretrain_rounds=20, epochs=epochs, rounds_per_epoch=20, updates_per_step=spec.t_n,
                         test_episodes=10, pretrain_test_every=10)
     start = time.perf_counter()
-    log = train(agent, MeshStateEnv("flatten", "simple"), MeshStateEnv("flatten", "simple"), replayed, schedule, seed=0)
-    print(json.dumps({"state_dim": len(replayed[0][0]["state"]), "episodes": len(replayed),
+    log = train(agent, Env("flatten", "simple"), Env("flatten", "simple"), replayed, schedule, seed=seed)
+    print(json.dumps({"extra": extra, "depth": depth, "width": width, "lambda_bc": lambda_bc, "seed": seed,
+                      "state_dim": len(replayed[0][0]["state"]), "episodes": len(replayed),
                       "test_rounds": [t.round for t in log.tests], "test_rewards": [round(t.mean, 1) for t in log.tests],
                       "wall_s": round(time.perf_counter() - start)}))
+
+
+def load_demos(paths: list[str]) -> "OrderedDict[str, list]":
+    """Each NMPC episode's transitions, episodes in the order of their start seeds ("nmpc-<seed>-<i>":
+    collection seed, then index), whatever order the files keep them in (a collection writes its
+    kept episodes best first)."""
+    from common.mcaplog.dataset import read_transitions
+
+    by_episode: dict[str, list] = {}
+    for path in paths:
+        for _, tr in read_transitions(path):
+            by_episode.setdefault(tr.episode, []).append(tr)
+    order = sorted(by_episode, key=lambda name: tuple(int(x) for x in name.split("-")[1:]))
+    return OrderedDict((name, sorted(by_episode[name], key=lambda t: t.step)) for name in order)
+
+
+RADIAL = geometry.OCTAGON_DIRECTIONS
+"""Octagon point k's outward direction d_k: the relative placement's first axis."""
+
+
+def placement_to_relative(state: np.ndarray, p_g: int, delta: np.ndarray, p_p: np.ndarray) -> np.ndarray:
+    """p_p as (along d_k, across d_k, z): the grasp point's move in its octagon point's own frame."""
+    g = state[:24].reshape(8, 3)[p_g] + delta
+    d = RADIAL[p_g]
+    v = p_p[:2] - g[:2]
+    return np.array([v @ d, v @ np.array([-d[1], d[0]]), p_p[2]], np.float32)
+
+
+def placement_from_relative(state: np.ndarray, p_g: int, delta: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    from common.tasks.workspace import workspace_box
+
+    g = state[:24].reshape(8, 3)[p_g] + delta
+    d = RADIAL[p_g]
+    xy = g[:2] + rel[0] * d + rel[1] * np.array([-d[1], d[0]])
+    lo, hi = workspace_box()
+    return np.clip(np.array([xy[0], xy[1], rel[2]]), lo, hi).astype(np.float32)
+
+
+class RelativeEnv(ClothEnv):
+    """Flattening whose actions carry p_p relative to the grasp point (`placement_to_relative`)."""
+
+    def step(self, action: dict):
+        a = dict(action)
+        a["p_p"] = placement_from_relative(self._state, int(a["p_g"]), np.asarray(a["delta"]), np.asarray(a["p_p"]))
+        return super().step(a)
+
+
+class TakeoverEnv(ClothEnv):
+    """Flattening whose episodes start where a policy's first ``k(seed)`` greedy actions left the
+    cloth: an NMPC episode run on it demonstrates from the states the learner reaches."""
+
+    def __init__(self, *args, policy=None, steps=lambda seed: 1, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.policy, self.steps = policy, steps
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        state, info = super().reset(seed=seed, options=options)
+        for _ in range(self.steps(seed)):
+            state, _, done, truncated, info = super().step(self.policy(state))
+            if done or truncated:
+                break
+        self._t = 0
+        return state, info
+
+
+def _episodes(by_episode: "OrderedDict[str, list]", relative: bool) -> list[list[dict]]:
+    out = []
+    for trs in by_episode.values():
+        out.append([{"state": t.state, "p_g": t.p_g, "delta": t.delta, "reward": t.reward,
+                     "next_state": t.next_state, "done": t.done, "step": t.step,
+                     "p_p": placement_to_relative(t.state, t.p_g, t.delta, t.p_p) if relative else t.p_p}
+                    for t in trs])
+    return out
+
+
+def _pretrain(demos: list[list[dict]], depth: int, width: int, lambda_bc: float, relative: bool, rounds: int,
+              seed: int, tests: int = 10):
+    from common.algo.hgcr import HGCRDDPG
+    from common.algo.loop import Schedule, train
+    from common.tasks import task_spec
+    from common.tasks.workspace import DELTA_MAX, ActionScale, workspace_box
+    from services.commands.train import hyperparameters
+
+    spec = task_spec("flatten")
+    lo, hi = workspace_box()
+    scale = ActionScale(DELTA_MAX, np.array([-0.3, -0.3, lo[2]]), np.array([0.3, 0.3, hi[2]])) if relative \
+        else spec.action_scale()
+    agent = HGCRDDPG("1", 28, spec.endpoints, scale, hyperparameters(None, [f"lambda_bc={lambda_bc:g}"], depth, width),
+                     seed=seed)
+    schedule = Schedule(pretrain_rounds=rounds, epochs=0, updates_per_step=spec.t_n, test_episodes=tests,
+                        pretrain_test_every=rounds)
+    Env = RelativeEnv if relative else ClothEnv
+    log = train(agent, Env("flatten", "simple"), Env("flatten", "simple"), demos, schedule, seed=seed)
+    return agent, [round(t.mean, 1) for t in log.tests]
+
+
+@app.command()
+def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int = 2, width: int = 64,
+           lambda_bc: float = 10000.0, relative: bool = False, rounds: int = 20, own: int = 10,
+           takeover: int = 0, iterations: int = 1, seed: int = 0, tests: int = 10) -> None:
+    """Behaviour cloning of NMPC demonstrations (GABC pre-training, ``rounds`` rounds), then the greedy
+    policy from the first ``own`` demonstrations' own start states: does it follow them? ``--relative``
+    learns p_p relative to the grasp point in its octagon point's frame. ``--takeover N``: N NMPC
+    episodes from where 1–3 of the policy's greedy actions left the cloth, the kept ones added to
+    D_demo, and pre-training again from scratch on all of it; ``--iterations K`` repeats that with
+    each new policy (DAgger's loop, with the NMPC as the expert it can query)."""
+    import torch
+
+    from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
+
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    by_episode = OrderedDict(list(load_demos(demos).items())[:episodes])
+    data = _episodes(by_episode, relative)
+    agent, rewards = _pretrain(data, depth, width, lambda_bc, relative, rounds, seed, tests)
+    env = (RelativeEnv if relative else ClothEnv)("flatten", "simple")
+    rows = []
+    for name, trs in list(by_episode.items())[:own]:
+        state, _ = env.reset(seed=sum(int(x) for x in name.split("-")[1:]))
+        if np.abs(state - trs[0].state).max() > 1e-4:
+            raise SystemExit(f"{name} does not replay: made by another version of the simulator or another CPU")
+        a = agent.act(state, explore=False)
+        p_p = a["p_p"] if not relative else placement_from_relative(state, int(a["p_g"]), a["delta"], a["p_p"])
+        row = {"episode": name, "p_g_match": int(a["p_g"]) == trs[0].p_g,
+               "p_p_cm": round(100 * float(np.linalg.norm(p_p[:2] - trs[0].p_p[:2])), 1),
+               "delta_cm": round(100 * float(np.linalg.norm(a["delta"] - trs[0].delta)), 1)}
+        f, ret, done, truncated = [round(float(state[-1]), 2)], 0.0, False, False
+        while not (done or truncated):
+            state, r, done, truncated, _ = env.step(a)
+            ret += r
+            f.append(round(float(state[-1]), 2))
+            a = agent.act(state, explore=False)
+        rows.append(row | {"total": round(ret, 1), "f": f,
+                           "demo_f": [round(float(trs[0].state[-1]), 2)] + [round(float(t.f_t), 2) for t in trs]})
+    out = {"episodes": len(data), "depth": depth, "width": width, "lambda_bc": lambda_bc, "relative": relative,
+           "seed": seed, "test_rounds": [0, rounds], "test_rewards": rewards,
+           "own_starts": {"p_g_match": float(np.mean([r["p_g_match"] for r in rows])),
+                          "p_p_cm": float(np.median([r["p_p_cm"] for r in rows])),
+                          "total": round(float(np.mean([r["total"] for r in rows])), 1), "rows": rows}}
+    more: list[list[dict]] = []
+    for it in range(iterations if takeover else 0):
+        def policy(state: np.ndarray, agent=agent) -> dict:
+            a = agent.act(state, explore=False)
+            if relative:
+                a = a | {"p_p": placement_from_relative(state, int(a["p_g"]), a["delta"], a["p_p"])}
+            return a
+
+        tenv = TakeoverEnv("flatten", "simple", max_actions=15, policy=policy, steps=lambda s: 1 + s % 3)
+        demo = Demonstrator(tenv, DemoConfig.for_task("flatten"))
+        kept = OrderedDict()
+        for i in range(takeover):
+            name = f"nmpc-{900_000 + 1000 * it}-{i}"
+            result = run_demo_episode(tenv, demo, name, seed=900_000 + 1000 * it + i)
+            if result.kept:
+                kept[name] = result.transitions
+        tenv.close()
+        more += _episodes(kept, relative)
+        agent, again = _pretrain(data + more, depth, width, lambda_bc, relative, rounds, seed, tests)
+        out.setdefault("takeover", []).append({"episodes": takeover, "kept": len(kept), "demos": len(data) + len(more),
+                                               "test_rewards": again})
+        print(json.dumps(out["takeover"][-1]), flush=True)
+    out["wall_s"] = round(time.perf_counter() - start)
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":
