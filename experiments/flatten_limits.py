@@ -182,11 +182,9 @@ def mesh_state(demos: list[str] = typer.Option(["docs/results/paper-scaled/demos
     from common.tasks import task_spec
     from services.commands.train import hyperparameters
 
-    by_episode: OrderedDict[str, list] = OrderedDict()
-    for name, trs in load_demos(demos).items():
-        by_episode[name] = trs
     if extra not in EXTRA_STATE:
         raise SystemExit(f"--extra must be one of {sorted(EXTRA_STATE)}, got {extra!r}")
+    by_episode = load_demos(demos)
     Env = EXTRA_STATE[extra]
     env = Env("flatten", "simple", max_actions=15)
     replayed = []
@@ -194,7 +192,7 @@ def mesh_state(demos: list[str] = typer.Option(["docs/results/paper-scaled/demos
         episode_seed = sum(int(x) for x in name.split("-")[1:])
         state, _ = env.reset(seed=episode_seed)
         steps = []
-        for tr in sorted(trs, key=lambda t: t.step):
+        for tr in trs:
             if np.abs(state[:27] - tr.state[:27]).max() > 1e-4:
                 raise SystemExit(f"{name} does not replay (step {tr.step}): made by another version of the simulator")
             action = {"p_g": tr.p_g, "delta": tr.delta, "p_p": tr.p_p}
