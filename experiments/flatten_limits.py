@@ -349,10 +349,11 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
         rows.append(row | {"total": round(ret, 1), "f": f,
                            "demo_f": [round(float(trs[0].state[-1]), 2)] + [round(float(t.f_t), 2) for t in trs]})
     out = {"episodes": len(data), "depth": depth, "width": width, "lambda_bc": lambda_bc, "relative": relative,
-           "seed": seed, "test_rounds": [0, rounds], "test_rewards": rewards,
-           "own_starts": {"p_g_match": float(np.mean([r["p_g_match"] for r in rows])),
-                          "p_p_cm": float(np.median([r["p_p_cm"] for r in rows])),
-                          "total": round(float(np.mean([r["total"] for r in rows])), 1), "rows": rows}}
+           "seed": seed, "test_rounds": [0, rounds], "test_rewards": rewards}
+    if rows:
+        out["own_starts"] = {"p_g_match": float(np.mean([r["p_g_match"] for r in rows])),
+                             "p_p_cm": float(np.median([r["p_p_cm"] for r in rows])),
+                             "total": round(float(np.mean([r["total"] for r in rows])), 1), "rows": rows}
     more: list[list[dict]] = []
     for it in range(iterations if takeover else 0):
         def policy(state: np.ndarray, agent=agent) -> dict:
