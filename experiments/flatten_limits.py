@@ -189,8 +189,7 @@ def mesh_state(demos: list[str] = typer.Option(["docs/results/paper-scaled/demos
     env = Env("flatten", "simple", max_actions=15)
     replayed = []
     for name, trs in list(by_episode.items())[:episodes]:  # NMPC episode "nmpc-<seed>-<i>" starts at seed + i
-        episode_seed = sum(int(x) for x in name.split("-")[1:])
-        state, _ = env.reset(seed=episode_seed)
+        state, _ = env.reset(seed=episode_seed(name))
         steps = []
         for tr in trs:
             if np.abs(state[:27] - tr.state[:27]).max() > 1e-4:
@@ -214,6 +213,11 @@ def mesh_state(demos: list[str] = typer.Option(["docs/results/paper-scaled/demos
                       "state_dim": len(replayed[0][0]["state"]), "episodes": len(replayed),
                       "test_rounds": [t.round for t in log.tests], "test_rewards": [round(t.mean, 1) for t in log.tests],
                       "wall_s": round(time.perf_counter() - start)}))
+
+
+def episode_seed(name: str) -> int:
+    """The start seed of NMPC episode "nmpc-<seed>-<i>": seed + i."""
+    return sum(int(x) for x in name.split("-")[1:])
 
 
 def load_demos(paths: list[str]) -> "OrderedDict[str, list]":
@@ -252,13 +256,16 @@ def placement_from_relative(state: np.ndarray, p_g: int, delta: np.ndarray, rel:
     return np.clip(np.array([xy[0], xy[1], rel[2]]), lo, hi).astype(np.float32)
 
 
+def absolute_action(state: np.ndarray, a: dict) -> dict:
+    """An action whose p_p is relative (`placement_to_relative`) with p_p back in the robot base frame."""
+    return a | {"p_p": placement_from_relative(state, int(a["p_g"]), np.asarray(a["delta"]), np.asarray(a["p_p"]))}
+
+
 class RelativeEnv(ClothEnv):
     """Flattening whose actions carry p_p relative to the grasp point (`placement_to_relative`)."""
 
     def step(self, action: dict):
-        a = dict(action)
-        a["p_p"] = placement_from_relative(self._state, int(a["p_g"]), np.asarray(a["delta"]), np.asarray(a["p_p"]))
-        return super().step(a)
+        return super().step(absolute_action(self._state, action))
 
 
 class TakeoverEnv(ClothEnv):
@@ -332,11 +339,11 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
     env = (RelativeEnv if relative else ClothEnv)("flatten", "simple")
     rows = []
     for name, trs in list(by_episode.items())[:own]:
-        state, _ = env.reset(seed=sum(int(x) for x in name.split("-")[1:]))
+        state, _ = env.reset(seed=episode_seed(name))
         if np.abs(state - trs[0].state).max() > 1e-4:
             raise SystemExit(f"{name} does not replay: made by another version of the simulator or another CPU")
         a = agent.act(state, explore=False)
-        p_p = a["p_p"] if not relative else placement_from_relative(state, int(a["p_g"]), a["delta"], a["p_p"])
+        p_p = absolute_action(state, a)["p_p"] if relative else a["p_p"]
         row = {"episode": name, "p_g_match": int(a["p_g"]) == trs[0].p_g,
                "p_p_cm": round(100 * float(np.linalg.norm(p_p[:2] - trs[0].p_p[:2])), 1),
                "delta_cm": round(100 * float(np.linalg.norm(a["delta"] - trs[0].delta)), 1)}
@@ -348,6 +355,7 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
             a = agent.act(state, explore=False)
         rows.append(row | {"total": round(ret, 1), "f": f,
                            "demo_f": [round(float(trs[0].state[-1]), 2)] + [round(float(t.f_t), 2) for t in trs]})
+    env.close()
     out = {"episodes": len(data), "depth": depth, "width": width, "lambda_bc": lambda_bc, "relative": relative,
            "seed": seed, "test_rounds": [0, rounds], "test_rewards": rewards}
     if rows:
@@ -358,9 +366,7 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
     for it in range(iterations if takeover else 0):
         def policy(state: np.ndarray, agent=agent) -> dict:
             a = agent.act(state, explore=False)
-            if relative:
-                a = a | {"p_p": placement_from_relative(state, int(a["p_g"]), a["delta"], a["p_p"])}
-            return a
+            return absolute_action(state, a) if relative else a
 
         tenv = TakeoverEnv("flatten", "simple", max_actions=15, policy=policy, steps=lambda s: 1 + s % 3)
         demo = Demonstrator(tenv, DemoConfig.for_task("flatten"))
