@@ -6,6 +6,8 @@
     python experiments/flatten_limits.py mesh-state --demos docs/results/paper-scaled/demos/flatten-nmpc.mcap
     python experiments/flatten_limits.py mesh-state --demos D1.mcap --demos D2.mcap --extra identities
     python experiments/flatten_limits.py teacher --target shape --mode challenging
+    python experiments/flatten_limits.py follow --demos D1.mcap --demos D2.mcap --relative --takeover 40
+    python experiments/flatten_limits.py dagger OUT --demos D1.mcap --demos D2.mcap --seed 0
 
 - stability: is the NMPC's grasp a stable function of the cloth? The same start states solved again
   with the model's particles moved by Gaussian noise of ``sigma`` (m) in x and y.
@@ -20,13 +22,19 @@
   centre), or with ``--extra identities`` each octagon point's place (u, v) on the flat cloth, what a
   printed pattern would let a camera read; ``--extra none`` runs the 28-d state through the same code.
   The replay needs datasets made on a machine whose simulator gives the same cloth (docs/sim.md).
+- follow: behaviour cloning, then the greedy policy from the demonstrations' own starts (does it
+  follow them?); ``--takeover`` adds NMPC episodes from the states the policy reaches.
+- dagger: that loop over several rounds, resumable, with each round's agent, test rewards and kept
+  NMPC episodes written under OUT as they finish.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 import typer
@@ -296,10 +304,8 @@ def _episodes(by_episode: "OrderedDict[str, list]", relative: bool) -> list[list
     return out
 
 
-def _pretrain(demos: list[list[dict]], depth: int, width: int, lambda_bc: float, relative: bool, rounds: int,
-              seed: int, tests: int = 10):
+def _build_agent(depth: int, width: int, lambda_bc: float, relative: bool, seed: int):
     from common.algo.hgcr import HGCRDDPG
-    from common.algo.loop import Schedule, train
     from common.tasks import task_spec
     from common.tasks.workspace import DELTA_MAX, ActionScale, workspace_box
     from services.commands.train import hyperparameters
@@ -308,8 +314,17 @@ def _pretrain(demos: list[list[dict]], depth: int, width: int, lambda_bc: float,
     lo, hi = workspace_box()
     scale = ActionScale(DELTA_MAX, np.array([-0.3, -0.3, lo[2]]), np.array([0.3, 0.3, hi[2]])) if relative \
         else spec.action_scale()
-    agent = HGCRDDPG("1", 28, spec.endpoints, scale, hyperparameters(None, [f"lambda_bc={lambda_bc:g}"], depth, width),
-                     seed=seed)
+    return HGCRDDPG("1", 28, spec.endpoints, scale, hyperparameters(None, [f"lambda_bc={lambda_bc:g}"], depth, width),
+                    seed=seed)
+
+
+def _pretrain(demos: list[list[dict]], depth: int, width: int, lambda_bc: float, relative: bool, rounds: int,
+              seed: int, tests: int = 10):
+    from common.algo.loop import Schedule, train
+    from common.tasks import task_spec
+
+    spec = task_spec("flatten")
+    agent = _build_agent(depth, width, lambda_bc, relative, seed)
     schedule = Schedule(pretrain_rounds=rounds, epochs=0, updates_per_step=spec.t_n, test_episodes=tests,
                         pretrain_test_every=rounds)
     Env = RelativeEnv if relative else ClothEnv
@@ -347,13 +362,14 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
         row = {"episode": name, "p_g_match": int(a["p_g"]) == trs[0].p_g,
                "p_p_cm": round(100 * float(np.linalg.norm(p_p[:2] - trs[0].p_p[:2])), 1),
                "delta_cm": round(100 * float(np.linalg.norm(a["delta"] - trs[0].delta)), 1)}
-        f, ret, done, truncated = [round(float(state[-1]), 2)], 0.0, False, False
+        f, ret, done, truncated, grasped = [round(float(state[-1]), 2)], 0.0, False, False, []
         while not (done or truncated):
-            state, r, done, truncated, _ = env.step(a)
+            state, r, done, truncated, info = env.step(a)
             ret += r
             f.append(round(float(state[-1]), 2))
+            grasped.append("skipped" if "error" in info else info.get("grasped_node"))
             a = agent.act(state, explore=False)
-        rows.append(row | {"total": round(ret, 1), "f": f,
+        rows.append(row | {"total": round(ret, 1), "f": f, "grasped": grasped,
                            "demo_f": [round(float(trs[0].state[-1]), 2)] + [round(float(t.f_t), 2) for t in trs]})
     env.close()
     out = {"episodes": len(data), "depth": depth, "width": width, "lambda_bc": lambda_bc, "relative": relative,
@@ -384,6 +400,83 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
         print(json.dumps(out["takeover"][-1]), flush=True)
     out["wall_s"] = round(time.perf_counter() - start)
     print(json.dumps(out))
+
+
+@app.command()
+def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, iterations: int = 4,
+           takeover: int = 40, policy_steps: int = 5, depth: int = 50, width: int = 16,
+           lambda_bc: float = 10000.0, relative: bool = True, rounds: int = 20, seed: int = 0,
+           tests: int = 20, target: str = "shape") -> None:
+    """DAgger with the NMPC as the expert, resumable: round k pre-trains from scratch on the first
+    ``episodes`` demonstrations plus every kept takeover episode of rounds < k, tests on ``tests``
+    starts, then runs ``takeover`` NMPC episodes from where 1..``policy_steps`` of its greedy actions
+    left the cloth. Each round's agent (OUT/round-k/agent.pt), result (result.json), kept episodes
+    (takeover.mcap) and finished episode indices (ep-i.json) are written as they finish; a stopped
+    run goes on where it stopped. ``--target``: the NMPC's flattening target (the datasets under
+    docs/results/flatten-limits were collected with ``shape``). Prints one JSON line per round and a
+    summary."""
+    from dataclasses import replace
+
+    import torch
+
+    from common.mcaplog.dataset import append_episode
+    from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
+
+    torch.set_num_threads(1)
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"demos": demos, "episodes": episodes, "takeover": takeover, "policy_steps": policy_steps,
+              "depth": depth, "width": width, "lambda_bc": lambda_bc, "relative": relative, "rounds": rounds,
+              "seed": seed, "tests": tests, "target": target}
+    cfg_file = out / "config.json"
+    if cfg_file.exists() and json.loads(cfg_file.read_text()) != config:
+        raise SystemExit(f"{out} holds a run with other options ({cfg_file}); choose another --out")
+    cfg_file.write_text(json.dumps(config))
+    base = list(load_demos(demos).items())[:episodes]
+    summary = []
+    for it in range(iterations + 1):
+        rdir = out / f"round-{it}"
+        rdir.mkdir(exist_ok=True)
+        more = [str(p) for k in range(it) if (p := out / f"round-{k}" / "takeover.mcap").exists()]
+        data = _episodes(OrderedDict(base + list(load_demos(more).items())), relative)
+        if (rdir / "result.json").exists():
+            agent = _build_agent(depth, width, lambda_bc, relative, seed)
+            agent.load_state_dict(torch.load(rdir / "agent.pt", weights_only=False))
+            result = json.loads((rdir / "result.json").read_text())
+        else:
+            start = time.perf_counter()
+            agent, rewards = _pretrain(data, depth, width, lambda_bc, relative, rounds, seed, tests)
+            torch.save(agent.state_dict(), rdir / "agent.tmp")
+            os.replace(rdir / "agent.tmp", rdir / "agent.pt")
+            result = {"round": it, "demos": len(data), "test_rewards": rewards,
+                      "pretrain_s": round(time.perf_counter() - start)}
+            (rdir / "result.json").write_text(json.dumps(result))
+        print(json.dumps(result), flush=True)
+        summary.append(result)
+        if it == iterations:
+            break
+
+        def policy(state: np.ndarray, agent=agent) -> dict:
+            a = agent.act(state, explore=False)
+            return absolute_action(state, a) if relative else a
+
+        tenv = TakeoverEnv("flatten", "simple", max_actions=15, policy=policy,
+                           steps=lambda s: 1 + s % policy_steps)
+        base_cfg = DemoConfig.for_task("flatten")
+        demo = Demonstrator(tenv, replace(base_cfg, nmpc=replace(base_cfg.nmpc, flatten_target=target)))
+        first = 900_000 + 10_000 * seed + 1000 * it
+        for i in range(takeover):
+            marker = rdir / f"ep-{i:04d}.json"
+            if marker.exists():
+                continue
+            name = f"nmpc-{first}-{i}"
+            r = run_demo_episode(tenv, demo, name, seed=first + i)
+            if r.kept and r.summary is not None:
+                append_episode(rdir / "takeover.mcap", r.transitions, r.summary, run="dagger",
+                               worker=f"nmpc-{first}", metadata={"task": "flatten"})
+            marker.write_text(json.dumps({"kept": r.kept, "final_reward": r.final_reward,
+                                          "steps": len(r.transitions), "failure": r.failure}))
+        tenv.close()
+    print(json.dumps({"dagger": config, "rounds": summary}))
 
 
 if __name__ == "__main__":
