@@ -131,3 +131,28 @@ def test_pipeline_cells_run_hgcr_up_on_the_whole_dataset(tmp_path):
     assert f'learner:HGCR_PRELOAD=["{tmp_path / "d.mcap"}"]' in cmd and "learner:HGCR_DEPTH=2" in cmd
     with pytest.raises(ValueError, match="demo_episodes must be 2"):
         Grid.model_validate(spec | {"pipeline": [spec["pipeline"][0] | {"demo_episodes": 1}]})
+
+
+def _flatten_limits():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("flatten_limits", REPO / "experiments" / "flatten_limits.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_flatten_limits_relative_placement_round_trips_and_episode_seeds_parse():
+    """The flattening experiments learn p_p in the grasp point's frame and act in the base frame: the
+    two conversions must undo each other, or every relative figure in docs/training.md is wrong."""
+    fl = _flatten_limits()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        state = np.concatenate([rng.uniform([-0.6, -0.12, 0.0], [-0.4, 0.12, 0.03], (9, 3)).ravel(), [0.3]])
+        p_g, delta = int(rng.integers(8)), rng.uniform(-0.03, 0.03, 3)
+        p_p = np.array([*rng.uniform([-0.7, -0.2], [-0.3, 0.2]), 0.0])  # inside workspace_box()
+        rel = fl.placement_to_relative(state, p_g, delta, p_p)
+        assert np.allclose(fl.placement_from_relative(state, p_g, delta, rel), p_p, atol=1e-6)
+        a = {"p_g": p_g, "delta": delta, "p_p": rel}
+        assert np.allclose(fl.absolute_action(state, a)["p_p"], p_p, atol=1e-6)
+    assert fl.episode_seed("nmpc-200-7") == 207 and fl.episode_seed("nmpc-900000-12") == 900_012
