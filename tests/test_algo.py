@@ -558,3 +558,84 @@ def test_behind_counts_what_the_agents_transitions_ask_for_not_the_head_start():
     assert core.behind == 20 and core.allowed_updates - agent.updates == 20
     agent.updates = 130
     assert core.behind == 0
+
+
+def _flatten_states(n: int, seed: int = 0) -> np.ndarray:
+    """Flattening states (8 endpoints, centre, f) of a cloth lying on the table."""
+    rng = np.random.default_rng(seed)
+    ends = rng.uniform([-0.62, -0.12, 0.0], [-0.38, 0.12, 0.03], (n, 9, 3)).reshape(n, 27)
+    return np.concatenate([ends, rng.uniform(0.1, 0.9, (n, 1))], axis=1).astype(np.float32)
+
+
+def test_a_grasp_frame_scale_converts_rows_and_single_actions_alike_and_needs_the_state():
+    from common.tasks import task_spec
+
+    scale = task_spec("flatten").action_scale("grasp")
+    rng = np.random.default_rng(1)
+    s, p_g = _flatten_states(40), rng.integers(0, 8, 40)
+    delta = rng.uniform(-DELTA_MAX, DELTA_MAX, (40, 3))
+    p_p = np.c_[rng.uniform([-0.65, -0.15], [-0.35, 0.15], (40, 2)), rng.uniform(0, 0.1, 40)]
+    b = scale.to_unit(delta, p_p, s, p_g)
+    assert b.shape == (40, 6) and np.abs(b).max() <= 1
+    d2, p2 = scale.from_unit(b, s, p_g)
+    assert np.allclose(p2, p_p, atol=1e-5) and np.allclose(d2, delta, atol=1e-6)
+    for i in range(5):
+        assert np.allclose(scale.to_unit(delta[i], p_p[i], s[i], int(p_g[i])), b[i], atol=1e-6)
+    # the first axis points out of the cloth at the endpoint: a move along it is a pull outward
+    along = scale.to_unit(np.zeros(3), np.r_[s[0, :2] + [0.1, 0.0], 0.0], s[0], 0)
+    assert along[3] > 0 and abs(along[4] - scale.to_unit(np.zeros(3), np.r_[s[0, :2], 0.0], s[0], 0)[4]) < 1e-6
+    # what comes back is inside the workspace, whatever the actor asks for
+    lo, hi = scale.workspace
+    _, far = scale.from_unit(np.ones((40, 6)), s, p_g)
+    assert (far >= lo - 1e-6).all() and (far <= hi + 1e-6).all()
+    with pytest.raises(ValueError, match="needs the state and p_g"):
+        scale.to_unit(delta[0], p_p[0])
+    with pytest.raises(ValueError, match="placement frame 'robot'"):
+        task_spec("flatten").action_scale("robot")
+    assert scale != task_spec("flatten").action_scale() and scale == task_spec("flatten").action_scale("grasp")
+    # the folds' corners: the direction from their centroid, the same round trip
+    fold = task_spec("axis-fold").action_scale("grasp")
+    corners = np.array([[-0.62, -0.12, 0], [-0.38, -0.12, 0], [-0.38, 0.12, 0], [-0.62, 0.12, 0]], np.float32)
+    s4 = np.r_[corners.ravel(), 1.0].astype(np.float32)
+    b4 = fold.to_unit(np.zeros(3), np.array([-0.66, -0.16, 0.0]), s4, 0)  # corner 1 pulled outward
+    assert b4[3] > 0 and abs(b4[4] - fold.to_unit(np.zeros(3), corners[0], s4, 0)[4]) < 1e-6
+    assert np.allclose(fold.from_unit(b4, s4, 0)[1], [-0.66, -0.16, 0.0], atol=1e-5)
+
+
+def test_a_grasp_frame_agent_acts_in_the_base_frame_through_weights_and_checkpoints(tmp_path):
+    from common.algo.loop import demo_steps
+    from common.algo.policy import Policy
+    from common.bus.messages import Weights, decode, encode
+    from common.tasks import task_spec
+
+    spec = task_spec("flatten")
+    config = HGCRConfig(depth=2, width=16, placement_frame="grasp")
+    with pytest.raises(ValueError, match="placement_frame"):
+        HGCRDDPG(1, 28, 8, spec.action_scale(), config)
+    agent = HGCRDDPG(1, 28, 8, spec.action_scale("grasp"), config, seed=0)
+    s = _flatten_states(12, seed=3)
+    agent.fit_normalizer(s)
+    demo = [[{"state": s[i], "p_g": i % 8, "delta": np.zeros(3, np.float32),
+              "p_p": np.r_[s[i, 3 * (i % 8):3 * (i % 8) + 2] + 0.05, 0.0].astype(np.float32), "reward": 3.0,
+              "next_state": s[i + 1], "done": False} for i in range(6)]]
+    steps = demo_steps(agent, demo)  # D_demo holds the move in the grasp frame, not the base-frame point
+    for (_, st), tr in zip(steps, demo[0]):
+        assert np.allclose(agent.scale.from_unit(st.b, tr["state"], tr["p_g"])[1], tr["p_p"], atol=1e-5)
+        assert not np.allclose(st.b, task_spec("flatten").action_scale().to_unit(tr["delta"], tr["p_p"]))
+    msg = decode(encode(Weights(version=1, task="flatten", **agent.policy_weights())), Weights)
+    assert msg.placement_frame == "grasp"
+    torch.save({"agent": agent.state_dict(), "task": "flatten"}, tmp_path / "checkpoint.pt")
+    lo, hi = spec.action_scale().p_p_low, spec.action_scale().p_p_high
+    for policy in (Policy.from_weights(msg), Policy.from_checkpoint(tmp_path / "checkpoint.pt")):
+        assert policy.scale == agent.scale
+        for row in s:
+            a, b = agent.act(row, explore=False), policy.act(row, explore=False)
+            assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"], atol=1e-6)
+            assert (b["p_p"] >= lo - 1e-6).all() and (b["p_p"] <= hi + 1e-6).all()
+    base = HGCRDDPG(1, 28, 8, spec.action_scale(), HGCRConfig(depth=2, width=16))
+    assert not Policy.from_weights(msg).fits(decode(encode(Weights(version=1, task="flatten",
+                                                                   **base.policy_weights())), Weights))
+    wire = encode(Weights(version=1, task="flatten", **agent.policy_weights()))
+    assert wire.count(b"grasp") == 1
+    with pytest.raises(ValueError, match="placement_frame"):  # a receiver names what is wrong
+        decode(wire.replace(b"grasp", b"table"), Weights)

@@ -95,6 +95,10 @@ class HGCRConfig(BaseModel):
     target_noise_clip: float = 0.2
     explore_sigma: float = 0.1
     """σ of the exploration noise N(0, σ²), in normalised action units."""
+    placement_frame: Literal["base", "grasp"] = "base"
+    """The frame μ learns p_p in: the robot base frame (the paper's), or the grasp point's own, along
+    and across the direction out of the cloth at its endpoint (`ActionScale.grasp_frame`); actions on
+    the bus are in the base frame either way. docs/training.md has both measured on flattening."""
     htsk: HTSKConfig = Field(default_factory=HTSKConfig)
 
 
@@ -150,6 +154,10 @@ class HGCRDDPG:
                  config: HGCRConfig | None = None, seed: int = 0) -> None:
         self.variant = algo if isinstance(algo, Variant) else variant(algo)
         self.cfg = config or HGCRConfig()
+        if scale.frame != self.cfg.placement_frame:
+            raise ValueError(f"the action scale's p_p is in the {scale.frame} frame, the config's placement_frame "
+                             f"is {self.cfg.placement_frame!r}: build the scale with "
+                             f"task_spec(task).action_scale(config.placement_frame)")
         self.state_dim, self.k, self.scale = state_dim, endpoints, scale
         self.rng = np.random.default_rng(seed)
         torch.manual_seed(seed)
@@ -240,7 +248,7 @@ class HGCRDDPG:
             b = self.policy(self.norm(state[None]), torch.tensor([p_g]))[0].numpy()
         if explore:
             b = np.clip(b + self.rng.normal(0.0, self.cfg.explore_sigma, 6), -1, 1)
-        delta, p_p = self.scale.from_unit(b)
+        delta, p_p = self.scale.from_unit(b, state, p_g)
         return {"p_g": p_g, "delta": delta, "p_p": p_p}
 
     # --- learning -----------------------------------------------------------------------------------
@@ -409,14 +417,14 @@ class HGCRDDPG:
         return {"algo": str(self.variant.code), "actor": actor, "selector": selector, "depth": c.depth,
                 "width": c.width, "explore_sigma": c.explore_sigma, "delta_max": scale.delta_max,
                 "p_p_low": scale.p_p_low.astype(np.float32), "p_p_high": scale.p_p_high.astype(np.float32),
-                "updates": self.updates}
+                "placement_frame": scale.frame, "updates": self.updates}
 
     # --- checkpoints --------------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
         d = {"variant": self.variant.code, "config": self.cfg.model_dump(), "state_dim": self.state_dim,
              "k": self.k, "scale": {"delta_max": self.scale.delta_max, "p_p_low": self.scale.p_p_low.tolist(),
-                                    "p_p_high": self.scale.p_p_high.tolist()},
+                                    "p_p_high": self.scale.p_p_high.tolist(), "frame": self.scale.frame},
              "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
              "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
              "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),

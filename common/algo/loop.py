@@ -89,7 +89,8 @@ def demo_steps(agent: HGCRDDPG, episodes: list[list[dict[str, Any]]]) -> list[tu
     out = []
     for i, ep in enumerate(episodes):
         for t, tr in enumerate(ep):
-            b = agent.scale.to_unit(np.asarray(tr["delta"]), np.asarray(tr["p_p"]))
+            b = agent.scale.to_unit(np.asarray(tr["delta"]), np.asarray(tr["p_p"]), np.asarray(tr["state"]),
+                                    int(tr["p_g"]))
             out.append((f"demo-{i}", Step(np.asarray(tr["state"], np.float32), int(tr["p_g"]), b,
                                           float(tr["reward"]), np.asarray(tr["next_state"], np.float32),
                                           bool(tr["done"]) or t == len(ep) - 1, t, demo=True, grasp=True)))
@@ -149,9 +150,9 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
             action = agent.act(state, explore=True)
             next_state, r, done, truncated, info = env.step(action)
             out.sim_errors += bool(info.get("error"))
-            core.add(f"train-{e}", Step(state, action["p_g"], agent.scale.to_unit(action["delta"], action["p_p"]),
-                                        float(r), next_state, bool(done or truncated), t, demo=False,
-                                        grasp=bool(info.get("advanced", False))))
+            b = agent.scale.to_unit(action["delta"], action["p_p"], state, action["p_g"])
+            core.add(f"train-{e}", Step(state, action["p_g"], b, float(r), next_state, bool(done or truncated), t,
+                                        demo=False, grasp=bool(info.get("advanced", False))))
             while core.can_update():  # t_n updates for this step
                 core.update(pretrain=pretrain)
                 out.updates += 1

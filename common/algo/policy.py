@@ -156,7 +156,8 @@ class Policy:
                              f"not for {task}")
         cfg = agent["config"]
         scale = (ActionScale(agent["scale"]["delta_max"], np.asarray(agent["scale"]["p_p_low"]),
-                             np.asarray(agent["scale"]["p_p_high"])) if "scale" in agent else spec.action_scale())
+                             np.asarray(agent["scale"]["p_p_high"]), agent["scale"].get("frame", "base"),
+                             spec.endpoints) if "scale" in agent else spec.action_scale())
         policy = cls(agent["variant"], spec, cfg["depth"], cfg["width"], scale, cfg["explore_sigma"], seed)
         actor = {f"mu.{k}": v for k, v in agent["actor"].items()}
         actor["state_mean"], actor["state_std"] = agent["mean"], agent["std"]
@@ -205,5 +206,5 @@ class Policy:
             b = torch.tanh(self.actor(x[None])[0])[0].numpy()
         if explore:
             b = np.clip(b + self.rng.normal(0.0, self.explore_sigma, 6), -1, 1)
-        delta, p_p = self.scale.from_unit(b)
+        delta, p_p = self.scale.from_unit(b, state, p_g)
         return {"p_g": p_g, "delta": delta, "p_p": p_p}

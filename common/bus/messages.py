@@ -19,7 +19,7 @@ from typing import Any, ClassVar, Literal, NamedTuple, Union
 import msgspec
 import numpy as np
 
-from common.tasks import TASKS, ActionScale
+from common.tasks import PLACEMENT_FRAMES, TASKS, ActionScale
 
 SCHEMA_VERSION = 2
 """What senders stamp. v2 added `Transition.advanced` and typed policy fields on `Weights`; receivers
@@ -398,6 +398,8 @@ class Weights(Message, tag="weights"):
     p_p_high: np.ndarray | None = None
     updates: int | None = None
     """Learner updates behind these weights."""
+    placement_frame: str = "base"
+    """The frame μ's p_p is in ("base" or "grasp", `ActionScale`); receivers act in the base frame."""
 
     NAMES = ("algo", "task")
     POLICY_FIELDS: ClassVar[tuple[str, ...]] = (
@@ -432,9 +434,13 @@ class Weights(Message, tag="weights"):
             _check_array(name, getattr(self, name), ArraySpec(F32, (3,)))
         if not (self.p_p_low < self.p_p_high).all():
             raise ValueError("field `p_p_low` must lie below `p_p_high` on every axis")
+        if self.placement_frame not in PLACEMENT_FRAMES:
+            raise ValueError(f"field `placement_frame` must be one of {PLACEMENT_FRAMES}, "
+                             f"got {self.placement_frame!r}")
 
     def action_scale(self) -> ActionScale:
-        return ActionScale(self.delta_max, self.p_p_low, self.p_p_high)
+        return ActionScale(self.delta_max, self.p_p_low, self.p_p_high, self.placement_frame,
+                           TASKS[self.task].endpoints)
 
 
 class Metrics(Message, tag="metrics"):

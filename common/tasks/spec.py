@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.tasks.rewards import T_Z, advances_task, reward, task_complete, task_error
-from common.tasks.workspace import ActionScale
+from common.tasks.workspace import PLACEMENT_FRAMES, ActionScale
 
 MODES = ("simple", "challenging")
 
@@ -74,8 +74,13 @@ class TaskSpec:
         """done of r(s_t, a_t): the task complete, or t_max actions taken (docs/sim.md: episode end)."""
         return t >= t_max or (end_on_success and self.complete(e_t, f_t))
 
-    def action_scale(self) -> ActionScale:
-        """The scale between the actor's b ∈ [−1, 1]⁶ and (δ, p_p) in metres: the workspace of the paper."""
+    def action_scale(self, frame: str = "base") -> ActionScale:
+        """The scale between the actor's b ∈ [−1, 1]⁶ and (δ, p_p) in metres: the workspace of the paper,
+        or with ``frame="grasp"`` p_p as the grasp point's move in its own frame (docs/training.md)."""
+        if frame == "grasp":
+            return ActionScale.grasp_frame(self.endpoints)
+        if frame != "base":
+            raise ValueError(f"placement frame {frame!r}: expected one of {PLACEMENT_FRAMES}")
         return ActionScale.default()
 
 

@@ -55,20 +55,55 @@ def action_from_points(endpoints: np.ndarray, grasp: np.ndarray, place: np.ndarr
             "p_p": np.array([place[0], place[1], max(place[2], float(lo[2]))], np.float32)}
 
 
+PLACEMENT_FRAMES = ("base", "grasp")
+"""Frames the actor may learn p_p in: the robot base frame (the paper's), or the grasp point's own."""
+GRASP_FRAME_REACH = 0.3
+"""Largest move (m) along and across the grasp frame's axes: more than the table's half side."""
+OCTAGON_ANGLES = np.arange(8) * np.pi / 4
+"""The flattening state's eight endpoints are the outline's extreme points in these directions."""
+
+
+def outward(state: np.ndarray, p_g: np.ndarray, endpoints: int) -> np.ndarray:
+    """The unit direction (…, 2) pointing out of the cloth at endpoint p_g of ``state`` (…, d): for the
+    flattening octagon the direction its point is extreme in, for the folds' corners the direction
+    from the corners' centroid (x if the corners coincide)."""
+    state, p_g = np.asarray(state, np.float64), np.asarray(p_g, np.int64)
+    if endpoints == 8:
+        angle = OCTAGON_ANGLES[p_g]
+        return np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    ends = state[..., :3 * endpoints].reshape(*state.shape[:-1], endpoints, 3)[..., :2]
+    v = np.take_along_axis(ends, p_g[..., None, None].repeat(2, -1), axis=-2)[..., 0, :] - ends.mean(axis=-2)
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(norm > 1e-9, v / np.maximum(norm, 1e-9), np.array([1.0, 0.0]))
+
+
 class ActionScale:
-    """b ∈ [−1, 1]⁶ ↔ (δ, p_p) in metres: δ within ±delta_max, p_p within the workspace box.
+    """b ∈ [−1, 1]⁶ ↔ (δ, p_p) in metres: δ within ±delta_max, p_p within [p_p_low, p_p_high].
 
-    The actor's tanh output lives in b; what travels on the bus and reaches the robot is metres."""
+    The actor's tanh output lives in b; what travels on the bus and reaches the robot is metres in
+    the base frame. With ``frame="grasp"`` the actor's p_p is the grasp point g = p_{p_g} + δ's move
+    (along ``outward``, across it, height) and [p_p_low, p_p_high] bound that move; turned back into
+    the base frame it is clipped to the workspace. Converting then needs the state and p_g."""
 
-    def __init__(self, delta_max: float, p_p_low: np.ndarray, p_p_high: np.ndarray) -> None:
-        self.delta_max = float(delta_max)
+    def __init__(self, delta_max: float, p_p_low: np.ndarray, p_p_high: np.ndarray, frame: str = "base",
+                 endpoints: int = 4) -> None:
+        if frame not in PLACEMENT_FRAMES:
+            raise ValueError(f"placement frame {frame!r}: expected one of {PLACEMENT_FRAMES}")
+        self.delta_max, self.frame, self.endpoints = float(delta_max), frame, int(endpoints)
         self.low = np.concatenate([[-delta_max] * 3, p_p_low]).astype(np.float64)
         self.high = np.concatenate([[delta_max] * 3, p_p_high]).astype(np.float64)
+        self.workspace = workspace_box()
 
     @classmethod
     def default(cls) -> "ActionScale":
         """The scale of the paper's workspace (`workspace_box()` and `DELTA_MAX`)."""
         return cls(DELTA_MAX, *workspace_box())
+
+    @classmethod
+    def grasp_frame(cls, endpoints: int, reach: float = GRASP_FRAME_REACH) -> "ActionScale":
+        """p_p learnt as the grasp point's move of up to ``reach`` along and across `outward`."""
+        lo, hi = workspace_box()
+        return cls(DELTA_MAX, np.array([-reach, -reach, lo[2]]), np.array([reach, reach, hi[2]]), "grasp", endpoints)
 
     @property
     def p_p_low(self) -> np.ndarray:
@@ -78,18 +113,47 @@ class ActionScale:
     def p_p_high(self) -> np.ndarray:
         return self.high[3:]
 
-    def to_unit(self, delta: np.ndarray, p_p: np.ndarray) -> np.ndarray:
+    def _axes(self, state: np.ndarray | None, p_g: np.ndarray | int | None,
+              delta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The grasp point's (x, y) and the frame's two axes, each (…, 2)."""
+        if state is None or p_g is None:
+            raise ValueError("a grasp-frame action scale needs the state and p_g to convert p_p")
+        state, p_g = np.asarray(state, np.float64), np.asarray(p_g)
+        ends = state[..., :3 * self.endpoints].reshape(*state.shape[:-1], self.endpoints, 3)
+        g = np.take_along_axis(ends, p_g[..., None, None].repeat(3, -1).astype(np.int64), axis=-2)[..., 0, :2]
+        d = outward(state, p_g, self.endpoints)
+        return g + np.asarray(delta, np.float64)[..., :2], d, np.stack([-d[..., 1], d[..., 0]], axis=-1)
+
+    def to_unit(self, delta: np.ndarray, p_p: np.ndarray, state: np.ndarray | None = None,
+                p_g: np.ndarray | int | None = None) -> np.ndarray:
+        """b for (δ, p_p) in metres (p_p in the base frame); rows of a batch convert at once."""
+        delta, p_p = np.asarray(delta, np.float64), np.asarray(p_p, np.float64)
+        if self.frame == "grasp":
+            g, d, n = self._axes(state, p_g, delta)
+            v = p_p[..., :2] - g
+            p_p = np.stack([(v * d).sum(-1), (v * n).sum(-1), p_p[..., 2]], axis=-1)
         x = np.concatenate([delta, p_p], axis=-1)
         return np.clip(2 * (x - self.low) / (self.high - self.low) - 1, -1, 1).astype(np.float32)
 
-    def from_unit(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def from_unit(self, b: np.ndarray, state: np.ndarray | None = None,
+                  p_g: np.ndarray | int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(δ, p_p) in metres, p_p in the base frame, for b."""
         x = self.low + (np.clip(b, -1, 1) + 1) / 2 * (self.high - self.low)
-        return x[..., :3].astype(np.float32), x[..., 3:].astype(np.float32)
+        delta, p_p = x[..., :3], x[..., 3:]
+        if self.frame == "grasp":
+            g, d, n = self._axes(state, p_g, delta)
+            xy = g + p_p[..., :1] * d + p_p[..., 1:2] * n
+            p_p = np.clip(np.concatenate([xy, p_p[..., 2:]], axis=-1), *self.workspace)
+        return delta.astype(np.float32), p_p.astype(np.float32)
 
     def __eq__(self, other: object) -> bool:
         # to float32 precision: the scale travels on the bus as float32
-        return (isinstance(other, ActionScale) and np.allclose(self.low, other.low, rtol=0, atol=1e-6)
+        return (isinstance(other, ActionScale) and self.frame == other.frame
+                and (self.frame == "base" or self.endpoints == other.endpoints)
+                and np.allclose(self.low, other.low, rtol=0, atol=1e-6)
                 and np.allclose(self.high, other.high, rtol=0, atol=1e-6))
 
     def __repr__(self) -> str:
-        return f"ActionScale(delta_max={self.delta_max}, p_p_low={self.p_p_low.tolist()}, p_p_high={self.p_p_high.tolist()})"
+        frame = "" if self.frame == "base" else f", frame='grasp', endpoints={self.endpoints}"
+        return (f"ActionScale(delta_max={self.delta_max}, p_p_low={self.p_p_low.tolist()}, "
+                f"p_p_high={self.p_p_high.tolist()}{frame})")

@@ -32,8 +32,8 @@ def _errors(agent: HGCRDDPG, steps) -> dict[str, Any]:
     t = np.array([st.t for _, st in steps])
     with torch.no_grad():
         b_pi = agent.policy(agent.norm(s), torch.as_tensor(g)).numpy()
-    d_pi, p_pi = agent.scale.from_unit(b_pi)
-    d, p = agent.scale.from_unit(b)
+    d_pi, p_pi = agent.scale.from_unit(b_pi, s, g)  # both in the base frame, whichever μ learns in
+    d, p = agent.scale.from_unit(b, s, g)
     e_p = 100 * np.linalg.norm(p_pi - p, axis=1)
     e_d = 100 * np.linalg.norm(d_pi - d, axis=1)
     acc = agent.select_grasp(s) == g
@@ -48,7 +48,7 @@ def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: i
     if holdout >= len(episodes):
         raise ValueError(f"--holdout {holdout} leaves no episode to train on (the file holds {len(episodes)})")
     spec = task_spec(task)
-    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(), config, seed=seed)
+    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
     train_eps, held_eps = episodes[: len(episodes) - holdout], episodes[len(episodes) - holdout:]
     steps, held = demo_steps(agent, train_eps), demo_steps(agent, held_eps)
     core = Algorithm1(agent, t_n=0, head_start=updates, min_demos=len(steps), seed=seed)

@@ -95,7 +95,7 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
     env, test_env = (ClothEnv(task, mode, state_source=state_source) for _ in range(2))
-    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(), config, seed=seed)
+    agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
                         updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
                         pretrain_test_every=pretrain_test_every)

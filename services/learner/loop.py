@@ -48,8 +48,9 @@ class Learner:
     def __init__(self, s: LearnerSettings) -> None:
         self.s = s
         self.spec = task_spec(s.task)
-        self.agent = HGCRDDPG(s.algo, self.spec.state_dim, self.spec.endpoints, self.spec.action_scale(),
-                              s.hgcr_config(), seed=s.seed)
+        config = s.hgcr_config()
+        self.agent = HGCRDDPG(s.algo, self.spec.state_dim, self.spec.endpoints,
+                              self.spec.action_scale(config.placement_frame), config, seed=s.seed)
         self.t_n = s.updates_per_insert or self.spec.t_n
         self.pretrain = (s.pretrain_updates if s.pretrain_updates >= 0
                          else 20 * self.spec.max_actions(s.mode) * int(self.t_n))
@@ -97,9 +98,9 @@ class Learner:
         self.last_t[key] = tr.t
         self.last_seen[key] = time.monotonic()
         demo = source == "demo"
-        self.core.add(f"{key}/{tr.episode}", Step(
-            tr.state, tr.p_g, self.agent.scale.to_unit(tr.delta, tr.p_p), tr.reward, tr.next_state, tr.done,
-            tr.step, demo=demo, grasp=demo or bool(tr.advanced)))
+        b = self.agent.scale.to_unit(tr.delta, tr.p_p, tr.state, tr.p_g)
+        self.core.add(f"{key}/{tr.episode}", Step(tr.state, tr.p_g, b, tr.reward, tr.next_state, tr.done, tr.step,
+                                                  demo=demo, grasp=demo or bool(tr.advanced)))
         if not demo and tr.policy_version >= 0:
             self.lag.append(self.agent.version - tr.policy_version)
 
@@ -127,7 +128,7 @@ class Learner:
         self.last_t[key] = b.t
         self.last_seen[key] = time.monotonic()
         demo = keys.parse(key).parts[0] == "demo"
-        units = self.agent.scale.to_unit(b.delta[skip:], b.p_p[skip:])
+        units = self.agent.scale.to_unit(b.delta[skip:], b.p_p[skip:], b.state[skip:], b.p_g[skip:])
         p_g, reward, done, step, advanced = (b.p_g.tolist(), b.reward.tolist(), b.done.tolist(), b.step.tolist(),
                                              b.advanced.tolist())
         self.core.add_many([f"{key}/{b.episode[i]}" for i in range(skip, n)], [
