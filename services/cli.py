@@ -162,8 +162,9 @@ def train_cmd(
     algo: str = typer.Option("1", help="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg)."),
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
     mode: str = typer.Option("simple", help="simple or challenging"),
-    demos: Path = typer.Option(..., help="MCAP file of demonstration transitions (e.g. from `hgcr sim oracle --out`)."),
-    demo_episodes: int = typer.Option(20, min=1, help="Use the first K episodes of the file."),
+    demos: list[Path] = typer.Option(..., help="MCAP file of demonstration transitions (e.g. from `hgcr sim oracle "
+                                     "--out`); repeat it to train on several, in the order given."),
+    demo_episodes: int = typer.Option(20, min=1, help="Use the first K episodes of the files."),
     seed: int = typer.Option(0),
     epochs: int = typer.Option(30, min=0, help="Training epochs after pre-training (20 rounds each)."),
     pretrain_rounds: int = typer.Option(20, min=0, help="M_p: rounds with GABC, sampling D_demo only."),
@@ -199,7 +200,8 @@ def train_cmd(
         error(str(e))
         raise typer.Exit(2) from None
     try:
-        result = trainer.run(str(v.code), task, mode, demos, demo_episodes, seed, epochs, out,
+        result = trainer.run(str(v.code), task, mode, demos[0] if len(demos) == 1 else demos, demo_episodes,
+                             seed, epochs, out,
                              pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
                              pretrain_test_every=pretrain_test_every, state_source=state_source)
     except (FileNotFoundError, ValueError) as e:

@@ -59,6 +59,19 @@ def test_train_errors_name_the_problem(demos, tmp_path):
     assert bad_set.returncode == 2 and "nope=1" in bad_set.stderr
 
 
+def test_training_data_may_come_from_several_files(demos):
+    """Datasets collected apart (demo workers on several hosts, later NMPC rounds) train together;
+    an episode belongs to its file, so two files may reuse episode names."""
+    from services.commands.train import load_demos
+
+    one, both = load_demos(demos, "diagonal-fold", 2), load_demos([demos, demos], "diagonal-fold", 4)
+    assert len(both) == 4 and all(np.array_equal(a[0]["state"], b[0]["state"]) for a, b in zip(one + one, both))
+    with pytest.raises(ValueError, match="the 2 files hold 4 episodes of diagonal-fold"):
+        load_demos([demos, demos], "diagonal-fold", 5)
+    with pytest.raises(FileNotFoundError, match="none.mcap"):
+        load_demos([demos, demos.with_name("none.mcap")], "diagonal-fold", 1)
+
+
 def test_bench_learner_json():
     out = hgcr("bench", "learner", "--updates", "20", "--depth", "4", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])

@@ -26,19 +26,26 @@ from services.plots import learning_panels
 
 
 
-def load_demos(path: Path, task: str, episodes: int) -> list[list[dict[str, Any]]]:
-    """The first ``episodes`` episodes of ``task`` in an MCAP file of transitions, in log order."""
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"demonstration file {path} does not exist")
-    by_episode: OrderedDict[str, list[dict[str, Any]]] = OrderedDict()
-    for _, tr in read_transitions(path):
-        if tr.task != task:
-            continue
-        by_episode.setdefault(tr.episode, []).append(
-            {"state": tr.state, "p_g": tr.p_g, "delta": tr.delta, "p_p": tr.p_p, "reward": tr.reward,
-             "next_state": tr.next_state, "done": tr.done, "step": tr.step})
+def load_demos(paths: Path | list[Path], task: str, episodes: int) -> list[list[dict[str, Any]]]:
+    """The first ``episodes`` episodes of ``task`` in MCAP files of transitions: each file's in log
+    order, the files in the order given (an episode is one file's: two files may reuse a name)."""
+    paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+    if not paths:
+        raise ValueError("no demonstration file given")
+    for path in paths:
+        if not path.is_file():
+            raise FileNotFoundError(f"demonstration file {path} does not exist")
+    by_episode: OrderedDict[tuple[int, str], list[dict[str, Any]]] = OrderedDict()
+    for i, path in enumerate(paths):
+        for _, tr in read_transitions(path):
+            if tr.task != task:
+                continue
+            by_episode.setdefault((i, tr.episode), []).append(
+                {"state": tr.state, "p_g": tr.p_g, "delta": tr.delta, "p_p": tr.p_p, "reward": tr.reward,
+                 "next_state": tr.next_state, "done": tr.done, "step": tr.step})
     if len(by_episode) < episodes:
-        raise ValueError(f"{path} holds {len(by_episode)} episodes of {task}; "
+        where = f"{paths[0]} holds" if len(paths) == 1 else f"the {len(paths)} files hold"
+        raise ValueError(f"{where} {len(by_episode)} episodes of {task}; "
                          f"--demo-episodes {episodes} asks for more")
     out = []
     for ep in list(by_episode.values())[:episodes]:
@@ -84,7 +91,7 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
     plt.close(fig)
 
 
-def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: int, epochs: int,
+def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
         test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5,
         state_source: str = "mesh") -> dict[str, Any]:
@@ -130,7 +137,7 @@ def run(algo: str, task: str, mode: str, demos: Path, demo_episodes: int, seed: 
     result = {
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
         "demo_episodes": demo_episodes, "epochs": epochs, "state_source": state_source, "schedule": asdict(schedule),
-        "demos": str(demos), "test_rounds": [t.round for t in lg.tests],
+        "demos": str(demos) if isinstance(demos, (str, Path)) else [str(p) for p in demos], "test_rounds": [t.round for t in lg.tests],
         "test_rewards": [round(m, 3) for m in means],
         "test_rewards_all": [[round(r, 3) for r in t.returns] for t in lg.tests],
         "test_final_rewards": [round(t.final_mean, 3) for t in lg.tests],
