@@ -564,9 +564,10 @@ def sim_oracle(
 
 @app.command("probe")
 def probe_cmd(
-    demos: Path = typer.Option(..., help="MCAP file of demonstration transitions."),
+    demos: list[Path] = typer.Option(..., help="MCAP file of demonstration transitions; repeat it to read several "
+                                     "in turn (--holdout keeps the last of the K episodes read)."),
     task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    demo_episodes: int = typer.Option(20, min=2, help="Use the first K episodes of the file."),
+    demo_episodes: int = typer.Option(20, min=2, help="Use the first K episodes of the files."),
     holdout: int = typer.Option(4, min=0, help="Keep the last N of them out of training, to measure on."),
     updates: int = typer.Option(3200, min=1, help="Pre-training updates (the axis fold's 20 rounds: 3,200)."),
     reports: int = typer.Option(4, min=1, help="Measurements along the way."),
