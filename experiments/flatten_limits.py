@@ -8,6 +8,7 @@
     python experiments/flatten_limits.py teacher --target shape --mode challenging
     python experiments/flatten_limits.py follow --demos D1.mcap --demos D2.mcap --relative --takeover 40
     python experiments/flatten_limits.py dagger OUT --demos D1.mcap --demos D2.mcap --seed 0
+    python experiments/flatten_limits.py dagger-fit OUT
 
 - stability: is the NMPC's grasp a stable function of the cloth? The same start states solved again
   with the model's particles moved by Gaussian noise of ``sigma`` (m) in x and y.
@@ -25,7 +26,8 @@
 - follow: behaviour cloning, then the greedy policy from the demonstrations' own starts (does it
   follow them?); ``--takeover`` adds NMPC episodes from the states the policy reaches.
 - dagger: that loop over several rounds, resumable, with each round's agent, test rewards and kept
-  NMPC episodes written under OUT as they finish.
+  NMPC episodes written under OUT as they finish; dagger-fit: how well each round's agent reproduces
+  the NMPC on the states it was trained on and on new ones.
 """
 
 from __future__ import annotations
@@ -477,6 +479,50 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
                                           "steps": len(r.transitions), "failure": r.failure}))
         tenv.close()
     print(json.dumps({"dagger": config, "rounds": summary}))
+
+
+@app.command("dagger-fit")
+def dagger_fit(out: Path) -> None:
+    """How well each round's agent of a ``dagger`` run reproduces the NMPC: on the demonstrations it
+    was trained on, and on its own round's takeover episodes (states it never saw). For each: how often
+    H picks the NMPC's endpoint, and how far μ(s, the NMPC's p_g) places from the NMPC's p_p (median,
+    cm), beside a constant placement (the training demonstrations' mean move in the grasp frame)."""
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = json.loads((out / "config.json").read_text())
+    if not cfg["relative"]:
+        raise SystemExit("dagger-fit reads runs with --relative placements")
+    base = list(load_demos(cfg["demos"]).items())[: cfg["episodes"]]
+    rows = []
+    for it in range(100):
+        rdir = out / f"round-{it}"
+        if not ((rdir / "agent.pt").exists() and (rdir / "takeover.mcap").exists()):
+            break
+        agent = _build_agent(cfg["depth"], cfg["width"], cfg["lambda_bc"], True, cfg["seed"])
+        agent.load_state_dict(torch.load(rdir / "agent.pt", weights_only=False))
+        more = [str(out / f"round-{k}" / "takeover.mcap") for k in range(it)]
+        trained = [t for _, trs in base + list(load_demos(more).items()) for t in trs]
+        held = [t for trs in load_demos([str(rdir / "takeover.mcap")]).values() for t in trs]
+        mean_move = np.mean([placement_to_relative(t.state, t.p_g, t.delta, t.p_p) for t in trained], axis=0)
+
+        def fit(trs: list) -> dict:
+            s = np.stack([t.state for t in trs])
+            p_g = np.array([t.p_g for t in trs])
+            with torch.no_grad():
+                b = agent.policy(agent.norm(s), torch.as_tensor(p_g)).numpy()
+            delta, rel = agent.scale.from_unit(b)
+            mu = [placement_from_relative(t.state, t.p_g, d, r) for t, d, r in zip(trs, delta, rel)]
+            const = [placement_from_relative(t.state, t.p_g, t.delta, mean_move) for t in trs]
+            cm = lambda ps: round(float(np.median([100 * np.linalg.norm(p[:2] - t.p_p[:2])  # noqa: E731
+                                                   for p, t in zip(ps, trs)])), 1)
+            return {"states": len(trs), "p_g_match": round(float((agent.select_grasp(s) == p_g).mean()), 3),
+                    "p_p_cm": cm(mu), "constant_p_p_cm": cm(const)}
+
+        rows.append({"round": it, "demos": len({t.episode for t in trained}),
+                     "trained_on": fit(trained), "held_out": fit(held)})
+        print(json.dumps(rows[-1]), flush=True)
+    print(json.dumps({"dagger_fit": str(out), "rounds": rows}))
 
 
 if __name__ == "__main__":
