@@ -414,7 +414,7 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
     starts, then runs ``takeover`` NMPC episodes from where 1..``policy_steps`` of its greedy actions
     left the cloth. Each round's agent (OUT/round-k/agent.pt), result (result.json), kept episodes
     (takeover.mcap) and finished episode indices (ep-i.json) are written as they finish; a stopped
-    run goes on where it stopped. ``--target``: the NMPC's flattening target (the datasets under
+    run goes on where it stopped (a round whose agent.pt is gone is pre-trained again). ``--target``: the NMPC's flattening target (the datasets under
     docs/results/flatten-limits were collected with ``shape``). Prints one JSON line per round and a
     summary."""
     from dataclasses import replace
@@ -440,7 +440,7 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
         rdir.mkdir(exist_ok=True)
         more = [str(p) for k in range(it) if (p := out / f"round-{k}" / "takeover.mcap").exists()]
         data = _episodes(OrderedDict(base + list(load_demos(more).items())), relative)
-        if (rdir / "result.json").exists():
+        if (rdir / "result.json").exists() and (rdir / "agent.pt").exists():
             agent = _build_agent(depth, width, lambda_bc, relative, seed)
             agent.load_state_dict(torch.load(rdir / "agent.pt", weights_only=False))
             result = json.loads((rdir / "result.json").read_text())
