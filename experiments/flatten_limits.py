@@ -414,8 +414,9 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
     starts, then runs ``takeover`` NMPC episodes from where 1..``policy_steps`` of its greedy actions
     left the cloth. Each round's agent (OUT/round-k/agent.pt), result (result.json), kept episodes
     (takeover.mcap) and finished episode indices (ep-i.json) are written as they finish; a stopped
-    run goes on where it stopped (a round whose agent.pt is gone is pre-trained again). ``--target``: the NMPC's flattening target (the datasets under
-    docs/results/flatten-limits were collected with ``shape``). Prints one JSON line per round and a
+    run goes on where it stopped (a round whose agent.pt is gone is pre-trained again).
+    ``--target``: the NMPC's flattening target (the datasets under docs/results/flatten-limits were
+    collected with ``shape``). Prints one JSON line per round and a
     summary."""
     from dataclasses import replace
 

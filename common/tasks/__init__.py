@@ -13,4 +13,5 @@ from common.tasks.workspace import (DELTA_MAX, PLACE_Z_MAX, PLACEMENT_FRAMES, TA
                                     workspace_box)
 
 __all__ = ["CLOTH_SIDE_M", "T_Z", "advances_task", "reward", "task_error", "MODES", "TASKS", "TaskSpec",
-           "task_spec", "DELTA_MAX", "PLACE_Z_MAX", "PLACEMENT_FRAMES", "TABLE_CENTRE", "TABLE_HALF", "ActionScale", "workspace_box"]
+           "task_spec", "DELTA_MAX", "PLACE_Z_MAX", "PLACEMENT_FRAMES", "TABLE_CENTRE", "TABLE_HALF", "ActionScale",
+           "workspace_box"]

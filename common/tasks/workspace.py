@@ -86,10 +86,12 @@ class ActionScale:
     the base frame it is clipped to the workspace. Converting then needs the state and p_g."""
 
     def __init__(self, delta_max: float, p_p_low: np.ndarray, p_p_high: np.ndarray, frame: str = "base",
-                 endpoints: int = 4) -> None:
+                 endpoints: int | None = None) -> None:
         if frame not in PLACEMENT_FRAMES:
             raise ValueError(f"placement frame {frame!r}: expected one of {PLACEMENT_FRAMES}")
-        self.delta_max, self.frame, self.endpoints = float(delta_max), frame, int(endpoints)
+        if frame == "grasp" and endpoints not in (4, 8):
+            raise ValueError(f"a grasp-frame action scale needs the state's endpoints (4 or 8), got {endpoints}")
+        self.delta_max, self.frame, self.endpoints = float(delta_max), frame, endpoints
         self.low = np.concatenate([[-delta_max] * 3, p_p_low]).astype(np.float64)
         self.high = np.concatenate([[delta_max] * 3, p_p_high]).astype(np.float64)
         self.workspace = workspace_box()

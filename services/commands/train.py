@@ -137,7 +137,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     result = {
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
         "demo_episodes": demo_episodes, "epochs": epochs, "state_source": state_source, "schedule": asdict(schedule),
-        "demos": str(demos) if isinstance(demos, (str, Path)) else [str(p) for p in demos], "test_rounds": [t.round for t in lg.tests],
+        "demos": str(demos) if isinstance(demos, (str, Path)) else [str(p) for p in demos],
+        "test_rounds": [t.round for t in lg.tests],
         "test_rewards": [round(m, 3) for m in means],
         "test_rewards_all": [[round(r, 3) for r in t.returns] for t in lg.tests],
         "test_final_rewards": [round(t.final_mean, 3) for t in lg.tests],
