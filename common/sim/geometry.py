@@ -8,6 +8,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from common.tasks.workspace import OCTAGON_DIRECTIONS
+
 AREA_RESOLUTION = 1000.0
 """Pixels per metre of the area raster (1 mm)."""
 
@@ -35,9 +37,6 @@ def area_ratio(nodes: np.ndarray, faces: np.ndarray, side: float) -> float:
     return projected_area(nodes, faces) / (side * side)
 
 
-OCTAGON_DIRECTIONS = np.stack(
-    [np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], axis=1
-)
 
 
 def octagon(points_xy: np.ndarray) -> np.ndarray:

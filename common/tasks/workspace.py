@@ -59,8 +59,8 @@ PLACEMENT_FRAMES = ("base", "grasp")
 """Frames the actor may learn p_p in: the robot base frame (the paper's), or the grasp point's own."""
 GRASP_FRAME_REACH = 0.3
 """Largest move (m) along and across the grasp frame's axes: more than the table's half side."""
-OCTAGON_ANGLES = np.arange(8) * np.pi / 4
-"""The flattening state's eight endpoints are the outline's extreme points in these directions."""
+OCTAGON_DIRECTIONS = np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], axis=1)
+"""The flattening state's eight endpoints are the outline's extreme points in these directions (8, 2)."""
 
 
 def outward(state: np.ndarray, p_g: np.ndarray, endpoints: int) -> np.ndarray:
@@ -69,8 +69,7 @@ def outward(state: np.ndarray, p_g: np.ndarray, endpoints: int) -> np.ndarray:
     from the corners' centroid (x if the corners coincide)."""
     state, p_g = np.asarray(state, np.float64), np.asarray(p_g, np.int64)
     if endpoints == 8:
-        angle = OCTAGON_ANGLES[p_g]
-        return np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+        return OCTAGON_DIRECTIONS[p_g]
     ends = state[..., :3 * endpoints].reshape(*state.shape[:-1], endpoints, 3)[..., :2]
     v = np.take_along_axis(ends, p_g[..., None, None].repeat(2, -1), axis=-2)[..., 0, :] - ends.mean(axis=-2)
     norm = np.linalg.norm(v, axis=-1, keepdims=True)
