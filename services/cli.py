@@ -148,12 +148,14 @@ def bench_pipeline(
     batch: int = typer.Option(64, min=1, max=4096, help="Most transitions per message, as actors pack them "
                               "(episodes of 10 close a batch; 1: one message per transition)."),
     subscribers: int = typer.Option(16, min=1, help="Weights subscribers."),
+    window: int = typer.Option(4096, min=1, help="Each actor's credit window in transitions (it caps an actor "
+                               "at window / 0.2 s)."),
 ) -> None:
     """Learner ingest and recorder rates from N synthetic actors, weights fan-out latency, raw Zenoh rate."""
     from services.bench import pipeline as pipebench
 
     with console.status(f"{actors} synthetic actors → learner + recorder, then weights to {subscribers} subscribers…"):
-        result = pipebench.run(actors, seconds, subscribers, batch=batch)
+        result = pipebench.run(actors, seconds, subscribers, batch=batch, window=window)
     emit(result, json_out, "bench pipeline")
 
 

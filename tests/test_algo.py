@@ -506,26 +506,36 @@ def test_hyperparameters_come_from_flags_over_environment_over_a_file(tmp_path, 
 
 
 def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
-    """The learner ingests a batch message with `Algorithm1.add_many` (one buffer insert): buffers, sum
-    trees, D_grasp, counters and open n-step windows end up exactly as with `add` per step — with episodes
-    interleaved, demonstrations overflowing a small D_demo, and an agent ring that wraps."""
+    """The learner ingests a batch message with `Algorithm1.add_many` (columns through the n-step adder,
+    one buffer insert): buffers, sum trees, D_grasp, counters and open n-step windows end up exactly as
+    with `add` per step — with episodes interleaved, steps missing (gaps), more open episodes than the
+    adder keeps, demonstrations overflowing a small D_demo, and an agent ring that wraps."""
     from common.algo.core import Algorithm1
 
     rng = np.random.default_rng(3)
     steps, streams = [], []
+    next_t, lost, open_eps, most_open = [0] * 6, 0, set(), 0
     for i in range(90):
         ep = int(rng.integers(0, 6))
         demo = ep < 2
-        t = sum(1 for s in streams if s == f"e{ep}")
+        skip = int(rng.random() < 0.1)  # now and then a step lost on the way
+        next_t[ep] += 1 + skip
+        lost += skip
+        t = next_t[ep] - 1
         steps.append(Step(rng.standard_normal(13).astype(np.float32), int(rng.integers(0, 4)),
                           rng.uniform(-1, 1, 6).astype(np.float32), float(rng.standard_normal()),
                           rng.standard_normal(13).astype(np.float32), bool(rng.random() < 0.15), t, demo=demo,
                           grasp=demo or bool(rng.random() < 0.5)))
         streams.append(f"e{ep}")
+        open_eps.discard(ep) if steps[-1].done else open_eps.add(ep)
+        most_open = max(most_open, len(open_eps))
+    assert lost > 0 and most_open > 4  # the case covers gaps and closing the oldest window
 
     def core() -> Algorithm1:
         agent = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8), seed=0)
-        return Algorithm1(agent, t_n=2, buffer=PrioritizedReplay(13, capacity=16, demo_capacity=6, seed=0))
+        c = Algorithm1(agent, t_n=2, buffer=PrioritizedReplay(13, capacity=16, demo_capacity=6, seed=0))
+        c.adder.max_open = 4  # six episodes interleave: the oldest open window is closed now and then
+        return c
 
     one, many = core(), core()
     for stream, step in zip(streams, steps):
@@ -537,7 +547,10 @@ def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
         np.testing.assert_array_equal(a.tree.tree, b.tree.tree)
         for name in a.data:
             np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)
-    assert one.buffer.added == many.buffer.added and one.n == many.n and one.n.dropped_demos > 0
+    assert one.buffer.added == many.buffer.added and one.n.dropped_demos > 0
+    np.testing.assert_array_equal(np.stack(one.n.demo_states), np.stack(many.n.demo_states))
+    one.n.demo_states = many.n.demo_states = []
+    assert one.n == many.n
     assert one.buffer.agent.count == 16 and len(one.agent.selector) == len(many.agent.selector)
     assert [(e, [s.t for s in w]) for e, w in one.adder._open.items()] == \
         [(e, [s.t for s in w]) for e, w in many.adder._open.items()]

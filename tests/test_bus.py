@@ -65,9 +65,12 @@ def transition(i=0, **over):
     return Transition(**fields)
 
 
-def test_inbox_counts_bad_payloads_and_keeps_every_good_one(session):
-    key = keys.transitions("t2", "actor", "0")
-    inbox = Inbox(session, keys.transitions_all("t2"), kind=Transition)
+@pytest.mark.parametrize("in_drain", [False, True], ids=["decode-on-arrival", "decode-in-drain"])
+def test_inbox_counts_bad_payloads_and_keeps_every_good_one(session, in_drain):
+    """Either where it decodes (Zenoh's thread, or the thread that drains: the learner's)."""
+    run = f"t2{int(in_drain)}"
+    key = keys.transitions(run, "actor", "0")
+    inbox = Inbox(session, keys.transitions_all(run), kind=Transition, decode_in_drain=in_drain)
     time.sleep(0.2)
     good = [encode(transition(i, seq=i)) for i in range(5)]
     nan = msgpack.unpackb(good[0])
@@ -78,8 +81,10 @@ def test_inbox_counts_bad_payloads_and_keeps_every_good_one(session):
     for g, b in zip(good, bad + [b""]):
         pub.put(g)
         pub.put(b)
-    assert wait_until(lambda: inbox.received == 5 and inbox.decode_errors == 5)
-    got = [msg.seq for _, msg in inbox.drain()]
+    got: list[int] = []
+    assert wait_until(lambda: got.extend(msg.seq for _, msg in inbox.drain())
+                      or (inbox.received == 5 and inbox.decode_errors == 5))
+    got += [msg.seq for _, msg in inbox.drain()]
     assert got == [0, 1, 2, 3, 4] and inbox.seq.missing == 0
     assert inbox.errors == {key: 5}
     inbox.close()

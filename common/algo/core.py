@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from common.algo.adder import NStepAdder, Step
+from common.algo.adder import NStepAdder, Step, Steps
 from common.algo.hgcr import HGCRDDPG, Losses
 from common.algo.replay import Batch, PrioritizedReplay
 
@@ -117,20 +117,26 @@ class Algorithm1:
             self._insert(item)
         self._grasp_data(step)
 
-    def add_many(self, streams: list[str], steps: list[Step]) -> None:
-        """`add` for consecutive steps (a batch from one sender), with one buffer insert for all of
-        them: the same buffers, D_grasp and counters as adding them one by one (nothing in between reads
-        the replay buffer)."""
-        items = []
-        for stream, step in zip(streams, steps):
-            items += self.adder.add(stream, step)
-        dropped = self.buffer.add_many(items)
+    def add_many(self, streams: list[str], steps: list[Step] | Steps) -> None:
+        """`add` for consecutive steps (a batch from one sender; a list or `Steps` columns), with one
+        buffer insert for all of them: the same buffers, D_grasp and counters as adding them one by one
+        (nothing in between reads the replay buffer)."""
+        rows = Steps.of(steps) if isinstance(steps, list) else steps
+        dropped = self.buffer.add_many(self.adder.add_rows(streams, rows))
         if dropped:
             if self.n.dropped_demos == 0:
                 log.warning("D_demo is full (%d items); further demonstrations are dropped", self.buffer.demos.capacity)
             self.n.dropped_demos += dropped
-        for step in steps:
-            self._grasp_data(step)
+        demos = int(rows.demo.sum())
+        self.n.demo_inserts += demos
+        self.n.agent_inserts += len(rows) - demos
+        # D_grasp: every demonstration; the agent's steps that advanced the task once H is fitted
+        for i in np.flatnonzero(rows.demo | (rows.grasp & self.ready)).tolist():
+            if not self.ready:
+                self.n.demo_states.append(rows.state[i])
+                self.agent.selector.add(rows.state[i], int(rows.p_g[i]))
+            else:
+                self.n.grasp_refits += self.agent.observe_grasp(rows.state[i], int(rows.p_g[i]))
 
     def _grasp_data(self, step: Step) -> None:
         """A step's part in D_grasp and the counters: demonstrations always, the agent's when they advanced."""

@@ -13,10 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.algo.adder import Item
+from common.algo.adder import ITEM_FIELDS, Columns, Item, item_columns
 
-FIELDS = ("state", "p_g", "b", "r", "next_state", "done", "r_n", "state_n", "done_n", "gamma_n",
-          "demo", "grasp")
+FIELDS = ITEM_FIELDS
 
 
 @dataclass
@@ -75,9 +74,14 @@ class SumTree:
         lo = start + self.size
         hi = lo + len(values) - 1
         t[lo:hi + 1] = values
-        while lo > 1:
+        while lo > 1 and hi > lo:
             lo, hi = lo // 2, hi // 2
             t[lo:hi + 1] = t[2 * lo:2 * hi + 2:2] + t[2 * lo + 1:2 * hi + 2:2]
+        if lo > 1:  # one node per level from here: a plain walk up is cheaper than slices
+            i = lo // 2
+            while i >= 1:
+                t[i] = t[2 * i] + t[2 * i + 1]
+                i //= 2
 
     @property
     def total(self) -> float:
@@ -123,19 +127,20 @@ class _Store:
         return i
 
 
-    def put_many(self, items: list[Item], priority: float) -> None:
-        """`put` for many items at once, one numpy pass per field and one tree update; the same
-        contents as putting them one by one (of more items than the ring holds, the last ones stay)."""
-        n = len(items)
+    def put_many(self, cols: Columns, priority: float) -> None:
+        """`put` for many items given as columns, one numpy pass per field and one tree update; the
+        same contents as putting them one by one (of more items than the ring holds, the last ones stay)."""
+        n = len(cols["r"])
         if n == 0:
             return
         skip = max(0, n - self.capacity)  # overwritten within this call anyway
         start, m = (self.cursor + skip) % self.capacity, n - skip
         first = min(m, self.capacity - start)  # the run up to the ring's end, then the rest from 0
         for name in FIELDS:
-            col = np.asarray([getattr(it, name) for it in items[skip:]])
+            col = cols[name][skip:] if skip else cols[name]
             self.data[name][start:start + first] = col[:first]
-            self.data[name][:m - first] = col[first:]
+            if m > first:
+                self.data[name][:m - first] = col[first:]
         self.tree.set_run(start, np.full(first, priority))
         if m > first:
             self.tree.set_run(0, np.full(m - first, priority))
@@ -174,16 +179,25 @@ class PrioritizedReplay:
         else:
             self.agent.put(item, self.max_priority ** self.alpha)
 
-    def add_many(self, items: list[Item]) -> int:
-        """`add` for many items (a batch of transitions): the same contents and priorities as adding
-        them in order. Returns how many demonstrations did not fit in D_demo (dropped, as `add` raises)."""
-        self.added += len(items)
-        demos = [it for it in items if it.demo]
-        agent = [it for it in items if not it.demo] if demos else items
+    def add_many(self, items: list[Item] | Columns | None) -> int:
+        """`add` for many items (a batch of transitions; a list or `Columns`): the same contents and
+        priorities as adding them in order. Returns how many demonstrations did not fit in D_demo
+        (dropped, as `add` raises)."""
+        if not items:
+            return 0
+        cols = item_columns(items) if isinstance(items, list) else items
+        demo = cols["demo"]
+        self.added += len(demo)
         room = self.demos.capacity - self.demos.count
-        self.demos.put_many(demos[:room], (self.max_priority + self.demo_bonus) ** self.alpha)
+        if demo.any():
+            demos = {k: v[demo][:room] for k, v in cols.items()}
+            agent = {k: v[~demo] for k, v in cols.items()}
+        else:
+            demos, agent = None, cols
+        if demos is not None:
+            self.demos.put_many(demos, (self.max_priority + self.demo_bonus) ** self.alpha)
         self.agent.put_many(agent, self.max_priority ** self.alpha)
-        return max(0, len(demos) - room)
+        return max(0, int(demo.sum()) - room)
 
     def sample(self, n: int, demo_only: bool = False) -> Batch:
         """n items drawn with P(i) ∝ p_i^α (from D_demo alone during pre-training)."""

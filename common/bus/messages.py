@@ -81,13 +81,16 @@ def _dec_hook(tp: type, obj: Any) -> Any:
         if dtype is None:
             raise ValueError(f"array dtype {obj['dtype']!r} is not one of {sorted(_WIRE_DTYPES)}")
         shape, data = obj["shape"], obj["data"]
-        if type(shape) is not list or len(shape) > 4 or not all(
-            type(n) is int and 0 <= n <= MAX_PAYLOAD_BYTES for n in shape
-        ):
+        if type(shape) is not list or len(shape) > 4:
             raise ValueError(f"array shape {shape!r} is not a list of at most 4 sizes")
+        size = 1
+        for n in shape:  # (a plain loop: a generator costs more than the rest of this hook)
+            if type(n) is not int or not 0 <= n <= MAX_PAYLOAD_BYTES:
+                raise ValueError(f"array shape {shape!r} is not a list of at most 4 sizes")
+            size *= n
         if type(data) is not bytes:
             raise ValueError("array data must be raw bytes")
-        if math.prod(shape) * dtype.itemsize != len(data):
+        if size * dtype.itemsize != len(data):
             raise ValueError(f"array data holds {len(data)} bytes, shape {shape} of {dtype} needs "
                              f"{math.prod(shape) * dtype.itemsize}")
         return np.frombuffer(data, dtype=dtype).reshape(shape)
@@ -100,11 +103,15 @@ def _check_array(name: str, value: Any, spec: ArraySpec) -> None:
     if value.dtype is not spec.dtype and value.dtype != spec.dtype:
         raise ValueError(f"field `{name}` must have dtype {spec.dtype.str}, got {value.dtype.str}")
     shape = value.shape
-    if len(shape) != len(spec.shape) or (
-        shape != spec.shape and any(w is not None and g != w for g, w in zip(shape, spec.shape))
-    ):
-        want = tuple("N" if n is None else n for n in spec.shape)
-        raise ValueError(f"field `{name}` must have shape {want}, got {shape}")
+    if shape != spec.shape:
+        bad = len(shape) != len(spec.shape)
+        if not bad:
+            for g, w in zip(shape, spec.shape):  # (a plain loop: cheaper than a generator)
+                if w is not None and g != w:
+                    bad = True
+        if bad:
+            want = tuple("N" if n is None else n for n in spec.shape)
+            raise ValueError(f"field `{name}` must have shape {want}, got {shape}")
     if spec.finite and spec.dtype.kind == "f" and not _all_finite(value):
         raise ValueError(f"field `{name}` holds NaN or inf")
 
@@ -114,7 +121,12 @@ def _all_finite(value: np.ndarray) -> bool:
     # pure-Python sum is several times cheaper than a numpy call.
     if value.ndim == 1 and value.dtype.itemsize == 4 and value.size <= 64:
         return math.isfinite(sum(value.tolist()))
+    if value.dtype.itemsize == 4:  # one reduction: NaN or inf make the float64 sum non-finite, and
+        return math.isfinite(_add_reduce(value, None, np.float64))  # float32 values cannot overflow it
     return bool(np.isfinite(value).all())
+
+
+_add_reduce, _min, _max = np.add.reduce, np.minimum.reduce, np.maximum.reduce
 
 
 def _check_finite(name: str, value: float) -> None:
@@ -257,18 +269,19 @@ class TransitionBatch(Message, tag="transitions"):
         dim = _check_task(self.task)
         n = len(self.episode)
         _check_range("episode (rows)", n, 1, MAX_BATCH)
-        for i, ep in enumerate(self.episode):
-            _check_str(f"episode[{i}]", ep)
+        for ep in set(self.episode):  # (a batch holds one or two episodes)
+            if not ep or len(ep) > MAX_STR:
+                _check_str(f"episode[{self.episode.index(ep)}]", ep)
         for name in self.ARRAYS:
             if getattr(self, name).shape[0] != n:
                 raise ValueError(f"field `{name}` has {getattr(self, name).shape[0]} rows, `episode` {n}")
-        for name in ("state", "next_state"):
-            if getattr(self, name).shape[1] != dim:
-                raise ValueError(f"field `{name}` must have {dim} columns for task {self.task!r}")
+        if self.state.shape[1] != dim or self.next_state.shape[1] != dim:
+            name = "state" if self.state.shape[1] != dim else "next_state"
+            raise ValueError(f"field `{name}` must have {dim} columns for task {self.task!r}")
         spec = TASKS[self.task]
         for name, lo, hi in (("p_g", 0, spec.endpoints - 1), ("step", 0, None), ("policy_version", POLICY_SCRIPTED, None)):
             col = getattr(self, name)
-            if col.min() < lo or (hi is not None and col.max() > hi):
+            if _min(col) < lo or (hi is not None and _max(col) > hi):
                 bad = int(np.flatnonzero((col < lo) | ((col > hi) if hi is not None else False))[0])
                 raise ValueError(f"field `{name}[{bad}]` = {int(col[bad])} is outside [{lo}, {'∞' if hi is None else hi}]")
 

@@ -468,8 +468,13 @@ class Inbox:
     LOG_FIRST_ERRORS = 20
 
     def __init__(self, session: zenoh.Session, key_expr: str, on_message: Handler | None = None,
-                 kind: type[Message] | None = None, maxsize: int = 0, check_seq: bool = True) -> None:
+                 kind: type[Message] | None = None, maxsize: int = 0, check_seq: bool = True,
+                 decode_in_drain: bool = False) -> None:
         self.key_expr = key_expr
+        self.decode_in_drain = decode_in_drain and on_message is None
+        """Keep the payloads as they come and decode them in `drain` (the caller's thread): Zenoh's
+        callback thread then holds the GIL only to queue the bytes, instead of competing for it with the
+        thread that uses the messages (the learner: +N % ingest, docs/benchmarks.md)."""
         self.kind = kind
         self.received = 0
         self.errors: dict[str, int] = defaultdict(int)
@@ -487,9 +492,15 @@ class Inbox:
         return sum(self.errors.values())
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
+        if self.decode_in_drain:
+            self._fifo.put((str(sample.key_expr), sample.payload.to_bytes()))
+            return
+        self._accept(str(sample.key_expr), sample.payload.to_bytes())
+
+    def _accept(self, key: str, payload: bytes) -> Any:
+        """Decode and seq-check one payload; hand it on (or return it, when decoding in `drain`)."""
         try:
-            msg = decode(sample.payload.to_bytes(), self.kind)
+            msg = decode(payload, self.kind)
         except MessageError as e:
             self._reject(key, str(e))
             return
@@ -498,6 +509,8 @@ class Inbox:
             missing = self.seq.observe(key, msg.seq, seq_span(msg)) if self.check_seq else 0
         if missing:
             log.warning("%s: %d message(s) missing before seq %d", key, missing, msg.seq)
+        if self.decode_in_drain:
+            return msg
         try:
             if self._on_message is not None:
                 self._on_message(key, msg)
@@ -506,6 +519,7 @@ class Inbox:
                 self._fifo.put((key, msg))
         except Exception:  # a handler bug must not kill the subscriber thread
             log.exception("handler for %s failed on seq %d", key, msg.seq)
+        return None
 
     def _reject(self, key: str, why: str) -> None:
         with self._lock:
@@ -519,7 +533,13 @@ class Inbox:
         """Next (key, message) from the FIFO; raises queue.Empty on timeout."""
         if self._fifo is None:
             raise RuntimeError("this Inbox delivers to a handler, not a FIFO")
-        return self._fifo.get(timeout=timeout)
+        while True:
+            key, item = self._fifo.get(timeout=timeout)
+            if not self.decode_in_drain:
+                return key, item
+            msg = self._accept(key, item)  # a bad payload is counted and skipped
+            if msg is not None:
+                return key, msg
 
     def drain(self, limit: int = 1 << 30) -> list[tuple[str, Any]]:
         """Every (key, message) waiting in the FIFO, at most ``limit``, without blocking."""
@@ -531,6 +551,8 @@ class Inbox:
                 out.append(self._fifo.get_nowait())
         except queue.Empty:
             pass
+        if self.decode_in_drain:
+            out = [(key, msg) for key, payload in out if (msg := self._accept(key, payload)) is not None]
         return out
 
     def close(self) -> None:

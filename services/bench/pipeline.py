@@ -28,19 +28,22 @@ from services.bench.bus import bus_rate, sample_transition
 from services.output import last_json
 
 RUN = "bench"
-WINDOW = 500
-"""Each synthetic actor's flow-control window (transitions ahead of the learner's ack)."""
+WINDOW = 4096
+"""Each synthetic actor's flow-control window (transitions ahead of the learner's ack). It caps a
+sender at WINDOW / ack period (0.2 s): 500, the earlier default, held 8 senders to 20,000/s; 4096 lets
+the learner's ingest, not the window, set the figure (docs/benchmarks.md)."""
 
 
 def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, release: Any, out: Any,
-                     batch: int = 64, run: str = RUN, source: str = "actor", limit: int = 0) -> None:
+                     batch: int = 64, run: str = RUN, source: str = "actor", limit: int = 0,
+                     window: int = WINDOW) -> None:
     """Publish real flatten transitions (no simulation) as fast as the reliable sender allows, in
     episodes of 10 (flattening's t_m), packed as actors pack them (``batch`` 1: one per message), for
     ``seconds`` or until ``limit`` transitions (0: no limit)."""
     session = open_session(BusSettings(connect=[endpoint]))
     rng = np.random.default_rng(abs(hash(worker)) % 2**32)
     msgs = [sample_transition(rng, i) for i in range(256)]
-    sender = ReliableSender(session, keys.transitions(run, source, worker), maxsize=4096, window=WINDOW)
+    sender = ReliableSender(session, keys.transitions(run, source, worker), maxsize=4096, window=window)
     ready.wait(60)
     sender.put(msgs[0])  # start once the learner acknowledges this sender, so the window applies
     packed = BatchingSender(sender, max_n=batch) if batch > 1 else sender
@@ -236,7 +239,7 @@ def updates_under_ingest(endpoint: str, ctx: Any, env: dict[str, str], tmp: Path
 
 
 def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100,
-        batch: int = 64) -> dict[str, Any]:
+        batch: int = 64, window: int = WINDOW) -> dict[str, Any]:
     raw = bus_rate(100_000)
     endpoint = free_tcp_endpoint()
     ctx = mp.get_context("spawn")
@@ -259,7 +262,8 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             # ingest: N synthetic actors for `seconds`
             ready, release, out = ctx.Event(), ctx.Event(), ctx.Queue()
             procs = [ctx.Process(target=_synthetic_actor,
-                                 args=(endpoint, f"synth-{i}", seconds, ready, release, out, batch))
+                                 args=(endpoint, f"synth-{i}", seconds, ready, release, out, batch, RUN, "actor", 0,
+                                       window))
                      for i in range(actors)]
             for p in procs:
                 p.start()
@@ -333,7 +337,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         "weights_latency_ms_p50": round(float(np.percentile(lat_arr, 50)), 2),
         "weights_latency_ms_p99": round(float(np.percentile(lat_arr, 99)), 2),
         "recorder_transitions_per_s": round(recorded, 1), "batch": batch,
-        "actors": actors, "window": WINDOW, "window_lapses": lapses, "sent": sent, "received_by_learner": received, "lost": sent - received,
+        "actors": actors, "window": window, "window_lapses": lapses, "sent": sent, "received_by_learner": received, "lost": sent - received,
         "recorded": int(sum(v for k, v in results[1].get("per_key", {}).items() if "/transitions/" in k)),
         "recorded_messages": int(results[1].get("messages", 0)), "weights_subscribers": subscribers,
         "weights_received": len(lat), "weights_bytes": len(encode(w)),

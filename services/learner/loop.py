@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.algo.adder import Step
+from common.algo.adder import Step, Steps
 from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRDDPG
 from common.algo.networks import cpu_setup
@@ -129,11 +129,10 @@ class Learner:
         self.last_seen[key] = time.monotonic()
         demo = keys.parse(key).parts[0] == "demo"
         units = self.agent.scale.to_unit(b.delta[skip:], b.p_p[skip:], b.state[skip:], b.p_g[skip:])
-        p_g, reward, done, step, advanced = (b.p_g.tolist(), b.reward.tolist(), b.done.tolist(), b.step.tolist(),
-                                             b.advanced.tolist())
-        self.core.add_many([f"{key}/{b.episode[i]}" for i in range(skip, n)], [
-            Step(b.state[i], p_g[i], units[i - skip], reward[i], b.next_state[i], done[i], step[i], demo=demo,
-                 grasp=demo or advanced[i]) for i in range(skip, n)])
+        rows = n - skip
+        self.core.add_many([f"{key}/{ep}" for ep in b.episode[skip:]], Steps(
+            b.state[skip:], b.p_g[skip:], units, b.reward[skip:], b.next_state[skip:], b.done[skip:],
+            b.step[skip:], np.full(rows, demo), b.advanced[skip:] | demo))
         if not demo:
             versions = b.policy_version[skip:]
             self.lag.extend((self.agent.version - versions[versions >= 0]).tolist())
@@ -269,7 +268,8 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         learner.preload(s.preload)
     session = open_session()
     watcher = PresenceWatcher(session, s.run)
-    transitions = Inbox(session, keys.transitions_all(s.run), kind=TransitionData, check_seq=False)
+    transitions = Inbox(session, keys.transitions_all(s.run), kind=TransitionData, check_seq=False,
+                        decode_in_drain=True)
     episodes = Inbox(session, keys.episodes_all(s.run), kind=Episode)
     weights_pub = LatestSender(session, keys.weights(s.run))
     latest: dict[str, bytes] = {}
@@ -320,7 +320,8 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     last_ack = 0.0
     try:
         while not stop.is_set():
-            for key, tr in transitions.drain(2000):
+            arrived = transitions.drain(256)
+            for key, tr in arrived:
                 try:
                     learner.ingest(key, tr)
                 except Exception:  # one transition must not take the learner down
@@ -348,7 +349,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                 log.warning("learning is %d updates behind the data (t_n = %g per agent transition, %.0f updates/s): "
                             "fewer actors, smaller networks (--depth) or --updates-per-insert would match them",
                             behind, learner.t_n, rate)
-            if burst == 0:
+            if burst == 0 and not arrived:  # nothing to learn from and nothing came: wait a little
                 if now - last_idle_log >= 30.0:
                     last_idle_log = now
                     log.info("waiting for %s", learner.waiting_for())
