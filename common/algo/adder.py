@@ -133,6 +133,8 @@ class NStepAdder:
         """`add` for consecutive steps as columns (``streams[i]`` is row i's episode): the items, as
         columns in the order `add` step by step would return them, or None when no window completed."""
         n = len(steps)
+        if n == 0:
+            return None
         t, done = steps.t, steps.done
         # runs: rows of one episode with consecutive step numbers, a done row ending its run
         cut = [0] + [i for i in range(1, n) if streams[i] != streams[i - 1] or t[i] != t[i - 1] + 1
