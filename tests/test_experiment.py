@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -100,6 +101,15 @@ def test_a_grid_folder_refuses_another_protocol(tmp_path):
     other = Grid.model_validate(TINY | {"protocol": TINY["protocol"] | {"epochs": 2}})
     with pytest.raises(ValueError, match="another protocol"):
         prepare(other, tmp_path)
+
+
+def test_the_committed_grid_folder_still_resumes_with_this_version():
+    """The report's command (`hgcr experiment run experiments/paper-scaled.yaml --out
+    docs/results/paper-scaled`) must go on where the grid stopped: hyperparameters added since, at
+    the default that behaves as before, do not change the protocol key."""
+    root = Path(__file__).resolve().parents[1]
+    stamp = yaml.safe_load((root / "docs/results/paper-scaled/grid.yaml").read_text())
+    assert Grid.load(root / "experiments/paper-scaled.yaml").protocol_key() == stamp["protocol_key"]
 
 
 def test_grid_files_name_their_mistakes(tmp_path):

@@ -21,6 +21,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from common.algo.variants import variant
 from common.tasks import MODES, TASKS
 
+LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base"}
+"""Hyperparameters added after grids were run, at the value that does what the code did before they
+existed: left out of the protocol key at that value, so a folder run before them still resumes (a new
+option with its old behaviour as the default does not make earlier results incomparable)."""
+
 SOURCES = ("nmpc", "oracle", "person")
 """Demonstration sources: NMPC (Algorithm 2), the scripted oracle, and the person-like source."""
 
@@ -204,8 +209,9 @@ class Grid(BaseModel):
         hyperparameters the cells train with (the defaults of this version under the grid's ``set``)."""
         from common.algo.hgcr import HGCRConfig
 
+        hyper = {k: v for k, v in HGCRConfig().model_dump().items() if k not in LATER_DEFAULTS or LATER_DEFAULTS[k] != v}
         blob = json.dumps({"protocol": self.protocol.model_dump(), "demos": self.demos.model_dump(),
-                           "hyperparameters": HGCRConfig().model_dump()}, sort_keys=True)
+                           "hyperparameters": hyper}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
