@@ -244,40 +244,6 @@ def load_demos(paths: list[str]) -> "OrderedDict[str, list]":
     return OrderedDict((name, sorted(by_episode[name], key=lambda t: t.step)) for name in order)
 
 
-RADIAL = geometry.OCTAGON_DIRECTIONS
-"""Octagon point k's outward direction d_k: the relative placement's first axis."""
-
-
-def placement_to_relative(state: np.ndarray, p_g: int, delta: np.ndarray, p_p: np.ndarray) -> np.ndarray:
-    """p_p as (along d_k, across d_k, z): the grasp point's move in its octagon point's own frame."""
-    g = state[:24].reshape(8, 3)[p_g] + delta
-    d = RADIAL[p_g]
-    v = p_p[:2] - g[:2]
-    return np.array([v @ d, v @ np.array([-d[1], d[0]]), p_p[2]], np.float32)
-
-
-def placement_from_relative(state: np.ndarray, p_g: int, delta: np.ndarray, rel: np.ndarray) -> np.ndarray:
-    from common.tasks.workspace import workspace_box
-
-    g = state[:24].reshape(8, 3)[p_g] + delta
-    d = RADIAL[p_g]
-    xy = g[:2] + rel[0] * d + rel[1] * np.array([-d[1], d[0]])
-    lo, hi = workspace_box()
-    return np.clip(np.array([xy[0], xy[1], rel[2]]), lo, hi).astype(np.float32)
-
-
-def absolute_action(state: np.ndarray, a: dict) -> dict:
-    """An action whose p_p is relative (`placement_to_relative`) with p_p back in the robot base frame."""
-    return a | {"p_p": placement_from_relative(state, int(a["p_g"]), np.asarray(a["delta"]), np.asarray(a["p_p"]))}
-
-
-class RelativeEnv(ClothEnv):
-    """Flattening whose actions carry p_p relative to the grasp point (`placement_to_relative`)."""
-
-    def step(self, action: dict):
-        return super().step(absolute_action(self._state, action))
-
-
 class TakeoverEnv(ClothEnv):
     """Flattening whose episodes start where a policy's first ``k(seed)`` greedy actions left the
     cloth: an NMPC episode run on it demonstrates from the states the learner reaches."""
@@ -296,28 +262,24 @@ class TakeoverEnv(ClothEnv):
         return state, info
 
 
-def _episodes(by_episode: "OrderedDict[str, list]", relative: bool) -> list[list[dict]]:
-    out = []
-    for trs in by_episode.values():
-        out.append([{"state": t.state, "p_g": t.p_g, "delta": t.delta, "reward": t.reward,
-                     "next_state": t.next_state, "done": t.done, "step": t.step,
-                     "p_p": placement_to_relative(t.state, t.p_g, t.delta, t.p_p) if relative else t.p_p}
-                    for t in trs])
-    return out
+def _episodes(by_episode: "OrderedDict[str, list]") -> list[list[dict]]:
+    """Demonstration episodes as the trainer takes them (p_p in the base frame: with the grasp frame
+    the agent's action scale converts them on the way into D_demo)."""
+    return [[{"state": t.state, "p_g": t.p_g, "delta": t.delta, "reward": t.reward, "next_state": t.next_state,
+              "done": t.done, "step": t.step, "p_p": t.p_p} for t in trs] for trs in by_episode.values()]
 
 
 def _build_agent(depth: int, width: int, lambda_bc: float, relative: bool, seed: int):
+    """HGCR-DDPG for flattening; ``relative``: μ learns p_p in the grasp point's frame (the product's
+    ``placement_frame = "grasp"``, `ActionScale.grasp_frame`), and acts in the base frame."""
     from common.algo.hgcr import HGCRDDPG
     from common.tasks import task_spec
-    from common.tasks.workspace import DELTA_MAX, ActionScale, workspace_box
     from services.commands.train import hyperparameters
 
     spec = task_spec("flatten")
-    lo, hi = workspace_box()
-    scale = ActionScale(DELTA_MAX, np.array([-0.3, -0.3, lo[2]]), np.array([0.3, 0.3, hi[2]])) if relative \
-        else spec.action_scale()
-    return HGCRDDPG("1", 28, spec.endpoints, scale, hyperparameters(None, [f"lambda_bc={lambda_bc:g}"], depth, width),
-                    seed=seed)
+    frame = "grasp" if relative else "base"
+    config = hyperparameters(None, [f"lambda_bc={lambda_bc:g}", f"placement_frame={frame}"], depth, width)
+    return HGCRDDPG("1", 28, spec.endpoints, spec.action_scale(frame), config, seed=seed)
 
 
 def _pretrain(demos: list[list[dict]], depth: int, width: int, lambda_bc: float, relative: bool, rounds: int,
@@ -329,8 +291,7 @@ def _pretrain(demos: list[list[dict]], depth: int, width: int, lambda_bc: float,
     agent = _build_agent(depth, width, lambda_bc, relative, seed)
     schedule = Schedule(pretrain_rounds=rounds, epochs=0, updates_per_step=spec.t_n, test_episodes=tests,
                         pretrain_test_every=rounds)
-    Env = RelativeEnv if relative else ClothEnv
-    log = train(agent, Env("flatten", "simple"), Env("flatten", "simple"), demos, schedule, seed=seed)
+    log = train(agent, ClothEnv("flatten", "simple"), ClothEnv("flatten", "simple"), demos, schedule, seed=seed)
     return agent, [round(t.mean, 1) for t in log.tests]
 
 
@@ -340,7 +301,8 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
            takeover: int = 0, iterations: int = 1, seed: int = 0, tests: int = 10) -> None:
     """Behaviour cloning of NMPC demonstrations (GABC pre-training, ``rounds`` rounds), then the greedy
     policy from the first ``own`` demonstrations' own start states: does it follow them? ``--relative``
-    learns p_p relative to the grasp point in its octagon point's frame. ``--takeover N``: N NMPC
+    learns p_p as the grasp point's move in its octagon point's frame (``placement_frame = "grasp"``,
+    which the trainer has taken over). ``--takeover N``: N NMPC
     episodes from where 1–3 of the policy's greedy actions left the cloth, the kept ones added to
     D_demo, and pre-training again from scratch on all of it; ``--iterations K`` repeats that with
     each new policy (DAgger's loop, with the NMPC as the expert it can query)."""
@@ -351,16 +313,16 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
     torch.set_num_threads(1)
     start = time.perf_counter()
     by_episode = OrderedDict(list(load_demos(demos).items())[:episodes])
-    data = _episodes(by_episode, relative)
+    data = _episodes(by_episode)
     agent, rewards = _pretrain(data, depth, width, lambda_bc, relative, rounds, seed, tests)
-    env = (RelativeEnv if relative else ClothEnv)("flatten", "simple")
+    env = ClothEnv("flatten", "simple")
     rows = []
     for name, trs in list(by_episode.items())[:own]:
         state, _ = env.reset(seed=episode_seed(name))
         if np.abs(state - trs[0].state).max() > 1e-4:
             raise SystemExit(f"{name} does not replay: made by another version of the simulator or another CPU")
-        a = agent.act(state, explore=False)
-        p_p = absolute_action(state, a)["p_p"] if relative else a["p_p"]
+        a = agent.act(state, explore=False)  # (p_p in the base frame, whichever frame μ learnt in)
+        p_p = a["p_p"]
         row = {"episode": name, "p_g_match": int(a["p_g"]) == trs[0].p_g,
                "p_p_cm": round(100 * float(np.linalg.norm(p_p[:2] - trs[0].p_p[:2])), 1),
                "delta_cm": round(100 * float(np.linalg.norm(a["delta"] - trs[0].delta)), 1)}
@@ -383,8 +345,7 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
     more: list[list[dict]] = []
     for it in range(iterations if takeover else 0):
         def policy(state: np.ndarray, agent=agent) -> dict:
-            a = agent.act(state, explore=False)
-            return absolute_action(state, a) if relative else a
+            return agent.act(state, explore=False)
 
         tenv = TakeoverEnv("flatten", "simple", max_actions=15, policy=policy, steps=lambda s: 1 + s % 3)
         demo = Demonstrator(tenv, DemoConfig.for_task("flatten"))
@@ -395,7 +356,7 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
             if result.kept:
                 kept[name] = result.transitions
         tenv.close()
-        more += _episodes(kept, relative)
+        more += _episodes(kept)
         agent, again = _pretrain(data + more, depth, width, lambda_bc, relative, rounds, seed, tests)
         out.setdefault("takeover", []).append({"episodes": takeover, "kept": len(kept), "demos": len(data) + len(more),
                                                "test_rewards": again})
@@ -440,7 +401,7 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
         rdir = out / f"round-{it}"
         rdir.mkdir(exist_ok=True)
         more = [str(p) for k in range(it) if (p := out / f"round-{k}" / "takeover.mcap").exists()]
-        data = _episodes(OrderedDict(base + list(load_demos(more).items())), relative)
+        data = _episodes(OrderedDict(base + list(load_demos(more).items())))
         if (rdir / "result.json").exists() and (rdir / "agent.pt").exists():
             agent = _build_agent(depth, width, lambda_bc, relative, seed)
             agent.load_state_dict(torch.load(rdir / "agent.pt", weights_only=False))
@@ -459,8 +420,7 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
             break
 
         def policy(state: np.ndarray, agent=agent) -> dict:
-            a = agent.act(state, explore=False)
-            return absolute_action(state, a) if relative else a
+            return agent.act(state, explore=False)
 
         tenv = TakeoverEnv("flatten", "simple", max_actions=15, policy=policy,
                            steps=lambda s: 1 + s % policy_steps)
@@ -480,6 +440,12 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
                                           "steps": len(r.transitions), "failure": r.failure}))
         tenv.close()
     print(json.dumps({"dagger": config, "rounds": summary}))
+
+
+def _columns(trs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(δ, p_p, state, p_g) of transitions, as rows."""
+    return (np.stack([t.delta for t in trs]), np.stack([t.p_p for t in trs]), np.stack([t.state for t in trs]),
+            np.array([t.p_g for t in trs]))
 
 
 @app.command("dagger-fit")
@@ -505,16 +471,18 @@ def dagger_fit(out: Path) -> None:
         more = [str(out / f"round-{k}" / "takeover.mcap") for k in range(it)]
         trained = [t for _, trs in base + list(load_demos(more).items()) for t in trs]
         held = [t for trs in load_demos([str(rdir / "takeover.mcap")]).values() for t in trs]
-        mean_move = np.mean([placement_to_relative(t.state, t.p_g, t.delta, t.p_p) for t in trained], axis=0)
+        # the constant placement: the training demonstrations' mean move in the grasp frame (in b's
+        # units, an affine map of the move), with each state's own grasp point and the NMPC's δ
+        mean_b = agent.scale.to_unit(*_columns(trained))[:, 3:].mean(axis=0)
 
         def fit(trs: list) -> dict:
-            s = np.stack([t.state for t in trs])
-            p_g = np.array([t.p_g for t in trs])
+            delta_demo, p_p_demo, s, p_g = _columns(trs)
             with torch.no_grad():
                 b = agent.policy(agent.norm(s), torch.as_tensor(p_g)).numpy()
-            delta, rel = agent.scale.from_unit(b)
-            mu = [placement_from_relative(t.state, t.p_g, d, r) for t, d, r in zip(trs, delta, rel)]
-            const = [placement_from_relative(t.state, t.p_g, t.delta, mean_move) for t in trs]
+            _, mu = agent.scale.from_unit(b, s, p_g)
+            b_const = agent.scale.to_unit(delta_demo, p_p_demo, s, p_g)
+            b_const[:, 3:] = mean_b
+            _, const = agent.scale.from_unit(b_const, s, p_g)
             cm = lambda ps: round(float(np.median([100 * np.linalg.norm(p[:2] - t.p_p[:2])  # noqa: E731
                                                    for p, t in zip(ps, trs)])), 1)
             return {"states": len(trs), "p_g_match": round(float((agent.select_grasp(s) == p_g).mean()), 3),

@@ -152,17 +152,12 @@ def _flatten_limits():
     return module
 
 
-def test_flatten_limits_relative_placement_round_trips_and_episode_seeds_parse():
-    """The flattening experiments learn p_p in the grasp point's frame and act in the base frame: the
-    two conversions must undo each other, or every relative figure in docs/training.md is wrong."""
+def test_flatten_limits_relative_runs_use_the_trainers_grasp_frame_and_episode_seeds_parse():
+    """The flattening experiments' ``--relative`` is the product's ``placement_frame = "grasp"`` (one
+    conversion, tested with the action scale), so their figures hold for `hgcr train --set
+    placement_frame=grasp`; a demonstration's start seed is read from its name."""
     fl = _flatten_limits()
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        state = np.concatenate([rng.uniform([-0.6, -0.12, 0.0], [-0.4, 0.12, 0.03], (9, 3)).ravel(), [0.3]])
-        p_g, delta = int(rng.integers(8)), rng.uniform(-0.03, 0.03, 3)
-        p_p = np.array([*rng.uniform([-0.7, -0.2], [-0.3, 0.2]), 0.0])  # inside workspace_box()
-        rel = fl.placement_to_relative(state, p_g, delta, p_p)
-        assert np.allclose(fl.placement_from_relative(state, p_g, delta, rel), p_p, atol=1e-6)
-        a = {"p_g": p_g, "delta": delta, "p_p": rel}
-        assert np.allclose(fl.absolute_action(state, a)["p_p"], p_p, atol=1e-6)
+    for relative, frame in ((True, "grasp"), (False, "base")):
+        agent = fl._build_agent(1, 8, 10000.0, relative, 0)
+        assert agent.scale.frame == agent.cfg.placement_frame == frame
     assert fl.episode_seed("nmpc-200-7") == 207 and fl.episode_seed("nmpc-900000-12") == 900_012
