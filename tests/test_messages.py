@@ -396,6 +396,9 @@ def _batch(n=4, task="diagonal-fold"):
     (lambda b: b["state"].__setitem__("shape", [4, 12]), "array data holds"),
     (lambda b: b.__setitem__("episode", []), "episode (rows)"),
     (lambda b: b["state"].update(shape=[4, 12], data=b"\0" * 4 * 48), "13 columns"),
+    (lambda b: b["next_state"].__setitem__("data", np.where(np.arange(52) == 30, np.inf, 0).astype("<f4").tobytes()),
+     "`next_state` holds NaN or inf"),
+    (lambda b: b.__setitem__("episode", ["e", "", "e", "e"]), "`episode[1]` must not be empty"),
 ])
 def test_a_malformed_batch_is_refused_naming_the_field(change, names):
     b = _batch()

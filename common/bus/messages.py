@@ -117,10 +117,8 @@ def _check_array(name: str, value: Any, spec: ArraySpec) -> None:
 
 
 def _all_finite(value: np.ndarray) -> bool:
-    # A float32 sum in float64 cannot overflow, and any NaN/inf survives it; for small arrays this
-    # pure-Python sum is several times cheaper than a numpy call.
-    if value.ndim == 1 and value.dtype.itemsize == 4 and value.size <= 64:
-        return math.isfinite(sum(value.tolist()))
+    if value.ndim == 1 and value.size <= 64:  # a Python pass over a few floats beats a numpy call
+        return all(map(math.isfinite, value.tolist()))
     if value.dtype.itemsize == 4:  # one reduction: NaN or inf make the float64 sum non-finite, and
         return math.isfinite(_add_reduce(value, None, np.float64))  # float32 values cannot overflow it
     return bool(np.isfinite(value).all())
@@ -293,11 +291,11 @@ class TransitionBatch(Message, tag="transitions"):
         task = transitions[0].task
         if any(tr.task != task for tr in transitions):
             raise ValueError("a batch holds transitions of one task")
-        col = lambda name, dtype: np.array([getattr(tr, name) for tr in transitions], dtype)  # noqa: E731
+        # (np.array of same-shaped rows: a third of np.stack's cost at these sizes)
+        col = lambda name, dtype=None: np.array([getattr(tr, name) for tr in transitions], dtype)  # noqa: E731
         return cls(task=task, episode=[tr.episode for tr in transitions], step=col("step", I64),
-                   state=np.stack([tr.state for tr in transitions]), p_g=col("p_g", I32),
-                   delta=np.stack([tr.delta for tr in transitions]), p_p=np.stack([tr.p_p for tr in transitions]),
-                   reward=col("reward", F64), next_state=np.stack([tr.next_state for tr in transitions]),
+                   state=col("state"), p_g=col("p_g", I32), delta=col("delta"), p_p=col("p_p"),
+                   reward=col("reward", F64), next_state=col("next_state"),
                    done=col("done", BOOL), policy_version=col("policy_version", I64), e_t=col("e_t", F64),
                    f_t=col("f_t", F64), advanced=col("advanced", BOOL))
 
