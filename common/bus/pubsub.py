@@ -474,7 +474,7 @@ class Inbox:
         self.decode_in_drain = decode_in_drain and on_message is None
         """Keep the payloads as they come and decode them in `drain` (the caller's thread): Zenoh's
         callback thread then holds the GIL only to queue the bytes, instead of competing for it with the
-        thread that uses the messages (the learner's CPU per transition 28.5 → 22.9 µs in the pipeline
+        thread that uses the messages (the learner's CPU per transition 25.8 → 22.9 µs in the pipeline
         bench, docs/benchmarks.md)."""
         self.kind = kind
         self.received = 0
