@@ -34,6 +34,9 @@ def components(code: int) -> str:
     return "Rainbow-DDPG + " + " + ".join(p for p in parts if p) if code != 1 else "HGCR-DDPG (GABC + CPL + HTSK)"
 
 
+UNRECORDED = "an unrecorded machine (cells run before the runner wrote where they ran)"
+
+
 @dataclass
 class CellResult:
     algo: int
@@ -47,6 +50,8 @@ class CellResult:
     rounds: list[int]
     best: float
     wall_s: float
+    machine: str = ""
+    """Where the cell ran (its cell.json; empty for cells run before it was recorded)."""
 
     @property
     def experiment(self) -> str:
@@ -62,7 +67,7 @@ def load(out: Path) -> list[CellResult]:
         r = json.loads(res.read_text())
         cells.append(CellResult(cell["algo"], cell["task"], cell["mode"], cell["source"], cell["demo_episodes"],
                                 cell["seed"], np.asarray(r["test_rewards_all"], np.float64), r["test_rounds"],
-                                float(r["best"]), float(r["wall_s"])))
+                                float(r["best"]), float(r["wall_s"]), cell.get("machine", "")))
     return cells
 
 
@@ -172,7 +177,8 @@ def report(out: Path) -> dict[str, Any]:
         f"epoch ({n_test} test epochs); t_n {p.get('updates_per_step') or 'the paper’s (80 / 40 / 20)'}; "
         f"hyperparameter overrides {p.get('set') or 'none'}. The paper: 20 rounds tested every 5, 30 epochs of "
         "20 rounds, 10 test episodes, 35 test epochs, 3 seeds.", "",
-        f"**Machine.** {machine()}. Wall time of the cells: {sum(c.wall_s for c in cells) / 3600:.1f} core-hours.", "",
+        f"**Machine.** The cells ran on {'; '.join(sorted({c.machine or UNRECORDED for c in cells}))}. "
+        f"Wall time of the cells: {sum(c.wall_s for c in cells) / 3600:.1f} core-hours.", "",
         "**Test reward** = the total reward of a test episode (the paper's R_j); R_avg = mean over test epochs "
         "of R_avg^t (the mean over seeds of each seed's 10-episode mean); σ_avg = mean over test epochs of the "
         "std over seeds; ranks within an experiment (1 = best; for σ, 1 = smallest).", "",

@@ -36,6 +36,7 @@ import yaml
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from services.experiment.grid import Cell, Grid, PipelineCell
+from services.experiment.report import machine
 from services.output import console
 
 log = logging.getLogger(__name__)
@@ -368,7 +369,7 @@ def _start_pipeline(grid: Grid, cell: PipelineCell, out: Path) -> Running:
     d.mkdir(parents=True)
     cmd = pipeline_command(grid, cell, dataset_path(out, cell.task, cell.source), d, f"tcp/127.0.0.1:{_free_port()}")
     (d / "command.txt").write_text(shlex.join(cmd) + "\n")
-    (d / "cell.json").write_text(json.dumps(cell.model_dump() | {"pipeline": True}))
+    (d / "cell.json").write_text(json.dumps(cell.model_dump() | {"pipeline": True, "machine": machine()}))
     f = open(d / "up.json", "w")  # stdout: the JSON result; the progress goes to up.log
     log_f = open(d / "up.log", "w")
     proc = subprocess.Popen(cmd, stdout=f, stderr=log_f, env=os.environ | THREAD_ENV, start_new_session=True)
@@ -383,7 +384,7 @@ def _start(grid: Grid, cell: Cell, out: Path) -> Running:
     d.mkdir(parents=True)
     cmd = cell_command(grid, cell, dataset_path(out, cell.task, cell.source), d)
     (d / "command.txt").write_text(shlex.join(cmd) + "\n")
-    (d / "cell.json").write_text(json.dumps(cell.as_dict() | {"experiment": cell.experiment}))
+    (d / "cell.json").write_text(json.dumps(cell.as_dict() | {"experiment": cell.experiment, "machine": machine()}))
     f = open(d / "train.log", "w")
     proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV,
                             start_new_session=True)
