@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import json
+import os
+import platform
 import sys
+from importlib.metadata import version
+from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -41,3 +46,19 @@ def error(message: str) -> None:
     from rich.text import Text
 
     console.print(Text("error: ", style="bold red") + Text(message), soft_wrap=True)
+
+
+@functools.cache
+def machine() -> str:
+    """This machine in one line (CPU model, cores, Python, torch, kernel), as benches and grid cells
+    record it; torch's version comes from its metadata, so no caller has to import torch for it."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {version('torch')}, "
+            f"{platform.system()} {platform.release()}")

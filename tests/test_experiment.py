@@ -88,7 +88,7 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
         assert figures["headline"]["reward_ratio"] is None
     text = (out / "report.md").read_text()
     assert "HGCR-DDPG (GABC + CPL + HTSK)" in text and "Scale." in text
-    from services.experiment.report import machine
+    from services.output import machine
     assert f"**Machine.** The cells ran on {machine()}." in text  # where they ran, not where it was built
     png = out / "img" / "diagonal-fold_simple_oracle-2.png"
     assert f"img/{png.name}" in text and cv2.imread(str(png)) is not None

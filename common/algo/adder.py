@@ -53,10 +53,9 @@ class Steps:
 
     @classmethod
     def of(cls, steps: list[Step]) -> "Steps":
-        col = lambda name, dtype: np.array([getattr(s, name) for s in steps], dtype)  # noqa: E731
-        return cls(np.stack([s.state for s in steps]), col("p_g", np.int64), np.stack([s.b for s in steps]),
-                   col("r", np.float64), np.stack([s.next_state for s in steps]), col("done", bool),
-                   col("t", np.int64), col("demo", bool), col("grasp", bool))
+        col = lambda name, dtype=None: np.array([getattr(s, name) for s in steps], dtype)  # noqa: E731
+        return cls(col("state"), col("p_g", np.int64), col("b"), col("r", np.float64), col("next_state"),
+                   col("done", bool), col("t", np.int64), col("demo", bool), col("grasp", bool))
 
     def row(self, i: int) -> Step:
         return Step(self.state[i], int(self.p_g[i]), self.b[i], float(self.r[i]), self.next_state[i],

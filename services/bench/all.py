@@ -35,7 +35,7 @@ def _commit() -> str:
 
 
 def run(names: tuple[str, ...] = BENCHES, out: Path | None = None, timeout_s: float = 1800) -> dict[str, Any]:
-    from services.experiment.report import machine
+    from services.output import machine
 
     result: dict[str, Any] = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                               "machine": machine(), "commit": _commit(), "benches": {}, "failed": {}}

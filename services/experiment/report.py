@@ -7,7 +7,6 @@ the paper's figures beside them are the only typed-in numbers, marked as the pap
 from __future__ import annotations
 
 import json
-import platform
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -130,23 +129,6 @@ def plot_curves(exp: str, algos: dict[int, np.ndarray], rounds: list[int], path:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import os
-
-    import torch
-
-    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__}, "
-            f"{platform.system()} {platform.release()}")
 
 
 def report(out: Path) -> dict[str, Any]:

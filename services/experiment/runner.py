@@ -36,8 +36,7 @@ import yaml
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from services.experiment.grid import Cell, Grid, PipelineCell
-from services.experiment.report import machine
-from services.output import console
+from services.output import console, machine
 
 log = logging.getLogger(__name__)
 
