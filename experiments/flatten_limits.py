@@ -6,6 +6,7 @@
     python experiments/flatten_limits.py mesh-state --demos docs/results/paper-scaled/demos/flatten-nmpc.mcap
     python experiments/flatten_limits.py mesh-state --demos D1.mcap --demos D2.mcap --extra identities
     python experiments/flatten_limits.py teacher --target shape --mode challenging
+    python experiments/flatten_limits.py teacher --grasp deficit
     python experiments/flatten_limits.py follow --demos D1.mcap --demos D2.mcap --relative --takeover 40
     python experiments/flatten_limits.py dagger OUT --demos D1.mcap --demos D2.mcap --seed 0
     python experiments/flatten_limits.py dagger-fit OUT
@@ -17,7 +18,8 @@
   carry, which cloth node each octagon point is: fit the flat square to the eight and pull the worst
   placed one to its fitted place.
 - teacher: the NMPC demonstrator itself as the policy on the reference trainer's 10 test starts, the
-  score a learner that imitated it perfectly would get.
+  score a learner that imitated it perfectly would get; ``--grasp deficit`` grasps the octagon point
+  the 28-d state's rule picks and lets the NMPC choose the particle and the placement.
 - mesh-state: HGCR-DDPG (2 × 64, λ_bc 10,000, seed 0, 20 pre-training rounds and one epoch) from an
   NMPC dataset replayed with more in the state: the whole mesh (every node's x, y from the contour
   centre), or with ``--extra identities`` each octagon point's place (u, v) on the flat cloth, what a
@@ -44,16 +46,13 @@ import typer
 from common.sim import cloth, geometry
 from common.sim.env import ClothEnv
 from common.sim.oracle import _fit_rigid
-from common.tasks import CLOTH_SIDE_M
+from common.tasks.workspace import support_deficit
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-THETA = np.arange(8) * np.pi / 4
-FLAT_SUPPORT = 0.5 * CLOTH_SIDE_M * (np.abs(np.cos(THETA)) + np.abs(np.sin(THETA)))
-"""h(θ) of the flat square at the start pose in the octagon's eight directions."""
 
 
 def rule_action(env: ClothEnv, state: np.ndarray, identities: bool, over: float | None) -> dict:
-    ends, centre = state[:24].reshape(8, 3).astype(np.float64), state[24:27].astype(np.float64)
+    ends = state[:24].reshape(8, 3).astype(np.float64)
     lo, hi = env.workspace
     if identities:
         nodes = env.world.nodes()
@@ -67,8 +66,7 @@ def rule_action(env: ClothEnv, state: np.ndarray, identities: bool, over: float 
         away = fitted[i] - ends[i, :2]
         goal = fitted[i] + (0.05 if over is None else over) * away / max(np.linalg.norm(away), 1e-9)
     else:
-        support = np.einsum("ij,ij->i", ends[:, :2] - centre[:2], geometry.OCTAGON_DIRECTIONS)
-        deficit = FLAT_SUPPORT - support
+        deficit = support_deficit(state)
         i = int(np.argmax(deficit))
         beyond = 0.3 * (1.0 - float(state[-1])) if over is None else over
         goal = ends[i, :2] + (deficit[i] + beyond) * geometry.OCTAGON_DIRECTIONS[i]
@@ -94,7 +92,8 @@ def rule(episodes: int = 48, seed: int = 0, identities: bool = False, over: floa
 
 
 @app.command()
-def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, seed: int = 1_000_000) -> None:
+def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, seed: int = 1_000_000,
+            grasp: str = "force") -> None:
     """The NMPC demonstrator as the policy on the reference trainer's test starts (seeds seed + j,
     t_m of the mode, no stopping rule; once it has nothing worth a grasp it holds): what a learner
     imitating it could reach."""
@@ -105,7 +104,7 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
 
     base = DemoConfig.for_task("flatten")
     env = ClothEnv("flatten", mode)
-    demo = Demonstrator(env, replace(base, nmpc=replace(base.nmpc, flatten_target=target)))
+    demo = Demonstrator(env, replace(base, nmpc=replace(base.nmpc, flatten_target=target), grasp=grasp))
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
         if t == 0:
@@ -116,8 +115,10 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
     runs = [run_episode(env, policy, f"teacher-{seed + j}", seed=seed + j) for j in range(episodes)]
     env.close()
     totals, finals = [r.summary.ret for r in runs], [r.transitions[-1].reward for r in runs]
-    print(json.dumps({"target": target, "mode": mode, "episodes": episodes, "seed": seed,
-                      "total": round(float(np.mean(totals)), 1), "final": round(float(np.mean(finals)), 1)}))
+    print(json.dumps({"target": target, "grasp": grasp, "mode": mode, "episodes": episodes, "seed": seed,
+                      "total": round(float(np.mean(totals)), 1), "total_std": round(float(np.std(totals)), 1),
+                      "final": round(float(np.mean(finals)), 1),
+                      "actions": round(float(np.mean([r.summary.steps for r in runs])), 2)}))
 
 
 @app.command()

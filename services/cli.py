@@ -487,11 +487,14 @@ def nmpc_collect(
                                     "(default: the task's)."),
     overshoot: float | None = typer.Option(None, min=0.0, max=0.1, help="Carry p_p this far (m) beyond the "
                                            "predicted x*_{t+1} (default: the task's)."),
+    grasp: str | None = typer.Option(None, help="Which endpoint is grasped: force (the paper's mapping: the one "
+                                     "whose particles carry the largest optimal force) or deficit (flattening: "
+                                     "the octagon point furthest inside the flat square's reach) (default: the task's)."),
     state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
-    from common.nmpc.demo import HELD_RULES
+    from common.nmpc.demo import GRASP_RULES, HELD_RULES
     from services.commands import collect as nmpctools
 
     _check_task(task)
@@ -499,10 +502,12 @@ def nmpc_collect(
     _check_flatten_target(flatten_target)
     if held is not None and held not in HELD_RULES:
         raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
+    if grasp is not None and grasp not in GRASP_RULES:
+        raise typer.BadParameter(f"{grasp!r} is not one of {', '.join(GRASP_RULES)}", param_hint="--grasp")
     try:
         result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                                    flatten_target=flatten_target, held=held, overshoot=overshoot,
-                                   state_source=state_source)
+                                   state_source=state_source, grasp=grasp)
     except ValueError as e:
         error(str(e))
         raise typer.Exit(2) from None

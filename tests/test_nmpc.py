@@ -175,6 +175,64 @@ def test_mapping_breaks_a_mirror_tie_towards_the_first_endpoint():
     assert map_action(x_t, u, x_next, endpoints, neighbours, delta_max=0.06, tie_tol=0.2).i_max == 0
 
 
+def test_mapping_with_a_fixed_endpoint_lets_the_forces_choose_only_among_its_particles():
+    x_t = flat_grid(6, 0.24) + CENTRE
+    neighbours = flat_model().neighbours
+    endpoints = x_t[[0, 5, 35, 30]]
+    u = np.zeros((36, 3))
+    u[7] = [3.0, 0.0, 4.0]   # the largest force, next to p1
+    u[34] = [0.0, 2.0, 0.0]  # next to p3 (particle 35)
+    u[29] = [0.0, 1.0, 0.0]  # next to p3 too, smaller
+    x_next = x_t + 0.01 * np.arange(36)[:, None]
+    assert map_action(x_t, u, x_next, endpoints, neighbours, delta_max=0.06).p_g == 0
+    m = map_action(x_t, u, x_next, endpoints, neighbours, delta_max=0.06, endpoint=2)
+    assert m.p_g == 2 and m.i_max == 34 and 7 not in m.candidates
+    assert np.allclose(m.delta, x_t[34] - x_t[35]) and np.allclose(m.p_p, x_next[34])
+    with pytest.raises(ValueError, match="endpoint 4 is not one of the state's 4"):
+        map_action(x_t, u, x_next, endpoints, neighbours, endpoint=4)
+
+
+def test_the_support_deficit_is_how_far_each_octagon_point_lies_inside_the_flat_squares_reach():
+    from common.tasks.workspace import FLAT_SUPPORT, OCTAGON_DIRECTIONS, support_deficit
+
+    centre = np.array([-0.5, 0.1, 0.0])
+    ends = centre[:2] + FLAT_SUPPORT[:, None] * OCTAGON_DIRECTIONS  # each point as far out as a flat square's
+    state = np.concatenate([np.c_[ends, np.zeros(8)].ravel(), centre, [1.0]])
+    assert np.allclose(support_deficit(state), 0.0, atol=1e-12)
+    assert FLAT_SUPPORT[0] == pytest.approx(0.12) and FLAT_SUPPORT[1] == pytest.approx(0.12 * np.sqrt(2))
+    state[3 * 5: 3 * 5 + 2] -= 0.05 * OCTAGON_DIRECTIONS[5]  # p6 pulled 5 cm towards the centre
+    state[0] += 0.02  # p1 2 cm beyond the square's reach
+    deficit = support_deficit(state)
+    assert int(np.argmax(deficit)) == 5 and deficit[5] == pytest.approx(0.05) and deficit[0] == pytest.approx(-0.02)
+    assert support_deficit(np.stack([state, state])).shape == (2, 8)
+
+
+def test_the_deficit_grasp_takes_the_endpoint_the_state_picks_and_only_for_flattening():
+    from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.sim.env import ClothEnv
+    from common.tasks.workspace import support_deficit
+
+    env = ClothEnv("flatten")
+    try:
+        state, _ = env.reset(seed=3)
+        demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit"))
+        action = demo(env, state, 0)
+        assert action["p_g"] == int(np.argmax(support_deficit(state)))
+        assert np.abs(action["delta"]).max() <= 0.06 + 1e-6
+        lo, hi = env.workspace
+        assert (action["p_p"] >= lo - 1e-6).all() and (action["p_p"] <= hi + 1e-6).all()
+        with pytest.raises(ValueError, match="grasp must be 'force' or 'deficit', not 'nearest'"):
+            Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="nearest"))
+    finally:
+        env.close()
+    fold = ClothEnv("axis-fold")
+    try:
+        with pytest.raises(ValueError, match="rule on the flattening octagon; axis-fold has corners"):
+            Demonstrator(fold, replace(DemoConfig.for_task("axis-fold"), grasp="deficit"))
+    finally:
+        fold.close()
+
+
 def test_candidates_are_the_ten_nearest_and_their_neighbours():
     x_t = flat_grid(6, 0.24)
     neighbours = flat_model().neighbours
@@ -320,6 +378,9 @@ def test_a_stopped_collection_resumes_where_it_stopped(tmp_path):
 
     with pytest.raises(ValueError, match="other settings.*horizon"):  # refused before any episode runs
         collect("diagonal-fold", 2, out, horizon=2)
+    stamp = json.loads((parts / "collect.json").read_text())
+    del stamp["demo_config"]["grasp"]  # a folder a version before `DemoConfig.grasp` stopped
+    (parts / "collect.json").write_text(json.dumps(stamp))
     again = subprocess.run(cmd + ["--episodes", "2"], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     result = json.loads(again.stdout.strip().splitlines()[-1])

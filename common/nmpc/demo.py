@@ -24,11 +24,14 @@ from common.nmpc.problem import NMPC, NMPCConfig, Solution, SolveError
 from common.sim import cloth
 from common.sim.env import ClothEnv
 from common.tasks import DELTA_MAX
+from common.tasks.workspace import support_deficit
 
 log = logging.getLogger(__name__)
 
 HELD_RULES = ("unmoved", "still-half")
 """The values of `DemoConfig.held`."""
+GRASP_RULES = ("force", "deficit")
+"""The values of `DemoConfig.grasp`."""
 
 R_TS = {"diagonal-fold": 80.0, "axis-fold": 70.0, "flatten": 60.0}
 """r_ts: the decisive reward an episode needs to be kept (the paper names the threshold, not its
@@ -57,6 +60,11 @@ class DemoConfig:
     """A particle counts as moved once it is this far (m) from its place at the episode's start."""
     min_force: float = 2.5
     """|u*^{i_max}| (N) below which the NMPC has nothing worth a grasp: the episode ends there."""
+    grasp: str = "force"
+    """Which endpoint p_g is: "force", the one whose particles carry the largest optimal force (the
+    paper's mapping, which the whole mesh decides), or "deficit" (flattening only), the octagon point
+    furthest inside the flat square's reach (`support_deficit`), a choice the 28-d state determines;
+    the forces then pick the particle near it and where it goes (docs/nmpc.md, "Grasp rule")."""
     hold_at_end: bool = True
     """When the NMPC has nothing left worth a grasp, end with one action that leaves the cloth as it
     is (`Demonstrator.hold_action`) rather than with no action: a policy must act in every step of
@@ -117,6 +125,10 @@ class Demonstrator:
         self._start: np.ndarray | None = None
         if config.held not in HELD_RULES:
             raise ValueError(f"held must be 'unmoved' or 'still-half', not {config.held!r}")
+        if config.grasp not in GRASP_RULES:
+            raise ValueError(f"grasp must be 'force' or 'deficit', not {config.grasp!r}")
+        if config.grasp == "deficit" and env.task != "flatten":
+            raise ValueError(f"grasp 'deficit' is a rule on the flattening octagon; {env.task} has corners")
         self._still = still_half(env.task, n)
         self._moved_last: int | None = None
 
@@ -143,7 +155,15 @@ class Demonstrator:
         sol = self.nmpc.solve(x_t, v_t, rho)
         # X*_{t+1} = f(X_t, U*_t) (or the state `place_step` model steps ahead)
         x_next = self.model.simulate(x_t, v_t, sol.u[: self.config.nmpc.place_step])[0][-1]
-        mapped = map_action(x_t, sol.u[0], x_next, env.endpoints(state), self.model.neighbours, DELTA_MAX)
+        ends = env.endpoints(state)
+        mapped = map_action(x_t, sol.u[0], x_next, ends, self.model.neighbours, DELTA_MAX)
+        worth = np.linalg.norm(sol.u[0][mapped.i_max])  # the largest usable force, whichever rule grasps
+        if self.config.grasp == "deficit":
+            try:
+                mapped = map_action(x_t, sol.u[0], x_next, ends, self.model.neighbours, DELTA_MAX,
+                                    endpoint=int(np.argmax(support_deficit(state))))
+            except ValueError:  # no particle within δ's reach of that point: the paper's mapping's choice
+                log.debug("no particle within reach of the deficit endpoint; grasping by force")
         lo, hi = env.workspace
         move = mapped.p_p[:2] - x_t[mapped.i_max, :2]
         if self.config.overshoot > 0 and np.linalg.norm(move) > 1e-6:
@@ -151,7 +171,7 @@ class Demonstrator:
         mapped = replace(mapped, p_p=np.clip(mapped.p_p, lo, hi),
                          delta=np.clip(mapped.delta, -DELTA_MAX, DELTA_MAX))
         self.last = Step(sol, mapped, rho)
-        if np.linalg.norm(sol.u[0][mapped.i_max]) < self.config.min_force:
+        if worth < self.config.min_force:
             return None
         self._moved_last = mapped.i_max
         return mapped.as_action()

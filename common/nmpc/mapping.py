@@ -15,6 +15,9 @@ gives p1 and p3 the same force to the third digit (4.958 N against 4.959 N) and 
 either by rounding noise; half the dataset then folds one way and half the other, which a policy
 learning from it by behaviour cloning has to split. Candidates within ``tie_tol`` (1 %) of the
 largest force count as tied, and the tie goes to the one nearest the lowest-numbered endpoint.
+
+``endpoint`` fixes p_g beforehand (`DemoConfig.grasp`, "deficit"): P_particle is then that
+endpoint's particles alone, and the forces choose only which of them moves and where.
 """
 
 from __future__ import annotations
@@ -56,16 +59,24 @@ def particle_candidates(x_t: np.ndarray, endpoints: np.ndarray, neighbours: list
 
 def map_action(x_t: np.ndarray, u_t: np.ndarray, x_next: np.ndarray, endpoints: np.ndarray,
                neighbours: list[list[int]], delta_max: float | None = None,
-               k_nearest: int = K_NEAREST, tie_tol: float = TIE_TOL) -> MappedAction:
+               k_nearest: int = K_NEAREST, tie_tol: float = TIE_TOL, endpoint: int | None = None) -> MappedAction:
     """(p_g, δ, p_p) from U*_t by the paper's rule; see the module docstring.
 
     ``x_t`` (N, 3) particles now, ``u_t`` (N, 3) the first optimal forces, ``x_next`` (N, 3) the
-    predicted X*_{t+1}, ``endpoints`` (k, 3) the state's p_vertex. Raises ValueError when no particle
-    is a candidate."""
+    predicted X*_{t+1}, ``endpoints`` (k, 3) the state's p_vertex. With ``endpoint`` given, p_g is
+    that endpoint and only its own particles (its ``k_nearest`` and their neighbours) are candidates:
+    the forces then choose the particle and the placement, not the endpoint. Raises ValueError when no
+    particle is a candidate."""
     x_t, u_t, x_next, endpoints = (np.asarray(a, np.float64) for a in (x_t, u_t, x_next, endpoints))
-    candidates = particle_candidates(x_t, endpoints, neighbours, k_nearest)
-    dist = np.linalg.norm(x_t[candidates, None, :] - endpoints[None, :, :], axis=2)
-    nearest_end = np.argmin(dist, axis=1)
+    if endpoint is None:
+        candidates = particle_candidates(x_t, endpoints, neighbours, k_nearest)
+        dist = np.linalg.norm(x_t[candidates, None, :] - endpoints[None, :, :], axis=2)
+        nearest_end = np.argmin(dist, axis=1)
+    else:
+        if not 0 <= endpoint < len(endpoints):
+            raise ValueError(f"endpoint {endpoint} is not one of the state's {len(endpoints)} endpoints")
+        candidates = particle_candidates(x_t, endpoints[endpoint:endpoint + 1], neighbours, k_nearest)
+        nearest_end = np.full(len(candidates), endpoint)
     if delta_max is not None:
         offsets = x_t[candidates] - endpoints[nearest_end]
         keep = (np.abs(offsets) <= delta_max + 1e-9).all(axis=1)

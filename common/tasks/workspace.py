@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.tasks.rewards import CLOTH_SIDE_M
+
 TABLE_CENTRE: tuple[float, float] = (-0.50, 0.0)
 """Centre of the cloth at reset and of the workspace square on the table (x, y)."""
 TABLE_HALF = 0.25
@@ -61,6 +63,19 @@ GRASP_FRAME_REACH = 0.3
 """Largest move (m) along and across the grasp frame's axes: more than the table's half side."""
 OCTAGON_DIRECTIONS = np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], axis=1)
 """The flattening state's eight endpoints are the outline's extreme points in these directions (8, 2)."""
+FLAT_SUPPORT = 0.5 * CLOTH_SIDE_M * np.abs(OCTAGON_DIRECTIONS).sum(axis=1)
+"""h(θ): how far the flat square, axis-aligned as at reset, reaches from its centre in each octagon
+direction (l_s / 2 along the axes, l_s / √2 along the diagonals)."""
+
+
+def support_deficit(state: np.ndarray) -> np.ndarray:
+    """For each of a flattening state's eight octagon points, how far (m) it lies inside where the flat
+    square would reach in its direction: h(θ_i) − (p_i − c) · n_i, with c the contour's centre. The
+    point with the largest deficit is where the outline is most pulled in, a choice the 28-d state
+    itself determines."""
+    state = np.asarray(state, np.float64)
+    ends, centre = state[..., :24].reshape(*state.shape[:-1], 8, 3)[..., :2], state[..., 24:26]
+    return FLAT_SUPPORT - np.einsum("...ij,ij->...i", ends - centre[..., None, :], OCTAGON_DIRECTIONS)
 
 
 def outward(state: np.ndarray, p_g: np.ndarray, endpoints: int) -> np.ndarray:

@@ -44,12 +44,18 @@ def parts_dir(out: Path) -> Path:
     return out.with_name(out.name + ".parts")
 
 
+LATER_DEMO_FIELDS = {"grasp": "force"}
+"""`DemoConfig` fields added after collections were stopped, at the value that behaves as before."""
+
+
 def _open_parts(parts: Path, settings: dict[str, Any]) -> dict[int, DemoEpisode]:
     """The episodes a stopped collection with the same settings finished (index → episode); a folder
     of other settings is an error, not silently mixed in."""
     stamp = parts / "collect.json"
     if stamp.exists():
         saved = json.loads(stamp.read_text())
+        if isinstance(saved.get("demo_config"), dict):  # a folder from before these fields: their old behaviour
+            saved["demo_config"] = {**LATER_DEMO_FIELDS, **saved["demo_config"]}
         if saved != settings:
             diff = ", ".join(f"{k}: {saved.get(k)!r} → {settings.get(k)!r}" for k in sorted(set(saved) | set(settings))
                              if saved.get(k) != settings.get(k))
@@ -93,9 +99,9 @@ def _save_part(parts: Path, ep: int, result: DemoEpisode, run: str, seed: int) -
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
             run: str = "nmpc", flatten_target: str | None = None, held: str | None = None,
-            overshoot: float | None = None, state_source: str = "mesh") -> dict[str, Any]:
+            overshoot: float | None = None, state_source: str = "mesh", grasp: str | None = None) -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
-    ``flatten_target``, ``held`` and ``overshoot`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
+    ``flatten_target``, ``held``, ``overshoot`` and ``grasp`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
     ``state_source`` "camera" records s_t as the camera pipeline perceives it (the state a policy
     meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
     itself still reads the mesh."""
@@ -105,7 +111,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
                                      flatten_target=flatten_target or base.nmpc.flatten_target),
                   max_steps=max_steps, r_ts=r_ts, held=held or base.held,
-                  overshoot=base.overshoot if overshoot is None else overshoot)
+                  overshoot=base.overshoot if overshoot is None else overshoot, grasp=grasp or base.grasp)
     parts = parts_dir(out) if out is not None else None
     done: dict[int, DemoEpisode] = {}
     if parts is not None:

@@ -33,7 +33,7 @@ SOURCE = "demo"
 def demo_config(s: NMPCDemoSettings) -> DemoConfig:
     base = DemoConfig.for_task(s.task)
     return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon, flatten_target=s.flatten_target),
-                   max_steps=s.max_steps, r_ts=s.r_ts)
+                   max_steps=s.max_steps, r_ts=s.r_ts, grasp=s.grasp)
 
 
 def _metric_values(counts: dict[str, Any], failures: Counter[str]) -> dict[str, float]:

@@ -25,6 +25,9 @@ class NMPCDemoSettings(Settings):
     flatten_target: Literal["square", "shape", "diagonals"] = Field(
         NMPCConfig.flatten_target, description="Flattening cost: every particle at its place on a flat square of the solve's "
         "choosing, every particle pair at its flat distance, or the paper's two diagonals.")
+    grasp: Literal["force", "deficit"] = Field(
+        "force", description="Which endpoint is grasped: the one whose particles carry the largest optimal force "
+        "(the paper's mapping), or for flattening the octagon point furthest inside the flat square's reach.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
     batch: int = Field(64, ge=1, le=4096, description="Most transitions in one message: a batch goes out at an "
