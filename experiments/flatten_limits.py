@@ -19,7 +19,8 @@
   placed one to its fitted place.
 - teacher: the NMPC demonstrator itself as the policy on the reference trainer's 10 test starts, the
   score a learner that imitated it perfectly would get; ``--grasp deficit`` grasps the octagon point
-  the 28-d state's rule picks and lets the NMPC choose the particle and the placement.
+  the 28-d state's rule picks and lets the NMPC choose the particle and the placement;
+  ``--min-force 0`` acts all t_m actions instead of holding once the NMPC has nothing worth a grasp.
 - mesh-state: HGCR-DDPG (2 × 64, λ_bc 10,000, seed 0, 20 pre-training rounds and one epoch) from an
   NMPC dataset replayed with more in the state: the whole mesh (every node's x, y from the contour
   centre), or with ``--extra identities`` each octagon point's place (u, v) on the flat cloth, what a
@@ -93,7 +94,7 @@ def rule(episodes: int = 48, seed: int = 0, identities: bool = False, over: floa
 
 @app.command()
 def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, seed: int = 1_000_000,
-            grasp: str = "force") -> None:
+            grasp: str = "force", min_force: float = 2.5) -> None:
     """The NMPC demonstrator as the policy on the reference trainer's test starts (seeds seed + j,
     t_m of the mode, no stopping rule; once it has nothing worth a grasp it holds): what a learner
     imitating it could reach."""
@@ -104,7 +105,8 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
 
     base = DemoConfig.for_task("flatten")
     env = ClothEnv("flatten", mode)
-    demo = Demonstrator(env, replace(base, nmpc=replace(base.nmpc, flatten_target=target), grasp=grasp))
+    demo = Demonstrator(env, replace(base, nmpc=replace(base.nmpc, flatten_target=target), grasp=grasp,
+                                     min_force=min_force))
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
         if t == 0:
@@ -115,7 +117,7 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
     runs = [run_episode(env, policy, f"teacher-{seed + j}", seed=seed + j) for j in range(episodes)]
     env.close()
     totals, finals = [r.summary.ret for r in runs], [r.transitions[-1].reward for r in runs]
-    print(json.dumps({"target": target, "grasp": grasp, "mode": mode, "episodes": episodes, "seed": seed,
+    print(json.dumps({"target": target, "grasp": grasp, "min_force": min_force, "mode": mode, "episodes": episodes, "seed": seed,
                       "total": round(float(np.mean(totals)), 1), "total_std": round(float(np.std(totals)), 1),
                       "final": round(float(np.mean(finals)), 1),
                       "actions": round(float(np.mean([r.summary.steps for r in runs])), 2)}))

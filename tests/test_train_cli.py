@@ -88,5 +88,9 @@ def test_probe_measures_a_dataset_on_held_out_episodes(demos):
     last = result["reports"][-1]
     for part in ("train", "held_out"):
         assert 0 <= last[part]["grasp_accuracy"] <= 1 and last[part]["p_p_error_cm"]["0"] >= 0
+    both = hgcr("probe", "--demos", str(demos), "--demo-episodes", "2", "--holdout", "0", "--updates", "10",
+                "--reports", "1", "--set", "depth=2", "--set", "width=8", "--json")
+    train = json.loads(both.stdout.strip().splitlines()[-1])["reports"][-1]["train"]  # two (s, a), one per episode
+    assert train["q_spread"] > 1e-3 and train["mu_spread"] > 1e-3  # a small net's outputs follow its inputs
     bad = hgcr("probe", "--demos", str(demos), "--demo-episodes", "2", "--holdout", "2", ok=False)
     assert bad.returncode == 2 and "leaves no episode to train on" in bad.stderr

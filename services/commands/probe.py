@@ -4,12 +4,15 @@ Fits H and runs Algorithm 1's pre-training (GABC on D_demo) on all but the last 
 episodes, without the simulator, and reports after each block of updates how well the policy
 reproduces the demonstrations, per step index, on the episodes it trained on and on the held-out
 ones: H's grasp accuracy, μ's placement error ‖p_p − p_p,demo‖ and offset error ‖δ − δ_demo‖ (cm),
-and the share of demonstration samples the Q filter let BC act on. A policy that cannot reproduce
+the share of demonstration samples the Q filter let BC act on, and how much the critic's Q_1 of the
+demonstrated (s, a) and μ's output vary over them (``q_spread``, ``mu_spread``): a 50-layer ReLU stack
+can come to give nearly the same output for every input, and then it says so. A policy that cannot reproduce
 held-out demonstrations will not fold in the env either (docs/training.md).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -24,6 +27,13 @@ from common.algo.networks import cpu_setup
 from common.tasks import task_spec
 from services.output import console
 
+log = logging.getLogger(__name__)
+
+
+FLAT_SPREAD = 1e-3
+"""Below this spread over the demonstrations (reward units for Q_1, unit action for μ), a network's
+output counts as no longer depending on its input."""
+
 
 def _errors(agent: HGCRDDPG, steps) -> dict[str, Any]:
     s = np.stack([st.state for _, st in steps])
@@ -37,9 +47,13 @@ def _errors(agent: HGCRDDPG, steps) -> dict[str, Any]:
     e_p = 100 * np.linalg.norm(p_pi - p, axis=1)
     e_d = 100 * np.linalg.norm(d_pi - d, axis=1)
     acc = agent.select_grasp(s) == g
+    with torch.no_grad():  # Q_1 of the demonstrated (s, a), in reward units
+        q = agent.critic(agent.critic_in(agent.norm(s), torch.as_tensor(g), torch.as_tensor(b)))[0, :, 0]
+    q = q.numpy() / agent.cfg.reward_scale
     return {"grasp_accuracy": round(float(acc.mean()), 3),
             "p_p_error_cm": {int(k): round(float(e_p[t == k].mean()), 2) for k in np.unique(t)},
-            "delta_error_cm": round(float(e_d.mean()), 2)}
+            "delta_error_cm": round(float(e_d.mean()), 2),
+            "q_spread": float(f"{q.std():.3g}"), "mu_spread": float(f"{b_pi.std(axis=0).mean():.3g}")}
 
 
 def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: int, holdout: int, reports: int,
@@ -75,6 +89,11 @@ def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: i
                 bar.console.log(f"{i} updates: train {row['train']['p_p_error_cm']}"
                                 + (f" · held-out {row['held_out']['p_p_error_cm']}" if held else "")
                                 + f" · BC active {row['bc_active']:.2f}")
+                for net, spread in (("critic", row["train"]["q_spread"]), ("actor", row["train"]["mu_spread"])):
+                    if spread < FLAT_SPREAD:
+                        log.warning("after %d updates the %s's output hardly depends on its input (spread %.3g over "
+                                    "the demonstrations): a deep narrow ReLU stack can lose its input (docs/training.md)",
+                                    i, net, spread)
     return {"task": task, "algo": agent.variant.code, "episodes": len(train_eps), "held_out": len(held_eps),
             "transitions": len(steps), "updates": updates, "seconds": round(time.perf_counter() - start, 1),
             "reports": rows}
