@@ -7,6 +7,7 @@
     python experiments/flatten_limits.py mesh-state --demos D1.mcap --demos D2.mcap --extra identities
     python experiments/flatten_limits.py teacher --target shape --mode challenging
     python experiments/flatten_limits.py teacher --grasp deficit
+    python experiments/flatten_limits.py parts --delta zero --place rule
     python experiments/flatten_limits.py follow --demos D1.mcap --demos D2.mcap --relative --takeover 40
     python experiments/flatten_limits.py dagger OUT --demos D1.mcap --demos D2.mcap --seed 0
     python experiments/flatten_limits.py dagger-fit OUT
@@ -21,6 +22,8 @@
   score a learner that imitated it perfectly would get; ``--grasp deficit`` grasps the octagon point
   the 28-d state's rule picks and lets the NMPC choose the particle and the placement;
   ``--min-force 0`` acts all t_m actions instead of holding once the NMPC has nothing worth a grasp.
+- parts: the deficit-rule NMPC with its δ or its placement replaced by the octagon point itself and
+  by a pull along the point's direction: which of the two carries its score.
 - mesh-state: HGCR-DDPG (2 × 64, λ_bc 10,000, seed 0, 20 pre-training rounds and one epoch) from an
   NMPC dataset replayed with more in the state: the whole mesh (every node's x, y from the contour
   centre), or with ``--extra identities`` each octagon point's place (u, v) on the flat cloth, what a
@@ -117,10 +120,53 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
     runs = [run_episode(env, policy, f"teacher-{seed + j}", seed=seed + j) for j in range(episodes)]
     env.close()
     totals, finals = [r.summary.ret for r in runs], [r.transitions[-1].reward for r in runs]
-    print(json.dumps({"target": target, "grasp": grasp, "min_force": min_force, "mode": mode, "episodes": episodes, "seed": seed,
+    print(json.dumps({"target": target, "grasp": grasp, "min_force": min_force, "mode": mode, "episodes": episodes,
+                      "seed": seed,
                       "total": round(float(np.mean(totals)), 1), "total_std": round(float(np.std(totals)), 1),
                       "final": round(float(np.mean(finals)), 1),
                       "actions": round(float(np.mean([r.summary.steps for r in runs])), 2)}))
+
+
+@app.command()
+def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: float = 0.03,
+          episodes: int = 10, seed: int = 1_000_000) -> None:
+    """Which part of the deficit-rule NMPC's action carries its score: its grasp point's offset δ
+    (``--delta nmpc``, ``zero``: the octagon point itself, or ``inward``: ``inward`` m towards the
+    cloth along the point's direction, the demonstrations' mean) and its placement (``--place nmpc``: the
+    NMPC's move, carried from wherever this grasp is; ``rule``: out along the point's direction to the
+    flat square's reach and ``over`` beyond). On the trainer's test starts, acting all t_m."""
+    from dataclasses import replace
+
+    from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.sim.rollout import run_episode
+
+    if delta not in ("nmpc", "zero", "inward") or place not in ("nmpc", "rule"):
+        raise typer.BadParameter("--delta is nmpc, zero or inward, --place nmpc or rule")
+    env = ClothEnv("flatten", "simple")
+    demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
+
+    def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
+        if t == 0:
+            demo.reset()
+        a = demo(e, state, t)
+        i, ends = a["p_g"], state[:24].reshape(8, 3)
+        d = {"nmpc": a["delta"], "zero": np.zeros(3, np.float32),
+             "inward": np.r_[-inward * geometry.OCTAGON_DIRECTIONS[i], 0.0].astype(np.float32)}[delta]
+        grasp = ends[i, :2] + d[:2]
+        if place == "nmpc":
+            goal = grasp + (a["p_p"][:2] - (ends[i, :2] + a["delta"][:2]))
+        else:
+            goal = grasp + (max(float(support_deficit(state)[i]), 0.0) + over) * geometry.OCTAGON_DIRECTIONS[i]
+        lo, hi = e.workspace
+        goal = np.clip(goal, lo[:2], hi[:2])
+        return {"p_g": i, "delta": d, "p_p": np.array([goal[0], goal[1], 0.0], np.float32)}
+
+    runs = [run_episode(env, policy, f"parts-{seed + j}", seed=seed + j) for j in range(episodes)]
+    env.close()
+    totals = [r.summary.ret for r in runs]
+    print(json.dumps({"delta": delta, "place": place, "over": over, "inward": inward, "episodes": episodes, "seed": seed,
+                      "total": round(float(np.mean(totals)), 1), "total_std": round(float(np.std(totals)), 1),
+                      "f_t": round(float(np.mean([r.summary.f_t for r in runs])), 3)}))
 
 
 @app.command()

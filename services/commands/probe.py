@@ -90,9 +90,10 @@ def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: i
                                 + (f" · held-out {row['held_out']['p_p_error_cm']}" if held else "")
                                 + f" · BC active {row['bc_active']:.2f}")
                 for net, spread in (("critic", row["train"]["q_spread"]), ("actor", row["train"]["mu_spread"])):
-                    if spread < FLAT_SPREAD:
-                        log.warning("after %d updates the %s's output hardly depends on its input (spread %.3g over "
-                                    "the demonstrations): a deep narrow ReLU stack can lose its input (docs/training.md)",
+                    if spread < FLAT_SPREAD and len(steps) > 1:
+                        log.warning("after %d updates the %s's output hardly depends on its input (spread %.3g "
+                                    "over the demonstrations): a deep narrow ReLU stack can lose its input "
+                                    "(docs/training.md)",
                                     i, net, spread)
     return {"task": task, "algo": agent.variant.code, "episodes": len(train_eps), "held_out": len(held_eps),
             "transitions": len(steps), "updates": updates, "seconds": round(time.perf_counter() - start, 1),
