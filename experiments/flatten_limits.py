@@ -27,7 +27,8 @@
 - mesh-state: HGCR-DDPG (2 × 64, λ_bc 10,000, seed 0, 20 pre-training rounds and one epoch) from an
   NMPC dataset replayed with more in the state: the whole mesh (every node's x, y from the contour
   centre), or with ``--extra identities`` each octagon point's place (u, v) on the flat cloth, what a
-  printed pattern would let a camera read; ``--extra none`` runs the 28-d state through the same code.
+  printed pattern would let a camera read, or with ``--extra heights`` the cloth's height around each
+  octagon point (its layers, what a depth image shows); ``--extra none`` runs the 28-d state through the same code.
   The replay needs datasets made on a machine whose simulator gives the same cloth (docs/sim.md).
 - follow: behaviour cloning, then the greedy policy from the demonstrations' own starts (does it
   follow them?); ``--takeover`` adds NMPC episodes from the states the policy reaches.
@@ -221,7 +222,28 @@ class IdentityStateEnv(ClothEnv):
         return np.concatenate([state[:27], uv.ravel(), [f_t]]).astype(np.float32), f_t
 
 
-EXTRA_STATE = {"none": ClothEnv, "mesh": MeshStateEnv, "identities": IdentityStateEnv}
+HEIGHT_OFFSETS = np.array([(dx, dy) for dx in (-0.03, 0.0, 0.03) for dy in (-0.03, 0.0, 0.03)])
+"""Where around each octagon point `HeightStateEnv` samples the cloth's height (m, base frame)."""
+HEIGHT_RADIUS = 0.015
+
+
+class HeightStateEnv(ClothEnv):
+    """Flattening with the cloth's layers near each octagon point in the state: the 28-d state with,
+    before f_t, the height of the cloth's top at 9 points around each octagon point (a 3 × 3 grid of
+    3 cm pitch; 0 where no cloth lies within 1.5 cm), what the camera's depth image shows (100-d)."""
+
+    def measure(self) -> tuple[np.ndarray, float]:
+        state, f_t = super().measure()
+        nodes = self.world.nodes()
+        ends = state[:24].reshape(8, 3)[:, :2].astype(np.float64)
+        q = (ends[:, None, :] + HEIGHT_OFFSETS[None]).reshape(-1, 2)
+        near = np.linalg.norm(nodes[None, :, :2] - q[:, None, :], axis=2) < HEIGHT_RADIUS
+        top = np.where(near, nodes[None, :, 2], -np.inf).max(axis=1)
+        heights = np.where(np.isfinite(top), top - self.world.config.margin, 0.0)
+        return np.concatenate([state[:27], heights, [f_t]]).astype(np.float32), f_t
+
+
+EXTRA_STATE = {"none": ClothEnv, "mesh": MeshStateEnv, "identities": IdentityStateEnv, "heights": HeightStateEnv}
 
 
 @app.command("mesh-state")
