@@ -40,15 +40,16 @@ def _errors(agent: HGCRDDPG, steps) -> dict[str, Any]:
     g = np.array([st.p_g for _, st in steps])
     b = np.stack([st.b for _, st in steps])
     t = np.array([st.t for _, st in steps])
+    s_norm = agent.norm(s)
     with torch.no_grad():
-        b_pi = agent.policy(agent.norm(s), torch.as_tensor(g)).numpy()
+        b_pi = agent.policy(s_norm, torch.as_tensor(g)).numpy()
     d_pi, p_pi = agent.scale.from_unit(b_pi, s, g)  # both in the base frame, whichever μ learns in
     d, p = agent.scale.from_unit(b, s, g)
     e_p = 100 * np.linalg.norm(p_pi - p, axis=1)
     e_d = 100 * np.linalg.norm(d_pi - d, axis=1)
     acc = agent.select_grasp(s) == g
     with torch.no_grad():  # Q_1 of the demonstrated (s, a), in reward units
-        q = agent.critic(agent.critic_in(agent.norm(s), torch.as_tensor(g), torch.as_tensor(b)))[0, :, 0]
+        q = agent.critic(agent.critic_in(s_norm, torch.as_tensor(g), torch.as_tensor(b)))[0, :, 0]
     q = q.numpy() / agent.cfg.reward_scale
     return {"grasp_accuracy": round(float(acc.mean()), 3),
             "p_p_error_cm": {int(k): round(float(e_p[t == k].mean()), 2) for k in np.unique(t)},
