@@ -8,6 +8,8 @@
     python experiments/flatten_limits.py teacher --target shape --mode challenging
     python experiments/flatten_limits.py teacher --grasp deficit
     python experiments/flatten_limits.py parts --delta zero --place rule
+    python experiments/flatten_limits.py parts --jitter 0.01
+    python experiments/flatten_limits.py nodes --sigmas 0.005,0.01,0.02,0.03
     python experiments/flatten_limits.py follow --demos D1.mcap --demos D2.mcap --relative --takeover 40
     python experiments/flatten_limits.py dagger OUT --demos D1.mcap --demos D2.mcap --seed 0
     python experiments/flatten_limits.py dagger-fit OUT
@@ -23,7 +25,9 @@
   the 28-d state's rule picks and lets the NMPC choose the particle and the placement;
   ``--min-force 0`` acts all t_m actions instead of holding once the NMPC has nothing worth a grasp.
 - parts: the deficit-rule NMPC with its δ or its placement replaced by the octagon point itself and
-  by a pull along the point's direction: which of the two carries its score.
+  by a pull along the point's direction: which of the two carries its score; ``--jitter`` adds noise
+  to its δ: how precisely δ must be chosen.
+- nodes: how often a δ that far off closes the gripper on another cloth node, and how far in the mesh.
 - mesh-state: HGCR-DDPG (2 × 64, λ_bc 10,000, seed 0, 20 pre-training rounds and one epoch) from an
   NMPC dataset replayed with more in the state: the whole mesh (every node's x, y from the contour
   centre), or with ``--extra identities`` each octagon point's place (u, v) on the flat cloth, what a
@@ -49,7 +53,7 @@ import numpy as np
 import typer
 
 from common.sim import cloth, geometry
-from common.sim.env import ClothEnv
+from common.sim.env import DELTA_MAX, ClothEnv
 from common.sim.oracle import _fit_rigid
 from common.tasks.workspace import support_deficit
 
@@ -130,12 +134,13 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
 
 @app.command()
 def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: float = 0.03,
-          episodes: int = 10, seed: int = 1_000_000) -> None:
+          jitter: float = 0.0, episodes: int = 10, seed: int = 1_000_000) -> None:
     """Which part of the deficit-rule NMPC's action carries its score: its grasp point's offset δ
     (``--delta nmpc``, ``zero``: the octagon point itself, or ``inward``: ``inward`` m towards the
     cloth along the point's direction, the demonstrations' mean) and its placement (``--place nmpc``: the
     NMPC's move, carried from wherever this grasp is; ``rule``: out along the point's direction to the
-    flat square's reach and ``over`` beyond). On the trainer's test starts, acting all t_m."""
+    flat square's reach and ``over`` beyond). ``--jitter`` adds Gaussian noise of that std (m) to δ's x
+    and y: how precisely δ must be chosen. On the trainer's test starts, acting all t_m."""
     from dataclasses import replace
 
     from common.nmpc.demo import DemoConfig, Demonstrator
@@ -145,6 +150,7 @@ def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: 
         raise typer.BadParameter("--delta is nmpc, zero or inward, --place nmpc or rule")
     env = ClothEnv("flatten", "simple")
     demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
+    noise = np.random.default_rng(seed)
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
         if t == 0:
@@ -153,6 +159,8 @@ def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: 
         i, ends = a["p_g"], state[:24].reshape(8, 3)
         d = {"nmpc": a["delta"], "zero": np.zeros(3, np.float32),
              "inward": np.r_[-inward * geometry.OCTAGON_DIRECTIONS[i], 0.0].astype(np.float32)}[delta]
+        if jitter > 0:  # within the action's bound, as a learner's δ is
+            d = np.clip(d + np.r_[noise.normal(0.0, jitter, 2), 0.0], -DELTA_MAX, DELTA_MAX).astype(np.float32)
         grasp = ends[i, :2] + d[:2]
         if place == "nmpc":
             goal = grasp + (a["p_p"][:2] - (ends[i, :2] + a["delta"][:2]))
@@ -165,9 +173,49 @@ def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: 
     runs = [run_episode(env, policy, f"parts-{seed + j}", seed=seed + j) for j in range(episodes)]
     env.close()
     totals = [r.summary.ret for r in runs]
-    print(json.dumps({"delta": delta, "place": place, "over": over, "inward": inward, "episodes": episodes, "seed": seed,
+    print(json.dumps({"delta": delta, "place": place, "over": over, "inward": inward, "jitter": jitter,
+                      "episodes": episodes, "seed": seed,
                       "total": round(float(np.mean(totals)), 1), "total_std": round(float(np.std(totals)), 1),
                       "f_t": round(float(np.mean([r.summary.f_t for r in runs])), 3)}))
+
+
+@app.command()
+def nodes(sigmas: str = "0.005,0.01,0.02,0.03", draws: int = 20, episodes: int = 5, seed: int = 1_000_000) -> None:
+    """Along the deficit-rule NMPC's own episodes (acting all t_m), how often a δ off by Gaussian noise
+    of each sigma (m, x and y) makes the gripper close on another cloth node than the NMPC's, and how
+    far that node is from the NMPC's in the mesh (grid steps, the larger of row and column)."""
+    from dataclasses import replace
+
+    from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.sim.rollout import run_episode
+
+    env = ClothEnv("flatten", "simple")
+    demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
+    n, rng = env.world.config.n, np.random.default_rng(seed)
+    found = {float(s): {"other": [], "steps": []} for s in sigmas.split(",")}
+
+    def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
+        if t == 0:
+            demo.reset()
+        a = demo(e, state, t)
+        mesh = e.world.nodes()
+        g = state[:24].reshape(8, 3)[a["p_g"]] + a["delta"]
+        own = e.world.pick_node(g, mesh)
+        for sigma, rec in found.items():
+            for _ in range(draws):
+                k = e.world.pick_node(g + np.r_[rng.normal(0.0, sigma, 2), 0.0], mesh)
+                rec["other"].append(k != own)
+                if k is not None and own is not None and k != own:
+                    rec["steps"].append(int(np.abs(np.subtract(divmod(k, n), divmod(own, n))).max()))
+        return a
+
+    for j in range(episodes):
+        run_episode(env, policy, f"nodes-{seed + j}", seed=seed + j)
+    env.close()
+    print(json.dumps({"episodes": episodes, "seed": seed, "draws": draws, "by_sigma": {
+        str(s): {"other_node": round(float(np.mean(r["other"])), 3),
+                 "other_at_2_or_more_steps": round(float(np.mean(np.array(r["steps"]) >= 2)), 3) if r["steps"] else None,
+                 "steps_histogram": np.bincount(r["steps"]).tolist()} for s, r in found.items()}}))
 
 
 @app.command()
