@@ -5,7 +5,9 @@ VENV   ?= .venv
 # is already satisfied. Override on a GPU machine, e.g. `make test TORCH='torch==2.13.0' TORCH_INDEX=...`.
 TORCH       ?= torch==2.13.0
 TORCH_INDEX ?=
-PYTEST_ARGS ?=
+# the suite on every core (at most 4 workers: its multi-process tests start routers and services of
+# their own); `make test PYTEST_ARGS=` runs it in one process
+PYTEST_ARGS ?= -n auto --maxprocesses 4
 
 BIN   := $(VENV)/bin
 STAMP := $(VENV)/.installed
