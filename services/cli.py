@@ -177,6 +177,7 @@ def train_cmd(
     depth: int | None = typer.Option(None, min=1, help="Hidden layers per network (default 50)."),
     width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
     out: Path | None = typer.Option(None, help="Output folder (checkpoint, curve.png, result.json)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out (else refused)."),
     set_: list[str] = typer.Option([], "--set", help="Override a hyperparameter, NAME=VALUE (repeatable; "
                                    "htsk.NAME=VALUE for the grasp selector)."),
     config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters (the learner "
@@ -205,7 +206,8 @@ def train_cmd(
         result = trainer.run(str(v.code), task, mode, demos[0] if len(demos) == 1 else demos, demo_episodes,
                              seed, epochs, out,
                              pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
-                             pretrain_test_every=pretrain_test_every, state_source=state_source)
+                             pretrain_test_every=pretrain_test_every, state_source=state_source,
+                             overwrite=overwrite)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None

@@ -45,6 +45,20 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert ckpt["agent"]["variant"] == 1 and ckpt["round"] == 2
     assert json.loads((tmp_path / "result.json").read_text())["test_rewards"] == result["test_rewards"]
 
+    # the same folder again: refused, and the finished run's files are left as they were
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    again = hgcr("train", "--demos", str(demos), "--demo-episodes", "2", "--out", str(tmp_path), ok=False)
+    assert again.returncode == 2 and "already holds a training run" in again.stderr
+    assert "--overwrite" in again.stderr
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    # --overwrite replaces the run whole
+    hgcr("train", "--demos", str(demos), "--demo-episodes", "2", "--pretrain-rounds", "1", "--pretrain-test-every", "1",
+         "--epochs", "0", "--updates-per-step", "1", "--test-episodes", "1", "--depth", "2", "--width", "8",
+         "--seed", "4", "--out", str(tmp_path), "--overwrite", "--json")
+    replaced = json.loads((tmp_path / "result.json").read_text())
+    assert replaced["seed"] == 4 and replaced["test_rounds"] == [0, 1]
+    assert torch.load(replaced["checkpoint"], weights_only=False)["round"] == 1
+
 
 def test_train_errors_name_the_problem(demos, tmp_path):
     missing = hgcr("train", "--demos", str(tmp_path / "none.mcap"), ok=False)

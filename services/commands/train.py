@@ -91,16 +91,28 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
     plt.close(fig)
 
 
+RUN_FILES = ("result.json", "checkpoint.pt", "curve.png")
+"""What a training run writes into its folder (result.json last, once it has finished)."""
+
+
 def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
         test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5,
-        state_source: str = "mesh") -> dict[str, Any]:
+        state_source: str = "mesh", overwrite: bool = False) -> dict[str, Any]:
     """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
-    pipeline perceives (the real cell's), "mesh" on the simulator's ground truth."""
+    pipeline perceives (the real cell's), "mesh" on the simulator's ground truth. A run already in
+    ``out`` is a ValueError unless ``overwrite``, which removes its files first so that the folder
+    never mixes two runs."""
     cpu_setup()
     config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
+    earlier = [out / name for name in RUN_FILES if (out / name).exists()]
+    if earlier and not overwrite:
+        raise ValueError(f"{out} already holds a training run ({', '.join(p.name for p in earlier)}): "
+                         "pass --overwrite to replace it, or choose another --out")
+    for path in earlier:
+        path.unlink()
     env, test_env = (ClothEnv(task, mode, state_source=state_source) for _ in range(2))
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,

@@ -118,7 +118,8 @@ def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
                      "--epochs", str(p.epochs), "--pretrain-rounds", str(p.pretrain_rounds),
                      "--pretrain-test-every", str(p.pretrain_test_every),
                      "--rounds-per-epoch", str(p.rounds_per_epoch), "--updates-per-step", str(p.t_n(cell.task)),
-                     "--test-episodes", str(p.test_episodes), "--out", str(out), "--json"]
+                     "--test-episodes", str(p.test_episodes), "--out", str(out), "--json",
+                     "--overwrite"]  # a cell that has not finished starts again from scratch
     for k, v in p.set.items():
         cmd += ["--set", f"{k}={v}"]
     return cmd
