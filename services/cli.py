@@ -32,6 +32,7 @@ app.add_typer(experiment, name="experiment")
 TASK_HELP = "diagonal-fold, axis-fold or flatten"
 STATE_SOURCE_HELP = ("s_t from the simulator's mesh (ground truth) or from the camera pipeline on the simulated "
                      "camera's frames (what the real cell's policy sees; docs/perception.md)")
+OVERWRITE_HELP = "Replace a dataset already at --out (else refused)."
 
 
 @app.callback()
@@ -493,6 +494,7 @@ def nmpc_collect(
                                      "whose particles carry the largest optimal force) or deficit (flattening: "
                                      "the octagon point furthest inside the flat square's reach) (default: the task's)."),
     state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
@@ -506,6 +508,7 @@ def nmpc_collect(
         raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
     if grasp is not None and grasp not in GRASP_RULES:
         raise typer.BadParameter(f"{grasp!r} is not one of {', '.join(GRASP_RULES)}", param_hint="--grasp")
+    _check_new_dataset(out, overwrite)
     try:
         result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                                    flatten_target=flatten_target, held=held, overshoot=overshoot,
@@ -522,6 +525,13 @@ def recorder_cmd(ctx: typer.Context) -> None:
     from services.recorder.__main__ import main as service
 
     raise typer.Exit(service(ctx.args))
+
+
+def _check_new_dataset(out: Path | None, overwrite: bool) -> None:
+    """A dataset file is someone's demonstrations: writing over one needs ``--overwrite``."""
+    if out is not None and out.exists() and not overwrite:
+        error(f"{out} already exists: pass --overwrite to replace it, or choose another --out")
+        raise typer.Exit(2)
 
 
 def _check_task(task: str) -> None:
@@ -561,6 +571,7 @@ def sim_oracle(
     seed: int = typer.Option(0),
     out: Path | None = typer.Option(None, help="Write the episodes as a demonstration dataset (MCAP)."),
     run: str = typer.Option("oracle", help="Run name used in the dataset's keys."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Roll out the scripted oracle policy and report the paper's dataset figures."""
@@ -568,6 +579,7 @@ def sim_oracle(
 
     _check_task(task)
     _check_mode(mode)
+    _check_new_dataset(out, overwrite)
     emit(simtools.oracle(task, mode, episodes, seed, out, run), json_out, "sim oracle")
 
 
@@ -646,6 +658,7 @@ def sim_person(
     seed: int = typer.Option(0, help="Episode i starts from seed + i; the placement noise is seeded too."),
     out: Path | None = typer.Option(None, help="Write the episodes as a demonstration dataset (MCAP)."),
     run: str = typer.Option("person", help="Run name used in the dataset's keys."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """A person-like demonstrator: grasps chosen by the cloth's pose, placements with a hand's noise."""
@@ -653,6 +666,7 @@ def sim_person(
 
     _check_task(task)
     _check_mode(mode)
+    _check_new_dataset(out, overwrite)
     emit(simtools.oracle(task, mode, episodes, seed, out, run, style="person"), json_out, "sim person")
 
 

@@ -391,6 +391,9 @@ def test_a_stopped_collection_resumes_where_it_stopped(tmp_path):
     if "nmpc-0-0" in written:  # kept: exactly what the killed run saved
         assert all(np.array_equal(a, b) for a, b in zip(written["nmpc-0-0"], first, strict=True))
     assert len(written) == result["written"]
+    # the finished dataset is not collected over again by accident
+    twice = subprocess.run(cmd + ["--episodes", "2"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert twice.returncode == 2 and "already exists" in twice.stderr and not parts.exists()
 
 
 @pytest.mark.slow

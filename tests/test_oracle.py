@@ -40,6 +40,15 @@ def test_sim_oracle_cli_writes_a_readable_demonstration_dataset(tmp_path):
     finals = [t.reward for _, t in got if t.done]
     assert np.mean(finals) == pytest.approx(result["mean_reward"], abs=1e-3)
 
+    # someone's demonstrations are not written over by accident
+    before = out.read_bytes()
+    again = subprocess.run([PYTHON, "-m", "services.cli", "sim", "oracle", "--episodes", "1", "--out", str(out)],
+                           cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 2 and "already exists" in again.stderr and "--overwrite" in again.stderr
+    assert out.read_bytes() == before
+    replaced = hgcr("sim", "oracle", "--episodes", "1", "--seed", "4", "--out", str(out), "--overwrite", "--json")
+    assert replaced["episodes"] == 1 and len(list(read_transitions(out))) == 1
+
 
 def test_bench_sim_json():
     result = hgcr("bench", "sim", "--actions", "2", "--json")

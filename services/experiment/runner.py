@@ -104,10 +104,10 @@ def dataset_command(grid: Grid, task: str, source: str, episodes: int, path: Pat
     if source == "nmpc":
         attempts = math.ceil(episodes * grid.demos.attempts(task))
         return _hgcr() + ["nmpc", "collect", "--task", task, "--episodes", str(attempts), "--top", str(episodes),
-                          "--seed", seed, "--out", str(path), "--json"]
-    if source in ("oracle", "person"):
+                          "--seed", seed, "--out", str(path), "--overwrite", "--json"]
+    if source in ("oracle", "person"):  # (path is the runner's temporary name, renamed once complete)
         return _hgcr() + ["sim", source, "--task", task, "--episodes", str(episodes), "--seed", seed,
-                          "--out", str(path), "--json"]
+                          "--out", str(path), "--overwrite", "--json"]
     raise ValueError(f"no command makes demonstrations of source {source!r}")
 
 
