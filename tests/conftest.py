@@ -52,3 +52,15 @@ def until(predicate, timeout: float, what: str) -> None:
             return
         time.sleep(0.2)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def refused(*args: str) -> str:
+    """Run `hgcr ARGS` in this process (no interpreter to start) for a command expected to refuse
+    before doing any work; return what it printed on stderr, having checked it exited with 2."""
+    from typer.testing import CliRunner
+
+    from services.cli import app
+
+    result = CliRunner().invoke(app, list(args))
+    assert result.exit_code == 2, (result.exit_code, result.output)
+    return result.stderr

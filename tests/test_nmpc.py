@@ -15,7 +15,7 @@ from common.nmpc.model import CASADI, NUMPY, ModelParams, SpringMass, flat_grid
 from common.nmpc.problem import (NMPC, NMPCConfig, SolveError, naive_solve, square_pose, stage_cost,
                                  task_pairs)
 from common.tasks import workspace_box
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, refused
 
 CENTRE = np.array([-0.5, 0.0, 0.006])
 WORKSPACE = workspace_box()
@@ -392,8 +392,7 @@ def test_a_stopped_collection_resumes_where_it_stopped(tmp_path):
         assert all(np.array_equal(a, b) for a, b in zip(written["nmpc-0-0"], first, strict=True))
     assert len(written) == result["written"]
     # the finished dataset is not collected over again by accident
-    twice = subprocess.run(cmd + ["--episodes", "2"], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert twice.returncode == 2 and "already exists" in twice.stderr and not parts.exists()
+    assert "already exists" in refused(*cmd[3:], "--episodes", "2") and not parts.exists()
 
 
 @pytest.mark.slow

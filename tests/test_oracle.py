@@ -10,7 +10,7 @@ import pytest
 
 from common.bus.messages import POLICY_SCRIPTED
 from common.mcaplog.dataset import read_transitions
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, refused
 from services.commands import oracle as simtools
 
 
@@ -42,9 +42,8 @@ def test_sim_oracle_cli_writes_a_readable_demonstration_dataset(tmp_path):
 
     # someone's demonstrations are not written over by accident
     before = out.read_bytes()
-    again = subprocess.run([PYTHON, "-m", "services.cli", "sim", "oracle", "--episodes", "1", "--out", str(out)],
-                           cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 2 and "already exists" in again.stderr and "--overwrite" in again.stderr
+    again = refused("sim", "oracle", "--episodes", "1", "--out", str(out))
+    assert "already exists" in again and "--overwrite" in again
     assert out.read_bytes() == before
     replaced = hgcr("sim", "oracle", "--episodes", "1", "--seed", "4", "--out", str(out), "--overwrite", "--json")
     assert replaced["episodes"] == 1 and len(list(read_transitions(out))) == 1

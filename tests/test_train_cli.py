@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, refused
 
 
 def hgcr(*args, timeout=600, ok=True):
@@ -47,9 +47,8 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
 
     # the same folder again: refused, and the finished run's files are left as they were
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
-    again = hgcr("train", "--demos", str(demos), "--demo-episodes", "2", "--out", str(tmp_path), ok=False)
-    assert again.returncode == 2 and "already holds a training run" in again.stderr
-    assert "--overwrite" in again.stderr
+    again = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--out", str(tmp_path))
+    assert "already holds a training run" in again and "--overwrite" in again
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
     # --overwrite replaces the run whole
     hgcr("train", "--demos", str(demos), "--demo-episodes", "2", "--pretrain-rounds", "1", "--pretrain-test-every", "1",

@@ -24,7 +24,8 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``NAME=VALUE`` strings (``htsk.NAME=VALUE`` for the grasp selector) as a nested mapping; the
     values stay strings for the model to validate. ValueError for a name the model does not have."""
     out: dict[str, Any] = {}
-    top, htsk = set(HGCRConfig.model_fields) - {"htsk"}, set(HGCRConfig.model_fields["htsk"].default_factory().model_fields)
+    top = set(HGCRConfig.model_fields) - {"htsk"}
+    htsk = set(type(HGCRConfig.model_fields["htsk"].default_factory()).model_fields)
     for item in items:
         name, sep, value = item.partition("=")
         head, _, sub = name.partition(".")

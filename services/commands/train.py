@@ -103,7 +103,6 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     pipeline perceives (the real cell's), "mesh" on the simulator's ground truth. A run already in
     ``out`` is a ValueError unless ``overwrite``, which removes its files first so that the folder
     never mixes two runs."""
-    cpu_setup()
     config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
@@ -113,6 +112,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
                          "pass --overwrite to replace it, or choose another --out")
     for path in earlier:
         path.unlink()
+    cpu_setup()
     env, test_env = (ClothEnv(task, mode, state_source=state_source) for _ in range(2))
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
