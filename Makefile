@@ -6,8 +6,8 @@ VENV   ?= .venv
 TORCH       ?= torch==2.13.0
 TORCH_INDEX ?=
 # the suite on every core (at most 4 workers: its multi-process tests start routers and services of
-# their own); `make test PYTEST_ARGS=` runs it in one process
-PYTEST_ARGS ?= -n auto --maxprocesses 4
+# their own; idle workers take queued tests from busy ones); `make test PYTEST_ARGS=` runs it in one process
+PYTEST_ARGS ?= -n auto --maxprocesses 4 --dist worksteal
 
 BIN   := $(VENV)/bin
 STAMP := $(VENV)/.installed

@@ -60,16 +60,12 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
 
 
 def test_train_errors_name_the_problem(demos, tmp_path):
-    missing = hgcr("train", "--demos", str(tmp_path / "none.mcap"), ok=False)
-    assert missing.returncode == 2 and "none.mcap" in missing.stderr and "does not exist" in missing.stderr
-    few = hgcr("train", "--demos", str(demos), "--demo-episodes", "5", ok=False)
-    assert few.returncode == 2 and "holds 2 episodes" in few.stderr
-    wrong_task = hgcr("train", "--demos", str(demos), "--task", "flatten", ok=False)
-    assert wrong_task.returncode == 2 and "holds 0 episodes of flatten" in wrong_task.stderr
-    algo = hgcr("train", "--demos", str(demos), "--algo", "9", ok=False)
-    assert algo.returncode == 2 and "unknown algorithm" in algo.stderr
-    bad_set = hgcr("train", "--demos", str(demos), "--set", "nope=1", ok=False)
-    assert bad_set.returncode == 2 and "nope=1" in bad_set.stderr
+    missing = refused("train", "--demos", str(tmp_path / "none.mcap"))
+    assert "none.mcap" in missing and "does not exist" in missing
+    assert "holds 2 episodes" in refused("train", "--demos", str(demos), "--demo-episodes", "5")
+    assert "holds 0 episodes of flatten" in refused("train", "--demos", str(demos), "--task", "flatten")
+    assert "unknown algorithm" in refused("train", "--demos", str(demos), "--algo", "9")
+    assert "nope=1" in refused("train", "--demos", str(demos), "--set", "nope=1")
 
 
 def test_training_data_may_come_from_several_files(demos):
