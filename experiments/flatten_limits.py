@@ -48,6 +48,7 @@ import os
 import time
 from collections import OrderedDict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import typer
@@ -56,6 +57,9 @@ from common.sim import cloth, geometry
 from common.sim.env import DELTA_MAX, ClothEnv
 from common.sim.oracle import _fit_rigid
 from common.tasks.workspace import support_deficit
+
+if TYPE_CHECKING:
+    from common.nmpc.demo import Demonstrator
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
@@ -132,6 +136,16 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
                       "actions": round(float(np.mean([r.summary.steps for r in runs])), 2)}))
 
 
+def _deficit_nmpc() -> tuple[ClothEnv, Demonstrator]:
+    """A flattening env and the deficit-rule NMPC acting all t_m (no hold once forces are small)."""
+    from dataclasses import replace
+
+    from common.nmpc.demo import DemoConfig, Demonstrator
+
+    env = ClothEnv("flatten", "simple")
+    return env, Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
+
+
 @app.command()
 def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: float = 0.03,
           jitter: float = 0.0, episodes: int = 10, seed: int = 1_000_000) -> None:
@@ -141,15 +155,11 @@ def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: 
     NMPC's move, carried from wherever this grasp is; ``rule``: out along the point's direction to the
     flat square's reach and ``over`` beyond). ``--jitter`` adds Gaussian noise of that std (m) to δ's x
     and y: how precisely δ must be chosen. On the trainer's test starts, acting all t_m."""
-    from dataclasses import replace
-
-    from common.nmpc.demo import DemoConfig, Demonstrator
     from common.sim.rollout import run_episode
 
     if delta not in ("nmpc", "zero", "inward") or place not in ("nmpc", "rule"):
         raise typer.BadParameter("--delta is nmpc, zero or inward, --place nmpc or rule")
-    env = ClothEnv("flatten", "simple")
-    demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
+    env, demo = _deficit_nmpc()
     noise = np.random.default_rng(seed)
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
@@ -184,13 +194,9 @@ def nodes(sigmas: str = "0.005,0.01,0.02,0.03", draws: int = 20, episodes: int =
     """Along the deficit-rule NMPC's own episodes (acting all t_m), how often a δ off by Gaussian noise
     of each sigma (m, x and y) makes the gripper close on another cloth node than the NMPC's, and how
     far that node is from the NMPC's in the mesh (grid steps, the larger of row and column)."""
-    from dataclasses import replace
-
-    from common.nmpc.demo import DemoConfig, Demonstrator
     from common.sim.rollout import run_episode
 
-    env = ClothEnv("flatten", "simple")
-    demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
+    env, demo = _deficit_nmpc()
     n, rng = env.world.config.n, np.random.default_rng(seed)
     found = {float(s): {"other": [], "steps": []} for s in sigmas.split(",")}
 
