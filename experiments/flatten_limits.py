@@ -9,6 +9,7 @@
     python experiments/flatten_limits.py teacher --grasp deficit
     python experiments/flatten_limits.py parts --delta zero --place rule
     python experiments/flatten_limits.py parts --jitter 0.01
+    python experiments/flatten_limits.py parts --pinch 0.02
     python experiments/flatten_limits.py nodes --sigmas 0.005,0.01,0.02,0.03
     python experiments/flatten_limits.py follow --demos D1.mcap --demos D2.mcap --relative --takeover 40
     python experiments/flatten_limits.py dagger OUT --demos D1.mcap --demos D2.mcap --seed 0
@@ -136,30 +137,33 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
                       "actions": round(float(np.mean([r.summary.steps for r in runs])), 2)}))
 
 
-def _deficit_nmpc() -> tuple[ClothEnv, Demonstrator]:
-    """A flattening env and the deficit-rule NMPC acting all t_m (no hold once forces are small)."""
+def _deficit_nmpc(pinch: float = 0.0) -> tuple[ClothEnv, Demonstrator]:
+    """A flattening env (its grasp holding the nodes within ``pinch`` m too) and the deficit-rule
+    NMPC acting all t_m (no hold once forces are small)."""
     from dataclasses import replace
 
     from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.sim.world import SimConfig
 
-    env = ClothEnv("flatten", "simple")
+    env = ClothEnv("flatten", "simple", sim=replace(SimConfig.for_task("flatten"), pinch_radius=pinch))
     return env, Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
 
 
 @app.command()
 def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: float = 0.03,
-          jitter: float = 0.0, episodes: int = 10, seed: int = 1_000_000) -> None:
+          jitter: float = 0.0, pinch: float = 0.0, episodes: int = 10, seed: int = 1_000_000) -> None:
     """Which part of the deficit-rule NMPC's action carries its score: its grasp point's offset δ
     (``--delta nmpc``, ``zero``: the octagon point itself, or ``inward``: ``inward`` m towards the
     cloth along the point's direction, the demonstrations' mean) and its placement (``--place nmpc``: the
     NMPC's move, carried from wherever this grasp is; ``rule``: out along the point's direction to the
     flat square's reach and ``over`` beyond). ``--jitter`` adds Gaussian noise of that std (m) to δ's x
-    and y: how precisely δ must be chosen. On the trainer's test starts, acting all t_m."""
+    and y: how precisely δ must be chosen; ``--pinch`` makes the gripper hold every node within that
+    distance (m) of the grasped one as well. On the trainer's test starts, acting all t_m."""
     from common.sim.rollout import run_episode
 
     if delta not in ("nmpc", "zero", "inward") or place not in ("nmpc", "rule"):
         raise typer.BadParameter("--delta is nmpc, zero or inward, --place nmpc or rule")
-    env, demo = _deficit_nmpc()
+    env, demo = _deficit_nmpc(pinch)
     noise = np.random.default_rng(seed)
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
@@ -183,7 +187,7 @@ def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: 
     runs = [run_episode(env, policy, f"parts-{seed + j}", seed=seed + j) for j in range(episodes)]
     env.close()
     totals = [r.summary.ret for r in runs]
-    print(json.dumps({"delta": delta, "place": place, "over": over, "inward": inward, "jitter": jitter,
+    print(json.dumps({"delta": delta, "place": place, "over": over, "inward": inward, "jitter": jitter, "pinch": pinch,
                       "episodes": episodes, "seed": seed,
                       "total": round(float(np.mean(totals)), 1), "total_std": round(float(np.std(totals)), 1),
                       "f_t": round(float(np.mean([r.summary.f_t for r in runs])), 3)}))

@@ -64,6 +64,30 @@ def test_grasped_node_reaches_the_lift_height_within_5_mm(world):
     world.release()
 
 
+def test_a_pinch_holds_every_node_within_its_radius_and_lets_all_go():
+    """pinch_radius 0.035 on the flat cloth (edge 0.03): the grasped node and its 4 mesh neighbours,
+    not the diagonal ones (0.042 away), rise together and are all released."""
+    w = ClothWorld(SimConfig(pinch_radius=0.035))
+    try:
+        w.reset()
+        n = w.config.n
+        node = (n // 2) * n + n // 2
+        start = w.nodes()
+        w.approach(start[node])
+        w.grasp(node)
+        assert w.held == 5
+        w.move_line(start[node] + (0, 0, 0.06))
+        w._step(48)
+        rise = w.nodes()[:, 2] - start[:, 2]
+        neighbours = [node, node - 1, node + 1, node - n, node + n]
+        assert (rise[neighbours] > 0.05).all()
+        assert rise[node - n - 1] < rise[node - n] - 0.003  # a diagonal neighbour hangs lower
+        w.release()
+        assert w.held == 0
+    finally:
+        w.close()
+
+
 @pytest.fixture(scope="module")
 def folded(world):
     """A diagonal fold: corner 1 onto corner 3. Returns (before, right after, 1 s after)."""

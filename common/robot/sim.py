@@ -176,4 +176,4 @@ class SimDriver:
         self.world.release()
 
     def gripper_width(self) -> float:
-        return FINGER_GAP if self.world._anchor is not None else 0.0
+        return FINGER_GAP if self.world.held else 0.0

@@ -133,6 +133,10 @@ class SimConfig:
     settle_s: float = 0.25
     grasp_radius: float = 0.025
     """Nodes within this horizontal distance of g_t can be grasped; the highest (top layer) is."""
+    pinch_radius: float = 0.0
+    """Also hold every node within this horizontal distance of the grasped one, as fingers that close
+    on all the layers under them; 0 holds the one node. Flattening with 0.02 is measured in
+    docs/training.md (the deficit NMPC's 98.2 falls to −65.8: a pinched bundle does not unfold)."""
     centre: tuple[float, float] = TABLE_CENTRE
     """Cloth centre on the table at reset."""
     table_half: float = TABLE_HALF
@@ -175,6 +179,7 @@ class ClothWorld:
         self.corners = cloth.corner_nodes(self.config.n)
         self.pb: BulletClient | None = None
         self.steps = 0
+        self._anchors: list[int] = []
         self._obj = cloth.write_obj(self.config.n, self.config.side, _assets())
 
     # --- building ---------------------------------------------------------------------------------
@@ -208,7 +213,7 @@ class ClothWorld:
         self._hold = pb.createConstraint(self.gripper, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
                                          (0, 0, 0), home)
         self._target = np.asarray(home)
-        self._anchor: int | None = None
+        self._anchors: list[int] = []
         self.steps = 0
         self._step(int(0.25 / c.dt))
 
@@ -350,7 +355,7 @@ class ClothWorld:
         outcome = GraspOutcome(node=node)
         self.approach(grasp)
         if node is not None:
-            self.grasp(node)
+            self.grasp(node, nodes)
         else:
             outcome.notes.append("no cloth under the grasp point")
         self.move_arc(place)
@@ -373,16 +378,27 @@ class ClothWorld:
         self._ik(point)
         self._target = point
 
-    def grasp(self, node: int) -> None:
-        """Close the gripper on cloth node ``node`` (a soft-body anchor to the end effector)."""
-        if self._anchor is not None:
+    def grasp(self, node: int, nodes: np.ndarray | None = None) -> None:
+        """Close the gripper on cloth node ``node`` (a soft-body anchor to the end effector), and
+        on the nodes within `pinch_radius` of it (``nodes``: the positions they are taken from)."""
+        if self._anchors:
             raise RuntimeError("the gripper already holds the cloth")
-        self._anchor = self.pb.createSoftBodyAnchor(self.cloth, int(node), self.gripper, -1)
+        held = [int(node)]
+        if self.config.pinch_radius > 0:
+            nodes = self.nodes() if nodes is None else nodes
+            d = np.linalg.norm(nodes[:, :2] - nodes[node, :2], axis=1)
+            held += [int(k) for k in np.flatnonzero(d < self.config.pinch_radius) if k != node]
+        self._anchors = [self.pb.createSoftBodyAnchor(self.cloth, k, self.gripper, -1) for k in held]
+
+    @property
+    def held(self) -> int:
+        """How many cloth nodes the gripper holds."""
+        return len(self._anchors)
 
     def release(self) -> None:
-        if self._anchor is not None:
-            self.pb.removeConstraint(self._anchor)
-            self._anchor = None
+        for anchor in self._anchors:
+            self.pb.removeConstraint(anchor)
+        self._anchors = []
 
     def move_arc(self, target: np.ndarray) -> None:
         self._follow(self._arc(self._target, np.asarray(target, float)))
