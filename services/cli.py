@@ -33,6 +33,8 @@ TASK_HELP = "diagonal-fold, axis-fold or flatten"
 STATE_SOURCE_HELP = ("s_t from the simulator's mesh (ground truth) or from the camera pipeline on the simulated "
                      "camera's frames (what the real cell's policy sees; docs/perception.md)")
 OVERWRITE_HELP = "Replace a dataset already at --out (else refused)."
+ENGINE_HELP = ("The cloth's physics: pybullet, or mujoco (a cloth whose layers collide, for flattening; "
+               "docs/training.md, \"What limits flattening\")")
 
 
 @app.callback()
@@ -184,6 +186,7 @@ def train_cmd(
     config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters (the learner "
                                        "service reads the same; HGCR_* variables and --set override it)."),
     state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
+    engine: str = typer.Option("pybullet", help=ENGINE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 1 in one process against the cloth env; tests after pre-training blocks and epochs."""
@@ -193,6 +196,7 @@ def train_cmd(
     _check_task(task)
     _check_mode(mode)
     _check_state_source(state_source)
+    _check_engine(engine)
     try:
         v = variant(algo)
     except ValueError as e:
@@ -208,7 +212,7 @@ def train_cmd(
                              seed, epochs, out,
                              pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
                              pretrain_test_every=pretrain_test_every, state_source=state_source,
-                             overwrite=overwrite)
+                             overwrite=overwrite, engine=engine)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -494,6 +498,7 @@ def nmpc_collect(
                                      "whose particles carry the largest optimal force) or deficit (flattening: "
                                      "the octagon point furthest inside the flat square's reach) (default: the task's)."),
     state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
+    engine: str = typer.Option("pybullet", help=ENGINE_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
@@ -503,6 +508,7 @@ def nmpc_collect(
 
     _check_task(task)
     _check_state_source(state_source)
+    _check_engine(engine)
     _check_flatten_target(flatten_target)
     if held is not None and held not in HELD_RULES:
         raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
@@ -512,7 +518,7 @@ def nmpc_collect(
     try:
         result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                                    flatten_target=flatten_target, held=held, overshoot=overshoot,
-                                   state_source=state_source, grasp=grasp)
+                                   state_source=state_source, grasp=grasp, engine=engine)
     except ValueError as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -554,6 +560,13 @@ def _check_state_source(state_source: str) -> None:
 
     if state_source not in STATE_SOURCES:
         raise typer.BadParameter(f"{state_source!r} is not mesh or camera", param_hint="--state-source")
+
+
+def _check_engine(engine: str) -> None:
+    from common.sim.world import ENGINES
+
+    if engine not in ENGINES:
+        raise typer.BadParameter(f"{engine!r} is not one of {', '.join(ENGINES)}", param_hint="--engine")
 
 
 def _check_mode(mode: str) -> None:

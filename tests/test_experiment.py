@@ -156,37 +156,6 @@ def _experiment(name: str):
     return module
 
 
-def test_the_mujoco_cloth_has_layers_the_grasp_takes_the_top_one_and_runs_repeat():
-    """experiments/mujoco_cloth.py: the cloth is placed as ClothWorld places it (project node order,
-    offset and yaw); after a diagonal fold corner p1 lies on the other half, above it by at least the
-    contact thickness, and a grasp there takes p1, the top layer; the same action twice gives the same
-    cloth."""
-    pytest.importorskip("mujoco")
-    mc = _experiment("mujoco_cloth")
-    from common.sim import cloth
-    from common.sim.world import SimConfig
-
-    world = mc.FlexClothWorld(SimConfig())
-    folds = []
-    for _ in range(2):
-        world.reset(offset_xy=(0.01, -0.02), yaw=0.3)
-        c, s = np.cos(0.3), np.sin(0.3)
-        flat = cloth.grid_vertices(world.config.n, world.config.side)[:, :2] @ np.array([[c, s], [-s, c]])
-        assert np.allclose(world.nodes()[:, :2], flat + np.asarray(world.config.centre) + (0.01, -0.02), atol=1e-6)
-        p1, _, p3, _ = world.corners
-        before = world.nodes()
-        assert world.grasp_place(before[p1], before[p3] * (1, 1, 0)).node == p1
-        folds.append(world.nodes())
-    after, n = folds[0], world.config.n
-    assert np.linalg.norm(after[p1, :2] - before[p3, :2]) < 0.05  # p1 lies over the p3 half
-    grid = np.stack(np.divmod(np.arange(n * n), n), axis=1)  # (row, column) of every node
-    apart = np.abs(grid - grid[p1]).max(axis=1) >= 2  # not p1 or its mesh neighbours
-    under = np.flatnonzero(apart & (np.linalg.norm(after[:, :2] - after[p1, :2], axis=1) < world.config.grasp_radius))
-    assert under.size and (after[p1, 2] - after[under, 2] > 1.5 * world.flex.radius).all()  # another layer, below
-    assert world.pick_node(after[p1], after) == p1  # the top one is taken
-    assert np.array_equal(folds[0], folds[1])
-
-
 def test_flatten_limits_relative_runs_use_the_trainers_grasp_frame_and_episode_seeds_parse():
     """The flattening experiments' ``--relative`` is the product's ``placement_frame = "grasp"`` (one
     conversion, tested with the action scale), so their figures hold for `hgcr train --set

@@ -233,6 +233,38 @@ def test_the_deficit_grasp_takes_the_endpoint_the_state_picks_and_only_for_flatt
         fold.close()
 
 
+def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take():
+    """On MuJoCo's cloth (layers that collide) part of the crumpled cloth lies under other layers; the
+    NMPC chooses among the particles on top, so that the node the gripper closes on at g_t is the
+    particle whose forces chose the action. On PyBullet's cloth every particle is graspable."""
+    pytest.importorskip("mujoco")
+    from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.sim.env import ClothEnv
+    from common.sim.world import SimConfig
+
+    env = ClothEnv("flatten", sim=SimConfig.for_task("flatten", "mujoco"), disturbances=3)
+    try:
+        demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit"))
+        for seed in (0, 1):
+            state, _ = env.reset(seed=seed)
+            demo.reset()
+            graspable = demo.graspable()
+            assert 0 < graspable.sum() < graspable.size  # layers: some particles lie under others
+            action = demo(env, state, 0)
+            chosen = demo.last.mapped.i_max
+            assert graspable[chosen]
+            g_t = env.endpoints(state)[action["p_g"]] + action["delta"]
+            assert env.world.pick_node(g_t, env.world.nodes()) == demo.index[chosen]
+    finally:
+        env.close()
+    flat = ClothEnv("flatten")
+    try:
+        flat.reset(seed=3)
+        assert Demonstrator(flat, DemoConfig.for_task("flatten")).graspable().all()
+    finally:
+        flat.close()
+
+
 def test_candidates_are_the_ten_nearest_and_their_neighbours():
     x_t = flat_grid(6, 0.24)
     neighbours = flat_model().neighbours

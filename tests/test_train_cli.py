@@ -66,6 +66,9 @@ def test_train_errors_name_the_problem(demos, tmp_path):
     assert "holds 0 episodes of flatten" in refused("train", "--demos", str(demos), "--task", "flatten")
     assert "unknown algorithm" in refused("train", "--demos", str(demos), "--algo", "9")
     assert "nope=1" in refused("train", "--demos", str(demos), "--set", "nope=1")
+    engine = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--engine", "mujoco")  # the other cloth
+    assert "recorded on the pybullet cloth" in engine and "--engine pybullet" in engine
+    assert "'bullet' is not one of pybullet, mujoco" in refused("train", "--demos", str(demos), "--engine", "bullet")
 
 
 def test_training_data_may_come_from_several_files(demos):

@@ -59,6 +59,17 @@ def read_transitions(paths: str | Path | list[str | Path], source: str | None = 
                 yield m.key, tr
 
 
+def dataset_metadata(path: str | Path) -> dict[str, str]:
+    """The ``dataset`` metadata record of a file (what made it: task, policy, engine, …); {} if none."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for record in make_reader(f).iter_metadata():
+            if record.name == "dataset":
+                return dict(record.metadata)
+    return {}
+
+
 def append_episode(path: str | Path, transitions: list[Transition], episode: Episode, run: str, worker: str,
                    metadata: dict[str, str] | None = None, source: str = "demo") -> int:
     """Append one episode to the dataset at ``path`` (created if missing) and return the dataset's

@@ -136,6 +136,13 @@ class Demonstrator:
         """X_t: the model's particles read from the simulated mesh."""
         return self.env.world.nodes()[self.index]
 
+    def graspable(self) -> np.ndarray:
+        """Which particles a gripper descending on them would close on. With PyBullet's cloth (layers
+        pass through each other) every one; on a cloth with layers not those under another layer,
+        whose grasp would take the layer above instead."""
+        nodes = self.env.world.nodes()
+        return np.array([self.env.world.pick_node(nodes[i], nodes) == i for i in self.index])
+
     def reset(self) -> None:
         self.nmpc.reset()
         self.last = None
@@ -156,12 +163,13 @@ class Demonstrator:
         # X*_{t+1} = f(X_t, U*_t) (or the state `place_step` model steps ahead)
         x_next = self.model.simulate(x_t, v_t, sol.u[: self.config.nmpc.place_step])[0][-1]
         ends = env.endpoints(state)
-        mapped = map_action(x_t, sol.u[0], x_next, ends, self.model.neighbours, DELTA_MAX)
+        graspable = self.graspable()
+        mapped = map_action(x_t, sol.u[0], x_next, ends, self.model.neighbours, DELTA_MAX, graspable=graspable)
         worth = np.linalg.norm(sol.u[0][mapped.i_max])  # the largest usable force, whichever rule grasps
         if self.config.grasp == "deficit":
             try:
                 mapped = map_action(x_t, sol.u[0], x_next, ends, self.model.neighbours, DELTA_MAX,
-                                    endpoint=int(np.argmax(support_deficit(state))))
+                                    endpoint=int(np.argmax(support_deficit(state))), graspable=graspable)
             except ValueError:  # no particle within δ's reach of that point: the paper's mapping's choice
                 log.debug("no particle within reach of the deficit endpoint; grasping by force")
         lo, hi = env.workspace

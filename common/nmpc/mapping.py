@@ -59,13 +59,16 @@ def particle_candidates(x_t: np.ndarray, endpoints: np.ndarray, neighbours: list
 
 def map_action(x_t: np.ndarray, u_t: np.ndarray, x_next: np.ndarray, endpoints: np.ndarray,
                neighbours: list[list[int]], delta_max: float | None = None,
-               k_nearest: int = K_NEAREST, tie_tol: float = TIE_TOL, endpoint: int | None = None) -> MappedAction:
+               k_nearest: int = K_NEAREST, tie_tol: float = TIE_TOL, endpoint: int | None = None,
+               graspable: np.ndarray | None = None) -> MappedAction:
     """(p_g, δ, p_p) from U*_t by the paper's rule; see the module docstring.
 
     ``x_t`` (N, 3) particles now, ``u_t`` (N, 3) the first optimal forces, ``x_next`` (N, 3) the
     predicted X*_{t+1}, ``endpoints`` (k, 3) the state's p_vertex. With ``endpoint`` given, p_g is
     that endpoint and only its own particles (its ``k_nearest`` and their neighbours) are candidates:
-    the forces then choose the particle and the placement, not the endpoint. Raises ValueError when no
+    the forces then choose the particle and the placement, not the endpoint. ``graspable`` (N,) bool:
+    the particles a gripper descending on them would close on (on a cloth with layers, not those under
+    another layer); where any candidate is graspable, only those stay. Raises ValueError when no
     particle is a candidate."""
     x_t, u_t, x_next, endpoints = (np.asarray(a, np.float64) for a in (x_t, u_t, x_next, endpoints))
     if endpoint is None:
@@ -77,6 +80,9 @@ def map_action(x_t: np.ndarray, u_t: np.ndarray, x_next: np.ndarray, endpoints: 
             raise ValueError(f"endpoint {endpoint} is not one of the state's {len(endpoints)} endpoints")
         candidates = particle_candidates(x_t, endpoints[endpoint:endpoint + 1], neighbours, k_nearest)
         nearest_end = np.full(len(candidates), endpoint)
+    if graspable is not None and np.asarray(graspable)[candidates].any():
+        keep = np.asarray(graspable)[candidates]
+        candidates, nearest_end = candidates[keep], nearest_end[keep]
     if delta_max is not None:
         offsets = x_t[candidates] - endpoints[nearest_end]
         keep = (np.abs(offsets) <= delta_max + 1e-9).all(axis=1)

@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium import spaces
 
 from common.sim import geometry
-from common.sim.world import ClothWorld, SimConfig, SimulationError, Unreachable
+from common.sim.world import SimConfig, SimulationError, Unreachable, make_world
 from common.tasks import DELTA_MAX, MODES, task_spec, workspace_box
 
 log = logging.getLogger(__name__)
@@ -35,7 +35,8 @@ STATE_SOURCES = ("mesh", "camera")
 """Where s_t comes from: the mesh's ground truth, or the camera pipeline on the simulated camera."""
 
 class ClothEnv(gym.Env):
-    """One cloth task in one PyBullet world. See the module docstring for spaces."""
+    """One cloth task in one simulated world (PyBullet's unless `SimConfig.engine` says otherwise).
+    See the module docstring for spaces."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
 
@@ -63,7 +64,7 @@ class ClothEnv(gym.Env):
         self.clip_actions = clip_actions
         self.disturbances = disturbances
         self.render_mode = render_mode
-        self.world = ClothWorld(sim or SimConfig.for_task(task))
+        self.world = make_world(sim or SimConfig.for_task(task))
         lo, hi = self.workspace = workspace_box(self.world.config.centre, self.world.config.table_half)
         self.observation_space = spaces.Box(-5.0, 5.0, (self.spec_task.state_dim,), np.float32)
         self.action_space = spaces.Dict({

@@ -20,6 +20,7 @@ import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pybullet as p
@@ -28,6 +29,9 @@ from pybullet_utils.bullet_client import BulletClient
 
 from common.sim import cloth, ur5e
 from common.tasks import CLOTH_SIDE_M, TABLE_CENTRE, TABLE_HALF
+
+if TYPE_CHECKING:
+    from common.sim.flex import FlexClothWorld
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +102,9 @@ def _arm_urdf() -> str:
     return str(ur5e.write_urdf(_assets()))
 
 
+ENGINES = ("pybullet", "mujoco")
+
+
 class SimulationError(RuntimeError):
     """The cloth simulation became unphysical (exploded or flew off the table)."""
 
@@ -144,11 +151,18 @@ class SimConfig:
     ik_every: int = 4
     """Control steps between IK solves (the arm moves at 60 Hz, the cloth at 240 Hz)."""
     max_node_speed: float = 30.0
+    engine: str = "pybullet"
+    """The cloth's physics: "pybullet" (this module) or "mujoco" (common/sim/flex.py, a cloth whose
+    layers collide; measured for flattening in docs/training.md)."""
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"unknown engine {self.engine!r}; expected one of {ENGINES}")
 
     @classmethod
-    def for_task(cls, task: str) -> "SimConfig":
+    def for_task(cls, task: str, engine: str = "pybullet") -> "SimConfig":
         """The measured defaults of a task: flattening pulls on a higher arc (docs/sim.md)."""
-        return cls(arc_height=0.6) if task == "flatten" else cls()
+        return cls(arc_height=0.6, engine=engine) if task == "flatten" else cls(engine=engine)
 
     @property
     def edge(self) -> float:
@@ -436,6 +450,15 @@ class ClothWorld:
             except p.error:
                 pass
             self.pb = None
+
+
+def make_world(config: SimConfig) -> "ClothWorld | FlexClothWorld":
+    """The world of ``config.engine``: this module's, or MuJoCo's cloth with the same interface."""
+    if config.engine == "mujoco":
+        from common.sim.flex import FlexClothWorld
+
+        return FlexClothWorld(config)
+    return ClothWorld(config)
 
 
 def _ease(s: np.ndarray) -> np.ndarray:

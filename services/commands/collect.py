@@ -27,6 +27,7 @@ from common.mcaplog.reader import LogReader
 from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
 from common.nmpc.problem import naive_solve
 from common.sim.env import ClothEnv
+from common.sim.world import SimConfig
 from services.output import console
 
 log = logging.getLogger(__name__)
@@ -99,12 +100,14 @@ def _save_part(parts: Path, ep: int, result: DemoEpisode, run: str, seed: int) -
 def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
             run: str = "nmpc", flatten_target: str | None = None, held: str | None = None,
-            overshoot: float | None = None, state_source: str = "mesh", grasp: str | None = None) -> dict[str, Any]:
+            overshoot: float | None = None, state_source: str = "mesh", grasp: str | None = None,
+            engine: str = "pybullet") -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
     ``flatten_target``, ``held``, ``overshoot`` and ``grasp`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
     ``state_source`` "camera" records s_t as the camera pipeline perceives it (the state a policy
     meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
-    itself still reads the mesh."""
+    itself still reads the mesh. ``engine`` is the cloth's physics (`SimConfig.engine`), recorded in
+    the dataset's metadata."""
     from common.mcaplog.dataset import DatasetWriter
 
     base = DemoConfig.for_task(task)
@@ -116,7 +119,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     done: dict[int, DemoEpisode] = {}
     if parts is not None:
         done = _open_parts(parts, {"task": task, "seed": seed, "run": run, "state_source": state_source,
-                                   "demo_config": asdict(cfg)})
+                                   "demo_config": asdict(cfg)} | ({"engine": engine} if engine != "pybullet" else {}))
         resumed = sum(ep < episodes for ep in done)
         if resumed:
             log.info("resuming: %d of %d episodes already in %s", resumed, episodes, parts)
@@ -138,7 +141,8 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
         return f"reward {result.final_reward:.1f} in {len(result.transitions)} steps" + \
             ("" if result.kept else " (below r_ts)")
 
-    env = ClothEnv(task, "simple", max_actions=max_steps, state_source=state_source)
+    env = ClothEnv(task, "simple", max_actions=max_steps, state_source=state_source,
+                   sim=SimConfig.for_task(task, engine))
     try:
         demo = Demonstrator(env, cfg)
         with Progress(TextColumn("nmpc {task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -159,7 +163,8 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     if out is not None:
         writer = DatasetWriter(out, run=run, source="demo", worker=f"nmpc-{seed}", metadata={
             "task": task, "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "nmpc",
-            "state_source": state_source, "horizon": str(cfg.nmpc.horizon), "demo_config": json.dumps(asdict(cfg))})
+            "state_source": state_source, "horizon": str(cfg.nmpc.horizon), "demo_config": json.dumps(asdict(cfg)),
+            "engine": engine})
         try:
             for result in chosen:
                 for tr in result.transitions:

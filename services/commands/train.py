@@ -18,8 +18,9 @@ from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
 from common.algo.networks import cpu_setup
 from common.algo.settings import AlgoSettings, parse_overrides
-from common.mcaplog.dataset import read_transitions
+from common.mcaplog.dataset import dataset_metadata, read_transitions
 from common.sim.env import ClothEnv
+from common.sim.world import SimConfig
 from common.tasks import task_spec
 from services.output import console
 from services.plots import learning_panels
@@ -98,14 +99,20 @@ RUN_FILES = ("result.json", "checkpoint.pt", "curve.png")
 def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
         test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5,
-        state_source: str = "mesh", overwrite: bool = False) -> dict[str, Any]:
+        state_source: str = "mesh", overwrite: bool = False, engine: str = "pybullet") -> dict[str, Any]:
     """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
-    pipeline perceives (the real cell's), "mesh" on the simulator's ground truth. A run already in
-    ``out`` is a ValueError unless ``overwrite``, which removes its files first so that the folder
-    never mixes two runs."""
+    pipeline perceives (the real cell's), "mesh" on the simulator's ground truth; ``engine`` is the
+    cloth's physics (`SimConfig.engine`), which demonstrations recorded on another engine are refused
+    for. A run already in ``out`` is a ValueError unless ``overwrite``, which removes its files first
+    so that the folder never mixes two runs."""
     config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
+    for path in [demos] if isinstance(demos, (str, Path)) else demos:
+        made_on = dataset_metadata(path).get("engine", "pybullet")
+        if made_on != engine:
+            raise ValueError(f"{path} was recorded on the {made_on} cloth and this run simulates the {engine} "
+                             f"one: pass --engine {made_on}, or demonstrations of that engine")
     earlier = [out / name for name in RUN_FILES if (out / name).exists()]
     if earlier and not overwrite:
         raise ValueError(f"{out} already holds a training run ({', '.join(p.name for p in earlier)}): "
@@ -113,7 +120,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     for path in earlier:
         path.unlink()
     cpu_setup()
-    env, test_env = (ClothEnv(task, mode, state_source=state_source) for _ in range(2))
+    env, test_env = (ClothEnv(task, mode, state_source=state_source, sim=SimConfig.for_task(task, engine))
+                     for _ in range(2))
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
                         updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
@@ -148,7 +156,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
                schedule.pretrain_rounds)
     result = {
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
-        "demo_episodes": demo_episodes, "epochs": epochs, "state_source": state_source, "schedule": asdict(schedule),
+        "demo_episodes": demo_episodes, "epochs": epochs, "state_source": state_source, "engine": engine, "schedule": asdict(schedule),
         "demos": str(demos) if isinstance(demos, (str, Path)) else [str(p) for p in demos],
         "test_rounds": [t.round for t in lg.tests],
         "test_rewards": [round(m, 3) for m in means],
