@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 from pathlib import Path
 
@@ -567,6 +568,9 @@ def _check_engine(engine: str) -> None:
 
     if engine not in ENGINES:
         raise typer.BadParameter(f"{engine!r} is not one of {', '.join(ENGINES)}", param_hint="--engine")
+    if engine == "mujoco" and importlib.util.find_spec("mujoco") is None:
+        raise typer.BadParameter("the mujoco engine needs the mujoco package: pip install 'mujoco>=4.0'",
+                                 param_hint="--engine")
 
 
 def _check_mode(mode: str) -> None:
