@@ -12,6 +12,7 @@ prints one JSON line (one core: ``taskset -c 0``, ``OMP_NUM_THREADS=1``)::
     python experiments/mujoco_cloth.py teacher --jitter 0.03 --friction 0.6
     python experiments/mujoco_cloth.py teacher --grasp any --friction 1.2
     python experiments/mujoco_cloth.py rule --jitter 0.01
+    python experiments/mujoco_cloth.py rule --seed 0 --episodes 20 --out docs/results/flatten-limits/flatten-rule-mujoco-s0.mcap
 
 - crumple: the task's start (the env's 10 random actions) on the MuJoCo cloth: f after it, seconds per
   action, the closest two vertices that are not mesh neighbours (layers resting on each other sit at
@@ -21,7 +22,8 @@ prints one JSON line (one core: ``taskset -c 0``, ``OMP_NUM_THREADS=1``)::
   demonstrator's own rule, `Demonstrator.graspable`) lets it choose only particles on top of the cloth
   where they lie, the ones a gripper descending there would close on; ``any`` lets it choose any
   particle, as on PyBullet's cloth.
-- rule: the 28-d rule of ``flatten_limits.py rule`` (δ = 0, then the same noise).
+- rule: the 28-d rule of ``flatten_limits.py rule`` (δ = 0, then the same noise); ``--out`` keeps its
+  good episodes as demonstrations, a source whose actions the state determines.
 
 Needs the ``mujoco`` package (in the test extras). The cloth is the project's (9 × 9 nodes, 0.24 m,
 0.1 kg, edges of fixed length, no bending stiffness); the primitive is `ClothWorld.grasp_place`'s
@@ -34,6 +36,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import typer
@@ -123,11 +126,14 @@ def teacher(jitter: float = 0.0, friction: float = 1.2, grasp: str = "top", epis
 
 
 @app.command()
-def rule(jitter: float = 0.0, friction: float = 1.2, episodes: int = 10, seed: int = TEST_SEED) -> None:
-    """The 28-d rule of flatten_limits.py on the MuJoCo cloth, δ = 0 moved by noise of std ``jitter``."""
+def rule(jitter: float = 0.0, friction: float = 1.2, episodes: int = 10, seed: int = TEST_SEED,
+         out: Path | None = None, keep: float = 60.0) -> None:
+    """The 28-d rule of flatten_limits.py on the MuJoCo cloth, δ = 0 moved by noise of std ``jitter``;
+    ``--out`` writes the episodes whose final reward reaches ``keep`` (the NMPC collector's r_ts) as a
+    demonstration dataset of the mujoco engine."""
     import sys
-    from pathlib import Path
 
+    from common.mcaplog.dataset import DatasetWriter
     from common.sim.rollout import run_episode
 
     sys.path.insert(0, str(Path(__file__).parent))
@@ -138,7 +144,21 @@ def rule(jitter: float = 0.0, friction: float = 1.2, episodes: int = 10, seed: i
     runs = [run_episode(env, lambda e, s, t: _jittered(rule_action(e, s, False, None), noise, jitter, e),
                         f"mujoco-rule-{seed + j}", seed=seed + j) for j in range(episodes)]
     env.close()
-    _report(runs, teacher="28-d rule", jitter=jitter, friction=friction, seed=seed)
+    kept = [r for r in runs if r.transitions[-1].reward >= keep]
+    if out is not None:
+        writer = DatasetWriter(out, run="rule", source="demo", worker=f"rule-{seed}", metadata={
+            "task": "flatten", "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "28-d rule",
+            "jitter": str(jitter), "friction": str(friction), "engine": "mujoco"})
+        try:
+            for r in kept:
+                for tr in r.transitions:
+                    writer.add(tr)
+                writer.add(r.summary)
+        finally:
+            writer.close()
+    _report(runs, teacher="28-d rule", jitter=jitter, friction=friction, seed=seed, kept=len(kept),
+            kept_final=round(float(np.mean([r.transitions[-1].reward for r in kept])), 1) if kept else None,
+            out=str(out) if out else None)
 
 
 if __name__ == "__main__":
