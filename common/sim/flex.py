@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from common.sim import cloth
-from common.sim.world import ClothWorld, GraspOutcome, SimConfig, SimulationError
+from common.sim.world import GraspOutcome, SimConfig, SimulationError, arc_path, line_path
 
 
 @dataclass(frozen=True)
@@ -156,10 +156,10 @@ class FlexClothWorld:
             self.data.eq_active[self._holds[node]] = 1
         else:
             outcome.notes.append("no cloth under the grasp point")
-        self._step(ClothWorld._arc(self, grasp, place))  # the same paths as PyBullet's primitive
+        self._step(arc_path(c, grasp, place))  # the same paths as PyBullet's primitive
         if node is not None:
             self.data.eq_active[self._holds[node]] = 0
-        self._step(ClothWorld._line(self, self._target, place + (0, 0, 0.05)))
+        self._step(line_path(c, self._target, place + (0, 0, 0.05)))
         self._step(count=int(c.settle_s / self.flex.dt))
         outcome.sim_steps = self.steps - start
         self.check_physics()

@@ -317,23 +317,10 @@ class ClothWorld:
             self._target = path[-1]
 
     def _line(self, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-        dist = float(np.linalg.norm(end - start))
-        count = max(int(dist / self.config.carry_speed / self.config.dt), 2)
-        s = _ease(np.linspace(0, 1, count + 1)[1:])
-        return start + (end - start) * s[:, None]
+        return line_path(self.config, start, end)
 
     def _arc(self, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-        """Half-ellipse from ``start`` to ``end`` over their midpoint: the path of a fold's free
-        corner around the crease, which keeps the cloth between them slack instead of dragging it."""
-        c = self.config
-        d = float(np.linalg.norm((end - start)[:2]))
-        height = max(c.arc_height * d / 2, c.min_lift)
-        length = math.pi / 2 * (d / 2 + height)
-        count = max(int(length / c.carry_speed / c.dt), 2)
-        theta = np.pi * _ease(np.linspace(0, 1, count + 1)[1:])
-        path = start + (end - start) * ((1 - np.cos(theta)) / 2)[:, None]
-        path[:, 2] += height * np.sin(theta)
-        return path
+        return arc_path(self.config, start, end)
 
     def release_height(self, xy: np.ndarray, nodes: np.ndarray) -> float:
         """Lowest safe release height over ``xy``: just above the highest cloth layer there."""
@@ -450,6 +437,27 @@ class ClothWorld:
             except p.error:
                 pass
             self.pb = None
+
+
+def line_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Straight from ``start`` to ``end`` at `carry_speed`, one point per physics step, eased."""
+    dist = float(np.linalg.norm(end - start))
+    count = max(int(dist / c.carry_speed / c.dt), 2)
+    s = _ease(np.linspace(0, 1, count + 1)[1:])
+    return start + (end - start) * s[:, None]
+
+
+def arc_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Half-ellipse from ``start`` to ``end`` over their midpoint: the path of a fold's free corner
+    around the crease, which keeps the cloth between them slack instead of dragging it."""
+    d = float(np.linalg.norm((end - start)[:2]))
+    height = max(c.arc_height * d / 2, c.min_lift)
+    length = math.pi / 2 * (d / 2 + height)
+    count = max(int(length / c.carry_speed / c.dt), 2)
+    theta = np.pi * _ease(np.linspace(0, 1, count + 1)[1:])
+    path = start + (end - start) * ((1 - np.cos(theta)) / 2)[:, None]
+    path[:, 2] += height * np.sin(theta)
+    return path
 
 
 def make_world(config: SimConfig) -> "ClothWorld | FlexClothWorld":
