@@ -13,7 +13,6 @@ simulated robot (common/robot/sim.py), which drives PyBullet's arm, needs the Py
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -84,7 +83,6 @@ class FlexClothWorld:
         self.model = mujoco.MjModel.from_xml_string(mjcf(self.config, flex))
         self.data = None
         self.steps = 0
-        self.wall_s = 0.0
 
     def reset(self, offset_xy: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> None:
         mj, m = self.mj, self.model
@@ -129,13 +127,11 @@ class FlexClothWorld:
         return int(top[np.argmin(d[top])])
 
     def _step(self, path: np.ndarray | None = None, count: int = 0) -> None:
-        start = time.perf_counter()
         for k in range(len(path) if path is not None else count):
             if path is not None:
                 self.data.mocap_pos[self._mocap] = path[k]
             self.mj.mj_step(self.model, self.data)
         self.steps += len(path) if path is not None else count
-        self.wall_s += time.perf_counter() - start
         if path is not None:
             self._target = path[-1]
 
