@@ -42,7 +42,7 @@ import numpy as np
 import typer
 
 from common.sim.env import DELTA_MAX, ClothEnv
-from common.sim.flex import FlexClothWorld, FlexConfig
+from common.sim.flex import SETTINGS_KEY, FlexClothWorld, FlexConfig, settings_record
 from common.sim.world import SimConfig
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
@@ -78,7 +78,7 @@ def _report(runs: list, **fields) -> None:
 
 
 @app.command()
-def crumple(seeds: str = "0,1,2,3,4,5,6,7", self_collision: bool = True, friction: float = 1.2) -> None:
+def crumple(seeds: str = "0,1,2,3,4,5,6,7", self_collision: bool = True, friction: float = FlexConfig.friction) -> None:
     """The flattening start on the MuJoCo cloth, seed by seed, and the first seed again."""
     env = flex_env(FlexConfig(self_collision=self_collision, friction=friction))
     rows = []
@@ -99,16 +99,19 @@ def crumple(seeds: str = "0,1,2,3,4,5,6,7", self_collision: bool = True, frictio
 
 
 @app.command()
-def teacher(jitter: float = 0.0, friction: float = 1.2, grasp: str = "top", episodes: int = 10,
-            seed: int = TEST_SEED) -> None:
-    """The deficit-rule NMPC on the MuJoCo cloth (acting all t_m), δ moved by noise of std ``jitter``."""
+def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: str = "top", episodes: int = 10,
+            seed: int = TEST_SEED, overshoot: float | None = None) -> None:
+    """The deficit-rule NMPC on the MuJoCo cloth (acting all t_m), δ moved by noise of std ``jitter``;
+    ``overshoot`` replaces the task's `DemoConfig.overshoot`."""
     from common.nmpc.demo import DemoConfig, Demonstrator
     from common.sim.rollout import run_episode
 
     if grasp not in ("top", "any"):
         raise typer.BadParameter("--grasp is top or any")
     env = flex_env(FlexConfig(friction=friction))
-    demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))
+    base = DemoConfig.for_task("flatten")
+    demo = Demonstrator(env, replace(base, grasp="deficit", min_force=0.0,
+                                     overshoot=base.overshoot if overshoot is None else overshoot))
     if grasp == "any":  # as if every particle could be grasped, which only PyBullet's cloth allows
         demo.graspable = lambda: None
     noise = np.random.default_rng(seed)
@@ -122,11 +125,12 @@ def teacher(jitter: float = 0.0, friction: float = 1.2, grasp: str = "top", epis
         runs = [run_episode(env, policy, f"mujoco-teacher-{seed + j}", seed=seed + j) for j in range(episodes)]
     finally:
         env.close()
-    _report(runs, teacher="deficit NMPC", grasp=grasp, jitter=jitter, friction=friction, seed=seed)
+    _report(runs, teacher="deficit NMPC", grasp=grasp, jitter=jitter, friction=friction, seed=seed,
+            overshoot=demo.config.overshoot)
 
 
 @app.command()
-def rule(jitter: float = 0.0, friction: float = 1.2, episodes: int = 10, seed: int = TEST_SEED,
+def rule(jitter: float = 0.0, friction: float = FlexConfig.friction, episodes: int = 10, seed: int = TEST_SEED,
          out: Path | None = None, keep: float = 60.0) -> None:
     """The 28-d rule of flatten_limits.py on the MuJoCo cloth, δ = 0 moved by noise of std ``jitter``;
     ``--out`` writes the episodes whose final reward reaches ``keep`` (the NMPC collector's r_ts) as a
@@ -148,7 +152,8 @@ def rule(jitter: float = 0.0, friction: float = 1.2, episodes: int = 10, seed: i
     if out is not None:
         writer = DatasetWriter(out, run="rule", source="demo", worker=f"rule-{seed}", metadata={
             "task": "flatten", "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "28-d rule",
-            "jitter": str(jitter), "friction": str(friction), "engine": "mujoco"})
+            "jitter": str(jitter), "friction": str(friction), "engine": "mujoco",
+            SETTINGS_KEY: settings_record(FlexConfig(friction=friction))})
         try:
             for r in kept:
                 for tr in r.transitions:

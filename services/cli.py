@@ -493,11 +493,14 @@ def nmpc_collect(
                                               "two corner pairs)."),
     held: str | None = typer.Option(None, help="Particles the force penalty holds: unmoved or still-half "
                                     "(default: the task's)."),
-    overshoot: float | None = typer.Option(None, min=0.0, max=0.1, help="Carry p_p this far (m) beyond the "
+    overshoot: float | None = typer.Option(None, min=0.0, max=0.3, help="Carry p_p this far (m) beyond the "
                                            "predicted x*_{t+1} (default: the task's)."),
     grasp: str | None = typer.Option(None, help="Which endpoint is grasped: force (the paper's mapping: the one "
                                      "whose particles carry the largest optimal force) or deficit (flattening: "
                                      "the octagon point furthest inside the flat square's reach) (default: the task's)."),
+    stop: bool = typer.Option(True, "--stop/--no-stop", help="End episodes by Algorithm 2's stopping rule "
+                              "(settled, or nothing worth a grasp, or --max-steps); --no-stop acts until the env "
+                              "ends the episode (the task complete or t_m actions), as a policy is tested."),
     state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
     engine: str = typer.Option("pybullet", help=ENGINE_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
@@ -519,7 +522,7 @@ def nmpc_collect(
     try:
         result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                                    flatten_target=flatten_target, held=held, overshoot=overshoot,
-                                   state_source=state_source, grasp=grasp, engine=engine)
+                                   state_source=state_source, grasp=grasp, engine=engine, stop=stop)
     except ValueError as e:
         error(str(e))
         raise typer.Exit(2) from None

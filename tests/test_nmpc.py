@@ -244,7 +244,7 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
 
     env = ClothEnv("flatten", sim=SimConfig.for_task("flatten", "mujoco"), disturbances=3)
     try:
-        demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit"))
+        demo = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", stop=False))
         for seed in (0, 1):
             state, _ = env.reset(seed=seed)
             demo.reset()
@@ -351,6 +351,16 @@ def test_closed_loop_folds_the_diagonal_and_discards_failed_episodes():
         failing = Demonstrator(env, replace(DemoConfig(), nmpc=replace(NMPCConfig(), max_iter=2)))
         failed = run_demo_episode(env, failing, "t-1", seed=1)
         assert failed.failure == "ipopt: Maximum_Iterations_Exceeded" and failed.summary is None
+    finally:
+        env.close()
+    # without the stopping rule the episode runs as a test episode does: until the env ends it (t_m = 3
+    # here), whatever max_steps says, with the decisive reward on its last action only
+    env = ClothEnv("diagonal-fold", max_actions=3, end_on_success=False)
+    try:
+        demo = Demonstrator(env, replace(DemoConfig.for_task("diagonal-fold"), stop=False, max_steps=1))
+        result = run_demo_episode(env, demo, "t-2", seed=0)
+        assert not result.failure and [t.done for t in result.transitions] == [False, False, True]
+        assert result.final_reward == pytest.approx(100.0 - 200.0 * result.transitions[-1].e_t, abs=1e-3)
     finally:
         env.close()
 

@@ -69,6 +69,10 @@ def test_train_errors_name_the_problem(demos, tmp_path):
     engine = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--engine", "mujoco")  # the other cloth
     assert "recorded on the pybullet cloth" in engine and "--engine pybullet" in engine
     assert "'bullet' is not one of pybullet, mujoco" in refused("train", "--demos", str(demos), "--engine", "bullet")
+    # a MuJoCo dataset recorded before the engine's friction changed (1.2, no settings record) is refused
+    old = REPO / "docs/results/flatten-limits/flatten-rule-mujoco-s0.mcap"
+    settings = refused("train", "--demos", str(old), "--task", "flatten", "--engine", "mujoco", "--demo-episodes", "2")
+    assert "other settings: friction 1.2 (now 0.6)" in settings
 
 
 def test_training_data_may_come_from_several_files(demos):

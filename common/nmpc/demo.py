@@ -1,11 +1,12 @@
-"""Algorithm 2: NMPC demonstrations executed in the PyBullet cloth env.
+"""Algorithm 2: NMPC demonstrations executed in the cloth env.
 
 Each control cycle re-synchronises the model from the simulated mesh (each model particle is the mesh
 node nearest its place on the flat cloth), solves the NMPC from there at rest, maps U*_t to one
 grasp-and-place (p_g, δ, p_p) and executes it in the env. An episode ends when the task stops moving,
 |e_t − e_{t−1}| ≤ 0.01 for the folds or |f_t − f_{t−1}| ≤ 0.01 for flattening, when the NMPC has
 nothing worth a grasp left (then after one action that holds the cloth as it is), or at a step cap;
-the last transition then carries the decisive reward, and the episode is kept when it is ≥ r_ts. An
+the last transition then carries the decisive reward, and the episode is kept when it is ≥ r_ts
+(`DemoConfig.stop` False: no stopping rule, the episode runs as a test episode does). An
 Ipopt failure or a physics failure discards the episode and says why. `DemoConfig.for_task` has the
 measured settings of each task.
 """
@@ -65,6 +66,12 @@ class DemoConfig:
     paper's mapping, which the whole mesh decides), or "deficit" (flattening only), the octagon point
     furthest inside the flat square's reach (`support_deficit`), a choice the 28-d state determines;
     the forces then pick the particle near it and where it goes (docs/nmpc.md, "Grasp rule")."""
+    stop: bool = True
+    """End an episode by the rules above (settled, nothing worth a grasp, or the step cap). False: act
+    until the env ends it (the task complete or t_m actions), as a policy is tested, whatever
+    `max_steps` says; on a cloth where
+    one action may leave f unchanged and the next still flatten it, the settling rule ends episodes
+    that would have succeeded (docs/nmpc.md, "Acting until the env ends")."""
     hold_at_end: bool = True
     """When the NMPC has nothing left worth a grasp, end with one action that leaves the cloth as it
     is (`Demonstrator.hold_action`) rather than with no action: a policy must act in every step of
@@ -179,7 +186,7 @@ class Demonstrator:
         mapped = replace(mapped, p_p=np.clip(mapped.p_p, lo, hi),
                          delta=np.clip(mapped.delta, -DELTA_MAX, DELTA_MAX))
         self.last = Step(sol, mapped, rho)
-        if worth < self.config.min_force:
+        if worth < self.config.min_force and self.config.stop:
             return None
         self._moved_last = mapped.i_max
         return mapped.as_action()
@@ -219,7 +226,7 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
     prev = info["f_t"] if env.task == "flatten" else info["e_t"]
     out = DemoEpisode([], None, [], [])
     ret = 0.0
-    for t in range(cfg.max_steps):
+    for t in range(cfg.max_steps if cfg.stop else env.t_max):
         try:
             action = demo(env, state, t)
         except SolveError as e:
@@ -249,7 +256,7 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
             return out
         now = info["f_t"] if env.task == "flatten" else info["e_t"]
         settled = abs(now - prev) <= cfg.stop_tol
-        if (settled or last_step or t + 1 == cfg.max_steps) and not done:
+        if cfg.stop and (settled or last_step or t + 1 == cfg.max_steps) and not done:
             done, r = True, env.terminal_reward()
         out.transitions.append(Transition(
             task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),

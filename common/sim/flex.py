@@ -12,8 +12,9 @@ simulated robot (common/robot/sim.py), which drives PyBullet's arm, needs the Py
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -27,14 +28,35 @@ class FlexConfig:
 
     radius: float = 0.003
     """Vertex radius (m): layers rest 2 × radius apart."""
-    friction: float = 1.2
-    """Cloth–table and cloth–cloth."""
+    friction: float = 0.6
+    """Cloth–table and cloth–cloth (cotton on a table: about 0.5). At 1.2, the value before, both
+    flattening teachers scored lower on the test starts (the NMPC 53.8 against 65.3, the 28-d rule
+    64.9 against 71.4; docs/training.md)."""
     self_collision: bool = True
     dt: float = 0.002
     iterations: int = 50
     edge_damping: float = 0.01
     max_node_speed: float = 5.0
     """After settling, faster than this (m/s) is an explosion."""
+
+
+SETTINGS_KEY = "flex"
+"""The dataset metadata field holding the `FlexConfig` a dataset was recorded with."""
+BEFORE_RECORDED = {"friction": 1.2}
+"""What datasets recorded before `SETTINGS_KEY` existed ran with, where it differs from today's defaults."""
+
+
+def settings_record(flex: FlexConfig | None = None) -> str:
+    """The engine's settings as a dataset records them (JSON)."""
+    return json.dumps(asdict(flex or FlexConfig()), sort_keys=True)
+
+
+def recorded_settings(metadata: dict[str, str]) -> FlexConfig:
+    """The `FlexConfig` a dataset of this engine was recorded with, from its metadata."""
+    if SETTINGS_KEY not in metadata:
+        return replace(FlexConfig(), **BEFORE_RECORDED)
+    known = {f.name for f in fields(FlexConfig)}
+    return FlexConfig(**{k: v for k, v in json.loads(metadata[SETTINGS_KEY]).items() if k in known})
 
 
 def mjcf(sim: SimConfig, flex: FlexConfig) -> str:

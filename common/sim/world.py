@@ -460,6 +460,16 @@ def arc_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
     return path
 
 
+def engine_record(engine: str) -> dict[str, str]:
+    """What a dataset's metadata records of the engine's own settings beyond its name: MuJoCo's
+    `FlexConfig` (PyBullet's cloth is `SimConfig`'s, whose defaults datasets have always had)."""
+    if engine != "mujoco":
+        return {}
+    from common.sim.flex import SETTINGS_KEY, settings_record
+
+    return {SETTINGS_KEY: settings_record()}
+
+
 def make_world(config: SimConfig) -> "ClothWorld | FlexClothWorld":
     """The world of ``config.engine``: this module's, or MuJoCo's cloth with the same interface."""
     if config.engine == "mujoco":

@@ -27,7 +27,7 @@ from common.mcaplog.reader import LogReader
 from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
 from common.nmpc.problem import naive_solve
 from common.sim.env import ClothEnv
-from common.sim.world import SimConfig
+from common.sim.world import SimConfig, engine_record
 from services.output import console
 
 log = logging.getLogger(__name__)
@@ -45,7 +45,7 @@ def parts_dir(out: Path) -> Path:
     return out.with_name(out.name + ".parts")
 
 
-LATER_DEMO_FIELDS = {"grasp": "force"}
+LATER_DEMO_FIELDS = {"grasp": "force", "stop": True}
 """`DemoConfig` fields added after collections were stopped, at the value that behaves as before."""
 
 
@@ -101,9 +101,9 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
             horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
             run: str = "nmpc", flatten_target: str | None = None, held: str | None = None,
             overshoot: float | None = None, state_source: str = "mesh", grasp: str | None = None,
-            engine: str = "pybullet") -> dict[str, Any]:
+            engine: str = "pybullet", stop: bool = True) -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
-    ``flatten_target``, ``held``, ``overshoot`` and ``grasp`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
+    ``flatten_target``, ``held``, ``overshoot``, ``grasp`` and ``stop`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
     ``state_source`` "camera" records s_t as the camera pipeline perceives it (the state a policy
     meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
     itself still reads the mesh. ``engine`` is the cloth's physics (`SimConfig.engine`), recorded in
@@ -114,7 +114,8 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
                                      flatten_target=flatten_target or base.nmpc.flatten_target),
                   max_steps=max_steps, r_ts=r_ts, held=held or base.held,
-                  overshoot=base.overshoot if overshoot is None else overshoot, grasp=grasp or base.grasp)
+                  overshoot=base.overshoot if overshoot is None else overshoot, grasp=grasp or base.grasp,
+                  stop=stop)
     parts = parts_dir(out) if out is not None else None
     done: dict[int, DemoEpisode] = {}
     if parts is not None:
@@ -164,7 +165,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
         writer = DatasetWriter(out, run=run, source="demo", worker=f"nmpc-{seed}", metadata={
             "task": task, "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "nmpc",
             "state_source": state_source, "horizon": str(cfg.nmpc.horizon), "demo_config": json.dumps(asdict(cfg)),
-            "engine": engine})
+            "engine": engine} | engine_record(engine))
         try:
             for result in chosen:
                 for tr in result.transitions:

@@ -109,10 +109,18 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
     for path in [demos] if isinstance(demos, (str, Path)) else demos:
-        made_on = dataset_metadata(path).get("engine", "pybullet")
+        meta = dataset_metadata(path)
+        made_on = meta.get("engine", "pybullet")
         if made_on != engine:
             raise ValueError(f"{path} was recorded on the {made_on} cloth and this run simulates the {engine} "
                              f"one: pass --engine {made_on}, or demonstrations of that engine")
+        if engine == "mujoco":
+            from common.sim.flex import FlexConfig, recorded_settings
+
+            then, now = asdict(recorded_settings(meta)), asdict(FlexConfig())
+            if then != now:
+                diff = ", ".join(f"{k} {then[k]} (now {now[k]})" for k in now if then[k] != now[k])
+                raise ValueError(f"{path} was recorded on a MuJoCo cloth with other settings: {diff}")
     earlier = [out / name for name in RUN_FILES if (out / name).exists()]
     if earlier and not overwrite:
         raise ValueError(f"{out} already holds a training run ({', '.join(p.name for p in earlier)}): "
