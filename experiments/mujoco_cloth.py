@@ -100,9 +100,9 @@ def crumple(seeds: str = "0,1,2,3,4,5,6,7", self_collision: bool = True, frictio
 
 @app.command()
 def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: str = "top", episodes: int = 10,
-            seed: int = TEST_SEED, overshoot: float | None = None) -> None:
+            seed: int = TEST_SEED, overshoot: float | None = None, delta_rule: str = "forces") -> None:
     """The deficit-rule NMPC on the MuJoCo cloth (acting all t_m), δ moved by noise of std ``jitter``;
-    ``overshoot`` replaces the task's `DemoConfig.overshoot`."""
+    ``overshoot`` and ``delta_rule`` replace the task's `DemoConfig` values."""
     from common.nmpc.demo import DemoConfig, Demonstrator
     from common.sim.rollout import run_episode
 
@@ -110,7 +110,7 @@ def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: s
         raise typer.BadParameter("--grasp is top or any")
     env = flex_env(FlexConfig(friction=friction))
     base = DemoConfig.for_task("flatten")
-    demo = Demonstrator(env, replace(base, grasp="deficit", min_force=0.0,
+    demo = Demonstrator(env, replace(base, grasp="deficit", min_force=0.0, delta_rule=delta_rule,
                                      overshoot=base.overshoot if overshoot is None else overshoot))
     if grasp == "any":  # as if every particle could be grasped, which only PyBullet's cloth allows
         demo.graspable = lambda: None
@@ -126,7 +126,7 @@ def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: s
     finally:
         env.close()
     _report(runs, teacher="deficit NMPC", grasp=grasp, jitter=jitter, friction=friction, seed=seed,
-            overshoot=demo.config.overshoot)
+            overshoot=demo.config.overshoot, delta_rule=delta_rule)
 
 
 @app.command()

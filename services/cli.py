@@ -498,6 +498,9 @@ def nmpc_collect(
     grasp: str | None = typer.Option(None, help="Which endpoint is grasped: force (the paper's mapping: the one "
                                      "whose particles carry the largest optimal force) or deficit (flattening: "
                                      "the octagon point furthest inside the flat square's reach) (default: the task's)."),
+    delta_rule: str | None = typer.Option(None, help="Where the gripper closes: forces (the paper's mapping: on the "
+                                          "particle with the largest force near the endpoint) or zero (on the "
+                                          "endpoint itself, δ = 0; the forces choose where it goes) (default: forces)."),
     stop: bool = typer.Option(True, "--stop/--no-stop", help="End episodes by Algorithm 2's stopping rule "
                               "(settled, or nothing worth a grasp, or --max-steps); --no-stop acts until the env "
                               "ends the episode (the task complete or t_m actions), as a policy is tested."),
@@ -507,7 +510,7 @@ def nmpc_collect(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
-    from common.nmpc.demo import GRASP_RULES, HELD_RULES
+    from common.nmpc.demo import DELTA_RULES, GRASP_RULES, HELD_RULES
     from services.commands import collect as nmpctools
 
     _check_task(task)
@@ -518,11 +521,14 @@ def nmpc_collect(
         raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
     if grasp is not None and grasp not in GRASP_RULES:
         raise typer.BadParameter(f"{grasp!r} is not one of {', '.join(GRASP_RULES)}", param_hint="--grasp")
+    if delta_rule is not None and delta_rule not in DELTA_RULES:
+        raise typer.BadParameter(f"{delta_rule!r} is not one of {', '.join(DELTA_RULES)}", param_hint="--delta-rule")
     _check_new_dataset(out, overwrite)
     try:
         result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                                    flatten_target=flatten_target, held=held, overshoot=overshoot,
-                                   state_source=state_source, grasp=grasp, engine=engine, stop=stop)
+                                   state_source=state_source, grasp=grasp, engine=engine, stop=stop,
+                                   delta_rule=delta_rule)
     except ValueError as e:
         error(str(e))
         raise typer.Exit(2) from None

@@ -239,8 +239,10 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
     particle whose forces chose the action. On PyBullet's cloth every particle is graspable."""
     pytest.importorskip("mujoco")
     from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.sim import cloth
     from common.sim.env import ClothEnv
     from common.sim.world import SimConfig
+    from common.tasks.workspace import support_deficit
 
     env = ClothEnv("flatten", sim=SimConfig.for_task("flatten", "mujoco"), disturbances=3)
     try:
@@ -255,6 +257,19 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
             assert graspable[chosen]
             g_t = env.endpoints(state)[action["p_g"]] + action["delta"]
             assert env.world.pick_node(g_t, env.world.nodes()) == demo.index[chosen]
+        # δ = 0: the gripper closes on the outline point the state picks, and the particle the forces
+        # move is the one it takes there (the model particle nearest that node on the flat cloth)
+        zero = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", stop=False,
+                                         delta_rule="zero"))
+        state, _ = env.reset(seed=0)
+        action = zero(env, state, 0)
+        assert action["p_g"] == int(np.argmax(support_deficit(state))) and not action["delta"].any()
+        node = env.world.pick_node(env.endpoints(state)[action["p_g"]], env.world.nodes())
+        flat_mesh = cloth.grid_vertices(env.world.config.n, env.world.config.side)[:, :2]
+        flat_model = flat_grid(zero.config.model.n, env.world.config.side)[:, :2]
+        assert zero.last.mapped.i_max == int(np.argmin(np.linalg.norm(flat_model - flat_mesh[node], axis=1)))
+        with pytest.raises(ValueError, match="delta_rule must be"):
+            Demonstrator(env, replace(DemoConfig.for_task("flatten"), delta_rule="nearest"))
     finally:
         env.close()
     flat = ClothEnv("flatten")

@@ -33,6 +33,8 @@ HELD_RULES = ("unmoved", "still-half")
 """The values of `DemoConfig.held`."""
 GRASP_RULES = ("force", "deficit")
 """The values of `DemoConfig.grasp`."""
+DELTA_RULES = ("forces", "zero")
+"""The values of `DemoConfig.delta_rule`."""
 
 R_TS = {"diagonal-fold": 80.0, "axis-fold": 70.0, "flatten": 60.0}
 """r_ts: the decisive reward an episode needs to be kept (the paper names the threshold, not its
@@ -66,6 +68,12 @@ class DemoConfig:
     paper's mapping, which the whole mesh decides), or "deficit" (flattening only), the octagon point
     furthest inside the flat square's reach (`support_deficit`), a choice the 28-d state determines;
     the forces then pick the particle near it and where it goes (docs/nmpc.md, "Grasp rule")."""
+    delta_rule: str = "forces"
+    """Where on the cloth the gripper closes: "forces", the paper's mapping (the particle with the
+    largest force near p_g, δ = x^{i_max}_t − p_vertex), or "zero", on the endpoint itself (δ = 0): the
+    particle moved is then the one a gripper there takes (on a cloth with layers, of the top one), and
+    the forces choose only where it goes (p_p = p_vertex + x*_{t+1} − x_t of that particle). With "zero"
+    the grasp is what the state shows; the NMPC's δ follows layers it does not (docs/nmpc.md)."""
     stop: bool = True
     """End an episode by the rules above (settled, nothing worth a grasp, or the step cap). False: act
     until the env ends it (the task complete or t_m actions), as a policy is tested, whatever
@@ -134,9 +142,14 @@ class Demonstrator:
             raise ValueError(f"held must be 'unmoved' or 'still-half', not {config.held!r}")
         if config.grasp not in GRASP_RULES:
             raise ValueError(f"grasp must be 'force' or 'deficit', not {config.grasp!r}")
+        if config.delta_rule not in DELTA_RULES:
+            raise ValueError(f"delta_rule must be 'forces' or 'zero', not {config.delta_rule!r}")
         if config.grasp == "deficit" and env.task != "flatten":
             raise ValueError(f"grasp 'deficit' is a rule on the flattening octagon; {env.task} has corners")
         self._still = still_half(env.task, n)
+        # for each mesh node, the model particle nearest it on the flat cloth (the particle it is part of)
+        self._particle_of = np.argmin(np.linalg.norm(cloth.grid_vertices(world.n, world.side)[:, None, :2]
+                                                     - flat_grid(n, world.side)[None, :, :2], axis=2), axis=1)
         self._moved_last: int | None = None
 
     def particles(self) -> np.ndarray:
@@ -179,8 +192,16 @@ class Demonstrator:
                                     endpoint=int(np.argmax(support_deficit(state))), graspable=graspable)
             except ValueError:  # no particle within δ's reach of that point: the paper's mapping's choice
                 log.debug("no particle within reach of the deficit endpoint; grasping by force")
+        grasp_at = x_t[mapped.i_max]
+        if self.config.delta_rule == "zero":
+            p_g = int(np.argmax(support_deficit(state))) if self.config.grasp == "deficit" else mapped.p_g
+            grasp_at = ends[p_g]
+            node = env.world.pick_node(grasp_at, env.world.nodes())
+            j = (int(self._particle_of[node]) if node is not None
+                 else int(np.argmin(np.linalg.norm(x_t[:, :2] - grasp_at[:2], axis=1))))
+            mapped = replace(mapped, p_g=p_g, delta=np.zeros(3), i_max=j, p_p=x_next[j] + (grasp_at - x_t[j]))
         lo, hi = env.workspace
-        move = mapped.p_p[:2] - x_t[mapped.i_max, :2]
+        move = mapped.p_p[:2] - grasp_at[:2]
         if self.config.overshoot > 0 and np.linalg.norm(move) > 1e-6:
             mapped = replace(mapped, p_p=mapped.p_p + np.r_[self.config.overshoot * move / np.linalg.norm(move), 0.0])
         mapped = replace(mapped, p_p=np.clip(mapped.p_p, lo, hi),
