@@ -29,9 +29,9 @@ class FlexConfig:
     radius: float = 0.003
     """Vertex radius (m): layers rest 2 × radius apart."""
     friction: float = 0.6
-    """Cloth–table and cloth–cloth (cotton on a table: about 0.5). At 1.2, the value before, both
-    flattening teachers scored lower on the test starts (the NMPC 53.8 against 65.3, the 28-d rule
-    64.9 against 71.4; docs/training.md)."""
+    """Cloth–table and cloth–cloth (cotton on a table: about 0.5). At 1.2, the value before, the
+    flattening NMPC scored lower on the test starts at every overshoot tried (53.8 against 65.3 at
+    the task's 0.04); the 28-d rule was within its scatter (docs/training.md)."""
     self_collision: bool = True
     dt: float = 0.002
     iterations: int = 50
