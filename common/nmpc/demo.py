@@ -77,9 +77,9 @@ class DemoConfig:
     stop: bool = True
     """End an episode by the rules above (settled, nothing worth a grasp, or the step cap). False: act
     until the env ends it (the task complete or t_m actions), as a policy is tested, whatever
-    `max_steps` says; on a cloth where
-    one action may leave f unchanged and the next still flatten it, the settling rule ends episodes
-    that would have succeeded (docs/nmpc.md, "Acting until the env ends")."""
+    `max_steps` says. On a cloth where one action may leave f unchanged and the next still flatten
+    it, the settling rule ends episodes that would have succeeded (docs/nmpc.md, "Acting until the
+    env ends")."""
     hold_at_end: bool = True
     """When the NMPC has nothing left worth a grasp, end with one action that leaves the cloth as it
     is (`Demonstrator.hold_action`) rather than with no action: a policy must act in every step of

@@ -119,8 +119,9 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     parts = parts_dir(out) if out is not None else None
     done: dict[int, DemoEpisode] = {}
     if parts is not None:
+        on = ({"engine": engine} | engine_record(engine)) if engine != "pybullet" else {}
         done = _open_parts(parts, {"task": task, "seed": seed, "run": run, "state_source": state_source,
-                                   "demo_config": asdict(cfg)} | ({"engine": engine} if engine != "pybullet" else {}))
+                                   "demo_config": asdict(cfg)} | on)
         resumed = sum(ep < episodes for ep in done)
         if resumed:
             log.info("resuming: %d of %d episodes already in %s", resumed, episodes, parts)
