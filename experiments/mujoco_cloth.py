@@ -154,13 +154,9 @@ def rule(jitter: float = 0.0, friction: float = FlexConfig.friction, episodes: i
             "task": "flatten", "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "28-d rule",
             "jitter": str(jitter), "friction": str(friction), "engine": "mujoco",
             SETTINGS_KEY: settings_record(FlexConfig(friction=friction))})
-        try:
+        with writer:
             for r in kept:
-                for tr in r.transitions:
-                    writer.add(tr)
-                writer.add(r.summary)
-        finally:
-            writer.close()
+                writer.add_episode(r.transitions, r.summary)
     _report(runs, teacher="28-d rule", jitter=jitter, friction=friction, seed=seed, kept=len(kept),
             kept_final=round(float(np.mean([r.transitions[-1].reward for r in kept])), 1) if kept else None,
             out=str(out) if out else None)

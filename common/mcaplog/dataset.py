@@ -34,6 +34,13 @@ class DatasetWriter:
         self._log.write(key, encode(msg), log_time_ns=msg.t)
         self._seq[key] += 1
 
+    def add_episode(self, transitions: list[Transition], summary: Episode | None) -> None:
+        """One episode: its transitions in order, then its summary (when it has one)."""
+        for tr in transitions:
+            self.add(tr)
+        if summary is not None:
+            self.add(summary)
+
     @property
     def transitions(self) -> int:
         return self._seq[self._keys[Transition]]

@@ -86,10 +86,7 @@ def _save_part(parts: Path, ep: int, result: DemoEpisode, run: str, seed: int) -
 
     if result.transitions or result.summary is not None:
         with DatasetWriter(parts / f"ep-{ep:06d}.mcap", run=run, source="demo", worker=f"nmpc-{seed}") as w:
-            for tr in result.transitions:
-                w.add(tr)
-            if result.summary is not None:
-                w.add(result.summary)
+            w.add_episode(result.transitions, result.summary)
     record = {"solve_seconds": result.solve_seconds, "iterations": result.iterations, "failure": result.failure,
               "final_reward": result.final_reward, "kept": result.kept}
     tmp = parts / f".ep-{ep:06d}.json.tmp"
@@ -167,13 +164,9 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
             "task": task, "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "nmpc",
             "state_source": state_source, "horizon": str(cfg.nmpc.horizon), "demo_config": json.dumps(asdict(cfg)),
             "engine": engine} | engine_record(engine))
-        try:
+        with writer:
             for result in chosen:
-                for tr in result.transitions:
-                    writer.add(tr)
-                writer.add(result.summary)
-        finally:
-            writer.close()
+                writer.add_episode(result.transitions, result.summary)
         if parts is not None:
             beyond = sum(ep >= episodes for ep in done)
             if beyond:  # a smaller --episodes than an earlier run: those episodes stay for a later one

@@ -49,9 +49,7 @@ def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = No
                 seconds += result.seconds
                 f_final.append(result.summary.f_t)
                 if writer is not None:
-                    for tr in result.transitions:
-                        writer.add(tr)
-                    writer.add(result.summary)
+                    writer.add_episode(result.transitions, result.summary)
                 bar.update(job, advance=1, last=f"reward {r:.1f}")
     finally:
         env.close()
