@@ -11,6 +11,7 @@ prints one JSON line (one core: ``taskset -c 0``, ``OMP_NUM_THREADS=1``)::
     python experiments/mujoco_cloth.py teacher --jitter 0.0 --friction 0.6
     python experiments/mujoco_cloth.py teacher --jitter 0.03 --friction 0.6
     python experiments/mujoco_cloth.py teacher --grasp any --friction 1.2
+    python experiments/mujoco_cloth.py teacher --overshoot 0.16 --delta-rule zero --endpoint force
     python experiments/mujoco_cloth.py rule --jitter 0.01
     python experiments/mujoco_cloth.py rule --seed 0 --episodes 20 --out docs/results/flatten-limits/flatten-rule-mujoco-s0.mcap
 
@@ -21,7 +22,9 @@ prints one JSON line (one core: ``taskset -c 0``, ``OMP_NUM_THREADS=1``)::
   starts, acting all t_m, δ moved by Gaussian noise of std ``--jitter`` (m). ``--grasp top`` (the
   demonstrator's own rule, `Demonstrator.graspable`) lets it choose only particles on top of the cloth
   where they lie, the ones a gripper descending there would close on; ``any`` lets it choose any
-  particle, as on PyBullet's cloth.
+  particle, as on PyBullet's cloth. ``--endpoint force`` takes p_g by the forces instead of the
+  deficit (`DemoConfig.grasp`); with ``--delta-rule zero`` that is the endpoint whose taken particle
+  carries the largest force.
 - rule: the 28-d rule of ``flatten_limits.py rule`` (δ = 0, then the same noise); ``--out`` keeps its
   good episodes as demonstrations, a source whose actions the state determines.
 
@@ -100,9 +103,11 @@ def crumple(seeds: str = "0,1,2,3,4,5,6,7", self_collision: bool = True, frictio
 
 @app.command()
 def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: str = "top", episodes: int = 10,
-            seed: int = TEST_SEED, overshoot: float | None = None, delta_rule: str = "forces") -> None:
-    """The deficit-rule NMPC on the MuJoCo cloth (acting all t_m), δ moved by noise of std ``jitter``;
-    ``overshoot`` and ``delta_rule`` replace the task's `DemoConfig` values."""
+            seed: int = TEST_SEED, overshoot: float | None = None, delta_rule: str = "forces",
+            endpoint: str = "deficit") -> None:
+    """The NMPC on the MuJoCo cloth (acting all t_m), δ moved by noise of std ``jitter``; ``overshoot``,
+    ``delta_rule`` and ``endpoint`` (`DemoConfig.grasp`: deficit or force) replace the task's
+    `DemoConfig` values."""
     from common.nmpc.demo import DemoConfig, Demonstrator
     from common.sim.rollout import run_episode
 
@@ -110,7 +115,7 @@ def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: s
         raise typer.BadParameter("--grasp is top or any")
     env = flex_env(FlexConfig(friction=friction))
     base = DemoConfig.for_task("flatten")
-    demo = Demonstrator(env, replace(base, grasp="deficit", min_force=0.0, delta_rule=delta_rule,
+    demo = Demonstrator(env, replace(base, grasp=endpoint, min_force=0.0, delta_rule=delta_rule,
                                      overshoot=base.overshoot if overshoot is None else overshoot))
     if grasp == "any":  # as if every particle could be grasped, which only PyBullet's cloth allows
         demo.graspable = lambda: None
@@ -125,7 +130,7 @@ def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: s
         runs = [run_episode(env, policy, f"mujoco-teacher-{seed + j}", seed=seed + j) for j in range(episodes)]
     finally:
         env.close()
-    _report(runs, teacher="deficit NMPC", grasp=grasp, jitter=jitter, friction=friction, seed=seed,
+    _report(runs, teacher=f"{endpoint} NMPC", grasp=grasp, jitter=jitter, friction=friction, seed=seed,
             overshoot=demo.config.overshoot, delta_rule=delta_rule)
 
 

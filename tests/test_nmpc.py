@@ -268,6 +268,16 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
         flat_mesh = cloth.grid_vertices(env.world.config.n, env.world.config.side)[:, :2]
         flat_model = flat_grid(zero.config.model.n, env.world.config.side)[:, :2]
         assert zero.last.mapped.i_max == int(np.argmin(np.linalg.norm(flat_model - flat_mesh[node], axis=1)))
+        # δ = 0 with the forces' endpoint: of the particles a gripper closing on each outline point would
+        # take, the one with the largest optimal force is moved, from its own outline point
+        forced = Demonstrator(env, replace(DemoConfig.for_task("flatten"), stop=False, delta_rule="zero"))
+        state, _ = env.reset(seed=1)
+        action = forced(env, state, 0)
+        ends = env.endpoints(state)
+        taken = forced.taken_particles(ends, forced.particles())
+        force = np.linalg.norm(forced.last.solution.u[0][taken], axis=1)
+        assert not action["delta"].any() and force[action["p_g"]] >= 0.99 * force.max()
+        assert forced.last.mapped.i_max == taken[action["p_g"]]
         with pytest.raises(ValueError, match="delta_rule must be"):
             Demonstrator(env, replace(DemoConfig.for_task("flatten"), delta_rule="nearest"))
     finally:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
-from common.nmpc.mapping import MappedAction, map_action
+from common.nmpc.mapping import TIE_TOL, MappedAction, map_action
 from common.nmpc.model import ModelParams, SpringMass, flat_grid
 from common.nmpc.problem import NMPC, NMPCConfig, Solution, SolveError
 from common.sim import cloth
@@ -73,7 +73,9 @@ class DemoConfig:
     largest force near p_g, δ = x^{i_max}_t − p_vertex), or "zero", on the endpoint itself (δ = 0): the
     particle moved is then the one a gripper there takes (on a cloth with layers, of the top one), and
     the forces choose only where it goes (p_p = p_vertex + x*_{t+1} − x_t of that particle). With "zero"
-    the grasp is what the state shows; the NMPC's δ follows layers it does not (docs/nmpc.md)."""
+    the grasp is what the state shows; the NMPC's δ follows layers it does not (docs/nmpc.md). With
+    "zero" and grasp "force", p_g is the endpoint whose taken particle carries the largest force: the
+    paper's rule among the particles a δ of zero can move."""
     stop: bool = True
     """End an episode by the rules above (settled, nothing worth a grasp, or the step cap). False: act
     until the env ends it (the task complete or t_m actions), as a policy is tested, whatever
@@ -163,6 +165,18 @@ class Demonstrator:
         nodes = self.env.world.nodes()
         return np.array([self.env.world.pick_node(nodes[i], nodes) == i for i in self.index])
 
+    def taken_particles(self, ends: np.ndarray, x_t: np.ndarray) -> np.ndarray:
+        """For each endpoint, the model particle a gripper closing there (δ = 0) moves: that of the node
+        it takes (on a cloth with layers, the top one), or the particle nearest the endpoint where no
+        node is within the gripper's reach."""
+        nodes = self.env.world.nodes()
+        out = []
+        for p in ends:
+            node = self.env.world.pick_node(p, nodes)
+            out.append(int(self._particle_of[node]) if node is not None
+                       else int(np.argmin(np.linalg.norm(x_t[:, :2] - p[:2], axis=1))))
+        return np.array(out)
+
     def reset(self) -> None:
         self.nmpc.reset()
         self.last = None
@@ -194,12 +208,16 @@ class Demonstrator:
                 log.debug("no particle within reach of the deficit endpoint; grasping by force")
         grasp_at = x_t[mapped.i_max]
         if self.config.delta_rule == "zero":
-            p_g = int(np.argmax(support_deficit(state))) if self.config.grasp == "deficit" else mapped.p_g
-            grasp_at = ends[p_g]
-            node = env.world.pick_node(grasp_at, env.world.nodes())
-            j = (int(self._particle_of[node]) if node is not None
-                 else int(np.argmin(np.linalg.norm(x_t[:, :2] - grasp_at[:2], axis=1))))
-            mapped = replace(mapped, p_g=p_g, delta=np.zeros(3), i_max=j, p_p=x_next[j] + (grasp_at - x_t[j]))
+            taken = self.taken_particles(ends, x_t)
+            if self.config.grasp == "deficit":
+                p_g = int(np.argmax(support_deficit(state)))
+            else:  # the paper's rule among the particles δ = 0 can move: the largest force (ties: lowest p_g)
+                force = np.linalg.norm(sol.u[0][taken], axis=1)
+                p_g = int(np.flatnonzero(force >= (1.0 - TIE_TOL) * force.max())[0])
+                worth = float(force[p_g])
+            grasp_at, j = ends[p_g], int(taken[p_g])
+            mapped = MappedAction(p_g=p_g, delta=np.zeros(3), p_p=x_next[j] + (grasp_at - x_t[j]), i_max=j,
+                                  candidates=taken)
         lo, hi = env.workspace
         move = mapped.p_p[:2] - grasp_at[:2]
         if self.config.overshoot > 0 and np.linalg.norm(move) > 1e-6:
