@@ -28,7 +28,7 @@ prints one JSON line (one core: ``taskset -c 0``, ``OMP_NUM_THREADS=1``)::
 - rule: the 28-d rule of ``flatten_limits.py rule`` (δ = 0, then the same noise); ``--out`` keeps its
   good episodes as demonstrations, a source whose actions the state determines.
 
-Needs the ``mujoco`` package (in the test extras). The cloth is the project's (9 × 9 nodes, 0.24 m,
+Needs the ``mujoco`` package (a dependency of the project). The cloth is the project's (9 × 9 nodes, 0.24 m,
 0.1 kg, edges of fixed length, no bending stiffness); the primitive is `ClothWorld.grasp_place`'s
 (grasp the highest node within 2.5 cm of g_t, carry on the task's arc at 0.2 m/s, release, settle).
 There is no arm: reachability is not checked.

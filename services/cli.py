@@ -239,6 +239,7 @@ def up_cmd(
                                       "Default: the compose file's router --connect (compose.worker.yaml: "
                                       "$HGCR_LEARNER_ROUTER)."),
     seed: int | None = typer.Option(None, help="Root seed of every service (default 0)."),
+    engine: str | None = typer.Option(None, help=ENGINE_HELP + " (actors and demonstration workers; default pybullet)"),
     depth: int | None = typer.Option(None, min=1, help="Hidden layers per network (default 50)."),
     width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
     test_every: int | None = typer.Option(None, min=0, help="Every N-th actor episode is a test episode."),
@@ -264,6 +265,8 @@ def up_cmd(
         raise typer.BadParameter(str(e), param_hint="--algo") from None
     if demos not in ("nmpc", "oracle"):
         raise typer.BadParameter(f"{demos!r} is not nmpc or oracle", param_hint="--demos")
+    if engine is not None:
+        _check_engine(engine)
     scales: dict[str, int] = {}
     for item in scale:
         name, sep, n = item.partition("=")
@@ -275,7 +278,7 @@ def up_cmd(
     try:
         result = up(UpConfig(task=task, mode=mode, algo=code, actors=actors, demo_workers=demo_workers,
                              demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run,
-                             listen=listen, connect=connect or None, seed=seed, depth=depth, width=width,
+                             listen=listen, connect=connect or None, seed=seed, engine=engine, depth=depth, width=width,
                              test_every=test_every,
                              compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port))
     except (FileNotFoundError, ValueError) as e:

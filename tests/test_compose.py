@@ -85,3 +85,37 @@ def test_up_ui_runs_the_dashboard_on_loopback(tmp_path):
     assert compose()["services"]["dashboard"]["environment"]["HGCR_HOST"] == "0.0.0.0"
     assert dash.env["HGCR_HOST"] == "127.0.0.1" and dash.env["HGCR_PORT"] == "9123"
     assert dash.args[-2:] == ["dashboard", "--json"]
+
+
+def test_up_engine_reaches_every_simulating_service(tmp_path, monkeypatch):
+    """`hgcr up --engine mujoco` sets HGCR_ENGINE for the actors and the NMPC workers, and each builds its
+    env on MuJoCo's cloth from that variable alone; the NMPC worker without its stopping rule acts the
+    task's t_m, and its δ rule and overshoot reach the demonstrator."""
+    pytest.importorskip("mujoco")
+    from common.sim.flex import FlexClothWorld
+    from services.actor.loop import sim_env
+    from services.actor.settings import ActorSettings
+    from services.nmpc_demo.loop import demo_config, demo_env
+    from services.nmpc_demo.settings import NMPCDemoSettings
+    from services.supervisor.up import UpConfig, plan as up_plan
+
+    procs = {p.service: p for p in up_plan(UpConfig(out=tmp_path, task="flatten", engine="mujoco"))}
+    assert procs["actor"].env["HGCR_ENGINE"] == procs["nmpc_demo"].env["HGCR_ENGINE"] == "mujoco"
+    assert "HGCR_ENGINE" not in {k for p in up_plan(UpConfig(out=tmp_path)) for k in p.env}
+    for name in ("actor", "nmpc_demo"):
+        for k, v in procs[name].env.items():
+            if k.startswith("HGCR_"):
+                monkeypatch.setenv(k, v)
+        monkeypatch.setenv("HGCR_STOP", "false")
+        monkeypatch.setenv("HGCR_DELTA_RULE", "zero")
+        monkeypatch.setenv("HGCR_OVERSHOOT", "0.16")
+        env = sim_env(ActorSettings()) if name == "actor" else demo_env(NMPCDemoSettings())
+        try:
+            assert isinstance(env.world, FlexClothWorld) and env.task == "flatten" and env.t_max == 10, name
+        finally:
+            env.close()
+    cfg = demo_config(NMPCDemoSettings())
+    assert (cfg.stop, cfg.delta_rule, cfg.overshoot) == (False, "zero", 0.16)
+    with pytest.raises(ValueError, match="engine"):
+        monkeypatch.setenv("HGCR_ENGINE", "bullet")
+        NMPCDemoSettings()

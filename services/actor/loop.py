@@ -95,6 +95,12 @@ def fetch_latest(session: zenoh.Session, run: str, holder: PolicyHolder, timeout
     return False
 
 
+def sim_env(s: ActorSettings) -> ClothEnv:
+    """The sim env of an actor: ``s.engine``'s cloth; out-of-range actions are clipped, not refused."""
+    return ClothEnv(s.task, s.mode, clip_actions=True,
+                    sim=replace(SimConfig.for_task(s.task, s.engine), self_collision=s.sim_self_collision))
+
+
 def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     """Run episodes until ``stop`` is set or ``settings.episodes`` are done; returns counters."""
     s = settings
@@ -107,8 +113,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     if s.env == "robot":
         env = RobotEnv(session, s.run, s.task, s.mode, s.robot, s.camera, s.reset, s.reset_wait)
     else:
-        env = ClothEnv(s.task, s.mode, clip_actions=True,
-                       sim=replace(SimConfig.for_task(s.task), self_collision=s.sim_self_collision))
+        env = sim_env(s)
     holder = PolicyHolder(s.task, episode_seed(s.seed, s.worker, -1))
     inbox = None
     transitions = BatchingSender(ReliableSender(session, keys.transitions(s.run, source, s.worker), window=s.window),

@@ -41,4 +41,7 @@ class ActorSettings(Settings):
                                      "first transition goes out (nothing is sent into an empty bus).")
     weights_timeout: float = Field(120.0, description="Seconds to wait for the first weights.")
     sim_self_collision: bool = False
+    engine: Literal["pybullet", "mujoco"] = Field(
+        "pybullet", description="sim env: the cloth's physics; mujoco: a cloth whose layers collide, for "
+        "flattening (docs/sim.md). Demonstrations must come from the same engine.")
 

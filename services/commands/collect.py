@@ -140,7 +140,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
         return f"reward {result.final_reward:.1f} in {len(result.transitions)} steps" + \
             ("" if result.kept else " (below r_ts)")
 
-    env = ClothEnv(task, "simple", max_actions=max_steps, state_source=state_source,
+    env = ClothEnv(task, "simple", max_actions=max_steps if stop else None, state_source=state_source,
                    sim=SimConfig.for_task(task, engine))
     try:
         demo = Demonstrator(env, cfg)

@@ -22,6 +22,7 @@ from common.bus.liveliness import PresenceWatcher, await_workers, declare_presen
 from common.bus.pubsub import BatchingSender, ReliableSender
 from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
 from common.sim.env import ClothEnv
+from common.sim.world import SimConfig
 from common.workers import episode_seed
 from services.nmpc_demo.settings import NMPCDemoSettings
 
@@ -33,7 +34,15 @@ SOURCE = "demo"
 def demo_config(s: NMPCDemoSettings) -> DemoConfig:
     base = DemoConfig.for_task(s.task)
     return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon, flatten_target=s.flatten_target),
-                   max_steps=s.max_steps, r_ts=s.r_ts, grasp=s.grasp)
+                   max_steps=s.max_steps, r_ts=s.r_ts, grasp=s.grasp, delta_rule=s.delta_rule, stop=s.stop,
+                   overshoot=base.overshoot if s.overshoot is None else s.overshoot)
+
+
+def demo_env(s: NMPCDemoSettings) -> ClothEnv:
+    """The worker's env: ``s.engine``'s cloth; episodes end at --max-steps under the stopping rule and
+    at the task's t_m without it."""
+    return ClothEnv(s.task, "simple", max_actions=s.max_steps if s.stop else None,
+                    sim=SimConfig.for_task(s.task, s.engine))
 
 
 def _metric_values(counts: dict[str, Any], failures: Counter[str]) -> dict[str, float]:
@@ -49,7 +58,7 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
     watcher = PresenceWatcher(session, s.run)
     config = ConfigAnnouncement(session, s.run, SOURCE, s.worker,
                                 s.model_dump(mode="json") | {"demo_config": asdict(demo_config(s))})
-    env = ClothEnv(s.task, "simple", max_actions=s.max_steps)
+    env = demo_env(s)
     transitions = BatchingSender(ReliableSender(session, keys.transitions(s.run, SOURCE, s.worker), window=s.window),
                                  max_n=s.batch, max_delay=s.batch_delay)
     episodes = ReliableSender(session, keys.episodes(s.run, SOURCE, s.worker))

@@ -28,6 +28,16 @@ class NMPCDemoSettings(Settings):
     grasp: Literal["force", "deficit"] = Field(
         "force", description="Which endpoint is grasped: the one whose particles carry the largest optimal force "
         "(the paper's mapping), or for flattening the octagon point furthest inside the flat square's reach.")
+    delta_rule: Literal["forces", "zero"] = Field(
+        "forces", description="Where the gripper closes: forces (the paper's mapping: on the particle with the "
+        "largest force near p_g) or zero (on the endpoint itself, δ = 0; docs/nmpc.md, \"δ rule\").")
+    overshoot: float | None = Field(None, ge=0.0, le=0.3, description="How far (m) p_p is carried beyond the "
+                                    "predicted place, along the move (default: the task's).")
+    stop: bool = Field(True, description="End an episode by the NMPC's stopping rule (settled, nothing worth "
+                       "a grasp, or --max-steps); false: act until the env ends it (done or t_m actions).")
+    engine: Literal["pybullet", "mujoco"] = Field(
+        "pybullet", description="The cloth's physics; mujoco: a cloth whose layers collide, for flattening "
+        "(docs/sim.md). The actors must simulate the same one.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
     batch: int = Field(64, ge=1, le=4096, description="Most transitions in one message: a batch goes out at an "

@@ -54,6 +54,9 @@ class UpConfig:
     """Other routers the embedded one links to (a worker host's link to the learner's); None: the
     compose file's router ``--connect`` (compose.worker.yaml's ``HGCR_LEARNER_ROUTER``), none for compose.yaml."""
     seed: int | None = None
+    engine: str | None = None
+    """The cloth's physics of every simulating service (actors, demonstration workers); None: the
+    compose file's (PyBullet)."""
     depth: int | None = None
     width: int | None = None
     test_every: int | None = None
@@ -79,7 +82,7 @@ def plan(c: UpConfig) -> list[Proc]:
     demo_service = "nmpc_demo" if c.demos == "nmpc" else "oracle_demo"
     compose = topology.load(c.compose)
     env: dict[str, dict[str, str]] = {"*": {}, "learner": {}, "actor": {}, demo_service: {}}
-    for name, value in (("HGCR_TASK", c.task), ("HGCR_MODE", c.mode), ("HGCR_SEED", c.seed)):
+    for name, value in (("HGCR_TASK", c.task), ("HGCR_MODE", c.mode), ("HGCR_SEED", c.seed), ("HGCR_ENGINE", c.engine)):
         if value is not None:
             env["*"][name] = str(value)
     for name, value in (("HGCR_ALGO", c.algo), ("HGCR_DEPTH", c.depth), ("HGCR_WIDTH", c.width)):
