@@ -10,6 +10,7 @@ x-env: &env
   HGCR_RUN: ${HGCR_RUN:-compose}
   HGCR_TASK: ${HGCR_TASK:-diagonal-fold}
   HGCR_MODE: ${HGCR_MODE:-simple}
+  HGCR_ENGINE: ${HGCR_ENGINE:-pybullet}   # the cloth's physics of actors and NMPC workers: pybullet or mujoco
   RUST_LOG: warn
   OMP_NUM_THREADS: "1"
   MKL_NUM_THREADS: "1"

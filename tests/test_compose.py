@@ -101,7 +101,7 @@ def test_up_engine_reaches_every_simulating_service(tmp_path, monkeypatch):
 
     procs = {p.service: p for p in up_plan(UpConfig(out=tmp_path, task="flatten", engine="mujoco"))}
     assert procs["actor"].env["HGCR_ENGINE"] == procs["nmpc_demo"].env["HGCR_ENGINE"] == "mujoco"
-    assert "HGCR_ENGINE" not in {k for p in up_plan(UpConfig(out=tmp_path)) for k in p.env}
+    assert {p.env["HGCR_ENGINE"] for p in up_plan(UpConfig(out=tmp_path))} == {"pybullet"}  # compose.yaml's
     for name in ("actor", "nmpc_demo"):
         for k, v in procs[name].env.items():
             if k.startswith("HGCR_"):
