@@ -73,6 +73,18 @@ def test_train_errors_name_the_problem(demos, tmp_path):
     old = REPO / "docs/results/flatten-limits/flatten-rule-mujoco-s0.mcap"
     settings = refused("train", "--demos", str(old), "--task", "flatten", "--engine", "mujoco", "--demo-episodes", "2")
     assert "other settings: friction 1.2 (now 0.6)" in settings
+    # … and one recorded with another MuJoCo version, which crumples the same seeds to other cloths
+    from common.mcaplog.dataset import DatasetWriter, dataset_metadata, read_transitions
+    from common.sim.flex import VERSION_KEY
+
+    now = REPO / "docs/results/flatten-limits/flatten-nmpc-mujoco06-zeroforce-s0.mcap"
+    other = tmp_path / "other-version.mcap"
+    with DatasetWriter(other, run="r", source="demo", worker="w",
+                       metadata=dataset_metadata(now) | {VERSION_KEY: "3.3.7"}) as w:
+        for _, tr in read_transitions(now):
+            w.add(tr)
+    version = refused("train", "--demos", str(other), "--task", "flatten", "--engine", "mujoco", "--demo-episodes", "2")
+    assert "recorded with MuJoCo 3.3.7 and this is 4.0.0" in version and "mujoco==3.3.7" in version
 
 
 def test_training_data_may_come_from_several_files(demos):

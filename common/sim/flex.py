@@ -46,6 +46,24 @@ BEFORE_RECORDED = {"friction": 1.2}
 """What datasets recorded before `SETTINGS_KEY` existed ran with, where it differs from today's defaults."""
 
 
+VERSION_KEY = "mujoco"
+"""The dataset metadata field holding the MuJoCo version a dataset was recorded with: versions differ
+in the cloth they simulate (4.2.0 crumples the same start seeds to other cloths than 4.0.0)."""
+BEFORE_VERSION = "4.0.0"
+"""What datasets recorded before `VERSION_KEY` existed ran on."""
+
+
+def engine_version() -> str:
+    """The installed MuJoCo's version."""
+    import mujoco
+
+    return mujoco.__version__
+
+
+def recorded_version(metadata: dict[str, str]) -> str:
+    return metadata.get(VERSION_KEY, BEFORE_VERSION)
+
+
 def settings_record(flex: FlexConfig | None = None) -> str:
     """The engine's settings as a dataset records them (JSON)."""
     return json.dumps(asdict(flex or FlexConfig()), sort_keys=True)

@@ -462,12 +462,12 @@ def arc_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
 
 def engine_record(engine: str) -> dict[str, str]:
     """What a dataset's metadata records of the engine's own settings beyond its name: MuJoCo's
-    `FlexConfig` (PyBullet's cloth is `SimConfig`'s, whose defaults datasets have always had)."""
+    `FlexConfig` and version (PyBullet's cloth is `SimConfig`'s, whose defaults datasets have always had)."""
     if engine != "mujoco":
         return {}
-    from common.sim.flex import SETTINGS_KEY, settings_record
+    from common.sim.flex import SETTINGS_KEY, VERSION_KEY, engine_version, settings_record
 
-    return {SETTINGS_KEY: settings_record()}
+    return {SETTINGS_KEY: settings_record(), VERSION_KEY: engine_version()}
 
 
 def make_world(config: SimConfig) -> "ClothWorld | FlexClothWorld":

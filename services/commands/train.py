@@ -115,12 +115,16 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
             raise ValueError(f"{path} was recorded on the {made_on} cloth and this run simulates the {engine} "
                              f"one: pass --engine {made_on}, or demonstrations of that engine")
         if engine == "mujoco":
-            from common.sim.flex import FlexConfig, recorded_settings
+            from common.sim.flex import FlexConfig, engine_version, recorded_settings, recorded_version
 
             then, now = asdict(recorded_settings(meta)), asdict(FlexConfig())
             if then != now:
                 diff = ", ".join(f"{k} {then[k]} (now {now[k]})" for k in now if then[k] != now[k])
                 raise ValueError(f"{path} was recorded on a MuJoCo cloth with other settings: {diff}")
+            if recorded_version(meta) != engine_version():
+                raise ValueError(f"{path} was recorded with MuJoCo {recorded_version(meta)} and this is "
+                                 f"{engine_version()}, whose cloth differs from the same start: install "
+                                 f"mujoco=={recorded_version(meta)}")
     earlier = [out / name for name in RUN_FILES if (out / name).exists()]
     if earlier and not overwrite:
         raise ValueError(f"{out} already holds a training run ({', '.join(p.name for p in earlier)}): "
