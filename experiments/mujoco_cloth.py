@@ -45,8 +45,8 @@ import numpy as np
 import typer
 
 from common.sim.env import DELTA_MAX, ClothEnv
-from common.sim.flex import SETTINGS_KEY, VERSION_KEY, FlexClothWorld, FlexConfig, engine_version, settings_record
-from common.sim.world import SimConfig
+from common.sim.flex import FlexClothWorld, FlexConfig
+from common.sim.world import SimConfig, engine_record
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 TEST_SEED = 1_000_000
@@ -157,8 +157,8 @@ def rule(jitter: float = 0.0, friction: float = FlexConfig.friction, episodes: i
     if out is not None:
         writer = DatasetWriter(out, run="rule", source="demo", worker=f"rule-{seed}", metadata={
             "task": "flatten", "mode": "simple", "seed": str(seed), "episodes": str(episodes), "policy": "28-d rule",
-            "jitter": str(jitter), "friction": str(friction), "engine": "mujoco",
-            SETTINGS_KEY: settings_record(FlexConfig(friction=friction)), VERSION_KEY: engine_version()})
+            "jitter": str(jitter), "friction": str(friction), "engine": "mujoco"}
+            | engine_record("mujoco", FlexConfig(friction=friction)))
         with writer:
             for r in kept:
                 writer.add_episode(r.transitions, r.summary)

@@ -31,7 +31,7 @@ from common.sim import cloth, ur5e
 from common.tasks import CLOTH_SIDE_M, TABLE_CENTRE, TABLE_HALF
 
 if TYPE_CHECKING:
-    from common.sim.flex import FlexClothWorld
+    from common.sim.flex import FlexClothWorld, FlexConfig
 
 log = logging.getLogger(__name__)
 
@@ -460,14 +460,15 @@ def arc_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
     return path
 
 
-def engine_record(engine: str) -> dict[str, str]:
+def engine_record(engine: str, flex: "FlexConfig | None" = None) -> dict[str, str]:
     """What a dataset's metadata records of the engine's own settings beyond its name: MuJoCo's
-    `FlexConfig` and version (PyBullet's cloth is `SimConfig`'s, whose defaults datasets have always had)."""
+    `FlexConfig` (``flex``, default today's) and version (PyBullet's cloth is `SimConfig`'s, whose
+    defaults datasets have always had)."""
     if engine != "mujoco":
         return {}
     from common.sim.flex import SETTINGS_KEY, VERSION_KEY, engine_version, settings_record
 
-    return {SETTINGS_KEY: settings_record(), VERSION_KEY: engine_version()}
+    return {SETTINGS_KEY: settings_record(flex), VERSION_KEY: engine_version()}
 
 
 def make_world(config: SimConfig) -> "ClothWorld | FlexClothWorld":
