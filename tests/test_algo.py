@@ -13,6 +13,7 @@ import torch
 
 from common.algo import metrics
 from common.algo.adder import Item, NStepAdder, Step
+from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRConfig, HGCRDDPG, bc_filter, bc_loss, q_diff, td_target
 from common.tasks import ActionScale
 from common.algo.htsk import HTSK, GraspSelector
@@ -163,6 +164,26 @@ def test_priorities_shape_sampling():
         buf.add(_item(i))
     buf.update_priorities(np.arange(1, 9), np.array([0, 0, 0, 0, 0, 0, 0, 1.0]))
     assert set(buf.sample(32).state[:, 0].astype(int)) == {7}
+
+
+def test_the_demonstration_bonus_sets_d_demos_share_of_the_batches():
+    """`demo_bonus` (reward units) reaches the buffer scaled as the TD errors are, and a larger one keeps
+    more of every batch on D_demo once agent data outnumber the demonstrations."""
+    def share(bonus: float) -> float:
+        agent = HGCRDDPG(1, 3, 4, SCALE, HGCRConfig(depth=1, width=8, demo_bonus=bonus), seed=0)
+        buf = Algorithm1(agent, t_n=1).buffer
+        assert buf.demo_bonus == pytest.approx(bonus * agent.cfg.reward_scale)
+        for i in range(10):
+            buf.add(_item(1000 + i, demo=True))
+        for i in range(90):
+            buf.add(_item(i))
+        batch = buf.sample(1000)
+        buf.update_priorities(batch.index, np.full(1000, 0.1))  # every item's |TD error| alike
+        return float(np.mean([buf.sample(256).demo.mean() for _ in range(20)]))
+
+    none, default, large = share(0.0), share(100.0), share(1000.0)
+    assert none == pytest.approx(0.1, abs=0.03)  # no bonus: D_demo's share of the items
+    assert none < default < large and large > 0.5
 
 
 # --- HTSK ------------------------------------------------------------------------------------------
@@ -510,7 +531,6 @@ def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
     one buffer insert): buffers, sum trees, D_grasp, counters and open n-step windows end up exactly as
     with `add` per step — with episodes interleaved, steps missing (gaps), more open episodes than the
     adder keeps, demonstrations overflowing a small D_demo, and an agent ring that wraps."""
-    from common.algo.core import Algorithm1
 
     rng = np.random.default_rng(3)
     steps, streams = [], []
@@ -559,7 +579,6 @@ def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
 def test_behind_counts_what_the_agents_transitions_ask_for_not_the_head_start():
     """`behind` (the learner's metric and hgcr up's summary): t_n updates per agent transition not yet
     done; a pre-training head start still to run is a budget, not a debt."""
-    from common.algo.core import Algorithm1
 
     agent = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8), seed=0)
     core = Algorithm1(agent, t_n=10, head_start=100)

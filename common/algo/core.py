@@ -101,7 +101,9 @@ class Algorithm1:
                  min_demos: int = 1, min_size: int = 1, buffer: PrioritizedReplay | None = None,
                  seed: int = 0) -> None:
         self.agent = agent
-        self.buffer = buffer if buffer is not None else PrioritizedReplay(agent.state_dim, seed=seed)  # (an empty one is falsy)
+        if buffer is None:  # (an empty one is falsy)
+            buffer = PrioritizedReplay(agent.state_dim, demo_bonus=agent.cfg.demo_bonus * agent.cfg.reward_scale, seed=seed)
+        self.buffer = buffer
         self.adder = NStepAdder(agent.cfg.n_step, agent.cfg.gamma)
         self.t_n, self.head_start, self.pretrain_updates = float(t_n), int(head_start), int(pretrain_updates)
         self.min_demos, self.min_size = int(min_demos), int(min_size)

@@ -87,6 +87,11 @@ class HGCRConfig(BaseModel):
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
     """The 100 of Q_diff, in reward units."""
+    demo_bonus: float = 100.0
+    """ε_D of prioritised replay: what a demonstration's priority gets on top of its |TD error|, in
+    reward units (scaled by ``reward_scale`` in the buffer, where the TD errors are scaled). It sets
+    D_demo's share of the batches once interaction data outnumber the demonstrations; the paper gives
+    no value (docs/training.md has the share measured)."""
     reward_scale: float = 0.01
     """s: the critics learn Q × s (rewards and the Q_diff margin scaled alike) to keep the networks'
     outputs near 1; the loss weights compensate, so the λ's keep the paper's meaning."""
