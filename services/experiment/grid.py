@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from common.algo.variants import variant
 from common.tasks import MODES, TASKS
 
-LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base"}
+LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0}
 """Hyperparameters added after grids were run, at the value that does what the code did before they
 existed: left out of the protocol key at that value, so a folder run before them still resumes (a new
 option with its old behaviour as the default does not make earlier results incomparable)."""
