@@ -504,6 +504,9 @@ def nmpc_collect(
     delta_rule: str | None = typer.Option(None, help="Where the gripper closes: forces (the paper's mapping: on the "
                                           "particle with the largest force near the endpoint) or zero (on the "
                                           "endpoint itself, δ = 0; the forces choose where it goes) (default: forces)."),
+    deficit_choices: int = typer.Option(1, min=1, max=8, help="With --grasp deficit --delta-rule zero: the forces "
+                                        "choose p_g among this many octagon points of largest deficit (1: the "
+                                        "deficit's own point)."),
     stop: bool = typer.Option(True, "--stop/--no-stop", help="End episodes by Algorithm 2's stopping rule "
                               "(settled, or nothing worth a grasp, or --max-steps); --no-stop acts until the env "
                               "ends the episode (the task complete or t_m actions), as a policy is tested."),
@@ -531,7 +534,7 @@ def nmpc_collect(
         result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                                    flatten_target=flatten_target, held=held, overshoot=overshoot,
                                    state_source=state_source, grasp=grasp, engine=engine, stop=stop,
-                                   delta_rule=delta_rule)
+                                   delta_rule=delta_rule, deficit_choices=deficit_choices)
     except ValueError as e:
         error(str(e))
         raise typer.Exit(2) from None

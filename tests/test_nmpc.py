@@ -278,6 +278,19 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
         force = np.linalg.norm(forced.last.solution.u[0][taken], axis=1)
         assert not action["delta"].any() and force[action["p_g"]] >= 0.99 * force.max()
         assert forced.last.mapped.i_max == taken[action["p_g"]]
+        # between the two: the forces choose among the three points of largest deficit
+        three = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", stop=False,
+                                          delta_rule="zero", deficit_choices=3))
+        state, _ = env.reset(seed=1)
+        action = three(env, state, 0)
+        top3 = np.argsort(-support_deficit(state))[:3]
+        assert action["p_g"] in top3 and not action["delta"].any()
+        taken = three.taken_particles(env.endpoints(state), three.particles())
+        force = np.linalg.norm(three.last.solution.u[0][taken], axis=1)
+        assert force[action["p_g"]] >= 0.99 * force[top3].max() and three.last.mapped.i_max == taken[action["p_g"]]
+        assert int(np.argmax(force)) not in top3  # (on this start the restriction changes the choice)
+        with pytest.raises(ValueError, match="deficit_choices > 1"):
+            Demonstrator(env, replace(DemoConfig.for_task("flatten"), deficit_choices=3))
         with pytest.raises(ValueError, match="delta_rule must be"):
             Demonstrator(env, replace(DemoConfig.for_task("flatten"), delta_rule="nearest"))
     finally:

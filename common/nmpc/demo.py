@@ -76,6 +76,11 @@ class DemoConfig:
     the grasp is what the state shows; the NMPC's δ follows layers it does not (docs/nmpc.md). With
     "zero" and grasp "force", p_g is the endpoint whose taken particle carries the largest force: the
     paper's rule among the particles a δ of zero can move."""
+    deficit_choices: int = 1
+    """With grasp "deficit" and delta_rule "zero": p_g is the endpoint whose taken particle carries the
+    largest force among this many octagon points of largest support deficit. 1 is the deficit's own
+    point; 8 is grasp "force". Between the two, the state narrows the choice and the forces make it
+    (docs/nmpc.md, "Grasp rule")."""
     stop: bool = True
     """End an episode by the rules above (settled, nothing worth a grasp, or the step cap). False: act
     until the env ends it (the task complete or t_m actions), as a policy is tested, whatever
@@ -146,6 +151,11 @@ class Demonstrator:
             raise ValueError(f"grasp must be 'force' or 'deficit', not {config.grasp!r}")
         if config.delta_rule not in DELTA_RULES:
             raise ValueError(f"delta_rule must be 'forces' or 'zero', not {config.delta_rule!r}")
+        if not 1 <= config.deficit_choices <= 8:
+            raise ValueError(f"deficit_choices must be 1–8 (of the octagon's points), not {config.deficit_choices}")
+        if config.deficit_choices > 1 and (config.grasp != "deficit" or config.delta_rule != "zero"):
+            raise ValueError("deficit_choices > 1 chooses among the taken particles of δ = 0: it needs grasp "
+                             f"'deficit' and delta_rule 'zero', not {config.grasp!r} and {config.delta_rule!r}")
         if config.grasp == "deficit" and env.task != "flatten":
             raise ValueError(f"grasp 'deficit' is a rule on the flattening octagon; {env.task} has corners")
         self._still = still_half(env.task, n)
@@ -209,12 +219,16 @@ class Demonstrator:
         grasp_at = x_t[mapped.i_max]
         if self.config.delta_rule == "zero":
             taken = self.taken_particles(ends, x_t)
-            if self.config.grasp == "deficit":
-                p_g = int(np.argmax(support_deficit(state)))
-            else:  # the paper's rule among the particles δ = 0 can move: the largest force (ties: lowest p_g)
-                force = np.linalg.norm(sol.u[0][taken], axis=1)
-                p_g = int(np.flatnonzero(force >= (1.0 - TIE_TOL) * force.max())[0])
-                worth = float(force[p_g])
+            if self.config.grasp == "deficit":  # the points of largest deficit, the largest first
+                choices = np.argsort(-support_deficit(state), kind="stable")[: self.config.deficit_choices]
+            else:
+                choices = np.arange(len(ends))
+            # the paper's rule among the particles δ = 0 can move: the largest force (ties: the first choice)
+            force = np.linalg.norm(sol.u[0][taken[choices]], axis=1)
+            k = int(np.flatnonzero(force >= (1.0 - TIE_TOL) * force.max())[0])
+            p_g = int(choices[k])
+            if self.config.grasp == "force":
+                worth = float(force[k])
             grasp_at, j = ends[p_g], int(taken[p_g])
             mapped = MappedAction(p_g=p_g, delta=np.zeros(3), p_p=x_next[j] + (grasp_at - x_t[j]), i_max=j,
                                   candidates=taken)
