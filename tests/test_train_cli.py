@@ -43,6 +43,9 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert image is not None and image.shape[0] > 100
     ckpt = torch.load(result["checkpoint"], weights_only=False)
     assert ckpt["agent"]["variant"] == 1 and ckpt["round"] == 2
+    best = torch.load(result["best_checkpoint"], weights_only=False)  # the first test of the highest mean
+    assert best["round"] == result["best_round"] == result["test_rounds"][int(np.argmax(result["test_rewards"]))]
+    assert [t["round"] for t in best["tests"]][-1] == best["round"]
     assert json.loads((tmp_path / "result.json").read_text())["test_rewards"] == result["test_rewards"]
 
     # the same folder again: refused, and the finished run's files are left as they were

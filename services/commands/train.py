@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections import OrderedDict
 from dataclasses import asdict
@@ -92,8 +93,10 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
     plt.close(fig)
 
 
-RUN_FILES = ("result.json", "checkpoint.pt", "curve.png")
-"""What a training run writes into its folder (result.json last, once it has finished)."""
+RUN_FILES = ("result.json", "checkpoint.pt", "best.pt", "curve.png")
+"""What a training run writes into its folder (result.json last, once it has finished): the last
+test's checkpoint, and the best test's (the first of the highest mean test reward), which is the one
+to drive a robot with where the test reward moves from one epoch to the next."""
 
 
 def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
@@ -152,6 +155,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     def on_test(result: TestResult, lg: TrainLog) -> None:
         torch.save({"agent": agent.state_dict(), "task": task, "mode": mode, "tests": [asdict(t) for t in lg.tests],
                     "round": result.round}, out / "checkpoint.pt")
+        if all(result.mean > t.mean for t in lg.tests[:-1]):
+            shutil.copyfile(out / "checkpoint.pt", out / "best.pt")
         bar.console.log(f"test after {result.round:4d} rounds: {result.mean:7.2f}")
 
     with bar:
@@ -179,7 +184,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
         "losses": [t.losses for t in lg.tests],
-        "config": config.model_dump(), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"), "curve_png": str(png),
+        "config": config.model_dump(), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"),
+        "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }
     tmp = out / "result.json.tmp"  # written last and whole: its presence means the run finished
     tmp.write_text(json.dumps(result, indent=1))
