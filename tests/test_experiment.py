@@ -145,6 +145,41 @@ def test_pipeline_cells_run_hgcr_up_on_the_whole_dataset(tmp_path):
         Grid.model_validate(spec | {"pipeline": [spec["pipeline"][0] | {"demo_episodes": 1}]})
 
 
+def test_an_engine_is_an_axis_of_the_grid(tmp_path):
+    """`engines` makes the same cells on MuJoCo's cloth: their own folders, datasets (made with the
+    grid's NMPC options for that engine) and experiments; a grid without engines keeps its ids."""
+    from services.experiment.report import CellResult
+    from services.experiment.runner import cell_command, dataset_command, dataset_path
+
+    options = {"flatten@mujoco": {"delta_rule": "zero", "grasp": "deficit", "deficit_choices": 3, "overshoot": 0.16,
+                                  "stop": False}}
+    spec = {"blocks": [{"algos": [1], "tasks": ["flatten"], "engines": ["pybullet", "mujoco"], "seeds": [0]}],
+            "demos": {"nmpc": options}}
+    grid = Grid.model_validate(spec)
+    plain, mujoco = grid.cells()
+    assert plain.id == "flatten-simple-nmpc20-a1-s0" and mujoco.id == plain.id + "-mujoco"
+    assert plain.experiment == "flatten/simple/nmpc-20" and mujoco.experiment == "flatten@mujoco/simple/nmpc-20"
+    assert set(grid.datasets()) == {("flatten", "nmpc", "pybullet"), ("flatten", "nmpc", "mujoco")}
+    assert dataset_path(tmp_path, *mujoco.dataset).name == "flatten-nmpc-mujoco.mcap"
+    assert dataset_path(tmp_path, *plain.dataset).name == "flatten-nmpc.mcap"
+    cmd = dataset_command(grid, "flatten", "nmpc", 20, tmp_path / "d.mcap", "mujoco")
+    assert cmd[cmd.index("--engine") + 1] == "mujoco" and "--no-stop" in cmd
+    assert cmd[cmd.index("--deficit-choices") + 1] == "3" and cmd[cmd.index("--overshoot") + 1] == "0.16"
+    plain_cmd = dataset_command(grid, "flatten", "nmpc", 20, tmp_path / "d.mcap", "pybullet")
+    assert "--deficit-choices" not in plain_cmd  # the options were for MuJoCo's dataset only
+    train = cell_command(grid, mujoco, tmp_path / "d.mcap", tmp_path / "c")
+    assert train[train.index("--engine") + 1] == "mujoco"
+    result = CellResult(1, "flatten", "simple", "nmpc", 20, 0, np.zeros((1, 1)), [0], 0.0, 1.0, engine="mujoco")
+    assert result.experiment == mujoco.experiment and result.id == mujoco.id  # the report groups them alike
+    # the options are part of the protocol (they change the datasets); none: the key of before
+    assert grid.protocol_key() != Grid.model_validate({"blocks": spec["blocks"]}).protocol_key()
+    for bad, words in (({"blocks": [{"engines": ["bullet"]}]}, "unknown engine"),
+                       ({"blocks": [{"engines": ["mujoco"], "sources": ["oracle"]}]}, "need NMPC"),
+                       ({"blocks": [{}], "demos": {"nmpc": {"flatten@ode": {}}}}, "<task>@<engine>")):
+        with pytest.raises(ValueError, match=words):
+            Grid.model_validate(bad)
+
+
 def _experiment(name: str):
     """A script of experiments/ as a module (registered, as its dataclasses need)."""
     import importlib.util

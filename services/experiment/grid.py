@@ -13,12 +13,13 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from common.algo.variants import variant
+from common.sim.world import ENGINES
 from common.tasks import MODES, TASKS
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0}
@@ -28,6 +29,15 @@ option with its old behaviour as the default does not make earlier results incom
 
 SOURCES = ("nmpc", "oracle", "person")
 """Demonstration sources: NMPC (Algorithm 2), the scripted oracle, and the person-like source."""
+
+DEFAULT_ENGINE = "pybullet"
+"""The cloth's physics of a cell that names none (every grid run before engines were a grid axis)."""
+
+
+def task_label(task: str, engine: str) -> str:
+    """A task as the report's tables name it: the task, and the engine where it is not the default
+    (another physics is another experiment)."""
+    return task if engine == DEFAULT_ENGINE else f"{task}@{engine}"
 
 
 class Protocol(BaseModel):
@@ -77,17 +87,20 @@ class Block(BaseModel):
     demo_episodes: list[int] = Field(default_factory=lambda: [20])
     sources: list[str] = Field(default_factory=lambda: ["nmpc"])
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2])
+    engines: list[str] = Field(default_factory=lambda: [DEFAULT_ENGINE])
+    """The cloth's physics (`hgcr train --engine`): pybullet, or mujoco, whose layers collide."""
 
     @field_validator("algos")
     @classmethod
     def _algos(cls, v: list[int | str]) -> list[int]:
         return [variant(a).code for a in v]
 
-    @field_validator("tasks", "modes", "sources")
+    @field_validator("tasks", "modes", "sources", "engines")
     @classmethod
     def _known(cls, v: list[str], info) -> list[str]:
         allowed, what = {"tasks": (sorted(TASKS), "task"), "modes": (list(MODES), "mode"),
-                         "sources": (list(SOURCES), "demonstration source")}[info.field_name]
+                         "sources": (list(SOURCES), "demonstration source"),
+                         "engines": (list(ENGINES), "engine")}[info.field_name]
         for x in v:
             if x not in allowed:
                 raise ValueError(f"unknown {what} {x!r}; expected one of {allowed}")
@@ -101,8 +114,38 @@ class Block(BaseModel):
         return v
 
 
+    def model_post_init(self, _context: Any) -> None:
+        if any(e != DEFAULT_ENGINE for e in self.engines) and set(self.sources) - {"nmpc"}:
+            raise ValueError(f"engine(s) {[e for e in self.engines if e != DEFAULT_ENGINE]} need NMPC "
+                             f"demonstrations: the {sorted(set(self.sources) - {'nmpc'})} source(s) script "
+                             "PyBullet's cloth only")
+
+
+class NMPCOptions(BaseModel):
+    """`hgcr nmpc collect` options for one task's dataset (unset: the task's `DemoConfig`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    grasp: Literal["force", "deficit"] | None = None
+    delta_rule: Literal["forces", "zero"] | None = None
+    deficit_choices: int | None = Field(None, ge=1, le=8)
+    overshoot: float | None = Field(None, ge=0.0, le=0.3)
+    stop: bool | None = None
+    """False: act until the env ends an episode (``--no-stop``)."""
+
+    def args(self) -> list[str]:
+        out: list[str] = []
+        for name in ("grasp", "delta_rule", "deficit_choices", "overshoot"):
+            value = getattr(self, name)
+            if value is not None:
+                out += [f"--{name.replace('_', '-')}", f"{value:g}" if isinstance(value, float) else str(value)]
+        if self.stop is not None:
+            out.append("--stop" if self.stop else "--no-stop")
+        return out
+
+
 class DemoSettings(BaseModel):
-    """How the grid's demonstration datasets are made (one per task and source, in DIR/demos/)."""
+    """How the grid's demonstration datasets are made (one per task, source and engine, in DIR/demos/)."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
@@ -113,8 +156,26 @@ class DemoSettings(BaseModel):
     """NMPC episodes tried per episode needed, by task (it keeps those above r_ts, the best N of them;
     docs/nmpc.md: 100 %, 95 % and 55 % kept)."""
 
+    nmpc: dict[str, NMPCOptions] = Field(default_factory=dict)
+    """NMPC options by task, or by ``<task>@<engine>`` for one engine's dataset (which wins over the
+    task's): e.g. ``flatten@mujoco: {delta_rule: zero, grasp: deficit, deficit_choices: 3,
+    overshoot: 0.16, stop: false}`` (docs/nmpc.md)."""
+
+    @field_validator("nmpc")
+    @classmethod
+    def _nmpc_keys(cls, v: dict[str, NMPCOptions]) -> dict[str, NMPCOptions]:
+        for key in v:
+            task, _, engine = key.partition("@")
+            if task not in TASKS or (engine and engine not in ENGINES):
+                raise ValueError(f"demos.nmpc names {key!r}; expected a task of {sorted(TASKS)}, or "
+                                 f"<task>@<engine> with an engine of {list(ENGINES)}")
+        return v
+
     def attempts(self, task: str) -> float:
         return max(float(self.nmpc_attempts.get(task, 2.0)), 1.0)
+
+    def nmpc_options(self, task: str, engine: str) -> NMPCOptions:
+        return self.nmpc.get(f"{task}@{engine}") or self.nmpc.get(task) or NMPCOptions()
 
 
 class PipelineCell(BaseModel):
@@ -132,6 +193,7 @@ class PipelineCell(BaseModel):
     seed: int = 0
     duration_s: float = Field(900.0, gt=0)
     actors: int = Field(2, ge=1)
+    engine: str = DEFAULT_ENGINE
 
     @field_validator("algo", mode="before")
     @classmethod
@@ -139,11 +201,16 @@ class PipelineCell(BaseModel):
         return variant(v).code
 
     def model_post_init(self, _context: Any) -> None:
-        Block(algos=[self.algo], tasks=[self.task], modes=[self.mode], sources=[self.source])  # names checked
+        Block(algos=[self.algo], tasks=[self.task], modes=[self.mode], sources=[self.source],
+              engines=[self.engine])  # names checked
 
     def cell(self) -> "Cell":
         """The reference trainer's cell this one is compared with."""
-        return Cell(self.algo, self.task, self.mode, self.demo_episodes, self.source, self.seed)
+        return Cell(self.algo, self.task, self.mode, self.demo_episodes, self.source, self.seed, self.engine)
+
+    @property
+    def dataset(self) -> tuple[str, str, str]:
+        return self.cell().dataset
 
     @property
     def id(self) -> str:
@@ -185,24 +252,25 @@ class Grid(BaseModel):
                         for source in b.sources:
                             for algo in b.algos:
                                 for seed in b.seeds:
-                                    c = Cell(algo, task, mode, n, source, seed)
-                                    seen.setdefault(c.id, c)
+                                    for engine in b.engines:
+                                        c = Cell(algo, task, mode, n, source, seed, engine)
+                                        seen.setdefault(c.id, c)
         return list(seen.values())
 
-    def datasets(self) -> dict[tuple[str, str], int]:
-        """(task, source) → how many demonstration episodes the largest cell needs."""
-        out: dict[tuple[str, str], int] = {}
+    def datasets(self) -> dict[tuple[str, str, str], int]:
+        """(task, source, engine) → how many demonstration episodes the largest cell needs."""
+        out: dict[tuple[str, str, str], int] = {}
         for c in self.cells() + [p.cell() for p in self.pipeline]:
-            out[(c.task, c.source)] = max(out.get((c.task, c.source), 0), c.demo_episodes)
+            out[c.dataset] = max(out.get(c.dataset, 0), c.demo_episodes)
         return out
 
     def model_post_init(self, _context: Any) -> None:
         sizes = self.datasets()
         for p in self.pipeline:
-            if p.demo_episodes != sizes[(p.task, p.source)]:
-                raise ValueError(f"pipeline cell {p.id}: the learner preloads the whole {p.task}/{p.source} "
-                                 f"dataset ({sizes[(p.task, p.source)]} episodes), so demo_episodes must be "
-                                 f"{sizes[(p.task, p.source)]}, not {p.demo_episodes}")
+            if p.demo_episodes != sizes[p.dataset]:
+                raise ValueError(f"pipeline cell {p.id}: the learner preloads the whole "
+                                 f"{task_label(p.task, p.engine)}/{p.source} dataset ({sizes[p.dataset]} "
+                                 f"episodes), so demo_episodes must be {sizes[p.dataset]}, not {p.demo_episodes}")
 
     def protocol_key(self) -> str:
         """A digest of what makes results comparable: the protocol, the demonstration settings and the
@@ -210,7 +278,8 @@ class Grid(BaseModel):
         from common.algo.hgcr import HGCRConfig
 
         hyper = {k: v for k, v in HGCRConfig().model_dump().items() if k not in LATER_DEFAULTS or LATER_DEFAULTS[k] != v}
-        blob = json.dumps({"protocol": self.protocol.model_dump(), "demos": self.demos.model_dump(),
+        demos = self.demos.model_dump(exclude={"nmpc"} if not self.demos.nmpc else set())  # (added later: none)
+        blob = json.dumps({"protocol": self.protocol.model_dump(), "demos": demos,
                            "hyperparameters": hyper}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -223,16 +292,30 @@ class Cell:
     demo_episodes: int
     source: str
     seed: int
+    engine: str = DEFAULT_ENGINE
 
     @property
     def experiment(self) -> str:
         """The cell's experiment (what the paper's tables have a column for): all but algo and seed."""
-        return f"{self.task}/{self.mode}/{self.source}-{self.demo_episodes}"
+        return f"{task_label(self.task, self.engine)}/{self.mode}/{self.source}-{self.demo_episodes}"
 
     @property
     def id(self) -> str:
-        return f"{self.task}-{self.mode}-{self.source}{self.demo_episodes}-a{self.algo}-s{self.seed}"
+        """The cell's folder name (the engine's only where it is not the default, so that the folders of
+        grids run before engines were an axis resume)."""
+        return cell_id(self.task, self.mode, self.source, self.demo_episodes, self.algo, self.seed, self.engine)
+
+    @property
+    def dataset(self) -> tuple[str, str, str]:
+        """Which of the grid's datasets the cell trains on."""
+        return self.task, self.source, self.engine
 
     def as_dict(self) -> dict[str, Any]:
         return {"algo": self.algo, "task": self.task, "mode": self.mode, "demo_episodes": self.demo_episodes,
-                "source": self.source, "seed": self.seed}
+                "source": self.source, "seed": self.seed, "engine": self.engine}
+
+
+def cell_id(task: str, mode: str, source: str, demo_episodes: int, algo: int, seed: int,
+            engine: str = DEFAULT_ENGINE) -> str:
+    suffix = "" if engine == DEFAULT_ENGINE else f"-{engine}"
+    return f"{task}-{mode}-{source}{demo_episodes}-a{algo}-s{seed}{suffix}"

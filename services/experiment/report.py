@@ -17,6 +17,7 @@ import yaml
 
 from common.algo import metrics
 from common.algo.variants import ALGORITHMS
+from services.experiment.grid import DEFAULT_ENGINE, cell_id, task_label
 
 PAPER_GLOBAL = {1: (76.3, 4.8), 2: (60.1, 11.2), 3: (57.1, 11.9), 4: (57.8, 8.1), 5: (67.4, 6.7),
                 6: (52.2, 14.0), 7: (52.4, 12.7), 8: (37.9, 10.6)}
@@ -51,10 +52,15 @@ class CellResult:
     wall_s: float
     machine: str = ""
     """Where the cell ran (its cell.json; empty for cells run before it was recorded)."""
+    engine: str = DEFAULT_ENGINE
 
     @property
     def experiment(self) -> str:
-        return f"{self.task}/{self.mode}/{self.source}-{self.demo_episodes}"
+        return f"{task_label(self.task, self.engine)}/{self.mode}/{self.source}-{self.demo_episodes}"
+
+    @property
+    def id(self) -> str:
+        return cell_id(self.task, self.mode, self.source, self.demo_episodes, self.algo, self.seed, self.engine)
 
 
 def load(out: Path) -> list[CellResult]:
@@ -66,7 +72,8 @@ def load(out: Path) -> list[CellResult]:
         r = json.loads(res.read_text())
         cells.append(CellResult(cell["algo"], cell["task"], cell["mode"], cell["source"], cell["demo_episodes"],
                                 cell["seed"], np.asarray(r["test_rewards_all"], np.float64), r["test_rounds"],
-                                float(r["best"]), float(r["wall_s"]), cell.get("machine", "")))
+                                float(r["best"]), float(r["wall_s"]), cell.get("machine", ""),
+                                cell.get("engine", DEFAULT_ENGINE)))
     return cells
 
 
@@ -280,7 +287,7 @@ def report(out: Path) -> dict[str, Any]:
                   "| cell | pipeline: test episodes | last 10 | best 10 | updates | wall | trainer: last | best |",
                   "|---|---|---|---|---|---|---|---|"]
         figures["pipeline"] = {}
-        trainer = {f"{c.task}-{c.mode}-{c.source}{c.demo_episodes}-a{c.algo}-s{c.seed}": c for c in cells}
+        trainer = {c.id: c for c in cells}
         for res in pipe:
             r = json.loads(res.read_text())
             tr = np.asarray(r.get("test_rewards", []), np.float64)

@@ -2,7 +2,8 @@
 
 DIR/
   grid.yaml            the grid as first run (a later run may add cells, not change the protocol)
-  demos/<task>-<source>.mcap     one demonstration dataset per task and source, made once
+  demos/<task>-<source>[-<engine>].mcap   one demonstration dataset per task, source and engine
+                       (the engine's name only where it is not pybullet), made once
   cells/<cell id>/     one `hgcr train` run: result.json (written last, so its presence means
                        finished), checkpoint.pt, curve.png, train.log, command.txt
   cells/pipeline-<cell id>/   a pipeline cell: one `hgcr up` run (up.json, up.log, logs, checkpoints)
@@ -35,7 +36,7 @@ from typing import Any
 import yaml
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from services.experiment.grid import Cell, Grid, PipelineCell
+from services.experiment.grid import DEFAULT_ENGINE, Cell, Grid, PipelineCell, task_label
 from services.output import console, machine
 
 log = logging.getLogger(__name__)
@@ -47,16 +48,20 @@ def _hgcr() -> list[str]:
     return [sys.executable, "-m", "services.cli"]
 
 
-def dataset_path(out: Path, task: str, source: str) -> Path:
-    return out / "demos" / f"{task}-{source}.mcap"
+def _dataset_name(task: str, source: str, engine: str) -> str:
+    return f"{task}-{source}" + ("" if engine == DEFAULT_ENGINE else f"-{engine}")
+
+
+def dataset_path(out: Path, task: str, source: str, engine: str = DEFAULT_ENGINE) -> Path:
+    return out / "demos" / f"{_dataset_name(task, source, engine)}.mcap"
 
 
 def cell_claim(out: Path, cell: Cell | PipelineCell) -> Path:
     return out / "claims" / cell.id
 
 
-def dataset_claim(out: Path, task: str, source: str) -> Path:
-    return out / "claims" / f"demos-{task}-{source}"
+def dataset_claim(out: Path, task: str, source: str, engine: str = DEFAULT_ENGINE) -> Path:
+    return out / "claims" / f"demos-{_dataset_name(task, source, engine)}"
 
 
 def claim_held(path: Path) -> bool:
@@ -98,13 +103,17 @@ def take_claim(path: Path) -> bool:
     return False
 
 
-def dataset_command(grid: Grid, task: str, source: str, episodes: int, path: Path) -> list[str]:
-    """The command that makes the (task, source) dataset with at least ``episodes`` episodes."""
+def dataset_command(grid: Grid, task: str, source: str, episodes: int, path: Path,
+                    engine: str = DEFAULT_ENGINE) -> list[str]:
+    """The command that makes the (task, source, engine) dataset with at least ``episodes`` episodes."""
     seed = str(grid.demos.seed)
     if source == "nmpc":
         attempts = math.ceil(episodes * grid.demos.attempts(task))
         return _hgcr() + ["nmpc", "collect", "--task", task, "--episodes", str(attempts), "--top", str(episodes),
-                          "--seed", seed, "--out", str(path), "--overwrite", "--json"]
+                          "--seed", seed, "--engine", engine, *grid.demos.nmpc_options(task, engine).args(),
+                          "--out", str(path), "--overwrite", "--json"]
+    if engine != DEFAULT_ENGINE:
+        raise ValueError(f"the {source} source scripts PyBullet's cloth only, not {engine}'s")
     if source in ("oracle", "person"):  # (path is the runner's temporary name, renamed once complete)
         return _hgcr() + ["sim", source, "--task", task, "--episodes", str(episodes), "--seed", seed,
                           "--out", str(path), "--overwrite", "--json"]
@@ -118,7 +127,7 @@ def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
                      "--epochs", str(p.epochs), "--pretrain-rounds", str(p.pretrain_rounds),
                      "--pretrain-test-every", str(p.pretrain_test_every),
                      "--rounds-per-epoch", str(p.rounds_per_epoch), "--updates-per-step", str(p.t_n(cell.task)),
-                     "--test-episodes", str(p.test_episodes), "--out", str(out), "--json",
+                     "--test-episodes", str(p.test_episodes), "--engine", cell.engine, "--out", str(out), "--json",
                      "--overwrite"]  # a cell that has not finished starts again from scratch
     for k, v in p.set.items():
         cmd += ["--set", f"{k}={v}"]
@@ -133,6 +142,7 @@ def pipeline_command(grid: Grid, cell: PipelineCell, demos: Path, out: Path, lis
         hyper += ["--env", f"learner:HGCR_{k.replace('.', '__').upper()}={v}"]
     return _hgcr() + ["up", "--task", cell.task, "--mode", cell.mode, "--algo", str(cell.algo), "--seed", str(cell.seed),
                       "--actors", str(cell.actors), "--demo-workers", "0", "--duration", f"{cell.duration_s:g}",
+                      "--engine", cell.engine,
                       "--out", str(out), "--run", f"grid-{cell.task}-s{cell.seed}", "--listen", listen,
                       "--env", f"learner:HGCR_PRELOAD={json.dumps([str(demos.resolve())])}",
                       "--env", "learner:HGCR_MIN_DEMOS=1", "--json"] + hyper
@@ -176,7 +186,7 @@ class Running:
     proc: subprocess.Popen
     started: float
     log_file: Any
-    dataset: tuple[str, str] | None = None
+    dataset: tuple[str, str, str] | None = None
     tmp: Path | None = None
     claim: Path | None = None
 
@@ -190,23 +200,24 @@ class RunSummary:
     stopped: bool = False
 
 
-def _start_dataset(grid: Grid, out: Path, task: str, source: str) -> Running:
-    """Make the (task, source) dataset: written under a temporary name, renamed when complete."""
-    path = dataset_path(out, task, source)
+def _start_dataset(grid: Grid, out: Path, task: str, source: str, engine: str) -> Running:
+    """Make the (task, source, engine) dataset: written under a temporary name, renamed when complete."""
+    path = dataset_path(out, task, source, engine)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".partial.mcap")
     tmp.unlink(missing_ok=True)
-    cmd = dataset_command(grid, task, source, grid.datasets()[(task, source)], tmp)
+    cmd = dataset_command(grid, task, source, grid.datasets()[(task, source, engine)], tmp, engine)
     f = open(path.with_suffix(".log"), "w")
     f.write(shlex.join(cmd) + "\n")
     f.flush()
     proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV,
                             start_new_session=True)
-    return Running(None, proc, time.monotonic(), f, (task, source), tmp, dataset_claim(out, task, source))
+    return Running(None, proc, time.monotonic(), f, (task, source, engine), tmp,
+                   dataset_claim(out, task, source, engine))
 
 
 def _next_job(grid: Grid, out: Path, queue: list[Cell], running: list[Running],
-              broken: set[tuple[str, str]]) -> Running | None:
+              broken: set[tuple[str, str, str]]) -> Running | None:
     """The dataset the first waiting cell needs, if no job makes it yet; else the first queued cell
     whose dataset exists. Datasets go first: a dataset is the long job that unblocks its cells, and
     started last it would run alone on a machine whose other cells are done. Jobs another runner
@@ -216,7 +227,7 @@ def _next_job(grid: Grid, out: Path, queue: list[Cell], running: list[Running],
         return None  # a pipeline cell has the machine to itself
     queue[:] = [c for c in queue if not finished(out / "cells" / c.id)]
     for c in queue:
-        key = (c.task, c.source)
+        key = c.dataset
         if dataset_path(out, *key).is_file() or key in making or key in broken:
             continue
         if take_claim(dataset_claim(out, *key)):
@@ -224,7 +235,7 @@ def _next_job(grid: Grid, out: Path, queue: list[Cell], running: list[Running],
                 return _start_dataset(grid, out, *key)
             dataset_claim(out, *key).unlink(missing_ok=True)
     for c in queue:
-        if not dataset_path(out, c.task, c.source).is_file():
+        if not dataset_path(out, *c.dataset).is_file():
             continue
         if isinstance(c, PipelineCell):  # only on an idle machine, after every trainer cell
             if running or any(isinstance(q, Cell) for q in queue) or _others_busy(out):
@@ -245,7 +256,7 @@ def _others_busy(out: Path) -> bool:
 
 
 def _held_elsewhere(out: Path, queue: list[Cell]) -> bool:
-    return any(claim_held(cell_claim(out, c)) or claim_held(dataset_claim(out, c.task, c.source)) for c in queue)
+    return any(claim_held(cell_claim(out, c)) or claim_held(dataset_claim(out, *c.dataset)) for c in queue)
 
 
 def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any]:
@@ -259,7 +270,7 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
     start = time.monotonic()
     summary = RunSummary()
     cells = grid.cells()
-    summary.datasets = {f"{t}/{s}": str(dataset_path(out, t, s)) for t, s in grid.datasets()}
+    summary.datasets = {f"{task_label(t, e)}/{s}": str(dataset_path(out, t, s, e)) for t, s, e in grid.datasets()}
     cells = cells + list(grid.pipeline)
     summary.cells = len(cells)
     queue = [c for c in cells if not finished(out / "cells" / c.id)]
@@ -272,7 +283,7 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     running: list[Running] = []
-    broken: set[tuple[str, str]] = set()
+    broken: set[tuple[str, str, str]] = set()
     try:
         with Progress(TextColumn("grid {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       TextColumn("{task.fields[status]}"), console=console) as bar:
@@ -288,7 +299,7 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
                     continue
                 if not running:  # every remaining cell waits on a dataset that failed
                     for c in queue:
-                        summary.failed[c.id] = f"its dataset {dataset_path(out, c.task, c.source)} could not be made"
+                        summary.failed[c.id] = f"its dataset {dataset_path(out, *c.dataset)} could not be made"
                     break
                 time.sleep(0.5)
                 for r in list(running):
@@ -303,7 +314,7 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
                         _dataset_done(r, rc, out, broken, bar)
                     else:
                         _cell_done(r, rc, out, summary, bar, job)
-                bar.update(job, status=" · ".join(r.cell.id if r.cell else f"demos {r.dataset[0]}/{r.dataset[1]}"
+                bar.update(job, status=" · ".join(r.cell.id if r.cell else f"demos {task_label(r.dataset[0], r.dataset[2])}/{r.dataset[1]}"
                                                   for r in running))
     finally:
         for r in running:  # stopped: the unfinished jobs rerun next time
@@ -367,7 +378,7 @@ def _start_pipeline(grid: Grid, cell: PipelineCell, out: Path) -> Running:
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)
-    cmd = pipeline_command(grid, cell, dataset_path(out, cell.task, cell.source), d, f"tcp/127.0.0.1:{_free_port()}")
+    cmd = pipeline_command(grid, cell, dataset_path(out, *cell.dataset), d, f"tcp/127.0.0.1:{_free_port()}")
     (d / "command.txt").write_text(shlex.join(cmd) + "\n")
     (d / "cell.json").write_text(json.dumps(cell.model_dump() | {"pipeline": True, "machine": machine()}))
     f = open(d / "up.json", "w")  # stdout: the JSON result; the progress goes to up.log
@@ -382,7 +393,7 @@ def _start(grid: Grid, cell: Cell, out: Path) -> Running:
     if d.exists():  # an unfinished earlier attempt
         shutil.rmtree(d)
     d.mkdir(parents=True)
-    cmd = cell_command(grid, cell, dataset_path(out, cell.task, cell.source), d)
+    cmd = cell_command(grid, cell, dataset_path(out, *cell.dataset), d)
     (d / "command.txt").write_text(shlex.join(cmd) + "\n")
     (d / "cell.json").write_text(json.dumps(cell.as_dict() | {"experiment": cell.experiment, "machine": machine()}))
     f = open(d / "train.log", "w")
