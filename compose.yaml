@@ -14,7 +14,7 @@ x-env: &env
   HGCR_RUN: compose
   HGCR_TASK: diagonal-fold
   HGCR_MODE: simple
-  HGCR_ENGINE: pybullet     # the cloth's physics of actors and NMPC workers: pybullet or mujoco (docs/sim.md)
+  HGCR_ENGINE: pybullet     # the cloth's physics of actors and NMPC workers, and the learner's: pybullet or mujoco (docs/sim.md)
   RUST_LOG: warn            # Zenoh's own log: a transport closed under load says so
   OMP_NUM_THREADS: "1"      # one thread per process for torch and numpy: many processes share the cores
   MKL_NUM_THREADS: "1"

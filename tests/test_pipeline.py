@@ -244,6 +244,46 @@ def test_learner_takes_batches_and_reports_a_gap_a_duplicate_and_a_malformed_one
             proc.kill()
 
 
+def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, child_env):
+    """Workers announce the engine they simulate; a learner trains on one. A worker on another cloth,
+    announced before the learner started (found by query) or after (by subscription), has its
+    transitions refused and named in the log, while a worker on the learner's engine goes on."""
+    from common.bus.lifecycle import ConfigAnnouncement
+
+    run = "engines"
+    early = ConfigAnnouncement(session, run, "demo", "w-early", {"engine": "mujoco"})
+    proc = _start_learner(child_env, run, "--min-demos", "4")
+    try:
+        _wait_for(session, run, "learner/learner-0")
+        late = ConfigAnnouncement(session, run, "demo", "w-late", {"engine": "mujoco"})
+        same = ConfigAnnouncement(session, run, "demo", "w-same", {"engine": "pybullet"})
+        time.sleep(0.5)
+        for worker in ("w-early", "w-late", "w-same"):
+            sender = ReliableSender(session, keys.transitions(run, "demo", worker))
+            for i in range(4):
+                sender.put(demo_transition(i))
+            sender.flush()
+            sender.close()
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err[-2000:]
+        result = last_json(out)
+        assert result["received_per_sender"] == {keys.transitions(run, "demo", "w-same"): 4}
+        assert result["foreign_engine"] == 8 and result["rejected"] == 8
+        assert "demo/w-early simulates the mujoco cloth" in err and "demo/w-late simulates the mujoco cloth" in err
+        for a in (early, late, same):
+            a.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # a dataset names its engine: preloading one of another engine is refused at start
+    dataset = REPO / "docs/results/flatten-limits/flatten-nmpc-mujoco06-zero3-s0.mcap"
+    r = subprocess.run([PYTHON, "-m", "services.learner", "--run", run, "--task", "flatten", "--preload", str(dataset)],
+                       cwd=REPO, env=child_env, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "recorded on the mujoco cloth" in r.stderr and "HGCR_ENGINE=mujoco" in r.stderr
+
+
 def test_learner_resumes_from_its_checkpoint(session, child_env, tmp_path):
     from common.mcaplog.dataset import DatasetWriter
 

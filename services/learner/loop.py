@@ -8,6 +8,7 @@ on D_demo alone. Weights go out with DROP on ``weights`` and are served on ``wei
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import threading
@@ -29,10 +30,10 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.messages import (Ack, Episode, MessageError, Transition, TransitionBatch, TransitionData, Weights,
-                                 decode)
+from common.bus.messages import (Ack, Episode, MessageError, RunConfig, Transition, TransitionBatch, TransitionData,
+                                 Weights, decode)
 from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
-from common.mcaplog.dataset import read_transitions
+from common.mcaplog.dataset import dataset_metadata, read_transitions
 from common.mcaplog.reader import LogReader
 from common.tasks import task_spec
 from services.learner.settings import LearnerSettings
@@ -69,12 +70,40 @@ class Learner:
         self.test_rewards: list[tuple[int, float, float]] = []
         """(policy version, total reward, final reward) of each test episode."""
         self.train_returns: deque[float] = deque(maxlen=50)
+        self.engines: dict[str, str] = {}
+        """"<source>/<worker>" → the engine that sender's config announcement names."""
+        self.foreign = 0
+        """Transitions refused because their sender simulates another engine."""
 
     @property
     def ready(self) -> bool:
         return self.core.ready
 
     # --- data ---------------------------------------------------------------------------------------
+
+    def note_config(self, msg: RunConfig) -> None:
+        """A process's config announcement: which engine an actor or demonstration worker simulates."""
+        if "engine" not in msg.values:
+            return
+        try:
+            engine = json.loads(msg.values["engine"])
+        except ValueError:
+            log.warning("config of %s/%s: engine %r is not JSON", msg.service, msg.worker, msg.values["engine"])
+            return
+        sender = f"{msg.service}/{msg.worker}"
+        if engine != self.s.engine and self.engines.get(sender) != engine:
+            log.error("%s simulates the %s cloth and this learner trains on the %s one: its transitions are "
+                      "refused (start it with HGCR_ENGINE=%s)", sender, engine, self.s.engine, self.s.engine)
+        self.engines[sender] = engine
+
+    def _refused_engine(self, key: str, n: int) -> bool:
+        parts = keys.parse(key).parts
+        engine = self.engines.get("/".join(parts[:2]))
+        if engine is None or engine == self.s.engine:
+            return False
+        self.rejected += n
+        self.foreign += n
+        return True
 
     def ingest(self, key: str, tr: Transition | TransitionBatch) -> None:
         """One transition, or a batch of them, from the sender of ``key`` (live, or from a log)."""
@@ -86,6 +115,8 @@ class Learner:
             self.rejected += 1
             if self.rejected <= 10:
                 log.warning("%s: transition for task %s ignored (this learner trains %s)", key, tr.task, self.s.task)
+            return
+        if self._refused_engine(key, 1):
             return
         if key in self.last_t and tr.t <= self.last_t[key] and tr.seq <= self.last_seq[key]:
             self.duplicates += 1  # already ingested (from the live stream or from the logs)
@@ -113,6 +144,8 @@ class Learner:
             if self.rejected <= 10 * n:
                 log.warning("%s: %d transitions for task %s ignored (this learner trains %s)", key, n, b.task,
                             self.s.task)
+            return
+        if self._refused_engine(key, n):
             return
         skip = 0
         if key in self.last_t and b.t <= self.last_t[key]:
@@ -148,6 +181,11 @@ class Learner:
             self.train_returns.append(ep.ret)
 
     def preload(self, paths: list[Path]) -> int:
+        for path in paths:  # a dataset names the engine it was recorded on
+            made_on = dataset_metadata(path).get("engine", "pybullet") if Path(path).is_file() else None
+            if made_on is not None and made_on != self.s.engine:
+                raise ValueError(f"{path} was recorded on the {made_on} cloth and this learner trains on the "
+                                 f"{self.s.engine} one: set HGCR_ENGINE={made_on}, or preload another dataset")
         n = 0
         for key, tr in read_transitions(paths):
             self.ingest(key, tr)
@@ -246,7 +284,7 @@ class Learner:
                       "pretraining": float(self.core.pretraining),
                       "behind": self.core.behind, "head_start_left": max(0, self.core.head_start - self.agent.updates),
                       "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
-                      "test_episodes": len(self.test_rewards), "rejected": self.rejected,
+                      "test_episodes": len(self.test_rewards), "rejected": self.rejected, "foreign_engine": self.foreign,
                       "dropped_demos": n.dropped_demos, "grasp_refits": n.grasp_refits, "failed": self.failed,
                       "duplicates": self.duplicates, "missing": self.seq.missing,
                       "mean_train_return": float(np.mean(self.train_returns)) if self.train_returns else 0.0}
@@ -271,6 +309,13 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     transitions = Inbox(session, keys.transitions_all(s.run), kind=TransitionData, check_seq=False,
                         decode_in_drain=True)
     episodes = Inbox(session, keys.episodes_all(s.run), kind=Episode)
+    configs = Inbox(session, keys.config_all(s.run), kind=RunConfig, check_seq=False)
+    for reply in session.get(keys.config_all(s.run), timeout=2.0):  # workers that started before us
+        if reply.ok is not None:
+            try:
+                learner.note_config(decode(reply.ok.payload.to_bytes(), RunConfig))
+            except MessageError as e:
+                log.warning("%s: %s", reply.ok.key_expr, e)
     weights_pub = LatestSender(session, keys.weights(s.run))
     latest: dict[str, bytes] = {}
 
@@ -320,6 +365,8 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     last_ack = 0.0
     try:
         while not stop.is_set():
+            for _, msg in configs.drain():  # (before the transitions a new worker sends after it)
+                learner.note_config(msg)
             arrived = transitions.drain(256)
             for key, tr in arrived:
                 try:
@@ -383,7 +430,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     finally:
         for sender in ack_senders.values():
             sender.close()
-        for closer in (transitions.close, episodes.close, weights_pub.close, queryable.undeclare, watcher.close,
+        for closer in (transitions.close, episodes.close, configs.close, weights_pub.close, queryable.undeclare, watcher.close,
                        metrics.close, config.close):
             try:
                 closer()
