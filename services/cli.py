@@ -182,6 +182,9 @@ def train_cmd(
     width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
     out: Path | None = typer.Option(None, help="Output folder (checkpoint, curve.png, result.json)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out (else refused)."),
+    resume: bool = typer.Option(False, "--resume", help="Go on from the last test of the run in --out (its "
+                                "resume.pt), the same as a run that did not stop; more --epochs extend a "
+                                "finished one. Starts a new run where --out holds none."),
     set_: list[str] = typer.Option([], "--set", help="Override a hyperparameter, NAME=VALUE (repeatable; "
                                    "htsk.NAME=VALUE for the grasp selector)."),
     config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters (the learner "
@@ -213,7 +216,7 @@ def train_cmd(
                              seed, epochs, out,
                              pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
                              pretrain_test_every=pretrain_test_every, state_source=state_source,
-                             overwrite=overwrite, engine=engine)
+                             overwrite=overwrite, engine=engine, resume=resume)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None

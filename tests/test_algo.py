@@ -341,6 +341,17 @@ def test_checkpoint_round_trip_gives_the_same_policy():
     assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"]) and np.allclose(a["delta"], b["delta"])
     with pytest.raises(ValueError, match="checkpoint is for algorithm 1"):
         HGCRDDPG(8, 13, 4, SCALE, HGCRConfig(depth=6, width=16)).load_state_dict(agent.state_dict())
+    # one hidden layer: the fused Adam state has as many entries as the per-layer layout of old
+    # checkpoints, and is still taken as it is (it was re-fused into the wrong shapes and corrupted memory)
+    one = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8), seed=1)
+    for _ in range(2):
+        one.update(buf.sample(64), pretrain=True)
+    again = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8), seed=2)
+    again.load_state_dict(one.state_dict())
+    for opt in ("actor_opt", "critic_opt"):
+        for x, y in zip(getattr(one, opt).state.values(), getattr(again, opt).state.values()):
+            assert torch.equal(x["exp_avg"], y["exp_avg"])
+    again.update(buf.sample(64), pretrain=True)
 
 
 def test_actions_are_always_inside_the_action_space():
@@ -383,6 +394,48 @@ def test_algorithm_1_beats_algorithm_8_on_the_synthetic_task():
             scores.append(max(t.mean for t in log.tests[1:]))
         finals[algo] = float(np.mean(scores))
     assert finals[1] > finals[8] + 10, finals
+
+
+def test_a_run_resumed_from_a_snapshot_is_the_run_that_did_not_stop():
+    """`train(resume=snapshot)` goes on update for update: stopped after its first epoch (a snapshot
+    through a file, as `hgcr train --resume` keeps it) and resumed with one epoch more, a run gives the
+    same tests, weights and buffers as one that ran both epochs at once."""
+    import io
+
+    from common.algo.loop import Schedule, train
+
+    torch.set_num_threads(1)
+    cfg = HGCRConfig(depth=1, width=8)
+    demos = demo_episodes(6, 0)
+
+    def schedule(epochs: int) -> Schedule:
+        return Schedule(pretrain_rounds=2, pretrain_test_every=1, epochs=epochs, rounds_per_epoch=3,
+                        updates_per_step=4, test_episodes=3)
+
+    def agent() -> HGCRDDPG:
+        return HGCRDDPG(1, 13, 4, SCALE, cfg, seed=5)
+
+    whole_agent = agent()
+    whole = train(whole_agent, PlaceTask(), PlaceTask(), demos, schedule(2), seed=5)
+    snaps: list[dict] = []
+    first = train(agent(), PlaceTask(), PlaceTask(), demos, schedule(1), seed=5, on_snapshot=snaps.append)
+    assert [s["round"] for s in snaps] == [t.round for t in first.tests] == [0, 1, 2, 5]
+    buf = io.BytesIO()
+    torch.save(snaps[-1], buf)
+    buf.seek(0)
+    torch.manual_seed(123)  # the process that resumes starts with other global random states
+    np.random.seed(123)
+    resumed_agent = agent()
+    resumed = train(resumed_agent, PlaceTask(), PlaceTask(), demos, schedule(2), seed=5,
+                    resume=torch.load(buf, weights_only=False))
+    assert [t.round for t in resumed.tests] == [t.round for t in whole.tests] == [0, 1, 2, 5, 8]
+    assert [t.returns for t in resumed.tests] == [t.returns for t in whole.tests]
+    assert resumed.updates == whole.updates and resumed.train_rewards == whole.train_rewards
+    assert resumed.grasp_refits == whole.grasp_refits
+    for name in ("actor", "critic"):
+        for a, b in zip(getattr(whole_agent, name).state_dict().values(),
+                        getattr(resumed_agent, name).state_dict().values()):
+            assert torch.equal(a, b)
 
 
 # --- metrics ---------------------------------------------------------------------------------------

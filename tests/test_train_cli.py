@@ -48,6 +48,22 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert [t["round"] for t in best["tests"]][-1] == best["round"]
     assert json.loads((tmp_path / "result.json").read_text())["test_rewards"] == result["test_rewards"]
 
+    # --resume with one epoch more goes on from the last test: the tests so far are kept as they were
+    longer = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
+                  "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
+                  "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
+                  "--set", "lambda_bc=2", "--resume", "--json")
+    extended = json.loads(longer.stdout.strip().splitlines()[-1])
+    assert extended["test_rounds"] == [0, 2, 3] and extended["updates"] == 3 * 2 * 3
+    assert extended["test_rewards_all"][:2] == result["test_rewards_all"]
+    assert torch.load(extended["checkpoint"], weights_only=False)["round"] == 3
+    refused_resume = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--pretrain-rounds", "1",
+                             "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3", "--test-episodes",
+                             "1", "--depth", "2", "--width", "8", "--seed", "9", "--out", str(tmp_path), "--set",
+                             "lambda_bc=2", "--resume")
+    assert "other settings" in refused_resume and "seed: 3 there, 9 now" in refused_resume
+    result = extended
+
     # the same folder again: refused, and the finished run's files are left as they were
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     again = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--out", str(tmp_path))

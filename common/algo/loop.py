@@ -10,11 +10,13 @@ run it on a small synthetic task and ``hgcr train`` on the cloth.
 from __future__ import annotations
 
 import logging
+import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Protocol
 
 import numpy as np
+import torch
 
 from common.algo.adder import Step
 from common.algo.core import Algorithm1
@@ -112,21 +114,49 @@ def run_test(agent: HGCRDDPG, env: Env, schedule: Schedule, round_: int) -> Test
     return TestResult(round_, rewards, returns, agent.updates, time.perf_counter() - start)
 
 
+def snapshot(core: Algorithm1, out: TrainLog, round_: int) -> dict[str, Any]:
+    """Everything a run needs to go on after training round ``round_`` as if it had not stopped: the
+    core (agent, optimisers, buffers, open n-step windows, their random generators), the log so far and
+    the process's global random generators (network initialisation and H's refits draw from them).
+    The envs need nothing: every round and test episode starts from its own seed."""
+    return {"round": round_, "core": core.state_dict(),
+            "log": {"tests": [asdict(t) for t in out.tests], "train_rewards": list(out.train_rewards),
+                    "updates": out.updates, "grasp_refits": out.grasp_refits, "sim_errors": out.sim_errors},
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}}
+
+
+def _restore(core: Algorithm1, state: dict[str, Any]) -> TrainLog:
+    core.load_state_dict(state["core"])
+    lg = state["log"]
+    torch.set_rng_state(state["rng"]["torch"])
+    np.random.set_state(state["rng"]["numpy"])
+    random.setstate(state["rng"]["python"])
+    return TrainLog([TestResult(**t) for t in lg["tests"]], list(lg["train_rewards"]), int(lg["updates"]),
+                    int(lg["grasp_refits"]), int(lg["sim_errors"]))
+
+
 def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, Any]]], schedule: Schedule,
           seed: int = 0, buffer: PrioritizedReplay | None = None,
           on_round: Callable[[int, TrainLog], None] | None = None,
-          on_test: Callable[[TestResult, TrainLog], None] | None = None) -> TrainLog:
+          on_test: Callable[[TestResult, TrainLog], None] | None = None,
+          on_snapshot: Callable[[dict[str, Any]], None] | None = None,
+          resume: dict[str, Any] | None = None) -> TrainLog:
     """Run Algorithm 1. ``on_round`` is called after every training round, ``on_test`` after every
-    test (checkpoints, progress bars)."""
+    test (checkpoints, progress bars), ``on_snapshot`` after every test with the `snapshot` that
+    ``resume`` takes to go on from that test: the same run, update for update, as one that did not stop
+    (the schedule may have more epochs than the stopped run's)."""
     if not demos:
         raise ValueError("Algorithm 1 needs demonstrations: D_demo is empty")
     steps = demo_steps(agent, demos)
     core = Algorithm1(agent, t_n=schedule.updates_per_step, head_start=agent.updates, buffer=buffer,
                       min_demos=len(steps), seed=seed)
-    for episode, step in steps:  # line 1: D_demo into R and into D_grasp
-        core.add(episode, step)
-    core.maybe_ready()  # lines 2–4: the normaliser and H, fitted on D_demo
-    out = TrainLog()
+    if resume is None:
+        for episode, step in steps:  # line 1: D_demo into R and into D_grasp
+            core.add(episode, step)
+        core.maybe_ready()  # lines 2–4: the normaliser and H, fitted on D_demo
+        out, first = TrainLog(), 1
+    else:
+        out, first = _restore(core, resume), int(resume["round"]) + 1
 
     def test(round_: int) -> None:
         result = run_test(agent, test_env, schedule, round_)
@@ -139,9 +169,12 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
         log.info("test after %d rounds: %.2f", round_, result.mean)
         if on_test:
             on_test(result, out)
+        if on_snapshot:
+            on_snapshot(snapshot(core, out, round_))
 
-    test(0)
-    for e in range(1, schedule.rounds + 1):
+    if resume is None:
+        test(0)
+    for e in range(first, schedule.rounds + 1):
         pretrain = e <= schedule.pretrain_rounds
         state, _ = env.reset(seed=seed * 100_003 + e)
         done = truncated = False

@@ -237,6 +237,9 @@ def fuse_adam_state(saved: dict, depth: int) -> dict:
     old = saved["state"]
     if len(saved["param_groups"][0]["params"]) != 2 * n:
         return saved
+    hidden = old.get(2, {}).get("exp_avg")  # with depth 1 both layouts have six entries: the fused
+    if hidden is not None and hidden.ndim == 4:  # one's third is the (depth, E, out, in) hidden stack
+        return saved
 
     def fused(first: int, last: int) -> dict:
         if first not in old:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import time
 from collections import OrderedDict
@@ -93,21 +94,54 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
     plt.close(fig)
 
 
-RUN_FILES = ("result.json", "checkpoint.pt", "best.pt", "curve.png")
+log = logging.getLogger(__name__)
+
+RUN_FILES = ("result.json", "checkpoint.pt", "best.pt", "resume.pt", "curve.png")
 """What a training run writes into its folder (result.json last, once it has finished): the last
 test's checkpoint, and the best test's (the first of the highest mean test reward), which is the one
-to drive a robot with where the test reward moves from one epoch to the next."""
+to drive a robot with where the test reward moves from one epoch to the next; resume.pt, everything
+`--resume` needs to go on from the last test."""
+
+SCHEDULE_MAY_GROW = ("epochs",)
+"""What a resumed run may change: more epochs extend a run (a finished one too)."""
+
+
+def _identity(**run: Any) -> dict[str, Any]:
+    """What must be the same for a run to go on from another's resume.pt (as JSON-like values)."""
+    return json.loads(json.dumps(run, default=str))
+
+
+def _resume_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
+    """The resume.pt of the run in ``out`` if it is this run's; None if ``out`` holds no run. A run of
+    other settings, or one without resume.pt (from before it existed), is a ValueError."""
+    path = out / "resume.pt"
+    if not path.is_file():
+        earlier = [name for name in RUN_FILES if (out / name).exists()]
+        if earlier:
+            raise ValueError(f"{out} holds a training run without resume.pt ({', '.join(earlier)}): it cannot "
+                             "go on; pass --overwrite to replace it, or choose another --out")
+        return None
+    state = torch.load(path, weights_only=False)
+    theirs = state.get("identity", {})
+    diff = [k for k in sorted(set(theirs) | set(identity)) if theirs.get(k) != identity.get(k)]
+    if diff:
+        shown = "; ".join(f"{k}: {theirs.get(k)!r} there, {identity.get(k)!r} now" for k in diff)
+        raise ValueError(f"{out} holds a run with other settings ({shown}): --resume goes on with the same "
+                         "ones (only --epochs may grow)")
+    return state
 
 
 def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
         test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5,
-        state_source: str = "mesh", overwrite: bool = False, engine: str = "pybullet") -> dict[str, Any]:
+        state_source: str = "mesh", overwrite: bool = False, engine: str = "pybullet",
+        resume: bool = False) -> dict[str, Any]:
     """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
     pipeline perceives (the real cell's), "mesh" on the simulator's ground truth; ``engine`` is the
     cloth's physics (`SimConfig.engine`), which demonstrations recorded on another engine are refused
     for. A run already in ``out`` is a ValueError unless ``overwrite``, which removes its files first
-    so that the folder never mixes two runs."""
+    so that the folder never mixes two runs, or ``resume``, which goes on from its last test (the same
+    run, update for update, as one that did not stop; more epochs extend it)."""
     config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
@@ -128,21 +162,36 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
                 raise ValueError(f"{path} was recorded with MuJoCo {recorded_version(meta)} and this is "
                                  f"{engine_version()}, whose cloth differs from the same start: install "
                                  f"mujoco=={recorded_version(meta)}")
-    earlier = [out / name for name in RUN_FILES if (out / name).exists()]
-    if earlier and not overwrite:
-        raise ValueError(f"{out} already holds a training run ({', '.join(p.name for p in earlier)}): "
-                         "pass --overwrite to replace it, or choose another --out")
-    for path in earlier:
-        path.unlink()
+    schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
+                        updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
+                        pretrain_test_every=pretrain_test_every)
+    identity = _identity(algo=algo, task=task, mode=mode, seed=seed, demo_episodes=demo_episodes,
+                         demos=[str(demos)] if isinstance(demos, (str, Path)) else [str(p) for p in demos],
+                         state_source=state_source, engine=engine, config=config.model_dump(),
+                         schedule={k: v for k, v in asdict(schedule).items() if k not in SCHEDULE_MAY_GROW})
+    state = None
+    if resume and not overwrite:
+        state = _resume_state(out, identity)
+        if state is not None and state["round"] >= schedule.rounds:
+            if (out / "result.json").is_file():  # finished, with as many epochs or more
+                return json.loads((out / "result.json").read_text())
+            raise ValueError(f"{out} has gone {state['round']} rounds, more than --epochs {epochs} has "
+                             f"({schedule.rounds}): pass more epochs")
+        (out / "result.json").unlink(missing_ok=True)  # its presence means finished, which it is not now
+    else:
+        earlier = [out / name for name in RUN_FILES if (out / name).exists()]
+        if earlier and not overwrite:
+            raise ValueError(f"{out} already holds a training run ({', '.join(p.name for p in earlier)}): "
+                             "pass --resume to go on with it, --overwrite to replace it, or choose another --out")
+        for path in earlier:
+            path.unlink()
     cpu_setup()
     env, test_env = (ClothEnv(task, mode, state_source=state_source, sim=SimConfig.for_task(task, engine))
                      for _ in range(2))
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
-    schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
-                        updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
-                        pretrain_test_every=pretrain_test_every)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
+    wall_before = float(state.get("wall_s", 0.0)) if state else 0.0
     bar = Progress(TextColumn(f"train {agent.variant.name} {task}/{mode}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
 
@@ -159,14 +208,22 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
             shutil.copyfile(out / "checkpoint.pt", out / "best.pt")
         bar.console.log(f"test after {result.round:4d} rounds: {result.mean:7.2f}")
 
+    def on_snapshot(snap: dict[str, Any]) -> None:
+        tmp = out / "resume.pt.tmp"  # whole or not at all: a run stopped while writing keeps the last one
+        torch.save(snap | {"identity": identity, "wall_s": wall_before + time.perf_counter() - start}, tmp)
+        tmp.replace(out / "resume.pt")
+
+    if state is not None:
+        log.info("resuming %s after round %d of %d", out, state["round"], schedule.rounds)
     with bar:
-        job = bar.add_task("train", total=schedule.rounds, status="")
+        job = bar.add_task("train", total=schedule.rounds, completed=state["round"] if state else 0, status="")
         try:
-            lg = train(agent, env, test_env, demo_eps, schedule, seed=seed, on_round=on_round, on_test=on_test)
+            lg = train(agent, env, test_env, demo_eps, schedule, seed=seed, on_round=on_round, on_test=on_test,
+                       on_snapshot=on_snapshot, resume=state)
         finally:
             env.close()
             test_env.close()
-    wall = time.perf_counter() - start
+    wall = wall_before + time.perf_counter() - start
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
     plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",

@@ -11,7 +11,8 @@ DIR/
 
 Each cell is a separate `hgcr train` process (single-threaded torch), so a cell can be rerun by hand
 with the command in its command.txt; as many run at once as there are cores. A stopped grid (Ctrl-C,
-a closed session) resumes where it stopped: finished cells are kept, unfinished ones start again.
+a closed session) resumes where it stopped: finished cells are kept, unfinished ones go on from their
+last test (`hgcr train --resume`), so a cell longer than a session still finishes.
 Several runners may work on one DIR at once (a second terminal, a second machine on a shared disk):
 each job is claimed before it starts, so no two runners run the same cell or make the same dataset.
 """
@@ -128,7 +129,7 @@ def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
                      "--pretrain-test-every", str(p.pretrain_test_every),
                      "--rounds-per-epoch", str(p.rounds_per_epoch), "--updates-per-step", str(p.t_n(cell.task)),
                      "--test-episodes", str(p.test_episodes), "--engine", cell.engine, "--out", str(out), "--json",
-                     "--overwrite"]  # a cell that has not finished starts again from scratch
+                     "--resume"]  # a cell that has not finished goes on from its last test
     for k, v in p.set.items():
         cmd += ["--set", f"{k}={v}"]
     return cmd
@@ -390,13 +391,14 @@ def _start_pipeline(grid: Grid, cell: PipelineCell, out: Path) -> Running:
 
 def _start(grid: Grid, cell: Cell, out: Path) -> Running:
     d = out / "cells" / cell.id
-    if d.exists():  # an unfinished earlier attempt
+    going_on = (d / "resume.pt").is_file()  # an unfinished earlier attempt goes on from its last test
+    if d.exists() and not going_on:  # (one stopped before its first test, or from before resume.pt)
         shutil.rmtree(d)
-    d.mkdir(parents=True)
+    d.mkdir(parents=True, exist_ok=True)
     cmd = cell_command(grid, cell, dataset_path(out, *cell.dataset), d)
     (d / "command.txt").write_text(shlex.join(cmd) + "\n")
     (d / "cell.json").write_text(json.dumps(cell.as_dict() | {"experiment": cell.experiment, "machine": machine()}))
-    f = open(d / "train.log", "w")
+    f = open(d / "train.log", "a" if going_on else "w")
     proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ | THREAD_ENV,
                             start_new_session=True)
     return Running(cell, proc, time.monotonic(), f, claim=cell_claim(out, cell))
