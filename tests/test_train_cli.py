@@ -56,6 +56,11 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     extended = json.loads(longer.stdout.strip().splitlines()[-1])
     assert extended["test_rounds"] == [0, 2, 3] and extended["updates"] == 3 * 2 * 3
     assert extended["test_rewards_all"][:2] == result["test_rewards_all"]
+    straight = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
+                    "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
+                    "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3",
+                    "--out", str(tmp_path.with_name(tmp_path.name + "-straight")), "--set", "lambda_bc=2", "--json")
+    assert json.loads(straight.stdout.strip().splitlines()[-1])["test_rewards_all"] == extended["test_rewards_all"]
     assert torch.load(extended["checkpoint"], weights_only=False)["round"] == 3
     refused_resume = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--pretrain-rounds", "1",
                              "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3", "--test-episodes",
