@@ -278,10 +278,13 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
         if proc.poll() is None:
             proc.kill()
     # a dataset names its engine: preloading one of another engine is refused at start
+    from services.learner.loop import Learner
+    from services.learner.settings import LearnerSettings
+
     dataset = REPO / "docs/results/flatten-limits/flatten-nmpc-mujoco06-zero3-s0.mcap"
-    r = subprocess.run([PYTHON, "-m", "services.learner", "--run", run, "--task", "flatten", "--preload", str(dataset)],
-                       cwd=REPO, env=child_env, capture_output=True, text=True, timeout=120)
-    assert r.returncode != 0 and "recorded on the mujoco cloth" in r.stderr and "HGCR_ENGINE=mujoco" in r.stderr
+    with pytest.raises(ValueError, match="recorded on the mujoco cloth .* HGCR_ENGINE=mujoco"):
+        Learner(LearnerSettings(task="flatten", depth=2)).preload([dataset])
+    assert Learner(LearnerSettings(task="flatten", depth=2, engine="mujoco")).preload([dataset]) > 0
 
 
 def test_learner_resumes_from_its_checkpoint(session, child_env, tmp_path):
