@@ -20,7 +20,7 @@ from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
 from common.algo.networks import cpu_setup
 from common.algo.settings import AlgoSettings, parse_overrides
-from common.mcaplog.dataset import dataset_metadata, read_transitions
+from common.mcaplog.dataset import check_engine, read_transitions
 from common.sim.env import ClothEnv
 from common.sim.world import SimConfig
 from common.tasks import task_spec
@@ -146,22 +146,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
     for path in [demos] if isinstance(demos, (str, Path)) else demos:
-        meta = dataset_metadata(path)
-        made_on = meta.get("engine", "pybullet")
-        if made_on != engine:
-            raise ValueError(f"{path} was recorded on the {made_on} cloth and this run simulates the {engine} "
-                             f"one: pass --engine {made_on}, or demonstrations of that engine")
-        if engine == "mujoco":
-            from common.sim.flex import FlexConfig, engine_version, recorded_settings, recorded_version
-
-            then, now = asdict(recorded_settings(meta)), asdict(FlexConfig())
-            if then != now:
-                diff = ", ".join(f"{k} {then[k]} (now {now[k]})" for k in now if then[k] != now[k])
-                raise ValueError(f"{path} was recorded on a MuJoCo cloth with other settings: {diff}")
-            if recorded_version(meta) != engine_version():
-                raise ValueError(f"{path} was recorded with MuJoCo {recorded_version(meta)} and this is "
-                                 f"{engine_version()}, whose cloth differs from the same start: install "
-                                 f"mujoco=={recorded_version(meta)}")
+        check_engine(path, engine, fix="pass --engine {engine}")
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
                         updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
                         pretrain_test_every=pretrain_test_every)

@@ -33,7 +33,7 @@ from common.bus.liveliness import PresenceWatcher, await_workers, declare_presen
 from common.bus.messages import (Ack, Episode, MessageError, RunConfig, Transition, TransitionBatch, TransitionData,
                                  Weights, decode)
 from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
-from common.mcaplog.dataset import dataset_metadata, read_transitions
+from common.mcaplog.dataset import check_engine, read_transitions
 from common.mcaplog.reader import LogReader
 from common.tasks import task_spec
 from services.learner.settings import LearnerSettings
@@ -181,11 +181,9 @@ class Learner:
             self.train_returns.append(ep.ret)
 
     def preload(self, paths: list[Path]) -> int:
-        for path in paths:  # a dataset names the engine it was recorded on
-            made_on = dataset_metadata(path).get("engine", "pybullet") if Path(path).is_file() else None
-            if made_on is not None and made_on != self.s.engine:
-                raise ValueError(f"{path} was recorded on the {made_on} cloth and this learner trains on the "
-                                 f"{self.s.engine} one: set HGCR_ENGINE={made_on}, or preload another dataset")
+        for path in paths:  # a dataset names the engine it was recorded on (a log folder does not)
+            if Path(path).is_file():
+                check_engine(path, self.s.engine, fix="set HGCR_ENGINE={engine}")
         n = 0
         for key, tr in read_transitions(paths):
             self.ingest(key, tr)
