@@ -618,6 +618,42 @@ def sim_oracle(
     emit(simtools.oracle(task, mode, episodes, seed, out, run), json_out, "sim oracle")
 
 
+@app.command("eval")
+def eval_cmd(
+    checkpoint: Path = typer.Argument(..., help="A checkpoint of `hgcr train` (checkpoint.pt, best.pt) or of the "
+                                      "learner (learner.pt)."),
+    episodes: int = typer.Option(50, min=1, help="Starts to act from."),
+    seed: int = typer.Option(2_000_000, help="The first start's seed (default: starts no `hgcr train` test uses; "
+                             "1000000 gives its test starts)."),
+    mode: str | None = typer.Option(None, help="simple or challenging (default: the checkpoint's)."),
+    engine: str | None = typer.Option(None, help="pybullet or mujoco (default: the checkpoint's)."),
+    state_source: str | None = typer.Option(None, help="mesh or camera (default: the checkpoint's)."),
+    task: str | None = typer.Option(None, help="Only for checkpoints that do not name their task."),
+    out: Path | None = typer.Option(None, help="Write eval.json and eval.png (each start's total reward) here."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """A checkpoint's greedy policy from starts it was never tested on: mean total reward ± standard
+    error (the best test of `hgcr train` is a maximum over many tests of the same starts)."""
+    from services.commands import evaluate as evaluator
+
+    if mode is not None:
+        _check_mode(mode)
+    if engine is not None:
+        _check_engine(engine)
+    if state_source is not None:
+        _check_state_source(state_source)
+    if task is not None:
+        _check_task(task)
+    try:
+        result = evaluator.evaluate(checkpoint, episodes, seed, mode, engine, state_source, task, out)
+    except (FileNotFoundError, ValueError) as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    if not json_out:
+        result = {k: v for k, v in result.items() if not isinstance(v, list)}
+    emit(result, json_out, "eval")
+
+
 @app.command("probe")
 def probe_cmd(
     demos: list[Path] = typer.Option(..., help="MCAP file of demonstration transitions; repeat it to read several "

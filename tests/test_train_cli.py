@@ -62,6 +62,13 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
                     "--out", str(tmp_path.with_name(tmp_path.name + "-straight")), "--set", "lambda_bc=2", "--json")
     assert json.loads(straight.stdout.strip().splitlines()[-1])["test_rewards_all"] == extended["test_rewards_all"]
     assert torch.load(extended["checkpoint"], weights_only=False)["round"] == 3
+    # hgcr eval acts as a test does: from the test starts it gives the last test's returns, then goes on
+    evaluated = json.loads(hgcr("eval", extended["checkpoint"], "--episodes", "2", "--seed", "1000000", "--out",
+                                str(tmp_path.with_name(tmp_path.name + "-eval")), "--json").stdout.splitlines()[-1])
+    assert evaluated["returns"][0] == pytest.approx(extended["test_rewards_all"][-1][0], abs=1e-3)
+    assert evaluated["episodes"] == 2 and len(evaluated["f_t"]) == 2 and evaluated["engine"] == "pybullet"
+    assert evaluated["mean"] == pytest.approx(np.mean(evaluated["returns"]), abs=1e-3)
+    assert cv2.imread(evaluated["png"]) is not None
     refused_resume = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--pretrain-rounds", "1",
                              "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3", "--test-episodes",
                              "1", "--depth", "2", "--width", "8", "--seed", "9", "--out", str(tmp_path), "--set",
@@ -93,6 +100,9 @@ def test_train_errors_name_the_problem(demos, tmp_path):
     engine = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--engine", "mujoco")  # the other cloth
     assert "recorded on the pybullet cloth" in engine and "--engine pybullet" in engine
     assert "'bullet' is not one of pybullet, mujoco" in refused("train", "--demos", str(demos), "--engine", "bullet")
+    assert "does not exist" in refused("eval", str(tmp_path / "none.pt"))
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    assert "garbage.pt is not a readable checkpoint" in refused("eval", str(tmp_path / "garbage.pt"))
     # a MuJoCo dataset recorded before the engine's friction changed (1.2, no settings record) is refused
     old = REPO / "docs/results/flatten-limits/flatten-rule-mujoco-s0.mcap"
     settings = refused("train", "--demos", str(old), "--task", "flatten", "--engine", "mujoco", "--demo-episodes", "2")

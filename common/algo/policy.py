@@ -143,7 +143,10 @@ class Policy:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint {path} does not exist")
-        d = torch.load(path, weights_only=False, map_location="cpu")
+        try:
+            d = torch.load(path, weights_only=False, map_location="cpu")
+        except Exception as e:  # a truncated or foreign file: pickle, zip and torch errors alike
+            raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
         if not isinstance(d, dict) or "agent" not in d:
             raise ValueError(f"{path} is not a checkpoint of hgcr train or of the learner (no `agent` entry)")
         agent = d["agent"]

@@ -187,8 +187,9 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
                                           f"{rate:.0f} upd/s · D_grasp {len(agent.selector)}")
 
     def on_test(result: TestResult, lg: TrainLog) -> None:
-        torch.save({"agent": agent.state_dict(), "task": task, "mode": mode, "tests": [asdict(t) for t in lg.tests],
-                    "round": result.round}, out / "checkpoint.pt")
+        torch.save({"agent": agent.state_dict(), "task": task, "mode": mode, "engine": engine,
+                    "state_source": state_source, "tests": [asdict(t) for t in lg.tests], "round": result.round},
+                   out / "checkpoint.pt")
         if all(result.mean > t.mean for t in lg.tests[:-1]):
             shutil.copyfile(out / "checkpoint.pt", out / "best.pt")
         bar.console.log(f"test after {result.round:4d} rounds: {result.mean:7.2f}")

@@ -254,7 +254,7 @@ class Learner:
     def checkpoint(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
         torch.save(self.core.state_dict() | {
-            "task": self.s.task, "received": dict(self.received), "last_seq": dict(self.last_seq),
+            "task": self.s.task, "engine": self.s.engine, "received": dict(self.received), "last_seq": dict(self.last_seq),
             "last_t": dict(self.last_t), "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
             "test_rewards": self.test_rewards}, tmp)
         os.replace(tmp, path)

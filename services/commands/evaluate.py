@@ -1,0 +1,140 @@
+"""`hgcr eval`: a trained policy on start states its training never tested on.
+
+`hgcr train` tests on the same ten starts after every block and keeps the best test's checkpoint
+(``best.pt``). That best is a maximum over many tests of one small set, so it overstates the policy;
+on flattening, test rewards move by 20–40 from one epoch to the next on the same starts. This command
+acts with a checkpoint's greedy policy (as a test does) from other starts, as many as asked, and
+reports the mean total reward with its standard error: the figure to expect from the policy.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import math
+import statistics
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from common.algo.networks import cpu_setup
+from common.algo.policy import Policy
+from common.sim.env import ClothEnv
+from common.sim.world import SimConfig
+from services.output import console
+
+log = logging.getLogger(__name__)
+
+EVAL_SEED = 2_000_000
+"""The first start of `hgcr eval` by default: away from `hgcr train`'s test starts (1,000,000 + j) and,
+for training seeds below 20, from its training rounds' (seed · 100,003 + round)."""
+
+RECORDED = ("mode", "engine", "state_source")
+"""What a checkpoint records about the env it was trained in (checkpoints older than this record only
+the task and, from `hgcr train`, the mode)."""
+
+
+def recorded_env(checkpoint: Path) -> dict[str, str]:
+    """The env settings a checkpoint names (a subset of `RECORDED`); read after `Policy.from_checkpoint`
+    has checked that the file is one."""
+    d = torch.load(checkpoint, weights_only=False, map_location="cpu")
+    found = {k: str(d[k]) for k in RECORDED if isinstance(d, dict) and d.get(k) is not None}
+    run = checkpoint.parent / "result.json"  # an older checkpoint: its run's result names the rest
+    if len(found) < len(RECORDED) and run.is_file():
+        try:
+            result = json.loads(run.read_text())
+        except ValueError:
+            result = {}
+        found = {k: str(result[k]) for k in RECORDED if result.get(k) is not None} | found
+    return found
+
+
+def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: str | None = None,
+             engine: str | None = None, state_source: str | None = None, task: str | None = None,
+             out: Path | None = None) -> dict[str, Any]:
+    """Roll out ``checkpoint``'s greedy policy from starts ``seed`` … ``seed + episodes − 1``. The env
+    is the one the checkpoint records unless ``mode``/``engine``/``state_source`` name another (a
+    policy may be measured on another engine on purpose; it is logged). With ``out``, writes
+    ``eval.json`` and ``eval.png`` there."""
+    policy = Policy.from_checkpoint(checkpoint, task)
+    recorded = recorded_env(checkpoint)
+    given = {"mode": mode, "engine": engine, "state_source": state_source}
+    for k, v in given.items():
+        if v is not None and recorded.get(k, v) != v:
+            log.warning("%s was trained with %s %s; evaluating it with %s %s", checkpoint, k, recorded[k], k, v)
+    env_s = {"mode": "simple", "engine": "pybullet", "state_source": "mesh"} | recorded | {
+        k: v for k, v in given.items() if v is not None}
+    if env_s["engine"] == "mujoco" and importlib.util.find_spec("mujoco") is None:
+        raise ValueError(f"{checkpoint} acts on the mujoco cloth, which needs the mujoco package: "
+                         "pip install 'mujoco>=4.0'")
+    cpu_setup()
+    env = ClothEnv(policy.task, env_s["mode"], state_source=env_s["state_source"],
+                   sim=SimConfig.for_task(policy.task, env_s["engine"]))
+    returns, finals, f_t, steps = [], [], [], []
+    try:
+        with Progress(TextColumn(f"eval {policy.variant.name} {policy.task}/{env_s['mode']}"), BarColumn(),
+                      MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[status]}"),
+                      console=console) as bar:
+            job = bar.add_task("eval", total=episodes, status="")
+            for j in range(episodes):
+                state, info = env.reset(seed=seed + j)
+                done = truncated = False
+                ret, r, t = 0.0, 0.0, 0
+                while not (done or truncated):
+                    state, r, done, truncated, info = env.step(policy.act(state, explore=False))
+                    ret, t = ret + r, t + 1
+                returns.append(float(ret))
+                finals.append(float(r))
+                f_t.append(float(info["f_t"]))
+                steps.append(t)
+                bar.update(job, advance=1, status=f"mean {statistics.fmean(returns):.1f}")
+    finally:
+        env.close()
+    sem = statistics.stdev(returns) / math.sqrt(episodes) if episodes > 1 else float("nan")
+    result: dict[str, Any] = {
+        "checkpoint": str(checkpoint), "algo": policy.variant.code, "algo_name": policy.variant.name,
+        "task": policy.task, **env_s, "episodes": episodes, "seed": seed,
+        "mean": round(statistics.fmean(returns), 3),
+        "std": round(statistics.stdev(returns), 3) if episodes > 1 else None,
+        "sem": None if math.isnan(sem) else round(sem, 3),
+        "final_mean": round(statistics.fmean(finals), 3), "f_t_mean": round(statistics.fmean(f_t), 4),
+        "steps_mean": round(statistics.fmean(steps), 2),
+        "returns": [round(x, 3) for x in returns], "final_rewards": [round(x, 3) for x in finals],
+        "f_t": [round(x, 4) for x in f_t], "steps": steps,
+    }
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        plot_eval(result, out / "eval.png")
+        result["png"] = str(out / "eval.png")
+        (out / "eval.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def plot_eval(result: dict[str, Any], path: Path) -> None:
+    """Each start's total reward, sorted, with the mean and its 95 % interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    y = np.sort(np.asarray(result["returns"]))
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    ax.plot(np.arange(1, len(y) + 1), y, "o", color="tab:red", alpha=0.6, label="one start's total reward")
+    m = result["mean"]
+    ax.axhline(m, color="tab:red", lw=1.5, label=f"mean {m:.1f}")
+    if result["sem"] is not None:
+        ax.axhspan(m - 1.96 * result["sem"], m + 1.96 * result["sem"], color="tab:red", alpha=0.12,
+                   label=f"95 % interval ± {1.96 * result['sem']:.1f}")
+    ax.set_xlabel("starts, sorted by total reward")
+    ax.set_ylabel("total reward")
+    ax.set_title(f"{result['algo_name']} · {result['task']}/{result['mode']} · {result['engine']} · "
+                 f"{result['episodes']} starts from seed {result['seed']}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
