@@ -244,7 +244,7 @@ def test_learner_takes_batches_and_reports_a_gap_a_duplicate_and_a_malformed_one
             proc.kill()
 
 
-def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, child_env):
+def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, child_env, tmp_path):
     """Workers announce the engine they simulate; a learner trains on one. A worker on another cloth,
     announced before the learner started (found by query) or after (by subscription), has its
     transitions refused and named in the log, while a worker on the learner's engine goes on."""
@@ -285,6 +285,21 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
     with pytest.raises(ValueError, match="recorded on the mujoco cloth .* HGCR_ENGINE=mujoco"):
         Learner(LearnerSettings(task="flatten", depth=2)).preload([dataset])
     assert Learner(LearnerSettings(task="flatten", depth=2, engine="mujoco")).preload([dataset]) > 0
+    # a recorder's log keeps each worker's announcement as metadata: caught-up transitions are checked too
+    from common.mcaplog.writer import LogWriter
+
+    log_dir = tmp_path / "logs"
+    log_dir.mkdir()
+    with LogWriter(log_dir / "engines-0000.mcap", metadata={"run": {"run": run}}) as w:
+        for worker, engine in (("w-gone", "mujoco"), ("w-same", "pybullet")):
+            w.add_metadata(f"config/demo/{worker}", {"engine": json.dumps(engine)})
+            for i in range(4):
+                tr = demo_transition(i)
+                tr.seq = i
+                w.write(keys.transitions(run, "demo", worker), encode(tr))
+    learner = Learner(LearnerSettings(task="diagonal-fold", depth=2, run=run))
+    assert learner.catch_up([log_dir]) == 4 and learner.foreign == 4
+    assert dict(learner.received) == {keys.transitions(run, "demo", "w-same"): 4}
 
 
 def test_learner_resumes_from_its_checkpoint(session, child_env, tmp_path):

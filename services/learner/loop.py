@@ -204,7 +204,10 @@ class Learner:
             return 0
         before, bad = sum(self.received.values()), 0
         for path in files:
-            for m in LogReader(path, "hgcr/*/transitions/**", live=True):
+            reader, noted = LogReader(path, "hgcr/*/transitions/**", live=True), {}
+            for m in reader:
+                if reader.metadata != noted:  # the recorder keeps each sender's config announcement as metadata
+                    self._note_logged_configs(reader.metadata, noted)
                 if keys.parse(m.key).run != self.s.run:
                     continue
                 try:
@@ -217,6 +220,17 @@ class Learner:
         log.info("caught up %d transitions from %d log file(s) (%d already held, %d undecodable)", got, len(files),
                  self.duplicates, bad)
         return got
+
+    def _note_logged_configs(self, metadata: dict[str, dict[str, str]], noted: dict[str, dict[str, str]]) -> None:
+        """The ``config/<service>/<worker>`` records of a recorder log not seen yet, as announcements:
+        a worker that has gone since is checked for its engine as a live one is."""
+        for name, values in metadata.items():
+            if noted.get(name) == values:
+                continue
+            noted[name] = dict(values)
+            parts = name.split("/", 2)
+            if len(parts) == 3 and parts[0] == "config":
+                self.note_config(RunConfig(service=parts[1], worker=parts[2], values=dict(values)))
 
     # --- learning (Algorithm 1's core) ---------------------------------------------------------------
 
