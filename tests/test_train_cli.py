@@ -62,6 +62,14 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
                     "--out", str(tmp_path.with_name(tmp_path.name + "-straight")), "--set", "lambda_bc=2", "--json")
     assert json.loads(straight.stdout.strip().splitlines()[-1])["test_rewards_all"] == extended["test_rewards_all"]
     assert torch.load(extended["checkpoint"], weights_only=False)["round"] == 3
+    # stopped after its last test's snapshot, before its result was written: --resume only writes the result
+    (tmp_path / "result.json").unlink()
+    finished = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
+                    "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
+                    "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
+                    "--set", "lambda_bc=2", "--resume", "--json")
+    again = json.loads(finished.stdout.strip().splitlines()[-1])
+    assert again["test_rewards_all"] == extended["test_rewards_all"] and again["updates"] == extended["updates"]
     # hgcr eval acts as a test does: from the test starts it gives the last test's returns, then goes on
     evaluated = json.loads(hgcr("eval", extended["checkpoint"], "--episodes", "2", "--seed", "1000000", "--out",
                                 str(tmp_path.with_name(tmp_path.name + "-eval")), "--json").stdout.splitlines()[-1])

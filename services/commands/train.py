@@ -160,8 +160,10 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         if state is not None and state["round"] >= schedule.rounds:
             if (out / "result.json").is_file():  # finished, with as many epochs or more
                 return json.loads((out / "result.json").read_text())
-            raise ValueError(f"{out} has gone {state['round']} rounds, more than --epochs {epochs} has "
-                             f"({schedule.rounds}): pass more epochs")
+            if state["round"] > schedule.rounds:
+                raise ValueError(f"{out} has gone {state['round']} rounds, more than --epochs {epochs} has "
+                                 f"({schedule.rounds}): pass more epochs")
+            # exactly there (stopped after its last test, before writing its result): only the result is left
         (out / "result.json").unlink(missing_ok=True)  # its presence means finished, which it is not now
     else:
         earlier = [out / name for name in RUN_FILES if (out / name).exists()]
