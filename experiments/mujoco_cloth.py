@@ -13,6 +13,7 @@ prints one JSON line (one core: ``taskset -c 0``, ``OMP_NUM_THREADS=1``)::
     python experiments/mujoco_cloth.py teacher --grasp any --friction 1.2
     python experiments/mujoco_cloth.py teacher --overshoot 0.16 --delta-rule zero --endpoint force
     python experiments/mujoco_cloth.py teacher --overshoot 0.16 --delta-rule zero --deficit-choices 3
+    python experiments/mujoco_cloth.py teacher --overshoot 0.16 --delta-rule zero --placement outward
     python experiments/mujoco_cloth.py rule --jitter 0.01
     python experiments/mujoco_cloth.py rule --seed 0 --episodes 20 --out docs/results/flatten-limits/flatten-rule-mujoco-s0.mcap
 
@@ -26,7 +27,8 @@ prints one JSON line (one core: ``taskset -c 0``, ``OMP_NUM_THREADS=1``)::
   particle, as on PyBullet's cloth. ``--endpoint force`` takes p_g by the forces instead of the
   deficit (`DemoConfig.grasp`); with ``--delta-rule zero`` that is the endpoint whose taken particle
   carries the largest force; ``--deficit-choices K`` (with the deficit endpoint and δ = 0) lets the
-  forces choose among the K points of largest deficit.
+  forces choose among the K points of largest deficit; ``--placement outward`` carries the grasped
+  particle along its octagon point's outward direction, as far as the forces carry it that way.
 - rule: the 28-d rule of ``flatten_limits.py rule`` (δ = 0, then the same noise); ``--out`` keeps its
   good episodes as demonstrations, a source whose actions the state determines.
 
@@ -106,7 +108,7 @@ def crumple(seeds: str = "0,1,2,3,4,5,6,7", self_collision: bool = True, frictio
 @app.command()
 def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: str = "top", episodes: int = 10,
             seed: int = TEST_SEED, overshoot: float | None = None, delta_rule: str = "forces",
-            endpoint: str = "deficit", deficit_choices: int = 1) -> None:
+            endpoint: str = "deficit", deficit_choices: int = 1, placement: str = "forces") -> None:
     """The NMPC on the MuJoCo cloth (acting all t_m), δ moved by noise of std ``jitter``; ``overshoot``,
     ``delta_rule`` and ``endpoint`` (`DemoConfig.grasp`: deficit or force) replace the task's
     `DemoConfig` values."""
@@ -118,7 +120,7 @@ def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: s
     env = flex_env(FlexConfig(friction=friction))
     base = DemoConfig.for_task("flatten")
     demo = Demonstrator(env, replace(base, grasp=endpoint, min_force=0.0, delta_rule=delta_rule,
-                                     deficit_choices=deficit_choices,
+                                     deficit_choices=deficit_choices, placement=placement,
                                      overshoot=base.overshoot if overshoot is None else overshoot))
     if grasp == "any":  # as if every particle could be grasped, which only PyBullet's cloth allows
         demo.graspable = lambda: None
@@ -134,7 +136,8 @@ def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: s
     finally:
         env.close()
     _report(runs, teacher=f"{endpoint} NMPC", grasp=grasp, jitter=jitter, friction=friction, seed=seed,
-            overshoot=demo.config.overshoot, delta_rule=delta_rule, deficit_choices=deficit_choices)
+            overshoot=demo.config.overshoot, delta_rule=delta_rule, deficit_choices=deficit_choices,
+            placement=placement)
 
 
 @app.command()

@@ -510,6 +510,9 @@ def nmpc_collect(
     deficit_choices: int = typer.Option(1, min=1, max=8, help="With --grasp deficit --delta-rule zero: the forces "
                                         "choose p_g among this many octagon points of largest deficit (1: the "
                                         "deficit's own point)."),
+    placement: str = typer.Option("forces", help="Where the grasped particle goes: forces (the paper's "
+                                  "x*_{t+1}) or outward (flattening: along the grasped octagon point's outward "
+                                  "direction, as far as the forces carry it that way, plus --overshoot)."),
     stop: bool = typer.Option(True, "--stop/--no-stop", help="End episodes by Algorithm 2's stopping rule "
                               "(settled, or nothing worth a grasp, or --max-steps); --no-stop acts until the env "
                               "ends the episode (the task complete or t_m actions), as a policy is tested."),
@@ -519,7 +522,7 @@ def nmpc_collect(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
-    from common.nmpc.demo import DELTA_RULES, GRASP_RULES, HELD_RULES
+    from common.nmpc.demo import DELTA_RULES, GRASP_RULES, HELD_RULES, PLACEMENT_RULES
     from services.commands import collect as nmpctools
 
     _check_task(task)
@@ -532,12 +535,14 @@ def nmpc_collect(
         raise typer.BadParameter(f"{grasp!r} is not one of {', '.join(GRASP_RULES)}", param_hint="--grasp")
     if delta_rule is not None and delta_rule not in DELTA_RULES:
         raise typer.BadParameter(f"{delta_rule!r} is not one of {', '.join(DELTA_RULES)}", param_hint="--delta-rule")
+    if placement not in PLACEMENT_RULES:
+        raise typer.BadParameter(f"{placement!r} is not one of {', '.join(PLACEMENT_RULES)}", param_hint="--placement")
     _check_new_dataset(out, overwrite)
     try:
         result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
                                    flatten_target=flatten_target, held=held, overshoot=overshoot,
                                    state_source=state_source, grasp=grasp, engine=engine, stop=stop,
-                                   delta_rule=delta_rule, deficit_choices=deficit_choices)
+                                   delta_rule=delta_rule, deficit_choices=deficit_choices, placement=placement)
     except ValueError as e:
         error(str(e))
         raise typer.Exit(2) from None

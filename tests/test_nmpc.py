@@ -242,7 +242,7 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
     from common.sim import cloth
     from common.sim.env import ClothEnv
     from common.sim.world import SimConfig
-    from common.tasks.workspace import support_deficit
+    from common.tasks.workspace import outward, support_deficit
 
     env = ClothEnv("flatten", sim=SimConfig.for_task("flatten", "mujoco"), disturbances=3)
     try:
@@ -291,6 +291,16 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
         assert int(np.argmax(force)) not in top3  # (on this start the restriction changes the choice)
         with pytest.raises(ValueError, match="deficit_choices > 1"):
             Demonstrator(env, replace(DemoConfig.for_task("flatten"), deficit_choices=3))
+        # the forces' reach along the grasped point's own outward direction, the overshoot beyond it
+        pull = Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", stop=False,
+                                         delta_rule="zero", placement="outward", overshoot=0.16))
+        state, _ = env.reset(seed=1)
+        action = pull(env, state, 0)
+        move = action["p_p"][:2] - env.endpoints(state)[action["p_g"]][:2]
+        n = outward(state, action["p_g"], 8)
+        assert abs(move[0] * n[1] - move[1] * n[0]) < 1e-5 and move @ n >= 0.16 - 1e-5
+        with pytest.raises(ValueError, match="placement must be"):
+            Demonstrator(env, replace(DemoConfig.for_task("flatten"), placement="inward"))
         with pytest.raises(ValueError, match="delta_rule must be"):
             Demonstrator(env, replace(DemoConfig.for_task("flatten"), delta_rule="nearest"))
     finally:
@@ -505,3 +515,12 @@ def test_collect_and_train_can_take_the_state_from_the_camera_pipeline(tmp_path)
     assert proc.returncode == 0, proc.stderr
     trained = json.loads((run / "result.json").read_text())
     assert trained["state_source"] == "camera" and all(np.isfinite(trained["test_rewards"]))
+
+
+def test_collect_names_a_placement_it_cannot_use():
+    from conftest import refused
+
+    assert "'inward' is not one of forces, outward" in refused("nmpc", "collect", "--task", "flatten", "--placement",
+                                                                "inward")
+    folded = refused("nmpc", "collect", "--task", "diagonal-fold", "--episodes", "1", "--placement", "outward")
+    assert "placement 'outward' pulls a flattening octagon point outward" in folded

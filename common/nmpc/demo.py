@@ -25,7 +25,7 @@ from common.nmpc.problem import NMPC, NMPCConfig, Solution, SolveError
 from common.sim import cloth
 from common.sim.env import ClothEnv
 from common.tasks import DELTA_MAX
-from common.tasks.workspace import support_deficit
+from common.tasks.workspace import outward, support_deficit
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +35,9 @@ GRASP_RULES = ("force", "deficit")
 """The values of `DemoConfig.grasp`."""
 DELTA_RULES = ("forces", "zero")
 """The values of `DemoConfig.delta_rule`."""
+
+PLACEMENT_RULES = ("forces", "outward")
+"""The values of `DemoConfig.placement`."""
 
 R_TS = {"diagonal-fold": 80.0, "axis-fold": 70.0, "flatten": 60.0}
 """r_ts: the decisive reward an episode needs to be kept (the paper names the threshold, not its
@@ -81,6 +84,12 @@ class DemoConfig:
     largest force among this many octagon points of largest support deficit. 1 is the deficit's own
     point; 8 is grasp "force". Between the two, the state narrows the choice and the forces make it
     (docs/nmpc.md, "Grasp rule")."""
+    placement: str = "forces"
+    """Where the grasped particle goes: "forces", where the optimal forces carry it (the paper's p_p =
+    x*_{t+1}), or "outward" (flattening only), along the grasped octagon point's outward direction
+    (`outward`), as far as the forces carry it that way: the forces choose the length, the state the
+    direction. A δ = 0 clone misses the forces' direction on new states by 15–26 cm (docs/training.md,
+    "What limits flattening"); ``overshoot`` is then added along the same direction."""
     stop: bool = True
     """End an episode by the rules above (settled, nothing worth a grasp, or the step cap). False: act
     until the env ends it (the task complete or t_m actions), as a policy is tested, whatever
@@ -156,6 +165,10 @@ class Demonstrator:
         if config.deficit_choices > 1 and (config.grasp != "deficit" or config.delta_rule != "zero"):
             raise ValueError("deficit_choices > 1 chooses among the taken particles of δ = 0: it needs grasp "
                              f"'deficit' and delta_rule 'zero', not {config.grasp!r} and {config.delta_rule!r}")
+        if config.placement not in PLACEMENT_RULES:
+            raise ValueError(f"placement must be 'forces' or 'outward', not {config.placement!r}")
+        if config.placement == "outward" and env.task != "flatten":
+            raise ValueError(f"placement 'outward' pulls a flattening octagon point outward; {env.task} folds")
         if config.grasp == "deficit" and env.task != "flatten":
             raise ValueError(f"grasp 'deficit' is a rule on the flattening octagon; {env.task} has corners")
         self._still = still_half(env.task, n)
@@ -234,7 +247,11 @@ class Demonstrator:
                                   candidates=taken)
         lo, hi = env.workspace
         move = mapped.p_p[:2] - grasp_at[:2]
-        if self.config.overshoot > 0 and np.linalg.norm(move) > 1e-6:
+        if self.config.placement == "outward":  # the forces' reach along the point's own direction
+            n = outward(state, mapped.p_g, len(ends))
+            move = (max(float(move @ n), 0.0) + self.config.overshoot) * n
+            mapped = replace(mapped, p_p=np.r_[grasp_at[:2] + move, mapped.p_p[2]])
+        elif self.config.overshoot > 0 and np.linalg.norm(move) > 1e-6:
             mapped = replace(mapped, p_p=mapped.p_p + np.r_[self.config.overshoot * move / np.linalg.norm(move), 0.0])
         mapped = replace(mapped, p_p=np.clip(mapped.p_p, lo, hi),
                          delta=np.clip(mapped.delta, -DELTA_MAX, DELTA_MAX))

@@ -45,7 +45,7 @@ def parts_dir(out: Path) -> Path:
     return out.with_name(out.name + ".parts")
 
 
-LATER_DEMO_FIELDS = {"grasp": "force", "stop": True, "delta_rule": "forces", "deficit_choices": 1}
+LATER_DEMO_FIELDS = {"grasp": "force", "stop": True, "delta_rule": "forces", "deficit_choices": 1, "placement": "forces"}
 """`DemoConfig` fields added after collections were stopped, at the value that behaves as before."""
 
 
@@ -99,9 +99,10 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
             run: str = "nmpc", flatten_target: str | None = None, held: str | None = None,
             overshoot: float | None = None, state_source: str = "mesh", grasp: str | None = None,
             engine: str = "pybullet", stop: bool = True, delta_rule: str | None = None,
-            deficit_choices: int = 1) -> dict[str, Any]:
+            deficit_choices: int = 1, placement: str = "forces") -> dict[str, Any]:
     """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
-    ``flatten_target``, ``held``, ``overshoot``, ``grasp``, ``delta_rule``, ``deficit_choices`` and ``stop`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
+    ``flatten_target``, ``held``, ``overshoot``, ``grasp``, ``delta_rule``, ``deficit_choices``, ``placement`` and
+    ``stop`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
     ``state_source`` "camera" records s_t as the camera pipeline perceives it (the state a policy
     meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
     itself still reads the mesh. ``engine`` is the cloth's physics (`SimConfig.engine`), recorded in
@@ -113,7 +114,8 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
                                      flatten_target=flatten_target or base.nmpc.flatten_target),
                   max_steps=max_steps, r_ts=r_ts, held=held or base.held,
                   overshoot=base.overshoot if overshoot is None else overshoot, grasp=grasp or base.grasp,
-                  stop=stop, delta_rule=delta_rule or base.delta_rule, deficit_choices=deficit_choices)
+                  stop=stop, delta_rule=delta_rule or base.delta_rule, deficit_choices=deficit_choices,
+                  placement=placement)
     parts = parts_dir(out) if out is not None else None
     done: dict[int, DemoEpisode] = {}
     if parts is not None:

@@ -35,7 +35,7 @@ def demo_config(s: NMPCDemoSettings) -> DemoConfig:
     base = DemoConfig.for_task(s.task)
     return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon, flatten_target=s.flatten_target),
                    max_steps=s.max_steps, r_ts=s.r_ts, grasp=s.grasp, delta_rule=s.delta_rule, stop=s.stop,
-                   deficit_choices=s.deficit_choices,
+                   deficit_choices=s.deficit_choices, placement=s.placement,
                    overshoot=base.overshoot if s.overshoot is None else s.overshoot)
 
 

@@ -33,6 +33,9 @@ class NMPCDemoSettings(Settings):
         "largest force near p_g) or zero (on the endpoint itself, δ = 0; docs/nmpc.md, \"δ rule\").")
     deficit_choices: int = Field(1, ge=1, le=8, description="With grasp deficit and delta_rule zero: the forces "
                                  "choose p_g among this many octagon points of largest deficit (1: the deficit's own).")
+    placement: Literal["forces", "outward"] = Field(
+        "forces", description="Where the grasped particle goes: forces (the paper's x*_{t+1}) or outward "
+        "(flattening: along the grasped octagon point's outward direction, as far as the forces carry it).")
     overshoot: float | None = Field(None, ge=0.0, le=0.3, description="How far (m) p_p is carried beyond the "
                                     "predicted place, along the move (default: the task's).")
     stop: bool = Field(True, description="End an episode by the NMPC's stopping rule (settled, nothing worth "
