@@ -24,6 +24,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.algo.networks import cpu_setup
 from common.algo.policy import Policy
 from common.sim.env import ClothEnv
+from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
 from services.output import console
 
@@ -81,16 +82,12 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
                       console=console) as bar:
             job = bar.add_task("eval", total=episodes, status="")
             for j in range(episodes):
-                state, info = env.reset(seed=seed + j)
-                done = truncated = False
-                ret, r, t = 0.0, 0.0, 0
-                while not (done or truncated):
-                    state, r, done, truncated, info = env.step(policy.act(state, explore=False))
-                    ret, t = ret + r, t + 1
-                returns.append(float(ret))
-                finals.append(float(r))
-                f_t.append(float(info["f_t"]))
-                steps.append(t)
+                ep = run_episode(env, lambda e, s, t: policy.act(s, explore=False), f"eval-{seed + j}",
+                                 seed=seed + j, policy_version=policy.version, test=True)
+                returns.append(ep.summary.ret)
+                finals.append(ep.transitions[-1].reward)
+                f_t.append(ep.summary.f_t)
+                steps.append(ep.summary.steps)
                 bar.update(job, advance=1, status=f"mean {statistics.fmean(returns):.1f}")
     finally:
         env.close()
