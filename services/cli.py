@@ -635,6 +635,8 @@ def eval_cmd(
     state_source: str | None = typer.Option(None, help="mesh or camera (default: the checkpoint's)."),
     task: str | None = typer.Option(None, help="Only for checkpoints that do not name their task."),
     out: Path | None = typer.Option(None, help="Write eval.json and eval.png (each start's total reward) here."),
+    workers: int = typer.Option(1, min=1, help="Processes to spread the starts over (one per free core); "
+                                "each start's result does not depend on it."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """A checkpoint's greedy policy from starts it was never tested on: mean total reward ± standard
@@ -650,7 +652,7 @@ def eval_cmd(
     if task is not None:
         _check_task(task)
     try:
-        result = evaluator.evaluate(checkpoint, episodes, seed, mode, engine, state_source, task, out)
+        result = evaluator.evaluate(checkpoint, episodes, seed, mode, engine, state_source, task, out, workers)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None

@@ -70,9 +70,11 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
                     "--set", "lambda_bc=2", "--resume", "--json")
     again = json.loads(finished.stdout.strip().splitlines()[-1])
     assert again["test_rewards_all"] == extended["test_rewards_all"] and again["updates"] == extended["updates"]
-    # hgcr eval acts as a test does: from the test starts it gives the last test's returns, then goes on
-    evaluated = json.loads(hgcr("eval", extended["checkpoint"], "--episodes", "2", "--seed", "1000000", "--out",
-                                str(tmp_path.with_name(tmp_path.name + "-eval")), "--json").stdout.splitlines()[-1])
+    # hgcr eval acts as a test does: from the test starts it gives the last test's returns, then goes on;
+    # spread over two processes, each start's result is still the one it has alone
+    evaluated = json.loads(hgcr("eval", extended["checkpoint"], "--episodes", "2", "--seed", "1000000", "--workers", "2",
+                                "--out", str(tmp_path.with_name(tmp_path.name + "-eval")),
+                                "--json").stdout.splitlines()[-1])
     assert evaluated["returns"][0] == pytest.approx(extended["test_rewards_all"][-1][0], abs=1e-3)
     assert evaluated["episodes"] == 2 and len(evaluated["f_t"]) == 2 and evaluated["engine"] == "pybullet"
     assert evaluated["mean"] == pytest.approx(np.mean(evaluated["returns"]), abs=1e-3)

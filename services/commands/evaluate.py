@@ -13,7 +13,9 @@ import importlib.util
 import json
 import logging
 import math
+import multiprocessing as mp
 import statistics
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -56,11 +58,12 @@ def recorded_env(checkpoint: Path) -> dict[str, str]:
 
 def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: str | None = None,
              engine: str | None = None, state_source: str | None = None, task: str | None = None,
-             out: Path | None = None) -> dict[str, Any]:
+             out: Path | None = None, workers: int = 1) -> dict[str, Any]:
     """Roll out ``checkpoint``'s greedy policy from starts ``seed`` … ``seed + episodes − 1``. The env
     is the one the checkpoint records unless ``mode``/``engine``/``state_source`` name another (a
     policy may be measured on another engine on purpose; it is logged). With ``out``, writes
-    ``eval.json`` and ``eval.png`` there."""
+    ``eval.json`` and ``eval.png`` there. ``workers`` > 1 spreads the starts over that many processes,
+    each with its own env; every start's result is the same as in one process."""
     policy = Policy.from_checkpoint(checkpoint, task)
     recorded = recorded_env(checkpoint)
     given = {"mode": mode, "engine": engine, "state_source": state_source}
@@ -72,25 +75,33 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
     if env_s["engine"] == "mujoco" and importlib.util.find_spec("mujoco") is None:
         raise ValueError(f"{checkpoint} acts on the mujoco cloth, which needs the mujoco package: "
                          "pip install 'mujoco>=4.0'")
-    cpu_setup()
-    env = ClothEnv(policy.task, env_s["mode"], state_source=env_s["state_source"],
-                   sim=SimConfig.for_task(policy.task, env_s["engine"]))
-    returns, finals, f_t, steps = [], [], [], []
-    try:
-        with Progress(TextColumn(f"eval {policy.variant.name} {policy.task}/{env_s['mode']}"), BarColumn(),
-                      MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[status]}"),
-                      console=console) as bar:
-            job = bar.add_task("eval", total=episodes, status="")
-            for j in range(episodes):
-                ep = run_episode(env, lambda e, s, t: policy.act(s, explore=False), f"eval-{seed + j}",
-                                 seed=seed + j, policy_version=policy.version, test=True)
-                returns.append(ep.summary.ret)
-                finals.append(ep.transitions[-1].reward)
-                f_t.append(ep.summary.f_t)
-                steps.append(ep.summary.steps)
-                bar.update(job, advance=1, status=f"mean {statistics.fmean(returns):.1f}")
-    finally:
-        env.close()
+    runs = [seed + j for j in range(episodes)]
+    by_seed: dict[int, tuple[float, float, float, int]] = {}
+    workers = max(1, min(workers, episodes))
+    with Progress(TextColumn(f"eval {policy.variant.name} {policy.task}/{env_s['mode']}"), BarColumn(),
+                  MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[status]}"),
+                  console=console) as bar:
+        job = bar.add_task("eval", total=episodes, status="")
+
+        def done(s: int, r: tuple[float, float, float, int]) -> None:
+            by_seed[s] = r
+            bar.update(job, advance=1, status=f"mean {statistics.fmean(x[0] for x in by_seed.values()):.1f}")
+
+        if workers == 1:
+            _open(checkpoint, policy.task, env_s, policy)
+            try:
+                for s in runs:
+                    done(s, _one(s))
+            finally:
+                _close()
+        else:
+            ctx = mp.get_context("spawn")  # torch, PyBullet and MuJoCo are not fork-safe
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_open,
+                                     initargs=(checkpoint, policy.task, env_s)) as pool:
+                futures = {pool.submit(_one, s): s for s in runs}
+                for f in as_completed(futures):
+                    done(futures[f], f.result())
+    returns, finals, f_t, steps = (list(x) for x in zip(*(by_seed[s] for s in runs)))
     sem = statistics.stdev(returns) / math.sqrt(episodes) if episodes > 1 else float("nan")
     result: dict[str, Any] = {
         "checkpoint": str(checkpoint), "algo": policy.variant.code, "algo_name": policy.variant.name,
@@ -109,6 +120,33 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
         result["png"] = str(out / "eval.png")
         (out / "eval.json").write_text(json.dumps(result, indent=1))
     return result
+
+
+_worker: dict[str, Any] = {}
+"""A process's policy and env while it evaluates (one of each per process)."""
+
+
+def _open(checkpoint: Path, task: str, env_s: dict[str, str], policy: Policy | None = None) -> None:
+    """Load the policy (unless given) and make the env a process acts in."""
+    cpu_setup()
+    _worker["policy"] = policy if policy is not None else Policy.from_checkpoint(checkpoint, task)
+    _worker["env"] = ClothEnv(task, env_s["mode"], state_source=env_s["state_source"],
+                              sim=SimConfig.for_task(task, env_s["engine"]))
+
+
+def _close() -> None:
+    env = _worker.pop("env", None)
+    if env is not None:
+        env.close()
+    _worker.pop("policy", None)
+
+
+def _one(seed: int) -> tuple[float, float, float, int]:
+    """One start's total reward, final reward, f_t and number of actions."""
+    policy, env = _worker["policy"], _worker["env"]
+    ep = run_episode(env, lambda e, s, t: policy.act(s, explore=False), f"eval-{seed}", seed=seed,
+                     policy_version=policy.version, test=True)
+    return ep.summary.ret, ep.transitions[-1].reward, ep.summary.f_t, ep.summary.steps
 
 
 def plot_eval(result: dict[str, Any], path: Path) -> None:
