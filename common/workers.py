@@ -7,6 +7,8 @@ import os
 import re
 import socket
 
+from common.tasks.starts import WORKER_SEEDS_FROM
+
 
 def default_worker() -> str:
     """Unique per process and per container (compose replicas differ in host name)."""
@@ -15,6 +17,8 @@ def default_worker() -> str:
 
 
 def episode_seed(root: int, worker: str, episode: int) -> int:
-    """A seed per (root seed, worker id, episode), stable across runs and machines."""
+    """A seed per (root seed, worker id, episode), stable across runs and machines; at or above
+    `common.tasks.starts.WORKER_SEEDS_FROM`, so no worker's episode starts from a test, validation or
+    held-out start."""
     digest = hashlib.blake2b(f"{root}/{worker}/{episode}".encode(), digest_size=4).digest()
-    return int.from_bytes(digest, "little")
+    return WORKER_SEEDS_FROM + int.from_bytes(digest, "little") % ((1 << 32) - WORKER_SEEDS_FROM)

@@ -191,9 +191,14 @@ def train_cmd(
                                        "service reads the same; HGCR_* variables and --set override it)."),
     state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
     engine: str = typer.Option("pybullet", help=ENGINE_HELP),
+    heldout_episodes: int = typer.Option(50, min=0, help="At the end, the end of pre-training's and the final "
+                                         "policy act from this many held-out starts (seeds 3000000 + j, which no "
+                                         "test and no tuning uses): the run's headline. 0: none."),
+    eval_workers: int = typer.Option(1, min=1, help="Processes for the held-out evaluation (one per free core)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
-    """Algorithm 1 in one process against the cloth env; tests after pre-training blocks and epochs."""
+    """Algorithm 1 in one process against the cloth env; tests after pre-training blocks and epochs,
+    then the held-out evaluation of the end of pre-training's and the final policy."""
     from common.algo.variants import variant
     from services.commands import train as trainer
 
@@ -216,7 +221,8 @@ def train_cmd(
                              seed, epochs, out,
                              pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
                              pretrain_test_every=pretrain_test_every, state_source=state_source,
-                             overwrite=overwrite, engine=engine, resume=resume)
+                             overwrite=overwrite, engine=engine, resume=resume,
+                             heldout_episodes=heldout_episodes, eval_workers=eval_workers)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -628,8 +634,10 @@ def eval_cmd(
     checkpoint: Path = typer.Argument(..., help="A checkpoint of `hgcr train` (checkpoint.pt, best.pt) or of the "
                                       "learner (learner.pt)."),
     episodes: int = typer.Option(50, min=1, help="Starts to act from."),
-    seed: int = typer.Option(2_000_000, help="The first start's seed (default: starts no `hgcr train` test uses; "
-                             "1000000 gives its test starts)."),
+    split: str = typer.Option("validation", help="Which starts: validation (seeds 2000000 + j, to compare "
+                              "settings and checkpoints), heldout (3000000 + j, for final figures only: the ones "
+                              "`hgcr train` reports) or test (1000000 + j, `hgcr train`'s test starts)."),
+    seed: int | None = typer.Option(None, help="The first start's seed, instead of --split's."),
     mode: str | None = typer.Option(None, help="simple or challenging (default: the checkpoint's)."),
     engine: str | None = typer.Option(None, help="pybullet or mujoco (default: the checkpoint's)."),
     state_source: str | None = typer.Option(None, help="mesh or camera (default: the checkpoint's)."),
@@ -651,8 +659,13 @@ def eval_cmd(
         _check_state_source(state_source)
     if task is not None:
         _check_task(task)
+    from common.tasks.starts import SPLITS
+
+    if split not in SPLITS:
+        raise typer.BadParameter(f"unknown split {split!r}; expected one of {sorted(SPLITS)}", param_hint="--split")
     try:
-        result = evaluator.evaluate(checkpoint, episodes, seed, mode, engine, state_source, task, out, workers)
+        result = evaluator.evaluate(checkpoint, episodes, SPLITS[split] if seed is None else seed, mode, engine,
+                                    state_source, task, out, workers)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None

@@ -6,6 +6,7 @@ import functools
 import json
 import os
 import platform
+import subprocess
 import sys
 from importlib.metadata import version
 from pathlib import Path
@@ -62,3 +63,25 @@ def machine() -> str:
         pass
     return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {version('torch')}, "
             f"{platform.system()} {platform.release()}")
+
+
+def commit() -> tuple[str, bool | None]:
+    """The checkout's commit (short hash) and whether its tracked files are unchanged; ("unknown",
+    None) outside a git checkout (an installed package, a container without .git)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=root,
+                              timeout=10).stdout.strip()
+        if not head:
+            return "unknown", None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, cwd=root, timeout=10).stdout.strip()
+        return head, not dirty
+    except (OSError, subprocess.SubprocessError):
+        return "unknown", None
+
+
+def provenance() -> dict[str, Any]:
+    """Where a result came from: commit, whether the tree was clean, and the machine."""
+    head, clean = commit()
+    return {"commit": head, "clean": clean, "machine": machine()}

@@ -22,7 +22,8 @@ from services.experiment.runner import prepare
 TINY = {
     "name": "tiny",
     "protocol": {"pretrain_rounds": 1, "pretrain_test_every": 1, "epochs": 1, "rounds_per_epoch": 1,
-                 "test_episodes": 1, "updates_per_step": {"diagonal-fold": 2}, "set": {"depth": 2, "width": 8}},
+                 "test_episodes": 1, "updates_per_step": {"diagonal-fold": 2}, "set": {"depth": 2, "width": 8},
+                 "heldout_episodes": 1},
     "demos": {"seed": 100},
     "blocks": [{"algos": [1, 8], "tasks": ["diagonal-fold"], "sources": ["oracle"], "demo_episodes": [2],
                 "seeds": [0]}],

@@ -510,7 +510,7 @@ def test_collect_and_train_can_take_the_state_from_the_camera_pipeline(tmp_path)
     run = tmp_path / "train"
     proc = subprocess.run([PYTHON, "-m", "services.cli", "train", "--task", "diagonal-fold", "--demos", str(out),
                            "--demo-episodes", "1", "--epochs", "0", "--pretrain-rounds", "1", "--test-episodes", "1",
-                           "--state-source", "camera", "--out", str(run), "--json"], cwd=REPO, capture_output=True,
+                           "--state-source", "camera", "--heldout-episodes", "0", "--out", str(run), "--json"], cwd=REPO, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     trained = json.loads((run / "result.json").read_text())

@@ -32,11 +32,23 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     out = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                "--pretrain-rounds", "1", "--epochs", "1", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
-               "--set", "lambda_bc=2", "--json")
+               "--set", "lambda_bc=2", "--heldout-episodes", "2", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["algo"] == 1 and result["algo_name"] == "hgcr-ddpg" and result["seed"] == 3
-    assert result["test_rounds"] == [0, 2] and len(result["test_rewards"]) == 2
+    assert result["test_rounds"] == [0, 1, 2] and len(result["test_rewards"]) == 3  # always at pre-training's end
     assert result["updates"] == 2 * 2 * 3  # 2 rounds × t_m = 2 actions × t_n = 3
+    # the headline: the end of pre-training's and the final policy from the same held-out starts
+    heldout = result["heldout"]
+    assert heldout["seed"] == 3_000_000 and heldout["episodes"] == 2
+    for name in ("pretrained", "final"):
+        figures = heldout[name]
+        assert figures["episodes"] == 2 and 0 <= figures["success_rate"] <= 1 and 0 <= figures["completion_mean"] <= 1
+        evaluated = json.loads((tmp_path / f"heldout-{name}" / "eval.json").read_text())
+        assert evaluated["split"] == "heldout" and evaluated["mean"] == figures["mean"]
+        assert evaluated["success_rate"] == np.mean([c > 0.9 for c in evaluated["completion"]])
+    assert heldout["gain"]["mean"] == pytest.approx(heldout["final"]["mean"] - heldout["pretrained"]["mean"], abs=2e-3)
+    assert torch.load(tmp_path / "pretrained.pt", weights_only=False)["round"] == 1
+    assert result["commit"] and result["machine"] and "clean" in result
     assert result["R_avg"] == pytest.approx(np.mean(result["test_rewards"]), abs=1e-3)
     assert result["config"]["lambda_bc"] == 2.0 and result["config"]["depth"] == 2
     image = cv2.imread(result["curve_png"])
@@ -52,14 +64,15 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     longer = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                   "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                   "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
-                  "--set", "lambda_bc=2", "--resume", "--json")
+                  "--set", "lambda_bc=2", "--resume", "--heldout-episodes", "0", "--json")
     extended = json.loads(longer.stdout.strip().splitlines()[-1])
-    assert extended["test_rounds"] == [0, 2, 3] and extended["updates"] == 3 * 2 * 3
-    assert extended["test_rewards_all"][:2] == result["test_rewards_all"]
+    assert extended["test_rounds"] == [0, 1, 2, 3] and extended["updates"] == 3 * 2 * 3
+    assert extended["test_rewards_all"][:3] == result["test_rewards_all"]
     straight = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3",
-                    "--out", str(tmp_path.with_name(tmp_path.name + "-straight")), "--set", "lambda_bc=2", "--json")
+                    "--out", str(tmp_path.with_name(tmp_path.name + "-straight")), "--set", "lambda_bc=2",
+                    "--heldout-episodes", "0", "--json")
     assert json.loads(straight.stdout.strip().splitlines()[-1])["test_rewards_all"] == extended["test_rewards_all"]
     assert torch.load(extended["checkpoint"], weights_only=False)["round"] == 3
     # stopped after its last test's snapshot, before its result was written: --resume only writes the result
@@ -67,7 +80,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     finished = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
-                    "--set", "lambda_bc=2", "--resume", "--json")
+                    "--set", "lambda_bc=2", "--resume", "--heldout-episodes", "0", "--json")
     again = json.loads(finished.stdout.strip().splitlines()[-1])
     assert again["test_rewards_all"] == extended["test_rewards_all"] and again["updates"] == extended["updates"]
     # hgcr eval acts as a test does: from the test starts it gives the last test's returns, then goes on;
@@ -76,6 +89,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
                                 "--out", str(tmp_path.with_name(tmp_path.name + "-eval")),
                                 "--json").stdout.splitlines()[-1])
     assert evaluated["returns"][0] == pytest.approx(extended["test_rewards_all"][-1][0], abs=1e-3)
+    assert evaluated["split"] == "test"
     assert evaluated["episodes"] == 2 and len(evaluated["f_t"]) == 2 and evaluated["engine"] == "pybullet"
     assert evaluated["mean"] == pytest.approx(np.mean(evaluated["returns"]), abs=1e-3)
     assert cv2.imread(evaluated["png"]) is not None
@@ -87,16 +101,17 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     result = extended
 
     # the same folder again: refused, and the finished run's files are left as they were
-    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    before = {p.name: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
     again = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--out", str(tmp_path))
     assert "already holds a training run" in again and "--overwrite" in again
-    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    assert {p.name: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
     # --overwrite replaces the run whole
     hgcr("train", "--demos", str(demos), "--demo-episodes", "2", "--pretrain-rounds", "1", "--pretrain-test-every", "1",
          "--epochs", "0", "--updates-per-step", "1", "--test-episodes", "1", "--depth", "2", "--width", "8",
-         "--seed", "4", "--out", str(tmp_path), "--overwrite", "--json")
+         "--seed", "4", "--out", str(tmp_path), "--overwrite", "--heldout-episodes", "0", "--json")
     replaced = json.loads((tmp_path / "result.json").read_text())
     assert replaced["seed"] == 4 and replaced["test_rounds"] == [0, 1]
+    assert not (tmp_path / "heldout-final").exists()  # the replaced run's evaluations went with it
     assert torch.load(replaced["checkpoint"], weights_only=False)["round"] == 1
 
 

@@ -22,6 +22,7 @@ from common.algo.adder import Step
 from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRDDPG
 from common.algo.replay import PrioritizedReplay
+from common.tasks.starts import ROUND_SEED_STRIDE, TEST_SEED
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +43,7 @@ class Schedule:
     updates_per_step: int = 80
     test_episodes: int = 10
     pretrain_test_every: int = 5
-    test_seed: int = 1_000_000
+    test_seed: int = TEST_SEED
     """Test episodes use seeds test_seed + j (the same start states in every test epoch)."""
 
     @property
@@ -176,7 +177,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
         test(0)
     for e in range(first, schedule.rounds + 1):
         pretrain = e <= schedule.pretrain_rounds
-        state, _ = env.reset(seed=seed * 100_003 + e)
+        state, _ = env.reset(seed=seed * ROUND_SEED_STRIDE + e)
         done = truncated = False
         t, r = 0, 0.0
         while not (done or truncated):
@@ -195,8 +196,8 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
         out.grasp_refits = core.n.grasp_refits
         if on_round:
             on_round(e, out)
-        if pretrain and e % schedule.pretrain_test_every == 0:
-            test(e)
+        if pretrain and (e % schedule.pretrain_test_every == 0 or e == schedule.pretrain_rounds):
+            test(e)  # and always at the end of pre-training: the policy the demonstrations alone give
         elif not pretrain and (e - schedule.pretrain_rounds) % schedule.rounds_per_epoch == 0:
             test(e)
     return out

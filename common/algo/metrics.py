@@ -80,3 +80,39 @@ def similarity(rewards_a: np.ndarray, rewards_b: np.ndarray) -> dict[str, float]
     sa, sb = std_curve(rewards_a), std_curve(rewards_b)
     return {"RCS": cosine(ra, rb), "RDT": dtw_distance(ra, rb), "RPC": pearson(ra, rb),
             "SCS": cosine(sa, sb), "SDT": dtw_distance(sa, sb), "SPC": pearson(sa, sb)}
+
+
+def outcomes(returns: list[float], finals: list[float], completions: list[float],
+             steps: list[int]) -> dict[str, float | int | None]:
+    """A policy's figures over a set of starts: the mean total reward ± its standard error, and the
+    paper's physical-experiment figures (final task completion, success = completion > 0.9, the shares
+    with completion ≥ 0.6 and ≥ 0.8, average actions), each share with its binomial standard error."""
+    from common.tasks.rewards import SUCCESS
+
+    n = len(returns)
+    if not n or not (len(finals) == len(completions) == len(steps) == n):
+        raise ValueError(f"outcomes of {n} starts need as many finals, completions and steps")
+    r, c = np.asarray(returns, np.float64), np.asarray(completions, np.float64)
+
+    def share(mask: np.ndarray) -> tuple[float, float]:
+        p = float(mask.mean())
+        return round(p, 4), round(float(np.sqrt(p * (1 - p) / n)), 4)
+
+    success, success_sem = share(c > SUCCESS)
+    return {
+        "episodes": n, "mean": round(float(r.mean()), 3),
+        "std": round(float(r.std(ddof=1)), 3) if n > 1 else None,
+        "sem": round(float(r.std(ddof=1) / np.sqrt(n)), 3) if n > 1 else None,
+        "final_mean": round(float(np.mean(finals)), 3),
+        "completion_mean": round(float(c.mean()), 4),
+        "success_rate": success, "success_sem": success_sem,
+        "completion_ge_0.6": share(c >= 0.6)[0], "completion_ge_0.8": share(c >= 0.8)[0],
+        "steps_mean": round(float(np.mean(steps)), 2),
+    }
+
+
+def over_seeds(values: list[float]) -> dict[str, float | int | None]:
+    """Mean and sample standard deviation (ddof 1) of one figure over training seeds."""
+    v = np.asarray(values, np.float64)
+    return {"seeds": len(v), "mean": round(float(v.mean()), 3) if len(v) else None,
+            "std": round(float(v.std(ddof=1)), 3) if len(v) > 1 else None}

@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 
 from common.tasks import CLOTH_SIDE_M
+from common.tasks.rewards import SUCCESS
 
-SUCCESS = 0.9
-"""Completion above which a run counts as a success (the paper's threshold)."""
+__all__ = ["SUCCESS", "completion", "target_shape"]
 
 
 def target_shape(task: str, side: float = CLOTH_SIDE_M) -> np.ndarray:

@@ -66,3 +66,17 @@ def advances_task(task: str, e_prev: float, e_t: float, f_prev: float, f_t: floa
 def task_complete(task: str, e_t: float, f_t: float) -> bool:
     """Whether the task is done: e_t ≤ 0.1 for the folds, f_t ≥ 0.9 for flattening."""
     return f_t >= F_COMPLETE if task == "flatten" else e_t <= E_COMPLETE
+
+
+SUCCESS = 0.9
+"""Final task completion above which an episode counts as a success (the paper's physical experiments)."""
+
+
+def task_completion(task: str, e_t: float, f_t: float) -> float:
+    """Task completion in [0, 1]: f_t for flattening, 1 − e_t for the folds (clipped). The paper's
+    success, final completion > 0.9, is then f_t > 0.9 or e_t < 0.1: the end condition of its
+    demonstration rounds, and a final reward above 80. (The paper's real cell scores completion by
+    shape matching, `common.perception.shape`, whose limits in telling the tasks apart docs/perception.md
+    measures; the env's e_t / f_t are the exact figures a simulator has.)"""
+    c = f_t if task == "flatten" else 1.0 - e_t
+    return float(min(1.0, max(0.0, c)))

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.tasks.rewards import T_Z, advances_task, reward, task_complete, task_error
+from common.tasks.rewards import T_Z, advances_task, reward, task_complete, task_completion, task_error
 from common.tasks.workspace import PLACEMENT_FRAMES, ActionScale
 
 MODES = ("simple", "challenging")
@@ -69,6 +69,10 @@ class TaskSpec:
     def complete(self, e_t: float, f_t: float) -> bool:
         """The task is done (e_t ≤ 0.1, or f_t ≥ 0.9 for flattening)."""
         return task_complete(self.name, e_t, f_t)
+
+    def completion(self, e_t: float, f_t: float) -> float:
+        """Task completion in [0, 1] (`common.tasks.rewards.task_completion`); success is > 0.9."""
+        return task_completion(self.name, e_t, f_t)
 
     def episode_done(self, t: int, t_max: int, e_t: float, f_t: float, end_on_success: bool = True) -> bool:
         """done of r(s_t, a_t): the task complete, or t_max actions taken (docs/sim.md: episode end)."""

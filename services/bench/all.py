@@ -18,27 +18,18 @@ from typing import Any
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from services.output import console, last_json
+from services.output import commit, console, last_json
 
 BENCHES = ("bus", "sim", "learner", "pipeline", "nmpc", "nmpc-flatten", "perception")
 ARGS = {"nmpc-flatten": ["nmpc", "--task", "flatten"]}
 """CLI arguments of the entries that are not simply `hgcr bench NAME`."""
 
 
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parents[2], timeout=10)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def run(names: tuple[str, ...] = BENCHES, out: Path | None = None, timeout_s: float = 1800) -> dict[str, Any]:
     from services.output import machine
 
     result: dict[str, Any] = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                              "machine": machine(), "commit": _commit(), "benches": {}, "failed": {}}
+                              "machine": machine(), "commit": commit()[0], "benches": {}, "failed": {}}
     with Progress(TextColumn("bench {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:
         job = bar.add_task("all", total=len(names))

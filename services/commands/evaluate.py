@@ -12,7 +12,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import logging
-import math
 import multiprocessing as mp
 import statistics
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -23,18 +22,21 @@ import numpy as np
 import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from common.algo.metrics import outcomes
 from common.algo.networks import cpu_setup
 from common.algo.policy import Policy
 from common.sim.env import ClothEnv
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
-from services.output import console
+from common.tasks import task_spec
+from common.tasks.starts import VALIDATION_SEED, split_of
+from services.output import console, provenance
 
 log = logging.getLogger(__name__)
 
-EVAL_SEED = 2_000_000
-"""The first start of `hgcr eval` by default: away from `hgcr train`'s test starts (1,000,000 + j) and,
-for training seeds below 20, from its training rounds' (seed · 100,003 + round)."""
+EVAL_SEED = VALIDATION_SEED
+"""The first start of `hgcr eval` by default: the validation starts (`common.tasks.starts`), for
+comparing settings and checkpoints; the held-out starts (``--split heldout``) are for final figures."""
 
 RECORDED = ("mode", "engine", "state_source")
 """What a checkpoint records about the env it was trained in (checkpoints older than this record only
@@ -76,14 +78,14 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
         raise ValueError(f"{checkpoint} acts on the mujoco cloth, which needs the mujoco package: "
                          "pip install 'mujoco>=4.0'")
     runs = [seed + j for j in range(episodes)]
-    by_seed: dict[int, tuple[float, float, float, int]] = {}
+    by_seed: dict[int, tuple[float, float, float, int, float]] = {}
     workers = max(1, min(workers, episodes))
     with Progress(TextColumn(f"eval {policy.variant.name} {policy.task}/{env_s['mode']}"), BarColumn(),
                   MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[status]}"),
                   console=console) as bar:
         job = bar.add_task("eval", total=episodes, status="")
 
-        def done(s: int, r: tuple[float, float, float, int]) -> None:
+        def done(s: int, r: tuple[float, float, float, int, float]) -> None:
             by_seed[s] = r
             bar.update(job, advance=1, status=f"mean {statistics.fmean(x[0] for x in by_seed.values()):.1f}")
 
@@ -101,18 +103,14 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
                 futures = {pool.submit(_one, s): s for s in runs}
                 for f in as_completed(futures):
                     done(futures[f], f.result())
-    returns, finals, f_t, steps = (list(x) for x in zip(*(by_seed[s] for s in runs)))
-    sem = statistics.stdev(returns) / math.sqrt(episodes) if episodes > 1 else float("nan")
+    returns, finals, f_t, steps, completion = (list(x) for x in zip(*(by_seed[s] for s in runs)))
     result: dict[str, Any] = {
         "checkpoint": str(checkpoint), "algo": policy.variant.code, "algo_name": policy.variant.name,
-        "task": policy.task, **env_s, "episodes": episodes, "seed": seed,
-        "mean": round(statistics.fmean(returns), 3),
-        "std": round(statistics.stdev(returns), 3) if episodes > 1 else None,
-        "sem": None if math.isnan(sem) else round(sem, 3),
-        "final_mean": round(statistics.fmean(finals), 3), "f_t_mean": round(statistics.fmean(f_t), 4),
-        "steps_mean": round(statistics.fmean(steps), 2),
+        "task": policy.task, **env_s, "seed": seed, "split": split_of(seed),
+        **outcomes(returns, finals, completion, steps), "f_t_mean": round(statistics.fmean(f_t), 4),
         "returns": [round(x, 3) for x in returns], "final_rewards": [round(x, 3) for x in finals],
-        "f_t": [round(x, 4) for x in f_t], "steps": steps,
+        "completion": [round(x, 4) for x in completion], "f_t": [round(x, 4) for x in f_t], "steps": steps,
+        **provenance(),
     }
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -141,12 +139,13 @@ def _close() -> None:
     _worker.pop("policy", None)
 
 
-def _one(seed: int) -> tuple[float, float, float, int]:
-    """One start's total reward, final reward, f_t and number of actions."""
+def _one(seed: int) -> tuple[float, float, float, int, float]:
+    """One start's total reward, final reward, f_t, number of actions and final task completion."""
     policy, env = _worker["policy"], _worker["env"]
     ep = run_episode(env, lambda e, s, t: policy.act(s, explore=False), f"eval-{seed}", seed=seed,
                      policy_version=policy.version, test=True)
-    return ep.summary.ret, ep.transitions[-1].reward, ep.summary.f_t, ep.summary.steps
+    s = ep.summary
+    return s.ret, ep.transitions[-1].reward, s.f_t, s.steps, task_spec(policy.task).completion(s.e_t, s.f_t)
 
 
 def plot_eval(result: dict[str, Any], path: Path) -> None:
@@ -167,7 +166,8 @@ def plot_eval(result: dict[str, Any], path: Path) -> None:
     ax.set_xlabel("starts, sorted by total reward")
     ax.set_ylabel("total reward")
     ax.set_title(f"{result['algo_name']} · {result['task']}/{result['mode']} · {result['engine']} · "
-                 f"{result['episodes']} starts from seed {result['seed']}", fontsize=10)
+                 f"{result['episodes']} {result['split'] or ''} starts from seed {result['seed']} · "
+                 f"success {100 * result['success_rate']:.0f} %", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()

@@ -24,7 +24,8 @@ from common.mcaplog.dataset import check_engine, read_transitions
 from common.sim.env import ClothEnv
 from common.sim.world import SimConfig
 from common.tasks import task_spec
-from services.output import console
+from common.tasks.starts import HELDOUT_EPISODES, HELDOUT_SEED, check_training_seeds
+from services.output import console, provenance
 from services.plots import learning_panels
 
 
@@ -65,8 +66,10 @@ def hyperparameters(config: Path | None = None, overrides: list[str] | None = No
     return AlgoSettings(config=config, **given).hgcr_config()
 
 
-def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds: int = 0) -> None:
-    """Test rewards, and below them the mean losses, Q and BC activity between tests."""
+def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds: int = 0,
+               heldout: dict[str, Any] | None = None) -> None:
+    """Test rewards, and below them the mean losses, Q and BC activity between tests; with
+    ``heldout``, the held-out figures of the end of pre-training's and the final policy beside them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -84,11 +87,19 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
     ax.plot(x, y, "o", color="tab:red", alpha=0.5, label="test reward: total (10 episodes)")
     ax.plot(x, [t.final_mean for t in tests], "x", color="tab:gray", alpha=0.7, label="final reward")
     ax.plot(x, smooth(np.array(y), 3), "-", color="tab:red", label="smoothed (window 3)")
+    for name, round_ in (("pretrained", pretrain_rounds), ("final", x[-1])):
+        h = (heldout or {}).get(name)
+        if h:
+            ax.errorbar([round_], [h["mean"]], yerr=[1.96 * (h["sem"] or 0.0)], fmt="s", color="tab:green",
+                        capsize=4, label=None if name == "final" else
+                        f"held out ({h['episodes']} starts, 95 % interval)")
+            ax.annotate(f"{h['mean']:.1f}, success {100 * h['success_rate']:.0f} %", (round_, h["mean"]),
+                        textcoords="offset points", xytext=(-6, -14), ha="right", fontsize=8, color="tab:green")
     ax.axhline(80, color="grey", ls=":", lw=1)
     ax.set_ylabel("mean test reward")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    ax.legend(loc="lower right", fontsize=8, framealpha=0.6)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -96,11 +107,18 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
 
 log = logging.getLogger(__name__)
 
-RUN_FILES = ("result.json", "checkpoint.pt", "best.pt", "resume.pt", "curve.png")
+RUN_FILES = ("result.json", "checkpoint.pt", "best.pt", "pretrained.pt", "resume.pt", "curve.png")
 """What a training run writes into its folder (result.json last, once it has finished): the last
-test's checkpoint, and the best test's (the first of the highest mean test reward), which is the one
-to drive a robot with where the test reward moves from one epoch to the next; resume.pt, everything
-`--resume` needs to go on from the last test."""
+test's checkpoint (the final policy), the best test's (the first of the highest mean test reward),
+the end of pre-training's (the policy its demonstrations alone give, which the final one is measured
+against on held-out starts); resume.pt, everything `--resume` needs to go on from the last test."""
+
+HELDOUT_DIRS = ("heldout-pretrained", "heldout-final")
+"""Where the held-out evaluations write their eval.json and eval.png."""
+
+OUTCOME_KEYS = ("episodes", "mean", "std", "sem", "final_mean", "completion_mean", "success_rate", "success_sem",
+                "completion_ge_0.6", "completion_ge_0.8", "steps_mean")
+"""The figures of an evaluation a result keeps (`common.algo.metrics.outcomes`)."""
 
 SCHEDULE_MAY_GROW = ("epochs",)
 """What a resumed run may change: more epochs extend a run (a finished one too)."""
@@ -131,17 +149,41 @@ def _resume_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
     return state
 
 
+def evaluate_heldout(out: Path, epochs: int, episodes: int, workers: int = 1) -> dict[str, Any]:
+    """The end of pre-training's policy (pretrained.pt) and the final one (checkpoint.pt) from the
+    same held-out starts: the figures a run is judged by (a best test is a maximum over many tests of
+    the ten test starts). ``gain`` is final − pre-trained, in mean total reward and in success rate."""
+    from services.commands.evaluate import evaluate
+
+    found: dict[str, Any] = {"seed": HELDOUT_SEED, "episodes": episodes}
+    for name, ckpt in (("pretrained", out / "pretrained.pt"), ("final", out / "checkpoint.pt")):
+        if name == "final" and epochs == 0 and "pretrained" in found:
+            found["final"] = found["pretrained"]  # no interaction: the same policy
+            continue
+        if not ckpt.is_file():
+            continue
+        r = evaluate(ckpt, episodes, HELDOUT_SEED, out=out / f"heldout-{name}", workers=workers)
+        found[name] = {k: r[k] for k in OUTCOME_KEYS}
+    if "pretrained" in found and "final" in found:
+        f, p = found["final"], found["pretrained"]
+        found["gain"] = {"mean": round(f["mean"] - p["mean"], 3),
+                         "success_rate": round(f["success_rate"] - p["success_rate"], 4)}
+    return found
+
+
 def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
         out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
         test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5,
         state_source: str = "mesh", overwrite: bool = False, engine: str = "pybullet",
-        resume: bool = False) -> dict[str, Any]:
+        resume: bool = False, heldout_episodes: int = HELDOUT_EPISODES, eval_workers: int = 1) -> dict[str, Any]:
     """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
     pipeline perceives (the real cell's), "mesh" on the simulator's ground truth; ``engine`` is the
     cloth's physics (`SimConfig.engine`), which demonstrations recorded on another engine are refused
     for. A run already in ``out`` is a ValueError unless ``overwrite``, which removes its files first
     so that the folder never mixes two runs, or ``resume``, which goes on from its last test (the same
-    run, update for update, as one that did not stop; more epochs extend it)."""
+    run, update for update, as one that did not stop; more epochs extend it). At the end the policy
+    of the end of pre-training and the final one act from ``heldout_episodes`` held-out starts
+    (`common.tasks.starts`; 0: none), the run's headline: result["heldout"]."""
     config = config or HGCRConfig()
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
@@ -150,6 +192,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
                         updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
                         pretrain_test_every=pretrain_test_every)
+    check_training_seeds(seed, schedule.rounds)
     identity = _identity(algo=algo, task=task, mode=mode, seed=seed, demo_episodes=demo_episodes,
                          demos=[str(demos)] if isinstance(demos, (str, Path)) else [str(p) for p in demos],
                          state_source=state_source, engine=engine, config=config.model_dump(),
@@ -172,6 +215,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
                              "pass --resume to go on with it, --overwrite to replace it, or choose another --out")
         for path in earlier:
             path.unlink()
+        for name in HELDOUT_DIRS:
+            shutil.rmtree(out / name, ignore_errors=True)
     cpu_setup()
     env, test_env = (ClothEnv(task, mode, state_source=state_source, sim=SimConfig.for_task(task, engine))
                      for _ in range(2))
@@ -194,6 +239,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
                    out / "checkpoint.pt")
         if all(result.mean > t.mean for t in lg.tests[:-1]):
             shutil.copyfile(out / "checkpoint.pt", out / "best.pt")
+        if result.round == schedule.pretrain_rounds:
+            shutil.copyfile(out / "checkpoint.pt", out / "pretrained.pt")
         bar.console.log(f"test after {result.round:4d} rounds: {result.mean:7.2f}")
 
     def on_snapshot(snap: dict[str, Any]) -> None:
@@ -212,11 +259,13 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
             env.close()
             test_env.close()
     wall = wall_before + time.perf_counter() - start
+    heldout = evaluate_heldout(out, epochs, heldout_episodes, eval_workers) if heldout_episodes else {}
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
     plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",
-               schedule.pretrain_rounds)
+               schedule.pretrain_rounds, heldout)
     result = {
+        "heldout": heldout,
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
         "demo_episodes": demo_episodes, "epochs": epochs, "state_source": state_source, "engine": engine, "schedule": asdict(schedule),
         "demos": str(demos) if isinstance(demos, (str, Path)) else [str(p) for p in demos],
@@ -229,9 +278,16 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
         "losses": [t.losses for t in lg.tests],
-        "config": config.model_dump(), "wall_s": round(wall, 1), "checkpoint": str(out / "checkpoint.pt"),
+        "config": config.model_dump(), **provenance(), "wall_s": round(wall, 1),
+        "checkpoint": str(out / "checkpoint.pt"), "pretrained_checkpoint": str(out / "pretrained.pt"),
         "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }
+    if heldout:
+        h, p = heldout["final"], heldout.get("pretrained")
+        console.print(f"held out ({h['episodes']} starts from {heldout['seed']}): final policy {h['mean']:.1f} ± "
+                      f"{h['sem'] or 0:.1f}, success {100 * h['success_rate']:.0f} %"
+                      + (f"; end of pre-training {p['mean']:.1f} ± {p['sem'] or 0:.1f}, success "
+                         f"{100 * p['success_rate']:.0f} %" if p else ""))
     tmp = out / "result.json.tmp"  # written last and whole: its presence means the run finished
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(out / "result.json")

@@ -57,6 +57,10 @@ class Protocol(BaseModel):
     """t_n by task; a task not named takes the paper's (80 / 40 / 20)."""
     set: dict[str, Any] = Field(default_factory=dict)
     """Hyperparameter overrides for every cell (the names of `hgcr train --set`)."""
+    heldout_episodes: int = Field(50, ge=0)
+    """Held-out starts each cell's end-of-pre-training and final policy act from at its end (the
+    cell's headline; `common.tasks.starts`). Training does not depend on it, so the protocol key leaves
+    it out."""
 
     @field_validator("updates_per_step")
     @classmethod
@@ -279,7 +283,7 @@ class Grid(BaseModel):
 
         hyper = {k: v for k, v in HGCRConfig().model_dump().items() if k not in LATER_DEFAULTS or LATER_DEFAULTS[k] != v}
         demos = self.demos.model_dump(exclude={"nmpc"} if not self.demos.nmpc else set())  # (added later: none)
-        blob = json.dumps({"protocol": self.protocol.model_dump(), "demos": demos,
+        blob = json.dumps({"protocol": self.protocol.model_dump(exclude={"heldout_episodes"}), "demos": demos,
                            "hyperparameters": hyper}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

@@ -128,7 +128,8 @@ def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
                      "--epochs", str(p.epochs), "--pretrain-rounds", str(p.pretrain_rounds),
                      "--pretrain-test-every", str(p.pretrain_test_every),
                      "--rounds-per-epoch", str(p.rounds_per_epoch), "--updates-per-step", str(p.t_n(cell.task)),
-                     "--test-episodes", str(p.test_episodes), "--engine", cell.engine, "--out", str(out), "--json",
+                     "--test-episodes", str(p.test_episodes), "--heldout-episodes", str(p.heldout_episodes),
+                     "--engine", cell.engine, "--out", str(out), "--json",
                      "--resume"]  # a cell that has not finished goes on from its last test
     for k, v in p.set.items():
         cmd += ["--set", f"{k}={v}"]
