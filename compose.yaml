@@ -1,6 +1,6 @@
 # The deployment, and the one place the topology is written: `hgcr up` plans its local processes from
 # this file (services, environment, replicas, start order), so the two cannot drift.
-#   docker compose up                                        # router, recorder, learner, 2 actors, NMPC demo worker
+#   docker compose up                                        # router, recorder, learner, 2 actors, NMPC demo worker, evaluator
 #   docker compose up --scale actor=8 --scale nmpc_demo=2    # more workers
 #   docker compose --profile oracle up --scale nmpc_demo=0   # scripted demonstrations instead of NMPC
 #   docker compose --profile ui up                         # and the live page on http://127.0.0.1:8080
@@ -87,6 +87,18 @@ services:
         condition: service_started
     deploy:
       replicas: 2
+
+  evaluator:                # the learner's policy from the held-out starts, live (docs/training.md)
+    <<: *service
+    command: ["evaluator"]
+    environment:
+      <<: *env
+      HGCR_EVERY: "300"     # seconds between evaluations of the newest weights (50 starts each)
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      learner:
+        condition: service_started
 
   nmpc_demo:
     <<: *service

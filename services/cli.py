@@ -258,6 +258,9 @@ def up_cmd(
     compose: Path | None = typer.Option(None, help="The compose file to plan from (default: the repository's)."),
     ui: bool = typer.Option(False, "--ui", help="Also serve the run's live page and Foxglove bridge (docs/ui.md)."),
     ui_port: int | None = typer.Option(None, min=1, max=65535, help="Port of the live page (default 8080)."),
+    heldout_episodes: int = typer.Option(50, min=0, help="After the run, the learner's end of pre-training policy "
+                                         "and its final one act from this many held-out starts (seeds 3000000 + j): "
+                                         "the run's headline. 0: none."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """The whole system on this machine, planned from compose.yaml: embedded router, recorder, learner, workers."""
@@ -289,7 +292,8 @@ def up_cmd(
                              demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run,
                              listen=listen, connect=connect or None, seed=seed, engine=engine, depth=depth, width=width,
                              test_every=test_every,
-                             compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port))
+                             compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port,
+                             heldout_episodes=heldout_episodes))
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -436,6 +440,14 @@ SERVICE = {"context_settings": {"allow_extra_args": True, "ignore_unknown_option
 def actor_cmd(ctx: typer.Context) -> None:
     """Service: a cloth env acting with the learner's weights (or the oracle); `hgcr actor --help`."""
     from services.actor.__main__ import main as service
+
+    raise typer.Exit(service(ctx.args))
+
+
+@app.command("evaluator", **SERVICE)
+def evaluator_cmd(ctx: typer.Context) -> None:
+    """Service: the learner's policy from the held-out starts while a run goes on; `hgcr evaluator --help`."""
+    from services.evaluator.__main__ import main as service
 
     raise typer.Exit(service(ctx.args))
 

@@ -37,7 +37,7 @@ def test_every_service_has_a_command_an_image_and_only_env_configuration():
         if name == "zenoh":
             continue
         assert svc["image"] == "hgcr:latest" and svc["command"][0] in (
-            "recorder", "learner", "actor", "nmpc-demo", "gateway", "perception", "dashboard")
+            "recorder", "learner", "actor", "nmpc-demo", "evaluator", "gateway", "perception", "dashboard")
         assert len(svc["command"]) == 1, f"{name}: configure through environment variables, not flags"
         assert svc["environment"]["ZENOH_CONNECT"] == "tcp/zenoh:7447"
         assert svc["environment"]["OMP_NUM_THREADS"] == "1" and "RUST_LOG" in svc["environment"]
@@ -60,7 +60,7 @@ def test_up_plans_exactly_the_compose_topology(tmp_path):
     c = compose()
     procs = plan(c, endpoint="tcp/127.0.0.1:1", out=tmp_path, run="r")
     names = [p.name for p in procs]
-    assert names == ["recorder-0", "learner-0", "actor-0", "actor-1", "nmpc_demo-0"]
+    assert names == ["recorder-0", "learner-0", "actor-0", "actor-1", "evaluator-0", "nmpc_demo-0"]
     for p in procs:
         svc = c["services"][p.service]
         for k, v in svc["environment"].items():
@@ -70,7 +70,8 @@ def test_up_plans_exactly_the_compose_topology(tmp_path):
         assert p.env["HGCR_WORKER"] == p.name and p.args[3] == svc["command"][0]
     assert start_order(c["services"]).index("recorder") < start_order(c["services"]).index("learner")
     more = plan(c, endpoint="e", out=tmp_path, run="r", scale={"actor": 3, "nmpc_demo": 0}, profiles=("oracle",))
-    assert [p.name for p in more] == ["recorder-0", "learner-0", "actor-0", "actor-1", "actor-2", "oracle_demo-0"]
+    assert [p.name for p in more] == ["recorder-0", "learner-0", "actor-0", "actor-1", "actor-2", "evaluator-0",
+                                      "oracle_demo-0"]
     with pytest.raises(ValueError, match="oracle_demo"):
         plan(c, endpoint="e", out=tmp_path, run="r", scale={"oracle_demo": 1})
 

@@ -59,6 +59,20 @@ def episodes(draw):
                      test=draw(st.booleans()), seed=draw(st.integers(-1, 2**40)), seq=draw(header["seq"]))
 
 
+share = st.floats(0.0, 1.0)
+
+
+@st.composite
+def evaluations(draw):
+    return m.Evaluation(task=draw(st.sampled_from(sorted(TASKS))), mode=draw(st.sampled_from(["simple", "challenging"])),
+                        engine=draw(st.sampled_from(["pybullet", "mujoco"])),
+                        label=draw(st.sampled_from(["pretrained", "latest"])), policy_version=draw(u32),
+                        updates=draw(st.integers(-1, 2**40)), split="heldout", seed=draw(st.integers(0, 2**40)),
+                        episodes=draw(st.integers(1, 1000)), mean=draw(finite), sem=draw(finite),
+                        success_rate=draw(share), completion_mean=draw(share), completion_ge_06=draw(share),
+                        completion_ge_08=draw(share), steps_mean=draw(finite), seconds=draw(finite))
+
+
 tensors = st.dictionaries(name, st.integers(0, 5).flatmap(lambda n: arr((n, 2))), max_size=4)
 
 
@@ -122,6 +136,7 @@ def robot_states(draw):
 
 STRATEGIES = {
     m.Transition: transitions(), m.TransitionBatch: transition_batches(), m.Episode: episodes(), m.Weights: weights(), m.Metrics: metrics(),
+    m.Evaluation: evaluations(),
     m.CameraFrame: camera_frames(), m.CameraInfo: camera_infos(), m.PerceptionState: perception_states(),
     m.RobotCommand: robot_commands(), m.RobotResult: robot_results(), m.RobotState: robot_states(),
     m.Ack: st.builds(lambda r, i: m.Ack(receiver=r, ingested=i), name, st.integers(-1, 2**40)),
@@ -241,6 +256,9 @@ SAMPLES = [
     m.TransitionBatch.of([sample_transition(), sample_transition(step=1, done=True)]),
     m.Episode(task="axis-fold", mode="simple", episode="e", steps=4, ret=80.0, success=True, e_t=0.1,
               f_t=0.5, policy_version=3),
+    m.Evaluation(task="axis-fold", mode="simple", engine="pybullet", label="pretrained", policy_version=161,
+                 updates=3200, split="heldout", seed=3_000_000, episodes=50, mean=84.8, sem=4.8, success_rate=0.77,
+                 completion_mean=0.91, completion_ge_06=0.9, completion_ge_08=0.83, steps_mean=3.1, seconds=150.0),
     m.Weights(version=2, algo="hgcr-ddpg", task="flatten", actor={"l0.w": np.ones((2, 3), np.float32)},
               selector={"m": np.zeros(4, np.float32)}, depth=50, width=16, explore_sigma=0.1, delta_max=0.06,
               p_p_low=np.zeros(3, np.float32), p_p_high=np.ones(3, np.float32), updates=0),
@@ -406,3 +424,12 @@ def test_a_malformed_batch_is_refused_naming_the_field(change, names):
     with pytest.raises(m.MessageError, match=__import__("re").escape(names)):
         m.decode(msgpack.packb(b), m.TransitionData)
     assert m.count_transitions(b"\x00garbage") == 0
+
+
+def test_an_evaluation_with_a_share_out_of_range_or_a_bad_label_is_refused_by_name():
+    good = next(x for x in SAMPLES if isinstance(x, m.Evaluation))
+    wire = msgpack.unpackb(m.encode(good))
+    for field, value, words in (("success_rate", 1.5, "`success_rate` = 1.5 is not a share"),
+                                ("label", "best", "label"), ("episodes", 0, "episodes"), ("mean", float("nan"), "mean")):
+        with pytest.raises(m.MessageError, match=words):
+            m.decode(msgpack.packb(wire | {field: value}), m.Evaluation)

@@ -51,7 +51,8 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5",
            "--duration", "80", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
            "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
-           "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--json"]
+           "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--env", "evaluator:HGCR_EPISODES=2",
+           "--heldout-episodes", "2", "--json"]
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"  # files: a full pipe would stall the run
     with open(stdout, "w") as o, open(stderr, "w") as e:
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)
@@ -81,6 +82,14 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     for key, n in result["sent"].items():
         assert v["senders"][key]["first_seq"] == 0 and v["senders"][key]["last_seq"] == n - 1
     assert (tmp_path / "curves.png").is_file() and (tmp_path / "checkpoints" / "learner.pt").is_file()
+    # the headline: the learner's end of pre-training policy and its final one, from the same held-out starts
+    heldout = result["heldout"]
+    assert (tmp_path / "checkpoints" / "pretrained.pt").is_file() and heldout["seed"] == 3_000_000
+    assert heldout["pretrained"]["episodes"] == heldout["final"]["episodes"] == 2
+    assert json.loads((tmp_path / "heldout-final" / "eval.json").read_text())["mean"] == heldout["final"]["mean"]
+    assert result["commit"] and result["machine"]
+    first = [e for e in result["evaluations"] if e["label"] == "pretrained"]  # the evaluator's, as the run went on
+    assert first and first[0]["episodes"] == 2 and first[0]["split"] == "heldout"
     if live is not None:  # what the page showed is what the run did
         (w0, r0), (w1, r1) = live
         assert 0 < w0 < w1 <= result["weights_version"] and 0 < r0 < r1 <= sum(result["received"].values())
@@ -117,6 +126,8 @@ def _watch_live_page(url: str, tmp_path: Path):
         page.wait_for_function(f"Number(document.getElementById('weights').textContent) > {first[0]} && "
                                f"Number(document.getElementById('received').textContent) > {first[1]}", timeout=60_000)
         page.wait_for_function("document.querySelectorAll('#senders tbody tr').length >= 3", timeout=30_000)
+        page.wait_for_function("document.querySelectorAll('#heldout tbody tr').length >= 1", timeout=60_000)
+        assert "end of pre-training" in page.locator("#heldout tbody").inner_text()
         second = (_number(page, "#weights"), _number(page, "#received"))
         screenshot(page, tmp_path, "ui-live.png")
         assert not page.js_errors, page.js_errors
@@ -300,6 +311,45 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
     learner = Learner(LearnerSettings(task="diagonal-fold", depth=2, run=run))
     assert learner.catch_up([log_dir]) == 4 and learner.foreign == 4
     assert dict(learner.received) == {keys.transitions(run, "demo", "w-same"): 4}
+
+
+def test_the_evaluator_scores_the_end_of_pretraining_on_the_held_out_starts(session, child_env, tmp_path):
+    """The live held-out figure: once the learner's pre-training has ended, the evaluator acts with
+    those weights from the held-out starts and publishes what `hgcr eval` of the learner's
+    pretrained.pt gives on the same starts; none of its episodes reaches the learner's buffers."""
+    from common.bus.messages import Evaluation, decode
+    from common.mcaplog.dataset import DatasetWriter
+
+    demos = tmp_path / "demos.mcap"
+    with DatasetWriter(demos, run="offline", source="demo", worker="w0") as w:
+        for i in range(8):
+            w.add(demo_transition(i))
+    ckpt = tmp_path / "ckpt"
+    got: list[Evaluation] = []
+    sub = session.declare_subscriber(keys.evaluations_all("heldout"),
+                                     lambda sample: got.append(decode(sample.payload.to_bytes(), Evaluation)))
+    learner = _start_learner(child_env, "heldout", "--preload", str(demos), "--checkpoint-dir", str(ckpt),
+                             "--min-demos", "4", "--min-size", "4", "--pretrain-updates", "30", "--publish-every", "7")
+    evaluator = subprocess.Popen([PYTHON, "-m", "services.evaluator", "--run", "heldout", "--episodes", "2",
+                                  "--every", "600", "--poll", "0.5", "--json"], cwd=REPO, env=child_env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        until(lambda: got, 180, "the held-out evaluation of the end of pre-training")
+    finally:
+        for proc in (evaluator, learner):
+            proc.send_signal(signal.SIGTERM)
+        e_out, e_err = _finish(evaluator)
+        l_out, l_err = _finish(learner)
+        sub.undeclare()
+    assert evaluator.returncode == 0 and learner.returncode == 0, e_err[-2000:] + l_err[-2000:]
+    ev = got[0]
+    assert ev.label == "pretrained" and ev.updates == 30 and ev.split == "heldout" and ev.seed == 3_000_000
+    assert ev.episodes == 2 and 0 <= ev.success_rate <= 1
+    assert last_json(e_out)["evaluations"][0]["mean"] == ev.mean
+    assert last_json(l_out)["received"] == 8  # the preload alone: evaluation episodes are not training data
+    offline = json.loads(hgcr("eval", str(ckpt / "pretrained.pt"), "--split", "heldout", "--episodes", "2",
+                              "--json").stdout.splitlines()[-1])
+    assert offline["mean"] == pytest.approx(ev.mean, abs=1e-3) and offline["success_rate"] == ev.success_rate
 
 
 def test_learner_resumes_from_its_checkpoint(session, child_env, tmp_path):

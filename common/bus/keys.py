@@ -78,6 +78,20 @@ def weights_latest(run: str) -> str:
     return f"{run_prefix(run)}/weights/latest"
 
 
+def weights_pretrained(run: str) -> str:
+    """Queryable of the learner: the weights of the end of its pre-training (none before)."""
+    return f"{run_prefix(run)}/weights/pretrained"
+
+
+def evaluations(run: str, worker: str) -> str:
+    """One evaluator's results: a policy's figures over the held-out starts, one message each."""
+    return f"{run_prefix(run)}/evaluations/{_chunk('worker', worker)}"
+
+
+def evaluations_all(run: str) -> str:
+    return f"{run_prefix(run)}/evaluations/*"
+
+
 def metrics(run: str, service: str, worker: str) -> str:
     return f"{run_prefix(run)}/metrics/{_chunk('service', service)}/{_chunk('worker', worker)}"
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import threading
 import time
@@ -13,6 +14,18 @@ import zenoh
 from common.bus import keys
 from common.bus.messages import MessageError, Metrics, RunConfig, decode, encode
 from common.bus.pubsub import LatestSender
+
+log = logging.getLogger(__name__)
+
+
+def close_all(*closers: Callable[[], object]) -> None:
+    """Call each closer in turn; one that fails (the session already gone) is logged at debug level
+    and does not keep the others from running or hide the error that ended the loop."""
+    for closer in closers:
+        try:
+            closer()
+        except Exception:
+            log.debug("close failed", exc_info=True)
 
 
 def stop_on_signals() -> threading.Event:

@@ -377,6 +377,48 @@ class Episode(Message, tag="episode"):
         _check_range("seed", self.seed, -1)
 
 
+class Evaluation(Message, tag="evaluation"):
+    """One policy's figures over a fixed set of starts (the held-out ones: `common.tasks.starts`), put
+    once per evaluation on ``evaluations/<worker>``: mean total reward ± standard error and the paper's
+    physical-experiment figures (final completion, success = completion > 0.9, shares ≥ 0.6 / ≥ 0.8,
+    average actions). ``label`` says which policy: ``pretrained`` (the learner's at the end of its
+    pre-training) or ``latest`` (the newest weights when the evaluation began)."""
+
+    task: str
+    mode: str
+    engine: str
+    label: Literal["pretrained", "latest"]
+    policy_version: int
+    updates: int
+    """Learner updates behind the evaluated weights (−1: not known)."""
+    split: str
+    seed: int
+    """The first start's seed; the starts are ``seed`` … ``seed + episodes − 1``."""
+    episodes: int
+    mean: float
+    sem: float
+    success_rate: float
+    completion_mean: float
+    completion_ge_06: float
+    completion_ge_08: float
+    steps_mean: float
+    seconds: float
+
+    FINITE = ("mean", "sem", "success_rate", "completion_mean", "completion_ge_06", "completion_ge_08", "steps_mean",
+              "seconds")
+    NAMES = ("task", "mode", "engine", "split")
+
+    def check(self) -> None:
+        _check_task(self.task)
+        _check_range("policy_version", self.policy_version, 0)
+        _check_range("updates", self.updates, -1)
+        _check_range("seed", self.seed, 0)
+        _check_range("episodes", self.episodes, 1)
+        for name in ("success_rate", "completion_mean", "completion_ge_06", "completion_ge_08"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"field `{name}` = {getattr(self, name)} is not a share in [0, 1]")
+
+
 def _check_tensors(name: str, tensors: dict[str, np.ndarray]) -> None:
     for key, value in tensors.items():
         _check_str(f"{name}.{key}", key)
@@ -659,11 +701,11 @@ class RobotStop(Message, tag="robot_stop"):
 
 
 KINDS: tuple[type[Message], ...] = (
-    Transition, TransitionBatch, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
+    Transition, TransitionBatch, Episode, Evaluation, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
 )
 AnyMessage = Union[
-    Transition, TransitionBatch, Episode, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
+    Transition, TransitionBatch, Episode, Evaluation, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
 ]
 
@@ -734,6 +776,7 @@ def json_schema(kind: type[Message]) -> dict[str, Any]:
 _FAMILY_KINDS: dict[str, Any] = {
     "transitions": TransitionData,
     "episodes": Episode,
+    "evaluations": Evaluation,
     "weights": Weights,
     "metrics": Metrics,
     "config": RunConfig,

@@ -7,7 +7,8 @@ run listens on TLS only, admits only users of its credentials dictionary, and de
   receive every put, and put what workers, the recorder, the gateway and perception put (transitions,
   episodes, metrics, config, camera frames, perception states, robot results and states, and the
   robot stop: anyone allowed on the bus may halt the robot);
-- only the learner's user may put ``weights`` and ``acks/**`` and answer ``weights/latest``;
+- only the learner's user may put ``weights`` and ``acks/**`` and answer ``weights/latest`` and
+  ``weights/pretrained``;
 - only the robot actor's user may put ``robot/*/command``.
 
 `router_config` writes that policy; `make_cell` makes a throwaway CA, a router certificate, a password
@@ -24,10 +25,11 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-SERVICE_USERS = ("learner", "robot-actor", "actor", "demo", "recorder", "gateway", "perception", "operator")
+SERVICE_USERS = ("learner", "robot-actor", "actor", "demo", "evaluator", "recorder", "gateway", "perception",
+                 "operator")
 """One user per kind of process; `learner` and `robot-actor` hold the protected rights."""
 
-EVERYONE_PUTS = ("transitions/**", "episodes/**", "metrics/**", "config/**", "camera/**", "perception/**",
+EVERYONE_PUTS = ("transitions/**", "episodes/**", "evaluations/**", "metrics/**", "config/**", "camera/**", "perception/**",
                  "robot/*/result", "robot/*/state", "robot/*/stop")
 """What every authenticated user may put. `robot/*/command` and `robot/*/move` (calibration poses) are
 the robot actor's only; `weights` and `acks/**` the learner's only."""
@@ -53,7 +55,7 @@ def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-ac
              "messages": ["declare_queryable", "reply"], "key_exprs": [f"{run}config/**"]},
             {"id": "learner", "permission": "allow", "flows": ["ingress"],
              "messages": ["put", "declare_queryable", "reply"],
-             "key_exprs": [f"{run}weights", f"{run}weights/latest", f"{run}acks/**"]},
+             "key_exprs": [f"{run}weights", f"{run}weights/latest", f"{run}weights/pretrained", f"{run}acks/**"]},
             {"id": "robot-command", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
              "key_exprs": [f"{run}robot/*/command", f"{run}robot/*/move"]},
         ],

@@ -73,3 +73,13 @@ def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None
                       policy_version=last.policy_version, test=test, seed=-1 if seed is None else seed)
     return EpisodeResult(transitions, summary, seconds, steps, error, dict(info))
 
+
+def start_outcome(env: ClothEnv, act: Callable[[np.ndarray], dict], seed: int,
+                  policy_version: int = POLICY_SCRIPTED) -> tuple[float, float, float, int, float]:
+    """A greedy policy ``act(state)`` from one seeded start, as an evaluation counts it: total reward,
+    final reward, f_t, number of actions and final task completion (`TaskSpec.completion`)."""
+    from common.tasks import task_spec
+
+    ep = run_episode(env, lambda e, s, t: act(s), f"eval-{seed}", seed=seed, policy_version=policy_version, test=True)
+    s = ep.summary
+    return s.ret, ep.transitions[-1].reward, s.f_t, s.steps, task_spec(env.task).completion(s.e_t, s.f_t)

@@ -26,10 +26,9 @@ from common.algo.metrics import outcomes
 from common.algo.networks import cpu_setup
 from common.algo.policy import Policy
 from common.sim.env import ClothEnv
-from common.sim.rollout import run_episode
+from common.sim.rollout import start_outcome
 from common.sim.world import SimConfig
-from common.tasks import task_spec
-from common.tasks.starts import VALIDATION_SEED, split_of
+from common.tasks.starts import HELDOUT_EPISODES, HELDOUT_SEED, VALIDATION_SEED, split_of
 from services.output import console, provenance
 
 log = logging.getLogger(__name__)
@@ -120,6 +119,47 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
     return result
 
 
+HELDOUT_DIRS = ("heldout-pretrained", "heldout-final")
+"""Where `compare_heldout` writes each policy's eval.json and eval.png, inside a run's folder."""
+
+OUTCOME_KEYS = ("episodes", "mean", "std", "sem", "final_mean", "completion_mean", "success_rate", "success_sem",
+                "completion_ge_0.6", "completion_ge_0.8", "steps_mean")
+"""The figures of an evaluation a run's result keeps (`common.algo.metrics.outcomes`)."""
+
+
+def compare_heldout(pretrained: Path, final: Path, out: Path, episodes: int = HELDOUT_EPISODES, workers: int = 1,
+                    same: bool = False) -> dict[str, Any]:
+    """The end of pre-training's policy and the final one from the same held-out starts: what a run
+    (`hgcr train`, `hgcr up`, a grid cell) is judged by, since a best test is a maximum over many tests
+    of the ten test starts. ``gain`` is final − pre-trained, in mean total reward and in success
+    rate. ``same``: no interaction happened, so the final policy is the pre-trained one (evaluated
+    once). A checkpoint that does not exist is left out (a run without pre-training has none)."""
+    found: dict[str, Any] = {"seed": HELDOUT_SEED, "episodes": episodes}
+    for name, ckpt in (("pretrained", pretrained), ("final", final)):
+        if name == "final" and same and "pretrained" in found:
+            found["final"] = found["pretrained"]
+            continue
+        if not ckpt.is_file():
+            continue
+        r = evaluate(ckpt, episodes, HELDOUT_SEED, out=out / f"heldout-{name}", workers=workers)
+        found[name] = {k: r[k] for k in OUTCOME_KEYS}
+    if "pretrained" in found and "final" in found:
+        f, p = found["final"], found["pretrained"]
+        found["gain"] = {"mean": round(f["mean"] - p["mean"], 3),
+                         "success_rate": round(f["success_rate"] - p["success_rate"], 4)}
+    return found
+
+
+def heldout_line(heldout: dict[str, Any]) -> str:
+    """The headline of a run in one line."""
+    h, p = heldout["final"], heldout.get("pretrained")
+    line = (f"held out ({h['episodes']} starts from {heldout['seed']}): final policy {h['mean']:.1f} ± "
+            f"{h['sem'] or 0:.1f}, success {100 * h['success_rate']:.0f} %")
+    if p:
+        line += f"; end of pre-training {p['mean']:.1f} ± {p['sem'] or 0:.1f}, success {100 * p['success_rate']:.0f} %"
+    return line
+
+
 _worker: dict[str, Any] = {}
 """A process's policy and env while it evaluates (one of each per process)."""
 
@@ -141,11 +181,8 @@ def _close() -> None:
 
 def _one(seed: int) -> tuple[float, float, float, int, float]:
     """One start's total reward, final reward, f_t, number of actions and final task completion."""
-    policy, env = _worker["policy"], _worker["env"]
-    ep = run_episode(env, lambda e, s, t: policy.act(s, explore=False), f"eval-{seed}", seed=seed,
-                     policy_version=policy.version, test=True)
-    s = ep.summary
-    return s.ret, ep.transitions[-1].reward, s.f_t, s.steps, task_spec(policy.task).completion(s.e_t, s.f_t)
+    policy = _worker["policy"]
+    return start_outcome(_worker["env"], lambda s: policy.act(s, explore=False), seed, policy.version)
 
 
 def plot_eval(result: dict[str, Any], path: Path) -> None:

@@ -24,7 +24,8 @@ from common.mcaplog.dataset import check_engine, read_transitions
 from common.sim.env import ClothEnv
 from common.sim.world import SimConfig
 from common.tasks import task_spec
-from common.tasks.starts import HELDOUT_EPISODES, HELDOUT_SEED, check_training_seeds
+from common.tasks.starts import HELDOUT_EPISODES, check_training_seeds
+from services.commands.evaluate import HELDOUT_DIRS, compare_heldout, heldout_line
 from services.output import console, provenance
 from services.plots import learning_panels
 
@@ -113,13 +114,6 @@ test's checkpoint (the final policy), the best test's (the first of the highest 
 the end of pre-training's (the policy its demonstrations alone give, which the final one is measured
 against on held-out starts); resume.pt, everything `--resume` needs to go on from the last test."""
 
-HELDOUT_DIRS = ("heldout-pretrained", "heldout-final")
-"""Where the held-out evaluations write their eval.json and eval.png."""
-
-OUTCOME_KEYS = ("episodes", "mean", "std", "sem", "final_mean", "completion_mean", "success_rate", "success_sem",
-                "completion_ge_0.6", "completion_ge_0.8", "steps_mean")
-"""The figures of an evaluation a result keeps (`common.algo.metrics.outcomes`)."""
-
 SCHEDULE_MAY_GROW = ("epochs",)
 """What a resumed run may change: more epochs extend a run (a finished one too)."""
 
@@ -147,28 +141,6 @@ def _resume_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
         raise ValueError(f"{out} holds a run with other settings ({shown}): --resume goes on with the same "
                          "ones (only --epochs may grow)")
     return state
-
-
-def evaluate_heldout(out: Path, epochs: int, episodes: int, workers: int = 1) -> dict[str, Any]:
-    """The end of pre-training's policy (pretrained.pt) and the final one (checkpoint.pt) from the
-    same held-out starts: the figures a run is judged by (a best test is a maximum over many tests of
-    the ten test starts). ``gain`` is final − pre-trained, in mean total reward and in success rate."""
-    from services.commands.evaluate import evaluate
-
-    found: dict[str, Any] = {"seed": HELDOUT_SEED, "episodes": episodes}
-    for name, ckpt in (("pretrained", out / "pretrained.pt"), ("final", out / "checkpoint.pt")):
-        if name == "final" and epochs == 0 and "pretrained" in found:
-            found["final"] = found["pretrained"]  # no interaction: the same policy
-            continue
-        if not ckpt.is_file():
-            continue
-        r = evaluate(ckpt, episodes, HELDOUT_SEED, out=out / f"heldout-{name}", workers=workers)
-        found[name] = {k: r[k] for k in OUTCOME_KEYS}
-    if "pretrained" in found and "final" in found:
-        f, p = found["final"], found["pretrained"]
-        found["gain"] = {"mean": round(f["mean"] - p["mean"], 3),
-                         "success_rate": round(f["success_rate"] - p["success_rate"], 4)}
-    return found
 
 
 def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
@@ -259,7 +231,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
             env.close()
             test_env.close()
     wall = wall_before + time.perf_counter() - start
-    heldout = evaluate_heldout(out, epochs, heldout_episodes, eval_workers) if heldout_episodes else {}
+    heldout = (compare_heldout(out / "pretrained.pt", out / "checkpoint.pt", out, heldout_episodes, eval_workers,
+                               same=epochs == 0) if heldout_episodes else {})
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
     plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",
@@ -282,12 +255,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         "checkpoint": str(out / "checkpoint.pt"), "pretrained_checkpoint": str(out / "pretrained.pt"),
         "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }
-    if heldout:
-        h, p = heldout["final"], heldout.get("pretrained")
-        console.print(f"held out ({h['episodes']} starts from {heldout['seed']}): final policy {h['mean']:.1f} ± "
-                      f"{h['sem'] or 0:.1f}, success {100 * h['success_rate']:.0f} %"
-                      + (f"; end of pre-training {p['mean']:.1f} ± {p['sem'] or 0:.1f}, success "
-                         f"{100 * p['success_rate']:.0f} %" if p else ""))
+    if heldout.get("final"):
+        console.print(heldout_line(heldout))
     tmp = out / "result.json.tmp"  # written last and whole: its presence means the run finished
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(out / "result.json")

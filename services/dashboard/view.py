@@ -1,5 +1,6 @@
 """What the live page shows of a run, gathered from the bus: processes and their liveliness, each
-sender's transitions/s, the learner's numbers, the test-reward curve and the newest camera frame.
+sender's transitions/s, the learner's numbers, the test-reward curve, the held-out evaluations (the
+end of pre-training's policy against the newest ones) and the newest camera frame.
 
 Camera frames and metrics are kept as the newest message per key and decoded only when a snapshot is
 taken, so a busy run costs this process little.
@@ -18,7 +19,7 @@ import zenoh
 from common.bus import keys
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.liveliness import PresenceWatcher
-from common.bus.messages import CameraFrame, Episode, MessageError, decode
+from common.bus.messages import CameraFrame, Episode, Evaluation, MessageError, decode
 
 RATE_WINDOW_S = 5.0
 
@@ -35,7 +36,9 @@ class RunView:
         self._frames: dict[str, bytes] = {}
         self._counts: dict[str, deque] = defaultdict(lambda: deque(maxlen=64))
         self.bad_messages = 0
+        self.evaluations: list[dict[str, Any]] = []
         self._subs = [session.declare_subscriber(keys.episodes_all(run), self._on_episode),
+                      session.declare_subscriber(keys.evaluations_all(run), self._on_evaluation),
                       session.declare_subscriber(f"{keys.run_prefix(run)}/camera/*/color", self._on_frame)]
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
@@ -50,6 +53,20 @@ class RunView:
             self.episodes[worker] += 1
             if ep.test:
                 self.test_rewards.append((time.time() - self.started, float(ep.ret), worker))
+
+    def _on_evaluation(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = decode(sample.payload.to_bytes(), Evaluation)
+        except MessageError:
+            with self._lock:
+                self.bad_messages += 1
+            return
+        with self._lock:
+            self.evaluations.append({"t": round(time.time() - self.started, 1), "label": ev.label,
+                                     "version": ev.policy_version, "updates": ev.updates, "episodes": ev.episodes,
+                                     "mean": round(ev.mean, 2), "sem": round(ev.sem, 2),
+                                     "success_rate": round(ev.success_rate, 4),
+                                     "completion_mean": round(ev.completion_mean, 4), "steps_mean": ev.steps_mean})
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -96,11 +113,12 @@ class RunView:
         with self._lock:
             curve = [{"t": round(t, 1), "reward": r, "worker": w} for t, r, w in self.test_rewards]
             bad = self.bad_messages
+            heldout = list(self.evaluations)
         return {"run": self.run, "t": round(now - self.started, 1), "processes": processes, "senders": senders,
                 "learner": {k: learner.get(k) for k in ("received", "updates", "updates_per_s", "behind",
                                                         "policy_lag", "weights_version", "test_reward", "buffer",
                                                         "demos")},
-                "test_rewards": curve, "camera": self._camera(), "bad_messages": bad}
+                "test_rewards": curve, "heldout": heldout, "camera": self._camera(), "bad_messages": bad}
 
     def close(self) -> None:
         for sub in self._subs:

@@ -28,7 +28,7 @@ from common.algo.hgcr import HGCRDDPG
 from common.algo.networks import cpu_setup
 from common.bus import keys
 from common.bus.config import close_session, open_session
-from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
+from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher, close_all
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import (Ack, Episode, MessageError, RunConfig, Transition, TransitionBatch, TransitionData,
                                  Weights, decode)
@@ -74,6 +74,8 @@ class Learner:
         """"<source>/<worker>" → the engine that sender's config announcement names."""
         self.foreign = 0
         """Transitions refused because their sender simulates another engine."""
+        self.pretrained: bytes | None = None
+        """The encoded weights of the end of pre-training (served on ``weights/pretrained``)."""
 
     @property
     def ready(self) -> bool:
@@ -268,9 +270,17 @@ class Learner:
     def checkpoint(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
         torch.save(self.core.state_dict() | {
-            "task": self.s.task, "engine": self.s.engine, "received": dict(self.received), "last_seq": dict(self.last_seq),
+            "task": self.s.task, "mode": self.s.mode, "engine": self.s.engine, "received": dict(self.received), "last_seq": dict(self.last_seq),
             "last_t": dict(self.last_t), "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
-            "test_rewards": self.test_rewards}, tmp)
+            "test_rewards": self.test_rewards, "pretrained_weights": self.pretrained}, tmp)
+        os.replace(tmp, path)
+
+    def policy_checkpoint(self, path: Path) -> None:
+        """The policy alone (no buffers), as `Policy.from_checkpoint` and `hgcr eval` read it: the
+        end of pre-training's is kept as pretrained.pt, the policy its demonstrations alone give."""
+        tmp = path.with_suffix(".tmp")
+        torch.save({"agent": self.agent.state_dict(), "task": self.s.task, "mode": self.s.mode, "engine": self.s.engine,
+                    "state_source": "mesh", "updates": self.agent.updates, "version": self.agent.version}, tmp)
         os.replace(tmp, path)
 
     def restore(self, path: Path) -> None:
@@ -283,6 +293,7 @@ class Learner:
                             for k, v in d.get("seq", {}).items()}
         # checkpoints from before totals were kept hold (version, final reward) only
         self.test_rewards = [(int(x[0]), float(x[1]), float(x[-1])) for x in d["test_rewards"]]
+        self.pretrained = d.get("pretrained_weights")
         log.info("resumed from %s: weights version %d, %d updates, buffer %d (%d demonstrations)", path,
                  self.agent.version, self.agent.updates, len(self.buffer), self.buffer.demo_count)
 
@@ -336,6 +347,12 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             query.reply(keys.weights_latest(s.run), latest["payload"])
 
     queryable = session.declare_queryable(keys.weights_latest(s.run), on_query)
+
+    def on_pretrained_query(query: zenoh.Query) -> None:
+        if learner.pretrained is not None:  # no answer before pre-training has ended
+            query.reply(keys.weights_pretrained(s.run), learner.pretrained)
+
+    pretrained_queryable = session.declare_queryable(keys.weights_pretrained(s.run), on_pretrained_query)
     metrics = MetricsPublisher(session, s.run, "learner", s.worker)
     config = ConfigAnnouncement(session, s.run, "learner", s.worker, s.model_dump(mode="json"))
     if not await_workers(watcher, s.await_workers, stop, f"learner {s.worker}"):
@@ -394,7 +411,15 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             while burst < 10 and learner.can_update():
                 learner.update()
                 burst += 1
-                if learner.agent.updates % s.publish_every == 0:
+                if learner.pretrain and learner.agent.updates == learner.pretrain:  # pre-training's last update
+                    publish()
+                    learner.pretrained = latest["payload"]
+                    if s.checkpoint_dir is not None:
+                        learner.policy_checkpoint(s.checkpoint_dir / "pretrained.pt")
+                    log.info("pre-training done after %d updates: weights version %d%s", learner.agent.updates,
+                             learner.agent.version,
+                             f", {s.checkpoint_dir / 'pretrained.pt'}" if s.checkpoint_dir is not None else "")
+                elif learner.agent.updates % s.publish_every == 0:
                     publish()
             if s.max_updates and learner.agent.updates >= s.max_updates:
                 break
@@ -442,11 +467,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     finally:
         for sender in ack_senders.values():
             sender.close()
-        for closer in (transitions.close, episodes.close, configs.close, weights_pub.close, queryable.undeclare, watcher.close,
-                       metrics.close, config.close):
-            try:
-                closer()
-            except Exception:  # closing after the session died must not hide the real error
-                log.debug("close failed", exc_info=True)
+        close_all(transitions.close, episodes.close, configs.close, weights_pub.close, queryable.undeclare,
+                  pretrained_queryable.undeclare, watcher.close, metrics.close, config.close)
         del token
         close_session(session)

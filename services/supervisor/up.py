@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from common.bus.config import BusSettings, open_session
 from common.bus.liveliness import PresenceWatcher
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.router import EmbeddedRouter
-from services.output import console, last_json
+from services.output import console, last_json, provenance
 from services.plots import learning_panels
 from services.supervisor import topology
 from services.supervisor.topology import Proc
@@ -73,6 +74,9 @@ class UpConfig:
     """The page's port (default: compose.yaml's, 8080); the Foxglove bridge's is ``--env dashboard:HGCR_FOXGLOVE_PORT=…``."""
     until: tuple[str, ...] = ()
     """Services whose processes ending ends the run (e.g. a robot actor with a number of episodes)."""
+    heldout_episodes: int = 50
+    """After the run: the learner's end of pre-training policy (checkpoints/pretrained.pt) and its final
+    one (checkpoints/learner.pt) from this many held-out starts (`common.tasks.starts`); 0: none."""
 
 
 def plan(c: UpConfig) -> list[Proc]:
@@ -143,6 +147,13 @@ def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Tabl
                       f"lag {v.get('policy_lag', 0):.1f} · behind {v.get('behind', 0):.0f} · "
                       f"workers {v.get('workers', 0):.0f}" + (f" · critic {v['loss_critic']:.3g} · Q {v['q_mean']:.1f}"
                                                               if "loss_critic" in v else ""))
+        elif service == "evaluator":
+            t.add_row(name, state, "", f"{v.get('evaluations', 0):.0f}", "",
+                      f"{v['heldout_mean']:.1f}" if "heldout_mean" in v else "-",
+                      (f"held out: v{v['heldout_version']:.0f} {v['heldout_mean']:.1f} ± {v['heldout_sem']:.1f}, "
+                       f"success {100 * v['heldout_success']:.0f} %" if "heldout_mean" in v else "held out: waiting")
+                      + (f" · end of pre-training {v['pretrained_mean']:.1f}, success "
+                         f"{100 * v['pretrained_success']:.0f} %" if "pretrained_mean" in v else ""))
         elif service == "recorder":
             t.add_row(name, state, f"{v.get('messages', 0):.0f} msgs", "", "", "",
                       f"{v.get('bytes', 0) / 1e6:.1f} MB in {v.get('files', 0):.0f} file(s)")
@@ -264,11 +275,31 @@ def up(c: UpConfig) -> dict[str, Any]:
         watcher.close()
         session.close()
         router.close()
-    return summarise(c, procs, time.monotonic() - start, history)
+    wall = time.monotonic() - start
+    return summarise(c, procs, wall, history, heldout(c, procs))
+
+
+def heldout(c: UpConfig, procs: list[Proc]) -> dict[str, Any]:
+    """The run's headline once every process has stopped: the learner's policy at the end of its
+    pre-training and its final one, from the same held-out starts, on every core ({} without a
+    learner here, with ``heldout_episodes`` 0, or before the learner checkpointed)."""
+    from services.commands.evaluate import compare_heldout, heldout_line
+
+    ckpt = c.out / "checkpoints"
+    if not c.heldout_episodes or not any(p.service == "learner" for p in procs) or not (ckpt / "learner.pt").is_file():
+        return {}
+    console.log(f"held-out evaluation of {ckpt / 'pretrained.pt'} and {ckpt / 'learner.pt'} "
+                f"({c.heldout_episodes} starts each)…")
+    found = compare_heldout(ckpt / "pretrained.pt", ckpt / "learner.pt", c.out, c.heldout_episodes,
+                            workers=max(1, min(4, os.cpu_count() or 1)))
+    if found.get("final"):
+        console.print(heldout_line(found))
+    return found
 
 
 def summarise(c: UpConfig, procs: list[Proc], wall: float,
-              history: list[tuple[float, dict[str, float]]] | None = None) -> dict[str, Any]:
+              history: list[tuple[float, dict[str, float]]] | None = None,
+              heldout: dict[str, Any] | None = None) -> dict[str, Any]:
     sent: dict[str, int] = {}
     for p in procs:
         if p.result.get("source") in keys.SOURCES:
@@ -278,6 +309,7 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
     recorder = next((p.result for p in procs if p.service == "recorder"), {})
     recorded = {k: v for k, v in recorder.get("per_key", {}).items() if "/transitions/" in k}
     result = {
+        "heldout": heldout or {},
         "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
         "received": learner.get("received_per_sender", {}), "recorded": recorded,
         "updates": int(learner.get("updates", 0)), "weights_version": int(learner.get("weights_version", 0)),
@@ -288,9 +320,11 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
         "process_logs": str(c.out / "process-logs"),
         "results": {p.name: p.result for p in procs if p.service in c.until},
+        "evaluations": [e for p in procs if p.service == "evaluator" for e in p.result.get("evaluations", [])],
         "first_test_80_s": next((round(t, 1) for t, v in history or [] if v.get("test_reward", -math.inf) >= 80), None),
         "learner_behind": int(learner.get("behind", 0)),
         "learner_updates_per_s": round(float(learner.get("updates_per_s", 0.0)), 1),
+        **provenance(),
     }
     if has_learner and (result["test_rewards"] or history):  # a worker host: the learner's host draws them
         title = f"hgcr up · {learner.get('task', c.task or '')} · algo {c.algo or '1'} · {len(sent)} senders"

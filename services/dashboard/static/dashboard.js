@@ -38,6 +38,11 @@ function show(s) {
   rows($("senders").tBodies[0], s.senders, (x) => [[x.name], [x.service], [fmt(x.transitions)], [fmt(x.per_s, 1)]]);
   rows($("processes").tBodies[0], s.processes, (p) => [[p.name], [p.service], [p.alive ? "alive" : "gone", p.alive ? "alive" : "gone"]]);
   curve(s.test_rewards);
+  const h = s.heldout || [];
+  rows($("heldout").tBodies[0], h, (e) => [[e.label === "pretrained" ? "end of pre-training" : "newest"],
+    [`v${e.version}`], [fmt(e.updates)], [`${fmt(e.mean, 1)} ± ${fmt(e.sem, 1)}`],
+    [`${fmt(100 * e.success_rate)} %`], [fmt(e.completion_mean, 3)], [fmt(e.steps_mean, 1)]]);
+  $("noheldout").hidden = h.length > 0;
   if (s.camera) { $("camera").src = s.camera.data; $("camera").hidden = false; $("nocamera").hidden = true; }
   $("foxglove").textContent = s.foxglove_port ? `Foxglove: open a connection to ws://${location.hostname}:${s.foxglove_port}` : "";
   document.body.dataset.snapshots = String(Number(document.body.dataset.snapshots || 0) + 1);
