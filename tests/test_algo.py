@@ -235,6 +235,35 @@ def test_grasp_selector_learns_a_separable_rule_and_round_trips():
         GraspSelector(13, 4).fit()
 
 
+def test_a_guarded_refit_never_loses_the_demonstrated_grasps_that_a_refit_from_scratch_loses():
+    """Interaction adds steps that advanced the task with other grasps than the demonstrations': a
+    guarded refit keeps H's demonstrated choices (or drops the refit); one from scratch trades them."""
+    from common.algo.htsk import HTSKConfig
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 13))
+    y = (x[:, 0] > 0).astype(int) + 2 * (x[:, 1] > 0).astype(int)
+    demo_accuracy = {}
+    for refit in ("guarded", "scratch"):
+        sel = GraspSelector(13, 4, HTSKConfig(refit=refit), seed=0)
+        for s, label in zip(x, y):
+            sel.add(s, int(label), demo=True)
+        sel.fit()
+        first = float((sel(x) == y).mean())
+        for s, label in zip(x[:120], y[:120]):  # near the demonstrated states, the other endpoint of each pair
+            sel.add(s + rng.normal(0, 0.01, 13), int(label) ^ 1)
+        assert sel.due
+        sel.fit()
+        demo_accuracy[refit] = (first, float((sel(x) == y).mean()))
+        if refit == "guarded":
+            copy = GraspSelector(13, 4, HTSKConfig(refit=refit), seed=1)
+            copy.load_state_dict(sel.state_dict())
+            assert copy.demo == sel.demo and sum(copy.demo) == 200 and (copy(x) == sel(x)).all()
+    (g0, g1), (s0, s1) = demo_accuracy["guarded"], demo_accuracy["scratch"]
+    assert g1 >= g0 > 0.9
+    assert s1 < s0 - 0.05, demo_accuracy  # what the guard prevents
+
+
 # --- networks and the two update implementations ---------------------------------------------------
 
 def test_paper_network_size_and_signal_through_50_layers():

@@ -77,6 +77,10 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert torch.load(extended["checkpoint"], weights_only=False)["round"] == 3
     # stopped after its last test's snapshot, before its result was written: --resume only writes the result
     (tmp_path / "result.json").unlink()
+    # … also for a run that recorded hyperparameters now left out at their earlier behaviour (older runs did)
+    snap = torch.load(tmp_path / "resume.pt", weights_only=False)
+    snap["identity"]["config"] |= {"demo_bonus": 100.0, "placement_frame": "base"}
+    torch.save(snap, tmp_path / "resume.pt")
     finished = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),

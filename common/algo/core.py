@@ -136,9 +136,9 @@ class Algorithm1:
         for i in np.flatnonzero(rows.demo | (rows.grasp & self.ready)).tolist():
             if not self.ready:
                 self.n.demo_states.append(rows.state[i])
-                self.agent.selector.add(rows.state[i], int(rows.p_g[i]))
+                self.agent.selector.add(rows.state[i], int(rows.p_g[i]), True)
             else:
-                self.n.grasp_refits += self.agent.observe_grasp(rows.state[i], int(rows.p_g[i]))
+                self.n.grasp_refits += self.agent.observe_grasp(rows.state[i], int(rows.p_g[i]), bool(rows.demo[i]))
 
     def _grasp_data(self, step: Step) -> None:
         """A step's part in D_grasp and the counters: demonstrations always, the agent's when they advanced."""
@@ -147,9 +147,9 @@ class Algorithm1:
             self.n.demo_inserts += 1
             if not self.ready:
                 self.n.demo_states.append(step.state)
-                agent.selector.add(step.state, step.p_g)
+                agent.selector.add(step.state, step.p_g, True)
             else:
-                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
+                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g, True)
         else:
             self.n.agent_inserts += 1
             if step.grasp and self.ready:

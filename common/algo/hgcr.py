@@ -107,6 +107,21 @@ class HGCRConfig(BaseModel):
     htsk: HTSKConfig = Field(default_factory=HTSKConfig)
 
 
+LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "htsk.refit": "scratch"}
+"""Hyperparameters added after runs were made, at the value that does what the code did before they
+existed (``htsk.NAME`` for the grasp selector's)."""
+
+
+def comparable(config: dict[str, Any]) -> dict[str, Any]:
+    """A config dump without the `LATER_DEFAULTS` fields at their earlier behaviour: what decides
+    whether a run (a grid's cell, a stopped `hgcr train`) made before a field existed is the same run."""
+    out = {k: v for k, v in config.items() if k not in LATER_DEFAULTS or LATER_DEFAULTS[k] != v}
+    if isinstance(out.get("htsk"), dict):
+        out["htsk"] = {k: v for k, v in out["htsk"].items()
+                       if f"htsk.{k}" not in LATER_DEFAULTS or LATER_DEFAULTS[f"htsk.{k}"] != v}
+    return out
+
+
 @dataclass
 class Losses:
     """Every term of one update, for logging and for comparing implementations."""
@@ -203,9 +218,9 @@ class HGCRDDPG:
     def onehot(self, p_g: np.ndarray | torch.Tensor) -> torch.Tensor:
         return F.one_hot(torch.as_tensor(p_g, dtype=torch.int64), self.k).float()
 
-    def observe_grasp(self, state: np.ndarray, p_g: int) -> bool:
+    def observe_grasp(self, state: np.ndarray, p_g: int, demo: bool = False) -> bool:
         """Add (s, p_g) to D_grasp; retrain H when more than 50 new samples came in (returns whether)."""
-        self.selector.add(state, p_g)
+        self.selector.add(state, p_g, demo)
         if self.variant.grasp == "htsk" and self.selector.due:
             self.selector.fit()
             return True

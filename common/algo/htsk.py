@@ -10,7 +10,11 @@ over the k candidate endpoints: logits = Σ_r ω̄_r y_r. Centres start at k-mea
 
 from __future__ import annotations
 
+import copy
+
 import logging
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict
 
 import numpy as np
@@ -80,6 +84,12 @@ class HTSKConfig(BaseModel):
     """Stop ("converged") after this many epochs without a 1e-4 improvement of the training loss."""
     retrain_after: int = 50
     """Retrain once more than this many new samples have entered D_grasp."""
+    refit: Literal["guarded", "scratch"] = "scratch"
+    """How a retraining goes. ``scratch``: a new H from a new k-means initialisation and new input
+    statistics, on all of D_grasp, each time. ``guarded``: the current H trained on, with the input
+    statistics of its first fit (D_demo's), and kept only if it picks the demonstrated endpoint on
+    D_demo's states at least as often as the H before it; a retraining that loses demonstrated
+    choices is dropped (docs/training.md, "Why the policy fell after pre-training")."""
 
 
 class GraspSelector:
@@ -95,17 +105,22 @@ class GraspSelector:
         self.std = np.ones(state_dim, np.float32)
         self.states: list[np.ndarray] = []
         self.labels: list[int] = []
+        self.demo: list[bool] = []
+        """Whether each sample of D_grasp is a demonstration's (the guard of a guarded refit)."""
         self.new_since_fit = 0
         self.fits = 0
+        self.dropped_fits = 0
+        """Guarded retrainings dropped because they chose the demonstrated endpoint less often."""
 
     # --- D_grasp -----------------------------------------------------------------------------------
 
-    def add(self, state: np.ndarray, p_g: int) -> None:
+    def add(self, state: np.ndarray, p_g: int, demo: bool = False) -> None:
         """Add (s, p_g) to D_grasp (demonstration steps, and steps that advanced the task)."""
         if not 0 <= int(p_g) < self.endpoints:
             raise ValueError(f"p_g = {p_g} is not an endpoint index 0..{self.endpoints - 1}")
         self.states.append(np.asarray(state, np.float32))
         self.labels.append(int(p_g))
+        self.demo.append(bool(demo))
         self.new_since_fit += 1
 
     def __len__(self) -> int:
@@ -123,15 +138,20 @@ class GraspSelector:
             raise ValueError("D_grasp is empty: the grasp selector needs demonstrations to train on")
         cfg = self.config
         x = np.stack(self.states)
-        self.mean = x.mean(axis=0)
-        self.std = np.maximum(x.std(axis=0), 1e-3)
+        guarded = cfg.refit == "guarded" and self.fits > 0
+        if not guarded:
+            self.mean = x.mean(axis=0)
+            self.std = np.maximum(x.std(axis=0), 1e-3)
         xs = torch.as_tensor((x - self.mean) / self.std, dtype=torch.float32)
         y = torch.as_tensor(self.labels)
-        self.model = HTSK(self.state_dim, self.endpoints, cfg.rules)
-        with torch.no_grad():
-            c = kmeans(xs.numpy(), cfg.rules, self.rng)
-            self.model.centres[: len(c)] = torch.as_tensor(c)
-            self.model.centres[len(c):] = torch.as_tensor(c[self.rng.integers(len(c), size=cfg.rules - len(c))])
+        demo = torch.as_tensor(self.demo, dtype=torch.bool)
+        before = copy.deepcopy(self.model) if guarded else None
+        if not guarded:
+            self.model = HTSK(self.state_dim, self.endpoints, cfg.rules)
+            with torch.no_grad():
+                c = kmeans(xs.numpy(), cfg.rules, self.rng)
+                self.model.centres[: len(c)] = torch.as_tensor(c)
+                self.model.centres[len(c):] = torch.as_tensor(c[self.rng.integers(len(c), size=cfg.rules - len(c))])
         opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         best, stale = float("inf"), 0
         for _ in range(cfg.max_epochs):
@@ -153,6 +173,15 @@ class GraspSelector:
                     break
         self.new_since_fit = 0
         self.fits += 1
+        if before is not None and bool(demo.any()):
+            with torch.no_grad():
+                kept = float((before(xs[demo]).argmax(dim=1) == y[demo]).float().mean())
+                now = float((self.model(xs[demo]).argmax(dim=1) == y[demo]).float().mean())
+            if now < kept:  # interaction must not undo what the demonstrations taught H
+                self.model = before
+                self.dropped_fits += 1
+                log.debug("HTSK refit %d dropped: demonstrated endpoint on %.3f of D_demo's states, was %.3f",
+                          self.fits, now, kept)
         with torch.no_grad():
             acc = float((self.model(xs).argmax(dim=1) == y).float().mean())
         log.debug("HTSK fit %d on %d samples: loss %.4f, accuracy %.3f", self.fits, len(y), best, acc)
@@ -172,12 +201,15 @@ class GraspSelector:
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "mean": self.mean, "std": self.std,
                 "states": np.stack(self.states) if self.states else np.zeros((0, self.state_dim), np.float32),
-                "labels": np.asarray(self.labels, np.int64), "new_since_fit": self.new_since_fit,
-                "fits": self.fits}
+                "labels": np.asarray(self.labels, np.int64), "demo": np.asarray(self.demo, bool),
+                "new_since_fit": self.new_since_fit, "fits": self.fits, "dropped_fits": self.dropped_fits}
 
     def load_state_dict(self, d: dict) -> None:
         self.model.load_state_dict(d["model"])
         self.mean, self.std = np.asarray(d["mean"]), np.asarray(d["std"])
         self.states = list(np.asarray(d["states"], np.float32))
         self.labels = [int(v) for v in d["labels"]]
+        # snapshots from before the flag: which samples were demonstrations is not known (no guard)
+        self.demo = [bool(v) for v in d.get("demo", np.zeros(len(self.labels), bool))]
         self.new_since_fit, self.fits = int(d["new_since_fit"]), int(d["fits"])
+        self.dropped_fits = int(d.get("dropped_fits", 0))

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.algo.hgcr import HGCRConfig, HGCRDDPG
+from common.algo.hgcr import HGCRConfig, HGCRDDPG, comparable
 from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
 from common.algo.networks import cpu_setup
@@ -134,7 +134,9 @@ def _resume_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
                              "go on; pass --overwrite to replace it, or choose another --out")
         return None
     state = torch.load(path, weights_only=False)
-    theirs = state.get("identity", {})
+    theirs = dict(state.get("identity", {}))
+    if isinstance(theirs.get("config"), dict):  # fields added since at their earlier behaviour are the same run
+        theirs["config"] = comparable(theirs["config"])
     diff = [k for k in sorted(set(theirs) | set(identity)) if theirs.get(k) != identity.get(k)]
     if diff:
         shown = "; ".join(f"{k}: {theirs.get(k)!r} there, {identity.get(k)!r} now" for k in diff)
@@ -167,7 +169,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     check_training_seeds(seed, schedule.rounds)
     identity = _identity(algo=algo, task=task, mode=mode, seed=seed, demo_episodes=demo_episodes,
                          demos=[str(demos)] if isinstance(demos, (str, Path)) else [str(p) for p in demos],
-                         state_source=state_source, engine=engine, config=config.model_dump(),
+                         state_source=state_source, engine=engine, config=comparable(config.model_dump()),
                          schedule={k: v for k, v in asdict(schedule).items() if k not in SCHEDULE_MAY_GROW})
     state = None
     if resume and not overwrite:

@@ -22,11 +22,6 @@ from common.algo.variants import variant
 from common.sim.world import ENGINES
 from common.tasks import MODES, TASKS
 
-LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0}
-"""Hyperparameters added after grids were run, at the value that does what the code did before they
-existed: left out of the protocol key at that value, so a folder run before them still resumes (a new
-option with its old behaviour as the default does not make earlier results incomparable)."""
-
 SOURCES = ("nmpc", "oracle", "person")
 """Demonstration sources: NMPC (Algorithm 2), the scripted oracle, and the person-like source."""
 
@@ -279,9 +274,11 @@ class Grid(BaseModel):
     def protocol_key(self) -> str:
         """A digest of what makes results comparable: the protocol, the demonstration settings and the
         hyperparameters the cells train with (the defaults of this version under the grid's ``set``)."""
-        from common.algo.hgcr import HGCRConfig
+        from common.algo.hgcr import HGCRConfig, comparable
 
-        hyper = {k: v for k, v in HGCRConfig().model_dump().items() if k not in LATER_DEFAULTS or LATER_DEFAULTS[k] != v}
+        # hyperparameters added since, at the value that does what the code did before them, are left
+        # out, so a folder run before them still resumes (`common.algo.hgcr.LATER_DEFAULTS`)
+        hyper = comparable(HGCRConfig().model_dump())
         demos = self.demos.model_dump(exclude={"nmpc"} if not self.demos.nmpc else set())  # (added later: none)
         blob = json.dumps({"protocol": self.protocol.model_dump(exclude={"heldout_episodes"}), "demos": demos,
                            "hyperparameters": hyper}, sort_keys=True)
