@@ -89,6 +89,10 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
         assert figures["headline"]["reward_ratio"] is None
     text = (out / "report.md").read_text()
     assert "HGCR-DDPG (GABC + CPL + HTSK)" in text and "Scale." in text
+    # each cell ended with its held-out evaluation (1 start here), and the report gives it as the headline
+    held = json.loads((cells / "diagonal-fold-simple-oracle2-a1-s0" / "result.json").read_text())["heldout"]
+    assert held["episodes"] == 1 and {"pretrained", "final", "gain"} <= set(held)
+    assert "held out: final policy" in text and f"{held['final']['mean']:.1f}, success" in text
     from services.output import machine
     assert f"**Machine.** The cells ran on {machine()}." in text  # where they ran, not where it was built
     png = out / "img" / "diagonal-fold_simple_oracle-2.png"
@@ -106,13 +110,18 @@ def test_a_grid_folder_refuses_another_protocol(tmp_path):
         prepare(other, tmp_path)
 
 
-def test_the_committed_grid_folder_still_resumes_with_this_version():
-    """The report's command (`hgcr experiment run experiments/paper-scaled.yaml --out
-    docs/results/paper-scaled`) must go on where the grid stopped: hyperparameters added since, at
-    the default that behaves as before, do not change the protocol key."""
+def test_the_committed_grid_folder_is_refused_by_the_defaults_that_replaced_its_own(tmp_path):
+    """docs/results/paper-scaled was run with the defaults before λ_bc 10,000, σ 0.05 and guarded refits
+    of H (docs/training.md, "Why the policy fell after pre-training"): running the grid into that folder
+    now would put cells of two sets of defaults in one report, so it is refused, naming why (the grid is
+    run again from this version into a folder of its own)."""
     root = Path(__file__).resolve().parents[1]
     stamp = yaml.safe_load((root / "docs/results/paper-scaled/grid.yaml").read_text())
-    assert Grid.load(root / "experiments/paper-scaled.yaml").protocol_key() == stamp["protocol_key"]
+    grid = Grid.load(root / "experiments/paper-scaled.yaml")
+    assert grid.protocol_key() != stamp["protocol_key"]
+    (tmp_path / "grid.yaml").write_text((root / "docs/results/paper-scaled/grid.yaml").read_text())
+    with pytest.raises(ValueError, match="another protocol, demonstration settings or default hyperparameters"):
+        prepare(grid, tmp_path)
 
 
 def test_grid_files_name_their_mistakes(tmp_path):

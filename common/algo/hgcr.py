@@ -80,9 +80,10 @@ class HGCRConfig(BaseModel):
     batch: int = 64
     lambda_1step: float = 1.0
     lambda_nstep: float = 1.0
-    lambda_bc: float = 1000.0
+    lambda_bc: float = 10000.0
     """Weight of the Q-filtered BC term against −Q in reward units (BC on normalised actions b); the
-    paper gives no value (docs/training.md has the measurements behind this one)."""
+    paper gives no value (docs/training.md, "Why the policy fell after pre-training", has the
+    measurements behind this one; 1,000 before)."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
@@ -98,8 +99,9 @@ class HGCRConfig(BaseModel):
     policy_delay: int = 2
     target_noise: float = 0.1
     target_noise_clip: float = 0.2
-    explore_sigma: float = 0.1
-    """σ of the exploration noise N(0, σ²), in normalised action units."""
+    explore_sigma: float = 0.05
+    """σ of the exploration noise N(0, σ²), in normalised action units; the paper gives none (0.1
+    before; docs/training.md, "Why the policy fell after pre-training")."""
     placement_frame: Literal["base", "grasp"] = "base"
     """The frame μ learns p_p in: the robot base frame (the paper's), or the grasp point's own, along
     and across the direction out of the cloth at its endpoint (`ActionScale.grasp_frame`); actions on

@@ -84,7 +84,7 @@ class HTSKConfig(BaseModel):
     """Stop ("converged") after this many epochs without a 1e-4 improvement of the training loss."""
     retrain_after: int = 50
     """Retrain once more than this many new samples have entered D_grasp."""
-    refit: Literal["guarded", "scratch"] = "scratch"
+    refit: Literal["guarded", "scratch"] = "guarded"
     """How a retraining goes. ``scratch``: a new H from a new k-means initialisation and new input
     statistics, on all of D_grasp, each time. ``guarded``: the current H trained on, with the input
     statistics of its first fit (D_demo's), and kept only if it picks the demonstrated endpoint on

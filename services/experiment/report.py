@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +53,8 @@ class CellResult:
     machine: str = ""
     """Where the cell ran (its cell.json; empty for cells run before it was recorded)."""
     engine: str = DEFAULT_ENGINE
+    heldout: dict[str, Any] = field(default_factory=dict)
+    """The cell's held-out evaluation (`hgcr train`'s result["heldout"]; empty for earlier cells)."""
 
     @property
     def experiment(self) -> str:
@@ -73,7 +75,7 @@ def load(out: Path) -> list[CellResult]:
         cells.append(CellResult(cell["algo"], cell["task"], cell["mode"], cell["source"], cell["demo_episodes"],
                                 cell["seed"], np.asarray(r["test_rewards_all"], np.float64), r["test_rounds"],
                                 float(r["best"]), float(r["wall_s"]), cell.get("machine", ""),
-                                cell.get("engine", DEFAULT_ENGINE)))
+                                cell.get("engine", DEFAULT_ENGINE), r.get("heldout") or {}))
     return cells
 
 
@@ -136,6 +138,31 @@ def plot_curves(exp: str, algos: dict[int, np.ndarray], rounds: list[int], path:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def heldout_table(cells: list[CellResult], exps: list[str], algos: list[int]) -> list[str]:
+    """The headline: the final policy on the held-out starts, and its gain over the end of pre-training,
+    as mean ± sample std over seeds; nothing where no cell of these experiments has one."""
+    found = {(c.experiment, c.algo, c.seed): c.heldout for c in cells if c.heldout.get("final")}
+    if not any(e == k[0] for k in found for e in exps):
+        return []
+
+    def cell(e: str, a: int) -> str:
+        runs = [h for (exp, algo, _), h in sorted(found.items()) if exp == e and algo == a]
+        if not runs:
+            return "–"
+        final = metrics.over_seeds([h["final"]["mean"] for h in runs])
+        success = metrics.over_seeds([100 * h["final"]["success_rate"] for h in runs])
+        gains = [h["gain"]["mean"] for h in runs if "gain" in h]
+        sd = "" if final["std"] is None else f" ± {_fmt(final['std'])}"
+        return (f"{_fmt(final['mean'])}{sd}, success {_fmt(success['mean'], 0)} %"
+                + (f", gain {', '.join(f'{g:+.1f}' for g in gains)}" if gains else "") + f" ({len(runs)} seeds)")
+
+    lines = ["| algorithm (held out: final policy, mean ± std over seeds; success; gain over the end of "
+             "pre-training per seed) | " + " | ".join(e.split("/", 1)[1] for e in exps) + " |",
+             "|---" * (len(exps) + 1) + "|"]
+    lines += [f"| {a}: {components(a)} | " + " | ".join(cell(e, a) for e in exps) + " |" for a in algos]
+    return lines + [""]
 
 
 def report(out: Path) -> dict[str, Any]:
@@ -203,6 +230,7 @@ def report(out: Path) -> dict[str, Any]:
             lines.append(f"| {a}: {components(a)} | " + " | ".join(
                 ", ".join(_fmt(b) for b in bests[(e, a)]) if (e, a) in bests else "–" for e in exps) + " |")
         lines.append("")
+        lines += heldout_table(cells, exps, algos)
         seeds = {e: sorted({v["seeds"] for v in tables[e].values()}) for e in exps}
         lines += ["Seeds per cell: " + "; ".join(f"{e.split('/', 1)[1]}: {', '.join(map(str, s))}"
                                                  for e, s in seeds.items()), ""]
