@@ -49,6 +49,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert heldout["gain"]["mean"] == pytest.approx(heldout["final"]["mean"] - heldout["pretrained"]["mean"], abs=2e-3)
     assert torch.load(tmp_path / "pretrained.pt", weights_only=False)["round"] == 1
     assert result["commit"] and result["machine"] and "clean" in result
+    assert result["finished"]["commit"] == result["commit"]  # started and finished at one commit
     assert result["R_avg"] == pytest.approx(np.mean(result["test_rewards"]), abs=1e-3)
     assert result["config"]["lambda_bc"] == 2.0 and result["config"]["depth"] == 2
     image = cv2.imread(result["curve_png"])
@@ -86,6 +87,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
                     "--set", "lambda_bc=2", "--resume", "--heldout-episodes", "0", "--json")
     again = json.loads(finished.stdout.strip().splitlines()[-1])
+    assert again["commit"] == result["commit"]  # the commit the run started at, kept across --resume
     assert again["test_rewards_all"] == extended["test_rewards_all"] and again["updates"] == extended["updates"]
     # hgcr eval acts as a test does: from the test starts it gives the last test's returns, then goes on;
     # spread over two processes, each start's result is still the one it has alone

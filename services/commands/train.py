@@ -198,6 +198,9 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     wall_before = float(state.get("wall_s", 0.0)) if state else 0.0
+    # where the run was started (a resumed run keeps its first part's; snapshots from before this: unknown)
+    started = (state.get("provenance") or {"commit": "unknown", "clean": None, "machine": "unknown"}) if state \
+        else provenance()
     bar = Progress(TextColumn(f"train {agent.variant.name} {task}/{mode}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
 
@@ -219,7 +222,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
 
     def on_snapshot(snap: dict[str, Any]) -> None:
         tmp = out / "resume.pt.tmp"  # whole or not at all: a run stopped while writing keeps the last one
-        torch.save(snap | {"identity": identity, "wall_s": wall_before + time.perf_counter() - start}, tmp)
+        torch.save(snap | {"identity": identity, "wall_s": wall_before + time.perf_counter() - start,
+                           "provenance": started}, tmp)
         tmp.replace(out / "resume.pt")
 
     if state is not None:
@@ -253,7 +257,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
         "losses": [t.losses for t in lg.tests],
-        "config": config.model_dump(), **provenance(), "wall_s": round(wall, 1),
+        "config": config.model_dump(), **started, "finished": provenance(), "wall_s": round(wall, 1),
         "checkpoint": str(out / "checkpoint.pt"), "pretrained_checkpoint": str(out / "pretrained.pt"),
         "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }
