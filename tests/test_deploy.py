@@ -34,7 +34,7 @@ def test_the_manifests_deploy_the_compose_topology():
     environment rules as compose.yaml."""
     by = {(d["kind"], d["metadata"]["name"]): d for d in _resources()}
     assert {("Deployment", "zenoh"), ("Service", "zenoh"), ("StatefulSet", "learner"),
-            ("Deployment", "actor"), ("Deployment", "nmpc-demo")} <= set(by)
+            ("Deployment", "actor"), ("Deployment", "nmpc-demo"), ("Deployment", "evaluator")} <= set(by)
     compose = yaml.safe_load((REPO / "compose.yaml").read_text())
     assert by["Deployment", "zenoh"]["spec"]["template"]["spec"]["containers"][0]["image"] == \
         compose["services"]["zenoh"]["image"]
@@ -119,7 +119,7 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
     run = "hosts"
     a, b = free_tcp_endpoint(), free_tcp_endpoint()
     learner_host = plan(yaml.safe_load((REPO / "compose.yaml").read_text()), endpoint=a, out=tmp_path, run=run,
-                        scale={"actor": 0, "nmpc_demo": 0},
+                        scale={"actor": 0, "nmpc_demo": 0, "evaluator": 0},
                         env={"learner": {"HGCR_DEPTH": "4", "HGCR_MIN_DEMOS": "3"}})
     worker_host = plan(yaml.safe_load((REPO / "compose.worker.yaml").read_text()), endpoint=b, out=tmp_path,
                        run=run, env={"*": {"HGCR_TASK": "diagonal-fold", "HGCR_MODE": "simple"},

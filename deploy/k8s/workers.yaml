@@ -58,3 +58,32 @@ spec:
             - {name: OMP_NUM_THREADS, value: "1"}
           resources:
             requests: {cpu: "1", memory: 1Gi}
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: evaluator          # the learner's policy from the held-out starts, live (docs/training.md)
+  labels: {app.kubernetes.io/name: evaluator, app.kubernetes.io/part-of: hgcr}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: evaluator}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: evaluator, app.kubernetes.io/part-of: hgcr}
+    spec:
+      containers:
+        - name: evaluator
+          image: hgcr:latest
+          imagePullPolicy: IfNotPresent
+          args: ["evaluator"]
+          env:
+            - {name: ZENOH_CONNECT, value: "tcp/zenoh:7447"}
+            - {name: HGCR_RUN, value: k8s}
+            - {name: HGCR_TASK, value: diagonal-fold}
+            - {name: HGCR_MODE, value: simple}
+            - {name: HGCR_EVERY, value: "300"}
+            - {name: RUST_LOG, value: warn}
+            - {name: OMP_NUM_THREADS, value: "1"}
+          resources:
+            requests: {cpu: "1", memory: 1Gi}
