@@ -245,7 +245,7 @@ def test_a_guarded_refit_never_loses_the_demonstrated_grasps_that_a_refit_from_s
     y = (x[:, 0] > 0).astype(int) + 2 * (x[:, 1] > 0).astype(int)
     demo_accuracy = {}
     for refit in ("guarded", "scratch"):
-        sel = GraspSelector(13, 4, HTSKConfig(refit=refit), seed=0)
+        sel = GraspSelector(13, 4, HTSKConfig(refit=refit, patience=5), seed=0)
         for s, label in zip(x, y):
             sel.add(s, int(label), demo=True)
         sel.fit()
