@@ -25,7 +25,7 @@ from typing import Any, Callable
 import zenoh
 
 from common.bus import keys
-from common.bus.messages import Ack, Message, MessageError, Transition, TransitionBatch, decode, encode, seq_span
+from common.bus.messages import Ack, Message, MessageError, Transition, TransitionBatch, Weights, decode, encode, seq_span
 
 log = logging.getLogger(__name__)
 
@@ -590,3 +590,16 @@ class LatestInbox:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+
+
+def ask_weights(session: zenoh.Session, key: str, timeout: float = 2.0) -> Weights | None:
+    """The `Weights` a queryable answers on ``key`` (``weights/latest``, ``weights/pretrained``), or
+    None when nothing answered in ``timeout`` s; a reply that does not decode is logged and skipped."""
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            return decode(reply.ok.payload.to_bytes(), Weights)
+        except MessageError as e:
+            log.warning("bad reply on %s: %s", key, e)
+    return None

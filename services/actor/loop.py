@@ -16,8 +16,8 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.messages import POLICY_SCRIPTED, MessageError, Weights, decode
-from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender
+from common.bus.messages import POLICY_SCRIPTED, Weights
+from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender, ask_weights
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
@@ -84,15 +84,10 @@ class PolicyHolder:
 
 def fetch_latest(session: zenoh.Session, run: str, holder: PolicyHolder, timeout: float = 2.0) -> bool:
     """Ask ``weights/latest`` once; True if an answer arrived."""
-    for reply in session.get(keys.weights_latest(run), timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            holder.offer(str(reply.ok.key_expr), decode(reply.ok.payload.to_bytes(), Weights))
-            return True
-        except MessageError as e:
-            log.warning("bad reply on weights/latest: %s", e)
-    return False
+    weights = ask_weights(session, keys.weights_latest(run), timeout)
+    if weights is not None:
+        holder.offer(keys.weights_latest(run), weights)
+    return weights is not None
 
 
 def sim_env(s: ActorSettings) -> ClothEnv:

@@ -15,7 +15,6 @@ import time
 from typing import Any
 
 import msgspec
-import zenoh
 
 from common.algo.metrics import outcomes
 from common.algo.policy import Policy
@@ -23,8 +22,8 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher, close_all
 from common.bus.liveliness import declare_presence
-from common.bus.messages import Evaluation, MessageError, Weights, decode
-from common.bus.pubsub import LatestInbox, ReliableSender
+from common.bus.messages import Evaluation, Weights
+from common.bus.pubsub import LatestInbox, ReliableSender, ask_weights
 from common.sim.env import ClothEnv
 from common.sim.rollout import start_outcome
 from common.sim.world import SimConfig
@@ -32,18 +31,6 @@ from common.tasks.starts import HELDOUT_SEED
 from services.evaluator.settings import EvaluatorSettings
 
 log = logging.getLogger(__name__)
-
-
-def ask_pretrained(session: zenoh.Session, run: str, timeout: float = 2.0) -> Weights | None:
-    """The learner's end of pre-training weights, or None (pre-training not over, or no learner)."""
-    for reply in session.get(keys.weights_pretrained(run), timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            return decode(reply.ok.payload.to_bytes(), Weights)
-        except MessageError as e:
-            log.warning("bad reply on %s: %s", keys.weights_pretrained(run), e)
-    return None
 
 
 def evaluate(env: ClothEnv, weights: Weights, label: str, s: EvaluatorSettings,
@@ -103,7 +90,7 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
             now = time.monotonic()
             if not pretrained_done and now - asked >= s.poll:
                 asked = now
-                weights = ask_pretrained(session, s.run)
+                weights = ask_weights(session, keys.weights_pretrained(s.run))
                 if weights is not None and weights.task == s.task:
                     ev = evaluate(env, weights, "pretrained", s, stop)
                     pretrained_done = ev is not None
