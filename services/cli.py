@@ -740,13 +740,15 @@ def experiment_run(
 @experiment.command("report")
 def experiment_report(
     out: Path = typer.Argument(..., help="A grid's results folder (`hgcr experiment run --out`)."),
+    mixed: bool = typer.Option(False, "--mixed", help="Build it from cells of several commits or settings "
+                               "(refused otherwise); the report then names them."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Rebuild report.md (tables, global table, source comparison, reward curves) from DIR alone."""
     from services.experiment import report
 
     try:
-        result = report.report(out)
+        result = report.report(out, mixed=mixed)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None

@@ -81,7 +81,61 @@ def commit() -> tuple[str, bool | None]:
         return "unknown", None
 
 
+PACKAGES = ("torch", "numpy", "pybullet", "mujoco", "casadi", "eclipse-zenoh")
+"""The packages a result's figures depend on (the physics, the solver, the float kernels)."""
+
+
+@functools.cache
+def packages() -> dict[str, str | None]:
+    """Installed versions of `PACKAGES` (None: not installed), read from their metadata."""
+    from importlib.metadata import PackageNotFoundError
+
+    out: dict[str, str | None] = {}
+    for name in PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+@functools.cache
+def os_name() -> str:
+    """The distribution (/etc/os-release's PRETTY_NAME) and kernel, e.g. "Debian GNU/Linux 12 (bookworm),
+    Linux 6.1.0"; the platform's name where there is no os-release."""
+    name = platform.system()
+    try:
+        for line in Path("/etc/os-release").read_text().splitlines():
+            if line.startswith("PRETTY_NAME="):
+                name = line.split("=", 1)[1].strip().strip('"')
+                break
+    except OSError:
+        pass
+    return f"{name}, {platform.system()} {platform.release()}"
+
+
+def digest(value: Any) -> str:
+    """A short content hash (16 hex digits of SHA-256) of JSON-like ``value``, keys sorted: the same
+    settings give the same hash on every machine."""
+    import hashlib
+
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes (a dataset's content, whatever its name or folder)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def provenance() -> dict[str, Any]:
-    """Where a result came from: commit, whether the tree was clean, and the machine."""
+    """Where a result came from: commit, whether the tree was clean, the machine, the OS and the
+    versions of the packages its figures depend on."""
     head, clean = commit()
-    return {"commit": head, "clean": clean, "machine": machine()}
+    return {"commit": head, "clean": clean, "machine": machine(), "os": os_name(), "packages": packages()}

@@ -474,8 +474,10 @@ def test_metrics_on_hand_numbers():
     r = np.array([[[10, 20], [30, 30], [50, 70]],
                   [[20, 30], [50, 50], [60, 60]]], float)
     assert metrics.curve(r).tolist() == [20.0, 40.0, 60.0]
-    assert metrics.std_curve(r).tolist() == [5.0, 10.0, 0.0]
-    assert metrics.summary(r) == {"R_avg": 40.0, "sigma_avg": 5.0}
+    # the sample std over seeds (seed means 15/25, 30/50, 60/60)
+    assert metrics.std_curve(r) == pytest.approx([50 ** 0.5, 200 ** 0.5, 0.0])
+    assert metrics.summary(r) == pytest.approx({"R_avg": 40.0, "sigma_avg": 50 ** 0.5})
+    assert np.isnan(metrics.std_curve(r[:1])).all()  # one seed has no spread to measure
     assert metrics.rank({"a": 1.0, "b": 3.0, "c": 3.0}) == {"a": 3.0, "b": 1.5, "c": 1.5}
     assert metrics.rank({"a": 1.0, "b": 3.0}, higher_is_better=False) == {"a": 1.0, "b": 2.0}
     same = metrics.similarity(r, r)

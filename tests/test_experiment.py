@@ -83,9 +83,9 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
         assert figures["experiments"][exp][str(a)]["best"] == pytest.approx(
             [json.loads((cells / f"diagonal-fold-simple-oracle2-a{a}-s0" / "result.json").read_text())["best"]], abs=1e-3)
     r1, r8 = metrics.summary(rewards[1])["R_avg"], metrics.summary(rewards[8])["R_avg"]
-    if r8 > 0:
+    if r1 > 0 and r8 > 0:
         assert figures["headline"]["reward_ratio"] == pytest.approx(r1 / r8, abs=1e-3)
-    else:  # no ratio to a non-positive reward
+    else:  # no ratio where one of them does not learn
         assert figures["headline"]["reward_ratio"] is None
     text = (out / "report.md").read_text()
     assert "HGCR-DDPG (GABC + CPL + HTSK)" in text and "Scale." in text
@@ -93,8 +93,14 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
     held = json.loads((cells / "diagonal-fold-simple-oracle2-a1-s0" / "result.json").read_text())["heldout"]
     assert held["episodes"] == 1 and {"pretrained", "final", "gain"} <= set(held)
     assert "held out: final policy" in text and f"{held['final']['mean']:.1f}, success" in text
-    from services.output import machine
+    from services.output import commit, file_digest, machine, packages
     assert f"**Machine.** The cells ran on {machine()}." in text  # where they ran, not where it was built
+    # each cell says where it came from: commit, packages, its settings' hash, its dataset's content
+    res = {a: json.loads((cells / f"diagonal-fold-simple-oracle2-a{a}-s0" / "result.json").read_text()) for a in (1, 8)}
+    assert {r["commit"] for r in res.values()} == {commit()[0]} and res[1]["packages"] == packages()
+    assert res[1]["datasets"][0]["sha256"] == file_digest(out / "demos" / "diagonal-fold-oracle.mcap")
+    assert res[1]["settings_hash"] != res[8]["settings_hash"]  # (another algorithm)
+    assert f"Every cell ran at commit {commit()[0]}" in text
     png = out / "img" / "diagonal-fold_simple_oracle-2.png"
     assert f"img/{png.name}" in text and cv2.imread(str(png)) is not None
 
@@ -210,3 +216,63 @@ def test_flatten_limits_relative_runs_use_the_trainers_grasp_frame_and_episode_s
         agent = fl._build_agent(1, 8, 10000.0, relative, 0)
         assert agent.scale.frame == agent.cfg.placement_frame == frame
     assert fl.episode_seed("nmpc-200-7") == 207 and fl.episode_seed("nmpc-900000-12") == 900_012
+
+
+def _fake_cell(out: Path, algo: int, task: str, seed: int, rewards: list[list[float]], commit: str = "abc1234",
+               lambda_bc: float = 10000.0) -> None:
+    """A finished cell's two files, as `hgcr experiment run` leaves them."""
+    from common.algo.hgcr import HGCRConfig
+
+    d = out / "cells" / f"{task}-simple-nmpc20-a{algo}-s{seed}"
+    d.mkdir(parents=True)
+    (d / "cell.json").write_text(json.dumps({"algo": algo, "task": task, "mode": "simple", "source": "nmpc",
+                                             "demo_episodes": 20, "seed": seed, "engine": "pybullet"}))
+    config = HGCRConfig(lambda_bc=lambda_bc).model_dump()
+    (d / "result.json").write_text(json.dumps({
+        "test_rewards_all": rewards, "test_rounds": list(range(len(rewards))), "best": max(map(np.mean, rewards)),
+        "wall_s": 1.0, "commit": commit, "clean": True, "config": config, "schedule": {"epochs": 1}}))
+
+
+def _fake_grid(out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "grid.yaml").write_text(yaml.safe_dump({"name": "fake", "protocol": Grid.model_validate(TINY).protocol.model_dump()}))
+
+
+def test_a_report_refuses_cells_of_two_commits_or_settings_and_names_them(tmp_path):
+    from services.experiment.report import report
+
+    _fake_grid(tmp_path)
+    for seed, commit in ((0, "abc1234"), (1, "def5678")):
+        _fake_cell(tmp_path, 1, "diagonal-fold", seed, [[50.0, 60.0], [70.0, 80.0]], commit=commit)
+    with pytest.raises(ValueError, match=r"2 commits: abc1234 \(1 cells: diagonal-fold-simple-nmpc20-a1-s0\)"):
+        report(tmp_path)
+    text = (tmp_path / "report.md")
+    assert not text.exists()
+    report(tmp_path, mixed=True)
+    assert "Mixed: cells of 2 commits" in text.read_text()
+    # one commit, but another λ_bc in the same task's table
+    other = tmp_path / "other"
+    _fake_grid(other)
+    _fake_cell(other, 1, "diagonal-fold", 0, [[50.0]])
+    _fake_cell(other, 1, "diagonal-fold", 1, [[50.0]], lambda_bc=1000.0)
+    with pytest.raises(ValueError, match="diagonal-fold: cells of 2 settings"):
+        report(other)
+
+
+def test_the_headline_ratio_leaves_out_a_task_where_one_algorithm_does_not_learn(tmp_path):
+    from services.experiment.report import report
+
+    _fake_grid(tmp_path)
+    for seed, (fold1, fold8, flat1, flat8) in enumerate(((80, 40, -60, -80), (90, 50, -70, -90))):
+        _fake_cell(tmp_path, 1, "diagonal-fold", seed, [[fold1, fold1]])
+        _fake_cell(tmp_path, 8, "diagonal-fold", seed, [[fold8, fold8]])
+        _fake_cell(tmp_path, 1, "flatten", seed, [[flat1, flat1]])
+        _fake_cell(tmp_path, 8, "flatten", seed, [[flat8, flat8]])
+    figures = report(tmp_path)
+    head = figures["headline"]
+    assert head["experiments"] == ["diagonal-fold/simple/nmpc-20"] and head["left_out"] == ["flatten/simple/nmpc-20"]
+    assert head["reward_ratio"] == pytest.approx(85 / 45, abs=1e-3)  # the folds alone, not (85 − 65) / (45 − 85)
+    # σ^t: the sample std over seeds (80, 90 → 7.07; 40, 50 → 7.07)
+    assert figures["experiments"]["diagonal-fold/simple/nmpc-20"]["1"]["sigma_avg"] == pytest.approx(50 ** 0.5, abs=1e-3)
+    text = (tmp_path / "report.md").read_text()
+    assert "left out, where one of them does not learn (R_avg ≤ 0): flatten/simple/nmpc-20 (-65.0 / -85.0)" in text

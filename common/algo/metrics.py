@@ -1,7 +1,7 @@
 """The paper's evaluation metrics (Section IV.A–B).
 
 R^{i,t}_avg: mean test reward of seed i in test epoch t (10 episodes);
-R^t_avg = mean_i R^{i,t}_avg;  R_avg = mean_t R^t_avg;  σ^t = std_i R^{i,t}_avg;  σ_avg = mean_t σ^t;
+R^t_avg = mean_i R^{i,t}_avg;  R_avg = mean_t R^t_avg;  σ^t = std_i R^{i,t}_avg (sample std);  σ_avg = mean_t σ^t;
 Rank_avg / Rank_σ: ranks of the algorithms by R_avg (higher is better) and σ_avg (lower is better).
 Similarity of two algorithms' curves (Section IV.B): cosine, DTW and Pearson on the R^t_avg sequences
 (RCS, RDT, RPC) and on the σ^t sequences (SCS, SDT, SPC). DTW comes from dtaidistance; it is a
@@ -28,8 +28,12 @@ def curve(rewards: np.ndarray) -> np.ndarray:
 
 
 def std_curve(rewards: np.ndarray) -> np.ndarray:
-    """σ^t: the spread of R^{i,t}_avg over seeds (population standard deviation)."""
-    return per_seed_epoch_means(rewards).std(axis=0)
+    """σ^t: the spread of R^{i,t}_avg over seeds, the sample standard deviation (ddof 1: the seeds are a
+    sample of the seeds a user could draw; the paper does not say which it used). NaN for one seed."""
+    means = per_seed_epoch_means(rewards)
+    if means.shape[0] < 2:
+        return np.full(means.shape[1], np.nan)
+    return means.std(axis=0, ddof=1)
 
 
 def summary(rewards: np.ndarray) -> dict[str, float]:
@@ -47,6 +51,8 @@ def rank(values: dict[str, float], higher_is_better: bool = True) -> dict[str, f
     """Rank 1 = best; ties share the mean of their ranks."""
     names = list(values)
     v = np.array([values[n] for n in names], np.float64)
+    if np.isnan(v).any():  # (σ of one seed): nothing to rank by
+        return {n: float("nan") for n in names}
     key = -v if higher_is_better else v
     order = np.argsort(key, kind="stable")
     ranks = np.empty(len(v))

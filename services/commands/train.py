@@ -26,7 +26,7 @@ from common.sim.world import SimConfig
 from common.tasks import task_spec
 from common.tasks.starts import HELDOUT_EPISODES, check_training_seeds
 from services.commands.evaluate import HELDOUT_DIRS, compare_heldout, heldout_line
-from services.output import console, provenance
+from services.output import console, digest, file_digest, provenance
 from services.plots import learning_panels
 
 
@@ -171,6 +171,12 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
                          demos=[str(demos)] if isinstance(demos, (str, Path)) else [str(p) for p in demos],
                          state_source=state_source, engine=engine, config=comparable(config.model_dump()),
                          schedule={k: v for k, v in asdict(schedule).items() if k not in SCHEDULE_MAY_GROW})
+    demo_paths = [Path(demos)] if isinstance(demos, (str, Path)) else [Path(p) for p in demos]
+    datasets = [{"path": str(p), "sha256": file_digest(p), "bytes": p.stat().st_size} for p in demo_paths]
+    # every setting the figures depend on, by content: the same hash is the same experiment
+    settings = {k: v for k, v in identity.items() if k != "demos"} | {
+        "schedule": asdict(schedule), "config": config.model_dump(), "heldout_episodes": heldout_episodes,
+        "datasets": [d["sha256"] for d in datasets]}
     state = None
     if resume and not overwrite:
         state = _resume_state(out, identity)
@@ -257,7 +263,8 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
         "losses": [t.losses for t in lg.tests],
-        "config": config.model_dump(), **started, "finished": provenance(), "wall_s": round(wall, 1),
+        "config": config.model_dump(), "settings_hash": digest(settings), "datasets": datasets,
+        **started, "finished": provenance(), "wall_s": round(wall, 1),
         "checkpoint": str(out / "checkpoint.pt"), "pretrained_checkpoint": str(out / "pretrained.pt"),
         "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }

@@ -129,12 +129,16 @@ class NMPCOptions(BaseModel):
     delta_rule: Literal["forces", "zero"] | None = None
     deficit_choices: int | None = Field(None, ge=1, le=8)
     overshoot: float | None = Field(None, ge=0.0, le=0.3)
+    placement: Literal["forces", "outward"] | None = None
+    """Where the grasped particle goes (``--placement``; outward: the flattening teacher the learner can
+    clone, docs/training.md "What limits flattening")."""
+    max_steps: int | None = Field(None, ge=1)
     stop: bool | None = None
     """False: act until the env ends an episode (``--no-stop``)."""
 
     def args(self) -> list[str]:
         out: list[str] = []
-        for name in ("grasp", "delta_rule", "deficit_choices", "overshoot"):
+        for name in ("grasp", "delta_rule", "deficit_choices", "overshoot", "placement", "max_steps"):
             value = getattr(self, name)
             if value is not None:
                 out += [f"--{name.replace('_', '-')}", f"{value:g}" if isinstance(value, float) else str(value)]

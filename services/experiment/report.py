@@ -16,8 +16,10 @@ import numpy as np
 import yaml
 
 from common.algo import metrics
+from common.algo.hgcr import comparable
 from common.algo.variants import ALGORITHMS
 from services.experiment.grid import DEFAULT_ENGINE, cell_id, task_label
+from services.output import digest
 
 PAPER_GLOBAL = {1: (76.3, 4.8), 2: (60.1, 11.2), 3: (57.1, 11.9), 4: (57.8, 8.1), 5: (67.4, 6.7),
                 6: (52.2, 14.0), 7: (52.4, 12.7), 8: (37.9, 10.6)}
@@ -55,6 +57,12 @@ class CellResult:
     engine: str = DEFAULT_ENGINE
     heldout: dict[str, Any] = field(default_factory=dict)
     """The cell's held-out evaluation (`hgcr train`'s result["heldout"]; empty for earlier cells)."""
+    commit: str = "unknown"
+    """The commit the cell's run started at ("unknown": a cell from before results recorded it)."""
+    clean: bool | None = None
+    settings: str = ""
+    """A hash of the cell's resolved hyperparameters and schedule (what must match within one table)."""
+    packages: dict[str, Any] = field(default_factory=dict)
 
     @property
     def experiment(self) -> str:
@@ -72,11 +80,38 @@ def load(out: Path) -> list[CellResult]:
         if cell.get("pipeline"):
             continue
         r = json.loads(res.read_text())
+        settings = digest({"config": comparable(r.get("config") or {}), "schedule": r.get("schedule")})
         cells.append(CellResult(cell["algo"], cell["task"], cell["mode"], cell["source"], cell["demo_episodes"],
                                 cell["seed"], np.asarray(r["test_rewards_all"], np.float64), r["test_rounds"],
                                 float(r["best"]), float(r["wall_s"]), cell.get("machine", ""),
-                                cell.get("engine", DEFAULT_ENGINE), r.get("heldout") or {}))
+                                cell.get("engine", DEFAULT_ENGINE), r.get("heldout") or {},
+                                r.get("commit", "unknown"), r.get("clean"), settings, r.get("packages") or {}))
     return cells
+
+
+def _named(cells: list[CellResult], most: int = 4) -> str:
+    ids = sorted(c.id for c in cells)
+    return ", ".join(ids[:most]) + (f" and {len(ids) - most} more" if len(ids) > most else "")
+
+
+def mixtures(cells: list[CellResult]) -> list[str]:
+    """What makes these cells not one experiment's: several commits, or within one task's table several
+    sets of hyperparameters and schedule. Empty when they are one."""
+    out = []
+    commits: dict[str, list[CellResult]] = defaultdict(list)
+    for c in cells:
+        commits[c.commit].append(c)
+    if len(commits) > 1:
+        out.append("cells of " + str(len(commits)) + " commits: " + "; ".join(
+            f"{k} ({len(v)} cells: {_named(v)})" for k, v in sorted(commits.items())))
+    tasks: dict[str, dict[str, list[CellResult]]] = defaultdict(lambda: defaultdict(list))
+    for c in cells:
+        tasks[task_label(c.task, c.engine)][c.settings].append(c)
+    for task, groups in sorted(tasks.items()):
+        if len(groups) > 1:
+            out.append(f"{task}: cells of {len(groups)} settings (hyperparameters or schedule): " + "; ".join(
+                f"{k} ({len(v)} cells: {_named(v)})" for k, v in sorted(groups.items())))
+    return out
 
 
 def by_experiment(cells: list[CellResult]) -> dict[str, dict[int, np.ndarray]]:
@@ -111,6 +146,10 @@ def global_table(tables: dict[str, dict[int, dict[str, float]]], experiments: li
         out[a] = {k: float(np.mean([r[k] for r in rows])) for k in ("R_avg", "sigma_avg", "rank_R", "rank_sigma")}
         out[a]["experiments"] = len(rows)
     return out
+
+
+def _round(x: float, nd: int = 3) -> float | None:
+    return round(x, nd) if x is not None and np.isfinite(x) else None
 
 
 def _fmt(x: float, nd: int = 1) -> str:
@@ -165,8 +204,31 @@ def heldout_table(cells: list[CellResult], exps: list[str], algos: list[int]) ->
     return lines + [""]
 
 
-def report(out: Path) -> dict[str, Any]:
-    """Write DIR/report.md and DIR/img/*.png from DIR's finished cells; returns the figures."""
+def _code_line(cells: list[CellResult], mixed: list[str]) -> str:
+    """Which code made the cells, and with which packages."""
+    commits = sorted({c.commit for c in cells})
+    dirty = [c for c in cells if c.clean is False]
+    if commits == ["unknown"]:
+        text = "The cells do not record the commit they ran at (they were run before results recorded it)."
+    elif len(commits) == 1:
+        text = f"Every cell ran at commit {commits[0]}" + (
+            f" ({len(dirty)} of them from a tree with uncommitted changes: {_named(dirty)})." if dirty
+            else ", from a clean tree.")
+    else:
+        text = "Cells of several commits, built with `--mixed`."
+    if mixed:
+        text += " Mixed: " + " | ".join(mixed) + "."
+    pk = sorted({json.dumps(c.packages, sort_keys=True) for c in cells if c.packages})
+    if len(pk) == 1:
+        text += " Packages: " + ", ".join(f"{k} {v}" for k, v in json.loads(pk[0]).items() if v) + "."
+    elif pk:
+        text += f" The cells ran with {len(pk)} different sets of package versions (their result.json)."
+    return text
+
+
+def report(out: Path, mixed: bool = False) -> dict[str, Any]:
+    """Write DIR/report.md and DIR/img/*.png from DIR's finished cells; returns the figures. Cells of
+    several commits, or of several settings in one task's table, are refused unless ``mixed``."""
     stamp = out / "grid.yaml"
     if not stamp.is_file():
         raise FileNotFoundError(f"{out} holds no grid run (no {stamp}); run `hgcr experiment run` first")
@@ -174,6 +236,11 @@ def report(out: Path) -> dict[str, Any]:
     cells = load(out)
     if not cells:
         raise ValueError(f"{out} has no finished cells yet")
+    mix = mixtures(cells)
+    if mix and not mixed:
+        raise ValueError(f"{out} holds cells that are not one experiment: " + " | ".join(mix)
+                         + ". Rerun those cells at one commit, or pass --mixed to build the report anyway "
+                         "(it then names them)")
     groups = by_experiment(cells)
     tables = experiment_tables(groups)
     bests: dict[tuple[str, int], list[float]] = defaultdict(list)
@@ -195,9 +262,11 @@ def report(out: Path) -> dict[str, Any]:
         "20 rounds, 10 test episodes, 35 test epochs, 3 seeds.", "",
         f"**Machine.** The cells ran on {'; '.join(sorted({c.machine or UNRECORDED for c in cells}))}. "
         f"Wall time of the cells: {sum(c.wall_s for c in cells) / 3600:.1f} core-hours.", "",
+        f"**Code.** {_code_line(cells, mix)}", "",
         "**Test reward** = the total reward of a test episode (the paper's R_j); R_avg = mean over test epochs "
         "of R_avg^t (the mean over seeds of each seed's 10-episode mean); σ_avg = mean over test epochs of the "
-        "std over seeds; ranks within an experiment (1 = best; for σ, 1 = smallest).", "",
+        "sample standard deviation over seeds (ddof 1; the paper does not say which; none for one seed); "
+        "ranks within an experiment (1 = best; for σ, 1 = smallest).", "",
         "**Algorithm codes.** Tables name each algorithm by its parts. Codes 1 (HGCR-DDPG) and 8 (Rainbow-DDPG) "
         "are the paper's; 2–7 follow the order of the paper's list of compared algorithms (docs/training.md), "
         "and the comparison of 2–7 with the paper's global table assumes that mapping. Read that way the "
@@ -238,15 +307,18 @@ def report(out: Path) -> dict[str, Any]:
             png = img / (e.replace("/", "_") + ".png")
             plot_curves(e, groups[e], rounds[e], png)
             lines += [f"![{e}](img/{png.name})", ""]
-            figures["experiments"][e] = {str(a): {k: round(v, 3) for k, v in t.items()} | {"best": bests[(e, a)]}
+            figures["experiments"][e] = {str(a): {k: _round(v) for k, v in t.items()} | {"best": bests[(e, a)]}
                                          for a, t in tables[e].items()}
     # --- the global table ---
     full = [e for e in tables if len(tables[e]) == len(ALGORITHMS)]
     lines += ["## Global table", ""]
     if full:
         g = global_table(tables, full)
-        figures["global"] = {str(a): {k: round(v, 3) for k, v in r.items()} for a, r in g.items()}
-        lines += [f"Over the {len(full)} experiment(s) that ran all eight algorithms ({', '.join(full)}):", "",
+        figures["global"] = {str(a): {k: _round(v) for k, v in r.items()} for a, r in g.items()}
+        sources = sorted({e.split("/")[2].rsplit("-", 1)[0] for e in full})
+        lines += [f"Over the {len(full)} experiment(s) that ran all eight algorithms ({', '.join(full)}), from "
+                  f"{' and '.join(sources)} demonstrations; the paper's table beside it was trained on human "
+                  "demonstrations:", "",
                   "| code | algorithm | global average reward | global average std | average reward rank | "
                   "average std rank | the paper's reward / std |", "|---|---|---|---|---|---|---|"]
         for a, r in g.items():
@@ -257,24 +329,32 @@ def report(out: Path) -> dict[str, Any]:
     else:
         lines += ["No experiment of this grid ran all eight algorithms yet.", ""]
     both = [e for e in tables if 1 in tables[e] and 8 in tables[e]]
+    # a ratio of averages means something only where both learn: a negative R_avg in the average
+    # (a task neither learns) pulls the ratio wherever its sign takes it
+    learns = [e for e in both if tables[e][1]["R_avg"] > 0 and tables[e][8]["R_avg"] > 0]
+    left_out = [e for e in both if e not in learns]
     if both:
-        g18 = global_table({e: {a: tables[e][a] for a in (1, 8)} for e in both}, both)
-        r1, r8 = g18[1], g18[8]
-        ratio_r = r1["R_avg"] / r8["R_avg"] if r8["R_avg"] else float("nan")
-        ratio_s = r1["sigma_avg"] / r8["sigma_avg"] if r8["sigma_avg"] else float("nan")
-        figures["headline"] = {"experiments": both, "R_avg_1": round(r1["R_avg"], 3), "R_avg_8": round(r8["R_avg"], 3),
-                               "sigma_avg_1": round(r1["sigma_avg"], 3), "sigma_avg_8": round(r8["sigma_avg"], 3),
-                               "reward_ratio": round(ratio_r, 3), "std_ratio": round(ratio_s, 3)}
-        if r8["R_avg"] > 0:
-            reward_txt = f"reward ratio **{_fmt(ratio_r, 2)}×** (the paper: 2.01×)"
-        else:  # a ratio to a non-positive reward says nothing
-            figures["headline"]["reward_ratio"] = None
-            reward_txt = (f"no reward ratio, since Rainbow-DDPG's R_avg is not positive; the difference is "
-                          f"**{_fmt(r1['R_avg'] - r8['R_avg'])}** (the paper: 76.3 − 37.9 = 38.4, a ratio of 2.01×)")
-        lines += [f"**Headline, over the {len(both)} experiment(s) with both 1 and 8** ({', '.join(both)}): "
-                  f"HGCR-DDPG {_fmt(r1['R_avg'])} ± {_fmt(r1['sigma_avg'])}, Rainbow-DDPG {_fmt(r8['R_avg'])} ± "
-                  f"{_fmt(r8['sigma_avg'])}: {reward_txt}, std ratio "
-                  f"**{_fmt(100 * ratio_s, 0)} %** (the paper: 45 %).", ""]
+        figures["headline"] = {"experiments": learns, "left_out": left_out}
+        lines += [f"**Headline: HGCR-DDPG (1) against Rainbow-DDPG (8)**, over the {len(learns)} experiment(s) "
+                  f"with both where both have a positive R_avg ({', '.join(learns) or 'none'})"
+                  + (f"; left out, where one of them does not learn (R_avg ≤ 0): "
+                     + ", ".join(f"{e} ({_fmt(tables[e][1]['R_avg'])} / {_fmt(tables[e][8]['R_avg'])})"
+                                 for e in left_out) if left_out else "") + ":"]
+        if learns:
+            g18 = global_table({e: {a: tables[e][a] for a in (1, 8)} for e in learns}, learns)
+            r1, r8 = g18[1], g18[8]
+            ratio_r = r1["R_avg"] / r8["R_avg"]
+            ratio_s = r1["sigma_avg"] / r8["sigma_avg"] if r8["sigma_avg"] else float("nan")
+            figures["headline"] |= {"R_avg_1": round(r1["R_avg"], 3), "R_avg_8": round(r8["R_avg"], 3),
+                                    "sigma_avg_1": _round(r1["sigma_avg"]), "sigma_avg_8": _round(r8["sigma_avg"]),
+                                    "reward_ratio": round(ratio_r, 3), "std_ratio": _round(ratio_s)}
+            lines[-1] += (f" HGCR-DDPG {_fmt(r1['R_avg'])} ± {_fmt(r1['sigma_avg'])}, Rainbow-DDPG "
+                          f"{_fmt(r8['R_avg'])} ± {_fmt(r8['sigma_avg'])}: reward ratio **{_fmt(ratio_r, 2)}×** "
+                          f"(the paper: 2.01×), std ratio **{_fmt(100 * ratio_s, 0)} %** (the paper: 45 %).")
+        else:
+            figures["headline"] |= {"reward_ratio": None, "std_ratio": None}
+            lines[-1] += " none, so no ratio is given."
+        lines.append("")
     # --- demonstration sources ---
     pairs = defaultdict(dict)
     for e, t in tables.items():
@@ -296,14 +376,18 @@ def report(out: Path) -> dict[str, Any]:
                 if ref is not None and source != "nmpc" and ref.shape[1] == r.shape[1]:
                     sr = metrics.summary(ref)
                     sim = metrics.similarity(ref, r)
-                    row += (f" {_fmt(100 * sr['R_avg'] / s['R_avg'], 1)} / {_fmt(100 * sr['sigma_avg'] / s['sigma_avg'], 1)} | "
+                    pct = (_fmt(100 * sr['R_avg'] / s['R_avg'], 1) if sr["R_avg"] > 0 and s["R_avg"] > 0
+                           else "– (R_avg ≤ 0)")  # no ratio of negative averages
+                    row += (f" {pct} / {_fmt(100 * sr['sigma_avg'] / s['sigma_avg'], 1)} | "
                             + " | ".join(_fmt(sim[k], 3) for k in ("RCS", "RDT", "RPC", "SCS", "SDT", "SPC")) + " |")
                     figures["sources"][f"{task}/{mode}/{n}/{source}"] = {k: round(v, 4) for k, v in sim.items()}
                 else:
                     row += " – | – | – | – | – | – | – |"
                 lines.append(row)
         lines += ["", "The paper (human D_demo against D_NMPC): NMPC reaches 99.7 % of the reward (76.1 against "
-                  "76.3) with 83.3 % of the std (4.0 against 4.8).", ""]
+                  "76.3) with 83.3 % of the std (4.0 against 4.8). The person-like source here is scripted (grasps "
+                  "chosen by the cloth's pose, `hgcr sim person`), not a person: this compares NMPC with a "
+                  "scripted teacher, not with the paper's human demonstrations.", ""]
     # --- the distributed pipeline against the reference trainer ---
     pipe = sorted((out / "cells").glob("pipeline-*/result.json"))
     if pipe:
