@@ -101,6 +101,9 @@ def test_tiny_grid_stops_resumes_and_reports(tmp_path):
     assert res[1]["datasets"][0]["sha256"] == file_digest(out / "demos" / "diagonal-fold-oracle.mcap")
     assert res[1]["settings_hash"] != res[8]["settings_hash"]  # (another algorithm)
     assert f"Every cell ran at commit {commit()[0]}" in text
+    # and where its time went, which the report sums per task
+    assert set(res[1]["seconds"]) == {"sim", "updates", "tests", "heldout"} and res[1]["seconds"]["sim"] > 0
+    assert "of the 2 that recorded it: the simulator in training rounds" in text
     png = out / "img" / "diagonal-fold_simple_oracle-2.png"
     assert f"img/{png.name}" in text and cv2.imread(str(png)) is not None
 

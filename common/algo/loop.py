@@ -85,6 +85,9 @@ class TrainLog:
     updates: int = 0
     grasp_refits: int = 0
     sim_errors: int = 0
+    seconds: dict[str, float] = field(default_factory=lambda: {"sim": 0.0, "updates": 0.0, "tests": 0.0})
+    """Where the run's time went: the env's steps in training rounds, the updates, the tests (wall
+    seconds of this process; a resumed run adds its parts)."""
 
 
 def demo_steps(agent: HGCRDDPG, episodes: list[list[dict[str, Any]]]) -> list[tuple[str, Step]]:
@@ -122,7 +125,8 @@ def snapshot(core: Algorithm1, out: TrainLog, round_: int) -> dict[str, Any]:
     The envs need nothing: every round and test episode starts from its own seed."""
     return {"round": round_, "core": core.state_dict(),
             "log": {"tests": [asdict(t) for t in out.tests], "train_rewards": list(out.train_rewards),
-                    "updates": out.updates, "grasp_refits": out.grasp_refits, "sim_errors": out.sim_errors},
+                    "updates": out.updates, "grasp_refits": out.grasp_refits, "sim_errors": out.sim_errors,
+                    "seconds": dict(out.seconds)},
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}}
 
 
@@ -132,8 +136,10 @@ def _restore(core: Algorithm1, state: dict[str, Any]) -> TrainLog:
     torch.set_rng_state(state["rng"]["torch"])
     np.random.set_state(state["rng"]["numpy"])
     random.setstate(state["rng"]["python"])
-    return TrainLog([TestResult(**t) for t in lg["tests"]], list(lg["train_rewards"]), int(lg["updates"]),
-                    int(lg["grasp_refits"]), int(lg["sim_errors"]))
+    out = TrainLog([TestResult(**t) for t in lg["tests"]], list(lg["train_rewards"]), int(lg["updates"]),
+                   int(lg["grasp_refits"]), int(lg["sim_errors"]))
+    out.seconds.update(lg.get("seconds", {}))  # (snapshots from before it was kept: from 0)
+    return out
 
 
 def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, Any]]], schedule: Schedule,
@@ -161,6 +167,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
 
     def test(round_: int) -> None:
         result = run_test(agent, test_env, schedule, round_)
+        out.seconds["tests"] += result.seconds
         if core.stats.updates:
             means = core.stats.means(agent.cfg.reward_scale)
             result.bc_active = means.pop("bc_active")
@@ -182,7 +189,10 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
         t, r = 0, 0.0
         while not (done or truncated):
             action = agent.act(state, explore=True)
+            tick = time.perf_counter()
             next_state, r, done, truncated, info = env.step(action)
+            tock = time.perf_counter()
+            out.seconds["sim"] += tock - tick
             out.sim_errors += bool(info.get("error"))
             b = agent.scale.to_unit(action["delta"], action["p_p"], state, action["p_g"])
             core.add(f"train-{e}", Step(state, action["p_g"], b, float(r), next_state, bool(done or truncated), t,
@@ -190,6 +200,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
             while core.can_update():  # t_n updates for this step
                 core.update(pretrain=pretrain)
                 out.updates += 1
+            out.seconds["updates"] += time.perf_counter() - tock  # (with the add: the n-step window, D_grasp)
             agent.version += 1
             state, t = next_state, t + 1
         out.train_rewards.append(float(r))

@@ -243,8 +243,10 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
             env.close()
             test_env.close()
     wall = wall_before + time.perf_counter() - start
+    tick = time.perf_counter()
     heldout = (compare_heldout(out / "pretrained.pt", out / "checkpoint.pt", out, heldout_episodes, eval_workers,
                                same=epochs == 0) if heldout_episodes else {})
+    heldout_s = time.perf_counter() - tick
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
     plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",
@@ -262,6 +264,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         "bc_active": [None if np.isnan(t.bc_active) else round(t.bc_active, 3) for t in lg.tests],
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
+        "seconds": {k: round(v, 1) for k, v in lg.seconds.items()} | {"heldout": round(heldout_s, 1)},
         "losses": [t.losses for t in lg.tests],
         "config": config.model_dump(), "settings_hash": digest(settings), "datasets": datasets,
         **started, "finished": provenance(), "wall_s": round(wall, 1),

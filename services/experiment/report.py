@@ -63,6 +63,13 @@ class CellResult:
     settings: str = ""
     """A hash of the cell's resolved hyperparameters and schedule (what must match within one table)."""
     packages: dict[str, Any] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+    """Where the cell's time went (`hgcr train`'s result["seconds"]; empty for earlier cells)."""
+
+    @property
+    def core_s(self) -> float:
+        """The cell's core-seconds: its training run and its held-out evaluation."""
+        return self.wall_s + float(self.seconds.get("heldout", 0.0))
 
     @property
     def experiment(self) -> str:
@@ -85,7 +92,8 @@ def load(out: Path) -> list[CellResult]:
                                 cell["seed"], np.asarray(r["test_rewards_all"], np.float64), r["test_rounds"],
                                 float(r["best"]), float(r["wall_s"]), cell.get("machine", ""),
                                 cell.get("engine", DEFAULT_ENGINE), r.get("heldout") or {},
-                                r.get("commit", "unknown"), r.get("clean"), settings, r.get("packages") or {}))
+                                r.get("commit", "unknown"), r.get("clean"), settings, r.get("packages") or {},
+                                r.get("seconds") or {}))
     return cells
 
 
@@ -204,6 +212,20 @@ def heldout_table(cells: list[CellResult], exps: list[str], algos: list[int]) ->
     return lines + [""]
 
 
+def cost_line(cells: list[CellResult]) -> str:
+    """Core-hours of these cells and, where they recorded it, the share of the simulator, the updates,
+    the tests and the held-out evaluation."""
+    text = f"{len(cells)} cells, {sum(c.core_s for c in cells) / 3600:.1f} core-hours"
+    timed = [c for c in cells if c.seconds]
+    if timed:
+        total = sum(c.core_s for c in timed)
+        parts = {k: sum(float(c.seconds.get(k, 0.0)) for c in timed) for k in ("sim", "updates", "tests", "heldout")}
+        text += (f"; of the {len(timed)} that recorded it: " + ", ".join(
+            f"{name} {100 * v / total:.0f} %" for name, v in zip(
+                ("the simulator in training rounds", "updates", "tests", "held-out evaluation"), parts.values())))
+    return text
+
+
 def _code_line(cells: list[CellResult], mixed: list[str]) -> str:
     """Which code made the cells, and with which packages."""
     commits = sorted({c.commit for c in cells})
@@ -261,7 +283,7 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
         f"hyperparameter overrides {p.get('set') or 'none'}. The paper: 20 rounds tested every 5, 30 epochs of "
         "20 rounds, 10 test episodes, 35 test epochs, 3 seeds.", "",
         f"**Machine.** The cells ran on {'; '.join(sorted({c.machine or UNRECORDED for c in cells}))}. "
-        f"Wall time of the cells: {sum(c.wall_s for c in cells) / 3600:.1f} core-hours.", "",
+        f"Cost: {cost_line(cells)}.", "",
         f"**Code.** {_code_line(cells, mix)}", "",
         "**Test reward** = the total reward of a test episode (the paper's R_j); R_avg = mean over test epochs "
         "of R_avg^t (the mean over seeds of each seed's 10-episode mean); σ_avg = mean over test epochs of the "
@@ -301,6 +323,7 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
         lines.append("")
         lines += heldout_table(cells, exps, algos)
         seeds = {e: sorted({v["seeds"] for v in tables[e].values()}) for e in exps}
+        lines += [f"Cost of this task's cells: {cost_line([c for c in cells if task_label(c.task, c.engine) == task])}.", ""]
         lines += ["Seeds per cell: " + "; ".join(f"{e.split('/', 1)[1]}: {', '.join(map(str, s))}"
                                                  for e, s in seeds.items()), ""]
         for e in exps:
