@@ -382,6 +382,56 @@ def real_dry_run(
               "real dry-run")
 
 
+@real.command("stop")
+def real_stop(
+    robot: str = typer.Option("ur5e", help="The robot id (robot/<robot>/stop)."),
+    run: str = typer.Option("default", help="The run the gateway is on."),
+    reason: str = typer.Option("operator", help="Why: logged by the gateway and named in every refusal."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Stop the robot: the running move ends, nothing admitted starts, and the stop latches."""
+    from common.bus import keys
+    from common.bus.config import close_session, open_session
+    from common.bus.messages import RobotStop, encode
+
+    session = open_session()
+    try:
+        session.put(keys.robot(run, robot, "stop"), encode(RobotStop(robot=robot, reason=reason)))
+    finally:
+        close_session(session)
+    emit({"robot": robot, "stop": reason}, json_out, "real stop")
+
+
+@real.command("resume")
+def real_resume(
+    robot: str = typer.Option("ur5e", help="The robot id."),
+    run: str = typer.Option("default", help="The run the gateway is on."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
+) -> None:
+    """Clear a latched stop, on behalf of the commander that holds the robot's lease (the gripper opens
+    where it is); refused while no one holds it. On a secured cell only the operator and robot-actor
+    users may."""
+    import json as _json
+
+    from common.bus import keys
+    from common.bus.config import close_session, open_session
+    from common.robot.lease import LeaseError, ask
+
+    session = open_session()
+    try:
+        info = _json.loads(ask(session, keys.robot(run, robot, "lease")))
+        if not info.get("holder"):
+            raise LeaseError("no commander holds the robot's lease: start the robot actor (it takes the lease), "
+                             "then resume" + (f" (latched: {info['latched']})" if info.get("latched") else ""))
+        result = _json.loads(ask(session, keys.robot(run, robot, "resume"), f"holder={info['holder']}"))
+    except LeaseError as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    finally:
+        close_session(session)
+    emit({"robot": robot, "holder": info["holder"], "was": result.get("was")}, json_out, "real resume")
+
+
 @app.command("calibrate")
 def calibrate_cmd(
     out: Path = typer.Option(..., help="Where the camera pose file goes (read by `hgcr perception --camera-pose`)."),

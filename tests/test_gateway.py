@@ -12,7 +12,7 @@ import pytest
 
 from common.bus import keys
 from common.bus.liveliness import PresenceWatcher, declare_presence
-from common.bus.messages import RobotCommand, RobotResult, RobotState, RobotStop, decode, encode
+from common.bus.messages import RobotCommand, RobotMove, RobotResult, RobotState, RobotStop, decode, encode
 from conftest import PYTHON, REPO
 
 RUN, ROBOT = "gw", "ur5e"
@@ -20,14 +20,26 @@ CORNER = np.array([-0.6265, -0.1146, 0.0032], np.float32)  # p1 of the diagonal 
 PLACE = np.array([-0.368, 0.105, 0.0], np.float32)
 
 
+HOLDER = "test"
+
+
 def command(cid: int, g_t=CORNER, p_p=PLACE, **over) -> RobotCommand:
     fields = dict(robot=ROBOT, command_id=cid, task="diagonal-fold", p_g=0, delta=np.zeros(3, np.float32),
-                  g_t=np.asarray(g_t, np.float32), p_p=np.asarray(p_p, np.float32), policy_version=-1)
-    return RobotCommand(**(fields | over))
+                  g_t=np.asarray(g_t, np.float32), p_p=np.asarray(p_p, np.float32), policy_version=-1,
+                  holder=HOLDER)
+    msg = RobotCommand(**(fields | over))
+    msg.t = time.time_ns()
+    return msg
+
+
+SLOW = dict(g_t=[-0.4, -0.1, 0.004], p_p=[-0.6, 0.1, 0.0], speed=0.02)
+"""A grasp-and-place that takes about 20 s: long enough to be stopped in the middle."""
 
 
 @pytest.fixture
 def gateway(session, child_env):
+    from common.robot.lease import LeaseClient
+
     proc = subprocess.Popen([PYTHON, "-m", "services.robot_gateway", "--run", RUN, "--robot", ROBOT, "--worker", "gw-0",
                              "--json"],
                             cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -42,9 +54,14 @@ def gateway(session, child_env):
                                        lambda s: results.put(decode(s.payload.to_bytes(), RobotResult))),
             session.declare_subscriber(keys.robot(RUN, ROBOT, "state"),
                                        lambda s: states.append(decode(s.payload.to_bytes(), RobotState)))]
-    commander = {"token": declare_presence(session, RUN, "robot", "test")}  # the robot actor, as far as it knows
-    time.sleep(0.5)
-    yield proc, results, states, commander
+    commander = {"token": declare_presence(session, RUN, "robot", HOLDER)}  # the robot actor, as far as it knows
+    lease = LeaseClient(session, RUN, ROBOT, HOLDER)
+    lease.acquire()
+    deadline = time.monotonic() + 10
+    while not states and time.monotonic() < deadline:
+        time.sleep(0.1)
+    yield proc, results, states, commander | {"lease": lease}
+    lease.close()
     for sub in subs:
         sub.undeclare()
     commander.clear()
@@ -64,9 +81,19 @@ def _result(results, cid, timeout=60.0) -> RobotResult:
     raise AssertionError(f"no result for command {cid}")
 
 
+def _still(states, seconds: float = 1.5) -> np.ndarray:
+    """The tool's position, after checking that it stays put for ``seconds`` (state at 10 Hz)."""
+    start = len(states)
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline or len(states) < start + 5:
+        time.sleep(0.1)
+    recent = np.array([s.tcp[:3] for s in states[start:]])
+    assert np.abs(recent - recent[0]).max() < 1e-4 and not states[-1].moving, recent
+    return recent[-1]
+
+
 def test_gateway_refuses_bad_commands_by_name_without_moving(session, gateway):
     proc, results, states, _ = gateway
-    time.sleep(0.5)
     before = states[-1].tcp.copy()
     put = lambda payload: session.put(keys.robot(RUN, ROBOT, "command"), payload)  # noqa: E731
     wire = msgpack.unpackb(encode(command(1)))
@@ -77,33 +104,51 @@ def test_gateway_refuses_bad_commands_by_name_without_moving(session, gateway):
     assert "outside the workspace box" in _result(results, 2).error
     put(encode(command(3, speed=3.0)))
     assert "`speed`" in _result(results, 3).error
+    put(encode(command(3, speed=1e-4)))
+    assert "`speed` = 0.0001" in _result(results, 3).error  # a crawl
     stale = command(4)
     stale.t = time.time_ns() - int(10e9)
     put(encode(stale))
     assert "stale" in _result(results, 4).error
-    fresh = command(4)
-    fresh.t = time.time_ns()
-    put(encode(fresh))
-    assert "already seen" in _result(results, 4).error
+    future = command(4)
+    future.t = time.time_ns() + int(3600e9)
+    put(encode(future))
+    assert "from the future" in _result(results, 4).error
+    put(encode(command(4, task="axis-fold", p_g=0)))
+    assert "for task 'axis-fold'" in _result(results, 4).error
+    put(encode(command(4, delta=np.array([1e6, 0, 0], np.float32))))
+    assert "`delta`" in _result(results, 4).error
+    # a plain move with the tool pointing up at table height
+    session.put(keys.robot(RUN, ROBOT, "move"), encode(RobotMove(robot=ROBOT, command_id=4, holder=HOLDER,
+                                                                 pose=np.array([-0.4, 0.0, 0.01, 0.0, 0.0, 0.0]))))
+    assert "away from straight down" in _result(results, 4).error
+    # absurd ids: the largest one the decoder takes is answered, and, refused, locks nothing out
+    put(encode(command(2**64 - 1, p_p=[0.3, 0.0, 0.0])))
+    assert "outside the workspace box" in _result(results, 2**64 - 1).error
+    bad = msgpack.unpackb(encode(command(5)))
+    bad["command_id"] = 1e30
+    put(msgpack.packb(bad))
+    assert "not a valid command" in _result(results, 0).error  # answered, under id 0
+    # a second commander without the lease
+    put(encode(command(6, holder="intruder")))
+    assert "held by 'test', not 'intruder'" in _result(results, 6).error
     put(b"\xc1 not msgpack")
-    time.sleep(1.0)
-    assert np.allclose(states[-1].tcp, before) and not states[-1].moving  # nothing moved
+    assert np.allclose(_still(states), before[:3])  # nothing moved
+    # and after all that the next good command (id 4, never used up by a refusal) runs
+    put(encode(command(4)))
+    assert _result(results, 4).ok
     assert proc.poll() is None
 
 
 def test_gateway_folds_on_command_and_the_stop_key_halts_a_move(session, gateway):
     proc, results, states, _ = gateway
-    ok = command(10)
-    ok.t = time.time_ns()
-    session.put(keys.robot(RUN, ROBOT, "command"), encode(ok))
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(command(10)))
     r = _result(results, 10)
     assert r.ok and r.error == "" and r.duration_s > 0.5, r
     time.sleep(0.5)
     assert any(s.moving for s in states) and not states[-1].moving
     assert np.linalg.norm(states[-1].tcp[:3] - [-0.15, 0.0, 0.40]) < 0.01  # it waits out of the camera's view
-    slow = command(11, g_t=[-0.4, -0.1, 0.004], p_p=[-0.6, 0.1, 0.0], speed=0.02)
-    slow.t = time.time_ns()
-    session.put(keys.robot(RUN, ROBOT, "command"), encode(slow))
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(command(11, **SLOW)))
     time.sleep(1.5)
     session.put(keys.robot(RUN, ROBOT, "stop"), encode(RobotStop(robot=ROBOT, reason="test")))
     t0 = time.monotonic()
@@ -111,25 +156,51 @@ def test_gateway_folds_on_command_and_the_stop_key_halts_a_move(session, gateway
     assert not r.ok and r.error.startswith("stopped") and time.monotonic() - t0 < 5, r
 
 
-def test_gateway_stops_and_holds_when_its_commander_disappears(session, gateway):
+def test_a_stop_cancels_what_was_sent_behind_it_latches_and_only_the_holder_resumes(session, gateway):
     proc, results, states, commander = gateway
-    slow = command(20, g_t=[-0.4, -0.1, 0.004], p_p=[-0.6, 0.1, 0.0], speed=0.02)
-    slow.t = time.time_ns()
-    session.put(keys.robot(RUN, ROBOT, "command"), encode(slow))
+    put = lambda msg: session.put(keys.robot(RUN, ROBOT, "command"), encode(msg))  # noqa: E731
+    put(command(30, **SLOW))
+    deadline = time.monotonic() + 10
+    while not (states and states[-1].moving) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    put(command(31))  # sent while the first runs: refused, not queued
+    assert _result(results, 31, timeout=10).error.startswith("busy: command 30")
+    session.put(keys.robot(RUN, ROBOT, "stop"), encode(RobotStop(robot=ROBOT, reason="operator")))
+    assert _result(results, 30, timeout=10).error.startswith("stopped")
+    held = _still(states, 3.0)  # nothing moves after the stop: no queued command starts
+    put(command(32))
+    assert "a stop is latched (stop: operator" in _result(results, 32).error
+    from common.robot.lease import LeaseClient, LeaseError
+
+    other = LeaseClient(session, RUN, ROBOT, "intruder")
+    with pytest.raises(LeaseError, match="no liveliness token|held by 'test'"):
+        other.acquire(timeout=2)
+    with pytest.raises(LeaseError, match="held by 'test'"):
+        other.resume()
+    assert np.allclose(_still(states), held)
+    assert commander["lease"].resume()["was"] == "stop: operator"
+    put(command(33))
+    assert _result(results, 33).ok  # the gripper was opened at the resume: the next grasp runs
+
+
+def test_gateway_stops_and_latches_when_its_commander_disappears(session, gateway):
+    proc, results, states, commander = gateway
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(command(20, **SLOW)))
     time.sleep(1.5)
     commander["token"].undeclare()  # the robot actor went away mid-move
     r = _result(results, 20, timeout=20)
     assert not r.ok and r.error.startswith("stopped"), r
-    later = command(21)
-    later.t = time.time_ns()
-    session.put(keys.robot(RUN, ROBOT, "command"), encode(later))
-    assert "no commander" in _result(results, 21).error
-    commander["token"] = declare_presence(session, RUN, "robot", "test")
-    time.sleep(0.5)
-    again = command(22)
-    again.t = time.time_ns()
-    session.put(keys.robot(RUN, ROBOT, "command"), encode(again))
-    assert _result(results, 22).ok
+    held = _still(states, 2.0)
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(command(21)))
+    assert "lease" in _result(results, 21).error  # its lease went with it
+    commander["token"] = declare_presence(session, RUN, "robot", HOLDER)
+    assert commander["lease"].acquire()["latched"]  # back, and the stop still holds the robot
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(command(22)))
+    assert "latched" in _result(results, 22).error
+    assert np.allclose(_still(states), held)
+    commander["lease"].resume()
+    session.put(keys.robot(RUN, ROBOT, "command"), encode(command(23)))
+    assert _result(results, 23).ok
 
 
 @pytest.mark.slow
@@ -217,14 +288,27 @@ def test_the_robot_actor_grasps_at_the_perceived_height_whatever_delta_z(session
     commands: queue.Queue = queue.Queue()
     state_key = keys.perception_state(RUN, "top")
 
+    refuse = {"why": ""}
+
     def on_command(sample):
         cmd = decode(sample.payload.to_bytes(), RobotCommand)
         commands.put(cmd)
+        if refuse["why"]:
+            session.put(keys.robot(RUN, ROBOT, "result"), encode(RobotResult(
+                robot=ROBOT, command_id=cmd.command_id, ok=False, duration_s=0.0, error=refuse["why"], refused=True)))
+            return
         session.put(keys.robot(RUN, ROBOT, "result"), encode(RobotResult(robot=ROBOT, command_id=cmd.command_id,
                                                                           ok=True, duration_s=0.1)))
         session.put(state_key, perceived(cmd.command_id))
 
+    leases: list[dict] = []
+
+    def on_lease(query):
+        leases.append(dict(query.parameters))
+        query.reply(keys.robot(RUN, ROBOT, "lease"), b'{"holder": "robot-actor", "ttl_s": 10, "latched": false}')
+
     subs = [session.declare_subscriber(keys.robot(RUN, ROBOT, "command"), on_command),
+            session.declare_queryable(keys.robot(RUN, ROBOT, "lease"), on_lease),
             session.declare_queryable(keys.perception_detect(RUN, "top"),
                                       lambda q: q.reply(keys.perception_detect(RUN, "top"), perceived(-1)))]
     env = RobotEnv(session, RUN, "diagonal-fold", "simple", ROBOT, "top", reset="operator", reset_wait=0.0,
@@ -235,6 +319,14 @@ def test_the_robot_actor_grasps_at_the_perceived_height_whatever_delta_z(session
             env.step({"p_g": 0, "delta": np.array([0.01, -0.02, dz]), "p_p": np.array([-0.38, 0.12, 0.0])})
             cmd = commands.get(timeout=10)
             assert cmd.g_t == pytest.approx([-0.61, -0.14, 0.004], abs=1e-6), cmd.g_t
+            assert cmd.holder == "robot-actor"  # under the lease it took at the reset
+        assert leases[0] == {"holder": "robot-actor", "ttl": "10"}
+        # a refused action moved nothing: no transition, the gateway's reason instead
+        from common.robot.bus_env import RobotRefused
+
+        refuse["why"] = "stopped: a stop is latched (stop: operator, 3 s ago)"
+        with pytest.raises(RobotRefused, match="a stop is latched"):
+            env.step({"p_g": 0, "delta": np.zeros(3), "p_p": np.array([-0.38, 0.12, 0.0])})
     finally:
         env.close()
         for sub in subs:

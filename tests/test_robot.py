@@ -100,24 +100,51 @@ def test_a_stop_that_lands_between_two_moves_is_not_lost(env):
 
 def test_commands_are_refused_with_their_reason_before_anything_moves():
     lim = SafetyLimits()
-    checker = CommandChecker(lim)
+    checker = CommandChecker(lim, task="diagonal-fold")
     now = time.time_ns()
     inside, place = np.array([-0.5, 0.0, 0.01]), np.array([-0.45, 0.05, 0.0])
     assert checker.check(1, inside, place, now, now_ns=now) == ""
+    checker.accept(1)
     cases = [
         (dict(g_t=[np.nan, 0, 0]), "finite"),
         (dict(p_p=[0.2, 0.0, 0.0]), "outside the workspace box"),
         (dict(g_t=[-0.5, 0.0, -0.01]), "outside the workspace box"),
         (dict(speed=2.0), "`speed`"),
+        (dict(speed=1e-4), "`speed` = 0.0001 is not in [0.01, 0.25]"),  # a crawl
         (dict(acceleration=50.0), "`acceleration`"),
         (dict(sent=now - int(5e9)), "stale"),
+        (dict(sent=now + int(3600e9)), "from the future"),  # would pass the staleness check for an hour
+        (dict(task="axis-fold"), "for task 'axis-fold'; this gateway runs 'diagonal-fold'"),
+        (dict(delta=[1e6, 0.0, 0.0]), "`delta`"),
     ]
     for i, (over, words) in enumerate(cases, start=2):
-        args = dict(g_t=inside, p_p=place, sent=now, speed=None, acceleration=None) | over
-        why = checker.check(i, args["g_t"], args["p_p"], args["sent"], args["speed"], args["acceleration"], now_ns=now)
+        args = dict(g_t=inside, p_p=place, sent=now, speed=None, acceleration=None, task="diagonal-fold",
+                    delta=np.zeros(3)) | over
+        why = checker.check(i, args["g_t"], args["p_p"], args["sent"], args["speed"], args["acceleration"], now_ns=now,
+                            task=args["task"], delta=args["delta"])
         assert words in why, (over, why)
-    assert "already seen" in checker.check(3, inside, place, now, now_ns=now)  # a refused id stays used
-    assert checker.check(100, inside, place, now, now_ns=now) == ""
+    # a refused id is not used up: the next good command may take it (or any id above the last accepted)
+    assert checker.check(3, inside, place, now, now_ns=now) == ""
+    assert "already seen" in checker.check(1, inside, place, now, now_ns=now)
+    # even an absurd id refused for another reason leaves the later ids free
+    assert "outside" in checker.check(2**64 - 1, [0.2, 0, 0], place, now, now_ns=now)
+    assert checker.check(4, inside, place, now, now_ns=now) == ""
+    # a plain move: the tool down within the cone; pointing up (at table height) is refused
+    down = [-0.4, 0.0, 0.3, np.pi, 0.0, 0.0]
+    assert checker.check_move(5, down, now, now_ns=now) == ""
+    assert "180° away from straight down" in checker.check_move(5, [-0.4, 0.0, 0.01, 0.0, 0.0, 0.0], now, now_ns=now)
+
+
+def test_the_tool_tilt_agrees_with_opencvs_rotation():
+    import cv2
+
+    from common.robot.safety import tool_tilt_deg
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        r = rng.normal(size=3) * rng.uniform(0, np.pi)
+        z = cv2.Rodrigues(r)[0][:, 2]
+        assert tool_tilt_deg(r) == pytest.approx(np.degrees(np.arccos(np.clip(-z[2], -1, 1))), abs=1e-6)
 
 
 def test_the_retry_never_goes_below_the_table(env):

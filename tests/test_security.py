@@ -118,3 +118,39 @@ def test_secure_init_writes_a_cell_once_and_never_over_it(tmp_path):
     second = run()
     assert second.returncode == 2 and "never overwritten" in second.stderr
     assert (tmp_path / "cell" / "router.key").read_bytes() == before
+
+
+def test_only_the_gateway_answers_for_the_robot_and_only_perception_for_the_cloth(cell):
+    """Forged results, states, leases and detections: what a compromised worker could send to move the
+    arm on a lie never reaches the robot actor; the real services' answers do."""
+    c, endpoint = cell
+    run = "cell"
+    actor = _client(c, endpoint, "robot-actor")
+    got: list[tuple[str, bytes]] = []
+    sub = actor.declare_subscriber(keys.run_all(run), lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+    time.sleep(0.5)
+    forged = [keys.robot(run, "ur5e", "result"), keys.robot(run, "ur5e", "state"), keys.perception_state(run, "top")]
+    sessions = {u: _client(c, endpoint, u) for u in ("actor", "gateway", "perception")}
+    for user, s in sessions.items():
+        for key in forged:
+            s.put(key, user.encode())
+    time.sleep(0.8)
+    senders: dict[str, set[str]] = {}
+    for key, payload in got:
+        senders.setdefault(key, set()).add(payload.decode())
+    assert senders[keys.robot(run, "ur5e", "result")] == {"gateway"}
+    assert senders[keys.robot(run, "ur5e", "state")] == {"gateway"}
+    assert senders[keys.perception_state(run, "top")] == {"perception"}
+    # queryables: the lease only from the gateway, detect only from perception
+    lease, detect = keys.robot(run, "ur5e", "lease"), keys.perception_detect(run, "top")
+    served = [sessions[u].declare_queryable(k, lambda q, k=k, u=u: q.reply(k, u.encode()))
+              for u in ("actor", "gateway", "perception") for k in (lease, detect)]
+    time.sleep(0.5)
+    for key, who in ((lease, b"gateway"), (detect, b"perception")):
+        answers = [r.ok.payload.to_bytes() for r in actor.get(key, timeout=2.0) if r.ok is not None]
+        assert answers == [who], (key, answers)
+    for q in served:
+        q.undeclare()
+    sub.undeclare()
+    for s in [actor, *sessions.values()]:
+        s.close()

@@ -12,8 +12,9 @@ ROOT = "hgcr"
 SOURCES = ("actor", "demo", "robot")
 """Who produced a transition: a PyBullet actor, a demonstration worker (NMPC, oracle, human), a robot."""
 CAMERA_STREAMS = ("color", "depth", "info")
-ROBOT_CHANNELS = ("command", "move", "result", "state", "stop", "reset")
-"""``reset`` is a queryable of simulated cells only: a new start state by seed (``?seed=N``)."""
+ROBOT_CHANNELS = ("command", "move", "result", "state", "stop", "reset", "lease", "resume")
+"""``reset`` is a queryable of simulated cells only: a new start state by seed (``?seed=N``);
+``lease`` and ``resume`` are the gateway's queryables for its one commander (`common.robot.lease`)."""
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 

@@ -624,6 +624,9 @@ class RobotCommand(Message, tag="robot_command"):
     speed: float | None = None
     """Tool speed (m/s) for this action; None: the gateway's default. Above the gateway's cap it is refused."""
     acceleration: float | None = None
+    holder: str = ""
+    """The commander that sent it: the gateway runs it only while this holder has the robot's lease
+    (`common.robot.lease`)."""
 
     ARRAYS = {
         "delta": ArraySpec(F32, (3,)),
@@ -637,6 +640,7 @@ class RobotCommand(Message, tag="robot_command"):
         _check_range("command_id", self.command_id, 0)
         _check_range("p_g", self.p_g, 0, TASKS[self.task].endpoints - 1)
         _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
+        _check_str("holder", self.holder, limit=200, empty=True)
 
 
 class RobotMove(Message, tag="robot_move"):
@@ -648,12 +652,15 @@ class RobotMove(Message, tag="robot_move"):
     pose: np.ndarray
     speed: float | None = None
     acceleration: float | None = None
+    holder: str = ""
+    """As `RobotCommand.holder`."""
 
     ARRAYS = {"pose": ArraySpec(F64, (6,))}
     NAMES = ("robot",)
 
     def check(self) -> None:
         _check_range("command_id", self.command_id, 0)
+        _check_str("holder", self.holder, limit=200, empty=True)
 
 
 class RobotResult(Message, tag="robot_result"):
@@ -664,6 +671,9 @@ class RobotResult(Message, tag="robot_result"):
     ok: bool
     duration_s: float
     error: str = ""
+    refused: bool = False
+    """True: the command was refused before anything moved (the error says why), so it made no
+    transition; False with an error: it started and was stopped or failed."""
 
     FINITE = ("duration_s",)
     NAMES = ("robot",)
@@ -688,8 +698,9 @@ class RobotState(Message, tag="robot_state"):
 
 
 class RobotStop(Message, tag="robot_stop"):
-    """Halt the robot now: the gateway stops any running move and refuses commands until the next
-    command id after this stop. Anyone the bus lets put it may send it."""
+    """Halt the robot now: the gateway ends the running move, drops what was pending and latches,
+    refusing every command until the lease holder resumes (``robot/<robot>/resume``). Anyone the bus
+    lets put it may send it."""
 
     robot: str
     reason: str = ""

@@ -3,13 +3,15 @@
 A real robot on a shared network must not move for anyone who reaches the router. The router of a real
 run listens on TLS only, admits only users of its credentials dictionary, and denies by default:
 
-- everyone authenticated may subscribe, query, declare liveliness and queryables under ``hgcr/**``,
-  receive every put, and put what workers, the recorder, the gateway and perception put (transitions,
-  episodes, metrics, config, camera frames, perception states, robot results and states, and the
-  robot stop: anyone allowed on the bus may halt the robot);
+- everyone authenticated may subscribe, query and declare liveliness under ``hgcr/**``, receive every
+  put, and put what workers and the recorder put (transitions, episodes, evaluations, metrics, config,
+  camera frames, and the robot stop: anyone allowed on the bus may halt the robot);
 - only the learner's user may put ``weights`` and ``acks/**`` and answer ``weights/latest`` and
   ``weights/pretrained``;
-- only the robot actor's user may put ``robot/*/command``.
+- only the robot actor's and the operator's users may put ``robot/*/command`` and ``robot/*/move``;
+- only the gateway's user may put ``robot/*/result`` and ``robot/*/state`` and answer
+  ``robot/*/{lease,resume,reset}``;
+- only perception's user may put ``perception/**`` and answer ``perception/*/detect``.
 
 `router_config` writes that policy; `make_cell` makes a throwaway CA, a router certificate, a password
 per service user, the router's credentials dictionary, and what each service needs on its side
@@ -29,10 +31,12 @@ SERVICE_USERS = ("learner", "robot-actor", "actor", "demo", "evaluator", "record
                  "operator")
 """One user per kind of process; `learner` and `robot-actor` hold the protected rights."""
 
-EVERYONE_PUTS = ("transitions/**", "episodes/**", "evaluations/**", "metrics/**", "config/**", "camera/**", "perception/**",
-                 "robot/*/result", "robot/*/state", "robot/*/stop")
+EVERYONE_PUTS = ("transitions/**", "episodes/**", "evaluations/**", "metrics/**", "config/**", "camera/**",
+                 "robot/*/stop")
 """What every authenticated user may put. `robot/*/command` and `robot/*/move` (calibration poses) are
-the robot actor's only; `weights` and `acks/**` the learner's only."""
+the robot actor's and the operator's only; `weights` and `acks/**` the learner's only; robot results
+and states, and the lease, resume and reset answers, the gateway's only; perceived states and the
+detect answer perception's only (a forged result or state would move the arm on a lie)."""
 
 
 def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-actor") -> dict:
@@ -58,13 +62,23 @@ def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-ac
              "key_exprs": [f"{run}weights", f"{run}weights/latest", f"{run}weights/pretrained", f"{run}acks/**"]},
             {"id": "robot-command", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
              "key_exprs": [f"{run}robot/*/command", f"{run}robot/*/move"]},
+            {"id": "gateway", "permission": "allow", "flows": ["ingress"],
+             "messages": ["put", "declare_queryable", "reply"],
+             "key_exprs": [f"{run}robot/*/result", f"{run}robot/*/state", f"{run}robot/*/lease",
+                           f"{run}robot/*/resume", f"{run}robot/*/reset"]},
+            {"id": "perception", "permission": "allow", "flows": ["ingress"],
+             "messages": ["put", "declare_queryable", "reply"], "key_exprs": [f"{run}perception/**"]},
         ],
         "subjects": [{"id": "everyone", "usernames": list(users)},
                      {"id": "learner", "usernames": [learner]},
-                     {"id": "robot-actor", "usernames": [robot_actor]}],
+                     {"id": "robot-actor", "usernames": [u for u in (robot_actor, "operator") if u in users]},
+                     {"id": "gateway", "usernames": [u for u in ("gateway",) if u in users]},
+                     {"id": "perception", "usernames": [u for u in ("perception",) if u in users]}],
         "policies": [{"rules": ["subscribe", "deliver", "worker-puts", "serve-config"], "subjects": ["everyone"]},
                      {"rules": ["learner"], "subjects": ["learner"]},
-                     {"rules": ["robot-command"], "subjects": ["robot-actor"]}],
+                     {"rules": ["robot-command"], "subjects": ["robot-actor"]},
+                     {"rules": ["gateway"], "subjects": ["gateway"]},
+                     {"rules": ["perception"], "subjects": ["perception"]}],
     }
 
 

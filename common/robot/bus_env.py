@@ -21,6 +21,7 @@ import zenoh
 from common.bus import keys
 from common.bus.messages import MessageError, PerceptionState, RobotCommand, RobotResult, decode
 from common.bus.pubsub import LatestSender
+from common.robot.lease import LeaseClient, LeaseError
 from common.tasks import DELTA_MAX, task_spec, workspace_box
 
 log = logging.getLogger(__name__)
@@ -30,10 +31,17 @@ class RobotEnvError(RuntimeError):
     """The gateway or perception did not answer; the text names which and what was awaited."""
 
 
+class RobotRefused(RobotEnvError):
+    """The gateway refused the action before anything moved (a latched stop, the lease, a limit): no
+    transition happened, and the text is the gateway's reason."""
+
+
 class RobotEnv:
     def __init__(self, session: zenoh.Session, run: str, task: str, mode: str, robot: str, camera: str,
                  reset: str = "sim", reset_wait: float = 30.0, result_timeout: float = 120.0,
-                 state_timeout: float = 20.0) -> None:
+                 state_timeout: float = 20.0, holder: str = "robot-actor") -> None:
+        """``holder``: the worker id of this process's ``workers/robot/<holder>`` token, under which it
+        takes the robot's lease (`common.robot.lease`) at the first reset and renews it until `close`."""
         self.session, self.run, self.robot, self.camera = session, run, robot, camera
         self.task, self.mode, self.spec = task, mode, task_spec(task)
         self.t_max = self.spec.max_actions(mode)
@@ -49,6 +57,18 @@ class RobotEnv:
             session.declare_subscriber(keys.perception_state(run, camera), self._on(PerceptionState, self._states))]
         self._state: np.ndarray | None = None
         self._t = 0
+        self.lease = LeaseClient(session, run, robot, holder)
+        self._leased = False
+
+    def _ensure_lease(self) -> None:
+        """Take the robot's lease (again, after it was lost): the gateway runs only its holder's commands."""
+        if self._leased and not self.lease.lost:
+            return
+        try:
+            self.lease.acquire()
+        except LeaseError as e:
+            raise RobotEnvError(f"the robot's lease: {e}") from None
+        self._leased = True
 
     @staticmethod
     def _on(kind, q: queue.Queue):
@@ -70,6 +90,7 @@ class RobotEnv:
         raise RobotEnvError(f"no answer on {key} within {timeout:.0f} s: is that service up?")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._ensure_lease()
         if self.reset_mode == "sim":
             self._query(keys.robot(self.run, self.robot, "reset"), f"seed={int(seed or 0)}")
         else:
@@ -105,12 +126,15 @@ class RobotEnv:
         # closing on air above it (or pressing into the table below it)
         g_t[2] = np.clip(endpoint[2], lo[2], hi[2])
         e_prev, f_prev = self.spec.error(self._state), self.spec.f_of(self._state)
+        self._ensure_lease()
         self._command_id += 1
         cid = self._command_id
         self._commands.put(RobotCommand(robot=self.robot, command_id=cid, task=self.task, p_g=p_g,
                                         delta=delta.astype(np.float32), g_t=g_t.astype(np.float32),
-                                        p_p=p_p.astype(np.float32), policy_version=-1))
+                                        p_p=p_p.astype(np.float32), policy_version=-1, holder=self.lease.holder))
         result = self._await_result(cid)
+        if result.refused:  # nothing moved: there is no transition to report
+            raise RobotRefused(f"the gateway refused command {cid}: {result.error}")
         self._t += 1
         info: dict[str, Any] = {"g_t": g_t, "command_id": cid}
         if not result.ok:
@@ -160,6 +184,8 @@ class RobotEnv:
                             f"{self.state_timeout:.0f} s: is perception up?")
 
     def close(self) -> None:
+        if self._leased:
+            self.lease.close()
         for sub in self._subs:
             sub.undeclare()
         self._commands.close()

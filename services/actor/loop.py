@@ -23,7 +23,7 @@ from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
 from common.workers import episode_seed
-from common.robot.bus_env import RobotEnv
+from common.robot.bus_env import RobotEnv, RobotRefused
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
@@ -106,7 +106,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     token = declare_presence(session, s.run, source, s.worker)
     config = ConfigAnnouncement(session, s.run, source, s.worker, s.model_dump(mode="json"))
     if s.env == "robot":
-        env = RobotEnv(session, s.run, s.task, s.mode, s.robot, s.camera, s.reset, s.reset_wait)
+        env = RobotEnv(session, s.run, s.task, s.mode, s.robot, s.camera, s.reset, s.reset_wait, holder=s.worker)
     else:
         env = sim_env(s)
     holder = PolicyHolder(s.task, episode_seed(s.seed, s.worker, -1))
@@ -160,9 +160,19 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             else:
                 policy = (lambda e, st, t, x=not test: holder.act(e, st, t, x))
                 version = lambda: holder.version  # noqa: E731
-            result = run_episode(env, policy, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n),
-                                 policy_version=version, test=test, on_transition=publish,
-                                 should_stop=stop.is_set)
+            try:
+                result = run_episode(env, policy, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n),
+                                     policy_version=version, test=test, on_transition=publish,
+                                     should_stop=stop.is_set)
+            except RobotRefused as e:  # nothing moved: hold (the gateway says why), ask again later
+                counts["robot_refusals"] = counts.get("robot_refusals", 0) + 1
+                counts["robot_holding"] = 1
+                metrics.maybe({k: v for k, v in counts.items() if k != "source"}, force=True)
+                log.error("holding: %s (asking again in %.0f s)", e, s.refused_wait)
+                stop.wait(s.refused_wait)
+                continue
+            if s.env == "robot":
+                counts["robot_holding"] = 0
             episodes.put(result.summary)
             n += 1
             counts["episodes"] += 1

@@ -30,6 +30,8 @@ class ActorSettings(Settings):
     reset: Literal["sim", "operator"] = Field("sim", description="robot env: how a new episode's cloth is laid "
                                               "out: by the sim driver (robot/<robot>/reset), or by a person.")
     reset_wait: float = Field(30.0, description="robot env, operator reset: seconds to lay out the cloth.")
+    refused_wait: float = Field(5.0, gt=0, description="robot env: seconds to hold before trying again after "
+                                "the gateway refused an action (a latched stop, the lease): nothing moved.")
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
     episodes: int = Field(0, description="Stop after this many episodes (0: until stopped).")
     test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")

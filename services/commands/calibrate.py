@@ -24,6 +24,7 @@ from common.bus.liveliness import declare_presence
 from common.bus.messages import MessageError, RobotMove, RobotResult, RobotState, decode
 from common.bus.pubsub import LatestSender
 from common.perception.handeye import chessboard_pose, solve_eye_to_hand, transform, write_camera_pose
+from common.robot.lease import LeaseClient
 from services.perception.sources import BusSource, SourceError
 
 
@@ -69,13 +70,15 @@ def calibrate(run: str, robot: str, camera: str, out: Path, poses: int = 12, cen
             session.declare_subscriber(keys.robot(run, robot, "state"), collect(RobotState, states.append))]
     frames = BusSource(session, run, camera)
     mover = LatestSender(session, keys.robot(run, robot, "move"))
+    lease = LeaseClient(session, run, robot, "calibrate")
     pairs_tcp, pairs_cam, skipped = [], [], []
     try:
-        time.sleep(1.0)
+        lease.acquire(timeout)  # the gateway moves only for the holder of its lease
         cid = time.time_ns() // 1_000_000
         for i, pose in enumerate(calibration_poses(centre, poses, tilt)):
             cid += 1
-            mover.put(RobotMove(robot=robot, command_id=cid, pose=pose.astype(np.float64), speed=speed))
+            mover.put(RobotMove(robot=robot, command_id=cid, pose=pose.astype(np.float64), speed=speed,
+                                holder=lease.holder))
             deadline = time.monotonic() + timeout
             result = None
             while time.monotonic() < deadline:
@@ -120,6 +123,7 @@ def calibrate(run: str, robot: str, camera: str, out: Path, poses: int = 12, cen
             report["error_vs_camera_info_deg"] = round(float(np.degrees(np.arccos(np.clip(cos, -1, 1)))), 4)
         return report
     finally:
+        lease.close()
         for sub in subs:
             sub.undeclare()
         frames.close()

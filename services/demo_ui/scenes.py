@@ -54,7 +54,8 @@ class RobotScene:
                       for stream in ("color", "depth", "info")]
         self.model = self._await_info(info_timeout, keys.camera(run, cam, "info"))
         self.token = declare_presence(session, run, "robot", f"demo-ui-{robot}")
-        self.env = RobotEnv(session, run, task, mode, robot, cam, reset=reset, reset_wait=reset_wait)
+        self.env = RobotEnv(session, run, task, mode, robot, cam, reset=reset, reset_wait=reset_wait,
+                            holder=f"demo-ui-{robot}")
         self.where = f"robot {robot} (camera {cam}, run {run})"
 
     def _keep(self, stream: str):

@@ -1,12 +1,15 @@
 """The robot gateway: commands in, motion on the driver, results and state out, stop at any time.
 
-Inputs: ``robot/<robot>/command`` (validated before anything moves: `common.robot.safety`; a payload
-that does not decode is answered too, with the id it carries if any), ``robot/<robot>/stop`` (halts a
-running move at once), and the liveliness of the commander (the robot actor, kind ``robot``): when the
-last one leaves, a running move is stopped and the gateway holds until one is back.
-Outputs: ``robot/<robot>/result`` (ok, or an error naming the reason), ``robot/<robot>/state`` at
-``--state-hz``, ``metrics/gateway/<robot>``. Commands run one at a time on a worker thread, so stops
-and state never wait for a move.
+Inputs: ``robot/<robot>/command`` and ``move`` (validated before anything moves: `common.robot.safety`;
+a payload that does not decode is answered too, with the id it carries if any), ``robot/<robot>/stop``
+(ends the running move at once, drops what is admitted and latches), the queryables ``lease`` (one
+commander at a time: `common.robot.lease`) and ``resume`` (the lease holder clears the latch), and the
+liveliness of the lease holder (kind ``robot``): when it leaves, or its lease expires, during a move,
+the move is stopped and the stop latched. At most one command is admitted at a time: a second while
+one runs is refused, not queued, and the lease, the latch and the command's age are checked again
+when it starts. Outputs: ``robot/<robot>/result`` (ok, or an error naming the reason),
+``robot/<robot>/state`` at ``--state-hz``, ``metrics/gateway/<robot>``. Commands run on a worker
+thread, so stops and state never wait for a move. The rules are docs/real-robot.md's.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
 from common.bus.messages import MessageError, RobotCommand, RobotMove, RobotResult, RobotState, RobotStop, decode
 from common.bus.pubsub import LatestSender, ReliableSender
+from common.robot.lease import LeaseBook
 from common.robot.motion import MotionConfig, grasp_place
 from common.robot.safety import CommandChecker
 from services.robot_gateway.settings import GatewaySettings
@@ -75,27 +79,60 @@ class SimFrames(CameraPublisher):
         self.publish(rgb, depth, driver.camera.K, driver.camera.T_base_cam)
 
 
+UINT64_MAX = 2**64 - 1
+
+
+def _raw_id(payload: bytes) -> int:
+    """The command id an undecodable payload carries, if it is one a result can carry; else 0."""
+    try:
+        raw = msgpack.unpackb(payload)
+        cid = raw.get("command_id", 0) if isinstance(raw, dict) else 0
+        return cid if isinstance(cid, int) and not isinstance(cid, bool) and 0 <= cid <= UINT64_MAX else 0
+    except Exception:  # not even msgpack: nothing to answer to but the log
+        return 0
+
+
 def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
     driver, close_driver = make_driver(s)
-    checker = CommandChecker(s.limits())
+    checker = CommandChecker(s.limits(), task=s.task)
     motion = MotionConfig(speed=s.speed, retreat=s.retreat)
     session = open_session()
-    counts = {"commands": 0, "ok": 0, "refused": 0, "failed": 0, "stops": 0, "undecodable": 0}
+    counts = {"commands": 0, "ok": 0, "refused": 0, "failed": 0, "stops": 0, "undecodable": 0, "cancelled": 0,
+              "resumes": 0, "leases": 0}
     results = ReliableSender(session, keys.robot(s.run, s.robot, "result"))
     state_pub = LatestSender(session, keys.robot(s.run, s.robot, "state"))
     work: queue.Queue[tuple | None] = queue.Queue()
     camera = SimFrames(session, s) if hasattr(driver, "frames") else None
     moving = threading.Event()
     lock = threading.Lock()  # the driver is used by the worker, the state loop and the stop handler
+    book = LeaseBook()
+    gate = threading.Lock()  # the lease, the latch and the one command slot change together
+    slot: dict[str, Any] = {"id": None}  # the one command admitted and not yet answered
+    latch: dict[str, Any] = {}  # set by a stop: {"reason", "since"}; cleared by the holder's resume
 
-    def answer(command_id: int, ok: bool, error: str = "", duration: float = 0.0) -> None:
-        results.put(RobotResult(robot=s.robot, command_id=max(command_id, 0), ok=ok, duration_s=duration,
-                                error=error[:4096]))
+    def answer(command_id: int, ok: bool, error: str = "", duration: float = 0.0, refused: bool = False) -> None:
+        results.put(RobotResult(robot=s.robot, command_id=min(max(int(command_id), 0), UINT64_MAX), ok=ok,
+                                duration_s=duration, error=error[:4096], refused=refused))
         if not ok:
             log.warning("command %d: %s", command_id, error)
 
+    def latched() -> str:
+        if not latch:
+            return ""
+        return (f"stopped: a stop is latched ({latch['reason']}, {time.monotonic() - latch['since']:.0f} s ago); "
+                f"the lease holder resumes with robot/{s.robot}/resume")
+
+    def holder_alive(holder: str) -> bool:
+        return f"{s.commander}/{holder}" in watcher.alive
+
+    def may_run(holder: str) -> str:
+        """'' if a command of ``holder`` may start now: no latch, and its lease is live (caller holds gate)."""
+        return latched() or book.check(holder, time.monotonic()) or (
+            "" if holder_alive(holder) else f"the lease holder {holder!r} has no liveliness token any more")
+
     def admit(sample: zenoh.Sample, kind, what: str, check) -> None:
-        """Decode, check (robot id, the safety checks, a live commander) and queue, or answer why not."""
+        """Decode, check (robot id, latch, lease, the one slot, the safety checks) and hand to the worker,
+        or answer why not. Only an admitted command uses up its id."""
         payload = sample.payload.to_bytes()
         counts["commands"] += 1
         try:
@@ -103,26 +140,28 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         except MessageError as e:
             counts["undecodable"] += 1
             counts["refused"] += 1
-            try:
-                raw = msgpack.unpackb(payload)
-                cid = int(raw.get("command_id", 0)) if isinstance(raw, dict) else 0
-            except Exception:  # not even msgpack: nothing to answer to but the log
-                cid = 0
-            answer(cid, False, f"not a valid {what}: {e}")
+            answer(_raw_id(payload), False, f"not a valid {what}: {e}", refused=True)
             return
-        why = "" if msg.robot == s.robot else f"{what} for robot {msg.robot!r}, this gateway drives {s.robot!r}"
-        why = why or check(msg)
-        if not why and not watcher_ok():
-            why = f"no commander ({s.commander}) is alive: holding"
+        with gate:
+            why = "" if msg.robot == s.robot else f"{what} for robot {msg.robot!r}, this gateway drives {s.robot!r}"
+            why = why or may_run(msg.holder)
+            if not why and slot["id"] is not None:
+                why = (f"busy: command {slot['id']} has not finished; one command at a time (send the next "
+                       "after its result)")
+            why = why or check(msg)
+            if not why:
+                checker.accept(msg.command_id)
+                slot["id"] = msg.command_id
         if why:
             counts["refused"] += 1
-            answer(msg.command_id, False, why)
+            answer(msg.command_id, False, why, refused=True)
             return
         work.put((what, msg))
 
     def on_command(sample: zenoh.Sample) -> None:
         admit(sample, RobotCommand, "command",
-              lambda c: checker.check(c.command_id, c.g_t, c.p_p, c.t, c.speed, c.acceleration))
+              lambda c: checker.check(c.command_id, c.g_t, c.p_p, c.t, c.speed, c.acceleration, task=c.task,
+                                      delta=c.delta))
 
     def on_move(sample: zenoh.Sample) -> None:
         admit(sample, RobotMove, "move",
@@ -154,13 +193,80 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         log.info("cloth reset to the start state of seed %d", seed)
         query.reply(keys.robot(s.run, s.robot, "reset"), f'{{"ok": true, "seed": {seed}}}'.encode())
 
+    def on_lease(query: zenoh.Query) -> None:
+        """``?holder=H;ttl=S`` takes or renews the robot for H; ``?holder=H;release`` gives it back."""
+        params = dict(query.parameters)
+        holder = params.get("holder", "")
+        with gate:
+            if not holder:  # who holds it (an operator's question, `hgcr robot resume`)
+                now = time.monotonic()
+                query.reply(keys.robot(s.run, s.robot, "lease"), json.dumps(
+                    {"holder": book.current(now), "expires_in_s": max(book.expires - now, 0.0) if book.current(now)
+                     else 0.0, "latched": latch.get("reason")}).encode())
+                return
+            if "release" in params:
+                if book.release(holder):
+                    log.info("lease released by %s", holder)
+                query.reply(keys.robot(s.run, s.robot, "lease"), json.dumps({"holder": book.holder}).encode())
+                return
+            try:
+                ttl = float(params.get("ttl", "10"))
+            except ValueError:
+                ttl = float("nan")
+            before, grants = book.current(time.monotonic()), book.grants
+            why = book.acquire(holder, ttl, time.monotonic(), holder_alive(holder))
+            if not why and book.grants != grants:  # a new lease: its commands count their ids afresh
+                checker.last_id = -1
+                counts["leases"] += 1
+                log.info("lease granted to %s (before: %s)", holder, before or "nobody")
+        if why:
+            query.reply_err(why.encode())
+            return
+        query.reply(keys.robot(s.run, s.robot, "lease"),
+                    json.dumps({"holder": holder, "ttl_s": ttl, "latched": bool(latch)}).encode())
+
+    def on_resume(query: zenoh.Query) -> None:
+        """The lease holder clears the stop latch; the gripper opens where it is (a cloth held at the
+        stop is let go there), so the next action starts with an open gripper."""
+        holder = dict(query.parameters).get("holder", "")
+        with gate:
+            why = book.check(holder, time.monotonic())
+            if not why and moving.is_set():
+                why = "the robot is still stopping: resume once it has come to rest"
+            was = dict(latch)
+            if not why:
+                latch.clear()
+        if why:
+            query.reply_err(f"resume refused: {why}".encode())
+            return
+        with lock:
+            driver.release()
+        counts["resumes"] += 1
+        log.warning("resumed by %s (the stop was: %s)", holder, was.get("reason", "none"))
+        query.reply(keys.robot(s.run, s.robot, "resume"), json.dumps({"ok": True, "was": was.get("reason")}).encode())
+
     stops = {"last_ns": 0}
 
-    def halt() -> None:
-        """End the running action: the move running now (stopL) and every later move of it (the latch
-        the motion looks at between moves)."""
-        stops["last_ns"] = time.monotonic_ns()
+    def halt(reason: str) -> None:
+        """End the running action (the move running now, stopL, and every later move of it: the latch
+        the motion looks at between moves), drop what is admitted and not started, and latch."""
+        with gate:
+            if not latch:
+                latch.update(reason=reason, since=time.monotonic())
+            stops["last_ns"] = time.monotonic_ns()
         driver.stopL()
+        while True:  # a command admitted but not yet started never starts
+            try:
+                item = work.get_nowait()
+            except queue.Empty:
+                break
+            if item is None:
+                work.put(None)
+                break
+            counts["cancelled"] += 1
+            with gate:
+                slot["id"] = None
+            answer(item[1].command_id, False, f"cancelled: {reason}", refused=True)
 
     def on_stop(sample: zenoh.Sample) -> None:
         try:
@@ -170,20 +276,20 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             reason = f"(undecodable stop: {e})"  # a stop is honoured even when it does not decode
         counts["stops"] += 1
         log.warning("stop: %s", reason or "no reason given")
-        halt()
+        halt(f"stop: {reason or 'no reason given'}")
 
-    commanders: dict[str, bool] = {"seen": False}
-
-    def watcher_ok() -> bool:
-        alive = any(w.split("/", 1)[0] == s.commander for w in watcher.alive)
-        commanders["seen"] = commanders["seen"] or alive
-        return alive
+    def lease_lost(why: str) -> None:
+        """The holder's lease ended without a release (expired, or its token left): stop and latch if
+        it was moving the robot."""
+        with gate:
+            book.release(book.holder or "")
+        log.warning("%s", why)
+        if moving.is_set() or slot["id"] is not None:
+            halt(why)
 
     def on_presence(event) -> None:
-        if event.change == "leave" and event.worker.split("/", 1)[0] == s.commander and not watcher_ok():
-            if moving.is_set():
-                log.warning("the commander %s left during a move: stopping and holding", event.worker)
-                halt()
+        if event.change == "leave" and event.worker == f"{s.commander}/{book.holder}":
+            lease_lost(f"the lease holder {book.holder!r} left")
 
     watcher = PresenceWatcher(session, s.run, on_event=on_presence)
 
@@ -207,50 +313,52 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             item = work.get()
             if item is None:
                 return
-            if item[0] == "move":
-                msg = item[1]
-                moving.set()
-                start = time.monotonic()
-                try:
-                    with lock:
-                        ok = driver.moveL([float(x) for x in msg.pose], msg.speed or s.speed, msg.acceleration or 0.5)
-                        if camera is not None:
-                            camera.publish_from(driver)
-                    answer(msg.command_id, bool(ok), "" if ok else "stopped: the move was stopped",
-                           time.monotonic() - start)
-                except Exception as e:  # a driver failure must answer, not kill the gateway
-                    log.exception("move %d failed", msg.command_id)
-                    answer(msg.command_id, False, f"driver error: {e}")
-                finally:
-                    moving.clear()
-                continue
-            cmd = item[1]
-            moving.set()
-            started = time.monotonic_ns()
-            try:
-                with lock:
-                    result = grasp_place(Recording(), cmd.g_t.astype(float), cmd.p_p.astype(float), motion, cmd.speed,
-                                         should_stop=lambda: stops["last_ns"] >= started)
-                    if result.ok and hasattr(driver, "settle"):
+            what, msg = item
+            with gate:  # checked again as it starts: a stop, a lease lost, or the time it waited
+                why = may_run(msg.holder) or checker.fresh(msg.t)
+            if why:
+                counts["refused"] += 1
+                ok, error, duration = False, why, 0.0
+            else:
+                ok, error, duration = execute(what, msg)
+            with gate:  # free the slot before the answer: the commander's next command may follow at once
+                slot["id"] = None
+            answer(msg.command_id, ok, error, duration, refused=bool(why))
+
+    def execute(what: str, msg) -> tuple[bool, str, float]:
+        """Run one admitted command on the driver: (ok, error, seconds); never raises."""
+        moving.set()
+        start, started_ns = time.monotonic(), time.monotonic_ns()
+        try:
+            with lock:
+                if what == "move":
+                    done = bool(driver.moveL([float(x) for x in msg.pose], msg.speed or s.speed,
+                                             msg.acceleration or 0.5))
+                    result = (done, "" if done else "stopped: the move was stopped", time.monotonic() - start)
+                else:
+                    r = grasp_place(Recording(), msg.g_t.astype(float), msg.p_p.astype(float), motion, msg.speed,
+                                    should_stop=lambda: stops["last_ns"] >= started_ns)
+                    if r.ok and hasattr(driver, "settle"):
                         driver.settle(0.25)
-                    if camera is not None:
-                        camera.publish_from(driver)
-            except Exception as e:  # a driver failure must answer, not kill the gateway
-                log.exception("command %d failed", cmd.command_id)
-                result = None
-                answer(cmd.command_id, False, f"driver error: {e}")
-                counts["failed"] += 1
-            finally:
-                moving.clear()
-            if result is not None:
-                counts["ok" if result.ok else "failed"] += 1
-                answer(cmd.command_id, result.ok, result.error, result.duration_s)
+                    result = (r.ok, r.error, r.duration_s)
+                if camera is not None:
+                    camera.publish_from(driver)
+            counts["ok" if result[0] else "failed"] += 1
+            return result
+        except Exception as e:  # a driver failure must answer, not kill the gateway
+            log.exception("%s %d failed", what, msg.command_id)
+            counts["failed"] += 1
+            return False, f"driver error: {e}", time.monotonic() - start
+        finally:
+            moving.clear()
 
     thread = threading.Thread(target=worker, name="gateway motion", daemon=True)
     thread.start()
     subs = [session.declare_subscriber(keys.robot(s.run, s.robot, "command"), on_command),
             session.declare_subscriber(keys.robot(s.run, s.robot, "stop"), on_stop),
             session.declare_subscriber(keys.robot(s.run, s.robot, "move"), on_move)]
+    subs += [session.declare_queryable(keys.robot(s.run, s.robot, "lease"), on_lease),
+             session.declare_queryable(keys.robot(s.run, s.robot, "resume"), on_resume)]
     if hasattr(driver, "reset"):
         subs.append(session.declare_queryable(keys.robot(s.run, s.robot, "reset"), on_reset))
     metrics = MetricsPublisher(session, s.run, "gateway", s.worker)
@@ -266,6 +374,8 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
                         camera.publish_from(driver)
                 finally:
                     lock.release()
+            if book.holder is not None and book.current(time.monotonic()) is None:
+                lease_lost(f"the lease of {book.holder!r} expired without a renewal")
             state = last.get("state")
             if state is not None:
                 state.moving = moving.is_set()
