@@ -151,3 +151,14 @@ def test_the_retry_never_goes_below_the_table(env):
     env.reset(seed=0)
     result = grasp_place(SimDriver(env.world), np.array([-0.3, -0.2, 0.001]), np.array([-0.4, 0.0, 0.0]))
     assert not result.ok and result.grasp_attempts == 1 and "nothing grasped" in result.error
+
+
+def test_the_sim_driver_answers_reachability_as_ur_rtde_does(env):
+    """`isPoseWithinSafetyLimits`: the gateway asks it for every waypoint before anything moves (the
+    real UR5e's controller answers it on the real arm)."""
+    env.reset(seed=0)
+    driver = SimDriver(env.world)
+    q = driver.getActualQ()
+    assert driver.isPoseWithinSafetyLimits([-0.4, 0.0, 0.1, np.pi, 0.0, 0.0])
+    assert not driver.isPoseWithinSafetyLimits([-2.0, 0.0, 0.1, np.pi, 0.0, 0.0])  # 2 m away: beyond the arm
+    assert np.allclose(driver.getActualQ(), q)  # asking moved nothing

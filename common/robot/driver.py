@@ -33,6 +33,10 @@ class RobotDriver(Protocol):
 
     def isProtectiveStopped(self) -> bool: ...
 
+    def isPoseWithinSafetyLimits(self, pose: list) -> bool:
+        """Whether the arm can reach ``pose`` within its safety limits (the controller's IK); the gateway
+        refuses a command with a waypoint it cannot reach before anything moves."""
+
     def grip(self) -> bool:
         """Close the gripper; True if it holds something (it did not close completely)."""
 

@@ -154,6 +154,17 @@ class SimDriver:
     def getActualQ(self) -> list[float]:
         return self.world.joint_positions().tolist()
 
+    def isPoseWithinSafetyLimits(self, pose: list) -> bool:
+        """Whether the simulated arm's inverse kinematics reaches ``pose``'s position with the tool down
+        (within 1 cm), as ur_rtde's call of this name asks the real controller."""
+        from common.sim.world import Unreachable
+
+        try:
+            self.world.check_reachable([np.asarray(pose[:3], float)])
+        except Unreachable:
+            return False
+        return True
+
     def isProtectiveStopped(self) -> bool:
         return self.protective_stop
 

@@ -57,6 +57,11 @@ class UR5eDriver:
     def isProtectiveStopped(self) -> bool:
         return bool(self.receive.isProtectiveStopped())
 
+    def isPoseWithinSafetyLimits(self, pose: list) -> bool:
+        """The controller's own check: inverse kinematics and the safety configuration (joint limits,
+        planes) for ``pose``."""
+        return bool(self.control.isPoseWithinSafetyLimits(list(map(float, pose))))
+
     def grip(self) -> bool:
         if self.gripper is None:
             raise RuntimeError("no gripper configured (gripper_host)")

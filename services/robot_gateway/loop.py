@@ -32,6 +32,7 @@ from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, declare_presence
 from common.bus.messages import MessageError, RobotCommand, RobotMove, RobotResult, RobotState, RobotStop, decode
 from common.bus.pubsub import LatestSender, ReliableSender
+from common.robot.driver import TOOL_DOWN
 from common.robot.lease import LeaseBook
 from common.robot.motion import MotionConfig, grasp_place
 from common.robot.safety import CommandChecker
@@ -158,14 +159,33 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             return
         work.put((what, msg))
 
+    def reachable(poses: dict[str, list[float]]) -> str:
+        """'' if the driver's inverse kinematics reaches every named pose (none to ask: '')."""
+        ask = getattr(driver, "isPoseWithinSafetyLimits", None)
+        if ask is None:
+            return ""
+        with lock:
+            for name, pose in poses.items():
+                if not ask(pose):
+                    return (f"{name} {np.round(pose[:3], 3).tolist()} is not reachable within the robot's "
+                            "safety limits (its inverse kinematics)")
+        return ""
+
+    def waypoints(c: RobotCommand) -> dict[str, list[float]]:
+        up = np.array([0.0, 0.0, motion.approach_height])
+        place = np.array([c.p_p[0], c.p_p[1], max(float(c.p_p[2]), motion.min_place_z)])
+        points = {"above g_t": c.g_t + up, "g_t": c.g_t, "p_p": place, "above p_p": place + up}
+        return {k: [*map(float, v), *TOOL_DOWN] for k, v in points.items()}
+
     def on_command(sample: zenoh.Sample) -> None:
         admit(sample, RobotCommand, "command",
               lambda c: checker.check(c.command_id, c.g_t, c.p_p, c.t, c.speed, c.acceleration, task=c.task,
-                                      delta=c.delta))
+                                      delta=c.delta) or reachable(waypoints(c)))
 
     def on_move(sample: zenoh.Sample) -> None:
         admit(sample, RobotMove, "move",
-              lambda m: checker.check_move(m.command_id, m.pose, m.t, m.speed, m.acceleration))
+              lambda m: checker.check_move(m.command_id, m.pose, m.t, m.speed, m.acceleration)
+              or reachable({"pose": [float(x) for x in m.pose]}))
 
     def on_reset(query: zenoh.Query) -> None:
         """A new start state (``?seed=N``), or with ``?truth`` the cloth's ground-truth state and final
