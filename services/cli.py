@@ -163,6 +163,10 @@ def bench_pipeline(
     emit(result, json_out, "bench pipeline")
 
 
+CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its router.json5 (TLS, users, access "
+             "control) instead of --listen, and every process connects as its service's user.")
+
+
 @app.command("train")
 def train_cmd(
     algo: str = typer.Option("1", help="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg)."),
@@ -261,6 +265,7 @@ def up_cmd(
     heldout_episodes: int = typer.Option(50, min=0, help="After the run, the learner's end of pre-training policy "
                                          "and its final one act from this many held-out starts (seeds 3000000 + j): "
                                          "the run's headline. 0: none."),
+    cell: Path | None = typer.Option(None, help=CELL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """The whole system on this machine, planned from compose.yaml: embedded router, recorder, learner, workers."""
@@ -293,7 +298,7 @@ def up_cmd(
                              listen=listen, connect=connect or None, seed=seed, engine=engine, depth=depth, width=width,
                              test_every=test_every,
                              compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port,
-                             heldout_episodes=heldout_episodes))
+                             heldout_episodes=heldout_episodes, cell=cell))
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -371,6 +376,7 @@ def real_dry_run(
     noise_floor: float = typer.Option(0.0, min=0.0, max=0.05, help="σ (m): also run the plain env with this "
                                       "noise on the endpoints the policy sees, to show how far single "
                                       "episodes move for millimetres of state error alone."),
+    cell: Path | None = typer.Option(None, help=CELL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """The whole real path with the simulated UR5e (gateway → camera → perception → robot actor), then the
@@ -378,8 +384,33 @@ def real_dry_run(
     from services.commands import dryrun
 
     _check_task(task)
-    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen, noise_floor), json_out,
+    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen, noise_floor, cell), json_out,
               "real dry-run")
+
+
+@app.command("router")
+def router_cmd(
+    listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], help="Endpoints to listen on (repeat it)."),
+    config: Path | None = typer.Option(None, help="A full router configuration (JSON5), e.g. a secured cell's "
+                                       "router.json5 from `hgcr secure init` (TLS, users, access control); its "
+                                       "listeners replace --listen."),
+    connect: list[str] = typer.Option([], help="Other routers to link to (retried while this one runs)."),
+) -> None:
+    """The project's Zenoh router (the same one `hgcr up` embeds), until SIGTERM or Ctrl-C."""
+    from common.bus.lifecycle import stop_on_signals
+    from common.bus.router import EmbeddedRouter
+
+    stop = stop_on_signals()
+    try:
+        router = EmbeddedRouter(listen, config_file=config, connect=connect).start()
+    except RuntimeError as e:
+        error(str(e))
+        raise typer.Exit(2) from None
+    console.print(f"router listening on {', '.join(router.endpoints)}" + (f" ({config})" if config else ""))
+    try:
+        stop.wait()
+    finally:
+        router.close()
 
 
 @real.command("stop")

@@ -205,14 +205,17 @@ def test_gateway_stops_and_latches_when_its_commander_disappears(session, gatewa
 
 @pytest.mark.slow
 def test_the_real_path_with_the_sim_driver_runs_by_one_command(tmp_path):
-    """`hgcr real dry-run`: gateway (sim driver) → camera frames → perception → robot actor acting with a
-    checkpoint; every robot transition reaches the learner and the log, every process exits 0."""
+    """`hgcr real dry-run` on a secured cell (TLS, a user per service, the access control of `hgcr secure
+    init`): gateway (sim driver) → camera frames → perception → robot actor acting with a checkpoint
+    under the gateway's lease; every robot transition reaches the learner and the log, every process
+    exits 0. (On the open router the same command gives the same rewards: docs/real-robot.md.)"""
     import json
 
     import torch
 
     from common.algo.hgcr import HGCRConfig, HGCRDDPG
     from common.bus.router import free_tcp_endpoint
+    from common.bus.security import make_cell
     from common.tasks import task_spec
 
     spec = task_spec("diagonal-fold")
@@ -220,8 +223,9 @@ def test_the_real_path_with_the_sim_driver_runs_by_one_command(tmp_path):
     agent.selector.add(np.zeros(13), 0)
     agent.fit_grasp()
     torch.save({"agent": agent.state_dict(), "task": "diagonal-fold"}, tmp_path / "policy.pt")
+    cell = make_cell(tmp_path / "cell", port=int(free_tcp_endpoint().rsplit(":", 1)[1]))
     out = subprocess.run([PYTHON, "-m", "services.cli", "real", "dry-run", "--checkpoint", str(tmp_path / "policy.pt"),
-                          "--episodes", "2", "--out", str(tmp_path / "run"), "--listen", free_tcp_endpoint(), "--json"],
+                          "--episodes", "2", "--out", str(tmp_path / "run"), "--cell", str(cell.folder), "--json"],
                          cwd=REPO, capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])

@@ -154,3 +154,39 @@ def test_only_the_gateway_answers_for_the_robot_and_only_perception_for_the_clot
     sub.undeclare()
     for s in [actor, *sessions.values()]:
         s.close()
+
+
+def test_hgcr_router_runs_a_cells_configuration(tmp_path):
+    """`hgcr router --config cell/router.json5`: the project's router with the cell's TLS, users and access
+    control, as a process of its own."""
+    import subprocess
+
+    from conftest import PYTHON, REPO
+
+    c = make_cell(tmp_path / "cell", port=int(free_tcp_endpoint().rsplit(":", 1)[1]))
+    endpoint = json.loads(c.router_config.read_text())["listen"]["endpoints"][0]
+    proc = subprocess.Popen([PYTHON, "-m", "services.cli", "router", "--config", str(c.router_config)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                learner = _client(c, endpoint, "learner")
+                break
+            except ConnectionError:
+                assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.poll() else ""
+                time.sleep(0.3)
+        key = keys.weights_latest("cell")
+        q = learner.declare_queryable(key, lambda query: query.reply(key, b"real"))
+        time.sleep(0.3)
+        reader = _client(c, endpoint, "actor")
+        assert [r.ok.payload.to_bytes() for r in reader.get(key, timeout=2.0) if r.ok is not None] == [b"real"]
+        with pytest.raises(ConnectionError):
+            _client(c, endpoint, "mallory", password="guess").close()
+        q.undeclare()
+        for s in (learner, reader):
+            s.close()
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=30)
+    assert proc.returncode in (0, -15)

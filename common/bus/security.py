@@ -165,3 +165,26 @@ def make_cell(folder: str | Path, hosts: list[str] = ("localhost", "127.0.0.1"),
                            folder / "credentials.txt", list(users))
     _write_private(folder / "router.json5", json.dumps(config, indent=1).encode())
     return Cell(folder, folder / "ca.pem", folder / "router.json5", passwords)
+
+
+SERVICE_OF_USER = {"learner": "learner", "robot_actor": "robot-actor", "actor": "actor", "nmpc_demo": "demo",
+                   "oracle_demo": "demo", "evaluator": "evaluator", "recorder": "recorder",
+                   "robot_gateway": "gateway", "perception": "perception", "dashboard": "operator",
+                   "demo_ui": "operator"}
+"""The user each compose service connects as on a secured cell (`hgcr up --cell`)."""
+
+
+def cell_endpoints(folder: str | Path) -> list[str]:
+    """Where a cell's router listens (its router.json5's listeners)."""
+    return list(json.loads(Path(folder, "router.json5").read_text())["listen"]["endpoints"])
+
+
+def cell_env(folder: str | Path, user: str) -> dict[str, str]:
+    """The ZENOH_* variables a process of ``user`` connects to the cell's router with (`common.bus.config`)."""
+    folder = Path(folder).resolve()
+    password = folder / f"{user}.password"
+    if not password.is_file():
+        raise FileNotFoundError(f"{folder} has no password for user {user!r} ({password}): is it a folder of "
+                                "`hgcr secure init`?")
+    return {"ZENOH_CONNECT": cell_endpoints(folder)[0], "ZENOH_USER": user, "ZENOH_PASSWORD_FILE": str(password),
+            "ZENOH_TLS_ROOT_CA": str(folder / "ca.pem")}

@@ -26,6 +26,7 @@ import numpy as np
 from common.algo.policy import Policy
 from common.sim.env import ClothEnv
 from common.workers import episode_seed
+from services.output import provenance
 from services.supervisor.up import UpConfig, up
 
 ROBOT_ACTOR = "robot_actor-0"
@@ -57,11 +58,11 @@ def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int,
 
 
 def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0,
-            listen: str = "tcp/127.0.0.1:7447", noise_floor: float = 0.0) -> dict[str, Any]:
+            listen: str = "tcp/127.0.0.1:7447", noise_floor: float = 0.0, cell: Path | None = None) -> dict[str, Any]:
     if not checkpoint.is_file():
         raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
     Policy.from_checkpoint(checkpoint, task)  # refuse a wrong checkpoint before anything starts
-    config = UpConfig(task=task, seed=seed, out=out, run="dryrun", listen=listen, actors=0, demo_workers=0,
+    config = UpConfig(task=task, seed=seed, out=out, run="dryrun", listen=listen, cell=cell, actors=0, demo_workers=0,
                       profiles=("real",), until=("robot_actor",), env=[
                           "robot_actor:HGCR_POLICY=checkpoint", f"robot_actor:HGCR_CHECKPOINT={checkpoint.resolve()}",
                           f"robot_actor:HGCR_EPISODES={episodes}", "robot_actor:HGCR_TEST_EVERY=1"])
@@ -85,6 +86,8 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
         "robot_transitions_sent": run["sent"].get(key, 0), "received": run["received"].get(key, 0),
         "recorded": run["recorded"].get(key, 0), "missing": run["missing"], "exit_codes": run["exit_codes"],
         "logs": run["logs"], "process_logs": run["process_logs"],
+        "router": f"secured ({cell})" if cell is not None else f"open ({listen})",
+        "checkpoint": str(checkpoint), "seed": seed, **provenance(),
     }
     if noisy:
         result.update(noise_floor_m=noise_floor, plain_env_noisy_rewards=[round(x, 2) for x in noisy],

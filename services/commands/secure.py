@@ -15,7 +15,7 @@ def init(folder: Path, hosts: list[str], port: int) -> dict[str, Any]:
     endpoint = f"tls/{hosts[0]}:{port}"
     return {
         "folder": str(folder), "router_config": str(cell.router_config), "ca": str(cell.ca),
-        "router": f"zenohd -c {cell.router_config}   (or: eclipse/zenoh with the folder mounted)",
+        "router": f"hgcr router --config {cell.router_config}",
         "env": {user: {"ZENOH_CONNECT": endpoint, "ZENOH_USER": user, "ZENOH_PASSWORD_FILE": str(cell.passwords[user]),
                        "ZENOH_TLS_ROOT_CA": str(cell.ca)} for user in SERVICE_USERS},
     }

@@ -24,6 +24,7 @@ from common.bus.config import BusSettings, open_session
 from common.bus.liveliness import PresenceWatcher
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.router import EmbeddedRouter
+from common.bus.security import SERVICE_OF_USER, cell_endpoints, cell_env
 from services.output import console, last_json, provenance
 from services.plots import learning_panels
 from services.supervisor import topology
@@ -68,6 +69,9 @@ class UpConfig:
     """``[SERVICE:]NAME=VALUE`` variables over the compose file's (every service without SERVICE)."""
     profiles: tuple[str, ...] = ()
     """Compose profiles to run as well (``real``: the robot cell's services)."""
+    cell: Path | None = None
+    """A secured cell's folder (`hgcr secure init`): the router runs its router.json5 (TLS, users, access
+    control) instead of listening on ``listen``, and every process connects as its service's user."""
     ui: bool = False
     """Also run the `ui` profile: the dashboard (live page and Foxglove bridge) on this machine's loopback."""
     ui_port: int | None = None
@@ -121,7 +125,12 @@ def plan(c: UpConfig) -> list[Proc]:
         if c.ui_port is not None:
             env["dashboard"]["HGCR_PORT"] = str(c.ui_port)
     profiles = (("oracle",) if c.demos == "oracle" else ()) + (("ui",) if c.ui else ()) + tuple(c.profiles)
-    return topology.plan(compose, endpoint=c.listen, out=c.out, run=c.run, scale=scale, profiles=profiles, env=env)
+    endpoint = cell_endpoints(c.cell)[0] if c.cell is not None else c.listen
+    procs = topology.plan(compose, endpoint=endpoint, out=c.out, run=c.run, scale=scale, profiles=profiles, env=env)
+    if c.cell is not None:  # each process as its service's user
+        for p in procs:
+            p.env |= cell_env(c.cell, SERVICE_OF_USER.get(p.service, "operator"))
+    return procs
 
 
 def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Table:
@@ -217,10 +226,18 @@ def up(c: UpConfig) -> dict[str, Any]:
     services = list(dict.fromkeys(p.service for p in procs))  # in start order
     needed = {d for p in procs for d in p.depends_on}
     """Services others depend on (learner, recorder): the run stops if one of them exits."""
-    router = EmbeddedRouter(c.listen, connect=links).start()
+    if c.cell is not None:  # the cell's own configuration: TLS, its users, its access control
+        router = EmbeddedRouter(config_file=Path(c.cell) / "router.json5", connect=links).start()
+        ops = cell_env(c.cell, "operator")
+        bus = BusSettings(connect=[ops["ZENOH_CONNECT"]], user="operator", password_file=ops["ZENOH_PASSWORD_FILE"],
+                          tls_root_ca=ops["ZENOH_TLS_ROOT_CA"])
+        console.log(f"secured router on {', '.join(router.endpoints)} ({c.cell})")
+    else:
+        router = EmbeddedRouter(c.listen, connect=links).start()
+        bus = BusSettings(connect=[c.listen])
     if links:
-        console.log(f"router on {c.listen}, linked to {', '.join(links)}")
-    session = open_session(BusSettings(connect=[c.listen]))
+        console.log(f"router on {', '.join(router.endpoints)}, linked to {', '.join(links)}")
+    session = open_session(bus)
     status = MetricsWatcher(session, c.run)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
