@@ -190,3 +190,24 @@ def test_hgcr_router_runs_a_cells_configuration(tmp_path):
         proc.terminate()
         proc.communicate(timeout=30)
     assert proc.returncode in (0, -15)
+
+
+def test_only_the_robot_actor_may_declare_a_commander_so_only_it_gets_the_lease(cell):
+    """A commander's token (workers/robot/*) is what the gateway's lease is given to: a forged one from
+    another user never appears, a worker's own kind does."""
+    from common.bus.liveliness import PresenceWatcher, declare_presence
+
+    c, endpoint = cell
+    run = "cell"
+    observer = _client(c, endpoint, "recorder")
+    watcher = PresenceWatcher(observer, run)
+    mallory, actor, robot = (_client(c, endpoint, u) for u in ("actor", "actor", "robot-actor"))
+    tokens = [declare_presence(mallory, run, "robot", "forged"), declare_presence(actor, run, "actor", "a-0"),
+              declare_presence(robot, run, "robot", "robot-0")]
+    assert watcher.wait_for(lambda alive: {"actor/a-0", "robot/robot-0"} <= alive, 10)
+    time.sleep(0.5)
+    assert "robot/forged" not in watcher.alive
+    del tokens
+    watcher.close()
+    for s in (observer, mallory, actor, robot):
+        s.close()

@@ -3,12 +3,14 @@
 A real robot on a shared network must not move for anyone who reaches the router. The router of a real
 run listens on TLS only, admits only users of its credentials dictionary, and denies by default:
 
-- everyone authenticated may subscribe, query and declare liveliness under ``hgcr/**``, receive every
+- everyone authenticated may subscribe, query and declare the liveliness tokens of workers under
+  ``hgcr/**`` (not a commander's), receive every
   put, and put what workers and the recorder put (transitions, episodes, evaluations, metrics, config,
   camera frames, and the robot stop: anyone allowed on the bus may halt the robot);
 - only the learner's user may put ``weights`` and ``acks/**`` and answer ``weights/latest`` and
   ``weights/pretrained``;
-- only the robot actor's and the operator's users may put ``robot/*/command`` and ``robot/*/move``;
+- only the robot actor's and the operator's users may put ``robot/*/command`` and ``robot/*/move``, and
+  declare a commander's liveliness token (``workers/robot/*``), which the gateway's lease needs;
 - only the gateway's user may put ``robot/*/result`` and ``robot/*/state`` and answer
   ``robot/*/{lease,resume,reset}``;
 - only perception's user may put ``perception/**`` and answer ``perception/*/detect``.
@@ -39,6 +41,11 @@ and states, and the lease, resume and reset answers, the gateway's only; perceiv
 detect answer perception's only (a forged result or state would move the arm on a lie)."""
 
 
+PRESENCE_KINDS = ("learner", "actor", "demo", "evaluator", "recorder", "gateway", "perception")
+"""Liveliness kinds (``workers/<kind>/…``) every user may declare; ``robot`` (the commander) is the robot
+actor's and the operator's only."""
+
+
 def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-actor") -> dict:
     """The access-control section of the module docstring for these users."""
     run = "hgcr/*/"
@@ -49,8 +56,16 @@ def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-ac
         "default_permission": "deny",
         "rules": [
             {"id": "subscribe", "permission": "allow", "flows": ["ingress", "egress"],
-             "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_token",
-                          "liveliness_query", "query"], "key_exprs": ["hgcr/**"]},
+             "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
+             "key_exprs": ["hgcr/**"]},
+            # a liveliness token says "a process of this kind is here": everyone's kinds but the
+            # commander's, whose token the gateway's lease is given to
+            {"id": "presence", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],
+             "key_exprs": [f"{run}workers/{kind}/**" for kind in PRESENCE_KINDS]},
+            {"id": "presence-seen", "permission": "allow", "flows": ["egress"], "messages": ["liveliness_token"],
+             "key_exprs": ["hgcr/**"]},
+            {"id": "commander-presence", "permission": "allow", "flows": ["ingress"],
+             "messages": ["liveliness_token"], "key_exprs": [f"{run}workers/robot/**"]},
             {"id": "deliver", "permission": "allow", "flows": ["egress"],
              "messages": ["put", "delete", "reply", "declare_queryable"], "key_exprs": ["hgcr/**"]},
             {"id": "worker-puts", "permission": "allow", "flows": ["ingress"], "messages": ["put", "delete"],
@@ -74,9 +89,10 @@ def acl(users: list[str], learner: str = "learner", robot_actor: str = "robot-ac
                      {"id": "robot-actor", "usernames": [u for u in (robot_actor, "operator") if u in users]},
                      {"id": "gateway", "usernames": [u for u in ("gateway",) if u in users]},
                      {"id": "perception", "usernames": [u for u in ("perception",) if u in users]}],
-        "policies": [{"rules": ["subscribe", "deliver", "worker-puts", "serve-config"], "subjects": ["everyone"]},
+        "policies": [{"rules": ["subscribe", "presence", "presence-seen", "deliver", "worker-puts", "serve-config"],
+                      "subjects": ["everyone"]},
                      {"rules": ["learner"], "subjects": ["learner"]},
-                     {"rules": ["robot-command"], "subjects": ["robot-actor"]},
+                     {"rules": ["robot-command", "commander-presence"], "subjects": ["robot-actor"]},
                      {"rules": ["gateway"], "subjects": ["gateway"]},
                      {"rules": ["perception"], "subjects": ["perception"]}],
     }
