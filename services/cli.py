@@ -265,6 +265,9 @@ def up_cmd(
     heldout_episodes: int = typer.Option(50, min=0, help="After the run, the learner's end of pre-training policy "
                                          "and its final one act from this many held-out starts (seeds 3000000 + j): "
                                          "the run's headline. 0: none."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the run already in --out (else refused)."),
+    resume: bool = typer.Option(False, "--resume", help="Go on with the run already in --out: the learner resumes "
+                                "from its checkpoints/learner.pt and the recorder adds to its logs."),
     cell: Path | None = typer.Option(None, help=CELL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
@@ -298,7 +301,7 @@ def up_cmd(
                              listen=listen, connect=connect or None, seed=seed, engine=engine, depth=depth, width=width,
                              test_every=test_every,
                              compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port,
-                             heldout_episodes=heldout_episodes, cell=cell))
+                             heldout_episodes=heldout_episodes, cell=cell, overwrite=overwrite, resume=resume))
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
@@ -377,6 +380,7 @@ def real_dry_run(
                                       "noise on the endpoints the policy sees, to show how far single "
                                       "episodes move for millimetres of state error alone."),
     cell: Path | None = typer.Option(None, help=CELL_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the run already in --out (else refused)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """The whole real path with the simulated UR5e (gateway → camera → perception → robot actor), then the
@@ -384,7 +388,7 @@ def real_dry_run(
     from services.commands import dryrun
 
     _check_task(task)
-    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen, noise_floor, cell), json_out,
+    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen, noise_floor, cell, overwrite), json_out,
               "real dry-run")
 
 

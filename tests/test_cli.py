@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import subprocess
 
+import pytest
+
 from conftest import PYTHON, REPO
 
 
@@ -45,3 +47,22 @@ def test_the_weights_sweep_names_the_rate_where_latency_starts_to_queue():
     rows = [{"rate_hz": r, "p99_ms": p} for r, p in ((20, 8.0), (50, 9.5), (100, 15.9), (200, 16.5), (400, 80.0))]
     assert queue_onset(rows) == 200
     assert queue_onset(rows[:3]) is None
+
+
+def test_hgcr_up_refuses_a_folder_with_a_run_unless_told_to_resume_or_overwrite(tmp_path):
+    """A second `hgcr up` (or `make up`) into the same --out must not silently mix two runs."""
+    from services.supervisor.up import UpConfig, check_out
+
+    assert check_out(UpConfig(out=tmp_path)) is False  # an empty folder: a new run
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "learner.pt").write_bytes(b"x")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "up-0000.mcap").write_bytes(b"x")
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match=r"already holds a run \(checkpoints, logs\): pass --resume"):
+        check_out(UpConfig(out=tmp_path))
+    assert check_out(UpConfig(out=tmp_path, resume=True)) is True
+    assert (tmp_path / "checkpoints" / "learner.pt").is_file()
+    assert check_out(UpConfig(out=tmp_path, overwrite=True)) is False
+    assert not (tmp_path / "checkpoints").exists() and not (tmp_path / "logs").exists()
+    assert (tmp_path / "notes.txt").read_text() == "mine"  # nothing but the run's own entries goes

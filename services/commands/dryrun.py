@@ -58,11 +58,13 @@ def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int,
 
 
 def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0,
-            listen: str = "tcp/127.0.0.1:7447", noise_floor: float = 0.0, cell: Path | None = None) -> dict[str, Any]:
+            listen: str = "tcp/127.0.0.1:7447", noise_floor: float = 0.0, cell: Path | None = None,
+            overwrite: bool = False) -> dict[str, Any]:
     if not checkpoint.is_file():
         raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
     Policy.from_checkpoint(checkpoint, task)  # refuse a wrong checkpoint before anything starts
-    config = UpConfig(task=task, seed=seed, out=out, run="dryrun", listen=listen, cell=cell, actors=0, demo_workers=0,
+    config = UpConfig(task=task, seed=seed, out=out, run="dryrun", listen=listen, cell=cell, overwrite=overwrite,
+                      actors=0, demo_workers=0,
                       profiles=("real",), until=("robot_actor",), env=[
                           "robot_actor:HGCR_POLICY=checkpoint", f"robot_actor:HGCR_CHECKPOINT={checkpoint.resolve()}",
                           f"robot_actor:HGCR_EPISODES={episodes}", "robot_actor:HGCR_TEST_EVERY=1"])

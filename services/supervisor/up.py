@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -69,6 +70,10 @@ class UpConfig:
     """``[SERVICE:]NAME=VALUE`` variables over the compose file's (every service without SERVICE)."""
     profiles: tuple[str, ...] = ()
     """Compose profiles to run as well (``real``: the robot cell's services)."""
+    overwrite: bool = False
+    """Replace the run already in ``out`` (`check_out`)."""
+    resume: bool = False
+    """Go on with the run already in ``out``: the learner resumes from its checkpoint."""
     cell: Path | None = None
     """A secured cell's folder (`hgcr secure init`): the router runs its router.json5 (TLS, users, access
     control) instead of listening on ``listen``, and every process connects as its service's user."""
@@ -217,9 +222,35 @@ def router_links(c: UpConfig) -> list[str]:
     return list(c.connect) if c.connect is not None else topology.router_links(topology.load(c.compose))
 
 
+RUN_ENTRIES = ("checkpoints", "logs", "process-logs", "curves.png", "heldout-pretrained", "heldout-final",
+               "dry_run.json")
+"""What a run of `up` leaves in its --out (the learner's checkpoint, the recorder's logs, …)."""
+
+
+def check_out(c: UpConfig) -> bool:
+    """Whether ``c.out`` holds an earlier run to go on with. A folder with one is refused unless
+    ``resume`` (the learner resumes from checkpoints/learner.pt, the recorder adds to the logs) or
+    ``overwrite`` (its run's entries are removed first; nothing else in the folder is touched)."""
+    found = [name for name in RUN_ENTRIES if (c.out / name).exists()
+             and not ((c.out / name).is_dir() and not any((c.out / name).iterdir()))]
+    if not found:
+        return False
+    if c.overwrite:
+        for name in found:
+            path = c.out / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        return False
+    if not c.resume:
+        raise ValueError(f"{c.out} already holds a run ({', '.join(found)}): pass --resume to go on with it (the "
+                         "learner resumes from checkpoints/learner.pt), --overwrite to replace it, or choose "
+                         "another --out")
+    return True
+
+
 def up(c: UpConfig) -> dict[str, Any]:
     procs = plan(c)
     links = router_links(c)
+    resumed = check_out(c)
     c.out.mkdir(parents=True, exist_ok=True)
     logs = c.out / "process-logs"
     logs.mkdir(exist_ok=True)
@@ -293,7 +324,7 @@ def up(c: UpConfig) -> dict[str, Any]:
         session.close()
         router.close()
     wall = time.monotonic() - start
-    return summarise(c, procs, wall, history, heldout(c, procs))
+    return summarise(c, procs, wall, history, heldout(c, procs)) | {"resumed": resumed}
 
 
 def heldout(c: UpConfig, procs: list[Proc]) -> dict[str, Any]:
