@@ -279,3 +279,5 @@ def test_the_headline_ratio_leaves_out_a_task_where_one_algorithm_does_not_learn
     assert figures["experiments"]["diagonal-fold/simple/nmpc-20"]["1"]["sigma_avg"] == pytest.approx(50 ** 0.5, abs=1e-3)
     text = (tmp_path / "report.md").read_text()
     assert "left out, where one of them does not learn (R_avg ≤ 0): flatten/simple/nmpc-20 (-65.0 / -85.0)" in text
+    # and the ways these cells differ from the paper, each naming its doc
+    assert "λ_bc 10000, σ 0.05, ε_D 100 (docs/training.md" in text and "- **H's refits**: guarded" in text

@@ -16,7 +16,7 @@ import numpy as np
 import yaml
 
 from common.algo import metrics
-from common.algo.hgcr import comparable
+from common.algo.hgcr import LATER_DEFAULTS, comparable
 from common.algo.variants import ALGORITHMS
 from services.experiment.grid import DEFAULT_ENGINE, cell_id, task_label
 from services.output import digest
@@ -65,6 +65,8 @@ class CellResult:
     packages: dict[str, Any] = field(default_factory=dict)
     seconds: dict[str, float] = field(default_factory=dict)
     """Where the cell's time went (`hgcr train`'s result["seconds"]; empty for earlier cells)."""
+    config: dict[str, Any] = field(default_factory=dict)
+    """The cell's resolved hyperparameters (`HGCRConfig`)."""
 
     @property
     def core_s(self) -> float:
@@ -93,7 +95,7 @@ def load(out: Path) -> list[CellResult]:
                                 float(r["best"]), float(r["wall_s"]), cell.get("machine", ""),
                                 cell.get("engine", DEFAULT_ENGINE), r.get("heldout") or {},
                                 r.get("commit", "unknown"), r.get("clean"), settings, r.get("packages") or {},
-                                r.get("seconds") or {}))
+                                r.get("seconds") or {}, r.get("config") or {}))
     return cells
 
 
@@ -212,6 +214,47 @@ def heldout_table(cells: list[CellResult], exps: list[str], algos: list[int]) ->
     return lines + [""]
 
 
+PAPER = {"depth": 50, "width": 16, "target_update": "interaction", "placement_frame": "base"}
+"""What the paper says of the settings the deviations list compares (Algorithm 1, Section IV.A)."""
+
+
+def deviations(cells: list[CellResult], configs: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per way these cells differ from the paper, each with the doc that measures or explains it."""
+    engines = sorted({c.engine for c in cells})
+    sources = sorted({c.source for c in cells})
+    cfgs = list(configs.values())
+
+    def value(c: dict[str, Any], key: str) -> Any:
+        """A cell's setting; one from before the field existed: the value that does what the code did then."""
+        head, _, tail = key.partition(".")
+        v = c.get(head) if not tail else (c.get(head) or {}).get(tail)
+        return LATER_DEFAULTS.get(key) if v is None else v
+
+    def values(key: str) -> list[str]:
+        return sorted({f"{v:g}" if isinstance(v, float) else str(v) for v in (value(c, key) for c in cfgs)})
+
+    out = [f"- **Demonstrations**: {', '.join(sources)} (the paper's tables: human demonstrations; NMPC is its "
+           "Algorithm 2, docs/nmpc.md; the person-like source is scripted, docs/experiments.md).",
+           f"- **Cloth physics**: {', '.join(engines)} (the paper: PyBullet; MuJoCo's layers collide, docs/sim.md).",
+           "- **Episodes end when the task is complete** (e_t ≤ 0.1, f_t ≥ 0.9) or after t_m actions (docs/sim.md).",
+           "- **λ_bc**, exploration σ and the demonstration bonus: the paper gives no values; these cells use "
+           f"λ_bc {', '.join(values('lambda_bc'))}, σ {', '.join(values('explore_sigma'))}, ε_D "
+           f"{', '.join(values('demo_bonus'))} (docs/training.md, \"Why the policy fell after pre-training\")."]
+    out.append(f"- **H's refits**: {', '.join(values('htsk.refit'))} (the paper does not say how H is retrained; "
+               "docs/training.md, \"A cause found\").")
+    nets = sorted({(c.get("depth"), c.get("width")) for c in cfgs})
+    if nets != [(PAPER["depth"], PAPER["width"])]:
+        out.append(f"- **Networks**: {', '.join(f'{d} × {w}' for d, w in nets)} hidden layers × units (the paper: "
+                   "50 × 16; docs/training.md, \"What limits flattening\").")
+    for key, doc in (("target_update", "targets soft-updated after every gradient step, where Algorithm 1 updates "
+                                       "them once per interaction (docs/training.md, \"Defaults\")"),
+                     ("placement_frame", "μ's placement in the grasp frame, where the paper's is in the base frame "
+                                         "(docs/training.md, \"Placement frame\")")):
+        if any(value(c, key) not in (None, PAPER[key]) for c in cfgs):
+            out.append(f"- **{key}**: {doc}.")
+    return out
+
+
 def cost_line(cells: list[CellResult]) -> str:
     """Core-hours of these cells and, where they recorded it, the share of the simulator, the updates,
     the tests and the held-out evaluation."""
@@ -285,6 +328,8 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
         f"**Machine.** The cells ran on {'; '.join(sorted({c.machine or UNRECORDED for c in cells}))}. "
         f"Cost: {cost_line(cells)}.", "",
         f"**Code.** {_code_line(cells, mix)}", "",
+        "**Where these cells differ from the paper** (each line names the doc that measures or explains it):", "",
+        *deviations(cells, {c.id: c.config for c in cells}), "",
         "**Test reward** = the total reward of a test episode (the paper's R_j); R_avg = mean over test epochs "
         "of R_avg^t (the mean over seeds of each seed's 10-episode mean); σ_avg = mean over test epochs of the "
         "sample standard deviation over seeds (ddof 1; the paper does not say which; none for one seed); "
