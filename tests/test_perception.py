@@ -252,3 +252,25 @@ def test_tracking_through_a_fold_seen_with_the_arm_over_the_cloth():
         assert perceiver.last_placed == 1 and hidden + len(seen) > 3 and all(x is None for x in seen)
     finally:
         env.close()
+
+
+def test_the_simulated_camera_never_puts_a_face_nearer_than_its_corners():
+    """A layer seen edge-on is a sliver in the image; the pixels the rasteriser adds along its edges
+    once took their depth from the barycentric weights far outside it, and a crumpled cloth's octagon
+    point was then perceived up to 17 cm above the cloth's highest node. Depth now stays between a
+    face's corners, so nothing rendered stands higher than the mesh."""
+    from common.sim.world import SimConfig
+
+    cam = SimCamera.overhead(SimConfig())
+    c = np.array([*SimConfig().centre, 0.0])
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # nearly vertical slivers: a fold standing up, seen from above
+        a = c + [*rng.uniform(-0.1, 0.1, 2), 0.0]
+        b = a + [*rng.uniform(-0.03, 0.03, 2), 0.0]
+        top = (a + b) / 2 + [*rng.uniform(-1e-3, 1e-3, 2), rng.uniform(0.01, 0.05)]
+        nodes = np.array([a, b, top]) + [0, 0, 0.002]
+        _, depth = cam.render(nodes, np.array([[0, 1, 2]]))
+        cloth = depth[(depth > 0) & (depth < 899)]  # the table lies at 900 mm
+        if cloth.size:
+            nearest_mm = 1000 * (0.9 - nodes[:, 2].max())
+            assert cloth.min() >= np.floor(nearest_mm) - 1, (cloth.min(), nearest_mm)

@@ -162,4 +162,6 @@ def _interpolate_depth(tri_uv: np.ndarray, tri_z: np.ndarray, xs: np.ndarray, ys
     l2 = ((cy - ay) * (xs - cx) + (ax - cx) * (ys - cy)) / det
     l3 = 1 - l1 - l2
     inv = l1 / tri_z[0] + l2 / tri_z[1] + l3 / tri_z[2]
-    return 1.0 / np.maximum(inv, 1e-9)
+    # pixels the rasteriser adds along a face's edges lie just outside it, where the barycentric
+    # weights of a sliver (a layer seen edge-on) extrapolate far: a face's depth lies between its corners'
+    return np.clip(1.0 / np.maximum(inv, 1e-9), tri_z.min(), tri_z.max())
