@@ -228,7 +228,8 @@ def test_tracking_through_a_fold_seen_with_the_arm_over_the_cloth():
                 return done
 
         rgb, depth = driver.frames()
-        first, _ = perceiver.frame(rgb, depth, model, time.time_ns())
+        first, _, reasons = perceiver.frame(rgb, depth, model, time.time_ns())
+        assert reasons == []
         assert np.linalg.norm(first.endpoints - env.endpoints(state), axis=1).max() < 0.005
         action = oracle_action(env, 0)
         g_t = env.endpoints(state)[0] + action["delta"]
@@ -239,7 +240,8 @@ def test_tracking_through_a_fold_seen_with_the_arm_over_the_cloth():
         perceiver.placed(0, np.asarray(action["p_p"]), 1, time.time_ns())
         time.sleep(0.001)
         rgb, depth = driver.frames()
-        last, _ = perceiver.frame(rgb, depth, model, time.time_ns())
+        last, _, reasons = perceiver.frame(rgb, depth, model, time.time_ns())
+        assert reasons == [], reasons  # the fold's frame after the move passes every gate
         truth, _ = env.measure()
         ends = env.endpoints(truth)
         err = np.linalg.norm(last.endpoints - ends, axis=1)
@@ -274,3 +276,46 @@ def test_the_simulated_camera_never_puts_a_face_nearer_than_its_corners():
         if cloth.size:
             nearest_mm = 1000 * (0.9 - nodes[:, 2].max())
             assert cloth.min() >= np.floor(nearest_mm) - 1, (cloth.min(), nearest_mm)
+
+
+def test_the_gates_refuse_a_block_over_a_corner_a_grained_table_and_a_jump_and_pass_the_cloth():
+    """Frames of the simulated camera, then what a real cell adds: a grey block over one corner (6 cm
+    high), a table whose dark grain makes the largest contour, a corner that moved with no action.
+    Each is refused with a reason that names the gate and the point; the plain frames pass."""
+    from common.perception import gates
+
+    env = ClothEnv("diagonal-fold")
+    cam, builder = _pipeline(env)
+    try:
+        for seed in range(3):
+            env.reset(seed=seed)
+            rgb, depth = cam.render(env.world.nodes(), env.world.faces)
+            seen = builder.measure(rgb, depth)
+            assert gates.check(seen, "diagonal-fold") == []
+            assert gates.check(seen, "diagonal-fold", previous=seen.endpoints) == []
+            # a block over p2: grey, 6 cm nearer the camera than the table, covering the corner
+            u, v = np.round(seen.pixels[1]).astype(int)
+            blocked_rgb, blocked_depth = rgb.copy(), depth.copy()
+            blocked_rgb[v - 25:v + 25, u - 25:u + 25] = 90
+            blocked_depth[v - 25:v + 25, u - 25:u + 25] = 900 - 60
+            try:
+                reasons = gates.check(builder.measure(blocked_rgb, blocked_depth), "diagonal-fold")
+            except NoCloth as e:  # refusing outright is as good
+                reasons = [str(e)]
+            assert reasons and any("height" in r or "area" in r or "extent" in r for r in reasons), reasons
+            # wood grain: dark planks' seams across the whole table
+            grain = rgb.copy()
+            grain[:, ::40] = 40
+            grain[::60, :] = 40
+            try:
+                reasons = gates.check(builder.measure(grain, depth), "diagonal-fold")
+            except NoCloth as e:
+                reasons = [str(e)]
+            assert any(r.startswith(("area", "extent")) for r in reasons), reasons
+            # a corner 5 cm away from where the last trusted frame had it, with no action between
+            moved = seen.endpoints.copy()
+            moved[2, 0] += 0.05
+            reasons = gates.check(seen, "diagonal-fold", previous=moved)
+            assert reasons == [reasons[0]] and reasons[0].startswith("jump: p3 moved 0.050 m"), reasons
+    finally:
+        env.close()

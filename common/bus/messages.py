@@ -596,6 +596,9 @@ class PerceptionState(Message, tag="perception_state"):
     placed: int = -1
     """Id of the last robot command whose placement this state includes (taken from a frame after its
     result): a robot actor waits for the state of its own command."""
+    reasons: list[str] = []
+    """Why this state cannot be the cloth's (`common.perception.gates`); empty when it passed every gate.
+    Nothing acts on a state with reasons: the robot actor holds and says them."""
 
     ARRAYS = {"state": ArraySpec(F32, (None,)), "endpoints": ArraySpec(F32, (None, 3))}
     FINITE = ("f_t",)
@@ -608,6 +611,10 @@ class PerceptionState(Message, tag="perception_state"):
         if self.endpoints.shape[0] != TASKS[self.task].endpoints:
             raise ValueError(f"field `endpoints` must have {TASKS[self.task].endpoints} rows")
         _check_range("frame_seq", self.frame_seq, 0)
+        if len(self.reasons) > 32:
+            raise ValueError(f"field `reasons` holds {len(self.reasons)} entries, at most 32")
+        for r in self.reasons:
+            _check_str("reasons", r, limit=1000)
 
 
 class RobotCommand(Message, tag="robot_command"):

@@ -31,6 +31,11 @@ class RobotEnvError(RuntimeError):
     """The gateway or perception did not answer; the text names which and what was awaited."""
 
 
+class StateRefused(RobotEnvError):
+    """Perception could not give a state it trusts (it failed a plausibility gate): nothing acts on it,
+    and the text holds perception's reasons."""
+
+
 class RobotRefused(RobotEnvError):
     """The gateway refused the action before anything moved (a latched stop, the lease, a limit): no
     transition happened, and the text is the gateway's reason."""
@@ -98,6 +103,8 @@ class RobotEnv:
             time.sleep(self.reset_wait)
         msg = decode(self._query(keys.perception_detect(self.run, self.camera), timeout=self.state_timeout),
                      PerceptionState)
+        if msg.reasons:
+            raise StateRefused(f"perception does not trust the start state: {'; '.join(msg.reasons)}")
         self._state, self._t = msg.state.astype(np.float32), 0
         while not self._states.empty():  # states older than this one
             self._states.get_nowait()
@@ -173,13 +180,20 @@ class RobotEnv:
     def _await_state(self, cid: int) -> PerceptionState:
         """The first perceived state that includes command ``cid``'s placement (a frame after its result)."""
         deadline = time.monotonic() + self.state_timeout
+        refused: list[str] = []
         while time.monotonic() < deadline:
             try:
                 msg = self._states.get(timeout=0.5)
             except queue.Empty:
                 continue
+            if msg.reasons:  # (the arm may still be over the cloth: a later frame may pass)
+                refused = list(msg.reasons)
+                continue
             if msg.placed >= cid:
                 return msg
+        if refused:
+            raise StateRefused(f"no state perception trusts after command {cid} within {self.state_timeout:.0f} s: "
+                               f"{'; '.join(refused)}")
         raise RobotEnvError(f"no state on {keys.perception_state(self.run, self.camera)} after the action within "
                             f"{self.state_timeout:.0f} s: is perception up?")
 

@@ -127,7 +127,7 @@ class SimCamera:
         ys, xs = np.nonzero(mask)
         if ys.size == 0:
             return
-        depth = _interpolate_depth(uv[:3], z[:3], xs, ys)
+        depth = _interpolate_depth(uv[:3], z[:3], xs, ys, bounds=(z.min(), z.max()))  # the plane of all four
         closer = depth <= zbuf[ys, xs] + 1e-4
         zbuf[ys[closer], xs[closer]] = depth[closer]
         rgb[ys[closer], xs[closer]] = colour
@@ -152,8 +152,10 @@ class SimCamera:
             rgb[ys[closer], xs[closer]] = ARM_RGB if i else GRIPPER_RGB
 
 
-def _interpolate_depth(tri_uv: np.ndarray, tri_z: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Perspective-correct depth at pixels inside a projected triangle (barycentric on 1/z)."""
+def _interpolate_depth(tri_uv: np.ndarray, tri_z: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+                       bounds: tuple[float, float] | None = None) -> np.ndarray:
+    """Perspective-correct depth at pixels inside a projected triangle (barycentric on 1/z), kept within
+    ``bounds`` (default: the triangle's own corners' depths; a planar quad passes its four's)."""
     (ax, ay), (bx, by), (cx, cy) = tri_uv
     det = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
     if abs(det) < 1e-12:
@@ -164,4 +166,5 @@ def _interpolate_depth(tri_uv: np.ndarray, tri_z: np.ndarray, xs: np.ndarray, ys
     inv = l1 / tri_z[0] + l2 / tri_z[1] + l3 / tri_z[2]
     # pixels the rasteriser adds along a face's edges lie just outside it, where the barycentric
     # weights of a sliver (a layer seen edge-on) extrapolate far: a face's depth lies between its corners'
-    return np.clip(1.0 / np.maximum(inv, 1e-9), tri_z.min(), tri_z.max())
+    lo, hi = bounds if bounds is not None else (tri_z.min(), tri_z.max())
+    return np.clip(1.0 / np.maximum(inv, 1e-9), lo, hi)

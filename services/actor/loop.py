@@ -23,7 +23,7 @@ from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
 from common.workers import episode_seed
-from common.robot.bus_env import RobotEnv, RobotRefused
+from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
@@ -164,7 +164,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                 result = run_episode(env, policy, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n),
                                      policy_version=version, test=test, on_transition=publish,
                                      should_stop=stop.is_set)
-            except RobotRefused as e:  # nothing moved: hold (the gateway says why), ask again later
+            except (RobotRefused, StateRefused) as e:  # nothing to act on or from: hold, say why, ask again later
                 counts["robot_refusals"] = counts.get("robot_refusals", 0) + 1
                 counts["robot_holding"] = 1
                 metrics.maybe({k: v for k, v in counts.items() if k != "source"}, force=True)

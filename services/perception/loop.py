@@ -6,6 +6,8 @@ it along, measured: p3 3.6 cm off after a diagonal fold); the first frame after 
 (``robot/<robot>/result``) is tracked from the last one before, and the grasped point takes that
 command's placement point. ``perception/<cam>/detect`` (a queryable) starts over: the next frame is
 detected and numbered afresh (the start of an episode) and the query is answered with its state.
+Every state passes the plausibility gates (`common.perception.gates`) or goes out with the reasons it
+failed them, which nothing acts on; a refused frame is not tracked from.
 Flattening is detected afresh in every frame. A frame without a cloth in view (the arm over it) is
 counted and skipped; a camera that goes away is reported and reopened, never a crash.
 """
@@ -28,6 +30,7 @@ from common.bus.liveliness import declare_presence
 from common.bus.messages import MessageError, PerceptionState, RobotCommand, RobotResult, decode, encode
 from common.bus.pubsub import LatestSender
 from common.perception.camera import CameraModel
+from common.perception import gates
 from common.perception.endpoints import NoCloth
 from common.perception.handeye import read_camera_pose
 from common.perception.state import StateBuilder
@@ -72,6 +75,8 @@ class Perceiver:
         """Between a robot command and its result: frames are not tracked (the moving layer would drag
         the points under it along); the next frame after the result is tracked from the last one before."""
         self._lock = threading.Lock()
+        self.trusted: np.ndarray | None = None
+        """The endpoints of the last frame that passed every gate."""
 
     def begin_move(self) -> None:
         with self._lock:
@@ -90,7 +95,9 @@ class Perceiver:
         return due
 
     def frame(self, rgb: np.ndarray, depth: np.ndarray, model: CameraModel, frame_ns: int):
-        """(state, fresh) of a frame, or None for a frame taken while the robot moves."""
+        """(state, fresh, reasons) of a frame, or None for a frame taken while the robot moves. A state
+        with reasons failed a plausibility gate (`common.perception.gates`): it is reported, and
+        nothing is tracked from it."""
         if self.builder is None or self.builder.camera is not model:
             self.builder = StateBuilder(self.spec, model)
         due = self._due(frame_ns)
@@ -99,24 +106,32 @@ class Perceiver:
             return None
         if fresh:
             seen = self.builder.measure(rgb, depth)
-            self.renumber.clear()
         else:
             self.tracker.update(rgb)
             for p_g, p_p, _, _ in due:
                 if p_g >= 0:  # a failed action moved nothing to p_p
                     self.tracker.placed(p_g, model.project(p_p[None])[0])
             seen = self.builder.measure(rgb, depth, pixels=self.tracker.pixels)
-        if due:
+        # the jump gate compares with the last trusted frame only while no action ran since
+        still = not fresh and not due and self.trusted is not None
+        reasons = gates.check(seen, self.spec.name, previous=self.trusted if still else None)
+        if due:  # (applied to the tracker above: a later trusted frame includes them)
             self.last_placed = max(self.last_placed, max(p[2] for p in due))
+        if reasons:
+            return seen, fresh, reasons
+        if fresh:
+            self.renumber.clear()
         self.tracker.start(rgb, seen.pixels)
+        self.trusted = seen.endpoints.copy()
         self.started = True
-        return seen, fresh
+        return seen, fresh, []
 
 
 def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
     session = open_session()
     perceiver = Perceiver(s.task)
-    counts = {"frames": 0, "states": 0, "no_cloth": 0, "during_moves": 0, "source_errors": 0, "placements": 0}
+    counts = {"frames": 0, "states": 0, "no_cloth": 0, "during_moves": 0, "source_errors": 0, "placements": 0,
+              "refused": 0}
     out = LatestSender(session, keys.perception_state(s.run, s.camera))
     commands: dict[int, RobotCommand] = {}
     fresh_state: dict[str, Any] = {}
@@ -200,12 +215,15 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
             if got is None:
                 counts["during_moves"] += 1
                 continue
-            seen, fresh = got
+            seen, fresh, reasons = got
             msg = PerceptionState(cam=s.camera, task=s.task, frame_seq=frame.seq, state=seen.state,
                                   endpoints=seen.endpoints.astype(np.float32), f_t=float(seen.f_t),
-                                  placed=perceiver.last_placed)
+                                  placed=perceiver.last_placed, reasons=reasons)
             payload = out.put(msg)
             counts["states"] += 1
+            if reasons:
+                counts["refused"] += 1
+                log.warning("frame %d refused: %s", frame.seq, "; ".join(reasons))
             if fresh:
                 with fresh_ready:
                     fresh_state.update(n=fresh_state.get("n", 0) + 1, payload=payload)
