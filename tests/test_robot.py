@@ -162,3 +162,25 @@ def test_the_sim_driver_answers_reachability_as_ur_rtde_does(env):
     assert driver.isPoseWithinSafetyLimits([-0.4, 0.0, 0.1, np.pi, 0.0, 0.0])
     assert not driver.isPoseWithinSafetyLimits([-2.0, 0.0, 0.1, np.pi, 0.0, 0.0])  # 2 m away: beyond the arm
     assert np.allclose(driver.getActualQ(), q)  # asking moved nothing
+
+
+def test_a_wrist_flip_between_waypoints_is_named_and_the_sim_ik_reaches_its_poses(env):
+    from common.robot.safety import wrist_flip
+
+    q0 = [0.0, -1.5, 1.5, -1.5, -1.57, 0.0]
+    assert wrist_flip(["now", "above g_t"], [q0, [0.1, -1.4, 1.4, -1.6, -1.5, 0.2]]) == ""
+    assert wrist_flip(["now", "above g_t"], [q0, [0.0, -1.5, 1.5, -1.5, 1.57, 0.0]]).startswith(
+        "a wrist flip between now and above g_t: joint 5 turns 180°")
+    assert wrist_flip(["a", "b"], [[0, 0, 0, 0, 0, 3.1], [0, 0, 0, 0, 0, -3.1]]) == ""  # (wrapped: 4.6°)
+    env.reset(seed=0)
+    driver = SimDriver(env.world)
+    q = driver.getActualQ()
+    target = [-0.45, 0.05, 0.1, np.pi, 0.0, 0.0]
+    solution = driver.getInverseKinematics(target, q)
+    assert np.allclose(driver.getActualQ(), q)  # asking moved nothing
+    saved = env.world.joint_positions()
+    for j, qj in zip(env.world.arm.joints, solution):
+        env.world.pb.resetJointState(env.world.arm.body, j, qj)
+    assert np.linalg.norm(env.world.tcp_position() - target[:3]) < 0.005
+    for j, qj in zip(env.world.arm.joints, saved):
+        env.world.pb.resetJointState(env.world.arm.body, j, qj)

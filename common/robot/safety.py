@@ -145,3 +145,21 @@ def tool_tilt_deg(rotvec) -> float:
         e = np.array([0.0, 0.0, 1.0])  # Rodrigues' rotation of the tool's z axis
         z = e * math.cos(angle) + np.cross(k, e) * math.sin(angle) + k * (k @ e) * (1 - math.cos(angle))
     return math.degrees(math.acos(float(np.clip(-z[2], -1.0, 1.0))))
+
+
+WRIST_FLIP_RAD = math.pi / 2
+"""Largest change of a wrist joint (UR joints 4–6) between two consecutive waypoints' IK solutions: more
+is a wrist flip, a fast swing of the tool the straight line between the two points does not show."""
+
+
+def wrist_flip(names: list[str], qs: list) -> str:
+    """'' if the joint solutions ``qs`` (one per waypoint, in order, the first the arm's own) move every
+    wrist joint by at most `WRIST_FLIP_RAD` from one to the next, else which step flips."""
+    q = np.asarray(qs, np.float64)
+    for i in range(1, len(q)):
+        step = np.abs(np.angle(np.exp(1j * (q[i, 3:6] - q[i - 1, 3:6]))))  # wrapped to [0, π]
+        if step.max() > WRIST_FLIP_RAD:
+            j = int(np.argmax(step))
+            return (f"a wrist flip between {names[i - 1]} and {names[i]}: joint {4 + j} turns "
+                    f"{math.degrees(step[j]):.0f}° (more than {math.degrees(WRIST_FLIP_RAD):.0f}°)")
+    return ""

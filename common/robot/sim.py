@@ -165,6 +165,21 @@ class SimDriver:
             return False
         return True
 
+    def getInverseKinematics(self, pose: list, qnear: list | None = None) -> list[float]:
+        """Joint positions that put the tool at ``pose``'s position pointing down, solved from ``qnear``
+        (default: where the arm is), as ur_rtde's call of this name; the arm is left where it was."""
+        w = self.world
+        saved = w.joint_positions()
+        try:
+            if qnear is not None:
+                for j, qj in zip(w.arm.joints, qnear):
+                    w.pb.resetJointState(w.arm.body, j, float(qj))
+            w._ik(np.asarray(pose[:3], float))
+            return w.joint_positions().tolist()
+        finally:
+            for j, qj in zip(w.arm.joints, saved):
+                w.pb.resetJointState(w.arm.body, j, qj)
+
     def isProtectiveStopped(self) -> bool:
         return self.protective_stop
 

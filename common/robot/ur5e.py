@@ -57,6 +57,12 @@ class UR5eDriver:
     def isProtectiveStopped(self) -> bool:
         return bool(self.receive.isProtectiveStopped())
 
+    def getInverseKinematics(self, pose: list, qnear: list | None = None) -> list[float]:
+        """The controller's IK solution for ``pose`` nearest ``qnear`` (ur_rtde's)."""
+        pose = list(map(float, pose))
+        return list(self.control.getInverseKinematics(pose, list(map(float, qnear))) if qnear is not None
+                    else self.control.getInverseKinematics(pose))
+
     def isPoseWithinSafetyLimits(self, pose: list) -> bool:
         """The controller's own check: inverse kinematics and the safety configuration (joint limits,
         planes) for ``pose``."""

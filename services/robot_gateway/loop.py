@@ -35,7 +35,7 @@ from common.bus.pubsub import LatestSender, ReliableSender
 from common.robot.driver import TOOL_DOWN
 from common.robot.lease import LeaseBook
 from common.robot.motion import MotionConfig, grasp_place
-from common.robot.safety import CommandChecker
+from common.robot.safety import CommandChecker, wrist_flip
 from services.robot_gateway.settings import GatewaySettings
 
 log = logging.getLogger(__name__)
@@ -164,12 +164,18 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
         ask = getattr(driver, "isPoseWithinSafetyLimits", None)
         if ask is None:
             return ""
+        ik = getattr(driver, "getInverseKinematics", None)
         with lock:
             for name, pose in poses.items():
                 if not ask(pose):
                     return (f"{name} {np.round(pose[:3], 3).tolist()} is not reachable within the robot's "
                             "safety limits (its inverse kinematics)")
-        return ""
+            if ik is None:
+                return ""
+            qs = [list(driver.getActualQ())]
+            for pose in poses.values():  # each waypoint's solution from the one before: no wrist flip
+                qs.append(ik(pose, qs[-1]))
+        return wrist_flip(["the tool now", *poses], qs)
 
     def waypoints(c: RobotCommand) -> dict[str, list[float]]:
         up = np.array([0.0, 0.0, motion.approach_height])
