@@ -120,35 +120,52 @@ def test_secure_init_writes_a_cell_once_and_never_over_it(tmp_path):
     assert (tmp_path / "cell" / "router.key").read_bytes() == before
 
 
+def _until(condition, timeout: float = 10.0) -> bool:
+    """Poll ``condition`` until it holds or ``timeout`` s have passed."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
 def test_only_the_gateway_answers_for_the_robot_and_only_perception_for_the_cloth(cell):
     """Forged results, states, leases and detections: what a compromised worker could send to move the
-    arm on a lie never reaches the robot actor; the real services' answers do."""
+    arm on a lie never reaches the robot actor; the real services' answers do. Each forgery is sent
+    first, the genuine message after it: once the genuine one has arrived, the forgery would have too."""
     c, endpoint = cell
     run = "cell"
     actor = _client(c, endpoint, "robot-actor")
     got: list[tuple[str, bytes]] = []
     sub = actor.declare_subscriber(keys.run_all(run), lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
-    time.sleep(0.5)
-    forged = [keys.robot(run, "ur5e", "result"), keys.robot(run, "ur5e", "state"), keys.perception_state(run, "top")]
     sessions = {u: _client(c, endpoint, u) for u in ("actor", "gateway", "perception")}
-    for user, s in sessions.items():
-        for key in forged:
-            s.put(key, user.encode())
-    time.sleep(0.8)
+    ready = keys.robot(run, "ur5e", "stop")  # anyone may put it: the subscription is matched once it arrives
+    assert _until(lambda: sessions["gateway"].put(ready, b"ready") or (ready, b"ready") in got)
+    owner = {keys.robot(run, "ur5e", "result"): "gateway", keys.robot(run, "ur5e", "state"): "gateway",
+             keys.perception_state(run, "top"): "perception"}
+    for key in owner:
+        sessions["actor"].put(key, b"actor")
+        sessions["gateway"].put(key, b"gateway")
+        sessions["perception"].put(key, b"perception")
+    assert _until(lambda: all((k, who.encode()) in got for k, who in owner.items()))
     senders: dict[str, set[str]] = {}
     for key, payload in got:
         senders.setdefault(key, set()).add(payload.decode())
-    assert senders[keys.robot(run, "ur5e", "result")] == {"gateway"}
-    assert senders[keys.robot(run, "ur5e", "state")] == {"gateway"}
-    assert senders[keys.perception_state(run, "top")] == {"perception"}
+    for key, who in owner.items():
+        assert senders[key] == {who}, (key, senders[key])
     # queryables: the lease only from the gateway, detect only from perception
     lease, detect = keys.robot(run, "ur5e", "lease"), keys.perception_detect(run, "top")
     served = [sessions[u].declare_queryable(k, lambda q, k=k, u=u: q.reply(k, u.encode()))
               for u in ("actor", "gateway", "perception") for k in (lease, detect)]
-    time.sleep(0.5)
     for key, who in ((lease, b"gateway"), (detect, b"perception")):
-        answers = [r.ok.payload.to_bytes() for r in actor.get(key, timeout=2.0) if r.ok is not None]
-        assert answers == [who], (key, answers)
+        answers: list[bytes] = []
+
+        def answered() -> bool:
+            answers[:] = [r.ok.payload.to_bytes() for r in actor.get(key, timeout=2.0) if r.ok is not None]
+            return who in answers
+
+        assert _until(answered) and answers == [who], (key, answers)
     for q in served:
         q.undeclare()
     sub.undeclare()
@@ -178,9 +195,9 @@ def test_hgcr_router_runs_a_cells_configuration(tmp_path):
                 time.sleep(0.3)
         key = keys.weights_latest("cell")
         q = learner.declare_queryable(key, lambda query: query.reply(key, b"real"))
-        time.sleep(0.3)
         reader = _client(c, endpoint, "actor")
-        assert [r.ok.payload.to_bytes() for r in reader.get(key, timeout=2.0) if r.ok is not None] == [b"real"]
+        assert _until(lambda: [r.ok.payload.to_bytes() for r in reader.get(key, timeout=2.0) if r.ok is not None]
+                      == [b"real"])
         with pytest.raises(ConnectionError):
             _client(c, endpoint, "mallory", password="guess").close()
         q.undeclare()
@@ -204,8 +221,8 @@ def test_only_the_robot_actor_may_declare_a_commander_so_only_it_gets_the_lease(
     mallory, actor, robot = (_client(c, endpoint, u) for u in ("actor", "actor", "robot-actor"))
     tokens = [declare_presence(mallory, run, "robot", "forged"), declare_presence(actor, run, "actor", "a-0"),
               declare_presence(robot, run, "robot", "robot-0")]
+    # the forged token was declared first: by the time the later ones are seen, it would be too
     assert watcher.wait_for(lambda alive: {"actor/a-0", "robot/robot-0"} <= alive, 10)
-    time.sleep(0.5)
     assert "robot/forged" not in watcher.alive
     del tokens
     watcher.close()

@@ -21,7 +21,7 @@ import zenoh
 from common.bus import keys
 from common.bus.messages import MessageError, PerceptionState, RobotCommand, RobotResult, decode
 from common.bus.pubsub import LatestSender
-from common.robot.lease import LeaseClient, LeaseError
+from common.robot.lease import LeaseClient, LeaseError, ask
 from common.tasks import DELTA_MAX, task_spec, workspace_box
 
 log = logging.getLogger(__name__)
@@ -88,11 +88,10 @@ class RobotEnv:
         return self.spec.endpoints_of(self._state if state is None else state)
 
     def _query(self, key: str, params: str = "", timeout: float = 30.0) -> bytes:
-        for reply in self.session.get(f"{key}?{params}" if params else key, timeout=timeout):
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
-            raise RobotEnvError(f"{key} answered with an error: {reply.err.payload.to_bytes()!r}")
-        raise RobotEnvError(f"no answer on {key} within {timeout:.0f} s: is that service up?")
+        try:
+            return ask(self.session, key, params, timeout)
+        except LeaseError as e:  # (the same question-and-answer as the lease's)
+            raise RobotEnvError(str(e)) from None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._ensure_lease()
