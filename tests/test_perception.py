@@ -278,10 +278,11 @@ def test_the_simulated_camera_never_puts_a_face_nearer_than_its_corners():
             assert cloth.min() >= np.floor(nearest_mm) - 1, (cloth.min(), nearest_mm)
 
 
-def test_the_gates_refuse_a_block_over_a_corner_a_grained_table_and_a_jump_and_pass_the_cloth():
+def test_the_gates_refuse_a_block_over_a_corner_and_a_jump_and_a_grained_table_does_not_mislead():
     """Frames of the simulated camera, then what a real cell adds: a grey block over one corner (6 cm
-    high), a table whose dark grain makes the largest contour, a corner that moved with no action.
-    Each is refused with a reason that names the gate and the point; the plain frames pass."""
+    high) is refused by name; a table whose dark seams once made the largest contour is measured as
+    the plain frame is (the cloth is segmented first); a corner that moved with no action is refused.
+    The plain frames pass."""
     from common.perception import gates
 
     env = ClothEnv("diagonal-fold")
@@ -298,20 +299,15 @@ def test_the_gates_refuse_a_block_over_a_corner_a_grained_table_and_a_jump_and_p
             blocked_rgb, blocked_depth = rgb.copy(), depth.copy()
             blocked_rgb[v - 25:v + 25, u - 25:u + 25] = 90
             blocked_depth[v - 25:v + 25, u - 25:u + 25] = 900 - 60
-            try:
-                reasons = gates.check(builder.measure(blocked_rgb, blocked_depth), "diagonal-fold")
-            except NoCloth as e:  # refusing outright is as good
-                reasons = [str(e)]
-            assert reasons and any("height" in r or "area" in r or "extent" in r for r in reasons), reasons
-            # wood grain: dark planks' seams across the whole table
+            reasons = gates.check(builder.measure(blocked_rgb, blocked_depth), "diagonal-fold")
+            assert reasons and reasons[0].startswith("occluded: something 0.06 m above the table"), reasons
+            # dark planks' seams across the whole table
             grain = rgb.copy()
             grain[:, ::40] = 40
             grain[::60, :] = 40
-            try:
-                reasons = gates.check(builder.measure(grain, depth), "diagonal-fold")
-            except NoCloth as e:
-                reasons = [str(e)]
-            assert any(r.startswith(("area", "extent")) for r in reasons), reasons
+            on_grain = builder.measure(grain, depth)
+            assert gates.check(on_grain, "diagonal-fold") == []
+            assert np.abs(on_grain.endpoints - seen.endpoints).max() < 0.003
             # a corner 5 cm away from where the last trusted frame had it, with no action between
             moved = seen.endpoints.copy()
             moved[2, 0] += 0.05

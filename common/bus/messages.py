@@ -598,10 +598,14 @@ class PerceptionState(Message, tag="perception_state"):
     result): a robot actor waits for the state of its own command."""
     reasons: list[str] = []
     """Why this state cannot be the cloth's (`common.perception.gates`); empty when it passed every gate.
-    Nothing acts on a state with reasons: the robot actor holds and says them."""
+    Nothing acts on a state with reasons: the robot actor holds and says them. A frame with no cloth
+    to measure goes out with zeros and the reason "no cloth: …"."""
+    quality: float = 1.0
+    """How well the state is supported, in [0, 1]: the smallest share of the cloth's pixels around an
+    endpoint with a depth return (`common.perception.state.Perceived.quality`); 0 with reasons."""
 
     ARRAYS = {"state": ArraySpec(F32, (None,)), "endpoints": ArraySpec(F32, (None, 3))}
-    FINITE = ("f_t",)
+    FINITE = ("f_t", "quality")
     NAMES = ("cam", "task")
 
     def check(self) -> None:
@@ -613,6 +617,8 @@ class PerceptionState(Message, tag="perception_state"):
         _check_range("frame_seq", self.frame_seq, 0)
         if len(self.reasons) > 32:
             raise ValueError(f"field `reasons` holds {len(self.reasons)} entries, at most 32")
+        if not 0.0 <= self.quality <= 1.0:
+            raise ValueError(f"field `quality` = {self.quality} is outside [0, 1]")
         for r in self.reasons:
             _check_str("reasons", r, limit=1000)
 

@@ -38,6 +38,8 @@ class Detection:
     """The k MMDVS vertices, (k, 2) float pixels, in polygon order."""
     epsilon: float
     """The Douglas–Peucker tolerance that gave at least k vertices (pixels)."""
+    corners: int = 0
+    """Vertices at the first tolerance: the outline's corners (a folded cloth may have fewer than k)."""
 
 
 def _min_pair_distance(points: np.ndarray, subsets: np.ndarray) -> np.ndarray:
@@ -143,10 +145,61 @@ def detect(rgb: np.ndarray, k: int, epsilon_frac: float = 0.02, **contour_args) 
     c = contour.reshape(-1, 1, 2).astype(np.int32)
     eps = epsilon_frac * cv2.arcLength(c, True)
     poly = cv2.approxPolyDP(c, eps, True)[:, 0, :]
+    corners = len(poly)
     while len(poly) < k and eps > 0.25:
         eps /= 2
         poly = cv2.approxPolyDP(c, eps, True)[:, 0, :]
     if len(poly) < k:
         raise NoCloth(f"the cloth outline has only {len(poly)} distinct vertices, {k} are needed")
     idx = mmdvs(poly, k)
-    return Detection(contour=contour, polygon=poly, endpoints=poly[idx].astype(np.float64), epsilon=eps)
+    return Detection(contour=contour, polygon=poly, endpoints=poly[idx].astype(np.float64), epsilon=eps,
+                     corners=corners)
+
+
+def refine_corners(contour: np.ndarray, polygon: np.ndarray, corners: np.ndarray, max_shift_px: float = 8.0,
+                   trim: float = 0.15, min_side_px: float = 12.0) -> np.ndarray:
+    """Sub-pixel corners of a cloth whose sides are straight (the folds): each corner (a vertex of
+    ``polygon``) moved to where lines fitted to the outline on either side of it meet. Closing and
+    blur round a mask's corners by a few pixels, which the Douglas–Peucker vertex keeps; the sides
+    are not rounded. A side is the contour between this vertex and its polygon neighbour, less
+    ``trim`` of it at each end; a corner whose intersection lies farther than ``max_shift_px`` (its
+    sides are not straight) stays where it was."""
+    c = np.asarray(contour, np.float64)
+    n = len(c)
+    poly = np.asarray(polygon, np.float64)
+    at = [int(np.argmin(np.linalg.norm(c - p, axis=1))) for p in poly]
+    out = np.asarray(corners, np.float64).copy()
+    m = len(poly)
+    for i, p in enumerate(out):
+        j = int(np.argmin(np.linalg.norm(poly - p, axis=1)))
+        lines = []
+        # the neighbours: the nearest polygon vertices either side more than `min_side_px` away (a
+        # rounded corner can leave a second vertex a few pixels from the first)
+        before = next((at[(j - s) % m] for s in range(1, m) if np.linalg.norm(poly[(j - s) % m] - p) > min_side_px),
+                      at[(j - 1) % m])
+        after = next((at[(j + s) % m] for s in range(1, m) if np.linalg.norm(poly[(j + s) % m] - p) > min_side_px),
+                     at[(j + 1) % m])
+        for a, b in ((before, at[j]), (at[j], after)):
+            span = (b - a) % n
+            lo, hi = int(round(trim * span)), int(round((1 - trim) * span))
+            if hi - lo < 5:
+                break
+            seg = c[(a + np.arange(lo, hi)) % n].astype(np.float32)
+            for _ in range(3):  # refit on the points within a pixel of the line: a ragged stretch drops out
+                vx, vy, x0, y0 = cv2.fitLine(seg, cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+                res = np.abs((seg[:, 0] - x0) * vy - (seg[:, 1] - y0) * vx)
+                if (res <= 1.0).sum() < 5 or (res <= 1.0).all():
+                    break
+                seg = seg[res <= 1.0]
+            lines.append((np.array([x0, y0], np.float64), np.array([vx, vy], np.float64)))
+        if len(lines) < 2:
+            continue
+        (p1, d1), (p2, d2) = lines
+        A = np.column_stack([d1, -d2])
+        if abs(np.linalg.det(A)) < 0.2:  # nearly parallel sides: no corner to refine
+            continue
+        s = np.linalg.solve(A, p2 - p1)
+        q = p1 + s[0] * d1
+        if np.linalg.norm(q - p) <= max_shift_px:
+            out[i] = q
+    return out

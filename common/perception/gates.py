@@ -9,7 +9,11 @@ Each gate compares what was measured with what a cloth of side l_s on the table 
 - **height**: an endpoint higher above the table than the cloth's layers reach (something that is not
   cloth over it: a block, a hand), or below the table;
 - **jump**: an endpoint that moved more than a few centimetres since the last trusted frame while no
-  action ran in between.
+  action ran in between;
+
+and before them those of segmentation and lifting (`common.perception.segment`): **occluded** (something
+higher than the cloth's layers reach touches the outline), **depth** (a hole in the depth image under an
+endpoint), **table** (the table plane seen in depth is not where calibration put it).
 
 The limits are set against the simulator's cloth through the simulated camera
 (`experiments/gate_limits.py`, docs/results/perception-gates/heights.json): a flat cloth reads f_t
@@ -26,6 +30,14 @@ import numpy as np
 
 from common.perception.state import Perceived
 from common.tasks import CLOTH_SIDE_M
+
+
+class Refused(ValueError):
+    """A measured state that failed a gate; ``reasons`` name each failure."""
+
+    def __init__(self, reasons: list[str]) -> None:
+        super().__init__("; ".join(reasons))
+        self.reasons = list(reasons)
 
 
 @dataclass
@@ -50,7 +62,7 @@ def check(seen: Perceived, task: str, limits: GateLimits | None = None, side: fl
     ``previous``: the endpoints of the last trusted frame when no action ran since (else None)."""
     lim = limits or GateLimits()
     kind = "flatten" if task == "flatten" else "fold"
-    out: list[str] = []
+    out: list[str] = list(seen.reasons)  # segmentation's and lifting's (common.perception.segment)
     if seen.f_t > lim.f_max:
         out.append(f"area: the outline covers f_t = {seen.f_t:.2f} l_s², more than a flat cloth ({lim.f_max:g}): "
                    "it is not the cloth's outline (the table's grain or seams, the arm?)")

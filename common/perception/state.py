@@ -7,19 +7,22 @@
   contour centre, then f_t.
 - f_t: the area of the cloth's outline, projected vertically on the table, over l_s².
 
-Every point is in the robot base frame: pixels are lifted with the depth of the nearest surface
-around them and the camera's pose (`CameraModel`).
+The cloth is segmented first (`common.perception.segment`: the table plane from depth, the table's
+colours, heights above the plane) and the paper's edge chain runs on its mask. Every point is in the
+robot base frame: pixels are lifted onto the fitted table plane at the robust height of the cloth's top
+layer around them, through the camera's pose (`CameraModel`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from common.perception.camera import CameraModel
-from common.perception.endpoints import Detection, NoCloth, detect
+from common.perception.endpoints import Detection, detect, refine_corners
+from common.perception.segment import SegmentConfig, Segmentation, Segmenter, lift
 from common.tasks import CLOTH_SIDE_M, TaskSpec
 
 FIRST_DIRECTION_DEG = {"fold": 180.0, "flatten": -22.5}
@@ -42,6 +45,13 @@ class Perceived:
     outline: np.ndarray
     """The cloth's outline projected on the table, (N, 2) base-frame x, y."""
     detection: Detection | None = None
+    reasons: list[str] = field(default_factory=list)
+    """Why segmentation or lifting cannot be trusted (an occluder on the outline, a depth hole under an
+    endpoint, the table moved); `common.perception.gates.check` adds the plausibility gates' reasons."""
+    quality: float = 1.0
+    """The smallest share, over the endpoints, of the cloth's pixels around one that have a depth
+    return (1: every endpoint lifted from a full window; below `SegmentConfig.min_depth_share` refused)."""
+    segmentation: Segmentation | None = None
 
 
 def order_by_direction(points_xy: np.ndarray, centre_xy: np.ndarray, start_deg: float) -> np.ndarray:
@@ -55,8 +65,16 @@ class StateBuilder:
     """Lifts image points to the base frame and assembles s_t for one task and one camera."""
 
     def __init__(self, task: TaskSpec, camera: CameraModel, side: float = CLOTH_SIDE_M,
-                 snap_px: float = 20.0) -> None:
+                 snap_px: float = 20.0, segment_config: SegmentConfig | None = None,
+                 height_max: float | None = None) -> None:
+        from common.perception.gates import GateLimits
+
         self.task, self.camera, self.side, self.snap_px = task, camera, side, snap_px
+        self.segment_config = segment_config or SegmentConfig()
+        kind = "flatten" if task.name == "flatten" else "fold"
+        self.height_max = GateLimits().height_max[kind] if height_max is None else height_max
+        """Above this (m) a return is not cloth but an occluder (an arm, a hand, a block)."""
+        self.segmenter = Segmenter(camera, self.height_max, self.segment_config)
 
     def snap(self, pixels: np.ndarray, contour: np.ndarray) -> np.ndarray:
         """Tracked points moved onto the nearest corner of the cloth's outline (a vertex of a fine
@@ -89,18 +107,25 @@ class StateBuilder:
             held.add(j)
         return out
 
-    def lift(self, near: np.ndarray, uv: np.ndarray) -> np.ndarray:
-        """Base-frame points of pixels ``uv`` with the nearest-surface depth map ``near``."""
-        h, w = near.shape
-        ij = np.clip(np.round(uv).astype(int), 0, [w - 1, h - 1])
-        z = near[ij[:, 1], ij[:, 0]].astype(np.float64)
-        if np.isnan(z).any():
-            raise NoCloth(f"no depth at {int(np.isnan(z).sum())} of {len(z)} cloth pixels")
-        return self.camera.deproject(uv, z)
+    def detect(self, mask: np.ndarray) -> Detection:
+        """The paper's edge chain (`common.perception.endpoints.detect`) on the cloth's mask, in the
+        mask's bounding box (a margin around it) and returned in the frame's pixels."""
+        x, y, w, h = cv2.boundingRect(mask)
+        x0, y0 = max(0, x - 8), max(0, y - 8)
+        crop = mask[y0:y + h + 8, x0:x + w + 8]
+        d = detect(np.repeat(crop[..., None] * np.uint8(255), 3, axis=2), self.task.endpoints)
+        shift = np.array([x0, y0])
+        d.contour, d.polygon, d.endpoints = d.contour + shift, d.polygon + shift, d.endpoints + shift
+        return d
 
-    def outline(self, near: np.ndarray, contour: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    def lift(self, seg: Segmentation, uv: np.ndarray, height_at: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """(base-frame points, depth support) of pixels ``uv`` on the segmented cloth."""
+        return lift(seg, self.camera, np.asarray(uv, np.float64), self.segment_config.window, height_at)
+
+    def outline(self, seg: Segmentation, contour: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         """(outline xy on the table, f_t, centre (x, y, z)) of a contour."""
-        pts = self.lift(near, contour.astype(np.float64))
+        pts, _ = lift(seg, self.camera, contour.astype(np.float64), 5)  # (a smaller window: many points)
         xy = pts[:, :2]
         area = abs(cv2.contourArea(xy.astype(np.float32)))
         hull = cv2.convexHull(xy.astype(np.float32))
@@ -110,18 +135,35 @@ class StateBuilder:
 
     def measure(self, rgb: np.ndarray, depth: np.ndarray, pixels: np.ndarray | None = None) -> Perceived:
         """s_t of a frame. ``pixels`` (k, 2): endpoints already known in order (from tracking); without
-        them they are detected and numbered by the rule of the module docstring."""
-        detection = detect(rgb, self.task.endpoints)
-        near = self.camera.surface_depth(depth)
-        xy, f_t, centre = self.outline(near, detection.contour)
-        if pixels is None:
-            pts = self.lift(near, detection.endpoints)
+        them they are detected and numbered by the rule of the module docstring. Raises `NoCloth`
+        when there is no table or cloth to measure; a state that can be measured but not trusted
+        comes back with its ``reasons``."""
+        fresh = pixels is None
+        seg = self.segmenter(rgb, depth)
+        detection = self.detect(seg.mask)
+        xy, f_t, centre = self.outline(seg, detection.contour)
+        vertices = detection.endpoints
+        if self.task.name != "flatten":  # a fold's corners meet straight sides: sub-pixel corners
+            detection.endpoints = refine_corners(detection.contour, detection.polygon, vertices)
+        if fresh:
+            pts, support = self.lift(seg, detection.endpoints, height_at=vertices)
             start = FIRST_DIRECTION_DEG["flatten" if self.task.name == "flatten" else "fold"]
             order = order_by_direction(pts[:, :2], centre[:2], start)
-            pixels, ends = detection.endpoints[order], pts[order]
+            pixels, ends, support = detection.endpoints[order], pts[order], support[order]
         else:
             pixels = self.snap(pixels, detection.contour) if self.snap_px > 0 else np.asarray(pixels, np.float64)
-            ends = self.lift(near, pixels)
+            ends, support = self.lift(seg, pixels)
+        reasons = list(seg.reasons)
+        k = self.task.endpoints
+        if fresh and self.task.name != "flatten" and detection.corners != k:
+            reasons.append(f"corners: the outline has {detection.corners} corners, a fold's state numbers {k}: "
+                           "a cloth seen afresh is numbered only when its outline is a quadrilateral (a folded "
+                           "one's corners are tracked through the fold)")
+        need = self.segment_config.min_depth_share
+        for i in np.flatnonzero(support < need):
+            reasons.append(f"depth: p{i + 1} has a return at {100 * support[i]:.0f} % of the cloth's pixels around "
+                           f"it (at least {100 * need:.0f} %): a hole in the depth image under it")
         parts = [ends.ravel()] + ([centre] if self.task.name == "flatten" else []) + [[f_t]]
         state = np.concatenate(parts).astype(np.float32)
-        return Perceived(state, ends, pixels, float(f_t), centre, xy, detection)
+        return Perceived(state, ends, pixels, float(f_t), centre, xy, detection, reasons=reasons,
+                         quality=float(support.min()), segmentation=seg)

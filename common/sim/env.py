@@ -92,7 +92,8 @@ class ClothEnv(gym.Env):
     def perceive(self, action: tuple[int, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
         """(s_t, f_t) as the camera pipeline sees the current cloth (`common.perception`). Folds keep
         their corners' identities by tracking from the previous frame, the grasped one (``action`` =
-        (p_g, p_p)) taking the placement point; at reset, and for flattening, endpoints are detected."""
+        (p_g, p_p)) taking the placement point; at reset, and for flattening, endpoints are detected.
+        Raises `NoCloth`, or `common.perception.gates.Refused` for a state that fails a gate."""
         assert self._perception is not None
         rgb, depth = self._camera.render(self.world.nodes(), self.world.faces)
         if action is None or self.task == "flatten":
@@ -102,6 +103,11 @@ class ClothEnv(gym.Env):
             self._tracker.update(rgb)
             self._tracker.placed(p_g, self._perception.camera.project(np.asarray(p_p)[None])[0])
             seen = self._perception.measure(rgb, depth, pixels=self._tracker.pixels)
+        from common.perception import gates
+
+        reasons = gates.check(seen, self.task)
+        if reasons:  # as on the real cell: a state that fails a gate is not acted on
+            raise gates.Refused(reasons)
         self._tracker.start(rgb, seen.pixels)
         return seen.state, seen.f_t
 
@@ -212,11 +218,12 @@ class ClothEnv(gym.Env):
         self._state, f_t = self.measure()
         if self._perception is not None:  # rewards from what the camera sees, as on the real cell
             from common.perception.endpoints import NoCloth
+            from common.perception.gates import Refused
 
             info["state_mesh"] = self._state
             try:
                 self._state, f_t = self.perceive((p_g, p_p))
-            except NoCloth as e:
+            except (NoCloth, Refused) as e:
                 self._state = previous
                 info.update(error=f"perception: {e}", e_t=e_prev, f_t=f_prev, advanced=False)
                 return self._state.copy(), 0.0, False, True, info

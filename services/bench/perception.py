@@ -1,8 +1,8 @@
 """`hgcr bench perception`: the camera pipeline's cost per 640×480 frame of the simulated camera.
 
 Frames come from oracle episodes (flat, folded part-way, folded) at several start poses. ``detect_ms``
-is a whole detection from pixels to s_t (edges, contour, Douglas–Peucker, MMDVS, lifting with depth,
-f_t); ``track_ms`` is one pyramidal Lucas–Kanade update of the endpoints between consecutive frames;
+is a whole detection from pixels to s_t (the table plane and the cloth's mask, then edges, contour,
+Douglas–Peucker, MMDVS, sub-pixel corners, lifting onto the plane, f_t); ``track_ms`` is one pyramidal Lucas–Kanade update of the endpoints between consecutive frames;
 ``fps`` is the rate of the per-frame loop a camera stream runs after the first detection (track, then
 s_t from the tracked points). One thread, the process pinned to whatever core it runs on.
 """
@@ -74,4 +74,4 @@ def bench(task: str = "diagonal-fold", episodes: int = 4, repeats: int = 20) -> 
             "detect_ms": ms(detect_s), "detect_ms_p90": round(1000 * float(np.percentile(detect_s, 90)), 3),
             "track_ms": ms(track_s), "track_ms_p90": round(1000 * float(np.percentile(track_s, 90)), 3),
             "fps": round(1.0 / statistics.median(loop_s), 1),
-            "targets": "detect_ms ≤ 15, track_ms ≤ 5, fps ≥ 30 (one core)"}
+            "targets": "detect_ms ≤ 30, track_ms ≤ 5, fps ≥ 30 (one core)"}

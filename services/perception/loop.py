@@ -208,9 +208,15 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
                 counts["frames_published"] += 1
             try:
                 got = perceiver.frame(frame.rgb, frame.depth, model, frame.t_ns or time.time_ns())
-            except NoCloth as e:
+            except NoCloth as e:  # said on the bus, as a refused state: the robot holds and says why
                 counts["no_cloth"] += 1
-                log.debug("frame %d: %s", frame.seq, e)
+                log.warning("frame %d: no cloth: %s", frame.seq, e)
+                spec = task_spec(s.task)
+                out.put(PerceptionState(cam=s.camera, task=s.task, frame_seq=frame.seq,
+                                        state=np.zeros(spec.state_dim, np.float32),
+                                        endpoints=np.zeros((spec.endpoints, 3), np.float32), f_t=0.0,
+                                        placed=perceiver.last_placed, reasons=[f"no cloth: {e}"], quality=0.0))
+                metrics.maybe(counts)
                 continue
             if got is None:
                 counts["during_moves"] += 1
@@ -218,7 +224,8 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
             seen, fresh, reasons = got
             msg = PerceptionState(cam=s.camera, task=s.task, frame_seq=frame.seq, state=seen.state,
                                   endpoints=seen.endpoints.astype(np.float32), f_t=float(seen.f_t),
-                                  placed=perceiver.last_placed, reasons=reasons)
+                                  placed=perceiver.last_placed, reasons=reasons,
+                                  quality=0.0 if reasons else float(np.clip(seen.quality, 0.0, 1.0)))
             payload = out.put(msg)
             counts["states"] += 1
             if reasons:
