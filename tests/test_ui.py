@@ -148,3 +148,35 @@ def test_the_flattening_page_draws_eight_points_the_centre_and_a_flat_square(tmp
     side_px = np.linalg.norm(goal[1] - goal[0])
     assert goal.shape == (4, 2) and abs(np.linalg.norm(goal[2] - goal[1]) - side_px) < 1.0
     assert abs(goal.mean(axis=0) - v["centre"]).max() < 2.0 and v["t_max"] == 10 and v["f_t"] < 0.9
+
+
+def test_the_demo_page_shows_perceptions_reason_instead_of_an_action(tmp_path):
+    """A cell whose perception refuses the start state (as `RobotEnv.reset` raises `StateRefused` with
+    perception's reasons): the page's view carries the reason and no endpoints, a click is refused
+    naming it, and "discard" asks again; once perception trusts the state, the episode goes on."""
+    from common.robot.bus_env import StateRefused
+    from services.demo_ui.scenes import SimScene
+    from services.demo_ui.session import ClickError, DemoSession
+
+    scene = SimScene("diagonal-fold", "simple")
+    real_reset, refusals = scene.env.reset, ["occluded: something 0.21 m above the table covers the cloth's outline"]
+
+    def reset(**kwargs):  # the first start is refused, as perception refuses a hand over a corner
+        out = real_reset(**kwargs)
+        if refusals:
+            raise StateRefused(f"perception does not trust the start state: {refusals.pop()}")
+        return out
+
+    scene.env.reset = reset
+    session = DemoSession("diagonal-fold", "simple", tmp_path / "human.mcap", seed=0, scene=scene)
+    try:
+        view = session.view()
+        assert view["refused"] and "occluded: something 0.21 m" in view["refused"], view["refused"]
+        assert view["endpoints"] == [] and view["goal"] == [] and view["e_t"] is None
+        with pytest.raises(ClickError, match="occluded"):
+            session.act([100, 100], [200, 200])
+        session.discard()  # asks again: perception now trusts the state
+        view = session.view()
+        assert view["refused"] is None and len(view["endpoints"]) == 4 and view["e_t"] > 0.5
+    finally:
+        session.close()

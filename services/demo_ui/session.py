@@ -3,7 +3,10 @@
 The page sends pixels; everything that decides an action happens here. A grasp pixel is lifted to the
 cloth's surface with the rendered depth (the table where there is no cloth), a placement pixel meets
 the table plane; `action_from_points` then finds p_g (the nearest endpoint) and δ as the paper does.
-Bad clicks raise `ClickError` and change nothing.
+Bad clicks raise `ClickError` and change nothing. On the robot, a state perception refuses
+(`common.robot.bus_env.RobotEnvError`: its reasons) is shown instead of an action: a refused start
+waits for "discard" to try again, a refused state after an action ends what can be clicked of that
+episode (the cloth moved to where nothing trusted says).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 
 from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
 from common.mcaplog.dataset import append_episode, read_transitions
+from common.robot.bus_env import RobotEnvError, StateRefused
 from common.tasks import CLOTH_SIDE_M, task_spec, workspace_box
 from common.tasks.workspace import ClickError, action_from_points
 
@@ -87,14 +91,24 @@ class DemoSession:
     # --- episode ----------------------------------------------------------------------------------
 
     def reset(self) -> None:
-        self.state, info = self.env.reset(seed=self.seed)
-        self.start_state = self.state.copy()
-        self.info = info
         self.transitions: list[Transition] = []
         self.ret = 0.0
         self.done = False
         self.last_action: dict[str, Any] | None = None
         self.episode_id = f"{self.worker}-s{self.seed}-{self.episode_index}"
+        self.refused: str | None = None
+        """Why there is no state to click on (perception refused it), or None."""
+        try:
+            self.state, info = self.env.reset(seed=self.seed)
+        except RobotEnvError as e:
+            self.state = self.start_state = None
+            self.info = {"e_t": None, "f_t": None}
+            self.refused = f"{self.scene.where}: no trusted start state: {e}"
+            self.message = f"{self.refused} — press discard to try again"
+            log.warning(self.refused)
+        else:
+            self.start_state = self.state.copy()
+            self.info = info
         self._render()
 
     def _render(self) -> None:
@@ -130,6 +144,8 @@ class DemoSession:
     def act(self, grasp_uv: Any, place_uv: Any) -> dict[str, Any]:
         """Carry out the grasp and placement clicked; ClickError (nothing changes) for a bad click."""
         with self.lock:
+            if self.refused is not None:
+                raise ClickError(f"{self.refused}; discard the episode to try again")
             if self.done:
                 raise ClickError("the episode has ended: keep or discard it first")
             g_uv, p_uv = self._check_pixel("grasp", grasp_uv), self._check_pixel("placement", place_uv)
@@ -138,6 +154,14 @@ class DemoSession:
             action = action_from_points(self.env.endpoints(self.state), grasp, place, self.workspace)
             try:
                 next_state, r, done, truncated, info = self.env.step(action)
+            except RobotEnvError as e:  # the robot refused, or perception does not trust what it sees now
+                self.message = f"{self.scene.where}: {e}"
+                if isinstance(e, StateRefused):  # the cloth moved; nothing trusted says where to
+                    self.refused = f"{self.scene.where}: no trusted state after the action: {e}"
+                    self.message = f"{self.refused} — discard the episode"
+                log.warning(self.message)
+                self._render()
+                return {"ok": False, "message": self.message}
             except RuntimeError as e:  # the robot's gateway or perception did not answer
                 self.message = f"{self.scene.where}: {e}"
                 log.warning(self.message)
@@ -210,8 +234,9 @@ class DemoSession:
         """Everything the page shows, as JSON: the image, overlays in pixels, the numbers."""
         with self.lock:
             ok, png = cv2.imencode(".png", cv2.cvtColor(self.rgb, cv2.COLOR_RGB2BGR))
-            ends = self.env.endpoints(self.state)
             px = lambda p: np.round(self.model.project(np.asarray(p, float).reshape(-1, 3)), 1).tolist()  # noqa: E731
+            trusted = self.state is not None and self.start_state is not None
+            ends = self.env.endpoints(self.state) if trusted else np.zeros((0, 3))
             lo, hi = self.workspace
             box = [[lo[0], lo[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0], [lo[0], hi[1], 0]]
             final = self.transitions[-1].reward if self.done and self.transitions else None
@@ -219,10 +244,13 @@ class DemoSession:
                 "op": "view", "task": self.task, "mode": self.mode, "episode": self.episode_id,
                 "image": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode(),
                 "width": self.model.width, "height": self.model.height, "where": self.scene.where,
-                "endpoints": px(ends), "centre": px(self.state[24:27])[0] if self.task == "flatten" else None,
-                "goal": px(self.goal_shape()), "workspace": px(box),
+                "endpoints": px(ends) if trusted else [],
+                "centre": px(self.state[24:27])[0] if trusted and self.task == "flatten" else None,
+                "goal": px(self.goal_shape()) if trusted else [], "workspace": px(box),
                 "step": len(self.transitions), "t_max": self.env.t_max,
-                "e_t": float(self.info["e_t"]), "f_t": float(self.info["f_t"]),
+                "e_t": None if self.info.get("e_t") is None else float(self.info["e_t"]),
+                "f_t": None if self.info.get("f_t") is None else float(self.info["f_t"]),
+                "refused": self.refused,
                 "reward_so_far": round(self.ret, 3), "done": self.done, "final_reward": final,
                 "last_action": self.last_action, "message": self.message,
                 "dataset": str(self.dataset), "stats": self.stats.as_dict(self.task)}

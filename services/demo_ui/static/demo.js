@@ -42,8 +42,11 @@ function showView(v) {
   $("s-steps").textContent = fmt(s.mean_steps, 2);
   $("p-mean").textContent = fmt(s.paper.mean_reward, 1); $("p-std").textContent = fmt(s.paper.std, 1);
   $("p-steps").textContent = fmt(s.paper.mean_steps, 2);
-  $("hint").innerHTML = v.done ? "The episode is over: <b>keep</b> it for the dataset or <b>discard</b> it."
+  $("hint").innerHTML = v.refused ? "Perception does not trust what the camera sees, so nothing can be clicked: "
+      + "<b>discard</b> the episode to try again once the cell is clear."
+    : v.done ? "The episode is over: <b>keep</b> it for the dataset or <b>discard</b> it."
     : 'Click a <b class="g">grasp point</b> near an endpoint, then a <b class="p">placement point</b>.';
+  if (v.refused) showError(v.refused); else clearError();
   const next = new Image();
   next.onload = () => { img = next; draw(); canvas.dataset.ready = v.episode + ":" + v.step; };
   next.src = v.image;
@@ -81,7 +84,7 @@ function draw() {
 }
 
 canvas.addEventListener("click", (ev) => {
-  if (!view || busy || !ws || ws.readyState !== WebSocket.OPEN) return;
+  if (!view || view.refused || busy || !ws || ws.readyState !== WebSocket.OPEN) return;
   const r = canvas.getBoundingClientRect();
   const u = (ev.clientX - r.left) * canvas.width / r.width - M;
   const v = (ev.clientY - r.top) * canvas.height / r.height - M;
