@@ -272,7 +272,8 @@ class Segmenter:
         # 3–4. colour at half resolution: what differs from the table's colours, or stands above it
         small = cv2.resize(rgb, (cam.width // 2, cam.height // 2), interpolation=cv2.INTER_AREA)
         lab = _lab(small)
-        differs_s = colour_distance(lab, table_colours(lab, on_table[::2, ::2], cfg)) > cfg.colour_sigmas
+        dist_s = colour_distance(lab, table_colours(lab, on_table[::2, ::2], cfg))
+        differs_s = dist_s > cfg.colour_sigmas
         cloth_s = ((differs_s | raised[::2, ::2]) & ~occluder[::2, ::2]).astype(np.uint8)
         cloth_s = cv2.morphologyEx(cloth_s, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))  # speckle
         cloth_s = cv2.morphologyEx(cloth_s, cv2.MORPH_CLOSE, np.ones((4, 4), np.uint8))  # thin gaps: a stripe, a seam
@@ -295,7 +296,8 @@ class Segmenter:
         up = lambda a: cv2.resize(a.astype(np.uint8), (cam.width, cam.height),  # noqa: E731
                                   interpolation=cv2.INTER_NEAREST)[box]
         crop = up(region) & (~occluder[box]).astype(np.uint8)
-        crop = _edge_by_nearer_colour(rgb[box], crop, on_table[box], raised[box], occluder[box],
+        table_like = on_table[box] & up(dist_s < cfg.colour_sigmas / 2).astype(bool)
+        crop = _edge_by_nearer_colour(rgb[box], crop, table_like, raised[box], occluder[box],
                                       up(evidence_s).astype(bool), cfg)
         mask = np.zeros(depth.shape, np.uint8)
         mask[box] = crop
@@ -353,7 +355,9 @@ def _edge_by_nearer_colour(rgb: np.ndarray, mask: np.ndarray, on_table: np.ndarr
     stretch of cloth whose colour is only somewhat unlike the table (a white stripe along the edge of a
     striped cloth on wood); nearer-of-two puts the edge where the mix is half and half and grows the
     mask over such a stretch. The cloth's colours come only from pixels that are cloth by colour or
-    height (``evidence``), not from the table seen through a hole the mask's filling closed."""
+    height (``evidence``), not from the table seen through a hole the mask's filling closed; the
+    table's only from pixels on the table plane well within its colours (``on_table``), not from a
+    stretch of cloth the first mask missed."""
     img = rgb.astype(np.float32)
     k = 2 * band + 1
     for _ in range(rounds):  # the colours either side from each round's mask: the table's change along it
