@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -628,3 +629,55 @@ def test_actor_without_a_learner_says_so_and_exits(child_env):
                          env=child_env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 1
     assert "no weights on hgcr/nolearner/weights after 2 s" in out.stderr and "learner" in out.stderr
+
+
+def _pid_of(worker: str, run: str) -> int | None:
+    """The pid of the service process running as HGCR_WORKER=``worker`` in ``run`` (from /proc)."""
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            env = (proc / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if f"HGCR_WORKER={worker}".encode() in env and f"HGCR_RUN={run}".encode() in env:
+            return int(proc.name)
+    return None
+
+
+def test_up_restarts_a_killed_actor_and_a_killed_learner_which_resumes(tmp_path):
+    """compose's `restart: on-failure`, honoured by `hgcr up`: an actor and then the learner killed
+    with SIGKILL mid-run come back; the learner resumes from its checkpoint (its updates go on from
+    where the checkpoint had them) and the run ends as a run does, every process exiting 0."""
+    run = "supervised"
+    cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "1", "--demo-workers", "1", "--demos", "oracle",
+           "--demo-episodes", "5", "--duration", "55", "--depth", "2", "--width", "16",
+           "--listen", free_tcp_endpoint(), "--run", run, "--out", str(tmp_path), "--heldout-episodes", "0",
+           "--env", "learner:HGCR_CHECKPOINT_EVERY=2", "--scale", "evaluator=0", "--json"]
+    stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"
+    with open(stdout, "w") as o, open(stderr, "w") as e:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)
+    try:
+        ckpt = tmp_path / "checkpoints" / "learner.pt"
+        until(lambda: ckpt.is_file() and _pid_of("actor-0", run), timeout=120, what="the learner's first checkpoint")
+        first_actor = _pid_of("actor-0", run)
+        os.kill(first_actor, signal.SIGKILL)
+        until(lambda: (_pid_of("actor-0", run) or first_actor) != first_actor, timeout=30, what="the actor back")
+        first_learner, written = _pid_of("learner-0", run), ckpt.stat().st_mtime
+        until(lambda: ckpt.stat().st_mtime > written, timeout=30, what="a later checkpoint")  # one every 2 s
+        os.kill(first_learner, signal.SIGKILL)
+        until(lambda: (_pid_of("learner-0", run) or first_learner) != first_learner, timeout=30,
+              what="the learner back")
+        proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=120)
+    out, err = stdout.read_text(), stderr.read_text()
+    assert proc.returncode == 0, err[-3000:]
+    result = last_json(out)
+    assert result["restarts"] == {"actor-0": 1, "learner-0": 1}, result["restarts"]
+    assert set(result["exit_codes"].values()) == {0}, result["exit_codes"]
+    learner_log = (tmp_path / "process-logs" / "learner-0.log").read_text()
+    assert "resumed from" in learner_log and "caught up" in learner_log
+    assert result["updates"] > 0 and result["weights_version"] > 0 and result["missing"] == 0

@@ -44,6 +44,11 @@ class Proc:
     popen: Any = None
     log_path: Path | None = None
     result: dict[str, Any] = field(default_factory=dict)
+    restart: str = "no"
+    """compose's restart policy of its service: ``no``, ``on-failure``, ``always`` or ``unless-stopped``."""
+    restarts: int = 0
+    earlier: list[dict[str, Any]] = field(default_factory=list)
+    """The results of the incarnations before a restart (a SIGKILLed one leaves none)."""
 
 
 _VARIABLE = re.compile(r"\$(?:(?P<escaped>\$)|(?P<bare>[A-Za-z_][A-Za-z0-9_]*)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)"
@@ -161,5 +166,6 @@ def plan(compose: dict[str, Any], *, endpoint: str, out: Path, run: str, scale: 
             e |= {"ZENOH_CONNECT": endpoint, "HGCR_RUN": run, "HGCR_WORKER": f"{name}-{i}",
                   "PYTHONUNBUFFERED": "1"}
             procs.append(Proc(f"{name}-{i}", name, [python, "-m", "services.cli", *map(str, command), "--json"],
-                              base | e, [d for d in _depends(svc) if d in services]))
+                              base | e, [d for d in _depends(svc) if d in services],
+                              restart=str(svc.get("restart", "no"))))
     return procs

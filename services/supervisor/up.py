@@ -149,7 +149,9 @@ def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Tabl
     for p in procs:
         rc = p.popen.poll() if p.popen else None
         key, v = by_worker.pop(p.name, (None, {}))
-        rows.append((p.name, "running" if rc is None else f"exited {rc}", key.split("/")[0] if key else "", v))
+        state = "running" if rc is None else f"exited {rc}"
+        rows.append((p.name, state + (f" (restarted {p.restarts})" if p.restarts else ""),
+                     key.split("/")[0] if key else "", v))
     for worker, (key, v) in sorted(by_worker.items()):
         rows.append((worker, "attached", key.split("/")[0], v))
     for name, state, service, v in rows:
@@ -212,6 +214,24 @@ def _stop(procs: list[Proc], timeout: float = 60.0) -> None:
         p.result = last_json(out) or p.result
 
 
+MAX_RESTARTS = 5
+"""Restarts of one process in a run before `up` gives up on it (compose restarts without end)."""
+
+
+def _wants_restart(p: Proc, rc: int) -> bool:
+    """Whether compose's restart policy brings ``p`` back after it exited with ``rc``."""
+    return p.restarts < MAX_RESTARTS and (p.restart in ("always", "unless-stopped")
+                                          or (p.restart == "on-failure" and rc != 0))
+
+
+def _collect(p: Proc) -> None:
+    """Keep what an exited incarnation said (its JSON line, if it lived to print one)."""
+    out = p.popen.stdout.read() if p.popen and p.popen.stdout else ""
+    found = last_json(out)
+    if found:
+        p.earlier.append(found)
+
+
 def _alive(p: Proc, alive: set[str]) -> bool:
     """Whether ``p`` declared its liveliness token (``<kind>/<worker>``; a token means "subscribed")."""
     return any(w.rsplit("/", 1)[-1] == p.name for w in alive)
@@ -256,7 +276,8 @@ def up(c: UpConfig) -> dict[str, Any]:
     logs.mkdir(exist_ok=True)
     services = list(dict.fromkeys(p.service for p in procs))  # in start order
     needed = {d for p in procs for d in p.depends_on}
-    """Services others depend on (learner, recorder): the run stops if one of them exits."""
+    """Services others depend on (learner, recorder): the run stops if one of them exits and its restart
+    policy does not bring it back."""
     if c.cell is not None:  # the cell's own configuration: TLS, its users, its access control
         router = EmbeddedRouter(config_file=Path(c.cell) / "router.json5", connect=links).start()
         ops = cell_env(c.cell, "operator")
@@ -275,6 +296,8 @@ def up(c: UpConfig) -> dict[str, Any]:
     start = time.monotonic()
     watcher = PresenceWatcher(session, c.run)
     history: list[tuple[float, dict[str, float]]] = []
+    due: dict[str, float] = {}
+    """Processes waiting to be restarted, and when."""
     try:
         for service in services:
             group = [p for p in procs if p.service == service]
@@ -302,9 +325,25 @@ def up(c: UpConfig) -> dict[str, Any]:
                     break
                 if c.until and all(p.popen.poll() is not None for p in procs if p.service in c.until):
                     break
-                if any(p.popen.poll() is not None for p in procs if p.service in needed):
-                    console.log("[red]a service the others depend on exited; stopping the run[/red] "
-                                "(see process-logs/)")
+                # compose's restart policy, honoured here: a worker or the learner that died comes back
+                # (the learner from its checkpoint, catching up from the recorder's log)
+                now = time.monotonic()
+                for p in procs:
+                    rc = p.popen.poll()
+                    if rc is None or p.name in due or (c.until and p.service in c.until) or not _wants_restart(p, rc):
+                        continue
+                    due[p.name] = now + min(30.0, 2.0 ** p.restarts)
+                    console.log(f"[yellow]{p.name} exited {rc}; restarting it in {due[p.name] - now:.0f} s "
+                                f"(restart {p.restarts + 1} of at most {MAX_RESTARTS}; see process-logs/{p.name}.log)")
+                for p in procs:
+                    if p.name in due and now >= due[p.name]:
+                        del due[p.name]
+                        _collect(p)
+                        p.restarts += 1
+                        _start(p, logs)
+                if any(p.popen.poll() is not None and p.name not in due for p in procs if p.service in needed):
+                    console.log("[red]a service the others depend on exited and will not be restarted; stopping "
+                                "the run[/red] (see process-logs/)")
                     break
                 stop.wait(0.5)
         # stop in reverse start order: workers first (they flush what they sent), then the learner, then
@@ -350,12 +389,19 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
               heldout: dict[str, Any] | None = None) -> dict[str, Any]:
     sent: dict[str, int] = {}
     for p in procs:
-        if p.result.get("source") in keys.SOURCES:
-            sent[keys.transitions(c.run, p.result["source"], p.name)] = int(p.result.get("transitions", 0))
+        for r in p.earlier + [p.result]:  # every incarnation that lived to say what it sent
+            if r.get("source") in keys.SOURCES:
+                k = keys.transitions(c.run, r["source"], p.name)
+                sent[k] = sent.get(k, 0) + int(r.get("transitions", 0))
     has_learner = any(p.service == "learner" for p in procs)  # not on a worker host (compose.worker.yaml)
     learner = next((p.result for p in procs if p.service == "learner"), {})
-    recorder = next((p.result for p in procs if p.service == "recorder"), {})
-    recorded = {k: v for k, v in recorder.get("per_key", {}).items() if "/transitions/" in k}
+    rec = next((p for p in procs if p.service == "recorder"), None)
+    recorded: dict[str, int] = {}
+    for r in (rec.earlier + [rec.result]) if rec else []:  # a restarted recorder counts afresh
+        for k, v in r.get("per_key", {}).items():
+            if "/transitions/" in k:
+                recorded[k] = recorded.get(k, 0) + int(v)
+    logs_written = list(dict.fromkeys(f for r in ((rec.earlier + [rec.result]) if rec else []) for f in r.get("files", [])))
     result = {
         "heldout": heldout or {},
         "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
@@ -363,9 +409,10 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "updates": int(learner.get("updates", 0)), "weights_version": int(learner.get("weights_version", 0)),
         "test_rewards": learner.get("test_rewards", []), "test_final_rewards": learner.get("test_final_rewards", []),
         "missing": learner.get("missing"),
-        "decode_errors": learner.get("decode_errors"), "logs": recorder.get("files", []),
+        "decode_errors": learner.get("decode_errors"), "logs": logs_written,
         "checkpoint": str(c.out / "checkpoints" / "learner.pt") if has_learner else None,
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
+        "restarts": {p.name: p.restarts for p in procs if p.restarts},
         "process_logs": str(c.out / "process-logs"),
         "results": {p.name: p.result for p in procs if p.service in c.until},
         "evaluations": [e for p in procs if p.service == "evaluator" for e in p.result.get("evaluations", [])],
