@@ -28,6 +28,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=30)
     args = ap.parse_args()
+    stamp = provenance()  # the code that runs is the code at the start
     cases: dict[str, dict] = {}
     errors_all: list[float] = []
     t0 = time.perf_counter()
@@ -57,7 +58,7 @@ def main() -> None:
     print(json.dumps({
         "command": f"python experiments/perception_scenes.py --seeds {args.seeds} > "
                    "docs/results/perception-gates/scenes.json",
-        **provenance(),
+        **stamp,
         "seconds": round(time.perf_counter() - t0, 1),
         "what": "per case, frames measured (error of each endpoint against the truth: the nearest true corner "
                 "in 3-D for the folds, the true outline for flattening's points) or refused (the gates that "
