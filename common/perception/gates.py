@@ -75,7 +75,9 @@ def check(seen: Perceived, task: str, limits: GateLimits | None = None, side: fl
         if span > lim.extent * math.sqrt(2) * side:
             out.append(f"extent: the outline spans {span:.2f} m, more than the cloth's diagonal "
                        f"({math.sqrt(2) * side:.2f} m)")
-    z = np.asarray(seen.endpoints, np.float64)[:, 2] - table_z
+    ends = np.asarray(seen.endpoints, np.float64)
+    plane = seen.segmentation.plane if seen.segmentation is not None else None
+    z = plane.height(ends) if plane is not None else ends[:, 2] - table_z  # above the table seen in depth
     for i, h in enumerate(z):
         if h > lim.height_max[kind]:
             out.append(f"height: p{i + 1} is {h:.3f} m above the table, higher than the cloth's layers reach "

@@ -54,6 +54,17 @@ class Perceived:
     segmentation: Segmentation | None = None
 
 
+MAX_CORNER_SKEW_DEG = 25.0
+"""A fold's four corners seen afresh, on the table: each interior angle within 90° ± this."""
+
+
+def corner_angles(xy: np.ndarray) -> np.ndarray:
+    """Interior angles (degrees) of the polygon ``xy`` (k, 2) at each vertex, in order."""
+    prev, nxt = np.roll(xy, 1, axis=0) - xy, np.roll(xy, -1, axis=0) - xy
+    cos = (prev * nxt).sum(axis=1) / np.maximum(np.linalg.norm(prev, axis=1) * np.linalg.norm(nxt, axis=1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def order_by_direction(points_xy: np.ndarray, centre_xy: np.ndarray, start_deg: float) -> np.ndarray:
     """Indices of ``points_xy`` by direction from ``centre_xy``, counter-clockwise from ``start_deg``."""
     d = points_xy - centre_xy
@@ -159,6 +170,11 @@ class StateBuilder:
             reasons.append(f"corners: the outline has {detection.corners} corners, a fold's state numbers {k}: "
                            "a cloth seen afresh is numbered only when its outline is a quadrilateral (a folded "
                            "one's corners are tracked through the fold)")
+        elif fresh and self.task.name != "flatten":  # numbered by going round: it must be the cloth's rectangle
+            for i, angle in enumerate(corner_angles(ends[:, :2])):
+                if abs(angle - 90.0) > MAX_CORNER_SKEW_DEG:
+                    reasons.append(f"corners: the outline's angle at p{i + 1} is {angle:.0f}°, a flat or folded "
+                                   f"cloth's corners are 90 ± {MAX_CORNER_SKEW_DEG:g}°: not the cloth's outline")
         need = self.segment_config.min_depth_share
         for i in np.flatnonzero(support < need):
             reasons.append(f"depth: p{i + 1} has a return at {100 * support[i]:.0f} % of the cloth's pixels around "
