@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -384,6 +385,19 @@ def heldout(c: UpConfig, procs: list[Proc]) -> dict[str, Any]:
     return found
 
 
+def _test_summary(rewards: list[float], finals: list[float]) -> dict[str, Any]:
+    """What the actors' test episodes say, in a few numbers: each test's return (the paper's R_j, the
+    sum of its rewards) and its final reward (the last action's: the task's completion), their means
+    overall and over the last ten, and the share of tests whose final reward reaches 80 (the paper's
+    success)."""
+    if not rewards:
+        return {"episodes": 0}
+    r, f = np.asarray(rewards, float), np.asarray(finals or rewards, float)
+    return {"episodes": len(r), "return_mean": round(float(r.mean()), 2), "return_last_10": round(float(r[-10:].mean()), 2),
+            "final_mean": round(float(f.mean()), 2), "final_last_10": round(float(f[-10:].mean()), 2),
+            "final_ge_80": round(float((f >= 80).mean()), 3)}
+
+
 def summarise(c: UpConfig, procs: list[Proc], wall: float,
               history: list[tuple[float, dict[str, float]]] | None = None,
               heldout: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -407,14 +421,16 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
         "received": learner.get("received_per_sender", {}), "recorded": recorded,
         "updates": int(learner.get("updates", 0)), "weights_version": int(learner.get("weights_version", 0)),
-        "test_rewards": learner.get("test_rewards", []), "test_final_rewards": learner.get("test_final_rewards", []),
+        "tests": _test_summary(learner.get("test_rewards", []), learner.get("test_final_rewards", [])),
+        "test_rewards": [round(float(r), 2) for r in learner.get("test_rewards", [])],
+        "test_final_rewards": [round(float(r), 2) for r in learner.get("test_final_rewards", [])],
         "missing": learner.get("missing"),
         "decode_errors": learner.get("decode_errors"), "logs": logs_written,
         "checkpoint": str(c.out / "checkpoints" / "learner.pt") if has_learner else None,
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
         "restarts": {p.name: p.restarts for p in procs if p.restarts},
         "process_logs": str(c.out / "process-logs"),
-        "results": {p.name: p.result for p in procs if p.service in c.until},
+        **({"results": {p.name: p.result for p in procs if p.service in c.until}} if c.until else {}),
         "evaluations": [e for p in procs if p.service == "evaluator" for e in p.result.get("evaluations", [])],
         "first_test_80_s": next((round(t, 1) for t, v in history or [] if v.get("test_reward", -math.inf) >= 80), None),
         "learner_behind": int(learner.get("behind", 0)),
