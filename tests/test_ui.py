@@ -32,6 +32,12 @@ def _click(page, uv):
     page.mouse.click(box["x"] + (MARGIN + uv[0]) * scale, box["y"] + (MARGIN + uv[1]) * scale)
 
 
+def _grasp(page, uv) -> None:
+    """The first click, and the page's answer that an action can start from it."""
+    _click(page, uv)
+    page.wait_for_function("document.getElementById('message').textContent.startsWith('grasping p')", timeout=20_000)
+
+
 def _error(page) -> str:
     page.wait_for_selector("#error:not([hidden])", timeout=20_000)
     text = page.locator("#error").inner_text()
@@ -52,13 +58,19 @@ def test_demo_page_records_a_clicked_diagonal_fold_and_refuses_bad_input(demo_se
         # the shared style sheet is served with the page (no CDN, nothing fetched from outside)
         assert page.evaluate("getComputedStyle(document.querySelector('header')).backgroundColor") == "rgb(43, 58, 74)"
 
-        # bad input: each is shown on the page and nothing is recorded or moved
-        _click(page, (-20, -20)), _click(page, p3)
-        assert "outside the 640 × 480 image" in _error(page)
-        _click(page, (p1[0] - 80, p1[1] - 40)), _click(page, p3)  # on the table, 10 cm from every endpoint
+        assert page.locator("#goal").inner_text().startswith("Goal: fold the cloth along its diagonal: p1 onto p3")
+
+        # bad input: each is shown on the page and nothing is recorded or moved; a bad grasp is refused
+        # at its own click, before a placement is asked for
+        _click(page, (-20, -20))
+        assert "outside the camera image" in _error(page)
+        _click(page, (p1[0] - 80, p1[1] - 40))  # on the table, 10 cm from every endpoint
         assert "from the nearest endpoint" in _error(page)
-        _click(page, p1), _click(page, (8, 8))  # the image's corner is off the table workspace
+        _grasp(page, p1), _click(page, (8, 8))  # the image's corner is off the table workspace
         assert "outside the table workspace" in _error(page)
+        assert "moving" not in page.locator("#message").inner_text()  # no "the arm is moving…" left behind
+        _grasp(page, p1), _click(page, (p1[0] + 2, p1[1]))  # the same point twice would use up a step
+        assert "clicked on the grasp point" in _error(page)
         page.evaluate("ws.send('{not json')")
         assert "malformed message" in _error(page)
         page.evaluate("ws.send(JSON.stringify({op: 'act', grasp: 'p1'}))")
@@ -66,7 +78,7 @@ def test_demo_page_records_a_clicked_diagonal_fold_and_refuses_bad_input(demo_se
         assert page.locator("#step").inner_text() == "0" and not dataset.exists()
 
         # a person's diagonal fold: p1 onto p3, then keep the episode
-        _click(page, p1), _click(page, p3)
+        _grasp(page, p1), _click(page, p3)
         page.wait_for_function("document.getElementById('final').textContent !== '–'", timeout=60_000)
         final = float(page.locator("#final").inner_text())
         assert final >= 80.0, final

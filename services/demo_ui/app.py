@@ -1,8 +1,10 @@
 """The demo page's web app: the page, its assets, and one websocket per open page.
 
-Messages from the page (JSON): ``{"op": "act", "grasp": [u, v], "place": [u, v]}``, ``{"op": "keep"}``,
-``{"op": "discard"}``. Every open page receives ``{"op": "view", ...}`` after each change; a message the
-server cannot use is answered ``{"op": "error", "message": ...}`` and changes nothing.
+Messages from the page (JSON): ``{"op": "check", "grasp": [u, v]}`` (the first click: answered
+``{"op": "checked", "p_g": i}`` or an error, so a bad grasp is refused before the placement is
+clicked), ``{"op": "act", "grasp": [u, v], "place": [u, v]}``, ``{"op": "keep"}``, ``{"op": "discard"}``.
+Every open page receives ``{"op": "view", ...}`` after each change; a message the server cannot use is
+answered ``{"op": "error", "message": ...}`` and changes nothing.
 """
 
 from __future__ import annotations
@@ -63,12 +65,17 @@ def create_app(session: DemoSession) -> FastAPI:
                         if "grasp" not in msg or "place" not in msg:
                             raise ClickError("`act` needs `grasp` and `place` pixels")
                         result = await run_in_threadpool(session.act, msg["grasp"], msg["place"])
+                    elif op == "check":  # the first click: is this grasp one an action can start from?
+                        if "grasp" not in msg:
+                            raise ClickError("`check` needs `grasp` pixels")
+                        await ws.send_json({"op": "checked", **await run_in_threadpool(session.check_grasp, msg["grasp"])})
+                        continue
                     elif op == "keep":
                         result = await run_in_threadpool(session.keep)
                     elif op == "discard":
                         result = await run_in_threadpool(session.discard)
                     else:
-                        raise ClickError(f"unknown op {op!r} (act, keep or discard)")
+                        raise ClickError(f"unknown op {op!r} (check, act, keep or discard)")
                 except json.JSONDecodeError as e:
                     await ws.send_json({"op": "error", "message": f"malformed message: not JSON ({e.msg})"})
                     continue

@@ -29,6 +29,14 @@ from common.tasks.workspace import ClickError, action_from_points
 
 log = logging.getLogger(__name__)
 
+SAME_CLICK_PX = 6.0
+"""A placement clicked this close (pixels) to its grasp moves nothing: refused, not a step used up."""
+
+GOALS = {"diagonal-fold": "fold the cloth along its diagonal: p1 onto p3 (the green triangle)",
+         "axis-fold": "fold the cloth in half: p1 onto p2 and p4 onto p3 (the green half)",
+         "flatten": "spread the cloth flat: cover the green square (coverage f_t ≥ 0.9)"}
+"""The task's goal in words, shown on the page."""
+
 PAPER_HUMAN = {"diagonal-fold": (93.662, 3.105, 1.000), "axis-fold": (87.741, 3.624, 2.868),
                "flatten": (87.688, 5.572, 8.291)}
 """The paper's human-demonstration table: mean reward, std, mean steps per task."""
@@ -133,13 +141,26 @@ class DemoSession:
             raise ClickError(f"the {name} click is not a finite pixel")
         w, h = self.model.width, self.model.height
         if not (0 <= uv[0] <= w - 1 and 0 <= uv[1] <= h - 1):
-            raise ClickError(f"the {name} click ({uv[0]:.0f}, {uv[1]:.0f}) lies outside the {w} × {h} image")
+            raise ClickError(f"the {name} click lies outside the camera image: click on the image")
         table = self.model.plane_point(uv[None])[0]
         lo, hi = self.workspace
         if not np.isfinite(table).all() or (table[:2] < lo[:2]).any() or (table[:2] > hi[:2]).any():
-            raise ClickError(f"the {name} click ({uv[0]:.0f}, {uv[1]:.0f}) lies outside the table workspace "
-                             f"(the dashed box)")
+            raise ClickError(f"the {name} click lies outside the table workspace the robot can reach (the dashed "
+                             "box): click inside it")
         return uv
+
+    def check_grasp(self, grasp_uv: Any) -> dict[str, Any]:
+        """Whether a grasp click can start an action (asked at the first click, so that a bad grasp is
+        refused before a placement is clicked); ClickError saying why not. Changes nothing."""
+        with self.lock:
+            if self.refused is not None:
+                raise ClickError(f"{self.refused}; discard the episode to try again")
+            if self.done:
+                raise ClickError("the episode has ended: keep or discard it first")
+            grasp = self.grasp_point(self._check_pixel("grasp", grasp_uv))
+            ends = self.env.endpoints(self.state)
+            action = action_from_points(ends, grasp, ends[0], self.workspace)  # (the placement is not asked yet)
+            return {"ok": True, "p_g": int(action["p_g"])}
 
     def act(self, grasp_uv: Any, place_uv: Any) -> dict[str, Any]:
         """Carry out the grasp and placement clicked; ClickError (nothing changes) for a bad click."""
@@ -149,6 +170,9 @@ class DemoSession:
             if self.done:
                 raise ClickError("the episode has ended: keep or discard it first")
             g_uv, p_uv = self._check_pixel("grasp", grasp_uv), self._check_pixel("placement", place_uv)
+            if np.linalg.norm(g_uv - p_uv) < SAME_CLICK_PX:
+                raise ClickError("the placement was clicked on the grasp point: click where the grasped point "
+                                 "should go")
             grasp = self.grasp_point(g_uv)
             place = self.model.plane_point(p_uv[None])[0]
             action = action_from_points(self.env.endpoints(self.state), grasp, place, self.workspace)
@@ -241,7 +265,8 @@ class DemoSession:
             box = [[lo[0], lo[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0], [lo[0], hi[1], 0]]
             final = self.transitions[-1].reward if self.done and self.transitions else None
             return {
-                "op": "view", "task": self.task, "mode": self.mode, "episode": self.episode_id,
+                "op": "view", "task": self.task, "goal_text": GOALS[self.task], "mode": self.mode,
+                "episode": self.episode_id,
                 "image": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode(),
                 "width": self.model.width, "height": self.model.height, "where": self.scene.where,
                 "endpoints": px(ends) if trusted else [],

@@ -14,7 +14,10 @@ function connect() {
   ws.onmessage = (ev) => {
     const msg = JSON.parse(ev.data);
     if (msg.op === "view") { busy = false; clicks = []; showView(msg); }
-    else if (msg.op === "error") { busy = false; clicks = []; showError(msg.message); draw(); }
+    else if (msg.op === "checked") { busy = false; $("message").textContent = `grasping p${msg.p_g + 1}: now click `
+                                     + "where it should go"; }
+    else if (msg.op === "error") { busy = false; clicks = []; showError(msg.message);
+                                   if (view) $("message").textContent = view.message || ""; draw(); }
   };
 }
 
@@ -25,6 +28,7 @@ const fmt = (x, d = 3) => (x === null || x === undefined) ? "–" : Number(x).to
 function showView(v) {
   view = v;
   $("task").textContent = `${v.task} · ${v.mode}`;
+  $("goal").textContent = v.goal_text ? `Goal: ${v.goal_text}.` : "";
   $("episode").textContent = v.episode;
   $("step").textContent = v.step; $("tmax").textContent = v.t_max;
   const flatten = v.task === "flatten";
@@ -59,11 +63,18 @@ function poly(points, style, dash, close = true) {
   if (close) ctx.closePath(); ctx.stroke(); ctx.restore();
 }
 
-function marker([u, v], colour, label) {
+// a label sits outside the cloth (away from the centre ``c``), and below a point that lies on another
+// already labelled (a folded corner on its partner), so that two labels never overlap
+function marker([u, v], colour, label, c = null, stacked = false) {
   ctx.save(); ctx.fillStyle = colour; ctx.strokeStyle = "#000";
   ctx.beginPath(); ctx.arc(M + u, M + v, 6, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
-  if (label) { ctx.font = "bold 13px system-ui"; ctx.fillStyle = "#fff"; ctx.strokeStyle = "#000"; ctx.lineWidth = 3;
-               ctx.strokeText(label, M + u + 8, M + v - 8); ctx.fillText(label, M + u + 8, M + v - 8); }
+  if (label) {
+    let dx = 8, dy = -8;
+    if (c) { const n = Math.hypot(u - c[0], v - c[1]) || 1; dx = 14 * (u - c[0]) / n - 8; dy = 14 * (v - c[1]) / n + 4; }
+    if (stacked) dy += 16;
+    ctx.font = "bold 13px system-ui"; ctx.fillStyle = "#fff"; ctx.strokeStyle = "#000"; ctx.lineWidth = 3;
+    ctx.strokeText(label, M + u + dx, M + v + dy); ctx.fillText(label, M + u + dx, M + v + dy);
+  }
   ctx.restore();
 }
 
@@ -73,7 +84,10 @@ function draw() {
   ctx.drawImage(img, M, M, view.width, view.height);
   poly(view.workspace, "#eee", [6, 4]);
   poly(view.goal, "#19c37d", [10, 5]);
-  view.endpoints.forEach((p, i) => marker(p, "#ffd400", `p${i + 1}`));
+  const c = view.endpoints.length ? view.endpoints.reduce(([a, b], [u, v]) => [a + u / view.endpoints.length,
+                                                                                 b + v / view.endpoints.length], [0, 0]) : [0, 0];
+  view.endpoints.forEach((p, i) => marker(p, "#ffd400", `p${i + 1}`, c, view.endpoints.some(
+    (q, j) => j < i && Math.hypot(q[0] - p[0], q[1] - p[1]) < 14)));
   if (view.centre) marker(view.centre, "#ff8c00", "c");
   if (view.last_action && !clicks.length) {
     ctx.save(); ctx.globalAlpha = 0.5; marker(view.last_action.grasp_uv, "#19c37d", "");
@@ -90,6 +104,7 @@ canvas.addEventListener("click", (ev) => {
   const v = (ev.clientY - r.top) * canvas.height / r.height - M;
   clearError();
   clicks.push([u, v]); draw();
+  if (clicks.length === 1) { busy = true; ws.send(JSON.stringify({ op: "check", grasp: clicks[0] })); }
   if (clicks.length === 2) { busy = true; $("message").textContent = "the arm is moving…";
                               ws.send(JSON.stringify({ op: "act", grasp: clicks[0], place: clicks[1] })); }
 });
