@@ -129,6 +129,9 @@ def _watch_live_page(url: str, tmp_path: Path):
         page.wait_for_function("document.querySelectorAll('#senders tbody tr').length >= 3", timeout=30_000)
         page.wait_for_function("document.querySelectorAll('#heldout tbody tr').length >= 1", timeout=60_000)
         assert "end of pre-training" in page.locator("#heldout tbody").inner_text()
+        header = page.locator("#run").inner_text()  # what runs, and how long is left
+        assert "diagonal-fold" in header and "algorithm 1" in header and "s left" in header, header
+        assert "end of pre-training" in page.locator("#verdict").inner_text()  # the answer to "is it learning?"
         second = (_number(page, "#weights"), _number(page, "#received"))
         screenshot(page, tmp_path, "ui-live.png")
         assert not page.js_errors, page.js_errors

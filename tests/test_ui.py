@@ -192,3 +192,20 @@ def test_the_demo_page_shows_perceptions_reason_instead_of_an_action(tmp_path):
         assert view["refused"] is None and len(view["endpoints"]) == 4 and view["e_t"] > 0.5
     finally:
         session.close()
+
+
+def test_the_live_page_says_whether_the_actors_improve_on_the_demonstrations():
+    """The live page's verdict (services/dashboard/view.py): the newest held-out evaluation against the
+    end of pre-training's, beyond twice their standard error or not; and the learner's backlog as advice."""
+    from services.dashboard.view import behind_verdict, learning_verdict
+
+    pre = {"label": "pretrained", "version": 161, "mean": 85.3, "sem": 4.8, "success_rate": 0.8}
+    assert learning_verdict([]).startswith("waiting")
+    assert "newer weights are evaluated" in learning_verdict([pre])
+    better = {"label": "latest", "version": 900, "mean": 97.0, "sem": 1.0, "success_rate": 0.98}
+    assert learning_verdict([pre, better]).startswith("learning: weights v900: 97.0 ± 1.0 (success 98 %), +11.7")
+    same = dict(better, mean=84.2, sem=4.3)
+    assert learning_verdict([pre, same]).startswith("no change beyond noise yet")
+    worse = dict(better, mean=64.6, sem=7.1)
+    assert learning_verdict([pre, better, worse]).startswith("worse than its demonstrations")  # the newest counts
+    assert behind_verdict(0) == "keeping up" and "fewer actors" in behind_verdict(2960) and behind_verdict(None) == "–"

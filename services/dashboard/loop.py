@@ -23,7 +23,7 @@ def run(s: DashboardSettings, stop: threading.Event) -> dict[str, Any]:
     from services.dashboard.view import RunView
 
     session = open_session(BusSettings())
-    view = RunView(session, s.run)
+    view = RunView(session, s.run, task=s.task, algo=s.algo, duration=s.duration)
     bridge = FoxgloveBridge(session, s.run, s.host, s.foxglove_port) if s.foxglove_port >= 0 else None
     server = None
     try:

@@ -15,3 +15,6 @@ class DashboardSettings(Settings):
     foxglove_port: int = Field(8765, ge=-1, le=65535, description="Port of the Foxglove WebSocket bridge "
                                "(0: any free port, -1: no bridge).")
     refresh_s: float = Field(1.0, gt=0, description="How often an open page gets a new snapshot.")
+    task: str = Field("", description="The run's task, shown on the page (`hgcr up` sets it).")
+    algo: str = Field("", description="The learner's algorithm, shown on the page (`hgcr up` sets it).")
+    duration: float = Field(0.0, ge=0, description="The run's planned length (s), for the time left (0: open-ended).")

@@ -9,6 +9,7 @@ taken, so a busy run costs this process little.
 from __future__ import annotations
 
 import base64
+import math
 import threading
 import time
 from collections import defaultdict, deque
@@ -24,9 +25,41 @@ from common.bus.messages import CameraFrame, Episode, Evaluation, MessageError, 
 RATE_WINDOW_S = 5.0
 
 
+def learning_verdict(heldout: list[dict[str, Any]]) -> str:
+    """Whether the run's actors are making the policy better than its demonstrations, in a sentence:
+    the newest held-out evaluation against the end of pre-training's, the same starts, with their
+    standard errors (a difference within twice its standard error is noise)."""
+    pre = next((e for e in heldout if e["label"] == "pretrained"), None)
+    newest = next((e for e in reversed(heldout) if e["label"] != "pretrained"), None)
+    if pre is None:
+        return "waiting for the held-out evaluation of the end of pre-training"
+    base = f"end of pre-training {pre['mean']:.1f} ± {pre['sem']:.1f} (success {100 * pre['success_rate']:.0f} %)"
+    if newest is None:
+        return f"{base}; newer weights are evaluated on the same starts as the run goes on"
+    d = newest["mean"] - pre["mean"]
+    noise = 2 * math.hypot(newest["sem"], pre["sem"])
+    now = f"weights v{newest['version']}: {newest['mean']:.1f} ± {newest['sem']:.1f} (success {100 * newest['success_rate']:.0f} %)"
+    if d > noise:
+        return f"learning: {now}, {d:+.1f} over the {base}"
+    if d < -noise:
+        return f"worse than its demonstrations: {now}, {d:+.1f} against the {base}"
+    return f"no change beyond noise yet: {now} against the {base} (±{noise:.1f})"
+
+
+def behind_verdict(behind: float | None) -> str:
+    """The learner's backlog, as advice."""
+    if behind is None:
+        return "–"
+    if behind <= 0:
+        return "keeping up"
+    return (f"behind by {behind:.0f} transitions' updates: the actors send faster than the learner trains "
+            "(fewer actors, or a smaller network with --depth/--width, lets it keep up)")
+
+
 class RunView:
-    def __init__(self, session: zenoh.Session, run: str) -> None:
-        self.run = run
+    def __init__(self, session: zenoh.Session, run: str, task: str = "", algo: str = "",
+                 duration: float = 0.0) -> None:
+        self.run, self.task, self.algo, self.duration = run, task, algo, duration
         self.started = time.time()
         self.metrics = MetricsWatcher(session, run)
         self.presence = PresenceWatcher(session, run)
@@ -114,7 +147,11 @@ class RunView:
             curve = [{"t": round(t, 1), "reward": r, "worker": w} for t, r, w in self.test_rewards]
             bad = self.bad_messages
             heldout = list(self.evaluations)
-        return {"run": self.run, "t": round(now - self.started, 1), "processes": processes, "senders": senders,
+        elapsed = now - self.started
+        return {"run": self.run, "task": self.task, "algo": self.algo, "t": round(elapsed, 1),
+                "left": round(max(0.0, self.duration - elapsed), 0) if self.duration else None,
+                "verdict": learning_verdict(heldout), "behind_verdict": behind_verdict(learner.get("behind")),
+                "processes": processes, "senders": senders,
                 "learner": {k: learner.get(k) for k in ("received", "updates", "updates_per_s", "behind",
                                                         "policy_lag", "weights_version", "test_reward", "buffer",
                                                         "demos")},

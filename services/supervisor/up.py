@@ -128,6 +128,10 @@ def plan(c: UpConfig) -> list[Proc]:
         env.setdefault(target, {})[name] = value
     if c.ui:  # served on this machine's loopback, not on every interface as inside a container
         env.setdefault("dashboard", {})["HGCR_HOST"] = "127.0.0.1"
+        env["dashboard"]["HGCR_ALGO"] = str(c.algo or env["learner"].get("HGCR_ALGO") or
+                                            compose["services"]["learner"]["environment"].get("HGCR_ALGO", "1"))
+        if c.duration:
+            env["dashboard"]["HGCR_DURATION"] = str(c.duration)
         if c.ui_port is not None:
             env["dashboard"]["HGCR_PORT"] = str(c.ui_port)
     profiles = (("oracle",) if c.demos == "oracle" else ()) + (("ui",) if c.ui else ()) + tuple(c.profiles)

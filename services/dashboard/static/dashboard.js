@@ -12,33 +12,50 @@ function rows(tbody, items, cells) {
   }));
 }
 
-function curve(points) {
+// test rewards over time, scaled to the data (with 0 and 80 marked), their rolling mean over the last
+// ten, and where the end of pre-training's held-out evaluation came (the first tests are of that policy)
+function curve(points, pretrainedAt) {
   const c = $("curve"), ctx = c.getContext("2d"), W = c.width, H = c.height, L = 44, B = 24;
   ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, W, H);
-  const lo = Math.min(-100, ...points.map((p) => p.reward)), hi = Math.max(100, ...points.map((p) => p.reward));
+  const rs = points.map((p) => p.reward);
+  const lo = Math.min(0, ...rs) - 5, hi = Math.max(100, ...rs) + 5;
   const tmax = Math.max(10, ...points.map((p) => p.t));
   const x = (t) => L + (W - L - 10) * t / tmax, y = (r) => H - B - (H - B - 10) * (r - lo) / (hi - lo);
   ctx.strokeStyle = "#ccc"; ctx.fillStyle = "#555"; ctx.font = "11px system-ui";
-  [lo, 0, 80, hi].forEach((r) => { ctx.beginPath(); ctx.moveTo(L, y(r)); ctx.lineTo(W - 10, y(r)); ctx.stroke();
-                                   ctx.fillText(r.toFixed(0), 4, y(r) + 4); });
+  [Math.ceil(lo), 0, 80, Math.floor(hi)].forEach((r) => { ctx.beginPath(); ctx.moveTo(L, y(r)); ctx.lineTo(W - 10, y(r));
+                                                          ctx.stroke(); ctx.fillText(r.toFixed(0), 4, y(r) + 4); });
   ctx.fillText(`time (s), 0 – ${tmax.toFixed(0)}`, L, H - 6);
-  if (!points.length) { ctx.fillText("no test episodes yet", L + 10, 20); return; }
-  ctx.strokeStyle = "#1d4f91"; ctx.lineWidth = 2; ctx.beginPath();
+  if (pretrainedAt !== null && pretrainedAt !== undefined) {
+    ctx.save(); ctx.setLineDash([4, 4]); ctx.strokeStyle = "#19c37d"; ctx.beginPath();
+    ctx.moveTo(x(pretrainedAt), 10); ctx.lineTo(x(pretrainedAt), H - B); ctx.stroke(); ctx.restore();
+    ctx.fillStyle = "#19c37d"; ctx.fillText("end of pre-training evaluated", x(pretrainedAt) + 4, 20);
+  }
+  if (!points.length) { ctx.fillStyle = "#555"; ctx.fillText("no test episodes yet", L + 10, 36); return; }
+  ctx.strokeStyle = "#9db5d6"; ctx.lineWidth = 1; ctx.beginPath();
   points.forEach((p, i) => i ? ctx.lineTo(x(p.t), y(p.reward)) : ctx.moveTo(x(p.t), y(p.reward))); ctx.stroke();
-  ctx.fillStyle = "#1d4f91"; points.forEach((p) => { ctx.beginPath(); ctx.arc(x(p.t), y(p.reward), 3, 0, 7); ctx.fill(); });
+  ctx.fillStyle = "#9db5d6"; points.forEach((p) => { ctx.beginPath(); ctx.arc(x(p.t), y(p.reward), 2.5, 0, 7); ctx.fill(); });
+  ctx.strokeStyle = "#1d4f91"; ctx.lineWidth = 2.5; ctx.beginPath();
+  points.forEach((p, i) => { const w = rs.slice(Math.max(0, i - 9), i + 1), m = w.reduce((a, b) => a + b, 0) / w.length;
+                             i ? ctx.lineTo(x(p.t), y(m)) : ctx.moveTo(x(p.t), y(m)); });
+  ctx.stroke();
 }
 
 function show(s) {
-  $("run").textContent = `run ${s.run} · ${fmt(s.t)} s`;
+  $("run").textContent = [`run ${s.run}`, s.task, s.algo ? `algorithm ${s.algo}` : "",
+                           `${fmt(s.t)} s` + (s.left !== null && s.left !== undefined ? ` · ${fmt(s.left)} s left` : "")]
+                          .filter(Boolean).join(" · ");
+  $("verdict").textContent = s.verdict || "";
   const l = s.learner;
   $("weights").textContent = fmt(l.weights_version); $("updates").textContent = fmt(l.updates);
   $("ups").textContent = fmt(l.updates_per_s, 1); $("received").textContent = fmt(l.received);
-  $("behind").textContent = l.behind === null || l.behind === undefined ? "–" : (l.behind > 0 ? `yes (${fmt(l.behind)})` : "no");
+  $("behind").textContent = l.behind === null || l.behind === undefined ? "–" : (l.behind > 0 ? "behind" : "keeping up");
+  $("behind-why").textContent = l.behind > 0 ? s.behind_verdict : "";
   $("lag").textContent = fmt(l.policy_lag, 1);
   rows($("senders").tBodies[0], s.senders, (x) => [[x.name], [x.service], [fmt(x.transitions)], [fmt(x.per_s, 1)]]);
-  rows($("processes").tBodies[0], s.processes, (p) => [[p.name], [p.service], [p.alive ? "alive" : "gone", p.alive ? "alive" : "gone"]]);
-  curve(s.test_rewards);
+  rows($("processes").tBodies[0], s.processes, (p) => [[p.name], [p.service], [p.alive ? "alive" : "left", p.alive ? "alive" : "left"]]);
   const h = s.heldout || [];
+  const pre = h.find((e) => e.label === "pretrained");
+  curve(s.test_rewards, pre ? pre.t : null);
   rows($("heldout").tBodies[0], h, (e) => [[e.label === "pretrained" ? "end of pre-training" : "newest"],
     [`v${e.version}`], [fmt(e.updates)], [`${fmt(e.mean, 1)} ± ${fmt(e.sem, 1)}`],
     [`${fmt(100 * e.success_rate)} %`], [fmt(e.completion_mean, 3)], [fmt(e.steps_mean, 1)]]);
@@ -50,8 +67,14 @@ function show(s) {
 
 function connect() {
   const ws = new WebSocket(`ws://${location.host}/ws`);
-  ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "badge ok"; };
-  ws.onclose = () => { $("conn").textContent = "disconnected, retrying…"; $("conn").className = "badge bad"; setTimeout(connect, 1000); };
+  ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "badge ok"; $("ended").hidden = true; };
+  ws.onclose = () => {
+    $("conn").textContent = "disconnected, retrying…"; $("conn").className = "badge bad";
+    // what the page showed is no longer known: say so instead of showing every process alive
+    document.querySelectorAll("#processes td.alive").forEach((td) => { td.textContent = "unknown"; td.className = "unknown"; });
+    $("ended").hidden = false;
+    setTimeout(connect, 1000);
+  };
   ws.onmessage = (ev) => show(JSON.parse(ev.data));
 }
 connect();
