@@ -23,7 +23,44 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pybullet as p
+
+
+def _libc_flush() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to flush (not Linux or macOS): nothing buffered there
+        pass
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout():
+    """Send file descriptors 1 and 2 to /dev/null for the duration (with ``HGCR_SIM_CHATTER=1``, both
+    to stderr): PyBullet's C code prints "pybullet build time: …" on stderr when imported and
+    "argv[0]=" on stdout when a client connects, noise on a user's terminal that would also corrupt
+    the one-JSON-line output of `--json` commands. (Python's own errors are raised after the
+    descriptors are back.)"""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    chatter = os.environ.get("HGCR_SIM_CHATTER") == "1"
+    sink = os.dup(2) if chatter else os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(sink, 1)
+        if not chatter:
+            os.dup2(sink, 2)
+        yield
+    finally:
+        _libc_flush()  # C's stdout buffer goes where fd 1 points now, not at exit to the terminal
+        for fd, keep in zip((1, 2), saved):
+            os.dup2(keep, fd)
+            os.close(keep)
+        os.close(sink)
+
+
+with _quiet_c_stdout():
+    import pybullet as p
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
@@ -35,20 +72,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-
-
-@contextlib.contextmanager
-def _stdout_to_stderr():
-    """Send file descriptor 1 to stderr for the duration: PyBullet's C code prints `argv[0]=` on
-    stdout when a client connects, which would corrupt the one-JSON-line output of `--json` commands."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        os.dup2(2, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 @lru_cache(maxsize=1)
@@ -203,7 +226,7 @@ class ClothWorld:
         state behind in PyBullet's deformable solver, and the same seed then diverges."""
         c = self.config
         self.close()
-        with _stdout_to_stderr():
+        with _quiet_c_stdout():
             self.pb = pb = BulletClient(connection_mode=p.DIRECT)
         pb.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
         pb.setGravity(0, 0, -9.81)
