@@ -139,7 +139,8 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
                     if recorder.writer is not None:
                         recorder.writer.flush()
             with recorder.lock:
-                values = {"messages": recorder.messages, "bytes": recorder.bytes, "files": len(recorder.files)}
+                values = {"messages": recorder.messages, "bytes": recorder.bytes, "files": len(recorder.files),
+                          "file_bytes": _on_disk(recorder.files)}
                 values.update({f"count:{k}": v for k, v in recorder.per_key.items() if "/transitions/" in k})
             metrics.maybe(values)
     finally:
@@ -148,7 +149,20 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
         metrics.close()
         del token
         session.close()
-    log.info("recorder wrote %d messages (%d bytes) to %s", recorder.messages, recorder.bytes,
-             ", ".join(map(str, recorder.files)))
-    return {"messages": recorder.messages, "bytes": recorder.bytes, "files": [str(p) for p in recorder.files],
+    on_disk = _on_disk(recorder.files)
+    log.info("recorder wrote %d messages (%d bytes of payload, %d bytes on disk) to %s", recorder.messages,
+             recorder.bytes, on_disk, ", ".join(map(str, recorder.files)))
+    return {"messages": recorder.messages, "bytes": recorder.bytes, "file_bytes": on_disk,
+            "files": [str(p) for p in recorder.files],
             "per_key": dict(recorder.per_key), "duplicates": recorder.duplicates}
+
+
+def _on_disk(files) -> int:
+    """The log files' size on disk now (compressed chunks; a file being written counts what is flushed)."""
+    total = 0
+    for f in files:
+        try:
+            total += Path(f).stat().st_size
+        except OSError:  # (moved or removed by hand: not this recorder's to count)
+            pass
+    return total

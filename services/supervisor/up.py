@@ -177,7 +177,8 @@ def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Tabl
                          f"{100 * v['pretrained_success']:.0f} %" if "pretrained_mean" in v else ""))
         elif service == "recorder":
             t.add_row(name, state, f"{v.get('messages', 0):.0f} msgs", "", "", "",
-                      f"{v.get('bytes', 0) / 1e6:.1f} MB in {v.get('files', 0):.0f} file(s)")
+                      f"{v.get('file_bytes', 0) / 1e6:.1f} MB on disk in {v.get('files', 0):.0f} file(s) "
+                      f"({v.get('bytes', 0) / 1e6:.1f} MB of messages)")
         else:
             t.add_row(name, state, f"{v.get('transitions', 0):.0f}", f"{v.get('episodes', 0):.0f}",
                       f"{v.get('last_return', v.get('last_reward', 0)):.1f}",
