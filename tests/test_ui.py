@@ -65,6 +65,8 @@ def test_demo_page_records_a_clicked_diagonal_fold_and_refuses_bad_input(demo_se
         _click(page, (-20, -20))
         assert "outside the camera image" in _error(page)
         _click(page, (p1[0] - 80, p1[1] - 40))  # on the table, 10 cm from every endpoint
+        page.wait_for_selector("#error:not([hidden])", timeout=20_000)
+        screenshot(page, tmp_path, "ui-demo-refused.png")  # (docs/ui.md: a refused click)
         assert "from the nearest endpoint" in _error(page)
         _grasp(page, p1), _click(page, (8, 8))  # the image's corner is off the table workspace
         assert "outside the table workspace" in _error(page)
