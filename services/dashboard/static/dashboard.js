@@ -13,13 +13,13 @@ function rows(tbody, items, cells) {
 }
 
 // test rewards over time, scaled to the data (with 0 and 80 marked), their rolling mean over the last
-// ten, and where the end of pre-training's held-out evaluation came (the first tests are of that policy)
-function curve(points, pretrainedAt) {
+// ten, and when the end of pre-training's held-out result came in (the first tests are of that policy)
+function curve(points, pretrainedAt, now) {
   const c = $("curve"), ctx = c.getContext("2d"), W = c.width, H = c.height, L = 44, B = 24;
   ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, W, H);
   const rs = points.map((p) => p.reward);
   const lo = Math.min(0, ...rs) - 5, hi = Math.max(100, ...rs) + 5;
-  const tmax = Math.max(10, ...points.map((p) => p.t));
+  const tmax = Math.max(10, now || 0, pretrainedAt || 0, ...points.map((p) => p.t));  // the run so far
   const x = (t) => L + (W - L - 10) * t / tmax, y = (r) => H - B - (H - B - 10) * (r - lo) / (hi - lo);
   ctx.strokeStyle = "#ccc"; ctx.fillStyle = "#555"; ctx.font = "11px system-ui";
   [Math.ceil(lo), 0, 80, Math.floor(hi)].forEach((r) => { ctx.beginPath(); ctx.moveTo(L, y(r)); ctx.lineTo(W - 10, y(r));
@@ -28,7 +28,8 @@ function curve(points, pretrainedAt) {
   if (pretrainedAt !== null && pretrainedAt !== undefined) {
     ctx.save(); ctx.setLineDash([4, 4]); ctx.strokeStyle = "#19c37d"; ctx.beginPath();
     ctx.moveTo(x(pretrainedAt), 10); ctx.lineTo(x(pretrainedAt), H - B); ctx.stroke(); ctx.restore();
-    ctx.fillStyle = "#19c37d"; ctx.fillText("end of pre-training evaluated", x(pretrainedAt) + 4, 20);
+    const label = "end of pre-training's held-out result", w = ctx.measureText(label).width;
+    ctx.fillStyle = "#19c37d"; ctx.fillText(label, x(pretrainedAt) + (x(pretrainedAt) + 4 + w > W - 4 ? -w - 4 : 4), 20);
   }
   if (!points.length) { ctx.fillStyle = "#555"; ctx.fillText("no test episodes yet", L + 10, 36); return; }
   ctx.strokeStyle = "#9db5d6"; ctx.lineWidth = 1; ctx.beginPath();
@@ -55,7 +56,7 @@ function show(s) {
   rows($("processes").tBodies[0], s.processes, (p) => [[p.name], [p.service], [p.alive ? "alive" : "left", p.alive ? "alive" : "left"]]);
   const h = s.heldout || [];
   const pre = h.find((e) => e.label === "pretrained");
-  curve(s.test_rewards, pre ? pre.t : null);
+  curve(s.test_rewards, pre ? pre.t : null, s.t);
   rows($("heldout").tBodies[0], h, (e) => [[e.label === "pretrained" ? "end of pre-training" : "newest"],
     [`v${e.version}`], [fmt(e.updates)], [`${fmt(e.mean, 1)} ± ${fmt(e.sem, 1)}`],
     [`${fmt(100 * e.success_rate)} %`], [fmt(e.completion_mean, 3)], [fmt(e.steps_mean, 1)]]);
