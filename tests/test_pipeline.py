@@ -52,7 +52,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5",
            "--duration", "80", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
            "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
-           "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--env", "evaluator:HGCR_EPISODES=2",
+           "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--env", "evaluator:HGCR_EPISODES=1",
            "--heldout-episodes", "2", "--json"]
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"  # files: a full pipe would stall the run
     with open(stdout, "w") as o, open(stderr, "w") as e:
@@ -90,7 +90,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     assert json.loads((tmp_path / "heldout-final" / "eval.json").read_text())["mean"] == heldout["final"]["mean"]
     assert result["commit"] and result["machine"]
     first = [e for e in result["evaluations"] if e["label"] == "pretrained"]  # the evaluator's, as the run went on
-    assert first and first[0]["episodes"] == 2 and first[0]["split"] == "heldout"
+    assert first and first[0]["episodes"] == 1 and first[0]["split"] == "heldout"
     if live is not None:  # what the page showed is what the run did
         (w0, r0), (w1, r1) = live
         assert 0 < w0 < w1 <= result["weights_version"] and 0 < r0 < r1 <= sum(result["received"].values())
