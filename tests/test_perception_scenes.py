@@ -142,7 +142,8 @@ def test_the_service_says_on_the_bus_why_it_refuses_a_frame(router_endpoint, ses
     state with the reason "no cloth: …" and quality 0 (not silence: the robot holds and says it), a
     block on a corner as "occluded: …", and the plain cloth with no reasons and its quality."""
     import threading
-    import time
+
+    from conftest import until
 
     from common.bus import keys
     from common.bus.camera import CameraPublisher
@@ -165,12 +166,8 @@ def test_the_service_says_on_the_bus_why_it_refuses_a_frame(router_endpoint, ses
         for scene, expect in ((bare, "no cloth: "), (blocked, "occluded: "), (plain, None)):
             rgb, depth = scene.render(seed=0)
             before = len(got)
-            deadline = time.monotonic() + 20.0
-            while time.monotonic() < deadline:  # until a state of this frame comes back
-                camera.publish(rgb, depth, scene.camera.K, scene.camera.T_base_cam)
-                if len(got) > before and (expect is None) == (not got[-1].reasons):
-                    break
-                time.sleep(0.2)
+            until(lambda: camera.publish(rgb, depth, scene.camera.K, scene.camera.T_base_cam)  # noqa: B023
+                  or (len(got) > before and (expect is None) == (not got[-1].reasons)), 20, f"a state for {expect}")
             msg = got[-1]
             if expect is None:
                 assert msg.reasons == [] and msg.quality > 0.9, msg.reasons

@@ -17,6 +17,7 @@ from common.bus import keys
 from common.bus.config import BusSettings, open_session
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 from common.bus.security import make_cell, router_config
+from conftest import until
 
 
 @pytest.fixture
@@ -120,16 +121,6 @@ def test_secure_init_writes_a_cell_once_and_never_over_it(tmp_path):
     assert (tmp_path / "cell" / "router.key").read_bytes() == before
 
 
-def _until(condition, timeout: float = 10.0) -> bool:
-    """Poll ``condition`` until it holds or ``timeout`` s have passed."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
-
-
 def test_only_the_gateway_answers_for_the_robot_and_only_perception_for_the_cloth(cell):
     """Forged results, states, leases and detections: what a compromised worker could send to move the
     arm on a lie never reaches the robot actor; the real services' answers do. Each forgery is sent
@@ -141,14 +132,14 @@ def test_only_the_gateway_answers_for_the_robot_and_only_perception_for_the_clot
     sub = actor.declare_subscriber(keys.run_all(run), lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
     sessions = {u: _client(c, endpoint, u) for u in ("actor", "gateway", "perception")}
     ready = keys.robot(run, "ur5e", "stop")  # anyone may put it: the subscription is matched once it arrives
-    assert _until(lambda: sessions["gateway"].put(ready, b"ready") or (ready, b"ready") in got)
+    until(lambda: sessions["gateway"].put(ready, b"ready") or (ready, b"ready") in got, 10, "the actor's subscription")
     owner = {keys.robot(run, "ur5e", "result"): "gateway", keys.robot(run, "ur5e", "state"): "gateway",
              keys.perception_state(run, "top"): "perception"}
     for key in owner:
         sessions["actor"].put(key, b"actor")
         sessions["gateway"].put(key, b"gateway")
         sessions["perception"].put(key, b"perception")
-    assert _until(lambda: all((k, who.encode()) in got for k, who in owner.items()))
+    until(lambda: all((k, who.encode()) in got for k, who in owner.items()), 10, "every owner's message")
     senders: dict[str, set[str]] = {}
     for key, payload in got:
         senders.setdefault(key, set()).add(payload.decode())
@@ -165,7 +156,8 @@ def test_only_the_gateway_answers_for_the_robot_and_only_perception_for_the_clot
             answers[:] = [r.ok.payload.to_bytes() for r in actor.get(key, timeout=2.0) if r.ok is not None]
             return who in answers
 
-        assert _until(answered) and answers == [who], (key, answers)
+        until(answered, 10, f"{who.decode()}'s answer on {key}")
+        assert answers == [who], (key, answers)
     for q in served:
         q.undeclare()
     sub.undeclare()
@@ -196,8 +188,8 @@ def test_hgcr_router_runs_a_cells_configuration(tmp_path):
         key = keys.weights_latest("cell")
         q = learner.declare_queryable(key, lambda query: query.reply(key, b"real"))
         reader = _client(c, endpoint, "actor")
-        assert _until(lambda: [r.ok.payload.to_bytes() for r in reader.get(key, timeout=2.0) if r.ok is not None]
-                      == [b"real"])
+        until(lambda: [r.ok.payload.to_bytes() for r in reader.get(key, timeout=2.0) if r.ok is not None] == [b"real"],
+              10, "the learner's answer through the router")
         with pytest.raises(ConnectionError):
             _client(c, endpoint, "mallory", password="guess").close()
         q.undeclare()

@@ -225,7 +225,9 @@ def _fill_largest(mask: np.ndarray) -> np.ndarray | None:
 
 
 class Segmenter:
-    """`segment` for one camera, keeping its `Rays` between frames."""
+    """The cloth's mask in a colour + depth frame (see the module docstring), for one camera, keeping its
+    `Rays` between frames. ``height_max``: the highest the cloth's layers reach above the table for
+    this task (m). Raises `NoCloth` when there is no table or no cloth to segment."""
 
     def __init__(self, camera: CameraModel, height_max: float, cfg: SegmentConfig | None = None,
                  table_z: float = 0.0) -> None:
@@ -314,14 +316,6 @@ class Segmenter:
                                f"({x0 + int(np.median(xs))}, {y0 + int(np.median(ys))}): a corner may be under it")
         return Segmentation(mask=mask, heights=heights, occluder=occluder, plane=plane, reasons=reasons,
                             returns=returns)
-
-
-def segment(rgb: np.ndarray, depth: np.ndarray, camera: CameraModel, height_max: float,
-            cfg: SegmentConfig | None = None) -> Segmentation:
-    """The cloth's mask in a colour + depth frame (see the module docstring). ``height_max``: the
-    highest the cloth's layers reach above the table for this task (m). Raises `NoCloth` when there
-    is no table or no cloth to segment. (`Segmenter` keeps the camera's rays between frames.)"""
-    return Segmenter(camera, height_max, cfg)(rgb, depth)
 
 
 def _centres(samples: np.ndarray, k: int, most: int = 500, min_share: float = 0.0) -> np.ndarray:
