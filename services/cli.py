@@ -342,10 +342,19 @@ def log_info(file: Path = typer.Argument(..., help="An MCAP log."),
 @logcmd.command("verify")
 def log_verify(files: list[Path] = typer.Argument(..., help="MCAP logs of one run, in order."),
                json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
-    """Decode everything and check every sender's seq: counts, first/last seq, gaps, decode errors."""
+    """Check every sender's seq: gaps on reliable keys (transitions, episodes) are the verdict and exit 1;
+    skipped seqs on best-effort keys (acks, metrics, weights) are drops by design, reported apart."""
     from services.commands import logs
 
-    _run_tool(lambda: logs.verify(files), json_out, "log verify")
+    result: dict = {}
+
+    def run() -> dict:
+        result.update(logs.verify(files))
+        return result
+
+    _run_tool(run, json_out, "log verify")
+    if not result.get("ok", True):
+        raise typer.Exit(1)
 
 
 @logcmd.command("recover")

@@ -27,8 +27,18 @@ def emit(result: dict[str, Any], as_json: bool, title: str = "") -> None:
 
     table = Table(title=title or None, show_header=False)
     for key, value in result.items():
-        table.add_row(key, f"{value:,.3f}" if isinstance(value, float) else str(value))
+        table.add_row(key, _cell(value))
     Console().print(table)
+
+
+def _cell(value: Any) -> str:
+    """One table cell: floats rounded, a mapping one entry per line (nested ones as compact JSON)."""
+    if isinstance(value, float):
+        return f"{value:,.3f}"
+    if isinstance(value, dict) and value:
+        return "\n".join(f"{k}: {json.dumps(v, separators=(', ', ': ')) if isinstance(v, (dict, list)) else v}"
+                         for k, v in value.items())
+    return str(value)
 
 
 def last_json(text: str | None) -> dict[str, Any]:

@@ -126,8 +126,42 @@ def test_append_episode_grows_a_dataset_across_sessions_and_refuses_another_task
     assert [tr.episode for _, tr in read_transitions(path)] == ["h-0", "h-0", "h-1", "h-1"]
     v = verify([path])
     assert v["gaps"] == 0 and v["decode_errors"] == 0
-    assert v["senders"]["hgcr/human/transitions/demo/w"]["last_seq"] == 3
+    assert v["ok"] and v["reliable"]["hgcr/human/transitions/demo/w"]["last_seq"] == 3
     before = path.read_bytes()
     with pytest.raises(ValueError, match="holds diagonal-fold episodes"):
         append_episode(path, *episode(2, "axis-fold"), run="human", worker="w")
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["human.mcap"]
+
+
+def test_verify_judges_reliable_keys_and_reports_best_effort_drops_apart(tmp_path):
+    """A skipped ack (latest wins, dropped on congestion by design) leaves a log lossless and
+    `hgcr log verify` exits 0; one missing transition is a loss: named in the verdict, exit 1."""
+    import subprocess
+    import sys
+
+    from common.bus.messages import Ack
+
+    def log(path, skip_transition: bool) -> None:
+        with LogWriter(path) as w:
+            for i in range(10):
+                if not (skip_transition and i == 5):
+                    w.write(keys.transitions("r", "actor", "0"), transition(i), log_time_ns=1_000 + 2 * i)
+                if i != 3:  # ack 3 dropped
+                    w.write(keys.acks("r", "actor", "0"), encode(Ack(receiver="learner-0", ingested=i, seq=i)),
+                            log_time_ns=1_001 + 2 * i)
+
+    def verify(path):
+        done = subprocess.run([sys.executable, "-m", "services.cli", "log", "verify", str(path), "--json"],
+                              capture_output=True, text=True, timeout=120)
+        return done.returncode, json.loads(done.stdout.strip().splitlines()[-1])
+
+    log(tmp_path / "ok.mcap", skip_transition=False)
+    rc, v = verify(tmp_path / "ok.mcap")
+    assert rc == 0 and v["ok"] and v["gaps"] == 0 and v["verdict"].startswith("lossless")
+    assert v["best_effort_missing"] == 1 and v["best_effort"][keys.acks("r", "actor", "0")]["gaps"] == [[3, 3]]
+    assert list(v["reliable"]) == [keys.transitions("r", "actor", "0")]
+
+    log(tmp_path / "lossy.mcap", skip_transition=True)
+    rc, v = verify(tmp_path / "lossy.mcap")
+    assert rc == 1 and not v["ok"] and v["gaps"] == 1 and v["lossy_keys"] == [keys.transitions("r", "actor", "0")]
+    assert "1 message missing on 1 reliable key (hgcr/r/transitions/actor/0)" in v["verdict"]

@@ -81,7 +81,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     v = last_json(verify.stdout)
     assert v["gaps"] == 0 and v["decode_errors"] == 0
     for key, n in result["sent"].items():
-        assert v["senders"][key]["first_seq"] == 0 and v["senders"][key]["last_seq"] == n - 1
+        assert v["reliable"][key]["first_seq"] == 0 and v["reliable"][key]["last_seq"] == n - 1
     assert (tmp_path / "curves.png").is_file() and (tmp_path / "checkpoints" / "learner.pt").is_file()
     # the headline: the learner's end of pre-training policy and its final one, from the same held-out starts
     heldout = result["heldout"]
@@ -406,7 +406,7 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_complet
     info = last_json(hgcr("log", "info", str(fixed), "--json").stdout)
     assert info["complete"] and info["messages"] == len(seqs)
     v = last_json(hgcr("log", "verify", str(fixed), "--json").stdout)
-    assert v["gaps"] == 0 and v["senders"][keys.transitions(run, "actor", "a0")]["first_seq"] == 0
+    assert v["gaps"] == 0 and v["reliable"][keys.transitions(run, "actor", "a0")]["first_seq"] == 0
 
 
 def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_env, tmp_path):

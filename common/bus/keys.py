@@ -136,6 +136,22 @@ def workers_all(run: str) -> str:
     return f"{run_prefix(run)}/workers/**"
 
 
+RELIABLE_FAMILIES = ("transitions", "episodes", "evaluations")
+"""Families put reliably with BLOCK congestion control: a gap in their ``seq`` is data lost."""
+RELIABLE_ROBOT_CHANNELS = ("result",)
+"""The gateway's results are reliable too; its other channels are commands or latest-wins state."""
+
+
+def delivery(key: str) -> str:
+    """``"reliable"`` for a key whose every message must arrive (transitions, episodes, evaluations,
+    robot results), ``"best-effort"`` for latest-wins keys (weights, metrics, acks, camera, states),
+    where a skipped ``seq`` is a drop by design. Raises ValueError for a key outside the key space."""
+    k = parse(key)
+    if k.family in RELIABLE_FAMILIES or (k.family == "robot" and k.parts and k.parts[-1] in RELIABLE_ROBOT_CHANNELS):
+        return "reliable"
+    return "best-effort"
+
+
 @dataclass(frozen=True)
 class Key:
     """A parsed key: its run, its family (``transitions``, ``weights``, ...) and the rest."""

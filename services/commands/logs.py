@@ -7,6 +7,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from common.bus.keys import delivery
 from common.bus.messages import MessageError, decode, kind_for_key, seq_span, transition_rows
 from common.bus.pubsub import SeqTracker
 from common.mcaplog.reader import LogReader
@@ -36,7 +37,12 @@ def info(path: Path) -> dict[str, Any]:
 
 
 def verify(paths: list[Path]) -> dict[str, Any]:
-    """Decode every message and check each sender's ``seq`` (per key, across the files in order)."""
+    """Decode every message and check each sender's ``seq`` (per key, across the files in order).
+
+    Keys are judged by how they travel (`common.bus.keys.delivery`): a gap on a reliable key
+    (transitions, episodes, evaluations, robot results) is data lost and makes the verdict; a skipped
+    ``seq`` on a best-effort key (acks, metrics, weights, camera, states: latest wins) is a drop by
+    design, counted apart. ``ok`` is false for a reliable gap, a decode error or a cut-off file."""
     tracker = SeqTracker()
     errors: dict[str, int] = defaultdict(int)
     messages = 0
@@ -54,17 +60,38 @@ def verify(paths: list[Path]) -> dict[str, Any]:
             except MessageError:
                 errors[m.key] += 1
                 continue
-            if "/metrics/" in m.key or m.key.endswith("/weights"):
-                continue  # latest-wins keys: gaps there are by design
             tracker.observe(m.key, msg.seq, seq_span(msg))
         if reader.truncation:
             truncated.append({"file": str(path), "reason": reader.truncation})
-    senders = {key: {"count": st.count, "first_seq": st.first, "last_seq": st.last, "missing": st.missing,
-                     "gaps": [list(g) for g in st.gaps], "restarts": st.restarts, "duplicates": st.duplicates}
-               for key, st in sorted(tracker.senders.items())}
-    return {"files": [str(p) for p in paths], "messages": messages, "senders": senders,
-            "gaps": sum(s["missing"] for s in senders.values()), "decode_errors": sum(errors.values()),
-            "decode_errors_per_key": dict(errors), "truncated": truncated}
+    by_class: dict[str, dict[str, Any]] = {"reliable": {}, "best-effort": {}}
+    for key, st in sorted(tracker.senders.items()):
+        by_class[delivery(key)][key] = {"count": st.count, "first_seq": st.first, "last_seq": st.last,
+                                        "missing": st.missing, "gaps": [list(g) for g in st.gaps],
+                                        "restarts": st.restarts, "duplicates": st.duplicates}
+    reliable, best_effort = by_class["reliable"], by_class["best-effort"]
+    gaps = sum(s["missing"] for s in reliable.values())
+    lossy = sorted(k for k, s in reliable.items() if s["missing"])
+    n_errors = sum(errors.values())
+    ok = not gaps and not n_errors and not truncated
+    if ok:
+        verdict = f"lossless: {len(reliable)} reliable keys without a gap"
+    else:
+        why = []
+        if gaps:
+            why.append(f"{gaps} message{'s' if gaps != 1 else ''} missing on {len(lossy)} reliable "
+                       f"key{'s' if len(lossy) != 1 else ''} ({', '.join(lossy[:3])}"
+                       + (", …" if len(lossy) > 3 else "") + ")")
+        if n_errors:
+            why.append(f"{n_errors} message{'s' if n_errors != 1 else ''} that do not decode")
+        if truncated:
+            why.append(f"{len(truncated)} cut-off files (hgcr log recover repairs them)")
+        verdict = "lossy: " + "; ".join(why)
+    return {"files": [str(p) for p in paths], "messages": messages, "ok": ok, "verdict": verdict,
+            "gaps": gaps, "lossy_keys": lossy, "reliable": reliable,
+            "best_effort_missing": sum(s["missing"] for s in best_effort.values()),
+            "best_effort_note": "latest-wins keys: a skipped seq there is a drop by design, not data lost",
+            "best_effort": best_effort, "decode_errors": n_errors, "decode_errors_per_key": dict(errors),
+            "truncated": truncated}
 
 
 def recover(src: Path, dst: Path) -> dict[str, Any]:
