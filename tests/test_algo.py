@@ -186,6 +186,34 @@ def test_the_demonstration_bonus_sets_d_demos_share_of_the_batches():
     assert none < default < large and large > 0.5
 
 
+def test_a_least_demo_share_holds_d_demos_part_of_the_batches_with_correct_is_weights():
+    """`demo_share_min` raises D_demo's part of the draw to that share where R outweighs it, leaves it
+    alone where D_demo already has more, and weights each item by its raised probability."""
+    agent = HGCRDDPG(1, 3, 4, SCALE, HGCRConfig(depth=1, width=8, demo_bonus=0.0, demo_share_min=0.4), seed=0)
+    buf = Algorithm1(agent, t_n=1).buffer
+    for i in range(10):
+        buf.add(_item(1000 + i, demo=True))
+    for i in range(90):
+        buf.add(_item(i))
+    batch = buf.sample(4000)
+    assert batch.demo.mean() == pytest.approx(0.4, abs=0.02)  # 0.1 without the floor (the test above)
+    # equal priorities: a demonstration's P is 0.4 / 10, an agent item's 0.6 / 90, w ∝ (N P)^-β, max 1
+    p_demo, p_agent = 0.4 / 10, 0.6 / 90
+    assert batch.weight[~batch.demo] == pytest.approx(1.0)
+    assert batch.weight[batch.demo] == pytest.approx((p_agent / p_demo) ** buf.beta)
+    flooded = PrioritizedReplay(3, demo_share_min=0.05, seed=0)  # D_demo already above the floor: unchanged
+    plain = PrioritizedReplay(3, seed=0)
+    for b in (flooded, plain):
+        for i in range(10):
+            b.add(_item(1000 + i, demo=True))
+        for i in range(90):
+            b.add(_item(i))
+    one, two = flooded.sample(64), plain.sample(64)
+    assert (one.index == two.index).all() and np.allclose(one.weight, two.weight)
+    with pytest.raises(ValueError, match="demo_share_min 1.0 must be in"):
+        PrioritizedReplay(3, demo_share_min=1.0)
+
+
 # --- HTSK ------------------------------------------------------------------------------------------
 
 def test_htsk_one_rule_fires_fully_and_mean_is_sum_over_d():

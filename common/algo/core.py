@@ -102,7 +102,8 @@ class Algorithm1:
                  seed: int = 0) -> None:
         self.agent = agent
         if buffer is None:  # (an empty one is falsy)
-            buffer = PrioritizedReplay(agent.state_dim, demo_bonus=agent.cfg.demo_bonus * agent.cfg.reward_scale, seed=seed)
+            buffer = PrioritizedReplay(agent.state_dim, demo_bonus=agent.cfg.demo_bonus * agent.cfg.reward_scale,
+                                       demo_share_min=agent.cfg.demo_share_min, seed=seed)
         self.buffer = buffer
         self.adder = NStepAdder(agent.cfg.n_step, agent.cfg.gamma)
         self.t_n, self.head_start, self.pretrain_updates = float(t_n), int(head_start), int(pretrain_updates)

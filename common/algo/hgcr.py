@@ -93,6 +93,10 @@ class HGCRConfig(BaseModel):
     reward units (scaled by ``reward_scale`` in the buffer, where the TD errors are scaled). It sets
     D_demo's share of the batches once interaction data outnumber the demonstrations; the paper gives
     no value (docs/training.md has the share measured)."""
+    demo_share_min: float = 0.0
+    """The least share of each batch drawn from D_demo once interaction data outnumber it (0: none,
+    the paper's prioritised replay alone, where the share falls as R grows). docs/training.md, "The
+    same in the pipeline", has it measured where the actors' data swamp D_demo."""
     reward_scale: float = 0.01
     """s: the critics learn Q × s (rewards and the Q_diff margin scaled alike) to keep the networks'
     outputs near 1; the loss weights compensate, so the λ's keep the paper's meaning."""
@@ -109,7 +113,8 @@ class HGCRConfig(BaseModel):
     htsk: HTSKConfig = Field(default_factory=HTSKConfig)
 
 
-LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "htsk.refit": "scratch"}
+LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
+                                  "htsk.refit": "scratch"}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 

@@ -153,8 +153,11 @@ class PrioritizedReplay:
 
     def __init__(self, state_dim: int, capacity: int = 100_000, demo_capacity: int = 20_000,
                  alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-3, demo_bonus: float = 1.0,
-                 seed: int = 0) -> None:
+                 demo_share_min: float = 0.0, seed: int = 0) -> None:
+        if not 0.0 <= demo_share_min < 1.0:
+            raise ValueError(f"demo_share_min {demo_share_min} must be in [0, 1)")
         self.alpha, self.beta, self.eps, self.demo_bonus = alpha, beta, eps, demo_bonus
+        self.demo_share_min = demo_share_min
         self.demos = _Store(demo_capacity, state_dim)
         self.agent = _Store(capacity, state_dim)
         self.rng = np.random.default_rng(seed)
@@ -200,9 +203,15 @@ class PrioritizedReplay:
         return max(0, int(demo.sum()) - room)
 
     def sample(self, n: int, demo_only: bool = False) -> Batch:
-        """n items drawn with P(i) ∝ p_i^α (from D_demo alone during pre-training)."""
-        d_total = self.demos.tree.total
+        """n items drawn with P(i) ∝ p_i^α (from D_demo alone during pre-training). With
+        ``demo_share_min`` D_demo's mass is raised, where it is below that share of the whole, to that
+        share; within D_demo and within R the draw stays ∝ p_i^α, and the IS weights use the raised P(i)."""
+        d_raw = self.demos.tree.total
         a_total = 0.0 if demo_only else self.agent.tree.total
+        d_total = d_raw
+        if self.demo_share_min and d_raw > 0 and a_total > 0 and d_raw < self.demo_share_min * (d_raw + a_total):
+            d_total = self.demo_share_min / (1.0 - self.demo_share_min) * a_total
+        d_scale = d_total / d_raw if d_raw > 0 else 1.0
         total = d_total + a_total
         if total <= 0:
             raise ValueError("cannot sample: " + ("D_demo is empty" if demo_only else "the buffer is empty"))
@@ -214,10 +223,10 @@ class PrioritizedReplay:
         prob = np.empty(n)
         parts = {}
         if in_demo.any():
-            leaf = self.demos.tree.find(np.minimum(u[in_demo], np.nextafter(d_total, 0)))
+            leaf = self.demos.tree.find(np.minimum(u[in_demo] / d_scale, np.nextafter(d_raw, 0)))
             leaf = np.minimum(leaf, self.demos.count - 1)
             index[in_demo] = leaf
-            prob[in_demo] = self.demos.tree.leaves(leaf) / total
+            prob[in_demo] = self.demos.tree.leaves(leaf) * d_scale / total
             parts["demo"] = (in_demo, self.demos, leaf)
         if (~in_demo).any():
             leaf = self.agent.tree.find(np.clip(u[~in_demo] - d_total, 0, np.nextafter(a_total, 0)))
