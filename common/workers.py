@@ -22,3 +22,12 @@ def episode_seed(root: int, worker: str, episode: int) -> int:
     held-out start."""
     digest = hashlib.blake2b(f"{root}/{worker}/{episode}".encode(), digest_size=4).digest()
     return WORKER_SEEDS_FROM + int.from_bytes(digest, "little") % ((1 << 32) - WORKER_SEEDS_FROM)
+
+
+def episode_stem(worker: str, incarnation: int) -> str:
+    """What a worker's episode ids and seeds derive from: its id, and after its ``incarnation``-th
+    restart ``<id>.r<incarnation>``, so a restarted worker neither reuses an episode id (the learner
+    groups an episode's steps by it) nor replays the starts it already played."""
+    if incarnation < 0:
+        raise ValueError(f"incarnation {incarnation} must be ≥ 0")
+    return worker if incarnation == 0 else f"{worker}.r{incarnation}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 from pathlib import Path
 
@@ -38,13 +39,24 @@ ENGINE_HELP = ("The cloth's physics: pybullet, or mujoco (a cloth whose layers c
                "docs/training.md, \"What limits flattening\")")
 
 
+SERVICES = {"actor", "evaluator", "learner", "gateway", "perception", "dashboard", "nmpc-demo", "recorder"}
+"""Commands that are a service's process: their log (a process log, a container's) keeps Zenoh's warnings."""
+QUIET = ("matplotlib", "PIL", "httpx", "httpcore", "urllib3", "asyncio", "websockets", "uvicorn.access")
+"""Third-party loggers kept to warnings unless -v."""
+
+
 @app.callback()
-def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging.")) -> None:
+def _main(ctx: typer.Context,
+          verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging, "
+                                       "Zenoh's own log and third-party libraries' included.")) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not verbose:
+        for name in QUIET:
+            logging.getLogger(name).setLevel(logging.WARNING)
     from common.bus.config import init_zenoh_log
 
-    init_zenoh_log()
+    init_zenoh_log("info" if verbose else "warn" if ctx.invoked_subcommand in SERVICES else "error")
 
 
 @bench.command("all")
@@ -308,9 +320,22 @@ def up_cmd(
     except RuntimeError as e:
         error(str(e))
         raise typer.Exit(1) from None
+    summary = out / "summary.json"
+    summary.write_text(json.dumps(result, indent=1, default=str) + "\n")
     console.print(f"logs: {', '.join(result['logs']) or '-'} · checkpoint: {result['checkpoint'] or '-'} · "
-                  f"curves: {result.get('curve_png', '-')} · process logs: {result['process_logs']}")
-    emit(result, json_out, "up")
+                  f"curves: {result.get('curve_png', '-')} · process logs: {result['process_logs']} · "
+                  f"the whole summary: {summary}")
+    if json_out:
+        emit(result, True)
+    else:  # the lists of every test's reward and every evaluation are in summary.json
+        emit({k: v for k, v in result.items() if k not in UP_LISTS}, False, "up")
+        console.print("tests: return = the sum of an episode's rewards (the paper's R_j), final = its last "
+                      "action's reward (how complete the task ended; ≥ 80 counted as success here; held out: "
+                      "success = final completion > 0.9)")
+
+
+UP_LISTS = ("test_rewards", "test_final_rewards", "evaluations")
+"""`hgcr up`'s per-test and per-evaluation lists: in summary.json and --json, not in the terminal table."""
 
 
 @app.command("replay")
@@ -322,12 +347,19 @@ def replay_cmd(
     start: float = typer.Option(0.0, min=0, help="Skip the first S seconds of the log."),
     loop: bool = typer.Option(False, "--loop", help="Play again from the start until Ctrl-C."),
     run: str | None = typer.Option(None, help="Publish under hgcr/<run>/ instead of the recorded run."),
+    connect: list[str] = typer.Option([], "--connect", help="Router endpoint(s) to publish to, e.g. "
+                                      "tcp/10.0.0.5:7447 (default: ZENOH_CONNECT, else tcp/127.0.0.1:7447)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
 ) -> None:
     """Republish MCAP logs onto Zenoh with their original timing (reliable, blocking publishers)."""
+    from common.bus.config import BusSettings
     from services.commands import replay as player
 
-    _run_tool(lambda: player.replay(files, topics, speed, as_fast_as_possible, start, loop, run), json_out, "replay")
+    bus = BusSettings.from_env()
+    if connect:
+        bus = bus.model_copy(update={"connect": list(connect)})
+    _run_tool(lambda: player.replay(files, topics, speed, as_fast_as_possible, start, loop, run, bus=bus),
+              json_out, "replay")
 
 
 @logcmd.command("info")
@@ -523,6 +555,9 @@ def _run_tool(fn, json_out: bool, title: str) -> None:
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
+    except ConnectionError as e:  # (the router cannot be reached: named with its endpoints)
+        error(str(e))
+        raise typer.Exit(1) from None
     emit(result, json_out, title)
 
 

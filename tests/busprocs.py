@@ -60,6 +60,8 @@ def paced_pub(run: str, worker: str, n: int, window: int, ack_timeout: float) ->
                 break
             except Backpressure:
                 held += 1
+        if i == 200:
+            print("sending", flush=True)  # the test cuts the link once this is under way
         time.sleep(0.001)
     sender.close()
     print(json.dumps({"sent": sender.seq, "held": held, "window_lapses": sender.window_lapses,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import time
@@ -16,7 +17,7 @@ from common.bus import keys
 from common.bus.liveliness import PresenceWatcher, declare_presence
 from common.bus.messages import Metrics, Transition, encode
 from common.bus.pubsub import Backpressure, Inbox, LatestSender, ReliableSender, SeqTracker
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, until
 
 PROCS = str(REPO / "tests" / "busprocs.py")
 
@@ -236,7 +237,8 @@ def test_a_cut_link_between_routers_loses_nothing():
                                stdout=subprocess.PIPE, text=True)
         pub = subprocess.Popen([PYTHON, PROCS, "paced_pub", "t3", "w0", str(n), str(window), "3"],
                                env=_env_for(b), stdout=subprocess.PIPE, text=True)
-        time.sleep(2.0)  # the run is under way (a message per millisecond or so)
+        ready, _, _ = select.select([pub.stdout], [], [], 60)  # the run is under way (a message per ms or so)
+        assert ready and pub.stdout.readline().strip() == "sending", "the sender did not start within 60 s"
         router_b.close()
         time.sleep(2.0)
         router_b = EmbeddedRouter(b, connect=[a]).start()
@@ -276,3 +278,54 @@ def test_latest_inbox_keeps_only_the_newest_and_decodes_it_when_taken(session):
     assert inbox.take().ingested == 50
     sender.close()
     inbox.close()
+
+
+def test_a_process_says_how_it_ended_in_its_last_metrics(session):
+    """`MetricsPublisher.close` puts the last values with ``finished`` and ``exit_code``: 0 from a loop
+    that returned, 1 from one an exception is leaving; the live page tells these from a lost process."""
+    from common.bus.lifecycle import MetricsPublisher, MetricsWatcher
+
+    watcher = MetricsWatcher(session, "ends")
+    ok = MetricsPublisher(session, "ends", "actor", "a0")
+    ok.maybe({"transitions": 7}, force=True)
+    ok.close()
+    bad = MetricsPublisher(session, "ends", "actor", "a1")
+    with pytest.raises(RuntimeError):
+        try:
+            raise RuntimeError("the loop failed")
+        finally:
+            bad.close()
+    until(lambda: {"actor/a0", "actor/a1"} <= set(watcher.snapshot()), 10, "both final metrics")
+    final = watcher.snapshot()
+    assert final["actor/a0"] == {"transitions": 7.0, "finished": 1.0, "exit_code": 0.0}
+    assert final["actor/a1"] == {"finished": 1.0, "exit_code": 1.0}
+    watcher.close()
+
+
+def test_a_sender_closes_within_a_containers_stop_grace_when_the_router_is_gone():
+    """With the router gone, a worker's `BatchingSender.close` gives what it holds a short grace and
+    drops it, counted, instead of waiting out its 30 s timeout (compose SIGKILLs after 10 s)."""
+    from common.bus.config import BusSettings, open_session
+    from common.bus.pubsub import BatchingSender
+    from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+
+    endpoint = free_tcp_endpoint()
+    router = EmbeddedRouter(endpoint).start()
+    sender_session = open_session(BusSettings(connect=[endpoint]))
+    receiver = open_session(BusSettings(connect=[endpoint]))
+    key = keys.transitions("grace", "actor", "a0")
+    sub = receiver.declare_subscriber(key, lambda sample: None)
+    sender = BatchingSender(ReliableSender(sender_session, key), max_n=8, max_delay=0.05)
+    until(lambda: sender.sender.matched, 10, "the subscriber to match")
+    sub.undeclare()
+    receiver.close()
+    router.close()  # the router goes: nothing matches any more
+    until(lambda: not sender.sender.matched, 10, "the match to be lost")
+    for i in range(20):
+        sender.put(transition(i))
+    start = time.monotonic()
+    sender.close(unmatched_grace=3.0)
+    took = time.monotonic() - start
+    assert took < 8.0, f"close took {took:.1f} s"
+    assert sender.sender.dropped > 0
+    sender_session.close()

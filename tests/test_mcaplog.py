@@ -98,10 +98,14 @@ def test_missing_file_is_a_clear_error(tmp_path):
         LogReader(tmp_path / "nothing.mcap")
 
 
-def test_not_an_mcap_file_reports_truncation_instead_of_crashing(tmp_path):
+def test_a_file_that_is_not_mcap_is_refused_and_an_empty_one_reads_as_empty(tmp_path):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not mcap at all")
-    reader = LogReader(junk)
+    with pytest.raises(ValueError, match="junk.mcap is not an MCAP log"):
+        LogReader(junk)
+    empty = tmp_path / "new.mcap"  # (a writer has just created it)
+    empty.write_bytes(b"")
+    reader = LogReader(empty)
     assert list(reader) == [] and reader.truncation
 
 

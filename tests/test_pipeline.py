@@ -18,7 +18,7 @@ import pytest
 
 from common.bus import keys
 from common.bus.liveliness import PresenceWatcher
-from common.bus.messages import Transition, encode
+from common.bus.messages import Episode, Transition, decode, encode
 from common.bus.pubsub import ReliableSender
 from common.bus.router import free_tcp_endpoint
 from common.mcaplog.reader import LogReader
@@ -58,8 +58,10 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     with open(stdout, "w") as o, open(stderr, "w") as e:
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)
     try:
-        live = _watch_live_page(f"http://127.0.0.1:{ui_port}/", tmp_path)
-        transition = _foxglove_transition(f"ws://127.0.0.1:{fox_port}")
+        found = {}
+        live = _watch_live_page(f"http://127.0.0.1:{ui_port}/", tmp_path,
+                                during=lambda: found.update(_foxglove_transition(f"ws://127.0.0.1:{fox_port}")))
+        transition = found
         proc.wait(timeout=600)
     finally:
         if proc.poll() is None:  # a failed check: stop the run as Ctrl-C does, so its services stop too
@@ -103,9 +105,10 @@ def _number(page, selector: str) -> float:
     return float(text) if text not in ("", "–") else 0.0
 
 
-def _watch_live_page(url: str, tmp_path: Path):
+def _watch_live_page(url: str, tmp_path: Path, during=lambda: None):
     """(weights version, transitions received) twice, as the page showed them while the run went on;
-    None (and a warning) where no Chromium can be had."""
+    None (and a warning) where no Chromium can be had. ``during`` runs while the page is open and the
+    run goes on; then the page is watched to the run's end, where it must show how each process ended."""
     from browser import NO_CHROMIUM, browser_page, chromium_path, screenshot
 
     deadline = time.monotonic() + 60
@@ -119,6 +122,7 @@ def _watch_live_page(url: str, tmp_path: Path):
         time.sleep(0.5)
     if chromium_path() is None:
         warnings.warn(f"live page not checked in a browser: {NO_CHROMIUM}")
+        during()
         return None
     with browser_page() as page:
         page.goto(url)
@@ -131,9 +135,16 @@ def _watch_live_page(url: str, tmp_path: Path):
         assert "end of pre-training" in page.locator("#heldout tbody").inner_text()
         header = page.locator("#run").inner_text()  # what runs, and how long is left
         assert "diagonal-fold" in header and "algorithm 1" in header and "s left" in header, header
+        assert "simple" in header and "pybullet" in header, header
         assert "end of pre-training" in page.locator("#verdict").inner_text()  # the answer to "is it learning?"
         second = (_number(page, "#weights"), _number(page, "#received"))
         screenshot(page, tmp_path, "ui-live.png")
+        during()
+        # the run ends: the page's last snapshot says how each process ended, then it says it has ended
+        page.wait_for_function("!document.getElementById('ended').hidden", timeout=240_000)
+        states = page.locator("#processes tbody").inner_text()
+        assert "running" not in states and "lost" not in states and "finished (exit 0)" in states, states
+        screenshot(page, tmp_path, "ui-live-ended.png")
         assert not page.js_errors, page.js_errors
     return first, second
 
@@ -409,6 +420,57 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_complet
     assert v["gaps"] == 0 and v["reliable"][keys.transitions(run, "actor", "a0")]["first_seq"] == 0
 
 
+def test_a_recorder_killed_mid_run_comes_back_and_the_log_misses_nothing(session, child_env, tmp_path):
+    """SIGKILL the recorder while a sender streams to a learner-like subscriber (so the key stays
+    matched and nothing waits for the recorder): restarted, it repairs the file it was cut off in,
+    gets what it missed from the sender's cache, skips what its first file holds, and the folder's
+    logs hold every transition once (`hgcr log verify`: lossless)."""
+    run, key = "reckill", keys.transitions("reckill", "actor", "a0")
+    live = session.declare_subscriber(key, lambda sample: None)  # the learner's part: the key stays matched
+    cmd = [PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path), "--json", "--flush-every", "0.5"]
+
+    def start():
+        proc = subprocess.Popen(cmd, cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _wait_for(session, run, "recorder/recorder-0")
+        return proc
+
+    sender = ReliableSender(session, key)
+    proc = start()
+    try:
+        for i in range(500):
+            sender.put(demo_transition(i))
+        assert sender.flush()
+        until(lambda: any(m.key == key for m in LogReader(next(tmp_path.glob("reckill-*.mcap")))), 30,
+              "the recorder's first flush")
+        for i in range(500, 600):
+            sender.put(demo_transition(i))
+        assert sender.flush()
+        proc.kill()  # mid-chunk: what it had not flushed is cut off
+        proc.wait(30)
+        for i in range(600, 900):  # nobody records these
+            sender.put(demo_transition(i))
+        assert sender.flush()
+        proc = start()
+        for i in range(900, 1200):
+            sender.put(demo_transition(i))
+        sender.close()
+        until(lambda: sum(1 for m in LogReader(max(tmp_path.glob("reckill-*.mcap"))) if m.key == key) >= 1, 30,
+              "the restarted recorder's first flush")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = _finish(proc, 60)
+        live.undeclare()
+    assert proc.returncode == 0, err[-2000:]
+    got = last_json(out)
+    assert len(got["repaired"]) == 1 and got["adopted"] > 0, got
+    files = sorted(tmp_path.glob("reckill-*.mcap"))
+    assert len(files) == 2
+    v = last_json(hgcr("log", "verify", *map(str, files), "--json").stdout)
+    assert v["ok"] and not v["truncated"], v["verdict"]  # the cut-off file was repaired
+    assert v["reliable"][key]["count"] == 1200 and v["reliable"][key]["duplicates"] == 0, v["reliable"]
+    assert v["reliable"][key]["first_seq"] == 0 and v["reliable"][key]["last_seq"] == 1199
+
+
 def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_env, tmp_path):
     """Same run, same folder, restarted at once (same second, as compose's `restart` would): each start
     gets new files, the earlier ones stay byte for byte, and every file names the run's settings."""
@@ -648,13 +710,15 @@ def _pid_of(worker: str, run: str) -> int | None:
     return None
 
 
-def test_up_restarts_a_killed_actor_and_a_killed_learner_which_resumes(tmp_path):
-    """compose's `restart: on-failure`, honoured by `hgcr up`: an actor and then the learner killed
-    with SIGKILL mid-run come back; the learner resumes from its checkpoint (its updates go on from
-    where the checkpoint had them) and the run ends as a run does, every process exiting 0."""
+def test_up_restarts_a_killed_actor_learner_and_recorder_and_loses_nothing(tmp_path):
+    """compose's `restart: on-failure`, honoured by `hgcr up`: an actor, the learner and the recorder
+    killed with SIGKILL mid-run come back; the learner resumes from its checkpoint (its updates go on
+    from where the checkpoint had them), the recorder repairs its cut-off file and gets what it missed
+    from the senders' caches, the restarted actor plays new episodes, and the run ends as a run does:
+    every process exiting 0, the learner holding exactly what the log holds, the log without a gap."""
     run = "supervised"
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "1", "--demo-workers", "1", "--demos", "oracle",
-           "--demo-episodes", "5", "--duration", "55", "--depth", "2", "--width", "16",
+           "--demo-episodes", "5", "--duration", "80", "--depth", "2", "--width", "16",
            "--listen", free_tcp_endpoint(), "--run", run, "--out", str(tmp_path), "--heldout-episodes", "0",
            "--env", "learner:HGCR_CHECKPOINT_EVERY=2", "--scale", "evaluator=0", "--json"]
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"
@@ -666,11 +730,17 @@ def test_up_restarts_a_killed_actor_and_a_killed_learner_which_resumes(tmp_path)
         first_actor = _pid_of("actor-0", run)
         os.kill(first_actor, signal.SIGKILL)
         until(lambda: (_pid_of("actor-0", run) or first_actor) != first_actor, timeout=30, what="the actor back")
+        learner_log = tmp_path / "process-logs" / "learner-0.log"
+        until(lambda: "pre-training done" in learner_log.read_text(), timeout=90, what="the learner's pre-training")
         first_learner, written = _pid_of("learner-0", run), ckpt.stat().st_mtime
-        until(lambda: ckpt.stat().st_mtime > written, timeout=30, what="a later checkpoint")  # one every 2 s
+        until(lambda: ckpt.stat().st_mtime > written + 2.5, timeout=30, what="a checkpoint with updates")
         os.kill(first_learner, signal.SIGKILL)
         until(lambda: (_pid_of("learner-0", run) or first_learner) != first_learner, timeout=30,
               what="the learner back")
+        first_recorder = _pid_of("recorder-0", run)
+        os.kill(first_recorder, signal.SIGKILL)
+        until(lambda: (_pid_of("recorder-0", run) or first_recorder) != first_recorder, timeout=30,
+              what="the recorder back")
         proc.wait(timeout=300)
     finally:
         if proc.poll() is None:
@@ -679,8 +749,18 @@ def test_up_restarts_a_killed_actor_and_a_killed_learner_which_resumes(tmp_path)
     out, err = stdout.read_text(), stderr.read_text()
     assert proc.returncode == 0, err[-3000:]
     result = last_json(out)
-    assert result["restarts"] == {"actor-0": 1, "learner-0": 1}, result["restarts"]
+    assert result["restarts"] == {"actor-0": 1, "learner-0": 1, "recorder-0": 1}, result["restarts"]
     assert set(result["exit_codes"].values()) == {0}, result["exit_codes"]
     learner_log = (tmp_path / "process-logs" / "learner-0.log").read_text()
     assert "resumed from" in learner_log and "caught up" in learner_log
     assert result["updates"] > 0 and result["weights_version"] > 0 and result["missing"] == 0
+    # nothing lost: the learner got what the log holds, and the log holds every seq of every stream
+    assert result["received"] == result["recorded"] and result["log_verdict"].startswith("lossless"), result
+    actor = keys.transitions(run, "actor", "actor-0")
+    # (a killed incarnation's count is its last metrics, if it lived to put one: at most what it sent)
+    assert set(result.get("sent_at_least", [])) <= {actor} and result["sent"][actor] <= result["received"][actor]
+    assert all(n == result["received"][k] for k, n in result["sent"].items() if k != actor)
+    # the restarted actor played new episodes (new ids, new starts), not the first one's again
+    ids = [decode(m.payload, Episode).episode for f in result["logs"] for m in LogReader(Path(f))
+           if m.key == keys.episodes(run, "actor", "actor-0")]
+    assert len(ids) == len(set(ids)) and any(i.startswith("actor-0.r1-") for i in ids), ids

@@ -42,14 +42,19 @@ def test_replay_keeps_order_timing_and_renames_the_run(tmp_path, session):
     inbox.close()
 
 
-def test_replay_cli_start_offset_and_missing_file(tmp_path, session, child_env):
+def test_replay_cli_start_offset_connect_and_missing_file(tmp_path, session, child_env, router_endpoint):
+    """`--connect` names the router (no ZENOH_CONNECT needed); a router that is not there, and a log
+    that is not there, are one line each, exit 1 and 2, without Zenoh's own log on the terminal."""
+    from common.bus.router import free_tcp_endpoint
+
     path = tmp_path / "run.mcap"
     _log(path)
     inbox = Inbox(session, "hgcr/old/**")
     time.sleep(0.3)
+    env = {k: v for k, v in child_env.items() if k != "ZENOH_CONNECT"}
     out = subprocess.run([PYTHON, "-m", "services.cli", "replay", str(path), "--as-fast-as-possible",
-                          "--start", "0.45", "--json"], cwd=REPO, env=child_env, capture_output=True, text=True,
-                         timeout=120)
+                          "--start", "0.45", "--connect", router_endpoint, "--json"], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["published"] == 10  # 5 transitions and 5 metrics at 0.5 s and later
@@ -58,6 +63,12 @@ def test_replay_cli_start_offset_and_missing_file(tmp_path, session, child_env):
     missing = subprocess.run([PYTHON, "-m", "services.cli", "replay", str(tmp_path / "nope.mcap")], cwd=REPO,
                              env=child_env, capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "nope.mcap does not exist" in missing.stderr
+    nobody = free_tcp_endpoint()
+    unreachable = subprocess.run([PYTHON, "-m", "services.cli", "replay", str(path), "--connect", nobody], cwd=REPO,
+                                 env=env | {"ZENOH_CONNECT_RETRY_S": "1"}, capture_output=True, text=True, timeout=60)
+    errors = [line for line in unreachable.stderr.splitlines() if line.startswith("error:")]
+    assert unreachable.returncode == 1 and len(errors) == 1 and f"connect={nobody}" in errors[0], unreachable.stderr
+    assert " WARN " not in unreachable.stderr and ".rs:" not in unreachable.stderr, unreachable.stderr
     inbox.close()
 
 

@@ -211,3 +211,9 @@ def test_the_live_page_says_whether_the_actors_improve_on_the_demonstrations():
     worse = dict(better, mean=64.6, sem=7.1)
     assert learning_verdict([pre, better, worse]).startswith("worse than its demonstrations")  # the newest counts
     assert behind_verdict(0) == "keeping up" and "fewer actors" in behind_verdict(2960) and behind_verdict(None) == "–"
+    assert "behind by 2,960 updates (≈ 41 s of updates at 72/s)" in behind_verdict(2960, 72.0)
+    from services.dashboard.view import process_state  # how a process ended, from its token and last metrics
+
+    assert process_state(True, {}) == "running" and process_state(False, {"transitions": 5.0}) == "lost"
+    assert process_state(False, {"finished": 1.0, "exit_code": 0.0}) == "finished (exit 0)"
+    assert process_state(False, {"finished": 1.0, "exit_code": 1.0}) == "failed (exit 1)"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from pathlib import Path
 from typing import Annotated, Literal
@@ -99,13 +100,19 @@ class BusSettings(BaseSettings):
         return " ".join(parts)
 
 
-def init_zenoh_log() -> None:
-    """Zenoh's own log from ``RUST_LOG`` (e.g. ``RUST_LOG=zenoh=info``), warnings and errors otherwise:
-    a transport closed under load, or a refused connection, then says so on stderr."""
+def init_zenoh_log(level: str = "warn") -> None:
+    """Zenoh's own log from ``RUST_LOG`` (e.g. ``RUST_LOG=zenoh=info``), else at ``level``: a
+    service's log keeps warnings (a transport closed under load, a refused connection); a command at a
+    terminal passes "error", since it says in its own words what went wrong."""
     try:
-        zenoh.init_log_from_env_or("warn")
+        zenoh.init_log_from_env_or(level)
     except Exception:  # already initialised in this process
         log.debug("zenoh log already initialised", exc_info=True)
+
+
+def _zenoh_error(e: Exception) -> str:
+    """Zenoh's error text without the Rust source locations it appends (`` at /root/.cargo/…``)."""
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e)).strip()
 
 
 def open_session(settings: BusSettings | None = None) -> zenoh.Session:
@@ -121,11 +128,12 @@ def open_session(settings: BusSettings | None = None) -> zenoh.Session:
         try:
             return zenoh.open(settings.zenoh_config())
         except zenoh.ZError as e:
+            e = _zenoh_error(e)
             attempt += 1
             if time.monotonic() >= deadline:
                 raise ConnectionError(f"cannot reach the Zenoh router ({settings.describe()}) after "
                                       f"{settings.connect_retry_s:.0f} s: {e}; is it running, and is "
-                                      "ZENOH_CONNECT right?") from None
+                                      "the endpoint (ZENOH_CONNECT, or --connect) right?") from None
             if attempt == 1 or attempt % 10 == 0:
                 log.warning("the Zenoh router is not reachable yet (%s): %s; retrying every 1 s for up to %.0f s",
                             settings.describe(), e, max(0.0, deadline - time.monotonic()))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import signal
+import sys
 import threading
 import time
 from typing import Callable
@@ -47,6 +48,7 @@ class MetricsPublisher:
         self.service, self.worker, self.period = service, worker, period
         self._sender = LatestSender(session, keys.metrics(run, service, worker))
         self._last = 0.0
+        self._values: dict[str, float] = {}
 
     def maybe(self, values: dict[str, float] | Callable[[], dict[str, float]], force: bool = False) -> None:
         """Put ``values`` if the period is up; a callable is only evaluated then (hot loops)."""
@@ -55,10 +57,19 @@ class MetricsPublisher:
             self._last = now
             if callable(values):
                 values = values()
-            self._sender.put(Metrics(service=self.service, worker=self.worker,
-                                     values={k: float(v) for k, v in values.items()}))
+            self._values = {k: float(v) for k, v in values.items()}
+            self._sender.put(Metrics(service=self.service, worker=self.worker, values=self._values))
 
     def close(self) -> None:
+        """Put the last values once more with ``finished`` = 1 and ``exit_code`` (1 when called while
+        an exception is on its way out, as from a loop's ``finally``), so a watcher tells a process that
+        ended from one that was lost (killed: its token goes, and no such message comes)."""
+        failed = sys.exc_info()[0] is not None and not issubclass(sys.exc_info()[0], KeyboardInterrupt)
+        try:
+            self._sender.put(Metrics(service=self.service, worker=self.worker,
+                                     values=self._values | {"finished": 1.0, "exit_code": float(failed)}))
+        except Exception:  # (a session already closed: nothing to say it on)
+            log.debug("final metrics of %s/%s not sent", self.service, self.worker, exc_info=True)
         self._sender.close()
 
 

@@ -326,20 +326,36 @@ def seq_span(msg: Message) -> int:
     return len(msg.episode) if isinstance(msg, TransitionBatch) else 1
 
 
-_span_fields = [("seq", int, 0), ("t", int, 0)]
-_span_decoder = msgspec.msgpack.Decoder(Union[
-    msgspec.defstruct("_T", [("episode", Any, None), *_span_fields], tag="transition", tag_field="kind"),
-    msgspec.defstruct("_B", [("episode", list, None), *_span_fields], tag="transitions", tag_field="kind")])
+class _Span(msgspec.Struct):
+    kind: str = ""
+    seq: int = -1
+    t: int = 0
+    episode: Any = None
 
 
-def transition_span(payload: bytes) -> tuple[int, int, int] | None:
-    """``(seq, t, n)`` of a payload of a transitions key without decoding its arrays (the recorder
-    counts and deduplicates with it); None when it is not one."""
+_span_decoder = msgspec.msgpack.Decoder(_Span)
+
+
+def message_span(payload: bytes) -> tuple[int, int, int] | None:
+    """``(seq, t, n)`` of any message's payload without decoding the rest of it (a batch's arrays
+    above all): the recorder counts and deduplicates with it. ``n`` is a batch's rows, else 1; None
+    when the payload is not a stamped message."""
     try:
         msg = _span_decoder.decode(payload)
     except (msgspec.DecodeError, msgspec.ValidationError):
         return None
-    return msg.seq, msg.t, len(msg.episode) if isinstance(msg.episode, list) else 1
+    if msg.seq < 0 or not msg.kind:
+        return None
+    return msg.seq, msg.t, len(msg.episode) if msg.kind == "transitions" and isinstance(msg.episode, list) else 1
+
+
+def transition_span(payload: bytes) -> tuple[int, int, int] | None:
+    """`message_span` of a transition or a batch of them; None for any other payload."""
+    try:
+        kind = _span_decoder.decode(payload).kind
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+    return message_span(payload) if kind in ("transition", "transitions") else None
 
 
 def count_transitions(payload: bytes) -> int:

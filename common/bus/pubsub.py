@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import zenoh
+import zenoh.ext as zenoh_ext
 
 from common.bus import keys
 from common.bus.messages import Ack, Message, MessageError, Transition, TransitionBatch, Weights, decode, encode, seq_span
@@ -62,11 +63,16 @@ class ReliableSender:
     holds by ``seq`` (the learner, the recorder), so a cut link loses nothing. A sender that has never
     had an ack (no learner: a recorder alone), or has no window (episodes), sends at once and cannot
     tell; the receiver's seq check reports what it misses.
+
+    The publisher is zenoh.ext's `AdvancedPublisher` with a cache of the last ``cache`` messages and
+    publisher detection: a subscriber that (re)joins later with history (the recorder, restarted after
+    a crash) gets what it missed from the cache, in order. (Its Python class has no matching status,
+    so a plain publisher on the same key, which never puts, reports whether anything subscribes.)
     """
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
                  priority: zenoh.Priority = zenoh.Priority.DATA, window: int | None = None,
-                 ack_timeout: float = 10.0, rto: float = 2.0) -> None:
+                 ack_timeout: float = 10.0, rto: float = 2.0, cache: int = 1024) -> None:
         self.key = key
         self.seq = 0
         self.window, self.ack_timeout, self.rto = window, ack_timeout, rto
@@ -78,12 +84,17 @@ class ReliableSender:
         self._ack_sub = None
         if window is not None:
             self._ack_sub = session.declare_subscriber(keys.acks_for(key), self._on_ack)
-        self._publisher = session.declare_publisher(
-            key,
+        self._publisher = zenoh_ext.declare_advanced_publisher(
+            session, key,
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
             priority=priority,
+            cache=zenoh_ext.CacheConfig(cache),
+            publisher_detection=True,
+            sample_miss_detection=zenoh_ext.MissDetectionConfig(sporadic_heartbeat=1.0),
         )
+        self._matcher = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  reliability=zenoh.Reliability.RELIABLE, priority=priority)
         self._queue: queue.Queue[Any] = queue.Queue(maxsize)
         self._unacked: deque[tuple[int, bytes]] = deque(maxlen=maxsize)
         """(last seq in it, payload) of each message handed to Zenoh and not yet acked, oldest first."""
@@ -97,8 +108,8 @@ class ReliableSender:
         """Messages given up at `close` because no subscriber matched the key within its timeout."""
         self._matched = threading.Event()
         self._abandon = threading.Event()
-        self._matching = self._publisher.declare_matching_listener(self._on_matching)
-        if self._publisher.matching_status.matching:
+        self._matching = self._matcher.declare_matching_listener(self._on_matching)
+        if self._matcher.matching_status.matching:
             self._was_matched = True
             self._matched.set()
         self._thread = threading.Thread(target=self._drain, name=f"send {key}", daemon=True)
@@ -219,6 +230,7 @@ class ReliableSender:
         if self._ack_sub is not None:
             self._ack_sub.undeclare()
         self._matching.undeclare()
+        self._matcher.undeclare()
         self._publisher.undeclare()
 
     def _unacked_beyond_ack(self) -> bool:
@@ -361,11 +373,19 @@ class BatchingSender:
         with self._lock:
             return len(self._rows) + self.sender.pending
 
-    def close(self, timeout: float = 30.0) -> None:
-        self.flush(timeout)
+    def close(self, timeout: float = 30.0, unmatched_grace: float = 5.0) -> None:
+        """Hand the open batch to the sender and close it: `ReliableSender.close` gives messages held
+        with nothing subscribed ``unmatched_grace`` s, so a stop with the router gone ends in seconds
+        instead of waiting out ``timeout`` (which a container's stop grace would cut with SIGKILL)."""
+        with self._lock:
+            n = len(self._rows)
+            try:
+                self._send(min(timeout, 1.0))
+            except Backpressure as e:  # (the sender's queue is full: a stop cannot wait for room)
+                log.warning("%s: the open batch of %d transitions not sent at close: %s", self.sender.key, n, e)
         self._closed.set()
         self._timer.join(timeout)
-        self.sender.close(timeout)
+        self.sender.close(timeout, unmatched_grace)
 
 
 class LatestSender:

@@ -30,6 +30,11 @@ class LogMessage:
     sequence: int
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""How every MCAP file starts: a file that does not is refused (an empty or a just-created one, whose
+writer has not written it yet, reads as empty)."""
+
+
 class LogReader:
     """Iterate the messages of one file, optionally only those whose key matches ``keys``.
 
@@ -44,6 +49,10 @@ class LogReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"MCAP log {self.path} does not exist")
+        with open(self.path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+        if not MCAP_MAGIC.startswith(head):  # (an empty file, or a header being written, is a prefix)
+            raise ValueError(f"{self.path} is not an MCAP log (it does not start with MCAP's magic bytes)")
         self._pattern = zenoh.KeyExpr(keys) if keys else None
         self.metadata: dict[str, dict[str, str]] = {}
         self.channels: dict[int, str] = {}

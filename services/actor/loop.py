@@ -22,7 +22,7 @@ from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
-from common.workers import episode_seed
+from common.workers import episode_seed, episode_stem
 from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from services.actor.settings import ActorSettings
 
@@ -150,7 +150,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             transitions.put(tr)
             counts["transitions"] += 1
 
-        n = 0
+        n, stem = 0, episode_stem(s.worker, s.incarnation)
         while not stop.is_set() and (s.episodes == 0 or n < s.episodes):
             if not transitions.sender.wait_matched(stop, f"{source} {s.worker}"):
                 break
@@ -161,7 +161,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                 policy = (lambda e, st, t, x=not test: holder.act(e, st, t, x))
                 version = lambda: holder.version  # noqa: E731
             try:
-                result = run_episode(env, policy, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n),
+                result = run_episode(env, policy, f"{stem}-{n}", seed=episode_seed(s.seed, stem, n),
                                      policy_version=version, test=test, on_transition=publish,
                                      should_stop=stop.is_set)
             except (RobotRefused, StateRefused) as e:  # nothing to act on or from: hold, say why, ask again later
@@ -194,8 +194,8 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
         metrics.maybe({k: v for k, v in counts.items() if k != "source"}, force=True)
         return counts | ({"true_test_rewards": truth} if truth else {})
     finally:
-        transitions.close()
-        episodes.close()
+        transitions.close(unmatched_grace=3.0)  # (3 s each for held messages: a stop ends within
+        episodes.close(unmatched_grace=3.0)     # compose's 10 s grace even with the router gone)
         if inbox is not None:
             inbox.close()
         metrics.close()

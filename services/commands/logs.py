@@ -8,15 +8,17 @@ from pathlib import Path
 from typing import Any
 
 from common.bus.keys import delivery
-from common.bus.messages import MessageError, decode, kind_for_key, seq_span, transition_rows
+from common.bus.messages import MessageError, decode, kind_for_key, message_span, seq_span, transition_rows
 from common.bus.pubsub import SeqTracker
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import recover as recover_file
 
 
 def _exists(path: Path) -> None:
+    """Refuse, naming it, a path that is not there or is not an MCAP file (a cut-off one still is)."""
     if not Path(path).is_file():
         raise FileNotFoundError(f"log file {path} does not exist")
+    LogReader(path)  # (raises ValueError for a file that is not MCAP)
 
 
 def info(path: Path) -> dict[str, Any]:
@@ -36,8 +38,10 @@ def info(path: Path) -> dict[str, Any]:
             "truncation": reader.truncation, "metadata": reader.metadata}
 
 
-def verify(paths: list[Path]) -> dict[str, Any]:
-    """Decode every message and check each sender's ``seq`` (per key, across the files in order).
+def verify(paths: list[Path], decode_all: bool = True) -> dict[str, Any]:
+    """Decode every message and check each sender's ``seq`` (per key, across the files in order);
+    ``decode_all=False`` reads only each message's ``seq`` and size (`message_span`: no arrays decoded,
+    no decode errors counted), which is what a run's summary needs of a large log.
 
     Keys are judged by how they travel (`common.bus.keys.delivery`): a gap on a reliable key
     (transitions, episodes, evaluations, robot results) is data lost and makes the verdict; a skipped
@@ -54,6 +58,10 @@ def verify(paths: list[Path]) -> dict[str, Any]:
             messages += 1
             kind = kind_for_key(m.key)
             if kind is None:
+                continue
+            if not decode_all:
+                if (span := message_span(m.payload)) is not None:
+                    tracker.observe(m.key, span[0], span[2])
                 continue
             try:
                 msg = decode(m.payload, kind)

@@ -11,7 +11,7 @@ import zenoh
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.bus import keys
-from common.bus.config import close_session, open_session
+from common.bus.config import BusSettings, close_session, open_session
 from common.mcaplog.reader import LogReader
 from services.output import console
 
@@ -28,7 +28,7 @@ def rename_run(key: str, run: str | None) -> str:
 
 def replay(files: list[Path], topics: str = "hgcr/**", speed: float = 1.0, fast: bool = False,
            start: float = 0.0, loop: bool = False, run: str | None = None,
-           session: zenoh.Session | None = None) -> dict[str, Any]:
+           session: zenoh.Session | None = None, bus: BusSettings | None = None) -> dict[str, Any]:
     for f in files:
         if not Path(f).is_file():
             raise FileNotFoundError(f"log file {f} does not exist")
@@ -39,7 +39,7 @@ def replay(files: list[Path], topics: str = "hgcr/**", speed: float = 1.0, fast:
     counts = [LogReader(f, topics).count() for f in files]
     total = None if None in counts else sum(counts)  # from the summaries; a cut-off file: no total
     own = session is None
-    session = session or open_session()
+    session = session or open_session(bus)
     publishers: dict[str, zenoh.Publisher] = {}
     per_key: dict[str, int] = defaultdict(int)
     loops = 0

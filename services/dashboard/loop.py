@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Any
 
 from services.dashboard.settings import DashboardSettings
@@ -23,7 +24,7 @@ def run(s: DashboardSettings, stop: threading.Event) -> dict[str, Any]:
     from services.dashboard.view import RunView
 
     session = open_session(BusSettings())
-    view = RunView(session, s.run, task=s.task, algo=s.algo, duration=s.duration)
+    view = RunView(session, s.run, task=s.task, algo=s.algo, duration=s.duration, mode=s.mode, engine=s.engine)
     bridge = FoxgloveBridge(session, s.run, s.host, s.foxglove_port) if s.foxglove_port >= 0 else None
     server = None
     try:
@@ -32,6 +33,7 @@ def run(s: DashboardSettings, stop: threading.Event) -> dict[str, Any]:
         print(f"dashboard: {server.url}" + (f" · Foxglove: ws://{s.host}:{bridge.port}" if bridge else ""),
               flush=True)
         stop.wait()
+        time.sleep(s.refresh_s + 0.2)  # one more push: open pages see how the run's processes ended
         snap = view.snapshot()
     finally:
         if server is not None:

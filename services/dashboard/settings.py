@@ -17,4 +17,6 @@ class DashboardSettings(Settings):
     refresh_s: float = Field(1.0, gt=0, description="How often an open page gets a new snapshot.")
     task: str = Field("", description="The run's task, shown on the page (`hgcr up` sets it).")
     algo: str = Field("", description="The learner's algorithm, shown on the page (`hgcr up` sets it).")
+    mode: str = Field("", description="The run's mode (simple, challenging), shown on the page (`hgcr up` sets it).")
+    engine: str = Field("", description="The cloth's physics (pybullet, mujoco), shown on the page (`hgcr up` sets it).")
     duration: float = Field(0.0, ge=0, description="The run's planned length (s), for the time left (0: open-ended).")

@@ -46,20 +46,35 @@ def learning_verdict(heldout: list[dict[str, Any]]) -> str:
     return f"no change beyond noise yet: {now} against the {base} (±{noise:.1f})"
 
 
-def behind_verdict(behind: float | None) -> str:
-    """The learner's backlog, as advice."""
+def behind_verdict(behind: float | None, updates_per_s: float | None = None) -> str:
+    """The learner's backlog (updates the received transitions ask for, t_n each, not done yet) as
+    time at its present rate, and advice."""
     if behind is None:
         return "–"
     if behind <= 0:
         return "keeping up"
-    return (f"behind by {behind:.0f} transitions' updates: the actors send faster than the learner trains "
+    time = f" (≈ {behind / updates_per_s:.0f} s of updates at {updates_per_s:.0f}/s)" if updates_per_s else ""
+    return (f"behind by {behind:,.0f} updates{time}: the actors send faster than the learner trains "
             "(fewer actors, or a smaller network with --depth/--width, lets it keep up)")
+
+
+def process_state(alive: bool, values: dict[str, float]) -> str:
+    """``running`` while its liveliness token is there; once it is gone, ``finished (exit 0)`` or
+    ``failed (exit 1)`` when the process said so on its way out (`MetricsPublisher.close`), else
+    ``lost`` (killed, or its link cut: nothing said goodbye)."""
+    if alive:
+        return "running"
+    if values.get("finished") == 1.0:
+        code = int(values.get("exit_code", 0.0))
+        return f"finished (exit {code})" if code == 0 else f"failed (exit {code})"
+    return "lost"
 
 
 class RunView:
     def __init__(self, session: zenoh.Session, run: str, task: str = "", algo: str = "",
-                 duration: float = 0.0) -> None:
+                 duration: float = 0.0, mode: str = "", engine: str = "") -> None:
         self.run, self.task, self.algo, self.duration = run, task, algo, duration
+        self.mode, self.engine = mode, engine
         self.started = time.time()
         self.metrics = MetricsWatcher(session, run)
         self.presence = PresenceWatcher(session, run)
@@ -127,6 +142,7 @@ class RunView:
             service, worker = who.split("/", 1)
             token = next((a for a in alive if a.endswith("/" + worker)), None)
             processes.append({"name": worker, "service": service, "alive": token is not None,
+                              "state": process_state(token is not None, values),
                               "values": {k: (round(v, 4) if v == v else None) for k, v in values.items()}})
             if "transitions" in values:  # a sender (actor, demo worker): its count and rate
                 n = values["transitions"]
@@ -141,16 +157,17 @@ class RunView:
         for token in sorted(alive):
             kind, worker = token.split("/", 1) if "/" in token else ("", token)
             if worker not in listed:
-                processes.append({"name": worker, "service": kind, "alive": True, "values": {}})
+                processes.append({"name": worker, "service": kind, "alive": True, "state": "running", "values": {}})
         learner = next((p["values"] for p in processes if p["service"] == "learner"), {})
         with self._lock:
             curve = [{"t": round(t, 1), "reward": r, "worker": w} for t, r, w in self.test_rewards]
             bad = self.bad_messages
             heldout = list(self.evaluations)
         elapsed = now - self.started
-        return {"run": self.run, "task": self.task, "algo": self.algo, "t": round(elapsed, 1),
+        return {"run": self.run, "task": self.task, "mode": self.mode, "engine": self.engine, "algo": self.algo,
+                "t": round(elapsed, 1),
                 "left": round(max(0.0, self.duration - elapsed), 0) if self.duration else None,
-                "verdict": learning_verdict(heldout), "behind_verdict": behind_verdict(learner.get("behind")),
+                "verdict": learning_verdict(heldout), "behind_verdict": behind_verdict(learner.get("behind"), learner.get("updates_per_s")),
                 "processes": processes, "senders": senders,
                 "learner": {k: learner.get(k) for k in ("received", "updates", "updates_per_s", "behind",
                                                         "policy_lag", "weights_version", "test_reward", "buffer",

@@ -206,7 +206,11 @@ class Learner:
             return 0
         before, bad = sum(self.received.values()), 0
         for path in files:
-            reader, noted = LogReader(path, "hgcr/*/transitions/**", live=True), {}
+            try:
+                reader, noted = LogReader(path, "hgcr/*/transitions/**", live=True), {}
+            except ValueError as e:  # (a file in the folder that is not a log: said, and left alone)
+                log.error("catch-up: %s; skipped", e)
+                continue
             for m in reader:
                 if reader.metadata != noted:  # the recorder keeps each sender's config announcement as metadata
                     self._note_logged_configs(reader.metadata, noted)

@@ -23,7 +23,7 @@ from common.bus.pubsub import BatchingSender, ReliableSender
 from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
 from common.sim.env import ClothEnv
 from common.sim.world import SimConfig
-from common.workers import episode_seed
+from common.workers import episode_seed, episode_stem
 from services.nmpc_demo.settings import NMPCDemoSettings
 
 log = logging.getLogger(__name__)
@@ -70,11 +70,11 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
                               "last_reward": 0.0}
     try:
         demo = Demonstrator(env, demo_config(s))
-        n = 0
+        n, stem = 0, episode_stem(s.worker, s.incarnation)
         while not stop.is_set() and (s.episodes == 0 or counts["kept"] < s.episodes):
             if not transitions.sender.wait_matched(stop, f"demo worker {s.worker}"):
                 break
-            result = run_demo_episode(env, demo, f"{s.worker}-{n}", seed=episode_seed(s.seed, s.worker, n))
+            result = run_demo_episode(env, demo, f"{stem}-{n}", seed=episode_seed(s.seed, stem, n))
             n += 1
             counts["episodes"] += 1
             solve_s += result.solve_seconds
@@ -98,8 +98,8 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
         metrics.maybe(_metric_values(counts, failures), force=True)
         return {**counts, "source": SOURCE, "failures": dict(failures), "resent": transitions.sender.resent}
     finally:
-        transitions.close()
-        episodes.close()
+        transitions.close(unmatched_grace=3.0)  # (3 s each for held messages: a stop ends within
+        episodes.close(unmatched_grace=3.0)     # compose's 10 s grace even with the router gone)
         metrics.close()
         config.close()
         watcher.close()

@@ -19,6 +19,9 @@ class NMPCDemoSettings(Settings):
     worker: str = Field(default_factory=lambda: default_worker(),
                         description="Worker id: the last part of this worker's keys (default: host name and pid).")
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
+    incarnation: int = Field(0, ge=0, description="Restarts of this worker so far (`hgcr up` sets it when it "
+                             "restarts one): episode ids and seeds then derive from <worker>.r<N>, so a "
+                             "restarted worker does not replay the episodes it played before.")
     episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
     horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")

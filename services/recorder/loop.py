@@ -1,7 +1,12 @@
 """The recorder loop: subscribe to ``hgcr/<run>/**`` and append each sample to MCAP as received.
 
 Files are ``<run>-<UTC start time>-<worker>-NNNN.mcap``, created exclusively: a restarted recorder
-(or two recorders of one run) never writes over an earlier log. Every process's settings
+(or two recorders of one run) never writes over an earlier log. A recorder that comes back after a
+crash repairs the file it was cut off in (the messages of its complete chunks, as `hgcr log recover`
+does), notes the ``(seq, t)`` of every message on a reliable key that its earlier files hold, and
+subscribes with history: the senders' caches (`ReliableSender`) give it what it missed while it was
+down, and what the files already hold is skipped, so the run's log ends with every transition once.
+Every process's settings
 (``config/<service>/<worker>``, asked for at start and received live) go into each file's metadata as
 ``config/<service>/<worker>``, next to the recorder's own ``run`` entry.
 """
@@ -10,23 +15,47 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from pathlib import Path
 from typing import Any
 
 import zenoh
+import zenoh.ext as zenoh_ext
 
 from common.bus import keys
 from common.bus.config import open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
-from common.bus.messages import MessageError, RunConfig, decode, transition_span
-from common.mcaplog.writer import LogWriter
+from common.bus.messages import MessageError, RunConfig, decode, message_span
+from common.mcaplog.reader import LogReader
+from common.mcaplog.writer import LogWriter, recover
 from services.recorder.settings import RecorderSettings
 
 log = logging.getLogger(__name__)
+
+
+class _Held:
+    """The ``(seq, t)`` of the latest messages of one key in the log: a message is the same message
+    when both match (a resend after a cut link, a sender's cache replayed to a restarted recorder);
+    a restarted sender starts its seq again at a later t. Bounded: a sender's cache is too."""
+
+    def __init__(self, size: int = 1 << 16) -> None:
+        self.order: deque[tuple[int, int]] = deque()
+        self.items: set[tuple[int, int]] = set()
+        self.size = size
+
+    def add(self, item: tuple[int, int]) -> bool:
+        """Note ``item``; False when it was already held."""
+        if item in self.items:
+            return False
+        self.items.add(item)
+        self.order.append(item)
+        if len(self.order) > self.size:
+            self.items.discard(self.order.popleft())
+        return True
 
 
 class Recorder:
@@ -37,8 +66,11 @@ class Recorder:
         self.lock = threading.Lock()
         self.files: list[Path] = []
         self.per_key: dict[str, int] = defaultdict(int)
-        self.last: dict[str, tuple[int, int]] = {}
-        """(last seq, t) written for each transitions key: a sender's resend after a cut link is skipped."""
+        self.held: dict[str, _Held] = defaultdict(_Held)
+        """What the log holds of each reliable key: what comes again is skipped (``duplicates``)."""
+        self.repaired: list[dict[str, Any]] = []
+        self.adopted = self._adopt_earlier()
+        """Messages on reliable keys that this recorder's earlier files (a crashed incarnation) hold."""
         self.duplicates = 0
         self.messages = 0
         self.bytes = 0
@@ -50,6 +82,30 @@ class Recorder:
                                        for k, v in json.loads(s.config_json).items()}
         self.configs: dict[str, bytes] = {}
         self.writer = self._open()
+
+    def _adopt_earlier(self) -> int:
+        """Repair this recorder's cut-off files of this run and note what they hold (see the module)."""
+        count = 0
+        for path in sorted(self.s.out.glob(f"{self.s.run}-*-{self.s.worker}-*.mcap")):
+            try:
+                reader = LogReader(path)
+            except ValueError as e:  # named like ours but not a log: not ours to repair
+                log.error("%s; left as it is", e)
+                continue
+            for m in reader:  # (a cut-off file yields its complete chunks; `truncation` says so at the end)
+                if keys.delivery(m.key) == "reliable" and (span := message_span(m.payload)) is not None:
+                    count += self.held[m.key].add(span[:2])
+            if reader.truncation:
+                tmp = path.with_name(path.name + ".repair")
+                found = recover(path, tmp)
+                os.replace(tmp, path)
+                self.repaired.append({"file": str(path), "messages": found["messages"], "reason": found["reason"]})
+                log.warning("repaired %s, cut off when its recorder stopped (%s): %d messages kept",
+                            path, found["reason"], found["messages"])
+        if count:
+            log.info("earlier files of %s hold %d messages on reliable keys; what the senders' caches give "
+                     "again of them is skipped", self.s.worker, count)
+        return count
 
     def _open(self) -> LogWriter:
         """The next file of this recorder; never one that exists (a restart within the same second
@@ -94,17 +150,17 @@ class Recorder:
         if "/config/" in key:
             self.on_config(key, payload)
         transitions = "/transitions/" in key
-        span = transition_span(payload) if transitions else None
+        try:
+            reliable = keys.delivery(key) == "reliable"
+        except ValueError:
+            reliable = False
+        span = message_span(payload) if reliable else None
         with self.lock:
             if self.writer is None:
                 return
-            if span is not None:
-                seq, t, n = span
-                last = self.last.get(key)
-                if last is not None and seq + n - 1 <= last[0] and t <= last[1]:
-                    self.duplicates += n  # sent again (a cut link): the log has it already
-                    return
-                self.last[key] = (seq + n - 1, t)
+            if span is not None and not self.held[key].add(span[:2]):
+                self.duplicates += span[2]  # sent again (a cut link, a cache's history): the log has it
+                return
             self.writer.write(key, payload)
             # transitions keys count transitions (a batch holds many), the way senders and the learner count
             self.per_key[key] += (0 if span is None else span[2]) if transitions else 1
@@ -122,9 +178,19 @@ class Recorder:
 
 
 def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
-    recorder = Recorder(s)
     session = open_session()
-    sub = session.declare_subscriber(keys.run_all(s.run), recorder.on_sample)
+    token_key = keys.worker_token(s.run, "recorder", s.worker)
+    deadline = time.monotonic() + s.alive_wait  # a crashed one's token outlives it until the router notices
+    while any(r.ok is not None for r in session.liveliness().get(token_key, timeout=2.0)):
+        if time.monotonic() > deadline or stop.wait(0.5):
+            session.close()
+            raise ValueError(f"another recorder {s.worker} of run {s.run} is alive ({token_key}): its files are "
+                             "its own; give this one another --worker, or stop that one first")
+    recorder = Recorder(s)
+    sub = zenoh_ext.declare_advanced_subscriber(  # history: what the senders' caches hold that we missed
+        session, keys.run_all(s.run), recorder.on_sample,
+        history=zenoh_ext.HistoryConfig(detect_late_publishers=True),
+        recovery=zenoh_ext.RecoveryConfig(heartbeat=True))
     for reply in session.get(keys.config_all(s.run), timeout=2.0):  # processes that started before us
         if reply.ok is not None:
             recorder.on_config(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
@@ -153,7 +219,7 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
     log.info("recorder wrote %d messages (%d bytes of payload, %d bytes on disk) to %s", recorder.messages,
              recorder.bytes, on_disk, ", ".join(map(str, recorder.files)))
     return {"messages": recorder.messages, "bytes": recorder.bytes, "file_bytes": on_disk,
-            "files": [str(p) for p in recorder.files],
+            "files": [str(p) for p in recorder.files], "repaired": recorder.repaired, "adopted": recorder.adopted,
             "per_key": dict(recorder.per_key), "duplicates": recorder.duplicates}
 
 

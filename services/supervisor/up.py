@@ -27,6 +27,7 @@ from common.bus.liveliness import PresenceWatcher
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.router import EmbeddedRouter
 from common.bus.security import SERVICE_OF_USER, cell_endpoints, cell_env
+from services.commands import logs as log_files
 from services.output import console, last_json, provenance
 from services.plots import learning_panels
 from services.supervisor import topology
@@ -128,8 +129,10 @@ def plan(c: UpConfig) -> list[Proc]:
         env.setdefault(target, {})[name] = value
     if c.ui:  # served on this machine's loopback, not on every interface as inside a container
         env.setdefault("dashboard", {})["HGCR_HOST"] = "127.0.0.1"
-        env["dashboard"]["HGCR_ALGO"] = str(c.algo or env["learner"].get("HGCR_ALGO") or
-                                            compose["services"]["learner"]["environment"].get("HGCR_ALGO", "1"))
+        learner_env = compose["services"]["learner"]["environment"]
+        env["dashboard"]["HGCR_ALGO"] = str(c.algo or env["learner"].get("HGCR_ALGO") or learner_env.get("HGCR_ALGO", "1"))
+        for name, value, default in (("HGCR_MODE", c.mode, "simple"), ("HGCR_ENGINE", c.engine, "pybullet")):
+            env["dashboard"][name] = str(value or env["learner"].get(name) or learner_env.get(name, default))
         if c.duration:
             env["dashboard"]["HGCR_DURATION"] = str(c.duration)
         if c.ui_port is not None:
@@ -196,8 +199,14 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+RESTARTED_AFRESH = ("actor", "nmpc_demo", "robot_actor")
+"""Workers told their restart count (``HGCR_INCARNATION``): a restarted one plays new episodes."""
+
+
 def _start(p: Proc, logs: Path) -> None:
     p.log_path = logs / f"{p.name}.log"
+    if p.service in RESTARTED_AFRESH:
+        p.env = {**p.env, "HGCR_INCARNATION": str(p.restarts)}
     with open(p.log_path, "a") as f:  # a second run into the same folder keeps the first one's log
         f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(p.args)}\n")
     p.popen = subprocess.Popen(p.args, env=p.env, stdout=subprocess.PIPE, stderr=open(p.log_path, "a"), text=True,
@@ -230,10 +239,16 @@ def _wants_restart(p: Proc, rc: int) -> bool:
                                           or (p.restart == "on-failure" and rc != 0))
 
 
-def _collect(p: Proc) -> None:
-    """Keep what an exited incarnation said (its JSON line, if it lived to print one)."""
+def _collect(p: Proc, metrics: dict[str, dict[str, float]]) -> None:
+    """Keep what an exited incarnation said: its JSON line, or for one killed before it could print
+    it, its last metrics (``died``: counters up to its last report, a second or an episode behind)."""
     out = p.popen.stdout.read() if p.popen and p.popen.stdout else ""
     found = last_json(out)
+    if not found:
+        kind, last = next(((k.split("/")[0], v) for k, v in metrics.items() if k.rsplit("/", 1)[-1] == p.name),
+                          ("", None))
+        if last is not None:  # (a worker's metrics key names its source: metrics/<source>/<worker>)
+            found = {**last, "died": True, **({"source": kind} if kind in keys.SOURCES else {})}
     if found:
         p.earlier.append(found)
 
@@ -249,7 +264,7 @@ def router_links(c: UpConfig) -> list[str]:
 
 
 RUN_ENTRIES = ("checkpoints", "logs", "process-logs", "curves.png", "heldout-pretrained", "heldout-final",
-               "dry_run.json")
+               "dry_run.json", "summary.json")
 """What a run of `up` leaves in its --out (the learner's checkpoint, the recorder's logs, …)."""
 
 
@@ -278,6 +293,7 @@ def up(c: UpConfig) -> dict[str, Any]:
     links = router_links(c)
     resumed = check_out(c)
     c.out.mkdir(parents=True, exist_ok=True)
+    logs_before = frozenset(str(f) for f in (c.out / "logs").glob("*.mcap"))  # a resumed run's earlier part
     logs = c.out / "process-logs"
     logs.mkdir(exist_ok=True)
     services = list(dict.fromkeys(p.service for p in procs))  # in start order
@@ -344,7 +360,7 @@ def up(c: UpConfig) -> dict[str, Any]:
                 for p in procs:
                     if p.name in due and now >= due[p.name]:
                         del due[p.name]
-                        _collect(p)
+                        _collect(p, snapshot)
                         p.restarts += 1
                         _start(p, logs)
                 if any(p.popen.poll() is not None and p.name not in due for p in procs if p.service in needed):
@@ -354,6 +370,8 @@ def up(c: UpConfig) -> dict[str, Any]:
                 stop.wait(0.5)
         # stop in reverse start order: workers first (they flush what they sent), then the learner, then
         # the recorder, with a pause between so the last messages of one group reach the next
+        # (the page last: its final snapshot shows how every process ended)
+        services = (["dashboard"] if "dashboard" in services else []) + [x for x in services if x != "dashboard"]
         for i, service in enumerate(reversed(services)):
             _stop([p for p in procs if p.service == service])
             if i + 1 < len(services):
@@ -369,7 +387,7 @@ def up(c: UpConfig) -> dict[str, Any]:
         session.close()
         router.close()
     wall = time.monotonic() - start
-    return summarise(c, procs, wall, history, heldout(c, procs)) | {"resumed": resumed}
+    return summarise(c, procs, wall, history, heldout(c, procs), logs_before) | {"resumed": resumed}
 
 
 def heldout(c: UpConfig, procs: list[Proc]) -> dict[str, Any]:
@@ -405,32 +423,35 @@ def _test_summary(rewards: list[float], finals: list[float]) -> dict[str, Any]:
 
 def summarise(c: UpConfig, procs: list[Proc], wall: float,
               history: list[tuple[float, dict[str, float]]] | None = None,
-              heldout: dict[str, Any] | None = None) -> dict[str, Any]:
+              heldout: dict[str, Any] | None = None, logs_before: frozenset[str] = frozenset()) -> dict[str, Any]:
     sent: dict[str, int] = {}
+    died: set[str] = set()
     for p in procs:
-        for r in p.earlier + [p.result]:  # every incarnation that lived to say what it sent
+        for r in p.earlier + [p.result]:  # every incarnation: what it said at its end, or its last metrics
             if r.get("source") in keys.SOURCES:
                 k = keys.transitions(c.run, r["source"], p.name)
                 sent[k] = sent.get(k, 0) + int(r.get("transitions", 0))
+                if r.get("died"):
+                    died.add(k)
     has_learner = any(p.service == "learner" for p in procs)  # not on a worker host (compose.worker.yaml)
     learner = next((p.result for p in procs if p.service == "learner"), {})
-    rec = next((p for p in procs if p.service == "recorder"), None)
-    recorded: dict[str, int] = {}
-    for r in (rec.earlier + [rec.result]) if rec else []:  # a restarted recorder counts afresh
-        for k, v in r.get("per_key", {}).items():
-            if "/transitions/" in k:
-                recorded[k] = recorded.get(k, 0) + int(v)
-    logs_written = list(dict.fromkeys(f for r in ((rec.earlier + [rec.result]) if rec else []) for f in r.get("files", [])))
+    # what the log holds, read from the files this run wrote (a recorder that crashed and came back
+    # wrote two; its counters would count what the crash cut off, which the files no longer hold)
+    logs_written = sorted(str(f) for f in (c.out / "logs").glob(f"{c.run}-*.mcap") if str(f) not in logs_before)
+    check = log_files.verify([Path(f) for f in logs_written], decode_all=False) if logs_written else {}
+    recorded = {k: v["count"] for k, v in check.get("reliable", {}).items() if "/transitions/" in k}
     result = {
         "heldout": heldout or {},
         "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
         "received": learner.get("received_per_sender", {}), "recorded": recorded,
+        **({"sent_at_least": sorted(died)} if died else {}),
         "updates": int(learner.get("updates", 0)), "weights_version": int(learner.get("weights_version", 0)),
         "tests": _test_summary(learner.get("test_rewards", []), learner.get("test_final_rewards", [])),
         "test_rewards": [round(float(r), 2) for r in learner.get("test_rewards", [])],
         "test_final_rewards": [round(float(r), 2) for r in learner.get("test_final_rewards", [])],
         "missing": learner.get("missing"),
         "decode_errors": learner.get("decode_errors"), "logs": logs_written,
+        "log_verdict": check.get("verdict", "no log written"),
         "checkpoint": str(c.out / "checkpoints" / "learner.pt") if has_learner else None,
         "exit_codes": {p.name: (p.popen.returncode if p.popen else None) for p in procs},
         "restarts": {p.name: p.restarts for p in procs if p.restarts},

@@ -42,7 +42,7 @@ function curve(points, pretrainedAt, now) {
 }
 
 function show(s) {
-  $("run").textContent = [`run ${s.run}`, s.task, s.algo ? `algorithm ${s.algo}` : "",
+  $("run").textContent = [`run ${s.run}`, s.task, s.mode, s.engine, s.algo ? `algorithm ${s.algo}` : "",
                            `${fmt(s.t)} s` + (s.left !== null && s.left !== undefined ? ` · ${fmt(s.left)} s left` : "")]
                           .filter(Boolean).join(" · ");
   $("verdict").textContent = s.verdict || "";
@@ -53,7 +53,8 @@ function show(s) {
   $("behind-why").textContent = l.behind > 0 ? s.behind_verdict : "";
   $("lag").textContent = fmt(l.policy_lag, 1);
   rows($("senders").tBodies[0], s.senders, (x) => [[x.name], [x.service], [fmt(x.transitions)], [fmt(x.per_s, 1)]]);
-  rows($("processes").tBodies[0], s.processes, (p) => [[p.name], [p.service], [p.alive ? "alive" : "left", p.alive ? "alive" : "left"]]);
+  const stateClass = (st) => st === "running" ? "alive" : st.startsWith("finished") ? "left" : "gone";
+  rows($("processes").tBodies[0], s.processes, (p) => [[p.name], [p.service], [p.state, stateClass(p.state)]]);
   const h = s.heldout || [];
   const pre = h.find((e) => e.label === "pretrained");
   curve(s.test_rewards, pre ? pre.t : null, s.t);
@@ -73,6 +74,7 @@ function connect() {
     $("conn").textContent = "disconnected, retrying…"; $("conn").className = "badge bad";
     // what the page showed is no longer known: say so instead of showing every process alive
     document.querySelectorAll("#processes td.alive").forEach((td) => { td.textContent = "unknown"; td.className = "unknown"; });
+    // (a process that had finished or was lost stays as it was last seen)
     $("ended").hidden = false;
     setTimeout(connect, 1000);
   };
