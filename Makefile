@@ -12,7 +12,7 @@ PYTEST_ARGS ?= -n auto --maxprocesses 4 --dist worksteal
 BIN   := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test install clean bench up
+.PHONY: test lint install clean bench up
 
 install: $(STAMP)
 
@@ -26,6 +26,10 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# ruff's checks as pyproject.toml configures them (pyflakes, pycodestyle errors, bugbear, imports, pyupgrade)
+lint: $(STAMP)
+	$(BIN)/ruff check .
 
 # the main job: embedded router, learner, actors, demo workers and recorder on this machine
 UP_ARGS ?=

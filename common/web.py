@@ -45,7 +45,7 @@ class WebServer:
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/"
 
-    def start(self, timeout: float = 10.0) -> "WebServer":
+    def start(self, timeout: float = 10.0) -> WebServer:
         self._thread.start()
         deadline = time.monotonic() + timeout
         while not self.server.started:

@@ -359,7 +359,7 @@ def episode_seed(name: str) -> int:
     return sum(int(x) for x in name.split("-")[1:])
 
 
-def load_demos(paths: list[str]) -> "OrderedDict[str, list]":
+def load_demos(paths: list[str]) -> OrderedDict[str, list]:
     """Each NMPC episode's transitions, episodes in the order of their start seeds ("nmpc-<seed>-<i>":
     collection seed, then index), whatever order the files keep them in (a collection writes its
     kept episodes best first)."""
@@ -391,7 +391,7 @@ class TakeoverEnv(ClothEnv):
         return state, info
 
 
-def _episodes(by_episode: "OrderedDict[str, list]") -> list[list[dict]]:
+def _episodes(by_episode: OrderedDict[str, list]) -> list[list[dict]]:
     """Demonstration episodes as the trainer takes them (p_p in the base frame: with the grasp frame
     the agent's action scale converts them on the way into D_demo)."""
     return [[{"state": t.state, "p_g": t.p_g, "delta": t.delta, "reward": t.reward, "next_state": t.next_state,
@@ -604,7 +604,7 @@ def dagger_fit(out: Path) -> None:
         # units, an affine map of the move), with each state's own grasp point and the NMPC's δ
         mean_b = agent.scale.to_unit(*_columns(trained))[:, 3:].mean(axis=0)
 
-        def fit(trs: list) -> dict:
+        def fit(trs: list, agent=agent, mean_b=mean_b) -> dict:
             delta_demo, p_p_demo, s, p_g = _columns(trs)
             with torch.no_grad():
                 b = agent.policy(agent.norm(s), torch.as_tensor(p_g)).numpy()

@@ -1,10 +1,13 @@
 """What the plausibility gates (common/perception/gates.py) are set against: the perceived endpoints' highest
 point and f_t on the simulated camera's frames, beside the mesh's highest node, for each task."""
-import json, sys
+import json
+
 import numpy as np
+
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from services.output import provenance
+
 out = {"command": "python experiments/gate_limits.py > docs/results/perception-gates/heights.json (seeds 1000-1003, up to 4 oracle actions each, state_source camera)", **provenance(), "tasks": {}}
 # (the camera env now refuses a state that fails a gate: such a step ends the episode, counted below)
 for task in ("diagonal-fold", "axis-fold", "flatten"):

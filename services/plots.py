@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 LOSSES = (("loss_critic", "tab:blue"), ("loss_actor", "tab:orange"), ("loss_bc", "tab:green"),
           ("q_diff", "tab:purple"))

@@ -94,7 +94,7 @@ class Camera:
     @classmethod
     def looking_at(cls, target, distance: float, elevation_deg: float, azimuth_deg: float,
                    hfov_deg: float = 58.0, width: int = 640, height: int = 480,
-                   principal=(3.0, -2.0)) -> "Camera":
+                   principal=(3.0, -2.0)) -> Camera:
         """An eye-to-hand camera ``distance`` from ``target``, looking down at ``elevation_deg`` from
         the horizontal, from the direction ``azimuth_deg`` (0: from −y)."""
         e, a = math.radians(elevation_deg), math.radians(azimuth_deg)
@@ -138,14 +138,14 @@ class Scene:
 
     # --- what a scene holds -----------------------------------------------------------------
 
-    def cloth_square(self, centre, angle: float, colour: Colour, z: float = 0.002) -> "Scene":
+    def cloth_square(self, centre, angle: float, colour: Colour, z: float = 0.002) -> Scene:
         c = _square(centre, angle)
         self.polygons.append(Polygon(np.column_stack([c, np.full(4, z)]), colour, "cloth"))
         self.corners = np.column_stack([c, np.full(4, z)])
         self.outline = c
         return self
 
-    def diagonal_fold(self, centre, angle: float, colour: Colour, z: float = 0.002, layer: float = 0.004) -> "Scene":
+    def diagonal_fold(self, centre, angle: float, colour: Colour, z: float = 0.002, layer: float = 0.004) -> Scene:
         """Folded along the diagonal p1–p3: two layers over one triangle, p4 on top of p2."""
         c = _square(centre, angle)
         tri = c[[0, 1, 2]]
@@ -155,7 +155,7 @@ class Scene:
         self.outline = tri
         return self
 
-    def axis_fold(self, centre, angle: float, colour: Colour, z: float = 0.002, layer: float = 0.004) -> "Scene":
+    def axis_fold(self, centre, angle: float, colour: Colour, z: float = 0.002, layer: float = 0.004) -> Scene:
         """Folded in half along an axis: a 2:1 rectangle of two layers."""
         c = _square(centre, angle)
         half = np.array([c[0], c[1], (c[1] + c[2]) / 2, (c[0] + c[3]) / 2])
@@ -165,7 +165,7 @@ class Scene:
         self.outline = half
         return self
 
-    def crumpled(self, centre, colour: Colour, seed: int, z: float = 0.003) -> "Scene":
+    def crumpled(self, centre, colour: Colour, seed: int, z: float = 0.003) -> Scene:
         """A crumpled cloth's footprint: a star-shaped, non-convex polygon of 10–14 lobes, flat."""
         rng = np.random.default_rng(seed)
         n = int(rng.integers(10, 15))
@@ -177,7 +177,7 @@ class Scene:
         self.outline = xy
         return self
 
-    def box(self, centre, size, colour: Colour, bottom: float = 0.0) -> "Scene":
+    def box(self, centre, size, colour: Colour, bottom: float = 0.0) -> Scene:
         """An axis-aligned box (a block, a hand, a link of an arm); its five visible faces."""
         cx, cy = centre
         sx, sy, sz = size
@@ -193,7 +193,7 @@ class Scene:
             self.polygons.append(Polygon(np.asarray(f, np.float64), colour, "occluder"))
         return self
 
-    def shadow(self, centre, half_axes, factor: float) -> "Scene":
+    def shadow(self, centre, half_axes, factor: float) -> Scene:
         self.shadows.append((np.asarray(centre, np.float64), np.asarray(half_axes, np.float64), factor))
         return self
 

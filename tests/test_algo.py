@@ -14,13 +14,13 @@ import torch
 from common.algo import metrics
 from common.algo.adder import Item, NStepAdder, Step
 from common.algo.core import Algorithm1
-from common.algo.hgcr import HGCRConfig, HGCRDDPG, bc_filter, bc_loss, q_diff, td_target
-from common.tasks import ActionScale
+from common.algo.hgcr import HGCRDDPG, HGCRConfig, bc_filter, bc_loss, q_diff, td_target
 from common.algo.htsk import HTSK, GraspSelector
 from common.algo.naive import NaiveHGCR
 from common.algo.networks import EnsembleMLP, mlp
 from common.algo.replay import PrioritizedReplay
 from common.algo.variants import ALGORITHMS, variant
+from common.tasks import ActionScale
 
 sys.path.insert(0, str(Path(__file__).parent))
 from synthetic import DELTA_MAX, P_P_HIGH, P_P_LOW, PlaceTask, demo_episodes  # noqa: E402
@@ -343,7 +343,7 @@ def test_a_checkpoint_of_the_per_layer_layout_loads_and_resumes():
     assert np.array_equal(policy.act(state, explore=False)["p_p"], agent.act(state, explore=False)["p_p"])
     buf = PrioritizedReplay(spec.state_dim, seed=0)
     rng = np.random.default_rng(0)
-    for i in range(64):
+    for _ in range(64):
         buf.add(Item(rng.normal(size=spec.state_dim), 0, rng.uniform(-1, 1, 6), 1.0, rng.normal(size=spec.state_dim),
                      False, 1.0, rng.normal(size=spec.state_dim), False, 0.97, True, True))
     for _ in range(2):  # an update with the converted moments (a critic step, then the actor's too)
@@ -647,7 +647,7 @@ def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
     rng = np.random.default_rng(3)
     steps, streams = [], []
     next_t, lost, open_eps, most_open = [0] * 6, 0, set(), 0
-    for i in range(90):
+    for _ in range(90):
         ep = int(rng.integers(0, 6))
         demo = ep < 2
         skip = int(rng.random() < 0.1)  # now and then a step lost on the way

@@ -12,12 +12,12 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from conftest import PYTHON, REPO, until
 
 from common.bus import keys
 from common.bus.liveliness import PresenceWatcher, declare_presence
 from common.bus.messages import Metrics, Transition, encode
 from common.bus.pubsub import Backpressure, Inbox, LatestSender, ReliableSender, SeqTracker
-from conftest import PYTHON, REPO, until
 
 PROCS = str(REPO / "tests" / "busprocs.py")
 
@@ -171,6 +171,7 @@ def test_window_holds_a_sender_until_the_receiver_acks(session):
     import time
 
     from busprocs import transition
+
     from common.bus import keys
     from common.bus.messages import Ack
     from common.bus.pubsub import Backpressure, LatestSender, ReliableSender

@@ -6,7 +6,6 @@ import json
 import subprocess
 
 import pytest
-
 from conftest import PYTHON, REPO
 
 

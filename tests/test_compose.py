@@ -7,7 +7,6 @@ import json
 import jsonschema
 import pytest
 import yaml
-
 from conftest import REPO
 
 SCHEMA = REPO / "tests" / "data" / "compose-spec.json"
@@ -79,7 +78,8 @@ def test_up_plans_exactly_the_compose_topology(tmp_path):
 def test_up_ui_runs_the_dashboard_on_loopback(tmp_path):
     """`hgcr up --ui` adds compose.yaml's `dashboard` (profile ui), served on this machine's loopback and not
     on every interface as inside its container; without --ui it is not planned."""
-    from services.supervisor.up import UpConfig, plan as up_plan
+    from services.supervisor.up import UpConfig
+    from services.supervisor.up import plan as up_plan
 
     assert "dashboard" not in {p.service for p in up_plan(UpConfig(out=tmp_path))}
     (dash,) = [p for p in up_plan(UpConfig(out=tmp_path, ui=True, ui_port=9123)) if p.service == "dashboard"]
@@ -98,7 +98,8 @@ def test_up_engine_reaches_every_simulating_service(tmp_path, monkeypatch):
     from services.actor.settings import ActorSettings
     from services.nmpc_demo.loop import demo_config, demo_env
     from services.nmpc_demo.settings import NMPCDemoSettings
-    from services.supervisor.up import UpConfig, plan as up_plan
+    from services.supervisor.up import UpConfig
+    from services.supervisor.up import plan as up_plan
 
     procs = {p.service: p for p in up_plan(UpConfig(out=tmp_path, task="flatten", engine="mujoco"))}
     assert procs["actor"].env["HGCR_ENGINE"] == procs["nmpc_demo"].env["HGCR_ENGINE"] == "mujoco"

@@ -11,7 +11,6 @@ import jsonschema
 import kubernetes_validate
 import pytest
 import yaml
-
 from conftest import REPO, until
 
 K8S = sorted((REPO / "deploy" / "k8s").glob("*.yaml"))

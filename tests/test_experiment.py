@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from conftest import PYTHON, REPO
 
 from common.algo import metrics
-from conftest import PYTHON, REPO
 from services.experiment.grid import Grid
 from services.experiment.runner import prepare
 

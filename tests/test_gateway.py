@@ -9,11 +9,11 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from conftest import PYTHON, REPO
 
 from common.bus import keys
 from common.bus.liveliness import PresenceWatcher, declare_presence
 from common.bus.messages import RobotCommand, RobotMove, RobotResult, RobotState, RobotStop, decode, encode
-from conftest import PYTHON, REPO
 
 RUN, ROBOT = "gw", "ur5e"
 CORNER = np.array([-0.6265, -0.1146, 0.0032], np.float32)  # p1 of the diagonal fold's start, seed 0
@@ -213,7 +213,7 @@ def test_the_real_path_with_the_sim_driver_runs_by_one_command(tmp_path):
 
     import torch
 
-    from common.algo.hgcr import HGCRConfig, HGCRDDPG
+    from common.algo.hgcr import HGCRDDPG, HGCRConfig
     from common.bus.router import free_tcp_endpoint
     from common.bus.security import make_cell
     from common.tasks import task_spec

@@ -6,8 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from common.perception.handeye import (chessboard_points, chessboard_pose, invert, read_camera_pose,
-                                       solve_eye_to_hand, transform, write_camera_pose)
+from common.perception.handeye import (
+    chessboard_points,
+    chessboard_pose,
+    invert,
+    read_camera_pose,
+    solve_eye_to_hand,
+    transform,
+    write_camera_pose,
+)
 
 INNER, SQUARE = (7, 5), 0.025
 K = np.array([[615.0, 0, 319.5], [0, 615.0, 239.5], [0, 0, 1]])

@@ -8,12 +8,12 @@ import subprocess
 
 import cv2
 import numpy as np
+from conftest import PYTHON, REPO
 from mcap.reader import make_reader
 
 from common.bus import keys
 from common.bus.messages import CameraFrame, Transition, encode
 from common.mcaplog.writer import LogWriter
-from conftest import PYTHON, REPO
 
 
 def test_export_foxglove(tmp_path):

@@ -9,13 +9,12 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import PYTHON, REPO, refused
 
 from common.nmpc.mapping import map_action, particle_candidates
 from common.nmpc.model import CASADI, NUMPY, ModelParams, SpringMass, flat_grid
-from common.nmpc.problem import (NMPC, NMPCConfig, SolveError, naive_solve, square_pose, stage_cost,
-                                 task_pairs)
+from common.nmpc.problem import NMPC, NMPCConfig, SolveError, naive_solve, square_pose, stage_cost, task_pairs
 from common.tasks import workspace_box
-from conftest import PYTHON, REPO, refused
 
 CENTRE = np.array([-0.5, 0.0, 0.006])
 WORKSPACE = workspace_box()

@@ -7,10 +7,10 @@ import subprocess
 
 import numpy as np
 import pytest
+from conftest import PYTHON, REPO, refused
 
 from common.bus.messages import POLICY_SCRIPTED
 from common.mcaplog.dataset import read_transitions
-from conftest import PYTHON, REPO, refused
 from services.commands import oracle as simtools
 
 

@@ -152,7 +152,7 @@ def test_mmdvs_is_exact_while_enumerable_and_bounded_beyond():
         got = mmdvs(pts, 4)
         brute = max(combinations(range(11), 4),
                     key=lambda c: min(np.linalg.norm(pts[a] - pts[b]) for a, b in combinations(c, 2)))
-        md = lambda idx: min(np.linalg.norm(pts[a] - pts[b]) for a, b in combinations(idx, 2))  # noqa: E731
+        md = lambda idx: min(np.linalg.norm(pts[a] - pts[b]) for a, b in combinations(idx, 2))  # noqa: B023, E731
         assert md(got) == pytest.approx(md(brute))
     # the worst case: a dense outline, far past what enumeration could do (C(2000, 8) ≈ 5e21 subsets)
     circle = np.stack([np.cos(np.linspace(0, 2 * np.pi, 2000, endpoint=False)),

@@ -8,8 +8,8 @@ import math
 import cv2
 import numpy as np
 import pytest
-
 import scenes as S
+
 from common.perception import gates
 from common.perception.camera import CameraModel
 from common.perception.endpoints import NoCloth
@@ -167,7 +167,7 @@ def test_the_service_says_on_the_bus_why_it_refuses_a_frame(router_endpoint, ses
             rgb, depth = scene.render(seed=0)
             before = len(got)
             until(lambda: camera.publish(rgb, depth, scene.camera.K, scene.camera.T_base_cam)  # noqa: B023
-                  or (len(got) > before and (expect is None) == (not got[-1].reasons)), 20, f"a state for {expect}")
+                  or (len(got) > before and (expect is None) == (not got[-1].reasons)), 20, f"a state for {expect}")  # noqa: B023
             msg = got[-1]
             if expect is None:
                 assert msg.reasons == [] and msg.quality > 0.9, msg.reasons

@@ -11,10 +11,10 @@ import warnings
 from pathlib import Path
 
 import httpx
-
 import msgpack
 import numpy as np
 import pytest
+from conftest import PYTHON, REPO, until
 
 from common.bus import keys
 from common.bus.liveliness import PresenceWatcher
@@ -23,7 +23,6 @@ from common.bus.pubsub import ReliableSender
 from common.bus.router import free_tcp_endpoint
 from common.mcaplog.reader import LogReader
 from common.web import free_port
-from conftest import PYTHON, REPO, until
 
 
 def hgcr(*args, env=None, timeout=600):
@@ -121,7 +120,7 @@ def _watch_live_page(url: str, tmp_path: Path, during=lambda: None):
         assert time.monotonic() < deadline, f"the live page {url} did not come up"
         time.sleep(0.5)
     if chromium_path() is None:
-        warnings.warn(f"live page not checked in a browser: {NO_CHROMIUM}")
+        warnings.warn(f"live page not checked in a browser: {NO_CHROMIUM}", stacklevel=2)
         during()
         return None
     with browser_page() as page:
@@ -152,8 +151,9 @@ def _watch_live_page(url: str, tmp_path: Path, during=lambda: None):
 def _foxglove_transition(url: str, timeout: float = 60.0) -> dict:
     """Subscribe, as a Foxglove client does, to an actor's transition channel of the live bridge;
     return the first message, checked against the schema the server advertised for it."""
-    import jsonschema
     import struct
+
+    import jsonschema
     from websockets.sync.client import connect
 
     with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
@@ -650,7 +650,7 @@ def test_restarted_learner_catches_up_from_the_recorders_log(session, child_env,
 
 
 def test_actor_skips_bad_weights_and_acts_with_good_ones(session, child_env):
-    from common.algo.hgcr import HGCRConfig, HGCRDDPG
+    from common.algo.hgcr import HGCRDDPG, HGCRConfig
     from common.bus.messages import Weights
     from common.bus.pubsub import Inbox
     from common.tasks import task_spec

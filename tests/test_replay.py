@@ -7,12 +7,12 @@ import subprocess
 import time
 
 import numpy as np
+from conftest import PYTHON, REPO
 
 from common.bus import keys
 from common.bus.messages import Transition, encode
 from common.bus.pubsub import Inbox
 from common.mcaplog.writer import LogWriter
-from conftest import PYTHON, REPO
 from services.commands.replay import rename_run, replay
 
 

@@ -11,13 +11,12 @@ import threading
 import time
 
 import pytest
-import zenoh
+from conftest import until
 
 from common.bus import keys
 from common.bus.config import BusSettings, open_session
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 from common.bus.security import make_cell, router_config
-from conftest import until
 
 
 @pytest.fixture
@@ -152,7 +151,7 @@ def test_only_the_gateway_answers_for_the_robot_and_only_perception_for_the_clot
     for key, who in ((lease, b"gateway"), (detect, b"perception")):
         answers: list[bytes] = []
 
-        def answered() -> bool:
+        def answered(key=key, who=who, answers=answers) -> bool:
             answers[:] = [r.ok.payload.to_bytes() for r in actor.get(key, timeout=2.0) if r.ok is not None]
             return who in answers
 

@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
 from conftest import PYTHON, REPO, refused
 
 

@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 import pytest
-
 from browser import NO_CHROMIUM, browser_page, chromium_path, screenshot
+
 from common.mcaplog.dataset import read_transitions
 from common.web import WebServer, free_port
 
@@ -108,9 +108,8 @@ def test_demo_ui_with_gateway_acts_on_the_robot_cell(child_env, tmp_path):
     import subprocess
 
     import httpx
-    from websockets.sync.client import connect
-
     from conftest import PYTHON, REPO
+    from websockets.sync.client import connect
 
     env = dict(child_env, HGCR_RUN="cell", HGCR_TASK="diagonal-fold")
     port, out = free_port(), tmp_path / "cell-human.mcap"

@@ -52,7 +52,7 @@ class Steps:
         return len(self.t)
 
     @classmethod
-    def of(cls, steps: list[Step]) -> "Steps":
+    def of(cls, steps: list[Step]) -> Steps:
         col = lambda name, dtype=None: np.array([getattr(s, name) for s in steps], dtype)  # noqa: E731
         return cls(col("state"), col("p_g", np.int64), col("b"), col("r", np.float64), col("next_state"),
                    col("done", bool), col("t", np.int64), col("demo", bool), col("grasp", bool))
@@ -69,7 +69,7 @@ Columns = dict[str, np.ndarray]
 """Items as columns, one array per name of `ITEM_FIELDS` (what the replay stores take)."""
 
 
-def item_columns(items: list["Item"]) -> Columns:
+def item_columns(items: list[Item]) -> Columns:
     return {name: np.asarray([getattr(it, name) for it in items]) for name in ITEM_FIELDS}
 
 

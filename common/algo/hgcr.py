@@ -40,8 +40,8 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from torch import nn
 from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
 from torch.nn import functional as F
 
 from common.algo.htsk import GraspSelector, HTSKConfig

@@ -11,14 +11,12 @@ over the k candidate endpoints: logits = Σ_r ω̄_r y_r. Centres start at k-mea
 from __future__ import annotations
 
 import copy
-
 import logging
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
-
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict
 from torch import nn
 from torch.nn import functional as F
 

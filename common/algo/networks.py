@@ -98,7 +98,7 @@ class EnsembleMLP(nn.Module):
             x = x.expand(self.members, -1, -1)
         return _StackForward.apply(x, *params, self._hidden_views())
 
-    def record(self, x: torch.Tensor, members: int | None = None) -> tuple[torch.Tensor, "Pass"]:
+    def record(self, x: torch.Tensor, members: int | None = None) -> tuple[torch.Tensor, Pass]:
         """A pass outside autograd that keeps what :meth:`backprop` needs: for updates that write out
         their losses' gradient instead of recording a graph (autograd's engine and its per-node
         bookkeeping cost more than these networks' arithmetic). x as for :meth:`forward`; with
@@ -122,7 +122,7 @@ class EnsembleMLP(nn.Module):
             y, acts = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], params, views)
         return y, Pass(x.detach(), acts, None, m)
 
-    def backprop(self, p: "Pass", g: torch.Tensor, need_x: bool, need_w: bool,
+    def backprop(self, p: Pass, g: torch.Tensor, need_x: bool, need_w: bool,
                  into_grad: bool = False) -> tuple[torch.Tensor | None, tuple[torch.Tensor, ...] | None]:
         """(∂L/∂x, ∂L/∂ each parameter in ``parameters()`` order) of a recorded pass, for
         g = ∂L/∂y (E, B, out); what is not asked for is None. ∂L/∂x is summed over the members when
@@ -154,7 +154,7 @@ class EnsembleMLP(nn.Module):
             self.set_grads(tuple(grads))
         return gx, (tuple(grads) if need_w else None)
 
-    def release(self, p: "Pass") -> None:
+    def release(self, p: Pass) -> None:
         """Hand a recorded pass's activations back for the next :meth:`record` of the same shape
         (a few hundred kB each time; fresh memory costs cache misses): ``p`` cannot be used after."""
         if p.lib is not None and p.acts is not None:

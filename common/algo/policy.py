@@ -84,7 +84,7 @@ class Policy:
     # --- loading ----------------------------------------------------------------------------------
 
     @classmethod
-    def from_weights(cls, msg: WeightsLike, seed: int = 0) -> "Policy":
+    def from_weights(cls, msg: WeightsLike, seed: int = 0) -> Policy:
         policy = cls(msg.algo, msg.task, msg.depth, msg.width, msg.action_scale(), msg.explore_sigma, seed)
         policy.load_weights(msg)
         return policy
@@ -137,7 +137,7 @@ class Policy:
         return out
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, task: str | None = None, seed: int = 0) -> "Policy":
+    def from_checkpoint(cls, path: str | Path, task: str | None = None, seed: int = 0) -> Policy:
         """The policy of a checkpoint written by `hgcr train` (``checkpoint.pt``) or by the learner
         (``learner.pt``). ``task`` is needed only for checkpoints that do not name theirs."""
         path = Path(path)

@@ -51,7 +51,7 @@ class BusSettings(BaseSettings):
         return value
 
     @classmethod
-    def from_env(cls) -> "BusSettings":
+    def from_env(cls) -> BusSettings:
         return cls()
 
     def zenoh_config(self) -> zenoh.Config:

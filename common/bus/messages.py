@@ -14,7 +14,7 @@ would reject. `decode` turns any failure into `MessageError`, whose text names t
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, Literal, NamedTuple, Union
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import msgspec
 import numpy as np
@@ -284,7 +284,7 @@ class TransitionBatch(Message, tag="transitions"):
                 raise ValueError(f"field `{name}[{bad}]` = {int(col[bad])} is outside [{lo}, {'∞' if hi is None else hi}]")
 
     @classmethod
-    def of(cls, transitions: list[Transition]) -> "TransitionBatch":
+    def of(cls, transitions: list[Transition]) -> TransitionBatch:
         """Pack transitions of one task into columns (``seq`` and ``t`` are the sender's to stamp)."""
         if not transitions:
             raise ValueError("a batch needs at least one transition")
@@ -312,7 +312,7 @@ class TransitionBatch(Message, tag="transitions"):
         return out
 
 
-TransitionData = Union[Transition, TransitionBatch]
+TransitionData = Transition | TransitionBatch
 """What a ``transitions/<source>/<worker>`` key carries: one transition or a batch of them."""
 
 
@@ -744,10 +744,10 @@ KINDS: tuple[type[Message], ...] = (
     Transition, TransitionBatch, Episode, Evaluation, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
     RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
 )
-AnyMessage = Union[
-    Transition, TransitionBatch, Episode, Evaluation, Weights, Metrics, RunConfig, Ack, CameraFrame, CameraInfo, PerceptionState,
-    RobotCommand, RobotMove, RobotResult, RobotState, RobotStop,
-]
+AnyMessage = (
+    Transition | TransitionBatch | Episode | Evaluation | Weights | Metrics | RunConfig | Ack | CameraFrame
+    | CameraInfo | PerceptionState | RobotCommand | RobotMove | RobotResult | RobotState | RobotStop
+)
 
 # --- codec ---------------------------------------------------------------------------------------
 

@@ -19,14 +19,25 @@ import queue
 import threading
 import time
 from collections import defaultdict, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 import zenoh.ext as zenoh_ext
 
 from common.bus import keys
-from common.bus.messages import Ack, Message, MessageError, Transition, TransitionBatch, Weights, decode, encode, seq_span
+from common.bus.messages import (
+    Ack,
+    Message,
+    MessageError,
+    Transition,
+    TransitionBatch,
+    Weights,
+    decode,
+    encode,
+    seq_span,
+)
 
 log = logging.getLogger(__name__)
 

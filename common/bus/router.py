@@ -35,7 +35,7 @@ class EmbeddedRouter:
         self.config_file = Path(config_file) if config_file is not None else None
         self._session: zenoh.Session | None = None
 
-    def start(self) -> "EmbeddedRouter":
+    def start(self) -> EmbeddedRouter:
         if self.config_file is not None:
             if not self.config_file.is_file():
                 raise RuntimeError(f"router configuration {self.config_file} does not exist")
@@ -68,7 +68,7 @@ class EmbeddedRouter:
             self._session.close()
             self._session = None
 
-    def __enter__(self) -> "EmbeddedRouter":
+    def __enter__(self) -> EmbeddedRouter:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -142,7 +142,7 @@ def make_cell(folder: str | Path, hosts: list[str] = ("localhost", "127.0.0.1"),
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
 
     def cert(subject: str, key, issuer_name, issuer_key, ca: bool, sans=()):
         b = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))

@@ -7,12 +7,20 @@ A dataset written here reads back exactly like a recorder log, so the trainer, t
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from common.bus import keys
-from common.bus.messages import (Episode, Message, Transition, TransitionData, count_transitions, decode, encode,
-                                 transition_rows)
+from common.bus.messages import (
+    Episode,
+    Message,
+    Transition,
+    TransitionData,
+    count_transitions,
+    decode,
+    encode,
+    transition_rows,
+)
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import LogWriter
 
@@ -48,7 +56,7 @@ class DatasetWriter:
     def close(self) -> None:
         self._log.close()
 
-    def __enter__(self) -> "DatasetWriter":
+    def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import logging
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import zenoh
 from mcap.exceptions import McapError

@@ -98,7 +98,7 @@ class LogWriter:
         self._writer.finish()
         self._file.close()
 
-    def __enter__(self) -> "LogWriter":
+    def __enter__(self) -> LogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

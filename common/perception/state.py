@@ -22,7 +22,7 @@ import numpy as np
 
 from common.perception.camera import CameraModel
 from common.perception.endpoints import Detection, detect, refine_corners
-from common.perception.segment import SegmentConfig, Segmentation, Segmenter, lift
+from common.perception.segment import Segmentation, SegmentConfig, Segmenter, lift
 from common.tasks import CLOTH_SIDE_M, TaskSpec
 
 FIRST_DIRECTION_DEG = {"fold": 180.0, "flatten": -22.5}

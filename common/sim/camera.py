@@ -34,7 +34,7 @@ class SimCamera:
 
     @classmethod
     def overhead(cls, config, height_m: float = 0.9, width: int = 640, height: int = 480,
-                 fov_deg: float = 50.0) -> "SimCamera":
+                 fov_deg: float = 50.0) -> SimCamera:
         """A camera straight above the cloth's start position, image x along base +x."""
         f = (width / 2) / np.tan(np.radians(fov_deg) / 2)
         K = np.array([[f, 0, width / 2 - 0.5], [0, f, height / 2 - 0.5], [0, 0, 1.0]])

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Union
 
 import numpy as np
 
@@ -29,7 +29,7 @@ class EpisodeResult:
 
 
 def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None = None,
-                policy_version: Union[int, Callable[[], int]] = POLICY_SCRIPTED, test: bool = False,
+                policy_version: int | Callable[[], int] = POLICY_SCRIPTED, test: bool = False,
                 on_transition: Callable[[Transition], None] | None = None,
                 should_stop: Callable[[], bool] | None = None) -> EpisodeResult:
     """Roll out one episode. ``policy_version`` may be a callable read after each action (a policy

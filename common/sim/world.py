@@ -61,11 +61,11 @@ def _quiet_c_stdout():
 
 with _quiet_c_stdout():
     import pybullet as p
-import pybullet_data
-from pybullet_utils.bullet_client import BulletClient
+import pybullet_data  # noqa: E402  (after pybullet, whose import prints on C's stdout)
+from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
-from common.sim import cloth, ur5e
-from common.tasks import CLOTH_SIDE_M, TABLE_CENTRE, TABLE_HALF
+from common.sim import cloth, ur5e  # noqa: E402
+from common.tasks import CLOTH_SIDE_M, TABLE_CENTRE, TABLE_HALF  # noqa: E402
 
 if TYPE_CHECKING:
     from common.sim.flex import FlexClothWorld, FlexConfig
@@ -183,7 +183,7 @@ class SimConfig:
             raise ValueError(f"unknown engine {self.engine!r}; expected one of {ENGINES}")
 
     @classmethod
-    def for_task(cls, task: str, engine: str = "pybullet") -> "SimConfig":
+    def for_task(cls, task: str, engine: str = "pybullet") -> SimConfig:
         """The measured defaults of a task: flattening pulls on a higher arc (docs/sim.md)."""
         return cls(arc_height=0.6, engine=engine) if task == "flatten" else cls(engine=engine)
 
@@ -483,7 +483,7 @@ def arc_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
     return path
 
 
-def engine_record(engine: str, flex: "FlexConfig | None" = None) -> dict[str, str]:
+def engine_record(engine: str, flex: FlexConfig | None = None) -> dict[str, str]:
     """What a dataset's metadata records of the engine's own settings beyond its name: MuJoCo's
     `FlexConfig` (``flex``, default today's) and version (PyBullet's cloth is `SimConfig`'s, whose
     defaults datasets have always had)."""
@@ -494,7 +494,7 @@ def engine_record(engine: str, flex: "FlexConfig | None" = None) -> dict[str, st
     return {SETTINGS_KEY: settings_record(flex), VERSION_KEY: engine_version()}
 
 
-def make_world(config: SimConfig) -> "ClothWorld | FlexClothWorld":
+def make_world(config: SimConfig) -> ClothWorld | FlexClothWorld:
     """The world of ``config.engine``: this module's, or MuJoCo's cloth with the same interface."""
     if config.engine == "mujoco":
         from common.sim.flex import FlexClothWorld

@@ -9,8 +9,15 @@ Nothing here imports the simulator, Zenoh or torch.
 
 from common.tasks.rewards import CLOTH_SIDE_M, T_Z, advances_task, reward, task_error
 from common.tasks.spec import MODES, TASKS, TaskSpec, task_spec
-from common.tasks.workspace import (DELTA_MAX, PLACE_Z_MAX, PLACEMENT_FRAMES, TABLE_CENTRE, TABLE_HALF, ActionScale,
-                                    workspace_box)
+from common.tasks.workspace import (
+                                    DELTA_MAX,
+                                    PLACE_Z_MAX,
+                                    PLACEMENT_FRAMES,
+                                    TABLE_CENTRE,
+                                    TABLE_HALF,
+                                    ActionScale,
+                                    workspace_box,
+)
 
 __all__ = ["CLOTH_SIDE_M", "T_Z", "advances_task", "reward", "task_error", "MODES", "TASKS", "TaskSpec",
            "task_spec", "DELTA_MAX", "PLACE_Z_MAX", "PLACEMENT_FRAMES", "TABLE_CENTRE", "TABLE_HALF", "ActionScale",

@@ -111,12 +111,12 @@ class ActionScale:
         self.workspace = workspace_box()
 
     @classmethod
-    def default(cls) -> "ActionScale":
+    def default(cls) -> ActionScale:
         """The scale of the paper's workspace (`workspace_box()` and `DELTA_MAX`)."""
         return cls(DELTA_MAX, *workspace_box())
 
     @classmethod
-    def grasp_frame(cls, endpoints: int, reach: float = GRASP_FRAME_REACH) -> "ActionScale":
+    def grasp_frame(cls, endpoints: int, reach: float = GRASP_FRAME_REACH) -> ActionScale:
         """p_p learnt as the grasp point's move of up to ``reach`` along and across `outward`."""
         lo, hi = workspace_box()
         return cls(DELTA_MAX, np.array([-reach, -reach, lo[2]]), np.array([reach, reach, hi[2]]), "grasp", endpoints)

@@ -2,9 +2,9 @@
 
 import sys
 
-from services.runner import serve
 from services.actor.loop import run
 from services.actor.settings import ActorSettings
+from services.runner import serve
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,12 +18,12 @@ from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import POLICY_SCRIPTED, Weights
 from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender, ask_weights
+from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
 from common.sim.world import SimConfig
 from common.workers import episode_seed, episode_stem
-from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
@@ -158,7 +158,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             if s.policy == "oracle":
                 policy, version = (lambda e, st, t: oracle_action(e, t)), POLICY_SCRIPTED
             else:
-                policy = (lambda e, st, t, x=not test: holder.act(e, st, t, x))
+                policy = (lambda e, st, t, x=not test: holder.act(e, st, t, x))  # noqa: E731
                 version = lambda: holder.version  # noqa: E731
             try:
                 result = run_episode(env, policy, f"{stem}-{n}", seed=episode_seed(s.seed, stem, n),

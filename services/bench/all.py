@@ -12,7 +12,7 @@ import json
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,7 @@ ARGS = {"nmpc-flatten": ["nmpc", "--task", "flatten"]}
 def run(names: tuple[str, ...] = BENCHES, out: Path | None = None, timeout_s: float = 1800) -> dict[str, Any]:
     from services.output import machine
 
-    result: dict[str, Any] = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    result: dict[str, Any] = {"started": datetime.now(UTC).isoformat(timespec="seconds"),
                               "machine": machine(), "commit": commit()[0], "benches": {}, "failed": {}}
     with Progress(TextColumn("bench {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:

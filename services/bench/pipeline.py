@@ -19,8 +19,8 @@ import zenoh
 
 from common.bus import keys
 from common.bus.config import BusSettings, close_session, open_session
-from common.bus.liveliness import PresenceWatcher
 from common.bus.lifecycle import MetricsWatcher
+from common.bus.liveliness import PresenceWatcher
 from common.bus.messages import MessageError, Weights, decode, encode
 from common.bus.pubsub import BatchingSender, LatestInbox, LatestSender, ReliableSender
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from common.algo.adder import Item
-from common.algo.hgcr import HGCRConfig, HGCRDDPG
+from common.algo.hgcr import HGCRDDPG, HGCRConfig
 from common.algo.naive import NaiveHGCR
 from common.algo.networks import cpu_setup
 from common.algo.replay import PrioritizedReplay

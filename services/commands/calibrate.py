@@ -91,7 +91,7 @@ def calibrate(run: str, robot: str, camera: str, out: Path, poses: int = 12, cen
                     break
             if result is None or not result.ok:
                 raise RuntimeError(f"pose {i}: the gateway did not move there: "
-                                   f"{'no answer within %.0f s' % timeout if result is None else result.error}")
+                                   f"{f'no answer within {timeout:.0f} s' if result is None else result.error}")
             frame = None
             while time.monotonic() < deadline:
                 try:

@@ -25,7 +25,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.bus.messages import Episode, TransitionData, decode, transition_rows
 from common.mcaplog.reader import LogReader
 from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
-from common.nmpc.problem import naive_solve
 from common.sim.env import ClothEnv
 from common.sim.world import SimConfig, engine_record
 from services.output import console

@@ -21,7 +21,7 @@ import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.algo.core import Algorithm1
-from common.algo.hgcr import HGCRConfig, HGCRDDPG
+from common.algo.hgcr import HGCRDDPG, HGCRConfig
 from common.algo.loop import demo_steps
 from common.algo.networks import cpu_setup
 from common.tasks import task_spec

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.algo.hgcr import HGCRConfig, HGCRDDPG, comparable
+from common.algo.hgcr import HGCRDDPG, HGCRConfig, comparable
 from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
 from common.algo.networks import cpu_setup
@@ -28,7 +28,6 @@ from common.tasks.starts import HELDOUT_EPISODES, check_training_seeds
 from services.commands.evaluate import HELDOUT_DIRS, compare_heldout, heldout_line
 from services.output import console, digest, file_digest, provenance
 from services.plots import learning_panels
-
 
 
 def load_demos(paths: Path | list[Path], task: str, episodes: int) -> list[list[dict[str, Any]]]:

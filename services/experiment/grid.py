@@ -207,7 +207,7 @@ class PipelineCell(BaseModel):
         Block(algos=[self.algo], tasks=[self.task], modes=[self.mode], sources=[self.source],
               engines=[self.engine])  # names checked
 
-    def cell(self) -> "Cell":
+    def cell(self) -> Cell:
         """The reference trainer's cell this one is compared with."""
         return Cell(self.algo, self.task, self.mode, self.demo_episodes, self.source, self.seed, self.engine)
 
@@ -235,7 +235,7 @@ class Grid(BaseModel):
     """Cells run at once; default: one per CPU core (each cell is single-threaded)."""
 
     @classmethod
-    def load(cls, path: Path) -> "Grid":
+    def load(cls, path: Path) -> Grid:
         if not Path(path).is_file():
             raise FileNotFoundError(f"grid file {path} does not exist")
         try:
@@ -246,7 +246,7 @@ class Grid(BaseModel):
             raise ValueError(f"{path} must hold a mapping (name, protocol, demos, blocks)")
         return cls.model_validate(data)
 
-    def cells(self) -> list["Cell"]:
+    def cells(self) -> list[Cell]:
         seen: dict[str, Cell] = {}
         for b in self.blocks:
             for task in b.tasks:

@@ -405,7 +405,7 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
         figures["headline"] = {"experiments": learns, "left_out": left_out}
         lines += [f"**Headline: HGCR-DDPG (1) against Rainbow-DDPG (8)**, over the {len(learns)} experiment(s) "
                   f"with both where both have a positive R_avg ({', '.join(learns) or 'none'})"
-                  + (f"; left out, where one of them does not learn (R_avg ≤ 0): "
+                  + ("; left out, where one of them does not learn (R_avg ≤ 0): "
                      + ", ".join(f"{e} ({_fmt(tables[e][1]['R_avg'])} / {_fmt(tables[e][8]['R_avg'])})"
                                  for e in left_out) if left_out else "") + ":"]
         if learns:
@@ -425,7 +425,7 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
         lines.append("")
     # --- demonstration sources ---
     pairs = defaultdict(dict)
-    for e, t in tables.items():
+    for e, _t in tables.items():
         task, mode, src = e.split("/")
         source, n = src.rsplit("-", 1)
         if 1 in groups[e]:

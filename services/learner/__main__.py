@@ -2,9 +2,9 @@
 
 import sys
 
-from services.runner import serve
 from services.learner.loop import run
 from services.learner.settings import LearnerSettings
+from services.runner import serve
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,8 +30,17 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher, close_all
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.messages import (Ack, Episode, MessageError, RunConfig, Transition, TransitionBatch, TransitionData,
-                                 Weights, decode)
+from common.bus.messages import (
+    Ack,
+    Episode,
+    MessageError,
+    RunConfig,
+    Transition,
+    TransitionBatch,
+    TransitionData,
+    Weights,
+    decode,
+)
 from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
 from common.mcaplog.dataset import check_engine, read_transitions
 from common.mcaplog.reader import LogReader
@@ -451,7 +460,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                         warned.add(key)
                         log.warning("%s is alive but sent nothing for %.0f s (hung simulator?)", worker, now - seen)
             metrics.maybe(lambda: learner.status() | learner.take_losses() | {
-                "updates_per_s": rate, "decode_errors": transitions.decode_errors + episodes.decode_errors,
+                "updates_per_s": rate, "decode_errors": transitions.decode_errors + episodes.decode_errors,  # noqa: B023
                 "workers": len(watcher.alive)})
             if ckpt is not None and now - last_ckpt >= s.checkpoint_every:
                 learner.checkpoint(ckpt)

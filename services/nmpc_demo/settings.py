@@ -8,7 +8,6 @@ from pydantic import Field
 
 from common.nmpc.problem import NMPCConfig
 from common.settings import Settings
-
 from common.workers import default_worker
 
 

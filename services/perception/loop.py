@@ -27,18 +27,24 @@ from common.bus.camera import CameraPublisher
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import declare_presence
-from common.bus.messages import MessageError, PerceptionState, RobotCommand, RobotResult, decode, encode
+from common.bus.messages import MessageError, PerceptionState, RobotCommand, RobotResult, decode
 from common.bus.pubsub import LatestSender
-from common.perception.camera import CameraModel
 from common.perception import gates
+from common.perception.camera import CameraModel
 from common.perception.endpoints import NoCloth
 from common.perception.handeye import read_camera_pose
 from common.perception.state import StateBuilder
 from common.perception.tracking import EndpointTracker
 from common.tasks import task_spec
 from services.perception.settings import PerceptionSettings
-from services.perception.sources import (BusSource, McapSource, RealSenseSource, SourceError, VideoSource,
-                                         load_intrinsics)
+from services.perception.sources import (
+    BusSource,
+    McapSource,
+    RealSenseSource,
+    SourceError,
+    VideoSource,
+    load_intrinsics,
+)
 
 log = logging.getLogger(__name__)
 

@@ -2,9 +2,9 @@
 
 import sys
 
-from services.runner import serve
 from services.recorder.loop import run
 from services.recorder.settings import RecorderSettings
+from services.runner import serve
 
 
 def main(argv: list[str] | None = None) -> int:

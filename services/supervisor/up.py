@@ -16,15 +16,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.console import Group
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
-from rich.console import Group
 
 from common.bus import keys
 from common.bus.config import BusSettings, open_session
-from common.bus.liveliness import PresenceWatcher
 from common.bus.lifecycle import MetricsWatcher
+from common.bus.liveliness import PresenceWatcher
 from common.bus.router import EmbeddedRouter
 from common.bus.security import SERVICE_OF_USER, cell_endpoints, cell_env
 from services.commands import logs as log_files
@@ -326,7 +326,7 @@ def up(c: UpConfig) -> dict[str, Any]:
             deps = [p for p in procs if p.service in group[0].depends_on] if group else []
             # a service starts once what it depends on is subscribed, so nothing it sends is missed
             with console.status(f"starting {service} once {', '.join(p.name for p in deps) or 'the router'} is up…"):
-                if not watcher.wait_for(lambda alive: all(_alive(p, alive) for p in deps), timeout=120):
+                if not watcher.wait_for(lambda alive: all(_alive(p, alive) for p in deps), timeout=120):  # noqa: B023
                     raise RuntimeError(f"{', '.join(p.name for p in deps if not _alive(p, watcher.alive))} did not "
                                        f"come up within 120 s; see {logs}")
             for p in group:
