@@ -35,6 +35,9 @@ services:
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "127.0.0.1:8000"]
     ports:
       - "${HGCR_ROUTER_BIND:-127.0.0.1}:7447:7447"
+    # the project's own router is the alternative where eclipse/zenoh cannot be pulled: the project's
+    # image with command ["hgcr", "router", "--listen", "tcp/0.0.0.0:7447"] and the healthcheck
+    # ["CMD", "hgcr", "ping", "--connect", "tcp/127.0.0.1:7447"] (docs/deploy.md)
     healthcheck:            # the admin space answers through the REST plugin once the router routes
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
       interval: 2s

@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib.util
 import json
 import logging
+import os
+import time
 from pathlib import Path
 
 import typer
@@ -456,6 +458,43 @@ def router_cmd(
         stop.wait()
     finally:
         router.close()
+
+
+@app.command("ping")
+def ping_cmd(
+    connect: list[str] = typer.Option([], "--connect", help="Router endpoint(s) (default: ZENOH_CONNECT, else "
+                                      "tcp/127.0.0.1:7447)."),
+    timeout: float = typer.Option(3.0, min=0.0, help="Seconds to keep trying."),
+) -> None:
+    """Exit 0 when a client session reaches the router and a message of its own comes back through it,
+    else 1 naming why: a healthcheck the project's image holds (compose.yaml's `router` service run
+    from this image instead of eclipse/zenoh's, which has wget and the REST plugin)."""
+    import threading
+
+    from common.bus.config import BusSettings, close_session, open_session
+
+    bus = BusSettings.from_env().model_copy(update={"connect_retry_s": timeout, "mode": "client",
+                                                    **({"connect": list(connect)} if connect else {})})
+    try:  # two clients: a message from one reaches the other only through the router
+        sender, receiver = open_session(bus), open_session(bus)
+    except ConnectionError as e:
+        error(str(e))
+        raise typer.Exit(1) from None
+    back = threading.Event()
+    key = f"hgcr/@ping/{os.getpid()}"
+    sub = receiver.declare_subscriber(key, lambda sample: back.set())
+    deadline = time.monotonic() + max(timeout, 0.5)
+    while not back.is_set() and time.monotonic() < deadline:
+        sender.put(key, b"ping")
+        back.wait(0.1)
+    sub.undeclare()
+    for session in (sender, receiver):
+        close_session(session, grace=0.0)
+    if not back.is_set():
+        error(f"the router at {bus.describe()} accepted the sessions but routed nothing between them "
+              f"within {timeout:.0f} s")
+        raise typer.Exit(1)
+    console.print(f"router reachable ({bus.describe()})")
 
 
 @real.command("stop")

@@ -65,3 +65,16 @@ def test_hgcr_up_refuses_a_folder_with_a_run_unless_told_to_resume_or_overwrite(
     assert check_out(UpConfig(out=tmp_path, overwrite=True)) is False
     assert not (tmp_path / "checkpoints").exists() and not (tmp_path / "logs").exists()
     assert (tmp_path / "notes.txt").read_text() == "mine"  # nothing but the run's own entries goes
+
+
+def test_ping_is_a_routers_healthcheck(router_endpoint):
+    """`hgcr ping`: exit 0 once a message goes from one client to another through the router; exit 1,
+    one line naming the endpoint, when no router is there."""
+    from common.bus.router import free_tcp_endpoint
+
+    assert "router reachable" in hgcr("ping", "--connect", router_endpoint, timeout=60).stderr
+    nobody = free_tcp_endpoint()
+    out = subprocess.run([PYTHON, "-m", "services.cli", "ping", "--connect", nobody, "--timeout", "1"], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
+    assert out.returncode == 1 and len(errors) == 1 and nobody in errors[0], out.stderr
