@@ -440,10 +440,20 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
     logs_written = sorted(str(f) for f in (c.out / "logs").glob(f"{c.run}-*.mcap") if str(f) not in logs_before)
     check = log_files.verify([Path(f) for f in logs_written], decode_all=False) if logs_written else {}
     recorded = {k: v["count"] for k, v in check.get("reliable", {}).items() if "/transitions/" in k}
+    # a resumed run: the learner's counters go on from its checkpoint, so what the earlier part's logs
+    # hold is taken off them, and the earlier part is summarised apart
+    earlier = (log_files.verify([Path(f) for f in sorted(logs_before)], decode_all=False)
+               if logs_before else {})
+    before = {k: v["count"] for k, v in earlier.get("reliable", {}).items() if "/transitions/" in k}
+    received = {k: n - before.get(k, 0) for k, n in learner.get("received_per_sender", {}).items()
+                if n - before.get(k, 0) > 0}
     result = {
         "heldout": heldout or {},
         "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
-        "received": learner.get("received_per_sender", {}), "recorded": recorded,
+        "received": received, "recorded": recorded,
+        **({"resumed_part": {"logs": sorted(logs_before), "transitions": before,
+                             "note": "the run this one resumed: updates and weights_version count both"}}
+           if logs_before else {}),
         **({"sent_at_least": sorted(died)} if died else {}),
         "updates": int(learner.get("updates", 0)), "weights_version": int(learner.get("weights_version", 0)),
         "tests": _test_summary(learner.get("test_rewards", []), learner.get("test_final_rewards", [])),
