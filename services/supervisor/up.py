@@ -294,6 +294,10 @@ def up(c: UpConfig) -> dict[str, Any]:
     resumed = check_out(c)
     c.out.mkdir(parents=True, exist_ok=True)
     logs_before = frozenset(str(f) for f in (c.out / "logs").glob("*.mcap"))  # a resumed run's earlier part
+    if resumed:
+        console.log(f"[yellow]resuming the run in {c.out}[/yellow]: the learner goes on from checkpoints/learner.pt, "
+                    f"the recorder adds files beside the {len(logs_before)} earlier ones; the summary counts this "
+                    "part, with the earlier one under resumed_part")
     logs = c.out / "process-logs"
     logs.mkdir(exist_ok=True)
     services = list(dict.fromkeys(p.service for p in procs))  # in start order
