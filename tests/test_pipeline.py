@@ -420,6 +420,40 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_complet
     assert v["gaps"] == 0 and v["reliable"][keys.transitions(run, "actor", "a0")]["first_seq"] == 0
 
 
+def test_the_learner_refuses_a_transition_whose_content_it_already_holds(tmp_path):
+    """A restarted demonstration worker replays its seeds: the same transitions again, with a new seq
+    and time. The learner counts them as replayed and keeps D_demo as it was, in a batch and alone,
+    and across its own checkpoint; the same states under another episode id are new data."""
+    from common.bus.messages import TransitionBatch
+    from services.learner.loop import Learner
+    from services.learner.settings import LearnerSettings
+
+    key = keys.transitions("replay", "demo", "w0")
+
+    def batch(first: int, t: int, episode: str = "w0-0") -> TransitionBatch:
+        b = TransitionBatch.of([demo_transition(i) for i in range(4)])
+        b.episode = [episode] * 4
+        b.seq, b.t = first, t
+        return b
+
+    learner = Learner(LearnerSettings(task="diagonal-fold", depth=2, run="replay"))
+    learner.ingest(key, batch(0, 1))
+    assert learner.buffer.demo_count > 0 and learner.received[key] == 4
+    held = learner.buffer.demo_count
+    learner.ingest(key, batch(0, 2))  # the worker restarted: seq from 0 again, a later t, the same content
+    one = demo_transition(2)
+    one.episode, one.seq, one.t = "w0-0", 4, 3
+    learner.ingest(key, one)  # alone, on the single-transition path
+    assert learner.replayed == 5 and learner.received[key] == 4 and learner.buffer.demo_count == held
+    learner.checkpoint(tmp_path / "learner.pt")
+    again = Learner(LearnerSettings(task="diagonal-fold", depth=2, run="replay"))
+    again.restore(tmp_path / "learner.pt")
+    again.ingest(key, batch(0, 4))
+    assert again.replayed == 4 and again.buffer.demo_count == held
+    again.ingest(key, batch(4, 5, episode="w0-1"))  # another episode: new data
+    assert again.received[key] == 8 and again.buffer.demo_count > held
+
+
 def test_a_recorder_killed_mid_run_comes_back_and_the_log_misses_nothing(session, child_env, tmp_path):
     """SIGKILL the recorder while a sender streams to a learner-like subscriber (so the key stays
     matched and nothing waits for the recorder): restarted, it repairs the file it was cut off in,

@@ -13,6 +13,7 @@ would reject. `decode` turns any failure into `MessageError`, whose text names t
 
 from __future__ import annotations
 
+import hashlib
 import math
 from typing import Any, ClassVar, Literal, NamedTuple
 
@@ -319,6 +320,31 @@ TransitionData = Transition | TransitionBatch
 def transition_rows(msg: Transition | TransitionBatch) -> list[Transition]:
     """The transitions of either kind of message on a transitions key."""
     return msg.rows() if isinstance(msg, TransitionBatch) else [msg]
+
+
+def content_ids(msg: TransitionData) -> list[int]:
+    """A 64-bit identity per transition of ``msg`` from what it says, not when it was sent: its episode
+    id, step, state, action (p_g, δ, p_p) and reward, without ``seq`` or ``t``. The same transition
+    sent again by a restarted worker (a demonstration worker replaying its seeds) has the same one."""
+    rows = [msg] if isinstance(msg, Transition) else None
+    out = []
+    n = 1 if rows else len(msg)
+    for i in range(n):
+        tr = msg if rows else None
+        ep = tr.episode if tr else msg.episode[i]
+        step = tr.step if tr else int(msg.step[i])
+        h = hashlib.blake2b(f"{ep}/{step}/".encode(), digest_size=8)
+        if tr:
+            arrays = (np.asarray(tr.state, F32), np.asarray(tr.delta, F32), np.asarray(tr.p_p, F32))
+            p_g, reward = int(tr.p_g), float(tr.reward)
+        else:
+            arrays = (msg.state[i], msg.delta[i], msg.p_p[i])
+            p_g, reward = int(msg.p_g[i]), float(msg.reward[i])
+        for a in arrays:
+            h.update(np.ascontiguousarray(a, F32).tobytes())
+        h.update(f"{p_g}/{reward!r}".encode())
+        out.append(int.from_bytes(h.digest(), "little"))
+    return out
 
 
 def seq_span(msg: Message) -> int:

@@ -423,6 +423,30 @@ class LatestSender:
         self._publisher.undeclare()
 
 
+class RecentSet:
+    """The latest ``size`` items seen, as a set: "is this one already held?" for the recorder's
+    ``(seq, t)`` per key and the learner's transition identities. Bounded, as what can come again is
+    (a sender's cache, a buffer's capacity)."""
+
+    def __init__(self, size: int = 1 << 16) -> None:
+        self.order: deque[Any] = deque()
+        self.items: set[Any] = set()
+        self.size = size
+
+    def add(self, item: Any) -> bool:
+        """Note ``item``; False when it was already held."""
+        if item in self.items:
+            return False
+        self.items.add(item)
+        self.order.append(item)
+        if len(self.order) > self.size:
+            self.items.discard(self.order.popleft())
+        return True
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+
 @dataclass
 class SenderSeq:
     """What one sender's ``seq`` stream looked like to a receiver."""

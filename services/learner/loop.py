@@ -39,9 +39,10 @@ from common.bus.messages import (
     TransitionBatch,
     TransitionData,
     Weights,
+    content_ids,
     decode,
 )
-from common.bus.pubsub import Inbox, LatestSender, SenderSeq, SeqTracker
+from common.bus.pubsub import Inbox, LatestSender, RecentSet, SenderSeq, SeqTracker
 from common.mcaplog.dataset import check_engine, read_transitions
 from common.mcaplog.reader import LogReader
 from common.tasks import task_spec
@@ -72,6 +73,10 @@ class Learner:
         self.last_seen: dict[str, float] = {}
         self.rejected = 0
         self.duplicates = 0
+        self.replayed = 0
+        """Transitions refused because their content is already held (a restarted worker replaying its
+        seeds sends the same transitions with a new seq and t): counted in ``duplicates`` too."""
+        self.held = RecentSet(self.buffer.agent.capacity + self.buffer.demos.capacity)
         self.seq = SeqTracker()
         self.last_t: dict[str, int] = {}
         self.failed = 0
@@ -135,10 +140,13 @@ class Learner:
         missing = self.seq.observe(key, tr.seq)
         if missing:
             log.warning("%s: %d transition(s) missing before seq %d", key, missing, tr.seq)
-        self.received[key] += 1
         self.last_seq[key] = tr.seq
         self.last_t[key] = tr.t
         self.last_seen[key] = time.monotonic()
+        if not self.held.add(content_ids(tr)[0]):
+            self._replayed(key, 1)
+            return
+        self.received[key] += 1
         demo = source == "demo"
         b = self.agent.scale.to_unit(tr.delta, tr.p_p, tr.state, tr.p_g)
         self.core.add(f"{key}/{tr.episode}", Step(tr.state, tr.p_g, b, tr.reward, tr.next_state, tr.done, tr.step,
@@ -167,19 +175,32 @@ class Learner:
         missing = self.seq.observe(key, b.seq + skip, n - skip)
         if missing:
             log.warning("%s: %d transition(s) missing before seq %d", key, missing, b.seq + skip)
-        self.received[key] += n - skip
         self.last_seq[key] = b.seq + n - 1
         self.last_t[key] = b.t
         self.last_seen[key] = time.monotonic()
+        new = np.zeros(n, bool)
+        new[skip:] = [self.held.add(i) for i in content_ids(b)[skip:]]
+        if not new[skip:].all():
+            self._replayed(key, int((~new[skip:]).sum()))
+        rows = int(new.sum())
+        if not rows:
+            return
+        self.received[key] += rows
         demo = keys.parse(key).parts[0] == "demo"
-        units = self.agent.scale.to_unit(b.delta[skip:], b.p_p[skip:], b.state[skip:], b.p_g[skip:])
-        rows = n - skip
-        self.core.add_many([f"{key}/{ep}" for ep in b.episode[skip:]], Steps(
-            b.state[skip:], b.p_g[skip:], units, b.reward[skip:], b.next_state[skip:], b.done[skip:],
-            b.step[skip:], np.full(rows, demo), b.advanced[skip:] | demo))
+        units = self.agent.scale.to_unit(b.delta[new], b.p_p[new], b.state[new], b.p_g[new])
+        self.core.add_many([f"{key}/{ep}" for ep, keep in zip(b.episode, new) if keep], Steps(
+            b.state[new], b.p_g[new], units, b.reward[new], b.next_state[new], b.done[new],
+            b.step[new], np.full(rows, demo), b.advanced[new] | demo))
         if not demo:
-            versions = b.policy_version[skip:]
+            versions = b.policy_version[new]
             self.lag.extend((self.agent.version - versions[versions >= 0]).tolist())
+
+    def _replayed(self, key: str, n: int) -> None:
+        self.duplicates += n
+        self.replayed += n
+        if self.replayed == n or self.replayed % 1000 < n:  # the first time, then now and then
+            log.warning("%s: %d transition(s) refused: their content is already held (a restarted worker "
+                        "replaying episodes it sent before?); %d so far", key, n, self.replayed)
 
     def ingest_episode(self, key: str, ep: Episode) -> None:
         if ep.task != self.s.task:
@@ -285,6 +306,7 @@ class Learner:
         torch.save(self.core.state_dict() | {
             "task": self.s.task, "mode": self.s.mode, "engine": self.s.engine, "received": dict(self.received), "last_seq": dict(self.last_seq),
             "last_t": dict(self.last_t), "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
+            "held": np.fromiter(self.held.order, np.uint64, len(self.held)),
             "test_rewards": self.test_rewards, "pretrained_weights": self.pretrained}, tmp)
         os.replace(tmp, path)
 
@@ -302,6 +324,8 @@ class Learner:
         self.received.update(d["received"])
         self.last_seq.update(d["last_seq"])
         self.last_t.update(d.get("last_t", {}))
+        for item in d.get("held", ()):  # (checkpoints from before content identities: none)
+            self.held.add(int(item))
         self.seq.senders = {k: SenderSeq(**{**v, "gaps": [tuple(g) for g in v["gaps"]]})
                             for k, v in d.get("seq", {}).items()}
         # checkpoints from before totals were kept hold (version, final reward) only
@@ -322,7 +346,7 @@ class Learner:
                       "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
                       "test_episodes": len(self.test_rewards), "rejected": self.rejected, "foreign_engine": self.foreign,
                       "dropped_demos": n.dropped_demos, "grasp_refits": n.grasp_refits, "failed": self.failed,
-                      "duplicates": self.duplicates, "missing": self.seq.missing,
+                      "duplicates": self.duplicates, "replayed": self.replayed, "missing": self.seq.missing,
                       "mean_train_return": float(np.mean(self.train_returns)) if self.train_returns else 0.0}
 
 

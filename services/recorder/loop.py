@@ -18,7 +18,7 @@ import logging
 import os
 import threading
 import time
-from collections import defaultdict, deque
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -30,32 +30,12 @@ from common.bus.config import open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
 from common.bus.messages import MessageError, RunConfig, decode, message_span
+from common.bus.pubsub import RecentSet
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import LogWriter, recover
 from services.recorder.settings import RecorderSettings
 
 log = logging.getLogger(__name__)
-
-
-class _Held:
-    """The ``(seq, t)`` of the latest messages of one key in the log: a message is the same message
-    when both match (a resend after a cut link, a sender's cache replayed to a restarted recorder);
-    a restarted sender starts its seq again at a later t. Bounded: a sender's cache is too."""
-
-    def __init__(self, size: int = 1 << 16) -> None:
-        self.order: deque[tuple[int, int]] = deque()
-        self.items: set[tuple[int, int]] = set()
-        self.size = size
-
-    def add(self, item: tuple[int, int]) -> bool:
-        """Note ``item``; False when it was already held."""
-        if item in self.items:
-            return False
-        self.items.add(item)
-        self.order.append(item)
-        if len(self.order) > self.size:
-            self.items.discard(self.order.popleft())
-        return True
 
 
 class Recorder:
@@ -66,7 +46,7 @@ class Recorder:
         self.lock = threading.Lock()
         self.files: list[Path] = []
         self.per_key: dict[str, int] = defaultdict(int)
-        self.held: dict[str, _Held] = defaultdict(_Held)
+        self.held: dict[str, RecentSet] = defaultdict(RecentSet)
         """What the log holds of each reliable key: what comes again is skipped (``duplicates``)."""
         self.repaired: list[dict[str, Any]] = []
         self.adopted = self._adopt_earlier()
