@@ -49,7 +49,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     client receives transitions that decode with the schema the bridge advertised."""
     ui_port, fox_port = free_port(), free_port()
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5",
-           "--duration", "80", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
+           "--duration", "150", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
            "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
            "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--env", "evaluator:HGCR_EPISODES=1",
            "--heldout-episodes", "2", "--json"]
@@ -58,8 +58,12 @@ def test_up_delivers_and_records_every_transition(tmp_path):
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)
     try:
         found = {}
-        live = _watch_live_page(f"http://127.0.0.1:{ui_port}/", tmp_path,
-                                during=lambda: found.update(_foxglove_transition(f"ws://127.0.0.1:{fox_port}")))
+
+        def foxglove_then_ctrl_c() -> None:  # the checks of a running run done: stop it as a user does
+            found.update(_foxglove_transition(f"ws://127.0.0.1:{fox_port}"))
+            proc.send_signal(signal.SIGINT)
+
+        live = _watch_live_page(f"http://127.0.0.1:{ui_port}/", tmp_path, during=foxglove_then_ctrl_c)
         transition = found
         proc.wait(timeout=600)
     finally:
@@ -752,7 +756,7 @@ def test_up_restarts_a_killed_actor_learner_and_recorder_and_loses_nothing(tmp_p
     every process exiting 0, the learner holding exactly what the log holds, the log without a gap."""
     run = "supervised"
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "1", "--demo-workers", "1", "--demos", "oracle",
-           "--demo-episodes", "5", "--duration", "80", "--depth", "2", "--width", "16",
+           "--demo-episodes", "5", "--duration", "150", "--depth", "2", "--width", "16",
            "--listen", free_tcp_endpoint(), "--run", run, "--out", str(tmp_path), "--heldout-episodes", "0",
            "--env", "learner:HGCR_CHECKPOINT_EVERY=2", "--scale", "evaluator=0", "--json"]
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"
@@ -775,6 +779,18 @@ def test_up_restarts_a_killed_actor_learner_and_recorder_and_loses_nothing(tmp_p
         os.kill(first_recorder, signal.SIGKILL)
         until(lambda: (_pid_of("recorder-0", run) or first_recorder) != first_recorder, timeout=30,
               what="the recorder back")
+        recorder_log = tmp_path / "process-logs" / "recorder-0.log"
+        until(lambda: "repaired" in recorder_log.read_text() and learner_log.read_text().count("caught up") >= 2,
+              timeout=60, what="the recorder's repair and the learner's catch-up")
+
+        def restarted_actor_recorded() -> bool:  # an episode of the restarted actor in the restarted recorder's log
+            files = sorted((tmp_path / "logs").glob("*.mcap"))
+            return len(files) == 2 and any(
+                decode(m.payload, Episode).episode.startswith("actor-0.r1-")
+                for m in LogReader(files[-1], keys.episodes(run, "actor", "actor-0"), live=True))
+
+        until(restarted_actor_recorded, timeout=90, what="an episode of the restarted actor in the new log")
+        proc.send_signal(signal.SIGINT)  # everything is back: stop as a user does
         proc.wait(timeout=300)
     finally:
         if proc.poll() is None:
