@@ -76,6 +76,7 @@ class Learner:
         self.replayed = 0
         """Transitions refused because their content is already held (a restarted worker replaying its
         seeds sends the same transitions with a new seq and t): counted in ``duplicates`` too."""
+        self.replayed_per_sender: dict[str, int] = defaultdict(int)
         self.held = RecentSet(self.buffer.agent.capacity + self.buffer.demos.capacity)
         self.seq = SeqTracker()
         self.last_t: dict[str, int] = {}
@@ -198,6 +199,7 @@ class Learner:
     def _replayed(self, key: str, n: int) -> None:
         self.duplicates += n
         self.replayed += n
+        self.replayed_per_sender[key] += n
         if self.replayed == n or self.replayed % 1000 < n:  # the first time, then now and then
             log.warning("%s: %d transition(s) refused: their content is already held (a restarted worker "
                         "replaying episodes it sent before?); %d so far", key, n, self.replayed)
@@ -493,6 +495,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             learner.checkpoint(ckpt)
         result = learner.status()
         result.update(task=s.task, received_per_sender=dict(learner.received),
+                      replayed_per_sender=dict(learner.replayed_per_sender),
                       missing_per_sender={k: v.missing for k, v in learner.seq.senders.items()},
                       gaps_per_sender={k: [list(g) for g in v.gaps] for k, v in learner.seq.senders.items() if v.gaps},
                       decode_errors=transitions.decode_errors + episodes.decode_errors,

@@ -455,6 +455,7 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
         "heldout": heldout or {},
         "run": c.run, "wall_s": round(wall, 1), "processes": [p.name for p in procs], "sent": sent,
         "received": received, "recorded": recorded,
+        **({"replayed": learner["replayed_per_sender"]} if learner.get("replayed_per_sender") else {}),
         **({"resumed_part": {"logs": sorted(logs_before), "transitions": before,
                              "note": "the run this one resumed: updates and weights_version count both"}}
            if logs_before else {}),
