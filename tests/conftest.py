@@ -54,6 +54,18 @@ def until(predicate, timeout: float, what: str) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def subscribed(router_endpoint: str, key: str, timeout: float = 10.0) -> None:
+    """Wait until a subscription matching ``key`` has reached the router: a publisher of another
+    session sees it match (a process started next then gets every message from its first)."""
+    probe = open_session(BusSettings(connect=[router_endpoint]))
+    try:
+        pub = probe.declare_publisher(key)
+        until(lambda: pub.matching_status.matching, timeout, f"a subscriber of {key} at the router")
+        pub.undeclare()
+    finally:
+        probe.close()
+
+
 def refused(*args: str) -> str:
     """Run `hgcr ARGS` in this process (no interpreter to start) for a command expected to refuse
     before doing any work; return what it printed on stderr, having checked it exited with 2."""

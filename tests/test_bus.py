@@ -72,7 +72,6 @@ def test_inbox_counts_bad_payloads_and_keeps_every_good_one(session, in_drain):
     run = f"t2{int(in_drain)}"
     key = keys.transitions(run, "actor", "0")
     inbox = Inbox(session, keys.transitions_all(run), kind=Transition, decode_in_drain=in_drain)
-    time.sleep(0.2)
     good = [encode(transition(i, seq=i)) for i in range(5)]
     nan = msgpack.unpackb(good[0])
     nan["reward"] = float("nan")
@@ -100,7 +99,6 @@ def test_handler_exception_does_not_stop_the_subscriber(session):
             raise RuntimeError("boom")
 
     inbox = Inbox(session, keys.transitions_all("t3"), on_message=handler)
-    time.sleep(0.2)
     sender = ReliableSender(session, keys.transitions("t3", "demo", "1"))
     for i in range(3):
         sender.put(transition(i))
@@ -134,7 +132,6 @@ def test_reliable_sender_raises_backpressure_instead_of_waiting_forever(session)
 
 def test_latest_sender_stamps_seq_and_delivers(session):
     inbox = Inbox(session, keys.metrics_all("t5"))
-    time.sleep(0.2)
     pub = LatestSender(session, keys.metrics("t5", "learner", "0"))
     for i in range(3):
         pub.put(Metrics(service="learner", worker="0", values={"i": float(i)}))

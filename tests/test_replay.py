@@ -7,7 +7,7 @@ import subprocess
 import time
 
 import numpy as np
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, subscribed, until
 
 from common.bus import keys
 from common.bus.messages import Transition, encode
@@ -31,10 +31,9 @@ def _log(path, n=10, spacing_s=0.1):
 def test_replay_keeps_order_timing_and_renames_the_run(tmp_path, session):
     path = tmp_path / "run.mcap"
     _log(path)
-    inbox = Inbox(session, keys.transitions_all("new"), kind=Transition)
-    time.sleep(0.3)
+    inbox = Inbox(session, keys.transitions_all("new"), kind=Transition)  # (this session's: delivered locally)
     result = replay([path], topics="hgcr/*/transitions/**", speed=3.0, run="new", session=session)
-    time.sleep(0.5)
+    until(lambda: inbox.received == 10, 10, "the replayed transitions")
     got = inbox.drain()
     assert result["published"] == 10 and list(result["per_key"]) == [keys.transitions("new", "demo", "w0")]
     assert [m.seq for _, m in got] == list(range(10)) and [m.reward for _, m in got] == [float(i) for i in range(10)]
@@ -50,7 +49,7 @@ def test_replay_cli_start_offset_connect_and_missing_file(tmp_path, session, chi
     path = tmp_path / "run.mcap"
     _log(path)
     inbox = Inbox(session, "hgcr/old/**")
-    time.sleep(0.3)
+    subscribed(router_endpoint, "hgcr/old/probe")  # the replay runs in another process
     env = {k: v for k, v in child_env.items() if k != "ZENOH_CONNECT"}
     out = subprocess.run([PYTHON, "-m", "services.cli", "replay", str(path), "--as-fast-as-possible",
                           "--start", "0.45", "--connect", router_endpoint, "--json"], cwd=REPO, env=env,
@@ -58,8 +57,7 @@ def test_replay_cli_start_offset_connect_and_missing_file(tmp_path, session, chi
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["published"] == 10  # 5 transitions and 5 metrics at 0.5 s and later
-    time.sleep(0.5)
-    assert inbox.received + inbox.decode_errors == 10
+    until(lambda: inbox.received + inbox.decode_errors == 10, 10, "the replayed messages")
     missing = subprocess.run([PYTHON, "-m", "services.cli", "replay", str(tmp_path / "nope.mcap")], cwd=REPO,
                              env=child_env, capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "nope.mcap does not exist" in missing.stderr
