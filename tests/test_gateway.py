@@ -9,7 +9,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, until
 
 from common.bus import keys
 from common.bus.liveliness import PresenceWatcher, declare_presence
@@ -57,9 +57,7 @@ def gateway(session, child_env):
     commander = {"token": declare_presence(session, RUN, "robot", HOLDER)}  # the robot actor, as far as it knows
     lease = LeaseClient(session, RUN, ROBOT, HOLDER)
     lease.acquire()
-    deadline = time.monotonic() + 10
-    while not states and time.monotonic() < deadline:
-        time.sleep(0.1)
+    until(lambda: states, 10, "the gateway's first state")
     yield proc, results, states, commander | {"lease": lease}
     lease.close()
     for sub in subs:
@@ -145,11 +143,11 @@ def test_gateway_folds_on_command_and_the_stop_key_halts_a_move(session, gateway
     session.put(keys.robot(RUN, ROBOT, "command"), encode(command(10)))
     r = _result(results, 10)
     assert r.ok and r.error == "" and r.duration_s > 0.5, r
-    time.sleep(0.5)
-    assert any(s.moving for s in states) and not states[-1].moving
-    assert np.linalg.norm(states[-1].tcp[:3] - [-0.15, 0.0, 0.40]) < 0.01  # it waits out of the camera's view
+    until(lambda: any(s.moving for s in states) and not states[-1].moving
+          and np.linalg.norm(states[-1].tcp[:3] - [-0.15, 0.0, 0.40]) < 0.01, 10,
+          "the arm at rest out of the camera's view")
     session.put(keys.robot(RUN, ROBOT, "command"), encode(command(11, **SLOW)))
-    time.sleep(1.5)
+    until(lambda: states[-1].moving, 10, "the slow move under way")
     session.put(keys.robot(RUN, ROBOT, "stop"), encode(RobotStop(robot=ROBOT, reason="test")))
     t0 = time.monotonic()
     r = _result(results, 11, timeout=20)
@@ -160,9 +158,7 @@ def test_a_stop_cancels_what_was_sent_behind_it_latches_and_only_the_holder_resu
     proc, results, states, commander = gateway
     put = lambda msg: session.put(keys.robot(RUN, ROBOT, "command"), encode(msg))  # noqa: E731
     put(command(30, **SLOW))
-    deadline = time.monotonic() + 10
-    while not (states and states[-1].moving) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    until(lambda: states and states[-1].moving, 10, "the slow move under way")
     put(command(31))  # sent while the first runs: refused, not queued
     assert _result(results, 31, timeout=10).error.startswith("busy: command 30")
     session.put(keys.robot(RUN, ROBOT, "stop"), encode(RobotStop(robot=ROBOT, reason="operator")))
@@ -186,7 +182,7 @@ def test_a_stop_cancels_what_was_sent_behind_it_latches_and_only_the_holder_resu
 def test_gateway_stops_and_latches_when_its_commander_disappears(session, gateway):
     proc, results, states, commander = gateway
     session.put(keys.robot(RUN, ROBOT, "command"), encode(command(20, **SLOW)))
-    time.sleep(1.5)
+    until(lambda: states and states[-1].moving, 10, "the slow move under way")
     commander["token"].undeclare()  # the robot actor went away mid-move
     r = _result(results, 20, timeout=20)
     assert not r.ok and r.error.startswith("stopped"), r
