@@ -399,6 +399,17 @@ class BatchingSender:
         self.sender.close(timeout, unmatched_grace)
 
 
+def close_senders(*senders: ReliableSender | BatchingSender, unmatched_grace: float = 3.0) -> None:
+    """Close a worker's senders side by side, so their graces for held messages (the router gone)
+    overlap instead of adding up: a stop ends within a container's stop grace."""
+    threads = [threading.Thread(target=s.close, kwargs={"unmatched_grace": unmatched_grace}, daemon=True)
+               for s in senders]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
 class LatestSender:
     """One key, DROP congestion control: for weights and metrics, where the newest value wins."""
 

@@ -17,7 +17,7 @@ from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import POLICY_SCRIPTED, Weights
-from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender, ask_weights
+from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender, ask_weights, close_senders
 from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
@@ -194,8 +194,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
         metrics.maybe({k: v for k, v in counts.items() if k != "source"}, force=True)
         return counts | ({"true_test_rewards": truth} if truth else {})
     finally:
-        transitions.close(unmatched_grace=3.0)  # (3 s each for held messages: a stop ends within
-        episodes.close(unmatched_grace=3.0)     # compose's 10 s grace even with the router gone)
+        close_senders(transitions, episodes)  # (side by side: a stop ends within a container's grace)
         if inbox is not None:
             inbox.close()
         metrics.close()

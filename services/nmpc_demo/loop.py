@@ -19,7 +19,7 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.pubsub import BatchingSender, ReliableSender
+from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
 from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
 from common.sim.env import ClothEnv
 from common.sim.world import SimConfig
@@ -98,8 +98,7 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
         metrics.maybe(_metric_values(counts, failures), force=True)
         return {**counts, "source": SOURCE, "failures": dict(failures), "resent": transitions.sender.resent}
     finally:
-        transitions.close(unmatched_grace=3.0)  # (3 s each for held messages: a stop ends within
-        episodes.close(unmatched_grace=3.0)     # compose's 10 s grace even with the router gone)
+        close_senders(transitions, episodes)  # (side by side: a stop ends within a container's grace)
         metrics.close()
         config.close()
         watcher.close()
