@@ -1,4 +1,4 @@
-"""Zenoh session configuration from the environment (DESIGN.md "Configuration").
+"""Zenoh session configuration from the environment (docs/architecture.md, "Zenoh sessions").
 
 Precedence: ``ZENOH_CONFIG`` (a JSON5 file) is the base; ``ZENOH_MODE``, ``ZENOH_CONNECT`` and
 ``ZENOH_LISTEN`` (comma-separated endpoints) override it. With none of them set, a process is a client

@@ -1,4 +1,4 @@
-"""The key space of DESIGN.md as functions: every key a service puts or subscribes to comes from here.
+"""The key space of docs/architecture.md as functions: every key a service puts or subscribes to comes from here.
 
 Everything of one run lives under ``hgcr/<run>/`` so that several runs share one router.
 """

@@ -1,6 +1,6 @@
 """Every message kind on the bus, its fields, and its validation: the one place that defines them.
 
-Wire format (DESIGN.md "Messages"): a msgpack map with ``kind`` (the tag), ``v`` (schema version),
+Wire format (docs/architecture.md, "Messages"): a msgpack map with ``kind`` (the tag), ``v`` (schema version),
 ``seq`` (how many messages this sender put on this key before this one), ``t`` (sender wall time, ns)
 and the kind's own fields. Arrays travel as ``{dtype, shape, data}`` maps holding raw little-endian
 bytes, never as lists of floats.

@@ -1,4 +1,4 @@
-"""Publishers and subscribers with the flow-control rules of DESIGN.md.
+"""Publishers and subscribers with the flow-control rules of docs/architecture.md ("Flow control").
 
 - `ReliableSender`: transitions and episodes. Reliable, BLOCK congestion control, and a bounded
   sender queue in front of it. Zenoh's BLOCK waits and then closes the transport (5 s), so the caller
