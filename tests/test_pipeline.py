@@ -145,6 +145,7 @@ def _watch_live_page(url: str, tmp_path: Path, during=lambda: None):
         during()
         # the run ends: the page's last snapshot says how each process ended, then it says it has ended
         page.wait_for_function("!document.getElementById('ended').hidden", timeout=240_000)
+        assert "s left" not in page.locator("#run").inner_text() and "ended" in page.locator("#run").inner_text()
         states = page.locator("#processes tbody").inner_text()
         assert "running" not in states and "lost" not in states and "finished (exit 0)" in states, states
         screenshot(page, tmp_path, "ui-live-ended.png")

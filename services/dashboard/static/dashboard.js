@@ -76,6 +76,7 @@ function connect() {
     document.querySelectorAll("#processes td.alive").forEach((td) => { td.textContent = "unknown"; td.className = "unknown"; });
     // (a process that had finished or was lost stays as it was last seen)
     $("ended").hidden = false;
+    $("run").textContent = $("run").textContent.replace(/ · [\d,.]+ s left$/, " · ended");  // no time left to count
     setTimeout(connect, 1000);
   };
   ws.onmessage = (ev) => show(JSON.parse(ev.data));
