@@ -41,8 +41,9 @@ ENGINE_HELP = ("The cloth's physics: pybullet, or mujoco (a cloth whose layers c
                "docs/training.md, \"What limits flattening\")")
 
 
-SERVICES = {"actor", "evaluator", "learner", "gateway", "perception", "dashboard", "nmpc-demo", "recorder"}
-"""Commands that are a service's process: their log (a process log, a container's) keeps Zenoh's warnings."""
+SERVICES: set[str] = set()
+"""Commands that are a service's process (`service_command`): their log (a process log, a container's)
+keeps Zenoh's warnings."""
 QUIET = ("matplotlib", "PIL", "httpx", "httpcore", "urllib3", "asyncio", "websockets", "uvicorn.access")
 """Third-party loggers kept to warnings unless -v."""
 
@@ -380,14 +381,7 @@ def log_verify(files: list[Path] = typer.Argument(..., help="MCAP logs of one ru
     skipped seqs on best-effort keys (acks, metrics, weights) are drops by design, reported apart."""
     from services.commands import logs
 
-    result: dict = {}
-
-    def run() -> dict:
-        result.update(logs.verify(files))
-        return result
-
-    _run_tool(run, json_out, "log verify")
-    if not result.get("ok", True):
+    if not _run_tool(lambda: logs.verify(files), json_out, "log verify")["ok"]:
         raise typer.Exit(1)
 
 
@@ -466,8 +460,8 @@ def ping_cmd(
                                       "tcp/127.0.0.1:7447)."),
     timeout: float = typer.Option(3.0, min=0.0, help="Seconds to keep trying."),
 ) -> None:
-    """Exit 0 when a client session reaches the router and a message of its own comes back through it,
-    else 1 naming why: a healthcheck the project's image holds (compose.yaml's `router` service run
+    """Exit 0 when a message goes from one client session to another through the router, else 1
+    naming why: a healthcheck the project's image holds (compose.yaml's `router` service run
     from this image instead of eclipse/zenoh's, which has wget and the REST plugin)."""
     import threading
 
@@ -588,7 +582,9 @@ def secure_init(
     _run_tool(lambda: cell.init(folder, host, port), json_out, "secure init")
 
 
-def _run_tool(fn, json_out: bool, title: str) -> None:
+def _run_tool(fn, json_out: bool, title: str) -> dict:
+    """Run a one-shot tool and print its result; a bad path or value is one line and exit 2, an
+    unreachable router exit 1. Returns the result."""
     try:
         result = fn()
     except (FileNotFoundError, ValueError) as e:
@@ -598,13 +594,22 @@ def _run_tool(fn, json_out: bool, title: str) -> None:
         error(str(e))
         raise typer.Exit(1) from None
     emit(result, json_out, title)
+    return result
 
 
 SERVICE = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},
            "add_help_option": False}
 
 
-@app.command("actor", **SERVICE)
+def service_command(name: str, at_a_terminal: bool = False):
+    """Register a service's command: its own settings model parses the arguments (`hgcr NAME --help`).
+    ``at_a_terminal``: one a user runs in a terminal (the demo page), which keeps Zenoh's log quiet."""
+    if not at_a_terminal:
+        SERVICES.add(name)
+    return app.command(name, **SERVICE)
+
+
+@service_command("actor")
 def actor_cmd(ctx: typer.Context) -> None:
     """Service: a cloth env acting with the learner's weights (or the oracle); `hgcr actor --help`."""
     from services.actor.__main__ import main as service
@@ -612,7 +617,7 @@ def actor_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@app.command("evaluator", **SERVICE)
+@service_command("evaluator")
 def evaluator_cmd(ctx: typer.Context) -> None:
     """Service: the learner's policy from the held-out starts while a run goes on; `hgcr evaluator --help`."""
     from services.evaluator.__main__ import main as service
@@ -620,7 +625,7 @@ def evaluator_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@app.command("learner", **SERVICE)
+@service_command("learner")
 def learner_cmd(ctx: typer.Context) -> None:
     """Service: ingest transitions, run HGCR-DDPG, publish weights; `hgcr learner --help`."""
     from services.learner.__main__ import main as service
@@ -628,7 +633,7 @@ def learner_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@app.command("gateway", **SERVICE)
+@service_command("gateway")
 def gateway_cmd(ctx: typer.Context) -> None:
     """Service: the robot gateway (validated commands → grasp-and-place on a driver); `hgcr gateway --help`."""
     from services.robot_gateway.__main__ import main as service
@@ -636,7 +641,7 @@ def gateway_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@app.command("perception", **SERVICE)
+@service_command("perception")
 def perception_cmd(ctx: typer.Context) -> None:
     """Service: camera frames → the task's state s_t on perception/<cam>/state; `hgcr perception --help`."""
     from services.perception.__main__ import main as service
@@ -644,7 +649,7 @@ def perception_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@app.command("demo-ui", **SERVICE)
+@service_command("demo-ui", at_a_terminal=True)
 def demo_ui_cmd(ctx: typer.Context) -> None:
     """Service: a web page to demonstrate by clicking grasp and placement points; `hgcr demo-ui --help`."""
     from services.demo_ui.__main__ import main as service
@@ -652,7 +657,7 @@ def demo_ui_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@app.command("dashboard", **SERVICE)
+@service_command("dashboard")
 def dashboard_cmd(ctx: typer.Context) -> None:
     """Service: a live web page of a run, and a Foxglove WebSocket bridge; `hgcr dashboard --help`."""
     from services.dashboard.__main__ import main as service
@@ -660,7 +665,7 @@ def dashboard_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@app.command("nmpc-demo", **SERVICE)
+@service_command("nmpc-demo")
 def nmpc_demo_cmd(ctx: typer.Context) -> None:
     """Service: NMPC demonstrations streamed to the learner (source demo); `hgcr nmpc-demo --help`."""
     from services.nmpc_demo.__main__ import main as service
@@ -735,7 +740,7 @@ def nmpc_collect(
     emit(result, json_out, "nmpc collect")
 
 
-@app.command("recorder", **SERVICE)
+@service_command("recorder")
 def recorder_cmd(ctx: typer.Context) -> None:
     """Service: write every message of a run to rotating MCAP files; `hgcr recorder --help`."""
     from services.recorder.__main__ import main as service

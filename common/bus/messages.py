@@ -326,23 +326,15 @@ def content_ids(msg: TransitionData) -> list[int]:
     """A 64-bit identity per transition of ``msg`` from what it says, not when it was sent: its episode
     id, step, state, action (p_g, δ, p_p) and reward, without ``seq`` or ``t``. The same transition
     sent again by a restarted worker (a demonstration worker replaying its seeds) has the same one."""
-    rows = [msg] if isinstance(msg, Transition) else None
+    fields = ("episode", "step", "state", "delta", "p_p", "p_g", "reward")
+    rows = ([tuple(getattr(msg, f) for f in fields)] if isinstance(msg, Transition)
+            else zip(*(getattr(msg, f) for f in fields)))
     out = []
-    n = 1 if rows else len(msg)
-    for i in range(n):
-        tr = msg if rows else None
-        ep = tr.episode if tr else msg.episode[i]
-        step = tr.step if tr else int(msg.step[i])
-        h = hashlib.blake2b(f"{ep}/{step}/".encode(), digest_size=8)
-        if tr:
-            arrays = (np.asarray(tr.state, F32), np.asarray(tr.delta, F32), np.asarray(tr.p_p, F32))
-            p_g, reward = int(tr.p_g), float(tr.reward)
-        else:
-            arrays = (msg.state[i], msg.delta[i], msg.p_p[i])
-            p_g, reward = int(msg.p_g[i]), float(msg.reward[i])
-        for a in arrays:
+    for ep, step, state, delta, p_p, p_g, reward in rows:
+        h = hashlib.blake2b(f"{ep}/{int(step)}/".encode(), digest_size=8)
+        for a in (state, delta, p_p):
             h.update(np.ascontiguousarray(a, F32).tobytes())
-        h.update(f"{p_g}/{reward!r}".encode())
+        h.update(f"{int(p_g)}/{float(reward)!r}".encode())
         out.append(int.from_bytes(h.digest(), "little"))
     return out
 
@@ -362,26 +354,30 @@ class _Span(msgspec.Struct):
 _span_decoder = msgspec.msgpack.Decoder(_Span)
 
 
-def message_span(payload: bytes) -> tuple[int, int, int] | None:
-    """``(seq, t, n)`` of any message's payload without decoding the rest of it (a batch's arrays
-    above all): the recorder counts and deduplicates with it. ``n`` is a batch's rows, else 1; None
-    when the payload is not a stamped message."""
+def _span(payload: bytes) -> _Span | None:
     try:
         msg = _span_decoder.decode(payload)
     except (msgspec.DecodeError, msgspec.ValidationError):
         return None
-    if msg.seq < 0 or not msg.kind:
-        return None
+    return msg if msg.seq >= 0 and msg.kind else None
+
+
+def _seq_t_n(msg: _Span) -> tuple[int, int, int]:
     return msg.seq, msg.t, len(msg.episode) if msg.kind == "transitions" and isinstance(msg.episode, list) else 1
+
+
+def message_span(payload: bytes) -> tuple[int, int, int] | None:
+    """``(seq, t, n)`` of any message's payload without decoding the rest of it (a batch's arrays
+    above all): the recorder counts and deduplicates with it. ``n`` is a batch's rows, else 1; None
+    when the payload is not a stamped message."""
+    msg = _span(payload)
+    return None if msg is None else _seq_t_n(msg)
 
 
 def transition_span(payload: bytes) -> tuple[int, int, int] | None:
     """`message_span` of a transition or a batch of them; None for any other payload."""
-    try:
-        kind = _span_decoder.decode(payload).kind
-    except (msgspec.DecodeError, msgspec.ValidationError):
-        return None
-    return message_span(payload) if kind in ("transition", "transitions") else None
+    msg = _span(payload)
+    return _seq_t_n(msg) if msg is not None and msg.kind in ("transition", "transitions") else None
 
 
 def count_transitions(payload: bytes) -> int:
