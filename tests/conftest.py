@@ -6,10 +6,17 @@ import os
 import sys
 from pathlib import Path
 
-import pytest
+# One thread per test process for torch and BLAS, as every service and grid cell runs (compose.yaml,
+# `cpu_setup`): the suite runs a worker per core and starts services beside them, and small ops on
+# two threads each over two busy cores wait for each other (an HTSK fit of 200 states: 48 s on two
+# threads beside another busy process, 2.6 s on one). Set before numpy and torch are imported.
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from common.bus.config import BusSettings, open_session
-from common.bus.router import EmbeddedRouter, free_tcp_endpoint
+import pytest  # noqa: E402
+
+from common.bus.config import BusSettings, open_session  # noqa: E402
+from common.bus.router import EmbeddedRouter, free_tcp_endpoint  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

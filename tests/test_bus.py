@@ -57,6 +57,23 @@ def test_seq_tracker_reports_gaps_duplicates_and_restarts():
     assert b.gaps == [(0, 2)] and t.missing == 5
 
 
+def test_seq_tracker_lets_a_late_message_fill_its_gap_and_tells_a_restart_by_its_stamp():
+    """A sender's cache answers a history query after live samples have come: seq 31 before 30. That
+    is late, not lost and not a duplicate; a seq seen before with its old stamp is a duplicate; an old
+    seq with a newer stamp is the sender restarted."""
+    t = SeqTracker()
+    assert t.observe("k", 0, 4, t=10) == (0, [(0, 3)])
+    assert t.observe("k", 8, 4, t=30) == (4, [(8, 11)])  # 4 … 7 missing, for now
+    assert t.observe("k", 5, 1, t=21).new == [(5, 5)]  # late: fills part of the gap
+    assert t.observe("k", 3, 4, t=20) == (0, [(4, 4), (6, 6)])  # (3 and 5 already seen: duplicates)
+    assert t.observe("k", 7, 1, t=22).new == [(7, 7)]
+    k = t.senders["k"]
+    assert k.missing == 0 and k.gaps == [] and k.late == 4 and k.duplicates == 2 and k.count == 12
+    assert t.observe("k", 0, 4, t=10).new == [] and k.restarts == 0  # the first batch again (a log read twice)
+    assert t.observe("k", 2, 2, t=40) == (2, [(2, 3)]) and k.restarts == 1  # restarted; its 0, 1 not seen
+    assert t.observe("k", 0, 2, t=35).new == [(0, 1)] and k.missing == 0  # … until now
+
+
 def transition(i=0, **over):
     fields = dict(task="diagonal-fold", episode="e", step=0, state=np.zeros(13, np.float32), p_g=0,
                   delta=np.zeros(3, np.float32), p_p=np.zeros(3, np.float32), reward=float(i),

@@ -98,7 +98,7 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
     """Two hosts as a user deploys them, on loopback: compose.yaml's learner host (recorder and learner
     on router A) and compose.worker.yaml's worker host (two actors and an NMPC demo worker on router B,
     B linked to A), started the wrong way round: workers first, then the learner, then the recorder,
-    and both routers 5 s after them (clients retry until their router is up, workers send only once a
+    and both routers once each has tried its own (clients retry until their router is up, workers send only once a
     learner is alive, the learner declares itself only once the recorder is). Weights cross the link
     one way and transitions the other. Router B then stops for 3 s and comes back on its port: the
     workers reconnect by themselves, and what they produced while no subscriber matched their keys
@@ -137,7 +137,8 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
     try:
         start(worker_host)
         start(learner_host[::-1])  # the learner before its recorder
-        time.sleep(5.0)
+        until(lambda: all("not reachable yet" in (tmp_path / f"{name}.log").read_text() for name in running), 120,
+              "every process to have tried its router before there is one")
         router_a = EmbeddedRouter(a).start()
         router_b = EmbeddedRouter(b, connect=[a]).start()
         session = open_session(BusSettings(connect=[a]))
@@ -175,7 +176,6 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
                 router.close()
     for name, (code, _) in results.items():
         assert code == 0, (name, (tmp_path / f"{name}.log").read_text()[-2000:])
-    assert "not reachable yet" in (tmp_path / "nmpc_demo-0.log").read_text()  # it started before its router
     got = {name: json.loads(out.strip().splitlines()[-1]) for name, (_, out) in results.items()}
     learner, recorder = got["learner-0"], got["recorder-0"]
     sent = {f"hgcr/{run}/transitions/{r['source']}/{name}": r["transitions"] for name, r in got.items() if "source" in r}

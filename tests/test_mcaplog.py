@@ -165,6 +165,12 @@ def test_verify_judges_reliable_keys_and_reports_best_effort_drops_apart(tmp_pat
     assert v["best_effort_missing"] == 1 and v["best_effort"][keys.acks("r", "actor", "0")]["gaps"] == [[3, 3]]
     assert list(v["reliable"]) == [keys.transitions("r", "actor", "0")]
 
+    with LogWriter(tmp_path / "late.mcap") as w:  # 0, 1, 3, 2: late, not lost (a cache's history after live)
+        for i in (0, 1, 3, 2):
+            w.write(keys.transitions("r", "actor", "0"), transition(i), log_time_ns=1_000 + i)
+    rc, v = verify(tmp_path / "late.mcap")
+    assert rc == 0 and v["ok"] and v["reliable"][keys.transitions("r", "actor", "0")]["late"] == 1, v
+
     log(tmp_path / "lossy.mcap", skip_transition=True)
     rc, v = verify(tmp_path / "lossy.mcap")
     assert rc == 1 and not v["ok"] and v["gaps"] == 1 and v["lossy_keys"] == [keys.transitions("r", "actor", "0")]

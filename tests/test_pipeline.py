@@ -459,6 +459,35 @@ def test_the_learner_refuses_a_transition_whose_content_it_already_holds(tmp_pat
     assert again.received[key] == 8 and again.buffer.demo_count > held
 
 
+def test_the_learner_takes_a_late_transition_that_fills_a_gap(tmp_path):
+    """A restarted recorder's or learner's history query is answered after live samples: a batch comes
+    after the next one. The learner ingests it (it is not a duplicate), the gap it left closes, and so it
+    does after the learner's own checkpoint; the same rows again are duplicates."""
+    from common.bus.messages import TransitionBatch
+    from services.learner.loop import Learner
+    from services.learner.settings import LearnerSettings
+
+    key = keys.transitions("late", "demo", "w0")
+
+    def batch(first: int, t: int) -> TransitionBatch:
+        b = TransitionBatch.of([demo_transition(i) for i in range(first, first + 4)])
+        b.seq, b.t = first, t
+        return b
+
+    learner = Learner(LearnerSettings(task="diagonal-fold", depth=2, run="late"))
+    learner.ingest(key, batch(0, 1))
+    learner.ingest(key, batch(8, 3))
+    assert learner.seq.missing == 4 and learner.received[key] == 8
+    learner.checkpoint(tmp_path / "learner.pt")
+    again = Learner(LearnerSettings(task="diagonal-fold", depth=2, run="late"))
+    again.restore(tmp_path / "learner.pt")
+    for one in (again, learner):
+        one.ingest(key, batch(4, 2))  # late
+        assert one.received[key] == 12 and one.seq.missing == 0 and one.duplicates == 0
+        one.ingest(key, batch(4, 2))
+        assert one.received[key] == 12 and one.duplicates == 4 and one.replayed == 0
+
+
 def test_a_recorder_killed_mid_run_comes_back_and_the_log_misses_nothing(session, child_env, tmp_path):
     """SIGKILL the recorder while a sender streams to a learner-like subscriber (so the key stays
     matched and nothing waits for the recorder): restarted, it repairs the file it was cut off in,
@@ -755,7 +784,7 @@ def test_up_restarts_a_killed_actor_learner_and_recorder_and_loses_nothing(tmp_p
     from where the checkpoint had them), the recorder repairs its cut-off file and gets what it missed
     from the senders' caches, the restarted actor plays new episodes, and the run ends as a run does:
     every process exiting 0, the learner holding exactly what the log holds, the log without a gap."""
-    run = "supervised"
+    run = f"supervised{os.getpid()}"  # (its processes are found by run name: one of its own)
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "1", "--demo-workers", "1", "--demos", "oracle",
            "--demo-episodes", "5", "--duration", "150", "--depth", "2", "--width", "16",
            "--listen", free_tcp_endpoint(), "--run", run, "--out", str(tmp_path), "--heldout-episodes", "0",

@@ -21,7 +21,7 @@ import time
 from collections import defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 import zenoh.ext as zenoh_ext
@@ -467,54 +467,104 @@ class SenderSeq:
     count: int = 1
     missing: int = 0
     gaps: list[tuple[int, int]] = field(default_factory=list)
-    """Missing ranges, inclusive."""
+    """Ranges still missing, inclusive (the first `SeqTracker.MAX_GAPS_KEPT`)."""
     duplicates: int = 0
     restarts: int = 0
+    late: int = 0
+    """Messages that came after a later one and filled its gap (a cache's history, a log read again)."""
+    t: int = 0
+    """The newest sender stamp seen: a message with an old ``seq`` and a newer ``t`` is a restarted sender."""
+    open_from: int = 0
+    """``gaps[open_from:]`` are the current incarnation's: a late message can still fill them."""
+
+
+class Observed(NamedTuple):
+    """What one message told a `SeqTracker`: how many went missing just before it, and which of its
+    seqs (inclusive ranges) are new; the rest were already seen."""
+
+    missing: int
+    new: list[tuple[int, int]]
+
+    @property
+    def fresh(self) -> int:
+        return sum(hi - lo + 1 for lo, hi in self.new)
 
 
 class SeqTracker:
-    """Checks that every sender's ``seq`` runs 0, 1, 2, … with nothing missing."""
+    """Checks that every sender's ``seq`` runs 0, 1, 2, … with nothing missing, in whatever order the
+    messages come: a late one (a sender's cache answering a history query after live samples, a file
+    read after another) fills the gap it left instead of counting as a duplicate.
+
+    With the sender's stamp ``t`` (messages carry both, stamped together), a message with an old
+    ``seq`` and a newer ``t`` than any seen starts a new stream (the sender restarted); without it,
+    ``seq`` 0 does. A gap past `MAX_GAPS_KEPT` stays counted as missing even if its message comes later."""
 
     MAX_GAPS_KEPT = 1000
 
     def __init__(self) -> None:
         self.senders: dict[str, SenderSeq] = {}
 
-    def observe(self, sender: str, seq: int, n: int = 1) -> int:
-        """Record ``seq`` … ``seq + n − 1`` from ``sender`` (a batch of n transitions uses n numbers);
-        return how many went missing just before them."""
+    def observe(self, sender: str, seq: int, n: int = 1, t: int | None = None) -> Observed:
+        """Record ``seq`` … ``seq + n − 1`` from ``sender`` (a batch of n transitions uses n numbers)."""
         end = seq + n - 1
         state = self.senders.get(sender)
         if state is None:
-            self.senders[sender] = state = SenderSeq(first=seq, last=end, count=n)
+            self.senders[sender] = state = SenderSeq(first=seq, last=end, count=n, t=t or 0)
             if seq > 0:
                 self._gap(state, 0, seq - 1)
-            return seq
-        expected = state.last + 1
-        if seq == expected:
+            return Observed(seq, [(seq, end)])
+        if seq > state.last:
             state.count += n
-            state.last = end
-            return 0
-        if seq > expected:
+            missing = seq - state.last - 1
+            if missing:
+                self._gap(state, state.last + 1, seq - 1)
+            state.last, state.t = end, max(state.t, t or 0)
+            return Observed(missing, [(seq, end)])
+        if (state.t < t) if t is not None else (seq == 0 and not self._in_open_gap(state, 0)):
+            state.restarts += 1  # a new stream: what the old one missed stays missing
+            state.open_from = len(state.gaps)
             state.count += n
-            self._gap(state, expected, seq - 1)
+            if seq > 0:
+                self._gap(state, 0, seq - 1)
+            state.last, state.t = end, max(state.t, t or 0)
+            return Observed(seq, [(seq, end)])
+        new = self._fill(state, seq, min(end, state.last))
+        filled = sum(hi - lo + 1 for lo, hi in new)
+        state.late += filled
+        state.missing -= filled
+        state.duplicates += min(end, state.last) - seq + 1 - filled
+        if end > state.last:
+            new.append((state.last + 1, end))
             state.last = end
-            return seq - expected
-        if seq == 0:  # the sender restarted: a new stream from 0
-            state.count += n
-            state.restarts += 1
-            state.last = end
-            return 0
-        seen = min(end, state.last) - seq + 1  # already seen: all of it, or the part up to `last`
-        state.duplicates += seen
-        state.count += n - seen
-        state.last = max(state.last, end)
-        return 0
+        state.count += sum(hi - lo + 1 for lo, hi in new)
+        return Observed(0, new)
 
     def _gap(self, state: SenderSeq, lo: int, hi: int) -> None:
         state.missing += hi - lo + 1
         if len(state.gaps) < self.MAX_GAPS_KEPT:
             state.gaps.append((lo, hi))
+
+    @staticmethod
+    def _in_open_gap(state: SenderSeq, seq: int) -> bool:
+        return any(lo <= seq <= hi for lo, hi in state.gaps[state.open_from:])
+
+    @staticmethod
+    def _fill(state: SenderSeq, lo: int, hi: int) -> list[tuple[int, int]]:
+        """Take ``lo`` … ``hi`` out of the current stream's gaps; return the ranges that were in them."""
+        filled: list[tuple[int, int]] = []
+        kept = state.gaps[:state.open_from]
+        for a, b in state.gaps[state.open_from:]:
+            if b < lo or a > hi:
+                kept.append((a, b))
+                continue
+            filled.append((max(a, lo), min(b, hi)))
+            if a < lo:
+                kept.append((a, lo - 1))
+            if b > hi:
+                kept.append((hi + 1, b))
+        if filled:
+            state.gaps = kept
+        return filled
 
     @property
     def missing(self) -> int:
@@ -573,8 +623,11 @@ class Inbox:
             return
         with self._lock:
             self.received += 1
-            missing = self.seq.observe(key, msg.seq, seq_span(msg)) if self.check_seq else 0
-        if missing:
+            first = key not in self.seq.senders
+            missing = self.seq.observe(key, msg.seq, seq_span(msg), msg.t).missing if self.check_seq else 0
+        if missing and first:  # (a receiver started after its sender: what came before is not its to miss)
+            log.info("%s: first message at seq %d", key, msg.seq)
+        elif missing:
             log.warning("%s: %d message(s) missing before seq %d", key, missing, msg.seq)
         if self.decode_in_drain:
             return msg

@@ -64,7 +64,7 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
         raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
     Policy.from_checkpoint(checkpoint, task)  # refuse a wrong checkpoint before anything starts
     config = UpConfig(task=task, seed=seed, out=out, run="dryrun", listen=listen, cell=cell, overwrite=overwrite,
-                      actors=0, demo_workers=0,
+                      actors=0, demo_workers=0, heldout_episodes=0,  # (the robot path is judged, not the learner)
                       profiles=("real",), until=("robot_actor",), env=[
                           "robot_actor:HGCR_POLICY=checkpoint", f"robot_actor:HGCR_CHECKPOINT={checkpoint.resolve()}",
                           f"robot_actor:HGCR_EPISODES={episodes}", "robot_actor:HGCR_TEST_EVERY=1"])

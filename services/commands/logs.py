@@ -61,21 +61,21 @@ def verify(paths: list[Path], decode_all: bool = True) -> dict[str, Any]:
                 continue
             if not decode_all:
                 if (span := message_span(m.payload)) is not None:
-                    tracker.observe(m.key, span[0], span[2])
+                    tracker.observe(m.key, span[0], span[2], span[1])
                 continue
             try:
                 msg = decode(m.payload, kind)
             except MessageError:
                 errors[m.key] += 1
                 continue
-            tracker.observe(m.key, msg.seq, seq_span(msg))
+            tracker.observe(m.key, msg.seq, seq_span(msg), msg.t)
         if reader.truncation:
             truncated.append({"file": str(path), "reason": reader.truncation})
     by_class: dict[str, dict[str, Any]] = {"reliable": {}, "best-effort": {}}
     for key, st in sorted(tracker.senders.items()):
         by_class[delivery(key)][key] = {"count": st.count, "first_seq": st.first, "last_seq": st.last,
                                         "missing": st.missing, "gaps": [list(g) for g in st.gaps],
-                                        "restarts": st.restarts, "duplicates": st.duplicates}
+                                        "restarts": st.restarts, "duplicates": st.duplicates, "late": st.late}
     reliable, best_effort = by_class["reliable"], by_class["best-effort"]
     gaps = sum(s["missing"] for s in reliable.values())
     lossy = sorted(k for k, s in reliable.items() if s["missing"])

@@ -69,7 +69,6 @@ class Learner:
                                min_demos=s.min_demos, min_size=s.min_size, seed=s.seed)
         self.buffer = self.core.buffer
         self.received: dict[str, int] = defaultdict(int)
-        self.last_seq: dict[str, int] = {}
         self.last_seen: dict[str, float] = {}
         self.rejected = 0
         self.duplicates = 0
@@ -79,7 +78,6 @@ class Learner:
         self.replayed_per_sender: dict[str, int] = defaultdict(int)
         self.held = RecentSet(self.buffer.agent.capacity + self.buffer.demos.capacity)
         self.seq = SeqTracker()
-        self.last_t: dict[str, int] = {}
         self.failed = 0
         self.lag: deque[int] = deque(maxlen=200)
         self.test_rewards: list[tuple[int, float, float]] = []
@@ -135,14 +133,12 @@ class Learner:
             return
         if self._refused_engine(key, 1):
             return
-        if key in self.last_t and tr.t <= self.last_t[key] and tr.seq <= self.last_seq[key]:
+        seen = self.seq.observe(key, tr.seq, 1, tr.t)
+        if seen.missing:
+            log.warning("%s: %d transition(s) missing before seq %d", key, seen.missing, tr.seq)
+        if not seen.new:
             self.duplicates += 1  # already ingested (from the live stream or from the logs)
             return
-        missing = self.seq.observe(key, tr.seq)
-        if missing:
-            log.warning("%s: %d transition(s) missing before seq %d", key, missing, tr.seq)
-        self.last_seq[key] = tr.seq
-        self.last_t[key] = tr.t
         self.last_seen[key] = time.monotonic()
         if not self.held.add(content_ids(tr)[0]):
             self._replayed(key, 1)
@@ -167,22 +163,20 @@ class Learner:
             return
         if self._refused_engine(key, n):
             return
-        skip = 0
-        if key in self.last_t and b.t <= self.last_t[key]:
-            skip = max(0, min(n, self.last_seq[key] - b.seq + 1))
-            self.duplicates += skip
-            if skip == n:
-                return
-        missing = self.seq.observe(key, b.seq + skip, n - skip)
-        if missing:
-            log.warning("%s: %d transition(s) missing before seq %d", key, missing, b.seq + skip)
-        self.last_seq[key] = b.seq + n - 1
-        self.last_t[key] = b.t
+        seen = self.seq.observe(key, b.seq, n, b.t)
+        if seen.missing:
+            log.warning("%s: %d transition(s) missing before seq %d", key, seen.missing, b.seq)
+        self.duplicates += n - seen.fresh  # rows already ingested (the stream and a log, a resend)
+        if not seen.new:
+            return
         self.last_seen[key] = time.monotonic()
-        new = np.zeros(n, bool)
-        new[skip:] = [self.held.add(i) for i in content_ids(b)[skip:]]
-        if not new[skip:].all():
-            self._replayed(key, int((~new[skip:]).sum()))
+        unseen = np.zeros(n, bool)
+        for lo, hi in seen.new:
+            unseen[lo - b.seq:hi - b.seq + 1] = True
+        ids = content_ids(b)
+        new = np.array([bool(u) and self.held.add(i) for u, i in zip(unseen, ids)], bool)
+        if (unseen & ~new).any():
+            self._replayed(key, int((unseen & ~new).sum()))
         rows = int(new.sum())
         if not rows:
             return
@@ -306,8 +300,7 @@ class Learner:
     def checkpoint(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
         torch.save(self.core.state_dict() | {
-            "task": self.s.task, "mode": self.s.mode, "engine": self.s.engine, "received": dict(self.received), "last_seq": dict(self.last_seq),
-            "last_t": dict(self.last_t), "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
+            "task": self.s.task, "mode": self.s.mode, "engine": self.s.engine, "received": dict(self.received), "seq": {k: asdict(v) for k, v in self.seq.senders.items()},
             "held": np.fromiter(self.held.order, np.uint64, len(self.held)),
             "test_rewards": self.test_rewards, "pretrained_weights": self.pretrained}, tmp)
         os.replace(tmp, path)
@@ -324,11 +317,10 @@ class Learner:
         d = torch.load(path, weights_only=False)
         self.core.load_state_dict(d)
         self.received.update(d["received"])
-        self.last_seq.update(d["last_seq"])
-        self.last_t.update(d.get("last_t", {}))
         for item in d.get("held", ()):  # (checkpoints from before content identities: none)
             self.held.add(int(item))
-        self.seq.senders = {k: SenderSeq(**{**v, "gaps": [tuple(g) for g in v["gaps"]]})
+        last_t = d.get("last_t", {})  # (checkpoints from before SenderSeq kept the newest stamp)
+        self.seq.senders = {k: SenderSeq(**{"t": last_t.get(k, 0), **v, "gaps": [tuple(g) for g in v["gaps"]]})
                             for k, v in d.get("seq", {}).items()}
         # checkpoints from before totals were kept hold (version, final reward) only
         self.test_rewards = [(int(x[0]), float(x[1]), float(x[-1])) for x in d["test_rewards"]]
@@ -408,7 +400,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         """Credit for each sender's window: the last seq now in the buffers. Acks are DROP (latest
         wins), so an unchanged one is repeated every second: a dropped ack must not stall its sender."""
         now = time.monotonic()
-        for key, seq in list(learner.last_seq.items()):
+        for key, seq in [(k, v.last) for k, v in list(learner.seq.senders.items())]:
             last = acked.get(key)
             if (last is not None and last[0] == seq and now - last[1] < 1.0) or keys.parse(key).run != s.run:
                 continue
