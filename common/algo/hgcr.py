@@ -84,6 +84,12 @@ class HGCRConfig(BaseModel):
     """Weight of the Q-filtered BC term against −Q in reward units (BC on normalised actions b); the
     paper gives no value (docs/training.md, "Why the policy fell after pre-training", has the
     measurements behind this one; 1,000 before)."""
+    bc_on_ties: bool = True
+    """The Q filter keeps BC where the critic values the demonstrated action and the actor's alike
+    (Q(s_i, a_i) ≥ Q(s_i, w_i)); the paper's filter is strict (>). They differ only where Q_1 is
+    constant in the action, as the 50-layer ReLU stack's Q_1 becomes for stretches of a run (every
+    unit of a layer dead): there the strict filter drops BC everywhere, the actor has no gradient but
+    Adam's momentum, and it drifts off the demonstrations (docs/training.md, "A dead critic")."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
@@ -114,7 +120,7 @@ class HGCRConfig(BaseModel):
 
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
-                                  "htsk.refit": "scratch"}
+                                  "bc_on_ties": False, "htsk.refit": "scratch"}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -163,10 +169,10 @@ def q_diff(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, margin: flo
     return (F.relu(margin - (q_a - q_w)) * d).sum(dim=-1).div(d.sum().clamp(min=1)).sum()
 
 
-def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:
+def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, ties: bool = True) -> torch.Tensor:
     """Where the BC term applies: demonstrations whose action the critic rates above the actor's,
-    Q(s_i, a_i) > Q(s_i, w_i) (values of Q_1)."""
-    return demo & (q_a.detach() > q_w.detach())
+    Q(s_i, a_i) > Q(s_i, w_i) (values of Q_1), or as high with ``ties`` (`HGCRConfig.bc_on_ties`)."""
+    return demo & ((q_a.detach() >= q_w.detach()) if ties else (q_a.detach() > q_w.detach()))
 
 
 def bc_loss(b_pi: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -345,7 +351,7 @@ class HGCRDDPG:
             sq = err.square() * t["weight"].repeat(2) / n  # the terms apart, for the logs
             l_1s, l_ns = sq[:, :n].sum(), sq[:, n:].sum()
             td = err[:, :n].abs().mean(dim=0)
-        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"]),
+        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties),
                       q=q_a[0].mean(), grad_q=grad_q, record=record)
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
