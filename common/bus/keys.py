@@ -166,6 +166,14 @@ class Key:
         return "/".join(self.parts)
 
 
+def family(key: str) -> str:
+    """The family of ``key`` (``transitions``, ``metrics``, ...), or "" for a key outside the key space."""
+    try:
+        return parse(key).family
+    except ValueError:
+        return ""
+
+
 def parse(key: str) -> Key:
     """Split a concrete key of this key space, or raise ValueError naming what is wrong."""
     pieces = str(key).split("/")

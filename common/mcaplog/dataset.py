@@ -132,7 +132,7 @@ def append_episode(path: str | Path, transitions: list[Transition], episode: Epi
         if task is not None and task != episode.task:
             raise ValueError(f"dataset {path} holds {task} episodes, not {episode.task}")
         for m in old:
-            seq[m.key] = seq.get(m.key, 0) + (count_transitions(m.payload) if "/transitions/" in m.key else 1)
+            seq[m.key] = seq.get(m.key, 0) + (count_transitions(m.payload) if keys.family(m.key) == "transitions" else 1)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     log_file = LogWriter(tmp, metadata=meta)
     try:
@@ -148,4 +148,4 @@ def append_episode(path: str | Path, transitions: list[Transition], episode: Epi
     finally:
         if tmp.exists():
             tmp.unlink()
-    return sum(n for k, n in seq.items() if "/transitions/" in k)
+    return sum(n for k, n in seq.items() if keys.family(k) == "transitions")

@@ -338,7 +338,7 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         "weights_latency_ms_p99": round(float(np.percentile(lat_arr, 99)), 2),
         "recorder_transitions_per_s": round(recorded, 1), "batch": batch,
         "actors": actors, "window": window, "window_lapses": lapses, "sent": sent, "received_by_learner": received, "lost": sent - received,
-        "recorded": int(sum(v for k, v in results[1].get("per_key", {}).items() if "/transitions/" in k)),
+        "recorded": int(sum(v for k, v in results[1].get("per_key", {}).items() if keys.family(k) == "transitions")),
         "recorded_messages": int(results[1].get("messages", 0)), "weights_subscribers": subscribers,
         "weights_received": len(lat), "weights_bytes": len(encode(w)),
         "weights_warmup_messages": WEIGHTS_WARMUP, "weights_warmup_ms_max": round(max(warmup, default=float("nan")), 2),

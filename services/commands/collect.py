@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from common.bus import keys
 from common.bus.messages import Episode, TransitionData, decode, transition_rows
 from common.mcaplog.reader import LogReader
 from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
@@ -71,9 +72,9 @@ def _open_parts(parts: Path, settings: dict[str, Any]) -> dict[int, DemoEpisode]
         transitions, summary = [], None
         if (parts / f"ep-{ep:06d}.mcap").exists():
             for m in LogReader(parts / f"ep-{ep:06d}.mcap"):
-                if "/transitions/" in m.key:
+                if keys.family(m.key) == "transitions":
                     transitions += transition_rows(decode(m.payload, TransitionData))
-                elif "/episodes/" in m.key:
+                elif keys.family(m.key) == "episodes":
                     summary = decode(m.payload, Episode)
         done[ep] = DemoEpisode(transitions, summary, r["solve_seconds"], r["iterations"], r["failure"],
                                float(r["final_reward"]), bool(r["kept"]))

@@ -7,7 +7,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from common.bus.keys import delivery
+from common.bus.keys import delivery, family
 from common.bus.messages import MessageError, decode, kind_for_key, message_span, seq_span, transition_rows
 from common.bus.pubsub import SeqTracker
 from common.mcaplog.reader import LogReader
@@ -135,7 +135,7 @@ def export_foxglove(src: Path, dst: Path) -> dict[str, Any]:
             if msg is None:
                 skipped += 1
                 continue
-            for one in transition_rows(msg) if "/transitions/" in m.key else [msg]:  # a batch: one per row
+            for one in transition_rows(msg) if family(m.key) == "transitions" else [msg]:  # a batch: one per row
                 schema_name, schema, body = foxglove_message(one, m.log_time)
                 if m.key not in channels:
                     sid = w.register_schema(name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())

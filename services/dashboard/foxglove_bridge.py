@@ -41,7 +41,7 @@ class FoxgloveBridge:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         kind = kind_for_key(key)
-        if kind is None or key.endswith("/weights") or "/weights/" in key:
+        if kind is None or keys.family(key) == "weights":
             return
         try:
             msg = decode(sample.payload.to_bytes(), kind)
@@ -50,7 +50,7 @@ class FoxgloveBridge:
                 self.skipped += 1
             return
         t = int(msg.t) if getattr(msg, "t", 0) else None
-        for one in transition_rows(msg) if "/transitions/" in key else [msg]:  # a batch: one message per row
+        for one in transition_rows(msg) if keys.family(key) == "transitions" else [msg]:  # a batch: one message per row
             name, schema, body = foxglove_message(one, t or 0)
             with self._lock:
                 channel = self.channels.get(key)

@@ -124,16 +124,14 @@ class Recorder:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        if not self.s.include_metrics and "/metrics/" in key:
+        family = keys.family(key)  # ("" under the run but outside the key space: kept, as best-effort)
+        reliable = bool(family) and keys.delivery(key) == "reliable"
+        if family == "metrics" and not self.s.include_metrics:
             return
         payload = sample.payload.to_bytes()
-        if "/config/" in key:
+        if family == "config":
             self.on_config(key, payload)
-        transitions = "/transitions/" in key
-        try:
-            reliable = keys.delivery(key) == "reliable"
-        except ValueError:
-            reliable = False
+        transitions = family == "transitions"
         span = message_span(payload) if reliable else None
         with self.lock:
             if self.writer is None:
@@ -187,7 +185,7 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
             with recorder.lock:
                 values = {"messages": recorder.messages, "bytes": recorder.bytes, "files": len(recorder.files),
                           "file_bytes": _on_disk(recorder.files)}
-                values.update({f"count:{k}": v for k, v in recorder.per_key.items() if "/transitions/" in k})
+                values.update({f"count:{k}": v for k, v in recorder.per_key.items() if keys.family(k) == "transitions"})
             metrics.maybe(values)
     finally:
         sub.undeclare()

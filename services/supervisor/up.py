@@ -443,12 +443,12 @@ def summarise(c: UpConfig, procs: list[Proc], wall: float,
     # wrote two; its counters would count what the crash cut off, which the files no longer hold)
     logs_written = sorted(str(f) for f in (c.out / "logs").glob(f"{c.run}-*.mcap") if str(f) not in logs_before)
     check = log_files.verify([Path(f) for f in logs_written], decode_all=False) if logs_written else {}
-    recorded = {k: v["count"] for k, v in check.get("reliable", {}).items() if "/transitions/" in k}
+    recorded = {k: v["count"] for k, v in check.get("reliable", {}).items() if keys.family(k) == "transitions"}
     # a resumed run: the learner's counters go on from its checkpoint, so what the earlier part's logs
     # hold is taken off them, and the earlier part is summarised apart
     earlier = (log_files.verify([Path(f) for f in sorted(logs_before)], decode_all=False)
                if logs_before else {})
-    before = {k: v["count"] for k, v in earlier.get("reliable", {}).items() if "/transitions/" in k}
+    before = {k: v["count"] for k, v in earlier.get("reliable", {}).items() if keys.family(k) == "transitions"}
     received = {k: n - before.get(k, 0) for k, n in learner.get("received_per_sender", {}).items()
                 if n - before.get(k, 0) > 0}
     result = {
