@@ -56,6 +56,29 @@ def test_the_kernel_takes_float32_16_unit_stacks_on_the_cpu_only():
 
 
 @needs_kernel
+def test_a_call_with_a_wrong_shape_raises_naming_the_tensor_instead_of_reading_past_it():
+    """The kernel reads raw pointers: a caller's mistake must be a ValueError, not a segfault."""
+    lib = stack_kernel.load()
+    net = EnsembleMLP(2, 5, 1, 16, 3)
+    w_in, b_in, w_h, b_h, w_out, b_out = (p.detach() for p in net.parameters())
+    y, acts = stack_kernel.forward(lib, torch.zeros(2, 4, 5), w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True)
+    assert y.shape == (2, 4, 1)
+    with pytest.raises(ValueError, match="input \\(2, 4, 6\\) for 2 members of 5 inputs"):
+        stack_kernel.forward(lib, torch.zeros(2, 4, 6), w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=False)
+    with pytest.raises(ValueError, match="are not of one stack"):
+        stack_kernel.forward(lib, torch.zeros(4, 5), w_in, b_in, w_h, b_h, w_out[:1], b_out, keep_acts=False)
+    with pytest.raises(ValueError, match="3 members asked of a stack of 2"):
+        stack_kernel.forward(lib, torch.zeros(4, 5), w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=False, members=3)
+    with pytest.raises(ValueError, match="`g` is torch.float32 \\(2, 4, 2\\)"):
+        stack_kernel.backward(lib, torch.zeros(2, 4, 2), torch.zeros(2, 4, 5), w_in, w_h, w_out, acts, True, True)
+    with pytest.raises(ValueError, match="`x` is torch.float64"):
+        stack_kernel.backward(lib, torch.zeros(2, 4, 1), torch.zeros(2, 4, 5).double(), w_in, w_h, w_out, acts,
+                              True, True)
+    with pytest.raises(ValueError, match="`acts` is torch.float32 \\(3, 2, 4, 16\\)"):  # a layer short
+        stack_kernel.backward(lib, torch.zeros(2, 4, 1), torch.zeros(2, 4, 5), w_in, w_h, w_out, acts[1:], True, True)
+
+
+@needs_kernel
 def test_a_frozen_stack_gives_only_its_input_gradient_and_no_grad_passes_keep_nothing(monkeypatch):
     monkeypatch.setenv("HGCR_STACK_KERNEL", "auto")
     torch.manual_seed(1)

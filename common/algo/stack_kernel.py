@@ -136,6 +136,34 @@ def usable(x: torch.Tensor, weight: torch.Tensor) -> bool:
             and weight.shape[-1] == 16)
 
 
+def _check(**tensors: tuple[torch.Tensor, tuple[int, ...]]) -> None:
+    """ValueError naming the first tensor that is not float32, contiguous, on the CPU and of its shape:
+    the C kernel reads raw pointers, so a mistake would read or write past a buffer instead of raising."""
+    for name, (t, shape) in tensors.items():
+        if t.dtype is not torch.float32 or t.shape != shape or not t.is_contiguous() or t.is_cuda:
+            raise ValueError(f"stack kernel: `{name}` is {t.dtype} {tuple(t.shape)} on {t.device.type}"
+                             f"{'' if t.is_contiguous() else ', not contiguous'}; expected float32 {shape} on "
+                             "the CPU, contiguous")
+
+
+def _check_stack(x: torch.Tensor, w_in: torch.Tensor, w_h: torch.Tensor, w_out: torch.Tensor,
+                 e: int) -> tuple[int, int, int, int, int]:
+    """(depth, stored, width, n_in, n_out) of a stack whose weights and input agree, else ValueError.
+    (Shapes only: dtypes and layout of the weights are `usable`'s and the stack module's.)"""
+    if w_h.dim() != 4 or w_in.dim() != 3 or w_out.dim() != 3:
+        raise ValueError(f"stack kernel: weights of ranks {w_in.dim()}, {w_h.dim()}, {w_out.dim()}; expected 3, 4, 3")
+    depth, stored, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
+    n_in, n_out = w_in.shape[1], w_out.shape[2]
+    if not 0 < e <= stored:
+        raise ValueError(f"stack kernel: {e} members asked of a stack of {stored}")
+    if x.dim() not in (2, 3) or x.shape[-1] != n_in or (x.dim() == 3 and x.shape[0] < e):
+        raise ValueError(f"stack kernel: input {tuple(x.shape)} for {e} members of {n_in} inputs")
+    if w_in.shape[0] != stored or w_in.shape[2] != width or w_out.shape[:2] != (stored, width):
+        raise ValueError(f"stack kernel: weights {tuple(w_in.shape)}, {tuple(w_h.shape)}, {tuple(w_out.shape)} "
+                         "are not of one stack")
+    return depth, stored, width, n_in, n_out
+
+
 def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
             b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, keep_acts: bool,
             members: int | None = None, acts_buffer: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -143,11 +171,11 @@ def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.T
     every member; acts (L + 1, E, B, W) is what backward needs, None unless ``keep_acts`` (written
     into ``acts_buffer`` when it has that shape). With ``members`` only the first that many members
     are computed."""
-    depth, stored, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
-    e = stored if members is None else members
-    n_out = w_out.shape[2]
+    e = w_h.shape[1] if members is None else members
     x = x.detach().contiguous()
-    b, n_in = x.shape[-2], x.shape[-1]
+    depth, stored, width, n_in, n_out = _check_stack(x, w_in, w_h, w_out, e)
+    b = x.shape[-2]
+    _check(x=(x, x.shape))  # (the weights are the stack's own parameters, of its shapes by construction)
     shape = (depth + 1, e, b, width)
     acts = None
     if keep_acts:
@@ -168,11 +196,11 @@ def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Ten
     :func:`forward`'s x and acts, E the members it computed; entries not asked for are None (gx
     summed over members when they shared x). The weight gradients go into ``grads_out`` when given
     (float32, contiguous, of the right shapes; the caller checks)."""
-    depth, stored, width = w_h.shape[0], w_h.shape[1], w_h.shape[-1]
     e = acts.shape[1]
-    n_out = w_out.shape[2]
-    b, n_in = x.shape[-2], x.shape[-1]
+    depth, stored, width, n_in, n_out = _check_stack(x, w_in, w_h, w_out, e)
+    b = x.shape[-2]
     g = g.contiguous()
+    _check(x=(x, x.shape), acts=(acts, (depth + 1, e, b, width)), g=(g, (e, b, n_out)))
     gx = torch.empty(e, b, n_in) if need_x else None
     if need_w and grads_out is not None:
         grads = tuple(grads_out)
@@ -181,6 +209,10 @@ def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Ten
                  torch.empty(depth, e, 1, width), torch.empty(e, width, n_out), torch.empty(e, 1, n_out))
     else:
         grads = (None,) * 6
+    if need_w and grads_out is not None:
+        _check(**{f"grads_out[{i}]": (t, shape) for i, (t, shape) in enumerate(zip(grads, (
+            (e, n_in, width), (e, 1, width), (depth, e, width, width), (depth, e, 1, width), (e, width, n_out),
+            (e, 1, n_out))))})
     scratch = torch.empty(2 * b * width)
     ptrs = [0 if t is None else t.data_ptr() for t in (gx, *grads)]
     lib.stack_backward(e, stored, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
