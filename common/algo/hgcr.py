@@ -216,6 +216,14 @@ class HGCRDDPG:
         self._eye = torch.eye(endpoints)  # one-hot rows by indexing: F.one_hot's checks cost more than the update's products
         self.updates = 0
         self.version = 0
+        """The policy version actors act with: transitions carry it, so a learner can tell how old the
+        policy behind each one was. Moved on by `next_version` only."""
+
+    def next_version(self) -> int:
+        """A new policy version: the weights as they are now are what acts next (the reference trainer's
+        next action, the learner's next weights message)."""
+        self.version += 1
+        return self.version
 
     # --- data ---------------------------------------------------------------------------------------
 

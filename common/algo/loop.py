@@ -202,7 +202,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
                 core.update(pretrain=pretrain)
                 out.updates += 1
             out.seconds["updates"] += time.perf_counter() - tock  # (with the add: the n-step window, D_grasp)
-            agent.version += 1
+            agent.next_version()
             state, t = next_state, t + 1
         out.train_rewards.append(float(r))
         out.grasp_refits = core.n.grasp_refits

@@ -411,7 +411,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
             acked[key] = (seq, now)
 
     def publish() -> None:
-        learner.agent.version += 1
+        learner.agent.next_version()
         latest["payload"] = weights_pub.put(learner.weights())
 
     if learner.ready:
