@@ -14,9 +14,9 @@ import numpy as np
 import zenoh
 
 from common.bus import keys
+from common.bus.frames import encode_color, encode_depth
 from common.bus.messages import CameraFrame, CameraInfo
 from common.bus.pubsub import LatestSender
-from common.perception.frames import encode_color, encode_depth
 
 
 class CameraPublisher:

@@ -23,9 +23,9 @@ import numpy as np
 import zenoh
 
 from common.bus import keys
+from common.bus.frames import FrameError, decode_color, decode_depth
 from common.bus.messages import CameraFrame, CameraInfo, MessageError, decode
 from common.perception.camera import CameraModel
-from common.perception.frames import FrameError, decode_color, decode_depth
 
 log = logging.getLogger(__name__)
 
