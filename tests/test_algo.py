@@ -128,10 +128,11 @@ def test_bc_filter_direction():
     assert float(bc_loss(b_pi, b, bc_filter(q_a, q_w, demo))) == pytest.approx(6 / 3)
     assert float(bc_loss(b_pi, b, bc_filter(q_w, q_a, demo))) == pytest.approx(6 / 3)  # the other demo
     assert float(bc_loss(b_pi, b, torch.zeros(3, dtype=torch.bool))) == 0.0
-    # a critic constant in the action (its units dead) rates both alike: BC stays, unless strict
+    # a critic constant in the action (its units dead) rates both alike: the paper's filter drops BC,
+    # `bc_on_ties` keeps it
     tie = torch.tensor([3.0, 3.0, 3.0])
-    assert bc_filter(tie, tie, demo).tolist() == [True, True, False]
-    assert bc_filter(tie, tie, demo, ties=False).tolist() == [False, False, False]
+    assert bc_filter(tie, tie, demo).tolist() == [False, False, False]
+    assert bc_filter(tie, tie, demo, ties=True).tolist() == [True, True, False]
 
 
 # --- prioritised replay ----------------------------------------------------------------------------

@@ -84,12 +84,13 @@ class HGCRConfig(BaseModel):
     """Weight of the Q-filtered BC term against −Q in reward units (BC on normalised actions b); the
     paper gives no value (docs/training.md, "Why the policy fell after pre-training", has the
     measurements behind this one; 1,000 before)."""
-    bc_on_ties: bool = True
-    """The Q filter keeps BC where the critic values the demonstrated action and the actor's alike
-    (Q(s_i, a_i) ≥ Q(s_i, w_i)); the paper's filter is strict (>). They differ only where Q_1 is
-    constant in the action, as the 50-layer ReLU stack's Q_1 becomes for stretches of a run (every
-    unit of a layer dead): there the strict filter drops BC everywhere, the actor has no gradient but
-    Adam's momentum, and it drifts off the demonstrations (docs/training.md, "A dead critic")."""
+    bc_on_ties: bool = False
+    """Keep BC where the critic values the demonstrated action and the actor's alike (Q(s_i, a_i) ≥
+    Q(s_i, w_i)) instead of the paper's strict filter (>). They differ only where Q_1 is constant in
+    the action, as the 50-layer ReLU stack's Q_1 becomes for stretches of a run (every unit of a
+    layer dead): there the strict filter drops BC everywhere and the actor drifts on Adam's momentum.
+    Measured on 3 seeds of both folds it removes that collapse and does not raise the final policy's
+    held-out figures, so the default is the paper's (docs/training.md, "A dead critic")."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
@@ -169,7 +170,7 @@ def q_diff(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, margin: flo
     return (F.relu(margin - (q_a - q_w)) * d).sum(dim=-1).div(d.sum().clamp(min=1)).sum()
 
 
-def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, ties: bool = True) -> torch.Tensor:
+def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, ties: bool = False) -> torch.Tensor:
     """Where the BC term applies: demonstrations whose action the critic rates above the actor's,
     Q(s_i, a_i) > Q(s_i, w_i) (values of Q_1), or as high with ``ties`` (`HGCRConfig.bc_on_ties`)."""
     return demo & ((q_a.detach() >= q_w.detach()) if ties else (q_a.detach() > q_w.detach()))
