@@ -142,11 +142,11 @@ RELIABLE_ROBOT_CHANNELS = ("result",)
 """The gateway's results are reliable too; its other channels are commands or latest-wins state."""
 
 
-def delivery(key: str) -> str:
+def delivery(key: str | Key) -> str:
     """``"reliable"`` for a key whose every message must arrive (transitions, episodes, evaluations,
     robot results), ``"best-effort"`` for latest-wins keys (weights, metrics, acks, camera, states),
     where a skipped ``seq`` is a drop by design. Raises ValueError for a key outside the key space."""
-    k = parse(key)
+    k = key if isinstance(key, Key) else parse(key)
     if k.family in RELIABLE_FAMILIES or (k.family == "robot" and k.parts and k.parts[-1] in RELIABLE_ROBOT_CHANNELS):
         return "reliable"
     return "best-effort"

@@ -400,7 +400,8 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
         """Credit for each sender's window: the last seq now in the buffers. Acks are DROP (latest
         wins), so an unchanged one is repeated every second: a dropped ack must not stall its sender."""
         now = time.monotonic()
-        for key, seq in [(k, v.last) for k, v in list(learner.seq.senders.items())]:
+        for key, state in list(learner.seq.senders.items()):
+            seq = state.last
             last = acked.get(key)
             if (last is not None and last[0] == seq and now - last[1] < 1.0) or keys.parse(key).run != s.run:
                 continue

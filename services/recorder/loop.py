@@ -124,8 +124,11 @@ class Recorder:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        family = keys.family(key)  # ("" under the run but outside the key space: kept, as best-effort)
-        reliable = bool(family) and keys.delivery(key) == "reliable"
+        try:
+            parsed = keys.parse(key)
+            family, reliable = parsed.family, keys.delivery(parsed) == "reliable"
+        except ValueError:  # (under the run but outside the key space: kept, as a best-effort key)
+            family, reliable = "", False
         if family == "metrics" and not self.s.include_metrics:
             return
         payload = sample.payload.to_bytes()
