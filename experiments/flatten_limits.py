@@ -143,7 +143,7 @@ def _deficit_nmpc(pinch: float = 0.0) -> tuple[ClothEnv, Demonstrator]:
     from dataclasses import replace
 
     from common.nmpc.demo import DemoConfig, Demonstrator
-    from common.sim.world import SimConfig
+    from common.sim.engine import SimConfig
 
     env = ClothEnv("flatten", "simple", sim=replace(SimConfig.for_task("flatten"), pinch_radius=pinch))
     return env, Demonstrator(env, replace(DemoConfig.for_task("flatten"), grasp="deficit", min_force=0.0))

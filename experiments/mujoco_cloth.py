@@ -48,9 +48,9 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from common.sim.engine import SimConfig, engine_record
 from common.sim.env import DELTA_MAX, ClothEnv
 from common.sim.flex import FlexClothWorld, FlexConfig
-from common.sim.world import SimConfig, engine_record
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 TEST_SEED = 1_000_000

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import logging
 import os
@@ -778,13 +777,12 @@ def _check_state_source(state_source: str) -> None:
 
 
 def _check_engine(engine: str) -> None:
-    from common.sim.world import ENGINES
+    from common.sim.engine import check_engine
 
-    if engine not in ENGINES:
-        raise typer.BadParameter(f"{engine!r} is not one of {', '.join(ENGINES)}", param_hint="--engine")
-    if engine == "mujoco" and importlib.util.find_spec("mujoco") is None:
-        raise typer.BadParameter("the mujoco engine needs the mujoco package: pip install 'mujoco>=4.0'",
-                                 param_hint="--engine")
+    try:
+        check_engine(engine)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--engine") from None
 
 
 def _check_mode(mode: str) -> None:

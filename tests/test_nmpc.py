@@ -239,8 +239,8 @@ def test_on_a_cloth_with_layers_the_nmpc_grasps_only_what_the_gripper_would_take
     pytest.importorskip("mujoco")
     from common.nmpc.demo import DemoConfig, Demonstrator
     from common.sim import cloth
+    from common.sim.engine import SimConfig
     from common.sim.env import ClothEnv
-    from common.sim.world import SimConfig
     from common.tasks.workspace import outward, support_deficit
 
     env = ClothEnv("flatten", sim=SimConfig.for_task("flatten", "mujoco"), disturbances=3)

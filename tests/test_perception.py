@@ -261,7 +261,7 @@ def test_the_simulated_camera_never_puts_a_face_nearer_than_its_corners():
     once took their depth from the barycentric weights far outside it, and a crumpled cloth's octagon
     point was then perceived up to 17 cm above the cloth's highest node. Depth now stays between a
     face's corners, so nothing rendered stands higher than the mesh."""
-    from common.sim.world import SimConfig
+    from common.sim.engine import SimConfig
 
     cam = SimCamera.overhead(SimConfig())
     c = np.array([*SimConfig().centre, 0.0])

@@ -13,9 +13,10 @@ from gymnasium.utils.env_checker import check_env
 import common.sim
 from common.sim import geometry, ur5e
 from common.sim.camera import SimCamera
+from common.sim.engine import ClothEngine, SimConfig, engine_record
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
-from common.sim.world import ClothWorld, SimConfig
+from common.sim.world import ClothWorld
 
 
 def test_urdf_matches_the_dh_table(tmp_path):
@@ -71,9 +72,10 @@ def test_the_mujoco_cloth_has_layers_the_grasp_takes_the_top_one_and_runs_repeat
     cloth."""
     pytest.importorskip("mujoco")
     from common.sim import cloth
-    from common.sim.world import make_world
+    from common.sim.engine import make_world
 
     world = make_world(SimConfig.for_task("flatten", engine="mujoco"))  # flattening's arc: a clean fold
+    assert isinstance(world, ClothEngine)
     folds = []
     for _ in range(2):
         world.reset(offset_xy=(0.01, -0.02), yaw=0.3)
@@ -97,6 +99,41 @@ def test_the_mujoco_cloth_has_layers_the_grasp_takes_the_top_one_and_runs_repeat
 def test_an_unknown_engine_is_refused_by_name():
     with pytest.raises(ValueError, match="unknown engine 'bullet'; expected one of"):
         SimConfig(engine="bullet")
+    with pytest.raises(ValueError, match="'bullet' is not one of pybullet, mujoco"):
+        engine_record("bullet")
+
+
+def test_pybullets_world_is_a_cloth_engine_and_no_sim_module_imports_another_in_a_circle(world):
+    """Engines meet in common/sim/engine.py: each engine module imports it, it imports none of them
+    (they load by name), so adding an engine touches no other engine's module."""
+    import ast
+    from pathlib import Path
+
+    assert isinstance(world, ClothEngine)
+    sim = Path(common.sim.__file__).parent
+    graph = {}
+    for path in sim.glob("*.py"):
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+                deps |= {n.split(".")[2] for n in names if n.startswith("common.sim.") and n.count(".") == 2}
+            elif isinstance(node, ast.Import):
+                deps |= {a.name.split(".")[2] for a in node.names if a.name.startswith("common.sim.")}
+        graph[path.stem] = deps - {path.stem}
+    assert "world" not in graph["engine"] and "flex" not in graph["engine"] and "world" not in graph["flex"]
+
+    def cycle_from(node, stack):
+        for dep in graph.get(node, ()):
+            if dep in stack:
+                return stack[stack.index(dep):] + [dep]
+            found = cycle_from(dep, stack + [dep])
+            if found:
+                return found
+        return None
+
+    cycles = [c for m in graph if (c := cycle_from(m, [m]))]
+    assert not cycles, f"import circles in common/sim: {cycles}"
 
 
 def test_a_pinch_holds_every_node_within_its_radius_and_lets_all_go():

@@ -89,24 +89,14 @@ def check_engine(path: str | Path, engine: str, fix: str) -> None:
     """ValueError unless the dataset at ``path`` was recorded on ``engine``'s cloth as this install
     simulates it (for MuJoCo: the same cloth settings and version, which decide where a seed's start
     lies). ``fix`` says how to pick the dataset's engine instead (the flag or variable of the caller)."""
+    from common.sim.engine import DEFAULT_ENGINE, check_recorded  # not at import: it loads gymnasium
+
     meta = dataset_metadata(path)
-    made_on = meta.get("engine", "pybullet")
+    made_on = meta.get("engine", DEFAULT_ENGINE)
     if made_on != engine:
         raise ValueError(f"{path} was recorded on the {made_on} cloth and this run simulates the {engine} "
                          f"one: {fix.format(engine=made_on)}, or use demonstrations of that engine")
-    if engine == "mujoco":
-        from dataclasses import asdict
-
-        from common.sim.flex import FlexConfig, engine_version, recorded_settings, recorded_version
-
-        then, now = asdict(recorded_settings(meta)), asdict(FlexConfig())
-        if then != now:
-            diff = ", ".join(f"{k} {then[k]} (now {now[k]})" for k in now if then[k] != now[k])
-            raise ValueError(f"{path} was recorded on a MuJoCo cloth with other settings: {diff}")
-        if recorded_version(meta) != engine_version():
-            raise ValueError(f"{path} was recorded with MuJoCo {recorded_version(meta)} and this is "
-                             f"{engine_version()}, whose cloth differs from the same start: install "
-                             f"mujoco=={recorded_version(meta)}")
+    check_recorded(engine, meta, str(path))
 
 
 def append_episode(path: str | Path, transitions: list[Transition], episode: Episode, run: str, worker: str,

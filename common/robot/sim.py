@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.sim.camera import SimCamera
+from common.sim.engine import ClothEngine
 from common.sim.world import DOWN, ClothWorld
 
 GRIP_REACH_Z = 0.01
@@ -67,10 +68,14 @@ class Board:
 
 
 class SimDriver:
-    def __init__(self, world: ClothWorld, env=None, board: Board | None = None) -> None:
-        """``env``: the `ClothEnv` the world belongs to, for `reset` (a new start state by seed);
-        ``board``: a calibration chessboard on the flange, drawn in the camera's frames."""
-        self.world, self.env, self.board = world, env, board
+    def __init__(self, world: ClothEngine, env=None, board: Board | None = None) -> None:
+        """``world``: PyBullet's (this driver moves its UR5e; MuJoCo's cloth has no arm); ``env``: the
+        `ClothEnv` the world belongs to, for `reset` (a new start state by seed); ``board``: a
+        calibration chessboard on the flange, drawn in the camera's frames."""
+        if not isinstance(world, ClothWorld):
+            raise ValueError(f"the simulated UR5e drives PyBullet's arm; the {world.config.engine} engine has none")
+        self.world: ClothWorld = world
+        self.env, self.board = env, board
         self.camera = SimCamera.overhead(world.config)
         self._stop = threading.Event()
         self.protective_stop = False
@@ -128,6 +133,7 @@ class SimDriver:
         if self.env is None:
             raise RuntimeError("this SimDriver was made without its env: it cannot reset the cloth")
         self.env.reset(seed=seed)
+        assert isinstance(self.env.world, ClothWorld)
         self.world = self.env.world
 
     def frames(self) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +163,7 @@ class SimDriver:
     def isPoseWithinSafetyLimits(self, pose: list) -> bool:
         """Whether the simulated arm's inverse kinematics reaches ``pose``'s position with the tool down
         (within 1 cm), as ur_rtde's call of this name asks the real controller."""
-        from common.sim.world import Unreachable
+        from common.sim.engine import Unreachable
 
         try:
             self.world.check_reachable([np.asarray(pose[:3], float)])

@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium import spaces
 
 from common.sim import geometry
-from common.sim.world import SimConfig, SimulationError, Unreachable, make_world
+from common.sim.engine import SimConfig, SimulationError, Unreachable, make_world
 from common.tasks import DELTA_MAX, MODES, task_spec, workspace_box
 
 log = logging.getLogger(__name__)

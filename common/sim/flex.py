@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 
 from common.sim import cloth
-from common.sim.world import GraspOutcome, SimConfig, SimulationError, arc_path, line_path
+from common.sim.engine import GraspOutcome, SimConfig, SimulationError, arc_path, line_path
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,24 @@ def recorded_version(metadata: dict[str, str]) -> str:
 def settings_record(flex: FlexConfig | None = None) -> str:
     """The engine's settings as a dataset records them (JSON)."""
     return json.dumps(asdict(flex or FlexConfig()), sort_keys=True)
+
+
+def record(flex: FlexConfig | None = None) -> dict[str, str]:
+    """What a dataset's metadata keeps of this engine: its settings (default today's) and MuJoCo's version."""
+    return {SETTINGS_KEY: settings_record(flex), VERSION_KEY: engine_version()}
+
+
+def check_recorded(metadata: dict[str, str], what: str) -> None:
+    """ValueError unless ``what`` (a dataset, by its metadata) was recorded on the cloth this install
+    simulates: the same `FlexConfig` and MuJoCo version, which decide where a seed's start lies."""
+    then, now = asdict(recorded_settings(metadata)), asdict(FlexConfig())
+    if then != now:
+        diff = ", ".join(f"{k} {then[k]} (now {now[k]})" for k in now if then[k] != now[k])
+        raise ValueError(f"{what} was recorded on a MuJoCo cloth with other settings: {diff}")
+    if recorded_version(metadata) != engine_version():
+        raise ValueError(f"{what} was recorded with MuJoCo {recorded_version(metadata)} and this is "
+                         f"{engine_version()}, whose cloth differs from the same start: install "
+                         f"mujoco=={recorded_version(metadata)}")
 
 
 def recorded_settings(metadata: dict[str, str]) -> FlexConfig:

@@ -17,10 +17,8 @@ import os
 import shutil
 import sys
 import tempfile
-from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -65,10 +63,14 @@ import pybullet_data  # noqa: E402  (after pybullet, whose import prints on C's 
 from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
 from common.sim import cloth, ur5e  # noqa: E402
-from common.tasks import CLOTH_SIDE_M, TABLE_CENTRE, TABLE_HALF  # noqa: E402
-
-if TYPE_CHECKING:
-    from common.sim.flex import FlexClothWorld, FlexConfig
+from common.sim.engine import (  # noqa: E402
+    GraspOutcome,
+    SimConfig,
+    SimulationError,
+    Unreachable,
+    arc_path,
+    line_path,
+)
 
 log = logging.getLogger(__name__)
 
@@ -125,85 +127,6 @@ def _arm_urdf() -> str:
     return str(ur5e.write_urdf(_assets()))
 
 
-ENGINES = ("pybullet", "mujoco")
-
-
-class SimulationError(RuntimeError):
-    """The cloth simulation became unphysical (exploded or flew off the table)."""
-
-
-class Unreachable(ValueError):
-    """The UR5e cannot reach a pose of the requested action."""
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """Physics and motion settings; the defaults are the measured ones of docs/sim.md."""
-
-    n: int = 9
-    """Vertices per side of the cloth grid (odd: both diagonals and axes are mesh edges)."""
-    side: float = CLOTH_SIDE_M
-    mass: float = 0.1
-    """Total cloth mass (kg), spread over the nodes."""
-    spring_k: float = 40.0
-    spring_c: float = 0.5
-    friction: float = 1.5
-    margin_frac: float = 0.2
-    """Collision margin as a fraction of the mesh edge length."""
-    self_collision: bool = False
-    """Off by default: with it on, PyBullet's deformable contacts are not reproducible (the same
-    seed and actions give different folds) and flattening explodes; see docs/sim.md."""
-    dt: float = 1.0 / 240.0
-    carry_speed: float = 0.2
-    """Speed of the end effector along its path (m/s)."""
-    arc_height: float = 0.3
-    """Peak of the carry arc as a fraction of half the horizontal grasp-to-place distance."""
-    min_lift: float = 0.02
-    release_clearance: float = 0.003
-    settle_s: float = 0.25
-    grasp_radius: float = 0.025
-    """Nodes within this horizontal distance of g_t can be grasped; the highest (top layer) is."""
-    pinch_radius: float = 0.0
-    """Also hold every node within this horizontal distance of the grasped one, as fingers that close
-    on all the layers under them; 0 holds the one node. Flattening with 0.02 is measured in
-    docs/training.md (the deficit NMPC's 98.2 falls to −65.8: a pinched bundle does not unfold)."""
-    centre: tuple[float, float] = TABLE_CENTRE
-    """Cloth centre on the table at reset."""
-    table_half: float = TABLE_HALF
-    """Half side of the square table workspace around `centre`."""
-    ik_every: int = 4
-    """Control steps between IK solves (the arm moves at 60 Hz, the cloth at 240 Hz)."""
-    max_node_speed: float = 30.0
-    engine: str = "pybullet"
-    """The cloth's physics: "pybullet" (this module) or "mujoco" (common/sim/flex.py, a cloth whose
-    layers collide; measured for flattening in docs/training.md)."""
-
-    def __post_init__(self) -> None:
-        if self.engine not in ENGINES:
-            raise ValueError(f"unknown engine {self.engine!r}; expected one of {ENGINES}")
-
-    @classmethod
-    def for_task(cls, task: str, engine: str = "pybullet") -> SimConfig:
-        """The measured defaults of a task: flattening pulls on a higher arc (docs/sim.md)."""
-        return cls(arc_height=0.6, engine=engine) if task == "flatten" else cls(engine=engine)
-
-    @property
-    def edge(self) -> float:
-        return self.side / (self.n - 1)
-
-    @property
-    def margin(self) -> float:
-        return self.edge * self.margin_frac
-
-
-@dataclass
-class GraspOutcome:
-    node: int | None
-    """The grasped cloth node, or None when no cloth was under g_t."""
-    sim_steps: int = 0
-    notes: list[str] = field(default_factory=list)
-
-
 DOWN = p.getQuaternionFromEuler((math.pi, 0.0, 0.0))
 
 
@@ -214,10 +137,17 @@ class ClothWorld:
         self.config = config or SimConfig()
         self.faces = cloth.grid_faces(self.config.n)
         self.corners = cloth.corner_nodes(self.config.n)
-        self.pb: BulletClient | None = None
+        self._client: BulletClient | None = None
         self.steps = 0
         self._anchors: list[int] = []
         self._obj = cloth.write_obj(self.config.n, self.config.side, _assets())
+
+    @property
+    def pb(self) -> BulletClient:
+        """The physics client of the current episode (a new one at each `reset`)."""
+        if self._client is None:
+            raise RuntimeError("the cloth world has no physics client: reset() it first (or it was closed)")
+        return self._client
 
     # --- building ---------------------------------------------------------------------------------
 
@@ -227,7 +157,7 @@ class ClothWorld:
         c = self.config
         self.close()
         with _quiet_c_stdout():
-            self.pb = pb = BulletClient(connection_mode=p.DIRECT)
+            self._client = pb = BulletClient(connection_mode=p.DIRECT)
         pb.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
         pb.setGravity(0, 0, -9.81)
         pb.setPhysicsEngineParameter(fixedTimeStep=c.dt, numSubSteps=0, deterministicOverlappingPairs=1)
@@ -250,7 +180,7 @@ class ClothWorld:
         self._hold = pb.createConstraint(self.gripper, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
                                          (0, 0, 0), home)
         self._target = np.asarray(home)
-        self._anchors: list[int] = []
+        self._anchors = []
         self.steps = 0
         self._step(int(0.25 / c.dt))
 
@@ -454,55 +384,20 @@ class ClothWorld:
             raise SimulationError(f"cloth nodes move at {speed:.0f} m/s after settling: exploded")
 
     def close(self) -> None:
-        if self.pb is not None:
+        if self._client is not None:
             try:
-                self.pb.disconnect()
+                self._client.disconnect()
             except p.error:
                 pass
-            self.pb = None
+            self._client = None
 
 
-def line_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """Straight from ``start`` to ``end`` at `carry_speed`, one point per physics step, eased."""
-    dist = float(np.linalg.norm(end - start))
-    count = max(int(dist / c.carry_speed / c.dt), 2)
-    s = _ease(np.linspace(0, 1, count + 1)[1:])
-    return start + (end - start) * s[:, None]
+def record(settings: None = None) -> dict[str, str]:
+    """PyBullet's cloth is `SimConfig`'s, whose defaults datasets have always had: nothing more."""
+    if settings is not None:
+        raise ValueError("PyBullet's cloth has no settings beyond SimConfig's")
+    return {}
 
 
-def arc_path(c: SimConfig, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """Half-ellipse from ``start`` to ``end`` over their midpoint: the path of a fold's free corner
-    around the crease, which keeps the cloth between them slack instead of dragging it."""
-    d = float(np.linalg.norm((end - start)[:2]))
-    height = max(c.arc_height * d / 2, c.min_lift)
-    length = math.pi / 2 * (d / 2 + height)
-    count = max(int(length / c.carry_speed / c.dt), 2)
-    theta = np.pi * _ease(np.linspace(0, 1, count + 1)[1:])
-    path = start + (end - start) * ((1 - np.cos(theta)) / 2)[:, None]
-    path[:, 2] += height * np.sin(theta)
-    return path
-
-
-def engine_record(engine: str, flex: FlexConfig | None = None) -> dict[str, str]:
-    """What a dataset's metadata records of the engine's own settings beyond its name: MuJoCo's
-    `FlexConfig` (``flex``, default today's) and version (PyBullet's cloth is `SimConfig`'s, whose
-    defaults datasets have always had)."""
-    if engine != "mujoco":
-        return {}
-    from common.sim.flex import SETTINGS_KEY, VERSION_KEY, engine_version, settings_record
-
-    return {SETTINGS_KEY: settings_record(flex), VERSION_KEY: engine_version()}
-
-
-def make_world(config: SimConfig) -> ClothWorld | FlexClothWorld:
-    """The world of ``config.engine``: this module's, or MuJoCo's cloth with the same interface."""
-    if config.engine == "mujoco":
-        from common.sim.flex import FlexClothWorld
-
-        return FlexClothWorld(config)
-    return ClothWorld(config)
-
-
-def _ease(s: np.ndarray) -> np.ndarray:
-    """Smoothstep: zero velocity at both ends of a move."""
-    return s * s * (3 - 2 * s)
+def check_recorded(metadata: dict[str, str], what: str) -> None:
+    """Every dataset recorded on PyBullet's cloth is this one's (its settings are `SimConfig`'s)."""

@@ -19,10 +19,10 @@ from common.bus.liveliness import PresenceWatcher, await_workers, declare_presen
 from common.bus.messages import POLICY_SCRIPTED, Weights
 from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender, ask_weights, close_senders
 from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
+from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.rollout import run_episode
-from common.sim.world import SimConfig
 from common.workers import episode_seed, episode_stem
 from services.actor.settings import ActorSettings
 

@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field
 
 from common.settings import Settings
+from common.sim.engine import DEFAULT_ENGINE, Engine
 from common.workers import default_worker
 
 
@@ -46,7 +47,7 @@ class ActorSettings(Settings):
                                      "first transition goes out (nothing is sent into an empty bus).")
     weights_timeout: float = Field(120.0, description="Seconds to wait for the first weights.")
     sim_self_collision: bool = False
-    engine: Literal["pybullet", "mujoco"] = Field(
-        "pybullet", description="sim env: the cloth's physics; mujoco: a cloth whose layers collide, for "
+    engine: Engine = Field(
+        DEFAULT_ENGINE, description="sim env: the cloth's physics; mujoco: a cloth whose layers collide, for "
         "flattening (docs/sim.md). Demonstrations must come from the same engine.")
 

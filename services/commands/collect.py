@@ -26,8 +26,8 @@ from common.bus import keys
 from common.bus.messages import Episode, TransitionData, decode, transition_rows
 from common.mcaplog.reader import LogReader
 from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
+from common.sim.engine import DEFAULT_ENGINE, SimConfig, engine_record
 from common.sim.env import ClothEnv
-from common.sim.world import SimConfig, engine_record
 from services.output import console
 
 log = logging.getLogger(__name__)
@@ -119,7 +119,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
     parts = parts_dir(out) if out is not None else None
     done: dict[int, DemoEpisode] = {}
     if parts is not None:
-        on = ({"engine": engine} | engine_record(engine)) if engine != "pybullet" else {}
+        on = ({"engine": engine} | engine_record(engine)) if engine != DEFAULT_ENGINE else {}
         done = _open_parts(parts, {"task": task, "seed": seed, "run": run, "state_source": state_source,
                                    "demo_config": asdict(cfg)} | on)
         resumed = sum(ep < episodes for ep in done)

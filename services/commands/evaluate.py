@@ -25,9 +25,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.algo.metrics import outcomes
 from common.algo.networks import cpu_setup
 from common.algo.policy import Policy
+from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
 from common.sim.rollout import start_outcome
-from common.sim.world import SimConfig
 from common.tasks.starts import HELDOUT_EPISODES, HELDOUT_SEED, VALIDATION_SEED, split_of
 from services.output import console, provenance
 

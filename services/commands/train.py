@@ -21,8 +21,8 @@ from common.algo.metrics import smooth
 from common.algo.networks import cpu_setup
 from common.algo.settings import AlgoSettings, parse_overrides
 from common.mcaplog.dataset import check_engine, read_transitions
+from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
-from common.sim.world import SimConfig
 from common.tasks import task_spec
 from common.tasks.starts import HELDOUT_EPISODES, check_training_seeds
 from services.commands.evaluate import HELDOUT_DIRS, compare_heldout, heldout_line

@@ -24,9 +24,9 @@ from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher, close_all
 from common.bus.liveliness import declare_presence
 from common.bus.messages import Evaluation, Weights
 from common.bus.pubsub import LatestInbox, ReliableSender, ask_weights
+from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
 from common.sim.rollout import start_outcome
-from common.sim.world import SimConfig
 from common.tasks.starts import HELDOUT_SEED
 from services.evaluator.settings import EvaluatorSettings
 

@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from common.settings import Settings
+from common.sim.engine import DEFAULT_ENGINE, Engine
 from common.tasks.starts import HELDOUT_EPISODES
 
 
@@ -15,7 +16,7 @@ class EvaluatorSettings(Settings):
     run: str = "default"
     task: str = "diagonal-fold"
     mode: Literal["simple", "challenging"] = "simple"
-    engine: Literal["pybullet", "mujoco"] = Field("pybullet", description="The cloth's physics (the learner's).")
+    engine: Engine = Field(DEFAULT_ENGINE, description="The cloth's physics (the learner's).")
     worker: str = Field("evaluator-0", description="Id of this evaluator on the bus.")
     episodes: int = Field(HELDOUT_EPISODES, ge=1, description="Held-out starts per evaluation (seeds 3000000 + j).")
     every: float = Field(300.0, gt=0, description="Seconds from the start of one evaluation of the newest weights "

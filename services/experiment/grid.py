@@ -19,14 +19,11 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from common.algo.variants import variant
-from common.sim.world import ENGINES
+from common.sim.engine import DEFAULT_ENGINE, ENGINES
 from common.tasks import MODES, TASKS
 
 SOURCES = ("nmpc", "oracle", "person")
 """Demonstration sources: NMPC (Algorithm 2), the scripted oracle, and the person-like source."""
-
-DEFAULT_ENGINE = "pybullet"
-"""The cloth's physics of a cell that names none (every grid run before engines were a grid axis)."""
 
 
 def task_label(task: str, engine: str) -> str:

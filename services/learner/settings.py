@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field
 
 from common.algo.settings import AlgoSettings
+from common.sim.engine import DEFAULT_ENGINE, Engine
 
 
 class LearnerSettings(AlgoSettings):
@@ -20,8 +21,8 @@ class LearnerSettings(AlgoSettings):
     algo: str = Field("1", description="Algorithm 1–8 or its name.")
     seed: int = 0
     worker: str = Field("learner-0", description="Id of this learner on the bus.")
-    engine: Literal["pybullet", "mujoco"] = Field(
-        "pybullet", description="The cloth's physics this learner trains on: transitions of an actor or "
+    engine: Engine = Field(
+        DEFAULT_ENGINE, description="The cloth's physics this learner trains on: transitions of an actor or "
         "demonstration worker that announces another engine, and datasets recorded on one, are refused.")
     preload: list[Path] = Field([], description="MCAP logs or datasets whose transitions fill the buffers first.")
     min_demos: int = Field(20, description="Demonstration transitions needed before H is fitted and weights go out.")

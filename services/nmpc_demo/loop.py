@@ -21,8 +21,8 @@ from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
 from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
+from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
-from common.sim.world import SimConfig
 from common.workers import episode_seed, episode_stem
 from services.nmpc_demo.settings import NMPCDemoSettings
 

@@ -8,6 +8,7 @@ from pydantic import Field
 
 from common.nmpc.problem import NMPCConfig
 from common.settings import Settings
+from common.sim.engine import DEFAULT_ENGINE, Engine
 from common.workers import default_worker
 
 
@@ -42,8 +43,8 @@ class NMPCDemoSettings(Settings):
                                     "predicted place, along the move (default: the task's).")
     stop: bool = Field(True, description="End an episode by the NMPC's stopping rule (settled, nothing worth "
                        "a grasp, or --max-steps); false: act until the env ends it (done or t_m actions).")
-    engine: Literal["pybullet", "mujoco"] = Field(
-        "pybullet", description="The cloth's physics; mujoco: a cloth whose layers collide, for flattening "
+    engine: Engine = Field(
+        DEFAULT_ENGINE, description="The cloth's physics; mujoco: a cloth whose layers collide, for flattening "
         "(docs/sim.md). The actors must simulate the same one.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
