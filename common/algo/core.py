@@ -65,7 +65,7 @@ class UpdateStats:
         if losses.actor is not None:
             self.actor_updates += 1
             self.actor += float(losses.actor.detach())
-            self.l_bc += float(losses.l_bc.detach())
+            self.l_bc += float(losses.l_bc.detach()) if losses.l_bc is not None else 0.0
         self.bc_active += int(losses.bc_mask.sum())
         self.demo_samples += int(batch.demo.sum())
         self.samples += len(batch.demo)

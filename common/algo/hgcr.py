@@ -393,6 +393,7 @@ class HGCRDDPG:
         g_q = torch.full((1, n, 1), -1.0 / n)  # ∂(−mean Q_1)/∂Q_1
         gx, _ = self.critic.backprop(q_record, g_q, need_x=True, need_w=False)
         self.critic.release(q_record)
+        assert gx is not None  # need_x
         g_b = gx[:, -6:] + (2 * c.reward_scale * c.lambda_bc / n) * bc_mask.unsqueeze(1) * (b_pi - t["b"])
         self.actor.backprop(mu_record, (g_b * (1 - b_pi.square())).unsqueeze(0), need_x=False, need_w=True,
                             into_grad=True)
@@ -421,11 +422,12 @@ class HGCRDDPG:
             pre, mu_record = self.actor.record(t["mu_in"])
             b_pi = torch.tanh(pre[0])
         out = self.critic_losses(t, pretrain, b_pi)
+        assert out.record is not None and out.grad_q is not None  # critic_losses records its pass
         self.critic.backprop(out.record, out.grad_q, need_x=False, need_w=True, into_grad=True)
         self.critic.release(out.record)
         out.record = out.grad_q = None
         self.critic_opt.step()
-        if actor_step:
+        if b_pi is not None:  # an actor step
             out.actor, out.l_bc = self._actor_step(t, out.bc_mask, b_pi, mu_record)
             if self.cfg.target_update == "update":
                 soft_update(self.actor_target, self.actor, self.cfg.tau)

@@ -48,7 +48,7 @@ class NaiveHGCR:
             y_ns = c.reward_scale * t["r_n"] + t["gamma_n"] * (1 - t["done_n"]) * qn
             w = self._mu(self.actor, t["s"], t["p_g"])
         demo = t["demo"].float()
-        l_1s = l_ns = q_diff = 0.0
+        l_1s = l_ns = q_diff = torch.zeros(())
         q_as, q_ws = [], []
         for q in self.critics:
             q_a = self._q(q, t["s"], t["p_g"], t["b"])

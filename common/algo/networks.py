@@ -15,12 +15,15 @@ from __future__ import annotations
 import ctypes
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
 
 from common.algo import stack_kernel
+
+Params = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+"""A stack's parameters in `EnsembleMLP.parameters()` order: w_in, b_in, w_h, b_h, w_out, b_out."""
 
 
 def _he_(weight: torch.Tensor, fan_in: int, gain: float = math.sqrt(2.0)) -> None:
@@ -106,7 +109,7 @@ class EnsembleMLP(nn.Module):
         m = self.members if members is None else members
         if not 1 <= m <= self.members:
             raise ValueError(f"members must be 1..{self.members}, not {members}")
-        params = [p.detach() for p in self._params()]
+        params = cast(Params, tuple(p.detach() for p in self._params()))
         lib = stack_kernel.load()
         if lib is not None and stack_kernel.usable(x, self.w_h):
             x = x.detach().contiguous()
@@ -115,12 +118,13 @@ class EnsembleMLP(nn.Module):
                                            acts_buffer=self._spare_acts.pop(key, None))
             return y, Pass(x, acts, lib, m)
         views = self._hidden_views()
+        first = params
         if m < self.members:
-            params = [p[:m] if i not in (2, 3) else p[:, :m] for i, p in enumerate(params)]
+            first = cast(Params, tuple(p[:m] if i not in (2, 3) else p[:, :m] for i, p in enumerate(params)))
             views = tuple(tuple(v[:m] for v in vs) for vs in views)
         with torch.no_grad():
-            y, acts = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], params, views)
-        return y, Pass(x.detach(), acts, None, m)
+            y, layers = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], first, views)
+        return y, Pass(x.detach(), layers, None, m)
 
     def backprop(self, p: Pass, g: torch.Tensor, need_x: bool, need_w: bool,
                  into_grad: bool = False) -> tuple[torch.Tensor | None, tuple[torch.Tensor, ...] | None]:
@@ -148,11 +152,14 @@ class EnsembleMLP(nn.Module):
                 gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w)
             if gx is not None and p.x.dim() == 2:
                 gx = gx.sum(dim=0)
-        if into_grad and need_w:
-            grads = [q.grad.copy_(grad) if q.grad is not None and q.grad is not grad and q.grad.shape == grad.shape
-                     else grad for q, grad in zip(self._params(), grads)]
-            self.set_grads(tuple(grads))
-        return gx, (tuple(grads) if need_w else None)
+        if not need_w:
+            return gx, None
+        weights = cast(tuple[torch.Tensor, ...], tuple(grads))  # all there when asked for
+        if into_grad:
+            weights = tuple(q.grad.copy_(grad) if q.grad is not None and q.grad is not grad
+                            and q.grad.shape == grad.shape else grad for q, grad in zip(self._params(), weights))
+            self.set_grads(weights)
+        return gx, weights
 
     def release(self, p: Pass) -> None:
         """Hand a recorded pass's activations back for the next :meth:`record` of the same shape
@@ -166,7 +173,7 @@ class EnsembleMLP(nn.Module):
         for param, grad in zip(self._params(), grads):
             param.grad = grad
 
-    def _params(self) -> tuple[torch.Tensor, ...]:
+    def _params(self) -> Params:
         return self.w_in, self.b_in, self.w_h, self.b_h, self.w_out, self.b_out
 
     def _hidden_views(self) -> tuple[tuple[torch.Tensor, ...], ...]:

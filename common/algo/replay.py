@@ -58,14 +58,14 @@ class SumTree:
                 t[i] = t[2 * i] + t[2 * i + 1]
                 i //= 2
             return
-        i = idx + self.size
-        self.tree[i] = value
-        i = np.unique(i // 2)
-        while i[0] >= 1:
-            self.tree[i] = self.tree[2 * i] + self.tree[2 * i + 1]
-            if i[0] == 1:
+        leaves = idx + self.size
+        self.tree[leaves] = value
+        up = np.unique(leaves // 2)
+        while up[0] >= 1:
+            self.tree[up] = self.tree[2 * up] + self.tree[2 * up + 1]
+            if up[0] == 1:
                 break
-            i = np.unique(i // 2)
+            up = np.unique(up // 2)
 
     def set_run(self, start: int, values: np.ndarray) -> None:
         """Leaves ``start`` … ``start + len(values) − 1`` set to ``values``; their parents are a
@@ -105,7 +105,7 @@ class SumTree:
 class _Store:
     def __init__(self, capacity: int, state_dim: int) -> None:
         self.capacity = capacity
-        self.data = {
+        self.data: dict[str, np.ndarray] = {
             "state": np.zeros((capacity, state_dim), np.float32), "p_g": np.zeros(capacity, np.int64),
             "b": np.zeros((capacity, 6), np.float32), "r": np.zeros(capacity, np.float32),
             "next_state": np.zeros((capacity, state_dim), np.float32), "done": np.zeros(capacity, bool),

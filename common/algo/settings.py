@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from common.algo.hgcr import HGCRConfig
+from common.algo.htsk import HTSKConfig
 from common.settings import Settings
 
 
@@ -25,7 +26,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
     values stay strings for the model to validate. ValueError for a name the model does not have."""
     out: dict[str, Any] = {}
     top = set(HGCRConfig.model_fields) - {"htsk"}
-    htsk = set(type(HGCRConfig.model_fields["htsk"].default_factory()).model_fields)
+    htsk = set(HTSKConfig.model_fields)
     for item in items:
         name, sep, value = item.partition("=")
         head, _, sub = name.partition(".")

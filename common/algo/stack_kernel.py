@@ -208,7 +208,7 @@ def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Ten
         grads = (torch.empty(e, n_in, width), torch.empty(e, 1, width), torch.empty(depth, e, width, width),
                  torch.empty(depth, e, 1, width), torch.empty(e, width, n_out), torch.empty(e, 1, n_out))
     else:
-        grads = (None,) * 6
+        grads = (None,) * 6  # type: ignore[assignment]  # entries not asked for are None (docstring)
     if need_w and grads_out is not None:
         _check(**{f"grads_out[{i}]": (t, shape) for i, (t, shape) in enumerate(zip(grads, (
             (e, n_in, width), (e, 1, width), (depth, e, width, width), (depth, e, 1, width), (e, width, n_out),

@@ -127,8 +127,8 @@ def open_session(settings: BusSettings | None = None) -> zenoh.Session:
     while True:
         try:
             return zenoh.open(settings.zenoh_config())
-        except zenoh.ZError as e:
-            e = _zenoh_error(e)
+        except zenoh.ZError as raised:
+            e = _zenoh_error(raised)
             attempt += 1
             if time.monotonic() >= deadline:
                 raise ConnectionError(f"cannot reach the Zenoh router ({settings.describe()}) after "

@@ -64,7 +64,8 @@ class MetricsPublisher:
         """Put the last values once more with ``finished`` = 1 and ``exit_code`` (1 when called while
         an exception is on its way out, as from a loop's ``finally``), so a watcher tells a process that
         ended from one that was lost (killed: its token goes, and no such message comes)."""
-        failed = sys.exc_info()[0] is not None and not issubclass(sys.exc_info()[0], KeyboardInterrupt)
+        raised = sys.exc_info()[0]
+        failed = raised is not None and not issubclass(raised, KeyboardInterrupt)
         try:
             self._sender.put(Metrics(service=self.service, worker=self.worker,
                                      values=self._values | {"finished": 1.0, "exit_code": float(failed)}))

@@ -15,14 +15,15 @@ from __future__ import annotations
 
 import hashlib
 import math
-from typing import Any, ClassVar, Literal, NamedTuple
+from types import UnionType
+from typing import Any, ClassVar, Final, Literal, NamedTuple
 
 import msgspec
 import numpy as np
 
 from common.tasks import PLACEMENT_FRAMES, TASKS, ActionScale
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION: Final = 2
 """What senders stamp. v2 added `Transition.advanced` and typed policy fields on `Weights`; receivers
 still decode v1 (logs written before), filling those fields as a v1 receiver would have derived them."""
 SCHEMA_VERSIONS = (1, 2)
@@ -315,6 +316,8 @@ class TransitionBatch(Message, tag="transitions"):
 
 TransitionData = Transition | TransitionBatch
 """What a ``transitions/<source>/<worker>`` key carries: one transition or a batch of them."""
+Kind = type[Message] | UnionType
+"""What a receiver expects on a key: one message class, or a union of them (`TransitionData`)."""
 
 
 def transition_rows(msg: Transition | TransitionBatch) -> list[Transition]:
@@ -514,6 +517,9 @@ class Weights(Message, tag="weights"):
         missing = [name for name in self.POLICY_FIELDS if getattr(self, name) is None]
         if missing:
             raise ValueError(f"field `{missing[0]}` is required (schema v2)")
+        assert (self.depth is not None and self.width is not None and self.updates is not None
+                and self.explore_sigma is not None and self.delta_max is not None
+                and self.p_p_low is not None and self.p_p_high is not None)  # `missing` is empty
         _check_range("depth", self.depth, 1, 1000)
         _check_range("width", self.width, 1, 100_000)
         _check_range("updates", self.updates, 0)
@@ -530,6 +536,9 @@ class Weights(Message, tag="weights"):
                              f"got {self.placement_frame!r}")
 
     def action_scale(self) -> ActionScale:
+        """The scale of a checked message (`check` fills and requires its fields)."""
+        if self.delta_max is None or self.p_p_low is None or self.p_p_high is None:
+            raise ValueError("weights without their action scale: check() the message first")
         return ActionScale(self.delta_max, self.p_p_low, self.p_p_high, self.placement_frame,
                            TASKS[self.task].endpoints)
 
@@ -784,7 +793,7 @@ def encode(msg: Message) -> bytes:
     return _encoder.encode(msg)
 
 
-def decode(payload: bytes | bytearray | memoryview, kind: type[Message] | None = None) -> Any:
+def decode(payload: bytes | bytearray | memoryview, kind: Kind | None = None) -> Any:
     """Parse and validate ``payload``; with ``kind`` it must be that kind.
 
     Raises `MessageError` (and nothing else) for anything that is not a valid message.
@@ -809,14 +818,15 @@ def _describe(e: Exception, payload: Any) -> str:
     return text
 
 
-def kind_name(kind: type[Message]) -> str:
+def kind_name(kind: Kind) -> str:
     """The ``kind`` tag of a message class, e.g. ``"transition"``."""
     if kind is TransitionData:  # a transitions key's channel: named as before batches existed
         return "transition"
+    assert isinstance(kind, type), f"{kind} is not a message class"
     return kind.__struct_config__.tag  # type: ignore[return-value]
 
 
-def json_schema(kind: type[Message]) -> dict[str, Any]:
+def json_schema(kind: Kind) -> dict[str, Any]:
     """JSON schema of a kind (arrays described as their wire map), for MCAP channels and Foxglove."""
 
     def hook(tp: type) -> dict[str, Any]:

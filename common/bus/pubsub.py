@@ -29,6 +29,7 @@ import zenoh.ext as zenoh_ext
 from common.bus import keys
 from common.bus.messages import (
     Ack,
+    Kind,
     Message,
     MessageError,
     Transition,
@@ -102,7 +103,8 @@ class ReliableSender:
             priority=priority,
             cache=zenoh_ext.CacheConfig(cache),
             publisher_detection=True,
-            sample_miss_detection=zenoh_ext.MissDetectionConfig(sporadic_heartbeat=1.0),
+            # zenoh's stub makes `heartbeat` required; it is one of two exclusive options
+            sample_miss_detection=zenoh_ext.MissDetectionConfig(sporadic_heartbeat=1.0),  # type: ignore[call-arg]
         )
         self._matcher = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                                   reliability=zenoh.Reliability.RELIABLE, priority=priority)
@@ -120,7 +122,7 @@ class ReliableSender:
         self._matched = threading.Event()
         self._abandon = threading.Event()
         self._matching = self._matcher.declare_matching_listener(self._on_matching)
-        if self._matcher.matching_status.matching:
+        if self._matcher.matching_status.matching:  # type: ignore[attr-defined]  # a MatchingStatus, not the stub's bool
             self._was_matched = True
             self._matched.set()
         self._thread = threading.Thread(target=self._drain, name=f"send {key}", daemon=True)
@@ -170,16 +172,19 @@ class ReliableSender:
             self._credit.notify_all()
 
     def _wait_for_credit(self, timeout: float | None) -> None:
+        """Block while more than ``window`` messages are unacknowledged (only called with a window)."""
+        assert self.window is not None
+        window = self.window
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._credit:
-            while (self.acked is not None and self.seq - self.acked > self.window
+            while (self.acked is not None and self.seq - self.acked > window
                    and time.monotonic() - self._ack_at < self.ack_timeout):
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     raise Backpressure(f"{self.key}: {self.seq - self.acked} messages unacknowledged "
                                        f"(window {self.window}) after {timeout} s")
                 self._credit.wait(0.1 if left is None else min(left, 0.1))
-            if (self.acked is not None and self.seq - self.acked > self.window
+            if (self.acked is not None and self.seq - self.acked > window
                     and time.monotonic() - self._ack_at >= self.ack_timeout):
                 self.window_lapses += 1
                 if self.window_lapses == 1:
@@ -266,13 +271,17 @@ class ReliableSender:
             self.resent += len(block) - (new is not None)
             return
         target, give_up, sent = block[-1][0], time.monotonic() + self.ack_timeout, 0
+
+        def acked() -> bool:
+            return self.acked is not None and self.acked >= target
+
         while True:  # (acked is set from here on: acks never unset it)
             again = [payload for end, payload in block if end > self.acked]
             for payload in again:
                 self._publisher.put(payload)
             sent += len(again)
             with self._credit:
-                covered = self._credit.wait_for(lambda: self.acked >= target, self.rto)
+                covered = self._credit.wait_for(acked, self.rto)
             if covered or self._abandon.is_set() or not self._matched.is_set():
                 break
             if time.monotonic() >= give_up:
@@ -584,7 +593,7 @@ class Inbox:
     LOG_FIRST_ERRORS = 20
 
     def __init__(self, session: zenoh.Session, key_expr: str, on_message: Handler | None = None,
-                 kind: type[Message] | None = None, maxsize: int = 0, check_seq: bool = True,
+                 kind: Kind | None = None, maxsize: int = 0, check_seq: bool = True,
                  decode_in_drain: bool = False) -> None:
         self.key_expr = key_expr
         self.decode_in_drain = decode_in_drain and on_message is None
@@ -610,6 +619,7 @@ class Inbox:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self.decode_in_drain:
+            assert self._fifo is not None  # decode_in_drain is only without on_message
             self._fifo.put((str(sample.key_expr), sample.payload.to_bytes()))
             return
         self._accept(str(sample.key_expr), sample.payload.to_bytes())
@@ -686,7 +696,7 @@ class LatestInbox:
     receiver that takes weights between actions decodes one message per action however fast they are
     published. A payload that does not decode is counted in ``decode_errors``, logged, and skipped."""
 
-    def __init__(self, session: zenoh.Session, key_expr: str, kind: type[Message]) -> None:
+    def __init__(self, session: zenoh.Session, key_expr: str, kind: Kind) -> None:
         self.key_expr, self.kind = key_expr, kind
         self.decode_errors = 0
         self.taken = 0

@@ -26,6 +26,7 @@ import datetime
 import ipaddress
 import json
 import secrets
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -132,7 +133,7 @@ def _write_private(path: Path, data: bytes) -> None:
     path.chmod(0o600)
 
 
-def make_cell(folder: str | Path, hosts: list[str] = ("localhost", "127.0.0.1"), port: int = 7448,
+def make_cell(folder: str | Path, hosts: Sequence[str] = ("localhost", "127.0.0.1"), port: int = 7448,
               users: tuple[str, ...] = SERVICE_USERS, days: int = 365) -> Cell:
     """Certificates, passwords and the router configuration of a real cell, in ``folder`` (kept 0600)."""
     from cryptography import x509
@@ -150,7 +151,7 @@ def make_cell(folder: str | Path, hosts: list[str] = ("localhost", "127.0.0.1"),
              .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
              .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
         if sans:
-            names = []
+            names: list[x509.GeneralName] = []
             for h in sans:
                 try:
                     names.append(x509.IPAddress(ipaddress.ip_address(h)))

@@ -222,7 +222,7 @@ class Demonstrator:
         ends = env.endpoints(state)
         graspable = self.graspable()
         mapped = map_action(x_t, sol.u[0], x_next, ends, self.model.neighbours, DELTA_MAX, graspable=graspable)
-        worth = np.linalg.norm(sol.u[0][mapped.i_max])  # the largest usable force, whichever rule grasps
+        worth = float(np.linalg.norm(sol.u[0][mapped.i_max]))  # the largest usable force, whichever rule grasps
         if self.config.grasp == "deficit":
             try:
                 mapped = map_action(x_t, sol.u[0], x_next, ends, self.model.neighbours, DELTA_MAX,
@@ -248,7 +248,7 @@ class Demonstrator:
         lo, hi = env.workspace
         move = mapped.p_p[:2] - grasp_at[:2]
         if self.config.placement == "outward":  # the forces' reach along the point's own direction
-            n = outward(state, mapped.p_g, len(ends))
+            n = outward(state, np.asarray(mapped.p_g), len(ends))
             move = (max(float(move @ n), 0.0) + self.config.overshoot) * n
             mapped = replace(mapped, p_p=np.r_[grasp_at[:2] + move, mapped.p_p[2]])
         elif self.config.overshoot > 0 and np.linalg.norm(move) > 1e-6:
@@ -306,7 +306,8 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
             out.failure = f"ipopt: {e.status}"
             log.warning("episode %s discarded at step %d: %s", episode_id, t, out.failure)
             return out
-        out.solve_seconds.append(demo.last.solution.seconds)  # set by every call that returns
+        assert demo.last is not None  # set by every call that returns
+        out.solve_seconds.append(demo.last.solution.seconds)
         out.iterations.append(demo.last.solution.iterations)
         last_step = False
         if action is None:  # the NMPC is done

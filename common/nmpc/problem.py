@@ -28,6 +28,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -159,6 +160,7 @@ def _cost(x, pairs: Pairs, side: float):
     a = np.zeros((len(pairs.index), x.shape[0]))
     a[np.arange(len(a)), pairs.index[:, 0]] = 1.0
     a[np.arange(len(a)), pairs.index[:, 1]] = -1.0
+    ops: Any
     if isinstance(x, np.ndarray):
         ops = NUMPY
         d = a @ x
@@ -204,7 +206,7 @@ def stage_cost(x: np.ndarray, pairs: Pairs, side: float) -> float:
     return _cost(np.asarray(x, np.float64), pairs, side)
 
 
-def _ipopt_options(cfg: NMPCConfig) -> dict:
+def _ipopt_options(cfg: NMPCConfig) -> dict[str, Any]:
     return {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
             "ipopt.max_iter": cfg.max_iter, "ipopt.tol": cfg.tol,
             "ipopt.acceptable_tol": cfg.acceptable_tol, "ipopt.acceptable_iter": 5}
@@ -243,7 +245,7 @@ class NMPC:
             cost += target + ca.sum1(rho * ca.sum2(us[k] * us[k]))
             x, v = xs[k], vs[k]
         w = ca.vertcat(*[ca.vertcat(ca.vec(us[k]), ca.vec(xs[k]), ca.vec(vs[k])) for k in range(h)], pose)
-        nlp = {"x": w, "p": ca.vertcat(ca.vec(x0), ca.vec(v0), rho), "f": cost, "g": ca.vertcat(*g)}
+        nlp: dict[str, Any] = {"x": w, "p": ca.vertcat(ca.vec(x0), ca.vec(v0), rho), "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("nmpc", "ipopt", nlp, _ipopt_options(cfg))
         lo, hi = (np.asarray(b, np.float64) for b in self.workspace)
         x_lo = np.repeat([[lo[0], lo[1], cfg.z_floor]], n2, axis=0)
@@ -346,6 +348,6 @@ def naive_solve(model: SpringMass, task: str, workspace: tuple[np.ndarray, np.nd
     except RuntimeError:
         status, get = opti.stats()["return_status"], opti.debug.value
     seconds = time.perf_counter() - start
-    u = np.stack([np.asarray(get(u)).reshape(n2, 3) for u in us])
-    xs, _ = model.simulate(x_t, np.zeros_like(x_t), u)
-    return Solution(u, xs, status, int(opti.stats()["iter_count"]), seconds, float(get(cost)))
+    forces = np.stack([np.asarray(get(u)).reshape(n2, 3) for u in us])
+    xs, _ = model.simulate(x_t, np.zeros_like(x_t), forces)
+    return Solution(forces, xs, status, int(opti.stats()["iter_count"]), seconds, float(get(cost)))

@@ -73,6 +73,7 @@ def mmdvs(points: np.ndarray, k: int) -> np.ndarray:
             i = int(np.argmax(d))
             if d[i] > best_d:
                 best, best_d = chunk[i], float(d[i])
+        assert best is not None  # some chunk had a pair farther apart than -1
         return np.sort(best)
     return np.sort(_greedy_swap(points, k))
 
@@ -129,9 +130,9 @@ def cloth_contour(rgb: np.ndarray, blur: int = 5, canny: tuple[int, int] = (40, 
         raise NoCloth(f"largest contour covers {cv2.contourArea(best):.0f} px², less than {min_area_px:.0f}")
     # the outer contour of dilated edges runs about a pixel outside the cloth: take the filled
     # region back by that much, so that areas are not overestimated
-    mask = np.zeros(edges.shape, np.uint8)
-    cv2.drawContours(mask, [best], -1, 1, cv2.FILLED)
-    mask = cv2.erode(mask, np.ones((3, 3), np.uint8), iterations=1)
+    filled = np.zeros(edges.shape, np.uint8)
+    cv2.drawContours(filled, [best], -1, 1, cv2.FILLED)
+    mask = cv2.erode(filled, np.ones((3, 3), np.uint8), iterations=1)
     inner, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if inner:
         best = max(inner, key=cv2.contourArea)

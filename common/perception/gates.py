@@ -86,8 +86,8 @@ def check(seen: Perceived, task: str, limits: GateLimits | None = None, side: fl
             out.append(f"height: p{i + 1} is {-h:.3f} m below the table top: a depth error")
     if previous is not None and len(previous) == len(seen.endpoints):
         moved = np.linalg.norm(np.asarray(seen.endpoints, np.float64) - np.asarray(previous, np.float64), axis=1)
-        for i in np.flatnonzero(moved > lim.jump_m):
-            out.append(f"jump: p{i + 1} moved {moved[i]:.3f} m since the last trusted frame with no action in "
+        for j in np.flatnonzero(moved > lim.jump_m):
+            out.append(f"jump: p{j + 1} moved {moved[j]:.3f} m since the last trusted frame with no action in "
                        f"between (more than {lim.jump_m:g} m)")
     return out
 

@@ -87,7 +87,8 @@ def chessboard_pose(rgb_or_gray: np.ndarray, K: np.ndarray, D: np.ndarray, inner
     ``square_m`` metres (target frame: origin at the first inner corner, x along columns, z out of the
     board); None when the board is not found in the frame."""
     gray = cv2.cvtColor(rgb_or_gray, cv2.COLOR_RGB2GRAY) if rgb_or_gray.ndim == 3 else rgb_or_gray
-    found, corners = cv2.findChessboardCorners(gray, inner, cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    found, corners = cv2.findChessboardCorners(gray, inner,  # type: ignore[call-overload]  # cv2's stub: MatLike
+                                               cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not found:
         return None
     corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1),

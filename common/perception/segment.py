@@ -279,7 +279,7 @@ class Segmenter:
         cloth_s = ((differs_s | raised[::2, ::2]) & ~occluder[::2, ::2]).astype(np.uint8)
         cloth_s = cv2.morphologyEx(cloth_s, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))  # speckle
         cloth_s = cv2.morphologyEx(cloth_s, cv2.MORPH_CLOSE, np.ones((4, 4), np.uint8))  # thin gaps: a stripe, a seam
-        cloth_s &= (~occluder[::2, ::2]).astype(np.uint8)
+        cloth_s = cloth_s & (~occluder[::2, ::2]).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(cloth_s, connectivity=8)
         if n <= 1:
             raise NoCloth("nothing on the table differs from it in colour or height: is the cloth in view?")

@@ -156,7 +156,7 @@ class StateBuilder:
         vertices = detection.endpoints
         if self.task.name != "flatten":  # a fold's corners meet straight sides: sub-pixel corners
             detection.endpoints = refine_corners(detection.contour, detection.polygon, vertices)
-        if fresh:
+        if pixels is None:  # fresh
             pts, support = self.lift(seg, detection.endpoints, height_at=vertices)
             start = FIRST_DIRECTION_DEG["flatten" if self.task.name == "flatten" else "fold"]
             order = order_by_direction(pts[:, :2], centre[:2], start)
@@ -176,8 +176,8 @@ class StateBuilder:
                     reasons.append(f"corners: the outline's angle at p{i + 1} is {angle:.0f}°, a flat or folded "
                                    f"cloth's corners are 90 ± {MAX_CORNER_SKEW_DEG:g}°: not the cloth's outline")
         need = self.segment_config.min_depth_share
-        for i in np.flatnonzero(support < need):
-            reasons.append(f"depth: p{i + 1} has a return at {100 * support[i]:.0f} % of the cloth's pixels around "
+        for j in np.flatnonzero(support < need):
+            reasons.append(f"depth: p{j + 1} has a return at {100 * support[j]:.0f} % of the cloth's pixels around "
                            f"it (at least {100 * need:.0f} %): a hole in the depth image under it")
         parts = [ends.ravel()] + ([centre] if self.task.name == "flatten" else []) + [[f_t]]
         state = np.concatenate(parts).astype(np.float32)

@@ -9,6 +9,7 @@ where the robot left it. Identities never change: index i is p_{i+1} for the who
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -55,7 +56,7 @@ class EndpointTracker:
         gray = self.gray(rgb)
         prev = self._pixels.reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-        args = dict(winSize=(self.win, self.win), maxLevel=self.levels, criteria=crit)
+        args: dict[str, Any] = dict(winSize=(self.win, self.win), maxLevel=self.levels, criteria=crit)
         nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, prev, None, **args)
         back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, nxt, None, **args)
         fb = np.linalg.norm(back[:, 0] - prev[:, 0], axis=1)

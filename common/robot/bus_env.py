@@ -85,7 +85,10 @@ class RobotEnv:
         return handler
 
     def endpoints(self, state: np.ndarray | None = None) -> np.ndarray:
-        return self.spec.endpoints_of(self._state if state is None else state)
+        state = self._state if state is None else state
+        if state is None:
+            raise RuntimeError("call reset() before endpoints()")
+        return self.spec.endpoints_of(state)
 
     def _query(self, key: str, params: str = "", timeout: float = 30.0) -> bytes:
         try:

@@ -85,7 +85,8 @@ def ask(session: zenoh.Session, key: str, params: str = "", timeout: float = 10.
     for reply in session.get(f"{key}?{params}" if params else key, timeout=timeout):
         if reply.ok is not None:
             return reply.ok.payload.to_bytes()
-        raise LeaseError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+        why = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "an empty reply"
+        raise LeaseError(f"{key}: {why}")
     raise LeaseError(f"no answer on {key} within {timeout:.0f} s: is the gateway up (and may this user ask it)?")
 
 

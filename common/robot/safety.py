@@ -16,7 +16,7 @@ import numpy as np
 from common.tasks import DELTA_MAX, workspace_box
 
 
-def _default_box() -> tuple[tuple[float, ...], tuple[float, ...]]:
+def _default_box() -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     lo, hi = workspace_box()
     return (float(lo[0]), float(lo[1]), 0.0), (float(hi[0]), float(hi[1]), float(hi[2]))
 

@@ -127,7 +127,10 @@ class ClothEnv(gym.Env):
 
     def endpoints(self, state: np.ndarray | None = None) -> np.ndarray:
         """p_1..p_k of a state vector (default: the current one), shape (k, 3)."""
-        return self.spec_task.endpoints_of(self._state if state is None else state)
+        state = self._state if state is None else state
+        if state is None:
+            raise RuntimeError("call reset() before endpoints()")
+        return self.spec_task.endpoints_of(state)
 
     def error(self, state: np.ndarray) -> float:
         return self.spec_task.error(state)
@@ -143,7 +146,7 @@ class ClothEnv(gym.Env):
             self._disturb(rng)
         self._t = 0
         self._state, f_t = self.measure()
-        info = {"state_source": self.state_source}
+        info: dict[str, Any] = {"state_source": self.state_source}
         if self._perception is not None:
             info["state_mesh"] = self._state
             self._state, f_t = self.perceive()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,7 @@ def check_recorded(metadata: dict[str, str], what: str) -> None:
 def recorded_settings(metadata: dict[str, str]) -> FlexConfig:
     """The `FlexConfig` a dataset of this engine was recorded with, from its metadata."""
     if SETTINGS_KEY not in metadata:
-        return replace(FlexConfig(), **BEFORE_RECORDED)
+        return replace(FlexConfig(), friction=BEFORE_RECORDED["friction"])
     known = {f.name for f in fields(FlexConfig)}
     return FlexConfig(**{k: v for k, v in json.loads(metadata[SETTINGS_KEY]).items() if k in known})
 
@@ -139,7 +140,8 @@ class FlexClothWorld:
         self.faces = cloth.grid_faces(config.n)
         self.corners = cloth.corner_nodes(config.n)
         self.model = mujoco.MjModel.from_xml_string(mjcf(self.config, flex))
-        self.data = None
+        self.data: Any = None
+        """MuJoCo's MjData of the current episode (a new one at each `reset`)."""
         self.steps = 0
 
     def reset(self, offset_xy: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> None:

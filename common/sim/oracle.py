@@ -135,7 +135,7 @@ def _flatten_action(env: ClothEnv) -> dict:
     if np.linalg.norm(away) > 1e-6:
         goal = goal + FLATTEN_OVERSHOOT * away / np.linalg.norm(away)
     goal = np.clip(goal, lo[:2], hi[:2])
-    return _action(p_g, delta, [goal[0], goal[1], 0.0])
+    return _action(p_g, delta, np.array([goal[0], goal[1], 0.0]))
 
 
 def _fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:

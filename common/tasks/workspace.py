@@ -134,10 +134,12 @@ class ActionScale:
         """The grasp point's (x, y) and the frame's two axes, each (…, 2)."""
         if state is None or p_g is None:
             raise ValueError("a grasp-frame action scale needs the state and p_g to convert p_p")
+        k = self.endpoints
+        assert k is not None  # a grasp frame's scale has them (__init__)
         state, p_g = np.asarray(state, np.float64), np.asarray(p_g)
-        ends = state[..., :3 * self.endpoints].reshape(*state.shape[:-1], self.endpoints, 3)
+        ends = state[..., :3 * k].reshape(*state.shape[:-1], k, 3)
         g = np.take_along_axis(ends, p_g[..., None, None].repeat(3, -1).astype(np.int64), axis=-2)[..., 0, :2]
-        d = outward(state, p_g, self.endpoints)
+        d = outward(state, p_g, k)
         return g + np.asarray(delta, np.float64)[..., :2], d, np.stack([-d[..., 1], d[..., 0]], axis=-1)
 
     def to_unit(self, delta: np.ndarray, p_p: np.ndarray, state: np.ndarray | None = None,
