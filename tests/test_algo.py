@@ -133,10 +133,6 @@ def test_bc_filter_direction():
     tie = torch.tensor([3.0, 3.0, 3.0])
     assert bc_filter(tie, tie, demo).tolist() == [False, False, False]
     assert bc_filter(tie, tie, demo, ties=True).tolist() == [True, True, False]
-    # `bc_margin` keeps it where the actor's action is rated higher by less than the margin
-    above = torch.tensor([2.1, 1.5, 9.0])
-    assert bc_filter(q_a, above, demo).tolist() == [False, False, False]
-    assert bc_filter(q_a, above, demo, margin=0.2).tolist() == [True, False, False]
 
 
 # --- prioritised replay ----------------------------------------------------------------------------

@@ -91,12 +91,6 @@ class HGCRConfig(BaseModel):
     layer dead): there the strict filter drops BC everywhere and the actor drifts on Adam's momentum.
     Measured on 3 seeds of both folds it removes that collapse and does not raise the final policy's
     held-out figures, so the default is the paper's (docs/training.md, "A dead critic")."""
-    bc_margin: float = 0.0
-    """Keep BC unless the critic rates the actor's action above the demonstrated one by more than this,
-    in reward units: Q(s_i, a_i) > Q(s_i, w_i) − bc_margin (0: the paper's strict filter). A critic
-    that prefers an action by a fraction of a reward unit has not told them apart (its TD errors are
-    larger), and the strict filter then drops BC on that preference alone. docs/training.md, "A margin
-    on the Q filter", has it measured."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
@@ -127,7 +121,7 @@ class HGCRConfig(BaseModel):
 
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
-                                  "bc_on_ties": False, "bc_margin": 0.0, "htsk.refit": "scratch"}
+                                  "bc_on_ties": False, "htsk.refit": "scratch"}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -176,13 +170,10 @@ def q_diff(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, margin: flo
     return (F.relu(margin - (q_a - q_w)) * d).sum(dim=-1).div(d.sum().clamp(min=1)).sum()
 
 
-def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, ties: bool = False,
-              margin: float = 0.0) -> torch.Tensor:
+def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, ties: bool = False) -> torch.Tensor:
     """Where the BC term applies: demonstrations whose action the critic rates above the actor's,
-    Q(s_i, a_i) > Q(s_i, w_i) − margin (values of Q_1, in the critics' units), or as high with
-    ``ties`` (`HGCRConfig.bc_on_ties`, `HGCRConfig.bc_margin`)."""
-    q_a, q_w = q_a.detach() + margin, q_w.detach()
-    return demo & ((q_a >= q_w) if ties else (q_a > q_w))
+    Q(s_i, a_i) > Q(s_i, w_i) (values of Q_1), or as high with ``ties`` (`HGCRConfig.bc_on_ties`)."""
+    return demo & ((q_a.detach() >= q_w.detach()) if ties else (q_a.detach() > q_w.detach()))
 
 
 def bc_loss(b_pi: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -369,8 +360,7 @@ class HGCRDDPG:
             sq = err.square() * t["weight"].repeat(2) / n  # the terms apart, for the logs
             l_1s, l_ns = sq[:, :n].sum(), sq[:, n:].sum()
             td = err[:, :n].abs().mean(dim=0)
-        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties,
-                                                                           c.reward_scale * c.bc_margin),
+        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties),
                       q=q_a[0].mean(), grad_q=grad_q, record=record)
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
