@@ -49,7 +49,7 @@ import os
 import time
 from collections import OrderedDict
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import typer
@@ -63,6 +63,14 @@ if TYPE_CHECKING:
     from common.nmpc.demo import Demonstrator
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+def _act(demo: Demonstrator, env: ClothEnv, state: np.ndarray, t: int) -> dict:
+    """The NMPC's action; these studies only run it while it has one."""
+    action = demo(env, state, t)
+    if action is None:
+        raise RuntimeError(f"the NMPC ended the episode at step {t}: nothing left worth a grasp")
+    return action
 
 
 def rule_action(env: ClothEnv, state: np.ndarray, identities: bool, over: float | None) -> dict:
@@ -114,11 +122,12 @@ def teacher(target: str = "square", mode: str = "simple", episodes: int = 10, se
     from dataclasses import replace
 
     from common.nmpc.demo import DemoConfig, Demonstrator
+    from common.nmpc.problem import as_flatten_target
     from common.sim.rollout import run_episode
 
     base = DemoConfig.for_task("flatten")
     env = ClothEnv("flatten", mode)
-    demo = Demonstrator(env, replace(base, nmpc=replace(base.nmpc, flatten_target=target), grasp=grasp,
+    demo = Demonstrator(env, replace(base, nmpc=replace(base.nmpc, flatten_target=as_flatten_target(target)), grasp=grasp,
                                      min_force=min_force))
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
@@ -169,7 +178,7 @@ def parts(delta: str = "nmpc", place: str = "nmpc", over: float = 0.04, inward: 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
         if t == 0:
             demo.reset()
-        a = demo(e, state, t)
+        a = _act(demo, e, state, t)
         i, ends = a["p_g"], state[:24].reshape(8, 3)
         d = {"nmpc": a["delta"], "zero": np.zeros(3, np.float32),
              "inward": np.r_[-inward * geometry.OCTAGON_DIRECTIONS[i], 0.0].astype(np.float32)}[delta]
@@ -202,12 +211,12 @@ def nodes(sigmas: str = "0.005,0.01,0.02,0.03", draws: int = 20, episodes: int =
 
     env, demo = _deficit_nmpc()
     n, rng = env.world.config.n, np.random.default_rng(seed)
-    found = {float(s): {"other": [], "steps": []} for s in sigmas.split(",")}
+    found: dict[float, dict[str, list]] = {float(s): {"other": [], "steps": []} for s in sigmas.split(",")}
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
         if t == 0:
             demo.reset()
-        a = demo(e, state, t)
+        a = _act(demo, e, state, t)
         mesh = e.world.nodes()
         g = state[:24].reshape(8, 3)[a["p_g"]] + a["delta"]
         own = e.world.pick_node(g, mesh)
@@ -243,9 +252,11 @@ def stability(sigma: float = 0.002, seeds: str = "6,123,142,188,95,12,42,116", r
         picks = []
         for r in range(repeats + 1):
             noisy = r > 0
-            demo.particles = (lambda: read() + rng.normal(0, sigma, read().shape) * [1, 1, 0]) if noisy else read
+            demo.particles = (  # type: ignore[method-assign]  # the measurement, perturbed
+                (lambda: read() + rng.normal(0, sigma, read().shape) * [1, 1, 0]) if noisy else read)
             demo.reset()
             demo(env, state, 0)
+            assert demo.last is not None
             m = demo.last.mapped
             picks.append((m.p_g, read()[m.i_max, :2], m.p_p[:2]))
         same += [p[0] == picks[0][0] for p in picks[1:]]
@@ -445,7 +456,7 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
     data = _episodes(by_episode)
     agent, rewards = _pretrain(data, depth, width, lambda_bc, relative, rounds, seed, tests)
     env = ClothEnv("flatten", "simple")
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name, trs in list(by_episode.items())[:own]:
         state, _ = env.reset(seed=episode_seed(name))
         if np.abs(state - trs[0].state).max() > 1e-4:
@@ -468,9 +479,9 @@ def follow(demos: list[str] = typer.Option([]), episodes: int = 100, depth: int 
     out = {"episodes": len(data), "depth": depth, "width": width, "lambda_bc": lambda_bc, "relative": relative,
            "seed": seed, "test_rounds": [0, rounds], "test_rewards": rewards}
     if rows:
-        out["own_starts"] = {"p_g_match": float(np.mean([r["p_g_match"] for r in rows])),
-                             "p_p_cm": float(np.median([r["p_p_cm"] for r in rows])),
-                             "total": round(float(np.mean([r["total"] for r in rows])), 1), "rows": rows}
+        out["own_starts"] = {"p_g_match": float(np.mean([float(r["p_g_match"]) for r in rows])),
+                             "p_p_cm": float(np.median([float(r["p_p_cm"]) for r in rows])),
+                             "total": round(float(np.mean([float(r["total"]) for r in rows])), 1), "rows": rows}
     more: list[list[dict]] = []
     for it in range(iterations if takeover else 0):
         def policy(state: np.ndarray, agent=agent) -> dict:
@@ -514,6 +525,7 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
 
     from common.mcaplog.dataset import append_episode
     from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
+    from common.nmpc.problem import as_flatten_target
 
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
@@ -554,7 +566,7 @@ def dagger(out: Path, demos: list[str] = typer.Option([]), episodes: int = 100, 
         tenv = TakeoverEnv("flatten", "simple", max_actions=15, policy=policy,
                            steps=lambda s: 1 + s % policy_steps)
         base_cfg = DemoConfig.for_task("flatten")
-        demo = Demonstrator(tenv, replace(base_cfg, nmpc=replace(base_cfg.nmpc, flatten_target=target)))
+        demo = Demonstrator(tenv, replace(base_cfg, nmpc=replace(base_cfg.nmpc, flatten_target=as_flatten_target(target))))
         first = 900_000 + 10_000 * seed + 1000 * it
         for i in range(takeover):
             marker = rdir / f"ep-{i:04d}.json"

@@ -92,6 +92,7 @@ def crumple(seeds: str = "0,1,2,3,4,5,6,7", self_collision: bool = True, frictio
     for seed in [int(s) for s in seeds.split(",")]:
         start = time.perf_counter()
         _, info = env.reset(seed=seed)
+        assert isinstance(env.world, FlexClothWorld)
         rows.append({"seed": seed, "f": round(info["f_t"], 3),
                      "s_per_action": round((time.perf_counter() - start) / env.disturbances, 2),
                      "closest_mm": round(1000 * env.world.closest_non_neighbours(), 1)})
@@ -123,13 +124,16 @@ def teacher(jitter: float = 0.0, friction: float = FlexConfig.friction, grasp: s
                                      deficit_choices=deficit_choices, placement=placement,
                                      overshoot=base.overshoot if overshoot is None else overshoot))
     if grasp == "any":  # as if every particle could be grasped, which only PyBullet's cloth allows
-        demo.graspable = lambda: None
+        demo.graspable = lambda: None  # type: ignore[method-assign,assignment,return-value]  # None: every particle
     noise = np.random.default_rng(seed)
 
     def policy(e: ClothEnv, state: np.ndarray, t: int) -> dict:
         if t == 0:
             demo.reset()
-        return _jittered(demo(e, state, t), noise, jitter, e)
+        action = demo(e, state, t)
+        if action is None:
+            raise RuntimeError(f"the NMPC ended the episode at step {t}")
+        return _jittered(action, noise, jitter, e)
 
     try:
         runs = [run_episode(env, policy, f"mujoco-teacher-{seed + j}", seed=seed + j) for j in range(episodes)]

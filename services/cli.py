@@ -7,6 +7,7 @@ import logging
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import typer
 from pydantic import ValidationError
@@ -596,7 +597,7 @@ def _run_tool(fn, json_out: bool, title: str) -> dict:
     return result
 
 
-SERVICE = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},
+SERVICE: dict[str, Any] = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},
            "add_help_option": False}
 
 
@@ -762,11 +763,13 @@ def _check_task(task: str) -> None:
 
 
 def _check_flatten_target(flatten_target: str | None) -> None:
-    from common.nmpc.problem import FLATTEN_TARGETS
+    from common.nmpc.problem import as_flatten_target
 
-    if flatten_target is not None and flatten_target not in FLATTEN_TARGETS:
-        raise typer.BadParameter(f"{flatten_target!r} is not one of {', '.join(FLATTEN_TARGETS)}",
-                                 param_hint="--flatten-target")
+    if flatten_target is not None:
+        try:
+            as_flatten_target(flatten_target)
+        except ValueError as e:
+            raise typer.BadParameter(str(e), param_hint="--flatten-target") from None
 
 
 def _check_state_source(state_source: str) -> None:

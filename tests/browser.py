@@ -30,7 +30,7 @@ def browser_page(width: int = 1280, height: int = 860):
             page = browser.new_page(viewport={"width": width, "height": height})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.js_errors = errors
+            page.js_errors = errors  # type: ignore[attr-defined]  # what the tests read the page's errors from
             yield page
         finally:
             browser.close()

@@ -67,7 +67,8 @@ def subscribed(router_endpoint: str, key: str, timeout: float = 10.0) -> None:
     probe = open_session(BusSettings(connect=[router_endpoint]))
     try:
         pub = probe.declare_publisher(key)
-        until(lambda: pub.matching_status.matching, timeout, f"a subscriber of {key} at the router")
+        matched = lambda: pub.matching_status.matching  # type: ignore[attr-defined]  # noqa: E731  # a MatchingStatus
+        until(matched, timeout, f"a subscriber of {key} at the router")
         pub.undeclare()
     finally:
         probe.close()

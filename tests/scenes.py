@@ -14,7 +14,7 @@ occluder hides from the camera.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -214,7 +214,7 @@ class Scene:
     # --- the frame --------------------------------------------------------------------------
 
     def render(self, *, exposure: float = 1.0, noise: float = 2.0, jpeg: int | None = 85,
-               depth_noise: float = 0.0015, holes: list[tuple[tuple[float, float], float]] = (),
+               depth_noise: float = 0.0015, holes: Sequence[tuple[tuple[float, float], float]] = (),
                dropout: float = 0.0, flying: float = 0.5, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(RGB uint8, depth uint16 mm). ``depth_noise``: σ = depth_noise · d² (m, d in m, as a
         structured-light or stereo camera); ``holes``: (pixel centre, radius px) with no return;
@@ -256,7 +256,7 @@ class Scene:
         rgb8 = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
         if jpeg:
             ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg])
-            rgb8 = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            rgb8 = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)  # type: ignore[arg-type]  # our own JPEG
         depth = np.where(np.isfinite(zbuf), zbuf, 0.0)
         depth = depth + rng.normal(0, 1, depth.shape) * depth_noise * depth ** 2
         if flying > 0:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import queue
 import subprocess
 import time
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -24,7 +25,7 @@ HOLDER = "test"
 
 
 def command(cid: int, g_t=CORNER, p_p=PLACE, **over) -> RobotCommand:
-    fields = dict(robot=ROBOT, command_id=cid, task="diagonal-fold", p_g=0, delta=np.zeros(3, np.float32),
+    fields: dict[str, Any] = dict(robot=ROBOT, command_id=cid, task="diagonal-fold", p_g=0, delta=np.zeros(3, np.float32),
                   g_t=np.asarray(g_t, np.float32), p_p=np.asarray(p_p, np.float32), policy_version=-1,
                   holder=HOLDER)
     msg = RobotCommand(**(fields | over))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -16,7 +17,7 @@ from common.tasks import TASKS
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 f32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
-name = st.text(alphabet=st.characters(codec="utf-8", exclude_categories=("Cs",)), min_size=1, max_size=40)
+name = st.text(alphabet=st.characters(codec="utf-8", exclude_categories=["Cs"]), min_size=1, max_size=40)
 u32 = st.integers(0, 2**32)
 
 
@@ -284,7 +285,7 @@ def test_samples_cover_every_kind():
 
 def _mutations(rng: random.Random, good: list[bytes]):
     """Random bytes, bit flips, truncations, splices and structurally plausible nonsense."""
-    junk_values = [None, True, -1, 2**64 - 1, -(2**63), 1.5, float("nan"), float("inf"), "", "x" * 300,
+    junk_values: list[Any] = [None, True, -1, 2**64 - 1, -(2**63), 1.5, float("nan"), float("inf"), "", "x" * 300,
                    b"", b"\xff" * 9, [], [1, 2], {}, {"dtype": "<f4", "shape": [-1], "data": b""},
                    {"dtype": "<f4", "shape": [2**40], "data": b""}, {"a": {"b": {"c": [[[]]]}}}]
     while True:

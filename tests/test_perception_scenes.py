@@ -4,6 +4,7 @@ measured within 5 mm of the truth or refused with a reason that names the gate, 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -40,7 +41,7 @@ def _case(name: str, seed: int) -> tuple[S.Scene, str, dict]:
     wood = S.wood(seed=seed)
     corner = np.array([*S._square(CENTRE, a)[1], 0.002])
     stripes = S.stripes(CENTRE, np.array([math.cos(a), math.sin(a)]), 0.02, (235, 232, 220), (40, 70, 170))
-    task, opts = "diagonal-fold", {}
+    task, opts = "diagonal-fold", dict[str, Any]()
     if name == "plain table":
         sc = S.Scene(cam).cloth_square(CENTRE, a, RED)
     elif name == "wood grain and seams":

@@ -160,8 +160,9 @@ def _foxglove_transition(url: str, timeout: float = 60.0) -> dict:
 
     import jsonschema
     from websockets.sync.client import connect
+    from websockets.typing import Subprotocol
 
-    with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+    with connect(url, subprotocols=[Subprotocol("foxglove.sdk.v1")], open_timeout=10) as ws:
         deadline = time.monotonic() + timeout
         channel = None
         while channel is None:

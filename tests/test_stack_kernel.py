@@ -24,7 +24,9 @@ def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, mon
     x = x.detach().clone().requires_grad_(True)
     y = net(x)
     y.backward(g)
-    return [y.detach(), x.grad, *(p.grad for p in net.parameters())]
+    grads = [x.grad, *(p.grad for p in net.parameters())]
+    assert all(g is not None for g in grads)
+    return [y.detach(), *(g for g in grads if g is not None)]
 
 
 @needs_kernel

@@ -41,6 +41,7 @@ class ComputeBox:
         return None
 
     def values(self, address: int, count: int) -> list[int]:
+        assert self.registers is not None, "no Modbus request came yet"
         return list(self.registers[address:address + count])
 
 

@@ -10,8 +10,13 @@ distance (0 for identical curves), the others are similarities.
 
 from __future__ import annotations
 
+from collections.abc import Hashable, Mapping
+from typing import TypedDict, TypeVar
+
 import numpy as np
 from dtaidistance import dtw
+
+K = TypeVar("K", bound=Hashable)
 
 
 def per_seed_epoch_means(rewards: np.ndarray) -> np.ndarray:
@@ -47,7 +52,7 @@ def smooth(x: np.ndarray, window: int = 3) -> np.ndarray:
     return np.array([x[max(0, i - half): i + half + 1].mean() for i in range(len(x))])
 
 
-def rank(values: dict[str, float], higher_is_better: bool = True) -> dict[str, float]:
+def rank(values: Mapping[K, float], higher_is_better: bool = True) -> dict[K, float]:
     """Rank 1 = best; ties share the mean of their ranks."""
     names = list(values)
     v = np.array([values[n] for n in names], np.float64)
@@ -88,8 +93,15 @@ def similarity(rewards_a: np.ndarray, rewards_b: np.ndarray) -> dict[str, float]
             "SCS": cosine(sa, sb), "SDT": dtw_distance(sa, sb), "SPC": pearson(sa, sb)}
 
 
+Outcomes = TypedDict("Outcomes", {
+    "episodes": int, "mean": float, "std": float | None, "sem": float | None, "final_mean": float,
+    "completion_mean": float, "success_rate": float, "success_sem": float, "completion_ge_0.6": float,
+    "completion_ge_0.8": float, "steps_mean": float})
+"""`outcomes`' figures (std and sem None for one start), as result files write them."""
+
+
 def outcomes(returns: list[float], finals: list[float], completions: list[float],
-             steps: list[int]) -> dict[str, float | int | None]:
+             steps: list[int]) -> Outcomes:
     """A policy's figures over a set of starts: the mean total reward ± its standard error, and the
     paper's physical-experiment figures (final task completion, success = completion > 0.9, the shares
     with completion ≥ 0.6 and ≥ 0.8, average actions), each share with its binomial standard error."""

@@ -25,18 +25,27 @@ from common.tasks import ActionScale, TaskSpec, task_spec
 
 
 class WeightsLike(Protocol):
-    """The fields of a weights message that a policy is built from."""
+    """The fields of a weights message that a policy is built from (`common.bus.messages.Weights`:
+    depth, width and σ are None only in a v1 message that `check` has not filled)."""
 
     version: int
     algo: str
     task: str
     actor: dict[str, np.ndarray]
     selector: dict[str, np.ndarray]
-    depth: int
-    width: int
-    explore_sigma: float
+    depth: int | None
+    width: int | None
+    explore_sigma: float | None
 
     def action_scale(self) -> ActionScale: ...
+
+
+def _shape(msg: WeightsLike) -> tuple[int, int, float]:
+    """(depth, width, σ) of a checked message; ValueError naming what an unchecked one lacks."""
+    if msg.depth is None or msg.width is None or msg.explore_sigma is None:
+        missing = [n for n in ("depth", "width", "explore_sigma") if getattr(msg, n) is None]
+        raise ValueError(f"weights version {msg.version} without {', '.join(missing)}: check() the message first")
+    return msg.depth, msg.width, msg.explore_sigma
 
 
 def _check(module: nn.Module, prefix: str, arrays: dict[str, Any]) -> None:
@@ -85,7 +94,8 @@ class Policy:
 
     @classmethod
     def from_weights(cls, msg: WeightsLike, seed: int = 0) -> Policy:
-        policy = cls(msg.algo, msg.task, msg.depth, msg.width, msg.action_scale(), msg.explore_sigma, seed)
+        depth, width, sigma = _shape(msg)
+        policy = cls(msg.algo, msg.task, depth, width, msg.action_scale(), sigma, seed)
         policy.load_weights(msg)
         return policy
 
@@ -102,7 +112,7 @@ class Policy:
                              f"{msg.depth}×{msg.width} networks, {msg.action_scale()}; this policy is "
                              f"{self.variant.code}, {self.task}, {self.depth}×{self.width}, {self.scale}")
         self._load_arrays(msg.actor, msg.selector)
-        self.explore_sigma = float(msg.explore_sigma)
+        self.explore_sigma = float(_shape(msg)[2])
         self.version = int(msg.version)
 
     def _load_arrays(self, actor: dict[str, Any], selector: dict[str, Any]) -> None:

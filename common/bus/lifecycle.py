@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import zenoh
 
@@ -50,7 +50,7 @@ class MetricsPublisher:
         self._last = 0.0
         self._values: dict[str, float] = {}
 
-    def maybe(self, values: dict[str, float] | Callable[[], dict[str, float]], force: bool = False) -> None:
+    def maybe(self, values: Mapping[str, float] | Callable[[], Mapping[str, float]], force: bool = False) -> None:
         """Put ``values`` if the period is up; a callable is only evaluated then (hot loops)."""
         now = time.monotonic()
         if force or now - self._last >= self.period:

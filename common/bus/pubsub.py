@@ -21,7 +21,7 @@ import time
 from collections import defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, Generic, NamedTuple, TypeVar
 
 import zenoh
 import zenoh.ext as zenoh_ext
@@ -103,8 +103,7 @@ class ReliableSender:
             priority=priority,
             cache=zenoh_ext.CacheConfig(cache),
             publisher_detection=True,
-            # zenoh's stub makes `heartbeat` required; it is one of two exclusive options
-            sample_miss_detection=zenoh_ext.MissDetectionConfig(sporadic_heartbeat=1.0),  # type: ignore[call-arg]
+            sample_miss_detection=zenoh_ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=1.0),
         )
         self._matcher = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                                   reliability=zenoh.Reliability.RELIABLE, priority=priority)
@@ -689,20 +688,23 @@ class Inbox:
         self._subscriber.undeclare()
 
 
-class LatestInbox:
+M = TypeVar("M", bound=Message)
+
+
+class LatestInbox(Generic[M]):
     """The newest message on ``key_expr``, decoded only when taken.
 
     Zenoh's `RingChannel` of one holds the last sample and drops older ones as new ones come, so a
     receiver that takes weights between actions decodes one message per action however fast they are
     published. A payload that does not decode is counted in ``decode_errors``, logged, and skipped."""
 
-    def __init__(self, session: zenoh.Session, key_expr: str, kind: Kind) -> None:
+    def __init__(self, session: zenoh.Session, key_expr: str, kind: type[M]) -> None:
         self.key_expr, self.kind = key_expr, kind
         self.decode_errors = 0
         self.taken = 0
         self._subscriber = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
 
-    def take(self) -> Message | None:
+    def take(self) -> M | None:
         """The newest message that came since the last call, or None (none came, or it did not decode)."""
         sample = self._subscriber.try_recv()
         if sample is None:

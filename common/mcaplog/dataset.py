@@ -7,7 +7,7 @@ A dataset written here reads back exactly like a recorder log, so the trainer, t
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from common.bus import keys
@@ -63,7 +63,7 @@ class DatasetWriter:
         self.close()
 
 
-def read_transitions(paths: str | Path | list[str | Path], source: str | None = None) -> Iterator[tuple[str, Transition]]:
+def read_transitions(paths: str | Path | Sequence[str | Path], source: str | None = None) -> Iterator[tuple[str, Transition]]:
     """(key, Transition) of every transition in the files, in log order (a batch message gives its rows,
     each with its own seq); bad payloads raise."""
     for path in [paths] if isinstance(paths, (str, Path)) else paths:

@@ -28,7 +28,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, cast, get_args
 
 import casadi as ca
 import numpy as np
@@ -38,6 +38,18 @@ from common.nmpc.model import CASADI, NUMPY, SpringMass, flat_grid, lengths
 log = logging.getLogger(__name__)
 
 SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+FlattenTarget = Literal["diagonals", "shape", "square"]
+"""The cost P of flattening (`NMPCConfig.flatten_target`)."""
+FLATTEN_TARGETS: tuple[str, ...] = get_args(FlattenTarget)
+
+
+def as_flatten_target(name: str) -> FlattenTarget:
+    """``name`` as a `FlattenTarget`; ValueError naming the choices otherwise."""
+    if name not in FLATTEN_TARGETS:
+        raise ValueError(f"{name!r} is not one of {', '.join(FLATTEN_TARGETS)}")
+    return cast(FlattenTarget, name)
 
 
 @dataclass(frozen=True)
@@ -65,7 +77,7 @@ class NMPCConfig:
     """w_ij of the fold pairs (`task_pairs`); 0 weighs every pair 1."""
     place_step: int = 1
     """Which predicted state gives p_p = x*^{i_max}_{t+place_step}: 1 is the paper's X*_{t+1}."""
-    flatten_target: str = "square"
+    flatten_target: FlattenTarget = "square"
     """P for flattening: "shape", every pair of particles at its flat distance, or "diagonals", the
     paper's two corner pairs at √2 l_s, which say nothing of a crumpled middle, or "square", every
     particle at its place on a flat square whose pose the solve chooses (docs/nmpc.md)."""
@@ -83,8 +95,6 @@ class Pairs:
     l_ref: np.ndarray
     weight: np.ndarray
 
-
-FLATTEN_TARGETS = ("diagonals", "shape", "square")
 
 
 def task_pairs(task: str, n: int, side: float, weight_power: float = 0.0,

@@ -31,7 +31,7 @@ ENGINE_MODULES: dict[str, tuple[str, str, str]] = {
 
 ENGINES: tuple[str, ...] = get_args(Engine)
 assert set(ENGINES) == set(ENGINE_MODULES), "every engine needs its module"
-DEFAULT_ENGINE = "pybullet"
+DEFAULT_ENGINE: Engine = "pybullet"
 """The engine of the paper's tasks and of every dataset that records no engine."""
 
 

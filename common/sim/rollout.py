@@ -5,13 +5,26 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
 from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
-from common.sim.env import ClothEnv
 
-Policy = Callable[[ClothEnv, np.ndarray, int], dict]
+
+class EpisodeEnv(Protocol):
+    """What an episode runs on: `ClothEnv`, or the robot over the bus (`common.robot.bus_env.RobotEnv`)."""
+
+    task: str
+    mode: str
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]: ...
+
+    def step(self, action: dict[str, Any]) -> tuple[np.ndarray, float, bool, bool, dict]: ...
+
+
+Policy = Callable[[Any, np.ndarray, int], dict]
+"""(env, s_t, t) → the action dict; env is the `EpisodeEnv` it acts in."""
 """policy(env, state, t) -> action dict."""
 
 
@@ -28,7 +41,7 @@ class EpisodeResult:
     """The env's info of the last step (a robot env's ground truth, where a simulated cell gives one)."""
 
 
-def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None = None,
+def run_episode(env: EpisodeEnv, policy: Policy, episode_id: str, seed: int | None = None,
                 policy_version: int | Callable[[], int] = POLICY_SCRIPTED, test: bool = False,
                 on_transition: Callable[[Transition], None] | None = None,
                 should_stop: Callable[[], bool] | None = None) -> EpisodeResult:
@@ -74,7 +87,7 @@ def run_episode(env: ClothEnv, policy: Policy, episode_id: str, seed: int | None
     return EpisodeResult(transitions, summary, seconds, steps, error, dict(info))
 
 
-def start_outcome(env: ClothEnv, act: Callable[[np.ndarray], dict], seed: int,
+def start_outcome(env: EpisodeEnv, act: Callable[[np.ndarray], dict], seed: int,
                   policy_version: int = POLICY_SCRIPTED) -> tuple[float, float, float, int, float]:
     """A greedy policy ``act(state)`` from one seeded start, as an evaluation counts it: total reward,
     final reward, f_t, number of actions and final task completion (`TaskSpec.completion`)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -43,7 +44,9 @@ class PolicyHolder:
 
     def poll(self) -> bool:
         """Offer the inbox's newest message, if one came; True if one did."""
-        msg = self.inbox.take() if self.inbox is not None else None
+        if self.inbox is None:
+            return False
+        msg = self.inbox.take()
         if msg is not None:
             self.offer(self.inbox.key_expr, msg)
         return msg is not None
@@ -105,6 +108,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
     session = open_session()
     token = declare_presence(session, s.run, source, s.worker)
     config = ConfigAnnouncement(session, s.run, source, s.worker, s.model_dump(mode="json"))
+    env: RobotEnv | ClothEnv
     if s.env == "robot":
         env = RobotEnv(session, s.run, s.task, s.mode, s.robot, s.camera, s.reset, s.reset_wait, holder=s.worker)
     else:
@@ -155,10 +159,16 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             if not transitions.sender.wait_matched(stop, f"{source} {s.worker}"):
                 break
             test = s.policy != "oracle" and s.test_every > 0 and n % s.test_every == s.test_every - 1
+            policy: Callable[[Any, np.ndarray, int], dict]
+            version: int | Callable[[], int]
             if s.policy == "oracle":
                 policy, version = (lambda e, st, t: oracle_action(e, t)), POLICY_SCRIPTED
             else:
-                policy = (lambda e, st, t, x=not test: holder.act(e, st, t, x))  # noqa: E731
+
+                def act(e: Any, st: np.ndarray, t: int, explore: bool = not test) -> dict:
+                    return holder.act(e, st, t, explore)
+
+                policy = act
                 version = lambda: holder.version  # noqa: E731
             try:
                 result = run_episode(env, policy, f"{stem}-{n}", seed=episode_seed(s.seed, stem, n),

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from common.nmpc.demo import DemoConfig, Demonstrator
-from common.nmpc.problem import naive_solve
+from common.nmpc.problem import Solution, as_flatten_target, naive_solve
 from common.sim.env import ClothEnv
 from services.output import console
 
@@ -23,11 +23,13 @@ def bench(task: str = "diagonal-fold", starts: int = 6, horizon: int | None = No
     states the closed loop solves from."""
     base = DemoConfig.for_task(task)
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
-                                     flatten_target=flatten_target or base.nmpc.flatten_target))
+                                     flatten_target=as_flatten_target(flatten_target) if flatten_target else base.nmpc.flatten_target))
     env = ClothEnv(task, "simple", max_actions=cfg.max_steps)
     try:
         demo = Demonstrator(env, cfg)
-        states, prod, weights = [], [], []
+        states: list[np.ndarray] = []
+        prod: list[Solution] = []
+        weights: list[np.ndarray] = []
         with console.status(f"production NMPC on {starts} start states…"):
             episode = 0
             while len(prod) < starts:
@@ -36,6 +38,7 @@ def bench(task: str = "diagonal-fold", starts: int = 6, horizon: int | None = No
                 for t in range(cfg.max_steps):
                     x_t = demo.particles()
                     action = demo(env, state, t)
+                    assert demo.last is not None  # every call that returns sets it
                     states.append(x_t)
                     weights.append(demo.last.rho)
                     prod.append(demo.last.solution)

@@ -313,16 +313,16 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
             sweep = weights_sweep(session, endpoint, ctx, subscribers, w)
             learning = updates_under_ingest(endpoint, ctx, env, tmp, actors, seconds)
         finally:
-            for p in (learner, recorder):
-                if p.poll() is None:
-                    p.send_signal(signal.SIGTERM)
+            for proc in (learner, recorder):
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
             results = []
-            for p in (learner, recorder):
+            for proc in (learner, recorder):
                 try:
-                    o, _ = p.communicate(timeout=60)
+                    o, _ = proc.communicate(timeout=60)
                 except subprocess.TimeoutExpired:
-                    p.kill()
-                    o, _ = p.communicate()
+                    proc.kill()
+                    o, _ = proc.communicate()
                 results.append(last_json(o))
             watcher.close()
             metrics.close()

@@ -26,6 +26,7 @@ from common.bus import keys
 from common.bus.messages import Episode, TransitionData, decode, transition_rows
 from common.mcaplog.reader import LogReader
 from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
+from common.nmpc.problem import as_flatten_target
 from common.sim.engine import DEFAULT_ENGINE, SimConfig, engine_record
 from common.sim.env import ClothEnv
 from services.output import console
@@ -111,7 +112,7 @@ def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int 
 
     base = DemoConfig.for_task(task)
     cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
-                                     flatten_target=flatten_target or base.nmpc.flatten_target),
+                                     flatten_target=as_flatten_target(flatten_target) if flatten_target else base.nmpc.flatten_target),
                   max_steps=max_steps, r_ts=r_ts, held=held or base.held,
                   overshoot=base.overshoot if overshoot is None else overshoot, grasp=grasp or base.grasp,
                   stop=stop, delta_rule=delta_rule or base.delta_rule, deficit_choices=deficit_choices,

@@ -26,7 +26,8 @@ def info(path: Path) -> dict[str, Any]:
     _exists(path)
     reader = LogReader(path)
     counts: dict[str, int] = defaultdict(int)
-    first = last = None
+    first: int | None = None
+    last: int | None = None
     total = 0
     for m in reader:
         counts[m.key] += 1
@@ -34,7 +35,7 @@ def info(path: Path) -> dict[str, Any]:
         first = m.log_time if first is None else min(first, m.log_time)
         last = m.log_time if last is None else max(last, m.log_time)
     return {"file": str(path), "messages": total, "channels": len(counts), "per_key": dict(sorted(counts.items())),
-            "duration_s": round((last - first) / 1e9, 3) if total else 0.0, "complete": reader.complete,
+            "duration_s": round((last - first) / 1e9, 3) if first is not None and last is not None else 0.0, "complete": reader.complete,
             "truncation": reader.truncation, "metadata": reader.metadata}
 
 

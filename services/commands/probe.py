@@ -70,7 +70,7 @@ def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: i
     for stream, st in steps:
         core.add(stream, st)
     core.maybe_ready()
-    rows = []
+    rows: list[dict[str, Any]] = []
     every = max(updates // max(reports, 1), 1)
     start = time.perf_counter()
     with Progress(TextColumn(f"probe {task}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -82,7 +82,7 @@ def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: i
             if i % every == 0 or i == updates:
                 means = core.stats.means(config.reward_scale)
                 core.stats.reset()
-                row = {"updates": i, "bc_active": round(means["bc_active"], 3), "loss_bc": round(means["loss_bc"], 4),
+                row: dict[str, Any] = {"updates": i, "bc_active": round(means["bc_active"], 3), "loss_bc": round(means["loss_bc"], 4),
                        "train": _errors(agent, steps)}
                 if held:
                     row["held_out"] = _errors(agent, held)

@@ -37,7 +37,7 @@ def replay(files: list[Path], topics: str = "hgcr/**", speed: float = 1.0, fast:
     if run is not None:
         keys.run_prefix(run)  # validates the name
     counts = [LogReader(f, topics).count() for f in files]
-    total = None if None in counts else sum(counts)  # from the summaries; a cut-off file: no total
+    total = sum(c for c in counts if c is not None) if None not in counts else None  # from the summaries; a cut-off file: no total
     own = session is None
     session = session or open_session(bus)
     publishers: dict[str, zenoh.Publisher] = {}

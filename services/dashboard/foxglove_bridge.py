@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+from typing import Any
 
 import zenoh
 
@@ -32,7 +33,7 @@ class FoxgloveBridge:
         except Exception as e:  # the SDK raises its own error types for a port in use
             raise ConnectionError(f"cannot serve the Foxglove bridge on {host}:{port}: {e}") from None
         self.port = self.server.port
-        self.channels: dict[str, object] = {}
+        self.channels: dict[str, Any] = {}
         self.forwarded = 0
         self.skipped = 0
         self._lock = threading.Lock()

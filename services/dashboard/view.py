@@ -137,7 +137,8 @@ class RunView:
         now = time.time()
         metrics = self.metrics.snapshot()
         alive = self.presence.snapshot()
-        processes, senders = [], []
+        processes: list[dict[str, Any]] = []
+        senders: list[dict[str, Any]] = []
         for who, values in sorted(metrics.items()):
             service, worker = who.split("/", 1)
             token = next((a for a in alive if a.endswith("/" + worker)), None)
@@ -158,7 +159,7 @@ class RunView:
             kind, worker = token.split("/", 1) if "/" in token else ("", token)
             if worker not in listed:
                 processes.append({"name": worker, "service": kind, "alive": True, "state": "running", "values": {}})
-        learner = next((p["values"] for p in processes if p["service"] == "learner"), {})
+        learner: dict[str, Any] = next((p["values"] for p in processes if p["service"] == "learner"), {})
         with self._lock:
             curve = [{"t": round(t, 1), "reward": r, "worker": w} for t, r, w in self.test_rewards]
             bad = self.bad_messages

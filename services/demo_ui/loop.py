@@ -75,7 +75,7 @@ def run(s: DemoUISettings, stop: threading.Event) -> dict[str, Any]:
 
             session = open_session(BusSettings())
             publisher = BusPublisher(session, s.run, s.worker)
-        if s.gateway:
+        if s.gateway and s.run:
             scene = RobotScene(session, s.run, s.task, s.mode, s.gateway, s.camera, s.reset, s.reset_wait)
         demo = DemoSession(s.task, s.mode, s.dataset(), seed=s.seed, run=s.run or "human", worker=s.worker,
                            publish=publisher, scene=scene)

@@ -10,7 +10,6 @@ import logging
 import threading
 import time
 
-import cv2
 import numpy as np
 
 from common.perception.camera import CameraModel
@@ -82,6 +81,7 @@ class RobotScene:
                               f"frames on the bus (the sim gateway publishes them)")
 
     def frame(self) -> tuple[np.ndarray, np.ndarray | None]:
+        from common.bus.frames import FrameError, decode_color, decode_depth
         from common.bus.messages import CameraFrame, MessageError, decode
 
         with self._lock:
@@ -90,11 +90,12 @@ class RobotScene:
         d = None
         try:
             if color is not None:
-                rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(decode(color, CameraFrame).data, np.uint8),
-                                                cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+                frame = decode(color, CameraFrame)
+                rgb = decode_color(frame.data, frame.width, frame.height)
             if depth is not None:
-                d = cv2.imdecode(np.frombuffer(decode(depth, CameraFrame).data, np.uint8), cv2.IMREAD_UNCHANGED)
-        except (MessageError, cv2.error) as e:
+                frame = decode(depth, CameraFrame)
+                d = decode_depth(frame.data, frame.width, frame.height)
+        except (MessageError, FrameError) as e:
             log.warning("bad camera frame: %s", e)
         return rgb, d
 

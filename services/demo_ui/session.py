@@ -74,6 +74,10 @@ def read_stats(path: Path) -> DatasetStats:
     return stats
 
 
+def _number(x: Any) -> float | None:
+    return None if x is None else float(x)
+
+
 class DemoSession:
     """The env and the episode a person is demonstrating; thread-safe (one action at a time)."""
 
@@ -120,6 +124,8 @@ class DemoSession:
         self._render()
 
     def _render(self) -> None:
+        self.rgb: np.ndarray
+        self.depth: np.ndarray | None
         self.rgb, self.depth = self.scene.frame()
 
     def grasp_point(self, uv: np.ndarray) -> np.ndarray:
@@ -245,6 +251,8 @@ class DemoSession:
 
     def goal_shape(self) -> np.ndarray:
         """The task's goal outline on the table (M, 3), from the episode's start state."""
+        if self.start_state is None:
+            raise RuntimeError("no episode yet: the goal is drawn from its start state")
         ends = self.spec.endpoints_of(self.start_state)
         if self.task == "diagonal-fold":  # the triangle p2, p3, p4: p1 lies on p3
             return ends[[1, 2, 3]]
@@ -273,8 +281,7 @@ class DemoSession:
                 "centre": px(self.state[24:27])[0] if trusted and self.task == "flatten" else None,
                 "goal": px(self.goal_shape()) if trusted else [], "workspace": px(box),
                 "step": len(self.transitions), "t_max": self.env.t_max,
-                "e_t": None if self.info.get("e_t") is None else float(self.info["e_t"]),
-                "f_t": None if self.info.get("f_t") is None else float(self.info["f_t"]),
+                "e_t": _number(self.info.get("e_t")), "f_t": _number(self.info.get("f_t")),
                 "refused": self.refused,
                 "reward_so_far": round(self.ret, 3), "done": self.done, "final_reward": final,
                 "last_action": self.last_action, "message": self.message,

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
+from typing import Any, Literal
 
 import msgspec
 
@@ -33,7 +33,7 @@ from services.evaluator.settings import EvaluatorSettings
 log = logging.getLogger(__name__)
 
 
-def evaluate(env: ClothEnv, weights: Weights, label: str, s: EvaluatorSettings,
+def evaluate(env: ClothEnv, weights: Weights, label: Literal["pretrained", "latest"], s: EvaluatorSettings,
              stop: threading.Event) -> Evaluation | None:
     """``weights``' greedy policy from the held-out starts; None if stopped first or refused."""
     try:

@@ -77,13 +77,14 @@ class Block(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    algos: list[int | str] = Field(default_factory=lambda: [1, 8])
+    algos: list[int | str] = [1, 8]
+    """Algorithms 1–8 or their names; validated into their codes."""
     tasks: list[str] = Field(default_factory=lambda: ["diagonal-fold"])
     modes: list[str] = Field(default_factory=lambda: ["simple"])
     demo_episodes: list[int] = Field(default_factory=lambda: [20])
     sources: list[str] = Field(default_factory=lambda: ["nmpc"])
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2])
-    engines: list[str] = Field(default_factory=lambda: [DEFAULT_ENGINE])
+    engines: list[str] = [DEFAULT_ENGINE]
     """The cloth's physics (`hgcr train --engine`): pybullet, or mujoco, whose layers collide."""
 
     @field_validator("algos")
@@ -253,7 +254,7 @@ class Grid(BaseModel):
                             for algo in b.algos:
                                 for seed in b.seeds:
                                     for engine in b.engines:
-                                        c = Cell(algo, task, mode, n, source, seed, engine)
+                                        c = Cell(int(algo), task, mode, n, source, seed, engine)
                                         seen.setdefault(c.id, c)
         return list(seen.values())
 

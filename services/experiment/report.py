@@ -162,7 +162,7 @@ def _round(x: float, nd: int = 3) -> float | None:
     return round(x, nd) if x is not None and np.isfinite(x) else None
 
 
-def _fmt(x: float, nd: int = 1) -> str:
+def _fmt(x: float | None, nd: int = 1) -> str:
     return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
 
 
@@ -357,7 +357,7 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
                 ranks = [r[rank_key] for r in row if r]
                 cells_txt = [f"{_fmt(r[key])} / {_fmt(r[rank_key])}" if r else "–" for r in row]
                 lines.append(f"| {a}: {components(a)} | " + " | ".join(cells_txt)
-                             + f" | {_fmt(np.mean(vals))} / {_fmt(np.mean(ranks))} |")
+                             + f" | {_fmt(float(np.mean(vals)))} / {_fmt(float(np.mean(ranks)))} |")
             lines.append("")
         # the best test epoch of each seed (the figure the paper's "learns the task" claims rest on)
         lines.append("| algorithm (best test reward of each seed) | " + " | ".join(e.split("/", 1)[1] for e in exps) + " |")
@@ -424,7 +424,7 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
             lines[-1] += " none, so no ratio is given."
         lines.append("")
     # --- demonstration sources ---
-    pairs = defaultdict(dict)
+    pairs: dict[tuple[str, str, str], dict[str, np.ndarray]] = defaultdict(dict)
     for e, _t in tables.items():
         task, mode, src = e.split("/")
         source, n = src.rsplit("-", 1)
@@ -438,20 +438,20 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
         figures["sources"] = {}
         for (task, mode, n), srcs in sorted(comp.items()):
             ref = srcs.get("nmpc")
-            for source, r in sorted(srcs.items()):
-                s = metrics.summary(r)
-                row = f"| {task}/{mode}/{n} | {source} | {_fmt(s['R_avg'])} | {_fmt(s['sigma_avg'])} |"
-                if ref is not None and source != "nmpc" and ref.shape[1] == r.shape[1]:
+            for source, rewards in sorted(srcs.items()):
+                s = metrics.summary(rewards)
+                line = f"| {task}/{mode}/{n} | {source} | {_fmt(s['R_avg'])} | {_fmt(s['sigma_avg'])} |"
+                if ref is not None and source != "nmpc" and ref.shape[1] == rewards.shape[1]:
                     sr = metrics.summary(ref)
-                    sim = metrics.similarity(ref, r)
+                    sim = metrics.similarity(ref, rewards)
                     pct = (_fmt(100 * sr['R_avg'] / s['R_avg'], 1) if sr["R_avg"] > 0 and s["R_avg"] > 0
                            else "– (R_avg ≤ 0)")  # no ratio of negative averages
-                    row += (f" {pct} / {_fmt(100 * sr['sigma_avg'] / s['sigma_avg'], 1)} | "
+                    line += (f" {pct} / {_fmt(100 * sr['sigma_avg'] / s['sigma_avg'], 1)} | "
                             + " | ".join(_fmt(sim[k], 3) for k in ("RCS", "RDT", "RPC", "SCS", "SDT", "SPC")) + " |")
                     figures["sources"][f"{task}/{mode}/{n}/{source}"] = {k: round(v, 4) for k, v in sim.items()}
                 else:
-                    row += " – | – | – | – | – | – | – |"
-                lines.append(row)
+                    line += " – | – | – | – | – | – | – |"
+                lines.append(line)
         lines += ["", "The paper (human D_demo against D_NMPC): NMPC reaches 99.7 % of the reward (76.1 against "
                   "76.3) with 83.3 % of the std (4.0 against 4.8). The person-like source here is scripted (grasps "
                   "chosen by the cloth's pose, `hgcr sim person`), not a person: this compares NMPC with a "
@@ -474,9 +474,9 @@ def report(out: Path, mixed: bool = False) -> dict[str, Any]:
             last = float(tr[-10:].mean()) if len(tr) else float("nan")
             best = max((float(tr[i:i + 10].mean()) for i in range(max(len(tr) - 9, 1))), default=float("nan")) \
                 if len(tr) else float("nan")
-            ref = trainer.get(res.parent.name.removeprefix("pipeline-"))
-            t_last = float(ref.rewards[-1].mean()) if ref else float("nan")
-            t_best = float(ref.rewards.mean(axis=1).max()) if ref else float("nan")
+            trained = trainer.get(res.parent.name.removeprefix("pipeline-"))
+            t_last = float(trained.rewards[-1].mean()) if trained else float("nan")
+            t_best = float(trained.rewards.mean(axis=1).max()) if trained else float("nan")
             figures["pipeline"][res.parent.name] = {"test_episodes": len(tr), "last10": round(last, 3),
                                                     "best10": round(best, 3), "trainer_last": round(t_last, 3),
                                                     "trainer_best": round(t_best, 3)}

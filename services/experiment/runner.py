@@ -218,7 +218,7 @@ def _start_dataset(grid: Grid, out: Path, task: str, source: str, engine: str) -
                    dataset_claim(out, task, source, engine))
 
 
-def _next_job(grid: Grid, out: Path, queue: list[Cell], running: list[Running],
+def _next_job(grid: Grid, out: Path, queue: list[Cell | PipelineCell], running: list[Running],
               broken: set[tuple[str, str, str]]) -> Running | None:
     """The dataset the first waiting cell needs, if no job makes it yet; else the first queued cell
     whose dataset exists. Datasets go first: a dataset is the long job that unblocks its cells, and
@@ -257,7 +257,7 @@ def _others_busy(out: Path) -> bool:
     return any(claim_held(p) for p in (out / "claims").glob("*"))
 
 
-def _held_elsewhere(out: Path, queue: list[Cell]) -> bool:
+def _held_elsewhere(out: Path, queue: list[Cell | PipelineCell]) -> bool:
     return any(claim_held(cell_claim(out, c)) or claim_held(dataset_claim(out, *c.dataset)) for c in queue)
 
 
@@ -271,9 +271,8 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
     prepare(grid, out)
     start = time.monotonic()
     summary = RunSummary()
-    cells = grid.cells()
     summary.datasets = {f"{task_label(t, e)}/{s}": str(dataset_path(out, t, s, e)) for t, s, e in grid.datasets()}
-    cells = cells + list(grid.pipeline)
+    cells: list[Cell | PipelineCell] = [*grid.cells(), *grid.pipeline]
     summary.cells = len(cells)
     queue = [c for c in cells if not finished(out / "cells" / c.id)]
     summary.finished_before = len(cells) - len(queue)
@@ -316,8 +315,7 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
                         _dataset_done(r, rc, out, broken, bar)
                     else:
                         _cell_done(r, rc, out, summary, bar, job)
-                bar.update(job, status=" · ".join(r.cell.id if r.cell else f"demos {task_label(r.dataset[0], r.dataset[2])}/{r.dataset[1]}"
-                                                  for r in running))
+                bar.update(job, status=" · ".join(_label(r) for r in running))
     finally:
         for r in running:  # stopped: the unfinished jobs rerun next time
             r.proc.send_signal(signal.SIGTERM)
@@ -341,7 +339,15 @@ def run(grid_file: Path, out: Path, workers: int | None = None) -> dict[str, Any
             "workers": n_workers, "datasets": summary.datasets, "wall_s": round(time.monotonic() - start, 1)}
 
 
+def _label(r: Running) -> str:
+    if r.cell is not None:
+        return r.cell.id
+    assert r.dataset is not None  # a job is a cell or a dataset
+    return f"demos {task_label(r.dataset[0], r.dataset[2])}/{r.dataset[1]}"
+
+
 def _dataset_done(r: Running, rc: int, out: Path, broken: set, bar) -> None:
+    assert r.dataset is not None
     path = dataset_path(out, *r.dataset)
     if rc == 0 and r.tmp is not None and r.tmp.is_file():
         os.replace(r.tmp, path)
@@ -352,27 +358,29 @@ def _dataset_done(r: Running, rc: int, out: Path, broken: set, bar) -> None:
 
 
 def _cell_done(r: Running, rc: int, out: Path, summary: RunSummary, bar, job) -> None:
-    d = out / "cells" / r.cell.id
-    if isinstance(r.cell, PipelineCell) and rc == 0:  # `hgcr up --json`: its last line is the result
+    cell = r.cell
+    assert cell is not None
+    d = out / "cells" / cell.id
+    if isinstance(cell, PipelineCell) and rc == 0:  # `hgcr up --json`: its last line is the result
         from services.output import last_json
 
         up = last_json((d / "up.json").read_text() if (d / "up.json").is_file() else "")
         if up:
             tmp = d / "result.json.tmp"
-            tmp.write_text(json.dumps(up | {"cell": r.cell.model_dump()}, indent=1))
+            tmp.write_text(json.dumps(up | {"cell": cell.model_dump()}, indent=1))
             tmp.replace(d / "result.json")
             bar.advance(job)
-            bar.console.log(f"{r.cell.id}: {len(up.get('test_rewards', []))} test episodes, "
+            bar.console.log(f"{cell.id}: {len(up.get('test_rewards', []))} test episodes, "
                             f"{up.get('updates', 0)} updates ({time.monotonic() - r.started:.0f} s)")
             return
     if rc == 0 and finished(d):
         bar.advance(job)
         res = json.loads((d / "result.json").read_text())
-        bar.console.log(f"{r.cell.id}: best {res['best']:.1f}, R_avg {res['R_avg']:.1f} "
+        bar.console.log(f"{cell.id}: best {res['best']:.1f}, R_avg {res['R_avg']:.1f} "
                         f"({time.monotonic() - r.started:.0f} s)")
     else:
-        summary.failed[r.cell.id] = f"exit {rc}; see {d / 'train.log'}"
-        bar.console.log(f"[red]{r.cell.id} failed (exit {rc}); see {d / 'train.log'}")
+        summary.failed[cell.id] = f"exit {rc}; see {d / 'train.log'}"
+        bar.console.log(f"[red]{cell.id} failed (exit {rc}); see {d / 'train.log'}")
 
 
 def _start_pipeline(grid: Grid, cell: PipelineCell, out: Path) -> Running:

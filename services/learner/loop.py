@@ -14,6 +14,7 @@ import os
 import threading
 import time
 from collections import defaultdict, deque
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -208,7 +209,7 @@ class Learner:
         elif keys.parse(key).parts[0] == "actor":
             self.train_returns.append(ep.ret)
 
-    def preload(self, paths: list[Path]) -> int:
+    def preload(self, paths: Sequence[str | Path]) -> int:
         for path in paths:  # a dataset names the engine it was recorded on (a log folder does not)
             if Path(path).is_file():
                 check_engine(path, self.s.engine, fix="set HGCR_ENGINE={engine}")
@@ -233,7 +234,7 @@ class Learner:
         before, bad = sum(self.received.values()), 0
         for path in files:
             try:
-                reader, noted = LogReader(path, "hgcr/*/transitions/**", live=True), {}
+                reader, noted = LogReader(path, "hgcr/*/transitions/**", live=True), dict[str, dict[str, str]]()
             except ValueError as e:  # (a file in the folder that is not a log: said, and left alone)
                 log.error("catch-up: %s; skipped", e)
                 continue
@@ -350,7 +351,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
     ckpt = s.checkpoint_dir / "learner.pt" if s.checkpoint_dir else None
     resumed = False
     if ckpt is not None:
-        s.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
         if ckpt.is_file():
             learner.restore(ckpt)
             resumed = True
@@ -486,7 +487,7 @@ def run(s: LearnerSettings, stop: threading.Event) -> dict[str, Any]:
                 last_ckpt = now
         if ckpt is not None:
             learner.checkpoint(ckpt)
-        result = learner.status()
+        result: dict[str, Any] = dict(learner.status())
         result.update(task=s.task, received_per_sender=dict(learner.received),
                       replayed_per_sender=dict(learner.replayed_per_sender),
                       missing_per_sender={k: v.missing for k, v in learner.seq.senders.items()},

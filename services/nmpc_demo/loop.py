@@ -86,6 +86,7 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
                     break
                 for tr in result.transitions:
                     transitions.put(tr)
+                assert result.summary is not None  # a kept episode has its summary
                 episodes.put(result.summary)
                 counts["kept"] += 1
                 counts["transitions"] += len(result.transitions)

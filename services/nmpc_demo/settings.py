@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from common.nmpc.problem import NMPCConfig
+from common.nmpc.problem import FlattenTarget, NMPCConfig
 from common.settings import Settings
 from common.sim.engine import DEFAULT_ENGINE, Engine
 from common.workers import default_worker
@@ -25,7 +25,7 @@ class NMPCDemoSettings(Settings):
     episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
     horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")
-    flatten_target: Literal["square", "shape", "diagonals"] = Field(
+    flatten_target: FlattenTarget = Field(
         NMPCConfig.flatten_target, description="Flattening cost: every particle at its place on a flat square of the solve's "
         "choosing, every particle pair at its flat distance, or the paper's two diagonals.")
     grasp: Literal["force", "deficit"] = Field(

@@ -175,7 +175,8 @@ def run(s: PerceptionSettings, stop: threading.Event) -> dict[str, Any]:
             payload = fresh_state["payload"]
         query.reply(keys.perception_detect(s.run, s.camera), payload)
 
-    subs = [session.declare_subscriber(keys.robot(s.run, s.robot, "command"), on_command),
+    subs: list[zenoh.Subscriber | zenoh.Queryable] = [
+            session.declare_subscriber(keys.robot(s.run, s.robot, "command"), on_command),
             session.declare_subscriber(keys.robot(s.run, s.robot, "result"), on_result),
             session.declare_queryable(keys.perception_detect(s.run, s.camera), on_detect)]
     metrics = MetricsPublisher(session, s.run, "perception", s.worker)

@@ -61,7 +61,7 @@ class Recorder:
             self.metadata["config"] = {k: json.dumps(v) if not isinstance(v, str) else v
                                        for k, v in json.loads(s.config_json).items()}
         self.configs: dict[str, bytes] = {}
-        self.writer = self._open()
+        self.writer: LogWriter | None = self._open()
 
     def _adopt_earlier(self) -> int:
         """Repair this recorder's cut-off files of this run and note what they hold (see the module)."""
@@ -171,7 +171,7 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
     sub = zenoh_ext.declare_advanced_subscriber(  # history: what the senders' caches hold that we missed
         session, keys.run_all(s.run), recorder.on_sample,
         history=zenoh_ext.HistoryConfig(detect_late_publishers=True),
-        recovery=zenoh_ext.RecoveryConfig(heartbeat=True))
+        recovery=zenoh_ext.RecoveryConfig(periodic_queries=None, heartbeat=True))
     for reply in session.get(keys.config_all(s.run), timeout=2.0):  # processes that started before us
         if reply.ok is not None:
             recorder.on_config(str(reply.ok.key_expr), reply.ok.payload.to_bytes())

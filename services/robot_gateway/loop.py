@@ -83,6 +83,11 @@ class SimFrames(CameraPublisher):
 UINT64_MAX = 2**64 - 1
 
 
+def _parameters(query: zenoh.Query) -> dict[str, str]:
+    """A query's ``?a=1;b`` parameters (a bare name maps to "")."""
+    return dict(query.parameters)  # type: ignore[call-overload]  # iterable of pairs; zenoh's stub has no __iter__
+
+
 def _raw_id(payload: bytes) -> int:
     """The command id an undecodable payload carries, if it is one a result can carry; else 0."""
     try:
@@ -196,7 +201,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
     def on_reset(query: zenoh.Query) -> None:
         """A new start state (``?seed=N``), or with ``?truth`` the cloth's ground-truth state and final
         reward now (a simulated cell's diagonostic); answered in the callback."""
-        params = dict(query.parameters)
+        params = _parameters(query)
         if "truth" in params:
             with lock:
                 state, f_t = driver.env.measure()
@@ -215,13 +220,14 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
             return
         with lock:
             driver.reset(seed)
-            camera.publish_from(driver)
+            if camera is not None:
+                camera.publish_from(driver)
         log.info("cloth reset to the start state of seed %d", seed)
         query.reply(keys.robot(s.run, s.robot, "reset"), f'{{"ok": true, "seed": {seed}}}'.encode())
 
     def on_lease(query: zenoh.Query) -> None:
         """``?holder=H;ttl=S`` takes or renews the robot for H; ``?holder=H;release`` gives it back."""
-        params = dict(query.parameters)
+        params = _parameters(query)
         holder = params.get("holder", "")
         with gate:
             if not holder:  # who holds it (an operator's question, `hgcr robot resume`)
@@ -254,7 +260,7 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
     def on_resume(query: zenoh.Query) -> None:
         """The lease holder clears the stop latch; the gripper opens where it is (a cloth held at the
         stop is let go there), so the next action starts with an open gripper."""
-        holder = dict(query.parameters).get("holder", "")
+        holder = _parameters(query).get("holder", "")
         with gate:
             why = book.check(holder, time.monotonic())
             if not why and moving.is_set():
@@ -380,7 +386,8 @@ def run(s: GatewaySettings, stop: threading.Event) -> dict[str, Any]:
 
     thread = threading.Thread(target=worker, name="gateway motion", daemon=True)
     thread.start()
-    subs = [session.declare_subscriber(keys.robot(s.run, s.robot, "command"), on_command),
+    subs: list[zenoh.Subscriber | zenoh.Queryable] = [
+            session.declare_subscriber(keys.robot(s.run, s.robot, "command"), on_command),
             session.declare_subscriber(keys.robot(s.run, s.robot, "stop"), on_stop),
             session.declare_subscriber(keys.robot(s.run, s.robot, "move"), on_move)]
     subs += [session.declare_queryable(keys.robot(s.run, s.robot, "lease"), on_lease),
