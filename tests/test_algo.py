@@ -6,13 +6,14 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 from common.algo import metrics
-from common.algo.adder import Item, NStepAdder, Step
+from common.algo.adder import Item, NStepAdder, Step, Steps
 from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRDDPG, HGCRConfig, bc_filter, bc_loss, q_diff, td_target
 from common.algo.htsk import HTSK, GraspSelector
@@ -33,15 +34,21 @@ def _step(t, r, done=False, demo=False):
                 done, t, demo=demo)
 
 
+def _add(adder: NStepAdder, episode: str, step: Step) -> list[SimpleNamespace]:
+    """One step through the adder (a batch of one), its completed items one object per row."""
+    cols = adder.add_rows([episode], Steps.of([step]))
+    return [] if cols is None else [SimpleNamespace(**{k: v[i] for k, v in cols.items()}) for i in range(len(cols["r"]))]
+
+
 # --- n-step targets ------------------------------------------------------------------------------
 
 def test_n_step_return_is_cut_at_a_terminal_inside_the_window():
     adder = NStepAdder(n=3, gamma=0.5)
     items = []
     for t, r in enumerate([1.0, 2.0]):
-        items += adder.add("ep", _step(t, r))
+        items += _add(adder, "ep", _step(t, r))
     assert items == []  # window not full yet
-    items += adder.add("ep", _step(2, 4.0, done=True))
+    items += _add(adder, "ep", _step(2, 4.0, done=True))
     assert len(items) == 3
     first, second, last = items
     assert first.r_n == pytest.approx(1 + 0.5 * 2 + 0.25 * 4) and first.gamma_n == pytest.approx(0.125)
@@ -55,12 +62,12 @@ def test_n_step_return_is_cut_at_a_terminal_inside_the_window():
 
 def test_full_window_bootstraps_and_gaps_close_windows():
     adder = NStepAdder(n=2, gamma=0.9)
-    assert adder.add("a", _step(0, 1.0)) == []
-    (item,) = adder.add("a", _step(1, 1.0))
+    assert _add(adder, "a", _step(0, 1.0)) == []
+    (item,) = _add(adder, "a", _step(1, 1.0))
     assert item.r_n == pytest.approx(1.9) and not item.done_n and item.gamma_n == pytest.approx(0.81)
     assert item.state_n[0] == 2
     # step 3 after step 1: step 2 was lost; the pending window is closed without crossing the gap
-    out = adder.add("a", _step(3, 5.0))
+    out = _add(adder, "a", _step(3, 5.0))
     assert len(out) == 1 and out[0].r_n == pytest.approx(1.0) and out[0].state_n[0] == 2 and not out[0].done_n
     assert len(adder.flush()) == 1
 
@@ -69,13 +76,13 @@ def test_adder_checkpoint_keeps_open_windows(tmp_path):
     """A learner restarted from a checkpoint completes the n-step returns of episodes in flight."""
     rewards = [1.0, 2.0, 4.0, 8.0]
     whole = NStepAdder(n=3, gamma=0.5)
-    expected = [it for t, r in enumerate(rewards) for it in whole.add("ep", _step(t, r, done=t == 3))]
+    expected = [it for t, r in enumerate(rewards) for it in _add(whole, "ep", _step(t, r, done=t == 3))]
     first = NStepAdder(n=3, gamma=0.5)
-    got = [it for t, r in enumerate(rewards[:2]) for it in first.add("ep", _step(t, r))]
+    got = [it for t, r in enumerate(rewards[:2]) for it in _add(first, "ep", _step(t, r))]
     torch.save(first.state_dict(), tmp_path / "adder.pt")
     second = NStepAdder(n=3, gamma=0.5)
     second.load_state_dict(torch.load(tmp_path / "adder.pt", weights_only=False))
-    got += [it for t, r in list(enumerate(rewards))[2:] for it in second.add("ep", _step(t, r, done=t == 3))]
+    got += [it for t, r in list(enumerate(rewards))[2:] for it in _add(second, "ep", _step(t, r, done=t == 3))]
     assert [(i.r_n, i.gamma_n, i.done_n) for i in got] == [(i.r_n, i.gamma_n, i.done_n) for i in expected]
     assert got[0].r_n == pytest.approx(1 + 0.5 * 2 + 0.25 * 4)
     with pytest.raises(ValueError, match="n=3"):
@@ -90,8 +97,8 @@ def test_min_over_twin_target_critics():
         agent.critic_target.biases[-1][0].fill_(3.0)
         agent.critic_target.biases[-1][1].fill_(5.0)
     buf = PrioritizedReplay(13)
-    buf.add(Item(np.zeros(13), 1, np.zeros(6), 2.0, np.zeros(13), False, 10.0, np.zeros(13), False, 0.25,
-                 demo=True, grasp=True))
+    buf.add([Item(np.zeros(13), 1, np.zeros(6), 2.0, np.zeros(13), False, 10.0, np.zeros(13), False, 0.25,
+                  demo=True, grasp=True)])
     agent.selector.add(np.zeros(13), 1)
     agent.fit_grasp()
     t = agent.tensors(buf.sample(1))
@@ -145,9 +152,9 @@ def _item(i, demo=False):
 def test_per_weights_at_most_one_and_demonstrations_never_evicted():
     buf = PrioritizedReplay(3, capacity=16, demo_capacity=4, seed=1)
     for i in range(4):
-        buf.add(_item(1000 + i, demo=True))
+        buf.add([_item(1000 + i, demo=True)])
     for i in range(100):  # the agent ring wraps around six times
-        buf.add(_item(i))
+        buf.add([_item(i)])
     assert len(buf) == 20 and buf.demo_count == 4
     batch = buf.sample(64)
     assert (batch.weight <= 1.0 + 1e-6).all() and batch.weight.max() == pytest.approx(1.0)
@@ -157,8 +164,8 @@ def test_per_weights_at_most_one_and_demonstrations_never_evicted():
         seen |= set(buf.sample(64).state[:, 0].astype(int).tolist())
     assert {1000, 1001, 1002, 1003} <= seen  # all demonstrations still there
     assert not seen & set(range(84))  # evicted agent items are gone
-    with pytest.raises(OverflowError, match="never evicted"):
-        buf.add(_item(2000, demo=True))
+    assert buf.add([_item(2000, demo=True)]) == 1  # D_demo full: dropped, counted by the caller
+    assert buf.demo_count == 4
     demo_only = buf.sample(32, demo_only=True)
     assert demo_only.demo.all()
 
@@ -166,7 +173,7 @@ def test_per_weights_at_most_one_and_demonstrations_never_evicted():
 def test_priorities_shape_sampling():
     buf = PrioritizedReplay(3, capacity=8, demo_capacity=1, alpha=1.0, eps=0.0, seed=0)
     for i in range(8):
-        buf.add(_item(i))
+        buf.add([_item(i)])
     buf.update_priorities(np.arange(1, 9), np.array([0, 0, 0, 0, 0, 0, 0, 1.0]))
     assert set(buf.sample(32).state[:, 0].astype(int)) == {7}
 
@@ -179,9 +186,9 @@ def test_the_demonstration_bonus_sets_d_demos_share_of_the_batches():
         buf = Algorithm1(agent, t_n=1).buffer
         assert buf.demo_bonus == pytest.approx(bonus * agent.cfg.reward_scale)
         for i in range(10):
-            buf.add(_item(1000 + i, demo=True))
+            buf.add([_item(1000 + i, demo=True)])
         for i in range(90):
-            buf.add(_item(i))
+            buf.add([_item(i)])
         batch = buf.sample(1000)
         buf.update_priorities(batch.index, np.full(1000, 0.1))  # every item's |TD error| alike
         return float(np.mean([buf.sample(256).demo.mean() for _ in range(20)]))
@@ -197,9 +204,9 @@ def test_a_least_demo_share_holds_d_demos_part_of_the_batches_with_correct_is_we
     agent = HGCRDDPG(1, 3, 4, SCALE, HGCRConfig(depth=1, width=8, demo_bonus=0.0, demo_share_min=0.4), seed=0)
     buf = Algorithm1(agent, t_n=1).buffer
     for i in range(10):
-        buf.add(_item(1000 + i, demo=True))
+        buf.add([_item(1000 + i, demo=True)])
     for i in range(90):
-        buf.add(_item(i))
+        buf.add([_item(i)])
     batch = buf.sample(4000)
     assert batch.demo.mean() == pytest.approx(0.4, abs=0.02)  # 0.1 without the floor (the test above)
     # equal priorities: a demonstration's P is 0.4 / 10, an agent item's 0.6 / 90, w ∝ (N P)^-β, max 1
@@ -210,9 +217,9 @@ def test_a_least_demo_share_holds_d_demos_part_of_the_batches_with_correct_is_we
     plain = PrioritizedReplay(3, seed=0)
     for b in (flooded, plain):
         for i in range(10):
-            b.add(_item(1000 + i, demo=True))
+            b.add([_item(1000 + i, demo=True)])
         for i in range(90):
-            b.add(_item(i))
+            b.add([_item(i)])
     one, two = flooded.sample(64), plain.sample(64)
     assert (one.index == two.index).all() and np.allclose(one.weight, two.weight)
     with pytest.raises(ValueError, match="demo_share_min 1.0 must be in"):
@@ -349,8 +356,8 @@ def test_a_checkpoint_of_the_per_layer_layout_loads_and_resumes():
     buf = PrioritizedReplay(spec.state_dim, seed=0)
     rng = np.random.default_rng(0)
     for _ in range(64):
-        buf.add(Item(rng.normal(size=spec.state_dim), 0, rng.uniform(-1, 1, 6), 1.0, rng.normal(size=spec.state_dim),
-                     False, 1.0, rng.normal(size=spec.state_dim), False, 0.97, True, True))
+        buf.add([Item(rng.normal(size=spec.state_dim), 0, rng.uniform(-1, 1, 6), 1.0, rng.normal(size=spec.state_dim),
+                      False, 1.0, rng.normal(size=spec.state_dim), False, 0.97, True, True)])
     for _ in range(2):  # an update with the converted moments (a critic step, then the actor's too)
         assert math.isfinite(float(agent.update(buf.sample(16)).critic.detach()))
 
@@ -360,9 +367,9 @@ def _agent_and_batch(algo=1):
     agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=0)
     buf = PrioritizedReplay(13, seed=0)
     for i in range(256):
-        buf.add(Item(rng.normal(size=13), int(rng.integers(4)), rng.uniform(-1, 1, 6), float(rng.normal(0, 50)),
-                     rng.normal(size=13), bool(rng.random() < 0.5), float(rng.normal(0, 50)), rng.normal(size=13),
-                     bool(rng.random() < 0.5), 0.97, i < 64, i < 64))
+        buf.add([Item(rng.normal(size=13), int(rng.integers(4)), rng.uniform(-1, 1, 6), float(rng.normal(0, 50)),
+                      rng.normal(size=13), bool(rng.random() < 0.5), float(rng.normal(0, 50)), rng.normal(size=13),
+                      bool(rng.random() < 0.5), 0.97, i < 64, i < 64)])
         if i < 64:
             agent.selector.add(rng.normal(size=13), int(rng.integers(4)))
     agent.fit_grasp()
@@ -644,10 +651,11 @@ def test_hyperparameters_come_from_flags_over_environment_over_a_file(tmp_path, 
 
 
 def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
-    """The learner ingests a batch message with `Algorithm1.add_many` (columns through the n-step adder,
-    one buffer insert): buffers, sum trees, D_grasp, counters and open n-step windows end up exactly as
-    with `add` per step — with episodes interleaved, steps missing (gaps), more open episodes than the
-    adder keeps, demonstrations overflowing a small D_demo, and an agent ring that wraps."""
+    """`Algorithm1.add` takes steps one at a time (`hgcr train`, a single transition) or as a sender's
+    batch (columns through the n-step adder, one buffer insert): buffers, sum trees, D_grasp, counters
+    and open n-step windows end up exactly alike however the steps were batched — with episodes
+    interleaved, steps missing (gaps), more open episodes than the adder keeps, demonstrations
+    overflowing a small D_demo, and an agent ring that wraps."""
 
     rng = np.random.default_rng(3)
     steps, streams = [], []
@@ -676,9 +684,9 @@ def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
 
     one, many = core(), core()
     for stream, step in zip(streams, steps):
-        one.add(stream, step)
+        one.add([stream], [step])
     for lo in range(0, len(steps), 7):  # batches of 7 rows
-        many.add_many(streams[lo:lo + 7], steps[lo:lo + 7])
+        many.add(streams[lo:lo + 7], steps[lo:lo + 7])
     for a, b in ((one.buffer.demos, many.buffer.demos), (one.buffer.agent, many.buffer.agent)):
         assert (a.count, a.cursor) == (b.count, b.cursor)
         np.testing.assert_array_equal(a.tree.tree, b.tree.tree)

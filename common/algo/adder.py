@@ -5,9 +5,9 @@ with R_n = Σ_{k<m} γ^k r_{i+k} and m ≤ n: the window is cut at the episode's
 bootstrapped) or at a gap in the step numbers (then it bootstraps from the last state it has).
 Steps of many episodes may interleave (many actors); each episode keeps its own window.
 
-A batch of steps (a `TransitionBatch` from one sender) goes through `NStepAdder.add_rows` as columns:
-the same items, in the same order, as adding its steps one by one, computed with one numpy pass per
-run of consecutive steps of an episode instead of one Python object per step.
+Steps go through `NStepAdder.add_rows` as columns (one step, or a `TransitionBatch` from one sender):
+the same items, in the same order, however they were batched, computed with one numpy pass per run
+of consecutive steps of an episode; `NStepAdder._item` is the per-window rule it matches.
 """
 
 from __future__ import annotations
@@ -106,31 +106,10 @@ class NStepAdder:
         self._open: OrderedDict[str, deque[Step]] = OrderedDict()
         self._gamma_k = np.array([gamma ** k for k in range(n + 1)])  # γ^k as `_item` computes it
 
-    def add(self, episode: str, step: Step) -> list[Item]:
-        """Add a step of ``episode``; returns the items whose window is now complete."""
-        out: list[Item] = []
-        window = self._open.get(episode)
-        if window and window[-1].t + 1 != step.t:  # lost or reordered steps: close what we have
-            out += self._drain(window, terminal=False)
-            window = None
-        if window is None:
-            window = self._open[episode] = deque()
-            while len(self._open) > self.max_open:  # an episode whose end never came (crashed actor)
-                _, stale = self._open.popitem(last=False)
-                out += self._drain(stale, terminal=False)
-        self._open.move_to_end(episode)
-        window.append(step)
-        if step.done:
-            out += self._drain(window, terminal=True)
-            del self._open[episode]
-        elif len(window) == self.n:
-            out.append(self._item(window))
-            window.popleft()
-        return out
-
     def add_rows(self, streams: list[str], steps: Steps) -> Columns | None:
-        """`add` for consecutive steps as columns (``streams[i]`` is row i's episode): the items, as
-        columns in the order `add` step by step would return them, or None when no window completed."""
+        """Steps as columns (``streams[i]`` is row i's episode; one step is a batch of one): the items
+        whose window is now complete, as columns in the order the steps completed them (the same
+        however the steps were batched), or None when no window completed."""
         n = len(steps)
         if n == 0:
             return None

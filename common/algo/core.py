@@ -114,22 +114,13 @@ class Algorithm1:
 
     # --- data (line 1, and every interaction) -------------------------------------------------------
 
-    def add(self, stream: str, step: Step) -> None:
-        """One step of the episode ``stream`` (any id unique per episode and sender)."""
-        for item in self.adder.add(stream, step):
-            self._insert(item)
-        self._grasp_data(step)
-
-    def add_many(self, streams: list[str], steps: list[Step] | Steps) -> None:
-        """`add` for consecutive steps (a batch from one sender; a list or `Steps` columns), with one
-        buffer insert for all of them: the same buffers, D_grasp and counters as adding them one by one
-        (nothing in between reads the replay buffer)."""
+    def add(self, streams: list[str], steps: list[Step] | Steps) -> None:
+        """Steps, ``streams[i]`` the episode of row i (any id unique per episode and sender): one step
+        of `hgcr train`'s env, or a batch from one sender as `Steps` columns, through the n-step adder
+        into the buffers with one insert, then into D_grasp. How a sender batched its steps changes
+        nothing: nothing in between reads the replay buffer."""
         rows = Steps.of(steps) if isinstance(steps, list) else steps
-        dropped = self.buffer.add_many(self.adder.add_rows(streams, rows))
-        if dropped:
-            if self.n.dropped_demos == 0:
-                log.warning("D_demo is full (%d items); further demonstrations are dropped", self.buffer.demos.capacity)
-            self.n.dropped_demos += dropped
+        self._store(self.adder.add_rows(streams, rows))
         demos = int(rows.demo.sum())
         self.n.demo_inserts += demos
         self.n.agent_inserts += len(rows) - demos
@@ -141,33 +132,16 @@ class Algorithm1:
             else:
                 self.n.grasp_refits += self.agent.observe_grasp(rows.state[i], int(rows.p_g[i]), bool(rows.demo[i]))
 
-    def _grasp_data(self, step: Step) -> None:
-        """A step's part in D_grasp and the counters: demonstrations always, the agent's when they advanced."""
-        agent = self.agent
-        if step.demo:
-            self.n.demo_inserts += 1
-            if not self.ready:
-                self.n.demo_states.append(step.state)
-                agent.selector.add(step.state, step.p_g, True)
-            else:
-                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g, True)
-        else:
-            self.n.agent_inserts += 1
-            if step.grasp and self.ready:
-                self.n.grasp_refits += agent.observe_grasp(step.state, step.p_g)
-
     def flush(self) -> None:
         """Close every open n-step window (the end of a preload: nothing more of those episodes comes)."""
-        for item in self.adder.flush():
-            self._insert(item)
+        self._store(self.adder.flush())
 
-    def _insert(self, item) -> None:
-        try:
-            self.buffer.add(item)
-        except OverflowError as e:  # D_demo full: keep learning, say so once
-            self.n.dropped_demos += 1
-            if self.n.dropped_demos == 1:
-                log.warning("%s; further demonstrations are dropped", e)
+    def _store(self, items) -> None:
+        dropped = self.buffer.add(items)
+        if dropped:  # D_demo full: keep learning, say so once
+            if self.n.dropped_demos == 0:
+                log.warning("D_demo is full (%d items); further demonstrations are dropped", self.buffer.demos.capacity)
+            self.n.dropped_demos += dropped
 
     def maybe_ready(self) -> bool:
         """Fit the normaliser and H once ``min_demos`` demonstrations are in (lines 2–4); True when

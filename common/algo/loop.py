@@ -159,8 +159,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
     core = Algorithm1(agent, t_n=schedule.updates_per_step, head_start=agent.updates, buffer=buffer,
                       min_demos=len(steps), seed=seed)
     if resume is None:
-        for episode, step in steps:  # line 1: D_demo into R and into D_grasp
-            core.add(episode, step)
+        core.add([episode for episode, _ in steps], [step for _, step in steps])  # line 1: D_demo into R and D_grasp
         core.maybe_ready()  # lines 2–4: the normaliser and H, fitted on D_demo
         out, first = TrainLog(), 1
     else:
@@ -196,8 +195,8 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
             out.seconds["sim"] += tock - tick
             out.sim_errors += bool(info.get("error"))
             b = agent.scale.to_unit(action["delta"], action["p_p"], state, action["p_g"])
-            core.add(f"train-{e}", Step(state, action["p_g"], b, float(r), next_state, bool(done or truncated), t,
-                                        demo=False, grasp=bool(info.get("advanced", False))))
+            core.add([f"train-{e}"], [Step(state, action["p_g"], b, float(r), next_state, bool(done or truncated), t,
+                                           demo=False, grasp=bool(info.get("advanced", False)))])
             while core.can_update():  # t_n updates for this step
                 core.update(pretrain=pretrain)
                 out.updates += 1

@@ -117,19 +117,9 @@ class _Store:
         self.count = 0
         self.cursor = 0
 
-    def put(self, item: Item, priority: float) -> int:
-        i = self.cursor
-        for name in FIELDS:
-            self.data[name][i] = getattr(item, name)
-        self.tree.update(np.array([i]), np.array([priority]))
-        self.cursor = (self.cursor + 1) % self.capacity
-        self.count = min(self.count + 1, self.capacity)
-        return i
-
-
-    def put_many(self, cols: Columns, priority: float) -> None:
-        """`put` for many items given as columns, one numpy pass per field and one tree update; the
-        same contents as putting them one by one (of more items than the ring holds, the last ones stay)."""
+    def put(self, cols: Columns, priority: float) -> None:
+        """Items given as columns, one numpy pass per field and one tree update, in order (of more items
+        than the ring holds, the last ones stay)."""
         n = len(cols["r"])
         if n == 0:
             return
@@ -171,21 +161,10 @@ class PrioritizedReplay:
     def demo_count(self) -> int:
         return self.demos.count
 
-    def add(self, item: Item) -> None:
-        """Store an item; demonstrations go to D_demo, which never evicts."""
-        self.added += 1
-        if item.demo:
-            if self.demos.count >= self.demos.capacity:
-                raise OverflowError(f"D_demo is full ({self.demos.capacity} items); demonstrations are "
-                                    "never evicted, so raise demo_capacity")
-            self.demos.put(item, (self.max_priority + self.demo_bonus) ** self.alpha)
-        else:
-            self.agent.put(item, self.max_priority ** self.alpha)
-
-    def add_many(self, items: list[Item] | Columns | None) -> int:
-        """`add` for many items (a batch of transitions; a list or `Columns`): the same contents and
-        priorities as adding them in order. Returns how many demonstrations did not fit in D_demo
-        (dropped, as `add` raises)."""
+    def add(self, items: list[Item] | Columns | None) -> int:
+        """Store items (a list, or `Columns`: the adder's output for a batch of transitions), in order:
+        demonstrations go to D_demo, which never evicts, the rest to R. Returns how many
+        demonstrations did not fit in a full D_demo: they are dropped (the caller counts and says so)."""
         if not items:
             return 0
         cols = item_columns(items) if isinstance(items, list) else items
@@ -198,8 +177,8 @@ class PrioritizedReplay:
         else:
             demos, agent = None, cols
         if demos is not None:
-            self.demos.put_many(demos, (self.max_priority + self.demo_bonus) ** self.alpha)
-        self.agent.put_many(agent, self.max_priority ** self.alpha)
+            self.demos.put(demos, (self.max_priority + self.demo_bonus) ** self.alpha)
+        self.agent.put(agent, self.max_priority ** self.alpha)
         return max(0, int(demo.sum()) - room)
 
     def sample(self, n: int, demo_only: bool = False) -> Batch:

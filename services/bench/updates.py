@@ -18,10 +18,10 @@ from common.tasks import task_spec
 
 def _filled_buffer(state_dim: int, k: int, rng: np.random.Generator, size: int = 4096) -> PrioritizedReplay:
     buf = PrioritizedReplay(state_dim, capacity=size, demo_capacity=size)
-    for i in range(size):
-        buf.add(Item(rng.normal(size=state_dim), int(rng.integers(k)), rng.uniform(-1, 1, 6),
-                     float(rng.normal(0, 50)), rng.normal(size=state_dim), bool(rng.random() < 0.5),
-                     float(rng.normal(0, 50)), rng.normal(size=state_dim), True, 0.97, i < size // 4, i < size // 4))
+    buf.add([Item(rng.normal(size=state_dim), int(rng.integers(k)), rng.uniform(-1, 1, 6),
+                  float(rng.normal(0, 50)), rng.normal(size=state_dim), bool(rng.random() < 0.5),
+                  float(rng.normal(0, 50)), rng.normal(size=state_dim), True, 0.97, i < size // 4, i < size // 4)
+             for i in range(size)])
     return buf
 
 

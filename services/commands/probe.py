@@ -67,8 +67,7 @@ def probe(task: str, episodes: list[list[dict[str, Any]]], algo: str, updates: i
     train_eps, held_eps = episodes[: len(episodes) - holdout], episodes[len(episodes) - holdout:]
     steps, held = demo_steps(agent, train_eps), demo_steps(agent, held_eps)
     core = Algorithm1(agent, t_n=0, head_start=updates, min_demos=len(steps), seed=seed)
-    for stream, st in steps:
-        core.add(stream, st)
+    core.add([stream for stream, _ in steps], [st for _, st in steps])
     core.maybe_ready()
     rows: list[dict[str, Any]] = []
     every = max(updates // max(reports, 1), 1)

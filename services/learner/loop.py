@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.algo.adder import Step, Steps
+from common.algo.adder import Steps
 from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRDDPG
 from common.algo.networks import cpu_setup
@@ -121,36 +121,14 @@ class Learner:
         self.foreign += n
         return True
 
-    def ingest(self, key: str, tr: Transition | TransitionBatch) -> None:
-        """One transition, or a batch of them, from the sender of ``key`` (live, or from a log)."""
-        if isinstance(tr, TransitionBatch):
-            self.ingest_batch(key, tr)
-            return
-        source = keys.parse(key).parts[0]
-        if tr.task != self.s.task:
-            self.rejected += 1
-            if self.rejected <= 10:
-                log.warning("%s: transition for task %s ignored (this learner trains %s)", key, tr.task, self.s.task)
-            return
-        if self._refused_engine(key, 1):
-            return
-        seen = self.seq.observe(key, tr.seq, 1, tr.t)
-        if seen.missing:
-            log.warning("%s: %d transition(s) missing before seq %d", key, seen.missing, tr.seq)
-        if not seen.new:
-            self.duplicates += 1  # already ingested (from the live stream or from the logs)
-            return
-        self.last_seen[key] = time.monotonic()
-        if not self.held.add(content_ids(tr)[0]):
-            self._replayed(key, 1)
-            return
-        self.received[key] += 1
-        demo = source == "demo"
-        b = self.agent.scale.to_unit(tr.delta, tr.p_p, tr.state, tr.p_g)
-        self.core.add(f"{key}/{tr.episode}", Step(tr.state, tr.p_g, b, tr.reward, tr.next_state, tr.done, tr.step,
-                                                  demo=demo, grasp=demo or bool(tr.advanced)))
-        if not demo and tr.policy_version >= 0:
-            self.lag.append(self.agent.version - tr.policy_version)
+    def ingest(self, key: str, msg: Transition | TransitionBatch) -> None:
+        """One transition, or a batch of them, from the sender of ``key`` (live, or from a log): a
+        single transition (a v1 sender's, or a log's) goes in as a batch of one, so both take one path."""
+        if isinstance(msg, Transition):
+            one = TransitionBatch.of([msg])
+            one.seq, one.t = msg.seq, msg.t
+            msg = one
+        self.ingest_batch(key, msg)
 
     def ingest_batch(self, key: str, b: TransitionBatch) -> None:
         """A batch: rows ``seq`` … ``seq + n − 1``. Rows this learner already holds (the same batch from
@@ -184,7 +162,7 @@ class Learner:
         self.received[key] += rows
         demo = keys.parse(key).parts[0] == "demo"
         units = self.agent.scale.to_unit(b.delta[new], b.p_p[new], b.state[new], b.p_g[new])
-        self.core.add_many([f"{key}/{ep}" for ep, keep in zip(b.episode, new) if keep], Steps(
+        self.core.add([f"{key}/{ep}" for ep, keep in zip(b.episode, new) if keep], Steps(
             b.state[new], b.p_g[new], units, b.reward[new], b.next_state[new], b.done[new],
             b.step[new], np.full(rows, demo), b.advanced[new] | demo))
         if not demo:
