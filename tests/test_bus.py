@@ -277,20 +277,24 @@ def test_latest_inbox_keeps_only_the_newest_and_decodes_it_when_taken(session):
     from common.bus.pubsub import LatestInbox
 
     inbox = LatestInbox(session, "hgcr/t9/weights", Ack)
+    arrived: list[bytes] = []  # a second subscriber in the same session: what has landed so far
+    probe = session.declare_subscriber("hgcr/t9/weights", lambda sample: arrived.append(sample.payload.to_bytes()))
     sender = LatestSender(session, "hgcr/t9/weights")
     assert inbox.take() is None
     for i in range(50):
         sender.put(Ack(receiver="learner-0", ingested=i))
-    time.sleep(0.3)  # let them land
+    assert wait_until(lambda: len(arrived) == 50), f"{len(arrived)} of 50 landed"
     msg = inbox.take()
     assert msg is not None and msg.ingested == 49 and inbox.taken == 1
     assert inbox.take() is None  # nothing new since
     session.put("hgcr/t9/weights", b"junk")
-    time.sleep(0.3)
+    assert wait_until(lambda: len(arrived) == 51)
     assert inbox.take() is None and inbox.decode_errors == 1
     sender.put(Ack(receiver="learner-0", ingested=50))
-    time.sleep(0.3)
-    assert inbox.take().ingested == 50
+    got: list = []
+    assert wait_until(lambda: got.append(inbox.take()) or got[-1] is not None)
+    assert got[-1].ingested == 50 and inbox.taken == 2
+    probe.undeclare()
     sender.close()
     inbox.close()
 

@@ -207,6 +207,7 @@ def _wait_for(session, run, worker, timeout=60):
 def test_learner_counts_bad_payloads_and_keeps_every_good_one(session, child_env):
     run = "bad"
     proc = _start_learner(child_env, run, "--min-demos", "4")
+    latest, sub = _metrics(session, run)
     try:
         _wait_for(session, run, "learner/learner-0")
         key = keys.transitions(run, "demo", "w0")
@@ -226,7 +227,8 @@ def test_learner_counts_bad_payloads_and_keeps_every_good_one(session, child_env
             session.put(key, bad[i % len(bad)])
             session.put(keys.episodes(run, "demo", "w0"), b"not an episode")
         good.close()
-        time.sleep(2.0)
+        until(lambda: _learner(latest).get("received") == 10 and _learner(latest).get("decode_errors") == 20, 60,
+              f"the learner's count of 10 transitions and 20 bad messages (now {_learner(latest)})")
         assert proc.poll() is None  # still running
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
@@ -247,6 +249,7 @@ def test_learner_takes_batches_and_reports_a_gap_a_duplicate_and_a_malformed_one
 
     run = "batches"
     proc = _start_learner(child_env, run, "--min-demos", "4")
+    latest, sub = _metrics(session, run)
     try:
         _wait_for(session, run, "learner/learner-0")
         key = keys.transitions(run, "demo", "w0")
@@ -263,7 +266,8 @@ def test_learner_takes_batches_and_reports_a_gap_a_duplicate_and_a_malformed_one
         for payload in (b1, b1, encode(batch(15, 5, now + 1)), msgpack.packb(bad), encode(batch(20, 10, now + 2))):
             session.put(key, payload)
             time.sleep(0.05)
-        time.sleep(2.0)
+        until(lambda: _learner(latest).get("received") == 25 and _learner(latest).get("decode_errors") == 1, 60,
+              f"the learner's count of 25 rows and 1 malformed batch (now {_learner(latest)})")
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0, err[-2000:]
@@ -285,6 +289,7 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
     run = "engines"
     early = ConfigAnnouncement(session, run, "demo", "w-early", {"engine": "mujoco"})
     proc = _start_learner(child_env, run, "--min-demos", "4")
+    latest, sub = _metrics(session, run)
     try:
         _wait_for(session, run, "learner/learner-0")
         late = ConfigAnnouncement(session, run, "demo", "w-late", {"engine": "mujoco"})
@@ -296,7 +301,8 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
                 sender.put(demo_transition(i))
             sender.flush()
             sender.close()
-        time.sleep(2.0)
+        until(lambda: _learner(latest).get("received") == 4 and _learner(latest).get("rejected") == 8, 60,
+              f"the learner's count of 4 taken and 8 refused (now {_learner(latest)})")
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0, err[-2000:]
@@ -609,6 +615,10 @@ def test_the_recorder_logs_a_resend_once_and_a_restarted_senders_new_stream_agai
     assert got["per_key"][key] == 14 and got["duplicates"] == 5, got
     (path,) = got["files"]
     assert sum(1 for m in LogReader(Path(path)) if m.key == key) == 3
+
+
+def _learner(latest: dict) -> dict:
+    return latest.get("learner/learner-0", {})
 
 
 def _metrics(session, run):

@@ -59,20 +59,29 @@ def test_only_the_learner_puts_weights_and_only_the_robot_actor_commands_the_rob
             got.append((str(sample.key_expr), sample.payload.to_bytes()))
 
     sub = watcher.declare_subscriber(keys.run_all(run), on_sample)
-    time.sleep(0.5)
     protected = [keys.weights(run), keys.robot(run, "ur5e", "command"), keys.acks(run, "actor", "a")]
     allowed = [keys.transitions(run, "actor", "a"), keys.robot(run, "ur5e", "stop")]
+
+    def arrived(key: str, payload: bytes) -> bool:
+        with lock:
+            return (key, payload) in got
+
+    warm = _client(c, endpoint, "actor")  # the watcher's subscription has reached the router once this lands
+    until(lambda: warm.put(allowed[0], b"warm-up") or arrived(allowed[0], b"warm-up"), 20, "the watcher's subscription")
+    warm.close()
     for user in ("actor", "gateway", "learner", "robot-actor"):
         s = _client(c, endpoint, user)
         for key in protected + allowed:
             s.put(key, user.encode())
-        time.sleep(0.4)
+        # one session's puts reach the watcher in order: once its last allowed put is there, every
+        # protected put before it has come or been denied
+        until(lambda: all(arrived(k, user.encode()) for k in allowed), 20, f"{user}'s allowed puts")  # noqa: B023
         s.close()
-    time.sleep(0.5)
     sub.undeclare()
-    senders = {}
+    senders: dict[str, set[str]] = {}
     for key, payload in got:
-        senders.setdefault(key, set()).add(payload.decode())
+        if payload != b"warm-up":
+            senders.setdefault(key, set()).add(payload.decode())
     assert senders[keys.weights(run)] == {"learner"}
     assert senders[keys.acks(run, "actor", "a")] == {"learner"}
     assert senders[keys.robot(run, "ur5e", "command")] == {"robot-actor"}
