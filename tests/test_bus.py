@@ -348,3 +348,14 @@ def test_a_sender_closes_within_a_containers_stop_grace_when_the_router_is_gone(
     assert took < 8.0, f"close took {took:.1f} s"
     assert sender.sender.dropped > 0
     sender_session.close()
+
+
+def test_importing_the_bus_loads_no_image_codec_or_simulator():
+    """Every service imports common/bus; OpenCV (the frames' codec) loads on the first frame only, and
+    nothing of the bus pulls in a cloth engine."""
+    code = ("import pkgutil, importlib, sys, common.bus as b\n"
+            "for m in pkgutil.iter_modules(b.__path__): importlib.import_module('common.bus.' + m.name)\n"
+            "print(sorted(n for n in ('cv2', 'pybullet', 'mujoco', 'torch') if n in sys.modules))")
+    out = subprocess.run([PYTHON, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]", out.stdout
