@@ -56,7 +56,6 @@ import typer
 
 from common.sim import cloth, geometry
 from common.sim.env import DELTA_MAX, ClothEnv
-from common.sim.oracle import _fit_rigid
 from common.tasks.workspace import support_deficit
 
 if TYPE_CHECKING:
@@ -82,7 +81,7 @@ def rule_action(env: ClothEnv, state: np.ndarray, identities: bool, over: float 
         flat = cloth.grid_vertices(env.world.config.n, env.world.config.side)[idx, :2]
         first = np.unique(idx, return_index=True)[1]
         fitted = np.full((8, 2), np.nan)
-        fitted[first] = _fit_rigid(flat[first], ends[first, :2])
+        fitted[first] = geometry.fit_rigid(flat[first], ends[first, :2])
         err = np.nan_to_num(np.linalg.norm(fitted - ends[:, :2], axis=1), nan=-1.0)
         i = int(np.argmax(err))
         away = fitted[i] - ends[i, :2]

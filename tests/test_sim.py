@@ -294,3 +294,27 @@ def test_asset_folders_of_processes_that_are_gone_are_swept(tmp_path):
         (folder / "cloth.obj").write_text("v 0 0 0\n")
     assert world_module._sweep_orphans(str(tmp_path)) == 1
     assert not dead.exists() and live.exists() and other.exists()
+
+
+def test_fit_rigid_recovers_a_rotation_and_translation_and_matches_opencvs_fit():
+    """The oracle's (and the flattening study's) rigid fit: exact on a moved point set; on noisy points
+    within 1 mm of OpenCV's partial-affine estimate (which also fits a scale, here 0.997), and the
+    least-squares rigid fit: turning or shifting it only raises the residual."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-0.15, 0.15, (40, 2))
+    c, s = math.cos(0.7), math.sin(0.7)
+    dst = src @ np.array([[c, s], [-s, c]]) + (0.4, -0.1)
+    np.testing.assert_allclose(geometry.fit_rigid(src, dst), dst, atol=1e-12)
+    noisy = dst + rng.normal(0, 0.003, dst.shape)
+    m, _ = cv2.estimateAffinePartial2D(src, noisy, method=cv2.LMEDS)
+    ours = geometry.fit_rigid(src, noisy)
+    assert np.abs(ours - (src @ m[:, :2].T + m[:, 2])).max() < 1e-3
+    residual = np.linalg.norm(ours - noisy)
+    centre = ours.mean(axis=0)
+    for turn in (-1e-3, 1e-3):
+        c, s = math.cos(turn), math.sin(turn)
+        assert np.linalg.norm((ours - centre) @ np.array([[c, s], [-s, c]]) + centre - noisy) > residual
+    for shift in ((1e-4, 0), (0, -1e-4)):
+        assert np.linalg.norm(ours + shift - noisy) > residual

@@ -47,3 +47,15 @@ def octagon(points_xy: np.ndarray) -> np.ndarray:
     between frames); extremes along fixed directions always give 8 points in a stable order.
     """
     return np.argmax(points_xy @ OCTAGON_DIRECTIONS.T, axis=0)
+
+
+def fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """``src`` moved by the rotation + translation that best matches ``dst`` (Kabsch in 2-D)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    r = (u @ vt).T
+    if np.linalg.det(r) < 0:
+        vt[-1] *= -1
+        r = (u @ vt).T
+    return (src - cs) @ r.T + cd
+

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.sim import cloth
+from common.sim import cloth, geometry
 from common.sim.env import ClothEnv
 from common.tasks import DELTA_MAX, TABLE_CENTRE
 
@@ -112,7 +112,7 @@ def _flatten_action(env: ClothEnv) -> dict:
     nodes = env.world.nodes()
     n, side = env.world.config.n, env.world.config.side
     flat = cloth.grid_vertices(n, side)[:, :2]
-    fitted = _fit_rigid(flat, nodes[:, :2])
+    fitted = geometry.fit_rigid(flat, nodes[:, :2])
     boundary = cloth.boundary_nodes(n)
     ends = env.endpoints()
     lo, hi = env.workspace
@@ -137,13 +137,3 @@ def _flatten_action(env: ClothEnv) -> dict:
     goal = np.clip(goal, lo[:2], hi[:2])
     return _action(p_g, delta, np.array([goal[0], goal[1], 0.0]))
 
-
-def _fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """``src`` moved by the rotation + translation that best matches ``dst`` (Kabsch in 2-D)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    r = (u @ vt).T
-    if np.linalg.det(r) < 0:
-        vt[-1] *= -1
-        r = (u @ vt).T
-    return (src - cs) @ r.T + cd
