@@ -376,7 +376,7 @@ def _agent_and_batch(algo=1):
     return agent, buf
 
 
-@pytest.mark.parametrize("algo", [1, 8])
+@pytest.mark.parametrize("algo", range(1, 9))
 def test_batched_and_naive_updates_compute_the_same_losses(algo):
     agent, buf = _agent_and_batch(algo)
     naive = NaiveHGCR(agent)
