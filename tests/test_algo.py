@@ -340,7 +340,7 @@ def test_a_checkpoint_of_the_per_layer_layout_loads_and_resumes():
     from common.algo.policy import Policy
     from common.tasks import task_spec
 
-    path = Path(__file__).resolve().parents[1] / "docs/results/paper-scaled/cells/diagonal-fold-simple-nmpc20-a1-s0/checkpoint.pt"
+    path = Path(__file__).resolve().parent / "data/checkpoint-per-layer.pt"
     saved = torch.load(path, weights_only=False)["agent"]
     assert len(saved["actor_opt"]["state"]) == 104 and "weights.51" in saved["actor"]
     spec = task_spec("diagonal-fold")

@@ -319,7 +319,7 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
     from services.learner.loop import Learner
     from services.learner.settings import LearnerSettings
 
-    dataset = REPO / "docs/results/flatten-limits/flatten-nmpc-mujoco06-zero3-s0.mcap"
+    dataset = REPO / "tests/data/mujoco-nmpc-flatten.mcap"
     with pytest.raises(ValueError, match="recorded on the mujoco cloth .* HGCR_ENGINE=mujoco"):
         Learner(LearnerSettings(task="flatten", depth=2)).preload([dataset])
     assert Learner(LearnerSettings(task="flatten", depth=2, engine="mujoco")).preload([dataset]) > 0

@@ -134,14 +134,14 @@ def test_train_errors_name_the_problem(demos, tmp_path):
     (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
     assert "garbage.pt is not a readable checkpoint" in refused("eval", str(tmp_path / "garbage.pt"))
     # a MuJoCo dataset recorded before the engine's friction changed (1.2, no settings record) is refused
-    old = REPO / "docs/results/flatten-limits/flatten-rule-mujoco-s0.mcap"
+    old = REPO / "tests/data/mujoco-before-settings-record.mcap"
     settings = refused("train", "--demos", str(old), "--task", "flatten", "--engine", "mujoco", "--demo-episodes", "2")
     assert "other settings: friction 1.2 (now 0.6)" in settings
     # … and one recorded with another MuJoCo version, which crumples the same seeds to other cloths
     from common.mcaplog.dataset import DatasetWriter, dataset_metadata, read_transitions
     from common.sim.flex import VERSION_KEY
 
-    now = REPO / "docs/results/flatten-limits/flatten-nmpc-mujoco06-zeroforce-s0.mcap"
+    now = REPO / "tests/data/mujoco-nmpc-flatten-2.mcap"
     other = tmp_path / "other-version.mcap"
     with DatasetWriter(other, run="r", source="demo", worker="w",
                        metadata=dataset_metadata(now) | {VERSION_KEY: "3.3.7"}) as w:
