@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import until
 
 from common.robot.motion import MotionConfig, grasp_place
 from common.robot.safety import CommandChecker, SafetyLimits
@@ -70,7 +71,7 @@ def test_stop_halts_a_running_move(env):
     worker = threading.Thread(target=lambda: out.update(r=grasp_place(
         driver, corner, place, MotionConfig(speed=0.01), should_stop=stop.is_set)))
     worker.start()
-    time.sleep(0.3)
+    until(lambda: driver.moving, 10, "the arm to be moving")
     t0 = time.monotonic()
     stop.set()
     driver.stopL()
