@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from common.nmpc.demo import DemoConfig
 from common.nmpc.problem import FlattenTarget, NMPCConfig
 from common.settings import Settings
 from common.sim.engine import DEFAULT_ENGINE, Engine
@@ -23,8 +24,8 @@ class NMPCDemoSettings(Settings):
                              "restarts one): episode ids and seeds then derive from <worker>.r<N>, so a "
                              "restarted worker does not replay the episodes it played before.")
     episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
-    horizon: int = Field(3, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
-    max_steps: int = Field(15, ge=1, description="Cap on actions per episode.")
+    horizon: int = Field(NMPCConfig.horizon, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
+    max_steps: int = Field(DemoConfig.max_steps, ge=1, description="Cap on actions per episode.")
     flatten_target: FlattenTarget = Field(
         NMPCConfig.flatten_target, description="Flattening cost: every particle at its place on a flat square of the solve's "
         "choosing, every particle pair at its flat distance, or the paper's two diagonals.")
