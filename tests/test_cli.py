@@ -6,7 +6,7 @@ import json
 import subprocess
 
 import pytest
-from conftest import PYTHON, REPO
+from conftest import PYTHON, REPO, refused
 
 
 def hgcr(*args, timeout=300):
@@ -78,3 +78,9 @@ def test_ping_is_a_routers_healthcheck(router_endpoint):
                          capture_output=True, text=True, timeout=60)
     errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
     assert out.returncode == 1 and len(errors) == 1 and nobody in errors[0], out.stderr
+
+
+def test_a_service_refuses_settings_that_contradict_each_other_by_name():
+    """Checked where the settings are, before anything starts: the demo page on a robot needs its run."""
+    err = refused("demo-ui", "--gateway", "ur5e")
+    assert "--gateway needs --run" in err and "DemoUISettings" in err

@@ -66,8 +66,6 @@ def run(s: DemoUISettings, stop: threading.Event) -> dict[str, Any]:
     from services.demo_ui.app import create_app
     from services.demo_ui.scenes import RobotScene
 
-    if s.gateway and not s.run:
-        raise ValueError("--gateway needs --run: the run the robot's gateway and perception serve")
     session = publisher = scene = demo = server = None
     try:
         if s.run:

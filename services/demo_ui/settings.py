@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from common.settings import Settings
 
@@ -29,6 +29,12 @@ class DemoUISettings(Settings):
     reset: Literal["sim", "operator"] = Field("sim", description="With --gateway: put the cloth back through the "
                                               "sim driver's reset, or wait --reset-wait s for the operator.")
     reset_wait: float = Field(30.0, ge=0, description="With --gateway --reset operator: seconds to wait.")
+
+    @model_validator(mode="after")
+    def _gateway_needs_run(self) -> DemoUISettings:
+        if self.gateway and not self.run:
+            raise ValueError("--gateway needs --run: the run the robot's gateway and perception serve")
+        return self
 
     def dataset(self) -> Path:
         return self.out or Path("demos") / f"human-{self.task}.mcap"
