@@ -15,6 +15,7 @@ from common.bus.messages import (
     Episode,
     Message,
     Transition,
+    TransitionBatch,
     TransitionData,
     count_transitions,
     decode,
@@ -63,15 +64,23 @@ class DatasetWriter:
         self.close()
 
 
-def read_transitions(paths: str | Path | Sequence[str | Path], source: str | None = None) -> Iterator[tuple[str, Transition]]:
-    """(key, Transition) of every transition in the files, in log order (a batch message gives its rows,
-    each with its own seq); bad payloads raise."""
+def read_transition_messages(paths: str | Path | Sequence[str | Path],
+                              source: str | None = None) -> Iterator[tuple[str, Transition | TransitionBatch]]:
+    """(key, message) of every message on a transitions key in the files, in log order, as it was
+    sent (a `Transition` or a `TransitionBatch`); bad payloads raise."""
     for path in [paths] if isinstance(paths, (str, Path)) else paths:
         for m in LogReader(path, "hgcr/*/transitions/**"):
             if source is not None and keys.parse(m.key).parts[0] != source:
                 continue
-            for tr in transition_rows(decode(m.payload, TransitionData)):
-                yield m.key, tr
+            yield m.key, decode(m.payload, TransitionData)
+
+
+def read_transitions(paths: str | Path | Sequence[str | Path], source: str | None = None) -> Iterator[tuple[str, Transition]]:
+    """(key, Transition) of every transition in the files, in log order (a batch message gives its rows,
+    each with its own seq); bad payloads raise."""
+    for key, msg in read_transition_messages(paths, source):
+        for tr in transition_rows(msg):
+            yield key, tr
 
 
 def dataset_metadata(path: str | Path) -> dict[str, str]:

@@ -3,8 +3,8 @@ the env, NMPC and the demonstrators rely on, and the registry that builds an eng
 
 An engine is a module with a class that satisfies `ClothEngine`, a ``record(settings)`` function
 (what a dataset's metadata keeps of the engine's own settings) and ``check_recorded(metadata, what)``
-(refuses a dataset recorded on another version of its cloth). Adding one is one module and one
-line in `ENGINES`; nothing here imports an engine until it is asked for, so settings, datasets and
+(refuses a dataset recorded on another version of its cloth). Adding one is its module, one name
+in `Engine` and one line in `ENGINE_MODULES`; nothing here imports an engine until it is asked for, so settings, datasets and
 services that never simulate do not load PyBullet or MuJoCo.
 """
 
@@ -14,7 +14,7 @@ import importlib
 import importlib.util
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, get_args, runtime_checkable
+from typing import Any, Literal, NamedTuple, Protocol, get_args, runtime_checkable
 
 import numpy as np
 
@@ -22,13 +22,22 @@ from common.tasks import CLOTH_SIDE_M, TABLE_CENTRE, TABLE_HALF
 
 Engine = Literal["pybullet", "mujoco"]
 """The cloth engines, by name: the type of every setting that picks one."""
-ENGINE_MODULES: dict[str, tuple[str, str, str]] = {
-    "pybullet": ("common.sim.world", "ClothWorld", "pybullet"),
-    "mujoco": ("common.sim.flex", "FlexClothWorld", "mujoco>=4.0"),
+
+
+class EngineModule(NamedTuple):
+    """Where an engine lives: its module, the class there that satisfies `ClothEngine`, the package
+    it imports and the requirement to install that package by (pip's syntax)."""
+
+    module: str
+    world: str
+    package: str
+    requirement: str
+
+
+ENGINE_MODULES: dict[str, EngineModule] = {
+    "pybullet": EngineModule("common.sim.world", "ClothWorld", "pybullet", "pybullet"),
+    "mujoco": EngineModule("common.sim.flex", "FlexClothWorld", "mujoco", "mujoco>=4.0"),
 }
-"""Each engine's module, world class and the package it needs (a requirement pip understands)."""
-
-
 ENGINES: tuple[str, ...] = get_args(Engine)
 assert set(ENGINES) == set(ENGINE_MODULES), "every engine needs its module"
 DEFAULT_ENGINE: Engine = "pybullet"
@@ -111,6 +120,7 @@ class GraspOutcome:
     sim_steps: int = 0
     notes: list[str] = field(default_factory=list)
 
+
 @runtime_checkable
 class ClothEngine(Protocol):
     """A cloth on the table and the paper's grasp-and-place primitive, in the robot base frame."""
@@ -118,11 +128,12 @@ class ClothEngine(Protocol):
     config: SimConfig
     faces: np.ndarray
     """(F, 3) triangle indices into `nodes` (rendering, the flattening area)."""
+    steps: int
+    """Physics steps since the last reset (the cost of an episode)."""
+
     @property
     def corners(self) -> tuple[int, ...]:
         """The square's four corner nodes (the folds' endpoints)."""
-    steps: int
-    """Physics steps since the last reset (the cost of an episode)."""
 
     def reset(self, offset_xy: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> None:
         """A flat cloth, its centre moved by ``offset_xy`` and turned by ``yaw`` (rad)."""
@@ -147,21 +158,19 @@ def check_engine(engine: str) -> None:
     """ValueError unless ``engine`` names an engine and its package is installed (says which to install)."""
     if engine not in ENGINE_MODULES:
         raise ValueError(f"{engine!r} is not one of {', '.join(ENGINES)}")
-    requirement = ENGINE_MODULES[engine][2]
-    package = requirement.split(">")[0].split("=")[0]
-    if importlib.util.find_spec(package) is None:
-        raise ValueError(f"the {engine} engine needs the {package} package: pip install '{requirement}'")
+    entry = ENGINE_MODULES[engine]
+    if importlib.util.find_spec(entry.package) is None:
+        raise ValueError(f"the {engine} engine needs the {entry.package} package: pip install '{entry.requirement}'")
 
 
 def _module(engine: str) -> Any:
     check_engine(engine)
-    return importlib.import_module(ENGINE_MODULES[engine][0])
+    return importlib.import_module(ENGINE_MODULES[engine].module)
 
 
 def make_world(config: SimConfig) -> ClothEngine:
     """The world of ``config.engine``."""
-    module = _module(config.engine)
-    return getattr(module, ENGINE_MODULES[config.engine][1])(config)
+    return getattr(_module(config.engine), ENGINE_MODULES[config.engine].world)(config)
 
 
 def engine_record(engine: str, settings: Any = None) -> dict[str, str]:

@@ -44,7 +44,7 @@ from common.bus.messages import (
     decode,
 )
 from common.bus.pubsub import Inbox, LatestSender, RecentSet, SenderSeq, SeqTracker
-from common.mcaplog.dataset import check_engine, read_transitions
+from common.mcaplog.dataset import check_engine, read_transition_messages
 from common.mcaplog.reader import LogReader
 from common.tasks import task_spec
 from services.learner.settings import LearnerSettings
@@ -192,9 +192,9 @@ class Learner:
             if Path(path).is_file():
                 check_engine(path, self.s.engine, fix="set HGCR_ENGINE={engine}")
         n = 0
-        for key, tr in read_transitions(paths):
-            self.ingest(key, tr)
-            n += 1
+        for key, msg in read_transition_messages(paths):  # as logged: a batch goes in whole
+            self.ingest(key, msg)
+            n += len(msg) if isinstance(msg, TransitionBatch) else 1
         self.core.flush()
         log.info("preloaded %d transitions from %d file(s): %d demonstrations", n, len(paths),
                  self.core.n.demo_inserts)
