@@ -46,6 +46,7 @@ services:
       HGCR_POLICY: learned
       HGCR_TEST_EVERY: "5"
     deploy:
+      mode: replicated      # the spec's default, written out: podman-compose scales only with it
       replicas: 2
 
   nmpc_demo:

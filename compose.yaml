@@ -89,6 +89,7 @@ services:
       learner:
         condition: service_started
     deploy:
+      mode: replicated      # the spec's default, written out: podman-compose scales only with it
       replicas: 2
 
   evaluator:                # the learner's policy from the held-out starts, live (docs/training.md)

@@ -136,6 +136,31 @@ def test_without_a_compiler_or_switched_off_the_networks_run_on_pytorch_ops(tmp_
     assert "stack kernel off" in caplog.text and not (tmp_path / "off").exists()
 
 
+@needs_kernel
+@pytest.mark.skipif(not stack_kernel.PREBUILT_NEEDS <= stack_kernel._cpu_flags(), reason="not an x86-64-v3 CPU")
+def test_without_a_compiler_the_prebuilt_library_for_this_cpu_computes_what_pytorch_computes(tmp_path, monkeypatch,
+                                                                                             caplog):
+    """The image's case: the kernel built at image-build time (`python -m common.algo.stack_kernel`),
+    loaded where no compiler is; a folder without a library of this source is refused by name."""
+    built = stack_kernel.prebuild(tmp_path / "prebuilt")
+    assert built.name.endswith("-x86-64-v3.so")
+    assert _fresh_load(monkeypatch, caplog, HGCR_CACHE_DIR=str(tmp_path / "cache"), CC="/nonexistent/cc",
+                       HGCR_STACK_KERNEL_DIR=str(tmp_path / "prebuilt")) is not None
+    assert "prebuilt stack_kernel-" in caplog.text and not (tmp_path / "cache").exists()
+    torch.manual_seed(4)
+    net = EnsembleMLP(2, 9, 1, 16, depth=8)
+    x, g = torch.randn(2, 11, 9), torch.randn(2, 11, 1)
+    got = _grads(net, x, g, kernel=True, monkeypatch=monkeypatch)
+    ref = _grads(net, x, g, kernel=False, monkeypatch=monkeypatch)
+    for a, b in zip(ref, got):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * float(a.abs().max()))
+    caplog.clear()
+    (tmp_path / "empty").mkdir()
+    assert _fresh_load(monkeypatch, caplog, CC="/nonexistent/cc", HGCR_STACK_KERNEL="auto",
+                       HGCR_STACK_KERNEL_DIR=str(tmp_path / "empty")) is None
+    assert "no prebuilt kernel for this source in " + str(tmp_path / "empty") in caplog.text
+
+
 @pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
 @pytest.mark.parametrize("shared", [False, True])
 def test_a_recorded_pass_back_propagates_what_autograd_computes(monkeypatch, kernel, shared):

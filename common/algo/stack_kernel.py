@@ -4,9 +4,11 @@ A 16-unit layer is less arithmetic than one PyTorch op's dispatch, so the learne
 bound by op count, not by work (docs/benchmarks.md, "Learner update"). The C loop does a stack's
 forward or backward for every member in one call: the source is compiled with the machine's C
 compiler (``$CC``, else ``cc``) into a cache folder keyed by the source, the flags and the CPU, and
-loaded with ctypes. Where there is no compiler, the build fails or ``HGCR_STACK_KERNEL=off``,
-:func:`load` returns None once with a log line and the PyTorch ops are used instead (same results
-to float32 rounding; a test checks both).
+loaded with ctypes. A machine without a compiler (the project's image has none) loads a library
+built ahead of time for x86-64-v3 (:func:`prebuild`, ``python -m common.algo.stack_kernel FOLDER``)
+from ``$HGCR_STACK_KERNEL_DIR``. Where neither works or
+``HGCR_STACK_KERNEL=off``, :func:`load` returns None once with a log line and the PyTorch ops are
+used instead (same results to float32 rounding; a test checks both).
 """
 
 from __future__ import annotations
@@ -28,6 +30,13 @@ log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("stack_kernel.c")
 FLAGS = ("-O3", "-march=native", "-std=gnu11", "-shared", "-fPIC")
 PORTABLE_FLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC")  # compilers without -march=native
+# The one target of a prebuilt library: x86-64-v3 (AVX2, FMA), the CPU flags it needs as /proc/cpuinfo
+# names them. Built for v2 or the baseline the kernel's 16-float vectors are emulated and about 20×
+# slower than v3 (5.7 ms against 0.27 ms for a 50-layer critic pair's pass on a batch of 64, AMD EPYC,
+# where -march=native took 0.32 ms): there PyTorch's ops are the faster fallback.
+PREBUILT_LEVEL = "x86-64-v3"
+PREBUILT_NEEDS = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave", "cx16",
+                            "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"})
 
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -57,6 +66,60 @@ def _cpu_identity() -> str:
     return ident
 
 
+def _cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _source_key() -> str:
+    return hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:16]
+
+
+def _prebuilt_name() -> str:
+    return f"stack_kernel-{_source_key()}-{PREBUILT_LEVEL}.so"
+
+
+def prebuild(folder: Path, cc: str | None = None) -> Path:
+    """Build the kernel for :data:`PREBUILT_LEVEL` into ``folder`` (an image's build stage), so that
+    a machine without a compiler but with that CPU level loads it."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        raise RuntimeError(f"a prebuilt kernel targets {PREBUILT_LEVEL}; this is {platform.machine()}")
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / _prebuilt_name()
+    _build(cc or os.environ.get("CC", "cc"), (*PORTABLE_FLAGS, f"-march={PREBUILT_LEVEL}", "-mtune=generic"), path)
+    return path
+
+
+def _prebuilt() -> Path:
+    """The prebuilt library in ``$HGCR_STACK_KERNEL_DIR``, for this source, if this CPU runs it."""
+    folder = os.environ.get("HGCR_STACK_KERNEL_DIR")
+    if not folder:
+        raise RuntimeError("no prebuilt kernel either (HGCR_STACK_KERNEL_DIR is not set)")
+    missing = PREBUILT_NEEDS - _cpu_flags()
+    if platform.machine() not in ("x86_64", "AMD64") or missing:
+        raise RuntimeError(f"the prebuilt kernel needs an {PREBUILT_LEVEL} CPU (missing: "
+                           f"{', '.join(sorted(missing)) or platform.machine()})")
+    path = Path(folder) / _prebuilt_name()
+    if not path.exists():
+        raise RuntimeError(f"no prebuilt kernel for this source in {folder} (expected {path.name})")
+    return path
+
+
+def _bind(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    i, p = ctypes.c_int, ctypes.c_void_p
+    lib.stack_forward.argtypes = [i] * 7 + [ctypes.c_long] + [p] * 10
+    lib.stack_forward.restype = None
+    lib.stack_backward.argtypes = [i] * 7 + [ctypes.c_long] + [p] * 6 + [i, i] + [p] * 8
+    lib.stack_backward.restype = None
+    return lib
+
+
 def _kernel_dir() -> Path:
     """The cache folder, else this user's folder in the temporary directory; either must belong to
     this user and be writable by no one else, since code is loaded from it."""
@@ -82,6 +145,7 @@ def _build(cc: str, flags: tuple[str, ...], out: Path) -> None:
     try:
         subprocess.run([cc, *flags, "-o", tmp, str(SOURCE)], check=True, capture_output=True, text=True,
                        timeout=120)
+        os.chmod(tmp, 0o755)  # mkstemp's 0600 would keep an image's other users from loading it
         os.replace(tmp, out)
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -90,7 +154,12 @@ def _build(cc: str, flags: tuple[str, ...], out: Path) -> None:
 def _compile() -> ctypes.CDLL:
     cc = os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
-        raise RuntimeError(f"no C compiler `{cc}` on PATH (set CC, or install gcc)")
+        try:
+            path = _prebuilt()
+        except RuntimeError as e:
+            raise RuntimeError(f"no C compiler `{cc}` on PATH (set CC, or install gcc), and {e}") from None
+        log.info("stack kernel: prebuilt %s (no compiler here)", path.name)
+        return _bind(path)
     source = SOURCE.read_bytes()
     folder = _kernel_dir()
     errors = []
@@ -103,13 +172,7 @@ def _compile() -> ctypes.CDLL:
             except subprocess.CalledProcessError as e:
                 errors.append(f"{' '.join(flags)}: {e.stderr.strip()[-300:]}")
                 continue
-        lib = ctypes.CDLL(str(path))
-        i, p = ctypes.c_int, ctypes.c_void_p
-        lib.stack_forward.argtypes = [i] * 7 + [ctypes.c_long] + [p] * 10
-        lib.stack_forward.restype = None
-        lib.stack_backward.argtypes = [i] * 7 + [ctypes.c_long] + [p] * 6 + [i, i] + [p] * 8
-        lib.stack_backward.restype = None
-        return lib
+        return _bind(path)
     raise RuntimeError("the C compiler failed: " + " | ".join(errors))
 
 
@@ -221,3 +284,11 @@ def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Ten
     if gx is not None and x.dim() == 2:
         gx = gx.sum(dim=0)
     return (gx, *grads)
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m common.algo.stack_kernel FOLDER   (prebuild the kernel for a machine without a compiler)")
+    print(prebuild(Path(sys.argv[1])))
