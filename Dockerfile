@@ -34,7 +34,7 @@ RUN pip install --no-deps /src \
 # loads plane.urdf only); the image's smoke run (make test-deploy) starts every service from what is left
 RUN site=/opt/venv/lib/python3.11/site-packages \
  && rm -rf "$site/torch/include" "$site/torch/test" "$site/casadi/include" "$site/pybullet_envs" \
- && find "$site/pybullet_data" -mindepth 1 -maxdepth 1 ! -name 'plane*' -exec rm -rf {} +
+ && find "$site/pybullet_data" -mindepth 1 -maxdepth 1 ! -name 'plane*' ! -name '__init__.py' -exec rm -rf {} +
 
 # ---- runtime: the base, the venv, the kernel; no compiler, no tests, no pip cache
 FROM ${BASE}

@@ -12,6 +12,7 @@ x-env: &env
   HGCR_MODE: ${HGCR_MODE:-simple}
   HGCR_ENGINE: ${HGCR_ENGINE:-pybullet}   # the cloth's physics of actors and NMPC workers: pybullet or mujoco
   RUST_LOG: warn
+  HGCR_JSON: "1"            # each service's summary at its exit as one JSON line (docker compose logs)
   OMP_NUM_THREADS: "1"
   MKL_NUM_THREADS: "1"
   OPENBLAS_NUM_THREADS: "1"

@@ -16,6 +16,7 @@ x-env: &env
   HGCR_MODE: simple
   HGCR_ENGINE: pybullet     # the cloth's physics of actors and NMPC workers, and the learner's: pybullet or mujoco (docs/sim.md)
   RUST_LOG: warn            # Zenoh's own log: a transport closed under load says so
+  HGCR_JSON: "1"            # each service's summary at its exit as one JSON line (docker compose logs)
   OMP_NUM_THREADS: "1"      # one thread per process for torch and numpy: many processes share the cores
   MKL_NUM_THREADS: "1"
   OPENBLAS_NUM_THREADS: "1"

@@ -6,6 +6,8 @@ import hashlib
 import os
 import re
 import socket
+import tempfile
+from pathlib import Path
 
 from common.tasks.starts import WORKER_SEEDS_FROM
 
@@ -31,3 +33,31 @@ def episode_stem(worker: str, incarnation: int) -> str:
     if incarnation < 0:
         raise ValueError(f"incarnation {incarnation} must be ≥ 0")
     return worker if incarnation == 0 else f"{worker}.r{incarnation}"
+
+
+def starts_before(worker: str, folder: Path | None = None) -> int:
+    """How many times a worker of this id started before here, counting this start (a file per id in
+    ``folder``, by default this user's folder in the temporary directory).
+
+    A container restarted in place keeps its host name, so its pid-1 worker id, and its writable
+    layer: the count there is the worker's restarts, and its seeds and episode ids move on
+    (`episode_stem`) instead of replaying the episodes it already sent. A container made anew (`down`,
+    `up`) has a new host name and starts at 0 under its new id. `hgcr up` says the restart count
+    itself (``HGCR_INCARNATION``), which wins over this file."""
+    folder = folder or Path(tempfile.gettempdir()) / f"hgcr-starts-{os.getuid()}"
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    path = folder / hashlib.blake2b(worker.encode(), digest_size=8).hexdigest()
+    try:
+        n = int(path.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        n = 0
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(f"{n + 1} {worker}\n")
+    os.replace(tmp, path)
+    return n
+
+
+def default_incarnation(worker: str) -> int:
+    """A worker's incarnation when nothing says it: `starts_before` for the default id (host name
+    and pid: a container's), 0 for an id a person chose (tests, named workers: the same seeds every run)."""
+    return starts_before(worker) if worker == default_worker() else 0

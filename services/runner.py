@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -17,8 +18,9 @@ log = logging.getLogger(__name__)
 
 
 def serve(name: str, settings_cls: type, run: Callable[[Any, Any], dict[str, Any]], argv: list[str]) -> int:
-    """``hgcr <name> [--flag value ...] [--json]``: exit 0 after a clean stop, 2 on bad settings."""
-    as_json = "--json" in argv
+    """``hgcr <name> [--flag value ...] [--json]``: exit 0 after a clean stop, 2 on bad settings.
+    ``HGCR_JSON=1`` is ``--json`` for a container, whose command line compose.yaml writes once."""
+    as_json = "--json" in argv or os.environ.get("HGCR_JSON", "").strip().lower() in ("1", "true", "yes")
     argv = [a for a in argv if a != "--json"]
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

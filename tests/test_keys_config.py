@@ -83,3 +83,18 @@ def test_config_file_is_the_base(tmp_path, monkeypatch):
 def test_missing_config_file_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.json5"):
         BusSettings(config=tmp_path / "nope.json5").zenoh_config()
+
+
+def test_a_default_worker_id_counts_its_starts_and_a_chosen_one_stays_at_zero(tmp_path, monkeypatch):
+    """A container restarted in place keeps its host name (so its pid-1 worker id) and its files: the
+    count of starts there is what moves its seeds on (`episode_stem`) instead of replaying them."""
+    from common.workers import default_incarnation, default_worker, episode_stem, starts_before
+
+    assert [starts_before("abc123-1", tmp_path) for _ in range(3)] == [0, 1, 2]
+    assert starts_before("other-1", tmp_path) == 0
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    assert [default_incarnation(default_worker()) for _ in range(2)] == [0, 1]
+    assert default_incarnation("a-named-worker") == 0
+    assert episode_stem(default_worker(), 1) == f"{default_worker()}.r1"

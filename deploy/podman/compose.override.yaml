@@ -10,4 +10,6 @@ services:
     entrypoint: ["hgcr"]
     command: ["router", "--listen", "tcp/0.0.0.0:7447"]
     healthcheck:
-      test: ["CMD", "hgcr", "ping", "--connect", "tcp/127.0.0.1:7447"]
+      # !override (compose spec): replace compose.yaml's wget test; podman-compose appends lists otherwise
+      test: !override ["CMD", "hgcr", "ping", "--connect", "tcp/127.0.0.1:7447"]
+      timeout: 15s          # a Python start and two sessions: 1-3 s on a busy 2-core machine, not wget's 2 s

@@ -202,7 +202,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                 counts["last_return"] = result.summary.ret
             metrics.maybe(lambda: {k: v for k, v in counts.items() if k != "source"})
         metrics.maybe({k: v for k, v in counts.items() if k != "source"}, force=True)
-        return counts | ({"true_test_rewards": truth} if truth else {})
+        return counts | {"key": transitions.key} | ({"true_test_rewards": truth} if truth else {})
     finally:
         close_senders(transitions, episodes)  # (side by side: a stop ends within a container's grace)
         if inbox is not None:

@@ -9,7 +9,7 @@ from pydantic import Field
 
 from common.settings import Settings
 from common.sim.engine import DEFAULT_ENGINE, Engine
-from common.workers import default_worker
+from common.workers import default_incarnation, default_worker
 
 
 class ActorSettings(Settings):
@@ -34,9 +34,11 @@ class ActorSettings(Settings):
     refused_wait: float = Field(5.0, gt=0, description="robot env: seconds to hold before trying again after "
                                 "the gateway refused an action (a latched stop, the lease): nothing moved.")
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
-    incarnation: int = Field(0, ge=0, description="Restarts of this worker so far (`hgcr up` sets it when it "
-                             "restarts one): episode ids and seeds then derive from <worker>.r<N>, so a "
-                             "restarted worker does not replay the episodes it played before.")
+    incarnation: int = Field(default_factory=lambda data: default_incarnation(data["worker"]), ge=0,
+                             description="Restarts of this worker so far: `hgcr up` sets it when it restarts one; "
+                             "for the default worker id, the starts of that id counted in the temporary folder "
+                             "(a container restarted in place keeps both); else 0. Episode ids and seeds then derive from "
+                             "<worker>.r<N>, so a restarted worker does not replay the episodes it played before.")
     episodes: int = Field(0, description="Stop after this many episodes (0: until stopped).")
     test_every: int = Field(10, description="Every N-th episode is a test episode without noise (0: never).")
     window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")

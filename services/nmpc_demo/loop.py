@@ -97,7 +97,7 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
             counts["solve_s_median"] = round(statistics.median(solve_s), 4) if solve_s else 0.0
             metrics.maybe(lambda: _metric_values(counts, failures))
         metrics.maybe(_metric_values(counts, failures), force=True)
-        return {**counts, "source": SOURCE, "failures": dict(failures), "resent": transitions.sender.resent}
+        return {**counts, "source": SOURCE, "key": transitions.key, "failures": dict(failures), "resent": transitions.sender.resent}
     finally:
         close_senders(transitions, episodes)  # (side by side: a stop ends within a container's grace)
         metrics.close()

@@ -10,7 +10,7 @@ from common.nmpc.demo import DemoConfig
 from common.nmpc.problem import FlattenTarget, NMPCConfig
 from common.settings import Settings
 from common.sim.engine import DEFAULT_ENGINE, Engine
-from common.workers import default_worker
+from common.workers import default_incarnation, default_worker
 
 
 class NMPCDemoSettings(Settings):
@@ -20,9 +20,11 @@ class NMPCDemoSettings(Settings):
     worker: str = Field(default_factory=lambda: default_worker(),
                         description="Worker id: the last part of this worker's keys (default: host name and pid).")
     seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
-    incarnation: int = Field(0, ge=0, description="Restarts of this worker so far (`hgcr up` sets it when it "
-                             "restarts one): episode ids and seeds then derive from <worker>.r<N>, so a "
-                             "restarted worker does not replay the episodes it played before.")
+    incarnation: int = Field(default_factory=lambda data: default_incarnation(data["worker"]), ge=0,
+                             description="Restarts of this worker so far: `hgcr up` sets it when it restarts one; "
+                             "for the default worker id, the starts of that id counted in the temporary folder "
+                             "(a container restarted in place keeps both); else 0. Episode ids and seeds then derive from "
+                             "<worker>.r<N>, so a restarted worker does not replay the episodes it played before.")
     episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
     horizon: int = Field(NMPCConfig.horizon, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(DemoConfig.max_steps, ge=1, description="Cap on actions per episode.")
