@@ -29,17 +29,17 @@ test: $(STAMP)
 
 # compose.yaml in real containers (tests/deploy): podman, runc, podman-compose and debootstrap are
 # installed if missing (Debian's packages, PyPI), the Debian base and the project's image are built
-# (cached while the machine keeps its images: 3-4 min after a code edit, 10-11 min from nothing), then
+# (cached while the machine keeps its images: 3-4 min after a code edit; docs/deploy.md has both times), then
 # the stack runs as a user runs it (about 15 min). Root, and network to Debian's and PyPI's mirrors.
 DEPLOY_OUT ?= deploy-out
 test-deploy: $(STAMP)
-	@command -v podman >/dev/null 2>&1 && command -v runc >/dev/null 2>&1 && command -v debootstrap >/dev/null 2>&1 \
+	@command -v podman >/dev/null 2>&1 && command -v runc >/dev/null 2>&1 && command -v debootstrap >/dev/null 2>&1 && command -v tc >/dev/null 2>&1 \
 	  || { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q podman runc debootstrap \
-	       containernetworking-plugins iptables; } >/dev/null
+	       containernetworking-plugins iptables iproute2; } >/dev/null
 	test -x $(BIN)/podman-compose || $(BIN)/python -m pip install --quiet --disable-pip-version-check 'podman-compose==1.6.0'
 	$(BIN)/python deploy/podman/images.py | tee $(DEPLOY_OUT).build.json
 	PATH=$(abspath $(BIN)):$$PATH HGCR_TEST_DEPLOY=1 HGCR_DEPLOY_OUT=$(DEPLOY_OUT) \
-	  $(BIN)/python -m pytest -p no:cacheprovider -v tests/deploy
+	  $(BIN)/python -m pytest -p no:cacheprovider -v tests/deploy && cat $(DEPLOY_OUT)/*.json
 
 # ruff's checks as pyproject.toml configures them (pyflakes, pycodestyle errors, bugbear, imports, pyupgrade),
 # then mypy over the tree ([tool.mypy])

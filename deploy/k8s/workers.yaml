@@ -29,6 +29,10 @@ spec:
             - {name: OMP_NUM_THREADS, value: "1"}
           resources:
             requests: {cpu: "1", memory: 1Gi}
+          volumeMounts:
+            - {name: tmp, mountPath: /tmp}   # the worker's start count (common/workers.py) survives a container restart
+      volumes:
+        - {name: tmp, emptyDir: {}}   # a pod's emptyDir outlives its containers; the image's /tmp does not
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -58,6 +62,10 @@ spec:
             - {name: OMP_NUM_THREADS, value: "1"}
           resources:
             requests: {cpu: "1", memory: 1Gi}
+          volumeMounts:
+            - {name: tmp, mountPath: /tmp}   # the worker's start count (common/workers.py) survives a container restart
+      volumes:
+        - {name: tmp, emptyDir: {}}   # a pod's emptyDir outlives its containers; the image's /tmp does not
 ---
 apiVersion: apps/v1
 kind: Deployment

@@ -57,7 +57,11 @@ def _stop_in_order(stack: Stack) -> dict[str, float]:
     took = {}
     for service in (*WORKERS, "learner", "recorder", "zenoh"):
         t0 = time.monotonic()
-        stack.compose("stop", "-t", "60", service)
+        # by container: podman-compose 1.6's `stop SERVICE` (and `down`) reach only the replicas the file
+        # declares, not those --scale added
+        names = [c["name"] for c in stack.containers(service) if c["state"] == "running"]
+        if names:
+            stack.podman("stop", "-t", "60", *names)
         took[service] = round(time.monotonic() - t0, 1)
     return took
 
@@ -147,3 +151,32 @@ def test_down_then_up_keeps_the_earlier_logs(stack):
     after = stack.log_files()
     FIGURES["down_up"] = {"logs_before": len(before), "logs_after": len(after)}
     assert set(before) < set(after)
+
+
+def _snapshot() -> dict[str, Any]:
+    """The live page's state (`/api/snapshot`) as the host's browser gets it, or {} while it does not answer."""
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen("http://127.0.0.1:8080/api/snapshot", timeout=5) as r:
+            return json.loads(r.read())
+    except (OSError, ValueError):
+        return {}
+
+
+def test_the_live_page_on_loopback_and_the_real_profiles_dry_run(stack):
+    """`--profile ui` publishes the page on the host's loopback only; `--profile real` as written is the
+    dry run: the simulated UR5e behind the gateway, perception from its camera on the bus, the robot
+    actor folding with the learner's policy, its transitions reaching the learner like any actor's."""
+    t0 = time.monotonic()
+    stack.compose("--profile", "ui", "--profile", "real", "up", "-d")
+    page = wait_for("the live page answers on 127.0.0.1:8080 and lists a live learner",
+                    lambda: (s := _snapshot()) and any(p["service"] == "learner" and p["alive"]
+                                                       for p in s.get("processes", [])) and s, 300, every=3)
+    robot = wait_for("the robot actor's transitions (the dry run through gateway and perception) are counted",
+                     lambda: [x for x in _snapshot().get("senders", []) if x["service"] == "robot"
+                              and x["transitions"] > 0], 900, every=5)
+    FIGURES["ui_and_real"] = {"page_s": round(time.monotonic() - t0, 1), "robot_senders": robot,
+                              "processes": sorted(p["service"] for p in page["processes"])}
+    published = stack.podman("port", next(c["name"] for c in stack.containers("dashboard"))).stdout
+    assert "127.0.0.1:8080" in published and "0.0.0.0" not in published, published
