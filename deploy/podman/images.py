@@ -31,6 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 BASE = "localhost/debian-base:bookworm"
 IMAGE = "hgcr:latest"
+BUILD_STAGE = "hgcr:build"
 TORCH = "2.13.0"
 CONF = ROOT / "deploy" / "podman" / "containers.conf"
 
@@ -97,6 +98,11 @@ def build(rebuild: bool = False) -> dict:
     t0 = time.monotonic()
     podman(*args, str(ROOT), stdout=subprocess.DEVNULL)
     build_s = round(time.monotonic() - t0, 1)
+    # name the build stage (a cache hit, instant) so that pruning the untagged images of earlier builds
+    # (2-3 GB each) keeps the layers the next build reuses
+    stage = [a if a != IMAGE else BUILD_STAGE for a in args if a != "--no-cache"]
+    podman(*stage, "--target", "build", str(ROOT), stdout=subprocess.DEVNULL)
+    podman("image", "prune", "-f", stdout=subprocess.DEVNULL)
     size = int(podman("image", "inspect", IMAGE, "--format", "{{.Size}}", capture_output=True).stdout.strip())
     return {"base_image": BASE, "base_s": base_s, "image": IMAGE, "build_s": build_s, "size_bytes": size,
             "size_gb": round(size / 1e9, 2), "mounted": mounts, "torch_wheel": str(wheel) if wheel else None}

@@ -151,6 +151,21 @@ def test_down_then_up_keeps_the_earlier_logs(stack):
     after = stack.log_files()
     FIGURES["down_up"] = {"logs_before": len(before), "logs_after": len(after)}
     assert set(before) < set(after)
+    # the router goes first; every service must then stop within compose's default grace (10 s)
+    # by itself, not be SIGKILLed at its end (exit 137)
+    stack.podman("stop", "-t", "10", stack.containers("zenoh")[0]["name"])
+    took = {}
+    for service in (*WORKERS, "learner", "recorder"):
+        for c in stack.containers(service):
+            if c["state"] == "running":
+                t0 = time.monotonic()
+                stack.podman("stop", "-t", "10", c["name"])
+                took[c["name"]] = round(time.monotonic() - t0, 1)
+    codes = {c["name"]: c["exit"] for c in stack.containers() if c["service"] != "zenoh"}
+    FIGURES["stop_with_the_router_gone_s"] = took
+    FIGURES["exit_codes_with_the_router_gone"] = codes
+    assert took and all(t < 10.0 for t in took.values()), took
+    assert 137 not in codes.values(), codes
 
 
 def _snapshot() -> dict[str, Any]:
