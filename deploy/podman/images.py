@@ -46,6 +46,13 @@ def exists(image: str) -> bool:
     return subprocess.run(["podman", "image", "exists", image], env=env).returncode == 0
 
 
+def image_id(image: str) -> str | None:
+    env = {**os.environ, "CONTAINERS_CONF": str(CONF)}
+    p = subprocess.run(["podman", "image", "inspect", image, "--format", "{{.Id}}"], env=env, capture_output=True,
+                       text=True)
+    return p.stdout.strip() or None if p.returncode == 0 else None
+
+
 def make_base() -> float:
     """debootstrap a minimal bookworm with python3 into a temporary folder and import it as BASE."""
     if shutil.which("debootstrap") is None:
@@ -95,14 +102,19 @@ def build(rebuild: bool = False) -> dict:
         args += ["--build-arg", f"TORCH=torch=={TORCH}+cpu", "--build-arg", f"TORCH_PIP_ARGS=--find-links {wheel.parent}"]
     if rebuild:
         args.append("--no-cache")
+    before = {name: image_id(name) for name in (IMAGE, BUILD_STAGE)}
     t0 = time.monotonic()
     podman(*args, str(ROOT), stdout=subprocess.DEVNULL)
     build_s = round(time.monotonic() - t0, 1)
-    # name the build stage (a cache hit, instant) so that pruning the untagged images of earlier builds
-    # (2-3 GB each) keeps the layers the next build reuses
+    # name the build stage (a cache hit, instant), then remove the images these names had before
+    # (2-3 GB each): the layers both builds share stay, as the next build's cache ( `image prune`
+    # would take the build stage's cached layers with them)
     stage = [a if a != IMAGE else BUILD_STAGE for a in args if a != "--no-cache"]
     podman(*stage, "--target", "build", str(ROOT), stdout=subprocess.DEVNULL)
-    podman("image", "prune", "-f", stdout=subprocess.DEVNULL)
+    for name, old in before.items():
+        if old and old != image_id(name):
+            subprocess.run(["podman", "rmi", old], env={**os.environ, "CONTAINERS_CONF": str(CONF)},
+                           capture_output=True)
     size = int(podman("image", "inspect", IMAGE, "--format", "{{.Size}}", capture_output=True).stdout.strip())
     return {"base_image": BASE, "base_s": base_s, "image": IMAGE, "build_s": build_s, "size_bytes": size,
             "size_gb": round(size / 1e9, 2), "mounted": mounts, "torch_wheel": str(wheel) if wheel else None}
