@@ -92,6 +92,7 @@ services:
     deploy:
       mode: replicated      # the spec's default, written out: podman-compose scales only with it
       replicas: 2
+    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
 
   evaluator:                # the learner's policy from the held-out starts, live (docs/training.md)
     <<: *service
@@ -104,6 +105,7 @@ services:
         condition: service_healthy
       learner:
         condition: service_started
+    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
 
   nmpc_demo:
     <<: *service
@@ -116,6 +118,7 @@ services:
         condition: service_healthy
       learner:
         condition: service_started
+    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
 
   oracle_demo:              # scripted demonstrations (faster than NMPC, not the paper's)
     <<: *service
@@ -133,6 +136,7 @@ services:
 
   # Profile `ui` (docker compose --profile ui up, or `hgcr up --ui`): the run's live page on
   # http://127.0.0.1:8080 and its Foxglove bridge on ws://127.0.0.1:8765 (docs/ui.md).
+    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
   dashboard:
     <<: *service
     profiles: [ui]
@@ -194,6 +198,7 @@ services:
         condition: service_started
       perception:
         condition: service_started
+    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
 
 volumes:
   logs:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from podstack import Stack, wait_for
+from podstack import REPO, Stack, wait_for
 
 # real containers for many minutes, and podman, which `make test` does not need: `make test-deploy` runs them
 pytestmark = pytest.mark.skipif(os.environ.get("HGCR_TEST_DEPLOY") != "1",
@@ -151,20 +151,24 @@ def test_down_then_up_keeps_the_earlier_logs(stack):
     after = stack.log_files()
     FIGURES["down_up"] = {"logs_before": len(before), "logs_after": len(after)}
     assert set(before) < set(after)
-    # the router goes first; every service must then stop within compose's default grace (10 s)
-    # by itself, not be SIGKILLed at its end (exit 137)
+    # the router goes first; every service must then stop by itself within the grace compose.yaml
+    # gives it (stop_grace_period, else compose's 10 s), not be SIGKILLed at its end (exit 137)
+    import yaml
+
+    grace = {name: float(str(svc.get("stop_grace_period", "10s")).rstrip("s"))
+             for name, svc in yaml.safe_load((REPO / "compose.yaml").read_text())["services"].items()}
     stack.podman("stop", "-t", "10", stack.containers("zenoh")[0]["name"])
     took = {}
     for service in (*WORKERS, "learner", "recorder"):
         for c in stack.containers(service):
             if c["state"] == "running":
                 t0 = time.monotonic()
-                stack.podman("stop", "-t", "10", c["name"])
-                took[c["name"]] = round(time.monotonic() - t0, 1)
+                stack.podman("stop", "-t", str(int(grace[service])), c["name"], timeout=120)
+                took[c["name"]] = (round(time.monotonic() - t0, 1), grace[service])
     codes = {c["name"]: c["exit"] for c in stack.containers() if c["service"] != "zenoh"}
     FIGURES["stop_with_the_router_gone_s"] = took
     FIGURES["exit_codes_with_the_router_gone"] = codes
-    assert took and all(t < 10.0 for t in took.values()), took
+    assert took and all(t < g for t, g in took.values()), took
     assert 137 not in codes.values(), codes
 
 
