@@ -1,7 +1,8 @@
 # One image for every service: `hgcr <service>` is the entry point.
 #   docker build -t hgcr:latest .                                   # the pinned official Python image, torch's CPU index
-#   podman build --build-arg BASE=localhost/debian-base:bookworm \
-#       --build-arg TORCH_PIP_ARGS="--no-index --find-links /wheels" -v /opt/wheels:/wheels:ro -t hgcr:latest .
+#   podman build --build-arg BASE=localhost/debian-base:bookworm --build-arg TORCH=torch==2.13.0+cpu \
+#       --build-arg TORCH_PIP_ARGS="--find-links /opt/wheels" -v /opt/wheels:/opt/wheels:ro -t hgcr:latest .
+#                                          # a local CPU wheel (deploy/podman/images.py builds it so, base included)
 # BASE is any Debian bookworm image with python3 (3.11) and its venv module: the pinned official image
 # by default (bump deliberately), or one made with debootstrap where no registry is reachable
 # (docs/deploy.md, "Containers, executed"). Both stages use it, so the venv's python is the base's own.

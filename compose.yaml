@@ -21,6 +21,10 @@ x-env: &env
   MKL_NUM_THREADS: "1"
   OPENBLAS_NUM_THREADS: "1"
 
+# a worker's stop: the episode in progress ends first; with the router gone one stop took 8 s,
+# another over compose's default 10 s (a busy 2-core machine)
+x-worker-grace: &worker_grace 30s
+
 x-service: &service
   image: hgcr:latest        # built once, by the recorder's `build`
   pull_policy: never
@@ -92,7 +96,7 @@ services:
     deploy:
       mode: replicated      # the spec's default, written out: podman-compose scales only with it
       replicas: 2
-    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
+    stop_grace_period: *worker_grace
 
   evaluator:                # the learner's policy from the held-out starts, live (docs/training.md)
     <<: *service
@@ -105,7 +109,7 @@ services:
         condition: service_healthy
       learner:
         condition: service_started
-    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
+    stop_grace_period: *worker_grace
 
   nmpc_demo:
     <<: *service
@@ -118,7 +122,7 @@ services:
         condition: service_healthy
       learner:
         condition: service_started
-    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
+    stop_grace_period: *worker_grace
 
   oracle_demo:              # scripted demonstrations (faster than NMPC, not the paper's)
     <<: *service
@@ -136,7 +140,7 @@ services:
 
   # Profile `ui` (docker compose --profile ui up, or `hgcr up --ui`): the run's live page on
   # http://127.0.0.1:8080 and its Foxglove bridge on ws://127.0.0.1:8765 (docs/ui.md).
-    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
+    stop_grace_period: *worker_grace
   dashboard:
     <<: *service
     profiles: [ui]
@@ -198,7 +202,7 @@ services:
         condition: service_started
       perception:
         condition: service_started
-    stop_grace_period: 30s   # the episode in progress ends first: with the router gone one stop took 8 s, another over 10 s (busy 2 cores)
+    stop_grace_period: *worker_grace
 
 volumes:
   logs:

@@ -18,6 +18,28 @@ from common.bus.messages import Ack, Transition, TransitionData, seq_span
 from common.bus.pubsub import Backpressure, BatchingSender, Inbox, LatestSender, ReliableSender
 
 
+def stop_processes(running: dict, names: list[str], timeout: float = 90.0) -> dict[str, tuple[int | None, str]]:
+    """SIGTERM each of ``names`` in ``running`` (name → Popen) in that order and collect its exit code
+    and stdout; one that does not stop within ``timeout`` s is killed (a test's teardown)."""
+    import signal
+    import subprocess
+
+    results: dict[str, tuple[int | None, str]] = {}
+    for name in names:
+        proc = running.get(name)
+        if proc is None:
+            continue
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            out, _ = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+        results[name] = (proc.returncode, out)
+    return results
+
+
 def transition(i: int) -> Transition:
     s = np.full(28, i % 1000, np.float32)
     return Transition(task="flatten", episode=f"ep-{i // 10}", step=i % 10, state=s, p_g=i % 8,

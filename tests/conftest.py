@@ -49,15 +49,16 @@ def child_env(router_endpoint):
 PYTHON = sys.executable
 
 
-def until(predicate, timeout: float, what: str) -> None:
-    """Poll ``predicate`` every 0.2 s; fail the test naming ``what`` after ``timeout`` s."""
+def until(predicate, timeout: float, what: str, every: float = 0.2):
+    """Poll ``predicate`` every ``every`` s and return its first truthy value; fail the test naming
+    ``what`` after ``timeout`` s."""
     import time
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.2)
+        if value := predicate():
+            return value
+        time.sleep(every)
     raise AssertionError(f"timed out waiting for {what}")
 
 

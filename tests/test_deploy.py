@@ -11,6 +11,7 @@ import jsonschema
 import kubernetes_validate
 import pytest
 import yaml
+from busprocs import stop_processes
 from conftest import REPO, until
 
 K8S = sorted((REPO / "deploy" / "k8s").glob("*.yaml"))
@@ -107,7 +108,6 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
     moments after the match came back (lost in one run in fifteen before senders confirmed it), is sent
     again until acked and skipped where it had arrived, so the run stays lossless: every transition
     sent is in the learner once and in the log once, key by key, and every process exits 0."""
-    import signal
     import subprocess
 
     from common.bus.config import BusSettings, close_session, open_session
@@ -155,18 +155,8 @@ def test_a_worker_host_trains_through_linked_routers_and_a_cut_link_loses_nothin
         until(lambda: all(metrics.get(w, "acked") >= at_cut[w] for w in actors), 90,
               "the actors to reconnect and have transitions sent after the cut acknowledged")
     finally:
-        for p in worker_host[::-1] + learner_host[::-1]:  # workers first, the recorder last
-            proc = running.get(p.name)
-            if proc is None:
-                continue
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                out, _ = proc.communicate(timeout=90)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
-            results[p.name] = (proc.returncode, out)
+        # workers first, the recorder last
+        results.update(stop_processes(running, [p.name for p in worker_host[::-1] + learner_host[::-1]]))
         if metrics is not None:
             metrics.close()
         if session is not None:

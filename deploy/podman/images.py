@@ -36,21 +36,17 @@ TORCH = "2.13.0"
 CONF = ROOT / "deploy" / "podman" / "containers.conf"
 
 
-def podman(*args: str, **kw) -> subprocess.CompletedProcess:
-    env = {**os.environ, "CONTAINERS_CONF": str(CONF)}
-    return subprocess.run(["podman", *args], check=True, text=True, env=env, **kw)
+ENV = {**os.environ, "CONTAINERS_CONF": str(CONF)}
 
 
-def exists(image: str) -> bool:
-    env = {**os.environ, "CONTAINERS_CONF": str(CONF)}
-    return subprocess.run(["podman", "image", "exists", image], env=env).returncode == 0
+def podman(*args: str, check: bool = True, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(["podman", *args], check=check, text=True, env=ENV, **kw)
 
 
 def image_id(image: str) -> str | None:
-    env = {**os.environ, "CONTAINERS_CONF": str(CONF)}
-    p = subprocess.run(["podman", "image", "inspect", image, "--format", "{{.Id}}"], env=env, capture_output=True,
-                       text=True)
-    return p.stdout.strip() or None if p.returncode == 0 else None
+    """The image's id, or None where there is no such image."""
+    p = podman("image", "inspect", image, "--format", "{{.Id}}", check=False, capture_output=True)
+    return (p.stdout.strip() or None) if p.returncode == 0 else None
 
 
 def make_base() -> float:
@@ -91,7 +87,7 @@ def pip_sources() -> tuple[list[str], list[str]]:
 
 def build(rebuild: bool = False) -> dict:
     base_s = None
-    if rebuild or not exists(BASE):
+    if rebuild or image_id(BASE) is None:
         base_s = round(make_base(), 1)
     mounts, links = pip_sources()
     args = ["build", "--build-arg", f"BASE={BASE}", "-t", IMAGE]
@@ -113,8 +109,7 @@ def build(rebuild: bool = False) -> dict:
     podman(*stage, "--target", "build", str(ROOT), stdout=subprocess.DEVNULL)
     for name, old in before.items():
         if old and old != image_id(name):
-            subprocess.run(["podman", "rmi", old], env={**os.environ, "CONTAINERS_CONF": str(CONF)},
-                           capture_output=True)
+            podman("rmi", old, check=False, capture_output=True)
     size = int(podman("image", "inspect", IMAGE, "--format", "{{.Size}}", capture_output=True).stdout.strip())
     return {"base_image": BASE, "base_s": base_s, "image": IMAGE, "build_s": build_s, "size_bytes": size,
             "size_gb": round(size / 1e9, 2), "mounted": mounts, "torch_wheel": str(wheel) if wheel else None}

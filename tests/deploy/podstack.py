@@ -14,8 +14,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -104,15 +102,3 @@ class Stack:
             self.podman("rm", "-f", "-t", "10", c["name"], check=False)
         for v in ("logs", "checkpoints"):
             self.podman("volume", "rm", "-f", self.volume(v), check=False)
-
-
-def wait_for(what: str, condition: Callable[[], Any], timeout: float, every: float = 1.0) -> Any:
-    """``condition()``'s first truthy value, polled until ``timeout`` s; else AssertionError naming ``what``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout:.0f} s: {what}")
-        time.sleep(every)

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from podstack import REPO, Stack, wait_for
+from conftest import until
+from podstack import REPO, Stack
 
 # real containers for many minutes, and podman, which `make test` does not need: `make test-deploy` runs them
 pytestmark = pytest.mark.skipif(os.environ.get("HGCR_TEST_DEPLOY") != "1",
@@ -77,10 +78,10 @@ def test_the_default_stack_runs_lossless(stack):
     assert {"zenoh", "recorder", "learner", "actor", "nmpc_demo", "evaluator"} <= names, names
     assert len(stack.containers("actor")) == 2  # deploy.replicas
     assert stack.podman("healthcheck", "run", stack.containers("zenoh")[0]["name"], check=False).returncode == 0 or \
-        wait_for("the router's healthcheck (hgcr ping) passes",
-                 lambda: stack.podman("healthcheck", "run", stack.containers("zenoh")[0]["name"],
-                                      check=False).returncode == 0, 120, every=3)
-    wait_for("both actors act with the learner's weights", lambda: len(_weights_reached(stack)) == 2, 600, every=3)
+        until(lambda: stack.podman("healthcheck", "run", stack.containers("zenoh")[0]["name"],
+                                   check=False).returncode == 0, 120, "the router's healthcheck (hgcr ping) passes",
+              every=3)
+    until(lambda: len(_weights_reached(stack)) == 2, 600, "both actors act with the learner's weights", every=3)
     FIGURES["first_weights_s"] = round(time.monotonic() - t0, 1)
     time.sleep(RUN_S)  # the run's length, not a wait on a condition
     FIGURES["stop_s"] = _stop_in_order(stack)
@@ -105,7 +106,7 @@ def test_more_actors_and_a_killed_actor_and_learner_lose_nothing(stack):
     logs_before = stack.log_files()
     stack.compose("up", "-d", "--scale", "actor=4")
     assert len(stack.containers("actor")) == 4
-    wait_for("four actors act with the learner's weights", lambda: len(_weights_reached(stack)) == 4, 600, every=3)
+    until(lambda: len(_weights_reached(stack)) == 4, 600, "four actors act with the learner's weights", every=3)
     restarts: dict[str, float] = {}
     for service in ("actor", "learner"):
         victim = stack.containers(service)[0]["name"]
@@ -115,17 +116,16 @@ def test_more_actors_and_a_killed_actor_and_learner_lose_nothing(stack):
         # the main process killed from the host, as the OOM killer or a crash would (`podman kill` is a
         # user's stop, after which no restart policy restarts a container)
         os.kill(int(stack.podman("inspect", victim, "--format", "{{.State.Pid}}").stdout.strip()), signal.SIGKILL)
-        wait_for(f"{victim} is restarted by compose's restart policy after SIGKILL",
-                 lambda v=victim, b=before: stack.logs(v).count("opening zenoh session") > b
-                 and any(c["name"] == v and c["state"] == "running" for c in stack.containers()), 180)
+        until(lambda v=victim, b=before: stack.logs(v).count("opening zenoh session") > b
+              and any(c["name"] == v and c["state"] == "running" for c in stack.containers()), 180,
+              f"{victim} is restarted by compose's restart policy after SIGKILL")
         restarts[service] = round(time.monotonic() - t0, 1)
         if service == "actor":
-            wait_for(f"{victim} acts with the learner's weights again",
-                     lambda v=victim: stack.logs(v).count("starts with weights version") >= 2, 300, every=2)
+            until(lambda v=victim: stack.logs(v).count("starts with weights version") >= 2, 300,
+                  f"{victim} acts with the learner's weights again", every=2)
         else:
-            wait_for("the restarted learner resumes from its checkpoint and catches up from the log",
-                     lambda v=victim, b=caught: stack.logs(v).count("caught up") > b,
-                     300, every=2)
+            until(lambda v=victim, b=caught: stack.logs(v).count("caught up") > b, 300,
+                  "the restarted learner resumes from its checkpoint and catches up from the log", every=2)
         restarts[f"{service}_back_s"] = round(time.monotonic() - t0, 1)
     time.sleep(RUN_S / 2)  # the run's length after the kills
     FIGURES["restart_stop_s"] = _stop_in_order(stack)
@@ -147,7 +147,7 @@ def test_down_then_up_keeps_the_earlier_logs(stack):
     before = stack.log_files()
     stack.compose("down", "-t", "60")
     stack.compose("up", "-d")
-    wait_for("an actor acts with the learner's weights after down and up", lambda: _weights_reached(stack), 600, every=3)
+    until(lambda: _weights_reached(stack), 600, "an actor acts with the learner's weights after down and up", every=3)
     after = stack.log_files()
     FIGURES["down_up"] = {"logs_before": len(before), "logs_after": len(after)}
     assert set(before) < set(after)
@@ -189,12 +189,12 @@ def test_the_live_page_on_loopback_and_the_real_profiles_dry_run(stack):
     actor folding with the learner's policy, its transitions reaching the learner like any actor's."""
     t0 = time.monotonic()
     stack.compose("--profile", "ui", "--profile", "real", "up", "-d")
-    page = wait_for("the live page answers on 127.0.0.1:8080 and lists a live learner",
-                    lambda: (s := _snapshot()) and any(p["service"] == "learner" and p["alive"]
-                                                       for p in s.get("processes", [])) and s, 300, every=3)
-    robot = wait_for("the robot actor's transitions (the dry run through gateway and perception) are counted",
-                     lambda: [x for x in _snapshot().get("senders", []) if x["service"] == "robot"
-                              and x["transitions"] > 0], 900, every=5)
+    page = until(lambda: (s := _snapshot()) and any(p["service"] == "learner" and p["alive"]
+                                                    for p in s.get("processes", [])) and s, 300,
+                 "the live page answers on 127.0.0.1:8080 and lists a live learner", every=3)
+    robot = until(lambda: [x for x in _snapshot().get("senders", []) if x["service"] == "robot"
+                           and x["transitions"] > 0], 900,
+                  "the robot actor's transitions (the dry run through gateway and perception) are counted", every=5)
     FIGURES["ui_and_real"] = {"page_s": round(time.monotonic() - t0, 1), "robot_senders": robot,
                               "processes": sorted(p["service"] for p in page["processes"])}
     published = stack.podman("port", next(c["name"] for c in stack.containers("dashboard"))).stdout

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -21,6 +20,8 @@ from typing import Any
 
 import pytest
 import yaml
+from busprocs import stop_processes
+from conftest import until
 
 pytestmark = pytest.mark.skipif(os.environ.get("HGCR_TEST_DEPLOY") != "1",
                                 reason="network namespaces, tc and iptables: run by `make test-deploy` (HGCR_TEST_DEPLOY=1)")
@@ -72,15 +73,6 @@ def cut(on: bool) -> None:
     """Drop everything on the worker host's side of the link (on), or stop dropping (off)."""
     for chain, flag in (("INPUT", "-i"), ("OUTPUT", "-o")):
         sh(*in_ns("iptables", "-I" if on else "-D", chain, *(["1"] if on else []), flag, NS_IF, "-j", "DROP"))
-
-
-def until(cond, timeout: float, what: str, every: float = 1.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while not (value := cond()):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout:.0f} s: {what}")
-        time.sleep(every)
-    return value
 
 
 def test_a_worker_host_across_a_shaped_and_cut_link_loses_nothing(link, tmp_path):
@@ -144,18 +136,8 @@ def test_a_worker_host_across_a_shaped_and_cut_link_loses_nothing(link, tmp_path
         figures["ack_after_cut_s"] = round(time.monotonic() - t_back, 1)
         time.sleep(RUN_S / 2)  # the run's length after the cut
     finally:
-        for name in [p.name for p in worker_host[::-1] + learner_host[::-1]] + ["router-b", "relay"]:
-            proc = running.get(name)
-            if proc is None:
-                continue
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                out, _ = proc.communicate(timeout=90)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
-            results[name] = (proc.returncode, out)
+        results.update(stop_processes(running, [p.name for p in worker_host[::-1] + learner_host[::-1]]
+                                      + ["router-b", "relay"]))
         metrics.close()
         close_session(session)
         router_a.close()
