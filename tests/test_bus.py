@@ -6,6 +6,7 @@ import json
 import os
 import select
 import signal
+import socket
 import subprocess
 import time
 
@@ -215,6 +216,18 @@ def _env_for(endpoint: str) -> dict:
     env["ZENOH_CONNECT"] = endpoint
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     return env
+
+
+def test_free_ports_are_distinct_and_outside_the_ephemeral_range():
+    """A port from the ephemeral range can be taken by any outgoing connection (a Zenoh session
+    retrying its connect) before the router that wanted it listens: CI lost a run to that."""
+    from common.net import _ephemeral_low, free_port
+
+    ports = [free_port() for _ in range(300)]
+    assert len(set(ports)) == len(ports)
+    assert all(20_000 <= p < _ephemeral_low() for p in ports), sorted(ports)[-3:]
+    with socket.socket() as s:  # each was free: the last one can still be bound
+        s.bind(("127.0.0.1", ports[-1]))
 
 
 def test_transitions_cross_two_linked_routers_without_loss():

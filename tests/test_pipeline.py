@@ -22,7 +22,7 @@ from common.bus.messages import Episode, Transition, decode, encode
 from common.bus.pubsub import ReliableSender
 from common.bus.router import free_tcp_endpoint
 from common.mcaplog.reader import LogReader
-from common.web import free_port
+from common.net import free_port
 
 
 def hgcr(*args, env=None, timeout=600):

@@ -9,7 +9,8 @@ import pytest
 from browser import NO_CHROMIUM, browser_page, chromium_path, screenshot
 
 from common.mcaplog.dataset import read_transitions
-from common.web import WebServer, free_port
+from common.net import free_port
+from common.web import WebServer
 
 MARGIN = 40  # demo.js's grey border around the image
 

@@ -4,21 +4,19 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 from pathlib import Path
 
 import zenoh
 
 from common.bus.config import DEFAULT_ENDPOINT
+from common.net import free_port
 
 log = logging.getLogger(__name__)
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     """A ``tcp/<host>:<port>`` endpoint on a port that is free right now (for tests)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}"
+    return f"tcp/{host}:{free_port(host)}"
 
 
 class EmbeddedRouter:

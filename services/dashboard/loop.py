@@ -18,7 +18,8 @@ log = logging.getLogger(__name__)
 
 def run(s: DashboardSettings, stop: threading.Event) -> dict[str, Any]:
     from common.bus.config import BusSettings, open_session
-    from common.web import WebServer, free_port
+    from common.net import free_port
+    from common.web import WebServer
     from services.dashboard.app import create_app
     from services.dashboard.foxglove_bridge import FoxgloveBridge
     from services.dashboard.view import RunView

@@ -62,7 +62,8 @@ class BusPublisher:
 
 
 def run(s: DemoUISettings, stop: threading.Event) -> dict[str, Any]:
-    from common.web import WebServer, free_port
+    from common.net import free_port
+    from common.web import WebServer
     from services.demo_ui.app import create_app
     from services.demo_ui.scenes import RobotScene
 

@@ -37,6 +37,7 @@ from typing import Any
 import yaml
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from common.bus.router import free_tcp_endpoint
 from services.experiment.grid import DEFAULT_ENGINE, Cell, Grid, PipelineCell, task_label
 from services.output import console, machine
 
@@ -148,14 +149,6 @@ def pipeline_command(grid: Grid, cell: PipelineCell, demos: Path, out: Path, lis
                       "--out", str(out), "--run", f"grid-{cell.task}-s{cell.seed}", "--listen", listen,
                       "--env", f"learner:HGCR_PRELOAD={json.dumps([str(demos.resolve())])}",
                       "--env", "learner:HGCR_MIN_DEMOS=1", "--json"] + hyper
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def finished(cell_dir: Path) -> bool:
@@ -388,7 +381,7 @@ def _start_pipeline(grid: Grid, cell: PipelineCell, out: Path) -> Running:
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)
-    cmd = pipeline_command(grid, cell, dataset_path(out, *cell.dataset), d, f"tcp/127.0.0.1:{_free_port()}")
+    cmd = pipeline_command(grid, cell, dataset_path(out, *cell.dataset), d, free_tcp_endpoint())
     (d / "command.txt").write_text(shlex.join(cmd) + "\n")
     (d / "cell.json").write_text(json.dumps(cell.model_dump() | {"pipeline": True, "machine": machine()}))
     f = open(d / "up.json", "w")  # stdout: the JSON result; the progress goes to up.log
