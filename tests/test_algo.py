@@ -423,6 +423,29 @@ def test_checkpoint_round_trip_gives_the_same_policy():
     again.update(buf.sample(64), pretrain=True)
 
 
+def test_the_actor_learning_rate_halves_per_halflife_after_pre_training_and_resumes_where_it_was():
+    agent, buf = _agent_and_batch()
+    agent.cfg.actor_lr_halflife = 10
+    lr = lambda a: a.actor_opt.param_groups[0]["lr"]  # noqa: E731
+    for _ in range(6):
+        agent.update(buf.sample(64), pretrain=True)
+    assert lr(agent) == agent.cfg.actor_lr and agent.interaction_updates == 0  # pre-training keeps it
+    for _ in range(20):
+        agent.update(buf.sample(64))
+    assert lr(agent) == pytest.approx(agent.cfg.actor_lr * 0.25)  # the last actor step was the 20th update
+    other = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=6, width=16, actor_lr_halflife=10), seed=9)
+    other.load_state_dict(agent.state_dict())
+    for a in (agent, other):
+        a.update(buf.sample(64))
+        a.update(buf.sample(64))
+    assert other.interaction_updates == 22 and lr(other) == pytest.approx(lr(agent))
+    assert lr(agent) == pytest.approx(agent.cfg.actor_lr * 0.5 ** 2.2)
+    plain, _ = _agent_and_batch()  # the paper's constant rate by default
+    for _ in range(4):
+        plain.update(buf.sample(64))
+    assert lr(plain) == plain.cfg.actor_lr
+
+
 def test_actions_are_always_inside_the_action_space():
     agent, _ = _agent_and_batch()
     rng = np.random.default_rng(1)

@@ -72,6 +72,11 @@ class HGCRConfig(BaseModel):
     """The paper gives none; with 1e-4, 3,200 pre-training updates on 100 NMPC axis-fold episodes left
     μ 9–13 cm from the demonstrated placements of the third action, with 1e-3 1–3 cm, also on held-out
     episodes (`hgcr probe`, docs/training.md)."""
+    actor_lr_halflife: float | None = None
+    """Updates after pre-training over which μ's learning rate halves (None: constant, as the paper,
+    which gives no schedule). Over the paper's 30 epochs the actor goes on drifting after 15 with a
+    constant rate, and the final policy is wherever the drift leaves it (docs/training.md, "At the
+    paper's 30 epochs"); a decaying rate lets it settle. Pre-training is not affected."""
     critic_lr: float = 1e-3
     grasp_lr: float = 1e-3
     """Learning rate of the neural grasp head (variants without CPL)."""
@@ -121,7 +126,8 @@ class HGCRConfig(BaseModel):
 
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
-                                  "bc_on_ties": False, "htsk.refit": "scratch"}
+                                  "bc_on_ties": False, "actor_lr_halflife": None,
+                                  "htsk.refit": "scratch"}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -216,6 +222,7 @@ class HGCRDDPG:
         self.std = np.ones(state_dim, np.float32)
         self._eye = torch.eye(endpoints)  # one-hot rows by indexing: F.one_hot's checks cost more than the update's products
         self.updates = 0
+        self.interaction_updates = 0  # updates after pre-training: what actor_lr_halflife counts
         self.version = 0
         """The policy version actors act with: transitions carry it, so a learner can tell how old the
         policy behind each one was. Moved on by `next_version` only."""
@@ -388,6 +395,8 @@ class HGCRDDPG:
         self.actor.backprop(mu_record, (g_b * (1 - b_pi.square())).unsqueeze(0), need_x=False, need_w=True,
                             into_grad=True)
         self.actor.release(mu_record)
+        if c.actor_lr_halflife:
+            self.actor_opt.param_groups[0]["lr"] = c.actor_lr * 0.5 ** (self.interaction_updates / c.actor_lr_halflife)
         self.actor_opt.step()
         return loss, l_bc
 
@@ -404,6 +413,8 @@ class HGCRDDPG:
 
     def update_from_tensors(self, t: dict[str, torch.Tensor], pretrain: bool = False) -> Losses:
         self.updates += 1
+        if not pretrain:
+            self.interaction_updates += 1
         actor_step = self.updates % self.cfg.policy_delay == 0
         # μ(s_i, p_g,i) once: w_i of the critic loss and the actor's action (the actor does not
         # change between the two)
@@ -473,7 +484,7 @@ class HGCRDDPG:
              "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
              "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
              "selector": self.selector.state_dict(), "mean": self.mean, "std": self.std,
-             "updates": self.updates, "version": self.version, "rng": self.rng.bit_generator.state,
+             "updates": self.updates, "interaction_updates": self.interaction_updates, "version": self.version, "rng": self.rng.bit_generator.state,
              "generator": self.generator.get_state()}
         if self.grasp_net is not None:
             d["grasp_net"] = self.grasp_net.state_dict()
@@ -494,5 +505,6 @@ class HGCRDDPG:
         self.selector.load_state_dict(d["selector"])
         self.mean, self.std = np.asarray(d["mean"]), np.asarray(d["std"])
         self.updates, self.version = int(d["updates"]), int(d["version"])
+        self.interaction_updates = int(d.get("interaction_updates", 0))  # not kept before actor_lr_halflife
         self.rng.bit_generator.state = d["rng"]
         self.generator.set_state(d["generator"])
