@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field
+from pydantic import Field, ValidationError
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
@@ -60,3 +60,17 @@ class Settings(BaseSettings):
                                    env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
                                    file_secret_settings: PydanticBaseSettingsSource):
         return init_settings, env_settings, SettingsFileSource(settings_cls)
+
+
+def settings_problem(e: Exception) -> str:
+    """A settings error in one line that names each flag at fault (pydantic's own text spans lines
+    and links its documentation)."""
+    if not isinstance(e, ValidationError):
+        return str(e).removeprefix("error parsing CLI: ")
+    parts = []
+    for err in e.errors():
+        where = "--" + ".".join(str(p).replace("_", "-") for p in err["loc"]) if err["loc"] else ""
+        msg = err["msg"].removeprefix("Value error, ")
+        got = "" if err["type"] == "missing" else f" (got {err['input']!r})"
+        parts.append(f"{where}: {msg}{got}" if where else msg)
+    return "; ".join(parts)

@@ -328,8 +328,8 @@ def mesh_state(demos: list[str] = typer.Option(["docs/results/paper-scaled/demos
 
     from common.algo.hgcr import HGCRDDPG
     from common.algo.loop import Schedule, train
+    from common.algo.settings import AlgoSettings
     from common.tasks import task_spec
-    from services.commands.train import hyperparameters
 
     if extra not in EXTRA_STATE:
         raise SystemExit(f"--extra must be one of {sorted(EXTRA_STATE)}, got {extra!r}")
@@ -353,7 +353,7 @@ def mesh_state(demos: list[str] = typer.Option(["docs/results/paper-scaled/demos
     torch.set_num_threads(1)
     spec = task_spec("flatten")
     agent = HGCRDDPG("1", len(replayed[0][0]["state"]), spec.endpoints, spec.action_scale(),
-                     hyperparameters(None, [f"lambda_bc={lambda_bc:g}"], depth, width), seed=seed)
+                     AlgoSettings(lambda_bc=lambda_bc, depth=depth, width=width).hgcr_config(), seed=seed)
     schedule = Schedule(pretrain_rounds=20, epochs=epochs, rounds_per_epoch=20, updates_per_step=spec.t_n,
                         test_episodes=10, pretrain_test_every=10)
     start = time.perf_counter()
@@ -412,12 +412,12 @@ def _build_agent(depth: int, width: int, lambda_bc: float, relative: bool, seed:
     """HGCR-DDPG for flattening; ``relative``: μ learns p_p in the grasp point's frame (the product's
     ``placement_frame = "grasp"``, `ActionScale.grasp_frame`), and acts in the base frame."""
     from common.algo.hgcr import HGCRDDPG
+    from common.algo.settings import AlgoSettings
     from common.tasks import task_spec
-    from services.commands.train import hyperparameters
 
     spec = task_spec("flatten")
     frame = "grasp" if relative else "base"
-    config = hyperparameters(None, [f"lambda_bc={lambda_bc:g}", f"placement_frame={frame}"], depth, width)
+    config = AlgoSettings(lambda_bc=lambda_bc, placement_frame=frame, depth=depth, width=width).hgcr_config()
     return HGCRDDPG("1", 28, spec.endpoints, spec.action_scale(frame), config, seed=seed)
 
 

@@ -41,6 +41,10 @@ ENGINE_HELP = ("The cloth's physics: pybullet, or mujoco (a cloth whose layers c
                "docs/training.md, \"What limits flattening\")")
 
 
+SERVICE: dict[str, Any] = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},
+           "add_help_option": False}
+"""A command whose own settings model parses its arguments (a service's, or `parse_settings`)."""
+
 SERVICES: set[str] = set()
 """Commands that are a service's process (`service_command`): their log (a process log, a container's)
 keeps Zenoh's warnings."""
@@ -182,70 +186,31 @@ CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its 
              "control) instead of --listen, and every process connects as its service's user.")
 
 
-@app.command("train")
-def train_cmd(
-    algo: str = typer.Option("1", help="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg)."),
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    mode: str = typer.Option("simple", help="simple or challenging"),
-    demos: list[Path] = typer.Option(..., help="MCAP file of demonstration transitions (e.g. from `hgcr sim oracle "
-                                     "--out`); repeat it to train on several, in the order given."),
-    demo_episodes: int = typer.Option(20, min=1, help="Use the first K episodes of the files."),
-    seed: int = typer.Option(0),
-    epochs: int = typer.Option(30, min=0, help="Training epochs after pre-training (20 rounds each)."),
-    pretrain_rounds: int = typer.Option(20, min=0, help="M_p: rounds with GABC, sampling D_demo only."),
-    pretrain_test_every: int = typer.Option(5, min=1, help="A test after every this many pre-training rounds."),
-    rounds_per_epoch: int = typer.Option(20, min=1),
-    updates_per_step: int | None = typer.Option(None, min=1, help="t_n; default 80/40/20 by task."),
-    test_episodes: int = typer.Option(10, min=1),
-    depth: int | None = typer.Option(None, min=1, help="Hidden layers per network (default 50)."),
-    width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
-    out: Path | None = typer.Option(None, help="Output folder (checkpoint, curve.png, result.json)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out (else refused)."),
-    resume: bool = typer.Option(False, "--resume", help="Go on from the last test of the run in --out (its "
-                                "resume.pt), the same as a run that did not stop; more --epochs extend a "
-                                "finished one. Starts a new run where --out holds none."),
-    set_: list[str] = typer.Option([], "--set", help="Override a hyperparameter, NAME=VALUE (repeatable; "
-                                   "htsk.NAME=VALUE for the grasp selector)."),
-    config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters (the learner "
-                                       "service reads the same; HGCR_* variables and --set override it)."),
-    state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
-    engine: str = typer.Option("pybullet", help=ENGINE_HELP),
-    heldout_episodes: int = typer.Option(50, min=0, help="At the end, the end of pre-training's and the final "
-                                         "policy act from this many held-out starts (seeds 3000000 + j, which no "
-                                         "test and no tuning uses): the run's headline. 0: none."),
-    eval_workers: int = typer.Option(1, min=1, help="Processes for the held-out evaluation (one per free core)."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
+def parse_settings(settings_cls: type, prog: str, args: list[str]) -> tuple[Any, bool]:
+    """A one-shot command's settings from its own model (flags over ``HGCR_*`` over ``--config``, as a
+    service's; bare ``--flag`` / ``--no-flag`` for yes/no settings), and whether ``--json`` was given;
+    bad settings are one line naming the flag, and exit 2."""
+    from common.settings import settings_problem
+
+    as_json = "--json" in args
+    args = [a for a in args if a != "--json"]
+    try:
+        return settings_cls(_cli_parse_args=args, _cli_kebab_case=True, _cli_implicit_flags=True,
+                            _cli_prog_name=prog, _cli_exit_on_error=False), as_json
+    except (ValidationError, ValueError) as e:
+        error(f"{prog}: {settings_problem(e)}")
+        raise typer.Exit(2) from None
+
+
+@app.command("train", **SERVICE)
+def train_cmd(ctx: typer.Context) -> None:
     """Algorithm 1 in one process against the cloth env; tests after pre-training blocks and epochs,
-    then the held-out evaluation of the end of pre-training's and the final policy."""
-    from common.algo.variants import variant
+    then the held-out evaluation of the end of pre-training's and the final policy. Every setting and
+    hyperparameter is a flag (`hgcr train --help`); --json prints one JSON object as the last line."""
     from services.commands import train as trainer
 
-    _check_task(task)
-    _check_mode(mode)
-    _check_state_source(state_source)
-    _check_engine(engine)
-    try:
-        v = variant(algo)
-    except ValueError as e:
-        raise typer.BadParameter(str(e), param_hint="--algo") from None
-    out = out or Path("runs") / f"train-{task}-{mode}-a{v.code}-s{seed}"
-    try:
-        hyper = trainer.hyperparameters(config, set_, depth, width)
-    except (ValueError, ValidationError) as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    try:
-        result = trainer.run(str(v.code), task, mode, demos[0] if len(demos) == 1 else demos, demo_episodes,
-                             seed, epochs, out,
-                             pretrain_rounds, rounds_per_epoch, updates_per_step, test_episodes, hyper,
-                             pretrain_test_every=pretrain_test_every, state_source=state_source,
-                             overwrite=overwrite, engine=engine, resume=resume,
-                             heldout_episodes=heldout_episodes, eval_workers=eval_workers)
-    except (FileNotFoundError, ValueError) as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    emit(result, json_out, "train")
+    settings, as_json = parse_settings(trainer.TrainSettings, "hgcr train", ctx.args)
+    _run_tool(lambda: trainer.run(settings), as_json, "train")
 
 
 @app.command("up")
@@ -597,8 +562,6 @@ def _run_tool(fn, json_out: bool, title: str) -> dict:
     return result
 
 
-SERVICE: dict[str, Any] = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},
-           "add_help_option": False}
 
 
 def service_command(name: str, at_a_terminal: bool = False):
@@ -860,35 +823,16 @@ def eval_cmd(
     emit(result, json_out, "eval")
 
 
-@app.command("probe")
-def probe_cmd(
-    demos: list[Path] = typer.Option(..., help="MCAP file of demonstration transitions; repeat it to read several "
-                                     "in turn (--holdout keeps the last of the K episodes read)."),
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    demo_episodes: int = typer.Option(20, min=2, help="Use the first K episodes of the files."),
-    holdout: int = typer.Option(4, min=0, help="Keep the last N of them out of training, to measure on."),
-    updates: int = typer.Option(3200, min=1, help="Pre-training updates (the axis fold's 20 rounds: 3,200)."),
-    reports: int = typer.Option(4, min=1, help="Measurements along the way."),
-    algo: str = typer.Option("1", help="Algorithm 1–8 or its name."),
-    seed: int = typer.Option(0),
-    set_: list[str] = typer.Option([], "--set", help="Override a hyperparameter, NAME=VALUE (repeatable)."),
-    config: Path | None = typer.Option(None, "--config", help="TOML or JSON file of hyperparameters."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
+@app.command("probe", **SERVICE)
+def probe_cmd(ctx: typer.Context) -> None:
     """Pre-train on a dataset without the simulator and measure how well μ and H reproduce it,
-    on its own episodes and on held-out ones, per step index."""
+    on its own episodes and on held-out ones, per step index (`hgcr probe --help`; --json: one JSON line)."""
     from services.commands import probe as prober
     from services.commands import train as trainer
 
-    _check_task(task)
-    try:
-        hyper = trainer.hyperparameters(config, set_)
-        episodes = trainer.load_demos(demos, task, demo_episodes)
-        result = prober.probe(task, episodes, algo, updates, holdout, reports, hyper, seed)
-    except (FileNotFoundError, ValueError, ValidationError) as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    emit(result, json_out, "probe")
+    s, as_json = parse_settings(prober.ProbeSettings, "hgcr probe", ctx.args)
+    _run_tool(lambda: prober.probe(s.task, trainer.load_demos(s.demos, s.task, s.demo_episodes), s.algo, s.updates,
+                                   s.holdout, s.reports, s.hgcr_config(), s.seed), as_json, "probe")
 
 
 @experiment.command("run")

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from common.bus.config import init_zenoh_log
 from common.bus.lifecycle import stop_on_signals
+from common.settings import settings_problem
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +29,7 @@ def serve(name: str, settings_cls: type, run: Callable[[Any, Any], dict[str, Any
         settings = settings_cls(_cli_parse_args=argv, _cli_kebab_case=True, _cli_prog_name=f"hgcr {name}",
                                 _cli_exit_on_error=False)
     except (ValidationError, ValueError) as e:
-        print(f"error: hgcr {name}: {e}", file=sys.stderr)
+        print(f"error: hgcr {name}: {settings_problem(e)}", file=sys.stderr)
         return 2
     init_zenoh_log()
     stop = stop_on_signals()

@@ -655,12 +655,13 @@ def test_sum_tree_single_and_batched_updates_agree():
 def test_hyperparameters_come_from_flags_over_environment_over_a_file(tmp_path, monkeypatch):
     """One settings model for `hgcr train` and the learner: flags > HGCR_* > --config file > defaults,
     the grasp selector's table included; a bad file or name is refused with its name."""
-    from common.algo.settings import AlgoSettings, parse_overrides
+    from common.algo.settings import AlgoSettings
 
     (tmp_path / "algo.toml").write_text("lambda_bc = 2.0\nwidth = 8\n[htsk]\nrules = 4\npatience = 5\n")
     monkeypatch.setenv("HGCR_WIDTH", "12")
     monkeypatch.setenv("HGCR_HTSK__RULES", "6")
-    cfg = AlgoSettings(config=tmp_path / "algo.toml", **parse_overrides(["htsk.patience=7", "gamma=0.9"])).hgcr_config()
+    flags = ["--config", str(tmp_path / "algo.toml"), "--htsk.patience", "7", "--gamma", "0.9"]
+    cfg = AlgoSettings(_cli_parse_args=flags, _cli_kebab_case=True, _cli_exit_on_error=False).hgcr_config()
     assert isinstance(cfg, HGCRConfig)
     assert (cfg.lambda_bc, cfg.width, cfg.gamma) == (2.0, 12, 0.9)  # file, environment, flag
     assert (cfg.htsk.rules, cfg.htsk.patience, cfg.htsk.lr) == (6, 7, 0.04)  # environment, flag, default
@@ -669,8 +670,8 @@ def test_hyperparameters_come_from_flags_over_environment_over_a_file(tmp_path, 
         AlgoSettings(config=tmp_path / "bad.toml")
     with pytest.raises(ValueError, match="does not exist"):
         AlgoSettings(config=tmp_path / "missing.toml")
-    with pytest.raises(ValueError, match="lamda_bc"):
-        parse_overrides(["lamda_bc=3"])
+    with pytest.raises(ValueError, match="lamda-bc"):
+        AlgoSettings(_cli_parse_args=["--lamda-bc", "3"], _cli_kebab_case=True, _cli_exit_on_error=False)
 
 
 def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():

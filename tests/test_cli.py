@@ -83,4 +83,4 @@ def test_ping_is_a_routers_healthcheck(router_endpoint):
 def test_a_service_refuses_settings_that_contradict_each_other_by_name():
     """Checked where the settings are, before anything starts: the demo page on a robot needs its run."""
     err = refused("demo-ui", "--gateway", "ur5e")
-    assert "--gateway needs --run" in err and "DemoUISettings" in err
+    assert err.startswith("error: hgcr demo-ui: --gateway needs --run") and err.count("\n") == 1, err  # one line

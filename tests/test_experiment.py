@@ -213,8 +213,8 @@ def _experiment(name: str):
 
 def test_flatten_limits_relative_runs_use_the_trainers_grasp_frame_and_episode_seeds_parse():
     """The flattening experiments' ``--relative`` is the product's ``placement_frame = "grasp"`` (one
-    conversion, tested with the action scale), so their figures hold for `hgcr train --set
-    placement_frame=grasp`; a demonstration's start seed is read from its name."""
+    conversion, tested with the action scale), so their figures hold for `hgcr train
+    --placement-frame grasp`; a demonstration's start seed is read from its name."""
     fl = _experiment("flatten_limits")
     for relative, frame in ((True, "grasp"), (False, "base")):
         agent = fl._build_agent(1, 8, 10000.0, relative, 0)

@@ -31,7 +31,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     out = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                "--pretrain-rounds", "1", "--epochs", "1", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
-               "--set", "lambda_bc=2", "--heldout-episodes", "2", "--json")
+               "--lambda-bc", "2", "--heldout-episodes", "2", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["algo"] == 1 and result["algo_name"] == "hgcr-ddpg" and result["seed"] == 3
     assert result["test_rounds"] == [0, 1, 2] and len(result["test_rewards"]) == 3  # always at pre-training's end
@@ -64,14 +64,14 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     longer = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                   "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                   "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
-                  "--set", "lambda_bc=2", "--resume", "--heldout-episodes", "0", "--json")
+                  "--lambda-bc", "2", "--resume", "--heldout-episodes", "0", "--json")
     extended = json.loads(longer.stdout.strip().splitlines()[-1])
     assert extended["test_rounds"] == [0, 1, 2, 3] and extended["updates"] == 3 * 2 * 3
     assert extended["test_rewards_all"][:3] == result["test_rewards_all"]
     straight = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3",
-                    "--out", str(tmp_path.with_name(tmp_path.name + "-straight")), "--set", "lambda_bc=2",
+                    "--out", str(tmp_path.with_name(tmp_path.name + "-straight")), "--lambda-bc", "2",
                     "--heldout-episodes", "0", "--json")
     assert json.loads(straight.stdout.strip().splitlines()[-1])["test_rewards_all"] == extended["test_rewards_all"]
     assert torch.load(extended["checkpoint"], weights_only=False)["round"] == 3
@@ -84,7 +84,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     finished = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
-                    "--set", "lambda_bc=2", "--resume", "--heldout-episodes", "0", "--json")
+                    "--lambda-bc", "2", "--resume", "--heldout-episodes", "0", "--json")
     again = json.loads(finished.stdout.strip().splitlines()[-1])
     assert again["commit"] == result["commit"]  # the commit the run started at, kept across --resume
     assert again["test_rewards_all"] == extended["test_rewards_all"] and again["updates"] == extended["updates"]
@@ -100,8 +100,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert cv2.imread(evaluated["png"]) is not None
     refused_resume = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--pretrain-rounds", "1",
                              "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3", "--test-episodes",
-                             "1", "--depth", "2", "--width", "8", "--seed", "9", "--out", str(tmp_path), "--set",
-                             "lambda_bc=2", "--resume")
+                             "1", "--depth", "2", "--width", "8", "--seed", "9", "--out", str(tmp_path), "--lambda-bc", "2", "--resume")
     assert "other settings" in refused_resume and "seed: 3 there, 9 now" in refused_resume
     result = extended
 
@@ -126,10 +125,14 @@ def test_train_errors_name_the_problem(demos, tmp_path):
     assert "holds 2 episodes" in refused("train", "--demos", str(demos), "--demo-episodes", "5")
     assert "holds 0 episodes of flatten" in refused("train", "--demos", str(demos), "--task", "flatten")
     assert "unknown algorithm" in refused("train", "--demos", str(demos), "--algo", "9")
-    assert "nope=1" in refused("train", "--demos", str(demos), "--set", "nope=1")
+    assert "unrecognized arguments: --nope 1" in refused("train", "--demos", str(demos), "--nope", "1")
+    assert "--demo-episodes: Input should be greater than or equal to 1 (got '0')" in refused(
+        "train", "--demos", str(demos), "--demo-episodes", "0")
+    assert "--demos: Field required" in refused("train")
     engine = refused("train", "--demos", str(demos), "--demo-episodes", "2", "--engine", "mujoco")  # the other cloth
     assert "recorded on the pybullet cloth" in engine and "--engine pybullet" in engine
-    assert "'bullet' is not one of pybullet, mujoco" in refused("train", "--demos", str(demos), "--engine", "bullet")
+    assert "--engine: Input should be 'pybullet' or 'mujoco' (got 'bullet')" in refused(
+        "train", "--demos", str(demos), "--engine", "bullet")
     assert "does not exist" in refused("eval", str(tmp_path / "none.pt"))
     (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
     assert "garbage.pt is not a readable checkpoint" in refused("eval", str(tmp_path / "garbage.pt"))
@@ -174,14 +177,14 @@ def test_bench_learner_json():
 
 def test_probe_measures_a_dataset_on_held_out_episodes(demos):
     out = hgcr("probe", "--demos", str(demos), "--demo-episodes", "2", "--holdout", "1", "--updates", "20",
-               "--reports", "2", "--set", "depth=2", "--set", "width=8", "--json")
+               "--reports", "2", "--depth", "2", "--width", "8", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["episodes"] == 1 and result["held_out"] == 1 and [r["updates"] for r in result["reports"]] == [10, 20]
     last = result["reports"][-1]
     for part in ("train", "held_out"):
         assert 0 <= last[part]["grasp_accuracy"] <= 1 and last[part]["p_p_error_cm"]["0"] >= 0
     both = hgcr("probe", "--demos", str(demos), "--demo-episodes", "2", "--holdout", "0", "--updates", "10",
-                "--reports", "1", "--set", "depth=2", "--set", "width=8", "--json")
+                "--reports", "1", "--depth", "2", "--width", "8", "--json")
     train = json.loads(both.stdout.strip().splitlines()[-1])["reports"][-1]["train"]  # two (s, a), one per episode
     assert train["q_spread"] > 1e-3 and train["mu_spread"] > 1e-3  # a small net's outputs follow its inputs
     bad = hgcr("probe", "--demos", str(demos), "--demo-episodes", "2", "--holdout", "2", ok=False)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Any
+from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -31,7 +31,8 @@ from common.tasks import DELTA_MAX, MODES, task_spec, workspace_box
 
 log = logging.getLogger(__name__)
 
-STATE_SOURCES = ("mesh", "camera")
+StateSource = Literal["mesh", "camera"]
+STATE_SOURCES: tuple[str, ...] = get_args(StateSource)
 """Where s_t comes from: the mesh's ground truth, or the camera pipeline on the simulated camera."""
 
 class ClothEnv(gym.Env):

@@ -8,7 +8,7 @@ Nothing here imports the simulator, Zenoh or torch.
 """
 
 from common.tasks.rewards import CLOTH_SIDE_M, T_Z, advances_task, reward, task_error
-from common.tasks.spec import MODES, TASKS, TaskSpec, task_spec
+from common.tasks.spec import MODES, TASKS, Mode, TaskName, TaskSpec, task_spec
 from common.tasks.workspace import (
                                     DELTA_MAX,
                                     PLACE_Z_MAX,
@@ -19,6 +19,6 @@ from common.tasks.workspace import (
                                     workspace_box,
 )
 
-__all__ = ["CLOTH_SIDE_M", "T_Z", "advances_task", "reward", "task_error", "MODES", "TASKS", "TaskSpec",
+__all__ = ["CLOTH_SIDE_M", "T_Z", "advances_task", "reward", "task_error", "MODES", "TASKS", "Mode", "TaskName", "TaskSpec",
            "task_spec", "DELTA_MAX", "PLACE_Z_MAX", "PLACEMENT_FRAMES", "TABLE_CENTRE", "TABLE_HALF", "ActionScale",
            "workspace_box"]

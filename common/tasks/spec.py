@@ -7,13 +7,17 @@ robot gateway agree on one definition without importing the simulator.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
 from common.tasks.rewards import T_Z, advances_task, reward, task_complete, task_completion, task_error
 from common.tasks.workspace import PLACEMENT_FRAMES, ActionScale
 
-MODES = ("simple", "challenging")
+TaskName = Literal["diagonal-fold", "axis-fold", "flatten"]
+"""The paper's three tasks, as settings name them (`TASKS` holds their specs)."""
+Mode = Literal["simple", "challenging"]
+MODES: tuple[str, ...] = get_args(Mode)
 
 
 @dataclass(frozen=True)
@@ -93,6 +97,7 @@ TASKS: dict[str, TaskSpec] = {
     "axis-fold": TaskSpec("axis-fold", endpoints=4, state_dim=13, t_m=4, t_n=40),
     "flatten": TaskSpec("flatten", endpoints=8, state_dim=28, t_m=10, t_n=20),
 }
+assert tuple(TASKS) == get_args(TaskName)
 
 
 def task_spec(name: str) -> TaskSpec:

@@ -14,20 +14,43 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from pydantic import Field, field_validator
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.algo.core import Algorithm1
 from common.algo.hgcr import HGCRDDPG, HGCRConfig
 from common.algo.loop import demo_steps
 from common.algo.networks import cpu_setup
-from common.tasks import task_spec
+from common.algo.settings import AlgoSettings
+from common.algo.variants import variant
+from common.tasks import TaskName, task_spec
 from services.output import console
 
 log = logging.getLogger(__name__)
+
+
+class ProbeSettings(AlgoSettings):
+    """`hgcr probe`: the dataset and the measurement, and (inherited) every hyperparameter, as `hgcr train`'s."""
+
+    demos: list[Path] = Field(description="MCAP files of demonstration transitions, read in turn (repeat the "
+                              "flag); --holdout keeps the last of the K episodes read.")
+    task: TaskName = "diagonal-fold"
+    demo_episodes: int = Field(20, ge=2, description="Use the first K episodes of the files.")
+    holdout: int = Field(4, ge=0, description="Keep the last N of them out of training, to measure on.")
+    updates: int = Field(3200, ge=1, description="Pre-training updates (the axis fold's 20 rounds: 3,200).")
+    reports: int = Field(4, ge=1, description="Measurements along the way.")
+    algo: str = Field("1", description="Algorithm 1–8 or its name.")
+    seed: int = 0
+
+    @field_validator("algo")
+    @classmethod
+    def _known_algo(cls, value: str) -> str:
+        return str(variant(value).code)
 
 
 FLAT_SPREAD = 1e-3

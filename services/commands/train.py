@@ -13,17 +13,19 @@ from typing import Any
 
 import numpy as np
 import torch
+from pydantic import Field, field_validator
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.algo.hgcr import HGCRDDPG, HGCRConfig, comparable
+from common.algo.hgcr import HGCRDDPG, comparable
 from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
 from common.algo.networks import cpu_setup
-from common.algo.settings import AlgoSettings, parse_overrides
+from common.algo.settings import AlgoSettings
+from common.algo.variants import variant
 from common.mcaplog.dataset import check_engine, read_transitions
-from common.sim.engine import SimConfig
-from common.sim.env import ClothEnv
-from common.tasks import task_spec
+from common.sim.engine import DEFAULT_ENGINE, Engine, SimConfig
+from common.sim.env import ClothEnv, StateSource
+from common.tasks import Mode, TaskName, task_spec
 from common.tasks.starts import HELDOUT_EPISODES, check_training_seeds
 from services.commands.evaluate import HELDOUT_DIRS, compare_heldout, heldout_line
 from services.output import console, digest, file_digest, provenance
@@ -57,13 +59,46 @@ def load_demos(paths: Path | list[Path], task: str, episodes: int) -> list[list[
     return out
 
 
-def hyperparameters(config: Path | None = None, overrides: list[str] | None = None,
-                    depth: int | None = None, width: int | None = None) -> HGCRConfig:
-    """The run's hyperparameters: ``--set``/``--depth``/``--width`` over ``HGCR_*`` over the ``--config``
-    file over the defaults (the learner service reads the same model)."""
-    given = parse_overrides(overrides or [])
-    given |= {k: v for k, v in (("depth", depth), ("width", width)) if v is not None}
-    return AlgoSettings(config=config, **given).hgcr_config()
+class TrainSettings(AlgoSettings):
+    """`hgcr train`: the run's settings and (inherited) every hyperparameter of the algorithm
+    (``--lambda-bc 500``, ``--htsk.refit guarded`` / ``HGCR_LAMBDA_BC``, ``HGCR_HTSK__REFIT`` / a
+    ``--config`` file): the one model the command line is made from, as the learner's."""
+
+    algo: str = Field("1", description="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg).")
+    task: TaskName = Field("diagonal-fold", description="The task.")
+    mode: Mode = Field("simple", description="simple or challenging.")
+    demos: list[Path] = Field(description="MCAP files of demonstration transitions (e.g. `hgcr sim oracle --out`); "
+                              "repeat the flag to train on several, in the order given.")
+    demo_episodes: int = Field(20, ge=1, description="Use the first K episodes of the files.")
+    seed: int = 0
+    epochs: int = Field(30, ge=0, description="Training epochs after pre-training.")
+    pretrain_rounds: int = Field(20, ge=0, description="M_p: rounds with GABC, sampling D_demo only.")
+    pretrain_test_every: int = Field(5, ge=1, description="A test after every this many pre-training rounds.")
+    rounds_per_epoch: int = Field(20, ge=1)
+    updates_per_step: int | None = Field(None, ge=1, description="t_n (default: the task's, 80 / 40 / 20).")
+    test_episodes: int = Field(10, ge=1)
+    out: Path | None = Field(None, description="Output folder (checkpoints, curve.png, result.json); "
+                             "default runs/train-TASK-MODE-aALGO-sSEED.")
+    overwrite: bool = Field(False, description="Replace a run already in --out (else refused).")
+    resume: bool = Field(False, description="Go on from the last test of the run in --out (its resume.pt), the "
+                         "same as a run that did not stop; more --epochs extend a finished one. Starts a new run "
+                         "where --out holds none.")
+    state_source: StateSource = Field("mesh", description="s_t from the simulator's mesh (ground truth) or from "
+                                      "the camera pipeline on the simulated camera's frames (docs/perception.md).")
+    engine: Engine = Field(DEFAULT_ENGINE, description="The cloth's physics: pybullet, or mujoco (a cloth whose "
+                           "layers collide, for flattening; docs/training.md).")
+    heldout_episodes: int = Field(HELDOUT_EPISODES, ge=0, description="At the end, the end of pre-training's and "
+                                  "the final policy act from this many held-out starts (seeds 3000000 + j, which "
+                                  "no test and no tuning uses): the run's headline. 0: none.")
+    eval_workers: int = Field(1, ge=1, description="Processes for the held-out evaluation (one per free core).")
+
+    @field_validator("algo")
+    @classmethod
+    def _known_algo(cls, value: str) -> str:
+        return str(variant(value).code)  # ValueError naming the algorithms
+
+    def output(self) -> Path:
+        return self.out or Path("runs") / f"train-{self.task}-{self.mode}-a{self.algo}-s{self.seed}"
 
 
 def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds: int = 0,
@@ -144,11 +179,7 @@ def _resume_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
     return state
 
 
-def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes: int, seed: int, epochs: int,
-        out: Path, pretrain_rounds: int = 20, rounds_per_epoch: int = 20, updates_per_step: int | None = None,
-        test_episodes: int = 10, config: HGCRConfig | None = None, pretrain_test_every: int = 5,
-        state_source: str = "mesh", overwrite: bool = False, engine: str = "pybullet",
-        resume: bool = False, heldout_episodes: int = HELDOUT_EPISODES, eval_workers: int = 1) -> dict[str, Any]:
+def run(s: TrainSettings) -> dict[str, Any]:
     """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
     pipeline perceives (the real cell's), "mesh" on the simulator's ground truth; ``engine`` is the
     cloth's physics (`SimConfig.engine`), which demonstrations recorded on another engine are refused
@@ -157,14 +188,17 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
     run, update for update, as one that did not stop; more epochs extend it). At the end the policy
     of the end of pre-training and the final one act from ``heldout_episodes`` held-out starts
     (`common.tasks.starts`; 0: none), the run's headline: result["heldout"]."""
-    config = config or HGCRConfig()
+    config = s.hgcr_config()
+    algo, task, mode, seed, epochs, engine, state_source = s.algo, s.task, s.mode, s.seed, s.epochs, s.engine, s.state_source
+    demo_episodes, heldout_episodes, out = s.demo_episodes, s.heldout_episodes, s.output()
+    demos: Path | list[Path] = s.demos[0] if len(s.demos) == 1 else list(s.demos)  # one file: its path, as before
     spec = task_spec(task)
     demo_eps = load_demos(demos, task, demo_episodes)
     for path in [demos] if isinstance(demos, (str, Path)) else demos:
         check_engine(path, engine, fix="pass --engine {engine}")
-    schedule = Schedule(pretrain_rounds=pretrain_rounds, epochs=epochs, rounds_per_epoch=rounds_per_epoch,
-                        updates_per_step=updates_per_step or spec.t_n, test_episodes=test_episodes,
-                        pretrain_test_every=pretrain_test_every)
+    schedule = Schedule(pretrain_rounds=s.pretrain_rounds, epochs=epochs, rounds_per_epoch=s.rounds_per_epoch,
+                        updates_per_step=s.updates_per_step or spec.t_n, test_episodes=s.test_episodes,
+                        pretrain_test_every=s.pretrain_test_every)
     check_training_seeds(seed, schedule.rounds)
     identity = _identity(algo=algo, task=task, mode=mode, seed=seed, demo_episodes=demo_episodes,
                          demos=[str(demos)] if isinstance(demos, (str, Path)) else [str(p) for p in demos],
@@ -177,7 +211,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         "schedule": asdict(schedule), "config": config.model_dump(), "heldout_episodes": heldout_episodes,
         "datasets": [d["sha256"] for d in datasets]}
     state = None
-    if resume and not overwrite:
+    if s.resume and not s.overwrite:
         state = _resume_state(out, identity)
         if state is not None and state["round"] >= schedule.rounds:
             if (out / "result.json").is_file():  # finished, with as many epochs or more
@@ -189,7 +223,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
         (out / "result.json").unlink(missing_ok=True)  # its presence means finished, which it is not now
     else:
         earlier = [out / name for name in RUN_FILES if (out / name).exists()]
-        if earlier and not overwrite:
+        if earlier and not s.overwrite:
             raise ValueError(f"{out} already holds a training run ({', '.join(p.name for p in earlier)}): "
                              "pass --resume to go on with it, --overwrite to replace it, or choose another --out")
         for path in earlier:
@@ -243,7 +277,7 @@ def run(algo: str, task: str, mode: str, demos: Path | list[Path], demo_episodes
             test_env.close()
     wall = wall_before + time.perf_counter() - start
     tick = time.perf_counter()
-    heldout = (compare_heldout(out / "pretrained.pt", out / "checkpoint.pt", out, heldout_episodes, eval_workers,
+    heldout = (compare_heldout(out / "pretrained.pt", out / "checkpoint.pt", out, heldout_episodes, s.eval_workers,
                                same=epochs == 0) if heldout_episodes else {})
     heldout_s = time.perf_counter() - tick
     means = [t.mean for t in lg.tests]

@@ -48,7 +48,7 @@ class Protocol(BaseModel):
     updates_per_step: dict[str, int] = Field(default_factory=dict)
     """t_n by task; a task not named takes the paper's (80 / 40 / 20)."""
     set: dict[str, Any] = Field(default_factory=dict)
-    """Hyperparameter overrides for every cell (the names of `hgcr train --set`)."""
+    """Hyperparameter overrides for every cell (`HGCRConfig`'s field names, ``htsk.NAME`` for the grasp selector's; `hgcr train` takes each as a flag)."""
     heldout_episodes: int = Field(50, ge=0)
     """Held-out starts each cell's end-of-pre-training and final policy act from at its end (the
     cell's headline; `common.tasks.starts`). Training does not depend on it, so the protocol key leaves

@@ -132,8 +132,8 @@ def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
                      "--test-episodes", str(p.test_episodes), "--heldout-episodes", str(p.heldout_episodes),
                      "--engine", cell.engine, "--out", str(out), "--json",
                      "--resume"]  # a cell that has not finished goes on from its last test
-    for k, v in p.set.items():
-        cmd += ["--set", f"{k}={v}"]
+    for k, v in p.set.items():  # a hyperparameter's flag: --lambda-bc 500, --htsk.refit guarded
+        cmd += ["--" + k.replace("_", "-"), str(v)]
     return cmd
 
 
