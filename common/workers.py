@@ -9,6 +9,9 @@ import socket
 import tempfile
 from pathlib import Path
 
+from pydantic import Field
+
+from common.settings import Settings
 from common.tasks.starts import WORKER_SEEDS_FROM
 
 
@@ -61,3 +64,24 @@ def default_incarnation(worker: str) -> int:
     """A worker's incarnation when nothing says it: `starts_before` for the default id (host name
     and pid: a container's), 0 for an id a person chose (tests, named workers: the same seeds every run)."""
     return starts_before(worker) if worker == default_worker() else 0
+
+
+class WorkerSettings(Settings):
+    """What every worker that streams transitions to the learner (actor, NMPC demonstrations) is
+    configured by: its run and identity on the bus, its seeds, and how its transitions go out."""
+
+    run: str = "default"
+    worker: str = Field(default_factory=lambda: default_worker(),
+                        description="Worker id: the last part of this worker's keys (default: host name and pid).")
+    seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
+    incarnation: int = Field(default_factory=lambda data: default_incarnation(data["worker"]), ge=0,
+                             description="Restarts of this worker so far: `hgcr up` sets it when it restarts one; "
+                             "for the default worker id, the starts of that id counted in the temporary folder "
+                             "(a container restarted in place keeps both); else 0. Episode ids and seeds then derive from "
+                             "<worker>.r<N>, so a restarted worker does not replay the episodes it played before.")
+    window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
+    batch: int = Field(64, ge=1, le=4096, description="Most transitions in one message: a batch goes out at an "
+                       "episode's end, when full, or --batch-delay s after its first transition (1: one per message).")
+    batch_delay: float = Field(0.05, gt=0, description="Longest a transition waits in an open batch (s).")
+    await_workers: list[str] = Field(["learner"], description="Worker kinds that must be alive before the "
+                                     "first transition goes out (nothing is sent into an empty bus).")

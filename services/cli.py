@@ -636,71 +636,14 @@ def nmpc_demo_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-@nmpc.command("collect")
-def nmpc_collect(
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    episodes: int = typer.Option(20, min=1),
-    out: Path | None = typer.Option(None, help="Write the kept episodes as a demonstration dataset (MCAP); "
-                                    "finished episodes wait in OUT.parts/, so a stopped collection resumes."),
-    seed: int = typer.Option(0, help="Episode i starts from seed + i."),
-    top: int | None = typer.Option(None, min=1, help="Keep only the best N kept episodes (the paper: 100)."),
-    horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
-    r_ts: float | None = typer.Option(None, help="Keep threshold on the final reward (default: the task's)."),
-    max_steps: int = typer.Option(15, min=1, help="Cap on actions per episode."),
-    flatten_target: str | None = typer.Option(None, help="Flattening cost: square (every particle at its place "
-                                              "on a flat square whose pose the solve chooses; the default), shape "
-                                              "(every particle pair at its flat distance) or diagonals (the paper's "
-                                              "two corner pairs)."),
-    held: str | None = typer.Option(None, help="Particles the force penalty holds: unmoved or still-half "
-                                    "(default: the task's)."),
-    overshoot: float | None = typer.Option(None, min=0.0, max=0.3, help="Carry p_p this far (m) beyond the "
-                                           "predicted x*_{t+1} (default: the task's)."),
-    grasp: str | None = typer.Option(None, help="Which endpoint is grasped: force (the paper's mapping: the one "
-                                     "whose particles carry the largest optimal force) or deficit (flattening: "
-                                     "the octagon point furthest inside the flat square's reach) (default: the task's)."),
-    delta_rule: str | None = typer.Option(None, help="Where the gripper closes: forces (the paper's mapping: on the "
-                                          "particle with the largest force near the endpoint) or zero (on the "
-                                          "endpoint itself, δ = 0; the forces choose where it goes) (default: forces)."),
-    deficit_choices: int = typer.Option(1, min=1, max=8, help="With --grasp deficit --delta-rule zero: the forces "
-                                        "choose p_g among this many octagon points of largest deficit (1: the "
-                                        "deficit's own point)."),
-    placement: str = typer.Option("forces", help="Where the grasped particle goes: forces (the paper's "
-                                  "x*_{t+1}) or outward (flattening: along the grasped octagon point's outward "
-                                  "direction, as far as the forces carry it that way, plus --overshoot)."),
-    stop: bool = typer.Option(True, "--stop/--no-stop", help="End episodes by Algorithm 2's stopping rule "
-                              "(settled, or nothing worth a grasp, or --max-steps); --no-stop acts until the env "
-                              "ends the episode (the task complete or t_m actions), as a policy is tested."),
-    state_source: str = typer.Option("mesh", help=STATE_SOURCE_HELP),
-    engine: str = typer.Option("pybullet", help=ENGINE_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Algorithm 2 without the bus: the paper's dataset table for the kept episodes."""
-    from common.nmpc.demo import DELTA_RULES, GRASP_RULES, HELD_RULES, PLACEMENT_RULES
+@nmpc.command("collect", **SERVICE)
+def nmpc_collect(ctx: typer.Context) -> None:
+    """Algorithm 2 without the bus: the paper's dataset table for the kept episodes. The episode
+    settings are `hgcr nmpc-demo`'s (`hgcr nmpc collect --help`); --json: one JSON line."""
     from services.commands import collect as nmpctools
 
-    _check_task(task)
-    _check_state_source(state_source)
-    _check_engine(engine)
-    _check_flatten_target(flatten_target)
-    if held is not None and held not in HELD_RULES:
-        raise typer.BadParameter(f"{held!r} is not one of {', '.join(HELD_RULES)}", param_hint="--held")
-    if grasp is not None and grasp not in GRASP_RULES:
-        raise typer.BadParameter(f"{grasp!r} is not one of {', '.join(GRASP_RULES)}", param_hint="--grasp")
-    if delta_rule is not None and delta_rule not in DELTA_RULES:
-        raise typer.BadParameter(f"{delta_rule!r} is not one of {', '.join(DELTA_RULES)}", param_hint="--delta-rule")
-    if placement not in PLACEMENT_RULES:
-        raise typer.BadParameter(f"{placement!r} is not one of {', '.join(PLACEMENT_RULES)}", param_hint="--placement")
-    _check_new_dataset(out, overwrite)
-    try:
-        result = nmpctools.collect(task, episodes, out, seed, top, horizon, r_ts, max_steps,
-                                   flatten_target=flatten_target, held=held, overshoot=overshoot,
-                                   state_source=state_source, grasp=grasp, engine=engine, stop=stop,
-                                   delta_rule=delta_rule, deficit_choices=deficit_choices, placement=placement)
-    except ValueError as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    emit(result, json_out, "nmpc collect")
+    settings, as_json = parse_settings(nmpctools.CollectSettings, "hgcr nmpc collect", ctx.args)
+    _run_tool(lambda: nmpctools.collect(settings), as_json, "nmpc collect")
 
 
 @service_command("recorder")

@@ -96,7 +96,7 @@ def test_up_engine_reaches_every_simulating_service(tmp_path, monkeypatch):
     from common.sim.flex import FlexClothWorld
     from services.actor.loop import sim_env
     from services.actor.settings import ActorSettings
-    from services.nmpc_demo.loop import demo_config, demo_env
+    from services.nmpc_demo.loop import demo_env
     from services.nmpc_demo.settings import NMPCDemoSettings
     from services.supervisor.up import UpConfig
     from services.supervisor.up import plan as up_plan
@@ -116,7 +116,7 @@ def test_up_engine_reaches_every_simulating_service(tmp_path, monkeypatch):
             assert isinstance(env.world, FlexClothWorld) and env.task == "flatten" and env.t_max == 10, name
         finally:
             env.close()
-    cfg = demo_config(NMPCDemoSettings())
+    cfg = NMPCDemoSettings().demo_config()
     assert (cfg.stop, cfg.delta_rule, cfg.overshoot) == (False, "zero", 0.16)
     with pytest.raises(ValueError, match="engine"):
         monkeypatch.setenv("HGCR_ENGINE", "bullet")

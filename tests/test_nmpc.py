@@ -463,10 +463,10 @@ def test_a_stopped_collection_resumes_where_it_stopped(tmp_path):
         proc.wait()
     assert (parts / "ep-000000.json").exists() and not out.exists()
     first = [t.state for _, t in read_transitions(parts / "ep-000000.mcap")]
-    from services.commands.collect import collect
+    from services.commands.collect import CollectSettings, collect
 
     with pytest.raises(ValueError, match="other settings.*horizon"):  # refused before any episode runs
-        collect("diagonal-fold", 2, out, horizon=2)
+        collect(CollectSettings(task="diagonal-fold", episodes=2, out=out, horizon=2))
     stamp = json.loads((parts / "collect.json").read_text())
     del stamp["demo_config"]["grasp"]  # a folder a version before `DemoConfig.grasp` stopped
     (parts / "collect.json").write_text(json.dumps(stamp))
@@ -519,7 +519,7 @@ def test_collect_and_train_can_take_the_state_from_the_camera_pipeline(tmp_path)
 def test_collect_names_a_placement_it_cannot_use():
     from conftest import refused
 
-    assert "'inward' is not one of forces, outward" in refused("nmpc", "collect", "--task", "flatten", "--placement",
-                                                                "inward")
+    assert "--placement: Input should be 'forces' or 'outward' (got 'inward')" in refused(
+        "nmpc", "collect", "--task", "flatten", "--placement", "inward")
     folded = refused("nmpc", "collect", "--task", "diagonal-fold", "--episodes", "1", "--placement", "outward")
     assert "placement 'outward' pulls a flattening octagon point outward" in folded

@@ -15,20 +15,21 @@ import os
 import shutil
 import statistics
 from collections import Counter
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.bus import keys
 from common.bus.messages import Episode, TransitionData, decode, transition_rows
 from common.mcaplog.reader import LogReader
-from common.nmpc.demo import R_TS, DemoConfig, DemoEpisode, Demonstrator, run_demo_episode
-from common.nmpc.problem import as_flatten_target
+from common.nmpc.demo import R_TS, DemoEpisode, Demonstrator, run_demo_episode
 from common.sim.engine import DEFAULT_ENGINE, SimConfig, engine_record
-from common.sim.env import ClothEnv
+from common.sim.env import ClothEnv, StateSource
+from services.nmpc_demo.settings import NMPCEpisodeSettings
 from services.output import console
 
 log = logging.getLogger(__name__)
@@ -95,28 +96,34 @@ def _save_part(parts: Path, ep: int, result: DemoEpisode, run: str, seed: int) -
     os.replace(tmp, parts / f"ep-{ep:06d}.json")  # the episode counts as done only once this exists
 
 
-def collect(task: str, episodes: int, out: Path | None, seed: int = 0, top: int | None = None,
-            horizon: int | None = None, r_ts: float | None = None, max_steps: int = 15,
-            run: str = "nmpc", flatten_target: str | None = None, held: str | None = None,
-            overshoot: float | None = None, state_source: str = "mesh", grasp: str | None = None,
-            engine: str = "pybullet", stop: bool = True, delta_rule: str | None = None,
-            deficit_choices: int = 1, placement: str = "forces") -> dict[str, Any]:
-    """Run ``episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
-    ``flatten_target``, ``held``, ``overshoot``, ``grasp``, ``delta_rule``, ``deficit_choices``, ``placement`` and
-    ``stop`` override the task's `DemoConfig` (the settings docs/nmpc.md compares).
+class CollectSettings(NMPCEpisodeSettings):
+    """`hgcr nmpc collect`: how episodes are made (shared with `hgcr nmpc-demo`) and where they go."""
+
+    episodes: int = Field(20, ge=1, description="Episodes to run.")
+    out: Path | None = Field(None, description="Write the kept episodes as a demonstration dataset (MCAP); finished "
+                             "episodes wait in OUT.parts/, so a stopped collection resumes.")
+    seed: int = Field(0, description="Episode i starts from seed + i.")
+    top: int | None = Field(None, ge=1, description="Keep only the best N kept episodes (the paper: 100).")
+    state_source: StateSource = Field("mesh", description="Record s_t from the simulator's mesh or as the camera "
+                                      "pipeline perceives it (the real cell's; the NMPC still reads the mesh).")
+    run: str = Field("nmpc", description="Run name in the dataset's keys.")
+    overwrite: bool = Field(False, description="Replace a dataset already at --out (else refused).")
+
+
+def collect(s: CollectSettings) -> dict[str, Any]:
+    """Run ``s.episodes`` NMPC episodes; write the kept ones (the best ``top`` of them) to ``out``.
+    The episode settings override the task's `DemoConfig` (the settings docs/nmpc.md compares).
     ``state_source`` "camera" records s_t as the camera pipeline perceives it (the state a policy
     meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
     itself still reads the mesh. ``engine`` is the cloth's physics (`SimConfig.engine`), recorded in
-    the dataset's metadata."""
+    the dataset's metadata. A dataset already at ``out`` is refused unless ``overwrite``."""
     from common.mcaplog.dataset import DatasetWriter
 
-    base = DemoConfig.for_task(task)
-    cfg = replace(base, nmpc=replace(base.nmpc, horizon=horizon or base.nmpc.horizon,
-                                     flatten_target=as_flatten_target(flatten_target) if flatten_target else base.nmpc.flatten_target),
-                  max_steps=max_steps, r_ts=r_ts, held=held or base.held,
-                  overshoot=base.overshoot if overshoot is None else overshoot, grasp=grasp or base.grasp,
-                  stop=stop, delta_rule=delta_rule or base.delta_rule, deficit_choices=deficit_choices,
-                  placement=placement)
+    if s.out is not None and s.out.exists() and not s.overwrite:
+        raise ValueError(f"{s.out} already exists: pass --overwrite to replace it, or choose another --out")
+    task, episodes, out, seed, top, run, engine = s.task, s.episodes, s.out, s.seed, s.top, s.run, s.engine
+    r_ts, state_source, max_steps, stop = s.r_ts, s.state_source, s.max_steps, s.stop
+    cfg = s.demo_config()
     parts = parts_dir(out) if out is not None else None
     done: dict[int, DemoEpisode] = {}
     if parts is not None:

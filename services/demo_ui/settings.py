@@ -8,12 +8,13 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from common.settings import Settings
+from common.tasks import Mode, TaskName
 
 
 class DemoUISettings(Settings):
 
-    task: Literal["diagonal-fold", "axis-fold", "flatten"] = "diagonal-fold"
-    mode: Literal["simple", "challenging"] = "simple"
+    task: TaskName = "diagonal-fold"
+    mode: Mode = "simple"
     host: str = Field("127.0.0.1", description="Address the page is served on (127.0.0.1: this machine only).")
     port: int = Field(8000, ge=0, le=65535, description="Port of the page.")
     out: Path | None = Field(None, description="The MCAP demonstration dataset kept episodes are appended to "

@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 from pydantic import Field
 
 from common.settings import Settings
 from common.sim.engine import DEFAULT_ENGINE, Engine
+from common.tasks import Mode, TaskName
 from common.tasks.starts import HELDOUT_EPISODES
 
 
 class EvaluatorSettings(Settings):
 
     run: str = "default"
-    task: str = "diagonal-fold"
-    mode: Literal["simple", "challenging"] = "simple"
+    task: TaskName = "diagonal-fold"
+    mode: Mode = "simple"
     engine: Engine = Field(DEFAULT_ENGINE, description="The cloth's physics (the learner's).")
     worker: str = Field("evaluator-0", description="Id of this evaluator on the bus.")
     episodes: int = Field(HELDOUT_EPISODES, ge=1, description="Held-out starts per evaluation (seeds 3000000 + j).")

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 from pydantic import Field
 
 from common.algo.settings import AlgoSettings
 from common.sim.engine import DEFAULT_ENGINE, Engine
+from common.tasks import Mode, TaskName
 
 
 class LearnerSettings(AlgoSettings):
@@ -16,8 +16,8 @@ class LearnerSettings(AlgoSettings):
     (`--lambda-bc`, `--htsk.rules`, … / ``HGCR_LAMBDA_BC``, ``HGCR_HTSK__RULES``, …)."""
 
     run: str = "default"
-    task: str = "diagonal-fold"
-    mode: Literal["simple", "challenging"] = "simple"
+    task: TaskName = "diagonal-fold"
+    mode: Mode = "simple"
     algo: str = Field("1", description="Algorithm 1–8 or its name.")
     seed: int = 0
     worker: str = Field("learner-0", description="Id of this learner on the bus.")

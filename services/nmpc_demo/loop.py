@@ -12,7 +12,7 @@ import logging
 import statistics
 import threading
 from collections import Counter
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from typing import Any
 
 from common.bus import keys
@@ -20,7 +20,7 @@ from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
-from common.nmpc.demo import DemoConfig, Demonstrator, run_demo_episode
+from common.nmpc.demo import Demonstrator, run_demo_episode
 from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
 from common.workers import episode_seed, episode_stem
@@ -29,14 +29,6 @@ from services.nmpc_demo.settings import NMPCDemoSettings
 log = logging.getLogger(__name__)
 
 SOURCE = "demo"
-
-
-def demo_config(s: NMPCDemoSettings) -> DemoConfig:
-    base = DemoConfig.for_task(s.task)
-    return replace(base, nmpc=replace(base.nmpc, horizon=s.horizon, flatten_target=s.flatten_target),
-                   max_steps=s.max_steps, r_ts=s.r_ts, grasp=s.grasp, delta_rule=s.delta_rule, stop=s.stop,
-                   deficit_choices=s.deficit_choices, placement=s.placement,
-                   overshoot=base.overshoot if s.overshoot is None else s.overshoot)
 
 
 def demo_env(s: NMPCDemoSettings) -> ClothEnv:
@@ -58,7 +50,7 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
     token = declare_presence(session, s.run, SOURCE, s.worker)
     watcher = PresenceWatcher(session, s.run)
     config = ConfigAnnouncement(session, s.run, SOURCE, s.worker,
-                                s.model_dump(mode="json") | {"demo_config": asdict(demo_config(s))})
+                                s.model_dump(mode="json") | {"demo_config": asdict(s.demo_config())})
     env = demo_env(s)
     transitions = BatchingSender(ReliableSender(session, keys.transitions(s.run, SOURCE, s.worker), window=s.window),
                                  max_n=s.batch, max_delay=s.batch_delay)
@@ -69,7 +61,7 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
     counts: dict[str, Any] = {"transitions": 0, "episodes": 0, "kept": 0, "discarded": 0, "failed": 0,
                               "last_reward": 0.0}
     try:
-        demo = Demonstrator(env, demo_config(s))
+        demo = Demonstrator(env, s.demo_config())
         n, stem = 0, episode_stem(s.worker, s.incarnation)
         while not stop.is_set() and (s.episodes == 0 or counts["kept"] < s.episodes):
             if not transitions.sender.wait_matched(stop, f"demo worker {s.worker}"):

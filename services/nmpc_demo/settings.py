@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal
 
 from pydantic import Field
@@ -10,27 +11,23 @@ from common.nmpc.demo import DemoConfig
 from common.nmpc.problem import FlattenTarget, NMPCConfig
 from common.settings import Settings
 from common.sim.engine import DEFAULT_ENGINE, Engine
-from common.workers import default_incarnation, default_worker
+from common.tasks import TaskName
+from common.workers import WorkerSettings
 
 
-class NMPCDemoSettings(Settings):
+class NMPCEpisodeSettings(Settings):
+    """How an NMPC demonstration episode is made: the settings `hgcr nmpc-demo` and `hgcr nmpc
+    collect` share (unset: the task's `DemoConfig`, docs/nmpc.md)."""
 
-    run: str = "default"
-    task: str = "diagonal-fold"
-    worker: str = Field(default_factory=lambda: default_worker(),
-                        description="Worker id: the last part of this worker's keys (default: host name and pid).")
-    seed: int = Field(0, description="Root seed; episode seeds derive from it and the worker id.")
-    incarnation: int = Field(default_factory=lambda data: default_incarnation(data["worker"]), ge=0,
-                             description="Restarts of this worker so far: `hgcr up` sets it when it restarts one; "
-                             "for the default worker id, the starts of that id counted in the temporary folder "
-                             "(a container restarted in place keeps both); else 0. Episode ids and seeds then derive from "
-                             "<worker>.r<N>, so a restarted worker does not replay the episodes it played before.")
-    episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
+    task: TaskName = "diagonal-fold"
     horizon: int = Field(NMPCConfig.horizon, ge=1, description="H_p, the NMPC's prediction horizon (model steps).")
     max_steps: int = Field(DemoConfig.max_steps, ge=1, description="Cap on actions per episode.")
     flatten_target: FlattenTarget = Field(
         NMPCConfig.flatten_target, description="Flattening cost: every particle at its place on a flat square of the solve's "
         "choosing, every particle pair at its flat distance, or the paper's two diagonals.")
+    held: Literal["unmoved", "still-half"] | None = Field(
+        None, description="Particles the force penalty holds: every one still where the episode found it, or those "
+        "of them on the half a fold leaves in place (default: the task's).")
     grasp: Literal["force", "deficit"] = Field(
         "force", description="Which endpoint is grasped: the one whose particles carry the largest optimal force "
         "(the paper's mapping), or for flattening the octagon point furthest inside the flat square's reach.")
@@ -50,9 +47,17 @@ class NMPCDemoSettings(Settings):
         DEFAULT_ENGINE, description="The cloth's physics; mujoco: a cloth whose layers collide, for flattening "
         "(docs/sim.md). The actors must simulate the same one.")
     r_ts: float | None = Field(None, description="Keep threshold on the final reward (default: the task's).")
-    window: int = Field(1000, description="Transitions that may be ahead of the learner's last ack.")
-    batch: int = Field(64, ge=1, le=4096, description="Most transitions in one message: a batch goes out at an "
-                       "episode's end, when full, or --batch-delay s after its first transition (1: one per message).")
-    batch_delay: float = Field(0.05, gt=0, description="Longest a transition waits in an open batch (s).")
-    await_workers: list[str] = Field(["learner"], description="Worker kinds that must be alive before the "
-                                     "first transition goes out (nothing is sent into an empty bus).")
+
+    def demo_config(self) -> DemoConfig:
+        """The task's `DemoConfig` with these settings in it: what the `Demonstrator` runs."""
+        base = DemoConfig.for_task(self.task)
+        return replace(base, nmpc=replace(base.nmpc, horizon=self.horizon, flatten_target=self.flatten_target),
+                       max_steps=self.max_steps, r_ts=self.r_ts, held=self.held or base.held, grasp=self.grasp,
+                       delta_rule=self.delta_rule, stop=self.stop, deficit_choices=self.deficit_choices,
+                       placement=self.placement, overshoot=base.overshoot if self.overshoot is None else self.overshoot)
+
+
+class NMPCDemoSettings(NMPCEpisodeSettings, WorkerSettings):
+    """`hgcr nmpc-demo`: a worker streaming NMPC demonstrations to the learner."""
+
+    episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")

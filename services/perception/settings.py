@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field
 
 from common.settings import Settings
+from common.tasks import TaskName
 from common.workers import default_worker
 
 
@@ -15,7 +16,7 @@ class PerceptionSettings(Settings):
     run: str = "default"
     worker: str = Field(default_factory=lambda: default_worker(),
                         description="Worker id of this perception service (its liveliness token and metrics).")
-    task: str = "diagonal-fold"
+    task: TaskName = "diagonal-fold"
     camera: str = Field("top", description="Camera id: perception/<camera>/state (and camera/<camera>/… for "
                         "the bus source).")
     source: Literal["bus", "realsense", "video", "mcap"] = Field(
