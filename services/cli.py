@@ -36,7 +36,6 @@ app.add_typer(experiment, name="experiment")
 TASK_HELP = "diagonal-fold, axis-fold or flatten"
 STATE_SOURCE_HELP = ("s_t from the simulator's mesh (ground truth) or from the camera pipeline on the simulated "
                      "camera's frames (what the real cell's policy sees; docs/perception.md)")
-OVERWRITE_HELP = "Replace a dataset already at --out (else refused)."
 ENGINE_HELP = ("The cloth's physics: pybullet, or mujoco (a cloth whose layers collide, for flattening; "
                "docs/training.md, \"What limits flattening\")")
 
@@ -654,13 +653,6 @@ def recorder_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-def _check_new_dataset(out: Path | None, overwrite: bool) -> None:
-    """A dataset file is someone's demonstrations: writing over one needs ``--overwrite``."""
-    if out is not None and out.exists() and not overwrite:
-        error(f"{out} already exists: pass --overwrite to replace it, or choose another --out")
-        raise typer.Exit(2)
-
-
 def _check_task(task: str) -> None:
     from common.tasks import TASKS
 
@@ -676,13 +668,6 @@ def _check_flatten_target(flatten_target: str | None) -> None:
             as_flatten_target(flatten_target)
         except ValueError as e:
             raise typer.BadParameter(str(e), param_hint="--flatten-target") from None
-
-
-def _check_state_source(state_source: str) -> None:
-    from common.sim.env import STATE_SOURCES
-
-    if state_source not in STATE_SOURCES:
-        raise typer.BadParameter(f"{state_source!r} is not mesh or camera", param_hint="--state-source")
 
 
 def _check_engine(engine: str) -> None:
@@ -701,69 +686,46 @@ def _check_mode(mode: str) -> None:
         raise typer.BadParameter(f"unknown mode {mode!r}", param_hint="--mode")
 
 
-@sim.command("oracle")
-def sim_oracle(
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    mode: str = typer.Option("simple", help="simple or challenging"),
-    episodes: int = typer.Option(10, min=1),
-    seed: int = typer.Option(0),
-    out: Path | None = typer.Option(None, help="Write the episodes as a demonstration dataset (MCAP)."),
-    run: str = typer.Option("oracle", help="Run name used in the dataset's keys."),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Roll out the scripted oracle policy and report the paper's dataset figures."""
+def _scripted(ctx: typer.Context, style: str) -> None:
+    from common.mcaplog.dataset import check_new_dataset
     from services.commands import oracle as simtools
 
-    _check_task(task)
-    _check_mode(mode)
-    _check_new_dataset(out, overwrite)
-    emit(simtools.oracle(task, mode, episodes, seed, out, run), json_out, "sim oracle")
+    s, as_json = parse_settings(simtools.ScriptedSettings, f"hgcr sim {style}", ctx.args)
+
+    def roll_out() -> dict[str, Any]:
+        check_new_dataset(s.out, s.overwrite)
+        return simtools.oracle(s.task, s.mode, s.episodes, s.seed, s.out, s.run or style, style)
+
+    _run_tool(roll_out, as_json, f"sim {style}")
 
 
-@app.command("eval")
-def eval_cmd(
-    checkpoint: Path = typer.Argument(..., help="A checkpoint of `hgcr train` (checkpoint.pt, best.pt) or of the "
-                                      "learner (learner.pt)."),
-    episodes: int = typer.Option(50, min=1, help="Starts to act from."),
-    split: str = typer.Option("validation", help="Which starts: validation (seeds 2000000 + j, to compare "
-                              "settings and checkpoints), heldout (3000000 + j, for final figures only: the ones "
-                              "`hgcr train` reports) or test (1000000 + j, `hgcr train`'s test starts)."),
-    seed: int | None = typer.Option(None, help="The first start's seed, instead of --split's."),
-    mode: str | None = typer.Option(None, help="simple or challenging (default: the checkpoint's)."),
-    engine: str | None = typer.Option(None, help="pybullet or mujoco (default: the checkpoint's)."),
-    state_source: str | None = typer.Option(None, help="mesh or camera (default: the checkpoint's)."),
-    task: str | None = typer.Option(None, help="Only for checkpoints that do not name their task."),
-    out: Path | None = typer.Option(None, help="Write eval.json and eval.png (each start's total reward) here."),
-    workers: int = typer.Option(1, min=1, help="Processes to spread the starts over (one per free core); "
-                                "each start's result does not depend on it."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
+@sim.command("oracle", **SERVICE)
+def sim_oracle(ctx: typer.Context) -> None:
+    """Roll out the scripted oracle policy and report the paper's dataset figures (`--help`; --json)."""
+    _scripted(ctx, "oracle")
+
+
+@sim.command("person", **SERVICE)
+def sim_person(ctx: typer.Context) -> None:
+    """A person-like demonstrator: grasps chosen by the cloth's pose, placements with a hand's noise."""
+    _scripted(ctx, "person")
+
+
+@app.command("eval", **SERVICE)
+def eval_cmd(ctx: typer.Context) -> None:
     """A checkpoint's greedy policy from starts it was never tested on: mean total reward ± standard
-    error (the best test of `hgcr train` is a maximum over many tests of the same starts)."""
+    error (the best test of `hgcr train` is a maximum over many tests of the same starts). `hgcr eval
+    --help`; --json prints one JSON object, with every start's figures, as the last line."""
     from services.commands import evaluate as evaluator
 
-    if mode is not None:
-        _check_mode(mode)
-    if engine is not None:
-        _check_engine(engine)
-    if state_source is not None:
-        _check_state_source(state_source)
-    if task is not None:
-        _check_task(task)
-    from common.tasks.starts import SPLITS
+    s, as_json = parse_settings(evaluator.EvalSettings, "hgcr eval", ctx.args)
 
-    if split not in SPLITS:
-        raise typer.BadParameter(f"unknown split {split!r}; expected one of {sorted(SPLITS)}", param_hint="--split")
-    try:
-        result = evaluator.evaluate(checkpoint, episodes, SPLITS[split] if seed is None else seed, mode, engine,
-                                    state_source, task, out, workers)
-    except (FileNotFoundError, ValueError) as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    if not json_out:
-        result = {k: v for k, v in result.items() if not isinstance(v, list)}
-    emit(result, json_out, "eval")
+    def run() -> dict[str, Any]:
+        result = evaluator.evaluate(s.checkpoint, s.episodes, s.first_seed(), s.mode, s.engine, s.state_source,
+                                    s.task, s.out, s.workers)
+        return result if as_json else {k: v for k, v in result.items() if not isinstance(v, list)}
+
+    _run_tool(run, as_json, "eval")
 
 
 @app.command("probe", **SERVICE)
@@ -814,26 +776,6 @@ def experiment_report(
         error(str(e))
         raise typer.Exit(2) from None
     emit(result, json_out, "experiment report")
-
-
-@sim.command("person")
-def sim_person(
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    mode: str = typer.Option("simple", help="simple or challenging"),
-    episodes: int = typer.Option(10, min=1),
-    seed: int = typer.Option(0, help="Episode i starts from seed + i; the placement noise is seeded too."),
-    out: Path | None = typer.Option(None, help="Write the episodes as a demonstration dataset (MCAP)."),
-    run: str = typer.Option("person", help="Run name used in the dataset's keys."),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """A person-like demonstrator: grasps chosen by the cloth's pose, placements with a hand's noise."""
-    from services.commands import oracle as simtools
-
-    _check_task(task)
-    _check_mode(mode)
-    _check_new_dataset(out, overwrite)
-    emit(simtools.oracle(task, mode, episodes, seed, out, run, style="person"), json_out, "sim person")
 
 
 def main() -> None:

@@ -26,6 +26,13 @@ from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import LogWriter
 
 
+def check_new_dataset(out: Path | None, overwrite: bool) -> None:
+    """A dataset file is someone's demonstrations: writing over one needs ``overwrite`` (checked before
+    any episode is run, not after)."""
+    if out is not None and Path(out).exists() and not overwrite:
+        raise ValueError(f"{out} already exists: pass --overwrite to replace it, or choose another --out")
+
+
 class DatasetWriter:
     """Write transitions and episodes of one worker, stamping ``seq`` per key like a bus sender."""
 

@@ -117,10 +117,9 @@ def collect(s: CollectSettings) -> dict[str, Any]:
     meets on the real cell) and maps the NMPC's forces to actions from those endpoints; the NMPC
     itself still reads the mesh. ``engine`` is the cloth's physics (`SimConfig.engine`), recorded in
     the dataset's metadata. A dataset already at ``out`` is refused unless ``overwrite``."""
-    from common.mcaplog.dataset import DatasetWriter
+    from common.mcaplog.dataset import DatasetWriter, check_new_dataset
 
-    if s.out is not None and s.out.exists() and not s.overwrite:
-        raise ValueError(f"{s.out} already exists: pass --overwrite to replace it, or choose another --out")
+    check_new_dataset(s.out, s.overwrite)
     task, episodes, out, seed, top, run, engine = s.task, s.episodes, s.out, s.seed, s.top, s.run, s.engine
     r_ts, state_source, max_steps, stop = s.r_ts, s.state_source, s.max_steps, s.stop
     cfg = s.demo_config()

@@ -16,19 +16,23 @@ import multiprocessing as mp
 import statistics
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
+from pydantic import Field
+from pydantic_settings import CliPositionalArg
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.algo.metrics import outcomes
 from common.algo.networks import cpu_setup
 from common.algo.policy import Policy
-from common.sim.engine import SimConfig
-from common.sim.env import ClothEnv
+from common.settings import Settings
+from common.sim.engine import Engine, SimConfig
+from common.sim.env import ClothEnv, StateSource
 from common.sim.rollout import start_outcome
-from common.tasks.starts import HELDOUT_EPISODES, HELDOUT_SEED, VALIDATION_SEED, split_of
+from common.tasks import Mode, TaskName
+from common.tasks.starts import HELDOUT_EPISODES, HELDOUT_SEED, SPLITS, VALIDATION_SEED, split_of
 from services.output import console, provenance
 
 log = logging.getLogger(__name__)
@@ -55,6 +59,29 @@ def recorded_env(checkpoint: Path) -> dict[str, str]:
             result = {}
         found = {k: str(result[k]) for k in RECORDED if result.get(k) is not None} | found
     return found
+
+
+class EvalSettings(Settings):
+    """`hgcr eval CHECKPOINT`: which starts, which env, where the figures go."""
+
+    checkpoint: CliPositionalArg[Path] = Field(description="A checkpoint of `hgcr train` (checkpoint.pt, best.pt) "
+                                               "or of the learner (learner.pt).")
+    episodes: int = Field(50, ge=1, description="Starts to act from.")
+    split: Literal["validation", "heldout", "test"] = Field(
+        "validation", description="Which starts: validation (seeds 2000000 + j, to compare settings and "
+        "checkpoints), heldout (3000000 + j, for final figures only: the ones `hgcr train` reports) or test "
+        "(1000000 + j, `hgcr train`'s test starts).")
+    seed: int | None = Field(None, description="The first start's seed, instead of --split's.")
+    mode: Mode | None = Field(None, description="Default: the checkpoint's.")
+    engine: Engine | None = Field(None, description="Default: the checkpoint's.")
+    state_source: StateSource | None = Field(None, description="Default: the checkpoint's.")
+    task: TaskName | None = Field(None, description="Only for checkpoints that do not name their task.")
+    out: Path | None = Field(None, description="Write eval.json and eval.png (each start's total reward) here.")
+    workers: int = Field(1, ge=1, description="Processes to spread the starts over (one per free core); each "
+                         "start's result does not depend on it.")
+
+    def first_seed(self) -> int:
+        return SPLITS[self.split] if self.seed is None else self.seed
 
 
 def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: str | None = None,

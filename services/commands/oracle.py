@@ -6,12 +6,27 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+from pydantic import Field
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from common.settings import Settings
 from common.sim.env import ClothEnv
 from common.sim.oracle import PersonDemonstrator, oracle_action
 from common.sim.rollout import run_episode
+from common.tasks import Mode, TaskName
 from services.output import console
+
+
+class ScriptedSettings(Settings):
+    """`hgcr sim oracle` / `hgcr sim person`: which scripted episodes, and the dataset they go to."""
+
+    task: TaskName = "diagonal-fold"
+    mode: Mode = "simple"
+    episodes: int = Field(10, ge=1)
+    seed: int = Field(0, description="Episode i starts from seed + i; the person's placement noise is seeded too.")
+    out: Path | None = Field(None, description="Write the episodes as a demonstration dataset (MCAP).")
+    run: str | None = Field(None, description="Run name in the dataset's keys (default: oracle or person).")
+    overwrite: bool = Field(False, description="Replace a dataset already at --out (else refused).")
 
 
 def _oracle_policy(env, state, t):
