@@ -2,7 +2,8 @@
 
 ``--config FILE`` (or ``HGCR_CONFIG``) names a TOML or JSON file whose keys are the model's field names
 (``lambda_bc = 5.0``, a ``[htsk]`` table for nested models). Nested fields take ``__`` in variables
-(``HGCR_HTSK__RULES=12``) and ``.`` in flags (``--htsk.rules 12``).
+(``HGCR_HTSK__RULES=12``) and ``.`` in flags (``--htsk.rules 12``); a yes/no setting is a bare flag
+(``--bc-on-ties``, ``--no-stop``), a yes/no variable takes true or false.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ class Settings(BaseSettings):
     """Flags > ``HGCR_*`` variables > ``--config`` file > defaults."""
 
     model_config = SettingsConfigDict(env_prefix="HGCR_", env_nested_delimiter="__", extra="ignore",
-                                      use_attribute_docstrings=True)
+                                      use_attribute_docstrings=True, cli_implicit_flags=True)
+    """A yes/no setting is a bare flag on the command line: ``--resume``, ``--no-stop``."""
 
     config: Path | None = Field(None, description="TOML or JSON file of these settings (flags and HGCR_* "
                                 "variables override it).")

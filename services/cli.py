@@ -187,15 +187,15 @@ CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its 
 
 def parse_settings(settings_cls: type, prog: str, args: list[str]) -> tuple[Any, bool]:
     """A one-shot command's settings from its own model (flags over ``HGCR_*`` over ``--config``, as a
-    service's; bare ``--flag`` / ``--no-flag`` for yes/no settings), and whether ``--json`` was given;
+    service's), and whether ``--json`` was given;
     bad settings are one line naming the flag, and exit 2."""
     from common.settings import settings_problem
 
     as_json = "--json" in args
     args = [a for a in args if a != "--json"]
     try:
-        return settings_cls(_cli_parse_args=args, _cli_kebab_case=True, _cli_implicit_flags=True,
-                            _cli_prog_name=prog, _cli_exit_on_error=False), as_json
+        return settings_cls(_cli_parse_args=args, _cli_kebab_case=True, _cli_prog_name=prog,
+                            _cli_exit_on_error=False), as_json
     except (ValidationError, ValueError) as e:
         error(f"{prog}: {settings_problem(e)}")
         raise typer.Exit(2) from None

@@ -251,7 +251,7 @@ def test_calibrate_through_the_gateway_finds_the_simulated_cameras_pose(session,
     import json
 
     gw = subprocess.Popen([PYTHON, "-m", "services.robot_gateway", "--run", "cal", "--worker", "gw-cal",
-                           "--board", "true"], cwd=REPO, env=child_env, stdout=subprocess.DEVNULL,
+                           "--board"], cwd=REPO, env=child_env, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
     try:
         watcher = PresenceWatcher(session, "cal")
