@@ -1,0 +1,131 @@
+"""How far a trained fold policy is from its NMPC teacher, start by start (docs/training.md, "The
+policy against its teacher"). Writes one JSON file and prints its summary:
+
+    python experiments/teacher_gap.py docs/results/paper/cells/axis-fold-simple-nmpc100-a1-s1/checkpoint.pt \\
+        --task axis-fold --episodes 50 --out docs/results/learning/teacher-gap/axis-s1.json
+
+From each of the first ``--episodes`` held-out starts (`common.tasks.starts`, seeds 3,000,000 + j):
+
+- the teacher: the NMPC demonstrator with the task's settings, acting until the env ends the
+  episode (the task complete or t_m actions, as a policy is tested: `--no-stop`);
+- the policy: the checkpoint's greedy policy, and at every state it meets the action the teacher
+  would take there (solved on the same cloth, not executed), so the first step where the two part —
+  another endpoint p_g, or a placement p_p more than ``--placement-tol`` away — is known.
+
+Success is the paper's: final completion 1 − e_t > 0.9.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.algo.policy import Policy
+from common.nmpc.demo import Demonstrator, run_demo_episode
+from common.nmpc.problem import SolveError
+from common.sim.engine import SimConfig
+from common.sim.env import ClothEnv
+from common.tasks import task_spec
+from common.tasks.starts import HELDOUT_SEED
+from services.commands.collect import CollectSettings
+from services.output import provenance
+
+
+def teacher_runs(task: str, episodes: int) -> list[dict[str, Any]]:
+    s = CollectSettings(task=task, stop=False)
+    env = ClothEnv(task, "simple", sim=SimConfig.for_task(task, s.engine))
+    demo = Demonstrator(env, s.demo_config())
+    spec, out = task_spec(task), []
+    try:
+        for j in range(episodes):
+            r = run_demo_episode(env, demo, f"teacher-{j}", seed=HELDOUT_SEED + j)
+            last = r.transitions[-1]
+            out.append({"start": j, "actions": len(r.transitions), "final_reward": round(last.reward, 3),
+                        "completion": round(spec.completion(last.e_t, last.f_t), 4), "failure": r.failure})
+    finally:
+        env.close()
+    return out
+
+
+def policy_runs(checkpoint: Path, task: str, episodes: int) -> list[dict[str, Any]]:
+    policy = Policy.from_checkpoint(checkpoint, task)
+    s = CollectSettings(task=task)
+    env = ClothEnv(task, "simple", sim=SimConfig.for_task(task, s.engine))
+    spec, out = task_spec(task), []
+    try:
+        for j in range(episodes):
+            state, info = env.reset(seed=HELDOUT_SEED + j)
+            demo = Demonstrator(env, s.demo_config())  # a fresh teacher: its notion of "moved" starts here
+            steps, done, truncated, t = [], False, False, 0
+            while not (done or truncated):
+                a = policy.act(state, explore=False)
+                try:
+                    d = demo(env, state, t)
+                except SolveError:
+                    d = None
+                step: dict[str, Any] = {"t": t, "p_g": int(a["p_g"]), "teacher_p_g": None if d is None else int(d["p_g"])}
+                if d is not None:
+                    step["p_p_off_m"] = round(float(np.linalg.norm(np.asarray(a["p_p"]) - np.asarray(d["p_p"]))), 4)
+                state, _, done, truncated, info = env.step(a)
+                step["e_t"] = round(float(info["e_t"]), 4)
+                steps.append(step)
+                t += 1
+            out.append({"start": j, "completion": round(spec.completion(info["e_t"], info["f_t"]), 4), "steps": steps})
+    finally:
+        env.close()
+    return out
+
+
+def first_parting(run: dict[str, Any], tol: float) -> tuple[str, int | None]:
+    for s in run["steps"]:
+        if s["teacher_p_g"] is None:
+            return "the teacher has nothing worth a grasp", s["t"]
+        if s["p_g"] != s["teacher_p_g"]:
+            return "another endpoint", s["t"]
+        if s["p_p_off_m"] > tol:
+            return "the placement", s["t"]
+    return "never", None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--task", default="axis-fold")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--placement-tol", type=float, default=0.03, help="m")
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args()
+    teacher = teacher_runs(a.task, a.episodes)
+    policy = policy_runs(a.checkpoint, a.task, a.episodes)
+    won = {r["start"] for r in teacher if r["completion"] > 0.9}
+    failed = [r for r in policy if r["completion"] <= 0.9]
+    same = [s["p_p_off_m"] for r in policy for s in r["steps"] if s.get("p_p_off_m") is not None
+            and s["p_g"] == s["teacher_p_g"]]
+    summary = {
+        "starts": a.episodes, "teacher_success": round(len(won) / a.episodes, 3),
+        "teacher_mean_final_reward": round(statistics.fmean(r["final_reward"] for r in teacher), 2),
+        "teacher_actions_mean": round(statistics.fmean(r["actions"] for r in teacher), 2),
+        "policy_success": round(1 - len(failed) / a.episodes, 3),
+        "policy_failures_the_teacher_solves": sum(r["start"] in won for r in failed),
+        "policy_failures_first_parting": {f"{k} at action {t}": n for (k, t), n in
+                                          Counter(first_parting(r, a.placement_tol) for r in failed).most_common()},
+        "policy_successes_first_parting": dict(Counter(first_parting(r, a.placement_tol)[0]
+                                                       for r in policy if r["completion"] > 0.9)),
+        "placement_off_m_same_endpoint": {"median": round(statistics.median(same), 4),
+                                          "p90": round(float(np.percentile(same, 90)), 4)},
+    }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps({"summary": summary, "checkpoint": str(a.checkpoint), "task": a.task,
+                                 "placement_tol_m": a.placement_tol, "heldout_seed": HELDOUT_SEED,
+                                 **provenance(), "teacher": teacher, "policy": policy}, indent=1) + "\n")
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
