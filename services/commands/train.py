@@ -119,7 +119,8 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
                     "training rounds")
     if pretrain_rounds:
         ax.axvspan(0, pretrain_rounds, color="tab:blue", alpha=0.08, label="pre-training (D_demo only)")
-    ax.plot(x, y, "o", color="tab:red", alpha=0.5, label="test reward: total (10 episodes)")
+    episodes = len(tests[-1].returns) if tests else 0
+    ax.plot(x, y, "o", color="tab:red", alpha=0.5, label=f"test reward: total ({episodes} episodes)")
     ax.plot(x, [t.final_mean for t in tests], "x", color="tab:gray", alpha=0.7, label="final reward")
     ax.plot(x, smooth(np.array(y), 3), "-", color="tab:red", label="smoothed (window 3)")
     for name, round_ in (("pretrained", pretrain_rounds), ("final", x[-1])):
