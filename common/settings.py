@@ -11,11 +11,13 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pydantic import Field, ValidationError
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+S = TypeVar("S", bound=BaseSettings)
 
 
 class SettingsFileSource(PydanticBaseSettingsSource):
@@ -62,6 +64,19 @@ class Settings(BaseSettings):
                                    env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
                                    file_secret_settings: PydanticBaseSettingsSource):
         return init_settings, env_settings, SettingsFileSource(settings_cls)
+
+
+def from_command_line(settings_cls: type[S], prog: str, argv: list[str]) -> tuple[S, bool]:
+    """``settings_cls`` from a command line (kebab-case flags over ``HGCR_*`` over ``--config``), and
+    whether it asked for ``--json``; bad settings are a ValueError of one line naming the flags
+    (`settings_problem`). Every service and one-shot command parses its arguments here."""
+    as_json = "--json" in argv
+    try:
+        settings = settings_cls(_cli_parse_args=[a for a in argv if a != "--json"], _cli_kebab_case=True,
+                                _cli_prog_name=prog, _cli_exit_on_error=False)
+    except ValueError as e:  # pydantic's ValidationError and the CLI's SettingsError are ValueErrors
+        raise ValueError(f"{prog}: {settings_problem(e)}") from None
+    return settings, as_json
 
 
 def settings_problem(e: Exception) -> str:

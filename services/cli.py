@@ -34,8 +34,6 @@ experiment = typer.Typer(help="The paper's experiments: a grid of training runs 
 app.add_typer(experiment, name="experiment")
 
 TASK_HELP = "diagonal-fold, axis-fold or flatten"
-STATE_SOURCE_HELP = ("s_t from the simulator's mesh (ground truth) or from the camera pipeline on the simulated "
-                     "camera's frames (what the real cell's policy sees; docs/perception.md)")
 ENGINE_HELP = ("The cloth's physics: pybullet, or mujoco (a cloth whose layers collide, for flattening; "
                "docs/training.md, \"What limits flattening\")")
 
@@ -186,18 +184,14 @@ CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its 
 
 
 def parse_settings(settings_cls: type, prog: str, args: list[str]) -> tuple[Any, bool]:
-    """A one-shot command's settings from its own model (flags over ``HGCR_*`` over ``--config``, as a
-    service's), and whether ``--json`` was given;
-    bad settings are one line naming the flag, and exit 2."""
-    from common.settings import settings_problem
+    """A one-shot command's settings from its own model, as a service's (`from_command_line`), and
+    whether ``--json`` was given; bad settings are one line naming the flag, and exit 2."""
+    from common.settings import from_command_line
 
-    as_json = "--json" in args
-    args = [a for a in args if a != "--json"]
     try:
-        return settings_cls(_cli_parse_args=args, _cli_kebab_case=True, _cli_prog_name=prog,
-                            _cli_exit_on_error=False), as_json
-    except (ValidationError, ValueError) as e:
-        error(f"{prog}: {settings_problem(e)}")
+        return from_command_line(settings_cls, prog, args)
+    except ValueError as e:
+        error(str(e))
         raise typer.Exit(2) from None
 
 
@@ -687,16 +681,11 @@ def _check_mode(mode: str) -> None:
 
 
 def _scripted(ctx: typer.Context, style: str) -> None:
-    from common.mcaplog.dataset import check_new_dataset
     from services.commands import oracle as simtools
 
     s, as_json = parse_settings(simtools.ScriptedSettings, f"hgcr sim {style}", ctx.args)
-
-    def roll_out() -> dict[str, Any]:
-        check_new_dataset(s.out, s.overwrite)
-        return simtools.oracle(s.task, s.mode, s.episodes, s.seed, s.out, s.run or style, style)
-
-    _run_tool(roll_out, as_json, f"sim {style}")
+    _run_tool(lambda: simtools.oracle(s.task, s.mode, s.episodes, s.seed, s.out, s.run or style, style, s.overwrite),
+              as_json, f"sim {style}")
 
 
 @sim.command("oracle", **SERVICE)

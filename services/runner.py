@@ -9,28 +9,26 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from pydantic import ValidationError
+from pydantic_settings import BaseSettings
 
 from common.bus.config import init_zenoh_log
 from common.bus.lifecycle import stop_on_signals
-from common.settings import settings_problem
+from common.settings import from_command_line
 
 log = logging.getLogger(__name__)
 
 
-def serve(name: str, settings_cls: type, run: Callable[[Any, Any], dict[str, Any]], argv: list[str]) -> int:
+def serve(name: str, settings_cls: type[BaseSettings], run: Callable[[Any, Any], dict[str, Any]], argv: list[str]) -> int:
     """``hgcr <name> [--flag value ...] [--json]``: exit 0 after a clean stop, 2 on bad settings.
     ``HGCR_JSON=1`` is ``--json`` for a container, whose command line compose.yaml writes once."""
-    as_json = "--json" in argv or os.environ.get("HGCR_JSON", "").strip().lower() in ("1", "true", "yes")
-    argv = [a for a in argv if a != "--json"]
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        settings = settings_cls(_cli_parse_args=argv, _cli_kebab_case=True, _cli_prog_name=f"hgcr {name}",
-                                _cli_exit_on_error=False)
-    except (ValidationError, ValueError) as e:
-        print(f"error: hgcr {name}: {settings_problem(e)}", file=sys.stderr)
+        settings, as_json = from_command_line(settings_cls, f"hgcr {name}", argv)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
+    as_json = as_json or os.environ.get("HGCR_JSON", "").strip().lower() in ("1", "true", "yes")
     init_zenoh_log()
     stop = stop_on_signals()
     try:

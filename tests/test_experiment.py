@@ -164,6 +164,20 @@ def test_pipeline_cells_run_hgcr_up_on_the_whole_dataset(tmp_path):
         Grid.model_validate(spec | {"pipeline": [spec["pipeline"][0] | {"demo_episodes": 1}]})
 
 
+def test_the_grids_hyperparameters_become_flags_hgcr_train_accepts(tmp_path):
+    from services.commands.train import TrainSettings
+    from services.experiment.runner import cell_command
+
+    grid = Grid.model_validate({"blocks": [{"algos": [1], "tasks": ["axis-fold"], "seeds": [0]}], "protocol": {
+        "set": {"lambda_bc": 500, "bc_on_ties": True, "explore_sigma": 0.02, "htsk.refit": "scratch"}}})
+    cmd = cell_command(grid, grid.cells()[0], tmp_path / "d.mcap", tmp_path / "c")
+    args = cmd[cmd.index("train") + 1:]
+    s = TrainSettings(_cli_parse_args=[a for a in args if a != "--json"], _cli_kebab_case=True, _cli_exit_on_error=False)
+    assert (s.lambda_bc, s.bc_on_ties, s.explore_sigma, s.htsk.refit, s.task) == (500, True, 0.02, "scratch", "axis-fold")
+    grid.protocol.set["bc_on_ties"] = False
+    assert "--no-bc-on-ties" in cell_command(grid, grid.cells()[0], tmp_path / "d.mcap", tmp_path / "c")
+
+
 def test_an_engine_is_an_axis_of_the_grid(tmp_path):
     """`engines` makes the same cells on MuJoCo's cloth: their own folders, datasets (made with the
     grid's NMPC options for that engine) and experiments; a grid without engines keeps its ids."""

@@ -8,6 +8,9 @@ comparative algorithms (Section IV.A, items 2–7).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from pydantic import AfterValidator
 
 GRASP_RULES = ("htsk", "random", "uniform", "neural")
 
@@ -50,3 +53,7 @@ def variant(which: int | str) -> Variant:
                 return v
     names = ", ".join(f"{v.code}={v.name}" for v in ALGORITHMS.values())
     raise ValueError(f"unknown algorithm {which!r}; expected one of {names}")
+
+
+AlgoCode = Annotated[str, AfterValidator(lambda value: str(variant(value).code))]
+"""An algorithm setting: its code 1–8 or its name, kept as the code; a ValueError names the algorithms."""

@@ -34,11 +34,12 @@ def _oracle_policy(env, state, t):
 
 
 def oracle(task: str, mode: str, episodes: int, seed: int, out: Path | None = None,
-           run: str = "oracle", style: str = "oracle") -> dict[str, Any]:
+           run: str = "oracle", style: str = "oracle", overwrite: bool = False) -> dict[str, Any]:
     """Roll out the scripted policy (``style`` oracle, or person: `PersonDemonstrator`); optionally
-    write the episodes as a demonstration dataset."""
-    from common.mcaplog.dataset import DatasetWriter
+    write the episodes as a demonstration dataset (one already at ``out`` is refused unless ``overwrite``)."""
+    from common.mcaplog.dataset import DatasetWriter, check_new_dataset
 
+    check_new_dataset(out, overwrite)
     if style not in ("oracle", "person"):
         raise ValueError(f"unknown demonstrator {style!r}; expected oracle or person")
     policy = _oracle_policy if style == "oracle" else PersonDemonstrator(seed)

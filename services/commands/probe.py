@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import Field, field_validator
+from pydantic import Field
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.algo.core import Algorithm1
@@ -27,7 +27,7 @@ from common.algo.hgcr import HGCRDDPG, HGCRConfig
 from common.algo.loop import demo_steps
 from common.algo.networks import cpu_setup
 from common.algo.settings import AlgoSettings
-from common.algo.variants import variant
+from common.algo.variants import AlgoCode
 from common.tasks import TaskName, task_spec
 from services.output import console
 
@@ -44,13 +44,8 @@ class ProbeSettings(AlgoSettings):
     holdout: int = Field(4, ge=0, description="Keep the last N of them out of training, to measure on.")
     updates: int = Field(3200, ge=1, description="Pre-training updates (the axis fold's 20 rounds: 3,200).")
     reports: int = Field(4, ge=1, description="Measurements along the way.")
-    algo: str = Field("1", description="Algorithm 1–8 or its name.")
+    algo: AlgoCode = Field("1", description="Algorithm 1–8 or its name.")
     seed: int = 0
-
-    @field_validator("algo")
-    @classmethod
-    def _known_algo(cls, value: str) -> str:
-        return str(variant(value).code)
 
 
 FLAT_SPREAD = 1e-3

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import Field, field_validator
+from pydantic import Field
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.algo.hgcr import HGCRDDPG, comparable
@@ -21,7 +21,7 @@ from common.algo.loop import Schedule, TestResult, TrainLog, train
 from common.algo.metrics import smooth
 from common.algo.networks import cpu_setup
 from common.algo.settings import AlgoSettings
-from common.algo.variants import variant
+from common.algo.variants import AlgoCode
 from common.mcaplog.dataset import check_engine, read_transitions
 from common.sim.engine import DEFAULT_ENGINE, Engine, SimConfig
 from common.sim.env import ClothEnv, StateSource
@@ -64,7 +64,7 @@ class TrainSettings(AlgoSettings):
     (``--lambda-bc 500``, ``--htsk.refit guarded`` / ``HGCR_LAMBDA_BC``, ``HGCR_HTSK__REFIT`` / a
     ``--config`` file): the one model the command line is made from, as the learner's."""
 
-    algo: str = Field("1", description="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg).")
+    algo: AlgoCode = Field("1", description="Algorithm 1–8 or its name (1 = hgcr-ddpg, 8 = rainbow-ddpg).")
     task: TaskName = Field("diagonal-fold", description="The task.")
     mode: Mode = Field("simple", description="simple or challenging.")
     demos: list[Path] = Field(description="MCAP files of demonstration transitions (e.g. `hgcr sim oracle --out`); "
@@ -91,11 +91,6 @@ class TrainSettings(AlgoSettings):
                                   "the final policy act from this many held-out starts (seeds 3000000 + j, which "
                                   "no test and no tuning uses): the run's headline. 0: none.")
     eval_workers: int = Field(1, ge=1, description="Processes for the held-out evaluation (one per free core).")
-
-    @field_validator("algo")
-    @classmethod
-    def _known_algo(cls, value: str) -> str:
-        return str(variant(value).code)  # ValueError naming the algorithms
 
     def output(self) -> Path:
         return self.out or Path("runs") / f"train-{self.task}-{self.mode}-a{self.algo}-s{self.seed}"
@@ -192,20 +187,19 @@ def run(s: TrainSettings) -> dict[str, Any]:
     config = s.hgcr_config()
     algo, task, mode, seed, epochs, engine, state_source = s.algo, s.task, s.mode, s.seed, s.epochs, s.engine, s.state_source
     demo_episodes, heldout_episodes, out = s.demo_episodes, s.heldout_episodes, s.output()
-    demos: Path | list[Path] = s.demos[0] if len(s.demos) == 1 else list(s.demos)  # one file: its path, as before
+    demo_paths = list(s.demos)
     spec = task_spec(task)
-    demo_eps = load_demos(demos, task, demo_episodes)
-    for path in [demos] if isinstance(demos, (str, Path)) else demos:
+    demo_eps = load_demos(demo_paths, task, demo_episodes)
+    for path in demo_paths:
         check_engine(path, engine, fix="pass --engine {engine}")
     schedule = Schedule(pretrain_rounds=s.pretrain_rounds, epochs=epochs, rounds_per_epoch=s.rounds_per_epoch,
                         updates_per_step=s.updates_per_step or spec.t_n, test_episodes=s.test_episodes,
                         pretrain_test_every=s.pretrain_test_every)
     check_training_seeds(seed, schedule.rounds)
     identity = _identity(algo=algo, task=task, mode=mode, seed=seed, demo_episodes=demo_episodes,
-                         demos=[str(demos)] if isinstance(demos, (str, Path)) else [str(p) for p in demos],
+                         demos=[str(p) for p in demo_paths],
                          state_source=state_source, engine=engine, config=comparable(config.model_dump()),
                          schedule={k: v for k, v in asdict(schedule).items() if k not in SCHEDULE_MAY_GROW})
-    demo_paths = [Path(demos)] if isinstance(demos, (str, Path)) else [Path(p) for p in demos]
     datasets = [{"path": str(p), "sha256": file_digest(p), "bytes": p.stat().st_size} for p in demo_paths]
     # every setting the figures depend on, by content: the same hash is the same experiment
     settings = {k: v for k, v in identity.items() if k != "demos"} | {
@@ -289,7 +283,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
         "heldout": heldout,
         "algo": agent.variant.code, "algo_name": agent.variant.name, "task": task, "mode": mode, "seed": seed,
         "demo_episodes": demo_episodes, "epochs": epochs, "state_source": state_source, "engine": engine, "schedule": asdict(schedule),
-        "demos": str(demos) if isinstance(demos, (str, Path)) else [str(p) for p in demos],
+        "demos": str(demo_paths[0]) if len(demo_paths) == 1 else [str(p) for p in demo_paths],  # one file: its path
         "test_rounds": [t.round for t in lg.tests],
         "test_rewards": [round(m, 3) for m in means],
         "test_rewards_all": [[round(r, 3) for r in t.returns] for t in lg.tests],

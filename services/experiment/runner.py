@@ -132,8 +132,12 @@ def cell_command(grid: Grid, cell: Cell, demos: Path, out: Path) -> list[str]:
                      "--test-episodes", str(p.test_episodes), "--heldout-episodes", str(p.heldout_episodes),
                      "--engine", cell.engine, "--out", str(out), "--json",
                      "--resume"]  # a cell that has not finished goes on from its last test
-    for k, v in p.set.items():  # a hyperparameter's flag: --lambda-bc 500, --htsk.refit guarded
-        cmd += ["--" + k.replace("_", "-"), str(v)]
+    for k, v in p.set.items():  # a hyperparameter's flag: --lambda-bc 500, --htsk.refit guarded, --bc-on-ties
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, bool):  # a yes/no setting is a bare flag (common.settings)
+            cmd.append(flag if v else "--no-" + flag[2:])
+        else:
+            cmd += [flag, str(v)]
     return cmd
 
 
