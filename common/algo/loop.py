@@ -13,7 +13,7 @@ import logging
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -33,6 +33,25 @@ class Env(Protocol):
     def step(self, action: dict) -> tuple[np.ndarray, float, bool, bool, dict]: ...
 
 
+class Teacher(Protocol):
+    """An expert that acts from any state of the training env (the NMPC demonstrator): in a teacher
+    round it takes the episode over from the agent, so that D_demo gains demonstrations from the
+    states the agent's own actions lead to, not only from the starts (docs/training.md, "Teacher
+    rounds")."""
+
+    r_ts: float
+    """An episode the teacher finished is kept as a demonstration if its final reward reaches this
+    (Algorithm 2's keep rule); below it, its steps are the agent's experience like any other."""
+    max_actions: int
+    """t_m of the env: the agent hands over after 1 … t_m − 1 of its own actions."""
+
+    def begin(self) -> None:
+        """A new episode starts (called right after the env's reset, before any action)."""
+
+    def __call__(self, state: np.ndarray, t: int) -> dict | None:
+        """The teacher's action at step ``t``, or None where it cannot act (a failed solve)."""
+
+
 @dataclass
 class Schedule:
     """The paper's schedule (Section IV.A): M_p = 20 pre-training rounds tested every 5, then epochs of
@@ -46,6 +65,10 @@ class Schedule:
     pretrain_test_every: int = 5
     test_seed: int = TEST_SEED
     """Test episodes use seeds test_seed + j (the same start states in every test epoch)."""
+    teacher_every: int = 0
+    """Every this many interaction rounds (0: never), a teacher round: the agent acts for 1 … t_m − 1
+    actions (drawn per round from the run's seed), then the `Teacher` finishes the episode. Not in the
+    paper (docs/training.md, "Teacher rounds")."""
 
     @property
     def rounds(self) -> int:
@@ -86,7 +109,15 @@ class TrainLog:
     updates: int = 0
     grasp_refits: int = 0
     sim_errors: int = 0
-    seconds: dict[str, float] = field(default_factory=lambda: {"sim": 0.0, "updates": 0.0, "tests": 0.0})
+    teacher_rounds: int = 0
+    teacher_kept: int = 0
+    """Teacher rounds whose episode reached the teacher's r_ts: their teacher steps went into D_demo."""
+    teacher_steps: int = 0
+    """Actions the teacher took (kept or not)."""
+    teacher_failures: int = 0
+    """Teacher rounds in which the teacher could not act (the agent finished the episode)."""
+    seconds: dict[str, float] = field(default_factory=lambda: {"sim": 0.0, "updates": 0.0, "tests": 0.0,
+                                                               "teacher": 0.0})
     """Where the run's time went: the env's steps in training rounds, the updates, the tests (wall
     seconds of this process; a resumed run adds its parts)."""
 
@@ -127,6 +158,7 @@ def snapshot(core: Algorithm1, out: TrainLog, round_: int) -> dict[str, Any]:
     return {"round": round_, "core": core.state_dict(),
             "log": {"tests": [asdict(t) for t in out.tests], "train_rewards": list(out.train_rewards),
                     "updates": out.updates, "grasp_refits": out.grasp_refits, "sim_errors": out.sim_errors,
+                    "teacher": [out.teacher_rounds, out.teacher_kept, out.teacher_steps, out.teacher_failures],
                     "seconds": dict(out.seconds)},
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}}
 
@@ -139,6 +171,7 @@ def _restore(core: Algorithm1, state: dict[str, Any]) -> TrainLog:
     random.setstate(state["rng"]["python"])
     out = TrainLog([TestResult(**t) for t in lg["tests"]], list(lg["train_rewards"]), int(lg["updates"]),
                    int(lg["grasp_refits"]), int(lg["sim_errors"]))
+    out.teacher_rounds, out.teacher_kept, out.teacher_steps, out.teacher_failures = lg.get("teacher", [0, 0, 0, 0])
     out.seconds.update(lg.get("seconds", {}))  # (snapshots from before it was kept: from 0)
     return out
 
@@ -148,13 +181,16 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
           on_round: Callable[[int, TrainLog], None] | None = None,
           on_test: Callable[[TestResult, TrainLog], None] | None = None,
           on_snapshot: Callable[[dict[str, Any]], None] | None = None,
-          resume: dict[str, Any] | None = None) -> TrainLog:
+          resume: dict[str, Any] | None = None, teacher: Teacher | None = None) -> TrainLog:
     """Run Algorithm 1. ``on_round`` is called after every training round, ``on_test`` after every
     test (checkpoints, progress bars), ``on_snapshot`` after every test with the `snapshot` that
     ``resume`` takes to go on from that test: the same run, update for update, as one that did not stop
-    (the schedule may have more epochs than the stopped run's)."""
+    (the schedule may have more epochs than the stopped run's). ``teacher`` acts in the schedule's
+    teacher rounds."""
     if not demos:
         raise ValueError("Algorithm 1 needs demonstrations: D_demo is empty")
+    if schedule.teacher_every and teacher is None:
+        raise ValueError(f"teacher_every {schedule.teacher_every} asks for teacher rounds, and no teacher was given")
     steps = demo_steps(agent, demos)
     core = Algorithm1(agent, t_n=schedule.updates_per_step, head_start=agent.updates, buffer=buffer,
                       min_demos=len(steps), seed=seed)
@@ -182,27 +218,59 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
 
     if resume is None:
         test(0)
+    def step_updates(pretrain: bool) -> None:
+        while core.can_update():  # t_n updates for each agent step
+            core.update(pretrain=pretrain)
+            out.updates += 1
+
     for e in range(first, schedule.rounds + 1):
         pretrain = e <= schedule.pretrain_rounds
         state, _ = env.reset(seed=seed * ROUND_SEED_STRIDE + e)
+        handover = None  # the step at which the teacher takes over (a teacher round)
+        if teacher is not None and schedule.teacher_every and not pretrain \
+                and (e - schedule.pretrain_rounds) % schedule.teacher_every == 0:
+            handover = int(np.random.default_rng([seed, e]).integers(1, max(teacher.max_actions, 2)))
+            teacher.begin()
+            out.teacher_rounds += 1
+        taught: list[Step] = []  # the teacher's steps, stored once the episode's end says how
         done = truncated = False
         t, r = 0, 0.0
         while not (done or truncated):
-            action = agent.act(state, explore=True)
+            action, by_teacher = None, False
+            if handover is not None and t >= handover:
+                tick = time.perf_counter()
+                action = teacher(state, t)  # type: ignore[misc]  # (handover is set only with a teacher)
+                out.seconds["teacher"] += time.perf_counter() - tick
+                if action is None:  # it cannot act here: the agent finishes the episode
+                    out.teacher_failures += 1
+                    handover = None
+                by_teacher = action is not None
+            if action is None:
+                action = agent.act(state, explore=True)
             tick = time.perf_counter()
             next_state, r, done, truncated, info = env.step(action)
             tock = time.perf_counter()
             out.seconds["sim"] += tock - tick
             out.sim_errors += bool(info.get("error"))
-            b = agent.scale.to_unit(action["delta"], action["p_p"], state, action["p_g"])
-            core.add([f"train-{e}"], [Step(state, action["p_g"], b, float(r), next_state, bool(done or truncated), t,
-                                           demo=False, grasp=bool(info.get("advanced", False)))])
-            while core.can_update():  # t_n updates for this step
-                core.update(pretrain=pretrain)
-                out.updates += 1
+            b = agent.scale.to_unit(np.asarray(action["delta"]), np.asarray(action["p_p"]), state, int(action["p_g"]))
+            step = Step(state, int(action["p_g"]), b, float(r), next_state, bool(done or truncated), t,
+                        demo=False, grasp=bool(info.get("advanced", False)))
+            if by_teacher:
+                taught.append(step)
+                out.teacher_steps += 1
+            else:
+                core.add([f"train-{e}"], [step])
+                step_updates(pretrain)
             out.seconds["updates"] += time.perf_counter() - tock  # (with the add: the n-step window, D_grasp)
             agent.next_version()
             state, t = next_state, t + 1
+        if taught:
+            tock = time.perf_counter()
+            keep = float(r) >= teacher.r_ts  # type: ignore[union-attr]
+            out.teacher_kept += keep
+            core.add([f"train-{e}"] * len(taught), [replace(st, demo=keep, grasp=keep or st.grasp) for st in taught])
+            step_updates(pretrain)
+            out.seconds["updates"] += time.perf_counter() - tock
         out.train_rewards.append(float(r))
         out.grasp_refits = core.n.grasp_refits
         if on_round:

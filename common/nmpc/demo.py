@@ -206,6 +206,12 @@ class Demonstrator:
         self._start = None
         self._moved_last = None
 
+    def begin(self) -> None:
+        """A new episode starts on the env's cloth as it is now: what counts as moved is measured from
+        here, even when the first action this demonstrator takes comes later (a `Teacher` round)."""
+        self.reset()
+        self._start = self.particles()
+
     def __call__(self, env: ClothEnv, state: np.ndarray, t: int) -> dict | None:
         """The action for state ``state`` (the rollout Policy signature), or None when the largest
         force the mapping may use is below `DemoConfig.min_force`. Raises SolveError."""
@@ -272,6 +278,26 @@ class Demonstrator:
         lo, hi = env.workspace
         return {"p_g": p_g, "delta": np.clip(x_i - ends[p_g], -DELTA_MAX, DELTA_MAX).astype(np.float32),
                 "p_p": np.clip(x_i, lo, hi).astype(np.float32)}
+
+
+class Teacher:
+    """The demonstrator as `common.algo.loop.Teacher`: it takes over an episode wherever the agent's
+    actions left the cloth and acts until the env ends it (``stop`` off, as a policy is tested)."""
+
+    def __init__(self, env: ClothEnv, config: DemoConfig) -> None:
+        self.env, self.demo = env, Demonstrator(env, replace(config, stop=False))
+        self.r_ts = R_TS[env.task] if config.r_ts is None else float(config.r_ts)
+        self.max_actions = env.t_max
+
+    def begin(self) -> None:
+        self.demo.begin()
+
+    def __call__(self, state: np.ndarray, t: int) -> dict | None:
+        try:
+            return self.demo(self.env, state, t)
+        except SolveError as e:
+            log.info("teacher: no action at step %d (ipopt: %s)", t, e.status)
+            return None
 
 
 @dataclass

@@ -23,6 +23,7 @@ from common.algo.networks import cpu_setup
 from common.algo.settings import AlgoSettings
 from common.algo.variants import AlgoCode
 from common.mcaplog.dataset import check_engine, read_transitions
+from common.nmpc.demo import DemoConfig, Teacher
 from common.sim.engine import DEFAULT_ENGINE, Engine, SimConfig
 from common.sim.env import ClothEnv, StateSource
 from common.tasks import Mode, TaskName, task_spec
@@ -77,6 +78,10 @@ class TrainSettings(AlgoSettings):
     rounds_per_epoch: int = Field(20, ge=1)
     updates_per_step: int | None = Field(None, ge=1, description="t_n (default: the task's, 80 / 40 / 20).")
     test_episodes: int = Field(10, ge=1)
+    teacher_every: int = Field(0, ge=0, description="Every K-th interaction round the NMPC demonstrator (the task's "
+                               "settings) takes the episode over after 1 … t_m − 1 of the agent's actions; its steps "
+                               "join D_demo when the episode reaches r_ts. 0: never (the paper). docs/training.md, "
+                               "\"Teacher rounds\".")
     out: Path | None = Field(None, description="Output folder (checkpoints, curve.png, result.json); "
                              "default runs/train-TASK-MODE-aALGO-sSEED.")
     overwrite: bool = Field(False, description="Replace a run already in --out (else refused).")
@@ -148,6 +153,12 @@ SCHEDULE_MAY_GROW = ("epochs",)
 """What a resumed run may change: more epochs extend a run (a finished one too)."""
 
 
+def _schedule(schedule: Schedule) -> dict[str, Any]:
+    """The schedule as the run's identity and settings hash see it: without teacher rounds where
+    there are none, so that a run without them is the same run as one from before they existed."""
+    return {k: v for k, v in asdict(schedule).items() if not (k == "teacher_every" and v == 0)}
+
+
 def _identity(**run: Any) -> dict[str, Any]:
     """What must be the same for a run to go on from another's resume.pt (as JSON-like values)."""
     return json.loads(json.dumps(run, default=str))
@@ -194,16 +205,16 @@ def run(s: TrainSettings) -> dict[str, Any]:
         check_engine(path, engine, fix="pass --engine {engine}")
     schedule = Schedule(pretrain_rounds=s.pretrain_rounds, epochs=epochs, rounds_per_epoch=s.rounds_per_epoch,
                         updates_per_step=s.updates_per_step or spec.t_n, test_episodes=s.test_episodes,
-                        pretrain_test_every=s.pretrain_test_every)
+                        pretrain_test_every=s.pretrain_test_every, teacher_every=s.teacher_every)
     check_training_seeds(seed, schedule.rounds)
     identity = _identity(algo=algo, task=task, mode=mode, seed=seed, demo_episodes=demo_episodes,
                          demos=[str(p) for p in demo_paths],
                          state_source=state_source, engine=engine, config=comparable(config.model_dump()),
-                         schedule={k: v for k, v in asdict(schedule).items() if k not in SCHEDULE_MAY_GROW})
+                         schedule={k: v for k, v in _schedule(schedule).items() if k not in SCHEDULE_MAY_GROW})
     datasets = [{"path": str(p), "sha256": file_digest(p), "bytes": p.stat().st_size} for p in demo_paths]
     # every setting the figures depend on, by content: the same hash is the same experiment
     settings = {k: v for k, v in identity.items() if k != "demos"} | {
-        "schedule": asdict(schedule), "config": config.model_dump(), "heldout_episodes": heldout_episodes,
+        "schedule": _schedule(schedule), "config": config.model_dump(), "heldout_episodes": heldout_episodes,
         "datasets": [d["sha256"] for d in datasets]}
     state = None
     if s.resume and not s.overwrite:
@@ -228,6 +239,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
     cpu_setup()
     env, test_env = (ClothEnv(task, mode, state_source=state_source, sim=SimConfig.for_task(task, engine))
                      for _ in range(2))
+    teacher = Teacher(env, DemoConfig.for_task(task)) if s.teacher_every else None
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -266,7 +278,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
         job = bar.add_task("train", total=schedule.rounds, completed=state["round"] if state else 0, status="")
         try:
             lg = train(agent, env, test_env, demo_eps, schedule, seed=seed, on_round=on_round, on_test=on_test,
-                       on_snapshot=on_snapshot, resume=state)
+                       on_snapshot=on_snapshot, resume=state, teacher=teacher)
         finally:
             env.close()
             test_env.close()
@@ -292,6 +304,8 @@ def run(s: TrainSettings) -> dict[str, Any]:
         "bc_active": [None if np.isnan(t.bc_active) else round(t.bc_active, 3) for t in lg.tests],
         "R_avg": round(float(np.mean(means)), 3), "best": round(max(means), 3), "final": round(means[-1], 3),
         "updates": lg.updates, "grasp_refits": lg.grasp_refits, "sim_errors": lg.sim_errors,
+        **({"teacher": {"rounds": lg.teacher_rounds, "kept": lg.teacher_kept, "steps": lg.teacher_steps,
+                        "failures": lg.teacher_failures}} if s.teacher_every else {}),
         "seconds": {k: round(v, 1) for k, v in lg.seconds.items()} | {"heldout": round(heldout_s, 1)},
         "losses": [t.losses for t in lg.tests],
         "config": config.model_dump(), "settings_hash": digest(settings), "datasets": datasets,
