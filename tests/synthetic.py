@@ -19,9 +19,11 @@ SQUARE = np.array([[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]])
 
 
 class PlaceTask:
-    def __init__(self) -> None:
+    def __init__(self, actions: int = 1) -> None:
         self.rng = np.random.default_rng(0)
         self.state = np.zeros(13, np.float32)
+        self.t_max, self.t = actions, 0
+        """An episode is ``actions`` placements from the same state (the last one decides)."""
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
@@ -30,6 +32,7 @@ class PlaceTask:
         ends[:, :2] = SQUARE + self.rng.uniform(-0.2, 0.2, 2)
         flag = float(self.rng.integers(2))
         self.state = np.concatenate([ends.ravel(), [flag]]).astype(np.float32)
+        self.t = 0
         return self.state.copy(), {}
 
     def ends(self) -> np.ndarray:
@@ -48,7 +51,8 @@ class PlaceTask:
 
     def step(self, action: dict):
         r = self.reward(action)
-        return self.state.copy(), r, True, False, {"advanced": r > 50.0, "e_t": 0.0, "f_t": 1.0}
+        self.t += 1
+        return self.state.copy(), r, self.t >= self.t_max, False, {"advanced": r > 50.0, "e_t": 0.0, "f_t": 1.0}
 
     def demonstration(self, rng: np.random.Generator) -> dict:
         p_g = int(rng.choice(self.good()))

@@ -530,6 +530,50 @@ def test_a_run_resumed_from_a_snapshot_is_the_run_that_did_not_stop():
             assert torch.equal(a, b)
 
 
+def test_teacher_rounds_take_over_from_the_agent_and_keep_only_what_reaches_r_ts():
+    """Every K-th interaction round (never in pre-training) the teacher finishes the episode after
+    1 … t_m − 1 of the agent's actions; its steps go into D_demo when the episode's final reward
+    reaches its r_ts, and are the agent's own experience (rate limit included) when not."""
+    from common.algo.loop import Schedule, train
+
+    torch.set_num_threads(1)
+
+    class Scripted:  # the synthetic task's demonstrator, as a Teacher
+        max_actions = 3
+
+        def __init__(self, env: PlaceTask, r_ts: float) -> None:
+            self.env, self.r_ts, self.rng = env, r_ts, np.random.default_rng(0)
+            self.begun, self.steps = 0, []
+
+        def begin(self) -> None:
+            self.begun += 1
+
+        def __call__(self, state: np.ndarray, t: int) -> dict:
+            self.steps.append(t)
+            return self.env.demonstration(self.rng)
+
+    schedule = Schedule(pretrain_rounds=2, pretrain_test_every=1, epochs=2, rounds_per_epoch=4, updates_per_step=2,
+                        test_episodes=1, teacher_every=2)
+    demos = demo_episodes(6, 0)
+    with pytest.raises(ValueError, match="no teacher"):
+        train(HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8)), PlaceTask(3), PlaceTask(3), demos, schedule)
+    inserts = {}
+    for r_ts in (-math.inf, math.inf):
+        env, buffer = PlaceTask(3), PrioritizedReplay(13, seed=0)
+        teacher = Scripted(env, r_ts)
+        agent = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=1, width=8), seed=0)
+        log = train(agent, env, PlaceTask(3), demos, schedule, buffer=buffer, teacher=teacher)
+        assert teacher.begun == log.teacher_rounds == 4  # interaction rounds 2, 4, 6, 8 of 8
+        assert teacher.steps and set(teacher.steps) <= {1, 2} and log.teacher_steps == len(teacher.steps)
+        kept = log.teacher_steps if r_ts < 0 else 0
+        assert log.teacher_kept == (4 if r_ts < 0 else 0)
+        assert buffer.demos.count == len(demos) + kept  # (one step per synthetic demonstration)
+        assert len(buffer) == len(demos) + (2 + 8) * 3  # every step of every round is in R, once
+        inserts[r_ts] = log.updates
+    # steps not kept are agent steps: t_n updates each
+    assert inserts[math.inf] - inserts[-math.inf] == schedule.updates_per_step * log.teacher_steps
+
+
 # --- metrics ---------------------------------------------------------------------------------------
 
 def test_metrics_on_hand_numbers():
