@@ -27,18 +27,22 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-# compose.yaml in real containers (tests/deploy): podman, runc, podman-compose and debootstrap are
-# installed if missing (Debian's packages, PyPI), the Debian base and the project's image are built
-# (cached while the machine keeps its images: 3-4 min after a code edit; docs/deploy.md has both times), then
-# the stack runs as a user runs it (about 15 min). Root, and network to Debian's and PyPI's mirrors.
+# compose.yaml in real containers (tests/deploy), on Docker Engine with Docker Compose v2 (DEPLOY_ENGINE=docker,
+# what users run) or podman with podman-compose (DEPLOY_ENGINE=podman): what is missing is installed (Debian's
+# packages, PyPI; deploy/docker/setup.sh for Docker), the Debian base and the project's image are built with
+# podman (cached while the machine keeps its images: 3-4 min after a code edit; docs/deploy.md has both
+# times) and loaded into Docker, then the stack runs as a user runs it (about 15 min). Root, and network
+# to Debian's and PyPI's mirrors.
 DEPLOY_OUT ?= deploy-out
+DEPLOY_ENGINE ?= docker
 test-deploy: $(STAMP)
 	@command -v podman >/dev/null 2>&1 && command -v runc >/dev/null 2>&1 && command -v debootstrap >/dev/null 2>&1 && command -v tc >/dev/null 2>&1 \
 	  || { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q podman runc debootstrap \
 	       containernetworking-plugins iptables iproute2; } >/dev/null
-	test -x $(BIN)/podman-compose || $(BIN)/python -m pip install --quiet --disable-pip-version-check 'podman-compose==1.6.0'
-	$(BIN)/python deploy/podman/images.py | tee $(DEPLOY_OUT).build.json
-	PATH=$(abspath $(BIN)):$$PATH HGCR_TEST_DEPLOY=1 HGCR_DEPLOY_OUT=$(DEPLOY_OUT) \
+	test $(DEPLOY_ENGINE) != podman || test -x $(BIN)/podman-compose || $(BIN)/python -m pip install --quiet --disable-pip-version-check 'podman-compose==1.6.0'
+	test $(DEPLOY_ENGINE) != docker || PYTHON=$(BIN)/python deploy/docker/setup.sh
+	$(BIN)/python deploy/podman/images.py $(if $(filter docker,$(DEPLOY_ENGINE)),--docker) | tee $(DEPLOY_OUT).build.json
+	PATH=$(abspath $(BIN)):$$PATH HGCR_TEST_DEPLOY=1 HGCR_DEPLOY_ENGINE=$(DEPLOY_ENGINE) HGCR_DEPLOY_OUT=$(DEPLOY_OUT) \
 	  $(BIN)/python -m pytest -p no:cacheprovider -v tests/deploy && cat $(DEPLOY_OUT)/*.json
 
 # ruff's checks as pyproject.toml configures them (pyflakes, pycodestyle errors, bugbear, imports, pyupgrade),

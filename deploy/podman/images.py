@@ -1,6 +1,6 @@
 """Build the images `make test-deploy` runs, with podman, on a machine that reaches no container registry.
 
-    python deploy/podman/images.py [--rebuild]
+    python deploy/podman/images.py [--rebuild] [--docker]
 
 1. ``localhost/debian-base:bookworm``: Debian bookworm with python3 and its venv module, made with
    ``debootstrap --variant=minbase`` and ``podman import`` (the Dockerfile's ``BASE``), once; kept
@@ -10,6 +10,9 @@
    intercepting proxy) and the local folders they name are mounted read-only; a CPU wheel of torch in
    a ``find-links`` folder is installed from there (``TORCH_PIP_ARGS``). podman's layer cache makes a
    second build after a code edit cost the last layers only.
+
+3. With ``--docker``: the same image in Docker Engine's store as ``hgcr:latest`` (``podman save |
+   docker load``; the image id is the same in both), loaded only where Docker's differs.
 
 Prints one JSON line: the build times, the image's size and what was mounted.
 """
@@ -115,10 +118,34 @@ def build(rebuild: bool = False) -> dict:
             "size_gb": round(size / 1e9, 2), "mounted": mounts, "torch_wheel": str(wheel) if wheel else None}
 
 
+def to_docker() -> float | None:
+    """Load IMAGE into Docker Engine where its id there differs from podman's; the seconds it took, or
+    None where Docker had it already."""
+    ours = image_id(IMAGE)
+    theirs = subprocess.run(["docker", "image", "inspect", IMAGE, "--format", "{{.Id}}"], capture_output=True,
+                            text=True).stdout.strip().removeprefix("sha256:")
+    if ours and theirs == ours.removeprefix("sha256:"):
+        return None
+    t0 = time.monotonic()
+    save = subprocess.Popen(["podman", "save", "--format", "docker-archive", IMAGE], stdout=subprocess.PIPE, env=ENV)
+    loaded = subprocess.run(["docker", "load"], stdin=save.stdout, capture_output=True, text=True, check=True).stdout
+    if save.wait() != 0:
+        sys.exit(f"podman save {IMAGE} exited {save.returncode}")
+    name = loaded.strip().rpartition("Loaded image: ")[2] or IMAGE  # podman names it localhost/hgcr:latest
+    if name != IMAGE:
+        subprocess.run(["docker", "tag", name, IMAGE], check=True)
+    return round(time.monotonic() - t0, 1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rebuild", action="store_true", help="the base again, and the image without its layer cache")
-    print(json.dumps(build(ap.parse_args().rebuild)))
+    ap.add_argument("--docker", action="store_true", help="and load the image into Docker Engine")
+    a = ap.parse_args()
+    out = build(a.rebuild)
+    if a.docker:
+        out["docker_load_s"] = to_docker()
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

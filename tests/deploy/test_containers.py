@@ -17,9 +17,9 @@ from typing import Any
 
 import pytest
 from conftest import until
-from podstack import REPO, Stack
+from stack import REPO, Stack
 
-# real containers for many minutes, and podman, which `make test` does not need: `make test-deploy` runs them
+# real containers for many minutes, and a container engine, which `make test` does not need: `make test-deploy` runs them
 pytestmark = pytest.mark.skipif(os.environ.get("HGCR_TEST_DEPLOY") != "1",
                                 reason="real containers: run by `make test-deploy` (HGCR_TEST_DEPLOY=1)")
 
@@ -62,7 +62,7 @@ def _stop_in_order(stack: Stack) -> dict[str, float]:
         # declares, not those --scale added
         names = [c["name"] for c in stack.containers(service) if c["state"] == "running"]
         if names:
-            stack.podman("stop", "-t", "60", *names)
+            stack.cli("stop", "-t", "60", *names)
         took[service] = round(time.monotonic() - t0, 1)
     return took
 
@@ -77,10 +77,9 @@ def test_the_default_stack_runs_lossless(stack):
     names = {c["service"] for c in stack.containers()}
     assert {"zenoh", "recorder", "learner", "actor", "nmpc_demo", "evaluator"} <= names, names
     assert len(stack.containers("actor")) == 2  # deploy.replicas
-    assert stack.podman("healthcheck", "run", stack.containers("zenoh")[0]["name"], check=False).returncode == 0 or \
-        until(lambda: stack.podman("healthcheck", "run", stack.containers("zenoh")[0]["name"],
-                                   check=False).returncode == 0, 120, "the router's healthcheck (hgcr ping) passes",
-              every=3)
+    router = stack.containers("zenoh")[0]["name"]
+    until(lambda: stack.healthy(router), 120, "the router's healthcheck (hgcr ping) passes", every=3)
+    FIGURES["engine"] = stack.engine.name
     until(lambda: len(_weights_reached(stack)) == 2, 600, "both actors act with the learner's weights", every=3)
     FIGURES["first_weights_s"] = round(time.monotonic() - t0, 1)
     time.sleep(RUN_S)  # the run's length, not a wait on a condition
@@ -113,9 +112,9 @@ def test_more_actors_and_a_killed_actor_and_learner_lose_nothing(stack):
         before = stack.logs(victim).count("opening zenoh session")
         caught = stack.logs(victim).count("caught up")
         t0 = time.monotonic()
-        # the main process killed from the host, as the OOM killer or a crash would (`podman kill` is a
-        # user's stop, after which no restart policy restarts a container)
-        os.kill(int(stack.podman("inspect", victim, "--format", "{{.State.Pid}}").stdout.strip()), signal.SIGKILL)
+        # the main process killed from the host, as the OOM killer or a crash would (`kill` through the
+        # engine is a user's stop, after which no restart policy restarts a container)
+        os.kill(next(c["pid"] for c in stack.containers(service) if c["name"] == victim), signal.SIGKILL)
         until(lambda v=victim, b=before: stack.logs(v).count("opening zenoh session") > b
               and any(c["name"] == v and c["state"] == "running" for c in stack.containers()), 180,
               f"{victim} is restarted by compose's restart policy after SIGKILL")
@@ -157,13 +156,13 @@ def test_down_then_up_keeps_the_earlier_logs(stack):
 
     grace = {name: float(str(svc.get("stop_grace_period", "10s")).rstrip("s"))
              for name, svc in yaml.safe_load((REPO / "compose.yaml").read_text())["services"].items()}
-    stack.podman("stop", "-t", "10", stack.containers("zenoh")[0]["name"])
+    stack.cli("stop", "-t", "10", stack.containers("zenoh")[0]["name"])
     took = {}
     for service in (*WORKERS, "learner", "recorder"):
         for c in stack.containers(service):
             if c["state"] == "running":
                 t0 = time.monotonic()
-                stack.podman("stop", "-t", str(int(grace[service])), c["name"], timeout=120)
+                stack.cli("stop", "-t", str(int(grace[service])), c["name"], timeout=120)
                 took[c["name"]] = (round(time.monotonic() - t0, 1), grace[service])
     codes = {c["name"]: c["exit"] for c in stack.containers() if c["service"] != "zenoh"}
     FIGURES["stop_with_the_router_gone_s"] = took
@@ -197,5 +196,5 @@ def test_the_live_page_on_loopback_and_the_real_profiles_dry_run(stack):
                   "the robot actor's transitions (the dry run through gateway and perception) are counted", every=5)
     FIGURES["ui_and_real"] = {"page_s": round(time.monotonic() - t0, 1), "robot_senders": robot,
                               "processes": sorted(p["service"] for p in page["processes"])}
-    published = stack.podman("port", next(c["name"] for c in stack.containers("dashboard"))).stdout
+    published = stack.cli("port", next(c["name"] for c in stack.containers("dashboard"))).stdout
     assert "127.0.0.1:8080" in published and "0.0.0.0" not in published, published
