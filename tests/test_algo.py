@@ -488,16 +488,27 @@ def test_algorithm_1_beats_algorithm_8_on_the_synthetic_task():
     assert finals[1] > finals[8] + 10, finals
 
 
+class Advancing(PlaceTask):
+    """Every step advances the task: each enters D_grasp, and H refits as often as its config says."""
+
+    def step(self, action: dict):
+        state, r, done, truncated, info = super().step(action)
+        return state, r, done, truncated, {**info, "advanced": True}
+
+
 def test_a_run_resumed_from_a_snapshot_is_the_run_that_did_not_stop():
     """`train(resume=snapshot)` goes on update for update: stopped after its first epoch (a snapshot
     through a file, as `hgcr train --resume` keeps it) and resumed with one epoch more, a run gives the
-    same tests, weights and buffers as one that ran both epochs at once."""
+    same tests, weights and buffers as one that ran both epochs at once, H's refits after the stop
+    included (they draw from H's own random streams)."""
     import io
 
+    from common.algo.htsk import HTSKConfig
     from common.algo.loop import Schedule, train
 
     torch.set_num_threads(1)
-    cfg = HGCRConfig(depth=1, width=8)
+    cfg = HGCRConfig(depth=1, width=8, htsk=HTSKConfig(retrain_after=1, refit="scratch"))
+
     demos = demo_episodes(6, 0)
 
     def schedule(epochs: int) -> Schedule:
@@ -508,9 +519,9 @@ def test_a_run_resumed_from_a_snapshot_is_the_run_that_did_not_stop():
         return HGCRDDPG(1, 13, 4, SCALE, cfg, seed=5)
 
     whole_agent = agent()
-    whole = train(whole_agent, PlaceTask(), PlaceTask(), demos, schedule(2), seed=5)
+    whole = train(whole_agent, Advancing(), Advancing(), demos, schedule(2), seed=5)
     snaps: list[dict] = []
-    first = train(agent(), PlaceTask(), PlaceTask(), demos, schedule(1), seed=5, on_snapshot=snaps.append)
+    first = train(agent(), Advancing(), Advancing(), demos, schedule(1), seed=5, on_snapshot=snaps.append)
     assert [s["round"] for s in snaps] == [t.round for t in first.tests] == [0, 1, 2, 5]
     buf = io.BytesIO()
     torch.save(snaps[-1], buf)
@@ -518,12 +529,13 @@ def test_a_run_resumed_from_a_snapshot_is_the_run_that_did_not_stop():
     torch.manual_seed(123)  # the process that resumes starts with other global random states
     np.random.seed(123)
     resumed_agent = agent()
-    resumed = train(resumed_agent, PlaceTask(), PlaceTask(), demos, schedule(2), seed=5,
+    resumed = train(resumed_agent, Advancing(), Advancing(), demos, schedule(2), seed=5,
                     resume=torch.load(buf, weights_only=False))
     assert [t.round for t in resumed.tests] == [t.round for t in whole.tests] == [0, 1, 2, 5, 8]
     assert [t.returns for t in resumed.tests] == [t.returns for t in whole.tests]
     assert resumed.updates == whole.updates and resumed.train_rewards == whole.train_rewards
-    assert resumed.grasp_refits == whole.grasp_refits
+    assert resumed.grasp_refits == whole.grasp_refits > first.grasp_refits > 0  # H refitted after the stop too
+    assert torch.equal(whole_agent.selector.model.centres, resumed_agent.selector.model.centres)
     for name in ("actor", "critic"):
         for a, b in zip(getattr(whole_agent, name).state_dict().values(),
                         getattr(resumed_agent, name).state_dict().values()):

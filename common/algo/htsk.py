@@ -200,7 +200,8 @@ class GraspSelector:
         return {"model": self.model.state_dict(), "mean": self.mean, "std": self.std,
                 "states": np.stack(self.states) if self.states else np.zeros((0, self.state_dim), np.float32),
                 "labels": np.asarray(self.labels, np.int64), "demo": np.asarray(self.demo, bool),
-                "new_since_fit": self.new_since_fit, "fits": self.fits, "dropped_fits": self.dropped_fits}
+                "new_since_fit": self.new_since_fit, "fits": self.fits, "dropped_fits": self.dropped_fits,
+                "rng": self.rng.bit_generator.state, "generator": self.generator.get_state()}
 
     def load_state_dict(self, d: dict) -> None:
         self.model.load_state_dict(d["model"])
@@ -211,3 +212,8 @@ class GraspSelector:
         self.demo = [bool(v) for v in d.get("demo", np.zeros(len(self.labels), bool))]
         self.new_since_fit, self.fits = int(d["new_since_fit"]), int(d["fits"])
         self.dropped_fits = int(d.get("dropped_fits", 0))
+        # the refits' own random streams (k-means seeds, batch order): a resumed run refits as the one
+        # that did not stop (snapshots from before they were kept go on from the seed's start)
+        if "rng" in d:
+            self.rng.bit_generator.state = d["rng"]
+            self.generator.set_state(d["generator"])
