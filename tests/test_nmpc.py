@@ -412,6 +412,35 @@ def test_closed_loop_folds_the_diagonal_and_discards_failed_episodes():
         env.close()
 
 
+def test_the_teacher_takes_over_where_the_policy_left_the_cloth_and_sends_only_its_own_steps():
+    """A teacher round: the policy's first action leaves the cloth unfolded (it puts p1 back where it
+    lies), the NMPC folds from there; the episode's transitions are the NMPC's, numbered from the
+    handover, kept by r_ts. An episode the policy completes before the handover teaches nothing."""
+    from common.nmpc.demo import DemoConfig, Teacher, run_takeover_episode
+    from common.sim.env import ClothEnv
+    from common.sim.oracle import oracle_action
+
+    env = ClothEnv("diagonal-fold")
+    try:
+        teacher = Teacher(env, DemoConfig.for_task("diagonal-fold"))
+
+        def put_back(state: np.ndarray, t: int) -> dict:
+            return {"p_g": 0, "delta": np.zeros(3, np.float32), "p_p": state[:3].astype(np.float32)}
+
+        result = run_takeover_episode(env, teacher, put_back, "t-0", handover=1, seed=0)
+        assert not result.failure and result.kept and result.final_reward >= 90
+        assert [t.step for t in result.transitions] == [1] and result.transitions[0].done
+        assert result.transitions[0].p_g == 0 and result.summary.steps == 1 and result.summary.policy_version == -1
+        for t in result.transitions:
+            t.check()
+        done = run_takeover_episode(env, teacher, lambda state, t: oracle_action(env, t), "t-1", handover=1, seed=0)
+        assert done.failure == "done before the handover" and not done.transitions and not done.kept
+        with pytest.raises(ValueError, match="handover 0"):
+            run_takeover_episode(env, teacher, put_back, "t-2", handover=0, seed=0)
+    finally:
+        env.close()
+
+
 @pytest.mark.slow
 def test_collect_writes_the_kept_episodes_and_reports_the_dataset_table(tmp_path):
     from common.bus.messages import Episode, decode

@@ -379,6 +379,41 @@ def test_the_evaluator_scores_the_end_of_pretraining_on_the_held_out_starts(sess
     assert offline["mean"] == pytest.approx(ev.mean, abs=1e-3) and offline["success_rate"] == ev.success_rate
 
 
+def test_the_nmpc_worker_teaches_from_the_learners_policy_and_the_learner_takes_its_steps(session, child_env, tmp_path):
+    """`hgcr nmpc-demo --teach`: with the learner's weights the policy acts first, the NMPC finishes,
+    and what reaches the learner on the demo key is the NMPC's part (step ≥ 1) of kept episodes."""
+    from common.bus.messages import TransitionData, transition_rows
+    from common.mcaplog.dataset import DatasetWriter
+
+    demos = tmp_path / "demos.mcap"
+    with DatasetWriter(demos, run="offline", source="demo", worker="w0") as w:
+        for i in range(8):
+            w.add(demo_transition(i))
+    rows: list[Transition] = []
+    sub = session.declare_subscriber(keys.transitions("teach", "demo", "teacher-0"), lambda sample: rows.extend(
+        transition_rows(decode(sample.payload.to_bytes(), TransitionData))))
+    learner = _start_learner(child_env, "teach", "--preload", str(demos), "--min-demos", "4", "--min-size", "4",
+                             "--pretrain-updates", "10", "--publish-every", "5")
+    worker = subprocess.Popen([PYTHON, "-m", "services.nmpc_demo", "--run", "teach", "--task", "diagonal-fold",
+                               "--teach", "--episodes", "0", "--worker", "teacher-0", "--json"], cwd=REPO,
+                              env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        until(lambda: rows, 300, "the NMPC's steps of a taught episode on the demo key")
+    finally:
+        for proc in (worker, learner):
+            proc.send_signal(signal.SIGTERM)
+        w_out, w_err = _finish(worker)
+        l_out, l_err = _finish(learner)
+        sub.undeclare()
+    assert worker.returncode == 0 and learner.returncode == 0, w_err[-2000:] + l_err[-2000:]
+    counts = last_json(w_out)
+    assert counts["taught"] >= 1 and counts["kept"] >= 1 and counts["episodes"] == counts["taught"]
+    assert all(r.step >= 1 and r.policy_version == -1 for r in rows)  # never the policy's own first action
+    assert "teaches from weights version" in w_err
+    received = last_json(l_out)["received_per_sender"]
+    assert received[keys.transitions("teach", "demo", "teacher-0")] == counts["transitions"]
+
+
 def test_learner_resumes_from_its_checkpoint(session, child_env, tmp_path):
     from common.mcaplog.dataset import DatasetWriter
 

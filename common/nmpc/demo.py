@@ -14,6 +14,7 @@ measured settings of each task.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -288,16 +289,74 @@ class Teacher:
         self.env, self.demo = env, Demonstrator(env, replace(config, stop=False))
         self.r_ts = R_TS[env.task] if config.r_ts is None else float(config.r_ts)
         self.max_actions = env.t_max
+        self.failure = ""
+        """Why the last call returned None ('' after an action)."""
 
     def begin(self) -> None:
         self.demo.begin()
 
     def __call__(self, state: np.ndarray, t: int) -> dict | None:
+        self.failure = ""
         try:
             return self.demo(self.env, state, t)
         except SolveError as e:
-            log.info("teacher: no action at step %d (ipopt: %s)", t, e.status)
+            self.failure = f"ipopt: {e.status}"
+            log.info("teacher: no action at step %d (%s)", t, self.failure)
             return None
+
+
+def run_takeover_episode(env: ClothEnv, teacher: Teacher, act: Callable[[np.ndarray, int], dict], episode_id: str,
+                         handover: int, seed: int | None = None) -> DemoEpisode:
+    """A demonstration from a state a policy reached (a teacher round of the pipeline's NMPC worker):
+    ``act`` takes the first ``handover`` actions, then the teacher acts until the env ends the
+    episode. Its transitions are the teacher's steps only, numbered from ``handover`` (what D_demo may
+    hold: the policy's own steps are the actors' to send); kept when the final reward reaches the
+    teacher's r_ts. An episode the policy ends before the handover has nothing to teach (failure
+    "done before the handover")."""
+    if handover < 1:
+        raise ValueError(f"handover {handover} must be ≥ 1 (0 is an ordinary demonstration)")
+    state, info = env.reset(seed=seed)
+    teacher.begin()
+    out = DemoEpisode([], None, [], [])
+    done = truncated = False
+    t = 0
+    while t < handover and not (done or truncated):
+        state, _, done, truncated, info = env.step(act(state, t))
+        t += 1
+    if truncated:
+        out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
+        return out
+    if done:
+        out.failure = "done before the handover"
+        return out
+    ret = 0.0
+    while not (done or truncated):
+        action = teacher(state, t)
+        last = teacher.demo.last
+        if last is not None:
+            out.solve_seconds.append(last.solution.seconds)
+            out.iterations.append(last.solution.iterations)
+        if action is None:
+            out.failure = teacher.failure
+            return out
+        next_state, r, done, truncated, info = env.step(action)
+        if truncated:
+            out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
+            return out
+        out.transitions.append(Transition(
+            task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
+            p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
+            p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
+            next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
+            e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"])))
+        ret += r
+        state, t = next_state, t + 1
+    final = out.transitions[-1]
+    out.final_reward, out.kept = final.reward, final.reward >= teacher.r_ts
+    out.summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=len(out.transitions),
+                          ret=float(ret), success=final.reward >= 80.0, e_t=final.e_t, f_t=final.f_t,
+                          policy_version=POLICY_SCRIPTED, seed=-1 if seed is None else seed)
+    return out
 
 
 @dataclass

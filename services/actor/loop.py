@@ -4,21 +4,20 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from common.algo.policy import Policy
 from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.messages import POLICY_SCRIPTED, Weights
-from common.bus.pubsub import BatchingSender, LatestInbox, ReliableSender, ask_weights, close_senders
+from common.bus.messages import POLICY_SCRIPTED
+from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
+from common.bus.weights import PolicyHolder, await_weights
 from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
@@ -28,69 +27,6 @@ from common.workers import episode_seed, episode_stem
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
-
-
-class PolicyHolder:
-    """The newest weights, swapped in between actions. With an ``inbox`` (a `LatestInbox` on the
-    weights key) only the newest message is decoded, when the actor is about to act."""
-
-    def __init__(self, task: str, seed: int, inbox: LatestInbox | None = None) -> None:
-        self.task, self.seed, self.inbox = task, seed, inbox
-        self.policy: Policy | None = None
-        self.rejected = 0
-        self._pending: Weights | None = None
-        self._lock = threading.Lock()
-        self.ready = threading.Event()
-
-    def poll(self) -> bool:
-        """Offer the inbox's newest message, if one came; True if one did."""
-        if self.inbox is None:
-            return False
-        msg = self.inbox.take()
-        if msg is not None:
-            self.offer(self.inbox.key_expr, msg)
-        return msg is not None
-
-    @property
-    def version(self) -> int:
-        return -1 if self.policy is None else self.policy.version
-
-    def offer(self, key: str, msg: Weights) -> None:
-        if msg.task != self.task:
-            log.warning("ignoring weights for task %s (this actor runs %s)", msg.task, self.task)
-            return
-        with self._lock:
-            if self._pending is None or msg.version > self._pending.version:
-                self._pending = msg
-        self.ready.set()
-
-    def swap(self) -> None:
-        self.poll()
-        with self._lock:
-            msg, self._pending = self._pending, None
-        if msg is None or msg.version <= self.version:
-            return
-        try:
-            if self.policy is not None and self.policy.fits(msg):
-                self.policy.load_weights(msg)  # same networks: new tensors in place
-            else:
-                self.policy = Policy.from_weights(msg, seed=self.seed)
-        except ValueError as e:
-            self.rejected += 1
-            log.error("weights version %d rejected: %s", msg.version, e)
-
-    def act(self, env: ClothEnv, state: np.ndarray, t: int, explore: bool) -> dict[str, Any]:
-        self.swap()
-        assert self.policy is not None
-        return self.policy.act(state, explore=explore)
-
-
-def fetch_latest(session: zenoh.Session, run: str, holder: PolicyHolder, timeout: float = 2.0) -> bool:
-    """Ask ``weights/latest`` once; True if an answer arrived."""
-    weights = ask_weights(session, keys.weights_latest(run), timeout)
-    if weights is not None:
-        holder.offer(keys.weights_latest(run), weights)
-    return weights is not None
 
 
 def sim_env(s: ActorSettings) -> ClothEnv:
@@ -130,21 +66,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
             holder.policy = Policy.from_checkpoint(s.checkpoint, s.task, seed=holder.seed)
             log.info("actor %s acts with %s (weights version %d)", s.worker, s.checkpoint, holder.version)
         elif s.policy == "learned":
-            inbox = holder.inbox = LatestInbox(session, keys.weights(s.run), Weights)
-            deadline = time.monotonic() + s.weights_timeout
-            asked = 0.0
-            while not holder.ready.is_set() and not stop.is_set():
-                if holder.poll():
-                    break
-                if time.monotonic() - asked >= 1.0:  # and ask weights/latest once a second
-                    asked = time.monotonic()
-                    if fetch_latest(session, s.run, holder):
-                        break
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"no weights on {keys.weights(s.run)} after {s.weights_timeout:.0f} s: "
-                                       "is the learner of this run up (and does it have demonstrations)?")
-                stop.wait(0.05)
-            holder.swap()
+            inbox = await_weights(session, s.run, holder, stop, s.weights_timeout)
             log.info("actor %s starts with weights version %d", s.worker, holder.version)
 
         if not await_workers(watcher, s.await_workers, stop, f"{source} {s.worker}"):

@@ -1,5 +1,9 @@
 """The NMPC demonstration worker: Algorithm 2 in a loop, kept episodes streamed to the learner.
 
+With ``--teach``, after its ``--episodes`` from the starts it goes on with teacher rounds: the
+learner's newest policy (weights on ``weights``) takes the first 1 … t_m − 1 actions of an episode, the
+NMPC the rest, and the NMPC's steps of a kept episode go out as demonstrations like any other.
+
 Outputs: ``transitions/demo/<worker>`` (every transition of each kept episode, after it ends: the
 paper adds D_temp to D_NMPC only when its final reward reaches r_ts) and ``episodes/demo/<worker>``
 (the kept episodes' summaries); ``metrics/demo/<worker>`` carries kept/discarded counts, Ipopt
@@ -12,15 +16,19 @@ import logging
 import statistics
 import threading
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
+
+import numpy as np
 
 from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
-from common.nmpc.demo import Demonstrator, run_demo_episode
+from common.bus.weights import PolicyHolder, await_weights
+from common.nmpc.demo import DemoEpisode, Demonstrator, Teacher, run_demo_episode, run_takeover_episode
 from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
 from common.workers import episode_seed, episode_stem
@@ -44,7 +52,8 @@ def _metric_values(counts: dict[str, Any], failures: Counter[str]) -> dict[str, 
 
 
 def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
-    """Collect until ``stop`` is set or ``settings.episodes`` episodes have been kept; returns counters."""
+    """Collect until ``stop`` is set or ``settings.episodes`` episodes have been kept (with ``teach``:
+    that many, then teacher rounds until ``stop``); returns counters."""
     s = settings
     session = open_session()
     token = declare_presence(session, s.run, SOURCE, s.worker)
@@ -60,22 +69,21 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
     solve_s: list[float] = []
     counts: dict[str, Any] = {"transitions": 0, "episodes": 0, "kept": 0, "discarded": 0, "failed": 0,
                               "last_reward": 0.0}
+    inbox = None
     try:
         demo = Demonstrator(env, s.demo_config())
         n, stem = 0, episode_stem(s.worker, s.incarnation)
-        while not stop.is_set() and (s.episodes == 0 or counts["kept"] < s.episodes):
-            if not transitions.sender.wait_matched(stop, f"demo worker {s.worker}"):
-                break
-            result = run_demo_episode(env, demo, f"{stem}-{n}", seed=episode_seed(s.seed, stem, n))
-            n += 1
+
+        def deliver(result: DemoEpisode) -> bool:
+            """Count one episode and send it if kept; False where the worker must stop."""
             counts["episodes"] += 1
-            solve_s += result.solve_seconds
+            solve_s.extend(result.solve_seconds)
             if result.failure:
                 counts["failed"] += 1
                 failures[result.failure] += 1
             elif result.kept:
                 if not await_workers(watcher, s.await_workers, stop, f"demo worker {s.worker}"):
-                    break
+                    return False
                 for tr in result.transitions:
                     transitions.put(tr)
                 assert result.summary is not None  # a kept episode has its summary
@@ -88,10 +96,42 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
                 counts["last_reward"] = result.final_reward
             counts["solve_s_median"] = round(statistics.median(solve_s), 4) if solve_s else 0.0
             metrics.maybe(lambda: _metric_values(counts, failures))
+            return True
+
+        first = s.episodes if s.teach else s.episodes or None  # None: until stopped
+        while not stop.is_set() and (first is None or counts["kept"] < first):
+            if not transitions.sender.wait_matched(stop, f"demo worker {s.worker}"):
+                break
+            result = run_demo_episode(env, demo, f"{stem}-{n}", seed=episode_seed(s.seed, stem, n))
+            n += 1
+            if not deliver(result):
+                break
+        if s.teach and not stop.is_set():
+            env.close()  # the teacher's episodes end where a policy's do (the task's t_m), not at --max-steps
+            env = ClothEnv(s.task, "simple", sim=SimConfig.for_task(s.task, s.engine))
+            teacher = Teacher(env, s.demo_config())
+            holder = PolicyHolder(s.task, episode_seed(s.seed, s.worker, -1))
+            inbox = await_weights(session, s.run, holder, stop, s.weights_timeout)
+            log.info("demo worker %s teaches from weights version %d on", s.worker, holder.version)
+            act: Callable[[np.ndarray, int], dict] = lambda state, t: holder.act(env, state, t, explore=False)  # noqa: E731
+            counts["taught"] = 0
+            while not stop.is_set():
+                if not transitions.sender.wait_matched(stop, f"demo worker {s.worker}"):
+                    break
+                seed = episode_seed(s.seed, stem, n)
+                handover = int(np.random.default_rng(seed).integers(1, max(env.t_max, 2)))
+                result = run_takeover_episode(env, teacher, act, f"{stem}-{n}", handover, seed=seed)
+                n += 1
+                counts["taught"] += 1
+                counts["policy_version"] = holder.version
+                if not deliver(result):
+                    break
         metrics.maybe(_metric_values(counts, failures), force=True)
         return {**counts, "source": SOURCE, "key": transitions.key, "failures": dict(failures), "resent": transitions.sender.resent}
     finally:
         close_senders(transitions, episodes)  # (side by side: a stop ends within a container's grace)
+        if inbox is not None:
+            inbox.close()
         metrics.close()
         config.close()
         watcher.close()

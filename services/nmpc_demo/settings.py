@@ -60,4 +60,10 @@ class NMPCEpisodeSettings(Settings):
 class NMPCDemoSettings(NMPCEpisodeSettings, WorkerSettings):
     """`hgcr nmpc-demo`: a worker streaming NMPC demonstrations to the learner."""
 
-    episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped).")
+    episodes: int = Field(0, description="Stop after this many kept episodes (0: until stopped); with --teach, "
+                          "this many from the starts first (0: none).")
+    teach: bool = Field(False, description="Teacher rounds (not in the paper; docs/training.md, \"Teacher rounds\"): "
+                        "after --episodes, take episodes over from the learner's newest policy until stopped: the "
+                        "policy acts 1 … t_m − 1 actions (greedy), the NMPC finishes, and the NMPC's steps of a kept "
+                        "episode are sent as demonstrations.")
+    weights_timeout: float = Field(120.0, gt=0, description="With --teach: seconds to wait for the first weights.")
