@@ -186,6 +186,13 @@ def _start_learner(child_env, run, *extra):
                             cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def _stop(*procs) -> list[tuple[str, str]]:
+    """SIGTERM to every process, then each one's (stdout, stderr) as `_finish` gives them."""
+    for proc in procs:
+        proc.send_signal(signal.SIGTERM)
+    return [_finish(proc) for proc in procs]
+
+
 def _finish(proc, timeout=120):
     """communicate(), killing the process if it does not end in time (no stray learners)."""
     try:
@@ -363,10 +370,7 @@ def test_the_evaluator_scores_the_end_of_pretraining_on_the_held_out_starts(sess
     try:
         until(lambda: got, 180, "the held-out evaluation of the end of pre-training")
     finally:
-        for proc in (evaluator, learner):
-            proc.send_signal(signal.SIGTERM)
-        e_out, e_err = _finish(evaluator)
-        l_out, l_err = _finish(learner)
+        (e_out, e_err), (l_out, l_err) = _stop(evaluator, learner)
         sub.undeclare()
     assert evaluator.returncode == 0 and learner.returncode == 0, e_err[-2000:] + l_err[-2000:]
     ev = got[0]
@@ -400,10 +404,7 @@ def test_the_nmpc_worker_teaches_from_the_learners_policy_and_the_learner_takes_
     try:
         until(lambda: rows, 300, "the NMPC's steps of a taught episode on the demo key")
     finally:
-        for proc in (worker, learner):
-            proc.send_signal(signal.SIGTERM)
-        w_out, w_err = _finish(worker)
-        l_out, l_err = _finish(learner)
+        (w_out, w_err), (l_out, l_err) = _stop(worker, learner)
         sub.undeclare()
     assert worker.returncode == 0 and learner.returncode == 0, w_err[-2000:] + l_err[-2000:]
     counts = last_json(w_out)

@@ -343,20 +343,10 @@ def run_takeover_episode(env: ClothEnv, teacher: Teacher, act: Callable[[np.ndar
         if truncated:
             out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
             return out
-        out.transitions.append(Transition(
-            task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
-            p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
-            p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
-            next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
-            e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"])))
+        out.transitions.append(_transition(env, episode_id, t, state, action, r, next_state, done, info))
         ret += r
         state, t = next_state, t + 1
-    final = out.transitions[-1]
-    out.final_reward, out.kept = final.reward, final.reward >= teacher.r_ts
-    out.summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=len(out.transitions),
-                          ret=float(ret), success=final.reward >= 80.0, e_t=final.e_t, f_t=final.f_t,
-                          policy_version=POLICY_SCRIPTED, seed=-1 if seed is None else seed)
-    return out
+    return _finish(out, env, episode_id, ret, teacher.r_ts, seed)
 
 
 @dataclass
@@ -370,6 +360,27 @@ class DemoEpisode:
     """'' or 'ipopt: <status>' or 'simulation: <error>'."""
     final_reward: float = float("nan")
     kept: bool = False
+
+
+def _transition(env: ClothEnv, episode_id: str, t: int, state: np.ndarray, action: dict, r: float,
+                next_state: np.ndarray, done: bool, info: dict) -> Transition:
+    """One NMPC step as the transition a demonstration holds."""
+    return Transition(task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
+                      p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
+                      p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
+                      next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
+                      e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"]))
+
+
+def _finish(out: DemoEpisode, env: ClothEnv, episode_id: str, ret: float, r_ts: float,
+            seed: int | None) -> DemoEpisode:
+    """Algorithm 2's keep rule on a finished episode (its final reward against r_ts) and its summary."""
+    last = out.transitions[-1]
+    out.final_reward, out.kept = last.reward, last.reward >= r_ts
+    out.summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=len(out.transitions),
+                          ret=float(ret), success=last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
+                          policy_version=POLICY_SCRIPTED, seed=-1 if seed is None else seed)
+    return out
 
 
 def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: int | None = None) -> DemoEpisode:
@@ -414,20 +425,9 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
         settled = abs(now - prev) <= cfg.stop_tol
         if cfg.stop and (settled or last_step or t + 1 == cfg.max_steps) and not done:
             done, r = True, env.terminal_reward()
-        out.transitions.append(Transition(
-            task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
-            p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
-            p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
-            next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
-            e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"])))
+        out.transitions.append(_transition(env, episode_id, t, state, action, r, next_state, done, info))
         ret += r
         state, prev = next_state, now
         if done:
             break
-    last = out.transitions[-1]
-    out.final_reward = last.reward
-    out.kept = last.reward >= r_ts
-    out.summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=len(out.transitions),
-                          ret=float(ret), success=last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                          policy_version=POLICY_SCRIPTED, seed=-1 if seed is None else seed)
-    return out
+    return _finish(out, env, episode_id, ret, r_ts, seed)
