@@ -134,6 +134,8 @@ def to_docker() -> float | None:
     name = loaded.strip().rpartition("Loaded image: ")[2] or IMAGE  # podman names it localhost/hgcr:latest
     if name != IMAGE:
         subprocess.run(["docker", "tag", name, IMAGE], check=True)
+    if theirs:  # the image the name had before (2 GB): Docker keeps it, untagged, until told otherwise
+        subprocess.run(["docker", "rmi", theirs], capture_output=True)
     return round(time.monotonic() - t0, 1)
 
 
