@@ -218,6 +218,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
 
     if resume is None:
         test(0)
+
     def step_updates(pretrain: bool) -> None:
         while core.can_update():  # t_n updates for each agent step
             core.update(pretrain=pretrain)
