@@ -116,10 +116,9 @@ class TrainLog:
     """Actions the teacher took (kept or not)."""
     teacher_failures: int = 0
     """Teacher rounds in which the teacher could not act (the agent finished the episode)."""
-    seconds: dict[str, float] = field(default_factory=lambda: {"sim": 0.0, "updates": 0.0, "tests": 0.0,
-                                                               "teacher": 0.0})
-    """Where the run's time went: the env's steps in training rounds, the updates, the tests (wall
-    seconds of this process; a resumed run adds its parts)."""
+    seconds: dict[str, float] = field(default_factory=lambda: {"sim": 0.0, "updates": 0.0, "tests": 0.0})
+    """Where the run's time went: the env's steps in training rounds, the updates, the tests, and with
+    teacher rounds the teacher's solves (wall seconds of this process; a resumed run adds its parts)."""
 
 
 def demo_steps(agent: HGCRDDPG, episodes: list[list[dict[str, Any]]]) -> list[tuple[str, Step]]:
@@ -241,7 +240,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
             if handover is not None and t >= handover:
                 tick = time.perf_counter()
                 action = teacher(state, t)  # type: ignore[misc]  # (handover is set only with a teacher)
-                out.seconds["teacher"] += time.perf_counter() - tick
+                out.seconds["teacher"] = out.seconds.get("teacher", 0.0) + time.perf_counter() - tick
                 if action is None:  # it cannot act here: the agent finishes the episode
                     out.teacher_failures += 1
                     handover = None
