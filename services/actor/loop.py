@@ -17,7 +17,7 @@ from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import POLICY_SCRIPTED
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
-from common.bus.weights import PolicyHolder, await_weights
+from common.policy_holder import PolicyHolder, await_weights
 from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv

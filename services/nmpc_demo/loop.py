@@ -27,8 +27,8 @@ from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
-from common.bus.weights import PolicyHolder, await_weights
 from common.nmpc.demo import DemoEpisode, Demonstrator, Teacher, run_demo_episode, run_takeover_episode
+from common.policy_holder import PolicyHolder, await_weights
 from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
 from common.workers import episode_seed, episode_stem

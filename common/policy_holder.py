@@ -1,5 +1,6 @@
 """The learner's newest weights in a worker: a policy swapped in between actions, and the wait for the
-first weights (the actor acts with them; the NMPC worker's teacher rounds hand over from them)."""
+first weights (the actor acts with them; the NMPC worker's teacher rounds hand over from them). The
+bridge of the bus and the policy's networks, outside common/bus so that the bus loads no torch."""
 
 from __future__ import annotations
 
