@@ -555,7 +555,8 @@ def test_teacher_rounds_take_over_from_the_agent_and_keep_only_what_reaches_r_ts
 
         def __init__(self, env: PlaceTask, r_ts: float) -> None:
             self.env, self.r_ts, self.rng = env, r_ts, np.random.default_rng(0)
-            self.begun, self.steps = 0, []
+            self.begun = 0
+            self.steps: list[int] = []
 
         def begin(self) -> None:
             self.begun += 1
