@@ -31,6 +31,6 @@ if ! docker info >/dev/null 2>&1; then
   fi
   nohup dockerd >/var/log/hgcr-dockerd.log 2>&1 &
   for _ in $(seq 60); do docker info >/dev/null 2>&1 && break; sleep 1; done
-  docker info >/dev/null 2>&1 || { echo "dockerd did not start: /var/log/hgcr-dockerd.log" >&2; tail -20 /var/log/hgcr-dockerd.log >&2; exit 1; }
+  docker info >/dev/null 2>&1 || { echo "dockerd did not start (/var/log/hgcr-dockerd.log below); make test-deploy DEPLOY_ENGINE=podman runs the same tests on podman" >&2; tail -20 /var/log/hgcr-dockerd.log >&2; exit 1; }
 fi
 docker compose version
