@@ -52,6 +52,11 @@ class Teacher(Protocol):
         """The teacher's action at step ``t``, or None where it cannot act (a failed solve)."""
 
 
+def handover_step(rng: np.random.Generator, t_max: int) -> int:
+    """The step at which a teacher round hands over: after 1 … t_m − 1 of the policy's actions."""
+    return int(rng.integers(1, max(t_max, 2)))
+
+
 @dataclass
 class Schedule:
     """The paper's schedule (Section IV.A): M_p = 20 pre-training rounds tested every 5, then epochs of
@@ -229,7 +234,7 @@ def train(agent: HGCRDDPG, env: Env, test_env: Env, demos: list[list[dict[str, A
         handover = None  # the step at which the teacher takes over (a teacher round)
         if teacher is not None and schedule.teacher_every and not pretrain \
                 and (e - schedule.pretrain_rounds) % schedule.teacher_every == 0:
-            handover = int(np.random.default_rng([seed, e]).integers(1, max(teacher.max_actions, 2)))
+            handover = handover_step(np.random.default_rng([seed, e]), teacher.max_actions)
             teacher.begin()
             out.teacher_rounds += 1
         taught: list[Step] = []  # the teacher's steps, stored once the episode's end says how

@@ -324,7 +324,7 @@ def run_takeover_episode(env: ClothEnv, teacher: Teacher, act: Callable[[np.ndar
         state, _, done, truncated, info = env.step(act(state, t))
         t += 1
     if truncated:
-        out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
+        out.failure = _sim_failure(info)
         return out
     if done:
         out.failure = "done before the handover"
@@ -341,7 +341,7 @@ def run_takeover_episode(env: ClothEnv, teacher: Teacher, act: Callable[[np.ndar
             return out
         next_state, r, done, truncated, info = env.step(action)
         if truncated:
-            out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
+            out.failure = _sim_failure(info)
             return out
         out.transitions.append(_transition(env, episode_id, t, state, action, r, next_state, done, info))
         ret += r
@@ -360,6 +360,11 @@ class DemoEpisode:
     """'' or 'ipopt: <status>' or 'simulation: <error>'."""
     final_reward: float = float("nan")
     kept: bool = False
+
+
+def _sim_failure(info: dict) -> str:
+    """Why a step the env truncated discards its episode."""
+    return "simulation: " + str(info.get("error", "truncated"))[:60]
 
 
 def _transition(env: ClothEnv, episode_id: str, t: int, state: np.ndarray, action: dict, r: float,
@@ -418,7 +423,7 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
             action, last_step = demo.hold_action(env, state), True
         next_state, r, done, truncated, info = env.step(action)
         if truncated:
-            out.failure = "simulation: " + str(info.get("error", "truncated"))[:60]
+            out.failure = _sim_failure(info)
             log.warning("episode %s discarded at step %d: %s", episode_id, t, out.failure)
             return out
         now = info["f_t"] if env.task == "flatten" else info["e_t"]

@@ -16,12 +16,12 @@ import logging
 import statistics
 import threading
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
+from common.algo.loop import handover_step
 from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
@@ -113,14 +113,14 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
             holder = PolicyHolder(s.task, episode_seed(s.seed, s.worker, -1))
             inbox = await_weights(session, s.run, holder, stop, s.weights_timeout)
             log.info("demo worker %s teaches from weights version %d on", s.worker, holder.version)
-            act: Callable[[np.ndarray, int], dict] = lambda state, t: holder.act(env, state, t, explore=False)  # noqa: E731
             counts["taught"] = 0
             while not stop.is_set():
                 if not transitions.sender.wait_matched(stop, f"demo worker {s.worker}"):
                     break
                 seed = episode_seed(s.seed, stem, n)
-                handover = int(np.random.default_rng(seed).integers(1, max(env.t_max, 2)))
-                result = run_takeover_episode(env, teacher, act, f"{stem}-{n}", handover, seed=seed)
+                result = run_takeover_episode(env, teacher, lambda state, t: holder.act(env, state, t, explore=False),
+                                              f"{stem}-{n}", handover_step(np.random.default_rng(seed), env.t_max),
+                                              seed=seed)
                 n += 1
                 counts["taught"] += 1
                 counts["policy_version"] = holder.version
