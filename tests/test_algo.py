@@ -362,9 +362,9 @@ def test_a_checkpoint_of_the_per_layer_layout_loads_and_resumes():
         assert math.isfinite(float(agent.update(buf.sample(16)).critic.detach()))
 
 
-def _agent_and_batch(algo=1):
+def _agent_and_batch(algo=1, negative_slope=0.0):
     rng = np.random.default_rng(0)
-    agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=0)
+    agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16, negative_slope=negative_slope), seed=0)
     buf = PrioritizedReplay(13, seed=0)
     for i in range(256):
         buf.add([Item(rng.normal(size=13), int(rng.integers(4)), rng.uniform(-1, 1, 6), float(rng.normal(0, 50)),
@@ -376,9 +376,11 @@ def _agent_and_batch(algo=1):
     return agent, buf
 
 
-@pytest.mark.parametrize("algo", range(1, 9))
-def test_batched_and_naive_updates_compute_the_same_losses(algo):
-    agent, buf = _agent_and_batch(algo)
+@pytest.mark.parametrize("algo, slope", [(a, 0.0) for a in range(1, 9)] + [(1, 0.1), (8, 0.1)])
+def test_batched_and_naive_updates_compute_the_same_losses(algo, slope):
+    """The batched update (one pass for both critics, gradients written out) against autograd through
+    PyTorch's own layers (`NaiveHGCR`: nn.ReLU, or nn.LeakyReLU with a negative slope)."""
+    agent, buf = _agent_and_batch(algo, slope)
     naive = NaiveHGCR(agent)
     t = agent.tensors(buf.sample(64))
     for pretrain in (True, False):
@@ -643,6 +645,38 @@ def test_a_policy_from_weights_acts_as_the_agent_did(algo):
     # exploration draws are reproducible from the seed
     first, again = Policy.from_weights(msg, seed=5), Policy.from_weights(msg, seed=5)
     assert all(np.array_equal(first.act(r, explore=True)["p_p"], again.act(r, explore=True)["p_p"]) for r in s)
+
+
+@pytest.mark.parametrize("algo", [1, 8])
+def test_a_leaky_agents_policy_acts_as_the_agent_did_through_weights_and_checkpoints(tmp_path, algo):
+    """The negative slope travels with the weights and the checkpoint; a policy of the other
+    activation does not take them (the same tensors through ReLU would act otherwise, silently)."""
+    import torch
+
+    from common.algo.policy import Policy
+
+    agent, buf = _agent_and_batch(algo, negative_slope=0.2)
+    agent.fit_normalizer(np.random.default_rng(2).normal(1, 3, (50, 13)))
+    agent.update(buf.sample(64), pretrain=True)
+    msg = _weights_message(agent)
+    assert msg.negative_slope == 0.2
+    torch.save({"agent": agent.state_dict(), "task": "diagonal-fold"}, tmp_path / "checkpoint.pt")
+    s = np.random.default_rng(4).normal(size=(4, 13)).astype(np.float32)
+    for policy in (Policy.from_weights(msg), Policy.from_checkpoint(tmp_path / "checkpoint.pt")):
+        assert policy.actor.negative_slope == 0.2
+        for row in s:
+            a, b = agent.act(row, explore=False), policy.act(row, explore=False)
+            assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"], atol=1e-6)
+            assert np.allclose(a["delta"], b["delta"], atol=1e-6)
+    relu = Policy.from_weights(_weights_message(_agent_and_batch(algo)[0]))
+    assert not relu.fits(msg)
+    with pytest.raises(ValueError, match="negative slope 0.2"):
+        relu.load_weights(msg)
+    from common.bus.messages import Weights, decode, encode
+
+    with pytest.raises(ValueError, match="negative_slope"):
+        decode(encode(Weights(version=1, task="diagonal-fold", **(agent.policy_weights() | {"negative_slope": 1.0}))),
+               Weights)
 
 
 def test_a_policy_refuses_bad_weights_and_keeps_the_last_good_ones():

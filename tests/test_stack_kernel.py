@@ -30,6 +30,7 @@ def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, mon
 
 
 @needs_kernel
+@pytest.mark.parametrize("slope", [0.0, 0.01])
 @pytest.mark.parametrize("members, rows, n_in, width, n_out, shared", [
     (2, 128, 40, 16, 1, False),   # the twin critics on (s, a) and (s, w)
     (2, 64, 40, 16, 1, True),     # the critics on one input (targets, the actor's step)
@@ -37,9 +38,10 @@ def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, mon
     (3, 9, 5, 16, 3, False),      # three members, a small batch
     (1, 37, 34, 16, 6, True),     # one member reading a 2-D input
 ])
-def test_the_kernel_computes_what_the_pytorch_ops_compute(monkeypatch, members, rows, n_in, width, n_out, shared):
+def test_the_kernel_computes_what_the_pytorch_ops_compute(monkeypatch, members, rows, n_in, width, n_out, shared,
+                                                         slope):
     torch.manual_seed(0)
-    net = EnsembleMLP(members, n_in, n_out, width, depth=12)
+    net = EnsembleMLP(members, n_in, n_out, width, depth=12, negative_slope=slope)
     x = torch.randn(rows, n_in) if shared else torch.randn(members, rows, n_in)
     g = torch.randn(members, rows, n_out)
     ref = _grads(net, x, g, kernel=False, monkeypatch=monkeypatch)
@@ -222,3 +224,38 @@ def test_gradients_into_grad_and_released_passes(monkeypatch, kernel):
     _, again = net.record(x)
     if kernel:
         assert again.acts is acts  # the released buffer, refilled
+
+
+@pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
+def test_a_leaky_stack_is_its_members_as_pytorch_layers_and_keeps_gradients_where_relu_has_none(monkeypatch, kernel):
+    """The negative slope against PyTorch's own nn.LeakyReLU (`member` builds the layers): the same
+    outputs and input gradients; at slope 0 it is the ReLU stack to the bit, and units that a ReLU
+    stack has dead still pass gradient."""
+    monkeypatch.setenv("HGCR_STACK_KERNEL", "auto" if kernel else "off")
+    torch.manual_seed(5)
+    x = torch.randn(2, 13, 9)
+    leaky = EnsembleMLP(2, 9, 1, 16, depth=10, negative_slope=0.05)
+    relu = EnsembleMLP(2, 9, 1, 16, depth=10)
+    relu.load_state_dict(leaky.state_dict())
+    with torch.no_grad():
+        relu.b_h.fill_(-5.0)  # every hidden unit below zero: a dead ReLU stack
+        leaky.b_h.fill_(-5.0)
+    for i in range(2):
+        layers = leaky.member(i)
+        assert any(isinstance(m, torch.nn.LeakyReLU) and m.negative_slope == 0.05 for m in layers)
+        xi = x[i].clone().requires_grad_(True)
+        ref = layers(xi)
+        ref.sum().backward()
+        xa = x.clone().requires_grad_(True)
+        got = leaky(xa)
+        got[i].sum().backward()
+        assert torch.allclose(got[i].detach(), ref.detach(), rtol=1e-4, atol=1e-5)
+        assert torch.allclose(xa.grad[i], xi.grad, rtol=1e-4, atol=1e-6 * float(xi.grad.abs().max()))
+    xr = x.clone().requires_grad_(True)
+    relu(xr).sum().backward()
+    assert float(xr.grad.abs().max()) == 0.0 and float(xa.grad.abs().max()) > 0.0
+    plain = EnsembleMLP(2, 9, 1, 16, depth=10, negative_slope=0.0)
+    plain.load_state_dict(relu.state_dict())
+    assert torch.equal(plain(x), relu(x))
+    with pytest.raises(ValueError, match="negative_slope must be in \\[0, 1\\)"):
+        EnsembleMLP(1, 3, 1, 16, depth=2, negative_slope=1.5)

@@ -82,6 +82,11 @@ class HGCRConfig(BaseModel):
     """Learning rate of the neural grasp head (variants without CPL)."""
     width: int = 16
     depth: int = 50
+    negative_slope: float = Field(0.0, ge=0.0, lt=1.0)
+    """The hidden layers' activation: ReLU at 0 (the paper names the layers, 50 × 16, and not their
+    activation), else a leaky ReLU max(a, slope · a) in μ, the critics and the neural grasp head. A
+    ReLU critic of this depth dies for stretches of a run (every unit of a layer at zero on the test
+    states: docs/training.md, "A dead critic"); a leaky unit always passes gradient."""
     batch: int = 64
     lambda_1step: float = 1.0
     lambda_nstep: float = 1.0
@@ -126,7 +131,7 @@ class HGCRConfig(BaseModel):
 
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
-                                  "bc_on_ties": False, "actor_lr_halflife": None,
+                                  "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0,
                                   "htsk.refit": "scratch"}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
@@ -204,9 +209,9 @@ class HGCRDDPG:
         self.generator = torch.Generator().manual_seed(seed)
         c = self.cfg
         actor_in = state_dim + (endpoints if self.variant.cpl else 0)
-        self.actor = EnsembleMLP(1, actor_in, 6, c.width, c.depth)
+        self.actor = EnsembleMLP(1, actor_in, 6, c.width, c.depth, c.negative_slope)
         self.actor_target = copy.deepcopy(self.actor)
-        self.critic = EnsembleMLP(2, state_dim + endpoints + 6, 1, c.width, c.depth)
+        self.critic = EnsembleMLP(2, state_dim + endpoints + 6, 1, c.width, c.depth, c.negative_slope)
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
             p.requires_grad_(False)
@@ -216,7 +221,7 @@ class HGCRDDPG:
         self.selector = GraspSelector(state_dim, endpoints, c.htsk, seed=seed)  # holds D_grasp
         self.grasp_net: nn.Module | None = None
         if self.variant.grasp == "neural":
-            self.grasp_net = mlp(state_dim, endpoints, c.width, c.depth)
+            self.grasp_net = mlp(state_dim, endpoints, c.width, c.depth, c.negative_slope)
             self.grasp_opt = torch.optim.Adam(self.grasp_net.parameters(), lr=c.grasp_lr, fused=True)
         self.mean = np.zeros(state_dim, np.float32)
         self.std = np.ones(state_dim, np.float32)
@@ -470,7 +475,7 @@ class HGCRDDPG:
             selector = {f"net.{k}": v.detach().numpy().astype(np.float32) for k, v in self.grasp_net.state_dict().items()}
         c, scale = self.cfg, self.scale
         return {"algo": str(self.variant.code), "actor": actor, "selector": selector, "depth": c.depth,
-                "width": c.width, "explore_sigma": c.explore_sigma, "delta_max": scale.delta_max,
+                "width": c.width, "negative_slope": c.negative_slope, "explore_sigma": c.explore_sigma, "delta_max": scale.delta_max,
                 "p_p_low": scale.p_p_low.astype(np.float32), "p_p_high": scale.p_p_high.astype(np.float32),
                 "placement_frame": scale.frame, "updates": self.updates}
 

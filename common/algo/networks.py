@@ -31,15 +31,28 @@ def _he_(weight: torch.Tensor, fan_in: int, gain: float = math.sqrt(2.0)) -> Non
         weight.normal_(0.0, gain / math.sqrt(fan_in))
 
 
-def mlp(in_dim: int, out_dim: int, width: int = 16, depth: int = 50) -> nn.Sequential:
-    """Input layer, ``depth`` hidden layers of ``width`` units (ReLU), linear output layer."""
+def activation(negative_slope: float = 0.0) -> nn.Module:
+    """The hidden layers' activation: ReLU (the paper's stacks, slope 0) or a leaky ReLU."""
+    return nn.LeakyReLU(negative_slope) if negative_slope else nn.ReLU()
+
+
+def _check_slope(negative_slope: float) -> float:
+    if not 0.0 <= negative_slope < 1.0:
+        raise ValueError(f"negative_slope must be in [0, 1), not {negative_slope}")
+    return float(negative_slope)
+
+
+def mlp(in_dim: int, out_dim: int, width: int = 16, depth: int = 50, negative_slope: float = 0.0) -> nn.Sequential:
+    """Input layer, ``depth`` hidden layers of ``width`` units (ReLU, or a leaky ReLU of
+    ``negative_slope``), linear output layer."""
+    _check_slope(negative_slope)
     dims = [in_dim] + [width] * (depth + 1)
     layers: list[nn.Module] = []
     for a, b in zip(dims[:-1], dims[1:]):
         lin = nn.Linear(a, b)
         _he_(lin.weight, a)
         nn.init.zeros_(lin.bias)
-        layers += [lin, nn.ReLU()]
+        layers += [lin, activation(negative_slope)]
     out = nn.Linear(width, out_dim)
     _he_(out.weight, width, gain=1.0)
     nn.init.zeros_(out.bias)
@@ -57,11 +70,14 @@ class EnsembleMLP(nn.Module):
     ``biases.i``: (E, in, out) and (E, 1, out) for layer i), which checkpoints and Weights messages use.
     """
 
-    def __init__(self, members: int, in_dim: int, out_dim: int, width: int = 16, depth: int = 50) -> None:
+    def __init__(self, members: int, in_dim: int, out_dim: int, width: int = 16, depth: int = 50,
+                 negative_slope: float = 0.0) -> None:
         super().__init__()
         if depth < 1:
             raise ValueError(f"depth must be at least 1, not {depth}")
         self.members, self.depth = members, depth
+        self.negative_slope = _check_slope(negative_slope)
+        """The hidden layers' negative slope: 0 is ReLU (the paper's); above, a leaky ReLU."""
         self.w_in = nn.Parameter(torch.empty(members, in_dim, width))
         self.b_in = nn.Parameter(torch.zeros(members, 1, width))
         self.w_h = nn.Parameter(torch.empty(depth, members, width, width))
@@ -95,11 +111,11 @@ class EnsembleMLP(nn.Module):
         lib = stack_kernel.load()
         if lib is not None and stack_kernel.usable(x, self.w_h):
             if torch.is_grad_enabled() and (x.requires_grad or self.w_h.requires_grad):
-                return _KernelStack.apply(x, *params, lib)
-            return stack_kernel.forward(lib, x, *params, keep_acts=False)[0]
+                return _KernelStack.apply(x, *params, lib, self.negative_slope)
+            return stack_kernel.forward(lib, x, *params, keep_acts=False, slope=self.negative_slope)[0]
         if x.dim() == 2:
             x = x.expand(self.members, -1, -1)
-        return _StackForward.apply(x, *params, self._hidden_views())
+        return _StackForward.apply(x, *params, self._hidden_views(), self.negative_slope)
 
     def record(self, x: torch.Tensor, members: int | None = None) -> tuple[torch.Tensor, Pass]:
         """A pass outside autograd that keeps what :meth:`backprop` needs: for updates that write out
@@ -115,7 +131,7 @@ class EnsembleMLP(nn.Module):
             x = x.detach().contiguous()
             key = (m, x.shape[-2])
             y, acts = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m,
-                                           acts_buffer=self._spare_acts.pop(key, None))
+                                           acts_buffer=self._spare_acts.pop(key, None), slope=self.negative_slope)
             return y, Pass(x, acts, lib, m)
         views = self._hidden_views()
         first = params
@@ -123,7 +139,8 @@ class EnsembleMLP(nn.Module):
             first = cast(Params, tuple(p[:m] if i not in (2, 3) else p[:, :m] for i, p in enumerate(params)))
             views = tuple(tuple(v[:m] for v in vs) for vs in views)
         with torch.no_grad():
-            y, layers = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], first, views)
+            y, layers = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], first, views,
+                                       self.negative_slope)
         return y, Pass(x.detach(), layers, None, m)
 
     def backprop(self, p: Pass, g: torch.Tensor, need_x: bool, need_w: bool,
@@ -142,14 +159,15 @@ class EnsembleMLP(nn.Module):
             if into_grad and need_w:
                 out = tuple(q.grad if q.grad is not None and q.grad.shape == q.shape and q.grad.is_contiguous()
                             else torch.empty_like(q) for q in self._params())
-            gx, *grads = stack_kernel.backward(p.lib, g, p.x, w_in, w_h, w_out, p.acts, need_x, need_w, out)
+            gx, *grads = stack_kernel.backward(p.lib, g, p.x, w_in, w_h, w_out, p.acts, need_x, need_w, out,
+                                               self.negative_slope)
         else:
             m, w_t = p.members, self._hidden_views()[2]
             x = p.x.expand(m, -1, -1) if p.x.dim() == 2 else p.x[:m]
             if m < self.members:
                 w_in, w_out, w_t = w_in[:m], w_out[:m], tuple(v[:m] for v in w_t)
             with torch.no_grad():
-                gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w)
+                gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w, self.negative_slope)
             if gx is not None and p.x.dim() == 2:
                 gx = gx.sum(dim=0)
         if not need_w:
@@ -199,7 +217,7 @@ class EnsembleMLP(nn.Module):
                 lin.bias.copy_(b[i, 0])
             layers.append(lin)
             if j < len(weights) - 1:
-                layers.append(nn.ReLU())
+                layers.append(activation(self.negative_slope))
         return nn.Sequential(*layers)
 
     def load_members(self, nets: list[nn.Sequential]) -> None:
@@ -266,11 +284,11 @@ class _KernelStack(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
-                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, lib) -> torch.Tensor:
+                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, lib, slope: float) -> torch.Tensor:
         x = x.detach().contiguous()
-        y, acts = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True)
+        y, acts = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True, slope=slope)
         ctx.save_for_backward(x, w_in, w_h, w_out, acts)  # (weights saved: autograd checks they were not changed since)
-        ctx.lib = lib
+        ctx.lib, ctx.slope = lib, slope
         return y
 
     @staticmethod
@@ -278,7 +296,7 @@ class _KernelStack(torch.autograd.Function):
         x, w_in, w_h, w_out, acts = ctx.saved_tensors
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:7])
         return (*stack_kernel.backward(ctx.lib, g, x, w_in.detach(), w_h.detach(), w_out.detach(), acts,
-                                       need_x, need_w), None)
+                                       need_x, need_w, slope=ctx.slope), None, None)
 
 
 class _StackForward(torch.autograd.Function):
@@ -293,19 +311,19 @@ class _StackForward(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
                 b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor,
-                views: tuple[tuple[torch.Tensor, ...], ...]) -> torch.Tensor:
+                views: tuple[tuple[torch.Tensor, ...], ...], slope: float) -> torch.Tensor:
         """``views``: the hidden layers' weights, biases and transposed weights, per layer
-        (`EnsembleMLP._hidden_views`)."""
-        y, acts = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views)
+        (`EnsembleMLP._hidden_views`); ``slope``: their activation's negative slope."""
+        y, acts = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views, slope)
         ctx.save_for_backward(x, w_in, w_h, w_out, *acts)
-        ctx.w_t = views[2]
+        ctx.w_t, ctx.slope = views[2], slope
         return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
         x, w_in, w_h, w_out, *acts = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:])
-        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w), None)
+        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w, ctx.slope), None, None)
 
 
 @dataclass
@@ -314,35 +332,43 @@ class Pass:
 
     x: torch.Tensor
     acts: Any
-    """Every hidden layer's output after its ReLU: one (L + 1, E, B, W) tensor from the kernel, a
+    """Every hidden layer's output after its activation: one (L + 1, E, B, W) tensor from the kernel, a
     list of (E, B, W) tensors from the PyTorch ops."""
     lib: ctypes.CDLL | None
     members: int
     """How many members (the first) the pass evaluated."""
 
 
-def _torch_forward(x: torch.Tensor, params, views) -> tuple[torch.Tensor, list[torch.Tensor]]:
+def _act_(h: torch.Tensor, slope: float) -> torch.Tensor:
+    return torch.nn.functional.leaky_relu_(h, slope) if slope else h.relu_()
+
+
+def _torch_forward(x: torch.Tensor, params, views, slope: float = 0.0) -> tuple[torch.Tensor, list[torch.Tensor]]:
     w_in, b_in, _, _, w_out, b_out = params
-    h = torch.baddbmm(b_in, x, w_in).relu_()
+    h = _act_(torch.baddbmm(b_in, x, w_in), slope)
     acts = [h]
     for w, b in zip(views[0], views[1]):
-        h = torch.baddbmm(b, h, w).relu_()
+        h = _act_(torch.baddbmm(b, h, w), slope)
         acts.append(h)
     return torch.baddbmm(b_out, h, w_out), acts
 
 
 def _torch_backward(g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_out: torch.Tensor,
                     acts: list[torch.Tensor], w_t: tuple[torch.Tensor, ...], need_x: bool,
-                    need_w: bool) -> tuple[torch.Tensor | None, ...]:
+                    need_w: bool, slope: float = 0.0) -> tuple[torch.Tensor | None, ...]:
     """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out); the weights' entries None unless ``need_w``."""
-    threshold = torch.ops.aten.threshold_backward
+    def gate(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """The gradient through the activation, from its output (whose sign is its input's)."""
+        if slope:
+            return torch.ops.aten.leaky_relu_backward(grad, out, slope, True)
+        return torch.ops.aten.threshold_backward(grad, out, 0)
     gw_out = torch.bmm(acts[-1].transpose(1, 2), g) if need_w else None
     gb_out = g.sum(dim=1, keepdim=True) if need_w else None
-    g = threshold(torch.bmm(g, w_out.transpose(1, 2)), acts[-1], 0)
+    g = gate(torch.bmm(g, w_out.transpose(1, 2)), acts[-1])
     grads: list[torch.Tensor] = [g] * len(w_t)  # at each hidden layer's output, before its ReLU
     for i in range(len(w_t) - 1, -1, -1):
         grads[i] = g
-        g = threshold(torch.bmm(g, w_t[i]), acts[i], 0)
+        g = gate(torch.bmm(g, w_t[i]), acts[i])
     gx = torch.bmm(g, w_in.transpose(1, 2)) if need_x else None
     if not need_w:  # a frozen stack (the critic in the actor's step): only the input's gradient
         return gx, None, None, None, None, None, None

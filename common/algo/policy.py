@@ -35,6 +35,7 @@ class WeightsLike(Protocol):
     selector: dict[str, np.ndarray]
     depth: int | None
     width: int | None
+    negative_slope: float
     explore_sigma: float | None
 
     def action_scale(self) -> ActionScale: ...
@@ -70,17 +71,19 @@ class Policy:
     """μ, H, the normaliser and the action scale of one algorithm on one task."""
 
     def __init__(self, algo: int | str | Variant, task: str | TaskSpec, depth: int, width: int,
-                 scale: ActionScale, explore_sigma: float = 0.1, seed: int = 0) -> None:
+                 scale: ActionScale, explore_sigma: float = 0.1, seed: int = 0, negative_slope: float = 0.0) -> None:
         self.variant = algo if isinstance(algo, Variant) else variant(algo)
         self.spec = task if isinstance(task, TaskSpec) else task_spec(task)
         self.depth, self.width, self.scale, self.explore_sigma = int(depth), int(width), scale, float(explore_sigma)
         self.rng = np.random.default_rng(seed)
         k, d = self.spec.endpoints, self.spec.state_dim
-        self.actor = EnsembleMLP(1, d + (k if self.variant.cpl else 0), 6, self.width, self.depth)
+        self.negative_slope = float(negative_slope)
+        self.actor = EnsembleMLP(1, d + (k if self.variant.cpl else 0), 6, self.width, self.depth, self.negative_slope)
         self.actor.requires_grad_(False)
         self.selector = GraspSelector(d, k)
         self.labels: list[int] = []
-        self.grasp_net = mlp(d, k, self.width, self.depth) if self.variant.grasp == "neural" else None
+        self.grasp_net = (mlp(d, k, self.width, self.depth, self.negative_slope) if self.variant.grasp == "neural"
+                          else None)
         self.mean = np.zeros(d, np.float32)
         self.std = np.ones(d, np.float32)
         self.version = -1
@@ -95,22 +98,24 @@ class Policy:
     @classmethod
     def from_weights(cls, msg: WeightsLike, seed: int = 0) -> Policy:
         depth, width, sigma = _shape(msg)
-        policy = cls(msg.algo, msg.task, depth, width, msg.action_scale(), sigma, seed)
+        policy = cls(msg.algo, msg.task, depth, width, msg.action_scale(), sigma, seed, msg.negative_slope)
         policy.load_weights(msg)
         return policy
 
     def fits(self, msg: WeightsLike) -> bool:
         """Whether ``msg`` has this policy's algorithm, task, network shape and action scale."""
         return (variant(msg.algo) == self.variant and msg.task == self.task and msg.depth == self.depth
-                and msg.width == self.width and msg.action_scale() == self.scale)
+                and msg.width == self.width and msg.negative_slope == self.negative_slope
+                and msg.action_scale() == self.scale)
 
     def load_weights(self, msg: WeightsLike) -> None:
         """Take the tensors of ``msg`` (same algorithm and shape; see :meth:`fits`). Nothing changes
         when a tensor is missing or misshapen: the ValueError names it."""
         if not self.fits(msg):
             raise ValueError(f"weights version {msg.version} are for algorithm {msg.algo}, task {msg.task}, "
-                             f"{msg.depth}×{msg.width} networks, {msg.action_scale()}; this policy is "
-                             f"{self.variant.code}, {self.task}, {self.depth}×{self.width}, {self.scale}")
+                             f"{msg.depth}×{msg.width} networks of negative slope {msg.negative_slope}, "
+                             f"{msg.action_scale()}; this policy is {self.variant.code}, {self.task}, "
+                             f"{self.depth}×{self.width} of slope {self.negative_slope}, {self.scale}")
         self._load_arrays(msg.actor, msg.selector)
         self.explore_sigma = float(_shape(msg)[2])
         self.version = int(msg.version)
@@ -171,7 +176,8 @@ class Policy:
         scale = (ActionScale(agent["scale"]["delta_max"], np.asarray(agent["scale"]["p_p_low"]),
                              np.asarray(agent["scale"]["p_p_high"]), agent["scale"].get("frame", "base"),
                              spec.endpoints) if "scale" in agent else spec.action_scale())
-        policy = cls(agent["variant"], spec, cfg["depth"], cfg["width"], scale, cfg["explore_sigma"], seed)
+        policy = cls(agent["variant"], spec, cfg["depth"], cfg["width"], scale, cfg["explore_sigma"], seed,
+                     cfg.get("negative_slope", 0.0))  # (checkpoints before the setting: ReLU)
         actor = {f"mu.{k}": v for k, v in agent["actor"].items()}
         actor["state_mean"], actor["state_std"] = agent["mean"], agent["std"]
         sel = agent["selector"]

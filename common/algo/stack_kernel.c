@@ -1,5 +1,6 @@
 /* The paper's ReLU stacks (input layer, `depth` hidden layers of `width` units, linear output layer),
- * forward and backward for E members at once, in one call each.
+ * forward and backward for E members at once, in one call each; with a negative slope s > 0 the
+ * activation is a leaky ReLU (max(a, s a)), whose units cannot die.
  *
  * Why C: a 16-unit layer at batch 64-128 is a few thousand multiply-adds, less work than one PyTorch
  * op's dispatch; MKL's batched products and autograd cost 3-5 us per layer and op, this loop a few
@@ -10,7 +11,7 @@
  * Layout (float32, C-contiguous, the fused storage of common.algo.networks.EnsembleMLP):
  *   x (E, B, n_in); w_in (E, n_in, W); b_in (E, 1, W); w_h (L, E, W, W); b_h (L, E, 1, W);
  *   w_out (E, W, n_out); b_out (E, 1, n_out); acts (L + 1, E, B, W): each hidden layer's output
- *   after its ReLU (acts[0] is the input layer's); y (E, B, n_out). W is 16, the paper's width (one
+ *   after its activation (acts[0] is the input layer's); y (E, B, n_out). W is 16, the paper's width (one
  *   SIMD vector per row; at 32 and 64 units MKL's products are faster than these loops, measured, so
  *   the Python side uses the kernel for W = 16 only).
  * Rows of 16 floats are GCC/Clang vectors: the compiler maps them onto the machine's SIMD registers.
@@ -20,8 +21,17 @@
 
 typedef float vf __attribute__((vector_size(64), aligned(4)));  /* 16 floats, unaligned access ok */
 typedef int vi __attribute__((vector_size(64), aligned(4)));
-static inline __attribute__((always_inline)) vf keep_pos(vf a, vf h) { const vf z = {0}; return (vf)((vi)a & (vi)(h > z)); }
-#define RELU(a) keep_pos((a), (a))
+/* The activation and its gradient in one: a where h > 0, else s * a (a leaky ReLU of negative slope s;
+ * ReLU when `leaky` is 0). Forward passes h = a; backward passes the layer's output as h, whose sign is
+ * its input's for s >= 0. `leaky` is a constant at every call (the public functions below dispatch on
+ * s == 0 once), so the ReLU build is the same code, and the same bits, as without the slope. */
+static inline __attribute__((always_inline)) vf gate(float s, int leaky, vf a, vf h) {
+    const vf z = {0};
+    const vi m = (vi)(h > z);
+    vf r = (vf)((vi)a & m);
+    if (leaky) r += s * (vf)((vi)a & ~m);
+    return r;
+}
 /* Ask for memory a layer or two before it is needed: between two passes of a stack the learner
  * touches megabytes (the other networks, their activations, Adam's moments), so a stack's weights
  * come from L3 or memory, and 50 layers of 1 kB waiting on one miss after another cost more than
@@ -44,31 +54,38 @@ typedef float v8 __attribute__((vector_size(32), aligned(4)));
 typedef int v8i __attribute__((vector_size(32), aligned(4)));
 #define LD8(p) (*(const v8 *)(p))
 #define ST8(p, v) (*(v8 *)(p) = (v))
-static inline __attribute__((always_inline)) v8 keep_pos8(v8 a, v8 h) { const v8 z = {0}; return (v8)((v8i)a & (v8i)(h > z)); }
+static inline __attribute__((always_inline)) v8 gate8(float s, int leaky, v8 a, v8 h) {
+    const v8 z = {0};
+    const v8i m = (v8i)(h > z);
+    v8 r = (v8)((v8i)a & m);
+    if (leaky) r += s * (v8)((v8i)a & ~m);
+    return r;
+}
 #endif
 
 /* the input layer: y = relu(x @ w + bias) for one member; x (B, n_in) any n_in, w (n_in, 16) */
-static void dense_in(int B, int n_in, const float *x, const float *w, const float *bias, float *y) {
+static inline __attribute__((always_inline)) void dense_in(int B, int n_in, const float *x, const float *w,
+        const float *bias, float *y, float s, int leaky) {
 #if !defined(__AVX512F__)
     for (int b = 0; b < B; b++) {
         v8 al = LD8(bias), ah = LD8(bias + 8);
         const float *xb = x + (size_t)b * n_in;
         for (int k = 0; k < n_in; k++) { al += xb[k] * LD8(w + (size_t)k * 16); ah += xb[k] * LD8(w + (size_t)k * 16 + 8); }
-        ST8(y + (size_t)b * 16, keep_pos8(al, al)); ST8(y + (size_t)b * 16 + 8, keep_pos8(ah, ah));
+        ST8(y + (size_t)b * 16, gate8(s, leaky, al, al)); ST8(y + (size_t)b * 16 + 8, gate8(s, leaky, ah, ah));
     }
 #else
     for (int b = 0; b < B; b++) {
         vf acc = LD(bias);
         const float *xb = x + (size_t)b * n_in;
         for (int k = 0; k < n_in; k++) acc += xb[k] * LD(w + (size_t)k * 16);
-        ST(y + (size_t)b * 16, RELU(acc));
+        ST(y + (size_t)b * 16, gate(s, leaky, acc, acc));
     }
 #endif
 }
 
 /* the 16 -> 16 layer, four rows at a time */
 static inline __attribute__((always_inline)) void dense16(int B, const float *x, const float *w,
-        const float *bias, float *y) {
+        const float *bias, float *y, float s, int leaky) {
 #if !defined(__AVX512F__)
     const v8 bl = LD8(bias), bh = LD8(bias + 8);
     int r = 0;
@@ -81,17 +98,17 @@ static inline __attribute__((always_inline)) void dense16(int B, const float *x,
             a2l += x0[32 + k] * wl; a2h += x0[32 + k] * wh; a3l += x0[48 + k] * wl; a3h += x0[48 + k] * wh;
         }
         float *y0 = y + (size_t)r * 16;
-        ST8(y0, keep_pos8(a0l, a0l)); ST8(y0 + 8, keep_pos8(a0h, a0h));
-        ST8(y0 + 16, keep_pos8(a1l, a1l)); ST8(y0 + 24, keep_pos8(a1h, a1h));
-        ST8(y0 + 32, keep_pos8(a2l, a2l)); ST8(y0 + 40, keep_pos8(a2h, a2h));
-        ST8(y0 + 48, keep_pos8(a3l, a3l)); ST8(y0 + 56, keep_pos8(a3h, a3h));
+        ST8(y0, gate8(s, leaky, a0l, a0l)); ST8(y0 + 8, gate8(s, leaky, a0h, a0h));
+        ST8(y0 + 16, gate8(s, leaky, a1l, a1l)); ST8(y0 + 24, gate8(s, leaky, a1h, a1h));
+        ST8(y0 + 32, gate8(s, leaky, a2l, a2l)); ST8(y0 + 40, gate8(s, leaky, a2h, a2h));
+        ST8(y0 + 48, gate8(s, leaky, a3l, a3l)); ST8(y0 + 56, gate8(s, leaky, a3h, a3h));
     }
     for (; r < B; r++) {
         v8 al = bl, ah = bh;
         for (int k = 0; k < 16; k++) {
             al += x[(size_t)r * 16 + k] * LD8(w + 16 * k); ah += x[(size_t)r * 16 + k] * LD8(w + 16 * k + 8);
         }
-        ST8(y + (size_t)r * 16, keep_pos8(al, al)); ST8(y + (size_t)r * 16 + 8, keep_pos8(ah, ah));
+        ST8(y + (size_t)r * 16, gate8(s, leaky, al, al)); ST8(y + (size_t)r * 16 + 8, gate8(s, leaky, ah, ah));
     }
 #else
     vf wr[16];
@@ -105,13 +122,13 @@ static inline __attribute__((always_inline)) void dense16(int B, const float *x,
             a0 += x0[k] * wr[k]; a1 += x0[16 + k] * wr[k]; a2 += x0[32 + k] * wr[k]; a3 += x0[48 + k] * wr[k];
         }
         float *y0 = y + (size_t)b * 16;
-        ST(y0, RELU(a0)); ST(y0 + 16, RELU(a1));
-        ST(y0 + 32, RELU(a2)); ST(y0 + 48, RELU(a3));
+        ST(y0, gate(s, leaky, a0, a0)); ST(y0 + 16, gate(s, leaky, a1, a1));
+        ST(y0 + 32, gate(s, leaky, a2, a2)); ST(y0 + 48, gate(s, leaky, a3, a3));
     }
     for (; b < B; b++) {
         vf a = bv;
         for (int k = 0; k < 16; k++) a += x[(size_t)b * 16 + k] * wr[k];
-        ST(y + (size_t)b * 16, RELU(a));
+        ST(y + (size_t)b * 16, gate(s, leaky, a, a));
     }
 #endif
 }
@@ -131,14 +148,15 @@ static void dense_out(int B, int n, int n_out, const float *x, const float *w, c
  * x_stride: floats between the members' inputs (B * n_in; 0 when every member reads the same x).
  * Es: the members in the weights' storage, of which the first E are computed (the actor's step needs
  * Q_1 alone); activations and gradients hold the E computed. */
-void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x,
-                   const float *w_in, const float *b_in, const float *w_h, const float *b_h,
-                   const float *w_out, const float *b_out, float *acts, float *y, float *scratch) {
+static inline __attribute__((always_inline)) void forward_impl(int E, int Es, int B, int n_in, int W, int L,
+        int n_out, long x_stride, const float *x, const float *w_in, const float *b_in, const float *w_h,
+        const float *b_h, const float *w_out, const float *b_out, float *acts, float *y, float *scratch,
+        float s, int leaky) {
     const size_t act = (size_t)B * W;
     for (int e = 0; e < E; e++) {
 #define OUT(l) (acts ? acts + ((size_t)(l) * E + e) * act : scratch + ((l) & 1) * act)
         const float *xe = x + (size_t)e * x_stride;
-        dense_in(B, n_in, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0));
+        dense_in(B, n_in, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), s, leaky);
         prefetch(w_h + (size_t)e * W * W, sizeof(float) * W * W, 0);
         if (L > 1) prefetch(w_h + ((size_t)Es + e) * W * W, sizeof(float) * W * W, 0);
         for (int l = 0; l < L; l++) {
@@ -148,11 +166,21 @@ void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long
                 prefetch(b_h + ((size_t)(l + 2) * Es + e) * W, sizeof(float) * W, 0);
             }
             if (acts && l + 2 <= L) prefetch(OUT(l + 2), sizeof(float) * act, 1);
-            dense16(B, OUT(l), w, bb, OUT(l + 1));
+            dense16(B, OUT(l), w, bb, OUT(l + 1), s, leaky);
         }
         dense_out(B, W, n_out, OUT(L), w_out + (size_t)e * W * n_out, b_out + (size_t)e * n_out, y + (size_t)e * B * n_out);
 #undef OUT
     }
+}
+
+/* slope: the hidden layers' negative slope (0: ReLU, the paper's stacks) */
+void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x,
+                   const float *w_in, const float *b_in, const float *w_h, const float *b_h,
+                   const float *w_out, const float *b_out, float *acts, float *y, float *scratch, float slope) {
+    if (slope == 0.f)
+        forward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, b_in, w_h, b_h, w_out, b_out, acts, y, scratch, 0.f, 0);
+    else
+        forward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, b_in, w_h, b_h, w_out, b_out, acts, y, scratch, slope, 1);
 }
 
 /* the input layer's weights: gw = h^T d, gb = sum_b d; h (B, n_in), d (B, 16) */
@@ -218,7 +246,8 @@ static void grad_x_in(int B, int n_in, int n_out, const float *d, const float *w
         }
 }
 /* the 16 -> 16 layer: dx[b,:] = mask(h[b,:]) * sum_j d[b,j] w[:,j] (w^T rows, four rows at a time) */
-static inline __attribute__((always_inline)) void grad_x16(int B, const float *d, const float *w, const float *h, float *dx) {
+static inline __attribute__((always_inline)) void grad_x16(int B, const float *d, const float *w, const float *h, float *dx,
+        float s, int leaky) {
 #if !defined(__AVX512F__)
     float t[256];  /* w^T: row j is column j of w */
     for (int j = 0; j < 16; j++) for (int k = 0; k < 16; k++) t[16 * j + k] = w[16 * k + j];
@@ -232,18 +261,18 @@ static inline __attribute__((always_inline)) void grad_x16(int B, const float *d
             a2l += d0[32 + j] * wl; a2h += d0[32 + j] * wh; a3l += d0[48 + j] * wl; a3h += d0[48 + j] * wh;
         }
         const float *h0 = h + (size_t)r * 16; float *o = dx + (size_t)r * 16;
-        ST8(o, keep_pos8(a0l, LD8(h0))); ST8(o + 8, keep_pos8(a0h, LD8(h0 + 8)));
-        ST8(o + 16, keep_pos8(a1l, LD8(h0 + 16))); ST8(o + 24, keep_pos8(a1h, LD8(h0 + 24)));
-        ST8(o + 32, keep_pos8(a2l, LD8(h0 + 32))); ST8(o + 40, keep_pos8(a2h, LD8(h0 + 40)));
-        ST8(o + 48, keep_pos8(a3l, LD8(h0 + 48))); ST8(o + 56, keep_pos8(a3h, LD8(h0 + 56)));
+        ST8(o, gate8(s, leaky, a0l, LD8(h0))); ST8(o + 8, gate8(s, leaky, a0h, LD8(h0 + 8)));
+        ST8(o + 16, gate8(s, leaky, a1l, LD8(h0 + 16))); ST8(o + 24, gate8(s, leaky, a1h, LD8(h0 + 24)));
+        ST8(o + 32, gate8(s, leaky, a2l, LD8(h0 + 32))); ST8(o + 40, gate8(s, leaky, a2h, LD8(h0 + 40)));
+        ST8(o + 48, gate8(s, leaky, a3l, LD8(h0 + 48))); ST8(o + 56, gate8(s, leaky, a3h, LD8(h0 + 56)));
     }
     for (; r < B; r++) {
         v8 al = {0}, ah = {0};
         for (int j = 0; j < 16; j++) {
             al += d[(size_t)r * 16 + j] * LD8(t + 16 * j); ah += d[(size_t)r * 16 + j] * LD8(t + 16 * j + 8);
         }
-        ST8(dx + (size_t)r * 16, keep_pos8(al, LD8(h + (size_t)r * 16)));
-        ST8(dx + (size_t)r * 16 + 8, keep_pos8(ah, LD8(h + (size_t)r * 16 + 8)));
+        ST8(dx + (size_t)r * 16, gate8(s, leaky, al, LD8(h + (size_t)r * 16)));
+        ST8(dx + (size_t)r * 16 + 8, gate8(s, leaky, ah, LD8(h + (size_t)r * 16 + 8)));
     }
 #else
     vf wt[16];
@@ -257,31 +286,31 @@ static inline __attribute__((always_inline)) void grad_x16(int B, const float *d
             a0 += d0[j] * wt[j]; a1 += d0[16 + j] * wt[j]; a2 += d0[32 + j] * wt[j]; a3 += d0[48 + j] * wt[j];
         }
         const float *h0 = h + (size_t)b * 16; float *o = dx + (size_t)b * 16;
-        ST(o, keep_pos(a0, LD(h0))); ST(o + 16, keep_pos(a1, LD(h0 + 16)));
-        ST(o + 32, keep_pos(a2, LD(h0 + 32))); ST(o + 48, keep_pos(a3, LD(h0 + 48)));
+        ST(o, gate(s, leaky, a0, LD(h0))); ST(o + 16, gate(s, leaky, a1, LD(h0 + 16)));
+        ST(o + 32, gate(s, leaky, a2, LD(h0 + 32))); ST(o + 48, gate(s, leaky, a3, LD(h0 + 48)));
     }
     for (; b < B; b++) {
         vf a = zero;
         for (int j = 0; j < 16; j++) a += d[(size_t)b * 16 + j] * wt[j];
-        ST(dx + (size_t)b * 16, keep_pos(a, LD(h + (size_t)b * 16)));
+        ST(dx + (size_t)b * 16, gate(s, leaky, a, LD(h + (size_t)b * 16)));
     }
 #endif
 }
 /* the output layer's input gradient: dx[b,:] = mask(h) * sum_j d[b,j] w[:, j], w (16, n_out) */
-static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, const float *h, float *dx) {
+static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, const float *h, float *dx, float s) {
     for (int b = 0; b < B; b++) {
         for (int k = 0; k < n; k++) {
-            float s = 0.f;
-            for (int j = 0; j < n_out; j++) s += d[(size_t)b * n_out + j] * w[(size_t)k * n_out + j];
-            dx[(size_t)b * n + k] = h[(size_t)b * n + k] > 0.f ? s : 0.f;
+            float v = 0.f;
+            for (int j = 0; j < n_out; j++) v += d[(size_t)b * n_out + j] * w[(size_t)k * n_out + j];
+            dx[(size_t)b * n + k] = h[(size_t)b * n + k] > 0.f ? v : s * v;
         }
     }
 }
 
-void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x, const float *w_in,
-                    const float *w_h, const float *w_out, const float *acts, const float *g, int need_x,
-                    int need_w, float *gx, float *gw_in, float *gb_in, float *gw_h, float *gb_h,
-                    float *gw_out, float *gb_out, float *scratch) {
+static inline __attribute__((always_inline)) void backward_impl(int E, int Es, int B, int n_in, int W, int L,
+        int n_out, long x_stride, const float *x, const float *w_in, const float *w_h, const float *w_out,
+        const float *acts, const float *g, int need_x, int need_w, float *gx, float *gw_in, float *gb_in,
+        float *gw_h, float *gb_h, float *gw_out, float *gb_out, float *scratch, float s, int leaky) {
     const size_t act = (size_t)B * W;
     float *d0 = scratch, *d1 = scratch + act;
     for (int e = 0; e < E; e++) {
@@ -296,7 +325,7 @@ void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, lon
                 for (int k = 0; k < W; k++) gw[(size_t)k * n_out + j] += hl[(size_t)b * W + k] * gv;
             }
         }
-        grad_x_out(B, W, n_out, ge, w_out + (size_t)e * W * n_out, hl, d0);
+        grad_x_out(B, W, n_out, ge, w_out + (size_t)e * W * n_out, hl, d0, s);
         for (int l = L - 1; l >= 0; l--) {
             const float *h = acts + ((size_t)l * E + e) * act, *w = w_h + ((size_t)l * Es + e) * W * W;
             if (l >= 1) {
@@ -308,7 +337,7 @@ void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, lon
                 float *gw = gw_h + ((size_t)l * E + e) * W * W, *gb = gb_h + ((size_t)l * E + e) * W;
                 grad_w16(B, h, d0, gw, gb);
             }
-            grad_x16(B, d0, w, h, d1);
+            grad_x16(B, d0, w, h, d1, s, leaky);
             float *t = d0; d0 = d1; d1 = t;
         }
         if (need_w) {
@@ -316,4 +345,16 @@ void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, lon
         }
         if (need_x) grad_x_in(B, n_in, W, d0, w_in + (size_t)e * n_in * W, gx + (size_t)e * B * n_in);
     }
+}
+
+void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x, const float *w_in,
+                    const float *w_h, const float *w_out, const float *acts, const float *g, int need_x,
+                    int need_w, float *gx, float *gw_in, float *gb_in, float *gw_h, float *gb_h,
+                    float *gw_out, float *gb_out, float *scratch, float slope) {
+    if (slope == 0.f)
+        backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, g, need_x, need_w, gx, gw_in,
+                      gb_in, gw_h, gb_h, gw_out, gb_out, scratch, 0.f, 0);
+    else
+        backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, g, need_x, need_w, gx, gw_in,
+                      gb_in, gw_h, gb_h, gw_out, gb_out, scratch, slope, 1);
 }

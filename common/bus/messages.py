@@ -484,6 +484,9 @@ class Weights(Message, tag="weights"):
     depth: int | None = None
     """Hidden layers of μ (and of the neural grasp head). Required from v2, like the fields below."""
     width: int | None = None
+    negative_slope: float = 0.0
+    """The hidden layers' activation: 0 is ReLU (and every message before this field), else a leaky
+    ReLU of this negative slope (`HGCRConfig.negative_slope`)."""
     explore_sigma: float | None = None
     """σ of the exploration noise, in normalised action units."""
     delta_max: float | None = None
@@ -524,6 +527,9 @@ class Weights(Message, tag="weights"):
         _check_range("width", self.width, 1, 100_000)
         _check_range("updates", self.updates, 0)
         _check_finite("explore_sigma", self.explore_sigma)
+        _check_finite("negative_slope", self.negative_slope)
+        if not 0.0 <= self.negative_slope < 1.0:
+            raise ValueError(f"field `negative_slope` must be in [0, 1), got {self.negative_slope}")
         _check_finite("delta_max", self.delta_max)
         if self.explore_sigma < 0 or self.delta_max <= 0:
             raise ValueError("fields `explore_sigma` must be ≥ 0 and `delta_max` > 0")
