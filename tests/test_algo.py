@@ -668,8 +668,16 @@ def test_a_leaky_agents_policy_acts_as_the_agent_did_through_weights_and_checkpo
             a, b = agent.act(row, explore=False), policy.act(row, explore=False)
             assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"], atol=1e-6)
             assert np.allclose(a["delta"], b["delta"], atol=1e-6)
-    relu = Policy.from_weights(_weights_message(_agent_and_batch(algo)[0]))
+    relu_msg = _weights_message(_agent_and_batch(algo)[0])
+    relu = Policy.from_weights(relu_msg)
     assert not relu.fits(msg)
+    import msgspec
+
+    from common.bus.messages import encode as wire
+
+    # a ReLU policy's message is the one before the field (receivers of then read it); a leaky one is not
+    assert "negative_slope" not in msgspec.msgpack.decode(wire(relu_msg))
+    assert msgspec.msgpack.decode(wire(msg))["negative_slope"] == 0.2
     with pytest.raises(ValueError, match="negative slope 0.2"):
         relu.load_weights(msg)
     from common.bus.messages import Weights, decode, encode

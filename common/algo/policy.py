@@ -35,7 +35,7 @@ class WeightsLike(Protocol):
     selector: dict[str, np.ndarray]
     depth: int | None
     width: int | None
-    negative_slope: float
+    negative_slope: float | None
     explore_sigma: float | None
 
     def action_scale(self) -> ActionScale: ...
@@ -98,14 +98,14 @@ class Policy:
     @classmethod
     def from_weights(cls, msg: WeightsLike, seed: int = 0) -> Policy:
         depth, width, sigma = _shape(msg)
-        policy = cls(msg.algo, msg.task, depth, width, msg.action_scale(), sigma, seed, msg.negative_slope)
+        policy = cls(msg.algo, msg.task, depth, width, msg.action_scale(), sigma, seed, msg.negative_slope or 0.0)
         policy.load_weights(msg)
         return policy
 
     def fits(self, msg: WeightsLike) -> bool:
         """Whether ``msg`` has this policy's algorithm, task, network shape and action scale."""
         return (variant(msg.algo) == self.variant and msg.task == self.task and msg.depth == self.depth
-                and msg.width == self.width and msg.negative_slope == self.negative_slope
+                and msg.width == self.width and (msg.negative_slope or 0.0) == self.negative_slope
                 and msg.action_scale() == self.scale)
 
     def load_weights(self, msg: WeightsLike) -> None:
@@ -113,7 +113,7 @@ class Policy:
         when a tensor is missing or misshapen: the ValueError names it."""
         if not self.fits(msg):
             raise ValueError(f"weights version {msg.version} are for algorithm {msg.algo}, task {msg.task}, "
-                             f"{msg.depth}×{msg.width} networks of negative slope {msg.negative_slope}, "
+                             f"{msg.depth}×{msg.width} networks of negative slope {msg.negative_slope or 0.0}, "
                              f"{msg.action_scale()}; this policy is {self.variant.code}, {self.task}, "
                              f"{self.depth}×{self.width} of slope {self.negative_slope}, {self.scale}")
         self._load_arrays(msg.actor, msg.selector)

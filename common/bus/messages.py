@@ -469,9 +469,13 @@ def _check_tensors(name: str, tensors: dict[str, np.ndarray]) -> None:
             raise ValueError(f"field `{name}.{key}` holds NaN or inf")
 
 
-class Weights(Message, tag="weights"):
+class Weights(Message, tag="weights", omit_defaults=True):
     """Versioned policy weights: actor μ and grasp-point selector H as name → array maps, and what it
-    takes to rebuild the policy from them (network shape, exploration noise, action scale)."""
+    takes to rebuild the policy from them (network shape, exploration noise, action scale).
+
+    Fields at their default are left off the wire, so a receiver from before a field was added reads
+    a message that does not use it, and refuses by the field's name one that does (a leaky μ read
+    as a ReLU one would act otherwise without a word)."""
 
     version: int
     algo: str
@@ -484,9 +488,9 @@ class Weights(Message, tag="weights"):
     depth: int | None = None
     """Hidden layers of μ (and of the neural grasp head). Required from v2, like the fields below."""
     width: int | None = None
-    negative_slope: float = 0.0
-    """The hidden layers' activation: 0 is ReLU (and every message before this field), else a leaky
-    ReLU of this negative slope (`HGCRConfig.negative_slope`)."""
+    negative_slope: float | None = None
+    """The hidden layers' activation: None is ReLU (as every message before this field; a 0 is made
+    None, to stay off the wire), else a leaky ReLU of this negative slope (`HGCRConfig.negative_slope`)."""
     explore_sigma: float | None = None
     """σ of the exploration noise, in normalised action units."""
     delta_max: float | None = None
@@ -527,9 +531,12 @@ class Weights(Message, tag="weights"):
         _check_range("width", self.width, 1, 100_000)
         _check_range("updates", self.updates, 0)
         _check_finite("explore_sigma", self.explore_sigma)
-        _check_finite("negative_slope", self.negative_slope)
-        if not 0.0 <= self.negative_slope < 1.0:
-            raise ValueError(f"field `negative_slope` must be in [0, 1), got {self.negative_slope}")
+        if self.negative_slope is not None:
+            _check_finite("negative_slope", self.negative_slope)
+            if not 0.0 <= self.negative_slope < 1.0:
+                raise ValueError(f"field `negative_slope` must be in [0, 1), got {self.negative_slope}")
+            if self.negative_slope == 0.0:
+                self.negative_slope = None
         _check_finite("delta_max", self.delta_max)
         if self.explore_sigma < 0 or self.delta_max <= 0:
             raise ValueError("fields `explore_sigma` must be ≥ 0 and `delta_max` > 0")
