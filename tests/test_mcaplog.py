@@ -112,17 +112,17 @@ def test_a_file_that_is_not_mcap_is_refused_and_an_empty_one_reads_as_empty(tmp_
 def test_append_episode_grows_a_dataset_across_sessions_and_refuses_another_task(tmp_path):
     """The demo page appends each kept episode: a second session into the same file carries on its seq
     (`hgcr log verify` finds no gap), and a file of another task is refused untouched."""
-    from common.bus.messages import Episode, Transition
     from common.mcaplog.dataset import append_episode, read_transitions
+    from common.records import EpisodeRecord, TransitionRecord
     from services.commands.logs import verify
 
     def episode(i: int, task: str = "diagonal-fold"):
         s = np.full(13, 0.1 * i, np.float32)
-        trs = [Transition(task=task, episode=f"h-{i}", step=k, state=s, p_g=0, delta=np.zeros(3, np.float32),
+        trs = [TransitionRecord(task=task, episode=f"h-{i}", step=k, state=s, p_g=0, delta=np.zeros(3, np.float32),
                           p_p=np.array([-0.5, 0.0, 0.0], np.float32), reward=90.0 if k else 3.0, next_state=s,
                           done=bool(k), policy_version=-1, e_t=0.05, f_t=0.5, advanced=True) for k in range(2)]
-        return trs, Episode(task=task, mode="simple", episode=f"h-{i}", steps=2, ret=93.0, success=True, e_t=0.05,
-                            f_t=0.5, policy_version=-1)
+        return trs, EpisodeRecord(task=task, mode="simple", episode=f"h-{i}", steps=2, ret=93.0, success=True,
+                                  e_t=0.05, f_t=0.5, policy_version=-1)
 
     path = tmp_path / "human.mcap"
     assert append_episode(path, *episode(0), run="human", worker="w", metadata={"task": "diagonal-fold"}) == 2

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import PYTHON, REPO, refused
 
+from common.bus.messages import Transition
 from common.nmpc.mapping import map_action, particle_candidates
 from common.nmpc.model import CASADI, NUMPY, ModelParams, SpringMass, flat_grid
 from common.nmpc.problem import NMPC, NMPCConfig, SolveError, naive_solve, square_pose, stage_cost, task_pairs
@@ -392,7 +393,7 @@ def test_closed_loop_folds_the_diagonal_and_discards_failed_episodes():
         assert np.linalg.norm(grasp[:2] - hold.p_p[:2]) < 0.01
         assert result.transitions[-1].done and not any(t.done for t in result.transitions[:-1])
         for t in result.transitions:
-            t.check()
+            assert Transition.of(t).record() == t  # every step passes the wire's checks and comes back whole
         assert [t.step for t in result.transitions] == list(range(len(result.transitions)))
         assert result.summary.steps == len(result.transitions) and result.summary.policy_version == -1
         failing = Demonstrator(env, replace(DemoConfig(), nmpc=replace(NMPCConfig(), max_iter=2)))
@@ -432,7 +433,7 @@ def test_the_teacher_takes_over_where_the_policy_left_the_cloth_and_sends_only_i
         assert [t.step for t in result.transitions] == [1] and result.transitions[0].done
         assert result.transitions[0].p_g == 0 and result.summary.steps == 1 and result.summary.policy_version == -1
         for t in result.transitions:
-            t.check()
+            assert Transition.of(t).record() == t  # every step passes the wire's checks and comes back whole
         done = run_takeover_episode(env, teacher, lambda state, t: oracle_action(env, t), "t-1", handover=1, seed=0)
         assert done.failure == "done before the handover" and not done.transitions and not done.kept
         with pytest.raises(ValueError, match="handover 0"):

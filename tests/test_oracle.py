@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import PYTHON, REPO, refused
 
-from common.bus.messages import POLICY_SCRIPTED
 from common.mcaplog.dataset import read_transitions
+from common.records import POLICY_SCRIPTED
 from services.commands import oracle as simtools
 
 

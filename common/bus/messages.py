@@ -21,6 +21,7 @@ from typing import Any, ClassVar, Final, Literal, NamedTuple
 import msgspec
 import numpy as np
 
+from common.records import POLICY_SCRIPTED, EpisodeRecord, TransitionRecord
 from common.tasks import PLACEMENT_FRAMES, TASKS, ActionScale
 
 SCHEMA_VERSION: Final = 2
@@ -33,8 +34,6 @@ MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 MAX_STR = 256
 """Upper bound on identifier strings (task names, episode ids, camera names, error texts: 4096)."""
 
-POLICY_SCRIPTED = -1
-"""``policy_version`` of an action no learned policy produced (oracle, NMPC, human)."""
 
 
 class MessageError(ValueError):
@@ -211,6 +210,16 @@ class Transition(Message, tag="transition"):
     FINITE = ("reward", "e_t", "f_t")
     NAMES = ("task", "episode")
 
+    @classmethod
+    def of(cls, record: TransitionRecord) -> Transition:
+        """The message of a step record (checked as any message; ``seq`` and ``t`` are the sender's)."""
+        return cls(**{name: getattr(record, name) for name in _TRANSITION_FIELDS})
+
+    def record(self) -> TransitionRecord:
+        """The step this message carries, as the domain keeps it."""
+        assert self.advanced is not None  # `check` fills it in a v1 message
+        return TransitionRecord(**{name: getattr(self, name) for name in _TRANSITION_FIELDS})
+
     def check(self) -> None:
         dim = _check_task(self.task)
         for name in ("state", "next_state"):
@@ -225,6 +234,8 @@ class Transition(Message, tag="transition"):
                 raise ValueError("field `advanced` is required (schema v2)")
             self.advanced = spec.advanced(spec.error(self.state), self.e_t, spec.f_of(self.state), self.f_t)
 
+
+_TRANSITION_FIELDS = tuple(TransitionRecord.__dataclass_fields__)
 
 MAX_BATCH = 4096
 """Most transitions one `TransitionBatch` may carry."""
@@ -392,6 +403,14 @@ def count_transitions(payload: bytes) -> int:
 class Episode(Message, tag="episode"):
     """Summary of a finished episode, put once on ``episodes/<source>/<worker>``."""
 
+    @classmethod
+    def of(cls, record: EpisodeRecord) -> Episode:
+        """The message of an episode record."""
+        return cls(**{name: getattr(record, name) for name in _EPISODE_FIELDS})
+
+    def record(self) -> EpisodeRecord:
+        return EpisodeRecord(**{name: getattr(self, name) for name in _EPISODE_FIELDS})
+
     task: str
     mode: str
     episode: str
@@ -416,6 +435,9 @@ class Episode(Message, tag="episode"):
         _check_range("steps", self.steps, 0)
         _check_range("policy_version", self.policy_version, POLICY_SCRIPTED)
         _check_range("seed", self.seed, -1)
+
+
+_EPISODE_FIELDS = tuple(EpisodeRecord.__dataclass_fields__)
 
 
 class Evaluation(Message, tag="evaluation"):

@@ -24,6 +24,7 @@ from common.bus.messages import (
 )
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import LogWriter
+from common.records import EpisodeRecord, TransitionRecord
 
 
 def check_new_dataset(out: Path | None, overwrite: bool) -> None:
@@ -50,12 +51,12 @@ class DatasetWriter:
         self._log.write(key, encode(msg), log_time_ns=msg.t)
         self._seq[key] += 1
 
-    def add_episode(self, transitions: list[Transition], summary: Episode | None) -> None:
+    def add_episode(self, transitions: list[TransitionRecord], summary: EpisodeRecord | None) -> None:
         """One episode: its transitions in order, then its summary (when it has one)."""
         for tr in transitions:
-            self.add(tr)
+            self.add(Transition.of(tr))
         if summary is not None:
-            self.add(summary)
+            self.add(Episode.of(summary))
 
     @property
     def transitions(self) -> int:
@@ -115,7 +116,7 @@ def check_engine(path: str | Path, engine: str, fix: str) -> None:
     check_recorded(engine, meta, str(path))
 
 
-def append_episode(path: str | Path, transitions: list[Transition], episode: Episode, run: str, worker: str,
+def append_episode(path: str | Path, transitions: list[TransitionRecord], episode: EpisodeRecord, run: str, worker: str,
                    metadata: dict[str, str] | None = None, source: str = "demo") -> int:
     """Append one episode to the dataset at ``path`` (created if missing) and return the dataset's
     transition count. MCAP files cannot grow after their footer, so the old messages and the new
@@ -145,7 +146,8 @@ def append_episode(path: str | Path, transitions: list[Transition], episode: Epi
         for m in old:
             log_file.write(m.key, m.payload, log_time_ns=m.log_time)
         t_key, e_key = keys.transitions(run, source, worker), keys.episodes(run, source, worker)
-        for msg, key in [(tr, t_key) for tr in transitions] + [(episode, e_key)]:
+        messages: list[tuple[Message, str]] = [(Transition.of(tr), t_key) for tr in transitions]
+        for msg, key in messages + [(Episode.of(episode), e_key)]:
             msg.seq, msg.t = seq.get(key, 0), time.time_ns()
             seq[key] = msg.seq + 1
             log_file.write(key, encode(msg), log_time_ns=msg.t)

@@ -19,10 +19,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
 from common.nmpc.mapping import TIE_TOL, MappedAction, map_action
 from common.nmpc.model import ModelParams, SpringMass, flat_grid
 from common.nmpc.problem import NMPC, NMPCConfig, Solution, SolveError
+from common.records import EpisodeRecord, TransitionRecord
 from common.sim import cloth
 from common.sim.env import ClothEnv
 from common.tasks import DELTA_MAX
@@ -346,13 +346,13 @@ def run_takeover_episode(env: ClothEnv, teacher: Teacher, act: Callable[[np.ndar
         out.transitions.append(_transition(env, episode_id, t, state, action, r, next_state, done, info))
         ret += r
         state, t = next_state, t + 1
-    return _finish(out, env, episode_id, ret, teacher.r_ts, seed)
+    return _finish(out, env, ret, teacher.r_ts, seed)
 
 
 @dataclass
 class DemoEpisode:
-    transitions: list[Transition]
-    summary: Episode | None
+    transitions: list[TransitionRecord]
+    summary: EpisodeRecord | None
     """None when the episode was discarded for a failure."""
     solve_seconds: list[float]
     iterations: list[int]
@@ -368,23 +368,16 @@ def _sim_failure(info: dict) -> str:
 
 
 def _transition(env: ClothEnv, episode_id: str, t: int, state: np.ndarray, action: dict, r: float,
-                next_state: np.ndarray, done: bool, info: dict) -> Transition:
+                next_state: np.ndarray, done: bool, info: dict) -> TransitionRecord:
     """One NMPC step as the transition a demonstration holds."""
-    return Transition(task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
-                      p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
-                      p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
-                      next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
-                      e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"]))
+    return TransitionRecord.of_step(env.task, episode_id, t, state, action, r, next_state, done, info)
 
 
-def _finish(out: DemoEpisode, env: ClothEnv, episode_id: str, ret: float, r_ts: float,
-            seed: int | None) -> DemoEpisode:
+def _finish(out: DemoEpisode, env: ClothEnv, ret: float, r_ts: float, seed: int | None) -> DemoEpisode:
     """Algorithm 2's keep rule on a finished episode (its final reward against r_ts) and its summary."""
     last = out.transitions[-1]
     out.final_reward, out.kept = last.reward, last.reward >= r_ts
-    out.summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=len(out.transitions),
-                          ret=float(ret), success=last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                          policy_version=POLICY_SCRIPTED, seed=-1 if seed is None else seed)
+    out.summary = EpisodeRecord.of_steps(env.mode, out.transitions, ret, seed)
     return out
 
 
@@ -435,4 +428,4 @@ def run_demo_episode(env: ClothEnv, demo: Demonstrator, episode_id: str, seed: i
         state, prev = next_state, now
         if done:
             break
-    return _finish(out, env, episode_id, ret, r_ts, seed)
+    return _finish(out, env, ret, r_ts, seed)

@@ -1,4 +1,5 @@
-"""Run one episode of a policy in a ClothEnv and express it as bus messages."""
+"""Run one episode of a policy in a ClothEnv, as domain records (`common.records`; the bus converts
+them to its messages where it sends them)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
+from common.records import POLICY_SCRIPTED, EpisodeRecord, TransitionRecord
 
 
 class EpisodeEnv(Protocol):
@@ -30,9 +31,9 @@ Policy = Callable[[Any, np.ndarray, int], dict]
 
 @dataclass
 class EpisodeResult:
-    transitions: list[Transition]
+    transitions: list[TransitionRecord]
     """The last one's reward is the episode's decisive reward, the figure the paper's tables report."""
-    summary: Episode
+    summary: EpisodeRecord
     seconds: list[float] = field(default_factory=list)
     """Wall time of each action."""
     sim_steps: int = 0
@@ -43,13 +44,13 @@ class EpisodeResult:
 
 def run_episode(env: EpisodeEnv, policy: Policy, episode_id: str, seed: int | None = None,
                 policy_version: int | Callable[[], int] = POLICY_SCRIPTED, test: bool = False,
-                on_transition: Callable[[Transition], None] | None = None,
+                on_transition: Callable[[TransitionRecord], None] | None = None,
                 should_stop: Callable[[], bool] | None = None) -> EpisodeResult:
     """Roll out one episode. ``policy_version`` may be a callable read after each action (a policy
     whose weights change mid-episode); ``on_transition`` sees each transition as it happens;
     ``should_stop`` ends the episode early between actions (its summary then has fewer steps)."""
     state, info = env.reset(seed=seed)
-    transitions: list[Transition] = []
+    transitions: list[TransitionRecord] = []
     seconds: list[float] = []
     steps = 0
     ret = 0.0
@@ -66,24 +67,15 @@ def run_episode(env: EpisodeEnv, policy: Policy, episode_id: str, seed: int | No
         seconds.append(time.perf_counter() - start)
         steps += info.get("sim_steps", 0)
         error = info.get("error", "")
-        tr = Transition(
-            task=env.task, episode=episode_id, step=t, state=state.astype(np.float32),
-            p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
-            p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
-            next_state=next_state.astype(np.float32), done=bool(done or truncated),
-            policy_version=version, e_t=float(info["e_t"]), f_t=float(info["f_t"]),
-            advanced=bool(info.get("advanced", False)),
-        )
+        tr = TransitionRecord.of_step(env.task, episode_id, t, state, action, r, next_state, done or truncated,
+                                      info, version)
         transitions.append(tr)
         if on_transition is not None:
             on_transition(tr)
         ret += r
         state = next_state
         t += 1
-    last = transitions[-1]
-    summary = Episode(task=env.task, mode=env.mode, episode=episode_id, steps=t, ret=float(ret),
-                      success=not error and last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                      policy_version=last.policy_version, test=test, seed=-1 if seed is None else seed)
+    summary = EpisodeRecord.of_steps(env.mode, transitions, ret, seed, test, error)
     return EpisodeResult(transitions, summary, seconds, steps, error, dict(info))
 
 

@@ -15,9 +15,10 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
-from common.bus.messages import POLICY_SCRIPTED
+from common.bus.messages import Episode, Transition
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
 from common.policy_holder import PolicyHolder, await_weights
+from common.records import POLICY_SCRIPTED, TransitionRecord
 from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
@@ -72,8 +73,8 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
         if not await_workers(watcher, s.await_workers, stop, f"{source} {s.worker}"):
             return counts
 
-        def publish(tr):
-            transitions.put(tr)
+        def publish(tr: TransitionRecord) -> None:
+            transitions.put(Transition.of(tr))
             counts["transitions"] += 1
 
         n, stem = 0, episode_stem(s.worker, s.incarnation)
@@ -105,7 +106,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
                 continue
             if s.env == "robot":
                 counts["robot_holding"] = 0
-            episodes.put(result.summary)
+            episodes.put(Episode.of(result.summary))
             n += 1
             counts["episodes"] += 1
             counts["sim_errors"] += bool(result.error)

@@ -75,9 +75,9 @@ def _open_parts(parts: Path, settings: dict[str, Any]) -> dict[int, DemoEpisode]
         if (parts / f"ep-{ep:06d}.mcap").exists():
             for m in LogReader(parts / f"ep-{ep:06d}.mcap"):
                 if keys.family(m.key) == "transitions":
-                    transitions += transition_rows(decode(m.payload, TransitionData))
+                    transitions += [tr.record() for tr in transition_rows(decode(m.payload, TransitionData))]
                 elif keys.family(m.key) == "episodes":
-                    summary = decode(m.payload, Episode)
+                    summary = decode(m.payload, Episode).record()
         done[ep] = DemoEpisode(transitions, summary, r["solve_seconds"], r["iterations"], r["failure"],
                                float(r["final_reward"]), bool(r["kept"]))
     return done

@@ -9,6 +9,8 @@ import time
 from typing import Any
 
 from common.bus.liveliness import await_workers
+from common.bus.messages import Episode, Transition
+from common.records import EpisodeRecord, TransitionRecord
 from services.demo_ui.session import DemoSession
 from services.demo_ui.settings import DemoUISettings
 
@@ -34,7 +36,7 @@ class BusPublisher:
         self._thread = threading.Thread(target=self._loop, name="demo-bus", daemon=True)
         self._thread.start()
 
-    def __call__(self, transitions: list, episode: Any) -> None:
+    def __call__(self, transitions: list[TransitionRecord], episode: EpisodeRecord) -> None:
         self.queue.put((transitions, episode))
 
     def _loop(self) -> None:
@@ -46,8 +48,8 @@ class BusPublisher:
             if not await_workers(self.watcher, ["learner"], self._stop, "the demo page"):
                 return
             for tr in transitions:
-                self.sender.put(tr)
-            self.episodes.put(episode)
+                self.sender.put(Transition.of(tr))
+            self.episodes.put(Episode.of(episode))
             self.sent += len(transitions)
 
     def close(self) -> None:

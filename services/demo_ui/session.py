@@ -21,8 +21,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from common.bus.messages import POLICY_SCRIPTED, Episode, Transition
+from common.bus.messages import Transition
 from common.mcaplog.dataset import append_episode, read_transitions
+from common.records import EpisodeRecord, TransitionRecord
 from common.robot.bus_env import RobotEnvError, StateRefused
 from common.tasks import CLOTH_SIDE_M, task_spec, workspace_box
 from common.tasks.workspace import ClickError, action_from_points
@@ -103,7 +104,7 @@ class DemoSession:
     # --- episode ----------------------------------------------------------------------------------
 
     def reset(self) -> None:
-        self.transitions: list[Transition] = []
+        self.transitions: list[TransitionRecord] = []
         self.ret = 0.0
         self.done = False
         self.last_action: dict[str, Any] | None = None
@@ -202,12 +203,8 @@ class DemoSession:
                 self.seed += 1
                 self.reset()
                 return {"ok": False, "message": self.message}
-            self.transitions.append(Transition(
-                task=self.task, episode=self.episode_id, step=len(self.transitions), state=self.state.astype(np.float32),
-                p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
-                p_p=np.asarray(action["p_p"], np.float32), reward=float(r),
-                next_state=next_state.astype(np.float32), done=bool(done), policy_version=POLICY_SCRIPTED,
-                e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"])))
+            self.transitions.append(TransitionRecord.of_step(self.task, self.episode_id, len(self.transitions),
+                                                             self.state, action, r, next_state, done, info))
             self.ret += float(r)
             self.state, self.info, self.done = next_state, info, bool(done)
             self.last_action = {"p_g": int(action["p_g"]), "grasp_uv": g_uv.tolist(), "place_uv": p_uv.tolist(),
@@ -223,9 +220,7 @@ class DemoSession:
             if not self.done or not self.transitions:
                 raise ClickError("only a finished episode can be kept")
             last = self.transitions[-1]
-            summary = Episode(task=self.task, mode=self.mode, episode=self.episode_id, steps=len(self.transitions),
-                              ret=float(self.ret), success=last.reward >= 80.0, e_t=last.e_t, f_t=last.f_t,
-                              policy_version=POLICY_SCRIPTED, seed=self.seed)
+            summary = EpisodeRecord.of_steps(self.mode, self.transitions, self.ret, self.seed)
             append_episode(self.dataset, self.transitions, summary, run=self.run, worker=self.worker, metadata={
                 "task": self.task, "mode": self.mode, "policy": "human", "source": "hgcr demo-ui"})
             if self.publish is not None:

@@ -26,6 +26,7 @@ from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
+from common.bus.messages import Episode, Transition
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
 from common.nmpc.demo import DemoEpisode, Demonstrator, Teacher, run_demo_episode, run_takeover_episode
 from common.policy_holder import PolicyHolder, await_weights
@@ -85,9 +86,9 @@ def run(settings: NMPCDemoSettings, stop: threading.Event) -> dict[str, Any]:
                 if not await_workers(watcher, s.await_workers, stop, f"demo worker {s.worker}"):
                     return False
                 for tr in result.transitions:
-                    transitions.put(tr)
+                    transitions.put(Transition.of(tr))
                 assert result.summary is not None  # a kept episode has its summary
-                episodes.put(result.summary)
+                episodes.put(Episode.of(result.summary))
                 counts["kept"] += 1
                 counts["transitions"] += len(result.transitions)
             else:
