@@ -86,7 +86,9 @@ class HGCRConfig(BaseModel):
     """The hidden layers' activation: ReLU at 0 (the paper names the layers, 50 × 16, and not their
     activation), else a leaky ReLU max(a, slope · a) in μ, the critics and the neural grasp head. A
     ReLU critic of this depth dies for stretches of a run (every unit of a layer at zero on the test
-    states: docs/training.md, "A dead critic"); a leaky unit always passes gradient."""
+    states: docs/training.md, "A dead critic"); a leaky unit always passes gradient. Measured at 0.01 on
+    3 seeds of both folds ("Leaky-ReLU networks"): it removes that collapse on the diagonal fold at the
+    same final figures, and on the axis fold pre-trains better and can still fall; so ReLU stays."""
     batch: int = 64
     lambda_1step: float = 1.0
     lambda_nstep: float = 1.0
