@@ -301,7 +301,8 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
         _wait_for(session, run, "learner/learner-0")
         late = ConfigAnnouncement(session, run, "demo", "w-late", {"engine": "mujoco"})
         same = ConfigAnnouncement(session, run, "demo", "w-same", {"engine": "pybullet"})
-        time.sleep(0.5)
+        until(lambda: _learner(latest).get("foreign_workers") == 2, 60,
+              f"the learner to know both workers on another engine (now {_learner(latest)})")
         for worker in ("w-early", "w-late", "w-same"):
             sender = ReliableSender(session, keys.transitions(run, "demo", worker))
             for i in range(4):
@@ -443,6 +444,7 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_complet
     run = "rec"
     proc = subprocess.Popen([PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path)], cwd=REPO,
                             env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    latest, sub = _metrics(session, run)
     try:
         _wait_for(session, run, "recorder/recorder-0")
         sender = ReliableSender(session, keys.transitions(run, "actor", "a0"))
@@ -450,8 +452,9 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_log_that_recover_complet
             tr = demo_transition(i)
             sender.put(tr)
         sender.close()
-        time.sleep(2.0)
+        _recorded(latest, keys.transitions(run, "actor", "a0"), 4000)  # all in the writer, not all on disk
     finally:
+        sub.undeclare()
         proc.kill()  # SIGKILL: no footer, no summary
         proc.wait(30)
     (path,) = tmp_path.glob("rec-*.mcap")
@@ -592,6 +595,7 @@ def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_e
     run = "again"
     config = ConfigAnnouncement(session, run, "learner", "l0", {"lambda_bc": 10.0, "seed": 3})
     sender = ReliableSender(session, keys.transitions(run, "actor", "a0"))
+    latest, sub = _metrics(session, run)
     files: dict[Path, str] = {}
     for start in range(3):
         proc = subprocess.Popen([PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path), "--json"],
@@ -600,8 +604,9 @@ def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_e
             _wait_for(session, run, "recorder/recorder-0")
             for i in range(50):
                 sender.put(demo_transition(100 * start + i))
-            time.sleep(1.0)
+            _recorded(latest, keys.transitions(run, "actor", "a0"), 50)  # this start's recorder has them
         finally:
+            latest.clear()  # (the next start's recorder counts from 0)
             proc.send_signal(signal.SIGTERM)
             out, err = _finish(proc, 60)
         assert proc.returncode == 0, err[-2000:]
@@ -612,6 +617,7 @@ def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_e
         files[new] = hashlib.sha256(new.read_bytes()).hexdigest()
     sender.close()
     config.close()
+    sub.undeclare()
     assert sorted(files) == sorted(tmp_path.glob("again-*.mcap"))
     for path in files:
         reader = LogReader(path)
@@ -634,6 +640,7 @@ def test_the_recorder_logs_a_resend_once_and_a_restarted_senders_new_stream_agai
 
     proc = subprocess.Popen([PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path), "--json"],
                             cwd=REPO, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    latest, sub = _metrics(session, run)
     try:
         _wait_for(session, run, "recorder/recorder-0")
         t0 = time.time_ns()
@@ -641,9 +648,10 @@ def test_the_recorder_logs_a_resend_once_and_a_restarted_senders_new_stream_agai
                         batch(5, 5, t0 + 1),  # 5–9 again: a resend
                         batch(0, 4, t0 + 2)):  # the sender restarted: 0–3 anew
             session.put(key, payload)
-            time.sleep(0.05)
-        time.sleep(1.0)
+            time.sleep(0.05)  # (in this order: each batch is its own sample)
+        _recorded(latest, key, 14)  # 0–9 and the restarted 0–3; the resend is not written again
     finally:
+        sub.undeclare()
         proc.send_signal(signal.SIGTERM)
         out, err = _finish(proc, 60)
     assert proc.returncode == 0, err[-2000:]
@@ -651,6 +659,16 @@ def test_the_recorder_logs_a_resend_once_and_a_restarted_senders_new_stream_agai
     assert got["per_key"][key] == 14 and got["duplicates"] == 5, got
     (path,) = got["files"]
     assert sum(1 for m in LogReader(Path(path)) if m.key == key) == 3
+
+
+def _recorded(latest: dict, key: str, n: int, timeout: float = 60) -> None:
+    """Wait until the running recorder's metrics count ``n`` transitions written on ``key`` (a stopped
+    one's last metrics, ``finished`` 1, do not count)."""
+    def done() -> bool:
+        values = latest.get("recorder/recorder-0", {})
+        return not values.get("finished", 0) and values.get(f"count:{key}", 0) >= n
+
+    until(done, timeout, f"the recorder to count {n} transitions on {key}", every=0.05)
 
 
 def _learner(latest: dict) -> dict:

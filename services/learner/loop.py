@@ -318,6 +318,7 @@ class Learner:
                       "behind": self.core.behind, "head_start_left": max(0, self.core.head_start - self.agent.updates),
                       "policy_lag": float(np.mean(self.lag)) if self.lag else 0.0,
                       "test_episodes": len(self.test_rewards), "rejected": self.rejected, "foreign_engine": self.foreign,
+                      "foreign_workers": sum(e != self.s.engine for e in self.engines.values()),
                       "dropped_demos": n.dropped_demos, "grasp_refits": n.grasp_refits, "failed": self.failed,
                       "duplicates": self.duplicates, "replayed": self.replayed, "missing": self.seq.missing,
                       "mean_train_return": float(np.mean(self.train_returns)) if self.train_returns else 0.0}
