@@ -376,11 +376,14 @@ def _agent_and_batch(algo=1, negative_slope=0.0):
     return agent, buf
 
 
-@pytest.mark.parametrize("algo, slope", [(a, 0.0) for a in range(1, 9)] + [(1, 0.1), (8, 0.1)])
-def test_batched_and_naive_updates_compute_the_same_losses(algo, slope):
+@pytest.mark.parametrize("algo, slope, actor_q", [(a, 0.0, "q1") for a in range(1, 9)]
+                         + [(1, 0.1, "q1"), (8, 0.1, "q1"), (1, 0.0, "min"), (8, 0.0, "min")])
+def test_batched_and_naive_updates_compute_the_same_losses(algo, slope, actor_q):
     """The batched update (one pass for both critics, gradients written out) against autograd through
-    PyTorch's own layers (`NaiveHGCR`: nn.ReLU, or nn.LeakyReLU with a negative slope)."""
+    PyTorch's own layers (`NaiveHGCR`: nn.ReLU, or nn.LeakyReLU with a negative slope; μ climbing Q_1
+    or the twins' minimum)."""
     agent, buf = _agent_and_batch(algo, slope)
+    agent.cfg.actor_q = actor_q
     naive = NaiveHGCR(agent)
     t = agent.tensors(buf.sample(64))
     for pretrain in (True, False):

@@ -103,6 +103,10 @@ class HGCRConfig(BaseModel):
     layer dead): there the strict filter drops BC everywhere and the actor drifts on Adam's momentum.
     Measured on 3 seeds of both folds it removes that collapse and does not raise the final policy's
     held-out figures, so the default is the paper's (docs/training.md, "A dead critic")."""
+    actor_q: Literal["q1", "min"] = "q1"
+    """What μ climbs: Q_1 (TD3's rule, which the paper's one critic Q(s, a; θ^q) leaves open), or
+    min(Q_1, Q_2), the twin critics' lower estimate, which an actor cannot exploit where only one of
+    them is wrong. The Q filter stays Q_1's either way. docs/training.md has both measured."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
@@ -133,7 +137,7 @@ class HGCRConfig(BaseModel):
 
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
-                                  "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0,
+                                  "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0, "actor_q": "q1",
                                   "htsk.refit": "scratch"}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
@@ -379,22 +383,28 @@ class HGCRDDPG:
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
                    b_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """−Q_1(s, (p_g, μ(s, p_g))) + λ_bc · Q-filtered BC; returns (loss, L_bc)."""
+        """−Q(s, (p_g, μ(s, p_g))) + λ_bc · Q-filtered BC, Q = Q_1 or min(Q_1, Q_2) (`actor_q`);
+        returns (loss, L_bc)."""
         return self._actor_terms(t, bc_mask, self._mu(t["mu_in"]) if b_pi is None else b_pi)[:2]
 
     def _actor_terms(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor, b_pi: torch.Tensor):
         with torch.no_grad():
-            q, record = self.critic.record(torch.cat([t["sg"], b_pi], -1), members=1)  # Q_1 alone
+            both = self.cfg.actor_q == "min"
+            q, record = self.critic.record(torch.cat([t["sg"], b_pi], -1), members=2 if both else 1)  # Q_1 alone
             l_bc = bc_loss(b_pi, t["b"], bc_mask)
-            return -q[0].mean() + self.cfg.reward_scale * self.cfg.lambda_bc * l_bc, l_bc, record
+            q_pi = q.min(dim=0).values if both else q[0]
+            return -q_pi.mean() + self.cfg.reward_scale * self.cfg.lambda_bc * l_bc, l_bc, (record, q)
 
     def _actor_step(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor, b_pi: torch.Tensor,
                     mu_record) -> tuple[torch.Tensor, torch.Tensor]:
-        """The actor's loss and step: ∂L/∂b back through Q_1's action input and the BC term, then
-        through tanh and μ (the critics only pass the gradient on)."""
-        loss, l_bc, q_record = self._actor_terms(t, bc_mask, b_pi)
+        """The actor's loss and step: ∂L/∂b back through Q's action input (Q_1's, or each row's lower
+        critic's) and the BC term, then through tanh and μ (the critics only pass the gradient on;
+        their input gradient is summed over the members, which read one input)."""
+        loss, l_bc, (q_record, q) = self._actor_terms(t, bc_mask, b_pi)
         n, c = len(b_pi), self.cfg
         g_q = torch.full((1, n, 1), -1.0 / n)  # ∂(−mean Q_1)/∂Q_1
+        if c.actor_q == "min":  # ∂(−mean min Q)/∂Q_e: at each row, the member that is the lower
+            g_q = torch.zeros_like(q).scatter_(0, q.argmin(dim=0, keepdim=True), -1.0 / n)
         gx, _ = self.critic.backprop(q_record, g_q, need_x=True, need_w=False)
         self.critic.release(q_record)
         assert gx is not None  # need_x

@@ -66,6 +66,8 @@ class NaiveHGCR:
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor):
         b_pi = self._mu(self.actor, t["s"], t["p_g"])
         q = self._q(self.critics[0], t["s"], t["p_g"], b_pi)
+        if self.agent.cfg.actor_q == "min":
+            q = torch.minimum(q, self._q(self.critics[1], t["s"], t["p_g"], b_pi))
         l_bc = (((b_pi - t["b"]) ** 2).sum(dim=1) * bc_mask.float()).mean()
         c = self.agent.cfg
         return -q.mean() + c.reward_scale * c.lambda_bc * l_bc, l_bc
