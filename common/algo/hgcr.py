@@ -106,7 +106,8 @@ class HGCRConfig(BaseModel):
     actor_q: Literal["q1", "min"] = "q1"
     """What μ climbs: Q_1 (TD3's rule, which the paper's one critic Q(s, a; θ^q) leaves open), or
     min(Q_1, Q_2), the twin critics' lower estimate, which an actor cannot exploit where only one of
-    them is wrong. The Q filter stays Q_1's either way. docs/training.md has both measured."""
+    them is wrong. The Q filter stays Q_1's either way. Measured on 3 seeds of the axis fold (docs/training.md,
+    "μ climbing the twins' minimum"): lower final figures than Q_1's, the dips as before; so Q_1."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
