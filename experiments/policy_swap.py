@@ -44,8 +44,10 @@ def main() -> None:
                  **provenance()}
     for name, policy in [("final mu, final H", fin), ("final mu, pretrained H", with_selector(fin, pre)),
                          ("pretrained mu, final H", with_selector(pre, fin)), ("pretrained mu, pretrained H", pre)]:
-        runs = [start_outcome(env, lambda s, p=policy: p.act(s, explore=False), VALIDATION_SEED + j)
-                for j in range(a.episodes)]
+        def act(state, p: Policy = policy) -> dict:
+            return p.act(state, explore=False)
+
+        runs = [start_outcome(env, act, VALIDATION_SEED + j) for j in range(a.episodes)]
         out[name] = {"mean": round(statistics.fmean(r[0] for r in runs), 3),
                      "success_rate": round(sum(r[4] > 0.9 for r in runs) / len(runs), 3)}
         print(name, out[name], flush=True)
