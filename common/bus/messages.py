@@ -403,14 +403,6 @@ def count_transitions(payload: bytes) -> int:
 class Episode(Message, tag="episode"):
     """Summary of a finished episode, put once on ``episodes/<source>/<worker>``."""
 
-    @classmethod
-    def of(cls, record: EpisodeRecord) -> Episode:
-        """The message of an episode record."""
-        return cls(**{name: getattr(record, name) for name in _EPISODE_FIELDS})
-
-    def record(self) -> EpisodeRecord:
-        return EpisodeRecord(**{name: getattr(self, name) for name in _EPISODE_FIELDS})
-
     task: str
     mode: str
     episode: str
@@ -427,6 +419,15 @@ class Episode(Message, tag="episode"):
 
     FINITE = ("ret", "e_t", "f_t")
     NAMES = ("task", "mode", "episode")
+
+    @classmethod
+    def of(cls, record: EpisodeRecord) -> Episode:
+        """The message of an episode record."""
+        return cls(**{name: getattr(record, name) for name in _EPISODE_FIELDS})
+
+    def record(self) -> EpisodeRecord:
+        """The episode this message carries, as the domain keeps it."""
+        return EpisodeRecord(**{name: getattr(self, name) for name in _EPISODE_FIELDS})
 
     def check(self) -> None:
         _check_task(self.task)
