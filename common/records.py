@@ -50,7 +50,7 @@ class TransitionRecord:
                    p_g=int(action["p_g"]), delta=np.asarray(action["delta"], np.float32),
                    p_p=np.asarray(action["p_p"], np.float32), reward=float(reward),
                    next_state=np.asarray(next_state, np.float32), done=bool(done), policy_version=int(policy_version),
-                   e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info.get("advanced", False)))
+                   e_t=float(info["e_t"]), f_t=float(info["f_t"]), advanced=bool(info["advanced"]))
 
 
 @dataclass(slots=True)

@@ -647,8 +647,7 @@ def test_the_recorder_logs_a_resend_once_and_a_restarted_senders_new_stream_agai
         for payload in (batch(0, 5, t0), batch(5, 5, t0 + 1),  # seq 0–9
                         batch(5, 5, t0 + 1),  # 5–9 again: a resend
                         batch(0, 4, t0 + 2)):  # the sender restarted: 0–3 anew
-            session.put(key, payload)
-            time.sleep(0.05)  # (in this order: each batch is its own sample)
+            session.put(key, payload)  # (one session, one key: the router keeps their order)
         _recorded(latest, key, 14)  # 0–9 and the restarted 0–3; the resend is not written again
     finally:
         sub.undeclare()

@@ -391,7 +391,7 @@ class HGCRDDPG:
     def _actor_terms(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor, b_pi: torch.Tensor):
         with torch.no_grad():
             both = self.cfg.actor_q == "min"
-            q, record = self.critic.record(torch.cat([t["sg"], b_pi], -1), members=2 if both else 1)  # Q_1 alone
+            q, record = self.critic.record(torch.cat([t["sg"], b_pi], -1), members=2 if both else 1)
             l_bc = bc_loss(b_pi, t["b"], bc_mask)
             q_pi = q.min(dim=0).values if both else q[0]
             return -q_pi.mean() + self.cfg.reward_scale * self.cfg.lambda_bc * l_bc, l_bc, (record, q)
