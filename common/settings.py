@@ -11,7 +11,8 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
-from typing import Any, TypeVar
+from types import UnionType
+from typing import Any, TypeVar, Union, get_args, get_origin
 
 from pydantic import Field, ValidationError
 from pydantic.fields import FieldInfo
@@ -72,11 +73,44 @@ def from_command_line(settings_cls: type[S], prog: str, argv: list[str]) -> tupl
     (`settings_problem`). Every service and one-shot command parses its arguments here."""
     as_json = "--json" in argv
     try:
-        settings = settings_cls(_cli_parse_args=[a for a in argv if a != "--json"], _cli_kebab_case=True,
-                                _cli_prog_name=prog, _cli_exit_on_error=False)
+        rest, lists = take_list_flags(settings_cls, [a for a in argv if a != "--json"])
+        given: dict[str, Any] = dict(lists)  # init values: above every source, as flags are
+        settings = settings_cls(_cli_parse_args=rest, _cli_kebab_case=True, _cli_prog_name=prog,
+                                _cli_exit_on_error=False, **given)
     except ValueError as e:  # pydantic's ValidationError and the CLI's SettingsError are ValueErrors
         raise ValueError(f"{prog}: {settings_problem(e)}") from None
     return settings, as_json
+
+
+def take_list_flags(settings_cls: type[BaseSettings], argv: list[str]) -> tuple[list[str], dict[str, list[str]]]:
+    """Every value of a repeatable (list) flag, each kept whole, and the arguments left. pydantic-settings
+    splits a list flag's value at commas and reads brackets as JSON, so ``--env
+    learner:HGCR_PRELOAD=["a.mcap"]`` or a path with a comma would arrive in pieces; one occurrence of
+    the flag is one item here (``--demos a.mcap --demos b.mcap``, ``--env=NAME=VALUE``)."""
+    flags = {"--" + name.replace("_", "-"): name for name, f in settings_cls.model_fields.items()
+             if _is_list(f.annotation)}
+    rest: list[str] = []
+    lists: dict[str, list[str]] = {}
+    i = 0
+    while i < len(argv):
+        flag, eq, value = argv[i].partition("=")
+        if flag in flags and argv[i] not in ("--help", "-h"):
+            if not eq:
+                if i + 1 == len(argv):
+                    raise ValueError(f"{flag}: expected a value")
+                value, i = argv[i + 1], i + 1
+            lists.setdefault(flags[flag], []).append(value)
+        else:
+            rest.append(argv[i])
+        i += 1
+    return rest, lists
+
+
+def _is_list(annotation: Any) -> bool:
+    """``list[X]`` or ``list[X] | None``."""
+    if get_origin(annotation) is list:
+        return True
+    return get_origin(annotation) in (Union, UnionType) and any(get_origin(a) is list for a in get_args(annotation))
 
 
 def settings_problem(e: Exception) -> str:

@@ -206,81 +206,25 @@ def train_cmd(ctx: typer.Context) -> None:
     _run_tool(lambda: trainer.run(settings), as_json, "train")
 
 
-@app.command("up")
-def up_cmd(
-    task: str | None = typer.Option(None, help=TASK_HELP + " (default: compose.yaml's, diagonal-fold)"),
-    mode: str | None = typer.Option(None, help="simple or challenging (default: compose.yaml's)"),
-    algo: str | None = typer.Option(None, help="Algorithm 1–8 or its name (default: compose.yaml's, 1)."),
-    actors: int | None = typer.Option(None, min=0, help="Actor processes (default: compose.yaml's replicas, 2)."),
-    demo_workers: int | None = typer.Option(None, min=0, help="Demonstration workers (default 1)."),
-    demo_episodes: int | None = typer.Option(None, min=1, help="Episodes each demonstration worker contributes "
-                                             "(NMPC: kept ones; default: compose.yaml's, 10)."),
-    demos: str = typer.Option("nmpc", help="nmpc (NMPC demonstrations, the paper's) or oracle (scripted, faster)."),
-    duration: float = typer.Option(0.0, min=0, help="Stop after this many seconds (0: until Ctrl-C)."),
-    out: Path = typer.Option(Path("runs/up"), help="Logs (MCAP), checkpoints, process logs, curves."),
-    run: str = typer.Option("up", help="Run name: every key lives under hgcr/<run>/."),
-    listen: str = typer.Option("tcp/127.0.0.1:7447", help="Where the embedded router listens."),
-    connect: list[str] = typer.Option([], "--connect", help="Another router to link the embedded one to "
-                                      "(repeatable; a worker host: the learner host's, e.g. tcp/10.0.0.5:7447). "
-                                      "Default: the compose file's router --connect (compose.worker.yaml: "
-                                      "$HGCR_LEARNER_ROUTER)."),
-    seed: int | None = typer.Option(None, help="Root seed of every service (default 0)."),
-    engine: str | None = typer.Option(None, help=ENGINE_HELP + " (actors and demonstration workers; default pybullet)"),
-    depth: int | None = typer.Option(None, min=1, help="Hidden layers per network (default 50)."),
-    width: int | None = typer.Option(None, min=1, help="Units per hidden layer (default 16)."),
-    test_every: int | None = typer.Option(None, min=0, help="Every N-th actor episode is a test episode."),
-    scale: list[str] = typer.Option([], "--scale", help="SERVICE=N replicas, as docker compose takes it (repeatable)."),
-    env: list[str] = typer.Option([], "--env", help="[SERVICE:]NAME=VALUE over compose.yaml's environment "
-                                  "(repeatable), e.g. learner:HGCR_LAMBDA_BC=5."),
-    compose: Path | None = typer.Option(None, help="The compose file to plan from (default: the repository's)."),
-    ui: bool = typer.Option(False, "--ui", help="Also serve the run's live page and Foxglove bridge (docs/ui.md)."),
-    ui_port: int | None = typer.Option(None, min=1, max=65535, help="Port of the live page (default 8080)."),
-    heldout_episodes: int = typer.Option(50, min=0, help="After the run, the learner's end of pre-training policy "
-                                         "and its final one act from this many held-out starts (seeds 3000000 + j): "
-                                         "the run's headline. 0: none."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the run already in --out (else refused)."),
-    resume: bool = typer.Option(False, "--resume", help="Go on with the run already in --out: the learner resumes "
-                                "from its checkpoints/learner.pt and the recorder adds to its logs."),
-    cell: Path | None = typer.Option(None, help=CELL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """The whole system on this machine, planned from compose.yaml: embedded router, recorder, learner, workers."""
-    from common.algo.variants import variant
-    from services.supervisor.up import UpConfig, up
+@app.command("up", **SERVICE)
+def up_cmd(ctx: typer.Context) -> None:
+    """The whole system on this machine, planned from compose.yaml: embedded router, recorder, learner,
+    workers; every setting is a flag (`hgcr up --help`); --json prints one JSON object as the last line."""
+    from services.supervisor.up import UpSettings, up
 
-    if task is not None:
-        _check_task(task)
-    if mode is not None:
-        _check_mode(mode)
+    settings, json_out = parse_settings(UpSettings, "hgcr up", ctx.args)
+    if settings.ui:
+        console.print(f"live page: http://127.0.0.1:{settings.ui_port or 8080}/ · Foxglove bridge: "
+                      "ws://127.0.0.1:8765 (docs/ui.md)")
     try:
-        code = None if algo is None else str(variant(algo).code)
-    except ValueError as e:
-        raise typer.BadParameter(str(e), param_hint="--algo") from None
-    if demos not in ("nmpc", "oracle"):
-        raise typer.BadParameter(f"{demos!r} is not nmpc or oracle", param_hint="--demos")
-    if engine is not None:
-        _check_engine(engine)
-    scales: dict[str, int] = {}
-    for item in scale:
-        name, sep, n = item.partition("=")
-        if not sep or not n.isdigit():
-            raise typer.BadParameter(f"{item!r}: expected SERVICE=N", param_hint="--scale")
-        scales[name] = int(n)
-    if ui:
-        console.print(f"live page: http://127.0.0.1:{ui_port or 8080}/ · Foxglove bridge: ws://127.0.0.1:8765 (docs/ui.md)")
-    try:
-        result = up(UpConfig(task=task, mode=mode, algo=code, actors=actors, demo_workers=demo_workers,
-                             demo_episodes=demo_episodes, demos=demos, duration=duration, out=out, run=run,
-                             listen=listen, connect=connect or None, seed=seed, engine=engine, depth=depth, width=width,
-                             test_every=test_every,
-                             compose=compose, scale=scales, env=env, ui=ui, ui_port=ui_port,
-                             heldout_episodes=heldout_episodes, cell=cell, overwrite=overwrite, resume=resume))
+        result = up(settings)
     except (FileNotFoundError, ValueError) as e:
         error(str(e))
         raise typer.Exit(2) from None
     except RuntimeError as e:
         error(str(e))
         raise typer.Exit(1) from None
+    out = settings.out
     summary = out / "summary.json"
     summary.write_text(json.dumps(result, indent=1, default=str) + "\n")
     console.print(f"logs: {', '.join(result['logs']) or '-'} · checkpoint: {result['checkpoint'] or '-'} · "
@@ -662,22 +606,6 @@ def _check_flatten_target(flatten_target: str | None) -> None:
             as_flatten_target(flatten_target)
         except ValueError as e:
             raise typer.BadParameter(str(e), param_hint="--flatten-target") from None
-
-
-def _check_engine(engine: str) -> None:
-    from common.sim.engine import check_engine
-
-    try:
-        check_engine(engine)
-    except ValueError as e:
-        raise typer.BadParameter(str(e), param_hint="--engine") from None
-
-
-def _check_mode(mode: str) -> None:
-    from common.tasks import MODES
-
-    if mode not in MODES:
-        raise typer.BadParameter(f"unknown mode {mode!r}", param_hint="--mode")
 
 
 def _scripted(ctx: typer.Context, style: str) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+from pathlib import Path
 
 import pytest
 from conftest import PYTHON, REPO, refused
@@ -50,21 +51,48 @@ def test_the_weights_sweep_names_the_rate_where_latency_starts_to_queue():
 
 def test_hgcr_up_refuses_a_folder_with_a_run_unless_told_to_resume_or_overwrite(tmp_path):
     """A second `hgcr up` (or `make up`) into the same --out must not silently mix two runs."""
-    from services.supervisor.up import UpConfig, check_out
+    from services.supervisor.up import UpSettings, check_out
 
-    assert check_out(UpConfig(out=tmp_path)) is False  # an empty folder: a new run
+    assert check_out(UpSettings(out=tmp_path)) is False  # an empty folder: a new run
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "learner.pt").write_bytes(b"x")
     (tmp_path / "logs").mkdir()
     (tmp_path / "logs" / "up-0000.mcap").write_bytes(b"x")
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match=r"already holds a run \(checkpoints, logs\): pass --resume"):
-        check_out(UpConfig(out=tmp_path))
-    assert check_out(UpConfig(out=tmp_path, resume=True)) is True
+        check_out(UpSettings(out=tmp_path))
+    assert check_out(UpSettings(out=tmp_path, resume=True)) is True
     assert (tmp_path / "checkpoints" / "learner.pt").is_file()
-    assert check_out(UpConfig(out=tmp_path, overwrite=True)) is False
+    assert check_out(UpSettings(out=tmp_path, overwrite=True)) is False
     assert not (tmp_path / "checkpoints").exists() and not (tmp_path / "logs").exists()
     assert (tmp_path / "notes.txt").read_text() == "mine"  # nothing but the run's own entries goes
+
+
+def test_hgcr_up_reads_one_settings_model_and_keeps_each_list_flag_whole(tmp_path):
+    """`hgcr up`'s flags come from `UpSettings`, as every service's: a repeatable flag's value arrives
+    whole (a JSON list or a comma in it is the user's, not a separator), and a bad setting is refused
+    naming its flag, before anything starts."""
+    from common.settings import from_command_line
+    from services.commands.train import TrainSettings
+    from services.supervisor.up import UpSettings, plan
+
+    s, as_json = from_command_line(UpSettings, "hgcr up", [
+        "--env", 'learner:HGCR_PRELOAD=["a.mcap"]', "--env=HGCR_NOTE=a,b", "--scale", "actor=3",
+        "--algo", "rainbow-ddpg", "--out", str(tmp_path), "--json"])
+    assert as_json and s.env == ['learner:HGCR_PRELOAD=["a.mcap"]', "HGCR_NOTE=a,b"]
+    assert (s.scale, s.algo, s.connect) == ({"actor": 3}, "8", None)
+    procs = plan(s)
+    (learner,) = [p for p in procs if p.service == "learner"]
+    assert learner.env["HGCR_PRELOAD"] == '["a.mcap"]' and learner.env["HGCR_ALGO"] == "8"
+    assert {p.env["HGCR_NOTE"] for p in procs} == {"a,b"}
+    assert sum(p.service == "actor" for p in procs) == 3
+    t, _ = from_command_line(TrainSettings, "hgcr train", ["--demos", "my,demos.mcap", "--demos", "b.mcap"])
+    assert t.demos == [Path("my,demos.mcap"), Path("b.mcap")]
+    for argv, named in ((["--task", "fold"], "--task"), (["--algo", "9"], "--algo"), (["--env", "X"], "--env"),
+                        (["--scale", "actor=x"], "--scale"), (["--resume", "--overwrite"], "--resume"),
+                        (["--ui-port", "0"], "--ui-port"), (["--env"], "--env")):
+        with pytest.raises(ValueError, match=f"hgcr up: .*{named}"):
+            from_command_line(UpSettings, "hgcr up", argv)
 
 
 def test_ping_is_a_routers_healthcheck(router_endpoint):

@@ -78,11 +78,11 @@ def test_up_plans_exactly_the_compose_topology(tmp_path):
 def test_up_ui_runs_the_dashboard_on_loopback(tmp_path):
     """`hgcr up --ui` adds compose.yaml's `dashboard` (profile ui), served on this machine's loopback and not
     on every interface as inside its container; without --ui it is not planned."""
-    from services.supervisor.up import UpConfig
+    from services.supervisor.up import UpSettings
     from services.supervisor.up import plan as up_plan
 
-    assert "dashboard" not in {p.service for p in up_plan(UpConfig(out=tmp_path))}
-    (dash,) = [p for p in up_plan(UpConfig(out=tmp_path, ui=True, ui_port=9123)) if p.service == "dashboard"]
+    assert "dashboard" not in {p.service for p in up_plan(UpSettings(out=tmp_path))}
+    (dash,) = [p for p in up_plan(UpSettings(out=tmp_path, ui=True, ui_port=9123)) if p.service == "dashboard"]
     assert compose()["services"]["dashboard"]["environment"]["HGCR_HOST"] == "0.0.0.0"
     assert dash.env["HGCR_HOST"] == "127.0.0.1" and dash.env["HGCR_PORT"] == "9123"
     assert dash.args[-2:] == ["dashboard", "--json"]
@@ -98,12 +98,12 @@ def test_up_engine_reaches_every_simulating_service(tmp_path, monkeypatch):
     from services.actor.settings import ActorSettings
     from services.nmpc_demo.loop import demo_env
     from services.nmpc_demo.settings import NMPCDemoSettings
-    from services.supervisor.up import UpConfig
+    from services.supervisor.up import UpSettings
     from services.supervisor.up import plan as up_plan
 
-    procs = {p.service: p for p in up_plan(UpConfig(out=tmp_path, task="flatten", engine="mujoco"))}
+    procs = {p.service: p for p in up_plan(UpSettings(out=tmp_path, task="flatten", engine="mujoco"))}
     assert procs["actor"].env["HGCR_ENGINE"] == procs["nmpc_demo"].env["HGCR_ENGINE"] == "mujoco"
-    assert {p.env["HGCR_ENGINE"] for p in up_plan(UpConfig(out=tmp_path))} == {"pybullet"}  # compose.yaml's
+    assert {p.env["HGCR_ENGINE"] for p in up_plan(UpSettings(out=tmp_path))} == {"pybullet"}  # compose.yaml's
     for name in ("actor", "nmpc_demo"):
         for k, v in procs[name].env.items():
             if k.startswith("HGCR_"):

@@ -65,17 +65,17 @@ def test_hgcr_up_plans_a_worker_host_from_its_compose_file_as_compose_does(tmp_p
     docker compose: the ``${VAR:-default}`` in the file are filled from the caller's environment, the
     embedded router links to the learner's router, and without the variable the plan stops, naming it."""
     from services.supervisor import topology
-    from services.supervisor.up import UpConfig, plan, router_links
+    from services.supervisor.up import UpSettings, plan, router_links
 
     path = REPO / "compose.worker.yaml"
-    c = UpConfig(compose=path, out=tmp_path, run="w", listen="tcp/127.0.0.1:7448")
+    c = UpSettings(compose=path, out=tmp_path, run="w", listen="tcp/127.0.0.1:7448")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("HGCR_LEARNER_ROUTER", "tcp/10.0.0.5:7447")
         mp.setenv("HGCR_TASK", "axis-fold")
         mp.delenv("HGCR_MODE", raising=False)
         procs = plan(c)
         assert router_links(c) == ["tcp/10.0.0.5:7447"]
-        assert router_links(UpConfig(compose=path, connect=["tcp/10.0.0.6:7447"])) == ["tcp/10.0.0.6:7447"]
+        assert router_links(UpSettings(compose=path, connect=["tcp/10.0.0.6:7447"])) == ["tcp/10.0.0.6:7447"]
         mp.delenv("HGCR_LEARNER_ROUTER")
         with pytest.raises(ValueError, match="HGCR_LEARNER_ROUTER is not set: set HGCR_LEARNER_ROUTER to"):
             router_links(c)

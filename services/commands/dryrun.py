@@ -27,7 +27,7 @@ from common.algo.policy import Policy
 from common.sim.env import ClothEnv
 from common.workers import episode_seed
 from services.output import provenance
-from services.supervisor.up import UpConfig, up
+from services.supervisor.up import UpSettings, up
 
 ROBOT_ACTOR = "robot_actor-0"
 
@@ -63,7 +63,7 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
     if not checkpoint.is_file():
         raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
     Policy.from_checkpoint(checkpoint, task)  # refuse a wrong checkpoint before anything starts
-    config = UpConfig(task=task, seed=seed, out=out, run="dryrun", listen=listen, cell=cell, overwrite=overwrite,
+    config = UpSettings(task=task, seed=seed, out=out, run="dryrun", listen=listen, cell=cell, overwrite=overwrite,
                       actors=0, demo_workers=0, heldout_episodes=0,  # (the robot path is judged, not the learner)
                       profiles=("real",), until=("robot_actor",), env=[
                           "robot_actor:HGCR_POLICY=checkpoint", f"robot_actor:HGCR_CHECKPOINT={checkpoint.resolve()}",

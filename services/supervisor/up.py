@@ -11,22 +11,27 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field, NonNegativeInt, field_validator, model_validator
+from pydantic_settings import CliSuppress, SettingsConfigDict
 from rich.console import Group
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from common.algo.variants import AlgoCode
 from common.bus import keys
 from common.bus.config import BusSettings, open_session
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.liveliness import PresenceWatcher
 from common.bus.router import EmbeddedRouter
 from common.bus.security import SERVICE_OF_USER, cell_endpoints, cell_env
+from common.settings import Settings
+from common.sim.engine import Engine
+from common.tasks.spec import Mode, TaskName
 from services.commands import logs as log_files
 from services.output import console, last_json, provenance
 from services.plots import learning_panels
@@ -36,73 +41,90 @@ from services.supervisor.topology import Proc
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class UpConfig:
-    """What `hgcr up` changes in the compose topology; None keeps the compose file's value."""
+class UpSettings(Settings):
+    """`hgcr up`: what the run changes in the compose topology; None keeps the compose file's value.
+    The one model its command line is made from (`hgcr up --help`; ``HGCR_UP_*`` variables, ``--config``)."""
 
-    task: str | None = None
-    mode: str | None = None
-    algo: str | None = None
-    actors: int | None = None
-    """Replicas of the `actor` service."""
-    demo_workers: int | None = None
-    """Replicas of the demonstration service (`nmpc_demo`, or `oracle_demo` with demos='oracle')."""
-    demo_episodes: int | None = None
-    """Episodes each demonstration worker contributes (NMPC: kept episodes)."""
-    demos: str = "nmpc"
-    """Demonstration workers: ``nmpc`` (services/nmpc_demo, the paper's) or ``oracle`` (scripted)."""
-    duration: float = 0.0
-    out: Path = Path("runs/up")
-    run: str = "up"
-    listen: str = "tcp/127.0.0.1:7447"
-    connect: list[str] | None = None
-    """Other routers the embedded one links to (a worker host's link to the learner's); None: the
-    compose file's router ``--connect`` (compose.worker.yaml's ``HGCR_LEARNER_ROUTER``), none for compose.yaml."""
-    seed: int | None = None
-    engine: str | None = None
-    """The cloth's physics of every simulating service (actors, demonstration workers); None: the
-    compose file's (PyBullet)."""
-    depth: int | None = None
-    width: int | None = None
-    test_every: int | None = None
-    compose: Path | None = None
-    scale: dict[str, int] = field(default_factory=dict)
-    """``--scale SERVICE=N``, as docker compose takes it (over actors / demo_workers)."""
-    env: list[str] = field(default_factory=list)
-    """``[SERVICE:]NAME=VALUE`` variables over the compose file's (every service without SERVICE)."""
-    profiles: tuple[str, ...] = ()
+    model_config = SettingsConfigDict(env_prefix="HGCR_UP_")
+
+    task: TaskName | None = Field(None, description="The task (default: compose.yaml's, diagonal-fold).")
+    mode: Mode | None = Field(None, description="simple or challenging (default: compose.yaml's).")
+    algo: AlgoCode | None = Field(None, description="Algorithm 1–8 or its name (default: compose.yaml's, 1).")
+    actors: int | None = Field(None, ge=0, description="Replicas of the `actor` service (default: compose.yaml's, 2).")
+    demo_workers: int | None = Field(None, ge=0, description="Replicas of the demonstration service (`nmpc_demo`, "
+                                     "or `oracle_demo` with --demos oracle; default 1).")
+    demo_episodes: int | None = Field(None, ge=1, description="Episodes each demonstration worker contributes "
+                                      "(NMPC: kept ones; default: compose.yaml's, 10).")
+    demos: Literal["nmpc", "oracle"] = Field("nmpc", description="nmpc (services/nmpc_demo, the paper's) or oracle "
+                                             "(scripted, faster).")
+    duration: float = Field(0.0, ge=0, description="Stop after this many seconds (0: until Ctrl-C).")
+    out: Path = Field(Path("runs/up"), description="Logs (MCAP), checkpoints, process logs, curves.")
+    run: str = Field("up", min_length=1, description="Run name: every key lives under hgcr/<run>/.")
+    listen: str = Field("tcp/127.0.0.1:7447", description="Where the embedded router listens.")
+    connect: list[str] | None = Field(None, description="Another router to link the embedded one to (repeatable; "
+                                      "a worker host: the learner host's, e.g. tcp/10.0.0.5:7447). Default: the "
+                                      "compose file's router --connect (compose.worker.yaml: $HGCR_LEARNER_ROUTER), "
+                                      "none for compose.yaml.")
+    seed: int | None = Field(None, description="Root seed of every service (default 0).")
+    engine: Engine | None = Field(None, description="The cloth's physics of every simulating service (actors, "
+                                  "demonstration workers): pybullet, or mujoco (default: the compose file's, pybullet).")
+    depth: int | None = Field(None, ge=1, description="Hidden layers per network (default 50).")
+    width: int | None = Field(None, ge=1, description="Units per hidden layer (default 16).")
+    test_every: int | None = Field(None, ge=0, description="Every N-th actor episode is a test episode.")
+    compose: Path | None = Field(None, description="The compose file to plan from (default: the repository's).")
+    scale: dict[str, NonNegativeInt] = Field(default_factory=dict, description="SERVICE=N replicas, as docker "
+                                             "compose takes it (repeatable; over --actors / --demo-workers).")
+    env: list[str] = Field(default_factory=list, description="[SERVICE:]NAME=VALUE over the compose file's "
+                           "environment (repeatable; every service without SERVICE), e.g. learner:HGCR_LAMBDA_BC=5; "
+                           "each flag's value is taken whole.")
+    profiles: CliSuppress[tuple[str, ...]] = ()
     """Compose profiles to run as well (``real``: the robot cell's services)."""
-    overwrite: bool = False
-    """Replace the run already in ``out`` (`check_out`)."""
-    resume: bool = False
-    """Go on with the run already in ``out``: the learner resumes from its checkpoint."""
-    cell: Path | None = None
-    """A secured cell's folder (`hgcr secure init`): the router runs its router.json5 (TLS, users, access
-    control) instead of listening on ``listen``, and every process connects as its service's user."""
-    ui: bool = False
-    """Also run the `ui` profile: the dashboard (live page and Foxglove bridge) on this machine's loopback."""
-    ui_port: int | None = None
-    """The page's port (default: compose.yaml's, 8080); the Foxglove bridge's is ``--env dashboard:HGCR_FOXGLOVE_PORT=…``."""
-    until: tuple[str, ...] = ()
+    overwrite: bool = Field(False, description="Replace the run already in --out (else refused).")
+    resume: bool = Field(False, description="Go on with the run already in --out: the learner resumes from its "
+                         "checkpoints/learner.pt and the recorder adds to its logs.")
+    cell: Path | None = Field(None, description="A secured cell's folder (`hgcr secure init`): the router runs its "
+                              "router.json5 (TLS, users, access control) instead of listening on --listen, and "
+                              "every process connects as its service's user.")
+    ui: bool = Field(False, description="Also serve the run's live page and Foxglove bridge on this machine's "
+                     "loopback (docs/ui.md).")
+    ui_port: int | None = Field(None, ge=1, le=65535, description="Port of the live page (default: compose.yaml's, "
+                                "8080); the Foxglove bridge's is --env dashboard:HGCR_FOXGLOVE_PORT=….")
+    until: CliSuppress[tuple[str, ...]] = ()
     """Services whose processes ending ends the run (e.g. a robot actor with a number of episodes)."""
-    heldout_episodes: int = 50
-    """After the run: the learner's end of pre-training policy (checkpoints/pretrained.pt) and its final
-    one (checkpoints/learner.pt) from this many held-out starts (`common.tasks.starts`); 0: none."""
+    heldout_episodes: int = Field(50, ge=0, description="After the run, the learner's end of pre-training policy "
+                                  "(checkpoints/pretrained.pt) and its final one (checkpoints/learner.pt) act from "
+                                  "this many held-out starts (seeds 3000000 + j, common.tasks.starts): the run's "
+                                  "headline. 0: none.")
+
+    @field_validator("env")
+    @classmethod
+    def _assignments(cls, items: list[str]) -> list[str]:
+        for item in items:
+            assignment = item.split(":", 1)[1] if ":" in item.split("=", 1)[0] else item
+            if not assignment.partition("=")[0] or "=" not in assignment:
+                raise ValueError(f"{item!r}: expected [SERVICE:]NAME=VALUE")
+        return items
+
+    @model_validator(mode="after")
+    def _one_of_resume_and_overwrite(self) -> UpSettings:
+        if self.resume and self.overwrite:
+            raise ValueError("--resume and --overwrite contradict each other: pass one")
+        return self
 
 
-def plan(c: UpConfig) -> list[Proc]:
+def plan(c: UpSettings) -> list[Proc]:
     """The compose topology with this run's changes (see `services.supervisor.topology`)."""
     if c.demos not in ("nmpc", "oracle"):
         raise ValueError(f"demos must be 'nmpc' or 'oracle', got {c.demos!r}")
     demo_service = "nmpc_demo" if c.demos == "nmpc" else "oracle_demo"
     compose = topology.load(c.compose)
     env: dict[str, dict[str, str]] = {"*": {}, "learner": {}, "actor": {}, demo_service: {}}
-    for name, value in (("HGCR_TASK", c.task), ("HGCR_MODE", c.mode), ("HGCR_SEED", c.seed), ("HGCR_ENGINE", c.engine)):
-        if value is not None:
-            env["*"][name] = str(value)
-    for name, value in (("HGCR_ALGO", c.algo), ("HGCR_DEPTH", c.depth), ("HGCR_WIDTH", c.width)):
-        if value is not None:
-            env["learner"][name] = str(value)
+    for name, given in (("HGCR_TASK", c.task), ("HGCR_MODE", c.mode), ("HGCR_SEED", c.seed), ("HGCR_ENGINE", c.engine)):
+        if given is not None:
+            env["*"][name] = str(given)
+    for name, number in (("HGCR_ALGO", c.algo), ("HGCR_DEPTH", c.depth), ("HGCR_WIDTH", c.width)):
+        if number is not None:
+            env["learner"][name] = str(number)
     if c.test_every is not None:
         env["actor"]["HGCR_TEST_EVERY"] = str(c.test_every)
     if c.demo_episodes is not None:
@@ -131,8 +153,8 @@ def plan(c: UpConfig) -> list[Proc]:
         env.setdefault("dashboard", {})["HGCR_HOST"] = "127.0.0.1"
         learner_env = compose["services"]["learner"]["environment"]
         env["dashboard"]["HGCR_ALGO"] = str(c.algo or env["learner"].get("HGCR_ALGO") or learner_env.get("HGCR_ALGO", "1"))
-        for name, value, default in (("HGCR_MODE", c.mode, "simple"), ("HGCR_ENGINE", c.engine, "pybullet")):
-            env["dashboard"][name] = str(value or env["learner"].get(name) or learner_env.get(name, default))
+        for name, chosen, default in (("HGCR_MODE", c.mode, "simple"), ("HGCR_ENGINE", c.engine, "pybullet")):
+            env["dashboard"][name] = str(chosen or env["learner"].get(name) or learner_env.get(name, default))
         if c.duration:
             env["dashboard"]["HGCR_DURATION"] = str(c.duration)
         if c.ui_port is not None:
@@ -258,7 +280,7 @@ def _alive(p: Proc, alive: set[str]) -> bool:
     return any(w.rsplit("/", 1)[-1] == p.name for w in alive)
 
 
-def router_links(c: UpConfig) -> list[str]:
+def router_links(c: UpSettings) -> list[str]:
     """What the embedded router links to: ``--connect``, else the compose file's router's."""
     return list(c.connect) if c.connect is not None else topology.router_links(topology.load(c.compose))
 
@@ -268,7 +290,7 @@ RUN_ENTRIES = ("checkpoints", "logs", "process-logs", "curves.png", "heldout-pre
 """What a run of `up` leaves in its --out (the learner's checkpoint, the recorder's logs, …)."""
 
 
-def check_out(c: UpConfig) -> bool:
+def check_out(c: UpSettings) -> bool:
     """Whether ``c.out`` holds an earlier run to go on with. A folder with one is refused unless
     ``resume`` (the learner resumes from checkpoints/learner.pt, the recorder adds to the logs) or
     ``overwrite`` (its run's entries are removed first; nothing else in the folder is touched)."""
@@ -288,7 +310,7 @@ def check_out(c: UpConfig) -> bool:
     return True
 
 
-def up(c: UpConfig) -> dict[str, Any]:
+def up(c: UpSettings) -> dict[str, Any]:
     procs = plan(c)
     links = router_links(c)
     resumed = check_out(c)
@@ -394,7 +416,7 @@ def up(c: UpConfig) -> dict[str, Any]:
     return summarise(c, procs, wall, history, heldout(c, procs), logs_before) | {"resumed": resumed}
 
 
-def heldout(c: UpConfig, procs: list[Proc]) -> dict[str, Any]:
+def heldout(c: UpSettings, procs: list[Proc]) -> dict[str, Any]:
     """The run's headline once every process has stopped: the learner's policy at the end of its
     pre-training and its final one, from the same held-out starts, on every core ({} without a
     learner here, with ``heldout_episodes`` 0, or before the learner checkpointed)."""
@@ -425,7 +447,7 @@ def _test_summary(rewards: list[float], finals: list[float]) -> dict[str, Any]:
             "final_ge_80": round(float((f >= 80).mean()), 3)}
 
 
-def summarise(c: UpConfig, procs: list[Proc], wall: float,
+def summarise(c: UpSettings, procs: list[Proc], wall: float,
               history: list[tuple[float, dict[str, float]]] | None = None,
               heldout: dict[str, Any] | None = None, logs_before: frozenset[str] = frozenset()) -> dict[str, Any]:
     sent: dict[str, int] = {}
