@@ -14,6 +14,8 @@ from typing import Any
 
 from rich.console import Console
 
+from common import numerics
+
 console = Console(stderr=True)
 
 
@@ -63,14 +65,17 @@ def error(message: str) -> None:
 def machine() -> str:
     """This machine in one line (CPU model, cores, Python, torch, kernel), as benches and grid cells
     record it; torch's version comes from its metadata, so no caller has to import torch for it."""
-    cpu = platform.processor() or platform.machine()
+    cpu, fields = platform.processor() or platform.machine(), dict[str, str]()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+            name, _, value = line.partition(":")
+            fields.setdefault(name.strip(), value.strip())
     except OSError:
         pass
+    cpu = fields.get("model name", cpu)
+    if "cpu family" in fields:  # a virtual machine's model name hides the generation ("AMD EPYC")
+        isa = "AVX-512" if "avx512f" in fields.get("flags", "").split() else "AVX2" if numerics.runs_level() else ""
+        cpu += f" (family {fields['cpu family']} model {fields.get('model', '?')}{', ' + isa if isa else ''})"
     return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {version('torch')}, "
             f"{platform.system()} {platform.release()}")
 
@@ -145,7 +150,9 @@ def file_digest(path: Path) -> str:
 
 
 def provenance() -> dict[str, Any]:
-    """Where a result came from: commit, whether the tree was clean, the machine, the OS and the
-    versions of the packages its figures depend on."""
+    """Where a result came from: commit, whether the tree was clean, the machine, the float code its
+    networks ran (`common.numerics`: the same on every x86-64-v3 CPU), the OS and the versions of the
+    packages its figures depend on."""
     head, clean = commit()
-    return {"commit": head, "clean": clean, "machine": machine(), "os": os_name(), "packages": packages()}
+    return {"commit": head, "clean": clean, "machine": machine(), "numerics": numerics.describe(), "os": os_name(),
+            "packages": packages()}

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from common import numerics
 from common.algo import stack_kernel
 from common.algo.networks import EnsembleMLP
 
@@ -139,7 +140,7 @@ def test_without_a_compiler_or_switched_off_the_networks_run_on_pytorch_ops(tmp_
 
 
 @needs_kernel
-@pytest.mark.skipif(not stack_kernel.PREBUILT_NEEDS <= stack_kernel._cpu_flags(), reason="not an x86-64-v3 CPU")
+@pytest.mark.skipif(not numerics.runs_level(), reason="not an x86-64-v3 CPU")
 def test_without_a_compiler_the_prebuilt_library_for_this_cpu_computes_what_pytorch_computes(tmp_path, monkeypatch,
                                                                                              caplog):
     """The image's case: the kernel built at image-build time (`python -m common.algo.stack_kernel`),
@@ -161,6 +162,37 @@ def test_without_a_compiler_the_prebuilt_library_for_this_cpu_computes_what_pyto
     assert _fresh_load(monkeypatch, caplog, CC="/nonexistent/cc", HGCR_STACK_KERNEL="auto",
                        HGCR_STACK_KERNEL_DIR=str(tmp_path / "empty")) is None
     assert "no prebuilt kernel for this source in " + str(tmp_path / "empty") in caplog.text
+
+
+@needs_kernel
+@pytest.mark.skipif(not numerics.runs_level(), reason="not an x86-64-v3 CPU")
+def test_the_numerics_are_pinned_to_x86_64_v3_unless_told_native(tmp_path):
+    """A result must not depend on which x86-64 generation ran it (an AVX-512 CPU's own code rounds
+    otherwise: common/numerics.py): a process of the project builds the kernel for x86-64-v3, the
+    prebuilt library's target, and runs ATen at AVX2; ``HGCR_NUMERICS=native`` gives the CPU's own."""
+    probe = ("import common, torch; from common.algo import stack_kernel; from common.algo.networks import "
+             "EnsembleMLP; torch.manual_seed(4); x = torch.randn(2, 11, 9); net = EnsembleMLP(2, 9, 1, 16, "
+             "depth=8); y = net(x); print(stack_kernel.target(), torch.backends.cpu.get_cpu_capability()); "
+             f"torch.save(y, {str(tmp_path)!r} + '/' + stack_kernel.target() + '.pt')")
+    env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "HGCR_NUMERICS")}
+
+    def run(**extra: str) -> list[str]:
+        return subprocess.run([sys.executable, "-c", probe], env=env | extra, capture_output=True, text=True,
+                              check=True, cwd=Path(__file__).parents[1]).stdout.split()
+
+    assert run(HGCR_CACHE_DIR=str(tmp_path / "cache")) == ["x86-64-v3", "AVX2"]
+    y = torch.load(tmp_path / "x86-64-v3.pt")
+    # the image's prebuilt library (no compiler) computes the bits the compiled one does
+    stack_kernel.prebuild(tmp_path / "prebuilt")
+    assert run(HGCR_CACHE_DIR=str(tmp_path / "none"), CC="/nonexistent/cc",
+               HGCR_STACK_KERNEL_DIR=str(tmp_path / "prebuilt")) == ["x86-64-v3", "AVX2"]
+    assert torch.equal(torch.load(tmp_path / "x86-64-v3.pt"), y)
+    native = run(HGCR_CACHE_DIR=str(tmp_path / "cache"), HGCR_NUMERICS="native")
+    assert native[0] == "native" and (native[1] == "AVX512") == ("avx512f" in numerics.cpu_flags())
+    assert run(HGCR_CACHE_DIR=str(tmp_path / "cache"), ATEN_CPU_CAPABILITY="default")[1] == "DEFAULT"  # the user's
+    bad = subprocess.run([sys.executable, "-c", "import common"], env=env | {"HGCR_NUMERICS": "fast"},
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "HGCR_NUMERICS='fast': expected pinned (the default) or native" in bad.stderr
 
 
 @pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])

@@ -13,6 +13,7 @@ shrinks by a constant factor per layer and the output is constant in the input.
 from __future__ import annotations
 
 import ctypes
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any, cast
@@ -20,7 +21,10 @@ from typing import Any, cast
 import torch
 from torch import nn
 
+from common import numerics
 from common.algo import stack_kernel
+
+log = logging.getLogger(__name__)
 
 Params = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 """A stack's parameters in `EnsembleMLP.parameters()` order: w_in, b_in, w_h, b_h, w_out, b_out."""
@@ -389,6 +393,9 @@ def cpu_setup(threads: int = 1) -> None:
     1.2e-38 become 0."""
     torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
+    trouble = numerics.problem()
+    if trouble:
+        log.warning(trouble)
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:

@@ -4,7 +4,8 @@ A 16-unit layer is less arithmetic than one PyTorch op's dispatch, so the learne
 bound by op count, not by work (docs/benchmarks.md, "Learner update"). The C loop does a stack's
 forward or backward for every member in one call: the source is compiled with the machine's C
 compiler (``$CC``, else ``cc``) into a cache folder keyed by the source, the flags and the CPU, and
-loaded with ctypes. A machine without a compiler (the project's image has none) loads a library
+loaded with ctypes. On an x86-64-v3 CPU it is built for x86-64-v3, not for the CPU itself, so that an
+AVX-512 machine computes the AVX2 machines' bits (`common.numerics`). A machine without a compiler (the project's image has none) loads a library
 built ahead of time for x86-64-v3 (:func:`prebuild`, ``python -m common.algo.stack_kernel FOLDER``)
 from ``$HGCR_STACK_KERNEL_DIR``. Where neither works or
 ``HGCR_STACK_KERNEL=off``, :func:`load` returns None once with a log line and the PyTorch ops are
@@ -25,21 +26,29 @@ from pathlib import Path
 
 import torch
 
+from common import numerics
+
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("stack_kernel.c")
-FLAGS = ("-O3", "-march=native", "-std=gnu11", "-shared", "-fPIC")
 PORTABLE_FLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC")  # compilers without -march=native
-# The one target of a prebuilt library: x86-64-v3 (AVX2, FMA), the CPU flags it needs as /proc/cpuinfo
-# names them. Built for v2 or the baseline the kernel's 16-float vectors are emulated and about 20×
-# slower than v3 (5.7 ms against 0.27 ms for a 50-layer critic pair's pass on a batch of 64, AMD EPYC,
-# where -march=native took 0.32 ms): there PyTorch's ops are the faster fallback.
-PREBUILT_LEVEL = "x86-64-v3"
-PREBUILT_NEEDS = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave", "cx16",
-                            "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"})
+PINNED_FLAGS = (*PORTABLE_FLAGS, f"-march={numerics.LEVEL}", "-mtune=generic")
+"""An x86-64-v3 CPU's build, the prebuilt library's too: the same code, so the same bits, on every such CPU."""
+NATIVE_FLAGS = ("-O3", "-march=native", "-std=gnu11", "-shared", "-fPIC")
+"""Other CPUs' build (ARM, older x86): the machine's own results."""
+# Built for v2 or the baseline the kernel's 16-float vectors are emulated and about 20× slower than v3
+# (5.7 ms against 0.27 ms for a 50-layer critic pair's pass on a batch of 64, AMD EPYC, where
+# -march=native took 0.32 ms): there PyTorch's ops are the faster fallback.
+PREBUILT_LEVEL = numerics.LEVEL
 
 _lib: ctypes.CDLL | None = None
 _tried = False
+_target: str | None = None
+
+
+def target() -> str:
+    """What the loaded kernel was built for (x86-64-v3, native, portable), or ``off`` (PyTorch ops)."""
+    return (_target or "off") if load() is not None else "off"
 
 
 def enabled() -> bool:
@@ -66,16 +75,6 @@ def _cpu_identity() -> str:
     return ident
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
 def _source_key() -> str:
     return hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:16]
 
@@ -91,7 +90,7 @@ def prebuild(folder: Path, cc: str | None = None) -> Path:
         raise RuntimeError(f"a prebuilt kernel targets {PREBUILT_LEVEL}; this is {platform.machine()}")
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / _prebuilt_name()
-    _build(cc or os.environ.get("CC", "cc"), (*PORTABLE_FLAGS, f"-march={PREBUILT_LEVEL}", "-mtune=generic"), path)
+    _build(cc or os.environ.get("CC", "cc"), PINNED_FLAGS, path)
     return path
 
 
@@ -100,7 +99,7 @@ def _prebuilt() -> Path:
     folder = os.environ.get("HGCR_STACK_KERNEL_DIR")
     if not folder:
         raise RuntimeError("no prebuilt kernel either (HGCR_STACK_KERNEL_DIR is not set)")
-    missing = PREBUILT_NEEDS - _cpu_flags()
+    missing = numerics.LEVEL_NEEDS - numerics.cpu_flags()
     if platform.machine() not in ("x86_64", "AMD64") or missing:
         raise RuntimeError(f"the prebuilt kernel needs an {PREBUILT_LEVEL} CPU (missing: "
                            f"{', '.join(sorted(missing)) or platform.machine()})")
@@ -152,6 +151,7 @@ def _build(cc: str, flags: tuple[str, ...], out: Path) -> None:
 
 
 def _compile() -> ctypes.CDLL:
+    global _target
     cc = os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         try:
@@ -159,11 +159,12 @@ def _compile() -> ctypes.CDLL:
         except RuntimeError as e:
             raise RuntimeError(f"no C compiler `{cc}` on PATH (set CC, or install gcc), and {e}") from None
         log.info("stack kernel: prebuilt %s (no compiler here)", path.name)
+        _target = PREBUILT_LEVEL
         return _bind(path)
     source = SOURCE.read_bytes()
     folder = _kernel_dir()
     errors = []
-    for flags in (FLAGS, PORTABLE_FLAGS):
+    for flags in ((PINNED_FLAGS,) if numerics.pinned() else ()) + (NATIVE_FLAGS, PORTABLE_FLAGS):
         key = hashlib.sha256(source + " ".join((cc, *flags)).encode() + _cpu_identity().encode()).hexdigest()[:16]
         path = folder / f"stack_kernel-{key}.so"
         if not path.exists():
@@ -172,6 +173,10 @@ def _compile() -> ctypes.CDLL:
             except subprocess.CalledProcessError as e:
                 errors.append(f"{' '.join(flags)}: {e.stderr.strip()[-300:]}")
                 continue
+        _target = numerics.LEVEL if flags is PINNED_FLAGS else "native" if flags is NATIVE_FLAGS else "portable"
+        if numerics.pinned() and flags is not PINNED_FLAGS:
+            log.warning("stack kernel built for this CPU, not %s (%s): results are this machine's own",
+                        numerics.LEVEL, errors[0] if errors else "")
         return _bind(path)
     raise RuntimeError("the C compiler failed: " + " | ".join(errors))
 
