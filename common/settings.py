@@ -57,7 +57,7 @@ class Settings(BaseSettings):
                                       use_attribute_docstrings=True, cli_implicit_flags=True)
     """A yes/no setting is a bare flag on the command line: ``--resume``, ``--no-stop``."""
 
-    config: Path | None = Field(None, description="TOML or JSON file of these settings (flags and HGCR_* "
+    config: Path | None = Field(None, description="TOML or JSON file of these settings (flags and environment "
                                 "variables override it).")
 
     @classmethod
@@ -120,7 +120,9 @@ def settings_problem(e: Exception) -> str:
         return str(e).removeprefix("error parsing CLI: ")
     parts = []
     for err in e.errors():
-        where = "--" + ".".join(str(p).replace("_", "-") for p in err["loc"]) if err["loc"] else ""
+        # a list item's index is not part of its flag (`--only gpu`: the item is the value shown)
+        where = "--" + ".".join(str(p).replace("_", "-") for p in err["loc"] if not isinstance(p, int)) \
+            if err["loc"] else ""
         msg = err["msg"].removeprefix("Value error, ")
         got = "" if err["type"] == "missing" else f" (got {err['input']!r})"
         parts.append(f"{where}: {msg}{got}" if where else msg)

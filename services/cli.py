@@ -63,120 +63,31 @@ def _main(ctx: typer.Context,
     init_zenoh_log("info" if verbose else "warn" if ctx.invoked_subcommand in SERVICES else "error")
 
 
-@bench.command("all")
-def bench_all(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    out: Path = typer.Option(Path("bench.json"), "--out", help="Where the JSON file of every figure goes."),
-    only: list[str] = typer.Option([], "--only", help="Run only these benchmarks (repeatable)."),
-) -> None:
-    """Every benchmark (bus, sim, learner, pipeline, nmpc, nmpc-flatten, perception), one after another, one JSON file.
+def _bench_command(name: str, settings_cls: type) -> None:
+    """`hgcr bench NAME`: its settings model (`services.bench.settings`) parses the arguments."""
 
-    Run it with nothing else on the machine: the figures time the cores."""
-    from services.bench import all as allbench
+    def command(ctx: typer.Context) -> None:
+        settings, json_out = parse_settings(settings_cls, f"hgcr bench {name}", ctx.args)
+        if settings.status:
+            with console.status(settings.status.format(**settings.model_dump())):
+                result = settings.run()
+        else:
+            result = settings.run()
+        emit(result, json_out, f"bench {name}")
+        if result.get("failed"):  # `bench all`: a benchmark that did not finish
+            raise typer.Exit(1)
 
-    for name in only:
-        if name not in allbench.BENCHES:
-            raise typer.BadParameter(f"{name!r} is not one of {', '.join(allbench.BENCHES)}", param_hint="--only")
-    result = allbench.run(tuple(only) or allbench.BENCHES, out)
-    emit(result, json_out, "bench all")
-    if result["failed"]:
-        raise typer.Exit(1)
+    bench.command(name, help=(settings_cls.__doc__ or "").split("\n\n")[0], **SERVICE)(command)
 
 
-@bench.command("bus")
-def bench_bus(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    codec_messages: int = typer.Option(50_000, help="Round trips for the codec rate."),
-    bus_messages: int = typer.Option(200_000, help="Messages for the two-process bus rate."),
-) -> None:
-    """Codec encode+decode rate vs the two-process Zenoh rate for a flatten transition."""
-    from services.bench import bus as busbench
+def _bench_commands() -> None:
+    from services.bench.settings import BENCHES
 
-    with console.status("measuring codec and bus rates…"):
-        result = busbench.run(codec_messages, bus_messages)
-    emit(result, json_out, "bench bus")
+    for name, settings_cls in BENCHES.items():
+        _bench_command(name, settings_cls)
 
 
-@bench.command("sim")
-def bench_sim(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    actions: int = typer.Option(10, min=1, help="Time at least this many oracle actions (whole episodes)."),
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-) -> None:
-    """Simulator speed: ms per physics step and seconds per grasp-and-place action."""
-    from services.bench import physics
-
-    with console.status(f"timing {actions} oracle actions…"):
-        result = physics.bench(actions, task)
-    emit(result, json_out, "bench sim")
-
-
-@bench.command("nmpc")
-def bench_nmpc(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    starts: int = typer.Option(6, min=1, help="Start states: those the NMPC meets in episodes from seed 0, 1, …"),
-    horizon: int | None = typer.Option(None, min=1, help="H_p (default: the controller's)."),
-    flatten_target: str | None = typer.Option(None, help="Flattening cost: square (the default), shape or diagonals."),
-) -> None:
-    """Solve time of the production NMPC against a straightforward Opti/MX formulation."""
-    from services.bench import nmpc_solve
-
-    _check_task(task)
-    _check_flatten_target(flatten_target)
-    emit(nmpc_solve.bench(task, starts, horizon, flatten_target=flatten_target), json_out, "bench nmpc")
-
-
-@bench.command("perception")
-def bench_perception(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    episodes: int = typer.Option(4, min=1, help="Oracle episodes whose frames are timed."),
-    repeats: int = typer.Option(20, min=1, help="Passes over the frames."),
-) -> None:
-    """Camera pipeline per 640×480 sim frame: detection to s_t, LK tracking, stream fps (one core)."""
-    from services.bench import perception
-
-    _check_task(task)
-    with console.status(f"rendering {episodes} oracle episodes, timing detection and tracking…"):
-        result = perception.bench(task, episodes, repeats)
-    emit(result, json_out, "bench perception")
-
-
-@bench.command("learner")
-def bench_learner(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    updates: int = typer.Option(300, min=10, help="Updates timed per implementation."),
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    depth: int = typer.Option(50, min=1, help="Hidden layers per network."),
-    width: int = typer.Option(16, min=1, help="Units per hidden layer."),
-) -> None:
-    """HGCR-DDPG updates/s: batched implementation vs a plain per-module loop of the same losses."""
-    from services.bench import updates as learnerbench
-
-    _check_task(task)
-    with console.status(f"timing {updates} updates of each implementation…"):
-        result = learnerbench.run(updates, task, depth, width)
-    emit(result, json_out, "bench learner")
-
-
-@bench.command("pipeline")
-def bench_pipeline(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-    actors: int = typer.Option(8, min=1, help="Synthetic actor processes."),
-    seconds: float = typer.Option(10.0, min=1, help="How long the actors send."),
-    batch: int = typer.Option(64, min=1, max=4096, help="Most transitions per message, as actors pack them "
-                              "(episodes of 10 close a batch; 1: one message per transition)."),
-    subscribers: int = typer.Option(16, min=1, help="Weights subscribers."),
-    window: int = typer.Option(4096, min=1, help="Each actor's credit window in transitions (it caps an actor "
-                               "at window / 0.2 s)."),
-) -> None:
-    """Learner ingest and recorder rates from N synthetic actors, weights fan-out latency, raw Zenoh rate."""
-    from services.bench import pipeline as pipebench
-
-    with console.status(f"{actors} synthetic actors → learner + recorder, then weights to {subscribers} subscribers…"):
-        result = pipebench.run(actors, seconds, subscribers, batch=batch, window=window)
-    emit(result, json_out, "bench pipeline")
+_bench_commands()
 
 
 CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its router.json5 (TLS, users, access "
