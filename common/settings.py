@@ -120,9 +120,8 @@ def settings_problem(e: Exception) -> str:
         return str(e).removeprefix("error parsing CLI: ")
     parts = []
     for err in e.errors():
-        # a list item's index is not part of its flag (`--only gpu`: the item is the value shown)
         where = "--" + ".".join(str(p).replace("_", "-") for p in err["loc"] if not isinstance(p, int)) \
-            if err["loc"] else ""
+            + "".join(f"[{p}]" for p in err["loc"] if isinstance(p, int)) if err["loc"] else ""  # --only[0], --inner[1]
         msg = err["msg"].removeprefix("Value error, ")
         got = "" if err["type"] == "missing" else f" (got {err['input']!r})"
         parts.append(f"{where}: {msg}{got}" if where else msg)

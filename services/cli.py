@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import time
 from pathlib import Path
 from typing import Any
 
 import typer
-from pydantic import ValidationError
 
 from services.output import console, emit, error
 
@@ -32,11 +29,6 @@ app.add_typer(logcmd, name="log")
 experiment = typer.Typer(help="The paper's experiments: a grid of training runs and its report.",
                          no_args_is_help=True)
 app.add_typer(experiment, name="experiment")
-
-TASK_HELP = "diagonal-fold, axis-fold or flatten"
-ENGINE_HELP = ("The cloth's physics: pybullet, or mujoco (a cloth whose layers collide, for flattening; "
-               "docs/training.md, \"What limits flattening\")")
-
 
 SERVICE: dict[str, Any] = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True},
            "add_help_option": False}
@@ -89,9 +81,6 @@ def _bench_commands() -> None:
 
 _bench_commands()
 
-
-CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its router.json5 (TLS, users, access "
-             "control) instead of --listen, and every process connects as its service's user.")
 
 
 def parse_settings(settings_cls: type, prog: str, args: list[str]) -> tuple[Any, bool]:
@@ -154,94 +143,6 @@ UP_LISTS = ("test_rewards", "test_final_rewards", "evaluations")
 """`hgcr up`'s per-test and per-evaluation lists: in summary.json and --json, not in the terminal table."""
 
 
-@app.command("replay")
-def replay_cmd(
-    files: list[Path] = typer.Argument(..., help="MCAP logs, played in the order given."),
-    topics: str = typer.Option("hgcr/**", help="Zenoh key expression of the channels to play."),
-    speed: float = typer.Option(1.0, help="Playback rate (2 = twice as fast)."),
-    as_fast_as_possible: bool = typer.Option(False, "--as-fast-as-possible", help="Ignore the log's timing."),
-    start: float = typer.Option(0.0, min=0, help="Skip the first S seconds of the log."),
-    loop: bool = typer.Option(False, "--loop", help="Play again from the start until Ctrl-C."),
-    run: str | None = typer.Option(None, help="Publish under hgcr/<run>/ instead of the recorded run."),
-    connect: list[str] = typer.Option([], "--connect", help="Router endpoint(s) to publish to, e.g. "
-                                      "tcp/10.0.0.5:7447 (default: ZENOH_CONNECT, else tcp/127.0.0.1:7447)."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Republish MCAP logs onto Zenoh with their original timing (reliable, blocking publishers)."""
-    from common.bus.config import BusSettings
-    from services.commands import replay as player
-
-    bus = BusSettings.from_env()
-    if connect:
-        bus = bus.model_copy(update={"connect": list(connect)})
-    _run_tool(lambda: player.replay(files, topics, speed, as_fast_as_possible, start, loop, run, bus=bus),
-              json_out, "replay")
-
-
-@logcmd.command("info")
-def log_info(file: Path = typer.Argument(..., help="An MCAP log."),
-             json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
-    """Messages per key, time span, metadata, and whether the file is complete."""
-    from services.commands import logs
-
-    _run_tool(lambda: logs.info(file), json_out, "log info")
-
-
-@logcmd.command("verify")
-def log_verify(files: list[Path] = typer.Argument(..., help="MCAP logs of one run, in order."),
-               json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
-    """Check every sender's seq: gaps on reliable keys (transitions, episodes) are the verdict and exit 1;
-    skipped seqs on best-effort keys (acks, metrics, weights) are drops by design, reported apart."""
-    from services.commands import logs
-
-    if not _run_tool(lambda: logs.verify(files), json_out, "log verify")["ok"]:
-        raise typer.Exit(1)
-
-
-@logcmd.command("recover")
-def log_recover(src: Path = typer.Argument(..., help="A cut-off MCAP log (its writer was killed)."),
-                dst: Path = typer.Argument(..., help="Where the repaired, complete file goes."),
-                json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
-    """Rewrite every readable message of a cut-off log into a complete MCAP file."""
-    from services.commands import logs
-
-    _run_tool(lambda: logs.recover(src, dst), json_out, "log recover")
-
-
-@logcmd.command("export")
-def log_export(src: Path = typer.Argument(..., help="An MCAP log of this project (msgpack channels)."),
-               foxglove: Path = typer.Option(..., "--foxglove", help="Write a Foxglove-readable MCAP here."),
-               json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line.")) -> None:
-    """JSON channels with jsonschema (Foxglove cannot decode msgpack); camera frames as foxglove.CompressedImage."""
-    from services.commands import logs
-
-    _run_tool(lambda: logs.export_foxglove(src, foxglove), json_out, "log export")
-
-
-@real.command("dry-run")
-def real_dry_run(
-    checkpoint: Path = typer.Option(..., help="A policy checkpoint (hgcr train's checkpoint.pt, or learner.pt)."),
-    task: str = typer.Option("diagonal-fold", help=TASK_HELP),
-    episodes: int = typer.Option(5, min=1, help="Robot episodes (each a test episode)."),
-    seed: int = typer.Option(0, help="Root seed of the start states."),
-    out: Path = typer.Option(Path("runs/dry-run"), help="Logs, process logs, dry_run.json."),
-    listen: str = typer.Option("tcp/127.0.0.1:7447", help="Where the embedded router listens."),
-    noise_floor: float = typer.Option(0.0, min=0.0, max=0.05, help="σ (m): also run the plain env with this "
-                                      "noise on the endpoints the policy sees, to show how far single "
-                                      "episodes move for millimetres of state error alone."),
-    cell: Path | None = typer.Option(None, help=CELL_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the run already in --out (else refused)."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """The whole real path with the simulated UR5e (gateway → camera → perception → robot actor), then the
-    same policy in the plain env on the same start states: rewards side by side, transitions counted."""
-    from services.commands import dryrun
-
-    _check_task(task)
-    _run_tool(lambda: dryrun.dry_run(checkpoint, task, episodes, out, seed, listen, noise_floor, cell, overwrite), json_out,
-              "real dry-run")
-
-
 @app.command("router")
 def router_cmd(
     listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], help="Endpoints to listen on (repeat it)."),
@@ -267,132 +168,38 @@ def router_cmd(
         router.close()
 
 
-@app.command("ping")
-def ping_cmd(
-    connect: list[str] = typer.Option([], "--connect", help="Router endpoint(s) (default: ZENOH_CONNECT, else "
-                                      "tcp/127.0.0.1:7447)."),
-    timeout: float = typer.Option(3.0, min=0.0, help="Seconds to keep trying."),
-) -> None:
-    """Exit 0 when a message goes from one client session to another through the router, else 1
-    naming why: a healthcheck the project's image holds (compose.yaml's `router` service run
-    from this image instead of eclipse/zenoh's, which has wget and the REST plugin)."""
-    import threading
+def _tool_command(group: typer.Typer, name: str, settings_cls: type, title: str) -> None:
+    """A one-shot tool's command: its settings model (`services.commands.settings`) parses the
+    arguments, `_run_tool` runs it; its result's verdict is the exit code."""
 
-    from common.bus.config import BusSettings, close_session, open_session
+    def command(ctx: typer.Context) -> None:
+        settings, json_out = parse_settings(settings_cls, f"hgcr {title}", ctx.args)
+        code = settings.exit_code(_run_tool(settings.run, json_out, title))
+        if code:
+            raise typer.Exit(code)
 
-    bus = BusSettings.from_env().model_copy(update={"connect_retry_s": timeout, "mode": "client",
-                                                    **({"connect": list(connect)} if connect else {})})
-    try:  # two clients: a message from one reaches the other only through the router
-        sender, receiver = open_session(bus), open_session(bus)
-    except ConnectionError as e:
-        error(str(e))
-        raise typer.Exit(1) from None
-    back = threading.Event()
-    key = f"hgcr/@ping/{os.getpid()}"
-    sub = receiver.declare_subscriber(key, lambda sample: back.set())
-    deadline = time.monotonic() + max(timeout, 0.5)
-    while not back.is_set() and time.monotonic() < deadline:
-        sender.put(key, b"ping")
-        back.wait(0.1)
-    sub.undeclare()
-    for session in (sender, receiver):
-        close_session(session, grace=0.0)
-    if not back.is_set():
-        error(f"the router at {bus.describe()} accepted the sessions but routed nothing between them "
-              f"within {timeout:.0f} s")
-        raise typer.Exit(1)
-    console.print(f"router reachable ({bus.describe()})")
+    group.command(name, help=(settings_cls.__doc__ or "").split("\n\n")[0], **SERVICE)(command)
 
 
-@real.command("stop")
-def real_stop(
-    robot: str = typer.Option("ur5e", help="The robot id (robot/<robot>/stop)."),
-    run: str = typer.Option("default", help="The run the gateway is on."),
-    reason: str = typer.Option("operator", help="Why: logged by the gateway and named in every refusal."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Stop the robot: the running move ends, nothing admitted starts, and the stop latches."""
-    from common.bus import keys
-    from common.bus.config import close_session, open_session
-    from common.bus.messages import RobotStop, encode
+def _tool_commands() -> None:
+    from services.commands import settings as tools
 
-    session = open_session()
-    try:
-        session.put(keys.robot(run, robot, "stop"), encode(RobotStop(robot=robot, reason=reason)))
-    finally:
-        close_session(session)
-    emit({"robot": robot, "stop": reason}, json_out, "real stop")
+    for group, name, settings_cls, title in (
+            (app, "replay", tools.ReplaySettings, "replay"), (logcmd, "info", tools.LogInfoSettings, "log info"),
+            (logcmd, "verify", tools.LogVerifySettings, "log verify"),
+            (logcmd, "recover", tools.LogRecoverSettings, "log recover"),
+            (logcmd, "export", tools.LogExportSettings, "log export"),
+            (real, "dry-run", tools.DryRunSettings, "real dry-run"),
+            (app, "calibrate", tools.CalibrateSettings, "calibrate"),
+            (secure, "init", tools.SecureInitSettings, "secure init"), (app, "ping", tools.PingSettings, "ping"),
+            (real, "stop", tools.RealStopSettings, "real stop"),
+            (real, "resume", tools.RealResumeSettings, "real resume"),
+            (experiment, "run", tools.ExperimentRunSettings, "experiment run"),
+            (experiment, "report", tools.ExperimentReportSettings, "experiment report")):
+        _tool_command(group, name, settings_cls, title)
 
 
-@real.command("resume")
-def real_resume(
-    robot: str = typer.Option("ur5e", help="The robot id."),
-    run: str = typer.Option("default", help="The run the gateway is on."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Clear a latched stop, on behalf of the commander that holds the robot's lease (the gripper opens
-    where it is); refused while no one holds it. On a secured cell only the operator and robot-actor
-    users may."""
-    import json as _json
-
-    from common.bus import keys
-    from common.bus.config import close_session, open_session
-    from common.robot.lease import LeaseError, ask
-
-    session = open_session()
-    try:
-        info = _json.loads(ask(session, keys.robot(run, robot, "lease")))
-        if not info.get("holder"):
-            raise LeaseError("no commander holds the robot's lease: start the robot actor (it takes the lease), "
-                             "then resume" + (f" (latched: {info['latched']})" if info.get("latched") else ""))
-        result = _json.loads(ask(session, keys.robot(run, robot, "resume"), f"holder={info['holder']}"))
-    except LeaseError as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    finally:
-        close_session(session)
-    emit({"robot": robot, "holder": info["holder"], "was": result.get("was")}, json_out, "real resume")
-
-
-@app.command("calibrate")
-def calibrate_cmd(
-    out: Path = typer.Option(..., help="Where the camera pose file goes (read by `hgcr perception --camera-pose`)."),
-    run: str = typer.Option("default", help="The run the gateway and the camera are on."),
-    robot: str = typer.Option("ur5e", help="The gateway's robot id."),
-    camera: str = typer.Option("top", help="The camera id (camera/<camera>/… on the bus)."),
-    poses: int = typer.Option(12, min=3, help="Calibration poses."),
-    centre: tuple[float, float, float] = typer.Option((-0.35, 0.0, 0.35), help="Where the poses are centred (m)."),
-    tilt: float = typer.Option(0.6, min=0.05, help="Largest tilt of a pose from tool-down (rad)."),
-    inner: tuple[int, int] = typer.Option((7, 5), help="Inner corners of the chessboard (columns rows)."),
-    square: float = typer.Option(0.025, min=0.001, help="Side of a chessboard square (m)."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Eye-to-hand calibration: the robot shows the board on its flange to the camera from several poses;
-    cv2.calibrateHandEye gives the camera's pose in the robot base frame, with its residual."""
-    from services.commands import calibrate as cal
-
-    def go():
-        try:
-            return cal.calibrate(run, robot, camera, out, poses, centre, tilt, inner, square)
-        except RuntimeError as e:
-            raise ValueError(str(e)) from None
-
-    _run_tool(go, json_out, "calibrate")
-
-
-@secure.command("init")
-def secure_init(
-    folder: Path = typer.Argument(..., help="A new, empty folder for the cell's keys and configuration."),
-    host: list[str] = typer.Option(["localhost", "127.0.0.1"], "--host",
-                                   help="Names and addresses the router is reached at (certificate names)."),
-    port: int = typer.Option(7448, help="The router's TLS port."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """A CA, the router's certificate, a password per service user, and a router configuration that
-    admits only those users and lets only the learner put weights and only the robot actor command the robot."""
-    from services.commands import secure as cell
-
-    _run_tool(lambda: cell.init(folder, host, port), json_out, "secure init")
+_tool_commands()
 
 
 def _run_tool(fn, json_out: bool, title: str) -> dict:
@@ -502,23 +309,6 @@ def recorder_cmd(ctx: typer.Context) -> None:
     raise typer.Exit(service(ctx.args))
 
 
-def _check_task(task: str) -> None:
-    from common.tasks import TASKS
-
-    if task not in TASKS:
-        raise typer.BadParameter(f"unknown task {task!r}; expected {TASK_HELP}", param_hint="--task")
-
-
-def _check_flatten_target(flatten_target: str | None) -> None:
-    from common.nmpc.problem import as_flatten_target
-
-    if flatten_target is not None:
-        try:
-            as_flatten_target(flatten_target)
-        except ValueError as e:
-            raise typer.BadParameter(str(e), param_hint="--flatten-target") from None
-
-
 def _scripted(ctx: typer.Context, style: str) -> None:
     from services.commands import oracle as simtools
 
@@ -566,44 +356,6 @@ def probe_cmd(ctx: typer.Context) -> None:
     s, as_json = parse_settings(prober.ProbeSettings, "hgcr probe", ctx.args)
     _run_tool(lambda: prober.probe(s.task, trainer.load_demos(s.demos, s.task, s.demo_episodes), s.algo, s.updates,
                                    s.holdout, s.reports, s.hgcr_config(), s.seed), as_json, "probe")
-
-
-@experiment.command("run")
-def experiment_run(
-    grid: Path = typer.Argument(..., help="Grid file (YAML): protocol, demonstrations, blocks of cells."),
-    out: Path = typer.Option(..., "--out", help="Results folder; rerun with the same one to resume."),
-    workers: int | None = typer.Option(None, min=1, help="Cells at once (default: one per CPU core)."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Run every unfinished cell of a grid through the reference trainer; resumes where it stopped."""
-    from services.experiment import runner
-
-    try:
-        result = runner.run(grid, out, workers)
-    except (FileNotFoundError, ValueError, RuntimeError, ValidationError) as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    emit(result, json_out, "experiment run")
-    if result["failed"]:
-        raise typer.Exit(1)
-
-
-@experiment.command("report")
-def experiment_report(
-    out: Path = typer.Argument(..., help="A grid's results folder (`hgcr experiment run --out`)."),
-    mixed: bool = typer.Option(False, "--mixed", help="Build it from cells of several commits or settings "
-                               "(refused otherwise); the report then names them."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object as the last line."),
-) -> None:
-    """Rebuild report.md (tables, global table, source comparison, reward curves) from DIR alone."""
-    from services.experiment import report
-
-    try:
-        result = report.report(out, mixed=mixed)
-    except (FileNotFoundError, ValueError) as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    emit(result, json_out, "experiment report")
 
 
 def main() -> None:

@@ -38,7 +38,7 @@ def test_bench_all_writes_one_json_file(tmp_path):
     assert on_disk["machine"] and on_disk["commit"]
     bad = subprocess.run([PYTHON, "-m", "services.cli", "bench", "all", "--only", "gpu"], cwd=REPO,
                          capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "--only: Input should be 'bus'" in bad.stderr and "(got 'gpu')" in bad.stderr
+    assert bad.returncode == 2 and "--only[0]: Input should be 'bus'" in bad.stderr and "(got 'gpu')" in bad.stderr
 
 
 def test_the_weights_sweep_names_the_rate_where_latency_starts_to_queue():
