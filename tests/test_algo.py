@@ -362,9 +362,9 @@ def test_a_checkpoint_of_the_per_layer_layout_loads_and_resumes():
         assert math.isfinite(float(agent.update(buf.sample(16)).critic.detach()))
 
 
-def _agent_and_batch(algo=1, negative_slope=0.0):
+def _agent_and_batch(algo=1, negative_slope=0.0, **config):
     rng = np.random.default_rng(0)
-    agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16, negative_slope=negative_slope), seed=0)
+    agent = HGCRDDPG(algo, 13, 4, SCALE, HGCRConfig(depth=6, width=16, negative_slope=negative_slope, **config), seed=0)
     buf = PrioritizedReplay(13, seed=0)
     for i in range(256):
         buf.add([Item(rng.normal(size=13), int(rng.integers(4)), rng.uniform(-1, 1, 6), float(rng.normal(0, 50)),
@@ -714,6 +714,53 @@ def test_a_policy_refuses_bad_weights_and_keeps_the_last_good_ones():
     assert policy.version == 3 and np.array_equal(before["p_p"], after["p_p"])
     with pytest.raises(ValueError, match="13 finite numbers"):
         policy.act(np.full(13, np.nan, np.float32))
+
+
+def test_with_an_actor_average_the_policy_is_the_average_and_mu_explores(tmp_path):
+    """``actor_average`` τ̄: pre-training keeps no average; from interaction's first actor step μ̄
+    starts as μ and moves as (1 − τ̄) μ̄ + τ̄ μ after each actor step; tests, weights, checkpoints
+    (resumed too) and their policies act with μ̄, exploration with μ. Off, nothing of it exists."""
+    import copy
+
+    import torch
+
+    from common.algo.policy import Policy
+
+    agent, buf = _agent_and_batch(1, actor_average=0.25)
+    agent.fit_normalizer(np.random.default_rng(2).normal(1, 3, (50, 13)))
+    for _ in range(4):
+        agent.update(buf.sample(64), pretrain=True)
+    assert agent.actor_avg is None and "actor_avg" not in agent.state_dict()
+    agent.update(buf.sample(64))  # (policy_delay 2: no actor step at update 5)
+    assert agent.actor_avg is None
+    agent.update(buf.sample(64))  # interaction's first actor step
+    assert agent.actor_avg is not None
+    for a, b in zip(agent.actor_avg.parameters(), agent.actor.parameters()):
+        assert torch.equal(a, b) and not a.requires_grad
+    before = copy.deepcopy(agent.actor_avg.state_dict())
+    agent.update(buf.sample(64))
+    agent.update(buf.sample(64))
+    for name, value in agent.actor_avg.state_dict().items():
+        assert torch.allclose(value, 0.75 * before[name] + 0.25 * agent.actor.state_dict()[name], atol=1e-6)
+    assert not all(torch.equal(a, b) for a, b in zip(agent.actor_avg.parameters(), agent.actor.parameters()))
+    s = np.random.default_rng(4).normal(size=(6, 13)).astype(np.float32)
+    plain = copy.deepcopy(agent)
+    plain.actor_avg = None  # the same agent acting with μ
+    assert any(not np.allclose(agent.act(r, explore=False)["p_p"], plain.act(r, explore=False)["p_p"]) for r in s)
+    agent.rng, plain.rng = np.random.default_rng(9), np.random.default_rng(9)
+    assert all(np.array_equal(agent.act(r, explore=True)["p_p"], plain.act(r, explore=True)["p_p"]) for r in s)
+    torch.save({"agent": agent.state_dict(), "task": "diagonal-fold"}, tmp_path / "checkpoint.pt")
+    resumed = _agent_and_batch(1, actor_average=0.25)[0]
+    resumed.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["agent"])
+    for policy in (Policy.from_weights(_weights_message(agent)), Policy.from_checkpoint(tmp_path / "checkpoint.pt"),
+                   resumed):
+        for row in s:
+            a, b = agent.act(row, explore=False), policy.act(row, explore=False)
+            assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"], atol=1e-6)
+    off = _agent_and_batch(1)[0]
+    for _ in range(4):
+        off.update(buf.sample(64))
+    assert off.actor_avg is None and "actor_avg" not in off.state_dict()
 
 
 def test_a_policy_from_a_checkpoint_acts_as_the_agent_did(tmp_path):

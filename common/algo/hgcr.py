@@ -108,6 +108,11 @@ class HGCRConfig(BaseModel):
     min(Q_1, Q_2), the twin critics' lower estimate, which an actor cannot exploit where only one of
     them is wrong. The Q filter stays Q_1's either way. Measured on 3 seeds of the axis fold (docs/training.md,
     "μ climbing the twins' minimum"): lower final figures than Q_1's, the dips as before; so Q_1."""
+    actor_average: float = 0.0
+    """τ̄ of the policy's average μ̄ ← (1 − τ̄) μ̄ + τ̄ μ after every actor step of interaction (μ̄ starts
+    as the end of pre-training's μ). With τ̄ > 0 the policy a run yields is μ̄: tests, held-out
+    evaluations, a checkpoint's policy and the weights actors get; exploration in `act` stays μ's.
+    0: off (the paper's, whose policy is μ). docs/training.md, "The policy as an average of μ"."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     q_margin: float = 100.0
@@ -139,7 +144,7 @@ class HGCRConfig(BaseModel):
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
                                   "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0, "actor_q": "q1",
-                                  "htsk.refit": "scratch"}
+                                  "actor_average": 0.0, "htsk.refit": "scratch"}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -222,6 +227,8 @@ class HGCRDDPG:
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
             p.requires_grad_(False)
+        self.actor_avg: EnsembleMLP | None = None
+        """μ̄ with ``actor_average`` > 0, from the first actor step of interaction; None before and without."""
         # fused Adam: one kernel for all ~100 parameter tensors instead of ~10 small ops each
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr, fused=True)
@@ -302,11 +309,17 @@ class HGCRDDPG:
         """μ (or μ') on its input rows, (s, onehot(p_g)) for CPL and s otherwise."""
         return torch.tanh((self.actor_target if target else self.actor)(mu_in)[0])
 
+    @property
+    def acting_actor(self) -> EnsembleMLP:
+        """The policy's μ: μ̄ where ``actor_average`` keeps one, else μ."""
+        return self.actor_avg if self.actor_avg is not None else self.actor
+
     def act(self, state: np.ndarray, explore: bool = True) -> dict[str, Any]:
         """An env action {p_g, delta, p_p} for one state; ``explore`` adds N(0, σ²) to μ's output."""
         p_g = int(self.select_grasp(state[None])[0])
         with torch.no_grad():
-            b = self.policy(self.norm(state[None]), torch.tensor([p_g]))[0].numpy()
+            mu_in = self._actor_in(self.norm(state[None]), torch.tensor([p_g]))
+            b = torch.tanh((self.actor if explore else self.acting_actor)(mu_in)[0])[0].numpy()
         if explore:
             b = np.clip(b + self.rng.normal(0.0, self.cfg.explore_sigma, 6), -1, 1)
         delta, p_p = self.scale.from_unit(b, state, p_g)
@@ -450,6 +463,11 @@ class HGCRDDPG:
             out.actor, out.l_bc = self._actor_step(t, out.bc_mask, b_pi, mu_record)
             if self.cfg.target_update == "update":
                 soft_update(self.actor_target, self.actor, self.cfg.tau)
+            if self.cfg.actor_average > 0 and not pretrain:
+                if self.actor_avg is None:  # interaction's first actor step: from the pre-trained μ's successor
+                    self.actor_avg = copy.deepcopy(self.actor).requires_grad_(False)
+                else:
+                    soft_update(self.actor_avg, self.actor, self.cfg.actor_average)
         if self.grasp_net is not None and bool(t["grasp"].any()):
             out.grasp_ce = self.grasp_loss(t)
             self.grasp_opt.zero_grad(set_to_none=True)
@@ -472,7 +490,7 @@ class HGCRDDPG:
         fields of a ``Weights`` message other than ``version`` and ``task``: ``actor`` and ``selector``
         (name → float32 arrays: μ with the state standardisation, and H), the network shape, σ, the
         action scale and the update count."""
-        actor = {f"mu.{k}": v.detach().numpy().astype(np.float32) for k, v in self.actor.state_dict().items()}
+        actor = {f"mu.{k}": v.detach().numpy().astype(np.float32) for k, v in self.acting_actor.state_dict().items()}
         actor["state_mean"], actor["state_std"] = self.mean.astype(np.float32), self.std.astype(np.float32)
         rule = self.variant.grasp
         selector: dict[str, np.ndarray] = {}
@@ -507,6 +525,8 @@ class HGCRDDPG:
         if self.grasp_net is not None:
             d["grasp_net"] = self.grasp_net.state_dict()
             d["grasp_opt"] = self.grasp_opt.state_dict()
+        if self.actor_avg is not None:
+            d["actor_avg"] = self.actor_avg.state_dict()
         return d
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -521,6 +541,10 @@ class HGCRDDPG:
             self.grasp_net.load_state_dict(d["grasp_net"])
             self.grasp_opt.load_state_dict(d["grasp_opt"])
         self.selector.load_state_dict(d["selector"])
+        self.actor_avg = None
+        if "actor_avg" in d:
+            self.actor_avg = copy.deepcopy(self.actor).requires_grad_(False)
+            self.actor_avg.load_state_dict(d["actor_avg"])
         self.mean, self.std = np.asarray(d["mean"]), np.asarray(d["std"])
         self.updates, self.version = int(d["updates"]), int(d["version"])
         self.interaction_updates = int(d.get("interaction_updates", 0))  # not kept before actor_lr_halflife

@@ -178,7 +178,7 @@ class Policy:
                              spec.endpoints) if "scale" in agent else spec.action_scale())
         policy = cls(agent["variant"], spec, cfg["depth"], cfg["width"], scale, cfg["explore_sigma"], seed,
                      cfg.get("negative_slope", 0.0))  # (checkpoints before the setting: ReLU)
-        actor = {f"mu.{k}": v for k, v in agent["actor"].items()}
+        actor = {f"mu.{k}": v for k, v in agent.get("actor_avg", agent["actor"]).items()}  # μ̄ where kept
         actor["state_mean"], actor["state_std"] = agent["mean"], agent["std"]
         sel = agent["selector"]
         selector: dict[str, Any] = {}
