@@ -86,7 +86,8 @@ def take_list_flags(settings_cls: type[BaseSettings], argv: list[str]) -> tuple[
     """Every value of a repeatable (list) flag, each kept whole, and the arguments left. pydantic-settings
     splits a list flag's value at commas and reads brackets as JSON, so ``--env
     learner:HGCR_PRELOAD=["a.mcap"]`` or a path with a comma would arrive in pieces; one occurrence of
-    the flag is one item here (``--demos a.mcap --demos b.mcap``, ``--env=NAME=VALUE``)."""
+    the flag is one item here (``--demos a.mcap --demos b.mcap``, ``--env=NAME=VALUE``), and a value that is
+    a whole JSON list gives its items (``--await-workers '[]'``: none)."""
     flags = {"--" + name.replace("_", "-"): name for name, f in settings_cls.model_fields.items()
              if _is_list(f.annotation)}
     rest: list[str] = []
@@ -99,11 +100,25 @@ def take_list_flags(settings_cls: type[BaseSettings], argv: list[str]) -> tuple[
                 if i + 1 == len(argv):
                     raise ValueError(f"{flag}: expected a value")
                 value, i = argv[i + 1], i + 1
-            lists.setdefault(flags[flag], []).append(value)
+            items = lists.setdefault(flags[flag], [])
+            listed = _json_list(value)
+            items.extend(listed) if listed is not None else items.append(value)
         else:
             rest.append(argv[i])
         i += 1
     return rest, lists
+
+
+def _json_list(value: str) -> list[Any] | None:
+    """The items of a value that is a whole JSON list (``--await-workers '[]'``, ``--demos '["a", "b"]'``:
+    pydantic-settings' own list form), else None: the value is one item."""
+    if not value.lstrip().startswith("["):
+        return None
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        return None
+    return parsed if isinstance(parsed, list) else None
 
 
 def _is_list(annotation: Any) -> bool:

@@ -88,6 +88,11 @@ def test_hgcr_up_reads_one_settings_model_and_keeps_each_list_flag_whole(tmp_pat
     assert sum(p.service == "actor" for p in procs) == 3
     t, _ = from_command_line(TrainSettings, "hgcr train", ["--demos", "my,demos.mcap", "--demos", "b.mcap"])
     assert t.demos == [Path("my,demos.mcap"), Path("b.mcap")]
+    t, _ = from_command_line(TrainSettings, "hgcr train", ["--demos", '["a.mcap", "b,c.mcap"]'])  # a JSON list
+    assert t.demos == [Path("a.mcap"), Path("b,c.mcap")]
+    from services.learner.settings import LearnerSettings
+
+    assert from_command_line(LearnerSettings, "hgcr learner", ["--await-workers", "[]"])[0].await_workers == []
     for argv, named in ((["--task", "fold"], "--task"), (["--algo", "9"], "--algo"), (["--env", "X"], "--env"),
                         (["--scale", "actor=x"], "--scale"), (["--resume", "--overwrite"], "--resume"),
                         (["--ui-port", "0"], "--ui-port"), (["--env"], "--env")):
