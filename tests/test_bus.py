@@ -42,7 +42,10 @@ def test_two_processes_exchange_100k_transitions_without_loss(child_env):
     pub_out, _ = pub.communicate(timeout=300)
     sub_out, _ = sub.communicate(timeout=300)
     assert pub.returncode == 0 and sub.returncode == 0
-    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n, "messages": n // 10}
+    sent = json.loads(pub_out.splitlines()[-1])
+    # an episode of 10 closes a batch; so does the batch's 50 ms timer when the sender waits on credit
+    # mid-episode (a loaded machine), which splits that episode in two: a few more messages, not fewer
+    assert sent["sent"] == n and n // 10 <= sent["messages"] <= n // 10 + 200, sent
     got = json.loads(sub_out.splitlines()[-1])
     assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0,
                    "duplicates": 0}, got
