@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-from pathlib import Path
 from typing import Any
 
 import typer
@@ -143,31 +142,6 @@ UP_LISTS = ("test_rewards", "test_final_rewards", "evaluations")
 """`hgcr up`'s per-test and per-evaluation lists: in summary.json and --json, not in the terminal table."""
 
 
-@app.command("router")
-def router_cmd(
-    listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], help="Endpoints to listen on (repeat it)."),
-    config: Path | None = typer.Option(None, help="A full router configuration (JSON5), e.g. a secured cell's "
-                                       "router.json5 from `hgcr secure init` (TLS, users, access control); its "
-                                       "listeners replace --listen."),
-    connect: list[str] = typer.Option([], help="Other routers to link to (retried while this one runs)."),
-) -> None:
-    """The project's Zenoh router (the same one `hgcr up` embeds), until SIGTERM or Ctrl-C."""
-    from common.bus.lifecycle import stop_on_signals
-    from common.bus.router import EmbeddedRouter
-
-    stop = stop_on_signals()
-    try:
-        router = EmbeddedRouter(listen, config_file=config, connect=connect).start()
-    except RuntimeError as e:
-        error(str(e))
-        raise typer.Exit(2) from None
-    console.print(f"router listening on {', '.join(router.endpoints)}" + (f" ({config})" if config else ""))
-    try:
-        stop.wait()
-    finally:
-        router.close()
-
-
 def _tool_command(group: typer.Typer, name: str, settings_cls: type, title: str) -> None:
     """A one-shot tool's command: its settings model (`services.commands.settings`) parses the
     arguments, `_run_tool` runs it; its result's verdict is the exit code."""
@@ -192,6 +166,7 @@ def _tool_commands() -> None:
             (real, "dry-run", tools.DryRunSettings, "real dry-run"),
             (app, "calibrate", tools.CalibrateSettings, "calibrate"),
             (secure, "init", tools.SecureInitSettings, "secure init"), (app, "ping", tools.PingSettings, "ping"),
+            (app, "router", tools.RouterSettings, "router"),
             (real, "stop", tools.RealStopSettings, "real stop"),
             (real, "resume", tools.RealResumeSettings, "real resume"),
             (experiment, "run", tools.ExperimentRunSettings, "experiment run"),

@@ -1,4 +1,5 @@
-"""`hgcr ping`, `hgcr real stop`, `hgcr real resume`: one message or query each on the bus."""
+"""`hgcr router`, `hgcr ping`, `hgcr real stop`, `hgcr real resume`: the router, and one message or
+query each on the bus."""
 
 from __future__ import annotations
 
@@ -6,13 +7,28 @@ import json
 import os
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from common.bus import keys
 from common.bus.config import BusSettings, close_session, open_session
+from common.bus.lifecycle import stop_on_signals
 from common.bus.messages import RobotStop, encode
+from common.bus.router import EmbeddedRouter
 from common.robot.lease import LeaseError, ask
 from services.output import console
+
+
+def router(listen: list[str], config: Path | None, connect: list[str]) -> dict[str, Any]:
+    """The embedded router until SIGTERM or Ctrl-C; RuntimeError naming why it cannot start."""
+    stop = stop_on_signals()
+    r = EmbeddedRouter(listen, config_file=config, connect=connect).start()
+    console.print(f"router listening on {', '.join(r.endpoints)}" + (f" ({config})" if config else ""))
+    try:
+        stop.wait()
+    finally:
+        r.close()
+    return {"listened": list(r.endpoints)}
 
 
 def ping(connect: list[str], timeout: float) -> dict[str, Any]:

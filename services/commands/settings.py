@@ -1,6 +1,7 @@
 """The one-shot tools' settings: one model per command (`hgcr replay`, `log …`, `real dry-run`,
 `calibrate`, `secure init`), its command line made from it (``--help``, ``HGCR_TOOL_*`` variables,
-``--config``), and what it runs. The tools' own modules load on ``run``, so that ``--help`` and a
+``--config``), and what it runs. `hgcr router`'s model is
+the one that is not a `Settings` (its ``--config`` is the router's file). The tools' own modules load on ``run``, so that ``--help`` and a
 refused setting import nothing heavy."""
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import Field
-from pydantic_settings import CliPositionalArg, SettingsConfigDict
+from pydantic_settings import BaseSettings, CliPositionalArg, SettingsConfigDict
 
 from common.settings import Settings
 from common.tasks.spec import TaskName
@@ -244,3 +245,28 @@ class ExperimentReportSettings(ToolSettings):
         from services.experiment import report
 
         return report.report(self.out, mixed=self.mixed)
+
+
+class RouterSettings(BaseSettings):
+    """The project's Zenoh router (the same one `hgcr up` embeds), until SIGTERM or Ctrl-C. Not a
+    `Settings`: its ``--config`` is the router's own configuration file, not a file of these settings."""
+
+    model_config = SettingsConfigDict(env_prefix="HGCR_ROUTER_", extra="ignore", use_attribute_docstrings=True)
+
+    listen: list[str] = Field(["tcp/0.0.0.0:7447"], description="Endpoints to listen on (repeatable).")
+    config: Path | None = Field(None, description="A full router configuration (JSON5), e.g. a secured cell's "
+                                "router.json5 from `hgcr secure init` (TLS, users, access control); its listeners "
+                                "replace --listen.")
+    connect: list[str] = Field(default_factory=list, description="Other routers to link to (repeatable; retried "
+                               "while this one runs).")
+
+    def run(self) -> dict[str, Any]:
+        from services.commands import cell
+
+        try:
+            return cell.router(self.listen, self.config, self.connect)
+        except RuntimeError as e:  # a port taken, a bad configuration: a reason, exit 2
+            raise ValueError(str(e)) from None
+
+    def exit_code(self, result: dict[str, Any]) -> int:
+        return 0
