@@ -15,6 +15,7 @@ are that machine's own.
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 from pathlib import Path
@@ -28,15 +29,16 @@ ATEN = "avx2"
 """ATen's CPU capability on such a CPU (``ATEN_CPU_CAPABILITY``; read once, at PyTorch's first vectorised op)."""
 
 
-def cpu_flags() -> set[str]:
-    """This CPU's flags (/proc/cpuinfo; empty where it cannot be read)."""
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """This CPU's flags (/proc/cpuinfo, read once; empty where it cannot be read)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
+                return frozenset(line.split(":", 1)[1].split())
     except OSError:
         pass
-    return set()
+    return frozenset()
 
 
 def runs_level() -> bool:
@@ -75,7 +77,9 @@ def problem() -> str | None:
 
 
 def describe() -> str:
-    """The numerics this process runs, for a result's provenance: the kernel's target and ATen's capability."""
+    """The numerics this process runs, for a result's provenance: the kernel's target and ATen's
+    capability (nothing is compiled to answer: a process that has not loaded the kernel, such as
+    `hgcr up`'s supervisor, reports what it would build)."""
     import torch
 
     from common.algo import stack_kernel

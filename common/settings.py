@@ -95,14 +95,13 @@ def take_list_flags(settings_cls: type[BaseSettings], argv: list[str]) -> tuple[
     i = 0
     while i < len(argv):
         flag, eq, value = argv[i].partition("=")
-        if flag in flags and argv[i] not in ("--help", "-h"):
+        if flag in flags:
             if not eq:
                 if i + 1 == len(argv):
                     raise ValueError(f"{flag}: expected a value")
                 value, i = argv[i + 1], i + 1
-            items = lists.setdefault(flags[flag], [])
             listed = _json_list(value)
-            items.extend(listed) if listed is not None else items.append(value)
+            lists.setdefault(flags[flag], []).extend([value] if listed is None else listed)
         else:
             rest.append(argv[i])
         i += 1

@@ -54,33 +54,6 @@ def _main(ctx: typer.Context,
     init_zenoh_log("info" if verbose else "warn" if ctx.invoked_subcommand in SERVICES else "error")
 
 
-def _bench_command(name: str, settings_cls: type) -> None:
-    """`hgcr bench NAME`: its settings model (`services.bench.settings`) parses the arguments."""
-
-    def command(ctx: typer.Context) -> None:
-        settings, json_out = parse_settings(settings_cls, f"hgcr bench {name}", ctx.args)
-        if settings.status:
-            with console.status(settings.status.format(**settings.model_dump())):
-                result = settings.run()
-        else:
-            result = settings.run()
-        emit(result, json_out, f"bench {name}")
-        if result.get("failed"):  # `bench all`: a benchmark that did not finish
-            raise typer.Exit(1)
-
-    bench.command(name, help=(settings_cls.__doc__ or "").split("\n\n")[0], **SERVICE)(command)
-
-
-def _bench_commands() -> None:
-    from services.bench.settings import BENCHES
-
-    for name, settings_cls in BENCHES.items():
-        _bench_command(name, settings_cls)
-
-
-_bench_commands()
-
-
 
 def parse_settings(settings_cls: type, prog: str, args: list[str]) -> tuple[Any, bool]:
     """A one-shot command's settings from its own model, as a service's (`from_command_line`), and
@@ -143,12 +116,17 @@ UP_LISTS = ("test_rewards", "test_final_rewards", "evaluations")
 
 
 def _tool_command(group: typer.Typer, name: str, settings_cls: type, title: str) -> None:
-    """A one-shot tool's command: its settings model (`services.commands.settings`) parses the
-    arguments, `_run_tool` runs it; its result's verdict is the exit code."""
+    """A command made from its model (a `services.commands.settings.Tool`: a tool's, a benchmark's):
+    the model parses the arguments, `_run_tool` runs it, its result's verdict is the exit code."""
 
     def command(ctx: typer.Context) -> None:
         settings, json_out = parse_settings(settings_cls, f"hgcr {title}", ctx.args)
-        code = settings.exit_code(_run_tool(settings.run, json_out, title))
+        if settings.status:
+            with console.status(settings.status.format(**settings.model_dump())):
+                result = _run_tool(settings.run, json_out, title)
+        else:
+            result = _run_tool(settings.run, json_out, title)
+        code = settings.exit_code(result)
         if code:
             raise typer.Exit(code)
 
@@ -156,9 +134,12 @@ def _tool_command(group: typer.Typer, name: str, settings_cls: type, title: str)
 
 
 def _tool_commands() -> None:
+    from services.bench.settings import BENCHES
     from services.commands import settings as tools
 
-    for group, name, settings_cls, title in (
+    commands: list[tuple[typer.Typer, str, type[tools.Tool], str]] = [
+        (bench, name, cls, f"bench {name}") for name, cls in BENCHES.items()]
+    commands += [
             (app, "replay", tools.ReplaySettings, "replay"), (logcmd, "info", tools.LogInfoSettings, "log info"),
             (logcmd, "verify", tools.LogVerifySettings, "log verify"),
             (logcmd, "recover", tools.LogRecoverSettings, "log recover"),
@@ -170,7 +151,8 @@ def _tool_commands() -> None:
             (real, "stop", tools.RealStopSettings, "real stop"),
             (real, "resume", tools.RealResumeSettings, "real resume"),
             (experiment, "run", tools.ExperimentRunSettings, "experiment run"),
-            (experiment, "report", tools.ExperimentReportSettings, "experiment report")):
+            (experiment, "report", tools.ExperimentReportSettings, "experiment report")]
+    for group, name, settings_cls, title in commands:
         _tool_command(group, name, settings_cls, title)
 
 

@@ -85,6 +85,8 @@ def test_hgcr_up_reads_one_settings_model_and_keeps_each_list_flag_whole(tmp_pat
     (learner,) = [p for p in procs if p.service == "learner"]
     assert learner.env["HGCR_PRELOAD"] == '["a.mcap"]' and learner.env["HGCR_ALGO"] == "8"
     assert {p.env["HGCR_NOTE"] for p in procs} == {"a,b"}
+    (learner,) = [p for p in plan(UpSettings(env=["learner:ZENOH_X=tcp/10.0.0.5:7447"])) if p.service == "learner"]
+    assert learner.env["ZENOH_X"] == "tcp/10.0.0.5:7447"  # a value's colon is the value's
     assert sum(p.service == "actor" for p in procs) == 3
     t, _ = from_command_line(TrainSettings, "hgcr train", ["--demos", "my,demos.mcap", "--demos", "b.mcap"])
     assert t.demos == [Path("my,demos.mcap"), Path("b.mcap")]

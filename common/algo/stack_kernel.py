@@ -47,8 +47,13 @@ _target: str | None = None
 
 
 def target() -> str:
-    """What the loaded kernel was built for (x86-64-v3, native, portable), or ``off`` (PyTorch ops)."""
-    return (_target or "off") if load() is not None else "off"
+    """What the kernel was built for (x86-64-v3, native, portable), or ``off`` (PyTorch ops); before
+    the process has loaded it, what it will build for (nothing is compiled to answer)."""
+    if not enabled():
+        return "off"
+    if _tried:
+        return _target if _lib is not None and _target else "off"
+    return numerics.LEVEL if numerics.pinned() else "native"
 
 
 def enabled() -> bool:

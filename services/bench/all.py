@@ -14,13 +14,14 @@ import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from services.bench.settings import BenchName
 from services.output import commit, console, last_json
 
-BENCHES = ("bus", "sim", "learner", "pipeline", "nmpc", "nmpc-flatten", "perception")
+BENCHES: tuple[str, ...] = get_args(BenchName)
 ARGS = {"nmpc-flatten": ["nmpc", "--task", "flatten"]}
 """CLI arguments of the entries that are not simply `hgcr bench NAME`."""
 

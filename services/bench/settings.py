@@ -10,22 +10,16 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from common.settings import Settings
 from common.tasks.spec import TaskName
+from services.commands.settings import ToolSettings
 
 BenchName = Literal["bus", "sim", "learner", "pipeline", "nmpc", "nmpc-flatten", "perception"]
 
 
-class BenchSettings(Settings):
-    """What every benchmark shares: its variables' prefix, and a run that returns its figures."""
+class BenchSettings(ToolSettings):
+    """A benchmark's settings: a tool under ``HGCR_BENCH_*``."""
 
     model_config = SettingsConfigDict(env_prefix="HGCR_BENCH_")
-
-    status: ClassVar[str] = ""
-    """What the terminal shows while it runs ({field} placeholders name settings)."""
-
-    def run(self) -> dict[str, Any]:
-        raise NotImplementedError
 
 
 class AllBench(BenchSettings):
@@ -39,6 +33,9 @@ class AllBench(BenchSettings):
         from services.bench import all as allbench
 
         return allbench.run(tuple(self.only) or allbench.BENCHES, self.out)
+
+    def exit_code(self, result: dict[str, Any]) -> int:
+        return 1 if result["failed"] else 0  # a benchmark that did not finish
 
 
 class BusBench(BenchSettings):

@@ -1,13 +1,14 @@
 """The one-shot tools' settings: one model per command (`hgcr replay`, `log …`, `real dry-run`,
-`calibrate`, `secure init`), its command line made from it (``--help``, ``HGCR_TOOL_*`` variables,
-``--config``), and what it runs. `hgcr router`'s model is
-the one that is not a `Settings` (its ``--config`` is the router's file). The tools' own modules load on ``run``, so that ``--help`` and a
-refused setting import nothing heavy."""
+`calibrate`, `secure init`, …), its command line made from it (``--help``, ``HGCR_TOOL_*`` variables,
+``--config``), and what it runs. `hgcr router`'s model alone is not a `Settings` (its ``--config`` is
+the router's file). The tools' own modules load on ``run``, so that ``--help`` and a refused setting
+import nothing heavy."""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, CliPositionalArg, SettingsConfigDict
@@ -19,17 +20,24 @@ CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its 
              "control) instead of --listen, and every process connects as its service's user.")
 
 
-class ToolSettings(Settings):
-    """What every tool shares: its variables' prefix, a run that returns its result, and the exit
-    code that result means (0 unless the tool's verdict is a failure)."""
+class Tool(ABC):
+    """What a command's model does: a run that returns its result, the exit code that result means
+    (0 unless the tool's verdict is a failure), and what the terminal shows while it runs ({field}
+    placeholders name settings; empty: nothing)."""
 
-    model_config = SettingsConfigDict(env_prefix="HGCR_TOOL_")
+    status: ClassVar[str] = ""
 
-    def run(self) -> dict[str, Any]:
-        raise NotImplementedError
+    @abstractmethod
+    def run(self) -> dict[str, Any]: ...
 
     def exit_code(self, result: dict[str, Any]) -> int:
         return 0
+
+
+class ToolSettings(Tool, Settings):
+    """A tool's settings: `Settings` under ``HGCR_TOOL_*``."""
+
+    model_config = SettingsConfigDict(env_prefix="HGCR_TOOL_")
 
 
 class ReplaySettings(ToolSettings):
@@ -247,7 +255,7 @@ class ExperimentReportSettings(ToolSettings):
         return report.report(self.out, mixed=self.mixed)
 
 
-class RouterSettings(BaseSettings):
+class RouterSettings(Tool, BaseSettings):
     """The project's Zenoh router (the same one `hgcr up` embeds), until SIGTERM or Ctrl-C. Not a
     `Settings`: its ``--config`` is the router's own configuration file, not a file of these settings."""
 
@@ -267,6 +275,3 @@ class RouterSettings(BaseSettings):
             return cell.router(self.listen, self.config, self.connect)
         except RuntimeError as e:  # a port taken, a bad configuration: a reason, exit 2
             raise ValueError(str(e)) from None
-
-    def exit_code(self, result: dict[str, Any]) -> int:
-        return 0

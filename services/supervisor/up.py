@@ -100,9 +100,7 @@ class UpSettings(Settings):
     @classmethod
     def _assignments(cls, items: list[str]) -> list[str]:
         for item in items:
-            assignment = item.split(":", 1)[1] if ":" in item.split("=", 1)[0] else item
-            if not assignment.partition("=")[0] or "=" not in assignment:
-                raise ValueError(f"{item!r}: expected [SERVICE:]NAME=VALUE")
+            env_assignment(item)
         return items
 
     @model_validator(mode="after")
@@ -112,10 +110,18 @@ class UpSettings(Settings):
         return self
 
 
+def env_assignment(item: str) -> tuple[str, str, str]:
+    """``[SERVICE:]NAME=VALUE`` as (SERVICE or "*", NAME, VALUE); the service is what precedes the name's
+    colon, so a value may hold colons (``learner:ZENOH_CONNECT=tcp/10.0.0.5:7447``). ValueError otherwise."""
+    head, sep, value = item.partition("=")
+    target, _, name = head.rpartition(":")
+    if not sep or not name:
+        raise ValueError(f"{item!r}: expected [SERVICE:]NAME=VALUE")
+    return target or "*", name, value
+
+
 def plan(c: UpSettings) -> list[Proc]:
     """The compose topology with this run's changes (see `services.supervisor.topology`)."""
-    if c.demos not in ("nmpc", "oracle"):
-        raise ValueError(f"demos must be 'nmpc' or 'oracle', got {c.demos!r}")
     demo_service = "nmpc_demo" if c.demos == "nmpc" else "oracle_demo"
     compose = topology.load(c.compose)
     env: dict[str, dict[str, str]] = {"*": {}, "learner": {}, "actor": {}, demo_service: {}}
@@ -143,11 +149,8 @@ def plan(c: UpSettings) -> list[Proc]:
         workers = scale.get(demo_service, 1)
         episodes = c.demo_episodes or int(compose["services"][demo_service]["environment"].get("HGCR_EPISODES", 10))
         env["learner"]["HGCR_MIN_DEMOS"] = str(max(1, min(20, workers * episodes)) if workers else 1)
-    for item in c.env:
-        target, _, assignment = item.rpartition(":") if ":" in item.split("=", 1)[0] else ("*", "", item)
-        name, sep, value = assignment.partition("=")
-        if not sep or not name:
-            raise ValueError(f"--env {item!r}: expected [SERVICE:]NAME=VALUE")
+    for item in c.env:  # (checked when the settings were made)
+        target, name, value = env_assignment(item)
         env.setdefault(target, {})[name] = value
     if c.ui:  # served on this machine's loopback, not on every interface as inside a container
         env.setdefault("dashboard", {})["HGCR_HOST"] = "127.0.0.1"
