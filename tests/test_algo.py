@@ -451,6 +451,35 @@ def test_the_actor_learning_rate_halves_per_halflife_after_pre_training_and_resu
     assert lr(plain) == plain.cfg.actor_lr
 
 
+def test_q_diff_hands_over_linearly_after_pre_training_when_asked_and_at_once_by_default():
+    agent, buf = _agent_and_batch(lambda_diff_handover=10)
+    s = agent.cfg.reward_scale
+
+    def critic_terms(a, pretrain):
+        out = a.critic_losses(a.tensors(buf.sample(64)), pretrain)
+        return float(out.critic), float(out.l_1s + out.l_ns), float(out.q_diff)
+
+    for _ in range(3):
+        agent.update(buf.sample(64), pretrain=True)
+    total, td, diff = critic_terms(agent, pretrain=True)
+    assert diff > 0 and total == pytest.approx(td + s * diff, rel=1e-5)  # pre-training: the full λ_diff
+    for k in range(1, 13):
+        agent.update(buf.sample(64))
+        assert agent.diff_weight(False) == pytest.approx(max(0.0, 1 - k / 10))
+    for _ in range(4):
+        agent.update(buf.sample(64))
+    agent.interaction_updates = 4  # 6 updates left of the ramp
+    total, td, diff = critic_terms(agent, pretrain=False)
+    assert total == pytest.approx(td + s * 0.6 * diff, rel=1e-5)
+    plain, _ = _agent_and_batch()  # the paper's Algorithm 1: Q_diff gone with the first interaction update
+    plain.update(buf.sample(64))
+    total, td, _ = critic_terms(plain, pretrain=False)
+    assert plain.diff_weight(False) == 0.0 and total == pytest.approx(td, rel=1e-5)
+    no_gabc, _ = _agent_and_batch(algo=8, lambda_diff_handover=10)  # Rainbow-DDPG has no Q_diff at all
+    total, td, _ = critic_terms(no_gabc, pretrain=True)
+    assert total == pytest.approx(td, rel=1e-5)
+
+
 def test_actions_are_always_inside_the_action_space():
     agent, _ = _agent_and_batch()
     rng = np.random.default_rng(1)

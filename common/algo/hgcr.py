@@ -115,6 +115,11 @@ class HGCRConfig(BaseModel):
     0: off (the paper's, whose policy is μ). docs/training.md, "The policy as an average of μ"."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
+    lambda_diff_handover: float = Field(0.0, ge=0.0)
+    """Updates after pre-training over which λ_diff falls linearly to 0 (0: at once, the paper's
+    Algorithm 1). The switch at the end of pre-training moves λ_diff, the batches' source and the
+    exploration at one update; with a handover the critic keeps rating the demonstrated actions above
+    μ's on D_demo's states while R fills (docs/training.md, "Handing Q_diff over")."""
     q_margin: float = 100.0
     """The 100 of Q_diff, in reward units."""
     demo_bonus: float = 100.0
@@ -369,7 +374,7 @@ class HGCRDDPG:
         ``b_pi`` = μ(s_i, p_g,i) if the caller already has it (the actor step reuses it)."""
         c, n = self.cfg, len(t["r"])
         # λ_diff in reward units on the scaled Q̃_diff (module docstring: units)
-        lambda_diff = c.reward_scale * c.lambda_diff if (pretrain and self.variant.gabc) else 0.0
+        lambda_diff = c.reward_scale * c.lambda_diff * self.diff_weight(pretrain) if self.variant.gabc else 0.0
         margin = c.reward_scale * c.q_margin
         with torch.no_grad():
             # w' = (H(s'), μ'(s', H(s'))) for s_{i+1} and s_{i+n} in one pass; min over Q'_1, Q'_2
@@ -394,6 +399,13 @@ class HGCRDDPG:
             td = err[:, :n].abs().mean(dim=0)
         return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties),
                       q=q_a[0].mean(), grad_q=grad_q, record=record)
+
+    def diff_weight(self, pretrain: bool) -> float:
+        """Q_diff's share of λ_diff at this update: 1 in pre-training, then 0 or the handover's ramp."""
+        if pretrain:
+            return 1.0
+        ramp = self.cfg.lambda_diff_handover
+        return max(0.0, 1.0 - self.interaction_updates / ramp) if ramp > 0 else 0.0
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
                    b_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
