@@ -47,6 +47,45 @@ def test_the_motion_through_the_driver_folds_as_the_simulator_does(env):
         ref.close()
 
 
+def test_the_simulated_robot_drives_the_mujoco_cloth_with_its_own_arm():
+    """An engine without an arm (MuJoCo's): the driver keeps the UR5e in a PyBullet client of its own,
+    the fold through it lands where the engine's own primitive's does, poses and reachability read
+    from that arm, and a reset puts it home with the gripper at its tool."""
+    pytest.importorskip("mujoco")
+    from common.sim.engine import SimConfig
+
+    sim = SimConfig.for_task("diagonal-fold", "mujoco")
+    env, ref = ClothEnv("diagonal-fold", sim=sim), ClothEnv("diagonal-fold", sim=sim)
+    spec = env.spec_task
+    try:
+        state, _ = env.reset(seed=0)
+        ref.reset(seed=0)
+        driver = SimDriver(env.world, env)
+        home = np.asarray(driver.getActualTCPPose()[:3])
+        assert np.allclose(env.world.effector, home)  # the gripper waits at the arm's tool
+        for t in range(2):
+            action, same = oracle_action(env, t), oracle_action(ref, t)
+            g_t = env.endpoints(state)[action["p_g"]] + action["delta"]
+            result = grasp_place(driver, g_t, action["p_p"])
+            assert result.ok and result.grasp_attempts == 1, result
+            assert np.linalg.norm(np.asarray(driver.getActualTCPPose()[:3]) - env.world.effector) < 0.01
+            driver.settle(0.25)
+            state, _ = env.measure()
+            ref.step(same)
+        got = spec.final_reward(spec.error(state), float(state[-1]))
+        assert abs(got - ref.terminal_reward()) < 5, (got, ref.terminal_reward())
+        assert driver.isPoseWithinSafetyLimits([-0.4, 0.0, 0.05, 0, 0, 0])
+        assert not driver.isPoseWithinSafetyLimits([2.0, 0.0, 0.05, 0, 0, 0])  # beyond the UR5e's reach
+        rgb, depth = driver.frames()
+        assert rgb.shape[:2] == depth.shape
+        driver.reset(seed=1)
+        assert np.allclose(driver.getActualTCPPose()[:3], home) and env.world.held == 0
+    finally:
+        driver.close()
+        env.close()
+        ref.close()
+
+
 def test_a_grip_that_closes_on_nothing_is_retried_2_mm_lower(env):
     state, _ = env.reset(seed=0)
     driver = SimDriver(env.world)

@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import common.sim
 from common.sim import geometry, ur5e
 from common.sim.camera import SimCamera
-from common.sim.engine import ClothEngine, SimConfig, engine_record
+from common.sim.engine import ClothEngine, DrivenCloth, SimConfig, engine_record
 from common.sim.env import ClothEnv
 from common.sim.oracle import oracle_action
 from common.sim.world import ClothWorld
@@ -75,7 +75,7 @@ def test_the_mujoco_cloth_has_layers_the_grasp_takes_the_top_one_and_runs_repeat
     from common.sim.engine import make_world
 
     world = make_world(SimConfig.for_task("flatten", engine="mujoco"))  # flattening's arc: a clean fold
-    assert isinstance(world, ClothEngine)
+    assert isinstance(world, ClothEngine) and isinstance(world, DrivenCloth)
     folds = []
     for _ in range(2):
         world.reset(offset_xy=(0.01, -0.02), yaw=0.3)
@@ -109,7 +109,7 @@ def test_pybullets_world_is_a_cloth_engine_and_no_sim_module_imports_another_in_
     import ast
     from pathlib import Path
 
-    assert isinstance(world, ClothEngine)
+    assert isinstance(world, ClothEngine) and isinstance(world, DrivenCloth)
     sim = Path(common.sim.__file__).parent
     graph = {}
     for path in sim.glob("*.py"):

@@ -1,8 +1,11 @@
-"""The simulated UR5e behind the driver interface: a PyBullet cloth world whose arm follows moveL.
+"""The simulated UR5e behind the driver interface: a cloth world (either engine) whose gripper and arm
+follow moveL.
 
-moveL drives the end effector along the line at the requested speed, one control step of the world
-at a time (the cloth simulated at 240 Hz, the arm's IK at 60 Hz); a stopL from another thread ends
-the move at the next step. grip() closes on the cloth node nearest the fingers if there is one
+moveL drives the end effector along the line at the requested speed, one physics step of the cloth
+at a time (PyBullet's 240 Hz, MuJoCo's 500 Hz), the arm's IK every `SimConfig.ik_every` steps; a
+stopL from another thread ends the move at the next step. On PyBullet the arm is the world's own; on
+an engine without one (MuJoCo's) the driver keeps the same UR5e in a PyBullet client of its own, so
+poses, joints, reachability and the camera's view of the arm read the same on both. grip() closes on the cloth node nearest the fingers if there is one
 within the grasp radius and 1 cm of the fingers' height (the fingers then close on that node, as the
 simulator's primitive grasps), and reports an empty grip otherwise.
 """
@@ -14,9 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.sim import ur5e
 from common.sim.camera import SimCamera
-from common.sim.engine import ClothEngine
-from common.sim.world import DOWN, ClothWorld
+from common.sim.engine import ClothEngine, DrivenCloth
+from common.sim.world import DOWN, ArmKinematics, ClothWorld
 
 GRIP_REACH_Z = 0.01
 """How far below the open fingers a cloth node can be and still be grasped (m)."""
@@ -69,17 +73,38 @@ class Board:
 
 class SimDriver:
     def __init__(self, world: ClothEngine, env=None, board: Board | None = None) -> None:
-        """``world``: PyBullet's (this driver moves its UR5e; MuJoCo's cloth has no arm); ``env``: the
-        `ClothEnv` the world belongs to, for `reset` (a new start state by seed); ``board``: a
-        calibration chessboard on the flange, drawn in the camera's frames."""
-        if not isinstance(world, ClothWorld):
-            raise ValueError(f"the simulated UR5e drives PyBullet's arm; the {world.config.engine} engine has none")
-        self.world: ClothWorld = world
+        """``world``: the cloth whose gripper this driver moves (an engine that is a `DrivenCloth`);
+        ``env``: the `ClothEnv` the world belongs to, for `reset` (a new start state by seed);
+        ``board``: a calibration chessboard on the flange, drawn in the camera's frames."""
         self.env, self.board = env, board
+        self.arm: ArmKinematics | None = None
+        self._own_arm: ArmKinematics | None = None
+        self._attach(world)
         self.camera = SimCamera.overhead(world.config)
         self._stop = threading.Event()
         self.protective_stop = False
         self.moving = False
+
+    def _attach(self, world: ClothEngine) -> None:
+        if not isinstance(world, DrivenCloth):
+            raise ValueError(f"the {world.config.engine} engine's gripper cannot be driven step by step "
+                             "(it is not a common.sim.engine.DrivenCloth)")
+        self.world: DrivenCloth = world
+        if isinstance(world, ClothWorld):
+            self.arm = world.kinematics
+        else:  # an engine without an arm: the UR5e beside it, at home with the gripper at its tool, as
+            # PyBullet's world starts every episode
+            if self._own_arm is None:
+                self._own_arm = ArmKinematics.standalone()
+            self._own_arm.set_joints(ur5e.HOME_Q)
+            world.approach(self._own_arm.tcp_position())
+            self.arm = self._own_arm
+
+    def close(self) -> None:
+        """Free the arm's own client, if this driver made one (the world is its env's to close)."""
+        if self._own_arm is not None:
+            self._own_arm.close()
+            self._own_arm = None
 
     # --- motion -----------------------------------------------------------------------------------
 
@@ -87,9 +112,9 @@ class SimDriver:
               asynchronous: bool = False) -> bool:
         """A pose, or (as ur_rtde's overload) a path of [x, y, z, rx, ry, rz, speed, acceleration, blend]
         rows moved through as one blended motion."""
-        w, c = self.world, self.world.config
+        w, c, arm = self.world, self.world.config, self._arm()
         self._stop.clear()
-        start = np.asarray(w._target, float)
+        start = np.asarray(w.effector, float)
         last = pose[-1] if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)) else pose
         orientation = tuple(rotvec_to_quat(last[3:6]).tolist()) if len(last) >= 6 else DOWN
         if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)):  # a path: each row at its speed
@@ -112,12 +137,9 @@ class SimDriver:
             for k, pos in enumerate(path):
                 if self._stop.is_set():
                     return False
-                w.pb.changeConstraint(w._hold, pos.tolist(), maxForce=100)
                 if k % c.ik_every == 0 or k == len(path) - 1:
-                    w._ik(pos, orientation)
-                w.pb.stepSimulation()
-                w.steps += 1
-                w._target = pos
+                    arm.ik(pos, orientation)
+                w.drive(pos)
         finally:
             self.moving = False
         return True
@@ -133,19 +155,18 @@ class SimDriver:
         if self.env is None:
             raise RuntimeError("this SimDriver was made without its env: it cannot reset the cloth")
         self.env.reset(seed=seed)
-        assert isinstance(self.env.world, ClothWorld)
-        self.world = self.env.world
+        self._attach(self.env.world)
 
     def frames(self) -> tuple[np.ndarray, np.ndarray]:
         """(RGB, depth in mm) of the overhead camera, with the arm (and the board, if any) drawn."""
         w = self.world
         quads = self.board.quads(self.tcp_matrix()) if self.board is not None else None
-        return self.camera.render(w.nodes(), w.faces, w.arm_points(), quads)
+        return self.camera.render(w.nodes(), w.faces, self._arm().arm_points(), quads)
 
     def tcp_matrix(self) -> np.ndarray:
         import pybullet as p
 
-        pos, quat = self.world.tcp_pose()
+        pos, quat = self._arm().tcp_pose()
         T = np.eye(4)
         T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(quat.tolist())).reshape(3, 3)
         T[:3, 3] = pos
@@ -153,12 +174,16 @@ class SimDriver:
 
     # --- state ------------------------------------------------------------------------------------
 
+    def _arm(self) -> ArmKinematics:
+        assert self.arm is not None  # set with the world
+        return self.arm
+
     def getActualTCPPose(self) -> list[float]:
-        pos, quat = self.world.tcp_pose()
+        pos, quat = self._arm().tcp_pose()
         return [*pos.tolist(), *quat_to_rotvec(quat).tolist()]
 
     def getActualQ(self) -> list[float]:
-        return self.world.joint_positions().tolist()
+        return self._arm().joint_positions().tolist()
 
     def isPoseWithinSafetyLimits(self, pose: list) -> bool:
         """Whether the simulated arm's inverse kinematics reaches ``pose``'s position with the tool down
@@ -166,7 +191,7 @@ class SimDriver:
         from common.sim.engine import Unreachable
 
         try:
-            self.world.check_reachable([np.asarray(pose[:3], float)])
+            self._arm().check_reachable([np.asarray(pose[:3], float)])
         except Unreachable:
             return False
         return True
@@ -174,17 +199,15 @@ class SimDriver:
     def getInverseKinematics(self, pose: list, qnear: list | None = None) -> list[float]:
         """Joint positions that put the tool at ``pose``'s position pointing down, solved from ``qnear``
         (default: where the arm is), as ur_rtde's call of this name; the arm is left where it was."""
-        w = self.world
-        saved = w.joint_positions()
+        arm = self._arm()
+        saved = arm.joint_positions()
         try:
             if qnear is not None:
-                for j, qj in zip(w.arm.joints, qnear):
-                    w.pb.resetJointState(w.arm.body, j, float(qj))
-            w._ik(np.asarray(pose[:3], float))
-            return w.joint_positions().tolist()
+                arm.set_joints(qnear)
+            arm.ik(np.asarray(pose[:3], float))
+            return arm.joint_positions().tolist()
         finally:
-            for j, qj in zip(w.arm.joints, saved):
-                w.pb.resetJointState(w.arm.body, j, qj)
+            arm.set_joints(saved)
 
     def isProtectiveStopped(self) -> bool:
         return self.protective_stop
@@ -193,7 +216,7 @@ class SimDriver:
 
     def grip(self) -> bool:
         w = self.world
-        fingers = w.tcp_position()  # where the arm put the fingers (the held body trails it by a few mm)
+        fingers = self._arm().tcp_position()  # where the arm put the fingers (the held body trails it by a few mm)
         nodes = w.nodes()
         node = w.pick_node(fingers, nodes)
         if node is None or not (fingers[2] - GRIP_REACH_Z <= nodes[node, 2] <= fingers[2] + GRIP_REACH_Z):

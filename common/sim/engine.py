@@ -154,6 +154,36 @@ class ClothEngine(Protocol):
         """Free the engine's resources; the world is unusable after."""
 
 
+@runtime_checkable
+class DrivenCloth(ClothEngine, Protocol):
+    """A cloth engine whose gripper can be driven one physics step at a time: what the simulated robot
+    (common/robot/sim.py) needs to run moveL, grip and release on it, with the arm's kinematics kept
+    apart (`common.sim.world.ArmKinematics`)."""
+
+    @property
+    def held(self) -> int:
+        """How many cloth nodes the gripper holds."""
+
+    @property
+    def effector(self) -> np.ndarray:
+        """Where the end effector was last driven (m)."""
+
+    def approach(self, point: np.ndarray) -> None:
+        """Bring the open gripper to ``point`` from above, without disturbing the cloth."""
+
+    def grasp(self, node: int, nodes: np.ndarray | None = None) -> None:
+        """Close the gripper on cloth node ``node``."""
+
+    def release(self) -> None:
+        """Open the gripper."""
+
+    def drive(self, pos: np.ndarray) -> None:
+        """One physics step with the end effector at ``pos``."""
+
+    def settle(self, seconds: float) -> None:
+        """Let the cloth rest for ``seconds``, then check it is still physical."""
+
+
 def check_engine(engine: str) -> None:
     """ValueError unless ``engine`` names an engine and its package is installed (says which to install)."""
     if engine not in ENGINE_MODULES:

@@ -6,8 +6,10 @@ the gripper closes on. MuJoCo's 2-d flex keeps the layers apart (they rest at tw
 repeats bit for bit and costs about what PyBullet's cloth does per action (docs/training.md, "What
 limits flattening"). `SimConfig(engine="mujoco")` selects it. The cloth is the project's (n × n nodes,
 side, mass; edges of fixed length, no bending stiffness), the primitive `ClothWorld.grasp_place`'s,
-grasping the top node within `grasp_radius`. There is no arm: reachability is not checked, and the
-simulated robot (common/robot/sim.py), which drives PyBullet's arm, needs the PyBullet engine.
+grasping the top node within `grasp_radius`. There is no arm here: the env's reachability check is
+PyBullet's; the simulated robot (common/robot/sim.py) drives this cloth's gripper step by step
+(`approach`, `grasp`, `drive`, `release`, as `ClothWorld`'s) and keeps its UR5e's kinematics in a
+PyBullet client of its own.
 """
 
 from __future__ import annotations
@@ -143,6 +145,8 @@ class FlexClothWorld:
         self.data: Any = None
         """MuJoCo's MjData of the current episode (a new one at each `reset`)."""
         self.steps = 0
+        self._held: list[int] = []
+        self._target = np.zeros(3)
 
     def reset(self, offset_xy: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> None:
         mj, m = self.mj, self.model
@@ -173,6 +177,7 @@ class FlexClothWorld:
         mj.mj_forward(m, d)
         assert np.allclose(self.nodes()[:, :2], goal, atol=1e-9), "slide joints are not x, y, z"
         self._target = np.array([*self.config.centre, 0.5])
+        self._held = []
 
     def nodes(self) -> np.ndarray:
         return self.data.flexvert_xpos[self._verts][self._order].copy()
@@ -220,6 +225,43 @@ class FlexClothWorld:
         outcome.sim_steps = self.steps - start
         self.check_physics()
         return outcome
+
+    # The primitive's parts, for the simulated robot (common/robot/sim.py), as `ClothWorld`'s.
+
+    def approach(self, point: np.ndarray) -> None:
+        """Bring the open gripper to ``point`` (no physics steps: the cloth is at rest and untouched)."""
+        self._target = np.asarray(point, float).copy()
+        self.data.mocap_pos[self._mocap] = self._target
+
+    def grasp(self, node: int, nodes: np.ndarray | None = None) -> None:
+        """Close the gripper on cloth node ``node`` (its `connect` to the gripper switched on)."""
+        if self._held:
+            raise RuntimeError("the gripper already holds the cloth")
+        self.data.eq_active[self._holds[int(node)]] = 1
+        self._held = [int(node)]
+
+    @property
+    def held(self) -> int:
+        """How many cloth nodes the gripper holds."""
+        return len(self._held)
+
+    def release(self) -> None:
+        for node in self._held:
+            self.data.eq_active[self._holds[node]] = 0
+        self._held = []
+
+    def drive(self, pos: np.ndarray) -> None:
+        """One physics step with the gripper at ``pos``."""
+        self._step(np.asarray(pos, float)[None])
+
+    @property
+    def effector(self) -> np.ndarray:
+        """Where the gripper was last driven (a move starts there)."""
+        return np.asarray(self._target, float)
+
+    def settle(self, seconds: float) -> None:
+        self._step(count=int(seconds / self.flex.dt))
+        self.check_physics()
 
     def check_physics(self) -> None:
         now = self.nodes()

@@ -130,6 +130,99 @@ def _arm_urdf() -> str:
 DOWN = p.getQuaternionFromEuler((math.pi, 0.0, 0.0))
 
 
+class ArmKinematics:
+    """The UR5e's kinematics in a PyBullet client: the tool centre point, the joints, inverse kinematics
+    with the tool pointing down, reachability. The arm is collision-free and set by joint states (a
+    position-controlled UR at these speeds), so it moves nothing else in its client. PyBullet's cloth
+    world holds one beside its cloth; a cloth engine without an arm gets one in a client of its own
+    (`standalone`), so the simulated robot reads and checks poses the same way on every engine."""
+
+    def __init__(self, pb: BulletClient, arm: ur5e.Arm) -> None:
+        self.pb, self.arm = pb, arm
+        self._owned = False
+
+    @classmethod
+    def load(cls, pb: BulletClient) -> ArmKinematics:
+        """Load the arm into ``pb`` at the base frame's origin, in its home pose."""
+        body = pb.loadURDF(_arm_urdf(), useFixedBase=True)
+        names = {pb.getJointInfo(body, j)[12].decode(): j for j in range(pb.getNumJoints(body))}
+        for link in range(-1, pb.getNumJoints(body)):
+            pb.setCollisionFilterGroupMask(body, link, 0, 0)  # kinematic: never touches the cloth
+        arm = ur5e.Arm(body=body, joints=tuple(range(6)), tcp_link=names["tcp"], flange_link=names["flange"])
+        for j, q in zip(arm.joints, ur5e.HOME_Q):
+            pb.resetJointState(body, j, q)
+        return cls(pb, arm)
+
+    @classmethod
+    def standalone(cls) -> ArmKinematics:
+        """An arm in a PyBullet client of its own (disconnected by `close`)."""
+        with _quiet_c_stdout():
+            pb = BulletClient(connection_mode=p.DIRECT)
+        kin = cls.load(pb)
+        kin._owned = True
+        return kin
+
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, quaternion x, y, z, w) of the tool centre point."""
+        state = self.pb.getLinkState(self.arm.body, self.arm.tcp_link, computeForwardKinematics=True)
+        return np.asarray(state[4]), np.asarray(state[5])
+
+    def tcp_position(self) -> np.ndarray:
+        return np.asarray(self.pb.getLinkState(self.arm.body, self.arm.tcp_link, computeForwardKinematics=True)[4])
+
+    def arm_points(self) -> np.ndarray:
+        """World positions (M, 3) along the arm from the fingertips up to the base: what a camera above
+        the table sees of it (the simulated camera draws them over the cloth)."""
+        pb, arm = self.pb, self.arm
+        links = [arm.tcp_link, arm.flange_link] + [j for j in reversed(arm.joints)]
+        pts = [np.asarray(pb.getLinkState(arm.body, link, computeForwardKinematics=True)[4]) for link in links]
+        pts.append(np.asarray(pb.getBasePositionAndOrientation(arm.body)[0]))
+        return np.stack(pts)
+
+    def joint_positions(self) -> np.ndarray:
+        return np.array([self.pb.getJointState(self.arm.body, j)[0] for j in self.arm.joints])
+
+    def set_joints(self, q) -> None:
+        for j, qj in zip(self.arm.joints, q):
+            self.pb.resetJointState(self.arm.body, j, qj)
+
+    def ik(self, target: np.ndarray, orientation: tuple[float, ...] | None = None) -> float:
+        """Put the arm at the IK solution for ``target`` (tool ``orientation``, a quaternion, pointing
+        down by default); return the remaining tcp error (m)."""
+        pb, arm = self.pb, self.arm
+        orientation = DOWN if orientation is None else orientation
+        err = math.inf
+        for _ in range(4):  # PyBullet's IK stops early far from home; restarting from its answer converges
+            q = pb.calculateInverseKinematics(arm.body, arm.tcp_link, target.tolist(), list(orientation),
+                                              maxNumIterations=50, residualThreshold=1e-4)
+            for j, qj in zip(arm.joints, q):
+                pb.resetJointState(arm.body, j, qj)
+            err = float(np.linalg.norm(self.tcp_position() - target))
+            if err < 1e-3:
+                break
+        return err
+
+    def check_reachable(self, points: list[np.ndarray], tol: float = 0.01) -> None:
+        """`Unreachable` unless the tool reaches every point pointing down; the arm is left where it was."""
+        saved = self.joint_positions()
+        try:
+            for pt in points:
+                err = self.ik(np.asarray(pt, float))
+                if err > tol:
+                    raise Unreachable(f"the UR5e cannot reach {np.round(pt, 3).tolist()} "
+                                      f"(IK leaves {err * 1000:.0f} mm)")
+        finally:
+            self.set_joints(saved)
+
+    def close(self) -> None:
+        if self._owned:
+            try:
+                self.pb.disconnect()
+            except p.error:
+                pass
+            self._owned = False
+
+
 class ClothWorld:
     """One PyBullet client holding the table, the arm and the cloth."""
 
@@ -140,6 +233,7 @@ class ClothWorld:
         self._client: BulletClient | None = None
         self.steps = 0
         self._anchors: list[int] = []
+        self._target = np.zeros(3)
         self._obj = cloth.write_obj(self.config.n, self.config.side, _assets())
 
     @property
@@ -163,7 +257,8 @@ class ClothWorld:
         pb.setPhysicsEngineParameter(fixedTimeStep=c.dt, numSubSteps=0, deterministicOverlappingPairs=1)
         pb.setAdditionalSearchPath(pybullet_data.getDataPath())
         self.table = pb.loadURDF("plane.urdf")
-        self.arm = self._load_arm()
+        self.kinematics = ArmKinematics.load(pb)
+        self.arm = self.kinematics.arm
         pos = (c.centre[0] + offset_xy[0], c.centre[1] + offset_xy[1], c.margin + 0.001)
         self.cloth = pb.loadSoftBody(
             str(self._obj), basePosition=pos, baseOrientation=pb.getQuaternionFromEuler((0, 0, yaw)),
@@ -184,17 +279,6 @@ class ClothWorld:
         self.steps = 0
         self._step(int(0.25 / c.dt))
 
-    def _load_arm(self) -> ur5e.Arm:
-        pb = self.pb
-        body = pb.loadURDF(_arm_urdf(), useFixedBase=True)
-        names = {pb.getJointInfo(body, j)[12].decode(): j for j in range(pb.getNumJoints(body))}
-        for link in range(-1, pb.getNumJoints(body)):
-            pb.setCollisionFilterGroupMask(body, link, 0, 0)  # kinematic: never touches the cloth
-        arm = ur5e.Arm(body=body, joints=tuple(range(6)), tcp_link=names["tcp"], flange_link=names["flange"])
-        for j, q in zip(arm.joints, ur5e.HOME_Q):
-            pb.resetJointState(body, j, q)
-        return arm
-
     # --- reading ----------------------------------------------------------------------------------
 
     def nodes(self) -> np.ndarray:
@@ -203,53 +287,24 @@ class ClothWorld:
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """(position, quaternion x, y, z, w) of the tool centre point."""
-        state = self.pb.getLinkState(self.arm.body, self.arm.tcp_link, computeForwardKinematics=True)
-        return np.asarray(state[4]), np.asarray(state[5])
+        return self.kinematics.tcp_pose()
 
     def tcp_position(self) -> np.ndarray:
-        return np.asarray(self.pb.getLinkState(self.arm.body, self.arm.tcp_link,
-                                               computeForwardKinematics=True)[4])
+        return self.kinematics.tcp_position()
 
     def arm_points(self) -> np.ndarray:
-        """World positions (M, 3) along the arm from the fingertips up to the base: what a camera above
-        the table sees of it (the simulated camera draws them over the cloth)."""
-        pb, arm = self.pb, self.arm
-        links = [arm.tcp_link, arm.flange_link] + [j for j in reversed(arm.joints)]
-        pts = [np.asarray(pb.getLinkState(arm.body, link, computeForwardKinematics=True)[4]) for link in links]
-        pts.append(np.asarray(pb.getBasePositionAndOrientation(arm.body)[0]))
-        return np.stack(pts)
+        return self.kinematics.arm_points()
 
     def joint_positions(self) -> np.ndarray:
-        return np.array([self.pb.getJointState(self.arm.body, j)[0] for j in self.arm.joints])
+        return self.kinematics.joint_positions()
 
     # --- moving -----------------------------------------------------------------------------------
 
     def _ik(self, target: np.ndarray, orientation: tuple[float, ...] = DOWN) -> float:
-        """Put the arm at the IK solution for ``target`` (tool ``orientation``, a quaternion, pointing
-        down by default); return the remaining tcp error (m)."""
-        pb, arm = self.pb, self.arm
-        err = math.inf
-        for _ in range(4):  # PyBullet's IK stops early far from home; restarting from its answer converges
-            q = pb.calculateInverseKinematics(arm.body, arm.tcp_link, target.tolist(), list(orientation),
-                                              maxNumIterations=50, residualThreshold=1e-4)
-            for j, qj in zip(arm.joints, q):
-                pb.resetJointState(arm.body, j, qj)
-            err = float(np.linalg.norm(self.tcp_position() - target))
-            if err < 1e-3:
-                break
-        return err
+        return self.kinematics.ik(target, orientation)
 
     def check_reachable(self, points: list[np.ndarray], tol: float = 0.01) -> None:
-        saved = self.joint_positions()
-        try:
-            for pt in points:
-                err = self._ik(np.asarray(pt, float))
-                if err > tol:
-                    raise Unreachable(f"the UR5e cannot reach {np.round(pt, 3).tolist()} "
-                                      f"(IK leaves {err * 1000:.0f} mm)")
-        finally:
-            for j, qj in zip(self.arm.joints, saved):
-                self.pb.resetJointState(self.arm.body, j, qj)
+        self.kinematics.check_reachable(points, tol)
 
     def _step(self, count: int) -> None:
         pb = self.pb
@@ -353,6 +408,18 @@ class ClothWorld:
         for anchor in self._anchors:
             self.pb.removeConstraint(anchor)
         self._anchors = []
+
+    def drive(self, pos: np.ndarray) -> None:
+        """One control step with the end effector at ``pos`` (the arm follows by the caller's IK)."""
+        self.pb.changeConstraint(self._hold, pos.tolist(), maxForce=100)
+        self.pb.stepSimulation()
+        self.steps += 1
+        self._target = pos
+
+    @property
+    def effector(self) -> np.ndarray:
+        """Where the end effector was last driven (a move starts there)."""
+        return np.asarray(self._target, float)
 
     def move_arc(self, target: np.ndarray) -> None:
         self._follow(self._arc(self._target, np.asarray(target, float)))

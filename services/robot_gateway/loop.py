@@ -51,11 +51,18 @@ def make_driver(s: GatewaySettings):
         driver = UR5eDriver(s.ur_host, gripper_host=s.rg2_host)
         return driver, driver.close
     from common.robot.sim import Board, SimDriver
+    from common.sim.engine import SimConfig
     from common.sim.env import ClothEnv
 
-    env = ClothEnv(s.task)
+    env = ClothEnv(s.task, sim=SimConfig.for_task(s.task, s.engine))
     env.reset(seed=s.seed)
-    return SimDriver(env.world, env, board=Board() if s.board else None), env.close
+    sim = SimDriver(env.world, env, board=Board() if s.board else None)
+
+    def close() -> None:
+        sim.close()
+        env.close()
+
+    return sim, close
 
 
 def _pose_state(robot: str, driver, moving: bool) -> RobotState:

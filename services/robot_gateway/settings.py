@@ -8,6 +8,7 @@ from pydantic import Field
 
 from common.robot.safety import SafetyLimits
 from common.settings import Settings
+from common.sim.engine import DEFAULT_ENGINE, Engine
 from common.workers import default_worker
 
 _LIMITS = SafetyLimits()
@@ -18,9 +19,11 @@ class GatewaySettings(Settings):
     worker: str = Field(default_factory=lambda: default_worker(),
                         description="Worker id of this gateway (its liveliness token and metrics).")
     robot: str = Field("ur5e", description="Robot id: robot/<robot>/{command,result,state,stop}.")
-    driver: Literal["sim", "ur5e"] = Field("sim", description="sim: a PyBullet cloth world with the UR5e behind "
+    driver: Literal["sim", "ur5e"] = Field("sim", description="sim: a simulated cloth world with the UR5e behind "
                                            "the ur_rtde-shaped driver interface; ur5e: the real arm (ur_rtde) "
                                            "and its RG2 (Modbus TCP).")
+    engine: Engine = Field(DEFAULT_ENGINE, description="sim driver: the cloth's physics (mujoco: a cloth whose "
+                           "layers collide, the engine flattening learns on; docs/sim.md).")
     ur_host: str = Field("", description="ur5e driver: the robot's address (RTDE).")
     rg2_host: str = Field("", description="ur5e driver: the OnRobot Compute Box's address (Modbus TCP, port 502).")
     task: str = Field("diagonal-fold", description="The sim driver's cloth task (its start pose).")
