@@ -140,6 +140,20 @@ def test_bc_filter_direction():
     tie = torch.tensor([3.0, 3.0, 3.0])
     assert bc_filter(tie, tie, demo).tolist() == [False, False, False]
     assert bc_filter(tie, tie, demo, ties=True).tolist() == [True, True, False]
+    # with a margin BC stays unless the actor's action is rated higher by more than it
+    assert bc_filter(q_a, q_w, demo, margin=0.5).tolist() == [True, False, False]
+    assert bc_filter(q_a, q_w, demo, margin=1.5).tolist() == [True, True, False]
+
+
+def test_the_bc_margin_acts_after_pre_training_only():
+    agent, buf = _agent_and_batch(bc_margin=1e6)  # a margin no preference of these critics reaches
+    t = agent.tensors(buf.sample(64))
+    strict = agent.critic_losses(t, pretrain=True).bc_mask
+    assert strict.sum() < t["demo"].sum()  # in pre-training the paper's filter drops some
+    after = agent.critic_losses(t, pretrain=False).bc_mask
+    assert torch.equal(after, t["demo"])  # after it BC applies to every demonstration
+    plain, _ = _agent_and_batch()
+    assert torch.equal(plain.critic_losses(t, pretrain=False).bc_mask, strict)
 
 
 # --- prioritised replay ----------------------------------------------------------------------------

@@ -96,6 +96,11 @@ class HGCRConfig(BaseModel):
     """Weight of the Q-filtered BC term against −Q in reward units (BC on normalised actions b); the
     paper gives no value (docs/training.md, "Why the policy fell after pre-training", has the
     measurements behind this one; 1,000 before)."""
+    bc_margin: float = Field(0.0, ge=0.0)
+    """After pre-training, BC applies to a demonstration unless Q_1 rates μ's action above it by more
+    than this (reward units; 0: the paper's strict filter, in pre-training always). The axis fold's
+    drift follows Q_1 preferring μ's placements by 0.03–0.34 (docs/training.md, "A dead critic"):
+    preferences that small are the critic's noise, and the strict filter drops BC on them."""
     bc_on_ties: bool = False
     """Keep BC where the critic values the demonstrated action and the actor's alike (Q(s_i, a_i) ≥
     Q(s_i, w_i)) instead of the paper's strict filter (>). They differ only where Q_1 is constant in
@@ -149,7 +154,8 @@ class HGCRConfig(BaseModel):
 
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
                                   "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0, "actor_q": "q1",
-                                  "actor_average": 0.0, "htsk.refit": "scratch"}
+                                  "actor_average": 0.0, "htsk.refit": "scratch", "lambda_diff_handover": 0.0,
+                                  "bc_margin": 0.0}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -198,10 +204,13 @@ def q_diff(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, margin: flo
     return (F.relu(margin - (q_a - q_w)) * d).sum(dim=-1).div(d.sum().clamp(min=1)).sum()
 
 
-def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, ties: bool = False) -> torch.Tensor:
+def bc_filter(q_a: torch.Tensor, q_w: torch.Tensor, demo: torch.Tensor, ties: bool = False,
+              margin: float = 0.0) -> torch.Tensor:
     """Where the BC term applies: demonstrations whose action the critic rates above the actor's,
-    Q(s_i, a_i) > Q(s_i, w_i) (values of Q_1), or as high with ``ties`` (`HGCRConfig.bc_on_ties`)."""
-    return demo & ((q_a.detach() >= q_w.detach()) if ties else (q_a.detach() > q_w.detach()))
+    Q(s_i, a_i) > Q(s_i, w_i) (values of Q_1), or as high with ``ties`` (`HGCRConfig.bc_on_ties`);
+    with ``margin`` (critic units) unless the actor's is rated higher by more than it."""
+    q_a = q_a.detach() + margin
+    return demo & ((q_a >= q_w.detach()) if ties else (q_a > q_w.detach()))
 
 
 def bc_loss(b_pi: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -397,7 +406,7 @@ class HGCRDDPG:
             sq = err.square() * t["weight"].repeat(2) / n  # the terms apart, for the logs
             l_1s, l_ns = sq[:, :n].sum(), sq[:, n:].sum()
             td = err[:, :n].abs().mean(dim=0)
-        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties),
+        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties, 0.0 if pretrain else c.reward_scale * c.bc_margin),
                       q=q_a[0].mean(), grad_q=grad_q, record=record)
 
     def diff_weight(self, pretrain: bool) -> float:

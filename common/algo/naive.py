@@ -35,7 +35,7 @@ class NaiveHGCR:
 
     def critic_losses(self, t: dict[str, torch.Tensor], pretrain: bool) -> Losses:
         a, c = self.agent, self.agent.cfg
-        lambda_diff = c.reward_scale * c.lambda_diff if (pretrain and a.variant.gabc) else 0.0
+        lambda_diff = c.reward_scale * c.lambda_diff * a.diff_weight(pretrain) if a.variant.gabc else 0.0
         n = len(t["r"])
         s1, sn = t["s_next"][:n], t["s_next"][n:]
         g1, gn = t["p_g_next"][:n], t["p_g_next"][n:]
@@ -60,7 +60,7 @@ class NaiveHGCR:
             q_diff = q_diff + (F.relu(c.reward_scale * c.q_margin - (q_a - q_w)) * demo).sum() / demo.sum().clamp(min=1)
         critic = c.lambda_1step * l_1s + c.lambda_nstep * l_ns + lambda_diff * q_diff
         td = ((q_as[0].detach() - y_1s).abs() + (q_as[1].detach() - y_1s).abs()) / 2
-        bc_mask = bc_filter(q_as[0], q_ws[0], t["demo"], c.bc_on_ties)
+        bc_mask = bc_filter(q_as[0], q_ws[0], t["demo"], c.bc_on_ties, 0.0 if pretrain else c.reward_scale * c.bc_margin)
         return Losses(l_1s, l_ns, q_diff, critic, td, bc_mask)
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor):
