@@ -123,8 +123,9 @@ class HGCRConfig(BaseModel):
     lambda_diff_handover: float = Field(0.0, ge=0.0)
     """Updates after pre-training over which λ_diff falls linearly to 0 (0: at once, the paper's
     Algorithm 1). The switch at the end of pre-training moves λ_diff, the batches' source and the
-    exploration at one update; with a handover the critic keeps rating the demonstrated actions above
-    μ's on D_demo's states while R fills (docs/training.md, "Handing Q_diff over")."""
+    exploration at one update; a handover was to keep the critic rating the demonstrated actions above
+    μ's while R fills. Measured over 20,000 updates on 3 axis-fold seeds: lower final figures and
+    deeper dips, as μ moves off the actions Q_diff lowers (docs/training.md, "Handing Q_diff over")."""
     q_margin: float = 100.0
     """The 100 of Q_diff, in reward units."""
     demo_bonus: float = 100.0
