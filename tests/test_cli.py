@@ -41,6 +41,37 @@ def test_bench_all_writes_one_json_file(tmp_path):
     assert bad.returncode == 2 and "--only[0]: Input should be 'bus'" in bad.stderr and "(got 'gpu')" in bad.stderr
 
 
+def test_the_pipeline_benchmark_starts_its_services_with_flags_they_take(tmp_path):
+    """`hgcr bench pipeline` runs a real learner and recorder; their command lines must parse under the
+    services' own settings models (a yes/no setting is a bare flag: `--include-metrics false` was refused
+    and the bench waited 120 s for a recorder that had exited)."""
+    from common.settings import from_command_line
+    from services.bench.pipeline import LEARNER_ARGS, recorder_args
+    from services.learner.settings import LearnerSettings
+    from services.recorder.settings import RecorderSettings
+
+    learner, as_json = from_command_line(LearnerSettings, "hgcr learner", LEARNER_ARGS)
+    assert as_json and learner.task == "flatten" and learner.min_demos == 10**9
+    recorder, as_json = from_command_line(RecorderSettings, "hgcr recorder", recorder_args(tmp_path))
+    assert as_json and recorder.include_metrics is False and recorder.out == tmp_path
+
+
+def test_the_pipeline_benchmarks_transitions_all_differ_in_content():
+    """The learner takes one transition of each content; the bench's synthetic actors reuse 256 sampled
+    rows, and counted 350,113 of 360,353 sent as lost when they reused them under one episode id."""
+    from itertools import islice
+
+    from common.bus.messages import content_ids
+    from services.bench.pipeline import synthetic_rows
+
+    ids, steps = [], []  # read as they come: the 256 rows are reused (a sender encodes or packs each first)
+    for r in islice(synthetic_rows("synth-0"), 3000):
+        ids += content_ids(r)
+        steps.append((r.step, r.done))
+    assert len(set(ids)) == len(ids) == 3000
+    assert steps[:11] == [(t, t == 9) for t in range(10)] + [(0, False)]
+
+
 def test_the_weights_sweep_names_the_rate_where_latency_starts_to_queue():
     from services.bench.pipeline import queue_onset
 

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,7 @@ from common.bus import keys
 from common.bus.config import BusSettings, close_session, open_session
 from common.bus.lifecycle import MetricsWatcher
 from common.bus.liveliness import PresenceWatcher
-from common.bus.messages import MessageError, Weights, decode, encode
+from common.bus.messages import MessageError, Transition, Weights, decode, encode
 from common.bus.pubsub import BatchingSender, LatestInbox, LatestSender, ReliableSender
 from common.bus.router import EmbeddedRouter, free_tcp_endpoint
 from services.bench.bus import bus_rate, sample_transition
@@ -34,6 +35,21 @@ sender at WINDOW / ack period (0.2 s): 500, the earlier default, held 8 senders 
 the learner's ingest, not the window, set the figure (docs/benchmarks.md)."""
 
 
+def synthetic_rows(worker: str) -> Iterator[Transition]:
+    """A synthetic actor's flatten transitions, in episodes of 10 (flattening's t_m): 256 sampled rows
+    reused for speed, each sent under its own episode id and step, so that every one differs in
+    content as an actor's do (the learner keeps one of each content and counts a repeat as replayed:
+    the rows cycled under one id were taken 1,280 times per actor)."""
+    rng = np.random.default_rng(abs(hash(worker)) % 2**32)
+    msgs = [sample_transition(rng, i) for i in range(256)]
+    n = 0
+    while True:
+        msg = msgs[n & 255]
+        msg.episode, msg.step, msg.done = f"{worker}-{n // 10}", n % 10, n % 10 == 9
+        yield msg
+        n += 1
+
+
 def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, release: Any, out: Any,
                      batch: int = 64, run: str = RUN, source: str = "actor", limit: int = 0,
                      window: int = WINDOW) -> None:
@@ -41,11 +57,10 @@ def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, rel
     episodes of 10 (flattening's t_m), packed as actors pack them (``batch`` 1: one per message), for
     ``seconds`` or until ``limit`` transitions (0: no limit)."""
     session = open_session(BusSettings(connect=[endpoint]))
-    rng = np.random.default_rng(abs(hash(worker)) % 2**32)
-    msgs = [sample_transition(rng, i) for i in range(256)]
+    rows = synthetic_rows(worker)
     sender = ReliableSender(session, keys.transitions(run, source, worker), maxsize=4096, window=window)
     ready.wait(60)
-    sender.put(msgs[0])  # start once the learner acknowledges this sender, so the window applies
+    sender.put(next(rows))  # start once the learner acknowledges this sender, so the window applies
     packed = BatchingSender(sender, max_n=batch) if batch > 1 else sender
     first = time.monotonic() + 30
     while sender.acked is None and time.monotonic() < first:
@@ -53,9 +68,7 @@ def _synthetic_actor(endpoint: str, worker: str, seconds: float, ready: Any, rel
     deadline = time.monotonic() + seconds
     n = 1
     while time.monotonic() < deadline and (not limit or n < limit):
-        msg = msgs[n & 255]
-        msg.step, msg.done = n % 10, n % 10 == 9
-        packed.put(msg)
+        packed.put(next(rows))
         n += 1
     packed.flush()
     out.put((n, sender.window_lapses, sender.acked))
@@ -238,6 +251,31 @@ def updates_under_ingest(endpoint: str, ctx: Any, env: dict[str, str], tmp: Path
             "learner_ingest_per_s_while_updating": round(ingested, 1)}
 
 
+LEARNER_ARGS = ["--run", RUN, "--task", "flatten", "--min-demos", str(10**9), "--json"]
+"""The benchmark's learner: it never trains (no demonstrations reach its minimum), so what it measures is
+ingest."""
+
+
+def recorder_args(out: Path) -> list[str]:
+    """The benchmark's recorder: the transitions only (metrics are not what it measures)."""
+    return ["--run", RUN, "--out", str(out), "--no-include-metrics", "--json"]
+
+
+def _await_started(watcher: PresenceWatcher, procs: dict[str, subprocess.Popen], tmp: Path,
+                   timeout: float = 120.0) -> None:
+    """Until every process is alive on the bus; a process that exits first is reported at once, with
+    the last line of its log (a refused flag exits 2 within a second)."""
+    want = {f"{name}/{name}-0" for name in procs}
+    deadline = time.monotonic() + timeout
+    while not watcher.wait_for(lambda a: want <= a, 0.2):
+        for name, proc in procs.items():
+            if proc.poll() is not None:
+                lines = (tmp / f"{name}.log").read_text().strip().splitlines() or ["(no output)"]
+                raise RuntimeError(f"the benchmark's {name} exited with {proc.returncode}: {lines[-1]}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"learner or recorder did not start within {timeout:.0f} s; see {tmp}")
+
+
 def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100,
         batch: int = 64, window: int = WINDOW) -> dict[str, Any]:
     raw = bus_rate(100_000)
@@ -250,15 +288,12 @@ def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_m
         session = open_session(BusSettings(connect=[endpoint]))
         metrics = MetricsWatcher(session, RUN)
         watcher = PresenceWatcher(session, RUN)
-        learner = subprocess.Popen([sys.executable, "-m", "services.learner", "--run", RUN, "--task", "flatten",
-                                    "--min-demos", str(10**9), "--json"], env=env, stdout=subprocess.PIPE,
-                                   stderr=open(tmp / "learner.log", "w"), text=True)
-        recorder = subprocess.Popen([sys.executable, "-m", "services.recorder", "--run", RUN, "--out", str(tmp),
-                                     "--include-metrics", "false", "--json"], env=env, stdout=subprocess.PIPE,
-                                    stderr=open(tmp / "recorder.log", "w"), text=True)
+        learner = subprocess.Popen([sys.executable, "-m", "services.learner", *LEARNER_ARGS], env=env,
+                                   stdout=subprocess.PIPE, stderr=open(tmp / "learner.log", "w"), text=True)
+        recorder = subprocess.Popen([sys.executable, "-m", "services.recorder", *recorder_args(tmp)], env=env,
+                                    stdout=subprocess.PIPE, stderr=open(tmp / "recorder.log", "w"), text=True)
         try:
-            if not watcher.wait_for(lambda a: {"learner/learner-0", "recorder/recorder-0"} <= a, 120):
-                raise RuntimeError(f"learner or recorder did not start; see {tmp}")
+            _await_started(watcher, {"learner": learner, "recorder": recorder}, tmp)
             # ingest: N synthetic actors for `seconds`
             ready, release, out = ctx.Event(), ctx.Event(), ctx.Queue()
             procs = [ctx.Process(target=_synthetic_actor,
