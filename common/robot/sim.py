@@ -5,9 +5,11 @@ moveL drives the end effector along the line at the requested speed, one physics
 at a time (PyBullet's 240 Hz, MuJoCo's 500 Hz), the arm's IK every `SimConfig.ik_every` steps; a
 stopL from another thread ends the move at the next step. On PyBullet the arm is the world's own; on
 an engine without one (MuJoCo's) the driver keeps the same UR5e in a PyBullet client of its own, so
-poses, joints, reachability and the camera's view of the arm read the same on both. grip() closes on the cloth node nearest the fingers if there is one
-within the grasp radius and 1 cm of the fingers' height (the fingers then close on that node, as the
-simulator's primitive grasps), and reports an empty grip otherwise.
+poses, joints, reachability and the camera's view of the arm read the same on both.
+
+grip() closes on the cloth node nearest the fingers if there is one within the grasp radius and 1 cm
+of the fingers' height (the fingers then close on that node, as the simulator's primitive grasps),
+and reports an empty grip otherwise.
 """
 
 from __future__ import annotations
@@ -77,7 +79,7 @@ class SimDriver:
         ``env``: the `ClothEnv` the world belongs to, for `reset` (a new start state by seed);
         ``board``: a calibration chessboard on the flange, drawn in the camera's frames."""
         self.env, self.board = env, board
-        self.arm: ArmKinematics | None = None
+        self.arm: ArmKinematics  # the world's, or this driver's own (`_attach`)
         self._own_arm: ArmKinematics | None = None
         self._attach(world)
         self.camera = SimCamera.overhead(world.config)
@@ -112,7 +114,7 @@ class SimDriver:
               asynchronous: bool = False) -> bool:
         """A pose, or (as ur_rtde's overload) a path of [x, y, z, rx, ry, rz, speed, acceleration, blend]
         rows moved through as one blended motion."""
-        w, c, arm = self.world, self.world.config, self._arm()
+        w, c, arm = self.world, self.world.config, self.arm
         self._stop.clear()
         start = np.asarray(w.effector, float)
         last = pose[-1] if len(pose) and isinstance(pose[0], (list, tuple, np.ndarray)) else pose
@@ -161,12 +163,12 @@ class SimDriver:
         """(RGB, depth in mm) of the overhead camera, with the arm (and the board, if any) drawn."""
         w = self.world
         quads = self.board.quads(self.tcp_matrix()) if self.board is not None else None
-        return self.camera.render(w.nodes(), w.faces, self._arm().arm_points(), quads)
+        return self.camera.render(w.nodes(), w.faces, self.arm.arm_points(), quads)
 
     def tcp_matrix(self) -> np.ndarray:
         import pybullet as p
 
-        pos, quat = self._arm().tcp_pose()
+        pos, quat = self.arm.tcp_pose()
         T = np.eye(4)
         T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(quat.tolist())).reshape(3, 3)
         T[:3, 3] = pos
@@ -174,16 +176,12 @@ class SimDriver:
 
     # --- state ------------------------------------------------------------------------------------
 
-    def _arm(self) -> ArmKinematics:
-        assert self.arm is not None  # set with the world
-        return self.arm
-
     def getActualTCPPose(self) -> list[float]:
-        pos, quat = self._arm().tcp_pose()
+        pos, quat = self.arm.tcp_pose()
         return [*pos.tolist(), *quat_to_rotvec(quat).tolist()]
 
     def getActualQ(self) -> list[float]:
-        return self._arm().joint_positions().tolist()
+        return self.arm.joint_positions().tolist()
 
     def isPoseWithinSafetyLimits(self, pose: list) -> bool:
         """Whether the simulated arm's inverse kinematics reaches ``pose``'s position with the tool down
@@ -191,7 +189,7 @@ class SimDriver:
         from common.sim.engine import Unreachable
 
         try:
-            self._arm().check_reachable([np.asarray(pose[:3], float)])
+            self.arm.check_reachable([np.asarray(pose[:3], float)])
         except Unreachable:
             return False
         return True
@@ -199,7 +197,7 @@ class SimDriver:
     def getInverseKinematics(self, pose: list, qnear: list | None = None) -> list[float]:
         """Joint positions that put the tool at ``pose``'s position pointing down, solved from ``qnear``
         (default: where the arm is), as ur_rtde's call of this name; the arm is left where it was."""
-        arm = self._arm()
+        arm = self.arm
         saved = arm.joint_positions()
         try:
             if qnear is not None:
@@ -216,7 +214,7 @@ class SimDriver:
 
     def grip(self) -> bool:
         w = self.world
-        fingers = self._arm().tcp_position()  # where the arm put the fingers (the held body trails it by a few mm)
+        fingers = self.arm.tcp_position()  # where the arm put the fingers (the held body trails it by a few mm)
         nodes = w.nodes()
         node = w.pick_node(fingers, nodes)
         if node is None or not (fingers[2] - GRIP_REACH_Z <= nodes[node, 2] <= fingers[2] + GRIP_REACH_Z):
