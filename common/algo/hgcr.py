@@ -100,8 +100,9 @@ class HGCRConfig(BaseModel):
     """After pre-training, BC applies to a demonstration unless Q_1 rates μ's action above it by more
     than this (reward units; 0: the paper's strict filter, in pre-training always). The axis fold's
     drift follows Q_1 preferring μ's placements by 0.03–0.34 (docs/training.md, "A dead critic"), on
-    which the strict filter drops BC. Measured at 1 on 3 axis-fold seeds: the dips postponed, not
-    gone, and a lower mean final policy (docs/training.md, "… a margin on the filter")."""
+    which the strict filter drops BC. Measured at 1 on 3 seeds of each fold: on the axis fold the dips
+    postponed, not gone, and a lower mean final policy; on the diagonal fold 82.6 / 80 % against the
+    strict filter's 90.5 / 97 % (docs/training.md, "… a margin on the filter")."""
     bc_on_ties: bool = False
     """Keep BC where the critic values the demonstrated action and the actor's alike (Q(s_i, a_i) ≥
     Q(s_i, w_i)) instead of the paper's strict filter (>). They differ only where Q_1 is constant in
