@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from contextlib import nullcontext
 from typing import Any
 
 import typer
@@ -121,10 +122,8 @@ def _tool_command(group: typer.Typer, name: str, settings_cls: type, title: str)
 
     def command(ctx: typer.Context) -> None:
         settings, json_out = parse_settings(settings_cls, f"hgcr {title}", ctx.args)
-        if settings.status:
-            with console.status(settings.status.format(**settings.model_dump())):
-                result = _run_tool(settings.run, json_out, title)
-        else:
+        shown = console.status(settings.status.format(**settings.model_dump())) if settings.status else nullcontext()
+        with shown:
             result = _run_tool(settings.run, json_out, title)
         code = settings.exit_code(result)
         if code:

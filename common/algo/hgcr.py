@@ -409,7 +409,7 @@ class HGCRDDPG:
             sq = err.square() * t["weight"].repeat(2) / n  # the terms apart, for the logs
             l_1s, l_ns = sq[:, :n].sum(), sq[:, n:].sum()
             td = err[:, :n].abs().mean(dim=0)
-        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties, 0.0 if pretrain else c.reward_scale * c.bc_margin),
+        return Losses(l_1s, l_ns, l_diff, l_td + lambda_diff * l_diff, td, bc_filter(q_a[0], q_w[0], t["demo"], c.bc_on_ties, self.filter_margin(pretrain)),
                       q=q_a[0].mean(), grad_q=grad_q, record=record)
 
     def diff_weight(self, pretrain: bool) -> float:
@@ -418,6 +418,10 @@ class HGCRDDPG:
             return 1.0
         ramp = self.cfg.lambda_diff_handover
         return max(0.0, 1.0 - self.interaction_updates / ramp) if ramp > 0 else 0.0
+
+    def filter_margin(self, pretrain: bool) -> float:
+        """The Q filter's margin at this update, in critic units: none in pre-training, then `bc_margin`."""
+        return 0.0 if pretrain else self.cfg.reward_scale * self.cfg.bc_margin
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor,
                    b_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

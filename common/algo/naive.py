@@ -60,7 +60,7 @@ class NaiveHGCR:
             q_diff = q_diff + (F.relu(c.reward_scale * c.q_margin - (q_a - q_w)) * demo).sum() / demo.sum().clamp(min=1)
         critic = c.lambda_1step * l_1s + c.lambda_nstep * l_ns + lambda_diff * q_diff
         td = ((q_as[0].detach() - y_1s).abs() + (q_as[1].detach() - y_1s).abs()) / 2
-        bc_mask = bc_filter(q_as[0], q_ws[0], t["demo"], c.bc_on_ties, 0.0 if pretrain else c.reward_scale * c.bc_margin)
+        bc_mask = bc_filter(q_as[0], q_ws[0], t["demo"], c.bc_on_ties, a.filter_margin(pretrain))
         return Losses(l_1s, l_ns, q_diff, critic, td, bc_mask)
 
     def actor_loss(self, t: dict[str, torch.Tensor], bc_mask: torch.Tensor):

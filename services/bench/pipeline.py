@@ -273,7 +273,7 @@ def _await_started(watcher: PresenceWatcher, procs: dict[str, subprocess.Popen],
                 lines = (tmp / f"{name}.log").read_text().strip().splitlines() or ["(no output)"]
                 raise RuntimeError(f"the benchmark's {name} exited with {proc.returncode}: {lines[-1]}")
         if time.monotonic() > deadline:
-            raise RuntimeError(f"learner or recorder did not start within {timeout:.0f} s; see {tmp}")
+            raise RuntimeError(f"{' and '.join(procs)} did not start within {timeout:.0f} s; see {tmp}")
 
 
 def run(actors: int = 8, seconds: float = 10.0, subscribers: int = 16, weights_messages: int = 100,

@@ -22,8 +22,8 @@ CELL_HELP = ("A secured cell's folder (`hgcr secure init`): the router runs its 
 
 class Tool(ABC):
     """What a command's model does: a run that returns its result, the exit code that result means
-    (0 unless the tool's verdict is a failure), and what the terminal shows while it runs ({field}
-    placeholders name settings; empty: nothing)."""
+    (0 unless the tool's verdict is a failure), and the line the terminal shows while it runs (a
+    format string over the settings, e.g. ``"{task}"``; empty: no line)."""
 
     status: ClassVar[str] = ""
 
