@@ -390,13 +390,15 @@ def _agent_and_batch(algo=1, negative_slope=0.0, **config):
     return agent, buf
 
 
-@pytest.mark.parametrize("algo, slope, actor_q", [(a, 0.0, "q1") for a in range(1, 9)]
-                         + [(1, 0.1, "q1"), (8, 0.1, "q1"), (1, 0.0, "min"), (8, 0.0, "min")])
-def test_batched_and_naive_updates_compute_the_same_losses(algo, slope, actor_q):
+@pytest.mark.parametrize("algo, slope, actor_q, norm", [(a, 0.0, "q1", False) for a in range(1, 9)]
+                         + [(1, 0.1, "q1", False), (8, 0.1, "q1", False), (1, 0.0, "min", False),
+                            (8, 0.0, "min", False), (1, 0.0, "q1", True), (1, 0.1, "q1", True)])
+def test_batched_and_naive_updates_compute_the_same_losses(algo, slope, actor_q, norm):
     """The batched update (one pass for both critics, gradients written out) against autograd through
     PyTorch's own layers (`NaiveHGCR`: nn.ReLU, or nn.LeakyReLU with a negative slope; μ climbing Q_1
-    or the twins' minimum)."""
-    agent, buf = _agent_and_batch(algo, slope)
+    or the twins' minimum; critics with nn.LayerNorm before each activation)."""
+    agent, buf = _agent_and_batch(algo, slope, critic_norm=norm)
+    assert agent.critic.layer_norm is agent.critic_target.layer_norm is norm and not agent.actor.layer_norm
     agent.cfg.actor_q = actor_q
     naive = NaiveHGCR(agent)
     t = agent.tensors(buf.sample(64))
@@ -416,6 +418,21 @@ def test_batched_and_naive_updates_compute_the_same_losses(algo, slope, actor_q)
     assert torch.allclose(agent.critic(agent.critic_in(t["s"], t["p_g"], t["b"]).expand(2, -1, -1))[0].squeeze(-1),
                           naive._q(naive.critics[0], t["s"], t["p_g"], t["b"]), rtol=1e-4, atol=1e-5)
     assert torch.allclose(agent.policy(t["s"], t["p_g"]), naive._mu(naive.actor, t["s"], t["p_g"]), atol=1e-5)
+
+
+def test_a_normalised_critic_comes_back_from_its_checkpoint_normalised():
+    agent, buf = _agent_and_batch(critic_norm=True)
+    for _ in range(3):
+        agent.update(buf.sample(64), pretrain=True)
+    t = agent.tensors(buf.sample(64))
+    other = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(**agent.state_dict()["config"]), seed=9)
+    other.load_state_dict(agent.state_dict())
+    assert other.critic.layer_norm and other.critic_target.layer_norm
+    x = agent.critic_in(t["s"], t["p_g"], t["b"])
+    assert torch.equal(agent.critic(x), other.critic(x))
+    plain = HGCRDDPG(1, 13, 4, SCALE, HGCRConfig(depth=6, width=16), seed=9)
+    with pytest.raises(ValueError, match="critic_norm=True; this agent has False"):  # the same tensors: the
+        plain.load_state_dict(agent.state_dict())  # normalisation has no parameters, so shapes cannot tell
 
 
 def test_checkpoint_round_trip_gives_the_same_policy():

@@ -31,6 +31,7 @@ def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, mon
 
 
 @needs_kernel
+@pytest.mark.parametrize("norm", [False, True])
 @pytest.mark.parametrize("slope", [0.0, 0.01])
 @pytest.mark.parametrize("members, rows, n_in, width, n_out, shared", [
     (2, 128, 40, 16, 1, False),   # the twin critics on (s, a) and (s, w)
@@ -40,9 +41,9 @@ def _grads(net: EnsembleMLP, x: torch.Tensor, g: torch.Tensor, kernel: bool, mon
     (1, 37, 34, 16, 6, True),     # one member reading a 2-D input
 ])
 def test_the_kernel_computes_what_the_pytorch_ops_compute(monkeypatch, members, rows, n_in, width, n_out, shared,
-                                                         slope):
+                                                         slope, norm):
     torch.manual_seed(0)
-    net = EnsembleMLP(members, n_in, n_out, width, depth=12, negative_slope=slope)
+    net = EnsembleMLP(members, n_in, n_out, width, depth=12, negative_slope=slope, layer_norm=norm)
     x = torch.randn(rows, n_in) if shared else torch.randn(members, rows, n_in)
     g = torch.randn(members, rows, n_out)
     ref = _grads(net, x, g, kernel=False, monkeypatch=monkeypatch)
@@ -66,7 +67,7 @@ def test_a_call_with_a_wrong_shape_raises_naming_the_tensor_instead_of_reading_p
     lib = stack_kernel.load()
     net = EnsembleMLP(2, 5, 1, 16, 3)
     w_in, b_in, w_h, b_h, w_out, b_out = (p.detach() for p in net.parameters())
-    y, acts = stack_kernel.forward(lib, torch.zeros(2, 4, 5), w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True)
+    y, acts, _ = stack_kernel.forward(lib, torch.zeros(2, 4, 5), w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True)
     assert y.shape == (2, 4, 1)
     with pytest.raises(ValueError, match="input \\(2, 4, 6\\) for 2 members of 5 inputs"):
         stack_kernel.forward(lib, torch.zeros(2, 4, 6), w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=False)
@@ -196,13 +197,13 @@ def test_the_numerics_are_pinned_to_x86_64_v3_unless_told_native(tmp_path):
 
 
 @pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
-@pytest.mark.parametrize("shared", [False, True])
-def test_a_recorded_pass_back_propagates_what_autograd_computes(monkeypatch, kernel, shared):
+@pytest.mark.parametrize("shared, norm", [(False, False), (True, False), (False, True)])
+def test_a_recorded_pass_back_propagates_what_autograd_computes(monkeypatch, kernel, shared, norm):
     """`record` + `backprop` (the update's path, outside autograd) against autograd through
     `forward`, on both backends; a pass of the first member alone gives that member's input gradient."""
     monkeypatch.setenv("HGCR_STACK_KERNEL", "auto" if kernel else "off")
     torch.manual_seed(2)
-    net = EnsembleMLP(2, 9, 3, 16, depth=5)
+    net = EnsembleMLP(2, 9, 3, 16, depth=5, layer_norm=norm)
     x = torch.randn(12, 9) if shared else torch.randn(2, 12, 9)
     g = torch.randn(2, 12, 3)
     xa = x.clone().requires_grad_(True)
@@ -291,3 +292,45 @@ def test_a_leaky_stack_is_its_members_as_pytorch_layers_and_keeps_gradients_wher
     assert torch.equal(plain(x), relu(x))
     with pytest.raises(ValueError, match="negative_slope must be in \\[0, 1\\)"):
         EnsembleMLP(1, 3, 1, 16, depth=2, negative_slope=1.5)
+
+
+@pytest.mark.parametrize("kernel", [pytest.param(True, marks=needs_kernel), False])
+@pytest.mark.parametrize("slope", [0.0, 0.05])
+def test_a_normalised_stack_is_its_members_with_pytorch_layer_norm_and_cannot_die_whole(monkeypatch, kernel, slope):
+    """Layer normalisation against PyTorch's own nn.LayerNorm (`member` builds the layers): the same
+    outputs, input and weight gradients; with biases that leave every ReLU of the plain stack dead,
+    the normalised stack still passes gradient (each row is centred before the activation)."""
+    monkeypatch.setenv("HGCR_STACK_KERNEL", "auto" if kernel else "off")
+    torch.manual_seed(6)
+    x = torch.randn(2, 13, 9)
+    net = EnsembleMLP(2, 9, 1, 16, depth=10, negative_slope=slope, layer_norm=True)
+    with torch.no_grad():
+        net.b_h.add_(torch.randn_like(net.b_h))
+    xa = x.clone().requires_grad_(True)
+    got = net(xa)
+    got.sum().backward()
+    for i in range(2):
+        layers = net.member(i)
+        assert sum(isinstance(m, torch.nn.LayerNorm) for m in layers) == 11  # the input layer's and 10 hidden
+        xi = x[i].clone().requires_grad_(True)
+        ref = layers(xi)
+        ref.sum().backward()
+        assert torch.allclose(got[i].detach(), ref.detach(), rtol=1e-4, atol=1e-5)
+        assert torch.allclose(xa.grad[i], xi.grad, rtol=1e-3, atol=1e-5 * float(xi.grad.abs().max()))
+        linears = [m for m in layers if isinstance(m, torch.nn.Linear)]
+        assert len(linears) == len(net.weights)
+        for j, (gw, lin) in enumerate(zip((net.w_in.grad, *net.w_h.grad.unbind(0), net.w_out.grad), linears)):
+            gw = gw[i]
+            assert torch.allclose(gw, lin.weight.grad.T, rtol=1e-3, atol=1e-5 * float(lin.weight.grad.abs().max())), j
+    dead = EnsembleMLP(2, 9, 1, 16, depth=10, negative_slope=slope)
+    normed = EnsembleMLP(2, 9, 1, 16, depth=10, negative_slope=slope, layer_norm=True)
+    normed.load_state_dict(dead.state_dict())  # no parameters of its own: the plain stack's layout
+    with torch.no_grad():
+        dead.b_h.fill_(-5.0)
+        normed.b_h.fill_(-5.0)
+    xd, xn = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    dead(xd).sum().backward()
+    normed(xn).sum().backward()
+    if slope == 0.0:
+        assert float(xd.grad.abs().max()) == 0.0
+    assert float(xn.grad.abs().max()) > 1e3 * float(xd.grad.abs().max()) + 1e-6

@@ -89,6 +89,12 @@ class HGCRConfig(BaseModel):
     states: docs/training.md, "A dead critic"); a leaky unit always passes gradient. Measured at 0.01 on
     3 seeds of both folds ("Leaky-ReLU networks"): it removes that collapse on the diagonal fold at the
     same final figures, and on the axis fold pre-trains better and can still fall; so ReLU stays."""
+    critic_norm: bool = False
+    """Layer normalisation (no gain or bias) before every hidden activation of the twin critics and
+    their targets, not of μ: each layer's units are centred per input, so no layer of the 50-deep stack
+    dies whole, and the critic's values off the data stay bounded by its last layer's weights (the
+    offline-to-online finding that normalised critics do not over-rate actions they were not shown).
+    The paper names no normalisation; off, its plain stacks."""
     batch: int = 64
     lambda_1step: float = 1.0
     lambda_nstep: float = 1.0
@@ -158,7 +164,7 @@ class HGCRConfig(BaseModel):
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
                                   "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0, "actor_q": "q1",
                                   "actor_average": 0.0, "htsk.refit": "scratch", "lambda_diff_handover": 0.0,
-                                  "bc_margin": 0.0}
+                                  "bc_margin": 0.0, "critic_norm": False}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -240,7 +246,8 @@ class HGCRDDPG:
         actor_in = state_dim + (endpoints if self.variant.cpl else 0)
         self.actor = EnsembleMLP(1, actor_in, 6, c.width, c.depth, c.negative_slope)
         self.actor_target = copy.deepcopy(self.actor)
-        self.critic = EnsembleMLP(2, state_dim + endpoints + 6, 1, c.width, c.depth, c.negative_slope)
+        self.critic = EnsembleMLP(2, state_dim + endpoints + 6, 1, c.width, c.depth, c.negative_slope,
+                                  layer_norm=c.critic_norm)
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
             p.requires_grad_(False)
@@ -561,6 +568,11 @@ class HGCRDDPG:
         if d["variant"] != self.variant.code or d["state_dim"] != self.state_dim or d["k"] != self.k:
             raise ValueError(f"checkpoint is for algorithm {d['variant']} with state_dim {d['state_dim']}, "
                              f"k {d['k']}; this agent is {self.variant.code}, {self.state_dim}, {self.k}")
+        saved = d.get("config", {})
+        for key in ("negative_slope", "critic_norm"):  # what the weights mean, beyond their shapes
+            theirs, ours = saved.get(key, LATER_DEFAULTS[key]), getattr(self.cfg, key)
+            if theirs != ours:
+                raise ValueError(f"checkpoint's networks were trained with {key}={theirs}; this agent has {ours}")
         for name in ("actor", "actor_target", "critic", "critic_target"):
             getattr(self, name).load_state_dict(d[name])
         for name in ("actor_opt", "critic_opt"):  # earlier versions kept one Adam entry per layer tensor

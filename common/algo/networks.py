@@ -75,13 +75,18 @@ class EnsembleMLP(nn.Module):
     """
 
     def __init__(self, members: int, in_dim: int, out_dim: int, width: int = 16, depth: int = 50,
-                 negative_slope: float = 0.0) -> None:
+                 negative_slope: float = 0.0, layer_norm: bool = False) -> None:
         super().__init__()
         if depth < 1:
             raise ValueError(f"depth must be at least 1, not {depth}")
         self.members, self.depth = members, depth
         self.negative_slope = _check_slope(negative_slope)
         """The hidden layers' negative slope: 0 is ReLU (the paper's); above, a leaky ReLU."""
+        self.layer_norm = bool(layer_norm)
+        """Each hidden layer's pre-activation normalised over its units before the activation (layer
+        normalisation without gain or bias, ``nn.LayerNorm(width, elementwise_affine=False)``): its
+        units are centred in every row, so a layer cannot die whole. Not the paper's (it names no
+        normalisation); no parameters, so the weights' layout is the plain stack's."""
         self.w_in = nn.Parameter(torch.empty(members, in_dim, width))
         self.b_in = nn.Parameter(torch.zeros(members, 1, width))
         self.w_h = nn.Parameter(torch.empty(depth, members, width, width))
@@ -115,11 +120,12 @@ class EnsembleMLP(nn.Module):
         lib = stack_kernel.load()
         if lib is not None and stack_kernel.usable(x, self.w_h):
             if torch.is_grad_enabled() and (x.requires_grad or self.w_h.requires_grad):
-                return _KernelStack.apply(x, *params, lib, self.negative_slope)
-            return stack_kernel.forward(lib, x, *params, keep_acts=False, slope=self.negative_slope)[0]
+                return _KernelStack.apply(x, *params, lib, self.negative_slope, self.layer_norm)
+            return stack_kernel.forward(lib, x, *params, keep_acts=False, slope=self.negative_slope,
+                                        norm=self.layer_norm)[0]
         if x.dim() == 2:
             x = x.expand(self.members, -1, -1)
-        return _StackForward.apply(x, *params, self._hidden_views(), self.negative_slope)
+        return _StackForward.apply(x, *params, self._hidden_views(), self.negative_slope, self.layer_norm)
 
     def record(self, x: torch.Tensor, members: int | None = None) -> tuple[torch.Tensor, Pass]:
         """A pass outside autograd that keeps what :meth:`backprop` needs: for updates that write out
@@ -134,18 +140,19 @@ class EnsembleMLP(nn.Module):
         if lib is not None and stack_kernel.usable(x, self.w_h):
             x = x.detach().contiguous()
             key = (m, x.shape[-2])
-            y, acts = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m,
-                                           acts_buffer=self._spare_acts.pop(key, None), slope=self.negative_slope)
-            return y, Pass(x, acts, lib, m)
+            y, acts, rstd = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m,
+                                                 acts_buffer=self._spare_acts.pop(key, None),
+                                                 slope=self.negative_slope, norm=self.layer_norm)
+            return y, Pass(x, acts, lib, m, rstd)
         views = self._hidden_views()
         first = params
         if m < self.members:
             first = cast(Params, tuple(p[:m] if i not in (2, 3) else p[:, :m] for i, p in enumerate(params)))
             views = tuple(tuple(v[:m] for v in vs) for vs in views)
         with torch.no_grad():
-            y, layers = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], first, views,
-                                       self.negative_slope)
-        return y, Pass(x.detach(), layers, None, m)
+            y, layers, record = _torch_forward(x.expand(m, -1, -1) if x.dim() == 2 else x[:m], first, views,
+                                               self.negative_slope, self.layer_norm)
+        return y, Pass(x.detach(), layers, None, m, record)
 
     def backprop(self, p: Pass, g: torch.Tensor, need_x: bool, need_w: bool,
                  into_grad: bool = False) -> tuple[torch.Tensor | None, tuple[torch.Tensor, ...] | None]:
@@ -164,14 +171,15 @@ class EnsembleMLP(nn.Module):
                 out = tuple(q.grad if q.grad is not None and q.grad.shape == q.shape and q.grad.is_contiguous()
                             else torch.empty_like(q) for q in self._params())
             gx, *grads = stack_kernel.backward(p.lib, g, p.x, w_in, w_h, w_out, p.acts, need_x, need_w, out,
-                                               self.negative_slope)
+                                               self.negative_slope, p.rstd)
         else:
             m, w_t = p.members, self._hidden_views()[2]
             x = p.x.expand(m, -1, -1) if p.x.dim() == 2 else p.x[:m]
             if m < self.members:
                 w_in, w_out, w_t = w_in[:m], w_out[:m], tuple(v[:m] for v in w_t)
             with torch.no_grad():
-                gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w, self.negative_slope)
+                gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w, self.negative_slope,
+                                             p.rstd)
             if gx is not None and p.x.dim() == 2:
                 gx = gx.sum(dim=0)
         if not need_w:
@@ -221,6 +229,8 @@ class EnsembleMLP(nn.Module):
                 lin.bias.copy_(b[i, 0])
             layers.append(lin)
             if j < len(weights) - 1:
+                if self.layer_norm:
+                    layers.append(nn.LayerNorm(w.shape[2], elementwise_affine=False))
                 layers.append(activation(self.negative_slope))
         return nn.Sequential(*layers)
 
@@ -288,19 +298,21 @@ class _KernelStack(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
-                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, lib, slope: float) -> torch.Tensor:
+                b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, lib, slope: float,
+                norm: bool) -> torch.Tensor:
         x = x.detach().contiguous()
-        y, acts = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True, slope=slope)
-        ctx.save_for_backward(x, w_in, w_h, w_out, acts)  # (weights saved: autograd checks they were not changed since)
+        y, acts, rstd = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True, slope=slope,
+                                             norm=norm)
+        ctx.save_for_backward(x, w_in, w_h, w_out, acts, rstd)  # (weights saved: autograd checks they were not changed since)
         ctx.lib, ctx.slope = lib, slope
         return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        x, w_in, w_h, w_out, acts = ctx.saved_tensors
+        x, w_in, w_h, w_out, acts, rstd = ctx.saved_tensors
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:7])
         return (*stack_kernel.backward(ctx.lib, g, x, w_in.detach(), w_h.detach(), w_out.detach(), acts,
-                                       need_x, need_w, slope=ctx.slope), None, None)
+                                       need_x, need_w, slope=ctx.slope, rstd=rstd), None, None, None)
 
 
 class _StackForward(torch.autograd.Function):
@@ -315,19 +327,22 @@ class _StackForward(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor, w_h: torch.Tensor,
                 b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor,
-                views: tuple[tuple[torch.Tensor, ...], ...], slope: float) -> torch.Tensor:
+                views: tuple[tuple[torch.Tensor, ...], ...], slope: float, norm: bool) -> torch.Tensor:
         """``views``: the hidden layers' weights, biases and transposed weights, per layer
-        (`EnsembleMLP._hidden_views`); ``slope``: their activation's negative slope."""
-        y, acts = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views, slope)
-        ctx.save_for_backward(x, w_in, w_h, w_out, *acts)
-        ctx.w_t, ctx.slope = views[2], slope
+        (`EnsembleMLP._hidden_views`); ``slope``: their activation's negative slope; ``norm``: layer
+        normalisation before it."""
+        y, acts, rstd = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views, slope, norm)
+        ctx.save_for_backward(x, w_in, w_h, w_out, *acts, *(t for pair in rstd or () for t in pair))
+        ctx.w_t, ctx.slope, ctx.layers = views[2], slope, len(acts)
         return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        x, w_in, w_h, w_out, *acts = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
+        x, w_in, w_h, w_out, *rest = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
+        acts, rec = rest[:ctx.layers], rest[ctx.layers:]
+        rstd = list(zip(rec[0::2], rec[1::2])) if rec else None
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:])
-        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w, ctx.slope), None, None)
+        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w, ctx.slope, rstd), None, None, None)
 
 
 @dataclass
@@ -341,38 +356,66 @@ class Pass:
     lib: ctypes.CDLL | None
     members: int
     """How many members (the first) the pass evaluated."""
+    rstd: Any = None
+    """With layer normalisation, each layer's normalised pre-activations z and per-row 1 / sqrt(var + eps):
+    an (L + 1, E, B, W + 1) tensor from the kernel, a list of (z, rstd) pairs from the PyTorch ops; None
+    without it."""
 
 
 def _act_(h: torch.Tensor, slope: float) -> torch.Tensor:
     return torch.nn.functional.leaky_relu_(h, slope) if slope else h.relu_()
 
 
-def _torch_forward(x: torch.Tensor, params, views, slope: float = 0.0) -> tuple[torch.Tensor, list[torch.Tensor]]:
+LN_EPS = 1e-5
+"""The layer normalisation's epsilon (PyTorch's LayerNorm default; the kernel's LN_EPS)."""
+
+
+def _torch_forward(x: torch.Tensor, params, views, slope: float = 0.0, norm: bool = False
+                   ) -> tuple[torch.Tensor, list[torch.Tensor], list[tuple[torch.Tensor, torch.Tensor]] | None]:
+    """(y, each hidden layer's output, with ``norm`` each layer's (z, 1 / sqrt(var + eps)), else None)."""
     w_in, b_in, _, _, w_out, b_out = params
-    h = _act_(torch.baddbmm(b_in, x, w_in), slope)
+    rstd: list[tuple[torch.Tensor, torch.Tensor]] | None = [] if norm else None
+
+    def layer(a: torch.Tensor) -> torch.Tensor:
+        if rstd is not None:
+            a = a - a.mean(dim=-1, keepdim=True)
+            r = torch.rsqrt(a.square().mean(dim=-1, keepdim=True) + LN_EPS)
+            a = a * r
+            rstd.append((a.clone(), r))
+        return _act_(a, slope)
+    h = layer(torch.baddbmm(b_in, x, w_in))
     acts = [h]
     for w, b in zip(views[0], views[1]):
-        h = _act_(torch.baddbmm(b, h, w), slope)
+        h = layer(torch.baddbmm(b, h, w))
         acts.append(h)
-    return torch.baddbmm(b_out, h, w_out), acts
+    return torch.baddbmm(b_out, h, w_out), acts, rstd
 
 
 def _torch_backward(g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_out: torch.Tensor,
                     acts: list[torch.Tensor], w_t: tuple[torch.Tensor, ...], need_x: bool,
-                    need_w: bool, slope: float = 0.0) -> tuple[torch.Tensor | None, ...]:
-    """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out); the weights' entries None unless ``need_w``."""
-    def gate(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """The gradient through the activation, from its output (whose sign is its input's)."""
+                    need_w: bool, slope: float = 0.0,
+                    rstd: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor | None, ...]:
+    """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out); the weights' entries None unless ``need_w``;
+    ``rstd``: the forward's, when it normalised."""
+    def gate(grad: torch.Tensor, i: int) -> torch.Tensor:
+        """The gradient through layer i's activation, from its output (whose sign is its input's), and
+        through its normalisation when there is one (z: its normalised values)."""
+        out = acts[i]
         if slope:
-            return torch.ops.aten.leaky_relu_backward(grad, out, slope, True)
-        return torch.ops.aten.threshold_backward(grad, out, 0)
+            grad = torch.ops.aten.leaky_relu_backward(grad, out, slope, True)
+        else:
+            grad = torch.ops.aten.threshold_backward(grad, out, 0)
+        if rstd is None:
+            return grad
+        z, r = rstd[i]
+        return r * (grad - grad.mean(dim=-1, keepdim=True) - z * (grad * z).mean(dim=-1, keepdim=True))
     gw_out = torch.bmm(acts[-1].transpose(1, 2), g) if need_w else None
     gb_out = g.sum(dim=1, keepdim=True) if need_w else None
-    g = gate(torch.bmm(g, w_out.transpose(1, 2)), acts[-1])
-    grads: list[torch.Tensor] = [g] * len(w_t)  # at each hidden layer's output, before its ReLU
+    g = gate(torch.bmm(g, w_out.transpose(1, 2)), len(acts) - 1)
+    grads: list[torch.Tensor] = [g] * len(w_t)  # at each hidden layer's pre-activation
     for i in range(len(w_t) - 1, -1, -1):
         grads[i] = g
-        g = gate(torch.bmm(g, w_t[i]), acts[i])
+        g = gate(torch.bmm(g, w_t[i]), i)
     gx = torch.bmm(g, w_in.transpose(1, 2)) if need_x else None
     if not need_w:  # a frozen stack (the critic in the actor's step): only the input's gradient
         return gx, None, None, None, None, None, None

@@ -1,6 +1,8 @@
 /* The paper's ReLU stacks (input layer, `depth` hidden layers of `width` units, linear output layer),
  * forward and backward for E members at once, in one call each; with a negative slope s > 0 the
- * activation is a leaky ReLU (max(a, s a)), whose units cannot die.
+ * activation is a leaky ReLU (max(a, s a)), whose units cannot die; with `norm` every hidden layer's
+ * pre-activation is normalised over its units before the activation (layer normalisation without gain
+ * or bias: (a - mean) / sqrt(var + 1e-5), PyTorch's LayerNorm with elementwise_affine=False).
  *
  * Why C: a 16-unit layer at batch 64-128 is a few thousand multiply-adds, less work than one PyTorch
  * op's dispatch; MKL's batched products and autograd cost 3-5 us per layer and op, this loop a few
@@ -11,7 +13,10 @@
  * Layout (float32, C-contiguous, the fused storage of common.algo.networks.EnsembleMLP):
  *   x (E, B, n_in); w_in (E, n_in, W); b_in (E, 1, W); w_h (L, E, W, W); b_h (L, E, 1, W);
  *   w_out (E, W, n_out); b_out (E, 1, n_out); acts (L + 1, E, B, W): each hidden layer's output
- *   after its activation (acts[0] is the input layer's); y (E, B, n_out). W is 16, the paper's width (one
+ *   after its activation (acts[0] is the input layer's); rec (L + 1, E, B, 17): with `norm`, each row's
+ *   16 normalised pre-activations z and its 1 / sqrt(var + eps) (what the backward needs besides acts:
+ *   a ReLU's output has lost the z below 0, through which the mean and variance still pass gradient);
+ *   y (E, B, n_out). W is 16, the paper's width (one
  *   SIMD vector per row; at 32 and 64 units MKL's products are faster than these loops, measured, so
  *   the Python side uses the kernel for W = 16 only).
  * Rows of 16 floats are GCC/Clang vectors: the compiler maps them onto the machine's SIMD registers.
@@ -143,6 +148,70 @@ static void dense_out(int B, int n, int n_out, const float *x, const float *w, c
         }
 }
 
+/* Layer normalisation and the activation, in place on the B rows of 16 pre-activations of one layer;
+ * with rec (not NULL) each row's z and 1 / sqrt(var + eps) into its 17 floats. */
+#define LN_EPS 1e-5f
+#define REC 17
+/* norm_back: the normalisation's backward, in place: d holds the gradient at the normalised values z
+ * (already through the activation); it becomes the gradient at the pre-activation,
+ * rstd (d - mean(d) - z mean(d z)). */
+#if !defined(__AVX512F__)  /* rows as two halves of 8 floats (see dense16), summed in registers */
+static inline __attribute__((always_inline)) float hsum8(v8 v) {
+    v = v + __builtin_shufflevector(v, v, 4, 5, 6, 7, 0, 1, 2, 3);
+    v = v + __builtin_shufflevector(v, v, 2, 3, 0, 1, 6, 7, 4, 5);
+    v = v + __builtin_shufflevector(v, v, 1, 0, 3, 2, 5, 4, 7, 6);
+    return v[0];
+}
+static inline __attribute__((always_inline)) void norm_act(int B, float *y, float *rec, float s, int leaky) {
+    for (int b = 0; b < B; b++) {
+        float *r = y + (size_t)b * 16;
+        const v8 lo = LD8(r), hi = LD8(r + 8);
+        const float mean = hsum8(lo + hi) * (1.f / 16);
+        const v8 cl = lo - mean, ch = hi - mean;
+        const float inv = 1.f / __builtin_sqrtf(hsum8(cl * cl + ch * ch) * (1.f / 16) + LN_EPS);
+        const v8 zl = cl * inv, zh = ch * inv;
+        if (rec) { float *o = rec + (size_t)b * REC; ST8(o, zl); ST8(o + 8, zh); o[16] = inv; }
+        ST8(r, gate8(s, leaky, zl, zl)); ST8(r + 8, gate8(s, leaky, zh, zh));
+    }
+}
+static inline __attribute__((always_inline)) void norm_back(int B, float *d, const float *rec) {
+    for (int b = 0; b < B; b++) {
+        float *g = d + (size_t)b * 16;
+        const float *z = rec + (size_t)b * REC;
+        const v8 gl = LD8(g), gh = LD8(g + 8), zl = LD8(z), zh = LD8(z + 8);
+        const float m1 = hsum8(gl + gh) * (1.f / 16), m2 = hsum8(gl * zl + gh * zh) * (1.f / 16);
+        ST8(g, z[16] * (gl - m1 - zl * m2)); ST8(g + 8, z[16] * (gh - m1 - zh * m2));
+    }
+}
+#else
+static inline __attribute__((always_inline)) float hsum(vf v) {  /* a tree over the 16 lanes */
+    v = v + __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
+    v = v + __builtin_shufflevector(v, v, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11);
+    v = v + __builtin_shufflevector(v, v, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
+    return v[0] + v[1];
+}
+static inline __attribute__((always_inline)) void norm_act(int B, float *y, float *rec, float s, int leaky) {
+    for (int b = 0; b < B; b++) {
+        float *r = y + (size_t)b * 16;
+        const vf a = LD(r);
+        const vf c = a - hsum(a) * (1.f / 16);
+        const float inv = 1.f / __builtin_sqrtf(hsum(c * c) * (1.f / 16) + LN_EPS);
+        const vf z = c * inv;
+        if (rec) { ST(rec + (size_t)b * REC, z); rec[(size_t)b * REC + 16] = inv; }
+        ST(r, gate(s, leaky, z, z));
+    }
+}
+static inline __attribute__((always_inline)) void norm_back(int B, float *d, const float *rec) {
+    for (int b = 0; b < B; b++) {
+        float *g = d + (size_t)b * 16;
+        const float *zr = rec + (size_t)b * REC;
+        const vf gv = LD(g), z = LD(zr);
+        const float m1 = hsum(gv) * (1.f / 16), m2 = hsum(gv * z) * (1.f / 16);
+        ST(g, zr[16] * (gv - m1 - z * m2));
+    }
+}
+#endif
+
 /* acts NULL (no gradient wanted): two scratch buffers of B * W floats take turns instead, so a
  * target network's pass keeps no 50-layer record that would push the learner's data out of cache.
  * x_stride: floats between the members' inputs (B * n_in; 0 when every member reads the same x).
@@ -150,13 +219,19 @@ static void dense_out(int B, int n, int n_out, const float *x, const float *w, c
  * Q_1 alone); activations and gradients hold the E computed. */
 static inline __attribute__((always_inline)) void forward_impl(int E, int Es, int B, int n_in, int W, int L,
         int n_out, long x_stride, const float *x, const float *w_in, const float *b_in, const float *w_h,
-        const float *b_h, const float *w_out, const float *b_out, float *acts, float *y, float *scratch,
-        float s, int leaky) {
+        const float *b_h, const float *w_out, const float *b_out, float *acts, float *rstd, float *y,
+        float *scratch, float s, int leaky, int norm) {
     const size_t act = (size_t)B * W;
+    /* with norm the products leave their sums as they are (a gate of slope 1 is the identity) and
+     * norm_act applies the activation after the normalisation */
+    const float sd = norm ? 1.f : s;
+    const int ld = norm ? 1 : leaky;
     for (int e = 0; e < E; e++) {
 #define OUT(l) (acts ? acts + ((size_t)(l) * E + e) * act : scratch + ((l) & 1) * act)
+#define RSTD(l) (acts && rstd ? rstd + ((size_t)(l) * E + e) * B * REC : (float *)0)
         const float *xe = x + (size_t)e * x_stride;
-        dense_in(B, n_in, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), s, leaky);
+        dense_in(B, n_in, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), sd, ld);
+        if (norm) norm_act(B, OUT(0), RSTD(0), s, leaky);
         prefetch(w_h + (size_t)e * W * W, sizeof(float) * W * W, 0);
         if (L > 1) prefetch(w_h + ((size_t)Es + e) * W * W, sizeof(float) * W * W, 0);
         for (int l = 0; l < L; l++) {
@@ -166,21 +241,26 @@ static inline __attribute__((always_inline)) void forward_impl(int E, int Es, in
                 prefetch(b_h + ((size_t)(l + 2) * Es + e) * W, sizeof(float) * W, 0);
             }
             if (acts && l + 2 <= L) prefetch(OUT(l + 2), sizeof(float) * act, 1);
-            dense16(B, OUT(l), w, bb, OUT(l + 1), s, leaky);
+            dense16(B, OUT(l), w, bb, OUT(l + 1), sd, ld);
+            if (norm) norm_act(B, OUT(l + 1), RSTD(l + 1), s, leaky);
         }
         dense_out(B, W, n_out, OUT(L), w_out + (size_t)e * W * n_out, b_out + (size_t)e * n_out, y + (size_t)e * B * n_out);
 #undef OUT
+#undef RSTD
     }
 }
 
-/* slope: the hidden layers' negative slope (0: ReLU, the paper's stacks) */
+/* slope: the hidden layers' negative slope (0: ReLU, the paper's stacks); norm: layer normalisation
+ * before each activation, rstd (with acts) its record for the backward (rec above) */
 void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x,
                    const float *w_in, const float *b_in, const float *w_h, const float *b_h,
-                   const float *w_out, const float *b_out, float *acts, float *y, float *scratch, float slope) {
-    if (slope == 0.f)
-        forward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, b_in, w_h, b_h, w_out, b_out, acts, y, scratch, 0.f, 0);
-    else
-        forward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, b_in, w_h, b_h, w_out, b_out, acts, y, scratch, slope, 1);
+                   const float *w_out, const float *b_out, float *acts, float *y, float *scratch, float slope,
+                   int norm, float *rstd) {
+#define FWD(s, leaky, nm) forward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, b_in, w_h, b_h, w_out, b_out, \
+                                       acts, rstd, y, scratch, s, leaky, nm)
+    if (!norm) { if (slope == 0.f) FWD(0.f, 0, 0); else FWD(slope, 1, 0); }
+    else { if (slope == 0.f) FWD(0.f, 0, 1); else FWD(slope, 1, 1); }
+#undef FWD
 }
 
 /* the input layer's weights: gw = h^T d, gb = sum_b d; h (B, n_in), d (B, 16) */
@@ -309,8 +389,9 @@ static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, 
 
 static inline __attribute__((always_inline)) void backward_impl(int E, int Es, int B, int n_in, int W, int L,
         int n_out, long x_stride, const float *x, const float *w_in, const float *w_h, const float *w_out,
-        const float *acts, const float *g, int need_x, int need_w, float *gx, float *gw_in, float *gb_in,
-        float *gw_h, float *gb_h, float *gw_out, float *gb_out, float *scratch, float s, int leaky) {
+        const float *acts, const float *rstd, const float *g, int need_x, int need_w, float *gx, float *gw_in,
+        float *gb_in, float *gw_h, float *gb_h, float *gw_out, float *gb_out, float *scratch, float s, int leaky,
+        int norm) {
     const size_t act = (size_t)B * W;
     float *d0 = scratch, *d1 = scratch + act;
     for (int e = 0; e < E; e++) {
@@ -326,6 +407,7 @@ static inline __attribute__((always_inline)) void backward_impl(int E, int Es, i
             }
         }
         grad_x_out(B, W, n_out, ge, w_out + (size_t)e * W * n_out, hl, d0, s);
+        if (norm) norm_back(B, d0, rstd + ((size_t)L * E + e) * B * REC);
         for (int l = L - 1; l >= 0; l--) {
             const float *h = acts + ((size_t)l * E + e) * act, *w = w_h + ((size_t)l * Es + e) * W * W;
             if (l >= 1) {
@@ -338,6 +420,7 @@ static inline __attribute__((always_inline)) void backward_impl(int E, int Es, i
                 grad_w16(B, h, d0, gw, gb);
             }
             grad_x16(B, d0, w, h, d1, s, leaky);
+            if (norm) norm_back(B, d1, rstd + ((size_t)l * E + e) * B * REC);
             float *t = d0; d0 = d1; d1 = t;
         }
         if (need_w) {
@@ -350,11 +433,10 @@ static inline __attribute__((always_inline)) void backward_impl(int E, int Es, i
 void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x, const float *w_in,
                     const float *w_h, const float *w_out, const float *acts, const float *g, int need_x,
                     int need_w, float *gx, float *gw_in, float *gb_in, float *gw_h, float *gb_h,
-                    float *gw_out, float *gb_out, float *scratch, float slope) {
-    if (slope == 0.f)
-        backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, g, need_x, need_w, gx, gw_in,
-                      gb_in, gw_h, gb_h, gw_out, gb_out, scratch, 0.f, 0);
-    else
-        backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, g, need_x, need_w, gx, gw_in,
-                      gb_in, gw_h, gb_h, gw_out, gb_out, scratch, slope, 1);
+                    float *gw_out, float *gb_out, float *scratch, float slope, int norm, const float *rstd) {
+#define BWD(s, leaky, nm) backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, rstd, g, \
+                                        need_x, need_w, gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out, scratch, s, leaky, nm)
+    if (!norm) { if (slope == 0.f) BWD(0.f, 0, 0); else BWD(slope, 1, 0); }
+    else { if (slope == 0.f) BWD(0.f, 0, 1); else BWD(slope, 1, 1); }
+#undef BWD
 }
