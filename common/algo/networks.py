@@ -140,10 +140,10 @@ class EnsembleMLP(nn.Module):
         if lib is not None and stack_kernel.usable(x, self.w_h):
             x = x.detach().contiguous()
             key = (m, x.shape[-2])
-            y, acts, rstd = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m,
+            y, acts, norm_rec = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m,
                                                  acts_buffer=self._spare_acts.pop(key, None),
                                                  slope=self.negative_slope, norm=self.layer_norm)
-            return y, Pass(x, acts, lib, m, rstd)
+            return y, Pass(x, acts, lib, m, norm_rec)
         views = self._hidden_views()
         first = params
         if m < self.members:
@@ -171,7 +171,7 @@ class EnsembleMLP(nn.Module):
                 out = tuple(q.grad if q.grad is not None and q.grad.shape == q.shape and q.grad.is_contiguous()
                             else torch.empty_like(q) for q in self._params())
             gx, *grads = stack_kernel.backward(p.lib, g, p.x, w_in, w_h, w_out, p.acts, need_x, need_w, out,
-                                               self.negative_slope, p.rstd)
+                                               self.negative_slope, p.norm_rec)
         else:
             m, w_t = p.members, self._hidden_views()[2]
             x = p.x.expand(m, -1, -1) if p.x.dim() == 2 else p.x[:m]
@@ -179,7 +179,7 @@ class EnsembleMLP(nn.Module):
                 w_in, w_out, w_t = w_in[:m], w_out[:m], tuple(v[:m] for v in w_t)
             with torch.no_grad():
                 gx, *grads = _torch_backward(g, x, w_in, w_out, p.acts, w_t, need_x, need_w, self.negative_slope,
-                                             p.rstd)
+                                             p.norm_rec)
             if gx is not None and p.x.dim() == 2:
                 gx = gx.sum(dim=0)
         if not need_w:
@@ -301,18 +301,18 @@ class _KernelStack(torch.autograd.Function):
                 b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, lib, slope: float,
                 norm: bool) -> torch.Tensor:
         x = x.detach().contiguous()
-        y, acts, rstd = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True, slope=slope,
+        y, acts, norm_rec = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True, slope=slope,
                                              norm=norm)
-        ctx.save_for_backward(x, w_in, w_h, w_out, acts, rstd)  # (weights saved: autograd checks they were not changed since)
+        ctx.save_for_backward(x, w_in, w_h, w_out, acts, norm_rec)  # (weights saved: autograd checks they were not changed since)
         ctx.lib, ctx.slope = lib, slope
         return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        x, w_in, w_h, w_out, acts, rstd = ctx.saved_tensors
+        x, w_in, w_h, w_out, acts, norm_rec = ctx.saved_tensors
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:7])
         return (*stack_kernel.backward(ctx.lib, g, x, w_in.detach(), w_h.detach(), w_out.detach(), acts,
-                                       need_x, need_w, slope=ctx.slope, rstd=rstd), None, None, None)
+                                       need_x, need_w, slope=ctx.slope, norm_rec=norm_rec), None, None, None)
 
 
 class _StackForward(torch.autograd.Function):
@@ -331,8 +331,8 @@ class _StackForward(torch.autograd.Function):
         """``views``: the hidden layers' weights, biases and transposed weights, per layer
         (`EnsembleMLP._hidden_views`); ``slope``: their activation's negative slope; ``norm``: layer
         normalisation before it."""
-        y, acts, rstd = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views, slope, norm)
-        ctx.save_for_backward(x, w_in, w_h, w_out, *acts, *(t for pair in rstd or () for t in pair))
+        y, acts, norm_rec = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views, slope, norm)
+        ctx.save_for_backward(x, w_in, w_h, w_out, *acts, *(t for pair in norm_rec or () for t in pair))
         ctx.w_t, ctx.slope, ctx.layers = views[2], slope, len(acts)
         return y
 
@@ -340,9 +340,9 @@ class _StackForward(torch.autograd.Function):
     def backward(ctx, g: torch.Tensor):
         x, w_in, w_h, w_out, *rest = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
         acts, rec = rest[:ctx.layers], rest[ctx.layers:]
-        rstd = list(zip(rec[0::2], rec[1::2])) if rec else None
+        norm_rec = list(zip(rec[0::2], rec[1::2])) if rec else None
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:])
-        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w, ctx.slope, rstd), None, None, None)
+        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w, ctx.slope, norm_rec), None, None, None)
 
 
 @dataclass
@@ -356,9 +356,9 @@ class Pass:
     lib: ctypes.CDLL | None
     members: int
     """How many members (the first) the pass evaluated."""
-    rstd: Any = None
+    norm_rec: Any = None
     """With layer normalisation, each layer's normalised pre-activations z and per-row 1 / sqrt(var + eps):
-    an (L + 1, E, B, W + 1) tensor from the kernel, a list of (z, rstd) pairs from the PyTorch ops; None
+    an (L + 1, E, B, W + 1) tensor from the kernel, a list of (z, 1 / sqrt(var + eps)) pairs from the PyTorch ops; None
     without it."""
 
 
@@ -374,29 +374,29 @@ def _torch_forward(x: torch.Tensor, params, views, slope: float = 0.0, norm: boo
                    ) -> tuple[torch.Tensor, list[torch.Tensor], list[tuple[torch.Tensor, torch.Tensor]] | None]:
     """(y, each hidden layer's output, with ``norm`` each layer's (z, 1 / sqrt(var + eps)), else None)."""
     w_in, b_in, _, _, w_out, b_out = params
-    rstd: list[tuple[torch.Tensor, torch.Tensor]] | None = [] if norm else None
+    norm_rec: list[tuple[torch.Tensor, torch.Tensor]] | None = [] if norm else None
 
     def layer(a: torch.Tensor) -> torch.Tensor:
-        if rstd is not None:
+        if norm_rec is not None:
             a = a - a.mean(dim=-1, keepdim=True)
             r = torch.rsqrt(a.square().mean(dim=-1, keepdim=True) + LN_EPS)
             a = a * r
-            rstd.append((a.clone(), r))
+            norm_rec.append((a.clone(), r))
         return _act_(a, slope)
     h = layer(torch.baddbmm(b_in, x, w_in))
     acts = [h]
     for w, b in zip(views[0], views[1]):
         h = layer(torch.baddbmm(b, h, w))
         acts.append(h)
-    return torch.baddbmm(b_out, h, w_out), acts, rstd
+    return torch.baddbmm(b_out, h, w_out), acts, norm_rec
 
 
 def _torch_backward(g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_out: torch.Tensor,
                     acts: list[torch.Tensor], w_t: tuple[torch.Tensor, ...], need_x: bool,
                     need_w: bool, slope: float = 0.0,
-                    rstd: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor | None, ...]:
+                    norm_rec: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor | None, ...]:
     """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out); the weights' entries None unless ``need_w``;
-    ``rstd``: the forward's, when it normalised."""
+    ``norm_rec``: the forward's, when it normalised."""
     def gate(grad: torch.Tensor, i: int) -> torch.Tensor:
         """The gradient through layer i's activation, from its output (whose sign is its input's), and
         through its normalisation when there is one (z: its normalised values)."""
@@ -405,9 +405,9 @@ def _torch_backward(g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_out:
             grad = torch.ops.aten.leaky_relu_backward(grad, out, slope, True)
         else:
             grad = torch.ops.aten.threshold_backward(grad, out, 0)
-        if rstd is None:
+        if norm_rec is None:
             return grad
-        z, r = rstd[i]
+        z, r = norm_rec[i]
         return r * (grad - grad.mean(dim=-1, keepdim=True) - z * (grad * z).mean(dim=-1, keepdim=True))
     gw_out = torch.bmm(acts[-1].transpose(1, 2), g) if need_w else None
     gb_out = g.sum(dim=1, keepdim=True) if need_w else None

@@ -154,7 +154,7 @@ static void dense_out(int B, int n, int n_out, const float *x, const float *w, c
 #define REC 17
 /* norm_back: the normalisation's backward, in place: d holds the gradient at the normalised values z
  * (already through the activation); it becomes the gradient at the pre-activation,
- * rstd (d - mean(d) - z mean(d z)). */
+ * (d - mean(d) - z mean(d z)) / sqrt(var + eps). */
 #if !defined(__AVX512F__)  /* rows as two halves of 8 floats (see dense16), summed in registers */
 static inline __attribute__((always_inline)) float hsum8(v8 v) {
     v = v + __builtin_shufflevector(v, v, 4, 5, 6, 7, 0, 1, 2, 3);
@@ -219,7 +219,7 @@ static inline __attribute__((always_inline)) void norm_back(int B, float *d, con
  * Q_1 alone); activations and gradients hold the E computed. */
 static inline __attribute__((always_inline)) void forward_impl(int E, int Es, int B, int n_in, int W, int L,
         int n_out, long x_stride, const float *x, const float *w_in, const float *b_in, const float *w_h,
-        const float *b_h, const float *w_out, const float *b_out, float *acts, float *rstd, float *y,
+        const float *b_h, const float *w_out, const float *b_out, float *acts, float *nrec, float *y,
         float *scratch, float s, int leaky, int norm) {
     const size_t act = (size_t)B * W;
     /* with norm the products leave their sums as they are (a gate of slope 1 is the identity) and
@@ -228,10 +228,10 @@ static inline __attribute__((always_inline)) void forward_impl(int E, int Es, in
     const int ld = norm ? 1 : leaky;
     for (int e = 0; e < E; e++) {
 #define OUT(l) (acts ? acts + ((size_t)(l) * E + e) * act : scratch + ((l) & 1) * act)
-#define RSTD(l) (acts && rstd ? rstd + ((size_t)(l) * E + e) * B * REC : (float *)0)
+#define NREC(l) (acts && nrec ? nrec + ((size_t)(l) * E + e) * B * REC : (float *)0)
         const float *xe = x + (size_t)e * x_stride;
         dense_in(B, n_in, xe, w_in + (size_t)e * n_in * W, b_in + (size_t)e * W, OUT(0), sd, ld);
-        if (norm) norm_act(B, OUT(0), RSTD(0), s, leaky);
+        if (norm) norm_act(B, OUT(0), NREC(0), s, leaky);
         prefetch(w_h + (size_t)e * W * W, sizeof(float) * W * W, 0);
         if (L > 1) prefetch(w_h + ((size_t)Es + e) * W * W, sizeof(float) * W * W, 0);
         for (int l = 0; l < L; l++) {
@@ -242,22 +242,22 @@ static inline __attribute__((always_inline)) void forward_impl(int E, int Es, in
             }
             if (acts && l + 2 <= L) prefetch(OUT(l + 2), sizeof(float) * act, 1);
             dense16(B, OUT(l), w, bb, OUT(l + 1), sd, ld);
-            if (norm) norm_act(B, OUT(l + 1), RSTD(l + 1), s, leaky);
+            if (norm) norm_act(B, OUT(l + 1), NREC(l + 1), s, leaky);
         }
         dense_out(B, W, n_out, OUT(L), w_out + (size_t)e * W * n_out, b_out + (size_t)e * n_out, y + (size_t)e * B * n_out);
 #undef OUT
-#undef RSTD
+#undef NREC
     }
 }
 
 /* slope: the hidden layers' negative slope (0: ReLU, the paper's stacks); norm: layer normalisation
- * before each activation, rstd (with acts) its record for the backward (rec above) */
+ * before each activation, nrec (with acts) its record for the backward (rec, in the layout above) */
 void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x,
                    const float *w_in, const float *b_in, const float *w_h, const float *b_h,
                    const float *w_out, const float *b_out, float *acts, float *y, float *scratch, float slope,
-                   int norm, float *rstd) {
+                   int norm, float *nrec) {
 #define FWD(s, leaky, nm) forward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, b_in, w_h, b_h, w_out, b_out, \
-                                       acts, rstd, y, scratch, s, leaky, nm)
+                                       acts, nrec, y, scratch, s, leaky, nm)
     if (!norm) { if (slope == 0.f) FWD(0.f, 0, 0); else FWD(slope, 1, 0); }
     else { if (slope == 0.f) FWD(0.f, 0, 1); else FWD(slope, 1, 1); }
 #undef FWD
@@ -389,7 +389,7 @@ static void grad_x_out(int B, int n, int n_out, const float *d, const float *w, 
 
 static inline __attribute__((always_inline)) void backward_impl(int E, int Es, int B, int n_in, int W, int L,
         int n_out, long x_stride, const float *x, const float *w_in, const float *w_h, const float *w_out,
-        const float *acts, const float *rstd, const float *g, int need_x, int need_w, float *gx, float *gw_in,
+        const float *acts, const float *nrec, const float *g, int need_x, int need_w, float *gx, float *gw_in,
         float *gb_in, float *gw_h, float *gb_h, float *gw_out, float *gb_out, float *scratch, float s, int leaky,
         int norm) {
     const size_t act = (size_t)B * W;
@@ -407,7 +407,7 @@ static inline __attribute__((always_inline)) void backward_impl(int E, int Es, i
             }
         }
         grad_x_out(B, W, n_out, ge, w_out + (size_t)e * W * n_out, hl, d0, s);
-        if (norm) norm_back(B, d0, rstd + ((size_t)L * E + e) * B * REC);
+        if (norm) norm_back(B, d0, nrec + ((size_t)L * E + e) * B * REC);
         for (int l = L - 1; l >= 0; l--) {
             const float *h = acts + ((size_t)l * E + e) * act, *w = w_h + ((size_t)l * Es + e) * W * W;
             if (l >= 1) {
@@ -420,7 +420,7 @@ static inline __attribute__((always_inline)) void backward_impl(int E, int Es, i
                 grad_w16(B, h, d0, gw, gb);
             }
             grad_x16(B, d0, w, h, d1, s, leaky);
-            if (norm) norm_back(B, d1, rstd + ((size_t)l * E + e) * B * REC);
+            if (norm) norm_back(B, d1, nrec + ((size_t)l * E + e) * B * REC);
             float *t = d0; d0 = d1; d1 = t;
         }
         if (need_w) {
@@ -433,8 +433,8 @@ static inline __attribute__((always_inline)) void backward_impl(int E, int Es, i
 void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, long x_stride, const float *x, const float *w_in,
                     const float *w_h, const float *w_out, const float *acts, const float *g, int need_x,
                     int need_w, float *gx, float *gw_in, float *gb_in, float *gw_h, float *gb_h,
-                    float *gw_out, float *gb_out, float *scratch, float slope, int norm, const float *rstd) {
-#define BWD(s, leaky, nm) backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, rstd, g, \
+                    float *gw_out, float *gb_out, float *scratch, float slope, int norm, const float *nrec) {
+#define BWD(s, leaky, nm) backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, nrec, g, \
                                         need_x, need_w, gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out, scratch, s, leaky, nm)
     if (!norm) { if (slope == 0.f) BWD(0.f, 0, 0); else BWD(slope, 1, 0); }
     else { if (slope == 0.f) BWD(0.f, 0, 1); else BWD(slope, 1, 1); }

@@ -241,11 +241,11 @@ def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.T
             b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, keep_acts: bool,
             members: int | None = None, acts_buffer: torch.Tensor | None = None,
             slope: float = 0.0, norm: bool = False) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-    """(y, acts, rstd) of the stack (fused storage, contiguous) for x (E, B, n_in), or (B, n_in) read
+    """(y, acts, norm_rec) of the stack (fused storage, contiguous) for x (E, B, n_in), or (B, n_in) read
     by every member; acts (L + 1, E, B, W) is what backward needs, None unless ``keep_acts`` (written
     into ``acts_buffer`` when it has that shape). With ``members`` only the first that many members
     are computed. ``slope``: the hidden layers' negative slope (0: ReLU); ``norm``: layer normalisation
-    before each activation, whose record, rstd (L + 1, E, B, W + 1: each row's normalised values and
+    before each activation, whose record norm_rec (L + 1, E, B, W + 1: each row's normalised values and
     1 / sqrt(var + eps)), backward needs too (None without ``norm`` or ``keep_acts``)."""
     e = w_h.shape[1] if members is None else members
     x = x.detach().contiguous()
@@ -258,31 +258,31 @@ def forward(lib: ctypes.CDLL, x: torch.Tensor, w_in: torch.Tensor, b_in: torch.T
         acts = acts_buffer if acts_buffer is not None and acts_buffer.shape == shape else torch.empty(shape)
     y = torch.empty(e, b, n_out)
     scratch = None if keep_acts else torch.empty(2 * b * width)
-    rstd = torch.empty(depth + 1, e, b, width + 1) if norm and keep_acts else None
+    norm_rec = torch.empty(depth + 1, e, b, width + 1) if norm and keep_acts else None
     lib.stack_forward(e, stored, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
                       w_in.data_ptr(), b_in.data_ptr(), w_h.data_ptr(), b_h.data_ptr(), w_out.data_ptr(),
                       b_out.data_ptr(), 0 if acts is None else acts.data_ptr(), y.data_ptr(),
                       0 if scratch is None else scratch.data_ptr(), slope, int(norm),
-                      0 if rstd is None else rstd.data_ptr())
-    return y, acts, rstd
+                      0 if norm_rec is None else norm_rec.data_ptr())
+    return y, acts, norm_rec
 
 
 def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Tensor, w_h: torch.Tensor,
              w_out: torch.Tensor, acts: torch.Tensor, need_x: bool, need_w: bool,
              grads_out: tuple[torch.Tensor, ...] | None = None, slope: float = 0.0,
-             rstd: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
+             norm_rec: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
     """(gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out) for the output gradient g (E, B, n_out) of
     :func:`forward`'s x and acts, E the members it computed; entries not asked for are None (gx
     summed over members when they shared x). The weight gradients go into ``grads_out`` when given
     (float32, contiguous, of the right shapes; the caller checks); ``slope`` as the forward's, and
-    ``rstd`` the forward's when it normalised (None: it did not)."""
+    ``norm_rec`` the forward's when it normalised (None: it did not)."""
     e = acts.shape[1]
     depth, stored, width, n_in, n_out = _check_stack(x, w_in, w_h, w_out, e)
     b = x.shape[-2]
     g = g.contiguous()
     _check(x=(x, x.shape), acts=(acts, (depth + 1, e, b, width)), g=(g, (e, b, n_out)))
-    if rstd is not None:
-        _check(rstd=(rstd, (depth + 1, e, b, width + 1)))
+    if norm_rec is not None:
+        _check(norm_rec=(norm_rec, (depth + 1, e, b, width + 1)))
     gx = torch.empty(e, b, n_in) if need_x else None
     if need_w and grads_out is not None:
         grads = tuple(grads_out)
@@ -299,8 +299,8 @@ def backward(lib: ctypes.CDLL, g: torch.Tensor, x: torch.Tensor, w_in: torch.Ten
     ptrs = [0 if t is None else t.data_ptr() for t in (gx, *grads)]
     lib.stack_backward(e, stored, b, n_in, width, depth, n_out, b * n_in if x.dim() == 3 else 0, x.data_ptr(),
                        w_in.data_ptr(), w_h.data_ptr(), w_out.data_ptr(), acts.data_ptr(), g.data_ptr(),
-                       int(need_x), int(need_w), *ptrs, scratch.data_ptr(), slope, int(rstd is not None),
-                       0 if rstd is None else rstd.data_ptr())
+                       int(need_x), int(need_w), *ptrs, scratch.data_ptr(), slope, int(norm_rec is not None),
+                       0 if norm_rec is None else norm_rec.data_ptr())
     if gx is not None and x.dim() == 2:
         gx = gx.sum(dim=0)
     return (gx, *grads)
