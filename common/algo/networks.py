@@ -141,8 +141,8 @@ class EnsembleMLP(nn.Module):
             x = x.detach().contiguous()
             key = (m, x.shape[-2])
             y, acts, norm_rec = stack_kernel.forward(lib, x, *params, keep_acts=True, members=m,
-                                                 acts_buffer=self._spare_acts.pop(key, None),
-                                                 slope=self.negative_slope, norm=self.layer_norm)
+                                                     acts_buffer=self._spare_acts.pop(key, None),
+                                                     slope=self.negative_slope, norm=self.layer_norm)
             return y, Pass(x, acts, lib, m, norm_rec)
         views = self._hidden_views()
         first = params
@@ -301,8 +301,8 @@ class _KernelStack(torch.autograd.Function):
                 b_h: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor, lib, slope: float,
                 norm: bool) -> torch.Tensor:
         x = x.detach().contiguous()
-        y, acts, norm_rec = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True, slope=slope,
-                                             norm=norm)
+        y, acts, norm_rec = stack_kernel.forward(lib, x, w_in, b_in, w_h, b_h, w_out, b_out, keep_acts=True,
+                                                 slope=slope, norm=norm)
         ctx.save_for_backward(x, w_in, w_h, w_out, acts, norm_rec)  # (weights saved: autograd checks they were not changed since)
         ctx.lib, ctx.slope = lib, slope
         return y
