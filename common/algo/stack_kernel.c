@@ -258,8 +258,9 @@ void stack_forward(int E, int Es, int B, int n_in, int W, int L, int n_out, long
                    int norm, float *nrec) {
 #define FWD(s, leaky, nm) forward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, b_in, w_h, b_h, w_out, b_out, \
                                        acts, nrec, y, scratch, s, leaky, nm)
-    if (!norm) { if (slope == 0.f) FWD(0.f, 0, 0); else FWD(slope, 1, 0); }
-    else { if (slope == 0.f) FWD(0.f, 0, 1); else FWD(slope, 1, 1); }
+    /* two builds: the paper's ReLU stack, and one for a slope or the normalisation (norm a runtime
+     * flag: its branches are per layer, and a gate of slope 0 in the leaky build is ReLU's) */
+    if (slope == 0.f && !norm) FWD(0.f, 0, 0); else FWD(slope, 1, norm);
 #undef FWD
 }
 
@@ -436,7 +437,6 @@ void stack_backward(int E, int Es, int B, int n_in, int W, int L, int n_out, lon
                     float *gw_out, float *gb_out, float *scratch, float slope, int norm, const float *nrec) {
 #define BWD(s, leaky, nm) backward_impl(E, Es, B, n_in, W, L, n_out, x_stride, x, w_in, w_h, w_out, acts, nrec, g, \
                                         need_x, need_w, gx, gw_in, gb_in, gw_h, gb_h, gw_out, gb_out, scratch, s, leaky, nm)
-    if (!norm) { if (slope == 0.f) BWD(0.f, 0, 0); else BWD(slope, 1, 0); }
-    else { if (slope == 0.f) BWD(0.f, 0, 1); else BWD(slope, 1, 1); }
+    if (slope == 0.f && !norm) BWD(0.f, 0, 0); else BWD(slope, 1, norm);
 #undef BWD
 }
