@@ -94,7 +94,9 @@ class HGCRConfig(BaseModel):
     their targets, not of μ: each layer's units are centred per input, so no layer of the 50-deep stack
     dies whole, and the critic's values off the data stay bounded by its last layer's weights (the
     offline-to-online finding that normalised critics do not over-rate actions they were not shown).
-    The paper names no normalisation; off, its plain stacks."""
+    The paper names no normalisation. Measured on 3 seeds of the axis fold (docs/training.md,
+    "Normalised critics"): the normalised critic rates μ's action above the demonstrated one on ever
+    more of D_demo (BC share 0.5 → 0.05) and two seeds collapse for good; so off, the plain stacks."""
     batch: int = 64
     lambda_1step: float = 1.0
     lambda_nstep: float = 1.0
