@@ -332,17 +332,16 @@ class _StackForward(torch.autograd.Function):
         (`EnsembleMLP._hidden_views`); ``slope``: their activation's negative slope; ``norm``: layer
         normalisation before it."""
         y, acts, norm_rec = _torch_forward(x, (w_in, b_in, w_h, b_h, w_out, b_out), views, slope, norm)
-        ctx.save_for_backward(x, w_in, w_h, w_out, *acts, *(t for pair in norm_rec or () for t in pair))
-        ctx.w_t, ctx.slope, ctx.layers = views[2], slope, len(acts)
+        ctx.save_for_backward(x, w_in, w_h, w_out, *acts)
+        ctx.w_t, ctx.slope, ctx.norm_rec = views[2], slope, norm_rec  # (intermediates, not inputs: on ctx)
         return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        x, w_in, w_h, w_out, *rest = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
-        acts, rec = rest[:ctx.layers], rest[ctx.layers:]
-        norm_rec = list(zip(rec[0::2], rec[1::2])) if rec else None
+        x, w_in, w_h, w_out, *acts = ctx.saved_tensors  # (w_h saved: autograd checks it was not changed since)
         need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:])
-        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w, ctx.slope, norm_rec), None, None, None)
+        return (*_torch_backward(g, x, w_in, w_out, acts, ctx.w_t, need_x, need_w, ctx.slope, ctx.norm_rec),
+                None, None, None)
 
 
 @dataclass
