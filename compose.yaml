@@ -111,6 +111,24 @@ services:
         condition: service_started
     stop_grace_period: *worker_grace
 
+  validator:                # profile `validate` (`hgcr up --validate`): the newest weights from the validation
+    <<: *service            # starts, the best kept as checkpoints/validated.pt (docs/training.md)
+    profiles: [validate]
+    command: ["evaluator"]
+    environment:
+      <<: *env
+      HGCR_SPLIT: validation
+      HGCR_EVERY: "300"
+      HGCR_KEEP: /data/checkpoints/validated.pt
+    volumes:
+      - checkpoints:/data/checkpoints
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      learner:
+        condition: service_started
+    stop_grace_period: *worker_grace
+
   nmpc_demo:
     <<: *service
     command: ["nmpc-demo"]

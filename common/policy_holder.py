@@ -1,23 +1,59 @@
 """The learner's newest weights in a worker: a policy swapped in between actions, and the wait for the
-first weights (the actor acts with them; the NMPC worker's teacher rounds hand over from them). The
-bridge of the bus and the policy's networks, outside common/bus so that the bus loads no torch."""
+first weights (the actor acts with them; the NMPC worker's teacher rounds hand over from them); and a
+policy's file, whether a trainer's checkpoint or weights kept from the bus (`save_weights`,
+`load_policy`). The bridge of the bus and the policy's networks, outside common/bus so that the bus
+loads no torch."""
 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import zenoh
 
 from common.algo.policy import Policy
 from common.bus import keys
-from common.bus.messages import Weights
+from common.bus.messages import MessageError, Weights, decode, encode
 from common.bus.pubsub import LatestInbox, ask_weights
 
 log = logging.getLogger(__name__)
+
+
+def save_weights(path: Path, weights: Weights, **record: Any) -> None:
+    """Write ``weights`` as a policy file `load_policy` (and so `hgcr eval`, an actor's ``--checkpoint``)
+    reads: the message as the bus encodes it beside ``record`` (the env it acts in: ``task``,
+    ``mode``, ``engine``, ``state_source``; what chose it), replaced atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"weights": encode(weights), "task": weights.task, "version": weights.version,
+                "updates": weights.updates, **record}, tmp)
+    os.replace(tmp, path)
+
+
+def load_policy(path: str | Path, task: str | None = None, seed: int = 0) -> Policy:
+    """The policy of a file: a checkpoint of `hgcr train` or of the learner (`Policy.from_checkpoint`),
+    or weights written by `save_weights` (the validator's ``validated.pt``)."""
+    path = Path(path)
+    if path.is_file():
+        try:
+            d = torch.load(path, weights_only=False, map_location="cpu")
+        except Exception:  # not one of ours: from_checkpoint says why, by the file's name
+            d = None
+        if isinstance(d, dict) and "weights" in d and "agent" not in d:
+            try:
+                msg = decode(d["weights"], Weights)
+            except (MessageError, TypeError) as e:
+                raise ValueError(f"{path} holds weights that do not decode: {e}") from None
+            if task is not None and msg.task != task:
+                raise ValueError(f"{path} holds a policy for {msg.task}, not for {task}")
+            return Policy.from_weights(msg, seed)
+    return Policy.from_checkpoint(path, task, seed)
 
 
 class PolicyHolder:

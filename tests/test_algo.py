@@ -846,6 +846,37 @@ def test_a_policy_from_a_checkpoint_acts_as_the_agent_did(tmp_path):
         Policy.from_checkpoint(tmp_path / "missing.pt")
 
 
+def test_kept_weights_load_as_the_policy_they_were_and_bad_ones_are_refused_by_name(tmp_path):
+    """The validator's validated.pt (`save_weights`): `load_policy` gives the policy of the weights it
+    holds, as an actor's --checkpoint and `hgcr eval` read it; a foreign task, weights that do not
+    decode and a settings pair that would judge by the held-out starts are refused, each by name."""
+    from pydantic import ValidationError
+
+    from common.policy_holder import load_policy, save_weights
+    from services.evaluator.settings import EvaluatorSettings
+
+    agent, buf = _agent_and_batch(1)
+    agent.fit_normalizer(np.random.default_rng(2).normal(1, 3, (50, 13)))
+    agent.update(buf.sample(64), pretrain=True)
+    msg = _weights_message(agent, version=7)
+    save_weights(tmp_path / "validated.pt", msg, mode="simple", engine="pybullet", state_source="mesh")
+    policy = load_policy(tmp_path / "validated.pt")
+    assert policy.version == 7 and policy.task == "diagonal-fold"
+    for row in np.random.default_rng(4).normal(size=(4, 13)).astype(np.float32):
+        a, b = agent.act(row, explore=False), policy.act(row, explore=False)
+        assert a["p_g"] == b["p_g"] and np.allclose(a["p_p"], b["p_p"]) and np.allclose(a["delta"], b["delta"])
+    with pytest.raises(ValueError, match="for diagonal-fold, not for flatten"):
+        load_policy(tmp_path / "validated.pt", task="flatten")
+    torch.save({"weights": b"\x01not a message", "task": "diagonal-fold"}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="bad.pt holds weights that do not decode"):
+        load_policy(tmp_path / "bad.pt")
+    torch.save({"agent": agent.state_dict(), "task": "diagonal-fold"}, tmp_path / "checkpoint.pt")
+    assert load_policy(tmp_path / "checkpoint.pt").version == agent.version  # a trainer's checkpoint as before
+    with pytest.raises(ValidationError, match="only the validation starts may do"):
+        EvaluatorSettings(keep=tmp_path / "kept.pt")
+    assert EvaluatorSettings(keep=tmp_path / "kept.pt", split="validation").keep == tmp_path / "kept.pt"
+
+
 def test_sum_tree_single_and_batched_updates_agree():
     from common.algo.replay import SumTree
 

@@ -351,7 +351,9 @@ def test_learner_refuses_the_transitions_of_a_worker_on_another_engine(session, 
 def test_the_evaluator_scores_the_end_of_pretraining_on_the_held_out_starts(session, child_env, tmp_path):
     """The live held-out figure: once the learner's pre-training has ended, the evaluator acts with
     those weights from the held-out starts and publishes what `hgcr eval` of the learner's
-    pretrained.pt gives on the same starts; none of its episodes reaches the learner's buffers."""
+    pretrained.pt gives on the same starts; none of its episodes reaches the learner's buffers. The
+    validator beside it (the same service on the validation starts) keeps the weights it scored, and
+    `hgcr eval` of the kept file gives its figure again."""
     from common.bus.messages import Evaluation, decode
     from common.mcaplog.dataset import DatasetWriter
 
@@ -365,23 +367,35 @@ def test_the_evaluator_scores_the_end_of_pretraining_on_the_held_out_starts(sess
                                      lambda sample: got.append(decode(sample.payload.to_bytes(), Evaluation)))
     learner = _start_learner(child_env, "heldout", "--preload", str(demos), "--checkpoint-dir", str(ckpt),
                              "--min-demos", "4", "--min-size", "4", "--pretrain-updates", "30", "--publish-every", "7")
-    evaluator = subprocess.Popen([PYTHON, "-m", "services.evaluator", "--run", "heldout", "--episodes", "2",
-                                  "--every", "600", "--poll", "0.5", "--json"], cwd=REPO, env=child_env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    evaluators = [subprocess.Popen([PYTHON, "-m", "services.evaluator", "--run", "heldout", "--episodes", "2",
+                                    "--every", "600", "--poll", "0.5", *extra, "--json"], cwd=REPO, env=child_env,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                  for extra in ((), ("--worker", "validator-0", "--split", "validation",
+                                     "--keep", str(ckpt / "validated.pt")))]
     try:
-        until(lambda: got, 180, "the held-out evaluation of the end of pre-training")
+        until(lambda: {e.split for e in got} == {"heldout", "validation"}, 180,
+              "the held-out and the validation evaluations of the end of pre-training")
     finally:
-        (e_out, e_err), (l_out, l_err) = _stop(evaluator, learner)
+        (e_out, e_err), (v_out, v_err), (l_out, l_err) = _stop(*evaluators, learner)
         sub.undeclare()
-    assert evaluator.returncode == 0 and learner.returncode == 0, e_err[-2000:] + l_err[-2000:]
-    ev = got[0]
-    assert ev.label == "pretrained" and ev.updates == 30 and ev.split == "heldout" and ev.seed == 3_000_000
+    assert [p.returncode for p in (*evaluators, learner)] == [0, 0, 0], e_err[-2000:] + v_err[-2000:] + l_err[-2000:]
+    ev = next(e for e in got if e.split == "heldout")
+    assert ev.label == "pretrained" and ev.updates == 30 and ev.seed == 3_000_000
     assert ev.episodes == 2 and 0 <= ev.success_rate <= 1
     assert last_json(e_out)["evaluations"][0]["mean"] == ev.mean
     assert last_json(l_out)["received"] == 8  # the preload alone: evaluation episodes are not training data
     offline = json.loads(hgcr("eval", str(ckpt / "pretrained.pt"), "--split", "heldout", "--episodes", "2",
                               "--json").stdout.splitlines()[-1])
     assert offline["mean"] == pytest.approx(ev.mean, abs=1e-3) and offline["success_rate"] == ev.success_rate
+    val = next(e for e in got if e.split == "validation")
+    assert val.label == "pretrained" and val.seed == 2_000_000
+    v = last_json(v_out)
+    assert v["split"] == "validation" and v["kept_version"] == val.policy_version
+    chosen = json.loads((ckpt / "validated.json").read_text())
+    assert chosen["policy_version"] == val.policy_version and chosen["mean"] == val.mean
+    kept = json.loads(hgcr("eval", str(ckpt / "validated.pt"), "--split", "validation", "--episodes", "2",
+                           "--json").stdout.splitlines()[-1])
+    assert kept["mean"] == pytest.approx(val.mean, abs=1e-3) and kept["mode"] == "simple"
 
 
 def test_the_nmpc_worker_teaches_from_the_learners_policy_and_the_learner_takes_its_steps(session, child_env, tmp_path):

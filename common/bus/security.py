@@ -185,7 +185,7 @@ def make_cell(folder: str | Path, hosts: Sequence[str] = ("localhost", "127.0.0.
 
 
 SERVICE_OF_USER = {"learner": "learner", "robot_actor": "robot-actor", "actor": "actor", "nmpc_demo": "demo",
-                   "oracle_demo": "demo", "evaluator": "evaluator", "recorder": "recorder",
+                   "oracle_demo": "demo", "evaluator": "evaluator", "validator": "evaluator", "recorder": "recorder",
                    "robot_gateway": "gateway", "perception": "perception", "dashboard": "operator",
                    "demo_ui": "operator"}
 """The user each compose service connects as on a secured cell (`hgcr up --cell`)."""

@@ -10,14 +10,13 @@ from typing import Any
 
 import numpy as np
 
-from common.algo.policy import Policy
 from common.bus import keys
 from common.bus.config import close_session, open_session
 from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher
 from common.bus.liveliness import PresenceWatcher, await_workers, declare_presence
 from common.bus.messages import Episode, Transition
 from common.bus.pubsub import BatchingSender, ReliableSender, close_senders
-from common.policy_holder import PolicyHolder, await_weights
+from common.policy_holder import PolicyHolder, await_weights, load_policy
 from common.records import POLICY_SCRIPTED, TransitionRecord
 from common.robot.bus_env import RobotEnv, RobotRefused, StateRefused
 from common.sim.engine import SimConfig
@@ -64,7 +63,7 @@ def run(settings: ActorSettings, stop: threading.Event) -> dict[str, Any]:
         if s.policy == "checkpoint":
             if s.checkpoint is None:
                 raise ValueError("--policy checkpoint needs --checkpoint PATH")
-            holder.policy = Policy.from_checkpoint(s.checkpoint, s.task, seed=holder.seed)
+            holder.policy = load_policy(s.checkpoint, s.task, seed=holder.seed)
             log.info("actor %s acts with %s (weights version %d)", s.worker, s.checkpoint, holder.version)
         elif s.policy == "learned":
             inbox = await_weights(session, s.run, holder, stop, s.weights_timeout)

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from common.algo.policy import Policy
+from common.policy_holder import load_policy
 from common.sim.env import ClothEnv
 from common.workers import episode_seed
 from services.output import provenance
@@ -36,7 +36,7 @@ def plain_env_rewards(checkpoint: Path, task: str, seed: int, episodes: int,
                       state_noise: float = 0.0) -> list[float]:
     """The policy's final rewards in the plain env on the robot actor's start states; with
     ``state_noise`` σ (m), the endpoints it sees carry N(0, σ²) noise (the env's own state does not)."""
-    policy = Policy.from_checkpoint(checkpoint, task)
+    policy = load_policy(checkpoint, task)
     env = ClothEnv(task)
     spec = env.spec_task
     rng = np.random.default_rng(seed)
@@ -62,7 +62,7 @@ def dry_run(checkpoint: Path, task: str, episodes: int, out: Path, seed: int = 0
             overwrite: bool = False) -> dict[str, Any]:
     if not checkpoint.is_file():
         raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
-    Policy.from_checkpoint(checkpoint, task)  # refuse a wrong checkpoint before anything starts
+    load_policy(checkpoint, task)  # refuse a wrong checkpoint before anything starts
     config = UpSettings(task=task, seed=seed, out=out, run="dryrun", listen=listen, cell=cell, overwrite=overwrite,
                       actors=0, demo_workers=0, heldout_episodes=0,  # (the robot path is judged, not the learner)
                       profiles=("real",), until=("robot_actor",), env=[

@@ -27,6 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from common.algo.metrics import outcomes
 from common.algo.networks import cpu_setup
 from common.algo.policy import Policy
+from common.policy_holder import load_policy
 from common.settings import Settings
 from common.sim.engine import Engine, SimConfig
 from common.sim.env import ClothEnv, StateSource
@@ -47,7 +48,7 @@ the task and, from `hgcr train`, the mode)."""
 
 
 def recorded_env(checkpoint: Path) -> dict[str, str]:
-    """The env settings a checkpoint names (a subset of `RECORDED`); read after `Policy.from_checkpoint`
+    """The env settings a checkpoint names (a subset of `RECORDED`); read after `load_policy`
     has checked that the file is one."""
     d = torch.load(checkpoint, weights_only=False, map_location="cpu")
     found = {k: str(d[k]) for k in RECORDED if isinstance(d, dict) and d.get(k) is not None}
@@ -92,7 +93,7 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
     policy may be measured on another engine on purpose; it is logged). With ``out``, writes
     ``eval.json`` and ``eval.png`` there. ``workers`` > 1 spreads the starts over that many processes,
     each with its own env; every start's result is the same as in one process."""
-    policy = Policy.from_checkpoint(checkpoint, task)
+    policy = load_policy(checkpoint, task)
     recorded = recorded_env(checkpoint)
     given = {"mode": mode, "engine": engine, "state_source": state_source}
     for k, v in given.items():
@@ -146,7 +147,7 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = EVAL_SEED, mode: 
     return result
 
 
-HELDOUT_DIRS = ("heldout-pretrained", "heldout-final")
+HELDOUT_DIRS = ("heldout-pretrained", "heldout-final", "heldout-validated")
 """Where `compare_heldout` writes each policy's eval.json and eval.png, inside a run's folder."""
 
 OUTCOME_KEYS = ("episodes", "mean", "std", "sem", "final_mean", "completion_mean", "success_rate", "success_sem",
@@ -155,35 +156,45 @@ OUTCOME_KEYS = ("episodes", "mean", "std", "sem", "final_mean", "completion_mean
 
 
 def compare_heldout(pretrained: Path, final: Path, out: Path, episodes: int = HELDOUT_EPISODES, workers: int = 1,
-                    same: bool = False) -> dict[str, Any]:
+                    same: bool = False, validated: Path | None = None) -> dict[str, Any]:
     """The end of pre-training's policy and the final one from the same held-out starts: what a run
     (`hgcr train`, `hgcr up`, a grid cell) is judged by, since a best test is a maximum over many tests
     of the ten test starts. ``gain`` is final − pre-trained, in mean total reward and in success
     rate. ``same``: no interaction happened, so the final policy is the pre-trained one (evaluated
-    once). A checkpoint that does not exist is left out (a run without pre-training has none)."""
+    once). ``validated``: also the policy a run chose by its validation starts (the validator's
+    ``validated.pt``), with ``validated_gain`` against the pre-trained one; the final policy stays
+    the headline. A checkpoint that does not exist is left out (a run without pre-training has none)."""
     found: dict[str, Any] = {"seed": HELDOUT_SEED, "episodes": episodes}
-    for name, ckpt in (("pretrained", pretrained), ("final", final)):
+    for name, ckpt in (("pretrained", pretrained), ("final", final), ("validated", validated)):
         if name == "final" and same and "pretrained" in found:
             found["final"] = found["pretrained"]
             continue
-        if not ckpt.is_file():
+        if ckpt is None or not ckpt.is_file():
             continue
         r = evaluate(ckpt, episodes, HELDOUT_SEED, out=out / f"heldout-{name}", workers=workers)
         found[name] = {k: r[k] for k in OUTCOME_KEYS}
-    if "pretrained" in found and "final" in found:
-        f, p = found["final"], found["pretrained"]
-        found["gain"] = {"mean": round(f["mean"] - p["mean"], 3),
-                         "success_rate": round(f["success_rate"] - p["success_rate"], 4)}
+        if name == "validated":
+            chosen = torch.load(ckpt, weights_only=False, map_location="cpu").get("evaluation") or {}
+            found[name] |= {"version": chosen.get("policy_version"), "updates": chosen.get("updates"),
+                            "chosen_by": {k: chosen.get(k) for k in ("split", "seed", "episodes", "mean", "success_rate")}}
+    for name, key in (("final", "gain"), ("validated", "validated_gain")):
+        if "pretrained" in found and name in found:
+            f, p = found[name], found["pretrained"]
+            found[key] = {"mean": round(f["mean"] - p["mean"], 3),
+                          "success_rate": round(f["success_rate"] - p["success_rate"], 4)}
     return found
 
 
 def heldout_line(heldout: dict[str, Any]) -> str:
     """The headline of a run in one line."""
-    h, p = heldout["final"], heldout.get("pretrained")
+    h, p, v = heldout["final"], heldout.get("pretrained"), heldout.get("validated")
     line = (f"held out ({h['episodes']} starts from {heldout['seed']}): final policy {h['mean']:.1f} ± "
             f"{h['sem'] or 0:.1f}, success {100 * h['success_rate']:.0f} %")
     if p:
         line += f"; end of pre-training {p['mean']:.1f} ± {p['sem'] or 0:.1f}, success {100 * p['success_rate']:.0f} %"
+    if v:
+        line += (f"; chosen by validation (v{v.get('version')}, {v.get('updates')} updates) {v['mean']:.1f} ± "
+                 f"{v['sem'] or 0:.1f}, success {100 * v['success_rate']:.0f} %")
     return line
 
 
@@ -194,7 +205,7 @@ _worker: dict[str, Any] = {}
 def _open(checkpoint: Path, task: str, env_s: dict[str, str], policy: Policy | None = None) -> None:
     """Load the policy (unless given) and make the env a process acts in."""
     cpu_setup()
-    _worker["policy"] = policy if policy is not None else Policy.from_checkpoint(checkpoint, task)
+    _worker["policy"] = policy if policy is not None else load_policy(checkpoint, task)
     _worker["env"] = ClothEnv(task, env_s["mode"], state_source=env_s["state_source"],
                               sim=SimConfig.for_task(task, env_s["engine"]))
 

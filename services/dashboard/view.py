@@ -110,7 +110,7 @@ class RunView:
                 self.bad_messages += 1
             return
         with self._lock:
-            self.evaluations.append({"t": round(time.time() - self.started, 1), "label": ev.label,
+            self.evaluations.append({"t": round(time.time() - self.started, 1), "label": ev.label, "split": ev.split,
                                      "version": ev.policy_version, "updates": ev.updates, "episodes": ev.episodes,
                                      "mean": round(ev.mean, 2), "sem": round(ev.sem, 2),
                                      "success_rate": round(ev.success_rate, 4),
@@ -163,7 +163,8 @@ class RunView:
         with self._lock:
             curve = [{"t": round(t, 1), "reward": r, "worker": w} for t, r, w in self.test_rewards]
             bad = self.bad_messages
-            heldout = list(self.evaluations)
+            heldout = [e for e in self.evaluations if e["split"] == "heldout"]
+            validation = [e for e in self.evaluations if e["split"] != "heldout"]  # the validator's: choosing, not judging
         elapsed = now - self.started
         return {"run": self.run, "task": self.task, "mode": self.mode, "engine": self.engine, "algo": self.algo,
                 "t": round(elapsed, 1),
@@ -173,7 +174,8 @@ class RunView:
                 "learner": {k: learner.get(k) for k in ("received", "updates", "updates_per_s", "behind",
                                                         "policy_lag", "weights_version", "test_reward", "buffer",
                                                         "demos")},
-                "test_rewards": curve, "heldout": heldout, "camera": self._camera(), "bad_messages": bad}
+                "test_rewards": curve, "heldout": heldout, "validation": validation, "camera": self._camera(),
+                "bad_messages": bad}
 
     def close(self) -> None:
         for sub in self._subs:

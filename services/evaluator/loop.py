@@ -1,17 +1,24 @@
-"""The evaluator loop: the learner's policy from the held-out starts, while the run goes on.
+"""The evaluator loop: the learner's policy from a fixed set of starts, while the run goes on.
 
 Inputs: ``weights`` (the newest only) and the learner's ``weights/pretrained`` queryable. Output: one
 `Evaluation` on ``evaluations/<worker>`` per evaluation, and its figures in ``metrics``. It evaluates
 the end of pre-training's policy once, as soon as the learner has it (the policy the demonstrations
 alone give), then the newest weights every ``every`` seconds (from the first weights on, for a learner
-without pre-training): the live answer to "do the actors help?". Its episodes are not sent to the learner: the held-out starts never reach the buffers.
+without pre-training). On the held-out starts (the default) that is the live answer to "do the actors
+help?"; on the validation starts with ``keep`` (compose.yaml's ``validator``) it also writes the
+weights that scored best so far, since the newest weights of a run that goes on drifting are not the
+best policy it reached (docs/training.md, "The same in the pipeline"). Its episodes are not sent to
+the learner: these starts never reach the buffers.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import threading
 import time
+from pathlib import Path
 from typing import Any, Literal
 
 import msgspec
@@ -24,10 +31,11 @@ from common.bus.lifecycle import ConfigAnnouncement, MetricsPublisher, close_all
 from common.bus.liveliness import declare_presence
 from common.bus.messages import Evaluation, Weights
 from common.bus.pubsub import LatestInbox, ReliableSender, ask_weights
+from common.policy_holder import save_weights
 from common.sim.engine import SimConfig
 from common.sim.env import ClothEnv
 from common.sim.rollout import start_outcome
-from common.tasks.starts import HELDOUT_SEED
+from common.tasks.starts import SPLITS
 from services.evaluator.settings import EvaluatorSettings
 
 log = logging.getLogger(__name__)
@@ -35,26 +43,37 @@ log = logging.getLogger(__name__)
 
 def evaluate(env: ClothEnv, weights: Weights, label: Literal["pretrained", "latest"], s: EvaluatorSettings,
              stop: threading.Event) -> Evaluation | None:
-    """``weights``' greedy policy from the held-out starts; None if stopped first or refused."""
+    """``weights``' greedy policy from the split's starts; None if stopped first or refused."""
     try:
         policy = Policy.from_weights(weights)
     except ValueError as e:
         log.error("weights version %d cannot be evaluated: %s", weights.version, e)
         return None
-    start = time.perf_counter()
+    start, first = time.perf_counter(), SPLITS[s.split]
     runs = []
     for j in range(s.episodes):
         if stop.is_set():
             return None
-        runs.append(start_outcome(env, lambda st: policy.act(st, explore=False), HELDOUT_SEED + j, weights.version))
+        runs.append(start_outcome(env, lambda st: policy.act(st, explore=False), first + j, weights.version))
     returns, finals, _, steps, completion = (list(x) for x in zip(*runs))
     o = outcomes(returns, finals, completion, steps)
     return Evaluation(task=s.task, mode=s.mode, engine=s.engine, label=label, policy_version=weights.version,
-                      updates=-1 if weights.updates is None else weights.updates, split="heldout", seed=HELDOUT_SEED,
+                      updates=-1 if weights.updates is None else weights.updates, split=s.split, seed=first,
                       episodes=s.episodes, mean=o["mean"], sem=o["sem"] or 0.0, success_rate=o["success_rate"],
                       completion_mean=o["completion_mean"], completion_ge_06=o["completion_ge_0.6"],
                       completion_ge_08=o["completion_ge_0.8"], steps_mean=o["steps_mean"],
                       seconds=round(time.perf_counter() - start, 2))
+
+
+def keep(path: Path, weights: Weights, ev: Evaluation, s: EvaluatorSettings) -> None:
+    """Write ``weights`` as a policy file (`common.policy_holder.save_weights`) with the evaluation that
+    chose them, and that evaluation beside it as JSON (``<path>.json``) for people."""
+    figures = {k: v for k, v in msgspec.structs.asdict(ev).items() if k not in ("v", "seq", "t")}
+    save_weights(path, weights, mode=s.mode, engine=s.engine, state_source="mesh", evaluation=figures)
+    sidecar = path.with_suffix(".json")
+    tmp = sidecar.with_name(sidecar.name + ".tmp")
+    tmp.write_text(json.dumps({"kept": str(path), **figures}, indent=1))
+    os.replace(tmp, sidecar)
 
 
 def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
@@ -69,16 +88,29 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
     pretrained_done = False
     newest: Weights | None = None
     last_version, next_at, asked = -1, 0.0, 0.0
+    best: Evaluation | None = None
+    name = "held-out" if s.split == "heldout" else s.split
 
-    def publish(ev: Evaluation) -> None:
+    def publish(ev: Evaluation, weights: Weights) -> None:
+        nonlocal best
         out.put(ev)
         done.append({k: v for k, v in msgspec.structs.asdict(ev).items() if k not in ("v", "seq", "t")})
-        log.info("held-out evaluation of %s weights v%d (%d updates): %.1f ± %.1f, success %.0f %% (%.0f s)",
+        log.info("%s evaluation of %s weights v%d (%d updates): %.1f ± %.1f, success %.0f %% (%.0f s)", name,
                  ev.label, ev.policy_version, ev.updates, ev.mean, ev.sem, 100 * ev.success_rate, ev.seconds)
-        metrics.maybe({"evaluations": len(done), "heldout_mean": ev.mean, "heldout_sem": ev.sem,
-                       "heldout_success": ev.success_rate, "heldout_version": ev.policy_version,
+        if s.keep is not None and (best is None or ev.mean > best.mean):
+            try:
+                keep(s.keep, weights, ev, s)
+                best = ev
+                log.info("kept weights v%d as %s (the best %s mean so far)", weights.version, s.keep, name)
+            except OSError as e:  # a full or read-only disk: the run goes on, the figures still go out
+                log.error("could not keep weights v%d as %s: %s", weights.version, s.keep, e)
+        prefix = "heldout" if s.split == "heldout" else s.split
+        metrics.maybe({"evaluations": len(done), f"{prefix}_mean": ev.mean, f"{prefix}_sem": ev.sem,
+                       f"{prefix}_success": ev.success_rate, f"{prefix}_version": ev.policy_version,
                        **({"pretrained_mean": ev.mean, "pretrained_success": ev.success_rate}
-                          if ev.label == "pretrained" else {})}, force=True)
+                          if ev.label == "pretrained" else {}),
+                       **({"kept_mean": best.mean, "kept_version": best.policy_version} if best is not None else {})},
+                      force=True)
 
     try:
         while not stop.is_set():
@@ -95,7 +127,7 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
                     ev = evaluate(env, weights, "pretrained", s, stop)
                     pretrained_done = ev is not None
                     if ev is not None:
-                        publish(ev)
+                        publish(ev, weights)
                         last_version = max(last_version, weights.version)
                         next_at = time.monotonic() + s.every
                     continue
@@ -104,10 +136,12 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
                 ev = evaluate(env, newest, "latest", s, stop)
                 if ev is not None:
                     last_version = newest.version
-                    publish(ev)
+                    publish(ev, newest)
                 continue
             stop.wait(0.2)
-        return {"source": "evaluator", "evaluations": done, "weights_decode_errors": inbox.decode_errors}
+        return {"source": "evaluator", "split": s.split, "evaluations": done, "weights_decode_errors": inbox.decode_errors,
+                **({"kept": str(s.keep) if best is not None else None,
+                    "kept_version": best.policy_version if best is not None else None} if s.keep is not None else {})}
     finally:
         close_all(out.close, inbox.close, metrics.close, config.close, env.close)
         del token

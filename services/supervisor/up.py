@@ -87,6 +87,10 @@ class UpSettings(Settings):
                               "every process connects as its service's user.")
     ui: bool = Field(False, description="Also serve the run's live page and Foxglove bridge on this machine's "
                      "loopback (docs/ui.md).")
+    validate_policy: bool = Field(False, alias="validate", description="Also run the validator (compose profile "
+                                  "`validate`): the newest weights from the validation starts every few minutes, "
+                                  "the best kept as checkpoints/validated.pt and judged on the held-out starts "
+                                  "after the run beside the final policy (docs/training.md).")
     ui_port: int | None = Field(None, ge=1, le=65535, description="Port of the live page (default: compose.yaml's, "
                                 "8080); the Foxglove bridge's is --env dashboard:HGCR_FOXGLOVE_PORT=….")
     until: CliSuppress[tuple[str, ...]] = ()
@@ -162,7 +166,8 @@ def plan(c: UpSettings) -> list[Proc]:
             env["dashboard"]["HGCR_DURATION"] = str(c.duration)
         if c.ui_port is not None:
             env["dashboard"]["HGCR_PORT"] = str(c.ui_port)
-    profiles = (("oracle",) if c.demos == "oracle" else ()) + (("ui",) if c.ui else ()) + tuple(c.profiles)
+    profiles = ((("oracle",) if c.demos == "oracle" else ()) + (("ui",) if c.ui else ())
+                + (("validate",) if c.validate_policy else ()) + tuple(c.profiles))
     endpoint = cell_endpoints(c.cell)[0] if c.cell is not None else c.listen
     procs = topology.plan(compose, endpoint=endpoint, out=c.out, run=c.run, scale=scale, profiles=profiles, env=env)
     if c.cell is not None:  # each process as its service's user
@@ -196,6 +201,13 @@ def status_table(values: dict[str, dict[str, float]], procs: list[Proc]) -> Tabl
                       f"lag {v.get('policy_lag', 0):.1f} · behind {v.get('behind', 0):.0f} · "
                       f"workers {v.get('workers', 0):.0f}" + (f" · critic {v['loss_critic']:.3g} · Q {v['q_mean']:.1f}"
                                                               if "loss_critic" in v else ""))
+        elif service == "evaluator" and ("validation_mean" in v or name.startswith("validator")):
+            t.add_row(name, state, "", f"{v.get('evaluations', 0):.0f}", "",
+                      f"{v['validation_mean']:.1f}" if "validation_mean" in v else "-",
+                      (f"validation: v{v['validation_version']:.0f} {v['validation_mean']:.1f} ± "
+                       f"{v['validation_sem']:.1f}, success {100 * v['validation_success']:.0f} %"
+                       if "validation_mean" in v else "validation: waiting")
+                      + (f" · kept v{v['kept_version']:.0f} ({v['kept_mean']:.1f})" if "kept_version" in v else ""))
         elif service == "evaluator":
             t.add_row(name, state, "", f"{v.get('evaluations', 0):.0f}", "",
                       f"{v['heldout_mean']:.1f}" if "heldout_mean" in v else "-",
@@ -289,7 +301,7 @@ def router_links(c: UpSettings) -> list[str]:
 
 
 RUN_ENTRIES = ("checkpoints", "logs", "process-logs", "curves.png", "heldout-pretrained", "heldout-final",
-               "dry_run.json", "summary.json")
+               "heldout-validated", "dry_run.json", "summary.json")
 """What a run of `up` leaves in its --out (the learner's checkpoint, the recorder's logs, …)."""
 
 
@@ -422,16 +434,19 @@ def up(c: UpSettings) -> dict[str, Any]:
 def heldout(c: UpSettings, procs: list[Proc]) -> dict[str, Any]:
     """The run's headline once every process has stopped: the learner's policy at the end of its
     pre-training and its final one, from the same held-out starts, on every core ({} without a
-    learner here, with ``heldout_episodes`` 0, or before the learner checkpointed)."""
+    learner here, with ``heldout_episodes`` 0, or before the learner checkpointed); and the policy the
+    validator chose by the validation starts, where one ran (``--profile validate``)."""
     from services.commands.evaluate import compare_heldout, heldout_line
 
     ckpt = c.out / "checkpoints"
     if not c.heldout_episodes or not any(p.service == "learner" for p in procs) or not (ckpt / "learner.pt").is_file():
         return {}
-    console.log(f"held-out evaluation of {ckpt / 'pretrained.pt'} and {ckpt / 'learner.pt'} "
+    validated = ckpt / "validated.pt" if any(p.service == "validator" for p in procs) else None
+    console.log(f"held-out evaluation of {ckpt / 'pretrained.pt'}, {ckpt / 'learner.pt'}"
+                f"{f' and {validated}' if validated is not None and validated.is_file() else ''} "
                 f"({c.heldout_episodes} starts each)…")
     found = compare_heldout(ckpt / "pretrained.pt", ckpt / "learner.pt", c.out, c.heldout_episodes,
-                            workers=max(1, min(4, os.cpu_count() or 1)))
+                            workers=max(1, min(4, os.cpu_count() or 1)), validated=validated)
     if found.get("final"):
         console.print(heldout_line(found))
     return found
@@ -498,6 +513,8 @@ def summarise(c: UpSettings, procs: list[Proc], wall: float,
         "process_logs": str(c.out / "process-logs"),
         **({"results": {p.name: p.result for p in procs if p.service in c.until}} if c.until else {}),
         "evaluations": [e for p in procs if p.service == "evaluator" for e in p.result.get("evaluations", [])],
+        **({"validations": [e for p in procs if p.service == "validator" for e in p.result.get("evaluations", [])]}
+           if any(p.service == "validator" for p in procs) else {}),
         "first_test_80_s": next((round(t, 1) for t, v in history or [] if v.get("test_reward", -math.inf) >= 80), None),
         "learner_behind": int(learner.get("behind", 0)),
         "learner_updates_per_s": round(float(learner.get("updates_per_s", 0.0)), 1),
