@@ -166,10 +166,10 @@ def test_the_service_says_on_the_bus_why_it_refuses_a_frame(router_endpoint, ses
         plain, _, _ = _case("wood grain and seams", 0)
         for scene, expect in ((bare, "no cloth: "), (blocked, "occluded: "), (plain, None)):
             rgb, depth = scene.render(seed=0)
-            before = len(got)
+            first = camera.published  # the service may still answer the scene before: its frames are older
             until(lambda: camera.publish(rgb, depth, scene.camera.K, scene.camera.T_base_cam)  # noqa: B023
-                  or (len(got) > before and (expect is None) == (not got[-1].reasons)), 20, f"a state for {expect}")  # noqa: B023
-            msg = got[-1]
+                  or any(m.frame_seq >= first for m in got), 20, f"a state for {expect}")  # noqa: B023
+            msg = next(m for m in got if m.frame_seq >= first)
             if expect is None:
                 assert msg.reasons == [] and msg.quality > 0.9, msg.reasons
             else:

@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import subprocess
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -555,9 +556,10 @@ def test_the_learner_takes_a_late_transition_that_fills_a_gap(tmp_path):
 
 def test_a_recorder_killed_mid_run_comes_back_and_the_log_misses_nothing(session, child_env, tmp_path):
     """SIGKILL the recorder while a sender streams to a learner-like subscriber (so the key stays
-    matched and nothing waits for the recorder): restarted, it repairs the file it was cut off in,
-    gets what it missed from the sender's cache, skips what its first file holds, and the folder's
-    logs hold every transition once (`hgcr log verify`: lossless)."""
+    matched and nothing waits for the recorder): restarted while the sender goes on sending, it
+    repairs the file it was cut off in, gets what it missed from the sender's cache (the live messages
+    that come in before the cache's reply wait for it), skips what its first file holds, and the
+    folder's logs hold every transition once (`hgcr log verify`: lossless)."""
     run, key = "reckill", keys.transitions("reckill", "actor", "a0")
     live = session.declare_subscriber(key, lambda sample: None)  # the learner's part: the key stays matched
     cmd = [PYTHON, "-m", "services.recorder", "--run", run, "--out", str(tmp_path), "--json", "--flush-every", "0.5"]
@@ -583,9 +585,16 @@ def test_a_recorder_killed_mid_run_comes_back_and_the_log_misses_nothing(session
         for i in range(600, 900):  # nobody records these
             sender.put(demo_transition(i))
         assert sender.flush()
+
+        def stream() -> None:  # and the sender goes on while the recorder comes back, as an actor does
+            for i in range(900, 1200):
+                sender.put(demo_transition(i))
+                time.sleep(0.002)
+
+        streaming = threading.Thread(target=stream)
+        streaming.start()
         proc = start()
-        for i in range(900, 1200):
-            sender.put(demo_transition(i))
+        streaming.join()
         sender.close()
         until(lambda: sum(1 for m in LogReader(max(tmp_path.glob("reckill-*.mcap"))) if m.key == key) >= 1, 30,
               "the restarted recorder's first flush")

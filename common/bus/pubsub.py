@@ -49,6 +49,11 @@ class Backpressure(RuntimeError):
     """The sender queue stayed full for the whole timeout: the receivers are not keeping up."""
 
 
+SENDER_CACHE = 1024
+"""Messages each `ReliableSender` keeps for a subscriber that joins late with history (the recorder
+after a crash); that subscriber asks for as many (`services.recorder.loop`)."""
+
+
 class ReliableSender:
     """One key, reliable and lossless: stamps ``seq``/``t``, encodes, and queues for a sender thread.
 
@@ -84,7 +89,7 @@ class ReliableSender:
 
     def __init__(self, session: zenoh.Session, key: str, maxsize: int = 4096,
                  priority: zenoh.Priority = zenoh.Priority.DATA, window: int | None = None,
-                 ack_timeout: float = 10.0, rto: float = 2.0, cache: int = 1024) -> None:
+                 ack_timeout: float = 10.0, rto: float = 2.0, cache: int = SENDER_CACHE) -> None:
         self.key = key
         self.seq = 0
         self.window, self.ack_timeout, self.rto = window, ack_timeout, rto

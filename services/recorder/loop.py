@@ -30,7 +30,7 @@ from common.bus.config import open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
 from common.bus.messages import MessageError, RunConfig, decode, message_span
-from common.bus.pubsub import RecentSet
+from common.bus.pubsub import SENDER_CACHE, RecentSet
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import LogWriter, recover
 from services.recorder.settings import RecorderSettings
@@ -170,7 +170,10 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
     recorder = Recorder(s)
     sub = zenoh_ext.declare_advanced_subscriber(  # history: what the senders' caches hold that we missed
         session, keys.run_all(s.run), recorder.on_sample,
-        history=zenoh_ext.HistoryConfig(detect_late_publishers=True),
+        # max_samples is also how many live samples per sender wait for the history's reply: without it
+        # (zenoh-ext's default, 0) a sample sent while the query is out is delivered first and the
+        # cached ones before it, arriving after, are dropped as old (a restarted recorder lost one)
+        history=zenoh_ext.HistoryConfig(detect_late_publishers=True, max_samples=SENDER_CACHE),
         recovery=zenoh_ext.RecoveryConfig(periodic_queries=None, heartbeat=True))
     for reply in session.get(keys.config_all(s.run), timeout=2.0):  # processes that started before us
         if reply.ok is not None:
