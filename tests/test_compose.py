@@ -88,6 +88,20 @@ def test_up_ui_runs_the_dashboard_on_loopback(tmp_path):
     assert dash.args[-2:] == ["dashboard", "--json"]
 
 
+def test_up_validate_runs_the_validator_on_the_validation_starts_keeping_into_the_runs_checkpoints(tmp_path):
+    """`hgcr up --validate` adds compose.yaml's `validator` (profile validate): the evaluator's command on
+    the validation starts, keeping into the run's checkpoints folder, where `hgcr up` looks for it
+    after the run; without --validate it is not planned."""
+    from services.supervisor.up import UpSettings
+    from services.supervisor.up import plan as up_plan
+
+    assert "validator" not in {p.service for p in up_plan(UpSettings(out=tmp_path))}
+    (val,) = [p for p in up_plan(UpSettings(out=tmp_path, validate=True, task="axis-fold")) if p.service == "validator"]
+    assert val.args[-2:] == ["evaluator", "--json"] and val.name == val.env["HGCR_WORKER"] == "validator-0"
+    assert val.env["HGCR_SPLIT"] == "validation" and val.env["HGCR_TASK"] == "axis-fold"
+    assert val.env["HGCR_KEEP"] == f"{tmp_path}/checkpoints/validated.pt"
+
+
 def test_up_engine_reaches_every_simulating_service(tmp_path, monkeypatch):
     """`hgcr up --engine mujoco` sets HGCR_ENGINE for the actors and the NMPC workers, and each builds its
     env on MuJoCo's cloth from that variable alone; the NMPC worker without its stopping rule acts the

@@ -45,16 +45,15 @@ def demo_transition(i: int, task: str = "diagonal-fold") -> Transition:
 
 @pytest.mark.slow
 def test_up_delivers_and_records_every_transition(tmp_path):
-    """`hgcr up --ui --validate`: lossless from senders to learner and log; meanwhile the live page, in a
-    real browser, shows the weights version and the transition counts advance, and a Foxglove-protocol
-    client receives transitions that decode with the schema the bridge advertised; after it the
-    validator's kept policy is judged on the held-out starts beside the final one."""
+    """`hgcr up --ui`: lossless from senders to learner and log; meanwhile the live page, in a real
+    browser, shows the weights version and the transition counts advance, and a Foxglove-protocol
+    client receives transitions that decode with the schema the bridge advertised."""
     ui_port, fox_port = free_port(), free_port()
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "2", "--demo-workers", "1", "--demo-episodes", "5",
            "--duration", "150", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
            "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
            "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--env", "evaluator:HGCR_EPISODES=1",
-           "--validate", "--env", "validator:HGCR_EPISODES=1", "--heldout-episodes", "2", "--json"]
+           "--heldout-episodes", "2", "--json"]
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"  # files: a full pipe would stall the run
     with open(stdout, "w") as o, open(stderr, "w") as e:
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)
@@ -98,10 +97,6 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     assert result["commit"] and result["machine"]
     first = [e for e in result["evaluations"] if e["label"] == "pretrained"]  # the evaluator's, as the run went on
     assert first and first[0]["episodes"] == 1 and first[0]["split"] == "heldout"
-    # the validator's choice, judged on the same held-out starts beside the final policy
-    chosen = [e for e in result["validations"] if e["split"] == "validation"]
-    assert chosen and heldout["validated"]["episodes"] == 2 and "validated_gain" in heldout
-    assert heldout["validated"]["version"] in {e["policy_version"] for e in chosen}
     if live is not None:  # what the page showed is what the run did
         (w0, r0), (w1, r1) = live
         assert 0 < w0 < w1 <= result["weights_version"] and 0 < r0 < r1 <= sum(result["received"].values())
@@ -402,6 +397,15 @@ def test_the_evaluator_scores_the_end_of_pretraining_on_the_held_out_starts(sess
     kept = json.loads(hgcr("eval", str(ckpt / "validated.pt"), "--split", "validation", "--episodes", "2",
                            "--json").stdout.splitlines()[-1])
     assert kept["mean"] == pytest.approx(val.mean, abs=1e-3) and kept["mode"] == "simple"
+    # after a run (`hgcr up --validate`): the kept policy on the held-out starts beside the final one
+    from services.commands.evaluate import compare_heldout
+
+    found = compare_heldout(ckpt / "pretrained.pt", ckpt / "learner.pt", tmp_path / "run", 2,
+                            validated=ckpt / "validated.pt")
+    assert found["validated"]["version"] == val.policy_version and found["validated"]["chosen_by"]["split"] == "validation"
+    assert found["validated"]["mean"] == pytest.approx(ev.mean, abs=1e-3)  # the same weights, the same starts
+    assert found["validated_gain"]["mean"] == pytest.approx(found["validated"]["mean"] - found["pretrained"]["mean"], abs=2e-3)
+    assert (tmp_path / "run" / "heldout-validated" / "eval.json").is_file()
 
 
 def test_the_nmpc_worker_teaches_from_the_learners_policy_and_the_learner_takes_its_steps(session, child_env, tmp_path):
