@@ -4,6 +4,7 @@
 #   docker compose up --scale actor=8 --scale nmpc_demo=2    # more workers
 #   docker compose --profile oracle up --scale nmpc_demo=0   # scripted demonstrations instead of NMPC
 #   docker compose --profile ui up                         # and the live page on http://127.0.0.1:8080
+#   docker compose --profile validate up                   # and the validator: the best weights on the validation starts kept
 #   HGCR_ROUTER_BIND=0.0.0.0 docker compose up               # let workers on other hosts reach the router
 # Every hgcr service is configured only through environment variables (ZENOH_*, HGCR_*, RUST_LOG).
 # Actors and demo workers take their worker id (and so their seed stream) from the container hostname.
