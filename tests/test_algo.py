@@ -875,6 +875,17 @@ def test_kept_weights_load_as_the_policy_they_were_and_bad_ones_are_refused_by_n
     with pytest.raises(ValidationError, match="only the validation starts may do"):
         EvaluatorSettings(keep=tmp_path / "kept.pt")
     assert EvaluatorSettings(keep=tmp_path / "kept.pt", split="validation").keep == tmp_path / "kept.pt"
+    # a restarted validator (or a resumed run) goes on from what it kept: replaced only by a better mean
+    import json
+
+    from services.evaluator.loop import kept_before
+
+    s = EvaluatorSettings(keep=tmp_path / "validated.pt", split="validation", task="diagonal-fold")
+    assert kept_before(s) is None  # the file, but no evaluation beside it
+    (tmp_path / "validated.json").write_text(json.dumps({"task": "diagonal-fold", "split": "validation",
+                                                          "mean": 91.5, "policy_version": 7}))
+    assert kept_before(s)["mean"] == 91.5
+    assert kept_before(s.model_copy(update={"task": "axis-fold"})) is None  # another run's
 
 
 def test_sum_tree_single_and_batched_updates_agree():

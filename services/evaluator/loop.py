@@ -76,6 +76,25 @@ def keep(path: Path, weights: Weights, ev: Evaluation, s: EvaluatorSettings) -> 
     os.replace(tmp, sidecar)
 
 
+def kept_before(s: EvaluatorSettings) -> dict[str, Any] | None:
+    """What an earlier incarnation of this validator kept (restarted, or a resumed run): the evaluation
+    beside ``keep``, if it is of this task on the validation starts, so that a restart only replaces
+    the kept weights with better ones."""
+    if s.keep is None or not s.keep.is_file():
+        return None
+    try:
+        found = json.loads(s.keep.with_suffix(".json").read_text())
+    except (OSError, ValueError):
+        log.warning("%s has no readable evaluation beside it: the first evaluation replaces it", s.keep)
+        return None
+    if not isinstance(found, dict) or found.get("task") != s.task or found.get("split") != s.split:
+        log.warning("%s was kept for %s on the %s starts, not for this run: the first evaluation replaces it",
+                    s.keep, found.get("task") if isinstance(found, dict) else "?",
+                    found.get("split") if isinstance(found, dict) else "?")
+        return None
+    return found
+
+
 def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
     session = open_session()
     token = declare_presence(session, s.run, "evaluator", s.worker)
@@ -88,8 +107,11 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
     pretrained_done = False
     newest: Weights | None = None
     last_version, next_at, asked = -1, 0.0, 0.0
-    best: Evaluation | None = None
     name = "held-out" if s.split == "heldout" else s.split
+    best = kept_before(s)  # {"mean", "policy_version", …} of the kept weights
+    if best is not None:
+        log.info("%s holds weights v%d (mean %.1f on the %s starts): kept unless beaten", s.keep,
+                 best["policy_version"], best["mean"], name)
 
     def publish(ev: Evaluation, weights: Weights) -> None:
         nonlocal best
@@ -97,10 +119,10 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
         done.append({k: v for k, v in msgspec.structs.asdict(ev).items() if k not in ("v", "seq", "t")})
         log.info("%s evaluation of %s weights v%d (%d updates): %.1f ± %.1f, success %.0f %% (%.0f s)", name,
                  ev.label, ev.policy_version, ev.updates, ev.mean, ev.sem, 100 * ev.success_rate, ev.seconds)
-        if s.keep is not None and (best is None or ev.mean > best.mean):
+        if s.keep is not None and (best is None or ev.mean > best["mean"]):
             try:
                 keep(s.keep, weights, ev, s)
-                best = ev
+                best = done[-1]
                 log.info("kept weights v%d as %s (the best %s mean so far)", weights.version, s.keep, name)
             except OSError as e:  # a full or read-only disk: the run goes on, the figures still go out
                 log.error("could not keep weights v%d as %s: %s", weights.version, s.keep, e)
@@ -109,7 +131,7 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
                        f"{prefix}_success": ev.success_rate, f"{prefix}_version": ev.policy_version,
                        **({"pretrained_mean": ev.mean, "pretrained_success": ev.success_rate}
                           if ev.label == "pretrained" else {}),
-                       **({"kept_mean": best.mean, "kept_version": best.policy_version} if best is not None else {})},
+                       **({"kept_mean": best["mean"], "kept_version": best["policy_version"]} if best is not None else {})},
                       force=True)
 
     try:
@@ -141,7 +163,7 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
             stop.wait(0.2)
         return {"source": "evaluator", "split": s.split, "evaluations": done, "weights_decode_errors": inbox.decode_errors,
                 **({"kept": str(s.keep) if best is not None else None,
-                    "kept_version": best.policy_version if best is not None else None} if s.keep is not None else {})}
+                    "kept_version": best["policy_version"] if best is not None else None} if s.keep is not None else {})}
     finally:
         close_all(out.close, inbox.close, metrics.close, config.close, env.close)
         del token

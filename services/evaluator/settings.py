@@ -30,7 +30,7 @@ class EvaluatorSettings(Settings):
     keep: Path | None = Field(None, description="With --split validation: write the weights that scored the highest "
                               "mean so far here (the end of pre-training's included; a tie keeps the earlier), "
                               "as `hgcr eval` reads them, so a run ends with the policy it validated best beside "
-                              "its last one.")
+                              "its last one. A restarted validator keeps what is there unless it scores better.")
 
     @model_validator(mode="after")
     def _keep_on_validation(self) -> EvaluatorSettings:
