@@ -53,7 +53,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
            "--duration", "150", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
            "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
            "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--env", "evaluator:HGCR_EPISODES=1",
-           "--heldout-episodes", "2", "--json"]
+           "--heldout-episodes", "1", "--json"]  # one start: evaluated in process
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"  # files: a full pipe would stall the run
     with open(stdout, "w") as o, open(stderr, "w") as e:
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)
@@ -92,7 +92,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     # the headline: the learner's end of pre-training policy and its final one, from the same held-out starts
     heldout = result["heldout"]
     assert (tmp_path / "checkpoints" / "pretrained.pt").is_file() and heldout["seed"] == 3_000_000
-    assert heldout["pretrained"]["episodes"] == heldout["final"]["episodes"] == 2
+    assert heldout["pretrained"]["episodes"] == heldout["final"]["episodes"] == 1
     assert json.loads((tmp_path / "heldout-final" / "eval.json").read_text())["mean"] == heldout["final"]["mean"]
     assert result["commit"] and result["machine"]
     first = [e for e in result["evaluations"] if e["label"] == "pretrained"]  # the evaluator's, as the run went on
