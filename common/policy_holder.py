@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.algo.policy import Policy
+from common.algo.policy import Policy, read_checkpoint
 from common.bus import keys
 from common.bus.messages import MessageError, Weights, decode, encode
 from common.bus.pubsub import LatestInbox, ask_weights
@@ -39,21 +39,16 @@ def save_weights(path: Path, weights: Weights, **record: Any) -> None:
 def load_policy(path: str | Path, task: str | None = None, seed: int = 0) -> Policy:
     """The policy of a file: a checkpoint of `hgcr train` or of the learner (`Policy.from_checkpoint`),
     or weights written by `save_weights` (the validator's ``validated.pt``)."""
-    path = Path(path)
-    if path.is_file():
+    d = read_checkpoint(path)  # read once: a learner's checkpoint holds its buffers too
+    if isinstance(d, dict) and "weights" in d and "agent" not in d:
         try:
-            d = torch.load(path, weights_only=False, map_location="cpu")
-        except Exception:  # not one of ours: from_checkpoint says why, by the file's name
-            d = None
-        if isinstance(d, dict) and "weights" in d and "agent" not in d:
-            try:
-                msg = decode(d["weights"], Weights)
-            except (MessageError, TypeError) as e:
-                raise ValueError(f"{path} holds weights that do not decode: {e}") from None
-            if task is not None and msg.task != task:
-                raise ValueError(f"{path} holds a policy for {msg.task}, not for {task}")
-            return Policy.from_weights(msg, seed)
-    return Policy.from_checkpoint(path, task, seed)
+            msg = decode(d["weights"], Weights)
+        except (MessageError, TypeError) as e:
+            raise ValueError(f"{path} holds weights that do not decode: {e}") from None
+        if task is not None and msg.task != task:
+            raise ValueError(f"{path} holds a policy for {msg.task}, not for {task}")
+        return Policy.from_weights(msg, seed)
+    return Policy.from_checkpoint_data(d, path, task, seed)
 
 
 class PolicyHolder:

@@ -590,10 +590,10 @@ def test_a_recorder_killed_mid_run_comes_back_and_the_log_misses_nothing(session
             sender.put(demo_transition(i))
         assert sender.flush()
 
-        def stream() -> None:  # and the sender goes on while the recorder comes back, as an actor does
-            for i in range(900, 1200):
+        def stream() -> None:  # and the sender goes on while the recorder comes back, as an actor does:
+            for i in range(900, 1200):  # one message at a time, each handed to Zenoh before the next
                 sender.put(demo_transition(i))
-                time.sleep(0.002)
+                assert sender.flush(10)
 
         streaming = threading.Thread(target=stream)
         streaming.start()

@@ -24,6 +24,17 @@ from common.algo.variants import Variant, variant
 from common.tasks import ActionScale, TaskSpec, task_spec
 
 
+def read_checkpoint(path: str | Path) -> Any:
+    """The object a checkpoint file holds; FileNotFoundError or a ValueError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        return torch.load(path, weights_only=False, map_location="cpu")
+    except Exception as e:  # a truncated or foreign file: pickle, zip and torch errors alike
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
+
+
 class WeightsLike(Protocol):
     """The fields of a weights message that a policy is built from (`common.bus.messages.Weights`:
     depth, width and σ are None only in a v1 message that `check` has not filled)."""
@@ -155,13 +166,11 @@ class Policy:
     def from_checkpoint(cls, path: str | Path, task: str | None = None, seed: int = 0) -> Policy:
         """The policy of a checkpoint written by `hgcr train` (``checkpoint.pt``) or by the learner
         (``learner.pt``). ``task`` is needed only for checkpoints that do not name theirs."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint {path} does not exist")
-        try:
-            d = torch.load(path, weights_only=False, map_location="cpu")
-        except Exception as e:  # a truncated or foreign file: pickle, zip and torch errors alike
-            raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
+        return cls.from_checkpoint_data(read_checkpoint(path), path, task, seed)
+
+    @classmethod
+    def from_checkpoint_data(cls, d: Any, path: str | Path, task: str | None = None, seed: int = 0) -> Policy:
+        """`from_checkpoint` of a file already read (`read_checkpoint`); ``path`` names it in errors."""
         if not isinstance(d, dict) or "agent" not in d:
             raise ValueError(f"{path} is not a checkpoint of hgcr train or of the learner (no `agent` entry)")
         agent = d["agent"]

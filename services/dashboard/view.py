@@ -174,8 +174,10 @@ class RunView:
                 "learner": {k: learner.get(k) for k in ("received", "updates", "updates_per_s", "behind",
                                                         "policy_lag", "weights_version", "test_reward", "buffer",
                                                         "demos")},
-                "test_rewards": curve, "heldout": heldout, "validation": validation, "camera": self._camera(),
-                "bad_messages": bad}
+                "test_rewards": curve, "heldout": heldout, "validation": validation,
+                "kept_version": next((p["values"]["kept_version"] for p in processes if "kept_version" in p["values"]),
+                                     None),  # the validator's own choice (a restarted one remembers its earlier)
+                "camera": self._camera(), "bad_messages": bad}
 
     def close(self) -> None:
         for sub in self._subs:

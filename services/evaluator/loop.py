@@ -65,10 +65,9 @@ def evaluate(env: ClothEnv, weights: Weights, label: Literal["pretrained", "late
                       seconds=round(time.perf_counter() - start, 2))
 
 
-def keep(path: Path, weights: Weights, ev: Evaluation, s: EvaluatorSettings) -> None:
+def keep(path: Path, weights: Weights, figures: dict[str, Any], s: EvaluatorSettings) -> None:
     """Write ``weights`` as a policy file (`common.policy_holder.save_weights`) with the evaluation that
-    chose them, and that evaluation beside it as JSON (``<path>.json``) for people."""
-    figures = {k: v for k, v in msgspec.structs.asdict(ev).items() if k not in ("v", "seq", "t")}
+    chose them (``figures``), and that evaluation beside it as JSON (``<path>.json``) for people."""
     save_weights(path, weights, mode=s.mode, engine=s.engine, state_source="mesh", evaluation=figures)
     sidecar = path.with_suffix(".json")
     tmp = sidecar.with_name(sidecar.name + ".tmp")
@@ -121,14 +120,13 @@ def run(s: EvaluatorSettings, stop: threading.Event) -> dict[str, Any]:
                  ev.label, ev.policy_version, ev.updates, ev.mean, ev.sem, 100 * ev.success_rate, ev.seconds)
         if s.keep is not None and (best is None or ev.mean > best["mean"]):
             try:
-                keep(s.keep, weights, ev, s)
+                keep(s.keep, weights, done[-1], s)
                 best = done[-1]
                 log.info("kept weights v%d as %s (the best %s mean so far)", weights.version, s.keep, name)
             except OSError as e:  # a full or read-only disk: the run goes on, the figures still go out
                 log.error("could not keep weights v%d as %s: %s", weights.version, s.keep, e)
-        prefix = "heldout" if s.split == "heldout" else s.split
-        metrics.maybe({"evaluations": len(done), f"{prefix}_mean": ev.mean, f"{prefix}_sem": ev.sem,
-                       f"{prefix}_success": ev.success_rate, f"{prefix}_version": ev.policy_version,
+        metrics.maybe({"evaluations": len(done), f"{s.split}_mean": ev.mean, f"{s.split}_sem": ev.sem,
+                       f"{s.split}_success": ev.success_rate, f"{s.split}_version": ev.policy_version,
                        **({"pretrained_mean": ev.mean, "pretrained_success": ev.success_rate}
                           if ev.label == "pretrained" else {}),
                        **({"kept_mean": best["mean"], "kept_version": best["policy_version"]} if best is not None else {})},

@@ -63,9 +63,8 @@ function show(s) {
     [`${fmt(100 * e.success_rate)} %`], [fmt(e.completion_mean, 3)], [fmt(e.steps_mean, 1)]]);
   $("noheldout").hidden = h.length > 0;
   const v = s.validation || [];
-  const kept = v.reduce((b, e) => (b === null || e.mean > b.mean ? e : b), null);  // the validator's rule: ties keep the earlier
   rows($("validation").tBodies[0], v, (e) => [[(e.label === "pretrained" ? "end of pre-training" : "newest") +
-    (e === kept ? " (kept)" : "")], [`v${e.version}`], [fmt(e.updates)], [`${fmt(e.mean, 1)} ± ${fmt(e.sem, 1)}`],
+    (e.version === s.kept_version ? " (kept)" : "")], [`v${e.version}`], [fmt(e.updates)], [`${fmt(e.mean, 1)} ± ${fmt(e.sem, 1)}`],
     [`${fmt(100 * e.success_rate)} %`], [fmt(e.completion_mean, 3)], [fmt(e.steps_mean, 1)]]);
   $("validationbox").hidden = v.length === 0;
   if (s.camera) { $("camera").src = s.camera.data; $("camera").hidden = false; $("nocamera").hidden = true; }
