@@ -617,6 +617,50 @@ def test_a_recorder_killed_mid_run_comes_back_and_the_log_misses_nothing(session
     assert v["reliable"][key]["first_seq"] == 0 and v["reliable"][key]["last_seq"] == 1199
 
 
+def test_the_recorder_asks_the_senders_caches_for_a_message_it_did_not_get(session, tmp_path):
+    """A sample Zenoh never hands the recorder (zenoh.ext's AdvancedSubscriber can drop one it held back
+    when a newer one comes first) leaves a ``seq`` gap: the recorder asks the sender's cache for it and
+    the log ends whole; a gap the cache no longer holds is named, not papered over."""
+    from services.recorder.loop import Recorder
+    from services.recorder.settings import RecorderSettings
+
+    run = "gapfill"
+    whole, short = keys.episodes(run, "actor", "a0"), keys.episodes(run, "actor", "a1")
+    recorder = Recorder(RecorderSettings(run=run, out=tmp_path))
+    recorder.GRACE_S = recorder.ASK_EVERY_S = 0.0
+
+    def lossy(sample) -> None:  # Zenoh's delivery without seq 5 of each key
+        if decode(sample.payload.to_bytes(), Episode).seq != 5:
+            recorder.on_sample(sample)
+
+    sub = session.declare_subscriber(keys.run_all(run), lossy)
+    senders = {whole: ReliableSender(session, whole), short: ReliableSender(session, short, cache=4)}
+    for sender in senders.values():
+        for i in range(20):
+            sender.put(Episode(task="axis-fold", mode="simple", episode=f"e{i}", steps=1, ret=0.0, success=False,
+                               e_t=0.0, f_t=0.0, policy_version=0))
+        assert sender.flush()
+    until(lambda: recorder.arrived[whole] == 19 and recorder.arrived[short] == 19, 10, "19 of 20 of each key")
+    assert recorder.open_gaps(whole) == [(5, 5)] and recorder.open_gaps(short) == [(5, 5)]
+
+    def repaired() -> bool:
+        recorder.repair(session, time.monotonic())
+        return not recorder.gaps
+
+    until(repaired, 20, "the gaps filled or given up")
+    sub.undeclare()
+    for sender in senders.values():
+        sender.close()
+    recorder.close()
+    assert recorder.open_gaps(whole) == [] and recorder.arrived[whole] == 20  # from the cache
+    assert recorder.unrepaired == {short: [(5, 5)]}  # its cache of 4 no longer held it
+    assert recorder.asked == 1 + Recorder.TRIES
+    seqs = sorted(decode(m.payload, Episode).seq for m in LogReader(recorder.files[0]) if m.key == whole)
+    assert seqs == list(range(20))
+    v = last_json(hgcr("log", "verify", str(recorder.files[0]), "--json").stdout)
+    assert not v["ok"] and v["reliable"][short]["missing"] == 1 and v["reliable"][whole]["missing"] == 0, v
+
+
 def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_env, tmp_path):
     """Same run, same folder, restarted at once (same second, as compose's `restart` would): each start
     gets new files, the earlier ones stay byte for byte, and every file names the run's settings."""

@@ -447,6 +447,23 @@ class LatestSender:
         self._publisher.undeclare()
 
 
+def ask_caches(session: zenoh.Session, key: str, last: int, on_sample: Callable[[zenoh.Sample], Any],
+               timeout: float = 5.0) -> None:
+    """Ask the caches of ``key``'s senders for their newest ``last`` messages (at most `SENDER_CACHE`);
+    each reply's sample goes to ``on_sample`` on a Zenoh thread, oldest first per sender. Returns at once.
+
+    What a receiver that sees a ``seq`` gap does to fill it. zenoh.ext's AdvancedSubscriber recovers
+    from the same caches, but a sample it holds back while a query of its own is out can be dropped as
+    old when a newer one comes first (seen in a restarted recorder: one episode of two missing, the
+    next recorded); the receiver's own ``seq`` check sees that gap. The caches are zenoh.ext's
+    AdvancedPublisher's (`ReliableSender`): they answer queries on ``<key>/@adv/**`` with ``_max``,
+    replying on ``key`` itself, hence no consolidation and replies on any key."""
+    session.get(zenoh.Selector(f"{key}/@adv/**", f"_max={max(1, min(last, SENDER_CACHE))}"),
+                lambda reply: None if reply.ok is None else on_sample(reply.ok),
+                consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY,
+                timeout=timeout)
+
+
 class RecentSet:
     """The latest ``size`` items seen, as a set: "is this one already held?" for the recorder's
     ``(seq, t)`` per key and the learner's transition identities. Bounded, as what can come again is

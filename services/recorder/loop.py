@@ -6,6 +6,9 @@ crash repairs the file it was cut off in (the messages of its complete chunks, a
 does), notes the ``(seq, t)`` of every message on a reliable key that its earlier files hold, and
 subscribes with history: the senders' caches (`ReliableSender`) give it what it missed while it was
 down, and what the files already hold is skipped, so the run's log ends with every transition once.
+A gap in a reliable key's ``seq`` that stays open (a sample zenoh.ext dropped, see `ask_caches`) is
+asked for again from the senders' caches, a few times; what they no longer hold stays missing, and
+the log's verdict says so.
 Every process's settings
 (``config/<service>/<worker>``, asked for at start and received live) go into each file's metadata as
 ``config/<service>/<worker>``, next to the recorder's own ``run`` entry.
@@ -19,6 +22,7 @@ import os
 import threading
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +34,25 @@ from common.bus.config import open_session
 from common.bus.lifecycle import MetricsPublisher
 from common.bus.liveliness import declare_presence
 from common.bus.messages import MessageError, RunConfig, decode, message_span
-from common.bus.pubsub import SENDER_CACHE, RecentSet
+from common.bus.pubsub import SENDER_CACHE, RecentSet, SeqTracker, ask_caches
 from common.mcaplog.reader import LogReader
 from common.mcaplog.writer import LogWriter, recover
 from services.recorder.settings import RecorderSettings
 
 log = logging.getLogger(__name__)
+
+
+@dataclass
+class Gap:
+    """A reliable key with ``seq`` missing since ``since`` (monotonic s), when ``arrived`` messages of
+    it had come: how far back its senders' caches must be asked."""
+
+    since: float
+    arrived: int
+    restarts: int
+    """The sender's restarts when the gap opened: a restarted sender's cache holds none of it."""
+    tries: int = 0
+    asked: float = 0.0
 
 
 class Recorder:
@@ -48,6 +65,13 @@ class Recorder:
         self.per_key: dict[str, int] = defaultdict(int)
         self.held: dict[str, RecentSet] = defaultdict(RecentSet)
         """What the log holds of each reliable key: what comes again is skipped (``duplicates``)."""
+        self.seq = SeqTracker()
+        """Each reliable key's ``seq``: what the log misses of it, and what came late to fill a gap."""
+        self.arrived: dict[str, int] = defaultdict(int)
+        self.gaps: dict[str, Gap] = {}
+        """Keys with ``seq`` missing, to ask their senders' caches for (`repair`)."""
+        self.asked = 0
+        self.unrepaired: dict[str, list[tuple[int, int]]] = {}
         self.repaired: list[dict[str, Any]] = []
         self.adopted = self._adopt_earlier()
         """Messages on reliable keys that this recorder's earlier files (a crashed incarnation) hold."""
@@ -74,7 +98,9 @@ class Recorder:
                 continue
             for m in reader:  # (a cut-off file yields its complete chunks; `truncation` says so at the end)
                 if keys.delivery(m.key) == "reliable" and (span := message_span(m.payload)) is not None:
-                    count += self.held[m.key].add(span[:2])
+                    if self.held[m.key].add(span[:2]):
+                        count += 1
+                        self.seq.observe(m.key, span[0], span[2], span[1])
             if reader.truncation:
                 tmp = path.with_name(path.name + ".repair")
                 found = recover(path, tmp)
@@ -143,6 +169,10 @@ class Recorder:
                 self.duplicates += span[2]  # sent again (a cut link, a cache's history): the log has it
                 return
             self.writer.write(key, payload)
+            if span is not None:
+                self.arrived[key] += 1
+                if self.seq.observe(key, span[0], span[2], span[1]).missing and key not in self.gaps:
+                    self.gaps[key] = Gap(time.monotonic(), self.arrived[key], self.seq.senders[key].restarts)
             # transitions keys count transitions (a batch holds many), the way senders and the learner count
             self.per_key[key] += (0 if span is None else span[2]) if transitions else 1
             self.messages += 1
@@ -150,6 +180,59 @@ class Recorder:
             if self.writer.file_bytes >= self.s.rotate_mb * 1e6:
                 self.writer.close()
                 self.writer = self._open()
+
+    GRACE_S = 1.0
+    """A gap younger than this may still fill by itself (history replies after the live samples)."""
+    ASK_EVERY_S = 3.0
+    TRIES = 3
+
+    def open_gaps(self, key: str) -> list[tuple[int, int]]:
+        """``seq`` ranges (inclusive) of ``key``'s current sender that the log misses."""
+        state = self.seq.senders.get(key)
+        return [] if state is None else state.gaps[state.open_from:]
+
+    def repair(self, session: zenoh.Session, now: float, final: bool = False) -> int:
+        """Ask the senders' caches for the keys whose gaps stayed open ``GRACE_S`` s, every ``ASK_EVERY_S``
+        s, ``TRIES`` times (``final``: once more, at once, as the recorder stops); what comes back goes
+        through `on_sample`. Returns how many keys were asked."""
+        due: list[tuple[str, int]] = []
+        with self.lock:
+            for key, gap in list(self.gaps.items()):
+                open_ = self.open_gaps(key)
+                missing = sum(hi - lo + 1 for lo, hi in open_)
+                state = self.seq.senders[key]
+                if state.restarts != gap.restarts:  # its cache went with it
+                    lost = state.gaps[:state.open_from]
+                    if lost:
+                        log.error("%s: its sender restarted with %d message(s) of its earlier run missing (seq "
+                                  "%s); the log's verdict will say so", key, sum(hi - lo + 1 for lo, hi in lost),
+                                  ", ".join(f"{lo}-{hi}" for lo, hi in lost[:5]))
+                        self.unrepaired[key] = list(lost)
+                    gap.restarts, gap.tries, gap.since, gap.arrived = state.restarts, 0, now, self.arrived[key]
+                if not missing:
+                    if gap.tries:
+                        log.info("%s: the gap is filled (asked its senders' caches %d time(s))", key, gap.tries)
+                    del self.gaps[key]
+                    continue
+                if not final and (now - gap.since < self.GRACE_S or now - gap.asked < self.ASK_EVERY_S):
+                    continue
+                if gap.tries >= self.TRIES and not final:
+                    log.error("%s: %d message(s) still missing (seq %s) after asking its senders' caches %d "
+                              "times: they no longer hold them, and the log's verdict will say so", key,
+                              missing, ", ".join(f"{lo}-{hi}" for lo, hi in open_[:5]), gap.tries)
+                    self.unrepaired[key] = list(open_)
+                    del self.gaps[key]
+                    continue
+                if gap.tries == 0:
+                    log.warning("%s: %d message(s) missing (seq %s); asking its senders' caches", key, missing,
+                                ", ".join(f"{lo}-{hi}" for lo, hi in open_[:5]))
+                gap.tries, gap.asked = gap.tries + 1, now
+                # every message that came since the gap opened, and as many again as seqs are missing
+                due.append((key, self.arrived[key] - gap.arrived + missing + 8))
+        for key, last in due:  # (outside the lock: the replies come through on_sample)
+            ask_caches(session, key, last, self.on_sample)
+            self.asked += 1
+        return len(due)
 
     def close(self) -> None:
         with self.lock:
@@ -183,6 +266,7 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
     last_flush = time.monotonic()
     try:
         while not stop.wait(0.5):
+            recorder.repair(session, time.monotonic())
             if time.monotonic() - last_flush >= s.flush_every:
                 last_flush = time.monotonic()
                 with recorder.lock:
@@ -194,6 +278,10 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
                 values.update({f"count:{k}": v for k, v in recorder.per_key.items() if keys.family(k) == "transitions"})
             metrics.maybe(values)
     finally:
+        if recorder.repair(session, time.monotonic(), final=True):  # what is still missing: once more
+            deadline = time.monotonic() + 3.0
+            while recorder.gaps and time.monotonic() < deadline and not _filled(recorder):
+                time.sleep(0.05)
         sub.undeclare()
         recorder.close()
         metrics.close()
@@ -204,7 +292,15 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
              recorder.bytes, on_disk, ", ".join(map(str, recorder.files)))
     return {"messages": recorder.messages, "bytes": recorder.bytes, "file_bytes": on_disk,
             "files": [str(p) for p in recorder.files], "repaired": recorder.repaired, "adopted": recorder.adopted,
-            "per_key": dict(recorder.per_key), "duplicates": recorder.duplicates}
+            "per_key": dict(recorder.per_key), "duplicates": recorder.duplicates,
+            "asked_caches": recorder.asked, "late": sum(st.late for st in recorder.seq.senders.values()),
+            "missing": {k: sum(hi - lo + 1 for lo, hi in recorder.open_gaps(k))
+                        for k in recorder.seq.senders if recorder.open_gaps(k)}}
+
+
+def _filled(recorder: Recorder) -> bool:
+    with recorder.lock:
+        return not any(recorder.open_gaps(k) for k in recorder.gaps)
 
 
 def _on_disk(files) -> int:
