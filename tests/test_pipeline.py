@@ -659,6 +659,9 @@ def test_the_recorder_asks_the_senders_caches_for_a_message_it_did_not_get(sessi
     assert seqs == list(range(20))
     v = last_json(hgcr("log", "verify", str(recorder.files[0]), "--json").stdout)
     assert not v["ok"] and v["reliable"][short]["missing"] == 1 and v["reliable"][whole]["missing"] == 0, v
+    again = Recorder(RecorderSettings(run=run, out=tmp_path))  # restarted: what its earlier file misses is asked for too
+    again.close()
+    assert set(again.gaps) == {short} and again.open_gaps(short) == [(5, 5)]
 
 
 def test_a_restarted_recorder_never_overwrites_its_earlier_logs(session, child_env, tmp_path):

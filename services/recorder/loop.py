@@ -111,6 +111,10 @@ class Recorder:
         if count:
             log.info("earlier files of %s hold %d messages on reliable keys; what the senders' caches give "
                      "again of them is skipped", self.s.worker, count)
+        for key, state in self.seq.senders.items():  # what the earlier incarnation missed: asked for as well
+            if state.gaps[state.open_from:]:
+                # (what came after it is in those files, not counted in `arrived`: the whole cache)
+                self.gaps[key] = Gap(time.monotonic(), -SENDER_CACHE, state.restarts)
         return count
 
     def _open(self) -> LogWriter:
