@@ -520,6 +520,18 @@ def test_actions_are_always_inside_the_action_space():
         assert (a["p_p"] >= P_P_LOW - 1e-6).all() and (a["p_p"] <= P_P_HIGH + 1e-6).all()
 
 
+def test_grasp_epsilon_tries_other_endpoints_while_exploring_only():
+    """ε of the actions explore another endpoint than H's; tests and a policy always take H's."""
+    state = np.random.default_rng(1).normal(0, 1, 13).astype(np.float32)
+    greedy, _ = _agent_and_batch()
+    h = greedy.act(state, explore=True)["p_g"]
+    agent, _ = _agent_and_batch(grasp_epsilon=0.5)
+    explored = [agent.act(state, explore=True)["p_g"] for _ in range(400)]
+    assert {agent.act(state, explore=False)["p_g"] for _ in range(20)} == {h}
+    other = np.mean([g != h for g in explored])  # 0.5 × 3/4 of the draws land elsewhere
+    assert 0.3 < other < 0.45 and set(explored) == {0, 1, 2, 3}, other
+
+
 # --- the eight algorithms --------------------------------------------------------------------------
 
 def test_eight_algorithms_by_number_and_name():

@@ -156,6 +156,13 @@ class HGCRConfig(BaseModel):
     explore_sigma: float = 0.05
     """σ of the exploration noise N(0, σ²), in normalised action units; the paper gives none (0.1
     before; docs/training.md, "Why the policy fell after pre-training")."""
+    grasp_epsilon: float = Field(0.0, ge=0.0, le=1.0)
+    """With exploration, the chance that an action grasps an endpoint drawn uniformly instead of H's
+    choice (0: always H's, the paper's CPL as written). H is trained on D_grasp, the steps that
+    advanced the task; with the greedy H alone those hold only the endpoints H already picks, so on
+    the states interaction reaches beyond the demonstrations H cannot learn another endpoint.
+    (Drawing from H's own distribution would not: on one axis-fold run's D_grasp its top probability is ≥ 0.998
+    on 95 % of the states.) Off by default; docs/training.md, "Exploring H's endpoints", has it measured."""
     placement_frame: Literal["base", "grasp"] = "base"
     """The frame μ learns p_p in: the robot base frame (the paper's), or the grasp point's own, along
     and across the direction out of the cloth at its endpoint (`ActionScale.grasp_frame`); actions on
@@ -166,7 +173,7 @@ class HGCRConfig(BaseModel):
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
                                   "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0, "actor_q": "q1",
                                   "actor_average": 0.0, "htsk.refit": "scratch", "lambda_diff_handover": 0.0,
-                                  "bc_margin": 0.0, "critic_norm": False}
+                                  "bc_margin": 0.0, "critic_norm": False, "grasp_epsilon": 0.0}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -343,6 +350,8 @@ class HGCRDDPG:
     def act(self, state: np.ndarray, explore: bool = True) -> dict[str, Any]:
         """An env action {p_g, delta, p_p} for one state; ``explore`` adds N(0, σ²) to μ's output."""
         p_g = int(self.select_grasp(state[None])[0])
+        if explore and self.cfg.grasp_epsilon and self.rng.random() < self.cfg.grasp_epsilon:
+            p_g = int(self.rng.integers(self.k))
         with torch.no_grad():
             mu_in = self._actor_in(self.norm(state[None]), torch.tensor([p_g]))
             b = torch.tanh((self.actor if explore else self.acting_actor)(mu_in)[0])[0].numpy()
