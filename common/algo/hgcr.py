@@ -162,7 +162,9 @@ class HGCRConfig(BaseModel):
     advanced the task; with the greedy H alone those hold only the endpoints H already picks, so on
     the states interaction reaches beyond the demonstrations H cannot learn another endpoint.
     (Drawing from H's own distribution would not: on one axis-fold run's D_grasp its top probability is ≥ 0.998
-    on 95 % of the states.) Off by default; docs/training.md, "Exploring H's endpoints", has it measured."""
+    on 95 % of the states.) Measured at 0.1 on 3 seeds of the axis fold: lower final figures (69.3 ± 21.5,
+    65 ± 13 % against 89.9 ± 3.7, 84 ± 5 %), a random endpoint that advances the fold a little being a
+    D_grasp label all the same; so off (docs/training.md, "H never retrained, and exploring H's endpoints")."""
     placement_frame: Literal["base", "grasp"] = "base"
     """The frame μ learns p_p in: the robot base frame (the paper's), or the grasp point's own, along
     and across the direction out of the cloth at its endpoint (`ActionScale.grasp_frame`); actions on
