@@ -390,14 +390,19 @@ def _agent_and_batch(algo=1, negative_slope=0.0, **config):
     return agent, buf
 
 
-@pytest.mark.parametrize("algo, slope, actor_q, norm", [(a, 0.0, "q1", False) for a in range(1, 9)]
-                         + [(1, 0.1, "q1", False), (8, 0.1, "q1", False), (1, 0.0, "min", False),
-                            (8, 0.0, "min", False), (1, 0.0, "q1", True), (1, 0.1, "q1", True)])
-def test_batched_and_naive_updates_compute_the_same_losses(algo, slope, actor_q, norm):
+@pytest.mark.parametrize("algo, slope, actor_q, norm, critic", [(a, 0.0, "q1", False, None) for a in range(1, 9)]
+                         + [(1, 0.1, "q1", False, None), (8, 0.1, "q1", False, None), (1, 0.0, "min", False, None),
+                            (8, 0.0, "min", False, None), (1, 0.0, "q1", True, None), (1, 0.1, "q1", True, None),
+                            (1, 0.0, "q1", False, (32, 2)), (8, 0.0, "min", False, (32, 2))])
+def test_batched_and_naive_updates_compute_the_same_losses(algo, slope, actor_q, norm, critic):
     """The batched update (one pass for both critics, gradients written out) against autograd through
     PyTorch's own layers (`NaiveHGCR`: nn.ReLU, or nn.LeakyReLU with a negative slope; μ climbing Q_1
-    or the twins' minimum; critics with nn.LayerNorm before each activation)."""
-    agent, buf = _agent_and_batch(algo, slope, critic_norm=norm)
+    or the twins' minimum; critics with nn.LayerNorm before each activation; critics of their own
+    width and depth)."""
+    width, depth = critic or (None, None)
+    agent, buf = _agent_and_batch(algo, slope, critic_norm=norm, critic_width=width, critic_depth=depth)
+    if critic:
+        assert agent.critic.w_h.shape[0] == depth and agent.critic.w_h.shape[-1] == width != agent.actor.w_h.shape[-1]
     assert agent.critic.layer_norm is agent.critic_target.layer_norm is norm and not agent.actor.layer_norm
     agent.cfg.actor_q = actor_q
     naive = NaiveHGCR(agent)

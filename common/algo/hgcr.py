@@ -82,6 +82,12 @@ class HGCRConfig(BaseModel):
     """Learning rate of the neural grasp head (variants without CPL)."""
     width: int = 16
     depth: int = 50
+    critic_width: int | None = Field(None, ge=1)
+    critic_depth: int | None = Field(None, ge=1)
+    """The twin critics' hidden layers when not μ's ``width`` × ``depth`` (None: the same, the paper's
+    50 × 16 for every network). The 50-layer critic's TD error grows from 0.8 at the end of
+    pre-training to about 23 over fifteen epochs on the axis fold: a question of whether the critic
+    can fit what interaction brings, asked without changing μ (docs/training.md, "A critic that fits")."""
     negative_slope: float = Field(0.0, ge=0.0, lt=1.0)
     """The hidden layers' activation: ReLU at 0 (the paper names the layers, 50 × 16, and not their
     activation), else a leaky ReLU max(a, slope · a) in μ, the critics and the neural grasp head. A
@@ -175,7 +181,8 @@ class HGCRConfig(BaseModel):
 LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0, "demo_share_min": 0.0,
                                   "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0, "actor_q": "q1",
                                   "actor_average": 0.0, "htsk.refit": "scratch", "lambda_diff_handover": 0.0,
-                                  "bc_margin": 0.0, "critic_norm": False, "grasp_epsilon": 0.0}
+                                  "bc_margin": 0.0, "critic_norm": False, "grasp_epsilon": 0.0,
+                                  "critic_width": None, "critic_depth": None}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -257,8 +264,8 @@ class HGCRDDPG:
         actor_in = state_dim + (endpoints if self.variant.cpl else 0)
         self.actor = EnsembleMLP(1, actor_in, 6, c.width, c.depth, c.negative_slope)
         self.actor_target = copy.deepcopy(self.actor)
-        self.critic = EnsembleMLP(2, state_dim + endpoints + 6, 1, c.width, c.depth, c.negative_slope,
-                                  layer_norm=c.critic_norm)
+        self.critic = EnsembleMLP(2, state_dim + endpoints + 6, 1, c.critic_width or c.width,
+                                  c.critic_depth or c.depth, c.negative_slope, layer_norm=c.critic_norm)
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
             p.requires_grad_(False)
@@ -588,8 +595,9 @@ class HGCRDDPG:
                 raise ValueError(f"checkpoint's networks were trained with {key}={theirs}; this agent has {ours}")
         for name in ("actor", "actor_target", "critic", "critic_target"):
             getattr(self, name).load_state_dict(d[name])
-        for name in ("actor_opt", "critic_opt"):  # earlier versions kept one Adam entry per layer tensor
-            getattr(self, name).load_state_dict(fuse_adam_state(d[name], self.cfg.depth))
+        for name, depth in (("actor_opt", self.cfg.depth), ("critic_opt", self.cfg.critic_depth or self.cfg.depth)):
+            # (earlier versions kept one Adam entry per layer tensor)
+            getattr(self, name).load_state_dict(fuse_adam_state(d[name], depth))
         if self.grasp_net is not None:
             self.grasp_net.load_state_dict(d["grasp_net"])
             self.grasp_opt.load_state_dict(d["grasp_opt"])
