@@ -87,7 +87,9 @@ class HGCRConfig(BaseModel):
     """The twin critics' hidden layers when not μ's ``width`` × ``depth`` (None: the same, the paper's
     50 × 16 for every network). The 50-layer critic's TD error grows from 0.8 at the end of
     pre-training to about 23 over fifteen epochs on the axis fold: a question of whether the critic
-    can fit what interaction brings, asked without changing μ (docs/training.md, "A critic that fits")."""
+    can fit what interaction brings, asked without changing μ. Measured at 2 × 64 on 3 seeds of the
+    axis fold: the TD error grows the same, the final policies lower (86.9 ± 1.5, 75 ± 3 % against
+    89.9 ± 3.7, 84 ± 5 %); so μ's (docs/training.md, "H never retrained, and exploring H's endpoints")."""
     negative_slope: float = Field(0.0, ge=0.0, lt=1.0)
     """The hidden layers' activation: ReLU at 0 (the paper names the layers, 50 × 16, and not their
     activation), else a leaky ReLU max(a, slope · a) in μ, the critics and the neural grasp head. A
