@@ -89,7 +89,8 @@ class HGCRConfig(BaseModel):
     pre-training to about 23 over fifteen epochs on the axis fold: a question of whether the critic
     can fit what interaction brings, asked without changing μ. Measured at 2 × 64 on 3 seeds of the
     axis fold: the TD error grows the same, the final policies lower (86.9 ± 1.5, 75 ± 3 % against
-    89.9 ± 3.7, 84 ± 5 %); so μ's (docs/training.md, "H never retrained, and exploring H's endpoints")."""
+    89.9 ± 3.7, 84 ± 5 %); so μ's (docs/training.md, "H never retrained, random endpoints, a critic
+    that fits")."""
     negative_slope: float = Field(0.0, ge=0.0, lt=1.0)
     """The hidden layers' activation: ReLU at 0 (the paper names the layers, 50 × 16, and not their
     activation), else a leaky ReLU max(a, slope · a) in μ, the critics and the neural grasp head. A
@@ -172,7 +173,8 @@ class HGCRConfig(BaseModel):
     (Drawing from H's own distribution would not: on one axis-fold run's D_grasp its top probability is ≥ 0.998
     on 95 % of the states.) Measured at 0.1 on 3 seeds of the axis fold: lower final figures (69.3 ± 21.5,
     65 ± 13 % against 89.9 ± 3.7, 84 ± 5 %), a random endpoint that advances the fold a little being a
-    D_grasp label all the same; so off (docs/training.md, "H never retrained, and exploring H's endpoints")."""
+    D_grasp label all the same; so off (docs/training.md, "H never retrained, random endpoints, a
+    critic that fits")."""
     placement_frame: Literal["base", "grasp"] = "base"
     """The frame μ learns p_p in: the robot base frame (the paper's), or the grasp point's own, along
     and across the direction out of the cloth at its endpoint (`ActionScale.grasp_frame`); actions on
