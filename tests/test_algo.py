@@ -535,6 +535,20 @@ def test_grasp_epsilon_tries_other_endpoints_while_exploring_only():
     assert {agent.act(state, explore=False)["p_g"] for _ in range(20)} == {h}
     other = np.mean([g != h for g in explored])  # 0.5 × 3/4 of the draws land elsewhere
     assert 0.3 < other < 0.45 and set(explored) == {0, 1, 2, 3}, other
+    # the actors' policy explores the same way, from the weights on the bus or from a checkpoint
+    from common.algo.policy import Policy
+
+    msg = _weights_message(agent)  # (through the wire codec)
+    assert msg.grasp_epsilon == 0.5 and _weights_message(greedy).grasp_epsilon is None  # (0 stays off the wire)
+    checkpoint = {"agent": agent.state_dict(), "task": "diagonal-fold"}
+    for policy in (Policy.from_weights(msg, seed=3), Policy.from_checkpoint_data(checkpoint, "ckpt.pt", seed=3)):
+        drawn = [policy.act(state, explore=True)["p_g"] for _ in range(400)]
+        assert 0.3 < np.mean([g != h for g in drawn]) < 0.45
+        assert {policy.act(state, explore=False)["p_g"] for _ in range(20)} == {h}
+    from common.bus.messages import Weights, encode
+
+    with pytest.raises(ValueError, match="grasp_epsilon"):  # a bad one is refused by name, at the edge
+        encode(Weights(version=3, task="diagonal-fold", **(agent.policy_weights() | {"grasp_epsilon": 1.5})))
 
 
 # --- the eight algorithms --------------------------------------------------------------------------

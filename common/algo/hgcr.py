@@ -565,7 +565,8 @@ class HGCRDDPG:
             selector = {f"net.{k}": v.detach().numpy().astype(np.float32) for k, v in self.grasp_net.state_dict().items()}
         c, scale = self.cfg, self.scale
         return {"algo": str(self.variant.code), "actor": actor, "selector": selector, "depth": c.depth,
-                "width": c.width, "negative_slope": c.negative_slope, "explore_sigma": c.explore_sigma, "delta_max": scale.delta_max,
+                "width": c.width, "negative_slope": c.negative_slope, "explore_sigma": c.explore_sigma,
+                "grasp_epsilon": c.grasp_epsilon, "delta_max": scale.delta_max,
                 "p_p_low": scale.p_p_low.astype(np.float32), "p_p_high": scale.p_p_high.astype(np.float32),
                 "placement_frame": scale.frame, "updates": self.updates}
 

@@ -48,6 +48,7 @@ class WeightsLike(Protocol):
     width: int | None
     negative_slope: float | None
     explore_sigma: float | None
+    grasp_epsilon: float | None
 
     def action_scale(self) -> ActionScale: ...
 
@@ -87,6 +88,9 @@ class Policy:
         self.spec = task if isinstance(task, TaskSpec) else task_spec(task)
         self.depth, self.width, self.scale, self.explore_sigma = int(depth), int(width), scale, float(explore_sigma)
         self.rng = np.random.default_rng(seed)
+        self.grasp_epsilon = 0.0
+        """While exploring, the chance of a uniformly drawn endpoint instead of H's (the weights' or
+        the checkpoint's `HGCRConfig.grasp_epsilon`)."""
         k, d = self.spec.endpoints, self.spec.state_dim
         self.negative_slope = float(negative_slope)
         self.actor = EnsembleMLP(1, d + (k if self.variant.cpl else 0), 6, self.width, self.depth, self.negative_slope)
@@ -129,6 +133,7 @@ class Policy:
                              f"{self.depth}×{self.width} of slope {self.negative_slope}, {self.scale}")
         self._load_arrays(msg.actor, msg.selector)
         self.explore_sigma = float(_shape(msg)[2])
+        self.grasp_epsilon = float(msg.grasp_epsilon or 0.0)
         self.version = int(msg.version)
 
     def _load_arrays(self, actor: dict[str, Any], selector: dict[str, Any]) -> None:
@@ -187,6 +192,7 @@ class Policy:
                              spec.endpoints) if "scale" in agent else spec.action_scale())
         policy = cls(agent["variant"], spec, cfg["depth"], cfg["width"], scale, cfg["explore_sigma"], seed,
                      cfg.get("negative_slope", 0.0))  # (checkpoints before the setting: ReLU)
+        policy.grasp_epsilon = float(cfg.get("grasp_epsilon", 0.0))
         actor = {f"mu.{k}": v for k, v in agent.get("actor_avg", agent["actor"]).items()}  # μ̄ where kept
         actor["state_mean"], actor["state_std"] = agent["mean"], agent["std"]
         sel = agent["selector"]
@@ -227,6 +233,8 @@ class Policy:
             raise ValueError(f"state must be {self.spec.state_dim} finite numbers for {self.task}, "
                              f"got shape {state.shape}")
         p_g = int(self.select_grasp(state[None])[0])
+        if explore and self.grasp_epsilon and self.rng.random() < self.grasp_epsilon:
+            p_g = int(self.rng.integers(self.spec.endpoints))
         x = self._norm(state[None])
         if self.variant.cpl:
             x = torch.cat([x, F.one_hot(torch.tensor([p_g]), self.spec.endpoints).float()], dim=-1)

@@ -516,6 +516,9 @@ class Weights(Message, tag="weights", omit_defaults=True):
     None, to stay off the wire), else a leaky ReLU of this negative slope (`HGCRConfig.negative_slope`)."""
     explore_sigma: float | None = None
     """σ of the exploration noise, in normalised action units."""
+    grasp_epsilon: float | None = None
+    """While exploring, the chance of grasping a uniformly drawn endpoint instead of H's
+    (`HGCRConfig.grasp_epsilon`): None is 0 (as every message before this field; a 0 is made None)."""
     delta_max: float | None = None
     """The action scale the policy was trained with: |δ_i| ≤ delta_max, p_p within [p_p_low, p_p_high]."""
     p_p_low: np.ndarray | None = None
@@ -554,6 +557,12 @@ class Weights(Message, tag="weights", omit_defaults=True):
         _check_range("width", self.width, 1, 100_000)
         _check_range("updates", self.updates, 0)
         _check_finite("explore_sigma", self.explore_sigma)
+        if self.grasp_epsilon is not None:
+            _check_finite("grasp_epsilon", self.grasp_epsilon)
+            if not 0.0 <= self.grasp_epsilon <= 1.0:
+                raise ValueError(f"field `grasp_epsilon` must be in [0, 1], got {self.grasp_epsilon}")
+            if self.grasp_epsilon == 0.0:
+                self.grasp_epsilon = None
         if self.negative_slope is not None:
             _check_finite("negative_slope", self.negative_slope)
             if not 0.0 <= self.negative_slope < 1.0:
