@@ -86,10 +86,11 @@ def kept_before(s: EvaluatorSettings) -> dict[str, Any] | None:
     except (OSError, ValueError):
         log.warning("%s has no readable evaluation beside it: the first evaluation replaces it", s.keep)
         return None
-    if not isinstance(found, dict) or found.get("task") != s.task or found.get("split") != s.split:
+    if not isinstance(found, dict):
+        found = {}
+    if found.get("task") != s.task or found.get("split") != s.split:
         log.warning("%s was kept for %s on the %s starts, not for this run: the first evaluation replaces it",
-                    s.keep, found.get("task") if isinstance(found, dict) else "?",
-                    found.get("split") if isinstance(found, dict) else "?")
+                    s.keep, found.get("task", "?"), found.get("split", "?"))
         return None
     return found
 

@@ -203,14 +203,13 @@ class Recorder:
         with self.lock:
             for key, gap in list(self.gaps.items()):
                 open_ = self.open_gaps(key)
-                missing = sum(hi - lo + 1 for lo, hi in open_)
+                missing = _count(open_)
                 state = self.seq.senders[key]
                 if state.restarts != gap.restarts:  # its cache went with it
                     lost = state.gaps[:state.open_from]
                     if lost:
                         log.error("%s: its sender restarted with %d message(s) of its earlier run missing (seq "
-                                  "%s); the log's verdict will say so", key, sum(hi - lo + 1 for lo, hi in lost),
-                                  ", ".join(f"{lo}-{hi}" for lo, hi in lost[:5]))
+                                  "%s); the log's verdict will say so", key, _count(lost), _named(lost))
                         self.unrepaired[key] = list(lost)
                     gap.restarts, gap.tries, gap.since, gap.arrived = state.restarts, 0, now, self.arrived[key]
                 if not missing:
@@ -223,13 +222,13 @@ class Recorder:
                 if gap.tries >= self.TRIES and not final:
                     log.error("%s: %d message(s) still missing (seq %s) after asking its senders' caches %d "
                               "times: they no longer hold them, and the log's verdict will say so", key,
-                              missing, ", ".join(f"{lo}-{hi}" for lo, hi in open_[:5]), gap.tries)
+                              missing, _named(open_), gap.tries)
                     self.unrepaired[key] = list(open_)
                     del self.gaps[key]
                     continue
                 if gap.tries == 0:
                     log.warning("%s: %d message(s) missing (seq %s); asking its senders' caches", key, missing,
-                                ", ".join(f"{lo}-{hi}" for lo, hi in open_[:5]))
+                                _named(open_))
                 gap.tries, gap.asked = gap.tries + 1, now
                 # every message that came since the gap opened, and as many again as seqs are missing
                 due.append((key, self.arrived[key] - gap.arrived + missing + 8))
@@ -298,8 +297,17 @@ def run(s: RecorderSettings, stop: threading.Event) -> dict[str, Any]:
             "files": [str(p) for p in recorder.files], "repaired": recorder.repaired, "adopted": recorder.adopted,
             "per_key": dict(recorder.per_key), "duplicates": recorder.duplicates,
             "asked_caches": recorder.asked, "late": sum(st.late for st in recorder.seq.senders.values()),
-            "missing": {k: sum(hi - lo + 1 for lo, hi in recorder.open_gaps(k))
-                        for k in recorder.seq.senders if recorder.open_gaps(k)}}
+            "missing": {k: n for k in recorder.seq.senders if (n := _count(recorder.open_gaps(k)))}}
+
+
+def _count(ranges: list[tuple[int, int]]) -> int:
+    """How many seqs inclusive ``(lo, hi)`` ranges hold."""
+    return sum(hi - lo + 1 for lo, hi in ranges)
+
+
+def _named(ranges: list[tuple[int, int]]) -> str:
+    """The first ranges, for a log line."""
+    return ", ".join(f"{lo}-{hi}" for lo, hi in ranges[:5])
 
 
 def _filled(recorder: Recorder) -> bool:
