@@ -53,6 +53,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
            "--duration", "150", "--depth", "4", "--listen", free_tcp_endpoint(), "--run", "lossless",
            "--out", str(tmp_path), "--ui", "--ui-port", str(ui_port),
            "--env", f"dashboard:HGCR_FOXGLOVE_PORT={fox_port}", "--env", "evaluator:HGCR_EPISODES=1",
+           "--env", "learner:HGCR_PRETRAIN_UPDATES=400",  # (of M_p = 3,200: the page waits for its end)
            "--heldout-episodes", "1", "--json"]  # one start: evaluated in process
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"  # files: a full pipe would stall the run
     with open(stdout, "w") as o, open(stderr, "w") as e:
@@ -931,7 +932,8 @@ def test_up_restarts_a_killed_actor_learner_and_recorder_and_loses_nothing(tmp_p
     cmd = [PYTHON, "-m", "services.cli", "up", "--actors", "1", "--demo-workers", "1", "--demos", "oracle",
            "--demo-episodes", "5", "--duration", "150", "--depth", "2", "--width", "16",
            "--listen", free_tcp_endpoint(), "--run", run, "--out", str(tmp_path), "--heldout-episodes", "0",
-           "--env", "learner:HGCR_CHECKPOINT_EVERY=2", "--scale", "evaluator=0", "--json"]
+           "--env", "learner:HGCR_CHECKPOINT_EVERY=2", "--env", "learner:HGCR_PRETRAIN_UPDATES=400",
+           "--scale", "evaluator=0", "--json"]
     stdout, stderr = tmp_path / "up.out", tmp_path / "up.err"
     with open(stdout, "w") as o, open(stderr, "w") as e:
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=o, stderr=e, text=True)

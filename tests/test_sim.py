@@ -209,7 +209,7 @@ def test_projected_area_counts_overlapping_layers_once():
 
 @pytest.mark.parametrize("env_id", sorted(common.sim.ENV_IDS.values()))
 def test_gymnasium_env_checker_passes(env_id):
-    env = gym.make(env_id, disturbances=2) if "Flatten" in env_id else gym.make(env_id)
+    env = gym.make(env_id, disturbances=1) if "Flatten" in env_id else gym.make(env_id)  # (one: the checks, not the cloth)
     try:
         check_env(env.unwrapped, skip_render_check=True)
     finally:
