@@ -9,10 +9,10 @@ TORCH_INDEX ?=
 # their own; idle workers take queued tests from busy ones); `make test PYTEST_ARGS=` runs it in one process
 PYTEST_ARGS ?= -n auto --maxprocesses 4 --dist worksteal
 
-# a current pip resolves the ~100 packages in a third of Python 3.11's bundled pip's time, and byte-code is
-# compiled as modules are first imported (≈1 s for what the suite imports) instead of for every file of
-# torch, mujoco and mypy at install (≈45 s): `make install` 1:42 → 0:38 here
-PIP_FLAGS ?= --quiet --disable-pip-version-check --no-compile
+# a current pip resolves the ~100 packages in a third of the time Python 3.11's bundled pip takes
+# (`make install` 1:42 → 1:21 here); byte-code stays compiled at install, since with
+# PYTHONDONTWRITEBYTECODE set (as here) a process would otherwise compile every module it imports, each time
+PIP_FLAGS ?= --quiet --disable-pip-version-check
 
 BIN   := $(VENV)/bin
 STAMP := $(VENV)/.installed

@@ -854,6 +854,49 @@ def test_with_an_actor_average_the_policy_is_the_average_and_mu_explores(tmp_pat
     assert off.actor_avg is None and "actor_avg" not in off.state_dict()
 
 
+def test_an_anchored_actor_is_pulled_back_to_its_pre_trained_weights(tmp_path):
+    """``actor_anchor`` κ: pre-training is untouched; from interaction's first actor step μ's weights
+    move as Adam's step, then θ ← θ − lr κ (θ − θ_pre) with θ_pre the μ of that step; the pull keeps
+    μ nearer θ_pre than the same updates without it, θ_pre survives a checkpoint, and off, it does not exist."""
+    import copy
+
+    import torch
+
+    def distance(agent, pre):
+        return sum(float((p.detach() - q).square().sum()) for p, q in zip(agent.actor.parameters(), pre)) ** 0.5
+
+    free, buf = _agent_and_batch(1)
+    anchored = _agent_and_batch(1, actor_anchor=100.0)[0]  # lr 1e-3: a pull of 0.1 of the way back per step
+    batches = [buf.sample(64) for _ in range(46)]
+    for agent in (free, anchored):
+        for b in batches[:4]:
+            agent.update(b, pretrain=True)
+    assert anchored.actor_pre is None and "actor_pre" not in anchored.state_dict()
+    for name, value in anchored.actor.state_dict().items():  # pre-training the same, update for update
+        assert torch.equal(value, free.actor.state_dict()[name])
+    pre = [p.detach().clone() for p in anchored.actor.parameters()]
+    for agent in (free, anchored):
+        agent.update(batches[4])  # (policy_delay 2: no actor step at update 5)
+    assert anchored.actor_pre is None
+    stepped = copy.deepcopy(anchored)
+    stepped.cfg = stepped.cfg.model_copy(update={"actor_anchor": 0.0})
+    stepped.update(batches[5])  # the step without the pull
+    for agent in (free, anchored):
+        agent.update(batches[5])  # interaction's first actor step
+    assert anchored.actor_pre is not None and all(torch.equal(a, b) for a, b in zip(anchored.actor_pre, pre))
+    for a, s, p0 in zip(anchored.actor.parameters(), stepped.actor.parameters(), pre):
+        assert torch.allclose(a, s - 0.1 * (s - p0), atol=1e-7)
+    for b in batches[6:]:
+        for agent in (free, anchored):
+            agent.update(b)
+    assert distance(anchored, pre) < 0.6 * distance(free, pre)  # (20 actor steps: a steady push gets 0.44 of the way)
+    torch.save({"agent": anchored.state_dict(), "task": "diagonal-fold"}, tmp_path / "checkpoint.pt")
+    resumed = _agent_and_batch(1, actor_anchor=100.0)[0]
+    resumed.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["agent"])
+    assert resumed.actor_pre is not None and all(torch.equal(a, b) for a, b in zip(resumed.actor_pre, pre))
+    assert free.actor_pre is None and "actor_pre" not in free.state_dict()
+
+
 def test_a_policy_from_a_checkpoint_acts_as_the_agent_did(tmp_path):
     import torch
 

@@ -137,6 +137,14 @@ class HGCRConfig(BaseModel):
     as the end of pre-training's μ). With τ̄ > 0 the policy a run yields is μ̄: tests, held-out
     evaluations, a checkpoint's policy and the weights actors get; exploration in `act` stays μ's.
     0: off (the paper's, whose policy is μ). docs/training.md, "The policy as an average of μ"."""
+    actor_anchor: float = Field(0.0, ge=0.0)
+    """κ of a pull of μ's weights toward the end of pre-training's, θ ← θ − lr κ (θ − θ_pre) after every
+    actor step of interaction (decoupled from Adam's scaling, as AdamW's decay is towards 0; θ_pre is μ
+    at interaction's first actor step). With Adam's steps of about lr each, weights that the losses push
+    one way and then another (a random walk) stay within about √(lr / 2κ) of θ_pre, and a direction the
+    losses keep pushing still moves by up to about 1/κ: what interaction consistently improves is kept,
+    the drift between basins that the average of μ showed is damped. 0: off (the paper's μ).
+    docs/training.md, "μ anchored to its pre-trained weights"."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     lambda_diff_handover: float = Field(0.0, ge=0.0)
@@ -186,7 +194,7 @@ LATER_DEFAULTS: dict[str, Any] = {"placement_frame": "base", "demo_bonus": 100.0
                                   "bc_on_ties": False, "actor_lr_halflife": None, "negative_slope": 0.0, "actor_q": "q1",
                                   "actor_average": 0.0, "htsk.refit": "scratch", "lambda_diff_handover": 0.0,
                                   "bc_margin": 0.0, "critic_norm": False, "grasp_epsilon": 0.0,
-                                  "critic_width": None, "critic_depth": None}
+                                  "critic_width": None, "critic_depth": None, "actor_anchor": 0.0}
 """Hyperparameters added after runs were made, at the value that does what the code did before they
 existed (``htsk.NAME`` for the grasp selector's)."""
 
@@ -275,6 +283,8 @@ class HGCRDDPG:
             p.requires_grad_(False)
         self.actor_avg: EnsembleMLP | None = None
         """μ̄ with ``actor_average`` > 0, from the first actor step of interaction; None before and without."""
+        self.actor_pre: list[torch.Tensor] | None = None
+        """θ_pre of ``actor_anchor`` > 0: μ's weights at the first actor step of interaction; None before and without."""
         # fused Adam: one kernel for all ~100 parameter tensors instead of ~10 small ops each
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr, fused=True)
@@ -519,7 +529,15 @@ class HGCRDDPG:
         out.record = out.grad_q = None
         self.critic_opt.step()
         if b_pi is not None:  # an actor step
+            anchored = self.cfg.actor_anchor > 0 and not pretrain
+            if anchored and self.actor_pre is None:  # interaction's first actor step: the pre-trained μ
+                self.actor_pre = [p.detach().clone() for p in self.actor.parameters()]
             out.actor, out.l_bc = self._actor_step(t, out.bc_mask, b_pi, mu_record)
+            if anchored:
+                assert self.actor_pre is not None
+                pull = self.actor_opt.param_groups[0]["lr"] * self.cfg.actor_anchor
+                with torch.no_grad():
+                    torch._foreach_lerp_(list(self.actor.parameters()), self.actor_pre, min(pull, 1.0))
             if self.cfg.target_update == "update":
                 soft_update(self.actor_target, self.actor, self.cfg.tau)
             if self.cfg.actor_average > 0 and not pretrain:
@@ -587,6 +605,8 @@ class HGCRDDPG:
             d["grasp_opt"] = self.grasp_opt.state_dict()
         if self.actor_avg is not None:
             d["actor_avg"] = self.actor_avg.state_dict()
+        if self.actor_pre is not None:
+            d["actor_pre"] = [p.clone() for p in self.actor_pre]
         return d
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -611,6 +631,7 @@ class HGCRDDPG:
         if "actor_avg" in d:
             self.actor_avg = copy.deepcopy(self.actor).requires_grad_(False)
             self.actor_avg.load_state_dict(d["actor_avg"])
+        self.actor_pre = [p.clone() for p in d["actor_pre"]] if "actor_pre" in d else None
         self.mean, self.std = np.asarray(d["mean"]), np.asarray(d["std"])
         self.updates, self.version = int(d["updates"]), int(d["version"])
         self.interaction_updates = int(d.get("interaction_updates", 0))  # not kept before actor_lr_halflife
