@@ -246,7 +246,10 @@ def test_transitions_cross_two_linked_routers_without_loss():
                                stdout=subprocess.PIPE, text=True)
         pub_out, _ = pub.communicate(timeout=120)
         sub_out, _ = sub.communicate(timeout=120)
-    assert json.loads(pub_out.splitlines()[-1]) == {"sent": n, "messages": n // 10}  # batches, as actors send
+    sent = json.loads(pub_out.splitlines()[-1])
+    # batches, as actors send: one per episode of 10, a few more where the batch's 50 ms timer fired
+    # mid-episode on a loaded machine (2,001 in one run of the suite), as in the test above
+    assert sent["sent"] == n and n // 10 <= sent["messages"] <= n // 10 + 200, sent
     got = json.loads(sub_out.splitlines()[-1])
     assert got == {"received": n, "first": 0, "last": n - 1, "in_order": True, "missing": 0, "errors": 0,
                    "duplicates": 0}, got

@@ -144,7 +144,9 @@ class HGCRConfig(BaseModel):
     one way and then another (a random walk) stay within about √(lr / 2κ) of θ_pre, and a direction the
     losses keep pushing still moves by up to about 1/κ: what interaction consistently improves is kept,
     the drift between basins that the average of μ showed is damped. 0: off (the paper's μ).
-    docs/training.md, "μ anchored to its pre-trained weights"."""
+    Measured at κ = 1 on 3 seeds of the axis fold: μ's weights end within 4–6 % of the pre-trained ones
+    (the free μ's 26–28 %), the tests fall as deep, and the final policies are lower (70.7 ± 21.5, 64 ±
+    18 % against 89.9 ± 3.7, 84 ± 5 %); so off (docs/training.md, "μ anchored to its pre-trained weights")."""
     lambda_diff: float = 1.0
     """Weight of GABC's Q_diff during pre-training, in reward units as the paper's λ_diff = 1 (0 after)."""
     lambda_diff_handover: float = Field(0.0, ge=0.0)
