@@ -4,7 +4,7 @@ final policy, drawn ten held-out returns at a time, says how likely a dip below 
 end of pre-training is when the policy does not change. Writes one JSON file and prints it:
 
     python experiments/test_bar_chance.py docs/results/learning/axis-fin-s{0,1,2} \\
-        --out docs/results/learning/test-bar-chance.json
+        docs/results/learning/axis-anchor1-s{0,1,2} --out docs/results/learning/test-bar-chance.json
 
 Each run folder holds `result.json` (its tests) and `heldout-final/eval.json` (its final policy's
 returns on the held-out starts, seeds 3,000,000 + j).
