@@ -34,8 +34,7 @@ def chance(run: Path, draws: int, test_episodes: int, seed: int) -> dict:
     means = np.random.default_rng(seed).choice(returns, (draws, test_episodes)).mean(axis=1)
     p = float((means < bar).mean())
     return {"run": run.name, "test_episodes": test_episodes, "test_at_end_of_pretraining": at_end, "bar": bar,
-            "tests_after": len(after),
-            "lowest_test_after": min(after), "final_heldout_mean": float(returns.mean()),
+            "tests_after": len(after), "lowest_test_after": min(after), "final_heldout_mean": float(returns.mean()),
             "p_one_test_below": p, "p_every_test_passes": (1 - p) ** len(after)}
 
 

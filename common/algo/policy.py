@@ -83,12 +83,13 @@ class Policy:
     """μ, H, the normaliser and the action scale of one algorithm on one task."""
 
     def __init__(self, algo: int | str | Variant, task: str | TaskSpec, depth: int, width: int,
-                 scale: ActionScale, explore_sigma: float = 0.1, seed: int = 0, negative_slope: float = 0.0) -> None:
+                 scale: ActionScale, explore_sigma: float = 0.1, seed: int = 0, negative_slope: float = 0.0,
+                 grasp_epsilon: float = 0.0) -> None:
         self.variant = algo if isinstance(algo, Variant) else variant(algo)
         self.spec = task if isinstance(task, TaskSpec) else task_spec(task)
         self.depth, self.width, self.scale, self.explore_sigma = int(depth), int(width), scale, float(explore_sigma)
         self.rng = np.random.default_rng(seed)
-        self.grasp_epsilon = 0.0
+        self.grasp_epsilon = float(grasp_epsilon)
         """While exploring, the chance of a uniformly drawn endpoint instead of H's (the weights' or
         the checkpoint's `HGCRConfig.grasp_epsilon`)."""
         k, d = self.spec.endpoints, self.spec.state_dim
@@ -191,8 +192,8 @@ class Policy:
                              np.asarray(agent["scale"]["p_p_high"]), agent["scale"].get("frame", "base"),
                              spec.endpoints) if "scale" in agent else spec.action_scale())
         policy = cls(agent["variant"], spec, cfg["depth"], cfg["width"], scale, cfg["explore_sigma"], seed,
-                     cfg.get("negative_slope", 0.0))  # (checkpoints before the setting: ReLU)
-        policy.grasp_epsilon = float(cfg.get("grasp_epsilon", 0.0))
+                     cfg.get("negative_slope", 0.0),  # (checkpoints before these settings: ReLU, no ε)
+                     cfg.get("grasp_epsilon", 0.0))
         actor = {f"mu.{k}": v for k, v in agent.get("actor_avg", agent["actor"]).items()}  # μ̄ where kept
         actor["state_mean"], actor["state_std"] = agent["mean"], agent["std"]
         sel = agent["selector"]

@@ -140,7 +140,7 @@ def _check_str(name: str, value: str, limit: int = MAX_STR, empty: bool = False)
         raise ValueError(f"field `{name}` must not be empty")
 
 
-def _check_range(name: str, value: int, lo: int, hi: int | None = None) -> None:
+def _check_range(name: str, value: float, lo: float, hi: float | None = None) -> None:
     if value < lo or (hi is not None and value > hi):
         raise ValueError(f"field `{name}` = {value} is outside [{lo}, {'∞' if hi is None else hi}]")
 
@@ -559,8 +559,7 @@ class Weights(Message, tag="weights", omit_defaults=True):
         _check_finite("explore_sigma", self.explore_sigma)
         if self.grasp_epsilon is not None:
             _check_finite("grasp_epsilon", self.grasp_epsilon)
-            if not 0.0 <= self.grasp_epsilon <= 1.0:
-                raise ValueError(f"field `grasp_epsilon` must be in [0, 1], got {self.grasp_epsilon}")
+            _check_range("grasp_epsilon", self.grasp_epsilon, 0, 1)
             if self.grasp_epsilon == 0.0:
                 self.grasp_epsilon = None
         if self.negative_slope is not None:
