@@ -11,7 +11,9 @@ PYTEST_ARGS ?= -n auto --maxprocesses 4 --dist worksteal
 
 # a current pip resolves the ~100 packages in a third of the time Python 3.11's bundled pip takes
 # (`make install` 1:42 → 1:21 here); byte-code stays compiled at install, since with
-# PYTHONDONTWRITEBYTECODE set (as here) a process would otherwise compile every module it imports, each time
+# PYTHONDONTWRITEBYTECODE set (as here) a process would otherwise compile every module it imports, each time;
+# for the same reason the project's own modules (an editable install, which pip leaves as source) are
+# compiled once after it (a module edited later is compiled in memory, as without the step)
 PIP_FLAGS ?= --quiet --disable-pip-version-check
 
 BIN   := $(VENV)/bin
@@ -27,6 +29,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install $(PIP_FLAGS) --upgrade 'pip>=25'
 	$(BIN)/python -m pip install $(PIP_FLAGS) $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) "$(TORCH)"
 	$(BIN)/python -m pip install $(PIP_FLAGS) -e '.[test]'
+	$(BIN)/python -m compileall -q -j 0 common services >/dev/null
 	touch $(STAMP)
 
 test: $(STAMP)

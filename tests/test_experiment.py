@@ -8,6 +8,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -237,7 +238,7 @@ def test_flatten_limits_relative_runs_use_the_trainers_grasp_frame_and_episode_s
 
 
 def _fake_cell(out: Path, algo: int, task: str, seed: int, rewards: list[list[float]], commit: str = "abc1234",
-               lambda_bc: float = 10000.0) -> None:
+               lambda_bc: float = 10000.0, **result: Any) -> None:
     """A finished cell's two files, as `hgcr experiment run` leaves them."""
     from common.algo.hgcr import HGCRConfig
 
@@ -248,7 +249,7 @@ def _fake_cell(out: Path, algo: int, task: str, seed: int, rewards: list[list[fl
     config = HGCRConfig(lambda_bc=lambda_bc).model_dump()
     (d / "result.json").write_text(json.dumps({
         "test_rewards_all": rewards, "test_rounds": list(range(len(rewards))), "best": max(map(np.mean, rewards)),
-        "wall_s": 1.0, "commit": commit, "clean": True, "config": config, "schedule": {"epochs": 1}}))
+        "wall_s": 1.0, "commit": commit, "clean": True, "config": config, "schedule": {"epochs": 1}} | result))
 
 
 def _fake_grid(out: Path) -> None:
@@ -275,6 +276,20 @@ def test_a_report_refuses_cells_of_two_commits_or_settings_and_names_them(tmp_pa
     _fake_cell(other, 1, "diagonal-fold", 1, [[50.0]], lambda_bc=1000.0)
     with pytest.raises(ValueError, match="diagonal-fold: cells of 2 settings"):
         report(other)
+
+
+def test_a_cells_cost_is_its_cpu_time_where_it_recorded_it(tmp_path):
+    """A paused cell, or one that shared its core, has a wall time longer than what it cost; the
+    report's core-hours are the cells' CPU time, and wall time only for cells from before it was kept."""
+    from services.experiment.report import cost_line, load
+
+    _fake_cell(tmp_path, 1, "diagonal-fold", 0, [[50.0]], wall_s=9000.0, cpu_s=3600.0,
+               seconds={"sim": 6000.0, "updates": 1800.0, "tests": 900.0, "heldout": 300.0})
+    _fake_cell(tmp_path, 1, "diagonal-fold", 1, [[50.0]], wall_s=1800.0)  # an earlier cell: wall time only
+    line = cost_line(load(tmp_path))
+    assert line.startswith("2 cells, 1.5 core-hours")  # 3600 CPU s + 1800 wall s
+    # the shares are of the recorded parts, all on one clock (wall): 6000 of 9300
+    assert "the simulator in training rounds 65 %" in line and "held-out evaluation 3 %" in line
 
 
 def test_the_headline_ratio_leaves_out_a_task_where_one_algorithm_does_not_learn(tmp_path):

@@ -48,6 +48,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert heldout["gain"]["mean"] == pytest.approx(heldout["final"]["mean"] - heldout["pretrained"]["mean"], abs=2e-3)
     assert torch.load(tmp_path / "pretrained.pt", weights_only=False)["round"] == 1
     assert result["commit"] and result["machine"] and "clean" in result
+    assert 0 < result["cpu_s"]  # what the run cost, evaluation included
     assert result["finished"]["commit"] == result["commit"]  # started and finished at one commit
     assert result["R_avg"] == pytest.approx(np.mean(result["test_rewards"]), abs=1e-3)
     assert result["config"]["lambda_bc"] == 2.0 and result["config"]["depth"] == 2
@@ -68,6 +69,8 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     extended = json.loads(longer.stdout.strip().splitlines()[-1])
     assert extended["test_rounds"] == [0, 1, 2, 3] and extended["updates"] == 3 * 2 * 3
     assert extended["test_rewards_all"][:3] == result["test_rewards_all"]
+    # its cost goes on from the snapshot's (the first part's training, without that part's evaluation)
+    assert extended["cpu_s"] > torch.load(tmp_path / "resume.pt", weights_only=False)["cpu_s"] > 0
     straight = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3",

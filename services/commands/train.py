@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import resource
 import shutil
 import time
 from collections import OrderedDict
@@ -186,6 +187,13 @@ def _resume_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
     return state
 
 
+def cpu_seconds() -> float:
+    """CPU seconds this process and its finished children (held-out evaluation workers) have used: the
+    cost of a run in core-seconds, which wall time is not where the run shared its cores or was paused."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def run(s: TrainSettings) -> dict[str, Any]:
     """Algorithm 1 for one cell; ``state_source`` "camera" trains and tests on the states the camera
     pipeline perceives (the real cell's), "mesh" on the simulator's ground truth; ``engine`` is the
@@ -242,8 +250,9 @@ def run(s: TrainSettings) -> dict[str, Any]:
     teacher = Teacher(env, DemoConfig.for_task(task)) if s.teacher_every else None
     agent = HGCRDDPG(algo, spec.state_dim, spec.endpoints, spec.action_scale(config.placement_frame), config, seed=seed)
     out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), cpu_seconds()
     wall_before = float(state.get("wall_s", 0.0)) if state else 0.0
+    cpu_before = float(state.get("cpu_s", 0.0)) if state else 0.0
     # where the run was started (a resumed run keeps its first part's; snapshots from before this: unknown)
     started = (state.get("provenance") or {"commit": "unknown", "clean": None, "machine": "unknown"}) if state \
         else provenance()
@@ -269,7 +278,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
     def on_snapshot(snap: dict[str, Any]) -> None:
         tmp = out / "resume.pt.tmp"  # whole or not at all: a run stopped while writing keeps the last one
         torch.save(snap | {"identity": identity, "wall_s": wall_before + time.perf_counter() - start,
-                           "provenance": started}, tmp)
+                           "cpu_s": cpu_before + cpu_seconds() - cpu_start, "provenance": started}, tmp)
         tmp.replace(out / "resume.pt")
 
     if state is not None:
@@ -287,6 +296,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
     heldout = (compare_heldout(out / "pretrained.pt", out / "checkpoint.pt", out, heldout_episodes, s.eval_workers,
                                same=epochs == 0) if heldout_episodes else {})
     heldout_s = time.perf_counter() - tick
+    cpu = cpu_before + cpu_seconds() - cpu_start  # training and held-out evaluation, on every core it used
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
     plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",
@@ -309,7 +319,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
         "seconds": {k: round(v, 1) for k, v in lg.seconds.items()} | {"heldout": round(heldout_s, 1)},
         "losses": [t.losses for t in lg.tests],
         "config": config.model_dump(), "settings_hash": digest(settings), "datasets": datasets,
-        **started, "finished": provenance(), "wall_s": round(wall, 1),
+        **started, "finished": provenance(), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
         "checkpoint": str(out / "checkpoint.pt"), "pretrained_checkpoint": str(out / "pretrained.pt"),
         "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }

@@ -67,10 +67,16 @@ class CellResult:
     """Where the cell's time went (`hgcr train`'s result["seconds"]; empty for earlier cells)."""
     config: dict[str, Any] = field(default_factory=dict)
     """The cell's resolved hyperparameters (`HGCRConfig`)."""
+    cpu_s: float | None = None
+    """CPU seconds of its training run and held-out evaluation (`hgcr train`'s result["cpu_s"]; None for
+    earlier cells)."""
 
     @property
     def core_s(self) -> float:
-        """The cell's core-seconds: its training run and its held-out evaluation."""
+        """The cell's core-seconds: its training run and its held-out evaluation, measured as CPU time
+        where the cell recorded it (wall time counts a paused run, or one that shared its core)."""
+        if self.cpu_s is not None:
+            return self.cpu_s
         return self.wall_s + float(self.seconds.get("heldout", 0.0))
 
     @property
@@ -95,7 +101,7 @@ def load(out: Path) -> list[CellResult]:
                                 float(r["best"]), float(r["wall_s"]), cell.get("machine", ""),
                                 cell.get("engine", DEFAULT_ENGINE), r.get("heldout") or {},
                                 r.get("commit", "unknown"), r.get("clean"), settings, r.get("packages") or {},
-                                r.get("seconds") or {}, r.get("config") or {}))
+                                r.get("seconds") or {}, r.get("config") or {}, r.get("cpu_s")))
     return cells
 
 
@@ -261,7 +267,7 @@ def cost_line(cells: list[CellResult]) -> str:
     text = f"{len(cells)} cells, {sum(c.core_s for c in cells) / 3600:.1f} core-hours"
     timed = [c for c in cells if c.seconds]
     if timed:
-        total = sum(c.core_s for c in timed)
+        total = sum(c.wall_s + float(c.seconds.get("heldout", 0.0)) for c in timed)  # the parts' clock: wall
         parts = {k: sum(float(c.seconds.get(k, 0.0)) for c in timed) for k in ("sim", "updates", "tests", "heldout")}
         text += (f"; of the {len(timed)} that recorded it: " + ", ".join(
             f"{name} {100 * v / total:.0f} %" for name, v in zip(
