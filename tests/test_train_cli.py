@@ -31,7 +31,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     out = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                "--pretrain-rounds", "1", "--epochs", "1", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3", "--out", str(tmp_path),
-               "--lambda-bc", "2", "--heldout-episodes", "2", "--json")
+               "--lambda-bc", "2", "--heldout-episodes", "2", "--keep-tests", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["algo"] == 1 and result["algo_name"] == "hgcr-ddpg" and result["seed"] == 3
     assert result["test_rounds"] == [0, 1, 2] and len(result["test_rewards"]) == 3  # always at pre-training's end
@@ -47,6 +47,9 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
         assert evaluated["success_rate"] == np.mean([c > 0.9 for c in evaluated["completion"]])
     assert heldout["gain"]["mean"] == pytest.approx(heldout["final"]["mean"] - heldout["pretrained"]["mean"], abs=2e-3)
     assert torch.load(tmp_path / "pretrained.pt", weights_only=False)["round"] == 1
+    kept = sorted((tmp_path / "tests").iterdir())  # --keep-tests: every test's policy
+    assert [p.name for p in kept] == ["round-0000.pt", "round-0001.pt", "round-0002.pt"]
+    assert [torch.load(p, weights_only=False)["round"] for p in kept] == [0, 1, 2]
     assert result["commit"] and result["machine"] and "clean" in result
     assert 0 < result["cpu_s"]  # what the run cost, evaluation included
     assert result["finished"]["commit"] == result["commit"]  # started and finished at one commit
@@ -119,6 +122,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     replaced = json.loads((tmp_path / "result.json").read_text())
     assert replaced["seed"] == 4 and replaced["test_rounds"] == [0, 1]
     assert not (tmp_path / "heldout-final").exists()  # the replaced run's evaluations went with it
+    assert not (tmp_path / "tests").exists()  # and its kept policies
     assert torch.load(replaced["checkpoint"], weights_only=False)["round"] == 1
 
 

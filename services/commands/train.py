@@ -96,6 +96,9 @@ class TrainSettings(AlgoSettings):
     heldout_episodes: int = Field(HELDOUT_EPISODES, ge=0, description="At the end, the end of pre-training's and "
                                   "the final policy act from this many held-out starts (seeds 3000000 + j, which "
                                   "no test and no tuning uses): the run's headline. 0: none.")
+    keep_tests: bool = Field(False, description="Keep the policy of every test as tests/round-NNNN.pt (a checkpoint "
+                             "`hgcr eval` reads), beside the last, the best and the end of pre-training's: to see "
+                             "what a policy did at a test after the run.")
     eval_workers: int = Field(1, ge=1, description="Processes for the held-out evaluation (one per free core).")
 
     def output(self) -> Path:
@@ -144,6 +147,8 @@ def plot_curve(tests: list[TestResult], path: Path, title: str, pretrain_rounds:
 
 log = logging.getLogger(__name__)
 
+TESTS_DIR = "tests"
+"""Where `--keep-tests` keeps each test's policy."""
 RUN_FILES = ("result.json", "checkpoint.pt", "best.pt", "pretrained.pt", "resume.pt", "curve.png")
 """What a training run writes into its folder (result.json last, once it has finished): the last
 test's checkpoint (the final policy), the best test's (the first of the highest mean test reward),
@@ -242,7 +247,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
                              "pass --resume to go on with it, --overwrite to replace it, or choose another --out")
         for path in earlier:
             path.unlink()
-        for name in HELDOUT_DIRS:
+        for name in (*HELDOUT_DIRS, TESTS_DIR):
             shutil.rmtree(out / name, ignore_errors=True)
     cpu_setup()
     env, test_env = (ClothEnv(task, mode, state_source=state_source, sim=SimConfig.for_task(task, engine))
@@ -273,6 +278,9 @@ def run(s: TrainSettings) -> dict[str, Any]:
             shutil.copyfile(out / "checkpoint.pt", out / "best.pt")
         if result.round == schedule.pretrain_rounds:
             shutil.copyfile(out / "checkpoint.pt", out / "pretrained.pt")
+        if s.keep_tests:
+            (out / TESTS_DIR).mkdir(exist_ok=True)
+            shutil.copyfile(out / "checkpoint.pt", out / TESTS_DIR / f"round-{result.round:04d}.pt")
         bar.console.log(f"test after {result.round:4d} rounds: {result.mean:7.2f}")
 
     def on_snapshot(snap: dict[str, Any]) -> None:
