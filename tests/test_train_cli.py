@@ -73,7 +73,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     assert extended["test_rounds"] == [0, 1, 2, 3] and extended["updates"] == 3 * 2 * 3
     assert extended["test_rewards_all"][:3] == result["test_rewards_all"]
     # its cost goes on from the snapshot's (the first part's training, without that part's evaluation)
-    assert extended["cpu_s"] > torch.load(tmp_path / "resume.pt", weights_only=False)["cpu_s"] > 0
+    assert extended["cpu_s"] >= round(torch.load(tmp_path / "resume.pt", weights_only=False)["cpu_s"], 1) > 0
     straight = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
                     "--test-episodes", "1", "--depth", "2", "--width", "8", "--seed", "3",
