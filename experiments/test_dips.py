@@ -82,6 +82,7 @@ def main() -> None:
     ap.add_argument("--validation", type=int, default=40, help="validation starts per policy")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
+    sha, clean = commit()  # the code that runs: as it is now, before the episodes
     result = json.loads((a.run / "result.json").read_text())
     tests = dict(zip(result["test_rounds"], result["test_rewards"]))
     mixes = [tuple(int(x) for x in m.split(":")) for m in a.mix]
@@ -103,7 +104,6 @@ def main() -> None:
             print(name, rows[-1]["test"], rows[-1]["validation"], flush=True)
     finally:
         env.close()
-    sha, clean = commit()
     out = {"commit": sha, "clean": clean, "machine": machine(), "run": str(a.run), "run_commit": result["commit"],
            "task": result["task"], "mode": result["mode"], "seed": result["seed"], "test_rewards": tests,
            "validation_starts": a.validation, "policies": rows}
