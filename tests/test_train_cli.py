@@ -86,6 +86,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     # … also for a run that recorded hyperparameters now left out at their earlier behaviour (older runs did)
     snap = torch.load(tmp_path / "resume.pt", weights_only=False)
     snap["identity"]["config"] |= {"demo_bonus": 100.0, "placement_frame": "base"}
+    del snap["cpu_s"]  # (and did not keep their CPU time: the run's is then unknown, not its last part's)
     torch.save(snap, tmp_path / "resume.pt")
     finished = hgcr("train", "--algo", "1", "--task", "diagonal-fold", "--demos", str(demos), "--demo-episodes", "2",
                     "--pretrain-rounds", "1", "--epochs", "2", "--rounds-per-epoch", "1", "--updates-per-step", "3",
@@ -94,6 +95,7 @@ def test_train_writes_curve_checkpoint_and_json(demos, tmp_path):
     again = json.loads(finished.stdout.strip().splitlines()[-1])
     assert again["commit"] == result["commit"]  # the commit the run started at, kept across --resume
     assert again["test_rewards_all"] == extended["test_rewards_all"] and again["updates"] == extended["updates"]
+    assert again["cpu_s"] is None
     # hgcr eval acts as a test does: from the test starts it gives the last test's returns, then goes on;
     # spread over two processes, each start's result is still the one it has alone
     evaluated = json.loads(hgcr("eval", extended["checkpoint"], "--episodes", "2", "--seed", "1000000", "--workers", "2",

@@ -257,7 +257,8 @@ def run(s: TrainSettings) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     start, cpu_start = time.perf_counter(), cpu_seconds()
     wall_before = float(state.get("wall_s", 0.0)) if state else 0.0
-    cpu_before = float(state.get("cpu_s", 0.0)) if state else 0.0
+    # (a snapshot from before CPU time was kept: the run's cost is unknown, not its resumed part's)
+    cpu_before: float | None = (None if state.get("cpu_s") is None else float(state["cpu_s"])) if state else 0.0
     # where the run was started (a resumed run keeps its first part's; snapshots from before this: unknown)
     started = (state.get("provenance") or {"commit": "unknown", "clean": None, "machine": "unknown"}) if state \
         else provenance()
@@ -286,7 +287,8 @@ def run(s: TrainSettings) -> dict[str, Any]:
     def on_snapshot(snap: dict[str, Any]) -> None:
         tmp = out / "resume.pt.tmp"  # whole or not at all: a run stopped while writing keeps the last one
         torch.save(snap | {"identity": identity, "wall_s": wall_before + time.perf_counter() - start,
-                           "cpu_s": cpu_before + cpu_seconds() - cpu_start, "provenance": started}, tmp)
+                           "cpu_s": None if cpu_before is None else cpu_before + cpu_seconds() - cpu_start,
+                           "provenance": started}, tmp)
         tmp.replace(out / "resume.pt")
 
     if state is not None:
@@ -304,7 +306,8 @@ def run(s: TrainSettings) -> dict[str, Any]:
     heldout = (compare_heldout(out / "pretrained.pt", out / "checkpoint.pt", out, heldout_episodes, s.eval_workers,
                                same=epochs == 0) if heldout_episodes else {})
     heldout_s = time.perf_counter() - tick
-    cpu = cpu_before + cpu_seconds() - cpu_start  # training and held-out evaluation, on every core it used
+    # training and held-out evaluation, on every core it used
+    cpu = None if cpu_before is None else round(cpu_before + cpu_seconds() - cpu_start, 1)
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
     plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",
@@ -327,7 +330,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
         "seconds": {k: round(v, 1) for k, v in lg.seconds.items()} | {"heldout": round(heldout_s, 1)},
         "losses": [t.losses for t in lg.tests],
         "config": config.model_dump(), "settings_hash": digest(settings), "datasets": datasets,
-        **started, "finished": provenance(), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
+        **started, "finished": provenance(), "wall_s": round(wall, 1), "cpu_s": cpu,
         "checkpoint": str(out / "checkpoint.pt"), "pretrained_checkpoint": str(out / "pretrained.pt"),
         "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }
