@@ -23,8 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-from torch.nn import functional as F
 
 from common.algo.policy import Policy
 from common.sim.env import ClothEnv
@@ -43,10 +41,7 @@ def mixed(grasp: Policy, place: Policy) -> Act:
     def act(state: np.ndarray) -> dict[str, Any]:
         state = np.asarray(state, np.float32)
         p_g = int(grasp.select_grasp(state[None])[0])
-        x = torch.cat([place._norm(state[None]), F.one_hot(torch.tensor([p_g]), place.spec.endpoints).float()], -1)
-        with torch.no_grad():
-            b = torch.tanh(place.actor(x[None])[0])[0].numpy()
-        delta, p_p = place.scale.from_unit(b, state, p_g)
+        delta, p_p = place.place(state, p_g)
         return {"p_g": p_g, "delta": delta, "p_p": p_p}
 
     return act

@@ -236,6 +236,12 @@ class Policy:
         p_g = int(self.select_grasp(state[None])[0])
         if explore and self.grasp_epsilon and self.rng.random() < self.grasp_epsilon:
             p_g = int(self.rng.integers(self.spec.endpoints))
+        delta, p_p = self.place(state, p_g, explore)
+        return {"p_g": p_g, "delta": delta, "p_p": p_p}
+
+    def place(self, state: np.ndarray, p_g: int, explore: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """μ's (δ, p_p) for a checked state s_t (float32) and the endpoint p_g grasped: `act`'s second
+        half, also for a p_g chosen elsewhere (another policy's H, to tell H's part from μ's)."""
         x = self._norm(state[None])
         if self.variant.cpl:
             x = torch.cat([x, F.one_hot(torch.tensor([p_g]), self.spec.endpoints).float()], dim=-1)
@@ -243,5 +249,4 @@ class Policy:
             b = torch.tanh(self.actor(x[None])[0])[0].numpy()
         if explore:
             b = np.clip(b + self.rng.normal(0.0, self.explore_sigma, 6), -1, 1)
-        delta, p_p = self.scale.from_unit(b, state, p_g)
-        return {"p_g": p_g, "delta": delta, "p_p": p_p}
+        return self.scale.from_unit(b, state, p_g)

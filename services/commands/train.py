@@ -258,7 +258,11 @@ def run(s: TrainSettings) -> dict[str, Any]:
     start, cpu_start = time.perf_counter(), cpu_seconds()
     wall_before = float(state.get("wall_s", 0.0)) if state else 0.0
     # (a snapshot from before CPU time was kept: the run's cost is unknown, not its resumed part's)
-    cpu_before: float | None = (None if state.get("cpu_s") is None else float(state["cpu_s"])) if state else 0.0
+    cpu_before = state.get("cpu_s") if state else 0.0
+
+    def cpu_so_far() -> float | None:
+        return None if cpu_before is None else cpu_before + cpu_seconds() - cpu_start
+
     # where the run was started (a resumed run keeps its first part's; snapshots from before this: unknown)
     started = (state.get("provenance") or {"commit": "unknown", "clean": None, "machine": "unknown"}) if state \
         else provenance()
@@ -287,7 +291,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
     def on_snapshot(snap: dict[str, Any]) -> None:
         tmp = out / "resume.pt.tmp"  # whole or not at all: a run stopped while writing keeps the last one
         torch.save(snap | {"identity": identity, "wall_s": wall_before + time.perf_counter() - start,
-                           "cpu_s": None if cpu_before is None else cpu_before + cpu_seconds() - cpu_start,
+                           "cpu_s": cpu_so_far(),
                            "provenance": started}, tmp)
         tmp.replace(out / "resume.pt")
 
@@ -307,7 +311,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
                                same=epochs == 0) if heldout_episodes else {})
     heldout_s = time.perf_counter() - tick
     # training and held-out evaluation, on every core it used
-    cpu = None if cpu_before is None else round(cpu_before + cpu_seconds() - cpu_start, 1)
+    cpu = cpu_so_far()
     means = [t.mean for t in lg.tests]
     png = out / "curve.png"
     plot_curve(lg.tests, png, f"{agent.variant.name} · {task}/{mode} · {demo_episodes} demos · seed {seed}",
@@ -330,7 +334,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
         "seconds": {k: round(v, 1) for k, v in lg.seconds.items()} | {"heldout": round(heldout_s, 1)},
         "losses": [t.losses for t in lg.tests],
         "config": config.model_dump(), "settings_hash": digest(settings), "datasets": datasets,
-        **started, "finished": provenance(), "wall_s": round(wall, 1), "cpu_s": cpu,
+        **started, "finished": provenance(), "wall_s": round(wall, 1), "cpu_s": None if cpu is None else round(cpu, 1),
         "checkpoint": str(out / "checkpoint.pt"), "pretrained_checkpoint": str(out / "pretrained.pt"),
         "best_checkpoint": str(out / "best.pt"), "best_round": lg.tests[int(np.argmax(means))].round, "curve_png": str(png),
     }

@@ -75,8 +75,11 @@ class CellResult:
     def core_s(self) -> float:
         """The cell's core-seconds: its training run and its held-out evaluation, measured as CPU time
         where the cell recorded it (wall time counts a paused run, or one that shared its core)."""
-        if self.cpu_s is not None:
-            return self.cpu_s
+        return self.cpu_s if self.cpu_s is not None else self.wall_total_s
+
+    @property
+    def wall_total_s(self) -> float:
+        """Wall seconds of its training run and its held-out evaluation (the clock of `seconds`)."""
         return self.wall_s + float(self.seconds.get("heldout", 0.0))
 
     @property
@@ -267,7 +270,7 @@ def cost_line(cells: list[CellResult]) -> str:
     text = f"{len(cells)} cells, {sum(c.core_s for c in cells) / 3600:.1f} core-hours"
     timed = [c for c in cells if c.seconds]
     if timed:
-        total = sum(c.wall_s + float(c.seconds.get("heldout", 0.0)) for c in timed)  # the parts' clock: wall
+        total = sum(c.wall_total_s for c in timed)  # on the parts' own clock
         parts = {k: sum(float(c.seconds.get(k, 0.0)) for c in timed) for k in ("sim", "updates", "tests", "heldout")}
         text += (f"; of the {len(timed)} that recorded it: " + ", ".join(
             f"{name} {100 * v / total:.0f} %" for name, v in zip(
