@@ -96,6 +96,7 @@ def test_up_delivers_and_records_every_transition(tmp_path):
     assert heldout["pretrained"]["episodes"] == heldout["final"]["episodes"] == 1
     assert json.loads((tmp_path / "heldout-final" / "eval.json").read_text())["mean"] == heldout["final"]["mean"]
     assert result["commit"] and result["machine"]
+    assert result["finished"]["commit"] == result["commit"]  # taken at the start and again at the end
     first = [e for e in result["evaluations"] if e["label"] == "pretrained"]  # the evaluator's, as the run went on
     assert first and first[0]["episodes"] == 1 and first[0]["split"] == "heldout"
     if live is not None:  # what the page showed is what the run did

@@ -326,6 +326,7 @@ def check_out(c: UpSettings) -> bool:
 
 
 def up(c: UpSettings) -> dict[str, Any]:
+    started = provenance()  # the code that runs: a commit made during the run is not it
     procs = plan(c)
     links = router_links(c)
     resumed = check_out(c)
@@ -428,7 +429,7 @@ def up(c: UpSettings) -> dict[str, Any]:
         session.close()
         router.close()
     wall = time.monotonic() - start
-    return summarise(c, procs, wall, history, heldout(c, procs), logs_before) | {"resumed": resumed}
+    return summarise(c, procs, wall, history, heldout(c, procs), logs_before, started) | {"resumed": resumed}
 
 
 def heldout(c: UpSettings, procs: list[Proc]) -> dict[str, Any]:
@@ -467,7 +468,10 @@ def _test_summary(rewards: list[float], finals: list[float]) -> dict[str, Any]:
 
 def summarise(c: UpSettings, procs: list[Proc], wall: float,
               history: list[tuple[float, dict[str, float]]] | None = None,
-              heldout: dict[str, Any] | None = None, logs_before: frozenset[str] = frozenset()) -> dict[str, Any]:
+              heldout: dict[str, Any] | None = None, logs_before: frozenset[str] = frozenset(),
+              started: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The run's summary; its provenance is ``started``'s (taken when the run began), with the tree
+    as it was at the end under ``finished``."""
     sent: dict[str, int] = {}
     died: set[str] = set()
     for p in procs:
@@ -518,7 +522,7 @@ def summarise(c: UpSettings, procs: list[Proc], wall: float,
         "first_test_80_s": next((round(t, 1) for t, v in history or [] if v.get("test_reward", -math.inf) >= 80), None),
         "learner_behind": int(learner.get("behind", 0)),
         "learner_updates_per_s": round(float(learner.get("updates_per_s", 0.0)), 1),
-        **provenance(),
+        **(started or provenance()), "finished": provenance(),
     }
     if has_learner and (result["test_rewards"] or history):  # a worker host: the learner's host draws them
         title = f"hgcr up · {learner.get('task', c.task or '')} · algo {c.algo or '1'} · {len(sent)} senders"
