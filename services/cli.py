@@ -311,7 +311,7 @@ def probe_cmd(ctx: typer.Context) -> None:
 
     s, as_json = parse_settings(prober.ProbeSettings, "hgcr probe", ctx.args)
     _run_tool(lambda: prober.probe(s.task, trainer.load_demos(s.demos, s.task, s.demo_episodes), s.algo, s.updates,
-                                   s.holdout, s.reports, s.hgcr_config(), s.seed), as_json, "probe")
+                                   s.holdout, s.reports, s.hgcr_config(s.task), s.seed), as_json, "probe")
 
 
 def main() -> None:

@@ -999,6 +999,26 @@ def test_hyperparameters_come_from_flags_over_environment_over_a_file(tmp_path, 
         AlgoSettings(_cli_parse_args=["--lamda-bc", "3"], _cli_kebab_case=True, _cli_exit_on_error=False)
 
 
+def test_a_task_with_its_own_lambda_bc_trains_with_it_unless_the_run_sets_one(tmp_path, monkeypatch):
+    """The axis fold's λ_bc is its own (`TaskSpec.lambda_bc`); a flag, a variable or a file that sets
+    λ_bc wins, even at the algorithm's default value; a task without one takes `HGCRConfig`'s."""
+    from common.algo.settings import AlgoSettings
+    from common.tasks import task_spec
+
+    def lam(task, flags=()):
+        return AlgoSettings(_cli_parse_args=list(flags), _cli_kebab_case=True,
+                            _cli_exit_on_error=False).hgcr_config(task).lambda_bc
+
+    axis = task_spec("axis-fold").lambda_bc
+    assert axis is not None and axis != HGCRConfig().lambda_bc
+    assert (lam("axis-fold"), lam("diagonal-fold"), lam("flatten"), lam(None)) == (axis, *[HGCRConfig().lambda_bc] * 3)
+    assert lam("axis-fold", ["--lambda-bc", str(HGCRConfig().lambda_bc)]) == HGCRConfig().lambda_bc
+    (tmp_path / "algo.toml").write_text("lambda_bc = 2.0\n")
+    assert lam("axis-fold", ["--config", str(tmp_path / "algo.toml")]) == 2.0
+    monkeypatch.setenv("HGCR_LAMBDA_BC", "3")
+    assert lam("axis-fold") == 3.0
+
+
 def test_adding_a_batch_of_steps_fills_the_buffers_as_adding_them_one_by_one():
     """`Algorithm1.add` takes steps one at a time (`hgcr train`, a single transition) or as a sender's
     batch (columns through the n-step adder, one buffer insert): buffers, sum trees, D_grasp, counters

@@ -112,7 +112,8 @@ class HGCRConfig(BaseModel):
     lambda_bc: float = 10000.0
     """Weight of the Q-filtered BC term against −Q in reward units (BC on normalised actions b); the
     paper gives no value (docs/training.md, "Why the policy fell after pre-training", has the
-    measurements behind this one; 1,000 before)."""
+    measurements behind this one; 1,000 before). A task may have its own (`TaskSpec.lambda_bc`: the
+    axis fold's 100,000), which the settings of a run for that task give unless they set λ_bc."""
     bc_margin: float = Field(0.0, ge=0.0)
     """After pre-training, BC applies to a demonstration unless Q_1 rates μ's action above it by more
     than this (reward units; 0: the paper's strict filter, in pre-training always). The axis fold's

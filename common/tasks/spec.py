@@ -32,6 +32,11 @@ class TaskSpec:
     """Maximum number of grasp-and-place actions in simple mode (challenging mode halves it)."""
     t_n: int
     """Policy updates per interaction in the paper's training (Section IV.A)."""
+    lambda_bc: float | None = None
+    """This task's weight of the Q-filtered BC term where it is not `HGCRConfig.lambda_bc`'s (None: that
+    one), unless a run sets λ_bc itself. The paper gives no λ_bc; the axis fold's 100,000 is measured
+    against 10,000 on 3 seeds in one process and in the pipeline (docs/training.md, "BC ten times
+    heavier again"), where the diagonal fold's measurements keep 10,000."""
 
     def max_actions(self, mode: str) -> int:
         if mode == "simple":
@@ -94,7 +99,7 @@ class TaskSpec:
 
 TASKS: dict[str, TaskSpec] = {
     "diagonal-fold": TaskSpec("diagonal-fold", endpoints=4, state_dim=13, t_m=2, t_n=80),
-    "axis-fold": TaskSpec("axis-fold", endpoints=4, state_dim=13, t_m=4, t_n=40),
+    "axis-fold": TaskSpec("axis-fold", endpoints=4, state_dim=13, t_m=4, t_n=40, lambda_bc=100_000.0),
     "flatten": TaskSpec("flatten", endpoints=8, state_dim=28, t_m=10, t_n=20),
 }
 assert tuple(TASKS) == get_args(TaskName)

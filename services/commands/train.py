@@ -208,7 +208,7 @@ def run(s: TrainSettings) -> dict[str, Any]:
     run, update for update, as one that did not stop; more epochs extend it). At the end the policy
     of the end of pre-training and the final one act from ``heldout_episodes`` held-out starts
     (`common.tasks.starts`; 0: none), the run's headline: result["heldout"]."""
-    config = s.hgcr_config()
+    config = s.hgcr_config(s.task)
     algo, task, mode, seed, epochs, engine, state_source = s.algo, s.task, s.mode, s.seed, s.epochs, s.engine, s.state_source
     demo_episodes, heldout_episodes, out = s.demo_episodes, s.heldout_episodes, s.output()
     demo_paths = list(s.demos)

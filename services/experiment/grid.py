@@ -281,6 +281,8 @@ class Grid(BaseModel):
         # hyperparameters added since, at the value that does what the code did before them, are left
         # out, so a folder run before them still resumes (`common.algo.hgcr.LATER_DEFAULTS`)
         hyper = comparable(HGCRConfig().model_dump())
+        # and the tasks' own λ_bc (`TaskSpec.lambda_bc`), which a cell of that task trains with
+        hyper["task_lambda_bc"] = {t: s.lambda_bc for t, s in sorted(TASKS.items()) if s.lambda_bc is not None}
         demos = self.demos.model_dump(exclude={"nmpc"} if not self.demos.nmpc else set())  # (added later: none)
         blob = json.dumps({"protocol": self.protocol.model_dump(exclude={"heldout_episodes"}), "demos": demos,
                            "hyperparameters": hyper}, sort_keys=True)

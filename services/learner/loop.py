@@ -60,7 +60,7 @@ class Learner:
     def __init__(self, s: LearnerSettings) -> None:
         self.s = s
         self.spec = task_spec(s.task)
-        config = s.hgcr_config()
+        config = s.hgcr_config(s.task)
         self.agent = HGCRDDPG(s.algo, self.spec.state_dim, self.spec.endpoints,
                               self.spec.action_scale(config.placement_frame), config, seed=s.seed)
         self.t_n = s.updates_per_insert or self.spec.t_n
