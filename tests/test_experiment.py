@@ -276,6 +276,13 @@ def test_a_report_refuses_cells_of_two_commits_or_settings_and_names_them(tmp_pa
     _fake_cell(other, 1, "diagonal-fold", 1, [[50.0]], lambda_bc=1000.0)
     with pytest.raises(ValueError, match="diagonal-fold: cells of 2 settings"):
         report(other)
+    # a task with its own λ_bc: one setting per table, and the deviations say which task used which
+    own = tmp_path / "own"
+    _fake_grid(own)
+    _fake_cell(own, 1, "diagonal-fold", 0, [[50.0]])
+    _fake_cell(own, 1, "axis-fold", 0, [[50.0]], lambda_bc=100000.0)
+    report(own)
+    assert "λ_bc 10000 (diagonal-fold), 100000 (axis-fold)," in (own / "report.md").read_text()
 
 
 def test_a_cells_cost_is_its_cpu_time_where_it_recorded_it(tmp_path):

@@ -242,12 +242,22 @@ def deviations(cells: list[CellResult], configs: dict[str, dict[str, Any]]) -> l
     def values(key: str) -> list[str]:
         return sorted({f"{v:g}" if isinstance(v, float) else str(v) for v in (value(c, key) for c in cfgs)})
 
+    def per_task(key: str) -> str:
+        """A setting's values, each with the tasks whose cells used it where the tasks differ in it."""
+        tasks: dict[str, set[str]] = {}
+        for c in cells:
+            v = value(configs[c.id], key)
+            tasks.setdefault(f"{v:g}" if isinstance(v, float) else str(v), set()).add(c.task)
+        if len(tasks) == 1:
+            return next(iter(tasks))
+        return ", ".join(f"{v} ({', '.join(sorted(ts))})" for v, ts in sorted(tasks.items()))
+
     out = [f"- **Demonstrations**: {', '.join(sources)} (the paper's tables: human demonstrations; NMPC is its "
            "Algorithm 2, docs/nmpc.md; the person-like source is scripted, docs/experiments.md).",
            f"- **Cloth physics**: {', '.join(engines)} (the paper: PyBullet; MuJoCo's layers collide, docs/sim.md).",
            "- **Episodes end when the task is complete** (e_t ≤ 0.1, f_t ≥ 0.9) or after t_m actions (docs/sim.md).",
            "- **λ_bc**, exploration σ and the demonstration bonus: the paper gives no values; these cells use "
-           f"λ_bc {', '.join(values('lambda_bc'))}, σ {', '.join(values('explore_sigma'))}, ε_D "
+           f"λ_bc {per_task('lambda_bc')}, σ {', '.join(values('explore_sigma'))}, ε_D "
            f"{', '.join(values('demo_bonus'))} (docs/training.md, \"Why the policy fell after pre-training\")."]
     out.append(f"- **H's refits**: {', '.join(values('htsk.refit'))} (the paper does not say how H is retrained; "
                "docs/training.md, \"A cause found\").")
