@@ -6,7 +6,7 @@ vectors that AVX-512 keeps whole and AVX2 splits, with other fused multiply-adds
 vectorised ops (ATen dispatches AVX-512 or AVX2 kernels). On an AVX-512 AMD EPYC the axis fold's
 `hgcr train` cell gave −13.71 at its test after 5 rounds where the same commit gave 23.68 on an AVX2
 one; with both pinned it gives the AVX2 machine's tests to the digit
-(docs/results/paper/reproduced/axis-fold-simple-nmpc100-a1-s0-avx512.json). So on an x86-64 CPU
+(docs/results/paper-114fc5c/reproduced/axis-fold-simple-nmpc100-a1-s0-avx512.json). So on an x86-64 CPU
 that runs x86-64-v3 (AVX2, FMA), the kernel is built for x86-64-v3 (as the prebuilt library of the
 image is) and ATen is held at AVX2 unless ``ATEN_CPU_CAPABILITY`` says otherwise; ``HGCR_NUMERICS=native``
 trades that for the CPU's own fastest code. Elsewhere (ARM, older x86) nothing is pinned and results

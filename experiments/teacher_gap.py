@@ -1,7 +1,7 @@
 """How far a trained fold policy is from its NMPC teacher, start by start (docs/training.md, "The
 policy against its teacher"). Writes one JSON file and prints its summary:
 
-    python experiments/teacher_gap.py docs/results/paper/cells/axis-fold-simple-nmpc100-a1-s1/checkpoint.pt \\
+    python experiments/teacher_gap.py docs/results/paper-114fc5c/cells/axis-fold-simple-nmpc100-a1-s1/checkpoint.pt \\
         --task axis-fold --episodes 50 --out docs/results/learning/teacher-gap/axis-s1.json
 
 The teacher alone (no checkpoint), with settings of `hgcr nmpc collect` other than the task's (the
