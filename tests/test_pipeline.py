@@ -423,18 +423,27 @@ def test_the_nmpc_worker_teaches_from_the_learners_policy_and_the_learner_takes_
     rows: list[Transition] = []
     sub = session.declare_subscriber(keys.transitions("teach", "demo", "teacher-0"), lambda sample: rows.extend(
         transition_rows(decode(sample.payload.to_bytes(), TransitionData))))
+    latest, metrics = _metrics(session, "teach")
     learner = _start_learner(child_env, "teach", "--preload", str(demos), "--min-demos", "4", "--min-size", "4",
                              "--pretrain-updates", "10", "--publish-every", "5")
     worker = subprocess.Popen([PYTHON, "-m", "services.nmpc_demo", "--run", "teach", "--task", "diagonal-fold",
                                "--teach", "--episodes", "0", "--worker", "teacher-0", "--json"], cwd=REPO,
                               env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    w_out = w_err = l_out = l_err = ""
     try:
         until(lambda: rows, 300, "the NMPC's steps of a taught episode on the demo key")
+        (w_out, w_err), = _stop(worker)  # the worker first: what it sent is then all there is to take
+        counts = last_json(w_out)
+        # the learner has taken them (its count holds the 8 preloaded demonstrations too)
+        until(lambda: _learner(latest).get("received", 0) >= 8 + counts["transitions"], 60,
+              f"the learner's count of 8 + {counts['transitions']} transitions (now {_learner(latest)})")
     finally:
-        (w_out, w_err), (l_out, l_err) = _stop(worker, learner)
+        (l_out, l_err), = _stop(learner)
+        if worker.poll() is None:
+            _stop(worker)
         sub.undeclare()
+        metrics.undeclare()
     assert worker.returncode == 0 and learner.returncode == 0, w_err[-2000:] + l_err[-2000:]
-    counts = last_json(w_out)
     assert counts["taught"] >= 1 and counts["kept"] >= 1 and counts["episodes"] == counts["taught"]
     assert all(r.step >= 1 and r.policy_version == -1 for r in rows)  # never the policy's own first action
     assert "teaches from weights version" in w_err
