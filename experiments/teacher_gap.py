@@ -44,8 +44,7 @@ from services.commands.collect import CollectSettings
 from services.output import provenance
 
 
-def teacher_runs(task: str, episodes: int, sets: dict[str, Any]) -> list[dict[str, Any]]:
-    s = CollectSettings(task=task, **{**sets, "stop": False})
+def teacher_runs(task: str, episodes: int, s: CollectSettings) -> list[dict[str, Any]]:
     env = ClothEnv(task, "simple", sim=SimConfig.for_task(task, s.engine))
     demo = Demonstrator(env, s.demo_config())
     spec, out = task_spec(task), []
@@ -112,7 +111,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     sets: dict[str, Any] = dict(item.split("=", 1) for item in a.set)
-    teacher = teacher_runs(a.task, a.episodes, sets)
+    settings = CollectSettings(task=a.task, **{**sets, "stop": False})
+    teacher = teacher_runs(a.task, a.episodes, settings)
     won = {r["start"] for r in teacher if r["completion"] > 0.9}
     finals, totals = [r["final_reward"] for r in teacher], [r["total_reward"] for r in teacher]
     summary: dict[str, Any] = {
@@ -129,7 +129,7 @@ def main() -> None:
         summary.update(policy_summary(policy, won, a.placement_tol))
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps({"summary": summary, "checkpoint": a.checkpoint and str(a.checkpoint), "task": a.task,
-                                 "settings": CollectSettings(task=a.task, **{**sets, "stop": False}).model_dump(mode="json"),
+                                 "settings": settings.model_dump(mode="json"),
                                  "placement_tol_m": a.placement_tol, "heldout_seed": HELDOUT_SEED,
                                  **provenance(), "teacher": teacher, "policy": policy}, indent=1) + "\n")
     print(json.dumps(summary))
